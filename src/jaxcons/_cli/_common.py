@@ -1,0 +1,97 @@
+"""Argument parsing shared by the subcommands: graph, model, schedule, output."""
+
+from __future__ import annotations
+
+import argparse
+
+from .._errors import InputError
+from .._graph import Graph, from_spec
+from .._network import IIDModel, MarkovModel
+from .._schedule import Schedule
+
+
+def parse_floats(text: str, what: str) -> list[float]:
+    try:
+        vals = [float(t) for t in text.split(",") if t.strip()]
+    except ValueError:
+        raise InputError(f"{what} must be a comma-separated list of numbers, got {text!r}") from None
+    if not vals:
+        raise InputError(f"{what} must not be empty")
+    return vals
+
+
+def scalar_or_list(text: str, what: str):
+    vals = parse_floats(text, what)
+    return vals[0] if len(vals) == 1 else vals
+
+
+def add_graph_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument(
+        "--graph",
+        default="paper4",
+        help="paper4, cycle:N, complete:N, path:N, star:N, er:N:P:SEED, or a CSV/JSON edge list "
+        "(default: paper4)",
+    )
+    p.add_argument("--weights", default=None, help="per-edge weights, comma-separated")
+
+
+def add_model_args(p: argparse.ArgumentParser) -> None:
+    add_graph_args(p)
+    p.add_argument("--model", choices=["iid", "markov"], default="iid")
+    p.add_argument(
+        "--q",
+        default="0.5",
+        help="i.i.d.: on-probability; Markov: recovery probability. A scalar or one per edge "
+        "(comma-separated). Default 0.5",
+    )
+    p.add_argument("--q-node", default=None, help="i.i.d. only: one on-probability per node")
+    p.add_argument("--p", default=None, help="Markov: failure probability, scalar or per edge")
+    p.add_argument(
+        "--init",
+        default="stationary",
+        help="Markov initial edge state: stationary, on, off, or per-edge probabilities",
+    )
+
+
+def add_schedule_args(p: argparse.ArgumentParser, required: bool = False) -> None:
+    p.add_argument("--tau", type=float, default=None if required else 1.0, help="sampling interval")
+    p.add_argument("--tau-seq", default=None, help="periodic sequence tau_0,tau_1,... (overrides --tau)")
+    p.add_argument(
+        "--variant",
+        choices=["plain", "exp"],
+        default="plain",
+        help="exp: Remark 1's 1 - exp(-tau) in place of tau",
+    )
+
+
+def graph_from_args(args) -> Graph:
+    g = from_spec(args.graph)
+    if getattr(args, "weights", None):
+        g = g.with_weights(parse_floats(args.weights, "--weights"))
+    return g
+
+
+def model_from_args(args, graph: Graph | None = None):
+    g = graph_from_args(args) if graph is None else graph
+    if args.model == "iid":
+        if args.p is not None:
+            raise InputError("--p is only for --model markov")
+        if args.q_node is not None:
+            return IIDModel(g, q_node=parse_floats(args.q_node, "--q-node"))
+        return IIDModel(g, scalar_or_list(args.q, "--q"))
+    if args.p is None:
+        raise InputError("--model markov needs --p (failure probability in (0, 1))")
+    if args.q_node is not None:
+        raise InputError("--q-node is only for --model iid")
+    init = args.init
+    if init not in ("stationary", "on", "off"):
+        init = scalar_or_list(init, "--init")
+    return MarkovModel(g, scalar_or_list(args.p, "--p"), scalar_or_list(args.q, "--q"), init=init)
+
+
+def schedule_from_args(args) -> Schedule:
+    if getattr(args, "tau_seq", None):
+        return Schedule(parse_floats(args.tau_seq, "--tau-seq"), variant=args.variant)
+    if args.tau is None:
+        raise InputError("--tau is required")
+    return Schedule(args.tau, variant=args.variant)

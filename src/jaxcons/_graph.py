@@ -1,0 +1,508 @@
+"""Directed communication graphs: construction, validation, the spanning-tree check, families, I/O.
+
+Convention (MATH.md, "Model and notation"): an edge ``e = (j, i)`` means ``j -> i``, node ``i``
+listens to node ``j``. Its single-edge Laplacian is ``L_e = a_e e_i (e_i - e_j)'`` with weight
+``a_e > 0`` (default 1), and the graph Laplacian is ``L = sum_e L_e``. The adjacency matrix uses the
+same convention: ``A[i, j] = a_e`` for ``e = (j, i)`` (row ``i`` lists whom ``i`` listens to), so
+``L = diag(A 1) - A``.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import os
+from collections.abc import Iterable, Sequence
+from typing import Any
+
+import equinox as eqx
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Float
+
+from ._errors import GraphError, SpanningTreeError
+from ._validate import as_float_array, check_range, concrete
+
+Edge = tuple[int, int]
+
+
+class SpanningTreeInfo(eqx.Module):
+    """Outcome of the check of assumption (A1).
+
+    **Attributes:**
+
+    - `has_spanning_tree`: whether some node reaches every node along directed edges.
+    - `roots`: the nodes that reach every node (empty when there is no spanning tree).
+    - `best_root`: the node that reaches the most nodes (a root when `has_spanning_tree`).
+    - `unreached`: the nodes that `best_root` does not reach (empty when `has_spanning_tree`).
+    """
+
+    has_spanning_tree: bool = eqx.field(static=True)
+    roots: tuple[int, ...] = eqx.field(static=True)
+    best_root: int = eqx.field(static=True)
+    unreached: tuple[int, ...] = eqx.field(static=True)
+
+    def message(self) -> str:
+        if self.has_spanning_tree:
+            return f"the graph has a directed spanning tree (roots: {list(self.roots)})"
+        return (
+            "the graph has no directed spanning tree (assumption A1): no node reaches every node; "
+            f"node {self.best_root}, which reaches the most, does not reach nodes "
+            f"{list(self.unreached)}"
+        )
+
+
+class Graph(eqx.Module):
+    """A directed graph with optional positive edge weights.
+
+    The structure (`n`, `edges`) is static; the weights are a pytree leaf, so `jax.grad` and
+    `jax.vmap` see through a `Graph` to its weights.
+
+    **Arguments:**
+
+    - `n`: number of nodes, at least 2.
+    - `edges`: a sequence of pairs `(j, i)`, `j -> i` (node `i` listens to `j`), with
+      `0 <= j, i < n`, `j != i` and no duplicates. The order is kept: edge `e` is `edges[e]`.
+    - `weights`: `None` (all ones) or an array of shape `(E,)` of positive finite weights.
+
+    **Raises:** `GraphError` on fewer than 2 nodes, node ids out of range, self-loops, duplicate
+    edges, non-positive or non-finite weights.
+
+    >>> g = Graph(3, [(0, 1), (1, 2)])
+    >>> g.num_edges, g.in_degree().tolist()
+    (2, [0.0, 1.0, 1.0])
+    """
+
+    n: int = eqx.field(static=True)
+    edges: tuple[Edge, ...] = eqx.field(static=True)
+    weights: Float[Array, " E"]
+
+    def __init__(self, n: int, edges: Iterable[Sequence[int]], weights: Any = None):
+        if isinstance(n, bool) or not isinstance(n, (int, np.integer)):
+            raise GraphError(f"n (number of nodes) must be an integer >= 2, got {n!r}")
+        n = int(n)
+        if n < 2:
+            raise GraphError(f"n (number of nodes) must be >= 2, got {n}")
+        edge_list: list[Edge] = []
+        seen: dict[Edge, int] = {}
+        for idx, e in enumerate(edges):
+            try:
+                j, i = e
+            except (TypeError, ValueError):
+                raise GraphError(f"edge {idx} must be a pair (j, i), got {e!r}") from None
+            for v in (j, i):
+                if isinstance(v, bool) or not float(v).is_integer():
+                    raise GraphError(f"edge {idx} = {tuple(e)!r}: node ids must be integers")
+            j, i = int(j), int(i)
+            if not (0 <= j < n and 0 <= i < n):
+                raise GraphError(
+                    f"edge {idx} = ({j}, {i}): node ids must lie in [0, {n - 1}] for n = {n}"
+                )
+            if j == i:
+                raise GraphError(f"edge {idx} = ({j}, {i}) is a self-loop; self-loops are not allowed")
+            if (j, i) in seen:
+                raise GraphError(
+                    f"edge {idx} = ({j}, {i}) duplicates edge {seen[(j, i)]}; each directed edge "
+                    "may appear once"
+                )
+            seen[(j, i)] = idx
+            edge_list.append((j, i))
+        if not edge_list:
+            raise GraphError("edges must contain at least one edge")
+        self.n = n
+        self.edges = tuple(edge_list)
+        if weights is None:
+            self.weights = jnp.ones(len(edge_list))
+        else:
+            w = as_float_array(weights)
+            if w.shape != (len(edge_list),):
+                raise GraphError(
+                    f"weights must have shape ({len(edge_list)},) (one per edge), got {w.shape}"
+                )
+            check_range("weights", w, lo=0.0, error=GraphError)
+            self.weights = w
+
+    # ----------------------------------------------------------------------------- structure
+    @property
+    def num_edges(self) -> int:
+        return len(self.edges)
+
+    @property
+    def src(self) -> np.ndarray:
+        """Shape `(E,)` int32: the speaking node `j` of each edge `(j, i)`."""
+        return np.array([e[0] for e in self.edges], dtype=np.int32)
+
+    @property
+    def dst(self) -> np.ndarray:
+        """Shape `(E,)` int32: the listening node `i` of each edge `(j, i)`."""
+        return np.array([e[1] for e in self.edges], dtype=np.int32)
+
+    def with_weights(self, weights) -> Graph:
+        """The same structure with new weights (shape `(E,)`)."""
+        return Graph(self.n, self.edges, weights)
+
+    @property
+    def is_weighted(self) -> bool:
+        w = concrete(self.weights)
+        return w is None or not np.all(w == 1.0)
+
+    def adjacency(self) -> Float[Array, "n n"]:
+        """Dense `(n, n)` weighted adjacency, `A[i, j] = a_e` for `e = (j, i)`."""
+        return jnp.zeros((self.n, self.n), self.weights.dtype).at[self.dst, self.src].add(self.weights)
+
+    def laplacian(self) -> Float[Array, "n n"]:
+        """Dense `(n, n)` Laplacian `L = sum_e a_e e_i (e_i - e_j)'`."""
+        a = self.adjacency()
+        return jnp.diag(a.sum(axis=1)) - a
+
+    def edge_laplacians(self) -> Float[Array, "E n n"]:
+        """Shape `(E, n, n)`: the single-edge Laplacians `L_e` (dense; for small graphs)."""
+        e = jnp.arange(self.num_edges)
+        out = jnp.zeros((self.num_edges, self.n, self.n), self.weights.dtype)
+        out = out.at[e, self.dst, self.dst].set(self.weights)
+        return out.at[e, self.dst, self.src].set(-self.weights)
+
+    def in_degree(self, weighted: bool = True) -> np.ndarray:
+        """Shape `(n,)`: the (weighted) in-degree of each node (number of nodes it listens to)."""
+        w = concrete(self.weights) if weighted else None
+        w = np.ones(self.num_edges) if w is None else w.astype(np.float64)
+        return np.bincount(self.dst, weights=w, minlength=self.n)
+
+    def in_neighbours(self) -> list[list[int]]:
+        nb: list[list[int]] = [[] for _ in range(self.n)]
+        for j, i in self.edges:
+            nb[i].append(j)
+        return nb
+
+    # ----------------------------------------------------------------------- assumption (A1)
+    def spanning_tree(self) -> SpanningTreeInfo:
+        """Check assumption (A1): is there a node from which every node is reachable?"""
+        out: list[list[int]] = [[] for _ in range(self.n)]
+        for j, i in self.edges:
+            out[j].append(i)
+        reach = []
+        for r in range(self.n):
+            seen = np.zeros(self.n, bool)
+            seen[r] = True
+            stack = [r]
+            while stack:
+                u = stack.pop()
+                for v in out[u]:
+                    if not seen[v]:
+                        seen[v] = True
+                        stack.append(v)
+            reach.append(seen)
+        counts = [int(s.sum()) for s in reach]
+        roots = tuple(r for r in range(self.n) if counts[r] == self.n)
+        best = int(np.argmax(counts))
+        unreached = tuple(int(v) for v in np.flatnonzero(~reach[best]))
+        return SpanningTreeInfo(bool(roots), roots, best, unreached)
+
+    def has_spanning_tree(self) -> bool:
+        return self.spanning_tree().has_spanning_tree
+
+    def require_spanning_tree(self, what: str = "this analysis") -> None:
+        """Raise `SpanningTreeError` (naming the unreached nodes) unless (A1) holds."""
+        info = self.spanning_tree()
+        if not info.has_spanning_tree:
+            raise SpanningTreeError(f"{what} requires a directed spanning tree: {info.message()}")
+
+    # ------------------------------------------------------------------------- constructors
+    @classmethod
+    def from_edges(cls, edges, n: int | None = None, weights=None) -> Graph:
+        """From a list of `(j, i)` pairs; `n` defaults to the largest node id + 1."""
+        edges = [tuple(e) for e in edges]
+        if n is None:
+            if not edges:
+                raise GraphError("edges must contain at least one edge")
+            try:
+                n = int(max(max(int(a), int(b)) for a, b in edges)) + 1
+            except (TypeError, ValueError):
+                raise GraphError("edges must be pairs (j, i) of integer node ids") from None
+        return cls(n, edges, weights)
+
+    @classmethod
+    def from_networkx(cls, g) -> Graph:
+        """From a `networkx.DiGraph` (an undirected graph gives both directions).
+
+        Nodes are numbered in the order of `g.nodes`; the edge attribute `weight` is used when
+        present (default 1). A networkx edge `(u, v)` is `u -> v`: `v` listens to `u`.
+        """
+        import networkx as nx
+
+        if not isinstance(g, nx.Graph):
+            raise GraphError(f"expected a networkx graph, got {type(g).__name__}")
+        if g.is_multigraph():
+            raise GraphError("multigraphs are not supported: each directed edge may appear once")
+        if not g.is_directed():
+            g = g.to_directed()
+        index = {v: k for k, v in enumerate(g.nodes)}
+        edges, weights = [], []
+        for u, v, data in g.edges(data=True):
+            edges.append((index[u], index[v]))
+            weights.append(data.get("weight", 1.0))
+        return cls(len(index), edges, weights)
+
+    @classmethod
+    def from_adjacency(cls, a) -> Graph:
+        """From a dense `(n, n)` matrix with `A[i, j] > 0` for each edge `j -> i` (its weight)."""
+        a = np.asarray(a, dtype=np.float64)
+        if a.ndim != 2 or a.shape[0] != a.shape[1]:
+            raise GraphError(f"adjacency matrix must be square (n, n), got shape {a.shape}")
+        if not np.all(np.isfinite(a)):
+            raise GraphError("adjacency matrix entries must be finite")
+        if np.any(a < 0):
+            raise GraphError("adjacency matrix entries must be >= 0 (0 means no edge)")
+        if np.any(np.diag(a) != 0):
+            k = int(np.flatnonzero(np.diag(a))[0])
+            raise GraphError(f"adjacency matrix has a self-loop at node {k} (nonzero diagonal)")
+        dst, src = np.nonzero(a)
+        order = np.lexsort((dst, src))
+        edges = [(int(src[k]), int(dst[k])) for k in order]
+        return cls(a.shape[0], edges, [a[dst[k], src[k]] for k in order])
+
+    @classmethod
+    def from_file(cls, path: str | os.PathLike) -> Graph:
+        """From an edge-list file: CSV `src,dst[,weight]` (optional header) or JSON.
+
+        JSON may be a list of `[src, dst]` / `[src, dst, weight]` or an object with keys `edges`,
+        and optionally `n` and `weights`.
+        """
+        path = os.fspath(path)
+        try:
+            with open(path, encoding="utf-8") as fh:
+                text = fh.read()
+        except OSError as exc:
+            raise GraphError(f"cannot read graph file {path!r}: {exc.strerror}") from None
+        if path.lower().endswith(".json") or text.lstrip()[:1] in ("[", "{"):
+            return _graph_from_json(path, text)
+        return _graph_from_csv(path, text)
+
+    @classmethod
+    def from_spec(cls, spec: str) -> Graph:
+        """From a command-line spec: a family name (see `families`) or a file path."""
+        return from_spec(spec)
+
+    def to_networkx(self):
+        import networkx as nx
+
+        g = nx.DiGraph()
+        g.add_nodes_from(range(self.n))
+        w = np.asarray(self.weights, dtype=np.float64)
+        for (j, i), a in zip(self.edges, w):
+            g.add_edge(j, i, weight=float(a))
+        return g
+
+    def describe(self) -> str:
+        kind = "weighted " if self.is_weighted else ""
+        return f"{kind}digraph with {self.n} nodes and {self.num_edges} edges"
+
+
+def as_graph(obj) -> Graph:
+    """Coerce a `Graph`, a spec string, a networkx graph, an edge list or an adjacency matrix."""
+    if isinstance(obj, Graph):
+        return obj
+    if isinstance(obj, (str, os.PathLike)):
+        return from_spec(os.fspath(obj))
+    try:
+        import networkx as nx
+
+        if isinstance(obj, nx.Graph):
+            return Graph.from_networkx(obj)
+    except ImportError:  # pragma: no cover
+        pass
+    arr = np.asarray(obj, dtype=object) if not isinstance(obj, np.ndarray) else obj
+    if arr.ndim == 2 and arr.shape[0] == arr.shape[1] and arr.shape[0] > 2:
+        return Graph.from_adjacency(np.asarray(obj, dtype=np.float64))
+    return Graph.from_edges(obj)
+
+
+# ---------------------------------------------------------------------------------- I/O helpers
+def _graph_from_csv(path: str, text: str) -> Graph:
+    edges, weights = [], []
+    for lineno, row in enumerate(csv.reader(text.splitlines()), start=1):
+        cells = [c.strip() for c in row]
+        if not cells or all(not c for c in cells) or cells[0].startswith("#"):
+            continue
+        if lineno == 1 and not _is_number(cells[0]):
+            continue  # header
+        if len(cells) not in (2, 3):
+            raise GraphError(
+                f"{path}, line {lineno}: expected 'src,dst' or 'src,dst,weight', got {row!r}"
+            )
+        try:
+            j, i = int(cells[0]), int(cells[1])
+            w = float(cells[2]) if len(cells) == 3 else 1.0
+        except ValueError:
+            raise GraphError(
+                f"{path}, line {lineno}: expected integer node ids and a numeric weight, "
+                f"got {row!r}"
+            ) from None
+        if not np.isfinite(w) or w <= 0:
+            raise GraphError(f"{path}, line {lineno}: weight must be finite and > 0, got {w}")
+        edges.append((j, i))
+        weights.append(w)
+    if not edges:
+        raise GraphError(f"{path}: no edges found")
+    try:
+        return Graph.from_edges(edges, weights=weights)
+    except GraphError as exc:
+        raise GraphError(f"{path}: {exc}") from None
+
+
+def _graph_from_json(path: str, text: str) -> Graph:
+    try:
+        doc = json.loads(text)
+    except json.JSONDecodeError as exc:
+        raise GraphError(f"{path}, line {exc.lineno}: invalid JSON ({exc.msg})") from None
+    n = None
+    weights = None
+    if isinstance(doc, dict):
+        if "edges" not in doc:
+            raise GraphError(f"{path}: a JSON object must have the key 'edges'")
+        n = doc.get("n")
+        weights = doc.get("weights")
+        doc = doc["edges"]
+    if not isinstance(doc, list):
+        raise GraphError(f"{path}: 'edges' must be a list of [src, dst] or [src, dst, weight]")
+    edges, ws = [], []
+    for k, e in enumerate(doc):
+        if isinstance(e, dict):
+            e = [e.get("src"), e.get("dst")] + ([e["weight"]] if "weight" in e else [])
+        if not isinstance(e, list) or len(e) not in (2, 3):
+            raise GraphError(f"{path}: edge {k} must be [src, dst] or [src, dst, weight], got {e!r}")
+        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in e):
+            raise GraphError(f"{path}: edge {k} must hold numbers, got {e!r}")
+        edges.append((e[0], e[1]))
+        ws.append(e[2] if len(e) == 3 else 1.0)
+    if weights is None:
+        weights = ws
+    try:
+        return Graph.from_edges(edges, n=n, weights=weights)
+    except GraphError as exc:
+        raise GraphError(f"{path}: {exc}") from None
+
+
+def _is_number(s: str) -> bool:
+    try:
+        float(s)
+        return True
+    except ValueError:
+        return False
+
+
+# ------------------------------------------------------------------------------------ families
+def paper4() -> Graph:
+    """The paper's Section 6.1 example: 4 nodes, edges `(0,1), (1,2), (2,1), (2,3)`."""
+    return Graph(4, [(0, 1), (1, 2), (2, 1), (2, 3)])
+
+
+def cycle(n: int) -> Graph:
+    """Directed cycle `i -> i+1 mod n`."""
+    _check_n("cycle", n)
+    return Graph(n, [(i, (i + 1) % n) for i in range(n)])
+
+
+def complete(n: int) -> Graph:
+    """Complete digraph: every ordered pair `(j, i)`, `j != i`."""
+    _check_n("complete", n)
+    return Graph(n, [(j, i) for j in range(n) for i in range(n) if i != j])
+
+
+def path(n: int) -> Graph:
+    """Undirected path `0 - 1 - ... - n-1` (both directions of each link)."""
+    _check_n("path", n)
+    edges = []
+    for i in range(n - 1):
+        edges += [(i, i + 1), (i + 1, i)]
+    return Graph(n, edges)
+
+
+def star(n: int) -> Graph:
+    """Undirected star: hub 0 linked both ways to each of the nodes `1..n-1`."""
+    _check_n("star", n)
+    edges = []
+    for i in range(1, n):
+        edges += [(0, i), (i, 0)]
+    return Graph(n, edges)
+
+
+def erdos_renyi(n: int, p: float, seed: int, max_tries: int = 10_000) -> Graph:
+    """Erdős–Rényi digraph: each ordered pair is an edge with probability `p`, independently.
+
+    Redrawn until it has a directed spanning tree; deterministic in `seed`.
+    """
+    _check_n("er", n)
+    check_range("er: p (edge probability)", p, lo=0.0, hi=1.0)
+    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
+        raise GraphError(f"er: seed must be a non-negative integer, got {seed!r}")
+    rng = np.random.default_rng(int(seed))
+    off = ~np.eye(n, dtype=bool)
+    for _ in range(max_tries):
+        mask = (rng.random((n, n)) < p) & off  # mask[i, j]: edge j -> i
+        if not mask.any():
+            continue
+        dst, src = np.nonzero(mask)
+        order = np.lexsort((dst, src))
+        g = Graph(n, [(int(src[k]), int(dst[k])) for k in order])
+        if g.has_spanning_tree():
+            return g
+    raise GraphError(
+        f"er:{n}:{p}:{seed}: no draw with a directed spanning tree in {max_tries} tries; "
+        "increase p"
+    )
+
+
+def _check_n(family: str, n) -> None:
+    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 2:
+        raise GraphError(f"{family}: N (number of nodes) must be an integer >= 2, got {n!r}")
+
+
+FAMILIES = {
+    "paper4": "paper4 (the paper's Section 6.1 graph)",
+    "cycle": "cycle:N (directed cycle)",
+    "complete": "complete:N (complete digraph)",
+    "path": "path:N (undirected path)",
+    "star": "star:N (undirected star, hub 0)",
+    "er": "er:N:P:SEED (Erdős–Rényi digraph with a spanning tree)",
+}
+
+
+def from_spec(spec: str) -> Graph:
+    """Parse a graph spec: `paper4`, `cycle:N`, `complete:N`, `path:N`, `star:N`, `er:N:P:SEED`,
+    or the path of an edge-list file (CSV or JSON)."""
+    if not isinstance(spec, str) or not spec:
+        raise GraphError(f"graph spec must be a non-empty string, got {spec!r}")
+    name, *args = spec.split(":")
+    if name in FAMILIES:
+
+        def _int(s: str, what: str) -> int:
+            try:
+                return int(s)
+            except ValueError:
+                raise GraphError(f"graph spec {spec!r}: {what} must be an integer, got {s!r}") from None
+
+        if name == "paper4":
+            if args:
+                raise GraphError(f"graph spec {spec!r}: paper4 takes no arguments")
+            return paper4()
+        if name == "er":
+            if len(args) != 3:
+                raise GraphError(f"graph spec {spec!r}: expected er:N:P:SEED")
+            try:
+                p = float(args[1])
+            except ValueError:
+                raise GraphError(f"graph spec {spec!r}: P must be a number, got {args[1]!r}") from None
+            return erdos_renyi(_int(args[0], "N"), p, _int(args[2], "SEED"))
+        if len(args) != 1:
+            raise GraphError(f"graph spec {spec!r}: expected {FAMILIES[name]}")
+        return {"cycle": cycle, "complete": complete, "path": path, "star": star}[name](
+            _int(args[0], "N")
+        )
+    if os.path.exists(spec):
+        return Graph.from_file(spec)
+    raise GraphError(
+        f"unknown graph spec {spec!r}: expected one of "
+        + ", ".join(FAMILIES.values())
+        + ", or the path of an existing CSV/JSON edge-list file"
+    )

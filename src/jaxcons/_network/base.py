@@ -1,0 +1,55 @@
+"""The interface shared by the random network models."""
+
+from __future__ import annotations
+
+import abc
+
+import equinox as eqx
+from jaxtyping import Array, Bool, Float
+
+from .._graph import Graph
+
+
+class AbstractNetworkModel(eqx.Module):
+    """A random process of edge indicators `b_e(k)` in {0, 1} on a fixed `Graph`.
+
+    Both concrete models draw the edge states in the same way, which lets one simulation kernel
+    serve both: with independent uniforms `u_e(k)`,
+
+    - `b_e(0) = u_e(0) < initial_on_prob()[e]`,
+    - `b_e(k+1) = u_e(k+1) < next_on_prob(b(k))[e]`.
+
+    For the i.i.d. model both probabilities are `q_e`; for the Markov model the second is
+    `1 - p_e` for an edge that is on and `q_e` for one that is off.
+    """
+
+    graph: eqx.AbstractVar[Graph]
+
+    @property
+    def n(self) -> int:
+        return self.graph.n
+
+    @property
+    def num_edges(self) -> int:
+        return self.graph.num_edges
+
+    @abc.abstractmethod
+    def stationary_on_prob(self) -> Float[Array, " E"]:
+        """Shape `(E,)`: the long-run probability that each edge is on."""
+
+    @abc.abstractmethod
+    def initial_on_prob(self) -> Float[Array, " E"]:
+        """Shape `(E,)`: `P(b_e(0) = 1)`."""
+
+    @abc.abstractmethod
+    def next_on_prob(self, b: Bool[Array, "E *batch"]) -> Float[Array, "E *batch"]:
+        """`P(b_e(k+1) = 1 | b(k) = b)`, broadcast against `b` (edge axis first)."""
+
+    @property
+    @abc.abstractmethod
+    def kind(self) -> str:
+        """`"iid"` or `"markov"`."""
+
+    @abc.abstractmethod
+    def describe(self) -> dict:
+        """A JSON-serialisable description (parameters as lists of floats)."""

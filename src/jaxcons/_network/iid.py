@@ -1,0 +1,94 @@
+"""Assumption (A2): each edge is on independently with probability `q_e` at every step."""
+
+from __future__ import annotations
+
+import jax.numpy as jnp
+import numpy as np
+from jaxtyping import Array, Bool, Float
+
+from .._errors import ModelError
+from .._graph import Graph
+from .._validate import as_float_array, check_range, concrete
+from .base import AbstractNetworkModel
+
+
+def _per_edge(name: str, value, graph: Graph) -> Float[Array, " E"]:
+    """Broadcast a scalar or an `(E,)` array to shape `(E,)` (tracers pass through)."""
+    arr = as_float_array(value)
+    if arr.ndim == 0:
+        return jnp.broadcast_to(arr, (graph.num_edges,))
+    if arr.shape != (graph.num_edges,):
+        raise ModelError(
+            f"{name} must be a scalar or have shape ({graph.num_edges},) (one per edge), "
+            f"got shape {arr.shape}"
+        )
+    return arr
+
+
+def _per_node(name: str, value, graph: Graph) -> Float[Array, " E"]:
+    """Map a per-node array of shape `(n,)` to the edges into each node."""
+    arr = as_float_array(value)
+    if arr.shape != (graph.n,):
+        raise ModelError(f"{name} must have shape ({graph.n},) (one per node), got {arr.shape}")
+    return arr[graph.dst]
+
+
+class IIDModel(AbstractNetworkModel):
+    """i.i.d. Bernoulli edges (A2): `b_e(k) ~ Bernoulli(q_e)`, independent over edges and steps.
+
+    **Arguments:**
+
+    - `graph`: the `Graph`.
+    - `q`: on-probability, a scalar or shape `(E,)` (per edge), each in `(0, 1]`.
+    - `q_node`: alternatively shape `(n,)`: `q(i)` for every edge into node `i`.
+
+    `q` is stored per edge, as a leaf: `jax.grad` with respect to it (or to a scalar that builds
+    the model) works.
+
+    >>> from jaxcons import paper4
+    >>> IIDModel(paper4(), 0.5).q.tolist()
+    [0.5, 0.5, 0.5, 0.5]
+    """
+
+    graph: Graph
+    q: Float[Array, " E"]
+
+    def __init__(self, graph: Graph, q=None, *, q_node=None):
+        if not isinstance(graph, Graph):
+            raise ModelError(f"graph must be a jaxcons.Graph, got {type(graph).__name__}")
+        if (q is None) == (q_node is None):
+            raise ModelError("give exactly one of q (scalar or per edge) and q_node (per node)")
+        if q is not None:
+            check_range("q", q, lo=0.0, hi=1.0, error=ModelError)
+            self.q = _per_edge("q", q, graph)
+        else:
+            check_range("q_node", q_node, lo=0.0, hi=1.0, error=ModelError)
+            self.q = _per_node("q_node", q_node, graph)
+        self.graph = graph
+
+    @property
+    def kind(self) -> str:
+        return "iid"
+
+    def stationary_on_prob(self) -> Float[Array, " E"]:
+        return self.q
+
+    def initial_on_prob(self) -> Float[Array, " E"]:
+        return self.q
+
+    def next_on_prob(self, b: Bool[Array, "E *batch"]) -> Float[Array, "E *batch"]:
+        q = self.q.reshape(self.q.shape + (1,) * (jnp.ndim(b) - 1))
+        return jnp.broadcast_to(q, jnp.shape(b)).astype(self.q.dtype)
+
+    def with_q(self, q) -> IIDModel:
+        return IIDModel(self.graph, q)
+
+    def describe(self) -> dict:
+        return {"kind": "iid", "q": _to_list(self.q)}
+
+
+def _to_list(x):
+    c = concrete(x)
+    return None if c is None else np.asarray(c, dtype=np.float64).tolist()
+
+

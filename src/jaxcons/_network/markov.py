@@ -1,0 +1,100 @@
+"""Assumption (A4): each edge is its own two-state Markov chain (failure `p_e`, recovery `q_e`)."""
+
+from __future__ import annotations
+
+import equinox as eqx
+import jax.numpy as jnp
+from jaxtyping import Array, Bool, Float
+
+from .._errors import ModelError
+from .._graph import Graph
+from .._validate import check_range
+from .base import AbstractNetworkModel
+from .iid import _per_edge, _to_list
+
+_INITS = ("stationary", "on", "off")
+
+
+class MarkovModel(AbstractNetworkModel):
+    """Per-edge two-state Markov chains (A4), independent across edges.
+
+    Edge `e` goes off with probability `p_e = P(on -> off)` and comes back with probability
+    `q_e = P(off -> on)`; its transition matrix is `P_e = [[1-q_e, q_e], [p_e, 1-p_e]]` with state
+    0 = off (MATH.md). The stationary on-probability is `q_e / (p_e + q_e)`; `p_e + q_e = 1` is the
+    memoryless case, equal in distribution to `IIDModel(graph, q)`.
+
+    **Arguments:**
+
+    - `graph`: the `Graph`.
+    - `p`, `q`: scalars or shape `(E,)`, each in `(0, 1)`.
+    - `init`: the law of `b(0)`: `"stationary"` (default), `"on"`, `"off"`, or an array of shape
+      `(E,)` of per-edge on-probabilities in `[0, 1]`.
+
+    >>> from jaxcons import paper4
+    >>> m = MarkovModel(paper4(), p=0.6, q=0.9)
+    >>> [round(v, 6) for v in m.stationary_on_prob().tolist()]
+    [0.6, 0.6, 0.6, 0.6]
+    """
+
+    graph: Graph
+    p: Float[Array, " E"]
+    q: Float[Array, " E"]
+    init: str = eqx.field(static=True)
+    init_prob: Float[Array, " E"] | None
+
+    def __init__(self, graph: Graph, p, q, init="stationary"):
+        if not isinstance(graph, Graph):
+            raise ModelError(f"graph must be a jaxcons.Graph, got {type(graph).__name__}")
+        check_range("p (failure probability)", p, lo=0.0, hi=1.0, hi_open=True, error=ModelError)
+        check_range("q (recovery probability)", q, lo=0.0, hi=1.0, hi_open=True, error=ModelError)
+        self.graph = graph
+        self.p = _per_edge("p", p, graph)
+        self.q = _per_edge("q", q, graph)
+        if isinstance(init, str):
+            if init not in _INITS:
+                raise ModelError(
+                    f"init must be one of {', '.join(_INITS)} or per-edge probabilities, "
+                    f"got {init!r}"
+                )
+            self.init = init
+            self.init_prob = None
+        else:
+            check_range("init (per-edge initial on-probabilities)", init, lo=0.0, hi=1.0,
+                        lo_open=False, error=ModelError)
+            self.init = "given"
+            self.init_prob = _per_edge("init", init, graph)
+
+    @property
+    def kind(self) -> str:
+        return "markov"
+
+    def stationary_on_prob(self) -> Float[Array, " E"]:
+        return self.q / (self.p + self.q)
+
+    def initial_on_prob(self) -> Float[Array, " E"]:
+        if self.init == "stationary":
+            return self.stationary_on_prob()
+        if self.init == "on":
+            return jnp.ones_like(self.q)
+        if self.init == "off":
+            return jnp.zeros_like(self.q)
+        return self.init_prob
+
+    def next_on_prob(self, b: Bool[Array, "E *batch"]) -> Float[Array, "E *batch"]:
+        shape = self.q.shape + (1,) * (jnp.ndim(b) - 1)
+        return jnp.where(b, 1.0 - self.p.reshape(shape), self.q.reshape(shape))
+
+    def transition_matrices(self) -> Float[Array, "E 2 2"]:
+        """Shape `(E, 2, 2)`: `P_e[s, s']`, state 0 = off, 1 = on."""
+        p, q = self.p, self.q
+        return jnp.stack(
+            [jnp.stack([1 - q, q], -1), jnp.stack([p, 1 - p], -1)], axis=-2
+        )
+
+    def describe(self) -> dict:
+        out = {"kind": "markov", "p": _to_list(self.p), "q": _to_list(self.q), "init": self.init}
+        if self.init_prob is not None:
+            out["init_prob"] = _to_list(self.init_prob)
+        return out
+
+

@@ -1,0 +1,74 @@
+"""Small helpers for checking user input before any heavy work.
+
+Checks run only on concrete values: inside ``jit``/``grad``/``vmap`` the parameters are tracers and
+the checks are skipped (the values were checked when the concrete model was built, or the user is
+differentiating and owns the range).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from jax import core as _core
+
+from ._errors import InputError
+
+
+def concrete(x) -> np.ndarray | None:
+    """``x`` as a NumPy array, or ``None`` when ``x`` is (or contains) a JAX tracer."""
+    if isinstance(x, _core.Tracer):
+        return None
+    try:
+        return np.asarray(x)
+    except Exception:  # a tracer hidden inside a container
+        return None
+
+
+def as_float_array(value):
+    """`value` as a JAX float array; Python scalars get the default float dtype (not weak)."""
+    import jax.numpy as jnp
+
+    if isinstance(value, (bool, int, float, np.integer, np.floating)):
+        return jnp.asarray(float(value), dtype=jnp.result_type(float))
+    arr = jnp.asarray(value)
+    if not jnp.issubdtype(arr.dtype, jnp.floating):
+        arr = arr.astype(jnp.result_type(float))
+    return arr
+
+
+def check_range(
+    name: str,
+    value,
+    *,
+    lo: float | None = None,
+    hi: float | None = None,
+    lo_open: bool = True,
+    hi_open: bool = False,
+    error: type[InputError] = InputError,
+) -> None:
+    """Raise ``error`` unless every entry of ``value`` is finite and in the interval.
+
+    The interval is ``(lo, hi]`` by default; ``lo_open``/``hi_open`` choose the brackets.
+    Tracers are not checked.
+    """
+    arr = concrete(value)
+    if arr is None:
+        return
+    if arr.size == 0:
+        return
+    if not np.issubdtype(arr.dtype, np.number) or np.iscomplexobj(arr):
+        raise error(f"{name} must be real numbers, got dtype {arr.dtype}")
+    arr = arr.astype(np.float64)
+    left = "(" if lo_open else "["
+    right = ")" if (hi_open or hi is None) else "]"
+    lo_s = "-inf" if lo is None else f"{lo:g}"
+    hi_s = "inf" if hi is None else f"{hi:g}"
+    interval = f"{left}{lo_s}, {hi_s}{right}"
+    bad = ~np.isfinite(arr)
+    if lo is not None:
+        bad |= (arr <= lo) if lo_open else (arr < lo)
+    if hi is not None:
+        bad |= (arr >= hi) if hi_open else (arr > hi)
+    if bad.any():
+        idx = np.flatnonzero(bad.ravel())[0]
+        where = f" (entry {idx})" if arr.size > 1 else ""
+        raise error(f"{name} must lie in {interval}, got {float(arr.ravel()[idx]):g}{where}")

@@ -433,7 +433,7 @@ def erdos_renyi(n: int, p: float, seed: int, max_tries: int = 10_000) -> Graph:
     Redrawn until it has a directed spanning tree; deterministic in `seed`.
     """
     _check_n("er", n)
-    check_range("er: p (edge probability)", p, lo=0.0, hi=1.0)
+    check_range("er: p (edge probability)", p, lo=0.0, hi=1.0, error=GraphError)
     if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
         raise GraphError(f"er: seed must be a non-negative integer, got {seed!r}")
     rng = np.random.default_rng(int(seed))

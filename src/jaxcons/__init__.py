@@ -35,7 +35,18 @@ from ._schedule import as_schedule as as_schedule
 # (spectral exports go here)
 
 # --- almost-sure analysis (issue 4) ------------------------------------------------------------
-# (almost-sure exports go here)
+from ._almost_sure import AsBounds as AsBounds
+from ._almost_sure import Bound as Bound
+from ._almost_sure import as_bounds as as_bounds
+from ._almost_sure import m_function as m_function
+from ._almost_sure import q_star as q_star
+from ._almost_sure import tau_flat as tau_flat
+from ._almost_sure import tau_indegree as tau_indegree
+from ._almost_sure import tau_lemma1 as tau_lemma1
+from ._almost_sure import tau_natural as tau_natural
+from ._almost_sure import tau_sharp as tau_sharp
+from ._almost_sure import tau_sharp_subgraphs as tau_sharp_subgraphs
+from ._almost_sure import tilde_tau_natural as tilde_tau_natural
 
 try:
     __version__ = _version("jaxcons")

@@ -1,0 +1,14 @@
+"""Almost-sure analysis: the paper's certified bounds, top Lyapunov exponents, tau_as, regimes."""
+
+from .bounds import AsBounds as AsBounds
+from .bounds import Bound as Bound
+from .bounds import as_bounds as as_bounds
+from .bounds import m_function as m_function
+from .bounds import q_star as q_star
+from .bounds import tau_flat as tau_flat
+from .bounds import tau_indegree as tau_indegree
+from .bounds import tau_lemma1 as tau_lemma1
+from .bounds import tau_natural as tau_natural
+from .bounds import tau_sharp as tau_sharp
+from .bounds import tau_sharp_subgraphs as tau_sharp_subgraphs
+from .bounds import tilde_tau_natural as tilde_tau_natural

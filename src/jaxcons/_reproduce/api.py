@@ -1,0 +1,82 @@
+"""The public analysis functions the experiments call, in one place.
+
+Every experiment goes through these thin wrappers so that the reproduction uses the public
+`jaxcons` API only (`import jaxcons as jc`; attribute access at call time, so importing this module
+during `import jaxcons` is safe) and reads each result the same way.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+import jaxcons as jc
+
+
+def _require(name: str, issue: str):
+    fn = getattr(jc, name, None)
+    if fn is None:
+        raise NotImplementedError(
+            f"the reproduction needs jaxcons.{name} ({issue}), which this build does not have"
+        )
+    return fn
+
+
+def as_float(x) -> float:
+    return float(np.asarray(x))
+
+
+def finite_or_none(x):
+    x = float(x)
+    return x if math.isfinite(x) else None
+
+
+# ---------------------------------------------------------------------------- Monte Carlo
+def simulate(model, tau, x0, *, paths: int, steps: int, seed: int, keep_paths: int = 0):
+    """`jc.simulate` without a progress bar; returns the `SimulationResult`."""
+    fn = _require("simulate", "issue 2: Monte Carlo")
+    return fn(model, tau, x0, paths=paths, steps=steps, seed=seed, keep_paths=keep_paths,
+              progress=False)
+
+
+def mc_series(res) -> dict:
+    """The per-step series of a `SimulationResult` that the figures draw."""
+    return {
+        "k": np.asarray(res.k),
+        "mean_X2": np.asarray(res.mean_X2),
+        "se_X2": np.asarray(res.se_X2),
+        "mean_d2": np.asarray(res.mean_d2),
+        "se_d2": np.asarray(res.se_d2),
+        "frac_nonfinite": np.asarray(res.frac_nonfinite),
+        "max_X2": np.asarray(res.max_X2),
+        "warnings": list(res.warnings),
+    }
+
+
+def kept_X(res) -> np.ndarray:
+    """`X(k)` of the kept trajectories: shape `(steps+1, keep)`."""
+    tr = np.asarray(res.trajectories, np.float64)  # (steps+1, N, keep)
+    return tr.max(axis=1) - tr.min(axis=1)
+
+
+# ---------------------------------------------------------------------- mean-square (issue 3)
+def tau_dagger(model) -> dict:
+    """The mean-square threshold (tau_dagger, or tilde_tau_dagger for a Markov model)."""
+    fn = _require("tau_dagger", "issue 3: mean-square thresholds")
+    r = fn(model)
+    return {"value": as_float(getattr(r, "value", r)), "method": str(getattr(r, "method", ""))}
+
+
+def rho(model, tau) -> float:
+    """The spectral radius of the second-moment operator at `tau`."""
+    fn = _require("spectral_radius", "issue 3: mean-square thresholds")
+    r = fn(model, tau)
+    return as_float(getattr(r, "value", getattr(r, "rho", r)))
+
+
+def exact_d2(model, tau, x0, steps: int) -> np.ndarray:
+    """Exact `E||d(k)||^2`, `k = 0..steps`, shape `(steps+1,)`."""
+    fn = _require("exact_second_moments", "issue 3: exact second moments")
+    r = fn(model, tau, x0, steps=steps)
+    return np.asarray(getattr(r, "d2", r), np.float64)

@@ -1,0 +1,77 @@
+"""Every notebook in notebooks/ executes without error at the `tiny` size.
+
+The kernel is the interpreter running the tests: we write a kernel spec whose argv starts with
+`sys.executable` into a temporary Jupyter path, so the test does not depend on which kernels the
+machine has installed (a user-level `python3` kernel may point at another Python). The size comes
+from the environment variable `JAXCONS_NB_SIZE`, which the kernel inherits.
+"""
+
+from __future__ import annotations
+
+import json
+import pathlib
+import sys
+
+import nbformat
+import pytest
+from nbclient import NotebookClient
+
+ROOT = pathlib.Path(__file__).resolve().parents[1]
+NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
+KERNEL = "jaxcons-test-kernel"
+TIMEOUT_S = 120  # per cell
+
+
+@pytest.fixture(scope="module")
+def kernel_env(tmp_path_factory):
+    jupyter_path = tmp_path_factory.mktemp("jupyter")
+    spec_dir = jupyter_path / "kernels" / KERNEL
+    spec_dir.mkdir(parents=True)
+    spec = {
+        "argv": [sys.executable, "-m", "ipykernel_launcher", "-f", "{connection_file}"],
+        "display_name": "jaxcons tests",
+        "language": "python",
+    }
+    (spec_dir / "kernel.json").write_text(json.dumps(spec))
+    return jupyter_path
+
+
+def test_there_are_notebooks():
+    names = {p.name for p in NOTEBOOKS}
+    for expected in (
+        "01_quickstart.ipynb",
+        "02_section61_paper4.ipynb",
+        "03_cycles_iid.ipynb",
+        "04_cycles_markov.ipynb",
+        "05_almost_sure.ipynb",
+        "06_design.ipynb",
+    ):
+        assert expected in names
+
+
+@pytest.mark.parametrize("nb_path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+def test_notebook_committed_without_outputs(nb_path):
+    nb = nbformat.read(nb_path, as_version=4)
+    for cell in nb.cells:
+        if cell.cell_type == "code":
+            assert cell.outputs == [], f"{nb_path.name}: committed with outputs"
+            assert cell.execution_count is None
+
+
+@pytest.mark.parametrize("nb_path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
+def test_notebook_executes(nb_path, kernel_env, monkeypatch, tmp_path):
+    monkeypatch.setenv("JUPYTER_PATH", str(kernel_env))
+    monkeypatch.setenv("JAXCONS_NB_SIZE", "tiny")
+    # The notebooks write nothing outside their working folder; run them in a scratch folder.
+    nb = nbformat.read(nb_path, as_version=4)
+    client = NotebookClient(
+        nb,
+        timeout=TIMEOUT_S,
+        kernel_name=KERNEL,
+        resources={"metadata": {"path": str(tmp_path)}},
+    )
+    client.execute()
+    # The size really was the tiny one: every notebook prints it in its first code cell.
+    first = next(c for c in nb.cells if c.cell_type == "code")
+    text = "".join(o.get("text", "") for o in first.outputs if o.get("output_type") == "stream")
+    assert "size: tiny" in text, text

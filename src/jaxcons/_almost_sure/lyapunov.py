@@ -1,0 +1,515 @@
+"""The top Lyapunov exponent of the consensus error, `lambda = lim (1/k) log ||d(k)||`.
+
+MATH.md ("Almost-sure analysis"): `lambda` is the same constant for almost every path
+(Furstenberg-Kesten / Oseledets for i.i.d. or ergodic Markov products); `lambda < 0` means almost
+sure consensus, `lambda > 0` almost-sure divergence, and Jensen gives `2 lambda <= log rho(T_tau)`.
+
+**Estimator.** Many independent paths, each started from its own random state (standard normal
+entries, projected onto `1-perp`: generic, so it has a component along the top Oseledets
+direction). The error `d = J x` is carried with unit norm: every step applies the simulator's
+kernel (`jaxcons._kernels.consensus_step`, the exact-copy form) and projects back onto `1-perp`;
+every few steps (`renorm_every`, chosen so nothing can overflow, see below) the norm is taken, its
+log added to the path's running sum, and `d` rescaled to unit norm. After `burn_in` steps the sum
+starts; the path's exponent is the sum over the next `steps` steps divided by `steps`. The
+estimate is the mean over paths and its standard error the spread across paths over
+`sqrt(paths)` (paths are independent).
+
+**Exact consensus.** When `d(k)` becomes exactly 0 (finite-time consensus, e.g. `tau = 1` on
+`paper4`), the path's exponent is `-inf`. With a random (continuous) initial state a path reaches
+`d = 0` only if a finite product of the `W(k)` vanishes on `1-perp`; that event then has positive
+probability, so almost every path eventually reaches it and `lambda = -inf` exactly (the
+subadditive ergodic theorem: `lambda = inf_k E log||J W(k-1)...W(0)||/k`). The result reports
+`-inf`, the fraction of paths that reached consensus and by which steps; never NaN. Whether `d`
+is exactly zero is decided before the projection (all entries of `W d` equal), because the mean
+of equal floats need not reproduce them exactly and renormalisation would amplify the residue.
+
+**Reproducibility.** Edge draws and initial states come from the simulator's counter-based
+generator (`edge_bits`, `initial_states`): a pure function of `(seed, global path index, step)`.
+Each path's numbers are computed independently and the per-path exponents are combined on the
+host in path order, so the estimate is the same for every `chunk_size` and device count. The same
+seed at every `tau` (common random numbers) makes `lambda(tau)` smooth in `tau`; `lyapunov_scan`
+evaluates all values of `tau` on the same draws in one pass.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+from collections.abc import Sequence
+
+import equinox as eqx
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from .._errors import InputError
+from .._kernels import consensus_step, draw_edges, edge_bits, initial_states, seed_key_words
+from .._network.base import AbstractNetworkModel
+from .._schedule import Schedule
+from .._validate import concrete
+
+#: Default number of steps between renormalisations (an upper bound: see `_renorm_period`).
+RENORM_EVERY = 8
+#: Largest number of paths per tile (one `lax.scan` over the steps); tiles keep the state in cache.
+TILE_MAX = 1024
+#: Elements of state (taus x nodes x paths) per tile we aim for.
+TILE_ELEMENTS = 1 << 15
+#: Default largest chunk (paths per device call, all devices together).
+CHUNK_MAX = 1 << 16
+#: Normal quantile of the default two-sided 95% intervals.
+Z95 = 1.959963984540054
+
+
+# ------------------------------------------------------------------------------------ results
+class LyapunovResult(eqx.Module):
+    """An estimate of the top Lyapunov exponent at one schedule.
+
+    **Attributes:**
+
+    - `tau`: the sampling intervals (a list: one value for uniform sampling, the period otherwise).
+    - `variant`: `"plain"` or `"exp"` (Remark 1).
+    - `lyapunov`: the estimate of `lambda` (per step, natural log); `-inf` when some path reached
+      exact consensus (see the module docstring).
+    - `se`: its standard error (std of the per-path exponents over `sqrt(paths)`); `0.0` when
+      `lyapunov = -inf` (then exact, not estimated).
+    - `frac_exact_consensus`: the fraction of paths with `d(k) = 0` exactly by the last step.
+    - `consensus_steps`: shape `(paths,)` int64: the first step `k` with `d(k) = 0`, `-1` if never.
+    - `per_path`: shape `(paths,)` float64: each path's exponent (`-inf` for exact consensus).
+    - `lyapunov_finite`, `se_finite`: the mean and standard error over the paths that never reached
+      consensus (`None` if all did): a diagnostic when `lyapunov = -inf`.
+    - `paths`, `steps`, `burn_in`, `seed`, `renorm_every`, `chunk_size`, `dtype`: how it was run.
+    """
+
+    tau: list
+    variant: str
+    lyapunov: float
+    se: float
+    frac_exact_consensus: float
+    consensus_steps: np.ndarray
+    per_path: np.ndarray
+    lyapunov_finite: float | None
+    se_finite: float | None
+    paths: int
+    steps: int
+    burn_in: int
+    seed: int
+    renorm_every: int
+    chunk_size: int
+    dtype: str
+
+    def ci(self, z: float = Z95) -> tuple[float, float]:
+        """The interval `lyapunov +- z se` (`(-inf, -inf)` for exact consensus)."""
+        if math.isinf(self.lyapunov):
+            return (self.lyapunov, self.lyapunov)
+        return (self.lyapunov - z * self.se, self.lyapunov + z * self.se)
+
+    def frac_exact_by(self, k) -> np.ndarray:
+        """The fraction of paths with `d = 0` exactly by step `k` (scalar or array of steps)."""
+        k = np.asarray(k)
+        hit = self.consensus_steps
+        reached = hit >= 0
+        return ((hit[None, :] <= k.reshape(-1, 1)) & reached[None, :]).mean(axis=1).reshape(k.shape)
+
+    @property
+    def consensus_step_max(self) -> int | None:
+        """The step by which every path that reached exact consensus had reached it."""
+        hit = self.consensus_steps[self.consensus_steps >= 0]
+        return int(hit.max()) if hit.size else None
+
+    @property
+    def consensus_step_median(self) -> float | None:
+        hit = self.consensus_steps[self.consensus_steps >= 0]
+        return float(np.median(hit)) if hit.size else None
+
+    def to_dict(self) -> dict:
+        lo, hi = self.ci()
+        return {
+            "tau": self.tau if len(self.tau) > 1 else self.tau[0],
+            "variant": self.variant,
+            "lyapunov": self.lyapunov,
+            "se": self.se,
+            "ci95": [lo, hi],
+            "frac_exact_consensus": self.frac_exact_consensus,
+            "consensus_step_median": self.consensus_step_median,
+            "consensus_step_max": self.consensus_step_max,
+            "lyapunov_finite": self.lyapunov_finite,
+            "se_finite": self.se_finite,
+            "paths": self.paths,
+            "steps": self.steps,
+            "burn_in": self.burn_in,
+            "seed": self.seed,
+            "renorm_every": self.renorm_every,
+            "dtype": self.dtype,
+        }
+
+
+class LyapunovScan(eqx.Module):
+    """`lambda(tau)` on a grid of sampling intervals, all on the same random draws.
+
+    **Attributes:** `taus` shape `(M,)` (uniform sampling) ; `lyapunov`, `se`,
+    `frac_exact_consensus` shape `(M,)`; `results` the `M` `LyapunovResult`s.
+    """
+
+    taus: np.ndarray
+    lyapunov: np.ndarray
+    se: np.ndarray
+    frac_exact_consensus: np.ndarray
+    results: tuple
+
+    def to_dict(self) -> dict:
+        return {
+            "tau": self.taus.tolist(),
+            "lyapunov": self.lyapunov.tolist(),
+            "se": self.se.tolist(),
+            "frac_exact_consensus": self.frac_exact_consensus.tolist(),
+            "paths": self.results[0].paths,
+            "steps": self.results[0].steps,
+            "burn_in": self.results[0].burn_in,
+            "seed": self.results[0].seed,
+        }
+
+
+# ------------------------------------------------------------------------------------- kernel
+def _tile_run(model, key_words, idx, step_sizes, x0, *, total, burn_in, r, init, dtype):
+    """One tile of paths for all schedules at once.
+
+    `step_sizes` has shape `(M, K)` (M schedules of period K). Returns `(logsum, hit)`, each
+    `(M, T)`: the sum of log-growths after `burn_in` and the first step with `d = 0` (-1: never).
+    """
+    graph = model.graph
+    n, e = graph.n, graph.num_edges
+    m, period = step_sizes.shape
+    t = idx.shape[0]
+    markov = model.kind != "iid"
+    x = initial_states(key_words, idx, n, init, x0, dtype)
+    d = x - jnp.mean(x, axis=0, keepdims=True)
+    nrm = jnp.sqrt(jnp.sum(d * d, axis=0, keepdims=True))
+    d = d / jnp.where(nrm > 0, nrm, 1)
+    d = jnp.broadcast_to(d[None], (m, n, t))
+    one_step = jax.vmap(lambda xx, ss, bb: consensus_step(graph, xx, bb, ss), in_axes=(0, 0, None))
+    zero = jnp.zeros((), dtype)
+
+    def block(carry, blk):
+        d, b_prev, logsum, hit = carry
+        for j in range(r):
+            k = blk * jnp.uint32(r) + jnp.uint32(j)
+            words = edge_bits(key_words, idx, k, e)
+            if markov:
+                b = jnp.where(k == 0, draw_edges(model, words, None), draw_edges(model, words, b_prev))
+                b_prev = b
+            else:
+                b = draw_edges(model, words, None)
+            s = step_sizes[:, k % jnp.uint32(period)] if period > 1 else step_sizes[:, 0]
+            xn = one_step(d, s, b)
+            cons = jnp.all(xn == xn[:, :1, :], axis=1)  # (M, T): W d has equal entries: d = 0
+            d = jnp.where(cons[:, None, :], zero, xn - jnp.mean(xn, axis=1, keepdims=True))
+            hit = jnp.where((hit < 0) & cons, (k + 1).astype(jnp.int32), hit)
+        nrm = jnp.sqrt(jnp.sum(d * d, axis=1))  # (M, T)
+        pos = nrm > 0
+        safe = jnp.where(pos, nrm, 1)
+        use = blk * jnp.uint32(r) >= jnp.uint32(burn_in)
+        logsum = logsum + jnp.where(pos & use, jnp.log(safe).astype(logsum.dtype), 0.0)
+        d = d / safe[:, None, :]
+        return (d, b_prev, logsum, hit), None
+
+    b0 = jnp.zeros((e, t) if markov else (), bool)
+    logsum = jnp.zeros((m, t), jnp.float64)
+    hit = jnp.full((m, t), -1, jnp.int32)
+    nblocks = total // r
+    (_, _, logsum, hit), _ = jax.lax.scan(
+        block, (d, b0, logsum, hit), jnp.arange(nblocks, dtype=jnp.uint32)
+    )
+    return logsum, hit
+
+
+def _device_run(model, key_words, start, step_sizes, x0, *, per_dev, tile, **kw):
+    ntiles = per_dev // tile
+    offs = jnp.arange(tile, dtype=jnp.uint32)
+
+    def one(tt):
+        idx = start[0] + tt.astype(jnp.uint32) * jnp.uint32(tile) + offs
+        return _tile_run(model, key_words, idx, step_sizes, x0, **kw)
+
+    logsum, hit = jax.lax.map(one, jnp.arange(ntiles, dtype=jnp.uint32))  # (ntiles, M, tile)
+    m = step_sizes.shape[0]
+    return (
+        jnp.moveaxis(logsum, 0, 1).reshape(m, per_dev),
+        jnp.moveaxis(hit, 0, 1).reshape(m, per_dev),
+    )
+
+
+@functools.lru_cache(maxsize=32)
+def _runner(devices: tuple, per_dev: int, tile: int, cfg: tuple):
+    """A jitted `(model, key, starts (D,), step_sizes (M, K), x0) -> (logsum, hit)`, (M, chunk)."""
+    fn = functools.partial(_device_run, per_dev=per_dev, tile=tile, **dict(cfg))
+    mesh = jax.sharding.Mesh(np.array(devices), ("paths",))
+    P = jax.sharding.PartitionSpec
+    sm = jax.shard_map(
+        fn,
+        mesh=mesh,
+        in_specs=(P(), P(), P("paths"), P(), P()),
+        out_specs=(P(None, "paths"), P(None, "paths")),
+        check_vma=False,
+    )
+    return jax.jit(sm)
+
+
+# ------------------------------------------------------------------------------------- checks
+def _check_int(name: str, value, lo: int, hi: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise InputError(f"{name} must be an integer >= {lo}, got {value!r}")
+    value = int(value)
+    if value < lo or (hi is not None and value > hi):
+        rng = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
+        raise InputError(f"{name} must be an integer {rng}, got {value}")
+    return value
+
+
+def _check_model(model) -> None:
+    if not isinstance(model, AbstractNetworkModel):
+        raise InputError(
+            "model must be a jaxcons network model (IIDModel or MarkovModel), "
+            f"got {type(model).__name__}"
+        )
+    for leaf in jax.tree_util.tree_leaves(model):
+        if concrete(leaf) is None:
+            raise InputError("model must be concrete: the Lyapunov estimator cannot be traced")
+
+
+def _as_schedules(taus) -> list[Schedule]:
+    """A list of schedules of the same period and variant, from floats or `Schedule`s."""
+    if isinstance(taus, (Schedule, int, float, np.floating, np.integer)):
+        taus = [taus]
+    elif isinstance(taus, np.ndarray) or hasattr(taus, "__array__"):
+        taus = np.asarray(taus, dtype=np.float64).reshape(-1).tolist()
+    try:
+        items = list(taus)
+    except TypeError:
+        raise InputError(f"tau must be a positive number, a Schedule, or a list of them, got {taus!r}") from None
+    if not items:
+        raise InputError("tau: the list of sampling intervals must not be empty")
+    scheds = []
+    for it in items:
+        if isinstance(it, Schedule):
+            scheds.append(it)
+        elif isinstance(it, bool) or not isinstance(it, (int, float, np.floating, np.integer)):
+            raise InputError(f"tau must be positive numbers or Schedules, got {it!r}")
+        else:
+            scheds.append(Schedule(float(it)))  # validates tau > 0 (ModelError)
+    if len({(s.period, s.variant) for s in scheds}) > 1:
+        raise InputError("the schedules of one scan must share their period and variant")
+    return scheds
+
+
+def _renorm_period(step_max: float, lap_norm: float, renorm_every: int, dtype) -> int:
+    """Steps between renormalisations: at most `renorm_every`, and few enough that the growth
+    bound `(1 + s ||L||_F)^r` stays far below the dtype's overflow (1e150 / 1e15)."""
+    budget = math.log(1e150) if jnp.dtype(dtype) == jnp.float64 else math.log(1e15)
+    per_step = math.log1p(step_max * lap_norm)
+    r = renorm_every if per_step <= 0 else max(1, min(renorm_every, int(budget // per_step)))
+    return r
+
+
+# -------------------------------------------------------------------------------------- driver
+def _estimate(
+    model, scheds, *, paths, steps, burn_in, seed, chunk_size, x0, renorm_every, dtype, devices
+) -> list[LyapunovResult]:
+    _check_model(model)
+    paths = _check_int("paths", paths, 2, 2**31)
+    steps = _check_int("steps", steps, 1, 2**31)
+    burn_in = _check_int("burn_in", burn_in, 0, 2**31)
+    renorm_every = _check_int("renorm_every", renorm_every, 1, 1024)
+    if steps + burn_in >= 2**32 - 1:
+        raise InputError("steps + burn_in must be below 2^32 - 1")
+    key_words = seed_key_words(seed)
+    seed = int(seed)
+    try:
+        dt = jnp.dtype(dtype)
+    except TypeError:
+        raise InputError(f"dtype must be float32 or float64, got {dtype!r}") from None
+    if dt not in (jnp.dtype(jnp.float32), jnp.dtype(jnp.float64)):
+        raise InputError(f"dtype must be float32 or float64, got {dt.name}")
+    g = model.graph
+    n = g.n
+    if x0 is None:
+        init, x0a = "normal", np.zeros(n)
+    else:
+        init = "fixed"
+        x0a = np.asarray(x0, dtype=np.float64)
+        if x0a.shape != (n,):
+            raise InputError(f"x0 must have shape ({n},) (one value per node), got {x0a.shape}")
+        if not np.all(np.isfinite(x0a)):
+            raise InputError("x0 must be finite")
+        if np.all(x0a == x0a[0]):
+            raise InputError(
+                "x0 is a consensus state (x0 in span(1)): d(k) = 0 for all k and the exponent is "
+                "not defined; give x0 with at least two different entries (or x0=None: random)"
+            )
+    devs = tuple(jax.devices() if devices is None else devices)
+    if not devs:
+        raise InputError("devices must not be empty")
+    nd = len(devs)
+    if chunk_size is not None:
+        chunk_size = _check_int("chunk_size", chunk_size, 1)
+
+    eff = np.stack([np.asarray(s.effective(), np.float64) for s in scheds])  # (M, K)
+    m = eff.shape[0]
+    lap_norm = float(np.linalg.norm(np.asarray(g.laplacian(), np.float64)))
+    r = _renorm_period(float(eff.max()), lap_norm, renorm_every, dt)
+    r = math.gcd(r, burn_in, steps) if burn_in else math.gcd(r, steps)
+    total = burn_in + steps
+
+    # Geometry, as in the simulator: tiles of paths (a scan each), tiles per device, devices.
+    per_dev_paths = -(-paths // nd)
+    cap = max(64, min(TILE_MAX, TILE_ELEMENTS // max(1, m * n)))
+    tile = 1 << max(6, math.ceil(math.log2(max(1, min(per_dev_paths, cap)))))
+    tile = min(tile, 1 << max(6, int(math.log2(cap))))
+    if chunk_size is None:
+        nchunks = -(-paths // CHUNK_MAX)
+        chunk_size = -(-paths // nchunks)
+    per_dev = -(-(-(-chunk_size // nd)) // tile) * tile
+    chunk = per_dev * nd
+
+    cfg = (("total", total), ("burn_in", burn_in), ("r", r), ("init", init), ("dtype", dt))
+    logsum = np.empty((m, paths))
+    hit = np.empty((m, paths), dtype=np.int64)
+    with jax.enable_x64(True):
+        run = _runner(devs, per_dev, tile, cfg)
+        ss = jnp.asarray(eff, dt)
+        kw = jnp.asarray(key_words, jnp.uint32)
+        x0j = jnp.asarray(x0a, dt)
+        for first in range(0, paths, chunk):
+            starts = first + np.arange(nd, dtype=np.int64) * per_dev
+            ls, ht = run(model, kw, jnp.asarray(starts, jnp.uint32), ss, x0j)
+            cnt = min(chunk, paths - first)
+            logsum[:, first : first + cnt] = np.asarray(ls)[:, :cnt]
+            hit[:, first : first + cnt] = np.asarray(ht)[:, :cnt]
+
+    out = []
+    for i, s in enumerate(scheds):
+        reached = hit[i] >= 0
+        per_path = np.where(reached, -np.inf, logsum[i] / steps)
+        fin = per_path[~reached]
+        if fin.size >= 2:
+            lf, sf = float(np.mean(fin)), float(np.std(fin, ddof=1) / math.sqrt(fin.size))
+        elif fin.size == 1:
+            lf, sf = float(fin[0]), math.inf
+        else:
+            lf = sf = None
+        if reached.any():
+            lam, se = -math.inf, 0.0
+        else:
+            lam, se = lf, sf
+        out.append(
+            LyapunovResult(
+                tau=np.asarray(s.taus, np.float64).tolist(),
+                variant=s.variant,
+                lyapunov=lam,
+                se=se,
+                frac_exact_consensus=float(reached.mean()),
+                consensus_steps=hit[i].copy(),
+                per_path=per_path,
+                lyapunov_finite=lf,
+                se_finite=sf,
+                paths=paths,
+                steps=steps,
+                burn_in=burn_in,
+                seed=seed,
+                renorm_every=r,
+                chunk_size=chunk,
+                dtype=dt.name,
+            )
+        )
+    return out
+
+
+def lyapunov_exponent(
+    model: AbstractNetworkModel,
+    schedule_or_tau,
+    *,
+    paths: int = 2000,
+    steps: int = 2000,
+    burn_in: int = 200,
+    seed: int = 0,
+    chunk_size: int | None = None,
+    x0=None,
+    renorm_every: int = RENORM_EVERY,
+    dtype=jnp.float64,
+    devices: Sequence | None = None,
+) -> LyapunovResult:
+    """Estimate the top Lyapunov exponent `lambda = lim (1/k) log ||d(k)||` of the consensus error.
+
+    **Arguments:**
+
+    - `model`: an `IIDModel` or `MarkovModel` (concrete).
+    - `schedule_or_tau`: a sampling interval `tau > 0` or a `Schedule` (periodic or Remark 1's
+      variant: the exponent is then per step, averaged over whole periods when `steps` is a
+      multiple of the period).
+    - `paths`: independent paths (`>= 2`); `steps`: steps averaged per path, after `burn_in`
+      steps that are simulated but not counted.
+    - `seed`: integer in `[0, 2^64)`: same seed, same numbers, for every `chunk_size`/devices.
+    - `chunk_size`: paths per device call; only memory and speed depend on it.
+    - `x0`: `None` (default: each path starts from its own standard-normal state, generic) or a
+      shape `(N,)` state for every path (not a consensus state).
+    - `renorm_every`: steps between renormalisations, at most (reduced automatically where a
+      large `tau` could overflow; always a divisor of `burn_in` and `steps`).
+    - `dtype`: `jnp.float64` (default) or `jnp.float32` for the state; the log-sums are float64.
+      Works without the global x64 flag (scoped `jax.enable_x64`).
+    - `devices`: the devices to spread the paths over (default `jax.devices()`).
+
+    **Returns:** a `LyapunovResult` (`.lyapunov`, `.se`, `.frac_exact_consensus`, ...).
+
+    **Raises:** `InputError`/`ModelError` on bad input (e.g. `tau <= 0`, `paths < 2`) before any
+    heavy work.
+
+    >>> import jaxcons as jc
+    >>> r = jc.lyapunov_exponent(jc.IIDModel(jc.paper4(), 0.5), 1.0, paths=64, steps=64)
+    >>> r.lyapunov, r.frac_exact_consensus
+    (-inf, 1.0)
+    """
+    scheds = _as_schedules(schedule_or_tau)
+    if len(scheds) != 1:
+        raise InputError("lyapunov_exponent takes one schedule; use lyapunov_scan for several")
+    return _estimate(
+        model, scheds, paths=paths, steps=steps, burn_in=burn_in, seed=seed,
+        chunk_size=chunk_size, x0=x0, renorm_every=renorm_every, dtype=dtype, devices=devices,
+    )[0]
+
+
+def lyapunov_scan(
+    model: AbstractNetworkModel,
+    taus,
+    *,
+    paths: int = 2000,
+    steps: int = 2000,
+    burn_in: int = 200,
+    seed: int = 0,
+    chunk_size: int | None = None,
+    x0=None,
+    renorm_every: int = RENORM_EVERY,
+    dtype=jnp.float64,
+    devices: Sequence | None = None,
+) -> LyapunovScan:
+    """`lambda(tau)` for several sampling intervals, on the same draws (common random numbers).
+
+    All values of `tau` run in one pass over the paths: the edge draws and initial states are
+    generated once per path and step and shared, so the curve is smooth in `tau` and costs much
+    less than separate calls. The numbers equal those of `lyapunov_exponent` at each `tau` with
+    the same seed. Arguments as for `lyapunov_exponent`; `taus` is a sequence of positive
+    numbers (or of `Schedule`s sharing period and variant).
+
+    **Returns:** a `LyapunovScan`.
+    """
+    scheds = _as_schedules(taus)
+    res = _estimate(
+        model, scheds, paths=paths, steps=steps, burn_in=burn_in, seed=seed,
+        chunk_size=chunk_size, x0=x0, renorm_every=renorm_every, dtype=dtype, devices=devices,
+    )
+    first = [s.taus[0] for s in scheds]
+    return LyapunovScan(
+        taus=np.asarray(first, np.float64),
+        lyapunov=np.array([r.lyapunov for r in res]),
+        se=np.array([r.se for r in res]),
+        frac_exact_consensus=np.array([r.frac_exact_consensus for r in res]),
+        results=tuple(res),
+    )

@@ -48,6 +48,13 @@ from ._almost_sure import tau_sharp as tau_sharp
 from ._almost_sure import tau_sharp_subgraphs as tau_sharp_subgraphs
 from ._almost_sure import tilde_tau_natural as tilde_tau_natural
 
+# --- reproduction of the paper (issue 5) -------------------------------------------------------
+from ._reproduce import SIZES as REPRODUCTION_SIZES
+from ._reproduce import Reproduction as Reproduction
+from ._reproduce import ReproductionSize as ReproductionSize
+from ._reproduce import reproduce as reproduce
+from ._reproduce import reproduction_size as reproduction_size
+
 try:
     __version__ = _version("jaxcons")
 except _PNF:  # pragma: no cover - running from a source tree without installation

@@ -65,14 +65,13 @@ def tau_dagger(model) -> dict:
     """The mean-square threshold (tau_dagger, or tilde_tau_dagger for a Markov model)."""
     fn = _require("tau_dagger", "issue 3: mean-square thresholds")
     r = fn(model)
-    return {"value": as_float(getattr(r, "value", r)), "method": str(getattr(r, "method", ""))}
+    return {"value": as_float(r.tau), "method": str(getattr(r, "method", ""))}
 
 
 def rho(model, tau) -> float:
     """The spectral radius of the second-moment operator at `tau`."""
     fn = _require("spectral_radius", "issue 3: mean-square thresholds")
-    r = fn(model, tau)
-    return as_float(getattr(r, "value", getattr(r, "rho", r)))
+    return as_float(fn(model, float(tau)).rho)
 
 
 def exact_d2(model, tau, x0, steps: int) -> np.ndarray:
@@ -80,3 +79,32 @@ def exact_d2(model, tau, x0, steps: int) -> np.ndarray:
     fn = _require("exact_second_moments", "issue 3: exact second moments")
     r = fn(model, tau, x0, steps=steps)
     return np.asarray(getattr(r, "d2", r), np.float64)
+
+
+# ---------------------------------------------------------------------- almost sure (issue 4)
+def bounds(model) -> dict:
+    """The paper's certified almost-sure bounds: name -> (value, method, reason)."""
+    b = _require("as_bounds", "issue 4: almost-sure bounds")(model)
+    out = {}
+    for name in ("tau_lemma1", "tau_indegree", "tau_sharp", "tau_flat", "tau_natural"):
+        bd = getattr(b, name, None)
+        if bd is not None:
+            out[name] = {"value": float(bd.value), "method": bd.method, "reason": bd.reason}
+    return out
+
+
+def lyapunov_scan(model, taus, *, paths: int, steps: int, burn_in: int, seed: int) -> dict:
+    """lambda(tau) on a grid (common random numbers): arrays `tau`, `lyapunov`, `se`, `frac`."""
+    fn = _require("lyapunov_scan", "issue 4: Lyapunov exponents")
+    s = fn(model, list(taus), paths=paths, steps=steps, burn_in=burn_in, seed=seed)
+    return {"tau": np.asarray(s.taus), "lyapunov": np.asarray(s.lyapunov),
+            "se": np.asarray(s.se), "frac_exact_consensus": np.asarray(s.frac_exact_consensus)}
+
+
+def tau_as(model, *, paths: int, steps: int, burn_in: int, seed: int, grid: int, levels: int):
+    """The almost-sure threshold with its interval: dict `tau_as`, `lo`, `hi`, `seconds`."""
+    fn = _require("tau_as", "issue 4: the almost-sure threshold")
+    r = fn(model, paths=paths, steps=steps, burn_in=burn_in, seed=seed, grid=grid, levels=levels)
+    return {"tau_as": float(r.tau_as), "lo": float(r.tau_as_lo), "hi": float(r.tau_as_hi),
+            "slope": float(r.slope), "seconds": float(r.seconds),
+            "jensen_holds": all(bool(j["holds"]) for j in r.jensen) if r.jensen else None}

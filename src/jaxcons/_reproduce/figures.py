@@ -86,3 +86,135 @@ def figure2(d: dict, path) -> None:
 
 def _finite(x) -> bool:
     return x is not None and math.isfinite(float(x))
+
+
+def figure_cycles(d: dict, path, *, title: str, compare=None, compare_label: str = "") -> None:
+    """Figures 5 and 6: the threshold against N (left) and the N = 3 runs (right)."""
+    fig = _new_figure(11.0, 4.2)
+    ax, ax2 = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.1, 1.0]})
+    c = d["curve"]
+    ns = np.asarray(c["N"])
+    label = "τ̃† (Markov)" if "p" in d else "τ† (i.i.d.)"
+    ax.plot(ns, c["tau_dagger"], "o-", color="k", ms=4, lw=1.2, label=label)
+    if compare is not None:
+        ax.plot(compare["N"], compare["tau_dagger"], "s--", color="0.55", ms=3.5, lw=1.0,
+                label=f"τ† ({compare_label})")
+    markers = (("s", "tab:red"), ("o", "tab:blue"))
+    for run, (m, col) in zip(d["runs"], markers):
+        ax.plot([ns[0]], [run["tau"]], m, ms=10, mfc="none", mec=col, mew=2,
+                label=f"N = 3, τ = {run['tau']} (ρ = {run['rho']:.3f})")
+    ax.set_xscale("log")
+    ax.set_xlabel("N (nodes of the directed cycle)")
+    ax.set_ylabel("mean-square threshold")
+    ax.grid(True, which="both", alpha=0.3)
+    ax.legend(fontsize=8)
+    ax.set_title(title, fontsize=10)
+    for run, (_m, col) in zip(d["runs"], markers):
+        _mc_with_band(ax2, run, col, f"τ = {run['tau']}: Monte Carlo ± 2 s.e.")
+        k = np.asarray(run["k"])
+        ax2.plot(k, _pos(run["exact_X2_lo"]), color=col, lw=0.8, ls="--")
+        ax2.plot(k, _pos(run["exact_X2_hi"]), color=col, lw=0.8, ls="--",
+                 label=f"τ = {run['tau']}: exact bracket")
+    ax2.set_yscale("log")
+    ax2.set_xlabel("k")
+    ax2.set_ylabel("E[X²(k)]")
+    ax2.set_title(f"N = 3, x0 = {d['x0']}, {d['paths']} paths", fontsize=10)
+    ax2.grid(True, which="major", alpha=0.3)
+    ax2.legend(fontsize=8)
+    _save(fig, path)
+
+
+def figure_almost_sure(d: dict, path) -> None:
+    """Beyond the paper: lambda(tau), the band, a histogram over paths, the classification."""
+    fig = _new_figure(12.0, 8.6)
+    gs = fig.add_gridspec(2, 2, height_ratios=[1.0, 0.95])
+    ax = fig.add_subplot(gs[0, 0])
+    s = d["scan"]
+    tau = np.asarray(s["tau"], np.float64)
+    lam = np.asarray(s["lyapunov"], np.float64)
+    se = np.asarray(s["se"], np.float64)
+    fin = np.isfinite(lam)
+    td, tas = d["tau_dagger"], d["tau_as"]
+    ax.axvspan(td, tas["tau_as"], color="tab:orange", alpha=0.18,
+               label="E[X²] diverges, a.s. consensus")
+    ax.axvspan(tas["lo"], tas["hi"], color="tab:red", alpha=0.25, lw=0)
+    ax.errorbar(tau[fin], lam[fin], yerr=2 * se[fin], fmt="o-", color="k", ms=3.5, lw=1.2,
+                capsize=2, label="λ(τ) ± 2 s.e.")
+    ax.plot(tau, s["half_log_rho"], "--", color="tab:blue", lw=1.2, label="½ log ρ(τ) (Jensen)")
+    ymin = np.nanmin(np.concatenate([lam[fin] - 2 * se[fin], np.asarray(s["half_log_rho"])]))
+    ybot = ymin - 0.15 * max(1.0, abs(ymin))
+    if np.any(~fin):
+        ax.plot(tau[~fin], np.full((~fin).sum(), ybot), "v", color="k", ms=8,
+                label="λ = -∞ (exact consensus)")
+    ax.axhline(0.0, color="0.3", lw=0.8)
+    b = d["bounds"]
+    for name, val, col, ls in (
+        ("τ† (mean square)", td, "tab:blue", "-"),
+        ("τ_as (λ = 0)", tas["tau_as"], "tab:red", "-"),
+        ("1/(N-1) (Lemma 1)", b["tau_lemma1"]["value"], "tab:green", ":"),
+        ("1/max in-degree", b["tau_indegree"]["value"], "tab:olive", ":"),
+    ):
+        ax.axvline(val, color=col, ls=ls, lw=1.3, label=f"{name} = {val:.4g}")
+    tn = b["tau_natural"]["value"]
+    ax.annotate(f"τ_natural (Thm 5) = {'∞' if not math.isfinite(tn) else f'{tn:.3g}'} →",
+                xy=(0.98, 0.04), xycoords="axes fraction", ha="right", fontsize=8,
+                color="tab:purple")
+    ax.set_ylim(bottom=ybot - 0.05 * max(1.0, abs(ybot)))
+    ax.set_xlabel("τ")
+    ax.set_ylabel("top Lyapunov exponent λ(τ) per step")
+    ax.set_title("(a) the almost-sure boundary", fontsize=10)
+    ax.grid(True, alpha=0.3)
+    ax.legend(fontsize=7, loc="upper left")
+
+    band = d["band"]
+    X = np.asarray(band["kept_X"], np.float64)
+    K = X.shape[0] - 1
+    ax = fig.add_subplot(gs[0, 1])
+    steps = sorted({max(1, K // 4), max(1, K // 2), K})
+    logs = [np.log10(X[k][X[k] > 0]) for k in steps]
+    allv = np.concatenate([v for v in logs if v.size] or [np.zeros(1)])
+    bins = np.linspace(np.min(allv), np.max(allv), 40) if np.ptp(allv) > 0 else 10
+    for k, v, col in zip(steps, logs, ("tab:green", "tab:orange", "tab:red")):
+        zero = int(np.sum(X[k] == 0))
+        extra = f", {zero} exactly 0" if zero else ""
+        ax.hist(v, bins=bins, alpha=0.5, color=col, label=f"k = {k}{extra}")
+    ax.set_xlabel("log10 X(k)")
+    ax.set_ylabel("paths")
+    ax.set_title(f"(b) X(k) over {X.shape[1]} paths at τ = {band['tau']:.4f} "
+                 f"(ρ = {band['rho']:.4f} > 1)", fontsize=10)
+    ax.legend(fontsize=8)
+    ax.grid(True, alpha=0.3)
+
+    ax = fig.add_subplot(gs[1, 0])
+    k = np.asarray(band["k"])
+    ax.fill_between(k, _pos(band["exact_X2_lo"]), _pos(band["exact_X2_hi"]), color="0.5",
+                    alpha=0.25, lw=0, label="exact E[X²] bracket (diverges)")
+    _mc_with_band(ax, band, "tab:red", f"Monte Carlo E[X²] ({d['band_paths']} paths)")
+    ax.plot(k, _pos(band["median_X2"]), color="tab:green", lw=1.8,
+            label=f"median X²(k) over {X.shape[1]} paths")
+    ax.set_yscale("log")
+    ax.set_xlabel("k")
+    ax.set_ylabel("X²(k)")
+    ax.set_title("(c) mean square diverges, almost every path converges", fontsize=10)
+    ax.grid(True, which="major", alpha=0.3)
+    ax.legend(fontsize=7)
+
+    ax = fig.add_subplot(gs[1, 1])
+    ax.axis("off")
+    ax.set_title("(d) regime classification (jaxcons.classify)", fontsize=10)
+    table = d["classification"]
+    cells = [[f"{c['tau']:.4g}", _wrap(c["mean_square"], 22), _wrap(c["almost_sure"], 34)]
+             for c in table]
+    tb = ax.table(cellText=cells, colLabels=["τ", "mean square", "almost sure"],
+                  loc="upper center", cellLoc="left", colWidths=[0.1, 0.33, 0.57])
+    tb.auto_set_font_size(False)
+    tb.set_fontsize(8)
+    tb.scale(1.0, 2.6)
+    fig.suptitle(f"paper4, i.i.d. q = {d['q']}: beyond the paper", fontsize=11)
+    _save(fig, path)
+
+
+def _wrap(text: str, width: int) -> str:
+    import textwrap
+
+    return "\n".join(textwrap.wrap(str(text), width)) or "—"

@@ -1,0 +1,126 @@
+"""Figure 5: tau_dagger against N for directed cycles, i.i.d. q = 0.6; the N = 3 runs at 1.1, 1.2."""
+
+from __future__ import annotations
+
+import time
+
+import numpy as np
+
+import jaxcons as jc
+
+from . import api
+from .report import Row, fmt, fmt_pm
+
+NAME = "cycles_iid"
+TITLE = "Figure 5: tau_dagger against N, directed cycles, i.i.d. q = 0.6"
+FILE = "figure5_cycles_iid.png"
+
+Q = 0.6
+#: The N = 3 examples of the paper's Figure 5, and what its caption says about them. The caption
+#: has the order wrong (MATH.md): the smaller tau converges.
+N3_TAUS = (1.1, 1.2)
+N3_CAPTION = {1.1: "divergence (caption)", 1.2: "convergence (caption)"}
+
+
+def x0_for(n: int) -> list[float]:
+    """The initial state of the N = 3 runs: 0, 1, ..., N-1 (the paper does not give one)."""
+    return [float(i) for i in range(n)]
+
+
+def threshold_curve(make_model, ns, log=None, label="") -> dict:
+    vals, secs, methods = [], [], []
+    for n in ns:
+        t0 = time.perf_counter()
+        td = api.tau_dagger(make_model(n))
+        secs.append(time.perf_counter() - t0)
+        vals.append(td["value"])
+        methods.append(td["method"])
+        if log:
+            log(f"  {label} N={n}: tau_dagger = {td['value']:.6f} ({secs[-1]:.2f} s)")
+    return {"N": list(ns), "tau_dagger": np.asarray(vals), "seconds": np.asarray(secs),
+            "method": methods}
+
+
+def n3_runs(model, taus, size, seed0: int, log=None) -> list[dict]:
+    x0 = x0_for(model.graph.n)
+    runs = []
+    for i, tau in enumerate(taus):
+        if log:
+            log(f"  simulate N=3 tau={tau}: {size.cycle_paths} paths x {size.cycle_steps} steps")
+        res = api.simulate(model, tau, x0, paths=size.cycle_paths, steps=size.cycle_steps,
+                           seed=seed0 + i)
+        run = {"tau": tau, "rho": api.rho(model, tau), **api.mc_series(res)}
+        ex = api.exact_d2(model, tau, x0, size.cycle_steps)
+        run["exact_d2"] = ex
+        run["exact_X2_lo"] = ex / model.graph.n
+        run["exact_X2_hi"] = 2.0 * ex
+        runs.append(run)
+    return runs
+
+
+def compute(size, log=None) -> dict:
+    curve = threshold_curve(lambda n: jc.IIDModel(jc.cycle(n), Q), size.cycle_iid_ns, log, "iid")
+    model3 = jc.IIDModel(jc.cycle(3), Q)
+    return {
+        "q": Q,
+        "curve": curve,
+        "x0": x0_for(3),
+        "paths": size.cycle_paths,
+        "steps": size.cycle_steps,
+        "runs": n3_runs(model3, N3_TAUS, size, size.seed + 10, log),
+    }
+
+
+def n3_rows(prefix: str, label: str, d, captions: dict) -> list[Row]:
+    K = d["steps"]
+    out = []
+    for run in d["runs"]:
+        tau = run["tau"]
+        verdict = "converges" if run["rho"] < 1 else "diverges"
+        mc, se = float(run["mean_X2"][K]), float(run["se_X2"][K])
+        lo, hi = float(run["exact_X2_lo"][K]), float(run["exact_X2_hi"][K])
+        out.append(Row(
+            f"{prefix}.n3_rho_{tau}", f"{label}, N = 3 run at tau = {tau}: rho", captions[tau],
+            f"{fmt(run['rho'], 5)} ({verdict})",
+            "jaxcons.spectral_radius (< 1: mean-square consensus)", run["rho"]))
+        out.append(Row(
+            f"{prefix}.n3_X2_{tau}", f"{label}, N = 3, tau = {tau}: E[X²({K})]", "—",
+            f"MC {fmt_pm(mc, se)}; exact [{fmt(lo)}, {fmt(hi)}]",
+            f"jaxcons.simulate ({d['paths']} paths, x0 = {d['x0']}) and the exact bracket",
+            {"mean": mc, "se": se, "lo": lo, "hi": hi}))
+    return out
+
+
+def rows(d) -> list[Row]:
+    c = d["curve"]
+    ns, td = c["N"], np.asarray(c["tau_dagger"])
+    out = [
+        Row("c_iid.tau_dagger_N3", "Fig. 5: tau_dagger, cycle N = 3, i.i.d. q = 0.6",
+            "— (figure only)", fmt(td[0], 6),
+            f"jaxcons.tau_dagger ({c['method'][0]}); MATH.md: 15/13", float(td[0])),
+        Row(f"c_iid.tau_dagger_N{ns[-1]}",
+            f"Fig. 5: tau_dagger, cycle N = {ns[-1]} (largest run)", "— (figure only)",
+            fmt(td[-1], 6), f"jaxcons.tau_dagger ({c['method'][-1]}), {c['seconds'][-1]:.1f} s",
+            float(td[-1])),
+    ]
+    return out + n3_rows("c_iid", "Fig. 5 (i.i.d.)", d, N3_CAPTION)
+
+
+def caption(d) -> str:
+    c = d["curve"]
+    return (
+        f"Left: the mean-square threshold tau_dagger of the directed cycle of N nodes, i.i.d. "
+        f"q = {d['q']}, N = {c['N'][0]}..{c['N'][-1]} (Theorem 2; computed by "
+        f"`jaxcons.tau_dagger`, {c['method'][-1]} at the largest N). The markers at N = 3 are "
+        "the paper's two example intervals tau = 1.1 (square) and tau = 1.2 (circle). Right: "
+        f"E[X²(k)] at N = 3 from {d['paths']} paths (x0 = {d['x0']}) with the exact bracket: "
+        "tau = 1.1 < tau_dagger converges and tau = 1.2 > tau_dagger diverges. The paper's "
+        "caption says the reverse ('divergence and convergence respectively'); the order there "
+        "is wrong."
+    )
+
+
+def draw(d, path) -> None:
+    from .figures import figure_cycles
+
+    figure_cycles(d, path, title=f"Directed cycles, i.i.d. q = {d['q']}")

@@ -47,6 +47,16 @@ from ._almost_sure import tau_natural as tau_natural
 from ._almost_sure import tau_sharp as tau_sharp
 from ._almost_sure import tau_sharp_subgraphs as tau_sharp_subgraphs
 from ._almost_sure import tilde_tau_natural as tilde_tau_natural
+from ._almost_sure import REGIMES as REGIMES
+from ._almost_sure import Classification as Classification
+from ._almost_sure import LyapunovResult as LyapunovResult
+from ._almost_sure import LyapunovScan as LyapunovScan
+from ._almost_sure import TauAsResult as TauAsResult
+from ._almost_sure import Verdict as Verdict
+from ._almost_sure import classify as classify
+from ._almost_sure import lyapunov_exponent as lyapunov_exponent
+from ._almost_sure import lyapunov_scan as lyapunov_scan
+from ._almost_sure import tau_as as tau_as
 
 # --- reproduction of the paper (issue 5) -------------------------------------------------------
 from ._reproduce import SIZES as REPRODUCTION_SIZES

@@ -12,3 +12,13 @@ from .bounds import tau_natural as tau_natural
 from .bounds import tau_sharp as tau_sharp
 from .bounds import tau_sharp_subgraphs as tau_sharp_subgraphs
 from .bounds import tilde_tau_natural as tilde_tau_natural
+from .classify import REGIMES as REGIMES
+from .classify import Classification as Classification
+from .classify import Verdict as Verdict
+from .classify import classify as classify
+from .lyapunov import LyapunovResult as LyapunovResult
+from .lyapunov import LyapunovScan as LyapunovScan
+from .lyapunov import lyapunov_exponent as lyapunov_exponent
+from .lyapunov import lyapunov_scan as lyapunov_scan
+from .threshold import TauAsResult as TauAsResult
+from .threshold import tau_as as tau_as

@@ -295,7 +295,8 @@ def _as_schedules(taus) -> list[Schedule]:
         elif isinstance(it, bool) or not isinstance(it, (int, float, np.floating, np.integer)):
             raise InputError(f"tau must be positive numbers or Schedules, got {it!r}")
         else:
-            scheds.append(Schedule(float(it)))  # validates tau > 0 (ModelError)
+            with jax.enable_x64(True):  # keep the float64 value of a Python float
+                scheds.append(Schedule(float(it)))  # validates tau > 0 (ModelError)
     if len({(s.period, s.variant) for s in scheds}) > 1:
         raise InputError("the schedules of one scan must share their period and variant")
     return scheds

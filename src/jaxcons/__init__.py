@@ -29,7 +29,9 @@ from ._schedule import Schedule as Schedule
 from ._schedule import as_schedule as as_schedule
 
 # --- simulation (issue 2) ----------------------------------------------------------------------
-# (simulator exports go here)
+from ._estimate import CheckpointError as CheckpointError
+from ._estimate import SimulationResult as SimulationResult
+from ._simulate import simulate as simulate
 
 # --- mean-square analysis (issue 3) ------------------------------------------------------------
 # (spectral exports go here)

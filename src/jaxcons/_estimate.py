@@ -1,0 +1,260 @@
+"""Streaming statistics, the simulation result, and the checkpoint format.
+
+**How the statistics are accumulated (and why they are bitwise reproducible).** Paths are grouped
+in fixed blocks of `BLOCK` consecutive global path indices. On the device, each block's count,
+mean and sum of squared deviations (over its finite paths) are computed in float64 by explicit
+pairwise trees (`jaxcons._kernels.block_statistics`, run inside a scoped `jax.enable_x64(True)`,
+so the user's global x64 setting is never changed). On the host, blocks are merged one by one in
+increasing block index with Chan, Golub and LeVeque's update, in float64 NumPy
+(`StreamingMoments.merge_blocks`). Neither step depends on the chunk size, the tile size or the
+number of devices, so the result is the same bit for bit however the paths are batched, and an
+interrupted run resumed from its checkpoint equals the uninterrupted one.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import io
+import json
+import os
+from typing import Any
+
+import numpy as np
+
+from ._errors import InputError
+from ._io import atomic_write_bytes
+
+#: Number of consecutive paths per statistics block (the atomic unit of the reduction).
+BLOCK = 512
+#: Version of the checkpoint layout.
+CHECKPOINT_FORMAT = 1
+
+_QUANTITIES = ("X", "X2", "d2")
+
+
+class CheckpointError(InputError):
+    """A checkpoint file that cannot be used: unreadable, or made with different parameters."""
+
+
+@dataclasses.dataclass
+class StreamingMoments:
+    """Running per-step statistics over the blocks merged so far (float64, shape `(steps+1,)`).
+
+    `n`: finite paths; `n_below`: paths with `X <= eps`; `mean_*`, `m2_*`: mean and sum of squared
+    deviations of `X`, `X^2`, `||d||^2` over the finite paths; `max_X2`, `max_d2`: the largest
+    finite values; `paths_done`: valid paths merged; `blocks_done`: blocks merged.
+    """
+
+    n: np.ndarray
+    n_below: np.ndarray
+    mean: np.ndarray  # (steps+1, 3)
+    m2: np.ndarray  # (steps+1, 3)
+    max_X2: np.ndarray
+    max_d2: np.ndarray
+    paths_done: int = 0
+    blocks_done: int = 0
+
+    @classmethod
+    def zeros(cls, steps: int) -> StreamingMoments:
+        z = np.zeros(steps + 1)
+        return cls(z.copy(), z.copy(), np.zeros((steps + 1, 3)), np.zeros((steps + 1, 3)),
+                   z.copy(), z.copy())
+
+    def merge_blocks(self, blocks: np.ndarray, valid_paths: np.ndarray) -> None:
+        """Merge per-block statistics, shape `(steps+1, nb, 10)`, in block order.
+
+        `valid_paths` (shape `(nb,)`) are the numbers of real (non-padding) paths per block.
+        """
+        blocks = np.asarray(blocks, dtype=np.float64)
+        for b in range(blocks.shape[1]):
+            blk = blocks[:, b, :]
+            n_b = blk[:, 0]
+            n = self.n + n_b
+            frac = np.divide(n_b, n, out=np.zeros_like(n), where=n > 0)
+            s1 = blk[:, (2, 4, 6)]
+            s2 = blk[:, (3, 5, 7)]
+            nbc = np.maximum(n_b, 1.0)[:, None]
+            mb = s1 / nbc
+            m2b = np.maximum(s2 - s1 * mb, 0.0)
+            delta = mb - self.mean
+            self.mean = self.mean + delta * frac[:, None]
+            self.m2 = self.m2 + m2b + delta * delta * (self.n * frac)[:, None]
+            self.n = n
+            self.n_below = self.n_below + blk[:, 1]
+            self.max_X2 = np.maximum(self.max_X2, blk[:, 8])
+            self.max_d2 = np.maximum(self.max_d2, blk[:, 9])
+            self.paths_done += int(valid_paths[b])
+            self.blocks_done += 1
+
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {
+            "n": self.n, "n_below": self.n_below, "mean": self.mean, "m2": self.m2,
+            "max_X2": self.max_X2, "max_d2": self.max_d2,
+            "counters": np.array([self.paths_done, self.blocks_done], dtype=np.int64),
+        }
+
+    @classmethod
+    def from_arrays(cls, d) -> StreamingMoments:
+        c = np.asarray(d["counters"])
+        return cls(np.array(d["n"]), np.array(d["n_below"]), np.array(d["mean"]),
+                   np.array(d["m2"]), np.array(d["max_X2"]), np.array(d["max_d2"]),
+                   int(c[0]), int(c[1]))
+
+
+# ------------------------------------------------------------------------------ checkpoints
+def save_checkpoint(path: str | os.PathLike, fingerprint: dict, acc: StreamingMoments,
+                    trajectories: np.ndarray | None) -> None:
+    """Write the run's state atomically (`np.savez` to memory, temp file, `os.replace`)."""
+    buf = io.BytesIO()
+    extra = {} if trajectories is None else {"trajectories": trajectories}
+    np.savez(buf, format=np.array(CHECKPOINT_FORMAT),
+             fingerprint=np.array(json.dumps(fingerprint, sort_keys=True)), **acc.arrays(), **extra)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def load_checkpoint(path: str | os.PathLike, fingerprint: dict):
+    """Read a checkpoint; `None` if `path` does not exist.
+
+    **Raises:** `CheckpointError` if the file is unreadable or was made with other parameters
+    (the message names the differing ones).
+    """
+    path = os.fspath(path)
+    if not os.path.exists(path):
+        return None
+    try:
+        with np.load(path, allow_pickle=False) as d:
+            data = {k: d[k] for k in d.files}
+        fmt = int(data["format"])
+        stored = json.loads(str(data["fingerprint"]))
+    except Exception as exc:  # noqa: BLE001 - any failure to parse means an unusable file
+        raise CheckpointError(f"checkpoint {path!r} is not a readable jaxcons checkpoint ({exc})") from None
+    if fmt != CHECKPOINT_FORMAT:
+        raise CheckpointError(f"checkpoint {path!r} has format {fmt}, expected {CHECKPOINT_FORMAT}")
+    want = json.loads(json.dumps(fingerprint, sort_keys=True))
+    if stored != want:
+        keys = sorted(set(stored) | set(want))
+        diff = [k for k in keys if stored.get(k) != want.get(k)]
+        details = "; ".join(f"{k}: checkpoint {stored.get(k)!r}, now {want.get(k)!r}" for k in diff[:4])
+        raise CheckpointError(
+            f"checkpoint {path!r} was made with different parameters ({details}); "
+            "use another checkpoint file or delete this one"
+        )
+    traj = data.get("trajectories")
+    return StreamingMoments.from_arrays(data), traj
+
+
+# ---------------------------------------------------------------------------------- result
+@dataclasses.dataclass(frozen=True)
+class SimulationResult:
+    """Monte Carlo estimates for every step `k = 0..steps` (all arrays shape `(steps+1,)`, float64).
+
+    **Attributes:**
+
+    - `k`: the steps.
+    - `mean_X`, `se_X`: mean and standard error of `X(k) = max_i x_i - min_i x_i`.
+    - `mean_X2`, `se_X2`: of `X(k)^2`; `mean_d2`, `se_d2`: of `||d(k)||^2`, `d = J x`.
+    - `frac_below_eps`: fraction of all paths with `X(k) <= eps`.
+    - `n_finite`: paths whose state (and squares) are finite at step `k`;
+      `frac_nonfinite = 1 - n_finite / paths`; `first_nonfinite_step`: the first `k` with a
+      non-finite path, or `None`. **Means and standard errors are over the finite paths only**:
+      where `frac_nonfinite > 0` they are conditional estimates (the run says so in `warnings`),
+      and where no path is finite they are NaN (flagged likewise).
+    - `max_X2`, `max_d2`: the largest finite sample (heavy-tail diagnostic: when a single path
+      carries a large share of the sample mean, the standard error is not to be trusted).
+    - `trajectories`: `None` or shape `(steps+1, N, keep_paths)`, the states of paths `0..K-1`.
+    - `warnings`: human-readable caveats (non-finite states, heavy tails, no spanning tree).
+    - `metadata`: seed, model, schedule, graph, paths, steps, dtype, chunk size, block size, number
+      of devices, PRNG, library version, initial state.
+    """
+
+    k: np.ndarray
+    mean_X: np.ndarray
+    se_X: np.ndarray
+    mean_X2: np.ndarray
+    se_X2: np.ndarray
+    mean_d2: np.ndarray
+    se_d2: np.ndarray
+    frac_below_eps: np.ndarray
+    n_finite: np.ndarray
+    frac_nonfinite: np.ndarray
+    first_nonfinite_step: int | None
+    max_X2: np.ndarray
+    max_d2: np.ndarray
+    trajectories: np.ndarray | None
+    warnings: tuple[str, ...]
+    metadata: dict[str, Any]
+
+    #: Per-step keys of `to_dict()` (in this order).
+    SERIES = ("k", "mean_X", "se_X", "mean_X2", "se_X2", "mean_d2", "se_d2", "frac_below_eps",
+              "n_finite", "frac_nonfinite", "max_X2", "max_d2")
+
+    @property
+    def paths(self) -> int:
+        return int(self.metadata["paths"])
+
+    @property
+    def steps(self) -> int:
+        return int(self.metadata["steps"])
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready dictionary: the per-step series (lists), `first_nonfinite_step`,
+        `warnings`, `metadata`, and `trajectories` when kept. Non-finite numbers stay floats here;
+        `jaxcons._io.write_json` writes them as the strings "inf", "-inf", "nan"."""
+        out: dict[str, Any] = {}
+        for name in self.SERIES:
+            arr = getattr(self, name)
+            out[name] = [int(v) for v in arr] if name in ("k", "n_finite") else [float(v) for v in arr]
+        out["first_nonfinite_step"] = self.first_nonfinite_step
+        out["warnings"] = list(self.warnings)
+        out["metadata"] = self.metadata
+        if self.trajectories is not None:
+            out["trajectories"] = np.asarray(self.trajectories, np.float64).tolist()
+        return out
+
+    @classmethod
+    def from_moments(cls, acc: StreamingMoments, paths: int, metadata: dict,
+                     trajectories=None, extra_warnings=()) -> SimulationResult:
+        steps = acc.n.shape[0] - 1
+        n = acc.n
+        with np.errstate(divide="ignore", invalid="ignore"):
+            means = np.where(n[:, None] > 0, acc.mean, np.nan)
+            var = np.where(n[:, None] > 1, acc.m2 / (n[:, None] - 1), np.nan)
+            se = np.sqrt(np.maximum(var, 0.0) / n[:, None])
+            se = np.where(n[:, None] > 1, se, np.nan)
+        nonfinite = paths - n
+        bad = np.flatnonzero(nonfinite > 0)
+        first = int(bad[0]) if bad.size else None
+        warns = list(extra_warnings)
+        if first is not None:
+            last = float(nonfinite[-1] / paths)
+            warns.append(
+                f"non-finite states (overflow) from step {first} on; at the last step "
+                f"{last:.3g} of the paths are non-finite. mean_* and se_* at those steps are over "
+                "the finite paths only (see n_finite), which understates a diverging moment"
+            )
+            if np.any(n == 0):
+                warns.append(f"no finite path from step {int(np.flatnonzero(n == 0)[0])} on: "
+                             "mean_* and se_* are NaN there")
+        with np.errstate(divide="ignore", invalid="ignore"):
+            share = np.where(n > 0, acc.max_d2 / (acc.mean[:, 2] * n), 0.0)
+        heavy = np.flatnonzero(np.nan_to_num(share, nan=0.0) > 0.01)
+        if heavy.size:
+            warns.append(
+                f"heavy tails: from step {int(heavy[0])} on, a single path carries more than 1% "
+                "of the sample mean of ||d||^2; the standard errors may understate the true "
+                "error (MATH.md)"
+            )
+        return cls(
+            k=np.arange(steps + 1),
+            mean_X=means[:, 0], se_X=se[:, 0],
+            mean_X2=means[:, 1], se_X2=se[:, 1],
+            mean_d2=means[:, 2], se_d2=se[:, 2],
+            frac_below_eps=acc.n_below / paths,
+            n_finite=n.astype(np.int64),
+            frac_nonfinite=nonfinite / paths,
+            first_nonfinite_step=first,
+            max_X2=acc.max_X2.copy(), max_d2=acc.max_d2.copy(),
+            trajectories=trajectories,
+            warnings=tuple(warns),
+            metadata=metadata,
+        )

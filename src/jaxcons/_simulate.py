@@ -1,0 +1,405 @@
+"""The chunked Monte Carlo driver: `simulate`.
+
+Data path: model + schedule -> per-device kernel (tiles of paths, `lax.scan` over steps, block
+statistics) -> host merge in block order (`_estimate.StreamingMoments`) -> `SimulationResult`.
+
+**Devices.** The paths of a chunk are split over `devices` (default: all `jax.devices()`) with
+`jax.shard_map`; every device runs the same per-tile program on its own contiguous range of global
+path indices. Each block's statistics depend only on its paths, so the result is bitwise the same
+for any number of devices. On a CPU, several host devices are how both cores get used: XLA runs
+one device's `scan` on one thread. The library never changes the device count itself (that must
+happen before JAX's backend starts: `jax.config.update("jax_num_cpu_devices", 2)` or
+`XLA_FLAGS=--xla_force_host_platform_device_count=2`); the `jaxcons` command line does it
+explicitly for its own process.
+"""
+
+from __future__ import annotations
+
+import functools
+import math
+import os
+import warnings
+from collections.abc import Callable, Sequence
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+from ._errors import InputError
+from ._estimate import BLOCK, SimulationResult, StreamingMoments, load_checkpoint, save_checkpoint
+from ._kernels import (
+    THREEFRY_ROUNDS,
+    consensus_step,
+    draw_edges,
+    edge_bits,
+    initial_states,
+    path_values,
+    reduce_blocks,
+    seed_key_words,
+)
+from ._network.base import AbstractNetworkModel
+from ._schedule import Schedule, as_schedule
+from ._validate import concrete
+
+_INITS = ("fixed", "normal", "uniform")
+#: Largest tile (paths per inner `scan`) per device; tiles keep the working set in cache.
+TILE_MAX = 2048
+#: Most steps per scanned segment (the per-path values of a segment are kept for reduction).
+SEG_MAX = 64
+#: Default largest chunk (paths per device call, all devices together).
+CHUNK_MAX = 1 << 18
+#: Most trajectories `keep_paths` may keep.
+KEEP_MAX = 1024
+#: Largest number of paths (global indices are uint32 with room for padding).
+PATHS_MAX = 2**31
+
+
+def _ceil_div(a: int, b: int) -> int:
+    return -(-a // b)
+
+
+def _version() -> str:
+    from . import __version__
+
+    return __version__
+
+
+def prng_name(rounds: int) -> str:
+    return f"threefry2x32-{rounds} (counter-based; key=(seed hi, seed lo), counter=(path, step/edge))"
+
+
+# ------------------------------------------------------------------------------------ kernel
+def _segments(steps: int) -> tuple[int, int]:
+    """`(nseg, seg)`: steps are scanned in `nseg` segments of `seg` (`nseg * seg >= steps`,
+    waste below `nseg`), so the per-path values of one segment stay small."""
+    nseg = -(-steps // SEG_MAX)
+    return nseg, -(-steps // nseg)
+
+
+def _tile_run(model, key_words, idx, valid, taus, x0, *, steps, init, dtype, eps, rounds, block,
+              keep):
+    """Simulate one tile of paths. Returns block statistics `(steps+1, nb, 10)` and, if `keep`,
+    the states `(steps+1, N, keep)` of its first `keep` paths.
+
+    The steps run in segments (`_segments`): an inner `scan` collects the per-path values of a
+    segment, which are then reduced per block for all its steps at once (far fewer, larger XLA
+    operations than a reduction inside every step)."""
+    graph = model.graph
+    e = graph.num_edges
+    x = initial_states(key_words, idx, graph.n, init, x0, dtype, rounds)
+    st0 = reduce_blocks(jax.tree_util.tree_map(lambda v: v[None], path_values(x, valid, eps)), block)
+    markov = model.kind != "iid"
+    nseg, seg = _segments(steps)
+    pad = nseg * seg - steps
+    ks = jnp.arange(nseg * seg, dtype=jnp.uint32).reshape(nseg, seg)
+    ss = jnp.concatenate([taus, jnp.zeros((pad,), taus.dtype)]).reshape(nseg, seg)
+
+    def step(carry, k_s):
+        x, b_prev = carry
+        k, s = k_s
+        words = edge_bits(key_words, idx, k, e, rounds)
+        if markov:
+            b = jnp.where(k == 0, draw_edges(model, words, None), draw_edges(model, words, b_prev))
+        else:
+            b = draw_edges(model, words, None)
+        x = consensus_step(graph, x, b, s)
+        out = path_values(x, valid, eps)
+        if keep:
+            out = (out, x[:, :keep])
+        return (x, b if markov else b_prev), out
+
+    def segment(carry, kss):
+        carry, outs = jax.lax.scan(step, carry, kss)
+        if keep:
+            outs, tr = outs
+            return carry, (reduce_blocks(outs, block), tr)
+        return carry, reduce_blocks(outs, block)
+
+    b0 = jnp.zeros((e, idx.shape[0]) if markov else (), bool)
+    _, outs = jax.lax.scan(segment, (x, b0), (ks, ss))
+    if keep:
+        outs, traj = outs
+        traj = traj.reshape((nseg * seg,) + traj.shape[2:])[:steps]
+        traj = jnp.concatenate([x[None, :, :keep], traj], axis=0)
+    stats = outs.reshape((nseg * seg,) + outs.shape[2:])[:steps]
+    stats = jnp.concatenate([st0, stats], axis=0)
+    return (stats, traj) if keep else stats
+
+
+def _device_run(model, key_words, start, n_paths, taus, x0, *, per_dev, tile, **kw):
+    """All tiles of one device's share: `start` (shape `(1,)`) is its first global path index."""
+    ntiles = per_dev // tile
+    offs = jnp.arange(tile, dtype=jnp.uint32)
+
+    def one(t):
+        idx = start[0] + t.astype(jnp.uint32) * jnp.uint32(tile) + offs
+        valid = idx < n_paths
+        return _tile_run(model, key_words, idx, valid, taus, x0, keep=0, **kw)
+
+    stats = jax.lax.map(one, jnp.arange(ntiles, dtype=jnp.uint32))  # (ntiles, steps+1, nbt, C)
+    stats = jnp.moveaxis(stats, 0, 1)
+    return stats.reshape(stats.shape[0], -1, stats.shape[-1])
+
+
+@functools.lru_cache(maxsize=32)
+def _runner(devices: tuple, per_dev: int, tile: int, cfg: tuple):
+    """A jitted function `(model, key, starts (D,), n_paths, taus, x0) -> stats (steps+1, nb, C)`."""
+    kw = dict(cfg)
+    fn = functools.partial(_device_run, per_dev=per_dev, tile=tile, **kw)
+    mesh = jax.sharding.Mesh(np.array(devices), ("paths",))
+    P = jax.sharding.PartitionSpec
+    sm = jax.shard_map(
+        fn,
+        mesh=mesh,
+        in_specs=(P(), P(), P("paths"), P(), P(), P()),
+        out_specs=P(None, "paths", None),
+        check_vma=False,
+    )
+    return jax.jit(sm)
+
+
+@functools.lru_cache(maxsize=8)
+def _traj_runner(keep_tile: int, keep: int, cfg: tuple):
+    kw = dict(cfg)
+
+    def fn(model, key_words, n_paths, taus, x0):
+        idx = jnp.arange(keep_tile, dtype=jnp.uint32)
+        return _tile_run(model, key_words, idx, idx < n_paths, taus, x0, keep=keep, **kw)[1]
+
+    return jax.jit(fn)
+
+
+# ---------------------------------------------------------------------------------- checks
+def _check_int(name: str, value, lo: int, hi: int | None = None) -> int:
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise InputError(f"{name} must be an integer >= {lo}, got {value!r}")
+    value = int(value)
+    if value < lo or (hi is not None and value > hi):
+        rng = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
+        raise InputError(f"{name} must be an integer {rng}, got {value}")
+    return value
+
+
+def _check_model(model) -> None:
+    if not isinstance(model, AbstractNetworkModel):
+        raise InputError(
+            f"model must be a jaxcons network model (IIDModel or MarkovModel), got {type(model).__name__}"
+        )
+    for leaf in jax.tree_util.tree_leaves(model):
+        if concrete(leaf) is None:
+            raise InputError("model must be concrete: simulate() cannot be called on traced parameters")
+
+
+def _fingerprint(model, schedule, x0, paths, steps, seed, dtype, eps, init, keep, rounds) -> dict:
+    return {
+        "model": model.describe(),
+        "graph": {"n": model.graph.n, "edges": [list(e) for e in model.graph.edges],
+                  "weights": np.asarray(model.graph.weights, np.float64).tolist()},
+        "schedule": schedule.describe(),
+        "x0": None if x0 is None else np.asarray(x0, np.float64).tolist(),
+        "init": init, "paths": paths, "steps": steps, "seed": seed,
+        "dtype": jnp.dtype(dtype).name, "eps": float(eps), "keep_paths": keep,
+        "prng_rounds": rounds, "block": BLOCK,
+    }
+
+
+# ------------------------------------------------------------------------------------ driver
+def simulate(
+    model: AbstractNetworkModel,
+    schedule: Schedule | float | Sequence[float],
+    x0=None,
+    *,
+    paths: int,
+    steps: int,
+    seed: int = 0,
+    chunk_size: int | None = None,
+    dtype=jnp.float32,
+    eps: float = 1e-6,
+    keep_paths: int = 0,
+    init: str = "fixed",
+    progress: bool = True,
+    checkpoint: str | os.PathLike | None = None,
+    devices: Sequence | None = None,
+    rounds: int = 20,
+    on_chunk: Callable[[int, int], None] | None = None,
+) -> SimulationResult:
+    """Monte Carlo estimates of `E[X(k)]`, `E[X(k)^2]`, `E||d(k)||^2` for `k = 0..steps`.
+
+    Runs `x(k+1) = (I - s_k L(k)) x(k)` (exact-copy form, see `jaxcons._kernels.consensus_step`)
+    for `paths` independent paths, in chunks, and returns streaming statistics accumulated in
+    float64 whatever the state dtype.
+
+    **Arguments:**
+
+    - `model`: an `IIDModel` or `MarkovModel` (concrete, not traced).
+    - `schedule`: a `Schedule`, or a sampling interval / periodic sequence of them.
+    - `x0`: shape `(N,)` initial state for `init="fixed"`; must be `None` for random inits.
+    - `paths`: number of paths, in `[1, 2^31]`. `steps`: number of steps, `>= 1`.
+    - `seed`: integer in `[0, 2^64)`. Same seed, same numbers, for any chunk size and devices.
+    - `chunk_size`: paths per device call (all devices together); rounded up to a multiple of the
+      tile size times the number of devices. Default: at most `2^18`, spread evenly. Affects only
+      memory and speed, never the numbers.
+    - `dtype`: state dtype, `jnp.float32` (default) or `jnp.float64` (works without the global
+      x64 flag: the kernels run in a scoped `jax.enable_x64(True)`).
+    - `eps`: threshold of `frac_below_eps` (`X(k) <= eps`), finite and `>= 0`.
+    - `keep_paths`: keep the full trajectories of paths `0..keep_paths-1` (at most 1024).
+    - `init`: `"fixed"` (`x0`), `"normal"` (i.i.d. N(0,1) entries) or `"uniform"` (U(0,1)).
+    - `progress`: a tqdm bar over the chunks (stderr).
+    - `checkpoint`: a file; written atomically after every chunk; if it exists, the run resumes
+      from it (and a finished one returns at once). A checkpoint made with other parameters is
+      refused with `CheckpointError`.
+    - `devices`: the devices to spread the paths over (default `jax.devices()`).
+    - `rounds`: Threefry rounds, 20 (default) or 13 (faster; smaller safety margin).
+    - `on_chunk`: called as `on_chunk(paths_done, paths)` after each chunk is merged and
+      checkpointed (raise from it to stop the run; the checkpoint stays consistent).
+
+    **Returns:** a `SimulationResult`.
+
+    **Raises:** `InputError` (with the argument name and allowed range) on bad input, before any
+    heavy work. Warns (`UserWarning`) when the graph has no directed spanning tree.
+
+    >>> import jaxcons as jc
+    >>> r = jc.simulate(jc.IIDModel(jc.paper4(), 0.5), 1.0, [5, 2, 1, 1], paths=1000, steps=3,
+    ...                 progress=False)
+    >>> r.mean_X2[0]
+    16.0
+    """
+    _check_model(model)
+    if not isinstance(schedule, Schedule):
+        try:
+            schedule = as_schedule(schedule)
+        except InputError:
+            raise
+        except Exception:
+            raise InputError(f"schedule must be a Schedule or positive sampling interval(s), got {schedule!r}") from None
+    paths = _check_int("paths", paths, 1, PATHS_MAX)
+    steps = _check_int("steps", steps, 1, 2**31)
+    key_words = seed_key_words(seed)
+    seed = int(seed)
+    try:
+        dt = jnp.dtype(dtype)
+    except TypeError:
+        raise InputError(f"dtype must be float32 or float64, got {dtype!r}") from None
+    if dt not in (jnp.dtype(jnp.float32), jnp.dtype(jnp.float64)):
+        raise InputError(f"dtype must be float32 or float64, got {dt.name}")
+    if init not in _INITS:
+        raise InputError(f"init must be one of {', '.join(_INITS)}, got {init!r}")
+    n = model.graph.n
+    if init == "fixed":
+        if x0 is None:
+            raise InputError(f"x0 (initial state, shape ({n},)) is required when init='fixed'")
+        x0a = np.asarray(x0, dtype=np.float64)
+        if x0a.shape != (n,):
+            raise InputError(f"x0 must have shape ({n},) (one value per node), got {x0a.shape}")
+        if not np.all(np.isfinite(x0a)):
+            raise InputError("x0 must be finite")
+    else:
+        if x0 is not None:
+            raise InputError(f"x0 must be None when init={init!r} (the states are drawn per path)")
+        x0a = np.zeros(n)
+    if isinstance(eps, bool) or not isinstance(eps, (int, float, np.floating, np.integer)) \
+            or not math.isfinite(float(eps)) or eps < 0:
+        raise InputError(f"eps must be a finite number >= 0, got {eps!r}")
+    eps = float(eps)
+    keep = _check_int("keep_paths", keep_paths, 0, min(KEEP_MAX, paths))
+    if rounds not in THREEFRY_ROUNDS:
+        raise InputError(f"rounds must be one of {THREEFRY_ROUNDS}, got {rounds!r}")
+    devs = tuple(jax.devices() if devices is None else devices)
+    if not devs:
+        raise InputError("devices must not be empty")
+    d = len(devs)
+    if chunk_size is not None:
+        chunk_size = _check_int("chunk_size", chunk_size, 1)
+    if checkpoint is not None and not isinstance(checkpoint, (str, os.PathLike)):
+        raise InputError(f"checkpoint must be a file path or None, got {checkpoint!r}")
+    if on_chunk is not None and not callable(on_chunk):
+        raise InputError("on_chunk must be callable or None")
+
+    extra_warnings = []
+    info = model.graph.spanning_tree()
+    if not info.has_spanning_tree:
+        msg = f"simulating without assumption (A1): {info.message()}"
+        warnings.warn(msg, UserWarning, stacklevel=2)
+        extra_warnings.append(msg)
+
+    # ------------------------------------------------------------------------ chunk geometry
+    total_blocks = -(-paths // BLOCK)
+    per_dev_paths = -(-paths // d)
+    tile = min(TILE_MAX, 1 << max(BLOCK.bit_length() - 1, math.ceil(math.log2(max(per_dev_paths, 1)))))
+    if chunk_size is None:
+        nchunks = -(-paths // CHUNK_MAX)
+        chunk_size = -(-paths // nchunks)
+    per_dev = _ceil_div(_ceil_div(chunk_size, d), tile) * tile
+    chunk = per_dev * d
+    chunk_blocks = chunk // BLOCK
+
+    fp = _fingerprint(model, schedule, None if init != "fixed" else x0a, paths, steps, seed, dt,
+                      eps, init, keep, rounds)
+    metadata = {
+        "seed": seed, "model": model.describe(), "graph": fp["graph"],
+        "schedule": schedule.describe(), "paths": paths, "steps": steps, "dtype": dt.name,
+        "chunk_size": chunk, "tile": tile, "block": BLOCK, "devices": d,
+        "device_kind": devs[0].platform, "init": init, "x0": fp["x0"], "eps": eps,
+        "keep_paths": keep, "prng": prng_name(rounds), "library": "jaxcons",
+        "version": _version(), "statistics": "float64 (per-block pairwise trees, blocks merged "
+        "in index order on the host)",
+    }
+
+    acc = StreamingMoments.zeros(steps)
+    traj = None
+    if checkpoint is not None:
+        loaded = load_checkpoint(checkpoint, fp)
+        if loaded is not None:
+            acc, traj = loaded
+
+    cfg = (("steps", steps), ("init", init), ("dtype", dt), ("eps", eps), ("rounds", rounds),
+           ("block", BLOCK))
+    with jax.enable_x64(True):
+        taus = jnp.asarray(schedule.step_sizes(steps), dt)
+        x0j = jnp.asarray(x0a, dt)
+        kw = jnp.asarray(key_words, jnp.uint32)
+        npj = jnp.asarray(paths, jnp.uint32)
+        if keep and traj is None:
+            keep_tile = 1 << max(BLOCK.bit_length() - 1, math.ceil(math.log2(keep)))
+            traj = np.asarray(_traj_runner(keep_tile, keep, cfg)(model, kw, npj, taus, x0j))
+            if checkpoint is not None:
+                save_checkpoint(checkpoint, fp, acc, traj)
+        run = _runner(devs, per_dev, tile, cfg)
+        bar = None
+        if progress:
+            from tqdm.auto import tqdm
+
+            bar = tqdm(total=paths, initial=acc.paths_done, unit="path", unit_scale=True,
+                       desc="simulate", leave=False, dynamic_ncols=True)
+        try:
+            def submit(first_block):
+                starts = first_block * BLOCK + np.arange(d, dtype=np.int64) * per_dev
+                return run(model, kw, jnp.asarray(starts, jnp.uint32), npj, taus, x0j)
+
+            pending = None
+            nxt = acc.blocks_done
+            if nxt < total_blocks:
+                pending = (nxt, submit(nxt))
+                nxt += chunk_blocks
+            while pending is not None:
+                first, out = pending
+                if nxt < total_blocks:  # dispatch the next chunk before merging this one
+                    pending = (nxt, submit(nxt))
+                    nxt += chunk_blocks
+                else:
+                    pending = None
+                stats = np.asarray(out)
+                nb = min(chunk_blocks, total_blocks - first)
+                ids = first * BLOCK + np.arange(nb) * BLOCK
+                valid = np.clip(paths - ids, 0, BLOCK)
+                acc.merge_blocks(stats[:, :nb], valid)
+                if checkpoint is not None:
+                    save_checkpoint(checkpoint, fp, acc, traj)
+                if bar is not None:
+                    bar.update(int(valid.sum()))
+                if on_chunk is not None:
+                    on_chunk(acc.paths_done, paths)
+        finally:
+            if bar is not None:
+                bar.close()
+    return SimulationResult.from_moments(acc, paths, metadata, traj, extra_warnings)

@@ -1,0 +1,1 @@
+"""Mean-square analysis: second-moment operators, spectral radius, thresholds, exact moments."""

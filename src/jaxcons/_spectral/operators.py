@@ -1,0 +1,595 @@
+"""The second-moment operators of MATH.md ("Mean-square analysis"), host side and JAX side.
+
+Host side (NumPy/SciPy, always float64, whatever `jax_enable_x64` says) for the heavy linear
+algebra; JAX side (`iid_apply_jax`, `markov_apply_jax`) only for the derivative rules, where the
+operator is applied once to a fixed eigenvector with the parameters traced.
+
+**i.i.d.** On `N x N` matrices `S`:
+`T_tau(S) = J E[W S W'] J`, `E[W S W'] = S - tau (Lq S + S Lq') + tau^2 (Lq S Lq' + D(S))` with
+`Lq = sum_e q_e L_e` (sparse) and the diagonal `D(S) = sum_e (q_e - q_e^2) L_e S L_e'`,
+`(L_e S L_e')_{ii} = a_e^2 (S_ii - S_ij - S_ji + S_jj)` for `e = (j, i)`. One application costs
+`O(N |E| + N^2)`; the `N^2 x N^2` matrix `E[W⊗W]` is formed only by `dense()`.
+
+**Markov.** On arrays of shape `(2,)*E + (N, N)` (axis `e` is the state of edge `e`, 0 = off):
+`T(Q)_{s'} = sum_s Pi[s, s'] J W_s Q_s W_s' J`, with `Pi = P_0 ⊗ ... ⊗ P_{E-1}` applied one edge
+axis at a time (`O(E M N^2)`, `M = 2^E`), never formed, and `W_s Q` computed edge by edge.
+"""
+
+from __future__ import annotations
+
+import os
+from dataclasses import dataclass
+
+import numpy as np
+import scipy.linalg as sla
+import scipy.sparse as sp
+from scipy.linalg import lapack
+
+from .._errors import InputError, ModelError
+from .._validate import concrete
+from .errors import ProblemTooLargeError
+
+# ------------------------------------------------------------------------------------ params
+
+
+@dataclass(frozen=True)
+class HostParams:
+    """Concrete float64 parameters of a model: what the host-side solvers need."""
+
+    kind: str
+    n: int
+    edges: tuple
+    w: np.ndarray  # (E,) weights a_e
+    q: np.ndarray  # (E,) on-probability (iid) / recovery probability (markov)
+    p: np.ndarray | None  # (E,) failure probability (markov)
+
+    @property
+    def num_edges(self) -> int:
+        return len(self.edges)
+
+    @property
+    def src(self) -> np.ndarray:
+        return np.array([e[0] for e in self.edges], dtype=np.int64)
+
+    @property
+    def dst(self) -> np.ndarray:
+        return np.array([e[1] for e in self.edges], dtype=np.int64)
+
+
+def host_params(model, what: str = "the mean-square analysis") -> HostParams:
+    """Read a model's parameters as float64 NumPy arrays (refuses traced values)."""
+    kind = getattr(model, "kind", None)
+    if kind not in ("iid", "markov"):
+        raise ModelError(f"model must be a jaxcons IIDModel or MarkovModel, got {type(model).__name__}")
+    g = model.graph
+    w, q = concrete(g.weights), concrete(model.q)
+    p = concrete(model.p) if kind == "markov" else None
+    if w is None or q is None or (kind == "markov" and p is None):
+        raise InputError(
+            f"{what} got traced parameters (inside jit/grad/vmap): use the differentiable "
+            "entry points (tau_dagger_value, spectral_radius_value) there"
+        )
+    return HostParams(
+        kind,
+        g.n,
+        tuple(g.edges),
+        np.asarray(w, np.float64).copy(),
+        np.asarray(q, np.float64).copy(),
+        None if p is None else np.asarray(p, np.float64).copy(),
+    )
+
+
+def params_from_arrays(kind, n, edges, w, q, p=None) -> HostParams:
+    return HostParams(
+        kind,
+        int(n),
+        tuple(edges),
+        np.asarray(w, np.float64).reshape(-1).copy(),
+        np.asarray(q, np.float64).reshape(-1).copy(),
+        None if p is None else np.asarray(p, np.float64).reshape(-1).copy(),
+    )
+
+
+def centering(n: int) -> np.ndarray:
+    """The `(n, n)` projector `J = I - 11'/n`."""
+    return np.eye(n) - np.full((n, n), 1.0 / n)
+
+
+def _project(x: np.ndarray) -> np.ndarray:
+    """`J X J` on the last two axes (in place on a fresh array)."""
+    x = x - x.mean(axis=-1, keepdims=True)
+    x -= x.mean(axis=-2, keepdims=True)
+    return x
+
+
+# -------------------------------------------------------------------------------- memory
+
+
+def available_bytes() -> int:
+    """Free physical memory (MemAvailable), or 4 GiB when it cannot be read."""
+    try:
+        with open("/proc/meminfo", encoding="ascii") as fh:
+            for line in fh:
+                if line.startswith("MemAvailable:"):
+                    return int(line.split()[1]) * 1024
+    except OSError:  # pragma: no cover - non-Linux
+        pass
+    try:  # pragma: no cover
+        return int(os.sysconf("SC_AVPHYS_PAGES") * os.sysconf("SC_PAGE_SIZE"))
+    except (ValueError, OSError, AttributeError):  # pragma: no cover
+        return 4 << 30
+
+
+def _gib(b: float) -> str:
+    return f"{b / 2**30:.3g} GiB"
+
+
+def markov_state_numbers(num_edges: int, n: int) -> int:
+    """`2^|E| N^2`: the size of the Markov mode-conditioned second moment."""
+    return (1 << num_edges) * n * n
+
+
+def check_markov_memory(num_edges: int, n: int, copies: int, max_bytes: int | None, what: str):
+    """Raise `ProblemTooLargeError` (before any work) if `copies` Markov states do not fit."""
+    numbers = markov_state_numbers(num_edges, n)
+    need = 8 * numbers * copies
+    limit = int(0.8 * available_bytes()) if max_bytes is None else int(max_bytes)
+    if need > limit:
+        raise ProblemTooLargeError(
+            f"{what}: the Markov state has 2^|E| N^2 = 2^{num_edges} * {n}^2 = {numbers:.4g} "
+            f"numbers ({_gib(8 * numbers)} in float64); with {copies} working copies it needs "
+            f"about {_gib(need)}, more than the {_gib(limit)} allowed "
+            f"(max_bytes={'80% of available memory' if max_bytes is None else max_bytes}). "
+            "Use a graph with fewer edges (|E| <= ~18 on a laptop) or raise max_bytes."
+        )
+    return need
+
+
+# ----------------------------------------------------------------------------- i.i.d. core
+
+
+class IIDCore:
+    """Host-side i.i.d. second-moment maps for fixed `(q, a)`; `tau` is an argument."""
+
+    kind = "iid"
+
+    def __init__(self, prm: HostParams):
+        self.prm = prm
+        n, src, dst = prm.n, prm.src, prm.dst
+        self.n, self.src, self.dst = n, src, dst
+        qa = prm.q * prm.w
+        deg = np.bincount(dst, weights=qa, minlength=n)
+        lq = sp.coo_array((-qa, (dst, src)), shape=(n, n)).tocsr()
+        self.Lq = (lq + sp.diags_array(deg)).tocsr()  # sparse (n, n)
+        self.LqT = self.Lq.T.tocsr()
+        self.c = prm.q - prm.q**2  # Bernoulli variances
+        self.ca2 = self.c * prm.w**2
+
+    state_shape = property(lambda self: (self.n, self.n))
+
+    def start(self) -> np.ndarray:
+        """The PSD start `J` (the eigenvector at `tau = 0`)."""
+        return centering(self.n)
+
+    def diag_term(self, S: np.ndarray) -> np.ndarray:
+        """Shape `(n,)`: the diagonal of `sum_e c_e L_e S L_e'`."""
+        i, j = self.dst, self.src
+        v = self.ca2 * (S[i, i] - S[i, j] - S[j, i] + S[j, j])
+        return np.bincount(i, weights=v, minlength=self.n)
+
+    def apply(self, S: np.ndarray, tau: float) -> np.ndarray:
+        """`T_tau(S) = J E[W S W'] J` for an `(n, n)` matrix `S`."""
+        LS = self.Lq @ S
+        SL = (self.Lq @ S.T).T
+        X = S - tau * (LS + SL) + tau * tau * (self.Lq @ SL)
+        X[np.diag_indices(self.n)] += tau * tau * self.diag_term(S)
+        return _project(X)
+
+    def adjoint(self, R: np.ndarray, tau: float) -> np.ndarray:
+        """`T_tau^*(R) = E[W' J R J W]` projected: `J E[W' R W] J` for `R = J R J`."""
+        R = _project(R)
+        LR = self.LqT @ R
+        RL = (self.LqT @ R.T).T
+        X = R - tau * (LR + RL) + tau * tau * (self.LqT @ RL)
+        i, j = self.dst, self.src
+        wgt = tau * tau * self.ca2 * R[i, i]
+        np.add.at(X, (i, i), wgt)
+        np.add.at(X, (j, j), wgt)
+        np.add.at(X, (i, j), -wgt)
+        np.add.at(X, (j, i), -wgt)
+        return _project(X)
+
+    def dense_lq(self) -> np.ndarray:
+        return self.Lq.toarray()
+
+    def edge_laplacians(self) -> np.ndarray:
+        n, E = self.n, self.prm.num_edges
+        Le = np.zeros((E, n, n))
+        e = np.arange(E)
+        Le[e, self.dst, self.dst] = self.prm.w
+        Le[e, self.dst, self.src] = -self.prm.w
+        return Le
+
+    def expected_kron(self, tau: float) -> np.ndarray:
+        """The `(n^2, n^2)` matrix `E[W⊗W]` in closed form (no enumeration).
+
+        `E[W⊗W] = I⊗I - tau (Lq⊗I + I⊗Lq) + tau^2 (Lq⊗Lq + sum_e (q_e - q_e^2) L_e⊗L_e)`.
+        """
+        n = self.n
+        Lq, I = self.dense_lq(), np.eye(n)
+        out = np.kron(I, I) - tau * (np.kron(Lq, I) + np.kron(I, Lq)) + tau**2 * np.kron(Lq, Lq)
+        for c, L in zip(self.c, self.edge_laplacians()):
+            out += tau**2 * c * np.kron(L, L)
+        return out
+
+    def dense(self, tau: float) -> np.ndarray:
+        """`(J⊗J) E[W⊗W] (J⊗J)`: the matrix of `T_tau` on row-major `vec(S)`."""
+        JJ = np.kron(centering(self.n), centering(self.n))
+        return JJ @ self.expected_kron(tau) @ JJ
+
+    def memory_bytes(self, copies: int) -> int:
+        return 8 * self.n * self.n * copies
+
+
+# ----------------------------------------------------------------------------- Markov core
+
+
+class MarkovCore:
+    """Host-side Markov mode-conditioned maps, `Pi` applied edge by edge (or densely)."""
+
+    kind = "markov"
+
+    def __init__(self, prm: HostParams, pi: str = "edgewise"):
+        if pi not in ("edgewise", "dense"):
+            raise InputError(f"pi must be 'edgewise' or 'dense', got {pi!r}")
+        self.prm = prm
+        self.n, self.E = prm.n, prm.num_edges
+        self.src, self.dst = prm.src, prm.dst
+        self.pi = pi
+        self._pi_dense = self.pi_matrix() if pi == "dense" else None
+
+    @property
+    def state_shape(self):
+        return (2,) * self.E + (self.n, self.n)
+
+    @property
+    def num_modes(self) -> int:
+        return 1 << self.E
+
+    def transition_matrices(self) -> np.ndarray:
+        p, q = self.prm.p, self.prm.q
+        return np.stack([np.stack([1 - q, q], -1), np.stack([p, 1 - p], -1)], -2)  # (E,2,2)
+
+    def pi_matrix(self) -> np.ndarray:
+        """The dense `(M, M)` mode transition matrix (small `E` only)."""
+        out = np.ones((1, 1))
+        for P in self.transition_matrices():
+            out = np.kron(out, P)
+        return out
+
+    def mode_probs(self, on_prob: np.ndarray) -> np.ndarray:
+        """Shape `(2,)*E`: product law of the modes for per-edge on-probabilities."""
+        out = np.ones(())
+        for pe in np.asarray(on_prob, np.float64):
+            out = np.multiply.outer(out, np.array([1.0 - pe, pe]))
+        return out
+
+    def stationary_on(self) -> np.ndarray:
+        return self.prm.q / (self.prm.p + self.prm.q)
+
+    def start(self) -> np.ndarray:
+        """PSD start: `pi_s J` in every mode `s` (stationary mode law)."""
+        return self.mode_probs(self.stationary_on())[..., None, None] * centering(self.n)
+
+    # --- pieces
+    def _ax(self, e: int, v: int):
+        return (slice(None),) * e + (v,)
+
+    def _left_w(self, X: np.ndarray, tau: float) -> np.ndarray:
+        """`W_s X_s` for every mode (rows)."""
+        Y = X.copy()
+        for e in range(self.E):
+            i, j = self.dst[e], self.src[e]
+            a = self.prm.w[e]
+            on = self._ax(e, 1)
+            Y[on][..., i, :] -= (tau * a) * (X[on][..., i, :] - X[on][..., j, :])
+        return Y
+
+    def _right_wt(self, X: np.ndarray, tau: float) -> np.ndarray:
+        """`X_s W_s'` for every mode (columns)."""
+        Y = X.copy()
+        for e in range(self.E):
+            i, j = self.dst[e], self.src[e]
+            a = self.prm.w[e]
+            on = self._ax(e, 1)
+            Y[on][..., :, i] -= (tau * a) * (X[on][..., :, i] - X[on][..., :, j])
+        return Y
+
+    def _left_wt(self, X: np.ndarray, tau: float) -> np.ndarray:
+        """`W_s' X_s` for every mode: row i loses tau a X_i, row j gains it."""
+        Y = X.copy()
+        for e in range(self.E):
+            i, j = self.dst[e], self.src[e]
+            a = self.prm.w[e]
+            on = self._ax(e, 1)
+            d = (tau * a) * X[on][..., i, :]
+            Y[on][..., i, :] -= d
+            Y[on][..., j, :] += d
+        return Y
+
+    def _right_w(self, X: np.ndarray, tau: float) -> np.ndarray:
+        """`X_s W_s` for every mode (columns)."""
+        Y = X.copy()
+        for e in range(self.E):
+            i, j = self.dst[e], self.src[e]
+            a = self.prm.w[e]
+            on = self._ax(e, 1)
+            d = (tau * a) * X[on][..., :, i]
+            Y[on][..., :, i] -= d
+            Y[on][..., :, j] += d
+        return Y
+
+    def _mix(self, X: np.ndarray, transpose: bool) -> np.ndarray:
+        """`transpose=True`: `Y_{s'} = sum_s Pi[s, s'] X_s`; else `Y_s = sum_{s'} Pi[s, s'] X_{s'}`."""
+        if self.pi == "dense":
+            flat = X.reshape(self.num_modes, -1)
+            P = self._pi_dense.T if transpose else self._pi_dense
+            return (P @ flat).reshape(X.shape)
+        P = self.transition_matrices()
+        for e in range(self.E):
+            x0, x1 = X[self._ax(e, 0)], X[self._ax(e, 1)]
+            m = P[e].T if transpose else P[e]  # new[a] = sum_b m[a, b] old[b]
+            n0 = m[0, 0] * x0 + m[0, 1] * x1
+            x1 *= m[1, 1]
+            x1 += m[1, 0] * x0
+            x0[...] = n0
+        return X
+
+    def apply(self, X: np.ndarray, tau: float) -> np.ndarray:
+        """`T(Q)_{s'} = sum_s Pi[s, s'] J W_s Q_s W_s' J` on shape `(2,)*E + (n, n)`."""
+        Y = _project(self._right_wt(self._left_w(X, tau), tau))
+        return self._mix(Y, transpose=True)
+
+    def adjoint(self, R: np.ndarray, tau: float) -> np.ndarray:
+        """`T^*(R)_s = J W_s' J (sum_{s'} Pi[s, s'] R_{s'}) J W_s J`."""
+        Y = _project(R.copy())
+        Y = _project(self._mix(Y, transpose=False))
+        return _project(self._right_w(self._left_wt(Y, tau), tau))
+
+    def mode_w(self, tau: float) -> np.ndarray:
+        """Shape `(M, n, n)`: `W_s = I - tau L_s` for every mode (small `E` only)."""
+        M, n = self.num_modes, self.n
+        modes = ((np.arange(M)[:, None] >> (self.E - 1 - np.arange(self.E))) & 1).astype(float)
+        Le = IIDCore(params_from_arrays("iid", n, self.prm.edges, self.prm.w, self.prm.q)).edge_laplacians()
+        return np.eye(n) - tau * np.einsum("me,eab->mab", modes, Le)
+
+    def dense(self, tau: float) -> np.ndarray:
+        """The `(M n^2, M n^2)` matrix of the operator (`Pi` formed; tiny problems only)."""
+        J = centering(self.n)
+        JJ = np.kron(J, J)
+        G = np.stack([JJ @ np.kron(W, W) for W in self.mode_w(tau)])  # (M, n2, n2)
+        K = np.einsum("st,sab->tasb", self.pi_matrix(), G)
+        d = self.num_modes * self.n * self.n
+        return K.reshape(d, d)
+
+    def memory_bytes(self, copies: int) -> int:
+        return 8 * markov_state_numbers(self.E, self.n) * copies
+
+
+def make_core(prm: HostParams, pi: str = "edgewise"):
+    return IIDCore(prm) if prm.kind == "iid" else MarkovCore(prm, pi=pi)
+
+
+class SecondMomentOperator:
+    """The mean-square operator `T_tau` of a model at a fixed `tau` (host side, float64).
+
+    For the i.i.d. model the state is an `(n, n)` matrix `S` and
+    `apply(S) = J E[W S W'] J`; for the Markov model it is an array of shape `(2,)*E + (n, n)`
+    (the mode-conditioned second moments `Q_s`) and `apply(Q)_{s'} = sum_s Pi[s,s'] J W_s Q_s W_s' J`.
+    `rho(T_tau) < 1` iff mean-square consensus (Propositions 1 and 2 of the paper).
+
+    **Methods:** `apply`, `adjoint` (the Hilbert–Schmidt adjoint), `start()` (a PSD start),
+    `dense()` (the full matrix: `(J⊗J) E[W⊗W] (J⊗J)`, or `Gamma Theta` up to similarity,
+    small problems only), `expected_kron()` (i.i.d.: `E[W⊗W]` in closed form),
+    `as_linear_operator()` (a `scipy.sparse.linalg.LinearOperator` on flattened states).
+    """
+
+    def __init__(self, core, tau: float):
+        self.core = core
+        self.tau = float(tau)
+
+    kind = property(lambda self: self.core.kind)
+    state_shape = property(lambda self: self.core.state_shape)
+
+    @property
+    def size(self) -> int:
+        return int(np.prod(self.state_shape))
+
+    def apply(self, X):
+        return self.core.apply(np.asarray(X, np.float64).reshape(self.state_shape), self.tau)
+
+    def adjoint(self, X):
+        return self.core.adjoint(np.asarray(X, np.float64).reshape(self.state_shape), self.tau)
+
+    def start(self):
+        return self.core.start()
+
+    def dense(self):
+        return self.core.dense(self.tau)
+
+    def expected_kron(self):
+        if self.kind != "iid":
+            raise InputError("expected_kron is the i.i.d. E[W⊗W]; the Markov operator has dense()")
+        return self.core.expected_kron(self.tau)
+
+    def as_linear_operator(self, adjoint: bool = False):
+        from scipy.sparse.linalg import LinearOperator
+
+        f = self.adjoint if adjoint else self.apply
+        return LinearOperator(
+            (self.size, self.size), matvec=lambda v: f(v).ravel(), dtype=np.float64
+        )
+
+
+def second_moment_operator(model, tau: float, *, pi: str = "edgewise") -> SecondMomentOperator:
+    """The mean-square operator `T_tau` of `model` (MATH.md), host side in float64.
+
+    **Arguments:**
+
+    - `model`: an `IIDModel` or `MarkovModel` (concrete parameters).
+    - `tau`: the step size `tau > 0` (for the `exp` variant pass `1 - exp(-tau)`).
+    - `pi`: Markov only: `"edgewise"` (default; `Pi` never formed) or `"dense"` (a baseline).
+
+    **Returns:** a `SecondMomentOperator`.
+
+    >>> import jaxcons as jc
+    >>> op = jc.second_moment_operator(jc.IIDModel(jc.paper4(), 0.5), 1.0)
+    >>> op.state_shape, op.dense().shape
+    ((4, 4), (16, 16))
+    """
+    from .._validate import check_range
+
+    check_range("tau", tau, lo=0.0)
+    return SecondMomentOperator(make_core(host_params(model), pi=pi), tau)
+
+
+# ------------------------------------------------------ i.i.d. generalized-eigenvalue form
+
+
+def _split(A: np.ndarray, m: int) -> int:
+    k = m // 2
+    if 0 < k < m and A[k, k - 1] != 0.0:  # do not split a 2x2 block of the real Schur form
+        k += 1
+    return k
+
+
+def solve_sylvester_triangular(A: np.ndarray, B: np.ndarray, C: np.ndarray, block: int = 64):
+    """Solve `A X + X B' = C` for upper quasi-triangular `A` (m, m) and `B` (n, n).
+
+    Recursive blocking (Jonsson–Kågström): the updates are matrix products (BLAS 3), the leaves
+    LAPACK `dtrsyl`; ~20x faster than one `dtrsyl` call at n = 1000.
+    """
+    m, n = C.shape
+    if m <= block and n <= block:
+        X, scale, info = lapack.dtrsyl(A, B, C, trana="N", tranb="T", isgn=1)
+        if info < 0:
+            raise FloatingPointError(f"dtrsyl failed (info={info})")
+        return X / scale if scale != 1.0 else X
+    if m >= n:
+        k = _split(A, m)
+        X2 = solve_sylvester_triangular(A[k:, k:], B, C[k:], block)
+        X1 = solve_sylvester_triangular(A[:k, :k], B, C[:k] - A[:k, k:] @ X2, block)
+        return np.vstack([X1, X2])
+    k = _split(B, n)
+    X2 = solve_sylvester_triangular(A, B[k:, k:], C[:, k:], block)
+    X1 = solve_sylvester_triangular(A, B[:k, :k], C[:, :k] - X2 @ B[:k, k:].T, block)
+    return np.hstack([X1, X2])
+
+
+def orthonormal_complement_of_ones(n: int) -> np.ndarray:
+    """Shape `(n, n-1)`: an orthonormal basis of `1-perp` (a Householder reflection)."""
+    u = np.full(n, 1.0 / np.sqrt(n))
+    u[0] -= 1.0
+    H = np.eye(n) - 2.0 * np.outer(u, u) / (u @ u)
+    return H[:, 1:]
+
+
+class GenEigIID:
+    """`A^{-1} B` and its adjoint on symmetric `S = J S J`, in real-Schur coordinates.
+
+    With `V` an orthonormal basis of `1-perp`, `M = V' Lq V = Z T Z'` (one real Schur
+    factorisation) and `U = V Z`, a matrix `S = U Y U'` maps to `Y`; then
+    `A(Y) = T Y + Y T'` (solved by `solve_sylvester_triangular`) and
+    `B(Y) = T Y T' + U' D(U Y U') U`. The adjoint uses `T'` (reversed to upper form) and
+    `B^*(Y) = T' Y T + sum_e c_e a_e^2 R_ii r_e r_e'`, `r_e = U_i - U_j`.
+    `tau_dagger = 1 / rho(A^{-1} B)` (MATH.md).
+    """
+
+    def __init__(self, core: IIDCore):
+        self.core = core
+        n = core.n
+        V = orthonormal_complement_of_ones(n)
+        M = V.T @ (core.Lq @ V)
+        T, Z = sla.schur(M, output="real")
+        self.T, self.U = T, V @ Z
+        self.Tt_rev = T.T[::-1, ::-1].copy()  # upper quasi-triangular form of T'
+        self.n1 = n - 1
+        self.R = self.U[core.dst] - self.U[core.src]  # (E, n-1)
+
+    state_shape = property(lambda self: (self.n1, self.n1))
+
+    def start(self):
+        return np.eye(self.n1)
+
+    def to_full(self, Y):
+        return self.U @ Y @ self.U.T
+
+    def from_full(self, S):
+        return self.U.T @ S @ self.U
+
+    def apply(self, Y, tau=None):
+        """`A^{-1} B (Y)`."""
+        c = self.core
+        P = self.U @ Y
+        i, j = c.dst, c.src
+        Sii = np.einsum("ij,ij->i", P, self.U)
+        Sij = np.einsum("ij,ij->i", P[i], self.U[j])
+        Sji = np.einsum("ij,ij->i", P[j], self.U[i])
+        d = np.bincount(i, weights=c.ca2 * (Sii[i] - Sij - Sji + Sii[j]), minlength=c.n)
+        Bv = self.T @ Y @ self.T.T + (self.U.T * d) @ self.U
+        return solve_sylvester_triangular(self.T, self.T, Bv)
+
+    def adjoint(self, Y, tau=None):
+        """`A^{-*} B^* (Y)`: its Perron vector is the left eigenvector of `T_tau_dagger`."""
+        c = self.core
+        P = self.U @ Y
+        Rii = np.einsum("ij,ij->i", P, self.U)[c.dst]
+        Bv = self.T.T @ Y @ self.T + (self.R.T * (c.ca2 * Rii)) @ self.R
+        Xr = solve_sylvester_triangular(self.Tt_rev, self.Tt_rev, Bv[::-1, ::-1])
+        return Xr[::-1, ::-1]
+
+    def memory_bytes(self, copies: int) -> int:
+        return 8 * self.n1 * self.n1 * copies
+
+
+# ------------------------------------------------------------------------------ JAX side
+
+
+def iid_apply_jax(w, q, tau, S, *, n: int, src, dst):
+    """JAX version of `IIDCore.apply` (dense `Lq`), differentiable in `w`, `q`, `tau`, `S`."""
+    import jax
+    import jax.numpy as jnp
+
+    qa = q * w
+    Lq = jnp.zeros((n, n), S.dtype).at[dst, dst].add(qa).at[dst, src].add(-qa)
+    ca2 = (q - q * q) * w * w
+    i, j = dst, src
+    d = jax.ops.segment_sum(ca2 * (S[i, i] - S[i, j] - S[j, i] + S[j, j]), i, num_segments=n)
+    LS = Lq @ S
+    SL = S @ Lq.T
+    X = S - tau * (LS + SL) + tau * tau * (Lq @ SL + jnp.diag(d))
+    X = X - X.mean(axis=-1, keepdims=True)
+    return X - X.mean(axis=-2, keepdims=True)
+
+
+def markov_apply_jax(w, p, q, tau, X, *, n: int, src, dst):
+    """JAX version of `MarkovCore.apply` on shape `(2,)*E + (n, n)`."""
+    import jax.numpy as jnp
+
+    E = len(src)
+    Y = X
+    for e in range(E):
+        i, j = int(dst[e]), int(src[e])
+        on = jnp.arange(2, dtype=X.dtype).reshape((1,) * e + (2,) + (1,) * (E - e - 1) + (1,))
+        Y = Y.at[..., i, :].add(-tau * w[e] * on * (X[..., i, :] - X[..., j, :]))
+    Z = Y
+    for e in range(E):
+        i, j = int(dst[e]), int(src[e])
+        on = jnp.arange(2, dtype=X.dtype).reshape((1,) * e + (2,) + (1,) * (E - e - 1) + (1,))
+        Z = Z.at[..., :, i].add(-tau * w[e] * on * (Y[..., :, i] - Y[..., :, j]))
+    Z = Z - Z.mean(axis=-1, keepdims=True)
+    Z = Z - Z.mean(axis=-2, keepdims=True)
+    for e in range(E):
+        P = jnp.stack([jnp.stack([1 - q[e], q[e]]), jnp.stack([p[e], 1 - p[e]])])
+        Z = jnp.moveaxis(jnp.tensordot(P, Z, axes=([0], [e])), 0, e)
+    return Z

@@ -1,0 +1,340 @@
+"""Spectral radius of the mean-square operators: dense, power iteration on the PSD cone, Arnoldi.
+
+All operators here map PSD states to PSD states, so the spectral radius is itself an eigenvalue
+with a PSD eigenvector (Krein–Rutman, MATH.md). Power iteration from a PSD start converges to it
+where it is strictly dominant; Arnoldi (`scipy.sparse.linalg.eigs`, warm-started) is the robust
+fallback; dense `eig` of the full matrix is the reference for small problems.
+
+`method="auto"`: dense when the state has at most `dense_max` numbers, otherwise a short power
+iteration (`power_maxiter` steps) and, if that has not converged, Arnoldi from its last iterate.
+
+Float policy: everything here runs in NumPy/SciPy float64 on the host, whatever
+`jax_enable_x64` says. `spectral_radius_value` (the differentiable JAX entry point) requires
+float64 to be enabled and raises `Float64RequiredError` otherwise.
+"""
+
+from __future__ import annotations
+
+import equinox as eqx
+import numpy as np
+import scipy.linalg as sla
+
+from .._errors import InputError
+from .._validate import check_range
+from .operators import host_params, make_core, params_from_arrays
+
+METHODS = ("auto", "dense", "power", "arnoldi")
+DENSE_MAX = 256  # state size (numbers) up to which "auto" uses the dense matrix
+ARNOLDI_NCV = 20
+# working copies of the state that a solve may hold (Arnoldi basis + temporaries)
+SOLVER_COPIES = ARNOLDI_NCV + 8
+
+
+class SpectralRadius(eqx.Module):
+    """A spectral radius with its provenance.
+
+    **Attributes:**
+
+    - `rho`: the spectral radius (float).
+    - `method`: `"dense"`, `"power"`, `"arnoldi"` or `"power+arnoldi"`.
+    - `iterations`: operator applications (dense: 0).
+    - `residual`: `||T v - rho v|| / (rho ||v||)` for the returned eigenvector `v`.
+    - `converged`: whether `residual <= tol` (dense: always).
+    - `vector`: the (right) Perron eigenvector, shape of the state, unit Frobenius norm with
+      positive trace; `None` unless asked for.
+    """
+
+    rho: float
+    method: str = eqx.field(static=True)
+    iterations: int
+    residual: float
+    converged: bool
+    vector: np.ndarray | None = None
+
+
+def _normalise(v: np.ndarray, shape) -> np.ndarray:
+    v = np.real(np.asarray(v)).reshape(shape)
+    nrm = np.linalg.norm(v)
+    if nrm == 0.0 or not np.isfinite(nrm):
+        return v
+    v = v / nrm
+    tr = np.trace(v, axis1=-2, axis2=-1).sum()
+    return -v if tr < 0 else v
+
+
+def _residual(apply, v, rho) -> float:
+    r = apply(v) - rho * v
+    return float(np.linalg.norm(r) / max(abs(rho) * np.linalg.norm(v), 1e-300))
+
+
+def _dense(dense_fn, shape, apply):
+    K = dense_fn()
+    w, vr = sla.eig(K)
+    mod = np.abs(w)
+    rho = float(mod.max())
+    cand = np.flatnonzero(mod >= rho * (1 - 1e-9) - 1e-300)
+    k = cand[np.argmax(w[cand].real)]
+    v = _normalise(vr[:, k], shape)
+    return rho, v, 0, _residual(apply, v, rho)
+
+
+def _power(apply, x0, tol, maxiter):
+    x = np.asarray(x0, np.float64)
+    x = x / np.linalg.norm(x)
+    lam, res = np.nan, np.inf
+    for it in range(1, maxiter + 1):
+        y = apply(x)
+        lam = float(np.vdot(x, y))
+        ny = np.linalg.norm(y)
+        if ny == 0.0:
+            return 0.0, x, it, 0.0
+        res = float(np.linalg.norm(y - lam * x) / max(abs(lam), 1e-300))
+        x = y / ny
+        if res <= tol:
+            break
+    return abs(lam), x, it, res
+
+
+def _arnoldi(apply, shape, x0, tol, maxiter):
+    from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs
+
+    size = int(np.prod(shape))
+    count = [0]
+
+    def mv(v):
+        count[0] += 1
+        return apply(v.reshape(shape)).ravel()
+
+    op = LinearOperator((size, size), matvec=mv, dtype=np.float64)
+    v0 = np.asarray(x0, np.float64).ravel()
+    ncv = min(ARNOLDI_NCV, size - 1)
+    k = 1
+    while True:
+        try:
+            vals, vecs = eigs(op, k=k, which="LM", v0=v0, tol=tol, maxiter=maxiter, ncv=max(ncv, 2 * k + 1))
+        except ArpackNoConvergence as exc:
+            vals, vecs = exc.eigenvalues, exc.eigenvectors
+            if len(vals) == 0:
+                v = np.asarray(v0).reshape(shape)
+                rho = float(np.linalg.norm(apply(v)) / np.linalg.norm(v))
+                return rho, _normalise(v, shape), count[0], np.inf
+        mod = np.abs(vals)
+        rho = float(mod.max())
+        cand = np.flatnonzero(mod >= rho * (1 - 1e-8))
+        idx = cand[np.argmax(vals[cand].real)]
+        if abs(vals[idx].imag) <= 1e-8 * rho or k >= 3 or size <= 8:
+            break
+        k = 3  # the largest-modulus Ritz value was complex: look at a few more
+    v = _normalise(vecs[:, idx], shape)
+    return rho, v, count[0], _residual(apply, v, rho)
+
+
+def solve_radius(
+    apply,
+    shape,
+    start,
+    *,
+    method: str = "auto",
+    tol: float = 1e-12,
+    maxiter: int | None = None,
+    dense_fn=None,
+    dense_max: int = DENSE_MAX,
+    power_maxiter: int = 30,
+    v0=None,
+    want_vector: bool = False,
+) -> SpectralRadius:
+    """Spectral radius of a PSD-preserving linear map `apply` on arrays of shape `shape`.
+
+    `start` is a PSD start (used when `v0`, a warm start, is not given).
+    """
+    if method not in METHODS:
+        raise InputError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    size = int(np.prod(shape))
+    x0 = start if v0 is None else v0
+    if method == "auto":
+        method = "dense" if (dense_fn is not None and size <= dense_max) else "power+arnoldi"
+    if method == "dense":
+        if dense_fn is None:
+            raise InputError("method='dense' is not available for this operator")
+        rho, v, it, res = _dense(dense_fn, shape, apply)
+        conv = True
+    elif method == "power":
+        rho, v, it, res = _power(apply, x0, tol, maxiter or 100_000)
+        v = _normalise(v, shape)
+        res = _residual(apply, v, rho) if it else res
+        conv = res <= tol * 10
+    elif method == "arnoldi":
+        rho, v, it, res = _arnoldi(apply, shape, x0, tol, maxiter or 10 * size)
+        conv = res <= max(tol * 1e3, 1e-9)
+    else:  # power+arnoldi
+        rho, v, it, res = _power(apply, x0, tol, power_maxiter)
+        if res <= tol:
+            method, conv = "power", True
+            v = _normalise(v, shape)
+        else:
+            rho, v, it2, res = _arnoldi(apply, shape, v, tol, maxiter or 10 * size)
+            it += it2
+            conv = res <= max(tol * 1e3, 1e-9)
+    return SpectralRadius(float(rho), method, int(it), float(res), bool(conv), v if want_vector else None)
+
+
+def _dense_fn(core, tau, adjoint=False):
+    if adjoint:
+        return lambda: core.dense(tau).T
+    return lambda: core.dense(tau)
+
+
+def _core_radius(core, tau, *, adjoint=False, **kw) -> SpectralRadius:
+    apply = (lambda x: core.adjoint(x, tau)) if adjoint else (lambda x: core.apply(x, tau))
+    return solve_radius(apply, core.state_shape, core.start(), dense_fn=_dense_fn(core, tau, adjoint), **kw)
+
+
+def check_memory(core, max_bytes, what):
+    if core.kind == "markov":
+        from .operators import check_markov_memory
+
+        check_markov_memory(core.E, core.n, SOLVER_COPIES, max_bytes, what)
+
+
+def spectral_radius(
+    model,
+    tau: float,
+    *,
+    method: str = "auto",
+    tol: float = 1e-12,
+    maxiter: int | None = None,
+    max_bytes: int | None = None,
+    return_vector: bool = False,
+) -> SpectralRadius:
+    """`rho(T_tau)`: `rho(E[W⊗W](J⊗J))` (i.i.d.) or `rho(Gamma Theta)` (Markov).
+
+    Mean-square consensus at step size `tau` iff `rho < 1` (Propositions 1 and 2).
+
+    **Arguments:**
+
+    - `model`: an `IIDModel` or `MarkovModel` with concrete parameters.
+    - `tau`: the step size, `> 0`.
+    - `method`: `"auto"` (default), `"dense"`, `"power"` or `"arnoldi"` (see the module doc).
+    - `tol`: relative residual `||T v - rho v|| / rho` to reach.
+    - `maxiter`: iteration cap for power / Arnoldi.
+    - `max_bytes`: Markov memory cap (default 80% of available memory): a larger problem
+      raises `ProblemTooLargeError` before any work.
+    - `return_vector`: also return the Perron eigenvector (`.vector`).
+
+    **Returns:** a `SpectralRadius` (`.rho`, `.method`, `.iterations`, `.residual`).
+
+    >>> import jaxcons as jc
+    >>> r = jc.spectral_radius(jc.IIDModel(jc.paper4(), 0.5), 1.0)
+    >>> r.rho < 1, r.method
+    (True, 'dense')
+    """
+    check_range("tau", tau, lo=0.0)
+    if method not in METHODS:
+        raise InputError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    core = make_core(host_params(model, "spectral_radius"))
+    check_memory(core, max_bytes, "spectral_radius")
+    return _core_radius(
+        core, float(tau), method=method, tol=tol, maxiter=maxiter, want_vector=return_vector
+    )
+
+
+# ---------------------------------------------------------------- differentiable (JAX) side
+
+
+def model_arrays(model):
+    """`(kind, n, edges, w, q, p)` with JAX arrays (traced or not); `p = q` placeholder for iid."""
+    import jax.numpy as jnp
+
+    kind = getattr(model, "kind", None)
+    if kind not in ("iid", "markov"):
+        raise InputError(f"model must be a jaxcons IIDModel or MarkovModel, got {type(model).__name__}")
+    g = model.graph
+    f64 = jnp.float64
+    w = jnp.asarray(g.weights, f64)
+    q = jnp.asarray(model.q, f64)
+    p = jnp.asarray(model.p, f64) if kind == "markov" else jnp.zeros_like(q)
+    return kind, g.n, tuple(g.edges), w, q, p
+
+
+def jax_operator(kind, n, edges):
+    """`(w, q, p, tau, X) -> T_tau(X)` in JAX, for the derivative rules."""
+    from .operators import iid_apply_jax, markov_apply_jax
+
+    src = np.array([e[0] for e in edges])
+    dst = np.array([e[1] for e in edges])
+    if kind == "iid":
+        return lambda w, q, p, tau, X: iid_apply_jax(w, q, tau, X, n=n, src=src, dst=dst)
+    return lambda w, q, p, tau, X: markov_apply_jax(w, p, q, tau, X, n=n, src=src, dst=dst)
+
+
+def state_shape(kind, n, edges):
+    return (n, n) if kind == "iid" else (2,) * len(edges) + (n, n)
+
+
+def host_core(kind, n, edges, w, q, p):
+    return make_core(params_from_arrays(kind, n, edges, w, q, None if kind == "iid" else p))
+
+
+def perron_pair(core, tau, *, method="auto", tol=1e-12, v0=None):
+    """Right and left Perron eigenvectors `(rho, U, V)` of `T_tau` (left: of the adjoint)."""
+    r = _core_radius(core, tau, method=method, tol=tol, want_vector=True, v0=v0)
+    l = _core_radius(core, tau, method=method, tol=tol, want_vector=True, adjoint=True)
+    return r.rho, l.vector, r.vector
+
+
+def spectral_radius_value(model, tau, *, method: str = "auto", tol: float = 1e-12):
+    """`rho(T_tau)` as a differentiable JAX scalar (w.r.t. `tau`, `q`, `p` and weights).
+
+    The value comes from the host solver (`jax.pure_callback`); the derivative is
+    `d rho = <U, (dT) V> / <U, V>` with the right/left Perron eigenvectors `V`, `U`
+    (a `jax.custom_jvp`), so `jax.grad`, `jax.jacfwd`, `jit` and `vmap` work. Needs float64
+    (`Float64RequiredError` otherwise).
+
+    >>> import jax, jaxcons as jc
+    >>> with jax.enable_x64(True):
+    ...     g = jax.grad(lambda q: jc.spectral_radius_value(jc.IIDModel(jc.paper4(), q), 1.0))(0.5)
+    >>> bool(g < 0)
+    True
+    """
+    import jax
+    import jax.numpy as jnp
+
+    from .errors import require_x64
+
+    require_x64("spectral_radius_value")
+    if method not in METHODS:
+        raise InputError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    kind, n, edges, w, q, p = model_arrays(model)
+    shape = state_shape(kind, n, edges)
+    if kind == "markov":
+        from .operators import check_markov_memory
+
+        check_markov_memory(len(edges), n, SOLVER_COPIES, None, "spectral_radius_value")
+    T = jax_operator(kind, n, edges)
+    f64 = jnp.float64
+    sds = jax.ShapeDtypeStruct
+
+    def _rho(w, q, p, tau):
+        core = host_core(kind, n, edges, w, q, p)
+        return np.float64(_core_radius(core, float(tau), method=method, tol=tol).rho)
+
+    def _pair(w, q, p, tau):
+        core = host_core(kind, n, edges, w, q, p)
+        rho, U, V = perron_pair(core, float(tau), method=method, tol=tol)
+        return np.float64(rho), U.astype(np.float64), V.astype(np.float64)
+
+    @jax.custom_jvp
+    def f(w, q, p, tau):
+        return jax.pure_callback(_rho, sds((), f64), w, q, p, tau, vmap_method="sequential")
+
+    @f.defjvp
+    def f_jvp(primals, tangents):
+        rho, U, V = jax.pure_callback(
+            _pair, (sds((), f64), sds(shape, f64), sds(shape, f64)), *primals,
+            vmap_method="sequential",
+        )
+        U, V = jax.lax.stop_gradient(U), jax.lax.stop_gradient(V)
+        _, dg = jax.jvp(lambda *a: jnp.vdot(U, T(*a, V)), primals, tangents)
+        return rho, dg / jnp.vdot(U, V)
+
+    return f(w, q, p, jnp.asarray(tau, f64))

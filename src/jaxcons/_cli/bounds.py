@@ -1,0 +1,55 @@
+"""`jaxcons bounds`: the paper's certified almost-sure thresholds for a model."""
+
+from __future__ import annotations
+
+import math
+
+from .._io import write_json
+from ._common import add_model_args, model_from_args
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "bounds",
+        help="the paper's certified a.s. bounds: Lemma 1, 1/max indeg, tau_sharp, tau_flat, "
+        "tau_natural",
+        description="Lemma 1's 1/(N-1) and the graph-aware 1/max in-degree (consensus below), "
+        "Theorem 5's tau_sharp, q_*, tau_flat and tau_natural (divergence above; Theorem 7 for "
+        "the Markov model on complete graphs), each with how it was computed.",
+    )
+    add_model_args(p)
+    p.add_argument("--method", choices=["auto", "enumerate"], default="auto",
+                   help="tau_sharp: auto (proof of inf for N >= 3) or exact enumeration (E <= 20)")
+    p.add_argument("--json", default=None, metavar="PATH",
+                   help="write the bounds as JSON to PATH ('-' for stdout: nothing else printed)")
+    p.set_defaults(func=run)
+
+
+def _fmt(v) -> str:
+    if v is None:
+        return "n/a"
+    return "inf" if math.isinf(v) else f"{v:.6g}"
+
+
+def run(args) -> int:
+    from .. import as_bounds
+
+    model = model_from_args(args)
+    b = as_bounds(model, method=args.method)
+    out = {"model": model.describe(), **b.to_dict()}
+    if args.json != "-":
+        for name in ("tau_lemma1", "tau_indegree", "tau_sharp", "q_star", "tau_flat",
+                     "tau_natural"):
+            bound = getattr(b, name)
+            if bound is None:
+                print(f"{name:<13} n/a        {b.notes[name]}")
+                continue
+            print(f"{name:<13} {_fmt(bound.value):<10} {bound.certifies:<17} {bound.method}")
+            if bound.reason and (name != "tau_sharp" or math.isinf(bound.value)) \
+                    and name != "tau_natural":
+                print(f"{'':<13} {bound.reason}")
+        if b.tau_natural is not None:
+            print(f"{'':<13} {b.tau_natural.reason}")
+    if args.json is not None:
+        write_json(args.json, out)
+    return 0

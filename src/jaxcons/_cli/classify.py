@@ -1,0 +1,37 @@
+"""`jaxcons classify`: which consensus/divergence regimes hold at a tau (the summary table)."""
+
+from __future__ import annotations
+
+from .._io import write_json
+from ._common import add_model_args, add_schedule_args, model_from_args, schedule_from_args
+from .lyapunov import add_lyapunov_args, lyapunov_kwargs
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "classify",
+        help="the regime table at one tau: mean square, a.s. certified, a.s. by Lyapunov",
+        description="For a model and tau: mean-square consensus/divergence (spectral radius), "
+        "a.s. consensus certified (rho < 1 or Lemma 1), a.s. divergence certified (tau > "
+        "tau_natural), and a.s. consensus/divergence from the Lyapunov exponent's interval.",
+    )
+    add_model_args(p)
+    add_schedule_args(p)
+    add_lyapunov_args(p)
+    p.add_argument("--no-lyapunov", action="store_true",
+                   help="skip the Lyapunov estimate (certified rows only)")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from .. import classify
+
+    model = model_from_args(args)
+    sched = schedule_from_args(args)
+    kw = lyapunov_kwargs(args)
+    c = classify(model, sched, lyapunov=not args.no_lyapunov, **kw)
+    if args.json != "-":
+        print(c.table())
+    if args.json is not None:
+        write_json(args.json, c.to_dict())
+    return 0

@@ -1,0 +1,132 @@
+"""`jaxcons lyapunov`: the top Lyapunov exponent at one tau, on a grid (`--scan`), or tau_as."""
+
+from __future__ import annotations
+
+import argparse
+import math
+import sys
+
+import numpy as np
+
+from .._errors import InputError
+from .._io import write_json
+from ._common import add_model_args, add_schedule_args, model_from_args, schedule_from_args
+
+
+def parse_grid(text: str, what: str = "--scan") -> np.ndarray:
+    """`LO:HI:N` -> `N` equally spaced values from `LO` to `HI` (inclusive)."""
+    parts = text.split(":")
+    try:
+        if len(parts) != 3:
+            raise ValueError
+        lo, hi, n = float(parts[0]), float(parts[1]), int(parts[2])
+    except ValueError:
+        raise InputError(f"{what} must be LO:HI:N (e.g. 1.0:2.0:21), got {text!r}") from None
+    if not (0 < lo < hi and math.isfinite(hi)):
+        raise InputError(f"{what}: need 0 < LO < HI < inf, got {lo:g}:{hi:g}")
+    if n < 2:
+        raise InputError(f"{what}: N (number of points) must be >= 2, got {n}")
+    return np.linspace(lo, hi, n)
+
+
+def parse_range(text: str, what: str = "--range") -> tuple[float, float]:
+    parts = text.split(":")
+    try:
+        if len(parts) != 2:
+            raise ValueError
+        lo, hi = float(parts[0]), float(parts[1])
+    except ValueError:
+        raise InputError(f"{what} must be LO:HI (e.g. 1.0:2.0), got {text!r}") from None
+    return lo, hi
+
+
+def add_lyapunov_args(p: argparse.ArgumentParser) -> None:
+    """Options of the Lyapunov estimator shared by `lyapunov` and `classify`."""
+    p.add_argument("--paths", type=int, default=2000, help="independent paths (default 2000)")
+    p.add_argument("--steps", type=int, default=2000,
+                   help="steps averaged per path, after the burn-in (default 2000)")
+    p.add_argument("--burn-in", type=int, default=200, help="steps not counted (default 200)")
+    p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
+    p.add_argument("--chunk-size", type=int, default=None, help="paths per device call")
+    p.add_argument("--float32", action="store_true", help="float32 states (default float64)")
+    p.add_argument("--json", default=None, metavar="PATH",
+                   help="write the result as JSON to PATH ('-' for stdout: nothing else printed)")
+
+
+def lyapunov_kwargs(args) -> dict:
+    import jax.numpy as jnp
+
+    return dict(paths=args.paths, steps=args.steps, burn_in=args.burn_in, seed=args.seed,
+                chunk_size=args.chunk_size, dtype=jnp.float32 if args.float32 else jnp.float64)
+
+
+def register(sub) -> None:
+    p = sub.add_parser(
+        "lyapunov",
+        help="top Lyapunov exponent of the consensus error (a.s. consensus iff < 0), tau_as",
+        description="Estimate lambda(tau) = lim (1/k) log ||d(k)|| from many renormalised paths "
+        "(-inf on exact finite-time consensus). --scan LO:HI:N gives the curve on one set of "
+        "random draws; --find-threshold the a.s. threshold tau_as with its interval.",
+    )
+    add_model_args(p)
+    add_schedule_args(p)
+    add_lyapunov_args(p)
+    g = p.add_mutually_exclusive_group()
+    g.add_argument("--scan", default=None, metavar="LO:HI:N", help="a grid of tau values")
+    g.add_argument("--find-threshold", action="store_true",
+                   help="estimate tau_as (root of lambda) with its interval")
+    p.add_argument("--range", default=None, metavar="LO:HI",
+                   help="--find-threshold: search interval (default from tau_dagger)")
+    p.add_argument("--grid", type=int, default=11, help="--find-threshold: points per grid")
+    p.set_defaults(func=run)
+
+
+def run(args) -> int:
+    from .. import lyapunov_exponent, lyapunov_scan, tau_as
+
+    model = model_from_args(args)
+    kw = lyapunov_kwargs(args)
+    quiet = args.json == "-"
+    if args.range is not None and not args.find_threshold:
+        raise InputError("--range is only for --find-threshold")
+    if args.find_threshold:
+        rng = parse_range(args.range) if args.range else None
+        res = tau_as(model, tau_range=rng, grid=args.grid, **kw)
+        out = {"model": model.describe(), **res.to_dict()}
+        if not quiet:
+            print(f"tau_as = {res.tau_as:.6g}   interval [{res.tau_as_lo:.6g}, {res.tau_as_hi:.6g}]"
+                  f" ({res.z:.3g} se)   slope d lambda/d tau = {res.slope:.4g}")
+            if res.tau_dagger is not None:
+                print(f"tau_dagger (mean square) = {res.tau_dagger:.6g}")
+            if res.jensen:
+                ok = all(c["holds"] for c in res.jensen)
+                print(f"Jensen 2 lambda <= log rho at {len(res.jensen)} points: "
+                      f"{'holds' if ok else 'VIOLATED'}")
+            elif res.jensen_note:
+                print(f"Jensen check: {res.jensen_note}")
+            print(f"{len(res.taus)} evaluations of lambda, {res.seconds:.2f} s")
+    elif args.scan is not None:
+        res = lyapunov_scan(model, parse_grid(args.scan), **kw)
+        out = {"model": model.describe(), **res.to_dict()}
+        if not quiet:
+            print(f"{'tau':>10}  {'lambda':>12}  {'se':>10}  {'frac exact':>10}")
+            for t, lam, se, fr in zip(res.taus, res.lyapunov, res.se, res.frac_exact_consensus):
+                print(f"{t:10.5g}  {lam:12.6g}  {se:10.3g}  {fr:10.3g}")
+    else:
+        res = lyapunov_exponent(model, schedule_from_args(args), **kw)
+        out = {"model": model.describe(), **res.to_dict()}
+        if not quiet:
+            lo, hi = res.ci()
+            if math.isinf(res.lyapunov):
+                print(f"lambda = -inf: exact consensus on {res.frac_exact_consensus:.1%} of "
+                      f"{res.paths} paths (median step {res.consensus_step_median:g}, all by "
+                      f"step {res.consensus_step_max})")
+            else:
+                print(f"lambda = {res.lyapunov:.6g}   se = {res.se:.3g}   95% [{lo:.6g}, {hi:.6g}]")
+                verdict = ("a.s. consensus" if hi < 0 else "a.s. divergence" if lo > 0
+                           else "inconclusive (the interval contains 0)")
+                print(f"{verdict}; exact consensus on {res.frac_exact_consensus:.1%} of paths")
+    if args.json is not None:
+        write_json(args.json, out)
+    sys.stdout.flush()
+    return 0

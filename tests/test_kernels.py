@@ -1,0 +1,148 @@
+"""The counter-based generator, the edge draws and the consensus update against references."""
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import subgraphs
+
+import jaxcons as jc
+from jaxcons import _kernels as K
+
+# Random123 kat_vectors: (rounds, ctr0, ctr1, key0, key1) -> (out0, out1)
+KAT = [
+    (13, 0x00000000, 0x00000000, 0x00000000, 0x00000000, 0x9D1C5EC6, 0x8BD50731),
+    (13, 0xFFFFFFFF, 0xFFFFFFFF, 0xFFFFFFFF, 0xFFFFFFFF, 0xFD36D048, 0x2D17272C),
+    (13, 0x243F6A88, 0x85A308D3, 0x13198A2E, 0x03707344, 0xBA3E4725, 0xF27D669E),
+    (20, 0x00000000, 0x00000000, 0x00000000, 0x00000000, 0x6B200159, 0x99BA4EFE),
+    (20, 0xFFFFFFFF, 0xFFFFFFFF, 0xFFFFFFFF, 0xFFFFFFFF, 0x1CB996FC, 0xBB002BE7),
+    (20, 0x243F6A88, 0x85A308D3, 0x13198A2E, 0x03707344, 0xC4923A9C, 0x483DF7A0),
+]
+
+
+@pytest.mark.parametrize("rounds,c0,c1,k0,k1,o0,o1", KAT)
+def test_threefry_known_answers(rounds, c0, c1, k0, k1, o0, o1):
+    y = K.threefry2x32(np.uint32(k0), np.uint32(k1), np.uint32(c0), np.uint32(c1), rounds)
+    assert (int(y[0]), int(y[1])) == (o0, o1)
+
+
+def test_threefry_matches_jax():
+    from jax.extend.random import threefry_2x32
+
+    rng = np.random.default_rng(1)
+    key = rng.integers(0, 2**32, 2, dtype=np.uint32)
+    x = rng.integers(0, 2**32, 64, dtype=np.uint32)
+    ref = np.asarray(threefry_2x32(jnp.asarray(key), jnp.asarray(x)))
+    y0, y1 = K.threefry2x32(key[0], key[1], x[:32], x[32:])
+    assert np.array_equal(np.concatenate([np.asarray(y0), np.asarray(y1)]), ref)
+
+
+def test_threefry_rejects_rounds():
+    with pytest.raises(jc.InputError, match="rounds must be one of"):
+        K.threefry2x32(0, 0, 0, 0, rounds=12)
+
+
+def test_edge_bits_independent_of_batching():
+    kw = K.seed_key_words(123)
+    idx = jnp.arange(1000, dtype=jnp.uint32)
+    full = np.asarray(K.edge_bits(kw, idx, 7, 5))
+    part = np.asarray(K.edge_bits(kw, idx[np.array([3, 999, 500])], 7, 5))
+    assert full.shape == (5, 1000)
+    assert np.array_equal(full[:, [3, 999, 500]], part)
+    assert not np.array_equal(full, np.asarray(K.edge_bits(kw, idx, 8, 5)))  # step matters
+    assert not np.array_equal(full, np.asarray(K.edge_bits(K.seed_key_words(124), idx, 7, 5)))
+
+
+@pytest.mark.parametrize("q", [0.3, 0.9999])
+def test_edge_frequency_binomial(q):
+    """Empirical on-frequency of each edge within 4.5 binomial standard errors of q."""
+    model = jc.IIDModel(jc.paper4(), q)
+    n = 200_000
+    idx = jnp.arange(n, dtype=jnp.uint32)
+    b = np.asarray(K.draw_edges(model, K.edge_bits(K.seed_key_words(5), idx, 3, 4), None))
+    freq = b.mean(axis=1)
+    z = (freq - q) / np.sqrt(q * (1 - q) / n)
+    assert np.all(np.abs(z) < 4.5), z
+    # the four edges are independent: pairwise co-occurrence matches q^2
+    co = (b[0] & b[1]).mean()
+    assert abs(co - q * q) < 4.5 * np.sqrt(q * q * (1 - q * q) / n)
+
+
+def test_thresholds_honour_q_exactly():
+    thr, always = K.on_thresholds(jnp.array([0.0, 0.25, 0.5, 1.0], jnp.float32))
+    assert np.asarray(thr).tolist()[:3] == [0, 2**30, 2**31]
+    assert np.asarray(always).tolist() == [False, False, False, True]
+    words = jnp.array([[0, 2**32 - 1]] * 4, jnp.uint32)
+    b = K._draw(words, thr[:, None], always[:, None])
+    assert np.asarray(b).tolist() == [[False, False], [True, False], [True, False], [True, True]]
+
+
+def test_markov_draws_use_previous_state():
+    m = jc.MarkovModel(jc.paper4(), p=0.2, q=0.7)
+    n = 100_000
+    words = K.edge_bits(K.seed_key_words(0), jnp.arange(n, dtype=jnp.uint32), 1, 4)
+    on = np.asarray(K.draw_edges(m, words, jnp.ones((4, n), bool))).mean(1)
+    off = np.asarray(K.draw_edges(m, words, jnp.zeros((4, n), bool))).mean(1)
+    se = np.sqrt(0.25 / n)
+    assert np.all(np.abs(on - 0.8) < 4.5 * se) and np.all(np.abs(off - 0.7) < 4.5 * se)
+
+
+def _dense_step(graph, x, b, s):
+    w = np.asarray(graph.weights, np.float64)
+    out = np.empty_like(x)
+    for t in range(x.shape[1]):
+        lap = np.zeros((graph.n, graph.n))
+        for e, (j, i) in enumerate(graph.edges):
+            if b[e, t]:
+                lap[i, i] += w[e]
+                lap[i, j] -= w[e]
+        out[:, t] = (np.eye(graph.n) - s * lap) @ x[:, t]
+    return out
+
+
+@pytest.mark.parametrize("graph", [jc.paper4(), jc.Graph(3, [(0, 1), (2, 1), (1, 2)], [0.5, 2.0, 1.5]),
+                                   jc.complete(9)], ids=["paper4", "weighted3", "complete9"])
+def test_consensus_step_matches_dense_matrix(graph):
+    """Unrolled (E <= 64) and gather/segment_sum (complete:9 has 72 edges) updates equal W x."""
+    rng = np.random.default_rng(0)
+    t = 16
+    x = rng.normal(size=(graph.n, t))
+    b = rng.random((graph.num_edges, t)) < 0.5
+    got = np.asarray(K.consensus_step(graph, jnp.asarray(x), jnp.asarray(b), 0.37))
+    np.testing.assert_allclose(got, _dense_step(graph, x, b, 0.37), rtol=1e-12, atol=1e-12)
+
+
+def test_consensus_step_exact_copy():
+    """tau = 1 on paper4: a node with one in-edge on copies its neighbour exactly."""
+    g = jc.paper4()
+    x = jnp.array([[0.1], [0.7], [1.3], [2.9]], jnp.float32)
+    b = jnp.array([[True], [False], [False], [True]])
+    y = np.asarray(K.consensus_step(g, x, b, 1.0))
+    assert y[1, 0] == np.float32(0.1) and y[3, 0] == np.float32(1.3)
+    assert y[0, 0] == np.float32(0.1) and y[2, 0] == np.float32(1.3)
+
+
+def test_subgraph_helper_sanity():
+    assert subgraphs(4).shape == (16, 4)
+
+
+def test_block_statistics_reference():
+    rng = np.random.default_rng(3)
+    x = rng.normal(size=(4, 1024))
+    x[:, 5] = np.inf
+    valid = np.arange(1024) < 1000
+    with jax.enable_x64(True):
+        st = np.asarray(K.block_statistics(jnp.asarray(x), jnp.asarray(valid), 0.5, 512))
+    with np.errstate(invalid="ignore"):
+        big_x = x.max(0) - x.min(0)
+        d2 = ((x - x.mean(0)) ** 2).sum(0)
+    use = np.isfinite(x).all(0) & valid
+    for blk in range(2):
+        sl = slice(512 * blk, 512 * (blk + 1))
+        u = use[sl]
+        assert st[blk, 0] == u.sum()
+        assert st[blk, 1] == (u & (big_x[sl] <= 0.5)).sum()
+        np.testing.assert_allclose(st[blk, 2], big_x[sl][u].sum(), rtol=1e-12)
+        np.testing.assert_allclose(st[blk, 5], (big_x[sl][u] ** 4).sum(), rtol=1e-12)
+        np.testing.assert_allclose(st[blk, 7], (d2[sl][u] ** 2).sum(), rtol=1e-12)
+        np.testing.assert_allclose(st[blk, 9], d2[sl][u].max(), rtol=1e-12)

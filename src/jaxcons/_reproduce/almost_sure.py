@@ -41,6 +41,7 @@ def compute(size, log=None) -> dict:
         log(f"  lambda(tau) at {len(taus)} taus: {size.lyap_paths} paths x {size.lyap_steps} steps")
     scan = api.lyapunov_scan(model, taus, paths=size.lyap_paths, steps=size.lyap_steps,
                              burn_in=size.lyap_burn_in, seed=size.seed + 30)
+    scan["seed"] = size.seed + 30
     scan["half_log_rho"] = np.array([0.5 * np.log(api.rho(model, t)) for t in taus])
     if log:
         log("  tau_as: root of lambda(tau) with its interval")
@@ -53,10 +54,9 @@ def compute(size, log=None) -> dict:
             f"{size.band_steps} steps")
     res = api.simulate(model, tau_band, X0, paths=size.band_paths, steps=size.band_steps,
                        seed=size.seed + 32, keep_paths=keep)
-    band = {"tau": tau_band, "rho": api.rho(model, tau_band), **api.mc_series(res)}
-    band["exact_d2"] = api.exact_d2(model, tau_band, X0, size.band_steps)
-    band["exact_X2_lo"] = band["exact_d2"] / model.graph.n
-    band["exact_X2_hi"] = 2.0 * band["exact_d2"]
+    band = {"tau": tau_band, "seed": size.seed + 32, "rho": api.rho(model, tau_band),
+            **api.mc_series(res)}
+    band.update(api.exact_d2(model, tau_band, X0, size.band_steps))
     band["kept_X"] = api.kept_X(res)
     band["median_X2"] = np.median(band["kept_X"] ** 2, axis=1)
     band["lyapunov"] = api.lyapunov_scan(
@@ -120,6 +120,12 @@ def rows(d) -> list[Row]:
             "jaxcons.simulate (kept paths) and the exact second moment",
             {"median_X2": float(band["median_X2"][K]), "exact_d2": float(band["exact_d2"][K])}),
     ]
+    for c in d["classification"]:
+        out.append(Row(
+            f"as.classify_{c['tau']:.4g}", f"a.s.: regimes at tau = {c['tau']:.4g}",
+            "—",
+            c["summary"], "jaxcons.classify",
+            {v["regime"]: v["holds"] for v in c["verdicts"]}))
     return out
 
 

@@ -74,11 +74,14 @@ def rho(model, tau) -> float:
     return as_float(fn(model, float(tau)).rho)
 
 
-def exact_d2(model, tau, x0, steps: int) -> np.ndarray:
-    """Exact `E||d(k)||^2`, `k = 0..steps`, shape `(steps+1,)`."""
+def exact_d2(model, tau, x0, steps: int) -> dict:
+    """Exact `E||d(k)||^2` and the bracket of `E[X^2(k)]`, `k = 0..steps`: dict of `(steps+1,)`
+    arrays `exact_d2`, `exact_X2_lo`, `exact_X2_hi`."""
     fn = _require("exact_second_moments", "issue 3: exact second moments")
-    r = fn(model, tau, x0, steps=steps)
-    return np.asarray(getattr(r, "d2", r), np.float64)
+    r = fn(model, float(tau), x0, steps, return_matrices=False)
+    return {"exact_d2": np.asarray(r.d2, np.float64),
+            "exact_X2_lo": np.asarray(r.X2_lo, np.float64),
+            "exact_X2_hi": np.asarray(r.X2_hi, np.float64)}
 
 
 # ---------------------------------------------------------------------- almost sure (issue 4)
@@ -108,3 +111,38 @@ def tau_as(model, *, paths: int, steps: int, burn_in: int, seed: int, grid: int,
     return {"tau_as": float(r.tau_as), "lo": float(r.tau_as_lo), "hi": float(r.tau_as_hi),
             "slope": float(r.slope), "seconds": float(r.seconds),
             "jensen_holds": all(bool(j["holds"]) for j in r.jensen) if r.jensen else None}
+
+
+def classify(model, tau, *, paths: int, steps: int, burn_in: int, seed: int) -> dict:
+    """The regime table at `tau`: dict `tau`, `summary`, `consistent`, `verdicts` (each row of
+    `jc.classify`: `regime`, `holds`, `status`, `how`)."""
+    fn = _require("classify", "issue 4: regime classification")
+    r = fn(model, float(tau), paths=paths, steps=steps, burn_in=burn_in, seed=seed)
+    return _classification_dict(r, float(tau))
+
+
+def _classification_dict(r, tau: float) -> dict:
+    return {
+        "tau": float(r.tau),
+        "summary": str(r.summary),
+        "consistent": bool(r.consistent),
+        "verdicts": [{"regime": v.regime, "holds": v.holds, "status": v.status, "how": v.how}
+                     for v in r.verdicts],
+    }
+
+
+# ------------------------------------------------------------------------ design (issue 3)
+DESIGN_LEARNING_RATE = 0.05
+
+
+def design_reliabilities(graph, budget: float, *, steps: int) -> dict:
+    """Per-edge q_e with sum `budget` maximizing tau_dagger: dict `q`, `history`, `method`,
+    `tau_dagger`, `tau_dagger_uniform` (as the design run reports them)."""
+    import optax
+
+    fn = _require("design_reliabilities", "issue 3: design with optax")
+    r = fn(jc.IIDModel(graph, budget / graph.num_edges), budget, steps=steps,
+           optimizer=optax.adam(DESIGN_LEARNING_RATE))
+    return {"q": np.asarray(r.values, np.float64), "history": np.asarray(r.history, np.float64),
+            "method": f"optax.adam({DESIGN_LEARNING_RATE})",
+            "tau_dagger": float(r.tau_dagger), "tau_dagger_uniform": float(r.tau_dagger_uniform)}

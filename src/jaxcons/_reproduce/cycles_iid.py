@@ -49,11 +49,10 @@ def n3_runs(model, taus, size, seed0: int, log=None) -> list[dict]:
             log(f"  simulate N=3 tau={tau}: {size.cycle_paths} paths x {size.cycle_steps} steps")
         res = api.simulate(model, tau, x0, paths=size.cycle_paths, steps=size.cycle_steps,
                            seed=seed0 + i)
-        run = {"tau": tau, "rho": api.rho(model, tau), **api.mc_series(res)}
+        run = {"tau": tau, "seed": seed0 + i, "rho": api.rho(model, tau),
+               **api.mc_series(res)}
         ex = api.exact_d2(model, tau, x0, size.cycle_steps)
-        run["exact_d2"] = ex
-        run["exact_X2_lo"] = ex / model.graph.n
-        run["exact_X2_hi"] = 2.0 * ex
+        run.update(ex)
         runs.append(run)
     return runs
 

@@ -101,9 +101,20 @@ def figure_cycles(d: dict, path, *, title: str, compare=None, compare_label: str
                 label=f"τ† ({compare_label})")
     markers = (("s", "tab:red"), ("o", "tab:blue"))
     for run, (m, col) in zip(d["runs"], markers):
+        verdict = "converges" if run["rho"] < 1 else "diverges"
         ax.plot([ns[0]], [run["tau"]], m, ms=10, mfc="none", mec=col, mew=2,
-                label=f"N = 3, τ = {run['tau']} (ρ = {run['rho']:.3f})")
-    ax.set_xscale("log")
+                label=f"N = 3, τ = {run['tau']}: ρ = {run['rho']:.3f}, {verdict}")
+    ax.fill_between(ns, np.full(ns.shape, 0.0), c["tau_dagger"], color="tab:green", alpha=0.08,
+                    lw=0, label="mean-square consensus (τ < threshold)")
+    lo = min(min(np.min(c["tau_dagger"]), *(r["tau"] for r in d["runs"])), 1.0)
+    hi = max(np.max(c["tau_dagger"]), *(r["tau"] for r in d["runs"]))
+    ax.set_ylim(lo - 0.1 * (hi - lo), hi + 0.1 * (hi - lo))
+    if ns[-1] / ns[0] > 8:
+        from matplotlib.ticker import NullFormatter, ScalarFormatter
+
+        ax.set_xscale("log")
+        ax.xaxis.set_major_formatter(ScalarFormatter())
+        ax.xaxis.set_minor_formatter(NullFormatter())
     ax.set_xlabel("N (nodes of the directed cycle)")
     ax.set_ylabel("mean-square threshold")
     ax.grid(True, which="both", alpha=0.3)
@@ -164,7 +175,7 @@ def figure_almost_sure(d: dict, path) -> None:
     ax.set_ylabel("top Lyapunov exponent λ(τ) per step")
     ax.set_title("(a) the almost-sure boundary", fontsize=10)
     ax.grid(True, alpha=0.3)
-    ax.legend(fontsize=7, loc="upper left")
+    ax.legend(fontsize=7, loc="upper left", framealpha=0.9)
 
     band = d["band"]
     X = np.asarray(band["kept_X"], np.float64)
@@ -203,13 +214,20 @@ def figure_almost_sure(d: dict, path) -> None:
     ax.axis("off")
     ax.set_title("(d) regime classification (jaxcons.classify)", fontsize=10)
     table = d["classification"]
-    cells = [[f"{c['tau']:.4g}", _wrap(c["mean_square"], 22), _wrap(c["almost_sure"], 34)]
-             for c in table]
-    tb = ax.table(cellText=cells, colLabels=["τ", "mean square", "almost sure"],
-                  loc="upper center", cellLoc="left", colWidths=[0.1, 0.33, 0.57])
+    regimes = [v["regime"] for v in table[0]["verdicts"]]
+    colours = {True: "#c7e9c0", False: "#fcbba1", None: "#fff2ae"}
+    cells, cols = [], []
+    for i, r in enumerate(regimes):
+        cells.append([_wrap(r, 28)] + [c["verdicts"][i]["status"] for c in table])
+        cols.append(["white"] + [colours[c["verdicts"][i]["holds"]] for c in table])
+    n = len(table)
+    tb = ax.table(cellText=cells, cellColours=cols,
+                  colLabels=["statement"] + [f"τ = {c['tau']:.4g}" for c in table],
+                  cellLoc="center", colWidths=[0.32] + [0.68 / n] * n, bbox=[0, 0.02, 1, 0.93])
     tb.auto_set_font_size(False)
-    tb.set_fontsize(8)
-    tb.scale(1.0, 2.6)
+    tb.set_fontsize(7.5)
+    ax.text(0.0, -0.03, "green: holds; red: does not hold / not certified; yellow: inconclusive",
+            transform=ax.transAxes, fontsize=7, va="top")
     fig.suptitle(f"paper4, i.i.d. q = {d['q']}: beyond the paper", fontsize=11)
     _save(fig, path)
 
@@ -218,3 +236,34 @@ def _wrap(text: str, width: int) -> str:
     import textwrap
 
     return "\n".join(textwrap.wrap(str(text), width)) or "—"
+
+
+def figure_design(d: dict, path) -> None:
+    """Design: uniform vs optimized q_e (bars) and tau_dagger over the optimizer's steps."""
+    fig = _new_figure(10.5, 3.8)
+    ax, ax2 = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.0, 1.1]})
+    e = np.arange(len(d["edges"]))
+    w = 0.38
+    ax.bar(e - w / 2, d["q_uniform"], w, color="0.6",
+           label=f"uniform (τ† = {d['tau_dagger_uniform']:.4f})")
+    ax.bar(e + w / 2, d["q_designed"], w, color="tab:green",
+           label=f"optimized (τ† = {d['tau_dagger_designed']:.4f})")
+    ax.set_xticks(e, [f"{a}→{b}" for a, b in d["edges"]])
+    ax.set_xlabel("edge j → i")
+    ax.set_ylabel("reliability q_e")
+    ax.set_ylim(0, 1.05)
+    ax.set_title(f"allocation under Σ q_e = {d['budget']:g}", fontsize=10)
+    ax.legend(fontsize=8, loc="upper left")
+    ax.grid(True, axis="y", alpha=0.3)
+    h = np.asarray(d["history"], np.float64)
+    ax2.plot(np.arange(h.size), h, color="tab:green", lw=1.6, label="optimizer iterate")
+    ax2.axhline(d["tau_dagger_uniform"], color="0.5", ls="--", lw=1.0, label="uniform q_e")
+    ax2.axhline(d["tau_dagger_designed"], color="tab:green", ls=":", lw=1.0,
+                label="final (recomputed)")
+    ax2.set_xlabel("optimizer step")
+    ax2.set_ylabel("τ†")
+    ax2.set_title(f"τ† during the optimization ({d['method']})", fontsize=10)
+    ax2.grid(True, alpha=0.3)
+    ax2.legend(fontsize=8)
+    fig.suptitle("paper4: reliability design for the mean-square threshold", fontsize=11)
+    _save(fig, path)

@@ -82,7 +82,7 @@ def markdown_table(rows: list[Row]) -> str:
 
 def text_table(rows: list[Row], width: int = 34) -> str:
     """The rows as a plain-text table for the terminal (the `how` column left out)."""
-    w_q = min(max([len(r.quantity) for r in rows] + [8]), 60)
+    w_q = min(max([len(r.quantity) for r in rows] + [8]), 72)
     w_p = min(max([len(r.paper) for r in rows] + [13]), width)
     lines = [f"{'quantity':<{w_q}}  {'paper':<{w_p}}  ours", "-" * (w_q + w_p + 20)]
     for r in rows:

@@ -28,13 +28,11 @@ def compute(size, log=None) -> dict:
             log(f"  simulate paper4 q={Q} tau={tau}: {size.s61_paths} paths x {size.s61_steps} steps")
         res = api.simulate(model, tau, X0, paths=size.s61_paths, steps=size.s61_steps,
                            seed=size.seed + i, keep_paths=size.s61_keep)
-        run = {"tau": tau, "rho": api.rho(model, tau), **api.mc_series(res)}
+        run = {"tau": tau, "seed": size.seed + i, "rho": api.rho(model, tau),
+               **api.mc_series(res)}
         run["kept_X2"] = api.kept_X(res) ** 2
         ex = api.exact_d2(model, tau, X0, size.s61_steps)
-        n = model.graph.n
-        run["exact_d2"] = ex
-        run["exact_X2_lo"] = ex / n
-        run["exact_X2_hi"] = 2.0 * ex
+        run.update(ex)
         runs.append(run)
     return {
         "graph": "paper4",

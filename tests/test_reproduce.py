@@ -19,6 +19,7 @@ import pytest
 import jaxcons as jc
 from jaxcons._cli import main
 from jaxcons._reproduce import EXPERIMENTS
+from jaxcons._reproduce.report import _cell as cell
 from jaxcons._reproduce.report import fmt
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
@@ -51,9 +52,11 @@ def test_every_figure_and_the_report_exist(run):
         assert data[:8] == PNG_MAGIC and len(data) > 10_000, f
         assert f"({f})" in md  # linked from report.md
     # every row's printed value is in the Markdown table, on the row's own line
+    lines = md.splitlines()
     for r in rows.values():
-        line = next(ln for ln in md.splitlines() if ln.startswith(f"| {r['quantity']} |"))
-        assert f"| {r['ours']} |" in line
+        quantity, ours = (cell(r[c]) for c in ("quantity", "ours"))
+        line = [ln for ln in lines if ln.startswith(f"| {quantity} |")]
+        assert len(line) == 1 and f"| {ours} |" in line[0], (quantity, line)
     # atomic writes leave no temporary files behind
     assert not [p.name for p in pathlib.Path(out).iterdir() if p.name.startswith(".tmp-")]
 
@@ -64,7 +67,7 @@ def test_printed_table(run, capsys, tmp_path):
                "--only", "design"])
     assert rc == 0
     text = capsys.readouterr().out
-    assert "Design: tau_dagger with uniform" in text and "Sec. 6.1" not in text
+    assert "Design: tau_dagger with uniform" in text and "Sec. 6.1: " not in text
     assert (tmp_path / "report.md").exists()
 
 

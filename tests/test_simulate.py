@@ -1,0 +1,297 @@
+"""The Monte Carlo driver against brute-force second moments, and its invariances and errors."""
+
+import os
+import subprocess
+import sys
+import textwrap
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import edge_laplacians_np, subgraphs
+
+import jaxcons as jc
+from jaxcons._simulate import _tile_run
+
+X0 = [5.0, 2.0, 1.0, 1.0]
+SERIES = jc.SimulationResult.SERIES
+
+
+def _same(a, b):
+    return all(np.array_equal(getattr(a, k), getattr(b, k), equal_nan=True) for k in SERIES)
+
+
+def _run(model, tau, **kw):
+    base = dict(paths=4000, steps=6, seed=1, progress=False)
+    base.update(kw)
+    x0 = base.pop("x0", X0)
+    return jc.simulate(model, tau, x0, **base)
+
+
+# ------------------------------------------------------------------ brute-force second moments
+def exact_d2_iid(graph, q, tau, x0, steps):
+    """E||d(k)||^2 by enumerating the 2^E subgraphs: S <- sum_s P(s) J W_s S W_s' J."""
+    n = graph.n
+    le = edge_laplacians_np(graph)
+    j = np.eye(n) - np.ones((n, n)) / n
+    ws, ps = [], []
+    for s in subgraphs(graph.num_edges):
+        ws.append(j @ (np.eye(n) - tau * np.tensordot(s.astype(float), le, 1)))
+        ps.append(np.prod(np.where(s, q, 1 - q)))
+    d = j @ np.asarray(x0)
+    s_mat = np.outer(d, d)
+    out = [np.trace(s_mat)]
+    for _ in range(steps):
+        s_mat = sum(p * w @ s_mat @ w.T for p, w in zip(ps, ws))
+        out.append(np.trace(s_mat))
+    return np.array(out)
+
+
+def exact_d2_markov(graph, p, q, tau, x0, steps):
+    """E||d(k)||^2 for the Markov model from the 2^E-mode recursion
+    Q_{s'}(k+1) = sum_s Pi[s, s'] J W_s Q_s(k) W_s' J, Q_s(0) = pi0(s) d0 d0' (stationary start)."""
+    n = graph.n
+    le = edge_laplacians_np(graph)
+    j = np.eye(n) - np.ones((n, n)) / n
+    modes = subgraphs(graph.num_edges)
+    pe = np.array([[1 - q, q], [p, 1 - p]])  # state 0 = off
+    pi = np.array([[np.prod([pe[int(a), int(b)] for a, b in zip(s, t)]) for t in modes] for s in modes])
+    stat = q / (p + q)
+    pi0 = np.array([np.prod(np.where(s, stat, 1 - stat)) for s in modes])
+    ws = [j @ (np.eye(n) - tau * np.tensordot(s.astype(float), le, 1)) for s in modes]
+    d = j @ np.asarray(x0)
+    qs = [p0 * np.outer(d, d) for p0 in pi0]
+    out = [sum(np.trace(m) for m in qs)]
+    for _ in range(steps):
+        moved = [w @ m @ w.T for w, m in zip(ws, qs)]
+        qs = [sum(pi[s, t] * moved[s] for s in range(len(modes))) for t in range(len(modes))]
+        out.append(sum(np.trace(m) for m in qs))
+    return np.array(out)
+
+
+def test_brute_force_references_agree_when_memoryless():
+    g = jc.paper4()
+    a = exact_d2_iid(g, 0.6, 0.7, X0, 5)
+    b = exact_d2_markov(g, 0.4, 0.6, 0.7, X0, 5)
+    np.testing.assert_allclose(a, b, rtol=1e-12)
+
+
+@pytest.mark.parametrize("kind", ["iid", "markov"])
+@pytest.mark.parametrize("tau", [0.5, 1.0])
+def test_mean_d2_matches_brute_force(kind, tau):
+    """|MC mean - exact| <= 4 s.e. for k <= 20 on paper4 (2e5 paths; MATH.md: small k only)."""
+    g = jc.paper4()
+    steps = 20
+    if kind == "iid":
+        model = jc.IIDModel(g, 0.5)
+        exact = exact_d2_iid(g, 0.5, tau, X0, steps)
+    else:
+        model = jc.MarkovModel(g, p=0.6, q=0.9)
+        exact = exact_d2_markov(g, 0.6, 0.9, tau, X0, steps)
+    r = jc.simulate(model, tau, X0, paths=200_000, steps=steps, seed=11, progress=False)
+    assert r.mean_d2[0] == pytest.approx(exact[0], rel=1e-12) and r.se_d2[0] == 0
+    z = (r.mean_d2[1:] - exact[1:]) / r.se_d2[1:]
+    assert np.all(np.abs(z) < 4), z
+    assert r.first_nonfinite_step is None and np.all(r.n_finite == 200_000)
+    # E||d||^2 / N <= E X^2 <= 2 E||d||^2 holds for the estimates path by path
+    assert np.all(r.mean_X2 <= 2 * r.mean_d2 + 1e-9) and np.all(r.mean_X2 >= r.mean_d2 / 4 - 1e-9)
+
+
+# ------------------------------------------------------------------------------- invariances
+def test_chunk_size_invariance_bitwise():
+    m = jc.MarkovModel(jc.paper4(), p=0.3, q=0.6)
+    a = _run(m, 0.9, paths=5000, chunk_size=1024)
+    b = _run(m, 0.9, paths=5000, chunk_size=3000)
+    c = _run(m, 0.9, paths=5000)
+    assert a.metadata["chunk_size"] != b.metadata["chunk_size"] != c.metadata["chunk_size"]
+    assert _same(a, b) and _same(a, c)
+
+
+def test_seed_reproducible_and_distinct():
+    m = jc.IIDModel(jc.paper4(), 0.5)
+    a, b, c = _run(m, 1.0), _run(m, 1.0), _run(m, 1.0, seed=2)
+    assert _same(a, b)
+    assert not np.array_equal(a.mean_d2, c.mean_d2)
+
+
+def test_jit_and_eager_agree():
+    m = jc.MarkovModel(jc.paper4(), p=0.3, q=0.6)
+    with jax.enable_x64(True):
+        args = (m, jnp.asarray(jc._kernels.seed_key_words(3)), jnp.arange(512, dtype=jnp.uint32),
+                jnp.arange(512) < 500, jnp.full((2,), 0.8, jnp.float32),
+                jnp.asarray(X0, jnp.float32))
+        kw = dict(steps=2, init="fixed", dtype=jnp.float32, eps=1e-6, rounds=20, block=512,
+                  keep=4)
+        jitted = jax.jit(lambda *a: _tile_run(*a, **kw))(*args)
+        with jax.disable_jit():
+            eager = _tile_run(*args, **kw)
+    # counts (edge draws, exact consensus) are bitwise equal; the float32 sums may differ in the
+    # last bit because XLA fuses (and may contract to FMA) differently from op-by-op execution
+    st_j, st_e = np.asarray(jitted[0]), np.asarray(eager[0])
+    assert np.array_equal(st_j[..., :2], st_e[..., :2])
+    np.testing.assert_allclose(st_j, st_e, rtol=1e-6)
+    np.testing.assert_allclose(np.asarray(jitted[1]), np.asarray(eager[1]), rtol=1e-6)
+
+
+def test_float64_states_follow_the_float32_run():
+    """Same draws, so the float64 and float32 runs differ by rounding only."""
+    m = jc.IIDModel(jc.paper4(), 0.5)
+    a = _run(m, 0.37)
+    b = _run(m, 0.37, dtype=jnp.float64)
+    assert b.metadata["dtype"] == "float64" and a.metadata["dtype"] == "float32"
+    np.testing.assert_allclose(a.mean_d2, b.mean_d2, rtol=1e-5)
+    assert not np.array_equal(a.mean_d2, b.mean_d2)
+
+
+def test_exp_variant_equals_plain_at_mapped_tau():
+    m = jc.IIDModel(jc.paper4(), 0.5)
+    sched = jc.Schedule([0.8, 1.3], variant="exp")
+    assert _same(_run(m, sched), _run(m, sched.as_plain()))
+
+
+@pytest.mark.parametrize("p,q", [(0.5, 0.5), (0.25, 0.75)])
+def test_memoryless_markov_equals_iid(p, q):
+    """Shared uniforms: with 1 - p == q the edge draws are bitwise those of the i.i.d. model, so
+    the runs agree to float32 rounding (the two compiled programs may round differently)."""
+    mk, mi = jc.MarkovModel(jc.paper4(), p=p, q=q), jc.IIDModel(jc.paper4(), q)
+    kw = jc._kernels.seed_key_words(1)
+    idx = jnp.arange(2000, dtype=jnp.uint32)
+    bm = jc._kernels.draw_edges(mk, jc._kernels.edge_bits(kw, idx, 0, 4), None)
+    bi = jc._kernels.draw_edges(mi, jc._kernels.edge_bits(kw, idx, 0, 4), None)
+    for k in range(1, 4):
+        w = jc._kernels.edge_bits(kw, idx, k, 4)
+        bm, bi = jc._kernels.draw_edges(mk, w, bm), jc._kernels.draw_edges(mi, w, bi)
+        assert np.array_equal(np.asarray(bm), np.asarray(bi))
+    a, b = _run(mk, 0.9), _run(mi, 0.9)
+    assert np.array_equal(a.frac_below_eps, b.frac_below_eps)
+    for k in ("mean_X", "mean_X2", "mean_d2", "se_d2"):
+        np.testing.assert_allclose(getattr(a, k), getattr(b, k), rtol=1e-6)
+
+
+def test_kept_trajectories_agree_with_statistics():
+    m = jc.IIDModel(jc.paper4(), 0.5)
+    r = _run(m, 1.0, paths=16, keep_paths=16, steps=5)
+    tr = r.trajectories
+    assert tr.shape == (6, 4, 16) and np.all(tr[0] == np.asarray(X0)[:, None])
+    big_x = tr.max(axis=1).astype(np.float64) - tr.min(axis=1)
+    np.testing.assert_allclose(r.mean_X2, (big_x**2).mean(axis=1), rtol=1e-6)
+    d2 = ((tr - tr.mean(axis=1, keepdims=True)) ** 2).sum(axis=1)
+    np.testing.assert_allclose(r.mean_d2, d2.mean(axis=1), rtol=1e-5)
+
+
+def test_random_initial_states():
+    m = jc.IIDModel(jc.paper4(), 0.5)
+    r = jc.simulate(m, 0.5, None, init="uniform", paths=20000, steps=1, progress=False, keep_paths=512)
+    u = r.trajectories[0]
+    assert np.all((u > 0) & (u < 1))
+    assert abs(u.mean() - 0.5) < 4 * np.sqrt(1 / 12 / u.size)
+    r = jc.simulate(m, 0.5, None, init="normal", paths=20000, steps=1, progress=False)
+    # E||d(0)||^2 = (N - 1) for i.i.d. standard normal entries
+    assert abs(r.mean_d2[0] - 3.0) < 4 * r.se_d2[0]
+
+
+def test_nonfinite_states_are_reported():
+    m = jc.IIDModel(jc.complete(4), 0.9)
+    r = _run(m, 40.0, steps=40)
+    assert r.first_nonfinite_step is not None
+    k = r.first_nonfinite_step
+    assert r.frac_nonfinite[k] > 0 and r.frac_nonfinite[-1] == 1.0
+    assert np.all(r.frac_nonfinite[:k] == 0)
+    assert any("non-finite" in w for w in r.warnings)
+    assert any("no finite path" in w for w in r.warnings)
+    finite_steps = r.n_finite > 0
+    assert np.all(np.isfinite(r.mean_X2[finite_steps]))
+    assert np.all(np.isnan(r.mean_X2[~finite_steps]))
+
+
+# ------------------------------------------------------------------------------ checkpoints
+def test_checkpoint_resume_equals_uninterrupted(tmp_path):
+    m = jc.IIDModel(jc.paper4(), 0.5)
+    ref = _run(m, 1.1, paths=6000, chunk_size=1024)
+    ck = tmp_path / "run.ckpt"
+    calls = []
+
+    def stop_after_two(done, total):
+        calls.append(done)
+        if len(calls) == 2:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        _run(m, 1.1, paths=6000, chunk_size=1024, checkpoint=ck, on_chunk=stop_after_two)
+    assert ck.exists() and len(calls) == 2 and calls[1] == 2 * calls[0] < 6000
+    resumed = _run(m, 1.1, paths=6000, chunk_size=2048, checkpoint=ck)
+    assert _same(ref, resumed)
+    again = _run(m, 1.1, paths=6000, checkpoint=ck, on_chunk=lambda *a: pytest.fail("reran"))
+    assert _same(ref, again)
+    with pytest.raises(jc.CheckpointError, match="different parameters.*seed"):
+        _run(m, 1.1, paths=6000, checkpoint=ck, seed=9)
+    (tmp_path / "junk").write_text("not a checkpoint")
+    with pytest.raises(jc.CheckpointError, match="not a readable"):
+        _run(m, 1.1, checkpoint=tmp_path / "junk")
+
+
+# ------------------------------------------------------------------------------- bad inputs
+BAD = [
+    (dict(paths=0), "paths must be an integer in \\[1,"),
+    (dict(paths=2.5), "paths must be an integer"),
+    (dict(steps=0), "steps must be an integer in \\[1,"),
+    (dict(seed=-1), "seed must be an integer in \\[0, 2\\^64\\)"),
+    (dict(dtype=jnp.int32), "dtype must be float32 or float64"),
+    (dict(init="gauss"), "init must be one of fixed, normal, uniform"),
+    (dict(x0=[1.0, 2.0]), "x0 must have shape \\(4,\\)"),
+    (dict(x0=[1.0, np.nan, 0, 0]), "x0 must be finite"),
+    (dict(x0=None), "x0 .* is required when init='fixed'"),
+    (dict(init="normal"), "x0 must be None when init='normal'"),
+    (dict(eps=-1.0), "eps must be a finite number >= 0"),
+    (dict(keep_paths=5000), "keep_paths must be an integer in \\[0, 1024\\]"),
+    (dict(chunk_size=0), "chunk_size must be an integer >= 1"),
+    (dict(rounds=8), "rounds must be one of"),
+    (dict(devices=[]), "devices must not be empty"),
+    (dict(on_chunk=3), "on_chunk must be callable"),
+]
+
+
+@pytest.mark.parametrize("kw,msg", BAD, ids=[m.split(" ")[0] + str(i) for i, (_, m) in enumerate(BAD)])
+def test_bad_inputs(kw, msg):
+    with pytest.raises(jc.InputError, match=msg):
+        _run(jc.IIDModel(jc.paper4(), 0.5), 1.0, **kw)
+
+
+def test_bad_model_and_schedule():
+    with pytest.raises(jc.InputError, match="model must be a jaxcons network model"):
+        jc.simulate("paper4", 1.0, X0, paths=10, steps=1)
+    with pytest.raises(jc.InputError, match="tau .* must lie in"):
+        jc.simulate(jc.IIDModel(jc.paper4(), 0.5), -1.0, X0, paths=10, steps=1)
+
+
+def test_no_spanning_tree_warns():
+    g = jc.Graph(3, [(0, 1)])
+    with pytest.warns(UserWarning, match="without assumption \\(A1\\).*\\[2\\]"):
+        r = jc.simulate(jc.IIDModel(g, 0.5), 0.5, [1.0, 0.0, 0.0], paths=100, steps=2, progress=False)
+    assert any("A1" in w for w in r.warnings)
+
+
+# --------------------------------------------------------------------------------- devices
+def test_device_count_invariance_bitwise():
+    """1, 2 and 4 host devices (one subprocess with 4 CPU devices) give identical results."""
+    code = textwrap.dedent("""
+        import jax
+        jax.config.update("jax_num_cpu_devices", 4)
+        import numpy as np, jaxcons as jc
+        m = jc.MarkovModel(jc.paper4(), p=0.3, q=0.6)
+        rs = [jc.simulate(m, 1.0, [5, 2, 1, 1], paths=9000, steps=5, seed=4, progress=False,
+                          devices=jax.devices()[:d]) for d in (1, 2, 4)]
+        for r in rs[1:]:
+            for k in jc.SimulationResult.SERIES:
+                assert np.array_equal(getattr(r, k), getattr(rs[0], k), equal_nan=True), k
+        print("OK", [r.metadata["devices"] for r in rs])
+    """)
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
+                         env=env)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "OK [1, 2, 4]" in out.stdout
+
+

@@ -1,1 +1,22 @@
-"""Mean-square analysis: second-moment operators, spectral radius, thresholds, exact moments."""
+"""Mean-square analysis: second-moment operators, spectral radius, thresholds, exact moments.
+
+Files: `operators.py` (the maps `T_tau`, their adjoints, dense references, the generalized
+eigenvalue form), `radius.py` (spectral radius: dense / power / Arnoldi, and its derivative),
+`threshold.py` (`tau_dagger`, `tilde_tau_dagger` and the differentiable `tau_dagger_value`),
+`moments.py` (exact `E[d d']`, `E||d||^2`), `errors.py`.
+"""
+
+from .errors import Float64RequiredError as Float64RequiredError
+from .errors import ProblemTooLargeError as ProblemTooLargeError
+from .moments import SecondMoments as SecondMoments
+from .moments import exact_columns as exact_columns
+from .moments import exact_second_moments as exact_second_moments
+from .operators import SecondMomentOperator as SecondMomentOperator
+from .operators import second_moment_operator as second_moment_operator
+from .radius import SpectralRadius as SpectralRadius
+from .radius import spectral_radius as spectral_radius
+from .radius import spectral_radius_value as spectral_radius_value
+from .threshold import ThresholdResult as ThresholdResult
+from .threshold import tau_dagger as tau_dagger
+from .threshold import tau_dagger_value as tau_dagger_value
+from .threshold import tilde_tau_dagger as tilde_tau_dagger

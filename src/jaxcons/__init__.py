@@ -34,7 +34,23 @@ from ._estimate import SimulationResult as SimulationResult
 from ._simulate import simulate as simulate
 
 # --- mean-square analysis (issue 3) ------------------------------------------------------------
-# (spectral exports go here)
+from ._design import DesignResult as DesignResult
+from ._design import design_reliabilities as design_reliabilities
+from ._design import design_weights as design_weights
+from ._spectral import Float64RequiredError as Float64RequiredError
+from ._spectral import ProblemTooLargeError as ProblemTooLargeError
+from ._spectral import SecondMomentOperator as SecondMomentOperator
+from ._spectral import SecondMoments as SecondMoments
+from ._spectral import SpectralRadius as SpectralRadius
+from ._spectral import ThresholdResult as ThresholdResult
+from ._spectral import exact_columns as exact_columns
+from ._spectral import exact_second_moments as exact_second_moments
+from ._spectral import second_moment_operator as second_moment_operator
+from ._spectral import spectral_radius as spectral_radius
+from ._spectral import spectral_radius_value as spectral_radius_value
+from ._spectral import tau_dagger as tau_dagger
+from ._spectral import tau_dagger_value as tau_dagger_value
+from ._spectral import tilde_tau_dagger as tilde_tau_dagger
 
 # --- almost-sure analysis (issue 4) ------------------------------------------------------------
 from ._almost_sure import AsBounds as AsBounds

@@ -8,9 +8,12 @@ sure consensus, `lambda > 0` almost-sure divergence, and Jensen gives `2 lambda 
 entries, projected onto `1-perp`: generic, so it has a component along the top Oseledets
 direction). The error `d = J x` is carried with unit norm: every step applies the simulator's
 kernel (`jaxcons._kernels.consensus_step`, the exact-copy form) and projects back onto `1-perp`;
-every few steps (`renorm_every`, chosen so nothing can overflow, see below) the norm is taken, its
-log added to the path's running sum, and `d` rescaled to unit norm. After `burn_in` steps the sum
-starts; the path's exponent is the sum over the next `steps` steps divided by `steps`. The
+every few steps (`renorm_every`, chosen so nothing can overflow) `d` is rescaled by the power of
+two `2^-e` that brings its norm into `[1/2, 1)`, and the integer `e` is added to the path's
+exponent count. Scaling by a power of two is exact in floating point, so the trajectory is the
+unnormalised one, scaled, whatever the renormalisation period, and
+`log ||d(k)|| = e(k) log 2 + log ||d_scaled(k)||` with an exact integer `e(k)`. The path's
+exponent is `(log ||d(burn_in + steps)|| - log ||d(burn_in)||) / steps`. The
 estimate is the mean over paths and its standard error the spread across paths over
 `sqrt(paths)` (paths are independent).
 
@@ -189,36 +192,50 @@ def _tile_run(model, key_words, idx, step_sizes, x0, *, total, burn_in, r, init,
     one_step = jax.vmap(lambda xx, ss, bb: consensus_step(graph, xx, bb, ss), in_axes=(0, 0, None))
     zero = jnp.zeros((), dtype)
 
+    def step(carry, k):
+        d, b_prev, hit = carry
+        words = edge_bits(key_words, idx, k, e)
+        if markov:
+            b = jnp.where(k == 0, draw_edges(model, words, None), draw_edges(model, words, b_prev))
+            b_prev = b
+        else:
+            b = draw_edges(model, words, None)
+        s = step_sizes[:, k % jnp.uint32(period)] if period > 1 else step_sizes[:, 0]
+        xn = one_step(d, s, b)
+        cons = jnp.all(xn == xn[:, :1, :], axis=1)  # (M, T): W d has equal entries: d = 0
+        d = jnp.where(cons[:, None, :], zero, xn - jnp.mean(xn, axis=1, keepdims=True))
+        hit = jnp.where((hit < 0) & cons, (k + 1).astype(jnp.int32), hit)
+        return (d, b_prev, hit), None
+
     def block(carry, blk):
-        d, b_prev, logsum, hit = carry
-        for j in range(r):
-            k = blk * jnp.uint32(r) + jnp.uint32(j)
-            words = edge_bits(key_words, idx, k, e)
-            if markov:
-                b = jnp.where(k == 0, draw_edges(model, words, None), draw_edges(model, words, b_prev))
-                b_prev = b
-            else:
-                b = draw_edges(model, words, None)
-            s = step_sizes[:, k % jnp.uint32(period)] if period > 1 else step_sizes[:, 0]
-            xn = one_step(d, s, b)
-            cons = jnp.all(xn == xn[:, :1, :], axis=1)  # (M, T): W d has equal entries: d = 0
-            d = jnp.where(cons[:, None, :], zero, xn - jnp.mean(xn, axis=1, keepdims=True))
-            hit = jnp.where((hit < 0) & cons, (k + 1).astype(jnp.int32), hit)
+        d, b_prev, expo, expo_b, ln_b, ln_now, hit = carry
+        ks = blk * jnp.uint32(r) + jnp.arange(r, dtype=jnp.uint32)
+        (d, b_prev, hit), _ = jax.lax.scan(step, (d, b_prev, hit), ks)
+        # Renormalise by a power of two (exact): the trajectory is the unnormalised one, scaled,
+        # and log ||d(k)|| = expo(k) log 2 + log ||d_scaled(k)|| with an exact integer expo.
         nrm = jnp.sqrt(jnp.sum(d * d, axis=1))  # (M, T)
         pos = nrm > 0
-        safe = jnp.where(pos, nrm, 1)
-        use = blk * jnp.uint32(r) >= jnp.uint32(burn_in)
-        logsum = logsum + jnp.where(pos & use, jnp.log(safe).astype(logsum.dtype), 0.0)
-        d = d / safe[:, None, :]
-        return (d, b_prev, logsum, hit), None
+        mant, ex = jnp.frexp(nrm)
+        ex = jnp.where(pos, ex, 0)
+        d = jnp.ldexp(d, -ex[:, None, :])
+        expo = expo + ex.astype(expo.dtype)
+        ln_now = jnp.where(pos, jnp.log(jnp.where(pos, mant, 1)).astype(ln_now.dtype), 0.0)
+        at_b = (blk + jnp.uint32(1)) * jnp.uint32(r) == jnp.uint32(burn_in)
+        expo_b = jnp.where(at_b, expo, expo_b)
+        ln_b = jnp.where(at_b, ln_now, ln_b)
+        return (d, b_prev, expo, expo_b, ln_b, ln_now, hit), None
 
     b0 = jnp.zeros((e, t) if markov else (), bool)
-    logsum = jnp.zeros((m, t), jnp.float64)
+    expo = jnp.zeros((m, t), jnp.int64)
+    ln0 = jnp.broadcast_to(jnp.log(jnp.sqrt(jnp.sum(d * d, axis=1))).astype(jnp.float64), (m, t))
+    ln0 = jnp.where(jnp.isfinite(ln0), ln0, 0.0)
     hit = jnp.full((m, t), -1, jnp.int32)
     nblocks = total // r
-    (_, _, logsum, hit), _ = jax.lax.scan(
-        block, (d, b0, logsum, hit), jnp.arange(nblocks, dtype=jnp.uint32)
+    carry = (d, b0, expo, expo, ln0, ln0, hit)
+    (_, _, expo, expo_b, ln_b, ln_now, hit), _ = jax.lax.scan(
+        block, carry, jnp.arange(nblocks, dtype=jnp.uint32)
     )
+    logsum = (expo - expo_b).astype(jnp.float64) * math.log(2.0) + (ln_now - ln_b)
     return logsum, hit
 
 

@@ -1,0 +1,197 @@
+"""The Lyapunov estimator against closed forms, brute-force spectral radii and invariances.
+
+Statistical tolerances are k standard errors computed from the samples (or from the exact
+per-step variance where the closed form gives it). Runs share (paths, steps, burn_in) so that
+few programs are compiled.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from helpers import edge_laplacians_np, subgraphs
+
+import jaxcons as jc
+
+# Paths, steps, burn-in shared by the runs (each distinct configuration compiles once). The
+# burn-in is long enough to leave the subdominant directions of the deterministic tests at
+# (rho_2/rho)^400 < 1e-20 of the top one.
+P, K, B = 256, 400, 400
+
+
+def ms_radius_brute(g: jc.Graph, q: float, tau: float) -> float:
+    """rho(E[W (x) W] (J (x) J)) by summing over all 2^E subgraphs."""
+    pats = subgraphs(g.num_edges)
+    Le = edge_laplacians_np(g)
+    n = g.n
+    J = np.eye(n) - 1.0 / n
+    M = np.zeros((n * n, n * n))
+    for b in pats:
+        pr = np.prod(np.where(b, q, 1 - q))
+        W = np.eye(n) - tau * np.tensordot(b.astype(float), Le, axes=1)
+        M += pr * np.kron(W, W)
+    return float(max(abs(np.linalg.eigvals(M @ np.kron(J, J)))))
+
+
+# ------------------------------------------------------------------------ closed forms, N = 2
+def test_single_edge_closed_forms():
+    # N = 2, one edge 0 -> 1: d = x1 - x0 is multiplied by (1 - tau) when the edge is on, else
+    # by 1, so lambda = q log|1 - tau| exactly, and each step's log-growth has variance
+    # q (1 - q) log^2|1 - tau|: the per-path exponent has variance q(1-q) log^2|1-tau| / K.
+    q = 0.3
+    g = jc.Graph(2, [(0, 1)])
+    taus = np.array([1.0, 1.7, 2.6])
+    scan = jc.lyapunov_scan(jc.IIDModel(g, q), taus, paths=P, steps=K, burn_in=B, seed=3)
+    exact = q * np.log(np.abs(1 - taus[1:]))
+    se_exact = np.sqrt(q * (1 - q)) * np.abs(np.log(np.abs(1 - taus[1:]))) / math.sqrt(P * K)
+    assert np.all(np.abs(scan.lyapunov[1:] - exact) <= 4 * scan.se[1:])
+    # The sample standard error estimates the true one: relative error ~ 1/sqrt(2P) = 4.4%.
+    np.testing.assert_allclose(scan.se[1:], se_exact, rtol=4 / math.sqrt(2 * P))
+    assert np.all(scan.frac_exact_consensus[1:] == 0)
+    # tau = 1: d = 0 exactly at the first step with the edge on, so P(consensus by step k) =
+    # 1 - (1 - q)^k, and lambda = -inf.
+    r = scan.results[0]
+    assert r.lyapunov == -math.inf and r.se == 0.0
+    ks = np.array([1, 2, 3, 5, 8])
+    expect = 1 - (1 - q) ** ks
+    got = r.frac_exact_by(ks)
+    assert np.all(np.abs(got - expect) <= 4 * np.sqrt(expect * (1 - expect) / P))
+    assert r.frac_exact_consensus == 1.0
+    assert not np.isnan(r.per_path).any()
+    hit = r.consensus_steps
+    assert hit.min() >= 1 and r.consensus_step_max == hit.max()
+
+
+def test_single_edge_markov_closed_form():
+    # Same graph, Markov edge: the factor depends on the current state only, so lambda is the
+    # stationary average pi_on log|1 - tau| (ergodic theorem).
+    p, q = 0.2, 0.1
+    g = jc.Graph(2, [(0, 1)])
+    taus = np.array([0.5, 1.7, 2.6])
+    scan = jc.lyapunov_scan(jc.MarkovModel(g, p, q), taus, paths=P, steps=K, burn_in=B, seed=5)
+    exact = q / (p + q) * np.log(np.abs(1 - taus))
+    assert np.all(np.abs(scan.lyapunov - exact) <= 4 * scan.se)
+
+
+# ------------------------------------------------------------------ q = 1: deterministic W
+@pytest.mark.parametrize("name", ["paper4", "cycle4"])
+def test_deterministic_graph_gives_log_radius(name):
+    g = jc.paper4() if name == "paper4" else jc.cycle(4)
+    taus = np.array([0.3, 0.9, 1.6])
+    scan = jc.lyapunov_scan(jc.IIDModel(g, 1.0), taus, paths=P, steps=K, burn_in=B, seed=1)
+    L = edge_laplacians_np(g).sum(axis=0)
+    n = g.n
+    J = np.eye(n) - 1.0 / n
+    for tau, lam, res in zip(taus, scan.lyapunov, scan.results):
+        A = J @ (np.eye(n) - tau * L)
+        vals, vecs = np.linalg.eig(A)
+        keep = np.abs(vecs.sum(axis=0)) < 1e-8 * np.abs(vecs).sum(axis=0)  # 1-perp eigvectors
+        rho = float(np.max(np.abs(vals[keep])))
+        # d (after burn-in) lies in the top invariant subspace, where ||A^K d|| / ||d|| is within
+        # a factor cond(V) of rho^K: |error| <= log(cond) / K.
+        cond = np.linalg.cond(vecs[:, keep])
+        tol = math.log(cond) / K + 1e-9
+        assert abs(lam - math.log(rho)) <= tol, (tau, lam, math.log(rho), tol)
+        assert abs(res.per_path - math.log(rho)).max() <= tol
+
+
+# ------------------------------------------------------------------------- Jensen, i.i.d.
+@pytest.mark.parametrize("name,q", [("paper4", 0.5), ("cycle4", 0.7)])
+def test_jensen_two_lambda_below_log_rho(name, q):
+    g = jc.paper4() if name == "paper4" else jc.cycle(4)
+    taus = np.array([0.3, 0.9, 1.6])
+    scan = jc.lyapunov_scan(jc.IIDModel(g, q), taus, paths=P, steps=K, burn_in=B, seed=2)
+    for tau, lam, se in zip(taus, scan.lyapunov, scan.se):
+        logrho = math.log(ms_radius_brute(g, q, tau))
+        assert 2 * lam <= logrho + 3 * (2 * se), (tau, 2 * lam, logrho)
+
+
+# ------------------------------------------------------------- exact consensus on paper4
+def test_paper4_tau1_is_minus_inf_and_consensus_fraction_tends_to_one():
+    m = jc.IIDModel(jc.paper4(), 0.5)
+    scan = jc.lyapunov_scan(m, [1.0, 0.9, 1.6], paths=P, steps=K, burn_in=B)
+    r = scan.results[0]
+    assert r.lyapunov == -math.inf and scan.lyapunov[0] == -math.inf
+    assert r.se == 0.0
+    assert r.lyapunov_finite is None  # every path reached d = 0 exactly
+    fr = r.frac_exact_by(np.array([2, 5, 10, 20, 40, 80, 800]))
+    assert np.all(np.diff(fr) >= 0) and fr[0] < 0.5 and fr[-1] == 1.0
+    for res in scan.results:
+        assert not np.isnan(res.per_path).any()
+    assert np.all(np.isfinite(scan.lyapunov[1:]))
+    d = r.to_dict()
+    assert d["lyapunov"] == -math.inf and d["frac_exact_consensus"] == 1.0
+    assert isinstance(d["consensus_step_max"], int)
+
+
+# ------------------------------------------------------------------------------ invariances
+def test_chunk_size_does_not_change_the_numbers_and_scan_matches_single():
+    m = jc.IIDModel(jc.paper4(), 0.7)
+    a = jc.lyapunov_exponent(m, 1.5, paths=P, steps=K, burn_in=B, seed=4)
+    b = jc.lyapunov_exponent(m, 1.5, paths=P, steps=K, burn_in=B, seed=4, chunk_size=64)
+    np.testing.assert_array_equal(a.per_path, b.per_path)
+    assert a.lyapunov == b.lyapunov and a.se == b.se
+    c = jc.lyapunov_exponent(m, 1.5, paths=P, steps=K, burn_in=B, seed=5)
+    assert c.lyapunov != a.lyapunov
+    # A grid shares the draws of single evaluations: the same paths at each tau.
+    scan = jc.lyapunov_scan(m, [1.5, 1.0, 1.6], paths=P, steps=K, burn_in=B, seed=4)
+    np.testing.assert_allclose(scan.results[0].per_path, a.per_path, rtol=1e-13)
+
+
+def test_markov_memoryless_matches_iid():
+    g = jc.paper4()
+    taus = [1.5, 1.0, 1.6]
+    iid = jc.lyapunov_scan(jc.IIDModel(g, 0.7), taus, paths=P, steps=K, burn_in=B, seed=4)
+    mk = jc.lyapunov_scan(jc.MarkovModel(g, 0.3, 0.7), taus, paths=P, steps=K, burn_in=B, seed=4)
+    # The same draws (bitwise: the exact-consensus steps agree path by path at tau = 1 ...)
+    np.testing.assert_array_equal(iid.results[1].consensus_steps, mk.results[1].consensus_steps)
+    # ... and the same numbers up to the rounding of two differently compiled programs.
+    np.testing.assert_allclose(iid.lyapunov, mk.lyapunov, rtol=1e-12)
+    for a, b in zip(iid.results, mk.results):
+        np.testing.assert_allclose(a.per_path, b.per_path, rtol=1e-12)
+
+
+def test_renormalisation_period_is_a_detail_and_large_tau_does_not_overflow():
+    # Renormalisation is by powers of two (exact), so the trajectory does not depend on how
+    # often it happens: only the final logs round differently.
+    m = jc.IIDModel(jc.paper4(), 0.5)
+    taus = [0.9, 1e6, 1e7]
+    a = jc.lyapunov_scan(m, taus, paths=P, steps=K, burn_in=B, seed=6)
+    b = jc.lyapunov_scan(m, taus, paths=P, steps=K, burn_in=B, seed=6, renorm_every=1)
+    assert a.results[0].renorm_every == 8 and b.results[0].renorm_every == 1
+    for ra, rb in zip(a.results, b.results):
+        np.testing.assert_allclose(ra.per_path, rb.per_path, rtol=1e-13, atol=1e-13)
+    # At tau = 1e7 one step can grow ||d|| by ~1e7: eight steps without renormalisation would be
+    # ~1e56, far from overflow; every path stays finite.
+    for r in a.results:
+        assert np.all(np.isfinite(r.per_path))
+    assert 0 < a.lyapunov[1] < a.lyapunov[2] < math.log(1e7 * 4)  # ||W|| <= 1 + tau ||L||_F
+
+
+# ------------------------------------------------------------------------------ bad inputs
+def test_bad_inputs_have_specific_errors():
+    m = jc.IIDModel(jc.paper4(), 0.5)
+    with pytest.raises(jc.ModelError, match=r"tau \(sampling interval\) must lie in \(0, inf\)"):
+        jc.lyapunov_exponent(m, 0.0, paths=P, steps=K)
+    with pytest.raises(jc.ModelError, match=r"tau \(sampling interval\) must lie in \(0, inf\)"):
+        jc.lyapunov_scan(m, [1.0, -2.0], paths=P, steps=K)
+    with pytest.raises(jc.InputError, match=r"paths must be an integer in \[2, "):
+        jc.lyapunov_exponent(m, 1.0, paths=1, steps=K)
+    with pytest.raises(jc.InputError, match="steps must be an integer"):
+        jc.lyapunov_exponent(m, 1.0, paths=P, steps=0)
+    with pytest.raises(jc.InputError, match="burn_in must be an integer"):
+        jc.lyapunov_exponent(m, 1.0, paths=P, steps=K, burn_in=-1)
+    with pytest.raises(jc.InputError, match="consensus state"):
+        jc.lyapunov_exponent(m, 1.0, paths=P, steps=K, x0=[2.0, 2.0, 2.0, 2.0])
+    with pytest.raises(jc.InputError, match=r"x0 must have shape \(4,\)"):
+        jc.lyapunov_exponent(m, 1.0, paths=P, steps=K, x0=[1.0, 2.0])
+    with pytest.raises(jc.InputError, match="seed must be an integer"):
+        jc.lyapunov_exponent(m, 1.0, paths=P, steps=K, seed=-1)
+    with pytest.raises(jc.InputError, match="share their period"):
+        jc.lyapunov_scan(m, [jc.Schedule(1.0), jc.Schedule([1.0, 2.0])], paths=P, steps=K)
+    with pytest.raises(jc.InputError, match="model must be a jaxcons network model"):
+        jc.lyapunov_exponent(jc.paper4(), 1.0)
+    with pytest.raises(jc.ModelError, match=r"q must lie in \(0, 1\]"):
+        jc.IIDModel(jc.paper4(), 0.0)

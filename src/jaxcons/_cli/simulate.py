@@ -7,8 +7,13 @@ import os
 import sys
 
 from .._errors import InputError
-from ._common import add_model_args, add_schedule_args, model_from_args, parse_floats, \
-    schedule_from_args
+from ._common import (
+    add_model_args,
+    add_schedule_args,
+    model_from_args,
+    parse_floats,
+    schedule_from_args,
+)
 
 
 def use_all_cpu_cores() -> None:
@@ -91,8 +96,6 @@ def format_table(result, extra: dict, every: int | None = None) -> str:
 
 
 def run(args) -> int:
-    if args.json is None or args.json != "-":
-        pass
     use_all_cpu_cores()
     import jax.numpy as jnp
 

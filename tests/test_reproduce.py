@@ -136,6 +136,17 @@ def test_almost_sure_numbers(run):
     scan = jc.lyapunov_scan(model, d["scan"]["tau"], paths=ly["paths"], steps=ly["steps"],
                             burn_in=ly["burn_in"], seed=d["scan"]["seed"])
     np.testing.assert_array_equal([_num(v) for v in d["scan"]["lyapunov"]], scan.lyapunov)
+    t = d["tau_as"]
+    again = jc.tau_as(model, paths=ly["paths"], steps=ly["steps"], burn_in=ly["burn_in"],
+                      seed=t["seed"], grid=t["grid"], levels=t["levels"])
+    assert rows["as.tau_as"]["value"] == {"tau_as": again.tau_as, "lo": again.tau_as_lo,
+                                          "hi": again.tau_as_hi}
+    for c in d["classification"]:
+        cl = jc.classify(model, c["tau"], paths=ly["paths"], steps=ly["steps"],
+                         burn_in=ly["burn_in"], seed=d["classify_seed"])
+        assert rows[f"as.classify_{c['tau']:.4g}"]["ours"] == cl.summary
+        assert rows[f"as.classify_{c['tau']:.4g}"]["value"] == {
+            v.regime: v.holds for v in cl.verdicts}
     tas = rows["as.tau_as"]["value"]
     # tau_as brackets: lambda < 0 well below it and > 0 well above it, and tau_as > tau_dagger
     assert d["tau_dagger"] < tas["lo"] <= tas["tau_as"] <= tas["hi"]

@@ -46,7 +46,8 @@ def compute(size, log=None) -> dict:
     if log:
         log("  tau_as: root of lambda(tau) with its interval")
     tas = api.tau_as(model, paths=size.lyap_paths, steps=size.lyap_steps,
-                     burn_in=size.lyap_burn_in, seed=size.seed + 31, grid=7, levels=1)
+                     burn_in=size.lyap_burn_in, seed=size.seed + 31, grid=len(taus), levels=1)
+    tas.update(seed=size.seed + 31, grid=len(taus), levels=1)
     tau_band = 0.5 * (td["value"] + tas["tau_as"])
     keep = min(HIST_MAX, size.band_paths)
     if log:
@@ -59,14 +60,14 @@ def compute(size, log=None) -> dict:
     band.update(api.exact_d2(model, tau_band, X0, size.band_steps))
     band["kept_X"] = api.kept_X(res)
     band["median_X2"] = np.median(band["kept_X"] ** 2, axis=1)
-    band["lyapunov"] = api.lyapunov_scan(
-        model, [tau_band], paths=size.lyap_paths, steps=size.lyap_steps,
-        burn_in=size.lyap_burn_in, seed=size.seed + 33)
     ctaus = sorted({*CLASSIFY_TAUS, tau_band})
     if log:
         log(f"  classify at tau = {', '.join(f'{t:.4g}' for t in ctaus)}")
     table = [api.classify(model, t, paths=size.lyap_paths, steps=size.lyap_steps,
                           burn_in=size.lyap_burn_in, seed=size.seed + 34) for t in ctaus]
+    at_band = next(c for c in table if c["tau"] == tau_band)
+    band["lyapunov"] = {"lyapunov": [at_band["numbers"]["lyapunov"]],
+                        "se": [at_band["numbers"]["se"]]}
     return {
         "graph": "paper4",
         "q": Q,
@@ -77,6 +78,7 @@ def compute(size, log=None) -> dict:
         "tau_as": tas,
         "band": band,
         "classification": table,
+        "classify_seed": size.seed + 34,
         "lyap": {"paths": size.lyap_paths, "steps": size.lyap_steps,
                  "burn_in": size.lyap_burn_in},
         "band_paths": size.band_paths,
@@ -110,7 +112,7 @@ def rows(d) -> list[Row]:
             {"tau_as": tas["tau_as"], "lo": tas["lo"], "hi": tas["hi"]}),
         Row("as.band_lambda", f"a.s.: lambda at tau = {band['tau']:.4f} (in the band)", "—",
             f"{fmt(lam_band, 4)} ± {fmt(se_band, 2)} (< 0: a.s. consensus)",
-            "jaxcons.lyapunov_scan", {"lyapunov": lam_band, "se": se_band}),
+            "jaxcons.classify (its Lyapunov estimate)", {"lyapunov": lam_band, "se": se_band}),
         Row("as.band_rho", f"a.s.: rho at tau = {band['tau']:.4f} (in the band)", "—",
             f"{fmt(band['rho'], 6)} (> 1: E[X²] diverges)", "jaxcons.spectral_radius",
             band["rho"]),

@@ -114,8 +114,8 @@ def tau_as(model, *, paths: int, steps: int, burn_in: int, seed: int, grid: int,
 
 
 def classify(model, tau, *, paths: int, steps: int, burn_in: int, seed: int) -> dict:
-    """The regime table at `tau`: dict `tau`, `summary`, `consistent`, `verdicts` (each row of
-    `jc.classify`: `regime`, `holds`, `status`, `how`)."""
+    """The regime table at `tau`: dict `tau`, `summary`, `consistent`, `numbers` (rho, lambda,
+    se, ...), `verdicts` (each row of `jc.classify`: `regime`, `holds`, `status`, `how`)."""
     fn = _require("classify", "issue 4: regime classification")
     r = fn(model, float(tau), paths=paths, steps=steps, burn_in=burn_in, seed=seed)
     return _classification_dict(r, float(tau))
@@ -126,6 +126,7 @@ def _classification_dict(r, tau: float) -> dict:
         "tau": float(r.tau),
         "summary": str(r.summary),
         "consistent": bool(r.consistent),
+        "numbers": dict(r.numbers),
         "verdicts": [{"regime": v.regime, "holds": v.holds, "status": v.status, "how": v.how}
                      for v in r.verdicts],
     }

@@ -1,4 +1,4 @@
-"""tau_as: the root of the Lyapunov exponent, against a closed form and independent re-evaluation."""
+"""tau_as, the root of the Lyapunov exponent: a closed form and an independent re-evaluation."""
 
 from __future__ import annotations
 

@@ -78,7 +78,7 @@ def test_tau_sharp_n2_matches_scan(g):
     grid = np.arange(0, 4.0, 1e-3)
     per = jc.tau_sharp_subgraphs(g)
     Ls = np.einsum("me,eab->mab", subgraphs(g.num_edges), edge_laplacians_np(g))
-    for L, t in zip(Ls, per):
+    for L, t in zip(Ls, per, strict=True):
         assert math.isfinite(t)
         assert abs(scan_threshold(L, grid) - t) <= 1e-3 + 1e-12
     b = jc.tau_sharp(g)
@@ -94,7 +94,7 @@ def test_tau_sharp_per_subgraph_matches_scan_and_is_inf_for_n3(name):
     per = jc.tau_sharp_subgraphs(g)
     pats = subgraphs(g.num_edges)
     Ls = np.einsum("me,eab->mab", pats, edge_laplacians_np(g))
-    for L, t in zip(Ls, per):
+    for L, t in zip(Ls, per, strict=True):
         s = scan_threshold(L, grid)
         if math.isfinite(t):
             assert abs(s - t) <= 2e-3 + 1e-12, (t, s)

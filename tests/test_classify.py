@@ -45,11 +45,9 @@ def test_paper4_regimes_across_tau():
         assert holds(c, jc.REGIMES[4]) is False
         assert "tau_sharp = inf" in c[jc.REGIMES[4]].how
         assert c.consistent
-        lam, se = c.numbers["lyapunov"], c.numbers["se"]
-        if math.isinf(lam):
-            assert holds(c, jc.REGIMES[3]) is True and holds(c, jc.REGIMES[5]) is False
-        elif lam + c.numbers["ci"][1] - lam < 0:
-            assert holds(c, jc.REGIMES[3]) is True
+        lo, hi = c.numbers["ci"]
+        assert holds(c, jc.REGIMES[3]) == (True if hi < 0 else False if lo > 0 else None)
+        assert holds(c, jc.REGIMES[5]) == (True if lo > 0 else False if hi < 0 else None)
     # The regime between tau_dagger = 1.069 and tau_as ~ 1.3: mean-square divergence while almost
     # every path converges.
     c = jc.classify(m, 1.2, paths=P, steps=K, burn_in=B)

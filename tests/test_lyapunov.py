@@ -84,7 +84,7 @@ def test_deterministic_graph_gives_log_radius(name):
     L = edge_laplacians_np(g).sum(axis=0)
     n = g.n
     J = np.eye(n) - 1.0 / n
-    for tau, lam, res in zip(taus, scan.lyapunov, scan.results):
+    for tau, lam, res in zip(taus, scan.lyapunov, scan.results, strict=True):
         A = J @ (np.eye(n) - tau * L)
         vals, vecs = np.linalg.eig(A)
         keep = np.abs(vecs.sum(axis=0)) < 1e-8 * np.abs(vecs).sum(axis=0)  # 1-perp eigvectors
@@ -103,7 +103,7 @@ def test_jensen_two_lambda_below_log_rho(name, q):
     g = jc.paper4() if name == "paper4" else jc.cycle(4)
     taus = np.array([0.3, 0.9, 1.6])
     scan = jc.lyapunov_scan(jc.IIDModel(g, q), taus, paths=P, steps=K, burn_in=B, seed=2)
-    for tau, lam, se in zip(taus, scan.lyapunov, scan.se):
+    for tau, lam, se in zip(taus, scan.lyapunov, scan.se, strict=True):
         logrho = math.log(ms_radius_brute(g, q, tau))
         assert 2 * lam <= logrho + 3 * (2 * se), (tau, 2 * lam, logrho)
 
@@ -149,7 +149,7 @@ def test_markov_memoryless_matches_iid():
     np.testing.assert_array_equal(iid.results[1].consensus_steps, mk.results[1].consensus_steps)
     # ... and the same numbers up to the rounding of two differently compiled programs.
     np.testing.assert_allclose(iid.lyapunov, mk.lyapunov, rtol=1e-12)
-    for a, b in zip(iid.results, mk.results):
+    for a, b in zip(iid.results, mk.results, strict=True):
         np.testing.assert_allclose(a.per_path, b.per_path, rtol=1e-12)
 
 
@@ -161,7 +161,7 @@ def test_renormalisation_period_is_a_detail_and_large_tau_does_not_overflow():
     a = jc.lyapunov_scan(m, taus, paths=P, steps=K, burn_in=B, seed=6)
     b = jc.lyapunov_scan(m, taus, paths=P, steps=K, burn_in=B, seed=6, renorm_every=1)
     assert a.results[0].renorm_every == 8 and b.results[0].renorm_every == 1
-    for ra, rb in zip(a.results, b.results):
+    for ra, rb in zip(a.results, b.results, strict=True):
         np.testing.assert_allclose(ra.per_path, rb.per_path, rtol=1e-13, atol=1e-13)
     # At tau = 1e7 one step can grow ||d|| by ~1e7: eight steps without renormalisation would be
     # ~1e56, far from overflow; every path stays finite.

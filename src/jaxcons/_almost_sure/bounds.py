@@ -84,7 +84,9 @@ def _graph_of(obj, what: str) -> Graph:
         return obj
     if isinstance(obj, AbstractNetworkModel):
         return obj.graph
-    raise InputError(f"{what}: expected a jaxcons.Graph or a network model, got {type(obj).__name__}")
+    raise InputError(
+        f"{what}: expected a jaxcons.Graph or a network model, got {type(obj).__name__}"
+    )
 
 
 def _model_of(obj, what: str) -> AbstractNetworkModel:
@@ -573,7 +575,8 @@ class AsBounds(eqx.Module):
     def to_dict(self) -> dict:
         out: dict[str, Any] = {}
         details: dict[str, Any] = {}
-        for name in ("tau_lemma1", "tau_indegree", "tau_sharp", "tau_flat", "tau_natural", "q_star"):
+        names = ("tau_lemma1", "tau_indegree", "tau_sharp", "tau_flat", "tau_natural", "q_star")
+        for name in names:
             b = getattr(self, name)
             out[name] = None if b is None else b.value
             details[name] = b.to_dict() if b is not None else {"not_applicable": self.notes[name]}

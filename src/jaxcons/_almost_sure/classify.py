@@ -2,14 +2,16 @@
 
 Six statements, each with a verdict and the numbers behind it:
 
-| regime | criterion |
-| --- | --- |
-| mean-square consensus | `rho(T_tau) < 1` (MATH.md: iff `tau < tau_dagger`, strictly), or `tau < 1/max indeg` |
-| mean-square divergence | `rho(T_tau) > 1` |
-| a.s. consensus (certified, tau <= tau_dagger) | `rho(T_tau) < 1` (Theorems 3(i)/6(i): the proof needs `rho < 1`), or Lemma 1's `tau < 1/max indeg` |
-| a.s. consensus (Lyapunov estimate) | the interval `lambda +- z se` lies below 0, or `lambda = -inf` |
-| a.s. divergence (certified, tau > tau_natural) | `tau > tau_natural` (Theorem 5; Theorem 7 for Markov on complete graphs) |
-| a.s. divergence (Lyapunov estimate) | the interval `lambda +- z se` lies above 0 |
+- **mean-square consensus**: `rho(T_tau) < 1` (MATH.md: iff `tau < tau_dagger`, strictly), or
+  `tau < 1/max indeg` (Lemma 1) where `rho` is unavailable.
+- **mean-square divergence**: `rho(T_tau) > 1`.
+- **a.s. consensus (certified, tau <= tau_dagger)**: `rho(T_tau) < 1` (Theorems 3(i)/6(i) of the
+  LaTeX numbering; their proof needs `rho < 1`), or Lemma 1's `tau < 1/max indeg`.
+- **a.s. consensus (Lyapunov estimate)**: the interval `lambda +- z se` lies below 0, or
+  `lambda = -inf` (exact finite-time consensus).
+- **a.s. divergence (certified, tau > tau_natural)**: `tau > tau_natural` (Theorem 5; Theorem 7
+  for the Markov model on complete graphs).
+- **a.s. divergence (Lyapunov estimate)**: the interval `lambda +- z se` lies above 0.
 
 A verdict is `True` (holds), `False` (does not hold / no certificate applies) or `None`
 (inconclusive: the interval contains 0; not applicable; or not computed).

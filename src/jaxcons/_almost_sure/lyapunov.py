@@ -302,7 +302,9 @@ def _as_schedules(taus) -> list[Schedule]:
     try:
         items = list(taus)
     except TypeError:
-        raise InputError(f"tau must be a positive number, a Schedule, or a list of them, got {taus!r}") from None
+        raise InputError(
+            f"tau must be a positive number, a Schedule, or a list of them, got {taus!r}"
+        ) from None
     if not items:
         raise InputError("tau: the list of sampling intervals must not be empty")
     scheds = []
@@ -385,7 +387,7 @@ def _estimate(
     if chunk_size is None:
         nchunks = -(-paths // CHUNK_MAX)
         chunk_size = -(-paths // nchunks)
-    per_dev = -(-(-(-chunk_size // nd)) // tile) * tile
+    per_dev = math.ceil(math.ceil(chunk_size / nd) / tile) * tile
     chunk = per_dev * nd
 
     cfg = (("total", total), ("burn_in", burn_in), ("r", r), ("init", init), ("dtype", dt))

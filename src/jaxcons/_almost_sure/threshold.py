@@ -246,7 +246,8 @@ def tau_as(
 
     checks, note = [], ""
     if jensen:
-        for t_, l_, s_ in zip(last.taus.tolist(), last.lyapunov.tolist(), last.se.tolist()):
+        pts = zip(last.taus.tolist(), last.lyapunov.tolist(), last.se.tolist(), strict=True)
+        for t_, l_, s_ in pts:
             rho, why = spectral_radius_or_none(model, t_)
             if rho is None:
                 note = why

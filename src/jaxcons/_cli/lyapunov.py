@@ -110,7 +110,8 @@ def run(args) -> int:
         out = {"model": model.describe(), **res.to_dict()}
         if not quiet:
             print(f"{'tau':>10}  {'lambda':>12}  {'se':>10}  {'frac exact':>10}")
-            for t, lam, se, fr in zip(res.taus, res.lyapunov, res.se, res.frac_exact_consensus):
+            rows = zip(res.taus, res.lyapunov, res.se, res.frac_exact_consensus, strict=True)
+            for t, lam, se, fr in rows:
                 print(f"{t:10.5g}  {lam:12.6g}  {se:10.3g}  {fr:10.3g}")
     else:
         res = lyapunov_exponent(model, schedule_from_args(args), **kw)

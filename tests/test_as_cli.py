@@ -1,0 +1,100 @@
+"""`jaxcons lyapunov`, `jaxcons bounds`, `jaxcons classify`: JSON keys, numbers, one-line errors."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+import jaxcons as jc
+from jaxcons._cli import main
+
+SMALL = ["--paths", "256", "--steps", "400", "--burn-in", "400"]  # as in the library tests
+
+
+def run_json(capsys, argv):
+    assert main(argv + ["--json", "-"]) == 0
+    out = capsys.readouterr().out
+    return json.loads(out)
+
+
+def as_float(v):
+    return float(v) if isinstance(v, str) else v  # "inf" / "-inf" from write_json
+
+
+def test_lyapunov_single_scan_and_threshold(capsys):
+    d = run_json(capsys, ["lyapunov", "--graph", "paper4", "--model", "iid", "--q", "0.5",
+                          "--tau", "1.5", *SMALL])
+    api = jc.lyapunov_exponent(jc.IIDModel(jc.paper4(), 0.5), 1.5, paths=256, steps=400,
+                               burn_in=400)
+    assert d["lyapunov"] == pytest.approx(api.lyapunov, rel=1e-12)
+    assert d["se"] == pytest.approx(api.se, rel=1e-12)
+    assert d["frac_exact_consensus"] == 0.0
+    d = run_json(capsys, ["lyapunov", "--tau", "1.0", *SMALL])
+    assert as_float(d["lyapunov"]) == -math.inf and d["frac_exact_consensus"] == 1.0
+    d = run_json(capsys, ["lyapunov", "--scan", "1.0:2.0:3", *SMALL])
+    assert d["tau"] == [1.0, 1.5, 2.0] and len(d["lyapunov"]) == 3 and len(d["se"]) == 3
+    assert as_float(d["lyapunov"][0]) == -math.inf and d["lyapunov"][1] < d["lyapunov"][2]
+    d = run_json(capsys, ["lyapunov", "--find-threshold", "--range", "1.1:1.9", "--grid", "3",
+                          *SMALL])
+    assert d["tau_as_lo"] < d["tau_as"] < d["tau_as_hi"]
+    assert 1.1 < d["tau_as"] < 1.9
+    # The text output names the numbers.
+    assert main(["lyapunov", "--tau", "1.5", *SMALL]) == 0
+    assert "lambda =" in capsys.readouterr().out
+
+
+def test_bounds_json(capsys):
+    d = run_json(capsys, ["bounds", "--graph", "paper4", "--model", "iid", "--q", "0.5"])
+    assert d["tau_lemma1"] == pytest.approx(1 / 3)
+    assert d["tau_indegree"] == 0.5
+    assert as_float(d["tau_sharp"]) == math.inf and as_float(d["tau_natural"]) == math.inf
+    assert d["tau_flat"] == 1 + 3 * 8**7
+    d = run_json(capsys, ["bounds", "--graph", "complete:2", "--model", "markov", "--p", "0.6",
+                          "--q", "0.9"])
+    assert d["tau_sharp"] == 2.0
+    assert d["tau_natural"] == pytest.approx(max(2.0, 1 + 4**1.5), rel=1e-6)
+    assert main(["bounds", "--graph", "paper4"]) == 0
+    assert "tau_natural" in capsys.readouterr().out
+
+
+def test_classify_table_and_json(capsys):
+    assert main(["classify", "--graph", "paper4", "--q", "0.5", "--tau", "1.2", *SMALL]) == 0
+    out = capsys.readouterr().out
+    for regime in jc.REGIMES:
+        assert regime in out
+    d = run_json(capsys, ["classify", "--tau", "1.2", *SMALL])
+    assert d["regimes"]["mean-square divergence"] is True
+    assert d["regimes"]["a.s. consensus (Lyapunov estimate)"] is True
+
+
+@pytest.mark.parametrize(
+    "argv,msg",
+    [
+        (["lyapunov", "--tau", "-1"], "tau (sampling interval) must lie in (0, inf)"),
+        (["lyapunov", "--q", "1.5"], "q must lie in (0, 1]"),
+        (["lyapunov", "--scan", "1:2"], "--scan must be LO:HI:N"),
+        (["lyapunov", "--range", "1:2"], "--range is only for --find-threshold"),
+        (["lyapunov", "--paths", "1"], "paths must be an integer in [2,"),
+        (["bounds", "--graph", "cycle:3", "--model", "markov", "--p", "0.5", "--q", "0.5",
+          "--method", "enumerate"], None),
+        (["classify", "--tau", "0"], "must lie in (0, inf)"),
+    ],
+)
+def test_cli_errors_are_one_line(capsys, argv, msg):
+    rc = main(argv)
+    err = capsys.readouterr().err
+    if msg is None:  # valid input: tau_natural not applicable is reported, not an error
+        assert rc == 0
+        return
+    assert rc == 2
+    assert msg in err and len(err.strip().splitlines()) == 1
+
+
+def test_bounds_without_spanning_tree(tmp_path, capsys):
+    f = tmp_path / "two_pieces.csv"
+    f.write_text("src,dst\n0,1\n2,3\n")
+    assert main(["bounds", "--graph", str(f)]) == 2
+    err = capsys.readouterr().err
+    assert "directed spanning tree" in err and "[2, 3]" in err

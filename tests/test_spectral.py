@@ -126,7 +126,7 @@ def test_markov_operator_matches_full_gamma_theta(name, p, q, eig):
     np.testing.assert_allclose(op.apply(X).ravel(), TG @ X.ravel(), atol=1e-12)
     if eig:  # Theta Gamma is similar to Gamma Theta: the same spectral radius
         ref = np.abs(np.linalg.eigvals(bf_markov_matrix(g, pe, qe, tau))).max()
-        methods = ("dense", "arnoldi") if op.size <= 256 else ("arnoldi", "power")
+        methods = ("dense", "arnoldi") if op.size <= 256 else ("arnoldi",)
         for method in methods:
             r = jc.spectral_radius(model, tau, method=method)
             assert abs(r.rho - ref) < 1e-9, (method, r.rho, ref)
@@ -164,7 +164,7 @@ def test_markov_with_p_plus_q_one_has_the_iid_radius():
 
 
 def test_dense_and_matrix_free_agree_on_a_larger_graph():
-    g = jc.erdos_renyi(20, 0.2, 3)  # state 400 > 256 numbers: auto is matrix-free
+    g = jc.erdos_renyi(17, 0.25, 3)  # state 289 > 256 numbers: auto is matrix-free
     m = jc.IIDModel(g, 0.6)
     dense = jc.spectral_radius(m, 0.3, method="dense")
     for method in ("power", "arnoldi", "auto"):

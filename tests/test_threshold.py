@@ -68,14 +68,16 @@ def test_markov_memoryless_gives_the_iid_threshold():
     assert abs(a - b) < 1e-9
 
 
-def test_cycle_matrix_free_geneig_against_dense_bisection():
-    # N = 20: the state has 400 numbers, so the root finder uses Arnoldi, not the dense matrix
+def test_cycle_matrix_free_geneig_against_brent_and_dense_rho():
+    # N = 20: the state has 400 numbers, so both methods run matrix-free (Arnoldi)
     m = jc.IIDModel(jc.cycle(20), 0.6)
     ge = jc.tau_dagger(m)
-    bi = jc.tau_dagger(m, method="brent", tol=1e-12, radius_method="dense", scan=0)
-    ar = jc.tau_dagger(m, method="brent", tol=1e-12, radius_method="arnoldi", scan=0)
+    ar = jc.tau_dagger(m, method="brent", tol=1e-12, scan=0)
     assert ge.radius_method == "arnoldi" and ar.radius_method == "arnoldi"
-    assert abs(ge.tau - bi.tau) < 1e-9 and abs(ar.tau - bi.tau) < 1e-9
+    assert abs(ge.tau - ar.tau) < 1e-9
+    lo = jc.spectral_radius(m, ge.tau * (1 - 1e-7), method="dense").rho
+    hi = jc.spectral_radius(m, ge.tau * (1 + 1e-7), method="dense").rho
+    assert lo < 1 < hi
 
 
 def test_spanning_tree_required_and_bad_options():

@@ -15,7 +15,10 @@ float64 to be enabled and raises `Float64RequiredError` otherwise.
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
+import jax
 import numpy as np
 import scipy.linalg as sla
 
@@ -24,7 +27,8 @@ from .._validate import check_range
 from .operators import host_params, make_core, params_from_arrays
 
 METHODS = ("auto", "dense", "power", "arnoldi")
-DENSE_MAX = 256  # state size (numbers) up to which "auto" uses the dense matrix
+DENSE_MAX = 256  # i.i.d. state size (numbers) up to which "auto" uses the dense matrix
+DENSE_MAX_MARKOV = 64  # the same for the Markov state
 ARNOLDI_NCV = 20
 # working copies of the state that a solve may hold (Arnoldi basis + temporaries)
 SOLVER_COPIES = ARNOLDI_NCV + 8
@@ -153,6 +157,7 @@ def solve_radius(
     x0 = start if v0 is None else v0
     if method == "auto":
         method = "dense" if (dense_fn is not None and size <= dense_max) else "power+arnoldi"
+
     if method == "dense":
         if dense_fn is None:
             raise InputError("method='dense' is not available for this operator")
@@ -186,7 +191,9 @@ def _dense_fn(core, tau, adjoint=False):
 
 def _core_radius(core, tau, *, adjoint=False, **kw) -> SpectralRadius:
     apply = (lambda x: core.adjoint(x, tau)) if adjoint else (lambda x: core.apply(x, tau))
-    return solve_radius(apply, core.state_shape, core.start(), dense_fn=_dense_fn(core, tau, adjoint), **kw)
+    dense_max = DENSE_MAX if core.kind == "iid" else DENSE_MAX_MARKOV
+    return solve_radius(apply, core.state_shape, core.start(), dense_fn=_dense_fn(core, tau, adjoint),
+                        dense_max=dense_max, **kw)
 
 
 def check_memory(core, max_bytes, what):
@@ -296,20 +303,32 @@ def spectral_radius_value(model, tau, *, method: str = "auto", tol: float = 1e-1
     >>> bool(g < 0)
     True
     """
-    import jax
-    import jax.numpy as jnp
-
     from .errors import require_x64
 
     require_x64("spectral_radius_value")
     if method not in METHODS:
         raise InputError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     kind, n, edges, w, q, p = model_arrays(model)
-    shape = state_shape(kind, n, edges)
     if kind == "markov":
         from .operators import check_markov_memory
 
         check_markov_memory(len(edges), n, SOLVER_COPIES, None, "spectral_radius_value")
+    import jax.numpy as jnp
+
+    tau = jnp.asarray(tau, jnp.float64)
+    return _rho_jit(w, q, p, tau, kind=kind, n=n, edges=edges, method=method, tol=float(tol))
+
+
+@functools.partial(jax.jit, static_argnames=("kind", "n", "edges", "method", "tol"))
+def _rho_jit(w, q, p, tau, *, kind, n, edges, method, tol):
+    return _rho_fn(kind, n, edges, method, tol)(w, q, p, tau)
+
+
+@functools.lru_cache(maxsize=64)
+def _rho_fn(kind, n, edges, method, tol):
+    import jax.numpy as jnp
+
+    shape = state_shape(kind, n, edges)
     T = jax_operator(kind, n, edges)
     f64 = jnp.float64
     sds = jax.ShapeDtypeStruct
@@ -337,4 +356,4 @@ def spectral_radius_value(model, tau, *, method: str = "auto", tol: float = 1e-1
         _, dg = jax.jvp(lambda *a: jnp.vdot(U, T(*a, V)), primals, tangents)
         return rho, dg / jnp.vdot(U, V)
 
-    return f(w, q, p, jnp.asarray(tau, f64))
+    return f

@@ -26,14 +26,18 @@ parameters). `tau_dagger_value`, the differentiable JAX entry point, needs float
 
 from __future__ import annotations
 
+import functools
 import time
 
 import equinox as eqx
+import jax
 import numpy as np
 
 from .._errors import InputError, ModelError
 from .operators import GenEigIID, host_params, make_core
 from .radius import (
+    DENSE_MAX,
+    DENSE_MAX_MARKOV,
     SOLVER_COPIES,
     _core_radius,
     check_memory,
@@ -219,7 +223,7 @@ def _host_threshold(core, *, method, tol, bracket, scan, radius_method, radius_t
     rm = radius_method
     if rm == "auto":
         size = int(np.prod(core.state_shape))
-        rm = "dense" if size <= 256 else "arnoldi"
+        rm = "dense" if size <= (DENSE_MAX if core.kind == "iid" else DENSE_MAX_MARKOV) else "arnoldi"
     f = _RhoFunction(core, rm, radius_tol)
     if bracket is None:
         lo, hi = _auto_bracket(f, _start_tau(core))
@@ -349,9 +353,6 @@ def tau_dagger_value(model, *, method: str = "auto", tol: float = 1e-12):
     >>> bool(d < 0)  # more reliable links lower the threshold
     True
     """
-    import jax
-    import jax.numpy as jnp
-
     from .errors import require_x64
 
     require_x64("tau_dagger_value")
@@ -362,6 +363,19 @@ def tau_dagger_value(model, *, method: str = "auto", tol: float = 1e-12):
         from .operators import check_markov_memory
 
         check_markov_memory(len(edges), n, SOLVER_COPIES, None, "tau_dagger_value")
+    return _tau_dagger_jit(w, q, p, kind=kind, n=n, edges=edges, method=method, tol=float(tol))
+
+
+@functools.partial(jax.jit, static_argnames=("kind", "n", "edges", "method", "tol"))
+def _tau_dagger_jit(w, q, p, *, kind, n, edges, method, tol):
+    return _tau_dagger_fn(kind, n, edges, method, tol)(w, q, p)
+
+
+@functools.lru_cache(maxsize=64)
+def _tau_dagger_fn(kind, n, edges, method, tol):
+    """The `custom_jvp` threshold function for one structure (cached: no retracing)."""
+    import jax.numpy as jnp
+
     shape = state_shape(kind, n, edges)
     T = jax_operator(kind, n, edges)
     f64 = jnp.float64
@@ -399,4 +413,4 @@ def tau_dagger_value(model, *, method: str = "auto", tol: float = 1e-12):
         _, d_tau = jax.jvp(lambda s: g(w0, q0, p0, s), (t,), (jnp.ones_like(t),))
         return tau, -d_theta / d_tau
 
-    return f(w, q, p)
+    return f

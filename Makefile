@@ -13,7 +13,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/jaxcons demo --out demo-output
+	$(BIN)/jaxcons reproduce --out demo-output
 
 test: $(STAMP)
 	$(BIN)/python -m pytest -q

@@ -9,6 +9,8 @@ would still fail.
 
 from __future__ import annotations
 
+import contextlib
+import io
 import json
 import math
 import pathlib
@@ -23,16 +25,20 @@ from jaxcons._reproduce.report import _cell as cell
 from jaxcons._reproduce.report import fmt
 
 PNG_MAGIC = b"\x89PNG\r\n\x1a\n"
+PRINTED: dict[str, str] = {}  # what the module's one `jaxcons reproduce` run printed
 
 
 @pytest.fixture(scope="module")
 def run(tmp_path_factory):
     out = tmp_path_factory.mktemp("repro")
-    rc = main(["reproduce", "--out", str(out), "--size", "tiny", "--quiet"])
+    buf = io.StringIO()
+    with contextlib.redirect_stdout(buf):
+        rc = main(["reproduce", "--out", str(out), "--size", "tiny", "--quiet"])
     assert rc == 0
     report = json.loads((out / "report.json").read_text())
     rows = {r["key"]: r for r in report["rows"]}
     data = {m.NAME: json.loads((out / f"{m.NAME}.json").read_text()) for m in EXPERIMENTS}
+    PRINTED["stdout"] = buf.getvalue()
     return out, report, rows, data
 
 
@@ -61,14 +67,15 @@ def test_every_figure_and_the_report_exist(run):
     assert not [p.name for p in pathlib.Path(out).iterdir() if p.name.startswith(".tmp-")]
 
 
-def test_printed_table(run, capsys, tmp_path):
-    # The table is printed; a second, restricted run prints only its own rows.
-    rc = main(["reproduce", "--out", str(tmp_path), "--size", "tiny", "--quiet",
-               "--only", "design"])
-    assert rc == 0
-    text = capsys.readouterr().out
-    assert "Design: tau_dagger with uniform" in text and "Sec. 6.1: " not in text
-    assert (tmp_path / "report.md").exists()
+def test_printed_table(run):
+    # The command prints the table: every row's quantity (cut to the column) and printed value.
+    out, _, rows, _ = run
+    text = PRINTED["stdout"]
+    for r in rows.values():
+        line = [ln for ln in text.splitlines() if ln.startswith(r["quantity"][:72])]
+        assert line and line[0].rstrip().endswith(r["ours"]), r["key"]
+    assert f"report: {out}/report.md" in text
+
 
 
 def test_section61_numbers(run):
@@ -107,7 +114,7 @@ def test_cycle_numbers(run):
     _, _, rows, data = run
     d = data["cycles_iid"]
     ns = d["curve"]["N"]
-    for n, val in zip(ns, d["curve"]["tau_dagger"]):
+    for n, val in zip(ns, d["curve"]["tau_dagger"], strict=True):
         assert val == jc.tau_dagger(jc.IIDModel(jc.cycle(n), 0.6)).tau
     assert rows["c_iid.tau_dagger_N3"]["value"] == d["curve"]["tau_dagger"][0]
     assert abs(rows["c_iid.tau_dagger_N3"]["value"] - 15 / 13) < 1e-8  # MATH.md
@@ -116,7 +123,7 @@ def test_cycle_numbers(run):
     assert rows["c_iid.n3_rho_1.1"]["value"] < 1 < rows["c_iid.n3_rho_1.2"]["value"]
 
     m = data["cycles_markov"]
-    for n, val in zip(m["curve"]["N"], m["curve"]["tau_dagger"]):
+    for n, val in zip(m["curve"]["N"], m["curve"]["tau_dagger"], strict=True):
         assert val == jc.tau_dagger(jc.MarkovModel(jc.cycle(n), 0.6, 0.9)).tau
     assert abs(rows["c_mk.tau_dagger_N3"]["value"] - 1.0531) < 1e-4  # MATH.md
     assert rows["c_mk.n3_rho_1.0"]["value"] < 1 < rows["c_mk.n3_rho_1.1"]["value"]

@@ -54,7 +54,7 @@ def compute(size, log=None) -> dict:
         log(f"  simulate in the band, tau = {tau_band:.4f}: {size.band_paths} paths x "
             f"{size.band_steps} steps")
     res = api.simulate(model, tau_band, X0, paths=size.band_paths, steps=size.band_steps,
-                       seed=size.seed + 32, keep_paths=keep)
+                       seed=size.seed + 32, keep_paths=keep, float64=True)
     band = {"tau": tau_band, "seed": size.seed + 32, "rho": api.rho(model, tau_band),
             **api.mc_series(res)}
     band.update(api.exact_d2(model, tau_band, X0, size.band_steps))
@@ -143,7 +143,8 @@ def caption(d) -> str:
         f"[{tas['lo']:.4f}, {tas['hi']:.4f}] (95%), Lemma 1's 1/(N-1) and the in-degree bound "
         "are marked; Theorem 5's tau_natural is infinite (vacuous). In the shaded band "
         "tau_dagger < tau < tau_as, E[X²] diverges while almost every path converges. (b) The "
-        f"histogram of log10 X(k) over {d['band']['kept_X'].shape[1]} paths at tau = "
+        f"histogram of log10 X(k) over {d['band']['kept_X'].shape[1]} paths (float64 states, so "
+        "that X(k) does not round to 0 at the consensus value's float32 resolution) at tau = "
         f"{d['band']['tau']:.4f} in the band, at three steps: the bulk moves down at rate "
         "lambda. (c) At the same tau: the exact E[X²] bracket grows like rho^k while the median "
         "path and the Monte Carlo mean (carried by rare paths) tell another story. (d) The "

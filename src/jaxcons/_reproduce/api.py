@@ -33,11 +33,14 @@ def finite_or_none(x):
 
 
 # ---------------------------------------------------------------------------- Monte Carlo
-def simulate(model, tau, x0, *, paths: int, steps: int, seed: int, keep_paths: int = 0):
-    """`jc.simulate` without a progress bar; returns the `SimulationResult`."""
+def simulate(model, tau, x0, *, paths: int, steps: int, seed: int, keep_paths: int = 0,
+             float64: bool = False):
+    """`jc.simulate` without a progress bar (float32 states unless `float64`)."""
+    import jax.numpy as jnp
+
     fn = _require("simulate", "issue 2: Monte Carlo")
     return fn(model, tau, x0, paths=paths, steps=steps, seed=seed, keep_paths=keep_paths,
-              progress=False)
+              progress=False, dtype=jnp.float64 if float64 else jnp.float32)
 
 
 def mc_series(res) -> dict:

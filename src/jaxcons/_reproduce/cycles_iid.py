@@ -1,4 +1,4 @@
-"""Figure 5: tau_dagger against N for directed cycles, i.i.d. q = 0.6; the N = 3 runs at 1.1, 1.2."""
+"""Figure 5: tau_dagger against N, directed cycles, i.i.d. q = 0.6; the N = 3 runs at 1.1, 1.2."""
 
 from __future__ import annotations
 

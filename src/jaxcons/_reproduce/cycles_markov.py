@@ -10,7 +10,6 @@ import numpy as np
 
 import jaxcons as jc
 
-from . import api
 from .cycles_iid import n3_rows, n3_runs, threshold_curve, x0_for
 from .report import Row, fmt
 

@@ -62,7 +62,7 @@ def figure2(d: dict, path) -> None:
     runs = d["runs"]
     fig = _new_figure(7.5, 3.0 * len(runs))
     axes = fig.subplots(len(runs), 1, sharex=True, squeeze=False)[:, 0]
-    for ax, run, color in zip(axes, runs, ("tab:blue", "tab:red")):
+    for ax, run, color in zip(axes, runs, ("tab:blue", "tab:red"), strict=False):
         kept = run.get("kept_X2")
         if kept is not None and np.size(kept):
             kept = np.asarray(kept)
@@ -100,7 +100,7 @@ def figure_cycles(d: dict, path, *, title: str, compare=None, compare_label: str
         ax.plot(compare["N"], compare["tau_dagger"], "s--", color="0.55", ms=3.5, lw=1.0,
                 label=f"τ† ({compare_label})")
     markers = (("s", "tab:red"), ("o", "tab:blue"))
-    for run, (m, col) in zip(d["runs"], markers):
+    for run, (m, col) in zip(d["runs"], markers, strict=False):
         verdict = "converges" if run["rho"] < 1 else "diverges"
         ax.plot([ns[0]], [run["tau"]], m, ms=10, mfc="none", mec=col, mew=2,
                 label=f"N = 3, τ = {run['tau']}: ρ = {run['rho']:.3f}, {verdict}")
@@ -120,7 +120,7 @@ def figure_cycles(d: dict, path, *, title: str, compare=None, compare_label: str
     ax.grid(True, which="both", alpha=0.3)
     ax.legend(fontsize=8)
     ax.set_title(title, fontsize=10)
-    for run, (_m, col) in zip(d["runs"], markers):
+    for run, (_m, col) in zip(d["runs"], markers, strict=False):
         _mc_with_band(ax2, run, col, f"τ = {run['tau']}: Monte Carlo ± 2 s.e.")
         k = np.asarray(run["k"])
         ax2.plot(k, _pos(run["exact_X2_lo"]), color=col, lw=0.8, ls="--")
@@ -185,7 +185,7 @@ def figure_almost_sure(d: dict, path) -> None:
     logs = [np.log10(X[k][X[k] > 0]) for k in steps]
     allv = np.concatenate([v for v in logs if v.size] or [np.zeros(1)])
     bins = np.linspace(np.min(allv), np.max(allv), 40) if np.ptp(allv) > 0 else 10
-    for k, v, col in zip(steps, logs, ("tab:green", "tab:orange", "tab:red")):
+    for k, v, col in zip(steps, logs, ("tab:green", "tab:orange", "tab:red"), strict=False):
         zero = int(np.sum(X[k] == 0))
         extra = f", {zero} exactly 0" if zero else ""
         ax.hist(v, bins=bins, alpha=0.5, color=col, label=f"k = {k}{extra}")

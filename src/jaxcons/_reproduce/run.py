@@ -1,4 +1,4 @@
-"""`reproduce`: run every experiment of the paper (and two beyond it), draw its figure, write the report.
+"""`reproduce`: run every experiment (the paper's and two beyond it), figures, report.
 
 The data path is one way: size preset -> experiment (public analysis API only) -> rows of the table
 and one figure per experiment -> `report.md`, `report.json`, one `<experiment>.json` with the data

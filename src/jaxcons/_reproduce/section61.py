@@ -25,7 +25,8 @@ def compute(size, log=None) -> dict:
     runs = []
     for i, tau in enumerate(TAUS):
         if log:
-            log(f"  simulate paper4 q={Q} tau={tau}: {size.s61_paths} paths x {size.s61_steps} steps")
+            log(f"  simulate paper4 q={Q} tau={tau}: {size.s61_paths} paths x "
+                f"{size.s61_steps} steps")
         res = api.simulate(model, tau, X0, paths=size.s61_paths, steps=size.s61_steps,
                            seed=size.seed + i, keep_paths=size.s61_keep)
         run = {"tau": tau, "seed": size.seed + i, "rho": api.rho(model, tau),
@@ -85,7 +86,7 @@ def caption(d) -> str:
     return (
         f"E[X²(k)] on `paper4` (i.i.d. q = {d['q']}, x0 = {d['x0']}) from {d['paths']} Monte Carlo "
         f"paths (mean ± 2 standard errors, shaded), with the exact bracket "
-        "[E||d(k)||²/N, 2 E||d(k)||²] from the second-moment recursion (the hatched band) and a few "
+        "[E||d(k)||²/N, 2 E||d(k)||²] from the second-moment recursion (grey band) and a few "
         f"single paths (thin lines). tau = 1 (top) converges, tau = 1.14 (bottom) diverges: "
         f"Theorem 2 with tau_dagger = {fmt(d['tau_dagger'], 6)} (the paper: 1.07). Above "
         "tau_dagger the Monte Carlo mean is heavy-tailed and tends to fall below the exact band."

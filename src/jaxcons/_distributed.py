@@ -193,8 +193,34 @@ def check_same_everywhere(fingerprint: str) -> None:
 
     digest = np.frombuffer(hashlib.sha256(fingerprint.encode()).digest()[:8], dtype=np.int32)
     allv = np.asarray(multihost_utils.process_allgather(digest))
-    if not np.all(allv == allv.reshape(-1)[0]):
+    if not np.all(allv == allv[0]):
         raise DistributedError(
             "the processes were started with different run parameters (model, schedule, paths, "
             "seed...): every process must run the same command"
         )
+
+
+def fetch(x):
+    """A (possibly multi-process) `jax.Array` as a NumPy array on every process.
+
+    Fully addressable arrays are copied to the host; an array spanning devices of several
+    processes is gathered with `multihost_utils.process_allgather` (the same numbers everywhere).
+    """
+    import numpy as np
+
+    if getattr(x, "is_fully_addressable", True):
+        return np.asarray(x)
+    from jax.experimental import multihost_utils
+
+    return np.asarray(multihost_utils.process_allgather(x, tiled=True))
+
+
+def broadcast_from_main(tree):
+    """Process 0's value of a pytree of NumPy arrays/scalars, on every process."""
+    import jax
+
+    if jax.process_count() == 1:
+        return tree
+    from jax.experimental import multihost_utils
+
+    return multihost_utils.broadcast_one_to_all(tree)

@@ -95,3 +95,39 @@ def schedule_from_args(args) -> Schedule:
     if args.tau is None:
         raise InputError("--tau is required")
     return Schedule(args.tau, variant=args.variant)
+
+
+def add_distributed_args(p: argparse.ArgumentParser) -> None:
+    """Flags of a multi-process run on JAX's distributed runtime (see README, "Scale out")."""
+    g = p.add_argument_group(
+        "multi-process (jax.distributed)",
+        "run the same command on every process; defaults come from JAX_COORDINATOR_ADDRESS, "
+        "JAX_NUM_PROCESSES, JAX_PROCESS_ID; only process 0 writes results and progress",
+    )
+    g.add_argument("--coordinator", default=None, metavar="HOST:PORT",
+                   help="address of process 0's coordination service")
+    g.add_argument("--num-processes", type=int, default=None)
+    g.add_argument("--process-id", type=int, default=None)
+    g.add_argument("--dist-timeout", type=float, default=None, metavar="SECONDS",
+                   help="give up joining the other processes after this long (default 60)")
+
+
+def start_distributed(args) -> bool:
+    """Join the other processes if the flags or environment ask for it; True if distributed.
+
+    Must run before any JAX computation. Without a distributed configuration this does nothing
+    and returns False.
+    """
+    from .._distributed import config_from_env, initialize_distributed
+
+    cfg = config_from_env(args.coordinator, args.num_processes, args.process_id, args.dist_timeout)
+    if cfg is None or cfg.num_processes == 1:
+        return False
+    initialize_distributed(cfg)
+    return True
+
+
+def is_main_process() -> bool:
+    import jax
+
+    return jax.process_index() == 0

@@ -8,11 +8,14 @@ import sys
 
 from .._errors import InputError
 from ._common import (
+    add_distributed_args,
     add_model_args,
     add_schedule_args,
+    is_main_process,
     model_from_args,
     parse_floats,
     schedule_from_args,
+    start_distributed,
 )
 
 
@@ -62,6 +65,7 @@ def register(sub) -> None:
     p.add_argument("--plot", default=None, metavar="FILE.png", help="draw E[X^2(k)] to a PNG")
     p.add_argument("--every", type=int, default=None, help="table: print every n-th step")
     p.add_argument("--quiet", action="store_true", help="no progress bar, no table")
+    add_distributed_args(p)
     p.set_defaults(func=run)
 
 
@@ -71,9 +75,18 @@ def extra_columns(result, model, schedule, x0) -> dict:
     RESERVED for the mean-square module (issue 3): it adds `exact_d2` (the exact E||d(k)||^2 from
     the second-moment recursion) and `exact_X2_lo`, `exact_X2_hi` (the bounds
     `E||d||^2 / N <= E[X^2] <= 2 E||d||^2`). Return a dict of name -> list (length steps+1);
-    the caller merges it into the JSON document and the table. Empty until that module lands.
+    the caller merges it into the JSON document and the table. Empty when the exact analysis is
+    infeasible (random initial states, a Markov state too large for memory).
     """
-    return {}
+    import jax
+
+    from .._spectral import exact_columns
+
+    if result.metadata.get("init") != "fixed":
+        return {}
+    with jax.enable_x64(True):
+        cols = exact_columns(model, schedule, x0, result.steps)
+    return {} if cols is None else {k: [float(v) for v in vals] for k, vals in cols.items()}
 
 
 def format_table(result, extra: dict, every: int | None = None) -> str:
@@ -96,13 +109,16 @@ def format_table(result, extra: dict, every: int | None = None) -> str:
 
 
 def run(args) -> int:
-    use_all_cpu_cores()
+    # Both must happen before JAX's backend starts (building a model already starts it).
+    if not start_distributed(args):
+        use_all_cpu_cores()
+    main = is_main_process()
+    model = model_from_args(args)
+    schedule = schedule_from_args(args)
     import jax.numpy as jnp
 
     from .._simulate import simulate
 
-    model = model_from_args(args)
-    schedule = schedule_from_args(args)
     init = args.x_init or "fixed"
     x0 = None
     if init == "fixed":
@@ -120,9 +136,11 @@ def run(args) -> int:
         model, schedule, x0, paths=args.paths, steps=args.steps, seed=args.seed,
         chunk_size=args.chunk_size, dtype=jnp.float64 if args.dtype == "float64" else jnp.float32,
         eps=args.eps, keep_paths=args.keep_paths, init=init,
-        progress=not (args.quiet or to_stdout) and sys.stderr.isatty(),
+        progress=main and not (args.quiet or to_stdout) and sys.stderr.isatty(),
         checkpoint=args.checkpoint,
     )
+    if not main:  # only process 0 writes results
+        return 0
     extra = extra_columns(result, model, schedule, x0)
     if args.json is not None:
         from .._io import write_json

@@ -16,6 +16,7 @@ explicitly for its own process.
 from __future__ import annotations
 
 import functools
+import json
 import math
 import os
 import warnings
@@ -25,8 +26,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from ._distributed import broadcast_from_main, check_same_everywhere, fetch
 from ._errors import InputError
-from ._estimate import BLOCK, SimulationResult, StreamingMoments, load_checkpoint, save_checkpoint
+from ._estimate import (
+    BLOCK,
+    CheckpointError,
+    SimulationResult,
+    StreamingMoments,
+    load_checkpoint,
+    save_checkpoint,
+)
 from ._kernels import (
     THREEFRY_ROUNDS,
     consensus_step,
@@ -203,6 +212,34 @@ def _fingerprint(model, schedule, x0, paths, steps, seed, dtype, eps, init, keep
     }
 
 
+def _load_checkpoint_everywhere(checkpoint, fp, acc, keep, n, main):
+    """Process 0 reads the checkpoint; every process gets its content (the same bits)."""
+    import jax
+
+    loaded, err = None, ""
+    if main:
+        try:
+            loaded = load_checkpoint(checkpoint, fp)
+        except CheckpointError as exc:
+            if jax.process_count() == 1:
+                raise
+            err = str(exc)
+    if jax.process_count() == 1:
+        return loaded if loaded is not None else (acc, None)
+    steps = acc.n.shape[0] - 1
+    has = np.array([0 if loaded is None else 1, 1 if err else 0], np.int32)
+    arrays = (loaded[0] if loaded is not None else acc).arrays()
+    traj = loaded[1] if loaded is not None and loaded[1] is not None else np.zeros((steps + 1, n, keep))
+    with jax.enable_x64(True):
+        has, arrays, traj = broadcast_from_main((has, arrays, traj))
+    if int(has[1]):
+        raise CheckpointError(f"process 0 could not resume from checkpoint {checkpoint!r}: {err}"
+                              if main else f"process 0 could not resume from checkpoint {checkpoint!r}")
+    if not int(has[0]):
+        return acc, None
+    return StreamingMoments.from_arrays(arrays), (np.asarray(traj) if keep else None)
+
+
 # ------------------------------------------------------------------------------------ driver
 def simulate(
     model: AbstractNetworkModel,
@@ -345,12 +382,14 @@ def simulate(
         "in index order on the host)",
     }
 
+    # Several processes (jax.distributed): every process runs the same chunks over the global
+    # devices; process 0 alone reads and writes the checkpoint and shows progress.
+    main = jax.process_index() == 0
+    check_same_everywhere(json.dumps(fp, sort_keys=True))
     acc = StreamingMoments.zeros(steps)
     traj = None
     if checkpoint is not None:
-        loaded = load_checkpoint(checkpoint, fp)
-        if loaded is not None:
-            acc, traj = loaded
+        acc, traj = _load_checkpoint_everywhere(checkpoint, fp, acc, keep, n, main)
 
     cfg = (("steps", steps), ("init", init), ("dtype", dt), ("eps", eps), ("rounds", rounds),
            ("block", BLOCK))
@@ -362,11 +401,11 @@ def simulate(
         if keep and traj is None:
             keep_tile = 1 << max(BLOCK.bit_length() - 1, math.ceil(math.log2(keep)))
             traj = np.asarray(_traj_runner(keep_tile, keep, cfg)(model, kw, npj, taus, x0j))
-            if checkpoint is not None:
+            if checkpoint is not None and main:
                 save_checkpoint(checkpoint, fp, acc, traj)
         run = _runner(devs, per_dev, tile, cfg)
         bar = None
-        if progress:
+        if progress and main:
             from tqdm.auto import tqdm
 
             bar = tqdm(total=paths, initial=acc.paths_done, unit="path", unit_scale=True,
@@ -388,12 +427,12 @@ def simulate(
                     nxt += chunk_blocks
                 else:
                     pending = None
-                stats = np.asarray(out)
+                stats = fetch(out)  # gathers across processes when the devices span several
                 nb = min(chunk_blocks, total_blocks - first)
                 ids = first * BLOCK + np.arange(nb) * BLOCK
                 valid = np.clip(paths - ids, 0, BLOCK)
                 acc.merge_blocks(stats[:, :nb], valid)
-                if checkpoint is not None:
+                if checkpoint is not None and main:
                     save_checkpoint(checkpoint, fp, acc, traj)
                 if bar is not None:
                     bar.update(int(valid.sum()))

@@ -95,9 +95,11 @@ def centering(n: int) -> np.ndarray:
     return np.eye(n) - np.full((n, n), 1.0 / n)
 
 
-def _project(x: np.ndarray) -> np.ndarray:
-    """`J X J` on the last two axes (in place on a fresh array)."""
-    x = x - x.mean(axis=-1, keepdims=True)
+def _project(x: np.ndarray, inplace: bool = False) -> np.ndarray:
+    """`J X J` on the last two axes (a new array unless `inplace`)."""
+    if not inplace:
+        x = x.copy()
+    x -= x.mean(axis=-1, keepdims=True)
     x -= x.mean(axis=-2, keepdims=True)
     return x
 
@@ -330,31 +332,45 @@ class MarkovCore:
         return Y
 
     def _mix(self, X: np.ndarray, transpose: bool) -> np.ndarray:
-        """`transpose=True`: `Y_{s'} = sum_s Pi[s, s'] X_s`; else `Y_s = sum_{s'} Pi[s, s'] X_{s'}`."""
+        """In place. `transpose=True`: `Y_{s'} = sum_s Pi[s, s'] X_s`; else `Y_s = sum_{s'} Pi[s, s'] X_{s'}`.
+
+        Per edge (rows of `P_e` sum to 1): forward `d = q x0 - p x1`, `x0 -= d`, `x1 += d`;
+        backward `d = x1 - x0`, `x0 += q d`, `x1 -= p d`. Two half-size buffers, reused.
+        """
         if self.pi == "dense":
             flat = X.reshape(self.num_modes, -1)
             P = self._pi_dense.T if transpose else self._pi_dense
             return (P @ flat).reshape(X.shape)
-        P = self.transition_matrices()
+        p, q = self.prm.p, self.prm.q
+        half = X[self._ax(0, 0)].shape
+        d, t = np.empty(half), np.empty(half)
         for e in range(self.E):
             x0, x1 = X[self._ax(e, 0)], X[self._ax(e, 1)]
-            m = P[e].T if transpose else P[e]  # new[a] = sum_b m[a, b] old[b]
-            n0 = m[0, 0] * x0 + m[0, 1] * x1
-            x1 *= m[1, 1]
-            x1 += m[1, 0] * x0
-            x0[...] = n0
+            d.shape = t.shape = x0.shape  # same number of elements for every edge
+            if transpose:
+                np.multiply(x0, q[e], out=d)
+                np.multiply(x1, p[e], out=t)
+                d -= t
+                x0 -= d
+                x1 += d
+            else:
+                np.subtract(x1, x0, out=d)
+                np.multiply(d, q[e], out=t)
+                x0 += t
+                np.multiply(d, p[e], out=t)
+                x1 -= t
         return X
 
     def apply(self, X: np.ndarray, tau: float) -> np.ndarray:
         """`T(Q)_{s'} = sum_s Pi[s, s'] J W_s Q_s W_s' J` on shape `(2,)*E + (n, n)`."""
-        Y = _project(self._right_wt(self._left_w(X, tau), tau))
+        Y = _project(self._right_wt(self._left_w(X, tau), tau), inplace=True)
         return self._mix(Y, transpose=True)
 
     def adjoint(self, R: np.ndarray, tau: float) -> np.ndarray:
         """`T^*(R)_s = J W_s' J (sum_{s'} Pi[s, s'] R_{s'}) J W_s J`."""
-        Y = _project(R.copy())
-        Y = _project(self._mix(Y, transpose=False))
-        return _project(self._right_w(self._left_wt(Y, tau), tau))
+        Y = _project(R)
+        Y = _project(self._mix(Y, transpose=False), inplace=True)
+        return _project(self._right_w(self._left_wt(Y, tau), tau), inplace=True)
 
     def mode_w(self, tau: float) -> np.ndarray:
         """Shape `(M, n, n)`: `W_s = I - tau L_s` for every mode (small `E` only)."""

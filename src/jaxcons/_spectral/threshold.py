@@ -170,7 +170,8 @@ def _scan(f: _RhoFunction, tau, points: int):
 
 def _host_threshold(core, *, method, tol, bracket, scan, radius_method, radius_tol, verify,
                     want_vectors=False):
-    """Returns `(ThresholdResult, U, V)`; `U`, `V` are left/right Perron vectors of `T_tau*`."""
+    """Returns `(ThresholdResult, U, V)`: left/right Perron vectors of `T_tau*` when
+    `want_vectors` (else `None`; geneig returns `V` always, it comes with the eigenproblem)."""
     t0 = time.perf_counter()
     if method == "auto":
         method = "geneig" if core.kind == "iid" else "brent"
@@ -207,8 +208,8 @@ def _host_threshold(core, *, method, tol, bracket, scan, radius_method, radius_t
             pairs, mono, snote = _scan(f, tau, scan)
             note = "; ".join(x for x in (note, snote) if x)
         iters = r.iterations
+        V = ge.to_full(r.vector)  # the right Perron vector comes with the eigenproblem
         if want_vectors:
-            V = ge.to_full(r.vector)
             dfa = (lambda: _dense_from_apply(ge.adjoint, ge.state_shape)) if rm == "dense" else None
             l = solve_radius(ge.adjoint, ge.state_shape, ge.start(), method=rm, tol=radius_tol,
                              dense_fn=dfa, want_vector=True)

@@ -33,6 +33,11 @@ from ._estimate import CheckpointError as CheckpointError
 from ._estimate import SimulationResult as SimulationResult
 from ._simulate import simulate as simulate
 
+# --- scale-out (issue 6) ---------------------------------------------------------------------
+from ._distributed import DistributedConfig as DistributedConfig
+from ._distributed import DistributedError as DistributedError
+from ._distributed import initialize_distributed as initialize_distributed
+
 # --- mean-square analysis (issue 3) ------------------------------------------------------------
 from ._design import DesignResult as DesignResult
 from ._design import design_reliabilities as design_reliabilities

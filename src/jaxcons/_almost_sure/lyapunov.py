@@ -6,15 +6,16 @@ sure consensus, `lambda > 0` almost-sure divergence, and Jensen gives `2 lambda 
 
 **Estimator.** Many independent paths, each started from its own random state (standard normal
 entries, projected onto `1-perp`: generic, so it has a component along the top Oseledets
-direction). The error `d = J x` is carried with unit norm: every step applies the simulator's
-kernel (`jaxcons._kernels.consensus_step`, the exact-copy form) and projects back onto `1-perp`;
-every few steps (`renorm_every`, chosen so nothing can overflow) `d` is rescaled by the power of
-two `2^-e` that brings its norm into `[1/2, 1)`, and the integer `e` is added to the path's
-exponent count. Scaling by a power of two is exact in floating point, so the trajectory is the
-unnormalised one, scaled, whatever the renormalisation period, and
-`log ||d(k)|| = e(k) log 2 + log ||d_scaled(k)||` with an exact integer `e(k)`. The path's
-exponent is `(log ||d(burn_in + steps)|| - log ||d(burn_in)||) / steps`. The
-estimate is the mean over paths and its standard error the spread across paths over
+direction). Every step applies the simulator's kernel (`jaxcons._kernels.consensus_step`, the
+exact-copy form) and subtracts node 0's value from every entry: since `J W J = J W`, removing a
+multiple of `1` changes nothing, and it keeps the state within `2 ||d||` of `1-perp`, so rounding
+in the consensus direction cannot swamp `d`. Every few steps (`renorm_every`, reduced where a
+large `tau` could overflow) the state is projected, `d = J x`, and rescaled by a power of two
+`2^-h` that brings `||d||` near 1, the integer `h` being added to the path's exponent count:
+scaling by a power of two is exact in floating point, so `log ||d(k)|| = h(k) log 2 +
+log ||d_scaled(k)||` with an exact integer `h(k)`, and the renormalisation period does not change
+the trajectory. The path's exponent is `(log ||d(burn_in + steps)|| - log ||d(burn_in)||) /
+steps`. The estimate is the mean over paths and its standard error the spread across paths over
 `sqrt(paths)` (paths are independent).
 
 **Exact consensus.** When `d(k)` becomes exactly 0 (finite-time consensus, e.g. `tau = 1` on
@@ -23,8 +24,8 @@ estimate is the mean over paths and its standard error the spread across paths o
 probability, so almost every path eventually reaches it and `lambda = -inf` exactly (the
 subadditive ergodic theorem: `lambda = inf_k E log||J W(k-1)...W(0)||/k`). The result reports
 `-inf`, the fraction of paths that reached consensus and by which steps; never NaN. Whether `d`
-is exactly zero is decided before the projection (all entries of `W d` equal), because the mean
-of equal floats need not reproduce them exactly and renormalisation would amplify the residue.
+is exactly zero is decided without a mean (all entries of `W d` equal), because the mean of equal
+floats need not reproduce them exactly and renormalisation would amplify the residue.
 
 **Reproducibility.** Edge draws and initial states come from the simulator's counter-based
 generator (`edge_bits`, `initial_states`): a pure function of `(seed, global path index, step)`.
@@ -46,17 +47,26 @@ import jax.numpy as jnp
 import numpy as np
 
 from .._errors import InputError
-from .._kernels import consensus_step, draw_edges, edge_bits, initial_states, seed_key_words
+from .._kernels import (
+    UNROLL_MAX_EDGES,
+    consensus_step,
+    draw_edges,
+    edge_bits,
+    initial_states,
+    seed_key_words,
+)
 from .._network.base import AbstractNetworkModel
 from .._schedule import Schedule
 from .._validate import concrete
 
 #: Default number of steps between renormalisations (an upper bound: see `_renorm_period`).
-RENORM_EVERY = 8
+RENORM_EVERY = 16
+#: Steps of the inner loop unrolled per iteration (compile time grows with it).
+UNROLL = 1
 #: Largest number of paths per tile (one `lax.scan` over the steps); tiles keep the state in cache.
 TILE_MAX = 1024
 #: Elements of state (taus x nodes x paths) per tile we aim for.
-TILE_ELEMENTS = 1 << 15
+TILE_ELEMENTS = 1 << 14
 #: Default largest chunk (paths per device call, all devices together).
 CHUNK_MAX = 1 << 16
 #: Normal quantile of the default two-sided 95% intervals.
@@ -173,11 +183,60 @@ class LyapunovScan(eqx.Module):
 
 
 # ------------------------------------------------------------------------------------- kernel
+#: Up to this many nodes, sums over the node axis are written out row by row (XLA's CPU
+#: reductions over the major axis do not vectorise; the written-out sums do).
+ROWS_UNROLL = 64
+
+
+def _rows_sum(a):
+    """`a.sum(axis=0)`, written out over the rows for small `a.shape[0]`."""
+    if a.shape[0] > ROWS_UNROLL:
+        return jnp.sum(a, axis=0)
+    out = a[0]
+    for i in range(1, a.shape[0]):
+        out = out + a[i]
+    return out
+
+
+def _rows_all(a):
+    """`a.all(axis=0)` for a boolean `a`, written out over the rows for small `a.shape[0]`."""
+    if a.shape[0] > ROWS_UNROLL:
+        return jnp.all(a, axis=0)
+    out = a[0]
+    for i in range(1, a.shape[0]):
+        out = out & a[i]
+    return out
+
+
+def _half_exponent(nrm2):
+    """`(h, 2^-h)` with `h = floor(e / 2)` for `nrm2 = f 2^e`, `f` in `[1/2, 1)` (`h = 0` for 0).
+
+    Read from the IEEE bits (`frexp`/`ldexp` are several times slower on XLA's CPU backend), so
+    `x * 2^-h` is exact and `||x 2^-h||^2` lies in `[1/8, 2)`.
+    """
+    if nrm2.dtype == jnp.float64:
+        ibits, man, bias, ity = jnp.int64, 52, 1023, jnp.int64
+    else:
+        ibits, man, bias, ity = jnp.int32, 23, 127, jnp.int32
+    bits = jax.lax.bitcast_convert_type(nrm2, ibits)
+    e = ((bits >> man) & (2 * bias + 1)) - (bias - 1)
+    h = jnp.where(nrm2 > 0, e >> 1, 0).astype(ity)
+    scale = jax.lax.bitcast_convert_type((bias - h) << man, nrm2.dtype)
+    return h, scale
+
+
 def _tile_run(model, key_words, idx, step_sizes, x0, *, total, burn_in, r, init, dtype):
     """One tile of paths for all schedules at once.
 
     `step_sizes` has shape `(M, K)` (M schedules of period K). Returns `(logsum, hit)`, each
     `(M, T)`: the sum of log-growths after `burn_in` and the first step with `d = 0` (-1: never).
+
+    The state is node-major with paths on the minor axis and the `M` schedules in between,
+    `(N, M, T)`; the simulator's kernel (`consensus_step`, statically unrolled over the edges for
+    small graphs) broadcasts the `(E, T)` edge draws over the schedules and the `(M, 1)` step
+    sizes over the paths, so the draws are generated once and shared. Graphs too large for the
+    unrolled kernel use `(N, M * T)` (column `i * T + t`: path `t` under schedule `i`) with the
+    draws tiled and one step size per column.
     """
     graph = model.graph
     n, e = graph.n, graph.num_edges
@@ -188,8 +247,14 @@ def _tile_run(model, key_words, idx, step_sizes, x0, *, total, burn_in, r, init,
     d = x - jnp.mean(x, axis=0, keepdims=True)
     nrm = jnp.sqrt(jnp.sum(d * d, axis=0, keepdims=True))
     d = d / jnp.where(nrm > 0, nrm, 1)
-    d = jnp.broadcast_to(d[None], (m, n, t))
-    one_step = jax.vmap(lambda xx, ss, bb: consensus_step(graph, xx, bb, ss), in_axes=(0, 0, None))
+    wide = e <= UNROLL_MAX_EDGES  # (N, M, T) layout; else (N, M T)
+    if wide:
+        d = jnp.broadcast_to(d[:, None, :], (n, m, t))
+        cols = step_sizes.astype(dtype)[:, None, :]  # (M, 1, K)
+    else:
+        d = jnp.tile(d, (1, m))
+        cols = jnp.repeat(step_sizes.astype(dtype), t, axis=0)  # (M T, K)
+    s_fixed = cols[..., 0] if period == 1 else None
     zero = jnp.zeros((), dtype)
 
     def step(carry, k):
@@ -200,43 +265,66 @@ def _tile_run(model, key_words, idx, step_sizes, x0, *, total, burn_in, r, init,
             b_prev = b
         else:
             b = draw_edges(model, words, None)
-        s = step_sizes[:, k % jnp.uint32(period)] if period > 1 else step_sizes[:, 0]
-        xn = one_step(d, s, b)
-        cons = jnp.all(xn == xn[:, :1, :], axis=1)  # (M, T): W d has equal entries: d = 0
-        d = jnp.where(cons[:, None, :], zero, xn - jnp.mean(xn, axis=1, keepdims=True))
+        s = s_fixed if period == 1 else cols[..., k % jnp.uint32(period)]
+        xn = consensus_step(graph, d, b if wide else jnp.tile(b, (1, m)), s)
+        # Remove the consensus component by subtracting node 0's value (J W J = J W, so any
+        # multiple of 1 may be subtracted): the state stays within 2 ||d|| of 1-perp, and is
+        # exactly 0 iff all entries of W d are equal (IEEE: a - b == 0 iff a == b), i.e. at
+        # exact consensus, which W then keeps exactly. A mean would leave a rounding residue.
+        d = xn - xn[:1]
+        cons = _rows_all(d == zero)  # (M, T) or (M T,)
         hit = jnp.where((hit < 0) & cons, (k + 1).astype(jnp.int32), hit)
         return (d, b_prev, hit), None
 
-    def block(carry, blk):
-        d, b_prev, expo, expo_b, ln_b, ln_now, hit = carry
-        ks = blk * jnp.uint32(r) + jnp.arange(r, dtype=jnp.uint32)
-        (d, b_prev, hit), _ = jax.lax.scan(step, (d, b_prev, hit), ks)
-        # Renormalise by a power of two (exact): the trajectory is the unnormalised one, scaled,
-        # and log ||d(k)|| = expo(k) log 2 + log ||d_scaled(k)|| with an exact integer expo.
-        nrm = jnp.sqrt(jnp.sum(d * d, axis=1))  # (M, T)
-        pos = nrm > 0
-        mant, ex = jnp.frexp(nrm)
-        ex = jnp.where(pos, ex, 0)
-        d = jnp.ldexp(d, -ex[:, None, :])
-        expo = expo + ex.astype(expo.dtype)
-        ln_now = jnp.where(pos, jnp.log(jnp.where(pos, mant, 1)).astype(ln_now.dtype), 0.0)
-        at_b = (blk + jnp.uint32(1)) * jnp.uint32(r) == jnp.uint32(burn_in)
-        expo_b = jnp.where(at_b, expo, expo_b)
-        ln_b = jnp.where(at_b, ln_now, ln_b)
-        return (d, b_prev, expo, expo_b, ln_b, ln_now, hit), None
+    def renorm(d, expo):
+        # Project onto 1-perp, then scale by the power of two 2^-h, h = floor(e/2) for
+        # ||d||^2 = f 2^e: exact in floating point, and log ||d(k)|| = expo(k) log 2 +
+        # log ||d_scaled(k)|| with an exact integer expo.
+        d = d - (_rows_sum(d) * (1.0 / n)).astype(dtype)[None]
+        nrm2 = _rows_sum(d * d)
+        h, scale = _half_exponent(nrm2)
+        return d * scale[None], expo + h.astype(expo.dtype)
+
+    def run_steps(state, first: int, length: int):
+        """`length` steps from step `first`, renormalising every r steps and at the end."""
+        d, b_prev, expo, hit = state
+        nfull, rem = divmod(length, r)
+
+        def block(carry, blk):
+            d, b_prev, expo, hit = carry
+            ks = jnp.uint32(first) + blk * jnp.uint32(r) + jnp.arange(r, dtype=jnp.uint32)
+            (d, b_prev, hit), _ = jax.lax.scan(step, (d, b_prev, hit), ks, unroll=min(r, UNROLL))
+            d, expo = renorm(d, expo)
+            return (d, b_prev, expo, hit), None
+
+        if nfull:
+            (d, b_prev, expo, hit), _ = jax.lax.scan(
+                block, (d, b_prev, expo, hit), jnp.arange(nfull, dtype=jnp.uint32)
+            )
+        if rem:
+            ks = jnp.uint32(first + nfull * r) + jnp.arange(rem, dtype=jnp.uint32)
+            (d, b_prev, hit), _ = jax.lax.scan(step, (d, b_prev, hit), ks)
+            d, expo = renorm(d, expo)
+        return d, b_prev, expo, hit
+
+    def log_norm(d, expo):
+        nrm2 = jnp.sum(d * d, axis=0).astype(jnp.float64)
+        pos = nrm2 > 0
+        return expo.astype(jnp.float64) * math.log(2.0) + jnp.where(
+            pos, 0.5 * jnp.log(jnp.where(pos, nrm2, 1.0)), 0.0
+        )
 
     b0 = jnp.zeros((e, t) if markov else (), bool)
-    expo = jnp.zeros((m, t), jnp.int64)
-    ln0 = jnp.broadcast_to(jnp.log(jnp.sqrt(jnp.sum(d * d, axis=1))).astype(jnp.float64), (m, t))
-    ln0 = jnp.where(jnp.isfinite(ln0), ln0, 0.0)
-    hit = jnp.full((m, t), -1, jnp.int32)
-    nblocks = total // r
-    carry = (d, b0, expo, expo, ln0, ln0, hit)
-    (_, _, expo, expo_b, ln_b, ln_now, hit), _ = jax.lax.scan(
-        block, carry, jnp.arange(nblocks, dtype=jnp.uint32)
-    )
-    logsum = (expo - expo_b).astype(jnp.float64) * math.log(2.0) + (ln_now - ln_b)
-    return logsum, hit
+    expo = jnp.zeros(d.shape[1:], jnp.int64)
+    hit = jnp.full(d.shape[1:], -1, jnp.int32)
+    state = (d, b0, expo, hit)
+    if burn_in:
+        state = run_steps(state, 0, burn_in)
+    ln_b = log_norm(state[0], state[2])
+    state = run_steps(state, burn_in, total - burn_in)
+    logsum = log_norm(state[0], state[2]) - ln_b
+    hit = state[3]
+    return logsum.reshape(m, t), hit.reshape(m, t)
 
 
 def _device_run(model, key_words, start, step_sizes, x0, *, per_dev, tile, **kw):
@@ -376,7 +464,6 @@ def _estimate(
     m = eff.shape[0]
     lap_norm = float(np.linalg.norm(np.asarray(g.laplacian(), np.float64)))
     r = _renorm_period(float(eff.max()), lap_norm, renorm_every, dt)
-    r = math.gcd(r, burn_in, steps) if burn_in else math.gcd(r, steps)
     total = burn_in + steps
 
     # Geometry, as in the simulator: tiles of paths (a scan each), tiles per device, devices.
@@ -472,7 +559,8 @@ def lyapunov_exponent(
     - `x0`: `None` (default: each path starts from its own standard-normal state, generic) or a
       shape `(N,)` state for every path (not a consensus state).
     - `renorm_every`: steps between renormalisations, at most (reduced automatically where a
-      large `tau` could overflow; always a divisor of `burn_in` and `steps`).
+      large `tau` could overflow). The numbers do not depend on it (exact power-of-two scaling),
+      only the speed.
     - `dtype`: `jnp.float64` (default) or `jnp.float32` for the state; the log-sums are float64.
       Works without the global x64 flag (scoped `jax.enable_x64`).
     - `devices`: the devices to spread the paths over (default `jax.devices()`).

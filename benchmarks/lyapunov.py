@@ -135,10 +135,11 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     scan = jc.lyapunov_scan(model, taus, **kw)
     t_first = time.perf_counter() - t0
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     ref_pp, _ = numpy_lyapunov(g, 0.5, taus, seed=1, **{k: kw[k] for k in ("paths", "steps",
                                                                             "burn_in")})
     t_numpy_first = time.perf_counter() - t0
+    c_numpy = time.process_time() - c0
     ref_lam, ref_se = summarise(ref_pp)
     fin = np.isfinite(scan.lyapunov)
     assert np.array_equal(fin, np.isfinite(ref_lam)), "exact consensus at different tau"
@@ -150,11 +151,12 @@ def main(argv=None) -> int:
     assert ref_se[fin].max() <= args.target_se, f"NumPy se {ref_se[fin].max():.2e} > target"
 
     # ---------------------------------------------------------------------------------- timing
-    times = []
+    times, cpus = [], []
     for _ in range(args.repeat):
-        t0 = time.perf_counter()
+        t0, c0 = time.perf_counter(), time.process_time()
         again = jc.lyapunov_scan(model, taus, **kw)
         times.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
     assert np.array_equal(again.lyapunov, scan.lyapunov)
     t_jax = float(np.median(times))
     t_compile = max(0.0, t_first - t_jax)
@@ -167,7 +169,9 @@ def main(argv=None) -> int:
     print(f"  jaxcons {t_jax:8.3f} s   ({t_compile:.2f} s compile apart; "
           f"{1e9 * t_jax / path_steps:.2f} ns per tau-path-step)")
     print(f"  NumPy   {t_numpy:8.3f} s   ({1e9 * t_numpy / path_steps:.2f} ns per tau-path-step)")
-    print(f"  speed-up {ratio:.1f}x (target >= 10x)")
+    c_jax = float(np.median(cpus))
+    print(f"  speed-up {ratio:.1f}x wall (target >= 10x); CPU time {c_jax:.3f} s vs "
+          f"{c_numpy:.3f} s: {c_numpy / c_jax:.1f}x (all JAX threads counted)")
 
     # ----------------------------------------------------------------------------------- tau_as
     t0 = time.perf_counter()
@@ -195,10 +199,13 @@ def main(argv=None) -> int:
         "burn_in": args.burn_in, "target_se": args.target_se,
         "jaxcons": {"lyapunov": scan.lyapunov.tolist(), "se": scan.se.tolist(),
                     "seconds": t_jax, "seconds_all_repeats": times, "compile_seconds": t_compile,
-                    "dtype": "float64"},
-        "numpy": {"lyapunov": ref_lam.tolist(), "se": ref_se.tolist(), "seconds": t_numpy},
+                    "cpu_seconds": c_jax, "dtype": "float64"},
+        "numpy": {"lyapunov": ref_lam.tolist(), "se": ref_se.tolist(), "seconds": t_numpy,
+                  "cpu_seconds": c_numpy},
         "check_max_abs_z": float(z.max()),
         "speedup": ratio,
+        "speedup_cpu_time": c_numpy / c_jax,
+        "load_average_1min": os.getloadavg()[0],
         "tau_as": {"tau_as": ta.tau_as, "tau_as_lo": ta.tau_as_lo, "tau_as_hi": ta.tau_as_hi,
                    "slope": ta.slope, "evaluations": len(ta.taus), "seconds": t_as,
                    "seconds_cold": t_as_first, "tau_dagger": ta.tau_dagger,

@@ -154,23 +154,25 @@ def test_markov_memoryless_matches_iid():
 
 
 def test_renormalisation_period_is_a_detail_and_large_tau_does_not_overflow():
-    # Renormalisation is by powers of two (exact), so the trajectory does not depend on how
-    # often it happens: only the final logs round differently.
+    # Renormalisation is by powers of two (exact) and the consensus component is removed every
+    # step, so the period only changes where the (exact-shift) projections fall: the per-path
+    # numbers agree to rounding.
     m = jc.IIDModel(jc.paper4(), 0.5)
-    taus = [0.9, 1e6, 1e7]
+    taus = [0.9, 1.5, 2.0]
     a = jc.lyapunov_scan(m, taus, paths=P, steps=K, burn_in=B, seed=6)
     b = jc.lyapunov_scan(m, taus, paths=P, steps=K, burn_in=B, seed=6, renorm_every=1)
-    assert a.results[0].renorm_every == 8 and b.results[0].renorm_every == 1
+    assert a.results[0].renorm_every == 16 and b.results[0].renorm_every == 1
     for ra, rb in zip(a.results, b.results, strict=True):
-        np.testing.assert_allclose(ra.per_path, rb.per_path, rtol=1e-13, atol=1e-13)
-    # At tau = 1e7 one step can grow ||d|| by ~1e7: eight steps without renormalisation would be
-    # ~1e56, far from overflow; every path stays finite.
-    for r in a.results:
+        np.testing.assert_allclose(ra.per_path, rb.per_path, rtol=1e-12, atol=1e-12)
+    # At tau = 1e7 one step can grow ||d|| by ~3e7 (||W|| <= 1 + tau ||L||_F): 16 steps without
+    # renormalisation reach ~1e120, below float64's overflow; every path stays finite.
+    big = jc.lyapunov_scan(m, [0.9, 1e6, 1e7], paths=P, steps=K, burn_in=B, seed=6)
+    for r in big.results:
         assert np.all(np.isfinite(r.per_path))
-    assert 0 < a.lyapunov[1] < a.lyapunov[2] < math.log(1e7 * 4)  # ||W|| <= 1 + tau ||L||_F
+    assert 0 < big.lyapunov[1] < big.lyapunov[2] < math.log(1 + 1e7 * math.sqrt(10))
+    assert big.lyapunov[0] == a.lyapunov[0]  # same draws, same tau: the same number
 
 
-# ------------------------------------------------------------------------------ bad inputs
 def test_bad_inputs_have_specific_errors():
     m = jc.IIDModel(jc.paper4(), 0.5)
     with pytest.raises(jc.ModelError, match=r"tau \(sampling interval\) must lie in \(0, inf\)"):
@@ -195,3 +197,45 @@ def test_bad_inputs_have_specific_errors():
         jc.lyapunov_exponent(jc.paper4(), 1.0)
     with pytest.raises(jc.ModelError, match=r"q must lie in \(0, 1\]"):
         jc.IIDModel(jc.paper4(), 0.0)
+
+
+def test_flat_layout_for_large_graphs_gives_the_same_numbers(monkeypatch):
+    # Graphs beyond the kernel's unrolled size run with the schedules flattened into the path
+    # axis; force that layout on paper4 and compare with the broadcast layout.
+    import jaxcons._almost_sure.lyapunov as lyap
+
+    m = jc.IIDModel(jc.paper4(), 0.5)
+    taus = [0.9, 1.5, 2.0]
+    a = jc.lyapunov_scan(m, taus, paths=P, steps=K, burn_in=B, seed=6)
+    monkeypatch.setattr(lyap, "UNROLL_MAX_EDGES", 0)
+    lyap._runner.cache_clear()
+    try:
+        b = jc.lyapunov_scan(m, taus, paths=P, steps=K, burn_in=B, seed=6)
+    finally:
+        lyap._runner.cache_clear()
+    for ra, rb in zip(a.results, b.results, strict=True):
+        np.testing.assert_allclose(ra.per_path, rb.per_path, rtol=1e-12, atol=1e-12)
+
+
+def test_device_count_does_not_change_the_numbers():
+    # Two host devices in a fresh process (the device count is fixed when JAX starts).
+    import json
+    import os
+    import subprocess
+    import sys
+
+    code = (
+        "import jax, json; jax.config.update('jax_enable_x64', True)\n"
+        "import jaxcons as jc\n"
+        "assert len(jax.devices()) == 2\n"
+        f"r = jc.lyapunov_exponent(jc.IIDModel(jc.paper4(), 0.7), 1.5, paths={P}, steps={K},"
+        f" burn_in={B}, seed=4, chunk_size=192)\n"
+        "print(json.dumps(r.per_path.tolist()))\n"
+    )
+    env = dict(os.environ, JAX_NUM_CPU_DEVICES="2", JAX_PLATFORMS="cpu")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         check=True, timeout=300)
+    two = np.array(json.loads(out.stdout.strip().splitlines()[-1]))
+    one = jc.lyapunov_exponent(jc.IIDModel(jc.paper4(), 0.7), 1.5, paths=P, steps=K, burn_in=B,
+                               seed=4)
+    np.testing.assert_array_equal(two, one.per_path)

@@ -151,3 +151,22 @@ def test_mismatched_runs_are_refused(tmp_path):
     for rc, _, err in res:
         assert rc == 2
         assert "started with different run parameters" in err
+
+
+def test_lyapunov_two_processes_equal_one_process_bitwise(tmp_path):
+    port = _free_port()
+    lya = ["lyapunov", "--graph", "paper4", "--q", "0.5", "--tau", "1.2", "--paths", "1001",
+           "--steps", "200", "--seed", "3"]
+    outs = [tmp_path / f"l{i}.json" for i in range(2)]
+    cmds = [JAXCONS + lya + ["--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
+                             "--process-id", str(i), "--json", str(outs[i]), "--dist-timeout", "60"]
+            for i in range(2)]
+    for rc, _, err in _run_group(cmds, _env(1)):
+        assert rc == 0, err[-2000:]
+    assert outs[0].exists() and not outs[1].exists()
+    single = tmp_path / "single.json"
+    (rc, _, err), = _run_group([JAXCONS + lya + ["--json", str(single)]], _env(1))
+    assert rc == 0, err[-2000:]
+    a, b = json.loads(outs[0].read_text()), json.loads(single.read_text())
+    for key in ("lyapunov", "se", "frac_exact_consensus"):
+        assert a[key] == b[key], key

@@ -46,6 +46,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._distributed import fetch
 from .._errors import InputError
 from .._kernels import (
     UNROLL_MAX_EDGES,
@@ -489,8 +490,9 @@ def _estimate(
             starts = first + np.arange(nd, dtype=np.int64) * per_dev
             ls, ht = run(model, kw, jnp.asarray(starts, jnp.uint32), ss, x0j)
             cnt = min(chunk, paths - first)
-            logsum[:, first : first + cnt] = np.asarray(ls)[:, :cnt]
-            hit[:, first : first + cnt] = np.asarray(ht)[:, :cnt]
+            # `fetch` gathers across processes when the devices span several (jax.distributed)
+            logsum[:, first : first + cnt] = fetch(ls)[:, :cnt]
+            hit[:, first : first + cnt] = fetch(ht)[:, :cnt]
 
     out = []
     for i, s in enumerate(scheds):

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import os
 
 from .._errors import InputError
 from .._graph import Graph, from_spec
@@ -131,3 +132,28 @@ def is_main_process() -> bool:
     import jax
 
     return jax.process_index() == 0
+
+
+def use_all_cpu_cores() -> None:
+    """Give JAX one host device per CPU core, so the simulator spreads its paths over the cores.
+
+    An application may do this (the library never does): it must happen before JAX's backend
+    starts, and it is skipped when the user set `XLA_FLAGS`/`JAX_NUM_CPU_DEVICES` themselves or
+    the backend is already up.
+    """
+    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "") or \
+            os.environ.get("JAX_NUM_CPU_DEVICES"):
+        return
+    import jax
+
+    try:
+        from jax._src import xla_bridge
+
+        if xla_bridge.backends_are_initialized():
+            return
+    except Exception:  # noqa: BLE001 - private API moved: be conservative
+        return
+    try:
+        jax.config.update("jax_num_cpu_devices", max(1, os.cpu_count() or 1))
+    except Exception:  # noqa: BLE001
+        pass

@@ -3,7 +3,13 @@
 from __future__ import annotations
 
 from .._io import write_json
-from ._common import add_model_args, add_schedule_args, model_from_args, schedule_from_args
+from ._common import (
+    add_model_args,
+    add_schedule_args,
+    model_from_args,
+    schedule_from_args,
+    use_all_cpu_cores,
+)
 from .lyapunov import add_lyapunov_args, lyapunov_kwargs
 
 
@@ -26,6 +32,7 @@ def register(sub) -> None:
 def run(args) -> int:
     from .. import classify
 
+    use_all_cpu_cores()  # before JAX's backend starts
     model = model_from_args(args)
     sched = schedule_from_args(args)
     kw = lyapunov_kwargs(args)

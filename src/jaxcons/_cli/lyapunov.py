@@ -10,7 +10,16 @@ import numpy as np
 
 from .._errors import InputError
 from .._io import write_json
-from ._common import add_model_args, add_schedule_args, model_from_args, schedule_from_args
+from ._common import (
+    add_distributed_args,
+    add_model_args,
+    add_schedule_args,
+    is_main_process,
+    model_from_args,
+    schedule_from_args,
+    start_distributed,
+    use_all_cpu_cores,
+)
 
 
 def parse_grid(text: str, what: str = "--scan") -> np.ndarray:
@@ -78,15 +87,19 @@ def register(sub) -> None:
     p.add_argument("--range", default=None, metavar="LO:HI",
                    help="--find-threshold: search interval (default from tau_dagger)")
     p.add_argument("--grid", type=int, default=11, help="--find-threshold: points per grid")
+    add_distributed_args(p)
     p.set_defaults(func=run)
 
 
 def run(args) -> int:
     from .. import lyapunov_exponent, lyapunov_scan, tau_as
 
+    if not start_distributed(args):  # before JAX's backend starts
+        use_all_cpu_cores()
+    main = is_main_process()
     model = model_from_args(args)
     kw = lyapunov_kwargs(args)
-    quiet = args.json == "-"
+    quiet = args.json == "-" or not main
     if args.range is not None and not args.find_threshold:
         raise InputError("--range is only for --find-threshold")
     if args.find_threshold:
@@ -127,7 +140,7 @@ def run(args) -> int:
                 verdict = ("a.s. consensus" if hi < 0 else "a.s. divergence" if lo > 0
                            else "inconclusive (the interval contains 0)")
                 print(f"{verdict}; exact consensus on {res.frac_exact_consensus:.1%} of paths")
-    if args.json is not None:
+    if args.json is not None and main:
         write_json(args.json, out)
     sys.stdout.flush()
     return 0

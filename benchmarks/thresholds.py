@@ -49,7 +49,12 @@ def run_case(spec: dict) -> dict:
     jax.config.update("jax_enable_x64", True)
 
     import jaxcons as jc
-    from jaxcons._spectral.operators import GenEigIID, host_params, make_core, solve_sylvester_triangular
+    from jaxcons._spectral.operators import (
+        GenEigIID,
+        host_params,
+        make_core,
+        solve_sylvester_triangular,
+    )
     from jaxcons._spectral.threshold import _host_threshold
 
     base_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024
@@ -65,25 +70,55 @@ def run_case(spec: dict) -> dict:
             t_s = time.perf_counter()
             ge = GenEigIID(core)
             out["schur_seconds"] = time.perf_counter() - t_s
-            res, U, V = _host_threshold(core, method="geneig", tol=1e-10, bracket=None, scan=0,
-                                        radius_method="auto", radius_tol=1e-12, verify=False,
-                                        want_vectors=True)
+            res, U, V = _host_threshold(
+                core,
+                method="geneig",
+                tol=1e-10,
+                bracket=None,
+                scan=0,
+                radius_method="auto",
+                radius_tol=1e-12,
+                verify=False,
+                want_vectors=True,
+            )
         else:  # dense N^2 x N^2 baseline
-            res, U, V = _host_threshold(core, method="brent", tol=1e-12, bracket=None, scan=0,
-                                        radius_method="dense", radius_tol=1e-12, verify=False,
-                                        want_vectors=False)
+            res, U, V = _host_threshold(
+                core,
+                method="brent",
+                tol=1e-12,
+                bracket=None,
+                scan=0,
+                radius_method="dense",
+                radius_tol=1e-12,
+                verify=False,
+                want_vectors=False,
+            )
     else:
         model = jc.MarkovModel(g, 0.6, 0.9)
         core = make_core(host_params(model), pi="dense" if method == "dense-pi" else "edgewise")
         root = "bisect" if method == "bisect" else "brent"
-        res, U, V = _host_threshold(core, method=root, tol=1e-10, bracket=None, scan=0,
-                                    radius_method="auto", radius_tol=1e-12, verify=False)
+        res, U, V = _host_threshold(
+            core,
+            method=root,
+            tol=1e-10,
+            bracket=None,
+            scan=0,
+            radius_method="auto",
+            radius_tol=1e-12,
+            verify=False,
+        )
     out["seconds"] = time.perf_counter() - t0
     out["peak_traced_mb"] = tracemalloc.get_traced_memory()[1] / 2**20
     tracemalloc.stop()
-    out.update(tau=res.tau, method=method, radius_method=res.radius_method,
-               evaluations=res.evaluations, iterations=res.iterations, residual=res.residual,
-               rho_at_bracket=list(res.rho_at_bracket))
+    out.update(
+        tau=res.tau,
+        method=method,
+        radius_method=res.radius_method,
+        evaluations=res.evaluations,
+        iterations=res.iterations,
+        residual=res.residual,
+        rho_at_bracket=list(res.rho_at_bracket),
+    )
     if kind == "iid" and method == "geneig":
         # independent check: T_tau(V) = V with the matrix-free T, and V PSD
         TV = core.apply(V, res.tau)
@@ -121,8 +156,12 @@ def spawn(spec: dict, timeout: float) -> dict:
     try:
         p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
     except subprocess.TimeoutExpired:
-        return {**spec, "status": "timeout", "cap_seconds": timeout,
-                "wall_seconds": time.perf_counter() - t0}
+        return {
+            **spec,
+            "status": "timeout",
+            "cap_seconds": timeout,
+            "wall_seconds": time.perf_counter() - t0,
+        }
     if p.returncode != 0:
         return {**spec, "status": "error", "stderr": p.stderr[-2000:]}
     res = json.loads(p.stdout.strip().splitlines()[-1])
@@ -144,8 +183,12 @@ def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="small sizes only")
     ap.add_argument("--case", default=None, help=argparse.SUPPRESS)
-    ap.add_argument("--markov-budget", type=float, default=None,
-                    help="seconds for the Markov sweep (default 420; quick 40)")
+    ap.add_argument(
+        "--markov-budget",
+        type=float,
+        default=None,
+        help="seconds for the Markov sweep (default 420; quick 40)",
+    )
     ap.add_argument("--out", default=os.path.join(HERE, "results", "thresholds.json"))
     args = ap.parse_args()
     if args.case:
@@ -160,8 +203,10 @@ def main() -> int:
     dense_ns = [10] if quick else [10, 30]
     iid = {"cycle": [], "er": []}
     print("i.i.d. tau_dagger (q = 0.6): geneig vs dense N^2 x N^2 (brent on eigvals)")
-    print(f"{'graph':>10} {'N':>5} {'|E|':>6} {'tau_dagger':>16} {'geneig s':>9} {'rss MB':>7} "
-          f"{'dense s':>9} {'ratio':>7}  check")
+    print(
+        f"{'graph':>10} {'N':>5} {'|E|':>6} {'tau_dagger':>16} {'geneig s':>9} {'rss MB':>7} "
+        f"{'dense s':>9} {'ratio':>7}  check"
+    )
     failures = []
     for fam in ("cycle", "er"):
         for n in ns:
@@ -190,27 +235,36 @@ def main() -> int:
             r["checked"] = bool(ok)
             if not ok:
                 failures.append(r)
-            ds = f"{d['seconds']:9.3f} {d['seconds'] / r['seconds']:7.1f}" if d and d["status"] == "ok" \
+            ds = (
+                f"{d['seconds']:9.3f} {d['seconds'] / r['seconds']:7.1f}"
+                if d and d["status"] == "ok"
                 else f"{'-':>9} {'-':>7}"
-            print(f"{fam:>10} {n:>5} {r['num_edges']:>6} {r['tau']:16.12f} {r['seconds']:9.3f} "
-                  f"{r['peak_rss_mb']:7.0f} {ds}  {'; '.join(checks)}")
+            )
+            print(
+                f"{fam:>10} {n:>5} {r['num_edges']:>6} {r['tau']:16.12f} {r['seconds']:9.3f} "
+                f"{r['peak_rss_mb']:7.0f} {ds}  {'; '.join(checks)}"
+            )
             iid[fam].append(r)
     expo = {fam: fit_exponent(rows) for fam, rows in iid.items()}
     print(f"fitted exponent of time vs N (N >= 100): {expo}")
     big = [r for r in iid["cycle"] if r.get("n") == max(ns) and r.get("status") == "ok"]
     if big:
         b = big[0]
-        print(f"profile N={b['n']}: Schur {b['schur_seconds']:.2f} s, one A^-1 B application "
-              f"{b['one_apply_seconds']:.3f} s (Lyapunov solve {b['one_lyapunov_seconds']:.3f} s), "
-              f"{b['iterations']} applications (right + left eigenvector)")
+        print(
+            f"profile N={b['n']}: Schur {b['schur_seconds']:.2f} s, one A^-1 B application "
+            f"{b['one_apply_seconds']:.3f} s (Lyapunov solve {b['one_lyapunov_seconds']:.3f} s), "
+            f"{b['iterations']} applications (right + left eigenvector)"
+        )
 
     # ------------------------------------------------------------------------------ Markov
     budget = args.markov_budget if args.markov_budget is not None else (40.0 if quick else 420.0)
     markov_ns = range(3, 17)
     dense_pi_max = 8 if quick else 12
     print(f"\nMarkov tilde_tau_dagger (cycle:N, p = 0.6, q = 0.9), budget {budget:.0f} s")
-    print(f"{'N':>3} {'modes':>6} {'state':>10} {'tau':>14} {'brent s':>9} {'evals':>5} "
-          f"{'iters':>6} {'rss MB':>7} {'dense-Pi s':>10} {'ratio':>6} {'bisect evals':>12}")
+    print(
+        f"{'N':>3} {'modes':>6} {'state':>10} {'tau':>14} {'brent s':>9} {'evals':>5} "
+        f"{'iters':>6} {'rss MB':>7} {'dense-Pi s':>10} {'ratio':>6} {'bisect evals':>12}"
+    )
     markov = []
     t_m = time.perf_counter()
     last = None
@@ -234,7 +288,9 @@ def main() -> int:
             d = spawn({"kind": "markov", "family": "cycle", "n": n, "method": "dense-pi"}, 120)
             r["dense_pi"] = d
         if n <= 8:
-            r["bisect"] = spawn({"kind": "markov", "family": "cycle", "n": n, "method": "bisect"}, 120)
+            r["bisect"] = spawn(
+                {"kind": "markov", "family": "cycle", "n": n, "method": "bisect"}, 120
+            )
         ok = r["rho_at_bracket"][0] < 1 <= r["rho_at_bracket"][1]
         if n == 3:
             ok &= abs(r["tau"] - 1.0531) < 5e-5
@@ -245,23 +301,33 @@ def main() -> int:
         r["checked"] = bool(ok)
         if not ok:
             failures.append(r)
-        ds = (f"{d['seconds']:10.2f} {d['seconds'] / r['seconds']:6.1f}" if d and d["status"] == "ok"
-              else f"{(d or {}).get('status', '-'):>10} {'-':>6}")
+        ds = (
+            f"{d['seconds']:10.2f} {d['seconds'] / r['seconds']:6.1f}"
+            if d and d["status"] == "ok"
+            else f"{(d or {}).get('status', '-'):>10} {'-':>6}"
+        )
         be = r.get("bisect", {}).get("evaluations", "-")
-        print(f"{n:>3} {1 << n:>6} {r['state_numbers']:>10} {r['tau']:14.10f} {r['seconds']:9.2f} "
-              f"{r['evaluations']:>5} {r['iterations']:>6} {r['peak_rss_mb']:7.0f} {ds} {be:>12}")
+        print(
+            f"{n:>3} {1 << n:>6} {r['state_numbers']:>10} {r['tau']:14.10f} {r['seconds']:9.2f} "
+            f"{r['evaluations']:>5} {r['iterations']:>6} {r['peak_rss_mb']:7.0f} {ds} {be:>12}"
+        )
         markov.append(r)
     reached = max([r["n"] for r in markov if r.get("status") == "ok"], default=None)
     c12 = [r for r in markov if r.get("n") == 12 and r.get("status") == "ok"]
-    print(f"largest N reached in the Markov budget: {reached}"
-          + (f"; cycle:12 in {c12[0]['seconds']:.1f} s" if c12 else ""))
+    print(
+        f"largest N reached in the Markov budget: {reached}"
+        + (f"; cycle:12 in {c12[0]['seconds']:.1f} s" if c12 else "")
+    )
 
     result = {
         "benchmark": "thresholds",
         "command": "python benchmarks/thresholds.py" + (" --quick" if quick else ""),
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
-                    "python": platform.python_version(),
-                    "loadavg_at_start": os.getloadavg()},
+        "machine": {
+            "platform": platform.platform(),
+            "cpus": os.cpu_count(),
+            "python": platform.python_version(),
+            "loadavg_at_start": os.getloadavg(),
+        },
         "iid": iid,
         "iid_fitted_exponent": expo,
         "markov": markov,
@@ -271,8 +337,10 @@ def main() -> int:
         "total_seconds": time.perf_counter() - t_start,
     }
     write_json(args.out, result)
-    print(f"\nwrote {args.out}; all checks passed: {not failures}; "
-          f"total {result['total_seconds']:.0f} s")
+    print(
+        f"\nwrote {args.out}; all checks passed: {not failures}; "
+        f"total {result['total_seconds']:.0f} s"
+    )
     return 0 if not failures else 1
 
 

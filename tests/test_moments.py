@@ -102,10 +102,14 @@ def test_memoryless_markov_moments_equal_iid_and_decay_below_threshold():
 def test_exact_columns():
     m = jc.IIDModel(jc.paper4(), 0.5)
     cols = jc.exact_columns(m, 1.0, X0, 5)
-    assert set(cols) == {"exact_d2", "exact_X2_lo", "exact_X2_hi"} and cols["exact_d2"].shape == (6,)
+    assert set(cols) == {"exact_d2", "exact_X2_lo", "exact_X2_hi"} and cols["exact_d2"].shape == (
+        6,
+    )
     np.testing.assert_allclose(cols["exact_X2_hi"], 2 * cols["exact_d2"])
     assert jc.exact_columns(m, 1.0, None, 5) is None  # random / unknown initial state
-    assert jc.exact_columns(jc.MarkovModel(jc.complete(5), 0.5, 0.5), 1.0, np.arange(5.0), 5) is None
+    assert (
+        jc.exact_columns(jc.MarkovModel(jc.complete(5), 0.5, 0.5), 1.0, np.arange(5.0), 5) is None
+    )
     with pytest.raises(jc.InputError, match=r"x0 must have shape \(4,\)"):
         jc.exact_second_moments(m, 1.0, [1.0, 2.0], 3)
     with pytest.raises(jc.InputError, match="steps"):

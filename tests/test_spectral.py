@@ -62,7 +62,7 @@ def bf_markov_matrix(graph, p, q, tau):
     Gamma = np.zeros((M * n2, M * n2))
     for k, s in enumerate(modes):
         W = np.eye(n) - tau * np.tensordot(s.astype(float), Le, 1)
-        Gamma[k * n2:(k + 1) * n2, k * n2:(k + 1) * n2] = np.kron(W, W)
+        Gamma[k * n2 : (k + 1) * n2, k * n2 : (k + 1) * n2] = np.kron(W, W)
     Theta = np.kron(Pi.T, np.kron(J, J))
     return Gamma @ Theta
 
@@ -95,18 +95,31 @@ def test_expected_kron_closed_form_matches_enumeration(name):
 
 
 def test_adjoint_is_the_adjoint_on_centred_matrices():
-    for model in (jc.IIDModel(jc.paper4(), [0.3, 0.5, 0.7, 0.9]),
-                  jc.MarkovModel(jc.cycle(4), p=[0.2, 0.4, 0.5, 0.7], q=[0.6, 0.5, 0.3, 0.8])):
+    for model in (
+        jc.IIDModel(jc.paper4(), [0.3, 0.5, 0.7, 0.9]),
+        jc.MarkovModel(jc.cycle(4), p=[0.2, 0.4, 0.5, 0.7], q=[0.6, 0.5, 0.3, 0.8]),
+    ):
         op = jc.second_moment_operator(model, 0.8)
         rng = np.random.default_rng(0)
         X, Y = rng.standard_normal((2,) + op.state_shape)
-        cen = lambda A: A - A.mean(-1, keepdims=True) - A.mean(-2, keepdims=True) + A.mean((-1, -2), keepdims=True)  # noqa: E731
+        cen = lambda A: (
+            A
+            - A.mean(-1, keepdims=True)
+            - A.mean(-2, keepdims=True)
+            + A.mean((-1, -2), keepdims=True)
+        )  # noqa: E731
         X, Y = cen(X), cen(Y)
         assert abs(np.vdot(Y, op.apply(X)) - np.vdot(op.adjoint(Y), X)) < 1e-12
 
 
-MARKOV_CASES = [("paper4", 0.6, 0.9, True), ("cycle3", 0.6, 0.9, True), ("cycle4", 0.3, 0.5, True),
-                ("cycle5", 0.6, 0.9, False), ("complete3", 0.5, 0.8, True), ("path4", 0.4, 0.7, False)]
+MARKOV_CASES = [
+    ("paper4", 0.6, 0.9, True),
+    ("cycle3", 0.6, 0.9, True),
+    ("cycle4", 0.3, 0.5, True),
+    ("cycle5", 0.6, 0.9, False),
+    ("complete3", 0.5, 0.8, True),
+    ("path4", 0.4, 0.7, False),
+]
 
 
 @pytest.mark.parametrize("name,p,q,eig", MARKOV_CASES)
@@ -150,7 +163,7 @@ def bf_gamma(g, tau):
     out = np.zeros((len(modes) * n2,) * 2)
     for k, s in enumerate(modes):
         W = np.eye(g.n) - tau * np.tensordot(s.astype(float), Le, 1)
-        out[k * n2:(k + 1) * n2, k * n2:(k + 1) * n2] = np.kron(W, W)
+        out[k * n2 : (k + 1) * n2, k * n2 : (k + 1) * n2] = np.kron(W, W)
     return out
 
 
@@ -196,7 +209,7 @@ def test_geneig_pieces_satisfy_the_fixed_point_identity():
     Lq = core.dense_lq()
     J = np.eye(g.n) - 1 / g.n
     A = J @ (Lq @ S + S @ Lq.T) @ J
-    B = (core.apply(S, 1.0) - S + A)  # tau = 1: T(S) = S - A(S) + B(S)
+    B = core.apply(S, 1.0) - S + A  # tau = 1: T(S) = S - A(S) + B(S)
     np.testing.assert_allclose(ge.to_full(ge.apply(Y)), _solve_A(ge, B), atol=1e-12)
     # adjoint of A^{-1}B w.r.t. the Frobenius product is B^* A^{-*}; ge.adjoint is A^{-*} B^*
     Z = rng.standard_normal(ge.state_shape)
@@ -222,13 +235,22 @@ def test_jax_operators_match_host():
     rng = np.random.default_rng(0)
     core = make_core(host_params(jc.IIDModel(g, q)))
     S = rng.standard_normal((4, 4))
-    out = iid_apply_jax(jnp.asarray(g.weights), jnp.asarray(q), 0.8, jnp.asarray(S), n=4,
-                        src=core.src, dst=core.dst)
+    out = iid_apply_jax(
+        jnp.asarray(g.weights), jnp.asarray(q), 0.8, jnp.asarray(S), n=4, src=core.src, dst=core.dst
+    )
     np.testing.assert_allclose(np.asarray(out), core.apply(S, 0.8), atol=1e-13)
     mc = make_core(host_params(jc.MarkovModel(g, p, q)))
     X = rng.standard_normal(mc.state_shape)
-    out = markov_apply_jax(jnp.asarray(g.weights), jnp.asarray(p), jnp.asarray(q), 0.8,
-                           jnp.asarray(X), n=4, src=mc.src, dst=mc.dst)
+    out = markov_apply_jax(
+        jnp.asarray(g.weights),
+        jnp.asarray(p),
+        jnp.asarray(q),
+        0.8,
+        jnp.asarray(X),
+        n=4,
+        src=mc.src,
+        dst=mc.dst,
+    )
     np.testing.assert_allclose(np.asarray(out), mc.apply(X, 0.8), atol=1e-13)
 
 

@@ -26,7 +26,9 @@ def test_paper_example_and_closed_forms():
     assert jc.spectral_radius(jc.IIDModel(jc.paper4(), 0.5), 1.07).rho > 1.002
 
 
-@pytest.mark.parametrize("name", ["paper4", "cycle3", "cycle4", "cycle5", "complete3", "complete4", "path4"])
+@pytest.mark.parametrize(
+    "name", ["paper4", "cycle3", "cycle4", "cycle5", "complete3", "complete4", "path4"]
+)
 def test_iid_threshold_brute_force_and_methods_agree(name):
     g = zoo()[name]
     rng = np.random.default_rng(len(name) + 1)
@@ -46,8 +48,10 @@ def test_iid_threshold_brute_force_and_methods_agree(name):
     assert bi.rho_at_bracket[0] < 1 <= bi.rho_at_bracket[1] and bi.monotone
 
 
-@pytest.mark.parametrize("name,p,q", [("paper4", 0.6, 0.9), ("cycle3", 0.3, 0.5),
-                                      ("cycle4", 0.6, 0.9), ("complete3", 0.5, 0.4)])
+@pytest.mark.parametrize(
+    "name,p,q",
+    [("paper4", 0.6, 0.9), ("cycle3", 0.3, 0.5), ("cycle4", 0.6, 0.9), ("complete3", 0.5, 0.4)],
+)
 def test_markov_threshold_brute_force(name, p, q):
     g = zoo()[name]
     rng = np.random.default_rng(3)
@@ -127,19 +131,27 @@ def test_gradient_scalar_and_per_edge_q_iid():
     q0 = np.array([0.4, 0.5, 0.6, 0.7])
     m = jc.IIDModel(g, q0)
     grads = eqx.filter_grad(jc.tau_dagger_value)(m)  # gradient w.r.t. every leaf: q and weights
-    fd_q = [_fd(lambda h: _host_tau(jc.IIDModel(g, q0 + h * np.eye(4)[e])), 0.0, 1e-5) for e in range(4)]
+    fd_q = [
+        _fd(lambda h: _host_tau(jc.IIDModel(g, q0 + h * np.eye(4)[e])), 0.0, 1e-5) for e in range(4)
+    ]
     _close(grads.q, fd_q)
     w0 = np.asarray(g.weights)
-    fd_w = [_fd(lambda h: _host_tau(jc.IIDModel(g.with_weights(w0 + h * np.eye(4)[e]), q0)), 0.0, 1e-5)
-            for e in range(4)]
+    fd_w = [
+        _fd(lambda h: _host_tau(jc.IIDModel(g.with_weights(w0 + h * np.eye(4)[e]), q0)), 0.0, 1e-5)
+        for e in range(4)
+    ]
     _close(grads.graph.weights, fd_w)
     # per-node q (q_node maps to the edges into each node) and forward mode agree with reverse
     qn = jnp.array([0.5, 0.6, 0.7, 0.8])
     jf = jax.jacfwd(lambda qn: jc.tau_dagger_value(jc.IIDModel(g, q_node=qn)))(qn)
     jr = jax.grad(lambda qn: jc.tau_dagger_value(jc.IIDModel(g, q_node=qn)))(qn)
     np.testing.assert_allclose(jf, jr, rtol=1e-10, atol=1e-14)
-    fd_n = [_fd(lambda h: _host_tau(jc.IIDModel(g, q_node=np.asarray(qn) + h * np.eye(4)[k])), 0.0, 1e-5)
-            for k in range(4)]
+    fd_n = [
+        _fd(
+            lambda h: _host_tau(jc.IIDModel(g, q_node=np.asarray(qn) + h * np.eye(4)[k])), 0.0, 1e-5
+        )
+        for k in range(4)
+    ]
     _close(jr, fd_n)
 
 
@@ -152,8 +164,16 @@ def test_gradient_markov_p_q_weights():
         de = np.eye(3)[e]
         _close(grads.q[e], _fd(lambda h: _host_tau(jc.MarkovModel(g, p0, q0 + h * de)), 0.0, 1e-5))
         _close(grads.p[e], _fd(lambda h: _host_tau(jc.MarkovModel(g, p0 + h * de, q0)), 0.0, 1e-5))
-        _close(grads.graph.weights[e],
-               _fd(lambda h: _host_tau(jc.MarkovModel(g.with_weights(np.asarray(g.weights) + h * de), p0, q0)), 0.0, 1e-5))
+        _close(
+            grads.graph.weights[e],
+            _fd(
+                lambda h: _host_tau(
+                    jc.MarkovModel(g.with_weights(np.asarray(g.weights) + h * de), p0, q0)
+                ),
+                0.0,
+                1e-5,
+            ),
+        )
     # scalar p through a lambda building the model
     dp = jax.grad(lambda p: jc.tau_dagger_value(jc.MarkovModel(jc.cycle(3), p, 0.9)))(0.6)
     _close(dp, _fd(lambda p: _host_tau(jc.MarkovModel(jc.cycle(3), p, 0.9)), 0.6, 1e-5))
@@ -168,7 +188,9 @@ def test_jit_and_vmap_over_parameters():
     for k, q in enumerate(np.asarray(qs)):
         assert abs(vals[k] - jc.tau_dagger(jc.IIDModel(g, float(q))).tau) < 1e-12
         assert abs(grads[k] - jax.grad(f)(float(q))) < 1e-10
-    gm = jax.vmap(lambda p: jc.tau_dagger_value(jc.MarkovModel(jc.cycle(3), p, 0.9)))(jnp.array([0.4, 0.6]))
+    gm = jax.vmap(lambda p: jc.tau_dagger_value(jc.MarkovModel(jc.cycle(3), p, 0.9)))(
+        jnp.array([0.4, 0.6])
+    )
     assert abs(gm[1] - jc.tau_dagger(jc.MarkovModel(jc.cycle(3), 0.6, 0.9)).tau) < 1e-9
 
 
@@ -176,17 +198,38 @@ def test_jit_and_vmap_over_parameters():
 def test_cli_threshold(capsys):
     from jaxcons._cli import main
 
-    assert main(["threshold", "--graph", "cycle:3", "--model", "iid", "--q", "0.6", "--grad", "--json", "-"]) == 0
+    assert (
+        main(
+            [
+                "threshold",
+                "--graph",
+                "cycle:3",
+                "--model",
+                "iid",
+                "--q",
+                "0.6",
+                "--grad",
+                "--json",
+                "-",
+            ]
+        )
+        == 0
+    )
     out = json.loads(capsys.readouterr().out)
     assert abs(out["tau_dagger"] - 15 / 13) < 1e-12 and out["method"] == "geneig"
     # d/dq of the scalar q is the sum of the per-edge derivatives
     with jax.enable_x64(True):
         ref = jax.grad(lambda q: jc.tau_dagger_value(jc.IIDModel(jc.cycle(3), q)))(0.6)
     assert abs(out["grad"]["q"] - float(ref)) < 1e-10
-    assert main(["threshold", "--graph", "paper4", "--q", "0.5", "--tau", "1.07", "--json", "-"]) == 0
+    assert (
+        main(["threshold", "--graph", "paper4", "--q", "0.5", "--tau", "1.07", "--json", "-"]) == 0
+    )
     out = json.loads(capsys.readouterr().out)
     assert out["rho_at_tau"] > 1 and out["mean_square_consensus"] is False
-    assert main(["threshold", "--graph", "cycle:3", "--model", "markov", "--p", "0.6", "--q", "0.9"]) == 0
+    assert (
+        main(["threshold", "--graph", "cycle:3", "--model", "markov", "--p", "0.6", "--q", "0.9"])
+        == 0
+    )
     assert "tilde_tau_dagger = 1.0530" in capsys.readouterr().out
     assert main(["threshold", "--graph", "paper4", "--tau", "-1"]) == 2
     assert "--tau must be > 0" in capsys.readouterr().err

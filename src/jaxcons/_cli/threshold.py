@@ -27,17 +27,36 @@ def register(subparsers) -> None:
     )
     add_model_args(p)
     p.add_argument("--tau", type=float, default=None, help="print rho(T_tau) at this tau instead")
-    p.add_argument("--grad", action="store_true",
-                   help="add derivatives w.r.t. the parameters (q, p; per edge when given per edge)")
-    p.add_argument("--method", choices=["auto", "geneig", "brent", "bisect"], default="auto",
-                   help="threshold method (auto: geneig for iid, brent for markov)")
-    p.add_argument("--radius-method", choices=["auto", "dense", "power", "arnoldi"],
-                   default="auto", help="spectral-radius method")
+    p.add_argument(
+        "--grad",
+        action="store_true",
+        help="add derivatives w.r.t. the parameters (q, p; per edge when given per edge)",
+    )
+    p.add_argument(
+        "--method",
+        choices=["auto", "geneig", "brent", "bisect"],
+        default="auto",
+        help="threshold method (auto: geneig for iid, brent for markov)",
+    )
+    p.add_argument(
+        "--radius-method",
+        choices=["auto", "dense", "power", "arnoldi"],
+        default="auto",
+        help="spectral-radius method",
+    )
     p.add_argument("--tol", type=float, default=1e-10, help="relative bracket width")
-    p.add_argument("--max-gib", type=float, default=None,
-                   help="Markov memory cap in GiB (default: 80%% of available memory)")
-    p.add_argument("--json", default=None, metavar="PATH",
-                   help="write the result as JSON to PATH ('-' for stdout)")
+    p.add_argument(
+        "--max-gib",
+        type=float,
+        default=None,
+        help="Markov memory cap in GiB (default: 80%% of available memory)",
+    )
+    p.add_argument(
+        "--json",
+        default=None,
+        metavar="PATH",
+        help="write the result as JSON to PATH ('-' for stdout)",
+    )
     p.set_defaults(func=run)
 
 
@@ -74,8 +93,13 @@ def run(args) -> int:
         }
         t0 = time.perf_counter()
         if args.tau is None:
-            res = tau_dagger(model, method=args.method, tol=args.tol,
-                             radius_method=args.radius_method, max_bytes=max_bytes)
+            res = tau_dagger(
+                model,
+                method=args.method,
+                tol=args.tol,
+                radius_method=args.radius_method,
+                max_bytes=max_bytes,
+            )
             out.update(
                 tau_dagger=res.tau,
                 method=res.method,
@@ -90,9 +114,15 @@ def run(args) -> int:
             )
         else:
             r = spectral_radius(model, args.tau, method=args.radius_method, max_bytes=max_bytes)
-            out.update(tau=args.tau, rho_at_tau=r.rho, method=r.method, iterations=r.iterations,
-                       residual=r.residual, converged=r.converged,
-                       mean_square_consensus=bool(r.rho < 1.0))
+            out.update(
+                tau=args.tau,
+                rho_at_tau=r.rho,
+                method=r.method,
+                iterations=r.iterations,
+                residual=r.residual,
+                converged=r.converged,
+                mean_square_consensus=bool(r.rho < 1.0),
+            )
         out["seconds"] = time.perf_counter() - t0
         if args.grad:
             t1 = time.perf_counter()
@@ -100,9 +130,11 @@ def run(args) -> int:
             p_scalar = args.p is None or len(parse_floats(args.p, "--p")) == 1
 
             if args.tau is None:
+
                 def f(mdl):
                     return tau_dagger_value(mdl, method=args.method)
             else:
+
                 def f(mdl):
                     return spectral_radius_value(mdl, args.tau)
 
@@ -142,15 +174,23 @@ def _print(out, args) -> None:
         )
         lo, hi = out["bracket"]
         rlo, rhi = out["rho_at_bracket"]
-        print(f"  bracket [{lo:.12g}, {hi:.12g}], rho = [{rlo:.12g}, {rhi:.12g}]; "
-              f"mean-square consensus iff tau < {out['tau_dagger']:.12g}", file=stream)
+        print(
+            f"  bracket [{lo:.12g}, {hi:.12g}], rho = [{rlo:.12g}, {rhi:.12g}]; "
+            f"mean-square consensus iff tau < {out['tau_dagger']:.12g}",
+            file=stream,
+        )
         if out["note"]:
             print(f"  note: {out['note']}", file=stream)
     else:
         verdict = "converges" if out["mean_square_consensus"] else "does not converge"
-        print(f"rho(tau={out['tau']:g}) = {out['rho_at_tau']:.12g}  (method {out['method']}, "
-              f"{out['iterations']} iterations, residual {out['residual']:.2g}, "
-              f"{out['seconds']:.3f} s): mean square {verdict}", file=stream)
+        print(
+            f"rho(tau={out['tau']:g}) = {out['rho_at_tau']:.12g}  (method {out['method']}, "
+            f"{out['iterations']} iterations, residual {out['residual']:.2g}, "
+            f"{out['seconds']:.3f} s): mean square {verdict}",
+            file=stream,
+        )
     if "grad" in out:
-        print(f"  d {out['grad_of']} / d params = {out['grad']}  ({out['grad_seconds']:.3f} s)",
-              file=stream)
+        print(
+            f"  d {out['grad_of']} / d params = {out['grad']}  ({out['grad_seconds']:.3f} s)",
+            file=stream,
+        )

@@ -123,8 +123,9 @@ def exact_columns(model, schedule, x0, steps: int, max_bytes: int = 1 << 30) -> 
             return None
         if prm.kind == "iid" and 8 * prm.n * prm.n * 4 > max_bytes:
             return None
-        m = exact_second_moments(model, schedule, arr, steps, return_matrices=False,
-                                 max_bytes=max_bytes)
+        m = exact_second_moments(
+            model, schedule, arr, steps, return_matrices=False, max_bytes=max_bytes
+        )
     except (ProblemTooLargeError, InputError):
         return None
     return {"exact_d2": m.d2, "exact_X2_lo": m.X2_lo, "exact_X2_hi": m.X2_hi}

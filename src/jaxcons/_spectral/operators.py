@@ -60,7 +60,9 @@ def host_params(model, what: str = "the mean-square analysis") -> HostParams:
     """Read a model's parameters as float64 NumPy arrays (refuses traced values)."""
     kind = getattr(model, "kind", None)
     if kind not in ("iid", "markov"):
-        raise ModelError(f"model must be a jaxcons IIDModel or MarkovModel, got {type(model).__name__}")
+        raise ModelError(
+            f"model must be a jaxcons IIDModel or MarkovModel, got {type(model).__name__}"
+        )
     g = model.graph
     w, q = concrete(g.weights), concrete(model.q)
     p = concrete(model.p) if kind == "markov" else None
@@ -376,7 +378,9 @@ class MarkovCore:
         """Shape `(M, n, n)`: `W_s = I - tau L_s` for every mode (small `E` only)."""
         M, n = self.num_modes, self.n
         modes = ((np.arange(M)[:, None] >> (self.E - 1 - np.arange(self.E))) & 1).astype(float)
-        Le = IIDCore(params_from_arrays("iid", n, self.prm.edges, self.prm.w, self.prm.q)).edge_laplacians()
+        Le = IIDCore(
+            params_from_arrays("iid", n, self.prm.edges, self.prm.w, self.prm.q)
+        ).edge_laplacians()
         return np.eye(n) - tau * np.einsum("me,eab->mab", modes, Le)
 
     def dense(self, tau: float) -> np.ndarray:

@@ -115,7 +115,9 @@ def _arnoldi(apply, shape, x0, tol, maxiter):
     k = 1
     while True:
         try:
-            vals, vecs = eigs(op, k=k, which="LM", v0=v0, tol=tol, maxiter=maxiter, ncv=max(ncv, 2 * k + 1))
+            vals, vecs = eigs(
+                op, k=k, which="LM", v0=v0, tol=tol, maxiter=maxiter, ncv=max(ncv, 2 * k + 1)
+            )
         except ArpackNoConvergence as exc:
             vals, vecs = exc.eigenvalues, exc.eigenvectors
             if len(vals) == 0:
@@ -180,7 +182,9 @@ def solve_radius(
             rho, v, it2, res = _arnoldi(apply, shape, v, tol, maxiter or 10 * size)
             it += it2
             conv = res <= max(tol * 1e3, 1e-9)
-    return SpectralRadius(float(rho), method, int(it), float(res), bool(conv), v if want_vector else None)
+    return SpectralRadius(
+        float(rho), method, int(it), float(res), bool(conv), v if want_vector else None
+    )
 
 
 def _dense_fn(core, tau, adjoint=False):
@@ -192,8 +196,14 @@ def _dense_fn(core, tau, adjoint=False):
 def _core_radius(core, tau, *, adjoint=False, **kw) -> SpectralRadius:
     apply = (lambda x: core.adjoint(x, tau)) if adjoint else (lambda x: core.apply(x, tau))
     dense_max = DENSE_MAX if core.kind == "iid" else DENSE_MAX_MARKOV
-    return solve_radius(apply, core.state_shape, core.start(), dense_fn=_dense_fn(core, tau, adjoint),
-                        dense_max=dense_max, **kw)
+    return solve_radius(
+        apply,
+        core.state_shape,
+        core.start(),
+        dense_fn=_dense_fn(core, tau, adjoint),
+        dense_max=dense_max,
+        **kw,
+    )
 
 
 def check_memory(core, max_bytes, what):
@@ -254,7 +264,9 @@ def model_arrays(model):
 
     kind = getattr(model, "kind", None)
     if kind not in ("iid", "markov"):
-        raise InputError(f"model must be a jaxcons IIDModel or MarkovModel, got {type(model).__name__}")
+        raise InputError(
+            f"model must be a jaxcons IIDModel or MarkovModel, got {type(model).__name__}"
+        )
     g = model.graph
     f64 = jnp.float64
     w = jnp.asarray(g.weights, f64)
@@ -349,7 +361,9 @@ def _rho_fn(kind, n, edges, method, tol):
     @f.defjvp
     def f_jvp(primals, tangents):
         rho, U, V = jax.pure_callback(
-            _pair, (sds((), f64), sds(shape, f64), sds(shape, f64)), *primals,
+            _pair,
+            (sds((), f64), sds(shape, f64), sds(shape, f64)),
+            *primals,
             vmap_method="sequential",
         )
         U, V = jax.lax.stop_gradient(U), jax.lax.stop_gradient(V)

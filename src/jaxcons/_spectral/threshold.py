@@ -111,7 +111,9 @@ class _RhoFunction:
         self.methods: set[str] = set()
 
     def rho(self, tau: float, record: bool = True) -> float:
-        r = _core_radius(self.core, tau, method=self.method, tol=self.tol, want_vector=True, v0=self.v)
+        r = _core_radius(
+            self.core, tau, method=self.method, tol=self.tol, want_vector=True, v0=self.v
+        )
         if r.method != "dense":
             self.v = r.vector
         self.iterations += r.iterations
@@ -168,16 +170,19 @@ def _scan(f: _RhoFunction, tau, points: int):
     return pairs, not bad, note
 
 
-def _host_threshold(core, *, method, tol, bracket, scan, radius_method, radius_tol, verify,
-                    want_vectors=False):
+def _host_threshold(
+    core, *, method, tol, bracket, scan, radius_method, radius_tol, verify, want_vectors=False
+):
     """Returns `(ThresholdResult, U, V)`: left/right Perron vectors of `T_tau*` when
     `want_vectors` (else `None`; geneig returns `V` always, it comes with the eigenproblem)."""
     t0 = time.perf_counter()
     if method == "auto":
         method = "geneig" if core.kind == "iid" else "brent"
     if method == "geneig" and core.kind != "iid":
-        raise InputError("method='geneig' (tau = 1/rho(A^-1 B)) is for the i.i.d. model only; "
-                         "use 'brent' or 'bisect' for the Markov model")
+        raise InputError(
+            "method='geneig' (tau = 1/rho(A^-1 B)) is for the i.i.d. model only; "
+            "use 'brent' or 'bisect' for the Markov model"
+        )
     U = V = None
     if method == "geneig":
         ge = GenEigIID(core)
@@ -186,8 +191,15 @@ def _host_threshold(core, *, method, tol, bracket, scan, radius_method, radius_t
         if rm == "auto":
             rm = "dense" if size <= 64 else "arnoldi"
         dfn = (lambda: _dense_from_apply(ge.apply, ge.state_shape)) if rm == "dense" else None
-        r = solve_radius(ge.apply, ge.state_shape, ge.start(), method=rm, tol=radius_tol,
-                         dense_fn=dfn, want_vector=True)
+        r = solve_radius(
+            ge.apply,
+            ge.state_shape,
+            ge.start(),
+            method=rm,
+            tol=radius_tol,
+            dense_fn=dfn,
+            want_vector=True,
+        )
         mu = r.rho
         tau = 1.0 / mu
         delta = max(tol, 10.0 * r.residual)
@@ -200,8 +212,10 @@ def _host_threshold(core, *, method, tol, bracket, scan, radius_method, radius_t
             rlo = _core_radius(core, lo, tol=radius_tol).rho
             rhi = _core_radius(core, hi, tol=radius_tol).rho
             if not (rlo < 1.0 <= rhi):
-                note = (f"verification failed: rho({lo:.12g}) = {rlo:.15g}, "
-                        f"rho({hi:.12g}) = {rhi:.15g} do not straddle 1")
+                note = (
+                    f"verification failed: rho({lo:.12g}) = {rlo:.15g}, "
+                    f"rho({hi:.12g}) = {rhi:.15g} do not straddle 1"
+                )
         mono, pairs = None, ()
         if scan:
             f = _RhoFunction(core, "auto", radius_tol)
@@ -211,20 +225,41 @@ def _host_threshold(core, *, method, tol, bracket, scan, radius_method, radius_t
         V = ge.to_full(r.vector)  # the right Perron vector comes with the eigenproblem
         if want_vectors:
             dfa = (lambda: _dense_from_apply(ge.adjoint, ge.state_shape)) if rm == "dense" else None
-            l = solve_radius(ge.adjoint, ge.state_shape, ge.start(), method=rm, tol=radius_tol,
-                             dense_fn=dfa, want_vector=True)
+            l = solve_radius(
+                ge.adjoint,
+                ge.state_shape,
+                ge.start(),
+                method=rm,
+                tol=radius_tol,
+                dense_fn=dfa,
+                want_vector=True,
+            )
             U = ge.to_full(l.vector)
             iters += l.iterations
         res = ThresholdResult(
-            float(tau), (float(lo), float(hi)), (float(rlo), float(rhi)), "geneig", r.method,
-            1, int(iters), float(r.residual), mono, pairs, note, time.perf_counter() - t0,
+            float(tau),
+            (float(lo), float(hi)),
+            (float(rlo), float(rhi)),
+            "geneig",
+            r.method,
+            1,
+            int(iters),
+            float(r.residual),
+            mono,
+            pairs,
+            note,
+            time.perf_counter() - t0,
         )
         return res, U, V
 
     rm = radius_method
     if rm == "auto":
         size = int(np.prod(core.state_shape))
-        rm = "dense" if size <= (DENSE_MAX if core.kind == "iid" else DENSE_MAX_MARKOV) else "arnoldi"
+        rm = (
+            "dense"
+            if size <= (DENSE_MAX if core.kind == "iid" else DENSE_MAX_MARKOV)
+            else "arnoldi"
+        )
     f = _RhoFunction(core, rm, radius_tol)
     if bracket is None:
         lo, hi = _auto_bracket(f, _start_tau(core))
@@ -264,9 +299,18 @@ def _host_threshold(core, *, method, tol, bracket, scan, radius_method, radius_t
         l = _core_radius(core, tau, method=rm, tol=radius_tol, want_vector=True, adjoint=True)
         U, V = l.vector, r.vector
     res = ThresholdResult(
-        float(tau), (float(blo), float(bhi)), (float(rlo), float(rhi)), method,
-        "+".join(sorted(f.methods)), evals, int(f.iterations), float(f.residual), mono, pairs,
-        note, time.perf_counter() - t0,
+        float(tau),
+        (float(blo), float(bhi)),
+        (float(rlo), float(rhi)),
+        method,
+        "+".join(sorted(f.methods)),
+        evals,
+        int(f.iterations),
+        float(f.residual),
+        mono,
+        pairs,
+        note,
+        time.perf_counter() - t0,
     )
     return res, U, V
 
@@ -318,8 +362,14 @@ def tau_dagger(
     core = make_core(host_params(model, "tau_dagger"))
     check_memory(core, max_bytes, "the Markov threshold")
     res, _, _ = _host_threshold(
-        core, method=method, tol=tol, bracket=bracket, scan=scan, radius_method=radius_method,
-        radius_tol=radius_tol, verify=verify,
+        core,
+        method=method,
+        tol=tol,
+        bracket=bracket,
+        scan=scan,
+        radius_method=radius_method,
+        radius_tol=radius_tol,
+        verify=verify,
     )
     return res
 
@@ -332,8 +382,10 @@ def tilde_tau_dagger(model, **kwargs) -> ThresholdResult:
     1.0531
     """
     if getattr(model, "kind", None) != "markov":
-        raise ModelError("tilde_tau_dagger is the Markov threshold: pass a MarkovModel "
-                         "(use tau_dagger for the i.i.d. model)")
+        raise ModelError(
+            "tilde_tau_dagger is the Markov threshold: pass a MarkovModel "
+            "(use tau_dagger for the i.i.d. model)"
+        )
     return tau_dagger(model, **kwargs)
 
 
@@ -381,8 +433,15 @@ def _tau_dagger_fn(kind, n, edges, method, tol):
     T = jax_operator(kind, n, edges)
     f64 = jnp.float64
     sds = jax.ShapeDtypeStruct
-    opts = dict(method=method, tol=tol, bracket=None, scan=0, radius_method="auto",
-                radius_tol=1e-13, verify=False)
+    opts = dict(
+        method=method,
+        tol=tol,
+        bracket=None,
+        scan=0,
+        radius_method="auto",
+        radius_tol=1e-13,
+        verify=False,
+    )
 
     def _tau(w, q, p):
         core = host_core(kind, n, edges, w, q, p)
@@ -400,7 +459,9 @@ def _tau_dagger_fn(kind, n, edges, method, tol):
     @f.defjvp
     def f_jvp(primals, tangents):
         tau, U, V = jax.pure_callback(
-            _triple, (sds((), f64), sds(shape, f64), sds(shape, f64)), *primals,
+            _triple,
+            (sds((), f64), sds(shape, f64), sds(shape, f64)),
+            *primals,
             vmap_method="sequential",
         )
         U, V = jax.lax.stop_gradient(U), jax.lax.stop_gradient(V)

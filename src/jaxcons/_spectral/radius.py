@@ -312,7 +312,8 @@ def spectral_radius_value(model, tau, *, method: str = "auto", tol: float = 1e-1
     >>> import jax, jaxcons as jc
     >>> with jax.enable_x64(True):
     ...     g = jax.grad(lambda q: jc.spectral_radius_value(jc.IIDModel(jc.paper4(), q), 1.0))(0.5)
-    >>> bool(g < 0)
+    ...     positive = bool(g > 0)  # at tau = 1, more reliable links raise rho here
+    >>> positive
     True
     """
     from .errors import require_x64

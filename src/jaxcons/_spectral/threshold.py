@@ -403,7 +403,8 @@ def tau_dagger_value(model, *, method: str = "auto", tol: float = 1e-12):
     >>> import jax, jaxcons as jc
     >>> with jax.enable_x64(True):
     ...     d = jax.grad(lambda q: jc.tau_dagger_value(jc.IIDModel(jc.paper4(), q)))(0.5)
-    >>> bool(d < 0)  # more reliable links lower the threshold
+    ...     negative = bool(d < 0)  # more reliable links lower the threshold
+    >>> negative
     True
     """
     from .errors import require_x64

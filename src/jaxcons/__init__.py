@@ -2,16 +2,51 @@
 
 Importing jaxcons changes no global JAX setting (x64, PRNG implementation, device count) and
 imports no plotting library. Functions that need float64 say so and check it.
+
+The public names, by topic: graphs and models (`Graph`, the families `paper4`, `cycle`, ...,
+`IIDModel`, `MarkovModel`, `Schedule`); Monte Carlo (`simulate`); mean-square analysis
+(`spectral_radius`, `tau_dagger`, `tau_dagger_value`, `exact_second_moments`, `design_*`);
+almost-sure analysis (`as_bounds`, `lyapunov_exponent`, `tau_as`, `classify`); the paper's
+reproduction (`reproduce`); multi-process runs (`initialize_distributed`).
 """
 
 from importlib.metadata import PackageNotFoundError as _PNF
 from importlib.metadata import version as _version
 
-# --- core: graphs, models, schedules, errors -------------------------------------------------
+from ._almost_sure import REGIMES as REGIMES
+from ._almost_sure import AsBounds as AsBounds
+from ._almost_sure import Bound as Bound
+from ._almost_sure import Classification as Classification
+from ._almost_sure import LyapunovResult as LyapunovResult
+from ._almost_sure import LyapunovScan as LyapunovScan
+from ._almost_sure import TauAsResult as TauAsResult
+from ._almost_sure import Verdict as Verdict
+from ._almost_sure import as_bounds as as_bounds
+from ._almost_sure import classify as classify
+from ._almost_sure import lyapunov_exponent as lyapunov_exponent
+from ._almost_sure import lyapunov_scan as lyapunov_scan
+from ._almost_sure import m_function as m_function
+from ._almost_sure import q_star as q_star
+from ._almost_sure import tau_as as tau_as
+from ._almost_sure import tau_flat as tau_flat
+from ._almost_sure import tau_indegree as tau_indegree
+from ._almost_sure import tau_lemma1 as tau_lemma1
+from ._almost_sure import tau_natural as tau_natural
+from ._almost_sure import tau_sharp as tau_sharp
+from ._almost_sure import tau_sharp_subgraphs as tau_sharp_subgraphs
+from ._almost_sure import tilde_tau_natural as tilde_tau_natural
+from ._design import DesignResult as DesignResult
+from ._design import design_reliabilities as design_reliabilities
+from ._design import design_weights as design_weights
+from ._distributed import DistributedConfig as DistributedConfig
+from ._distributed import DistributedError as DistributedError
+from ._distributed import initialize_distributed as initialize_distributed
 from ._errors import GraphError as GraphError
 from ._errors import InputError as InputError
 from ._errors import ModelError as ModelError
 from ._errors import SpanningTreeError as SpanningTreeError
+from ._estimate import CheckpointError as CheckpointError
+from ._estimate import SimulationResult as SimulationResult
 from ._graph import Graph as Graph
 from ._graph import SpanningTreeInfo as SpanningTreeInfo
 from ._graph import as_graph as as_graph
@@ -25,23 +60,14 @@ from ._graph import star as star
 from ._network import AbstractNetworkModel as AbstractNetworkModel
 from ._network import IIDModel as IIDModel
 from ._network import MarkovModel as MarkovModel
+from ._reproduce import REPRODUCTION_SIZES as REPRODUCTION_SIZES
+from ._reproduce import Reproduction as Reproduction
+from ._reproduce import ReproductionSize as ReproductionSize
+from ._reproduce import reproduce as reproduce
+from ._reproduce import reproduction_size as reproduction_size
 from ._schedule import Schedule as Schedule
 from ._schedule import as_schedule as as_schedule
-
-# --- simulation (issue 2) ----------------------------------------------------------------------
-from ._estimate import CheckpointError as CheckpointError
-from ._estimate import SimulationResult as SimulationResult
 from ._simulate import simulate as simulate
-
-# --- scale-out (issue 6) ---------------------------------------------------------------------
-from ._distributed import DistributedConfig as DistributedConfig
-from ._distributed import DistributedError as DistributedError
-from ._distributed import initialize_distributed as initialize_distributed
-
-# --- mean-square analysis (issue 3) ------------------------------------------------------------
-from ._design import DesignResult as DesignResult
-from ._design import design_reliabilities as design_reliabilities
-from ._design import design_weights as design_weights
 from ._spectral import Float64RequiredError as Float64RequiredError
 from ._spectral import ProblemTooLargeError as ProblemTooLargeError
 from ._spectral import SecondMomentOperator as SecondMomentOperator
@@ -56,37 +82,6 @@ from ._spectral import spectral_radius_value as spectral_radius_value
 from ._spectral import tau_dagger as tau_dagger
 from ._spectral import tau_dagger_value as tau_dagger_value
 from ._spectral import tilde_tau_dagger as tilde_tau_dagger
-
-# --- almost-sure analysis (issue 4) ------------------------------------------------------------
-from ._almost_sure import AsBounds as AsBounds
-from ._almost_sure import Bound as Bound
-from ._almost_sure import as_bounds as as_bounds
-from ._almost_sure import m_function as m_function
-from ._almost_sure import q_star as q_star
-from ._almost_sure import tau_flat as tau_flat
-from ._almost_sure import tau_indegree as tau_indegree
-from ._almost_sure import tau_lemma1 as tau_lemma1
-from ._almost_sure import tau_natural as tau_natural
-from ._almost_sure import tau_sharp as tau_sharp
-from ._almost_sure import tau_sharp_subgraphs as tau_sharp_subgraphs
-from ._almost_sure import tilde_tau_natural as tilde_tau_natural
-from ._almost_sure import REGIMES as REGIMES
-from ._almost_sure import Classification as Classification
-from ._almost_sure import LyapunovResult as LyapunovResult
-from ._almost_sure import LyapunovScan as LyapunovScan
-from ._almost_sure import TauAsResult as TauAsResult
-from ._almost_sure import Verdict as Verdict
-from ._almost_sure import classify as classify
-from ._almost_sure import lyapunov_exponent as lyapunov_exponent
-from ._almost_sure import lyapunov_scan as lyapunov_scan
-from ._almost_sure import tau_as as tau_as
-
-# --- reproduction of the paper (issue 5) -------------------------------------------------------
-from ._reproduce import SIZES as REPRODUCTION_SIZES
-from ._reproduce import Reproduction as Reproduction
-from ._reproduce import ReproductionSize as ReproductionSize
-from ._reproduce import reproduce as reproduce
-from ._reproduce import reproduction_size as reproduction_size
 
 try:
     __version__ = _version("jaxcons")

@@ -289,7 +289,7 @@ class Graph(eqx.Module):
         g = nx.DiGraph()
         g.add_nodes_from(range(self.n))
         w = np.asarray(self.weights, dtype=np.float64)
-        for (j, i), a in zip(self.edges, w):
+        for (j, i), a in zip(self.edges, w, strict=True):
             g.add_edge(j, i, weight=float(a))
         return g
 

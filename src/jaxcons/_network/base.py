@@ -42,7 +42,7 @@ class AbstractNetworkModel(eqx.Module):
         """Shape `(E,)`: `P(b_e(0) = 1)`."""
 
     @abc.abstractmethod
-    def next_on_prob(self, b: Bool[Array, "E *batch"]) -> Float[Array, "E *batch"]:
+    def next_on_prob(self, b: Bool[Array, " E *batch"]) -> Float[Array, " E *batch"]:
         """`P(b_e(k+1) = 1 | b(k) = b)`, broadcast against `b` (edge axis first)."""
 
     @property

@@ -76,7 +76,7 @@ class IIDModel(AbstractNetworkModel):
     def initial_on_prob(self) -> Float[Array, " E"]:
         return self.q
 
-    def next_on_prob(self, b: Bool[Array, "E *batch"]) -> Float[Array, "E *batch"]:
+    def next_on_prob(self, b: Bool[Array, " E *batch"]) -> Float[Array, " E *batch"]:
         q = self.q.reshape(self.q.shape + (1,) * (jnp.ndim(b) - 1))
         return jnp.broadcast_to(q, jnp.shape(b)).astype(self.q.dtype)
 

@@ -80,7 +80,7 @@ class MarkovModel(AbstractNetworkModel):
             return jnp.zeros_like(self.q)
         return self.init_prob
 
-    def next_on_prob(self, b: Bool[Array, "E *batch"]) -> Float[Array, "E *batch"]:
+    def next_on_prob(self, b: Bool[Array, " E *batch"]) -> Float[Array, " E *batch"]:
         shape = self.q.shape + (1,) * (jnp.ndim(b) - 1)
         return jnp.where(b, 1.0 - self.p.reshape(shape), self.q.reshape(shape))
 

@@ -13,3 +13,5 @@ from .sizes import SIZE_ENV_VAR as SIZE_ENV_VAR
 from .sizes import SIZES as SIZES
 from .sizes import ReproductionSize as ReproductionSize
 from .sizes import reproduction_size as reproduction_size
+
+REPRODUCTION_SIZES = SIZES

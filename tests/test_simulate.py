@@ -100,11 +100,15 @@ def test_mean_d2_matches_brute_force(kind, tau):
 
 # ------------------------------------------------------------------------------- invariances
 def test_chunk_size_invariance_bitwise():
+    """Chunks of 1 tile (a trip-count-1 tile loop), 3 tiles and 5 tiles give the same bits."""
     m = jc.MarkovModel(jc.paper4(), p=0.3, q=0.6)
-    a = _run(m, 0.9, paths=5000, chunk_size=1024)
-    b = _run(m, 0.9, paths=5000, chunk_size=3000)
-    c = _run(m, 0.9, paths=5000)
+    tile = jc._simulate.TILE_MAX
+    paths = 4 * tile + 4464
+    a = _run(m, 0.9, paths=paths, chunk_size=tile, devices=jax.devices()[:1])
+    b = _run(m, 0.9, paths=paths, chunk_size=2 * tile + 1, devices=jax.devices()[:1])
+    c = _run(m, 0.9, paths=paths, devices=jax.devices()[:1])
     assert a.metadata["chunk_size"] != b.metadata["chunk_size"] != c.metadata["chunk_size"]
+    assert a.metadata["chunk_size"] == a.metadata["tile"]
     assert _same(a, b) and _same(a, c)
 
 
@@ -208,7 +212,9 @@ def test_nonfinite_states_are_reported():
 # ------------------------------------------------------------------------------ checkpoints
 def test_checkpoint_resume_equals_uninterrupted(tmp_path):
     m = jc.IIDModel(jc.paper4(), 0.5)
-    ref = _run(m, 1.1, paths=6000, chunk_size=1024)
+    tile = jc._simulate.TILE_MAX
+    paths = 3 * tile + 1808  # four chunks of one tile
+    ref = _run(m, 1.1, paths=paths, chunk_size=tile)
     ck = tmp_path / "run.ckpt"
     calls = []
 
@@ -218,14 +224,14 @@ def test_checkpoint_resume_equals_uninterrupted(tmp_path):
             raise KeyboardInterrupt
 
     with pytest.raises(KeyboardInterrupt):
-        _run(m, 1.1, paths=6000, chunk_size=1024, checkpoint=ck, on_chunk=stop_after_two)
-    assert ck.exists() and len(calls) == 2 and calls[1] == 2 * calls[0] < 6000
-    resumed = _run(m, 1.1, paths=6000, chunk_size=2048, checkpoint=ck)
+        _run(m, 1.1, paths=paths, chunk_size=tile, checkpoint=ck, on_chunk=stop_after_two)
+    assert ck.exists() and len(calls) == 2 and calls[1] == 2 * calls[0] < paths
+    resumed = _run(m, 1.1, paths=paths, chunk_size=2 * tile, checkpoint=ck)
     assert _same(ref, resumed)
-    again = _run(m, 1.1, paths=6000, checkpoint=ck, on_chunk=lambda *a: pytest.fail("reran"))
+    again = _run(m, 1.1, paths=paths, checkpoint=ck, on_chunk=lambda *a: pytest.fail("reran"))
     assert _same(ref, again)
     with pytest.raises(jc.CheckpointError, match="different parameters.*seed"):
-        _run(m, 1.1, paths=6000, checkpoint=ck, seed=9)
+        _run(m, 1.1, paths=paths, checkpoint=ck, seed=9)
     (tmp_path / "junk").write_text("not a checkpoint")
     with pytest.raises(jc.CheckpointError, match="not a readable"):
         _run(m, 1.1, checkpoint=tmp_path / "junk")

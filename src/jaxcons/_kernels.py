@@ -225,28 +225,12 @@ def consensus_step(graph, x: Float[Array, "N T"], b: Bool[Array, "E T"], s) -> F
     `UNROLL_MAX_EDGES` edges, gather + `segment_sum` for larger ones. Non-finite states propagate.
     """
     dtype = x.dtype
+    if graph.num_edges <= UNROLL_MAX_EDGES:
+        rows = consensus_rows(graph, [x[i] for i in range(graph.n)],
+                              [b[e] for e in range(graph.num_edges)], s)
+        return jnp.stack(rows)
     s = jnp.asarray(s, dtype)
     a = jnp.asarray(graph.weights, dtype)
-    if graph.num_edges <= UNROLL_MAX_EDGES:
-        into: list[list[int]] = [[] for _ in range(graph.n)]
-        for e, (_, i) in enumerate(graph.edges):
-            into[i].append(e)
-        rows = []
-        for i in range(graph.n):
-            if not into[i]:
-                rows.append(x[i])
-                continue
-            deg = None
-            acc = None
-            for e in into[i]:
-                j = graph.edges[e][0]
-                be = jnp.where(b[e], a[e], jnp.zeros((), dtype))
-                deg = be if deg is None else deg + be
-                term = be * x[j]
-                acc = term if acc is None else acc + term
-            rows.append((1 - s * deg) * x[i] + s * acc)
-        return jnp.stack(rows)
-
     src = np.asarray(graph.src)
     dst = np.asarray(graph.dst)
     be = jnp.where(b, a[:, None], jnp.zeros((), dtype))
@@ -255,8 +239,102 @@ def consensus_step(graph, x: Float[Array, "N T"], b: Bool[Array, "E T"], s) -> F
     return (1 - s * deg) * x + s * acc
 
 
+def consensus_rows(graph, rows, b_rows, s) -> tuple:
+    """`consensus_step` on a state held as one `(T,)` array per node (`rows`, length `N`) with
+    edge indicators `b_rows` (length `E`, each `(T,)` bool): returns the `N` new rows, with the
+    same arithmetic as `consensus_step` (which stacks them). Statically unrolled over the edges;
+    meant for graphs with at most `UNROLL_MAX_EDGES` edges. Keeping the rows apart lets XLA's
+    CPU backend compute each node in its own vectorised loop (a stacked `(N, T)` result becomes
+    one concatenation, several times slower)."""
+    dtype = rows[0].dtype
+    s = jnp.asarray(s, dtype)
+    a = jnp.asarray(graph.weights, dtype)
+    into: list[list[int]] = [[] for _ in range(graph.n)]
+    for e, (_, i) in enumerate(graph.edges):
+        into[i].append(e)
+    out = []
+    for i in range(graph.n):
+        if not into[i]:
+            out.append(rows[i])
+            continue
+        deg = None
+        acc = None
+        for e in into[i]:
+            j = graph.edges[e][0]
+            be = jnp.where(b_rows[e], a[e], jnp.zeros((), dtype))
+            deg = be if deg is None else deg + be
+            term = be * rows[j]
+            acc = term if acc is None else acc + term
+        out.append((1 - s * deg) * rows[i] + s * acc)
+    return tuple(out)
+
+
+# ------------------------------------------------------------------------------ edge masks
+#: Edges per uint32 mask word of `edge_masks`.
+MASK_BITS = 32
+
+
+def edge_masks(model, key_words, path_index: UInt32[Array, " T"], step, prev=None,
+               rounds: int = 20) -> tuple[UInt32[Array, " T"], ...]:
+    """The edge indicators `b(k)` of every path packed in bits: `ceil(E / 32)` uint32 words.
+
+    Bit `e % 32` of word `e // 32` is `b_e(k)`, bitwise equal to
+    `draw_edges(model, edge_bits(key_words, path_index, step, E, rounds), b_prev)[e]` (the same
+    counters, words and thresholds), where `b_prev` is unpacked from `prev` (`None` draws
+    `b(0)`; for i.i.d. models `prev` is ignored). Packing matters for speed on XLA's CPU
+    backend, whose fusions have one output each: every Threefry block is evaluated once, in
+    one vectorised loop, and the update reads one word per path instead of recomputing the
+    generator for every node it feeds.
+    """
+    e = model.graph.num_edges
+    k0, k1 = step_key(key_words, step, rounds)
+    p = jnp.asarray(path_index, jnp.uint32)
+    if prev is None:
+        thr, always = on_thresholds(model.initial_on_prob())
+        sel = None
+    elif model.kind == "iid":
+        thr, always = on_thresholds(model.stationary_on_prob())
+        sel = None
+    else:
+        t_on, a_on = on_thresholds(model.next_on_prob(jnp.ones((e,), bool)))
+        t_off, a_off = on_thresholds(model.next_on_prob(jnp.zeros((e,), bool)))
+        sel = (t_on, a_on, t_off, a_off)
+    words = []
+    for g in range(-(-e // MASK_BITS)):
+        mask = None
+        for m in range(g * MASK_BITS // 2, min((g + 1) * MASK_BITS // 2, (e + 1) // 2)):
+            y0, y1 = threefry2x32(k0, k1, p, jnp.uint32(m), rounds)
+            for j, w in enumerate((y0, y1)):
+                ei = 2 * m + j
+                if ei >= e:
+                    break
+                sh = jnp.uint32(ei % MASK_BITS)
+                if sel is None:
+                    b = (w < thr[ei]) | always[ei]
+                else:
+                    on = ((prev[g] >> sh) & jnp.uint32(1)).astype(bool)
+                    t_on, a_on, t_off, a_off = sel
+                    b = ((w < jnp.where(on, t_on[ei], t_off[ei]))
+                         | jnp.where(on, a_on[ei], a_off[ei]))
+                bit = b.astype(jnp.uint32) << sh
+                mask = bit if mask is None else mask | bit
+        words.append(mask)
+    return tuple(words)
+
+
+def mask_rows(masks, num_edges: int) -> list:
+    """The edge indicators as `E` arrays of shape `(T,)` bool, from the words of `edge_masks`."""
+    return [((masks[e // MASK_BITS] >> jnp.uint32(e % MASK_BITS)) & jnp.uint32(1)).astype(bool)
+            for e in range(num_edges)]
+
+
+def unpack_masks(masks, num_edges: int) -> Bool[Array, "E T"]:
+    """`b` of shape `(E, T)` bool from the words of `edge_masks`."""
+    return jnp.stack(mask_rows(masks, num_edges))
+
+
 # ------------------------------------------------------------------------------- statistics
-#: Columns of the per-block statistics produced by `block_statistics`.
+#: Columns of the per-block statistics produced by `block_statistics` / `finish_partials`.
 BLOCK_COLUMNS = (
     "n_finite",  # paths with finite state (and finite squares) in the block
     "n_below",  # paths with X <= eps
@@ -265,119 +343,98 @@ BLOCK_COLUMNS = (
     "sum_d2", "sumsq_d2",  # of ||d||^2 and ||d||^4
     "max_X2", "max_d2",  # largest finite values
 )
+#: Lanes of the partial sums (`block_partials`): each block of paths is summed as `LANES`
+#: interleaved pairwise trees, joined by a fixed pairwise tree at the end.
+LANES = 4
+#: `n_below` is packed with `n_finite` in one count column: `n_finite + COUNT_PACK * n_below`.
+COUNT_PACK = 1024.0
 
 
-def _tree_sum(v):
-    """Sum over the last axis (a power of two) by an explicit fixed pairwise tree."""
-    while v.shape[-1] > 1:
-        h = v.shape[-1] // 2
-        v = v[..., :h] + v[..., h:]
-    return v[..., 0]
+def step_values(x: Float[Array, "N T"], valid: Bool[Array, " T"]):
+    """The per-path values the statistics are made of: `(v0, v1)`, each shape `(T,)`.
 
+    `x` is the state `(N, T)` or a sequence of its `N` rows (`consensus_rows`).
 
-def _tree_max(v):
-    while v.shape[-1] > 1:
-        h = v.shape[-1] // 2
-        v = jnp.maximum(v[..., :h], v[..., h:])
-    return v[..., 0]
-
-
-def path_statistics(x: Float[Array, "N T"], eps):
-    """Per-path `(finite, X, X^2, ||d||^2, below)`, the squares in float64.
-
-    Needs float64 enabled (the simulator runs its kernels inside `jax.enable_x64(True)`). `X` is
-    `max_i x_i - min_i x_i` evaluated in `x`'s dtype and then widened; `||d||^2 = sum_i (x_i -
-    mean(x))^2` is evaluated in float64. `finite` is false where any state or a square is
-    non-finite; `below` is `finite & (X <= eps)`.
+    `v0 = X = max_i x_i - min_i x_i` in `x`'s dtype where the path is used, `-1` elsewhere;
+    `v1 = ||d||^2 = sum_i (x_i - mean(x))^2` evaluated in float64 (exact two-pass from the
+    state's values), `0` where the path is not used. A path is used where `valid` and its state
+    and squares are finite: for float32 states that is `isfinite(X)` (a NaN or infinite entry
+    makes `X` non-finite, and `X^2`, `||d||^2` of finite float32 values cannot overflow float64);
+    for float64 states `X^2` and `||d||^2` are checked too. Needs float64 enabled (the
+    simulator runs its kernels inside `jax.enable_x64(True)`).
     """
-    n = x.shape[0]
-    if n <= UNROLL_MAX_EDGES:  # elementwise chains over the rows: one loop fusion
-        rows = [x[i] for i in range(n)]
-        hi, lo, fin = rows[0], rows[0], jnp.isfinite(rows[0])
-        for r in rows[1:]:
-            hi, lo, fin = jnp.maximum(hi, r), jnp.minimum(lo, r), fin & jnp.isfinite(r)
-        big_x = (hi - lo).astype(jnp.float64)
-        rf = [r.astype(jnp.float64) for r in rows]
-        tot = rf[0]
-        for r in rf[1:]:
-            tot = tot + r
-        mean = tot / n
-        d2 = (rf[0] - mean) ** 2
-        for r in rf[1:]:
-            d2 = d2 + (r - mean) ** 2
-    else:
-        xf = x.astype(jnp.float64)
-        big_x = (jnp.max(x, axis=0) - jnp.min(x, axis=0)).astype(jnp.float64)
-        mean = jnp.sum(xf, axis=0) / n
-        d2 = jnp.sum((xf - mean) ** 2, axis=0)
-        fin = jnp.all(jnp.isfinite(x), axis=0)
-    x2 = big_x * big_x
-    finite = fin & jnp.isfinite(x2) & jnp.isfinite(d2)
-    below = finite & (big_x <= eps)
-    return finite, big_x, x2, d2, below
+    rows = list(x) if isinstance(x, (tuple, list)) else [x[i] for i in range(x.shape[0])]
+    n = len(rows)
+    dtype = rows[0].dtype
+    hi, lo = rows[0], rows[0]
+    for r in rows[1:]:
+        hi, lo = jnp.maximum(hi, r), jnp.minimum(lo, r)
+    big_x = hi - lo
+    rf = [r.astype(jnp.float64) for r in rows]
+    tot = rf[0]
+    for r in rf[1:]:
+        tot = tot + r
+    mean = tot * (1.0 / n) if n & (n - 1) == 0 else tot / n  # exact scaling for powers of two
+    d2 = (rf[0] - mean) ** 2
+    for r in rf[1:]:
+        d2 = d2 + (r - mean) ** 2
+    use = jnp.isfinite(big_x) & valid
+    if dtype == jnp.float64:
+        use = use & jnp.isfinite(big_x * big_x) & jnp.isfinite(d2)
+    return jnp.where(use, big_x, jnp.asarray(-1, dtype)), jnp.where(use, d2, 0.0)
+
+
+def _pair_tree(v, axis: int, op):
+    """Reduce `axis` (a power of two) by a fixed pairwise tree of slices (no reassociation)."""
+    while v.shape[axis] > 1:
+        h = v.shape[axis] // 2
+        a = jax.lax.slice_in_dim(v, 0, h, axis=axis)
+        b = jax.lax.slice_in_dim(v, h, 2 * h, axis=axis)
+        v = op(a, b)
+    return jax.lax.squeeze(v, (axis,))
+
+
+def block_partials(v0, v1, eps, block: int, lanes: int = LANES):
+    """Per-block partial statistics of one step: 8 arrays of shape `(T // block, lanes)` float64.
+
+    Paths `t = b * block + j * lanes + l` of block `b` go to lane `l`; each lane is reduced by
+    a fixed pairwise tree over `j`, so every number depends only on the block's own paths, never
+    on `T`, the tile, the chunk or the device (XLA does not reassociate floating-point sums).
+    Returns `(count, sum X, sum X^2, sum X^4, sum d2, sum d2^2, max v0, max d2)` with
+    `count = n_used + COUNT_PACK * n_below`; `finish_partials` joins the lanes.
+    """
+    t = v0.shape[0]
+    sh = (t // block, block // lanes, lanes)
+    a = v0.reshape(sh)
+    d = v1.reshape(sh)
+    used = a >= 0
+    xf = jnp.maximum(a, 0).astype(jnp.float64)
+    x2 = xf * xf
+    below = used & (a.astype(jnp.float64) <= eps)
+    cnt = jnp.where(used, 1.0, 0.0) + jnp.where(below, COUNT_PACK, 0.0)
+    add, mx = jnp.add, jnp.maximum
+    return (_pair_tree(cnt, 1, add), _pair_tree(xf, 1, add), _pair_tree(x2, 1, add),
+            _pair_tree(x2 * x2, 1, add), _pair_tree(d, 1, add), _pair_tree(d * d, 1, add),
+            _pair_tree(a, 1, mx).astype(jnp.float64), _pair_tree(d, 1, mx))
+
+
+def finish_partials(parts) -> Float[Array, "*S nb 10"]:
+    """Join the lanes of `block_partials` (each `(..., nb, lanes)`) by a fixed pairwise tree and
+    lay the result out as `BLOCK_COLUMNS`: shape `(..., nb, 10)` float64."""
+    ops = (jnp.add,) * 6 + (jnp.maximum,) * 2
+    cnt, sx, sx2, sx4, sd, sd2, mx, md = [_pair_tree(p, p.ndim - 1, op)
+                                          for p, op in zip(parts, ops, strict=True)]
+    n_below = jnp.floor(cnt / COUNT_PACK)
+    n_used = cnt - COUNT_PACK * n_below
+    mx = jnp.maximum(mx, 0.0)
+    return jnp.stack([n_used, n_below, sx, sx2, sx2, sx4, sd, sd2, mx * mx, md], axis=-1)
 
 
 def block_statistics(x: Float[Array, "N T"], valid: Bool[Array, " T"], eps, block: int):
     """Per-block statistics of one step: shape `(T // block, len(BLOCK_COLUMNS))` float64.
 
-    Equal to `reduce_blocks(path_values(x, valid, eps), block)` for a single step.
+    The reference composition of `step_values`, `block_partials` and `finish_partials` (the
+    simulator runs the same functions, spread over its scan; see `jaxcons._simulate`).
     """
-    vals = path_values(x, valid, eps)
-    return reduce_blocks(jax.tree_util.tree_map(lambda v: v[None], vals), block)[0]
-
-
-def path_values(x: Float[Array, "N T"], valid: Bool[Array, " T"], eps):
-    """The per-path values `(use, below, X, ||d||^2)` the statistics are made of (shape `(T,)`).
-
-    `use = valid & finite`, `below = valid & finite & (X <= eps)`; `X` and `||d||^2` float64.
-    """
-    finite, big_x, _, d2, below = path_statistics(x, eps)
-    return (finite & valid, below & valid, big_x, d2)
-
-
-def reduce_blocks(vals, block: int):
-    """Per-block statistics for many steps at once: shape `(S, T // block, 10)` float64.
-
-    `vals` is `path_values` stacked over `S` steps (each of shape `(S, T)`). Paths are grouped in
-    consecutive blocks of `block` (a power of two dividing `T`); each block's sums are explicit
-    fixed pairwise trees, so a block's numbers depend only on its own paths, never on `T`, the
-    chunk or the device. Columns: `BLOCK_COLUMNS`. Sums are over the block's valid, finite paths.
-    The host turns `(n, sum, sumsq)` into a mean and a sum of squared deviations per block
-    (float64) and merges blocks in index order.
-    """
-    use, below, big_x, d2 = vals
-    s, t = use.shape
-    nb = t // block
-
-    def blocks_first(v):  # (S, T) -> (block, S, nb): the tree then adds contiguous rows
-        return jnp.transpose(v.reshape(s, nb, block), (2, 0, 1))
-
-    zero = jnp.zeros((), jnp.float64)
-    use_b = blocks_first(use)
-    xb = jnp.where(use_b, blocks_first(big_x), zero)
-    db = jnp.where(use_b, blocks_first(d2), zero)
-    x2b = xb * xb
-    cols = [
-        _tree_sum0(use_b.astype(jnp.float64)),
-        _tree_sum0(blocks_first(below).astype(jnp.float64)),
-        _tree_sum0(xb), _tree_sum0(x2b),
-        _tree_sum0(x2b), _tree_sum0(x2b * x2b),
-        _tree_sum0(db), _tree_sum0(db * db),
-        _tree_max0(x2b), _tree_max0(db),
-    ]
-    return jnp.stack(cols, axis=-1)
-
-
-def _tree_sum0(v):
-    """Sum over the first axis (a power of two) by an explicit fixed pairwise tree."""
-    while v.shape[0] > 1:
-        h = v.shape[0] // 2
-        v = v[:h] + v[h:]
-    return v[0]
-
-
-def _tree_max0(v):
-    while v.shape[0] > 1:
-        h = v.shape[0] // 2
-        v = jnp.maximum(v[:h], v[h:])
-    return v[0]
+    v0, v1 = step_values(x, valid)
+    return finish_partials(block_partials(v0, v1, eps, block))

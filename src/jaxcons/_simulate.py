@@ -38,23 +38,34 @@ from ._estimate import (
 )
 from ._kernels import (
     THREEFRY_ROUNDS,
+    UNROLL_MAX_EDGES,
+    block_partials,
+    consensus_rows,
     consensus_step,
-    draw_edges,
-    edge_bits,
+    edge_masks,
+    finish_partials,
     initial_states,
-    path_values,
-    reduce_blocks,
+    mask_rows,
     seed_key_words,
+    step_values,
+    unpack_masks,
 )
 from ._network.base import AbstractNetworkModel
 from ._schedule import Schedule, as_schedule
 from ._validate import concrete
 
 _INITS = ("fixed", "normal", "uniform")
-#: Largest tile (paths per inner `scan`) per device; tiles keep the working set in cache.
-TILE_MAX = 2048
-#: Most steps per scanned segment (the per-path values of a segment are kept for reduction).
-SEG_MAX = 64
+#: Largest tile (paths per inner `scan`) per device: large enough that XLA's per-operation
+#: overhead is small against the work of a step, small enough that a step's working set (states,
+#: edge masks, per-path values: about 40 bytes a path) stays in a core's L2 cache.
+TILE_MAX = 16384
+#: XLA options of the simulator's executables, set per compilation (`jax.jit(...,
+#: compiler_options=...)`), never globally: 512-bit vectorisation where the CPU has AVX-512
+#: (the Threefry rounds run about twice as fast as with XLA's default 256-bit preference) and
+#: region-based copy elision (removes buffer copies of the scan's carried state). Dropped if the
+#: installed XLA does not know them (`_compiler_options`).
+COMPILER_OPTIONS = {"xla_cpu_prefer_vector_width": 512,
+                    "xla_cpu_copy_insertion_use_region_analysis": True}
 #: Default largest chunk (paths per device call, all devices together).
 CHUNK_MAX = 1 << 18
 #: Most trajectories `keep_paths` may keep.
@@ -78,11 +89,14 @@ def prng_name(rounds: int) -> str:
 
 
 # ------------------------------------------------------------------------------------ kernel
-def _segments(steps: int) -> tuple[int, int]:
-    """`(nseg, seg)`: steps are scanned in `nseg` segments of `seg` (`nseg * seg >= steps`,
-    waste below `nseg`), so the per-path values of one segment stay small."""
-    nseg = -(-steps // SEG_MAX)
-    return nseg, -(-steps // nseg)
+@functools.lru_cache(maxsize=1)
+def _compiler_options() -> dict:
+    """`COMPILER_OPTIONS` if this XLA accepts them (probed once on a trivial program), else `{}`."""
+    try:
+        jax.jit(lambda v: v + 1, compiler_options=COMPILER_OPTIONS).lower(np.float32(0)).compile()
+    except Exception:  # noqa: BLE001 - an older or other XLA: run with its defaults
+        return {}
+    return dict(COMPILER_OPTIONS)
 
 
 def _tile_run(model, key_words, idx, valid, taus, x0, *, steps, init, dtype, eps, rounds, block,
@@ -90,62 +104,64 @@ def _tile_run(model, key_words, idx, valid, taus, x0, *, steps, init, dtype, eps
     """Simulate one tile of paths. Returns block statistics `(steps+1, nb, 10)` and, if `keep`,
     the states `(steps+1, N, keep)` of its first `keep` paths.
 
-    The steps run in segments (`_segments`): an inner `scan` collects the per-path values of a
-    segment, which are then reduced per block for all its steps at once (far fewer, larger XLA
-    operations than a reduction inside every step)."""
+    One `scan` over the steps, software-pipelined so that every XLA fusion reads only carried
+    (materialised) arrays and nothing expensive is evaluated twice (XLA's CPU fusions have one
+    output each and duplicate cheap producers into every consumer). Iteration `k` carries
+    `x(k)`, the packed edge draws `b(k)` (`edge_masks`) and the per-path values of `x(k)`
+    (`step_values`), and produces: the block partial sums of step `k` (`block_partials`),
+    `x(k+1)` (`consensus_step`), the draws `b(k+1)` and the values of `x(k+1)`. The lanes of the
+    partial sums are joined once per tile (`finish_partials`)."""
     graph = model.graph
     e = graph.num_edges
     x = initial_states(key_words, idx, graph.n, init, x0, dtype, rounds)
-    st0 = reduce_blocks(jax.tree_util.tree_map(lambda v: v[None], path_values(x, valid, eps)), block)
-    markov = model.kind != "iid"
-    nseg, seg = _segments(steps)
-    pad = nseg * seg - steps
-    ks = jnp.arange(nseg * seg, dtype=jnp.uint32).reshape(nseg, seg)
-    ss = jnp.concatenate([taus, jnp.zeros((pad,), taus.dtype)]).reshape(nseg, seg)
+    unrolled = e <= UNROLL_MAX_EDGES
+    if unrolled:  # one array per node: one vectorised loop per node (`consensus_rows`)
+        x = tuple(x[i] for i in range(graph.n))
 
     def step(carry, k_s):
-        x, b_prev = carry
+        x, masks, vals = carry
         k, s = k_s
-        words = edge_bits(key_words, idx, k, e, rounds)
-        if markov:
-            b = jnp.where(k == 0, draw_edges(model, words, None), draw_edges(model, words, b_prev))
+        parts = block_partials(*vals, eps, block)
+        if unrolled:
+            xn = consensus_rows(graph, x, mask_rows(masks, e), s)
         else:
-            b = draw_edges(model, words, None)
-        x = consensus_step(graph, x, b, s)
-        out = path_values(x, valid, eps)
-        if keep:
-            out = (out, x[:, :keep])
-        return (x, b if markov else b_prev), out
+            xn = consensus_step(graph, x, unpack_masks(masks, e), s)
+        nxt = edge_masks(model, key_words, idx, k + jnp.uint32(1), masks, rounds)
+        out = (parts, jnp.stack(x)[:, :keep]) if keep else parts
+        return (xn, nxt, step_values(xn, valid)), out
 
-    def segment(carry, kss):
-        carry, outs = jax.lax.scan(step, carry, kss)
-        if keep:
-            outs, tr = outs
-            return carry, (reduce_blocks(outs, block), tr)
-        return carry, reduce_blocks(outs, block)
-
-    b0 = jnp.zeros((e, idx.shape[0]) if markov else (), bool)
-    _, outs = jax.lax.scan(segment, (x, b0), (ks, ss))
+    carry0 = (x, edge_masks(model, key_words, idx, jnp.uint32(0), None, rounds),
+              step_values(x, valid))
+    ks = jnp.arange(steps, dtype=jnp.uint32)
+    (x_end, _, vals), outs = jax.lax.scan(step, carry0, (ks, taus))
+    parts, traj = outs if keep else (outs, None)
+    last = block_partials(*vals, eps, block)
+    stats = finish_partials(tuple(jnp.concatenate([p, q[None]])
+                                  for p, q in zip(parts, last, strict=True)))
     if keep:
-        outs, traj = outs
-        traj = traj.reshape((nseg * seg,) + traj.shape[2:])[:steps]
-        traj = jnp.concatenate([x[None, :, :keep], traj], axis=0)
-    stats = outs.reshape((nseg * seg,) + outs.shape[2:])[:steps]
-    stats = jnp.concatenate([st0, stats], axis=0)
-    return (stats, traj) if keep else stats
+        traj = jnp.concatenate([traj, jnp.stack(x_end)[None, :, :keep]], axis=0)
+        return stats, traj
+    return stats
 
 
 def _device_run(model, key_words, start, n_paths, taus, x0, *, per_dev, tile, **kw):
-    """All tiles of one device's share: `start` (shape `(1,)`) is its first global path index."""
+    """All tiles of one device's share: `start` (shape `(1,)`) is its first global path index.
+
+    The tiles run in a `fori_loop` whose trip count is a run-time value, so XLA never sees a
+    trip count of 1 (it would inline that loop's body and might fuse it differently): every
+    device, chunk and tile count runs the same compiled tile program."""
     ntiles = per_dev // tile
     offs = jnp.arange(tile, dtype=jnp.uint32)
+    nbt = tile // kw["block"]
+    trips = jnp.where(jnp.asarray(n_paths) > 0, ntiles, 0).astype(jnp.int32)
 
-    def one(t):
+    def one(t, out):
         idx = start[0] + t.astype(jnp.uint32) * jnp.uint32(tile) + offs
-        valid = idx < n_paths
-        return _tile_run(model, key_words, idx, valid, taus, x0, keep=0, **kw)
+        st = _tile_run(model, key_words, idx, idx < n_paths, taus, x0, keep=0, **kw)
+        return jax.lax.dynamic_update_index_in_dim(out, st, t, 0)
 
-    stats = jax.lax.map(one, jnp.arange(ntiles, dtype=jnp.uint32))  # (ntiles, steps+1, nbt, C)
+    out = jnp.zeros((ntiles, kw["steps"] + 1, nbt, 10), jnp.float64)
+    stats = jax.lax.fori_loop(jnp.int32(0), trips, one, out)  # (ntiles, steps+1, nbt, C)
     stats = jnp.moveaxis(stats, 0, 1)
     return stats.reshape(stats.shape[0], -1, stats.shape[-1])
 
@@ -164,7 +180,7 @@ def _runner(devices: tuple, per_dev: int, tile: int, cfg: tuple):
         out_specs=P(None, "paths", None),
         check_vma=False,
     )
-    return jax.jit(sm)
+    return jax.jit(sm, compiler_options=_compiler_options())
 
 
 @functools.lru_cache(maxsize=8)
@@ -175,7 +191,7 @@ def _traj_runner(keep_tile: int, keep: int, cfg: tuple):
         idx = jnp.arange(keep_tile, dtype=jnp.uint32)
         return _tile_run(model, key_words, idx, idx < n_paths, taus, x0, keep=keep, **kw)[1]
 
-    return jax.jit(fn)
+    return jax.jit(fn, compiler_options=_compiler_options())
 
 
 # ---------------------------------------------------------------------------------- checks

@@ -3,7 +3,8 @@
 **How the statistics are accumulated (and why they are bitwise reproducible).** Paths are grouped
 in fixed blocks of `BLOCK` consecutive global path indices. On the device, each block's count,
 mean and sum of squared deviations (over its finite paths) are computed in float64 by explicit
-pairwise trees (`jaxcons._kernels.block_statistics`, run inside a scoped `jax.enable_x64(True)`,
+pairwise trees (`jaxcons._kernels.block_partials` / `finish_partials`, run inside a scoped
+`jax.enable_x64(True)`,
 so the user's global x64 setting is never changed). On the host, blocks are merged one by one in
 increasing block index with Chan, Golub and LeVeque's update, in float64 NumPy
 (`StreamingMoments.merge_blocks`). Neither step depends on the chunk size, the tile size or the
@@ -64,27 +65,36 @@ class StreamingMoments:
         """Merge per-block statistics, shape `(steps+1, nb, 10)`, in block order.
 
         `valid_paths` (shape `(nb,)`) are the numbers of real (non-padding) paths per block.
+        Chan et al.'s update, one block after the other; everything that does not depend on
+        the running mean (block means and sums of squares, counts, maxima, the merge weights:
+        counts are exact integers in float64) is computed for all blocks at once, so only the
+        three-operation recurrence runs per block. Bitwise the same as merging block by block.
         """
         blocks = np.asarray(blocks, dtype=np.float64)
-        for b in range(blocks.shape[1]):
-            blk = blocks[:, b, :]
-            n_b = blk[:, 0]
-            n = self.n + n_b
-            frac = np.divide(n_b, n, out=np.zeros_like(n), where=n > 0)
-            s1 = blk[:, (2, 4, 6)]
-            s2 = blk[:, (3, 5, 7)]
-            nbc = np.maximum(n_b, 1.0)[:, None]
-            mb = s1 / nbc
-            m2b = np.maximum(s2 - s1 * mb, 0.0)
-            delta = mb - self.mean
-            self.mean = self.mean + delta * frac[:, None]
-            self.m2 = self.m2 + m2b + delta * delta * (self.n * frac)[:, None]
-            self.n = n
-            self.n_below = self.n_below + blk[:, 1]
-            self.max_X2 = np.maximum(self.max_X2, blk[:, 8])
-            self.max_d2 = np.maximum(self.max_d2, blk[:, 9])
-            self.paths_done += int(valid_paths[b])
-            self.blocks_done += 1
+        nblk = blocks.shape[1]
+        if nblk == 0:
+            return
+        n_b = blocks[:, :, 0]  # (S, nb)
+        s1 = blocks[:, :, (2, 4, 6)]
+        s2 = blocks[:, :, (3, 5, 7)]
+        mb = s1 / np.maximum(n_b, 1.0)[:, :, None]
+        m2b = np.maximum(s2 - s1 * mb, 0.0)
+        n_after = self.n[:, None] + np.cumsum(n_b, axis=1)  # exact: integer counts
+        n_before = n_after - n_b
+        frac = np.divide(n_b, n_after, out=np.zeros_like(n_after), where=n_after > 0)
+        wgt = n_before * frac
+        mean, m2 = self.mean, self.m2
+        for b in range(nblk):
+            delta = mb[:, b] - mean
+            mean = mean + delta * frac[:, b, None]
+            m2 = m2 + m2b[:, b] + delta * delta * wgt[:, b, None]
+        self.mean, self.m2 = mean, m2
+        self.n = n_after[:, -1].copy()
+        self.n_below = self.n_below + blocks[:, :, 1].sum(axis=1)  # exact integer counts
+        self.max_X2 = np.maximum(self.max_X2, blocks[:, :, 8].max(axis=1))
+        self.max_d2 = np.maximum(self.max_d2, blocks[:, :, 9].max(axis=1))
+        self.paths_done += int(np.sum(valid_paths))
+        self.blocks_done += nblk
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {

@@ -146,3 +146,48 @@ def test_block_statistics_reference():
         np.testing.assert_allclose(st[blk, 5], (big_x[sl][u] ** 4).sum(), rtol=1e-12)
         np.testing.assert_allclose(st[blk, 7], (d2[sl][u] ** 2).sum(), rtol=1e-12)
         np.testing.assert_allclose(st[blk, 9], d2[sl][u].max(), rtol=1e-12)
+
+
+@pytest.mark.parametrize("graph", [jc.paper4(), jc.complete(7)],
+                         ids=["paper4", "complete7-42edges"])
+@pytest.mark.parametrize("kind", ["iid", "markov"])
+def test_edge_masks_equal_draw_edges(graph, kind):
+    """The packed draws of the simulator are bitwise the words/thresholds of `draw_edges`,
+    including the Markov transition from the previous packed state and several mask words."""
+    model = jc.IIDModel(graph, 0.3) if kind == "iid" else jc.MarkovModel(graph, p=0.2, q=0.7)
+    kw = K.seed_key_words(9)
+    idx = jnp.arange(777, dtype=jnp.uint32) * 3
+    e = graph.num_edges
+    masks, b = None, None
+    for k in range(3):
+        b = K.draw_edges(model, K.edge_bits(kw, idx, k, e), b)
+        masks = K.edge_masks(model, kw, idx, k, masks)
+        assert len(masks) == -(-e // K.MASK_BITS)
+        assert np.array_equal(np.asarray(K.unpack_masks(masks, e)), np.asarray(b))
+
+
+def test_step_values_against_float64_reference():
+    """`step_values` on float32 and float64 states: X in the state dtype, ||d||^2 in float64,
+    unused paths (invalid, non-finite, float32 range overflow of X) flagged."""
+    rng = np.random.default_rng(4)
+    x = (rng.normal(size=(5, 64)) * 10.0 ** rng.integers(-8, 8, 64)).astype(np.float32)
+    x[2, 3] = np.nan
+    x[:, 7] = [3e38, -3e38, 0, 0, 0]  # X overflows float32
+    valid = np.arange(64) < 60
+    with jax.enable_x64(True):
+        v0, v1 = (np.asarray(v) for v in K.step_values(jnp.asarray(x), jnp.asarray(valid)))
+        x64 = jnp.asarray(x, jnp.float64)
+        w0, w1 = (np.asarray(v) for v in K.step_values(x64, jnp.asarray(valid)))
+    xf = x.astype(np.float64)
+    with np.errstate(invalid="ignore", over="ignore"):
+        big_x = x.max(0) - x.min(0)
+        d2 = ((xf - xf.mean(0)) ** 2).sum(0)
+    use = np.isfinite(big_x) & valid
+    assert v0.dtype == np.float32 and v1.dtype == np.float64
+    assert np.array_equal(v0 >= 0, use) and not use[3] and not use[7] and not use[61]
+    np.testing.assert_array_equal(v0[use], big_x[use])
+    np.testing.assert_allclose(v1[use], d2[use], rtol=1e-13)
+    assert np.all(v1[~use] == 0)
+    # float64 states: the same values where float32 was fine, and X is now finite at path 7
+    assert (w0[7] > 0) and np.all((w0 >= 0) == (use | (np.arange(64) == 7)))
+    np.testing.assert_allclose(w1[use], d2[use], rtol=1e-13)

@@ -88,84 +88,112 @@ def numpy_estimate(graph, kind, q, p, tau, x0, paths, steps, seed=0, chunk=100_0
     return s_x2 / paths, s_d2 / paths
 
 
+#: Paths per lane batch of the Numba kernel (the SIMD width of its inner loops; 64 measured best
+#: of 16/64/256 on the 2-core AVX-512 machine).
+NUMBA_LANES = 64
+
+
+def _numba_threefry_source() -> str:
+    """Threefry-2x32-20 as straight-line code (uint64 lanes masked to 32 bits: Numba promotes
+    uint32 arithmetic), so LLVM unrolls nothing and vectorises the lane loop around it."""
+    rot = (13, 15, 26, 6, 17, 29, 16, 24)
+    out = ["def tf20(k0, k1, x0, x1):",
+           "    k2 = (k0 ^ k1 ^ np.uint64(0x1BD11BDA)) & M32",
+           "    x0 = (x0 + k0) & M32", "    x1 = (x1 + k1) & M32"]
+    for r in range(20):
+        rr = rot[r % 8]
+        out += ["    x0 = (x0 + x1) & M32",
+                f"    x1 = (((x1 << np.uint64({rr})) | (x1 >> np.uint64({32 - rr}))) & M32) ^ x0"]
+        if r % 4 == 3:
+            s = (r + 1) // 4
+            ka, kb = ("k0", "k1", "k2")[s % 3], ("k0", "k1", "k2")[(s + 1) % 3]
+            out += [f"    x0 = (x0 + {ka}) & M32", f"    x1 = (x1 + {kb} + np.uint64({s})) & M32"]
+    return "\n".join(out + ["    return x0, x1", ""])
+
+
 def make_numba_kernel():
+    """The strongest plain Numba kernel we could write for the estimate: `parallel=True`,
+    `fastmath=True`, `prange` over batches of `NUMBA_LANES` paths, every inner loop over the
+    lanes (SIMD), the same Threefry-2x32-20 counters as jaxcons (so the same numbers, checked),
+    float64 accumulation of sum X^2 and sum ||d||^2 per step into per-thread rows."""
     import numba as nb
 
-    M32 = np.uint64(0xFFFFFFFF)
+    ns = {"np": np, "M32": np.uint64(0xFFFFFFFF)}
+    exec(_numba_threefry_source(), ns)  # noqa: S102 - generated straight-line code
+    tf20 = nb.njit(inline="always", fastmath=True)(ns["tf20"])
+    W = NUMBA_LANES
 
-    @nb.njit(inline="always")
-    def rotl(x, r):
-        return ((x << np.uint64(r)) | (x >> np.uint64(32 - r))) & M32
-
-    @nb.njit(inline="always")
-    def tf20(k0, k1, x0, x1):
-        k2 = (k0 ^ k1 ^ np.uint64(0x1BD11BDA)) & M32
-        ks = (k0, k1, k2)
-        rot = (13, 15, 26, 6, 17, 29, 16, 24)
-        x0 = (x0 + k0) & M32
-        x1 = (x1 + k1) & M32
-        for r in range(20):
-            x0 = (x0 + x1) & M32
-            x1 = rotl(x1, rot[r % 8])
-            x1 = x1 ^ x0
-            if r % 4 == 3:
-                s = (r + 1) // 4
-                x0 = (x0 + ks[s % 3]) & M32
-                x1 = (x1 + ks[(s + 1) % 3] + np.uint64(s)) & M32
-        return x0, x1
-
-    @nb.njit(parallel=True, fastmath=False)
+    @nb.njit(parallel=True, fastmath=True)
     def kernel(n, src, dst, thr_init, thr_on, thr_off, markov, tau, x0, paths, steps, skeys):
         e = src.shape[0]
         m = (e + 1) // 2
+        nbat = (paths + W - 1) // W
         nth = nb.get_num_threads()
         acc = np.zeros((nth, steps + 1, 2))
-        per = (paths + nth - 1) // nth
-        for t in nb.prange(nth):
-            x = np.empty(n, np.float32)
-            b = np.zeros(e, np.bool_)
-            degs = np.zeros(n, np.float32)
-            accs = np.zeros(n, np.float32)
-            words = np.empty(2 * m, np.uint64)
-            for p in range(t * per, min(paths, (t + 1) * per)):
-                for i in range(n):
-                    x[i] = x0[i]
-                for k in range(steps + 1):
-                    hi = x[0]
-                    lo = x[0]
-                    mu = 0.0
-                    for i in range(n):
-                        hi = max(hi, x[i])
-                        lo = min(lo, x[i])
-                        mu += np.float64(x[i])
-                    mu /= n
-                    d2 = 0.0
-                    for i in range(n):
-                        d2 += (np.float64(x[i]) - mu) ** 2
-                    xx = np.float64(hi - lo)
-                    acc[t, k, 0] += xx * xx
-                    acc[t, k, 1] += d2
-                    if k == steps:
-                        break
-                    for j in range(m):
-                        y0, y1 = tf20(skeys[k, 0], skeys[k, 1], np.uint64(p), np.uint64(j))
-                        words[2 * j] = y0
-                        words[2 * j + 1] = y1
-                    for j in range(e):
+        for bi in nb.prange(nbat):
+            tid = nb.get_thread_id()
+            x = np.empty((n, W), np.float32)
+            xn = np.empty((n, W), np.float32)
+            deg = np.empty((n, W), np.float32)
+            ac = np.empty((n, W), np.float32)
+            bb = np.zeros((e, W), np.uint8)
+            wd = np.empty((2 * m, W), np.uint64)
+            p0 = bi * W
+            for i in range(n):
+                for lane in range(W):
+                    x[i, lane] = x0[i]
+            for k in range(steps + 1):
+                s2x = 0.0
+                s2d = 0.0
+                for lane in range(W):
+                    if p0 + lane < paths:
+                        hi = x[0, lane]
+                        lo = x[0, lane]
+                        mu = 0.0
+                        for i in range(n):
+                            v = x[i, lane]
+                            hi = max(hi, v)
+                            lo = min(lo, v)
+                            mu += np.float64(v)
+                        mu /= n
+                        d2 = 0.0
+                        for i in range(n):
+                            dv = np.float64(x[i, lane]) - mu
+                            d2 += dv * dv
+                        xx = np.float64(hi - lo)
+                        s2x += xx * xx
+                        s2d += d2
+                acc[tid, k, 0] += s2x
+                acc[tid, k, 1] += s2d
+                if k == steps:
+                    break
+                k0 = skeys[k, 0]
+                k1 = skeys[k, 1]
+                for j in range(m):
+                    for lane in range(W):
+                        y0, y1 = tf20(k0, k1, np.uint64(p0 + lane), np.uint64(j))
+                        wd[2 * j, lane] = y0
+                        wd[2 * j + 1, lane] = y1
+                for j in range(e):
+                    for lane in range(W):
                         if markov and k > 0:
-                            thr = thr_on[j] if b[j] else thr_off[j]
+                            t = thr_on[j] if bb[j, lane] else thr_off[j]
                         else:
-                            thr = thr_init[j]
-                        b[j] = words[j] < thr
-                    for i in range(n):
-                        degs[i] = 0.0
-                        accs[i] = 0.0
-                    for j in range(e):
-                        if b[j]:
-                            degs[dst[j]] += np.float32(1.0)
-                            accs[dst[j]] += x[src[j]]
-                    for i in range(n):
-                        x[i] = (np.float32(1.0) - tau * degs[i]) * x[i] + tau * accs[i]
+                            t = thr_init[j]
+                        bb[j, lane] = wd[j, lane] < t
+                deg[:] = 0.0
+                ac[:] = 0.0
+                for j in range(e):
+                    dj = dst[j]
+                    sj = src[j]
+                    for lane in range(W):
+                        bj = np.float32(bb[j, lane])
+                        deg[dj, lane] += bj
+                        ac[dj, lane] += bj * x[sj, lane]
+                for i in range(n):
+                    for lane in range(W):
+                        xn[i, lane] = (np.float32(1.0) - tau * deg[i, lane]) * x[i, lane] + tau * ac[i, lane]
+                x, xn = xn, x
         tot = np.zeros((steps + 1, 2))
         for t in range(nth):
             tot += acc[t]
@@ -174,7 +202,9 @@ def make_numba_kernel():
     return kernel
 
 
-def numba_estimate(kernel, model, tau, x0, paths, steps, seed=0):
+def numba_inputs(model, tau, x0, steps, seed=0):
+    """The Numba kernel's inputs (step keys, uint32 thresholds as jaxcons computes them),
+    prepared once, outside the timed region."""
     g = model.graph
     kw = K.seed_key_words(seed)
     skeys = np.array([[int(v) for v in K.step_key(kw, k)] for k in range(steps)] or [[0, 0]],
@@ -188,8 +218,13 @@ def numba_estimate(kernel, model, tau, x0, paths, steps, seed=0):
     thr_init = thr(model.initial_on_prob())
     thr_on = thr(1 - model.p) if markov else thr_init
     thr_off = thr(model.q) if markov else thr_init
-    out = kernel(g.n, g.src.astype(np.int64), g.dst.astype(np.int64), thr_init, thr_on, thr_off,
-                 markov, np.float32(tau), np.asarray(x0, np.float32), paths, steps, skeys)
+    return (g.n, g.src.astype(np.int64), g.dst.astype(np.int64), thr_init, thr_on, thr_off,
+            markov, np.float32(tau), np.asarray(x0, np.float32), skeys)
+
+
+def numba_estimate(kernel, inputs, paths, steps):
+    *head, skeys = inputs
+    out = kernel(*head, paths, steps, skeys)
     return out[:, 0], out[:, 1]
 
 
@@ -218,11 +253,14 @@ def run_case(name, c, kernel):
     # answer check: jaxcons and the Numba kernel use the same counters -> same draws
     nb_paths = min(paths, 20_000)
     r_small = jc.simulate(model, c["tau"], x0, paths=nb_paths, steps=steps, seed=0, progress=False)
-    nbx2, nbd2 = numba_estimate(kernel, model, c["tau"], x0, nb_paths, steps)
+    nb_in = numba_inputs(model, c["tau"], x0, steps)
+    t = time.perf_counter()
+    nbx2, nbd2 = numba_estimate(kernel, nb_in, nb_paths, steps)
+    t_nb_first = time.perf_counter() - t  # includes Numba's compilation on the first case
     check = float(np.max(np.abs(nbd2 - r_small.mean_d2) / np.maximum(r_small.mean_d2, 1e-300)))
     assert check < 1e-4, f"case {name}: Numba and jaxcons disagree (rel {check:g})"
     assert np.array_equal(first.mean_d2, res.mean_d2)
-    t_nb, _ = best_of(lambda: numba_estimate(kernel, model, c["tau"], x0, paths, steps), 2)
+    t_nb, _ = best_of(lambda: numba_estimate(kernel, nb_in, paths, steps), 3)
     np_paths = min(paths, 100_000)
     t_np, (npx2, npd2) = best_of(lambda: numpy_estimate(g, c["kind"], c["q"], c["p"], c["tau"], x0,
                                                         np_paths, steps), 1)
@@ -233,7 +271,8 @@ def run_case(name, c, kernel):
         "graph": c["graph"], "model": c["kind"], "paths": paths, "steps": steps,
         "jaxcons_path_steps_per_s": work / t_run, "jaxcons_wall_s": t_run,
         "jaxcons_compile_s": max(t_first - t_run, 0.0),
-        "numba_path_steps_per_s": work / t_nb, "numpy_path_steps_per_s": np_paths * steps / t_np,
+        "numba_path_steps_per_s": work / t_nb, "numba_first_call_s": t_nb_first,
+        "numba_lanes": NUMBA_LANES, "numpy_path_steps_per_s": np_paths * steps / t_np,
         "numpy_paths_timed": np_paths, "numpy_z_at_k5": float(z),
         "ratio_vs_numpy": (work / t_run) / (np_paths * steps / t_np),
         "ratio_vs_numba": (work / t_run) / (work / t_nb),
@@ -250,9 +289,11 @@ def run_case(name, c, kernel):
 
 
 # ----------------------------------------------------------------------- breakdown, PRNGs
-def breakdown(T=2048, steps=50, reps=20):
-    """One device, one tile: RNG alone, RNG + update, everything (the driver's tile program)."""
-    from jaxcons._simulate import _tile_run
+def breakdown(T=16384, steps=50, reps=10):
+    """One device, one tile, paper4, the simulator's pieces as it runs them (packed edge masks,
+    per-node rows, same compiler options): the RNG alone (edge masks), RNG + update, and the
+    full tile program (RNG + update + float64 block statistics)."""
+    from jaxcons._simulate import _compiler_options, _tile_run
 
     m = jc.IIDModel(jc.paper4(), 0.5)
     kw = jnp.asarray(K.seed_key_words(0))
@@ -261,16 +302,18 @@ def breakdown(T=2048, steps=50, reps=20):
 
     def rng_only(kw, idx):
         def body(c, k):
-            w = K.edge_bits(kw, idx, k, 4)
-            return c ^ w[0] ^ w[1] ^ w[2] ^ w[3], None
+            return c ^ K.edge_masks(m, kw, idx, k, None)[0], None
         return jax.lax.scan(body, idx, jnp.arange(steps, dtype=jnp.uint32))[0]
 
     def rng_update(kw, idx):
-        x = jnp.broadcast_to(x0[:, None], (4, T))
+        x = tuple(jnp.full((T,), v, jnp.float32) for v in (5.0, 2, 1, 1))
+        masks = K.edge_masks(m, kw, idx, 0, None)
 
-        def body(x, k):
-            return K.consensus_step(m.graph, x, K.draw_edges(m, K.edge_bits(kw, idx, k, 4), None), 1.0), None
-        return jax.lax.scan(body, x, jnp.arange(steps, dtype=jnp.uint32))[0]
+        def body(c, k):
+            x, masks = c
+            xn = K.consensus_rows(m.graph, x, K.mask_rows(masks, 4), 1.0)
+            return (xn, K.edge_masks(m, kw, idx, k + 1, masks)), None
+        return jax.lax.scan(body, (x, masks), jnp.arange(steps, dtype=jnp.uint32))[0][0]
 
     def full(kw, idx):
         return _tile_run(m, kw, idx, idx < 10**7, jnp.ones(steps, jnp.float32), x0, steps=steps,
@@ -279,11 +322,12 @@ def breakdown(T=2048, steps=50, reps=20):
     out = {}
     with jax.enable_x64(True):
         for name, f in (("rng_only", rng_only), ("rng_update", rng_update), ("full", full)):
-            fj = jax.jit(f)
+            fj = jax.jit(f, compiler_options=_compiler_options())
             jax.block_until_ready(fj(kw, idx))
             t, _ = best_of(lambda: [jax.block_until_ready(fj(kw, idx)) for _ in range(reps)], 3)
             out[name] = T * steps * reps / t
-    print("breakdown (1 device, tile 2048, paper4): " + ", ".join(f"{k} {v:.3g}" for k, v in out.items()))
+    print(f"breakdown (1 device, tile {T}, paper4, path-steps/s): "
+          + ", ".join(f"{k} {v:.3g}" for k, v in out.items()))
     return out
 
 
@@ -324,7 +368,8 @@ class _null:
 
 def main():
     kernel = make_numba_kernel()
-    print(f"jax {jax.__version__}, {len(jax.devices())} host devices, {os.cpu_count()} cores", flush=True)
+    print(f"jax {jax.__version__}, {len(jax.devices())} host devices, {os.cpu_count()} cores, "
+          f"load average {os.getloadavg()[0]:.2f}", flush=True)
     results = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
                            "python": sys.version.split()[0], "jax": jax.__version__,
                            "jaxcons": jc.__version__, "devices": len(jax.devices())},
@@ -335,7 +380,15 @@ def main():
     results["prng_words_per_s"] = prngs()
     a = results["cases"]["a"]
     results["targets_case_a"] = {"path_steps_per_s_2e8": a["jaxcons_path_steps_per_s"] >= 2e8,
-                                 "vs_numpy_4x": a["ratio_vs_numpy"] >= 4}
+                                 "vs_numpy_4x": a["ratio_vs_numpy"] >= 4,
+                                 "jaxcons_over_numba": a["ratio_vs_numba"]}
+    results["load_average_after"] = os.getloadavg()
+    print("\ncase  jaxcons      NumPy        Numba        x NumPy  jaxcons/Numba  compile(s)  RSS(MB)")
+    for name, r in results["cases"].items():
+        print(f" ({name})  {r['jaxcons_path_steps_per_s']:.3g}  {r['numpy_path_steps_per_s']:.3g}  "
+              f"{r['numba_path_steps_per_s']:.3g}  {r['ratio_vs_numpy']:7.2f}  "
+              f"{r['ratio_vs_numba']:13.2f}  {r['jaxcons_compile_s']:10.1f}  "
+              f"{r['peak_rss_mb_so_far']:7.0f}")
     os.makedirs(os.path.dirname(ARGS.out), exist_ok=True)
     jc._io.atomic_write_text(ARGS.out, json.dumps(results, indent=2) + "\n")
     print(f"wrote {ARGS.out}")

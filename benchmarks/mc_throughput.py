@@ -192,7 +192,8 @@ def make_numba_kernel():
                         ac[dj, lane] += bj * x[sj, lane]
                 for i in range(n):
                     for lane in range(W):
-                        xn[i, lane] = (np.float32(1.0) - tau * deg[i, lane]) * x[i, lane] + tau * ac[i, lane]
+                        xn[i, lane] = ((np.float32(1.0) - tau * deg[i, lane]) * x[i, lane]
+                                       + tau * ac[i, lane])
                 x, xn = xn, x
         tot = np.zeros((steps + 1, 2))
         for t in range(nth):

@@ -57,8 +57,9 @@ from ._validate import concrete
 _INITS = ("fixed", "normal", "uniform")
 #: Largest tile (paths per inner `scan`) per device: large enough that XLA's per-operation
 #: overhead is small against the work of a step, small enough that a step's working set (states,
-#: edge masks, per-path values: about 40 bytes a path) stays in a core's L2 cache.
-TILE_MAX = 16384
+#: edge masks, per-path values: 4N + 16 bytes a path and more) stays in a core's L2 cache.
+#: Measured (2 devices): paper4 8192 ~ 16384 > 2048; cycle:32 8192 is 1.4x faster than 16384.
+TILE_MAX = 8192
 #: XLA options of the simulator's executables, set per compilation (`jax.jit(...,
 #: compiler_options=...)`), never globally: 512-bit vectorisation where the CPU has AVX-512
 #: (the Threefry rounds run about twice as fast as with XLA's default 256-bit preference) and

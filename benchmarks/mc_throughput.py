@@ -250,7 +250,7 @@ def run_case(name, c, kernel):
     t = time.perf_counter()
     first = go()
     t_first = time.perf_counter() - t
-    t_run, res = best_of(go, 3)
+    t_run, res = best_of(go, 5)
     # answer check: jaxcons and the Numba kernel use the same counters -> same draws
     nb_paths = min(paths, 20_000)
     r_small = jc.simulate(model, c["tau"], x0, paths=nb_paths, steps=steps, seed=0, progress=False)

@@ -5,7 +5,8 @@ Case (a) of the throughput benchmark (paper4, i.i.d. q = 0.5, tau = 1, x0 = [5, 
 
 - 1 process x 1 host device (the baseline),
 - 1 process x 2 host devices (shard_map over both cores),
-- 2 processes x 1 host device each (jax.distributed on 127.0.0.1, gloo collectives).
+- 2 processes x 1 host device each (jax.distributed on 127.0.0.1, gloo collectives), each
+  process pinned to its own core (as a cluster launcher would bind them).
 
 Each worker runs the estimate once to compile (timed apart), then times the same estimate again.
 All configurations must give bitwise the same statistics; the script checks that before it
@@ -28,7 +29,23 @@ import time
 HERE = os.path.dirname(os.path.abspath(__file__))
 
 
+def _pin(process_id: int, num_processes: int) -> list[int] | None:
+    """Give each process its own share of the cores (as `srun --cpu-bind` or `taskset` would).
+
+    Unpinned, the processes' runtime threads migrate between the two cores and each process
+    runs about half as fast as it does pinned (measured here: 2 processes 0.89x vs 1.75x).
+    """
+    cpus = sorted(os.sched_getaffinity(0))
+    if num_processes < 2 or len(cpus) < num_processes:
+        return None
+    k = len(cpus) // num_processes
+    mine = cpus[process_id * k:(process_id + 1) * k]
+    os.sched_setaffinity(0, mine)
+    return mine
+
+
 def worker(args) -> None:
+    pinned = _pin(args.process_id, args.num_processes)
     if args.num_processes > 1:
         from jaxcons._distributed import DistributedConfig, initialize_distributed
 
@@ -56,7 +73,7 @@ def worker(args) -> None:
     out = {
         "process_id": jax.process_index(), "processes": jax.process_count(),
         "devices": len(jax.devices()), "best_s": min(times), "median_s": sorted(times)[len(times) // 2],
-        "first_call_s": t_first, "digest": digest,
+        "first_call_s": t_first, "digest": digest, "pinned_cpus": pinned,
     }
     print("RESULT " + json.dumps(out), flush=True)
 
@@ -99,6 +116,7 @@ def _launch(nproc: int, devices: int, args) -> dict:
         "processes": nproc, "devices_per_process": devices, "devices": results[0]["devices"],
         "best_s": best, "median_s": median, "first_call_s": max(r["first_call_s"] for r in results),
         "path_steps_per_s": args.paths * args.steps / best, "digest": results[0]["digest"],
+        "pinned_cpus": [r["pinned_cpus"] for r in results],
     }
 
 

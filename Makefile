@@ -23,8 +23,9 @@ bench: $(STAMP)
 	$(BIN)/python benchmarks/mc_throughput.py
 
 lint: $(STAMP)
-	$(BIN)/python -m pip install -q ruff
-	$(BIN)/ruff check src tests benchmarks
+	$(BIN)/python -m pip install -q -e ".[dev]"
+	$(BIN)/ruff check src tests benchmarks notebooks
+	$(BIN)/ruff format --check src tests benchmarks notebooks
 
 clean:
 	rm -rf $(VENV) demo-output

@@ -24,7 +24,9 @@ import time
 ap = argparse.ArgumentParser()
 ap.add_argument("--devices", type=int, default=os.cpu_count() or 1)
 ap.add_argument("--quick", action="store_true", help="10x fewer paths (smoke test)")
-ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results", "mc_throughput.json"))
+ap.add_argument(
+    "--out", default=os.path.join(os.path.dirname(__file__), "results", "mc_throughput.json")
+)
 ARGS = ap.parse_args()
 
 import jax  # noqa: E402
@@ -80,7 +82,9 @@ def numpy_estimate(graph, kind, q, p, tau, x0, paths, steps, seed=0, chunk=100_0
             w = b.astype(np.float32)
             deg = np.zeros_like(x)
             acc = np.zeros_like(x)
-            np.add.at(deg, dst, w) if e > 64 else [deg.__setitem__(dst[i], deg[dst[i]] + w[i]) for i in range(e)]
+            np.add.at(deg, dst, w) if e > 64 else [
+                deg.__setitem__(dst[i], deg[dst[i]] + w[i]) for i in range(e)
+            ]
             for i in range(e):
                 acc[dst[i]] += w[i] * x[src[i]]
             x = (1 - tau * deg) * x + tau * acc
@@ -97,13 +101,18 @@ def _numba_threefry_source() -> str:
     """Threefry-2x32-20 as straight-line code (uint64 lanes masked to 32 bits: Numba promotes
     uint32 arithmetic), so LLVM unrolls nothing and vectorises the lane loop around it."""
     rot = (13, 15, 26, 6, 17, 29, 16, 24)
-    out = ["def tf20(k0, k1, x0, x1):",
-           "    k2 = (k0 ^ k1 ^ np.uint64(0x1BD11BDA)) & M32",
-           "    x0 = (x0 + k0) & M32", "    x1 = (x1 + k1) & M32"]
+    out = [
+        "def tf20(k0, k1, x0, x1):",
+        "    k2 = (k0 ^ k1 ^ np.uint64(0x1BD11BDA)) & M32",
+        "    x0 = (x0 + k0) & M32",
+        "    x1 = (x1 + k1) & M32",
+    ]
     for r in range(20):
         rr = rot[r % 8]
-        out += ["    x0 = (x0 + x1) & M32",
-                f"    x1 = (((x1 << np.uint64({rr})) | (x1 >> np.uint64({32 - rr}))) & M32) ^ x0"]
+        out += [
+            "    x0 = (x0 + x1) & M32",
+            f"    x1 = (((x1 << np.uint64({rr})) | (x1 >> np.uint64({32 - rr}))) & M32) ^ x0",
+        ]
         if r % 4 == 3:
             s = (r + 1) // 4
             ka, kb = ("k0", "k1", "k2")[s % 3], ("k0", "k1", "k2")[(s + 1) % 3]
@@ -192,8 +201,9 @@ def make_numba_kernel():
                         ac[dj, lane] += bj * x[sj, lane]
                 for i in range(n):
                     for lane in range(W):
-                        xn[i, lane] = ((np.float32(1.0) - tau * deg[i, lane]) * x[i, lane]
-                                       + tau * ac[i, lane])
+                        xn[i, lane] = (np.float32(1.0) - tau * deg[i, lane]) * x[
+                            i, lane
+                        ] + tau * ac[i, lane]
                 x, xn = xn, x
         tot = np.zeros((steps + 1, 2))
         for t in range(nth):
@@ -208,8 +218,9 @@ def numba_inputs(model, tau, x0, steps, seed=0):
     prepared once, outside the timed region."""
     g = model.graph
     kw = K.seed_key_words(seed)
-    skeys = np.array([[int(v) for v in K.step_key(kw, k)] for k in range(steps)] or [[0, 0]],
-                     dtype=np.uint64)
+    skeys = np.array(
+        [[int(v) for v in K.step_key(kw, k)] for k in range(steps)] or [[0, 0]], dtype=np.uint64
+    )
 
     def thr(prob):
         t, a = K.on_thresholds(jnp.asarray(prob, jnp.float32))
@@ -219,8 +230,18 @@ def numba_inputs(model, tau, x0, steps, seed=0):
     thr_init = thr(model.initial_on_prob())
     thr_on = thr(1 - model.p) if markov else thr_init
     thr_off = thr(model.q) if markov else thr_init
-    return (g.n, g.src.astype(np.int64), g.dst.astype(np.int64), thr_init, thr_on, thr_off,
-            markov, np.float32(tau), np.asarray(x0, np.float32), skeys)
+    return (
+        g.n,
+        g.src.astype(np.int64),
+        g.dst.astype(np.int64),
+        thr_init,
+        thr_on,
+        thr_off,
+        markov,
+        np.float32(tau),
+        np.asarray(x0, np.float32),
+        skeys,
+    )
 
 
 def numba_estimate(kernel, inputs, paths, steps):
@@ -231,9 +252,15 @@ def numba_estimate(kernel, inputs, paths, steps):
 
 # ---------------------------------------------------------------------------------- cases
 CASES = {
-    "a": dict(graph="paper4", kind="iid", q=0.5, p=None, tau=1.0, x0=[5, 2, 1, 1], paths=10**6, steps=50),
-    "b": dict(graph="cycle:32", kind="iid", q=0.6, p=None, tau=1.0, x0=None, paths=10**5, steps=200),
-    "c": dict(graph="paper4", kind="markov", q=0.9, p=0.6, tau=1.0, x0=[5, 2, 1, 1], paths=10**6, steps=50),
+    "a": dict(
+        graph="paper4", kind="iid", q=0.5, p=None, tau=1.0, x0=[5, 2, 1, 1], paths=10**6, steps=50
+    ),
+    "b": dict(
+        graph="cycle:32", kind="iid", q=0.6, p=None, tau=1.0, x0=None, paths=10**5, steps=200
+    ),
+    "c": dict(
+        graph="paper4", kind="markov", q=0.9, p=0.6, tau=1.0, x0=[5, 2, 1, 1], paths=10**6, steps=50
+    ),
 }
 
 
@@ -263,29 +290,44 @@ def run_case(name, c, kernel):
     assert np.array_equal(first.mean_d2, res.mean_d2)
     t_nb, _ = best_of(lambda: numba_estimate(kernel, nb_in, paths, steps), 3)
     np_paths = min(paths, 100_000)
-    t_np, (npx2, npd2) = best_of(lambda: numpy_estimate(g, c["kind"], c["q"], c["p"], c["tau"], x0,
-                                                        np_paths, steps), 1)
+    t_np, (npx2, npd2) = best_of(
+        lambda: numpy_estimate(g, c["kind"], c["q"], c["p"], c["tau"], x0, np_paths, steps), 1
+    )
     # the NumPy estimate is independent (other generator): agree within 5 combined s.e. at k=5
     k = 5
-    z = (npd2[k] - res.mean_d2[k]) / np.hypot(res.se_d2[k], res.se_d2[k] * np.sqrt(paths / np_paths))
+    z = (npd2[k] - res.mean_d2[k]) / np.hypot(
+        res.se_d2[k], res.se_d2[k] * np.sqrt(paths / np_paths)
+    )
     out = {
-        "graph": c["graph"], "model": c["kind"], "paths": paths, "steps": steps,
-        "jaxcons_path_steps_per_s": work / t_run, "jaxcons_wall_s": t_run,
+        "graph": c["graph"],
+        "model": c["kind"],
+        "paths": paths,
+        "steps": steps,
+        "jaxcons_path_steps_per_s": work / t_run,
+        "jaxcons_wall_s": t_run,
         "jaxcons_compile_s": max(t_first - t_run, 0.0),
-        "numba_path_steps_per_s": work / t_nb, "numba_first_call_s": t_nb_first,
-        "numba_lanes": NUMBA_LANES, "numpy_path_steps_per_s": np_paths * steps / t_np,
-        "numpy_paths_timed": np_paths, "numpy_z_at_k5": float(z),
+        "numba_path_steps_per_s": work / t_nb,
+        "numba_first_call_s": t_nb_first,
+        "numba_lanes": NUMBA_LANES,
+        "numpy_path_steps_per_s": np_paths * steps / t_np,
+        "numpy_paths_timed": np_paths,
+        "numpy_z_at_k5": float(z),
         "ratio_vs_numpy": (work / t_run) / (np_paths * steps / t_np),
         "ratio_vs_numba": (work / t_run) / (work / t_nb),
-        "numba_vs_jaxcons_max_rel_diff_mean_d2": check, "peak_rss_mb_so_far": rss_mb(),
-        "devices": res.metadata["devices"], "chunk_size": res.metadata["chunk_size"],
+        "numba_vs_jaxcons_max_rel_diff_mean_d2": check,
+        "peak_rss_mb_so_far": rss_mb(),
+        "devices": res.metadata["devices"],
+        "chunk_size": res.metadata["chunk_size"],
         "tile": res.metadata["tile"],
     }
-    print(f"({name}) {c['graph']:>8s} {c['kind']:>6s}: jaxcons {out['jaxcons_path_steps_per_s']:.3g}"
-          f" path-steps/s (compile {out['jaxcons_compile_s']:.1f}s), NumPy "
-          f"{out['numpy_path_steps_per_s']:.3g} (x{out['ratio_vs_numpy']:.2f}), Numba "
-          f"{out['numba_path_steps_per_s']:.3g} (jaxcons/Numba {out['ratio_vs_numba']:.2f}), "
-          f"peak RSS {out['peak_rss_mb_so_far']:.0f} MB", flush=True)
+    print(
+        f"({name}) {c['graph']:>8s} {c['kind']:>6s}: jaxcons {out['jaxcons_path_steps_per_s']:.3g}"
+        f" path-steps/s (compile {out['jaxcons_compile_s']:.1f}s), NumPy "
+        f"{out['numpy_path_steps_per_s']:.3g} (x{out['ratio_vs_numpy']:.2f}), Numba "
+        f"{out['numba_path_steps_per_s']:.3g} (jaxcons/Numba {out['ratio_vs_numba']:.2f}), "
+        f"peak RSS {out['peak_rss_mb_so_far']:.0f} MB",
+        flush=True,
+    )
     return out
 
 
@@ -304,6 +346,7 @@ def breakdown(T=16384, steps=50, reps=10):
     def rng_only(kw, idx):
         def body(c, k):
             return c ^ K.edge_masks(m, kw, idx, k, None)[0], None
+
         return jax.lax.scan(body, idx, jnp.arange(steps, dtype=jnp.uint32))[0]
 
     def rng_update(kw, idx):
@@ -314,11 +357,25 @@ def breakdown(T=16384, steps=50, reps=10):
             x, masks = c
             xn = K.consensus_rows(m.graph, x, K.mask_rows(masks, 4), 1.0)
             return (xn, K.edge_masks(m, kw, idx, k + 1, masks)), None
+
         return jax.lax.scan(body, (x, masks), jnp.arange(steps, dtype=jnp.uint32))[0][0]
 
     def full(kw, idx):
-        return _tile_run(m, kw, idx, idx < 10**7, jnp.ones(steps, jnp.float32), x0, steps=steps,
-                         init="fixed", dtype=jnp.float32, eps=1e-6, rounds=20, block=512, keep=0)
+        return _tile_run(
+            m,
+            kw,
+            idx,
+            idx < 10**7,
+            jnp.ones(steps, jnp.float32),
+            x0,
+            steps=steps,
+            init="fixed",
+            dtype=jnp.float32,
+            eps=1e-6,
+            rounds=20,
+            block=512,
+            keep=0,
+        )
 
     out = {}
     with jax.enable_x64(True):
@@ -327,8 +384,10 @@ def breakdown(T=16384, steps=50, reps=10):
             jax.block_until_ready(fj(kw, idx))
             t, _ = best_of(lambda: [jax.block_until_ready(fj(kw, idx)) for _ in range(reps)], 3)
             out[name] = T * steps * reps / t
-    print(f"breakdown (1 device, tile {T}, paper4, path-steps/s): "
-          + ", ".join(f"{k} {v:.3g}" for k, v in out.items()))
+    print(
+        f"breakdown (1 device, tile {T}, paper4, path-steps/s): "
+        + ", ".join(f"{k} {v:.3g}" for k, v in out.items())
+    )
     return out
 
 
@@ -369,27 +428,44 @@ class _null:
 
 def main():
     kernel = make_numba_kernel()
-    print(f"jax {jax.__version__}, {len(jax.devices())} host devices, {os.cpu_count()} cores, "
-          f"load average {os.getloadavg()[0]:.2f}", flush=True)
-    results = {"machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
-                           "python": sys.version.split()[0], "jax": jax.__version__,
-                           "jaxcons": jc.__version__, "devices": len(jax.devices())},
-               "quick": ARGS.quick, "cases": {}}
+    print(
+        f"jax {jax.__version__}, {len(jax.devices())} host devices, {os.cpu_count()} cores, "
+        f"load average {os.getloadavg()[0]:.2f}",
+        flush=True,
+    )
+    results = {
+        "machine": {
+            "platform": platform.platform(),
+            "cpus": os.cpu_count(),
+            "python": sys.version.split()[0],
+            "jax": jax.__version__,
+            "jaxcons": jc.__version__,
+            "devices": len(jax.devices()),
+        },
+        "quick": ARGS.quick,
+        "cases": {},
+    }
     for name, c in CASES.items():
         results["cases"][name] = run_case(name, c, kernel)
     results["breakdown_path_steps_per_s"] = breakdown()
     results["prng_words_per_s"] = prngs()
     a = results["cases"]["a"]
-    results["targets_case_a"] = {"path_steps_per_s_2e8": a["jaxcons_path_steps_per_s"] >= 2e8,
-                                 "vs_numpy_4x": a["ratio_vs_numpy"] >= 4,
-                                 "jaxcons_over_numba": a["ratio_vs_numba"]}
+    results["targets_case_a"] = {
+        "path_steps_per_s_2e8": a["jaxcons_path_steps_per_s"] >= 2e8,
+        "vs_numpy_4x": a["ratio_vs_numpy"] >= 4,
+        "jaxcons_over_numba": a["ratio_vs_numba"],
+    }
     results["load_average_after"] = os.getloadavg()
-    print("\ncase  jaxcons      NumPy        Numba        x NumPy  jaxcons/Numba  compile(s)  RSS(MB)")
+    print(
+        "\ncase  jaxcons      NumPy        Numba        x NumPy  jaxcons/Numba  compile(s)  RSS(MB)"
+    )
     for name, r in results["cases"].items():
-        print(f" ({name})  {r['jaxcons_path_steps_per_s']:.3g}  {r['numpy_path_steps_per_s']:.3g}  "
-              f"{r['numba_path_steps_per_s']:.3g}  {r['ratio_vs_numpy']:7.2f}  "
-              f"{r['ratio_vs_numba']:13.2f}  {r['jaxcons_compile_s']:10.1f}  "
-              f"{r['peak_rss_mb_so_far']:7.0f}")
+        print(
+            f" ({name})  {r['jaxcons_path_steps_per_s']:.3g}  {r['numpy_path_steps_per_s']:.3g}  "
+            f"{r['numba_path_steps_per_s']:.3g}  {r['ratio_vs_numpy']:7.2f}  "
+            f"{r['ratio_vs_numba']:13.2f}  {r['jaxcons_compile_s']:10.1f}  "
+            f"{r['peak_rss_mb_so_far']:7.0f}"
+        )
     os.makedirs(os.path.dirname(ARGS.out), exist_ok=True)
     jc._io.atomic_write_text(ARGS.out, json.dumps(results, indent=2) + "\n")
     print(f"wrote {ARGS.out}")

@@ -39,7 +39,7 @@ def _pin(process_id: int, num_processes: int) -> list[int] | None:
     if num_processes < 2 or len(cpus) < num_processes:
         return None
     k = len(cpus) // num_processes
-    mine = cpus[process_id * k:(process_id + 1) * k]
+    mine = cpus[process_id * k : (process_id + 1) * k]
     os.sched_setaffinity(0, mine)
     return mine
 
@@ -49,8 +49,9 @@ def worker(args) -> None:
     if args.num_processes > 1:
         from jaxcons._distributed import DistributedConfig, initialize_distributed
 
-        initialize_distributed(DistributedConfig(args.coordinator, args.num_processes,
-                                                 args.process_id, timeout_s=120))
+        initialize_distributed(
+            DistributedConfig(args.coordinator, args.num_processes, args.process_id, timeout_s=120)
+        )
     import jax
     import numpy as np
 
@@ -71,9 +72,14 @@ def worker(args) -> None:
     ).hexdigest()[:16]
     assert np.array_equal(first.mean_X2, r.mean_X2)
     out = {
-        "process_id": jax.process_index(), "processes": jax.process_count(),
-        "devices": len(jax.devices()), "best_s": min(times), "median_s": sorted(times)[len(times) // 2],
-        "first_call_s": t_first, "digest": digest, "pinned_cpus": pinned,
+        "process_id": jax.process_index(),
+        "processes": jax.process_count(),
+        "devices": len(jax.devices()),
+        "best_s": min(times),
+        "median_s": sorted(times)[len(times) // 2],
+        "first_call_s": t_first,
+        "digest": digest,
+        "pinned_cpus": pinned,
     }
     print("RESULT " + json.dumps(out), flush=True)
 
@@ -86,15 +92,33 @@ def _free_port() -> int:
 
 def _launch(nproc: int, devices: int, args) -> dict:
     env = dict(os.environ, JAX_NUM_CPU_DEVICES=str(devices), JAX_PLATFORMS="cpu")
-    base = [sys.executable, os.path.abspath(__file__), "--worker", "--paths", str(args.paths),
-            "--steps", str(args.steps), "--repeats", str(args.repeats)]
+    base = [
+        sys.executable,
+        os.path.abspath(__file__),
+        "--worker",
+        "--paths",
+        str(args.paths),
+        "--steps",
+        str(args.steps),
+        "--repeats",
+        str(args.repeats),
+    ]
     port = _free_port()
     procs = []
     for pid in range(nproc):
-        cmd = base + ["--num-processes", str(nproc), "--process-id", str(pid),
-                      "--coordinator", f"127.0.0.1:{port}"]
-        procs.append(subprocess.Popen(cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
-                                      text=True))
+        cmd = base + [
+            "--num-processes",
+            str(nproc),
+            "--process-id",
+            str(pid),
+            "--coordinator",
+            f"127.0.0.1:{port}",
+        ]
+        procs.append(
+            subprocess.Popen(
+                cmd, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True
+            )
+        )
     results = []
     try:
         for p in procs:
@@ -102,7 +126,7 @@ def _launch(nproc: int, devices: int, args) -> dict:
             if p.returncode != 0:
                 raise RuntimeError(f"worker failed ({p.returncode}):\n{err[-3000:]}")
             line = [ln for ln in out.splitlines() if ln.startswith("RESULT ")][-1]
-            results.append(json.loads(line[len("RESULT "):]))
+            results.append(json.loads(line[len("RESULT ") :]))
     finally:
         for p in procs:
             if p.poll() is None:
@@ -113,15 +137,22 @@ def _launch(nproc: int, devices: int, args) -> dict:
     best = max(r["best_s"] for r in results)
     median = max(r["median_s"] for r in results)
     return {
-        "processes": nproc, "devices_per_process": devices, "devices": results[0]["devices"],
-        "best_s": best, "median_s": median, "first_call_s": max(r["first_call_s"] for r in results),
-        "path_steps_per_s": args.paths * args.steps / best, "digest": results[0]["digest"],
+        "processes": nproc,
+        "devices_per_process": devices,
+        "devices": results[0]["devices"],
+        "best_s": best,
+        "median_s": median,
+        "first_call_s": max(r["first_call_s"] for r in results),
+        "path_steps_per_s": args.paths * args.steps / best,
+        "digest": results[0]["digest"],
         "pinned_cpus": [r["pinned_cpus"] for r in results],
     }
 
 
 def main() -> None:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     ap.add_argument("--paths", type=int, default=1_000_000)
     ap.add_argument("--steps", type=int, default=50)
     ap.add_argument("--repeats", type=int, default=3)
@@ -139,20 +170,30 @@ def main() -> None:
     rows = [_launch(nproc, dev, args) for nproc, dev in configs]
     assert len({r["digest"] for r in rows}) == 1, "configurations disagree bitwise"
     base = rows[0]["path_steps_per_s"]
-    print(f"case (a): paper4 iid q=0.5 tau=1, {args.paths} paths x {args.steps} steps; "
-          f"best of {args.repeats}, compile excluded")
-    print(f"{'configuration':<28s}{'devices':>8s}{'best s':>10s}{'path-steps/s':>16s}{'speed-up':>10s}")
+    print(
+        f"case (a): paper4 iid q=0.5 tau=1, {args.paths} paths x {args.steps} steps; "
+        f"best of {args.repeats}, compile excluded"
+    )
+    print(
+        f"{'configuration':<28s}{'devices':>8s}{'best s':>10s}"
+        f"{'path-steps/s':>16s}{'speed-up':>10s}"
+    )
     for r in rows:
         r["speedup_vs_1x1"] = r["path_steps_per_s"] / base
         name = f"{r['processes']} process(es) x {r['devices_per_process']} device(s)"
-        print(f"{name:<28s}{r['devices']:>8d}{r['best_s']:>10.3f}{r['path_steps_per_s']:>16.3e}"
-              f"{r['speedup_vs_1x1']:>10.2f}")
+        print(
+            f"{name:<28s}{r['devices']:>8d}{r['best_s']:>10.3f}{r['path_steps_per_s']:>16.3e}"
+            f"{r['speedup_vs_1x1']:>10.2f}"
+        )
     print("all configurations bitwise identical: digest", rows[0]["digest"])
     import platform
 
     doc = {
-        "benchmark": "scaling", "case": "paper4 iid q=0.5 tau=1 x0=[5,2,1,1]",
-        "paths": args.paths, "steps": args.steps, "repeats": args.repeats,
+        "benchmark": "scaling",
+        "case": "paper4 iid q=0.5 tau=1 x0=[5,2,1,1]",
+        "paths": args.paths,
+        "steps": args.steps,
+        "repeats": args.repeats,
         "machine": {"cpus": os.cpu_count(), "platform": platform.platform()},
         "configurations": rows,
         "speedup_1_to_2_devices": rows[1]["speedup_vs_1x1"],

@@ -24,10 +24,13 @@ def as_float(v):
 
 
 def test_lyapunov_single_scan_and_threshold(capsys):
-    d = run_json(capsys, ["lyapunov", "--graph", "paper4", "--model", "iid", "--q", "0.5",
-                          "--tau", "1.5", *SMALL])
-    api = jc.lyapunov_exponent(jc.IIDModel(jc.paper4(), 0.5), 1.5, paths=256, steps=400,
-                               burn_in=400)
+    d = run_json(
+        capsys,
+        ["lyapunov", "--graph", "paper4", "--model", "iid", "--q", "0.5", "--tau", "1.5", *SMALL],
+    )
+    api = jc.lyapunov_exponent(
+        jc.IIDModel(jc.paper4(), 0.5), 1.5, paths=256, steps=400, burn_in=400
+    )
     assert d["lyapunov"] == pytest.approx(api.lyapunov, rel=1e-12)
     assert d["se"] == pytest.approx(api.se, rel=1e-12)
     assert d["frac_exact_consensus"] == 0.0
@@ -36,8 +39,9 @@ def test_lyapunov_single_scan_and_threshold(capsys):
     d = run_json(capsys, ["lyapunov", "--scan", "1.0:2.0:3", *SMALL])
     assert d["tau"] == [1.0, 1.5, 2.0] and len(d["lyapunov"]) == 3 and len(d["se"]) == 3
     assert as_float(d["lyapunov"][0]) == -math.inf and d["lyapunov"][1] < d["lyapunov"][2]
-    d = run_json(capsys, ["lyapunov", "--find-threshold", "--range", "1.1:1.9", "--grid", "3",
-                          *SMALL])
+    d = run_json(
+        capsys, ["lyapunov", "--find-threshold", "--range", "1.1:1.9", "--grid", "3", *SMALL]
+    )
     assert d["tau_as_lo"] < d["tau_as"] < d["tau_as_hi"]
     assert 1.1 < d["tau_as"] < 1.9
     # The text output names the numbers.
@@ -51,8 +55,9 @@ def test_bounds_json(capsys):
     assert d["tau_indegree"] == 0.5
     assert as_float(d["tau_sharp"]) == math.inf and as_float(d["tau_natural"]) == math.inf
     assert d["tau_flat"] == 1 + 3 * 8**7
-    d = run_json(capsys, ["bounds", "--graph", "complete:2", "--model", "markov", "--p", "0.6",
-                          "--q", "0.9"])
+    d = run_json(
+        capsys, ["bounds", "--graph", "complete:2", "--model", "markov", "--p", "0.6", "--q", "0.9"]
+    )
     assert d["tau_sharp"] == 2.0
     assert d["tau_natural"] == pytest.approx(max(2.0, 1 + 4**1.5), rel=1e-6)
     assert main(["bounds", "--graph", "paper4"]) == 0
@@ -77,8 +82,22 @@ def test_classify_table_and_json(capsys):
         (["lyapunov", "--scan", "1:2"], "--scan must be LO:HI:N"),
         (["lyapunov", "--range", "1:2"], "--range is only for --find-threshold"),
         (["lyapunov", "--paths", "1"], "paths must be an integer in [2,"),
-        (["bounds", "--graph", "cycle:3", "--model", "markov", "--p", "0.5", "--q", "0.5",
-          "--method", "enumerate"], None),
+        (
+            [
+                "bounds",
+                "--graph",
+                "cycle:3",
+                "--model",
+                "markov",
+                "--p",
+                "0.5",
+                "--q",
+                "0.5",
+                "--method",
+                "enumerate",
+            ],
+            None,
+        ),
         (["classify", "--tau", "0"], "must lie in (0, inf)"),
     ],
 )

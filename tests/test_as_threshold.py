@@ -42,8 +42,9 @@ def test_tau_as_paper4_brackets_an_independent_evaluation():
     # Re-evaluate with another seed: below the interval lambda < 0, above it > 0, and at the
     # root lambda is 0 within its own error and the root's.
     w = r.tau_as_hi - r.tau_as_lo
-    check = jc.lyapunov_scan(m, [r.tau_as - 10 * w, r.tau_as, r.tau_as + 10 * w], paths=P,
-                             steps=K, burn_in=B, seed=77)
+    check = jc.lyapunov_scan(
+        m, [r.tau_as - 10 * w, r.tau_as, r.tau_as + 10 * w], paths=P, steps=K, burn_in=B, seed=77
+    )
     assert check.lyapunov[0] + 4 * check.se[0] < 0 < check.lyapunov[2] - 4 * check.se[2]
     tol = 4 * math.hypot(check.se[1], r.slope * se_root)
     assert abs(check.lyapunov[1]) <= tol

@@ -17,8 +17,26 @@ import pytest
 from jaxcons._distributed import DistributedConfig, DistributedError, config_from_env
 
 JAXCONS = [sys.executable, "-m", "jaxcons"]
-SIM = ["simulate", "--graph", "paper4", "--q", "0.5", "--tau", "1.0", "--x0", "5,2,1,1",
-       "--paths", "5001", "--steps", "12", "--seed", "7", "--chunk-size", "2048", "--quiet"]
+SIM = [
+    "simulate",
+    "--graph",
+    "paper4",
+    "--q",
+    "0.5",
+    "--tau",
+    "1.0",
+    "--x0",
+    "5,2,1,1",
+    "--paths",
+    "5001",
+    "--steps",
+    "12",
+    "--seed",
+    "7",
+    "--chunk-size",
+    "2048",
+    "--quiet",
+]
 
 
 def _free_port() -> int:
@@ -28,8 +46,11 @@ def _free_port() -> int:
 
 
 def _env(devices: int) -> dict:
-    env = {k: v for k, v in os.environ.items()
-           if not k.startswith(("JAX_COORDINATOR", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID"))}
+    env = {
+        k: v
+        for k, v in os.environ.items()
+        if not k.startswith(("JAX_COORDINATOR", "JAX_NUM_PROCESSES", "JAX_PROCESS_ID"))
+    }
     env["JAX_NUM_CPU_DEVICES"] = str(devices)
     env["JAX_PLATFORMS"] = "cpu"
     return env
@@ -37,8 +58,10 @@ def _env(devices: int) -> dict:
 
 def _run_group(cmds, env, timeout=180):
     """Start all commands, wait for all (bounded), kill the rest on failure or timeout."""
-    procs = [subprocess.Popen(c, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
-             for c in cmds]
+    procs = [
+        subprocess.Popen(c, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+        for c in cmds
+    ]
     deadline = time.monotonic() + timeout
     outs = []
     try:
@@ -56,8 +79,13 @@ def _run_group(cmds, env, timeout=180):
 # ---------------------------------------------------------------------------- configuration
 def test_config_from_env_and_flags():
     assert config_from_env(environ={}) is None
-    cfg = config_from_env(environ={"JAX_COORDINATOR_ADDRESS": "127.0.0.1:1234",
-                                   "JAX_NUM_PROCESSES": "2", "JAX_PROCESS_ID": "1"})
+    cfg = config_from_env(
+        environ={
+            "JAX_COORDINATOR_ADDRESS": "127.0.0.1:1234",
+            "JAX_NUM_PROCESSES": "2",
+            "JAX_PROCESS_ID": "1",
+        }
+    )
     assert (cfg.host, cfg.port, cfg.num_processes, cfg.process_id) == ("127.0.0.1", 1234, 2, 1)
     # Flags win over the environment.
     cfg = config_from_env("localhost:99", 4, 3, 5.0, environ={"JAX_NUM_PROCESSES": "2"})
@@ -69,12 +97,23 @@ def test_config_from_env_and_flags():
     [
         (dict(coordinator_address="127.0.0.1:1", num_processes=2), "missing process id"),
         (dict(num_processes=2, process_id=0), "missing coordinator address"),
-        (dict(coordinator_address="127.0.0.1:1", num_processes=2, process_id=2),
-         r"process_id must lie in \[0, 1\]"),
+        (
+            dict(coordinator_address="127.0.0.1:1", num_processes=2, process_id=2),
+            r"process_id must lie in \[0, 1\]",
+        ),
         (dict(coordinator_address="nohostport", num_processes=2, process_id=0), "HOST:PORT"),
-        (dict(coordinator_address="h:70000", num_processes=2, process_id=0), r"PORT in \[1, 65535\]"),
-        (dict(coordinator_address="h:1", num_processes=0, process_id=0), "num_processes must be >= 1"),
-        (dict(coordinator_address="h:1", num_processes=2, process_id=0, timeout_s=0), "timeout must be > 0"),
+        (
+            dict(coordinator_address="h:70000", num_processes=2, process_id=0),
+            r"PORT in \[1, 65535\]",
+        ),
+        (
+            dict(coordinator_address="h:1", num_processes=0, process_id=0),
+            "num_processes must be >= 1",
+        ),
+        (
+            dict(coordinator_address="h:1", num_processes=2, process_id=0, timeout_s=0),
+            "timeout must be > 0",
+        ),
     ],
 )
 def test_config_errors(kwargs, match):
@@ -95,9 +134,23 @@ def test_two_processes_equal_one_process_bitwise(tmp_path):
     """2 processes x 1 device == 1 process x 1 device, bit for bit (5001 paths: padded)."""
     port = _free_port()
     outs = [tmp_path / f"p{i}.json" for i in range(2)]
-    cmds = [JAXCONS + SIM + ["--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
-                             "--process-id", str(i), "--json", str(outs[i]), "--dist-timeout", "60"]
-            for i in range(2)]
+    cmds = [
+        JAXCONS
+        + SIM
+        + [
+            "--coordinator",
+            f"127.0.0.1:{port}",
+            "--num-processes",
+            "2",
+            "--process-id",
+            str(i),
+            "--json",
+            str(outs[i]),
+            "--dist-timeout",
+            "60",
+        ]
+        for i in range(2)
+    ]
     res = _run_group(cmds, _env(1))
     for rc, _, err in res:
         assert rc == 0, err[-2000:]
@@ -105,7 +158,7 @@ def test_two_processes_equal_one_process_bitwise(tmp_path):
     multi = json.loads(outs[0].read_text())
     # (1, 2 and 4 devices in one process are compared in test_simulate.py.)
     single_path = tmp_path / "single.json"
-    (rc, _, err), = _run_group([JAXCONS + SIM + ["--json", str(single_path)]], _env(1))
+    ((rc, _, err),) = _run_group([JAXCONS + SIM + ["--json", str(single_path)]], _env(1))
     assert rc == 0, err[-2000:]
     single = json.loads(single_path.read_text())
     assert (single["metadata"]["devices"], multi["metadata"]["devices"]) == (1, 2)
@@ -117,9 +170,24 @@ def test_two_processes_equal_one_process_bitwise(tmp_path):
 def test_unreachable_coordinator_fails_fast_with_a_message():
     port = _free_port()  # nothing listens there
     t0 = time.monotonic()
-    (rc, out, err), = _run_group(
-        [JAXCONS + SIM + ["--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
-                          "--process-id", "1", "--dist-timeout", "3"]], _env(1), timeout=60)
+    ((rc, out, err),) = _run_group(
+        [
+            JAXCONS
+            + SIM
+            + [
+                "--coordinator",
+                f"127.0.0.1:{port}",
+                "--num-processes",
+                "2",
+                "--process-id",
+                "1",
+                "--dist-timeout",
+                "3",
+            ]
+        ],
+        _env(1),
+        timeout=60,
+    )
     assert time.monotonic() - t0 < 45
     assert rc == 2
     assert "cannot reach the coordinator at 127.0.0.1" in err
@@ -130,9 +198,24 @@ def test_missing_peers_time_out_with_a_message():
     """Process 0 started for 2 processes, the other never comes: a bounded, explained failure."""
     port = _free_port()
     t0 = time.monotonic()
-    (rc, out, err), = _run_group(
-        [JAXCONS + SIM + ["--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
-                          "--process-id", "0", "--dist-timeout", "3"]], _env(1), timeout=60)
+    ((rc, out, err),) = _run_group(
+        [
+            JAXCONS
+            + SIM
+            + [
+                "--coordinator",
+                f"127.0.0.1:{port}",
+                "--num-processes",
+                "2",
+                "--process-id",
+                "0",
+                "--dist-timeout",
+                "3",
+            ]
+        ],
+        _env(1),
+        timeout=60,
+    )
     assert time.monotonic() - t0 < 45
     assert rc == 3
     assert "distributed start-up timed out after 3 s" in err
@@ -145,8 +228,20 @@ def test_mismatched_runs_are_refused(tmp_path):
     for i, paths in enumerate(("5001", "6001")):
         argv = list(SIM)
         argv[argv.index("--paths") + 1] = paths
-        cmds.append(JAXCONS + argv + ["--coordinator", f"127.0.0.1:{port}", "--num-processes",
-                                      "2", "--process-id", str(i), "--dist-timeout", "60"])
+        cmds.append(
+            JAXCONS
+            + argv
+            + [
+                "--coordinator",
+                f"127.0.0.1:{port}",
+                "--num-processes",
+                "2",
+                "--process-id",
+                str(i),
+                "--dist-timeout",
+                "60",
+            ]
+        )
     res = _run_group(cmds, _env(1))
     for rc, _, err in res:
         assert rc == 2
@@ -155,17 +250,44 @@ def test_mismatched_runs_are_refused(tmp_path):
 
 def test_lyapunov_two_processes_equal_one_process_bitwise(tmp_path):
     port = _free_port()
-    lya = ["lyapunov", "--graph", "paper4", "--q", "0.5", "--tau", "1.2", "--paths", "1001",
-           "--steps", "200", "--seed", "3"]
+    lya = [
+        "lyapunov",
+        "--graph",
+        "paper4",
+        "--q",
+        "0.5",
+        "--tau",
+        "1.2",
+        "--paths",
+        "1001",
+        "--steps",
+        "200",
+        "--seed",
+        "3",
+    ]
     outs = [tmp_path / f"l{i}.json" for i in range(2)]
-    cmds = [JAXCONS + lya + ["--coordinator", f"127.0.0.1:{port}", "--num-processes", "2",
-                             "--process-id", str(i), "--json", str(outs[i]), "--dist-timeout", "60"]
-            for i in range(2)]
+    cmds = [
+        JAXCONS
+        + lya
+        + [
+            "--coordinator",
+            f"127.0.0.1:{port}",
+            "--num-processes",
+            "2",
+            "--process-id",
+            str(i),
+            "--json",
+            str(outs[i]),
+            "--dist-timeout",
+            "60",
+        ]
+        for i in range(2)
+    ]
     for rc, _, err in _run_group(cmds, _env(1)):
         assert rc == 0, err[-2000:]
     assert outs[0].exists() and not outs[1].exists()
     single = tmp_path / "single.json"
-    (rc, _, err), = _run_group([JAXCONS + lya + ["--json", str(single)]], _env(1))
+    ((rc, _, err),) = _run_group([JAXCONS + lya + ["--json", str(single)]], _env(1))
     assert rc == 0, err[-2000:]
     a, b = json.loads(outs[0].read_text()), json.loads(single.read_text())
     for key in ("lyapunov", "se", "frac_exact_consensus"):

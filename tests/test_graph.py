@@ -173,7 +173,9 @@ def test_spanning_tree_check_matches_matrix_powers():
         if not roots:
             a = (np.asarray(g.adjacency()) > 0).astype(int)
             reach = np.linalg.matrix_power(np.eye(n, dtype=int) + a, n) > 0
-            assert list(info.unreached) == [int(v) for v in np.flatnonzero(~reach[:, info.best_root])]
+            assert list(info.unreached) == [
+                int(v) for v in np.flatnonzero(~reach[:, info.best_root])
+            ]
 
 
 def test_require_spanning_tree_names_nodes():

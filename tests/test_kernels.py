@@ -100,8 +100,11 @@ def _dense_step(graph, x, b, s):
     return out
 
 
-@pytest.mark.parametrize("graph", [jc.paper4(), jc.Graph(3, [(0, 1), (2, 1), (1, 2)], [0.5, 2.0, 1.5]),
-                                   jc.complete(9)], ids=["paper4", "weighted3", "complete9"])
+@pytest.mark.parametrize(
+    "graph",
+    [jc.paper4(), jc.Graph(3, [(0, 1), (2, 1), (1, 2)], [0.5, 2.0, 1.5]), jc.complete(9)],
+    ids=["paper4", "weighted3", "complete9"],
+)
 def test_consensus_step_matches_dense_matrix(graph):
     """Unrolled (E <= 64) and gather/segment_sum (complete:9 has 72 edges) updates equal W x."""
     rng = np.random.default_rng(0)
@@ -148,8 +151,9 @@ def test_block_statistics_reference():
         np.testing.assert_allclose(st[blk, 9], d2[sl][u].max(), rtol=1e-12)
 
 
-@pytest.mark.parametrize("graph", [jc.paper4(), jc.complete(7)],
-                         ids=["paper4", "complete7-42edges"])
+@pytest.mark.parametrize(
+    "graph", [jc.paper4(), jc.complete(7)], ids=["paper4", "complete7-42edges"]
+)
 @pytest.mark.parametrize("kind", ["iid", "markov"])
 def test_edge_masks_equal_draw_edges(graph, kind):
     """The packed draws of the simulator are bitwise the words/thresholds of `draw_edges`,

@@ -233,9 +233,16 @@ def test_device_count_does_not_change_the_numbers():
         "print(json.dumps(r.per_path.tolist()))\n"
     )
     env = dict(os.environ, JAX_NUM_CPU_DEVICES="2", JAX_PLATFORMS="cpu")
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                         check=True, timeout=300)
+    out = subprocess.run(
+        [sys.executable, "-c", code],
+        env=env,
+        capture_output=True,
+        text=True,
+        check=True,
+        timeout=300,
+    )
     two = np.array(json.loads(out.stdout.strip().splitlines()[-1]))
-    one = jc.lyapunov_exponent(jc.IIDModel(jc.paper4(), 0.7), 1.5, paths=P, steps=K, burn_in=B,
-                               seed=4)
+    one = jc.lyapunov_exponent(
+        jc.IIDModel(jc.paper4(), 0.7), 1.5, paths=P, steps=K, burn_in=B, seed=4
+    )
     np.testing.assert_array_equal(two, one.per_path)

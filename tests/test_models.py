@@ -66,7 +66,10 @@ def test_models_are_pytrees_for_grad_and_vmap():
     [
         (lambda g: jc.IIDModel(g, 0.0), r"q must lie in \(0, 1\]"),
         (lambda g: jc.IIDModel(g, 1.2), r"q must lie in \(0, 1\]"),
-        (lambda g: jc.IIDModel(g, [0.5, 0.5, np.nan, 0.5]), r"q must lie in \(0, 1\], got nan \(entry 2\)"),
+        (
+            lambda g: jc.IIDModel(g, [0.5, 0.5, np.nan, 0.5]),
+            r"q must lie in \(0, 1\], got nan \(entry 2\)",
+        ),
         (lambda g: jc.IIDModel(g, [0.5, 0.5]), r"q must be a scalar or have shape \(4,\)"),
         (lambda g: jc.IIDModel(g, q_node=[0.5] * 3), r"q_node must have shape \(4,\)"),
         (lambda g: jc.IIDModel(g), "exactly one of q"),

@@ -48,7 +48,7 @@ def bf_moments_markov(g, p, q, init, steps_sizes, x0):
         acc = np.zeros((n, n))
         for seq in itertools.product(range(len(modes)), repeat=k):
             pr = p0[seq[0]]
-            for a, b in zip(seq[:-1], seq[1:]):
+            for a, b in zip(seq[:-1], seq[1:], strict=False):
                 pr *= P[a, b]
             x = x0.copy()
             for t, m in enumerate(seq):

@@ -77,7 +77,6 @@ def test_printed_table(run):
     assert f"report: {out}/report.md" in text
 
 
-
 def test_section61_numbers(run):
     _, _, rows, data = run
     d = data["section61"]
@@ -91,8 +90,16 @@ def test_section61_numbers(run):
     for run_ in d["runs"]:
         tau = run_["tau"]
         assert rows[f"s61.rho_{tau}"]["value"] == jc.spectral_radius(model, tau).rho
-        res = jc.simulate(model, tau, d["x0"], paths=d["paths"], steps=d["steps"],
-                          seed=run_["seed"], keep_paths=len(run_["kept_X2"][0]), progress=False)
+        res = jc.simulate(
+            model,
+            tau,
+            d["x0"],
+            paths=d["paths"],
+            steps=d["steps"],
+            seed=run_["seed"],
+            keep_paths=len(run_["kept_X2"][0]),
+            progress=False,
+        )
         K = d["steps"]
         mc = rows[f"s61.mc_X2_{tau}"]["value"]
         assert mc["mean"] == res.mean_X2[K] and mc["se"] == res.se_X2[K]
@@ -140,20 +147,43 @@ def test_almost_sure_numbers(run):
     assert _num(rows["as.tau_natural"]["value"]) == b.tau_natural.value == math.inf
     assert _num(rows["as.tau_flat"]["value"]) == b.tau_flat.value
     ly = d["lyap"]
-    scan = jc.lyapunov_scan(model, d["scan"]["tau"], paths=ly["paths"], steps=ly["steps"],
-                            burn_in=ly["burn_in"], seed=d["scan"]["seed"])
+    scan = jc.lyapunov_scan(
+        model,
+        d["scan"]["tau"],
+        paths=ly["paths"],
+        steps=ly["steps"],
+        burn_in=ly["burn_in"],
+        seed=d["scan"]["seed"],
+    )
     np.testing.assert_array_equal([_num(v) for v in d["scan"]["lyapunov"]], scan.lyapunov)
     t = d["tau_as"]
-    again = jc.tau_as(model, paths=ly["paths"], steps=ly["steps"], burn_in=ly["burn_in"],
-                      seed=t["seed"], grid=t["grid"], levels=t["levels"])
-    assert rows["as.tau_as"]["value"] == {"tau_as": again.tau_as, "lo": again.tau_as_lo,
-                                          "hi": again.tau_as_hi}
+    again = jc.tau_as(
+        model,
+        paths=ly["paths"],
+        steps=ly["steps"],
+        burn_in=ly["burn_in"],
+        seed=t["seed"],
+        grid=t["grid"],
+        levels=t["levels"],
+    )
+    assert rows["as.tau_as"]["value"] == {
+        "tau_as": again.tau_as,
+        "lo": again.tau_as_lo,
+        "hi": again.tau_as_hi,
+    }
     for c in d["classification"]:
-        cl = jc.classify(model, c["tau"], paths=ly["paths"], steps=ly["steps"],
-                         burn_in=ly["burn_in"], seed=d["classify_seed"])
+        cl = jc.classify(
+            model,
+            c["tau"],
+            paths=ly["paths"],
+            steps=ly["steps"],
+            burn_in=ly["burn_in"],
+            seed=d["classify_seed"],
+        )
         assert rows[f"as.classify_{c['tau']:.4g}"]["ours"] == cl.summary
         assert rows[f"as.classify_{c['tau']:.4g}"]["value"] == {
-            v.regime: v.holds for v in cl.verdicts}
+            v.regime: v.holds for v in cl.verdicts
+        }
     tas = rows["as.tau_as"]["value"]
     # tau_as brackets: lambda < 0 well below it and > 0 well above it, and tau_as > tau_dagger
     assert d["tau_dagger"] < tas["lo"] <= tas["tau_as"] <= tas["hi"]

@@ -43,7 +43,7 @@ def exact_d2_iid(graph, q, tau, x0, steps):
     s_mat = np.outer(d, d)
     out = [np.trace(s_mat)]
     for _ in range(steps):
-        s_mat = sum(p * w @ s_mat @ w.T for p, w in zip(ps, ws))
+        s_mat = sum(p * w @ s_mat @ w.T for p, w in zip(ps, ws, strict=False))
         out.append(np.trace(s_mat))
     return np.array(out)
 
@@ -56,7 +56,12 @@ def exact_d2_markov(graph, p, q, tau, x0, steps):
     j = np.eye(n) - np.ones((n, n)) / n
     modes = subgraphs(graph.num_edges)
     pe = np.array([[1 - q, q], [p, 1 - p]])  # state 0 = off
-    pi = np.array([[np.prod([pe[int(a), int(b)] for a, b in zip(s, t)]) for t in modes] for s in modes])
+    pi = np.array(
+        [
+            [np.prod([pe[int(a), int(b)] for a, b in zip(s, t, strict=True)]) for t in modes]
+            for s in modes
+        ]
+    )
     stat = q / (p + q)
     pi0 = np.array([np.prod(np.where(s, stat, 1 - stat)) for s in modes])
     ws = [j @ (np.eye(n) - tau * np.tensordot(s.astype(float), le, 1)) for s in modes]
@@ -64,7 +69,7 @@ def exact_d2_markov(graph, p, q, tau, x0, steps):
     qs = [p0 * np.outer(d, d) for p0 in pi0]
     out = [sum(np.trace(m) for m in qs)]
     for _ in range(steps):
-        moved = [w @ m @ w.T for w, m in zip(ws, qs)]
+        moved = [w @ m @ w.T for w, m in zip(ws, qs, strict=False)]
         qs = [sum(pi[s, t] * moved[s] for s in range(len(modes))) for t in range(len(modes))]
         out.append(sum(np.trace(m) for m in qs))
     return np.array(out)
@@ -122,11 +127,15 @@ def test_seed_reproducible_and_distinct():
 def test_jit_and_eager_agree():
     m = jc.MarkovModel(jc.paper4(), p=0.3, q=0.6)
     with jax.enable_x64(True):
-        args = (m, jnp.asarray(jc._kernels.seed_key_words(3)), jnp.arange(512, dtype=jnp.uint32),
-                jnp.arange(512) < 500, jnp.full((2,), 0.8, jnp.float32),
-                jnp.asarray(X0, jnp.float32))
-        kw = dict(steps=2, init="fixed", dtype=jnp.float32, eps=1e-6, rounds=20, block=512,
-                  keep=4)
+        args = (
+            m,
+            jnp.asarray(jc._kernels.seed_key_words(3)),
+            jnp.arange(512, dtype=jnp.uint32),
+            jnp.arange(512) < 500,
+            jnp.full((2,), 0.8, jnp.float32),
+            jnp.asarray(X0, jnp.float32),
+        )
+        kw = dict(steps=2, init="fixed", dtype=jnp.float32, eps=1e-6, rounds=20, block=512, keep=4)
         jitted = jax.jit(lambda *a: _tile_run(*a, **kw))(*args)
         with jax.disable_jit():
             eager = _tile_run(*args, **kw)
@@ -186,7 +195,9 @@ def test_kept_trajectories_agree_with_statistics():
 
 def test_random_initial_states():
     m = jc.IIDModel(jc.paper4(), 0.5)
-    r = jc.simulate(m, 0.5, None, init="uniform", paths=20000, steps=1, progress=False, keep_paths=512)
+    r = jc.simulate(
+        m, 0.5, None, init="uniform", paths=20000, steps=1, progress=False, keep_paths=512
+    )
     u = r.trajectories[0]
     assert np.all((u > 0) & (u < 1))
     assert abs(u.mean() - 0.5) < 4 * np.sqrt(1 / 12 / u.size)
@@ -258,7 +269,9 @@ BAD = [
 ]
 
 
-@pytest.mark.parametrize("kw,msg", BAD, ids=[m.split(" ")[0] + str(i) for i, (_, m) in enumerate(BAD)])
+@pytest.mark.parametrize(
+    "kw,msg", BAD, ids=[m.split(" ")[0] + str(i) for i, (_, m) in enumerate(BAD)]
+)
 def test_bad_inputs(kw, msg):
     with pytest.raises(jc.InputError, match=msg):
         _run(jc.IIDModel(jc.paper4(), 0.5), 1.0, **kw)
@@ -274,7 +287,9 @@ def test_bad_model_and_schedule():
 def test_no_spanning_tree_warns():
     g = jc.Graph(3, [(0, 1)])
     with pytest.warns(UserWarning, match="without assumption \\(A1\\).*\\[2\\]"):
-        r = jc.simulate(jc.IIDModel(g, 0.5), 0.5, [1.0, 0.0, 0.0], paths=100, steps=2, progress=False)
+        r = jc.simulate(
+            jc.IIDModel(g, 0.5), 0.5, [1.0, 0.0, 0.0], paths=100, steps=2, progress=False
+        )
     assert any("A1" in w for w in r.warnings)
 
 
@@ -295,9 +310,8 @@ def test_device_count_invariance_bitwise():
     """)
     env = dict(os.environ)
     env.pop("XLA_FLAGS", None)
-    out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=300,
-                         env=env)
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env
+    )
     assert out.returncode == 0, out.stderr[-2000:]
     assert "OK [1, 2, 4]" in out.stdout
-
-

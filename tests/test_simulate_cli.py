@@ -8,28 +8,64 @@ import pytest
 import jaxcons as jc
 from jaxcons._cli import main
 
-BASE = ["simulate", "--graph", "paper4", "--model", "iid", "--q", "0.5", "--tau", "1.0",
-        "--x0", "5,2,1,1", "--paths", "3000", "--steps", "8", "--seed", "0"]
+BASE = [
+    "simulate",
+    "--graph",
+    "paper4",
+    "--model",
+    "iid",
+    "--q",
+    "0.5",
+    "--tau",
+    "1.0",
+    "--x0",
+    "5,2,1,1",
+    "--paths",
+    "3000",
+    "--steps",
+    "8",
+    "--seed",
+    "0",
+]
 
 
 def test_json_stdout_alone_and_matches_library(capsys):
     assert main(BASE + ["--json", "-"]) == 0
     out = capsys.readouterr().out
     doc = json.loads(out)  # stdout holds the JSON document alone
-    for key in ("k", "mean_X", "se_X", "mean_X2", "se_X2", "mean_d2", "se_d2", "frac_below_eps",
-                "metadata"):
+    for key in (
+        "k",
+        "mean_X",
+        "se_X",
+        "mean_X2",
+        "se_X2",
+        "mean_d2",
+        "se_d2",
+        "frac_below_eps",
+        "metadata",
+    ):
         assert key in doc
     assert doc["metadata"]["paths"] == 3000 and doc["metadata"]["seed"] == 0
-    r = jc.simulate(jc.IIDModel(jc.paper4(), 0.5), 1.0, [5, 2, 1, 1], paths=3000, steps=8,
-                    seed=0, progress=False)
+    r = jc.simulate(
+        jc.IIDModel(jc.paper4(), 0.5),
+        1.0,
+        [5, 2, 1, 1],
+        paths=3000,
+        steps=8,
+        seed=0,
+        progress=False,
+    )
     assert np.array_equal(np.asarray(doc["mean_d2"]), r.mean_d2)
 
 
 def test_table_plot_and_markov(tmp_path, capsys):
     png = tmp_path / "f.png"
-    args = BASE[:4] + ["markov", "--p", "0.6", "--q", "0.9", "--tau-seq", "0.5,1.2",
-                       "--variant", "exp"] + BASE[9:] + ["--plot", str(png), "--json",
-                                                         str(tmp_path / "r.json")]
+    args = (
+        BASE[:4]
+        + ["markov", "--p", "0.6", "--q", "0.9", "--tau-seq", "0.5,1.2", "--variant", "exp"]
+        + BASE[9:]
+        + ["--plot", str(png), "--json", str(tmp_path / "r.json")]
+    )
     assert main(args) == 0
     out = capsys.readouterr().out
     assert "mean_X2" in out.splitlines()[0]
@@ -41,20 +77,43 @@ def test_table_plot_and_markov(tmp_path, capsys):
 
 def test_nonfinite_written_as_strings(tmp_path):
     path = tmp_path / "d.json"
-    assert main(["simulate", "--graph", "complete:4", "--q", "0.9", "--tau", "40", "--x0",
-                 "1,0,0,0", "--paths", "600", "--steps", "40", "--quiet", "--json",
-                 str(path)]) == 0
+    assert (
+        main(
+            [
+                "simulate",
+                "--graph",
+                "complete:4",
+                "--q",
+                "0.9",
+                "--tau",
+                "40",
+                "--x0",
+                "1,0,0,0",
+                "--paths",
+                "600",
+                "--steps",
+                "40",
+                "--quiet",
+                "--json",
+                str(path),
+            ]
+        )
+        == 0
+    )
     doc = json.loads(path.read_text())
     assert "nan" in doc["mean_X2"] and doc["first_nonfinite_step"] is not None
 
 
-@pytest.mark.parametrize("extra,msg", [
-    (["--paths", "0"], "paths must be an integer"),
-    (["--x0", "1,2"], "x0 must have shape"),
-    (["--x-init", "normal"], "--x0 cannot be combined"),
-    (["--plot", "f.pdf"], "--plot must name a .png"),
-    (["--dtype", "float64", "--eps", "-1"], "eps must be a finite number"),
-])
+@pytest.mark.parametrize(
+    "extra,msg",
+    [
+        (["--paths", "0"], "paths must be an integer"),
+        (["--x0", "1,2"], "x0 must have shape"),
+        (["--x-init", "normal"], "--x0 cannot be combined"),
+        (["--plot", "f.pdf"], "--plot must name a .png"),
+        (["--dtype", "float64", "--eps", "-1"], "eps must be a finite number"),
+    ],
+)
 def test_bad_input_one_line_exit_2(extra, msg, capsys):
     assert main(BASE + extra) == 2
     err = capsys.readouterr().err.strip()
@@ -62,8 +121,9 @@ def test_bad_input_one_line_exit_2(extra, msg, capsys):
 
 
 def test_demo_small(tmp_path, capsys):
-    assert main(["demo", "--out", str(tmp_path), "--paths", "2000", "--steps", "10",
-                 "--quiet"]) == 0
+    assert (
+        main(["demo", "--out", str(tmp_path), "--paths", "2000", "--steps", "10", "--quiet"]) == 0
+    )
     out = capsys.readouterr().out
     assert "tau=1.14" in out and (tmp_path / "demo.png").exists()
     assert (tmp_path / "demo_tau1.14.json").exists()

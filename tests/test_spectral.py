@@ -102,12 +102,15 @@ def test_adjoint_is_the_adjoint_on_centred_matrices():
         op = jc.second_moment_operator(model, 0.8)
         rng = np.random.default_rng(0)
         X, Y = rng.standard_normal((2,) + op.state_shape)
-        cen = lambda A: (
-            A
-            - A.mean(-1, keepdims=True)
-            - A.mean(-2, keepdims=True)
-            + A.mean((-1, -2), keepdims=True)
-        )  # noqa: E731
+
+        def cen(A):
+            return (
+                A
+                - A.mean(-1, keepdims=True)
+                - A.mean(-2, keepdims=True)
+                + A.mean((-1, -2), keepdims=True)
+            )  # noqa: E731
+
         X, Y = cen(X), cen(Y)
         assert abs(np.vdot(Y, op.apply(X)) - np.vdot(op.adjoint(Y), X)) < 1e-12
 

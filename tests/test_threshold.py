@@ -1,4 +1,4 @@
-"""Thresholds tau_dagger / tilde_tau_dagger: closed forms, brute force, method agreement, derivatives."""
+"""Thresholds tau_dagger / tilde_tau_dagger: closed forms, brute force, methods, derivatives."""
 
 from __future__ import annotations
 

@@ -85,14 +85,22 @@ def config_from_env(
             raise DistributedError(f"{name} must be an integer, got {value!r}") from None
 
     addr = coordinator_address or env.get("JAX_COORDINATOR_ADDRESS") or None
-    nproc = num_processes if num_processes is not None else _int(env.get("JAX_NUM_PROCESSES"), "JAX_NUM_PROCESSES")
-    pid = process_id if process_id is not None else _int(env.get("JAX_PROCESS_ID"), "JAX_PROCESS_ID")
+    nproc = (
+        num_processes
+        if num_processes is not None
+        else _int(env.get("JAX_NUM_PROCESSES"), "JAX_NUM_PROCESSES")
+    )
+    pid = (
+        process_id if process_id is not None else _int(env.get("JAX_PROCESS_ID"), "JAX_PROCESS_ID")
+    )
     if timeout_s is None:
         raw = env.get("JAXCONS_DIST_TIMEOUT")
         try:
             timeout_s = float(raw) if raw else 60.0
         except ValueError:
-            raise DistributedError(f"JAXCONS_DIST_TIMEOUT must be a number of seconds, got {raw!r}") from None
+            raise DistributedError(
+                f"JAXCONS_DIST_TIMEOUT must be a number of seconds, got {raw!r}"
+            ) from None
     if addr is None and (nproc is None or nproc == 1) and pid in (None, 0):
         return None
     missing = [
@@ -105,7 +113,9 @@ def config_from_env(
         if v is None
     ]
     if missing:
-        raise DistributedError("incomplete distributed configuration: missing " + "; ".join(missing))
+        raise DistributedError(
+            "incomplete distributed configuration: missing " + "; ".join(missing)
+        )
     return DistributedConfig(addr, nproc, pid, timeout_s)
 
 

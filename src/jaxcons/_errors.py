@@ -13,7 +13,7 @@ class InputError(ValueError):
 
 
 class GraphError(InputError):
-    """An invalid graph: too few nodes, bad node ids, self-loops, duplicates, bad weights, bad file."""
+    """An invalid graph: too few nodes, bad ids, self-loops, duplicates, bad weights or file."""
 
 
 class ModelError(InputError):

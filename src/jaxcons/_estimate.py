@@ -58,8 +58,14 @@ class StreamingMoments:
     @classmethod
     def zeros(cls, steps: int) -> StreamingMoments:
         z = np.zeros(steps + 1)
-        return cls(z.copy(), z.copy(), np.zeros((steps + 1, 3)), np.zeros((steps + 1, 3)),
-                   z.copy(), z.copy())
+        return cls(
+            z.copy(),
+            z.copy(),
+            np.zeros((steps + 1, 3)),
+            np.zeros((steps + 1, 3)),
+            z.copy(),
+            z.copy(),
+        )
 
     def merge_blocks(self, blocks: np.ndarray, valid_paths: np.ndarray) -> None:
         """Merge per-block statistics, shape `(steps+1, nb, 10)`, in block order.
@@ -98,27 +104,47 @@ class StreamingMoments:
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {
-            "n": self.n, "n_below": self.n_below, "mean": self.mean, "m2": self.m2,
-            "max_X2": self.max_X2, "max_d2": self.max_d2,
+            "n": self.n,
+            "n_below": self.n_below,
+            "mean": self.mean,
+            "m2": self.m2,
+            "max_X2": self.max_X2,
+            "max_d2": self.max_d2,
             "counters": np.array([self.paths_done, self.blocks_done], dtype=np.int64),
         }
 
     @classmethod
     def from_arrays(cls, d) -> StreamingMoments:
         c = np.asarray(d["counters"])
-        return cls(np.array(d["n"]), np.array(d["n_below"]), np.array(d["mean"]),
-                   np.array(d["m2"]), np.array(d["max_X2"]), np.array(d["max_d2"]),
-                   int(c[0]), int(c[1]))
+        return cls(
+            np.array(d["n"]),
+            np.array(d["n_below"]),
+            np.array(d["mean"]),
+            np.array(d["m2"]),
+            np.array(d["max_X2"]),
+            np.array(d["max_d2"]),
+            int(c[0]),
+            int(c[1]),
+        )
 
 
 # ------------------------------------------------------------------------------ checkpoints
-def save_checkpoint(path: str | os.PathLike, fingerprint: dict, acc: StreamingMoments,
-                    trajectories: np.ndarray | None) -> None:
+def save_checkpoint(
+    path: str | os.PathLike,
+    fingerprint: dict,
+    acc: StreamingMoments,
+    trajectories: np.ndarray | None,
+) -> None:
     """Write the run's state atomically (`np.savez` to memory, temp file, `os.replace`)."""
     buf = io.BytesIO()
     extra = {} if trajectories is None else {"trajectories": trajectories}
-    np.savez(buf, format=np.array(CHECKPOINT_FORMAT),
-             fingerprint=np.array(json.dumps(fingerprint, sort_keys=True)), **acc.arrays(), **extra)
+    np.savez(
+        buf,
+        format=np.array(CHECKPOINT_FORMAT),
+        fingerprint=np.array(json.dumps(fingerprint, sort_keys=True)),
+        **acc.arrays(),
+        **extra,
+    )
     atomic_write_bytes(path, buf.getvalue())
 
 
@@ -137,14 +163,18 @@ def load_checkpoint(path: str | os.PathLike, fingerprint: dict):
         fmt = int(data["format"])
         stored = json.loads(str(data["fingerprint"]))
     except Exception as exc:  # noqa: BLE001 - any failure to parse means an unusable file
-        raise CheckpointError(f"checkpoint {path!r} is not a readable jaxcons checkpoint ({exc})") from None
+        raise CheckpointError(
+            f"checkpoint {path!r} is not a readable jaxcons checkpoint ({exc})"
+        ) from None
     if fmt != CHECKPOINT_FORMAT:
         raise CheckpointError(f"checkpoint {path!r} has format {fmt}, expected {CHECKPOINT_FORMAT}")
     want = json.loads(json.dumps(fingerprint, sort_keys=True))
     if stored != want:
         keys = sorted(set(stored) | set(want))
         diff = [k for k in keys if stored.get(k) != want.get(k)]
-        details = "; ".join(f"{k}: checkpoint {stored.get(k)!r}, now {want.get(k)!r}" for k in diff[:4])
+        details = "; ".join(
+            f"{k}: checkpoint {stored.get(k)!r}, now {want.get(k)!r}" for k in diff[:4]
+        )
         raise CheckpointError(
             f"checkpoint {path!r} was made with different parameters ({details}); "
             "use another checkpoint file or delete this one"
@@ -195,8 +225,20 @@ class SimulationResult:
     metadata: dict[str, Any]
 
     #: Per-step keys of `to_dict()` (in this order).
-    SERIES = ("k", "mean_X", "se_X", "mean_X2", "se_X2", "mean_d2", "se_d2", "frac_below_eps",
-              "n_finite", "frac_nonfinite", "max_X2", "max_d2")
+    SERIES = (
+        "k",
+        "mean_X",
+        "se_X",
+        "mean_X2",
+        "se_X2",
+        "mean_d2",
+        "se_d2",
+        "frac_below_eps",
+        "n_finite",
+        "frac_nonfinite",
+        "max_X2",
+        "max_d2",
+    )
 
     @property
     def paths(self) -> int:
@@ -213,7 +255,9 @@ class SimulationResult:
         out: dict[str, Any] = {}
         for name in self.SERIES:
             arr = getattr(self, name)
-            out[name] = [int(v) for v in arr] if name in ("k", "n_finite") else [float(v) for v in arr]
+            out[name] = (
+                [int(v) for v in arr] if name in ("k", "n_finite") else [float(v) for v in arr]
+            )
         out["first_nonfinite_step"] = self.first_nonfinite_step
         out["warnings"] = list(self.warnings)
         out["metadata"] = self.metadata
@@ -222,8 +266,9 @@ class SimulationResult:
         return out
 
     @classmethod
-    def from_moments(cls, acc: StreamingMoments, paths: int, metadata: dict,
-                     trajectories=None, extra_warnings=()) -> SimulationResult:
+    def from_moments(
+        cls, acc: StreamingMoments, paths: int, metadata: dict, trajectories=None, extra_warnings=()
+    ) -> SimulationResult:
         steps = acc.n.shape[0] - 1
         n = acc.n
         with np.errstate(divide="ignore", invalid="ignore"):
@@ -243,8 +288,10 @@ class SimulationResult:
                 "the finite paths only (see n_finite), which understates a diverging moment"
             )
             if np.any(n == 0):
-                warns.append(f"no finite path from step {int(np.flatnonzero(n == 0)[0])} on: "
-                             "mean_* and se_* are NaN there")
+                warns.append(
+                    f"no finite path from step {int(np.flatnonzero(n == 0)[0])} on: "
+                    "mean_* and se_* are NaN there"
+                )
         with np.errstate(divide="ignore", invalid="ignore"):
             share = np.where(n > 0, acc.max_d2 / (acc.mean[:, 2] * n), 0.0)
         heavy = np.flatnonzero(np.nan_to_num(share, nan=0.0) > 0.01)
@@ -256,14 +303,18 @@ class SimulationResult:
             )
         return cls(
             k=np.arange(steps + 1),
-            mean_X=means[:, 0], se_X=se[:, 0],
-            mean_X2=means[:, 1], se_X2=se[:, 1],
-            mean_d2=means[:, 2], se_d2=se[:, 2],
+            mean_X=means[:, 0],
+            se_X=se[:, 0],
+            mean_X2=means[:, 1],
+            se_X2=se[:, 1],
+            mean_d2=means[:, 2],
+            se_d2=se[:, 2],
             frac_below_eps=acc.n_below / paths,
             n_finite=n.astype(np.int64),
             frac_nonfinite=nonfinite / paths,
             first_nonfinite_step=first,
-            max_X2=acc.max_X2.copy(), max_d2=acc.max_d2.copy(),
+            max_X2=acc.max_X2.copy(),
+            max_d2=acc.max_d2.copy(),
             trajectories=trajectories,
             warnings=tuple(warns),
             metadata=metadata,

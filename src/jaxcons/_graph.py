@@ -99,7 +99,9 @@ class Graph(eqx.Module):
                     f"edge {idx} = ({j}, {i}): node ids must lie in [0, {n - 1}] for n = {n}"
                 )
             if j == i:
-                raise GraphError(f"edge {idx} = ({j}, {i}) is a self-loop; self-loops are not allowed")
+                raise GraphError(
+                    f"edge {idx} = ({j}, {i}) is a self-loop; self-loops are not allowed"
+                )
             if (j, i) in seen:
                 raise GraphError(
                     f"edge {idx} = ({j}, {i}) duplicates edge {seen[(j, i)]}; each directed edge "
@@ -148,7 +150,9 @@ class Graph(eqx.Module):
 
     def adjacency(self) -> Float[Array, "n n"]:
         """Dense `(n, n)` weighted adjacency, `A[i, j] = a_e` for `e = (j, i)`."""
-        return jnp.zeros((self.n, self.n), self.weights.dtype).at[self.dst, self.src].add(self.weights)
+        return (
+            jnp.zeros((self.n, self.n), self.weights.dtype).at[self.dst, self.src].add(self.weights)
+        )
 
     def laplacian(self) -> Float[Array, "n n"]:
         """Dense `(n, n)` Laplacian `L = sum_e a_e e_i (e_i - e_j)'`."""
@@ -370,7 +374,9 @@ def _graph_from_json(path: str, text: str) -> Graph:
         if isinstance(e, dict):
             e = [e.get("src"), e.get("dst")] + ([e["weight"]] if "weight" in e else [])
         if not isinstance(e, list) or len(e) not in (2, 3):
-            raise GraphError(f"{path}: edge {k} must be [src, dst] or [src, dst, weight], got {e!r}")
+            raise GraphError(
+                f"{path}: edge {k} must be [src, dst] or [src, dst, weight], got {e!r}"
+            )
         if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in e):
             raise GraphError(f"{path}: edge {k} must hold numbers, got {e!r}")
         edges.append((e[0], e[1]))
@@ -448,8 +454,7 @@ def erdos_renyi(n: int, p: float, seed: int, max_tries: int = 10_000) -> Graph:
         if g.has_spanning_tree():
             return g
     raise GraphError(
-        f"er:{n}:{p}:{seed}: no draw with a directed spanning tree in {max_tries} tries; "
-        "increase p"
+        f"er:{n}:{p}:{seed}: no draw with a directed spanning tree in {max_tries} tries; increase p"
     )
 
 
@@ -480,7 +485,9 @@ def from_spec(spec: str) -> Graph:
             try:
                 return int(s)
             except ValueError:
-                raise GraphError(f"graph spec {spec!r}: {what} must be an integer, got {s!r}") from None
+                raise GraphError(
+                    f"graph spec {spec!r}: {what} must be an integer, got {s!r}"
+                ) from None
 
         if name == "paper4":
             if args:
@@ -492,7 +499,9 @@ def from_spec(spec: str) -> Graph:
             try:
                 p = float(args[1])
             except ValueError:
-                raise GraphError(f"graph spec {spec!r}: P must be a number, got {args[1]!r}") from None
+                raise GraphError(
+                    f"graph spec {spec!r}: P must be a number, got {args[1]!r}"
+                ) from None
             return erdos_renyi(_int(args[0], "N"), p, _int(args[2], "SEED"))
         if len(args) != 1:
             raise GraphError(f"graph spec {spec!r}: expected {FAMILIES[name]}")

@@ -226,8 +226,9 @@ def consensus_step(graph, x: Float[Array, "N T"], b: Bool[Array, "E T"], s) -> F
     """
     dtype = x.dtype
     if graph.num_edges <= UNROLL_MAX_EDGES:
-        rows = consensus_rows(graph, [x[i] for i in range(graph.n)],
-                              [b[e] for e in range(graph.num_edges)], s)
+        rows = consensus_rows(
+            graph, [x[i] for i in range(graph.n)], [b[e] for e in range(graph.num_edges)], s
+        )
         return jnp.stack(rows)
     s = jnp.asarray(s, dtype)
     a = jnp.asarray(graph.weights, dtype)
@@ -274,8 +275,9 @@ def consensus_rows(graph, rows, b_rows, s) -> tuple:
 MASK_BITS = 32
 
 
-def edge_masks(model, key_words, path_index: UInt32[Array, " T"], step, prev=None,
-               rounds: int = 20) -> tuple[UInt32[Array, " T"], ...]:
+def edge_masks(
+    model, key_words, path_index: UInt32[Array, " T"], step, prev=None, rounds: int = 20
+) -> tuple[UInt32[Array, " T"], ...]:
     """The edge indicators `b(k)` of every path packed in bits: `ceil(E / 32)` uint32 words.
 
     Bit `e % 32` of word `e // 32` is `b_e(k)`, bitwise equal to
@@ -314,8 +316,9 @@ def edge_masks(model, key_words, path_index: UInt32[Array, " T"], step, prev=Non
                 else:
                     on = ((prev[g] >> sh) & jnp.uint32(1)).astype(bool)
                     t_on, a_on, t_off, a_off = sel
-                    b = ((w < jnp.where(on, t_on[ei], t_off[ei]))
-                         | jnp.where(on, a_on[ei], a_off[ei]))
+                    b = (w < jnp.where(on, t_on[ei], t_off[ei])) | jnp.where(
+                        on, a_on[ei], a_off[ei]
+                    )
                 bit = b.astype(jnp.uint32) << sh
                 mask = bit if mask is None else mask | bit
         words.append(mask)
@@ -324,8 +327,10 @@ def edge_masks(model, key_words, path_index: UInt32[Array, " T"], step, prev=Non
 
 def mask_rows(masks, num_edges: int) -> list:
     """The edge indicators as `E` arrays of shape `(T,)` bool, from the words of `edge_masks`."""
-    return [((masks[e // MASK_BITS] >> jnp.uint32(e % MASK_BITS)) & jnp.uint32(1)).astype(bool)
-            for e in range(num_edges)]
+    return [
+        ((masks[e // MASK_BITS] >> jnp.uint32(e % MASK_BITS)) & jnp.uint32(1)).astype(bool)
+        for e in range(num_edges)
+    ]
 
 
 def unpack_masks(masks, num_edges: int) -> Bool[Array, "E T"]:
@@ -338,10 +343,14 @@ def unpack_masks(masks, num_edges: int) -> Bool[Array, "E T"]:
 BLOCK_COLUMNS = (
     "n_finite",  # paths with finite state (and finite squares) in the block
     "n_below",  # paths with X <= eps
-    "sum_X", "sumsq_X",  # sums over the block's finite paths of X and X^2
-    "sum_X2", "sumsq_X2",  # of X^2 and X^4
-    "sum_d2", "sumsq_d2",  # of ||d||^2 and ||d||^4
-    "max_X2", "max_d2",  # largest finite values
+    "sum_X",
+    "sumsq_X",  # sums over the block's finite paths of X and X^2
+    "sum_X2",
+    "sumsq_X2",  # of X^2 and X^4
+    "sum_d2",
+    "sumsq_d2",  # of ||d||^2 and ||d||^4
+    "max_X2",
+    "max_d2",  # largest finite values
 )
 #: Lanes of the partial sums (`block_partials`): each block of paths is summed as `LANES`
 #: interleaved pairwise trees, joined by a fixed pairwise tree at the end.
@@ -413,17 +422,25 @@ def block_partials(v0, v1, eps, block: int, lanes: int = LANES):
     below = used & (a.astype(jnp.float64) <= eps)
     cnt = jnp.where(used, 1.0, 0.0) + jnp.where(below, COUNT_PACK, 0.0)
     add, mx = jnp.add, jnp.maximum
-    return (_pair_tree(cnt, 1, add), _pair_tree(xf, 1, add), _pair_tree(x2, 1, add),
-            _pair_tree(x2 * x2, 1, add), _pair_tree(d, 1, add), _pair_tree(d * d, 1, add),
-            _pair_tree(a, 1, mx).astype(jnp.float64), _pair_tree(d, 1, mx))
+    return (
+        _pair_tree(cnt, 1, add),
+        _pair_tree(xf, 1, add),
+        _pair_tree(x2, 1, add),
+        _pair_tree(x2 * x2, 1, add),
+        _pair_tree(d, 1, add),
+        _pair_tree(d * d, 1, add),
+        _pair_tree(a, 1, mx).astype(jnp.float64),
+        _pair_tree(d, 1, mx),
+    )
 
 
 def finish_partials(parts) -> Float[Array, "*S nb 10"]:
     """Join the lanes of `block_partials` (each `(..., nb, lanes)`) by a fixed pairwise tree and
     lay the result out as `BLOCK_COLUMNS`: shape `(..., nb, 10)` float64."""
     ops = (jnp.add,) * 6 + (jnp.maximum,) * 2
-    cnt, sx, sx2, sx4, sd, sd2, mx, md = [_pair_tree(p, p.ndim - 1, op)
-                                          for p, op in zip(parts, ops, strict=True)]
+    cnt, sx, sx2, sx4, sd, sd2, mx, md = [
+        _pair_tree(p, p.ndim - 1, op) for p, op in zip(parts, ops, strict=True)
+    ]
     n_below = jnp.floor(cnt / COUNT_PACK)
     n_used = cnt - COUNT_PACK * n_below
     mx = jnp.maximum(mx, 0.0)

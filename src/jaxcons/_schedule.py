@@ -38,7 +38,9 @@ class Schedule(eqx.Module):
         if arr.ndim == 0:
             arr = arr[None]
         if arr.ndim != 1 or arr.shape[0] == 0:
-            raise ModelError(f"tau must be a positive scalar or a non-empty 1-D sequence, got shape {arr.shape}")
+            raise ModelError(
+                f"tau must be a positive scalar or a non-empty 1-D sequence, got shape {arr.shape}"
+            )
         check_range("tau (sampling interval)", arr, lo=0.0, error=ModelError)
         self.taus = arr
         self.variant = variant
@@ -87,5 +89,3 @@ def as_schedule(tau) -> Schedule:
     if isinstance(tau, Schedule):
         return tau
     return Schedule(tau)
-
-

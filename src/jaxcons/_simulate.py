@@ -52,7 +52,7 @@ from ._kernels import (
 )
 from ._network.base import AbstractNetworkModel
 from ._schedule import Schedule, as_schedule
-from ._validate import concrete
+from ._validate import check_concrete_model, check_int
 
 _INITS = ("fixed", "normal", "uniform")
 #: Largest tile (paths per inner `scan`) per device: large enough that XLA's per-operation
@@ -65,8 +65,10 @@ TILE_MAX = 8192
 #: (the Threefry rounds run about twice as fast as with XLA's default 256-bit preference) and
 #: region-based copy elision (removes buffer copies of the scan's carried state). Dropped if the
 #: installed XLA does not know them (`_compiler_options`).
-COMPILER_OPTIONS = {"xla_cpu_prefer_vector_width": 512,
-                    "xla_cpu_copy_insertion_use_region_analysis": True}
+COMPILER_OPTIONS = {
+    "xla_cpu_prefer_vector_width": 512,
+    "xla_cpu_copy_insertion_use_region_analysis": True,
+}
 #: Default largest chunk (paths per device call, all devices together).
 CHUNK_MAX = 1 << 18
 #: Most trajectories `keep_paths` may keep.
@@ -86,7 +88,9 @@ def _version() -> str:
 
 
 def prng_name(rounds: int) -> str:
-    return f"threefry2x32-{rounds} (counter-based; key=(seed hi, seed lo), counter=(path, step/edge))"
+    return (
+        f"threefry2x32-{rounds} (counter-based; key=(seed hi, seed lo), counter=(path, step/edge))"
+    )
 
 
 # ------------------------------------------------------------------------------------ kernel
@@ -100,8 +104,9 @@ def _compiler_options() -> dict:
     return dict(COMPILER_OPTIONS)
 
 
-def _tile_run(model, key_words, idx, valid, taus, x0, *, steps, init, dtype, eps, rounds, block,
-              keep):
+def _tile_run(
+    model, key_words, idx, valid, taus, x0, *, steps, init, dtype, eps, rounds, block, keep
+):
     """Simulate one tile of paths. Returns block statistics `(steps+1, nb, 10)` and, if `keep`,
     the states `(steps+1, N, keep)` of its first `keep` paths.
 
@@ -131,14 +136,18 @@ def _tile_run(model, key_words, idx, valid, taus, x0, *, steps, init, dtype, eps
         out = (parts, jnp.stack(x)[:, :keep]) if keep else parts
         return (xn, nxt, step_values(xn, valid)), out
 
-    carry0 = (x, edge_masks(model, key_words, idx, jnp.uint32(0), None, rounds),
-              step_values(x, valid))
+    carry0 = (
+        x,
+        edge_masks(model, key_words, idx, jnp.uint32(0), None, rounds),
+        step_values(x, valid),
+    )
     ks = jnp.arange(steps, dtype=jnp.uint32)
     (x_end, _, vals), outs = jax.lax.scan(step, carry0, (ks, taus))
     parts, traj = outs if keep else (outs, None)
     last = block_partials(*vals, eps, block)
-    stats = finish_partials(tuple(jnp.concatenate([p, q[None]])
-                                  for p, q in zip(parts, last, strict=True)))
+    stats = finish_partials(
+        tuple(jnp.concatenate([p, q[None]]) for p, q in zip(parts, last, strict=True))
+    )
     if keep:
         traj = jnp.concatenate([traj, jnp.stack(x_end)[None, :, :keep]], axis=0)
         return stats, traj
@@ -169,7 +178,7 @@ def _device_run(model, key_words, start, n_paths, taus, x0, *, per_dev, tile, **
 
 @functools.lru_cache(maxsize=32)
 def _runner(devices: tuple, per_dev: int, tile: int, cfg: tuple):
-    """A jitted function `(model, key, starts (D,), n_paths, taus, x0) -> stats (steps+1, nb, C)`."""
+    """A jitted `(model, key, starts (D,), n_paths, taus, x0) -> stats (steps+1, nb, C)`."""
     kw = dict(cfg)
     fn = functools.partial(_device_run, per_dev=per_dev, tile=tile, **kw)
     mesh = jax.sharding.Mesh(np.array(devices), ("paths",))
@@ -196,36 +205,25 @@ def _traj_runner(keep_tile: int, keep: int, cfg: tuple):
 
 
 # ---------------------------------------------------------------------------------- checks
-def _check_int(name: str, value, lo: int, hi: int | None = None) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise InputError(f"{name} must be an integer >= {lo}, got {value!r}")
-    value = int(value)
-    if value < lo or (hi is not None and value > hi):
-        rng = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
-        raise InputError(f"{name} must be an integer {rng}, got {value}")
-    return value
-
-
-def _check_model(model) -> None:
-    if not isinstance(model, AbstractNetworkModel):
-        raise InputError(
-            f"model must be a jaxcons network model (IIDModel or MarkovModel), got {type(model).__name__}"
-        )
-    for leaf in jax.tree_util.tree_leaves(model):
-        if concrete(leaf) is None:
-            raise InputError("model must be concrete: simulate() cannot be called on traced parameters")
-
-
 def _fingerprint(model, schedule, x0, paths, steps, seed, dtype, eps, init, keep, rounds) -> dict:
     return {
         "model": model.describe(),
-        "graph": {"n": model.graph.n, "edges": [list(e) for e in model.graph.edges],
-                  "weights": np.asarray(model.graph.weights, np.float64).tolist()},
+        "graph": {
+            "n": model.graph.n,
+            "edges": [list(e) for e in model.graph.edges],
+            "weights": np.asarray(model.graph.weights, np.float64).tolist(),
+        },
         "schedule": schedule.describe(),
         "x0": None if x0 is None else np.asarray(x0, np.float64).tolist(),
-        "init": init, "paths": paths, "steps": steps, "seed": seed,
-        "dtype": jnp.dtype(dtype).name, "eps": float(eps), "keep_paths": keep,
-        "prng_rounds": rounds, "block": BLOCK,
+        "init": init,
+        "paths": paths,
+        "steps": steps,
+        "seed": seed,
+        "dtype": jnp.dtype(dtype).name,
+        "eps": float(eps),
+        "keep_paths": keep,
+        "prng_rounds": rounds,
+        "block": BLOCK,
     }
 
 
@@ -246,12 +244,19 @@ def _load_checkpoint_everywhere(checkpoint, fp, acc, keep, n, main):
     steps = acc.n.shape[0] - 1
     has = np.array([0 if loaded is None else 1, 1 if err else 0], np.int32)
     arrays = (loaded[0] if loaded is not None else acc).arrays()
-    traj = loaded[1] if loaded is not None and loaded[1] is not None else np.zeros((steps + 1, n, keep))
+    traj = (
+        loaded[1]
+        if loaded is not None and loaded[1] is not None
+        else np.zeros((steps + 1, n, keep))
+    )
     with jax.enable_x64(True):
         has, arrays, traj = broadcast_from_main((has, arrays, traj))
     if int(has[1]):
-        raise CheckpointError(f"process 0 could not resume from checkpoint {checkpoint!r}: {err}"
-                              if main else f"process 0 could not resume from checkpoint {checkpoint!r}")
+        raise CheckpointError(
+            f"process 0 could not resume from checkpoint {checkpoint!r}: {err}"
+            if main
+            else f"process 0 could not resume from checkpoint {checkpoint!r}"
+        )
     if not int(has[0]):
         return acc, None
     return StreamingMoments.from_arrays(arrays), (np.asarray(traj) if keep else None)
@@ -318,16 +323,18 @@ def simulate(
     >>> r.mean_X2[0]
     16.0
     """
-    _check_model(model)
+    check_concrete_model(model, "simulate()")
     if not isinstance(schedule, Schedule):
         try:
             schedule = as_schedule(schedule)
         except InputError:
             raise
         except Exception:
-            raise InputError(f"schedule must be a Schedule or positive sampling interval(s), got {schedule!r}") from None
-    paths = _check_int("paths", paths, 1, PATHS_MAX)
-    steps = _check_int("steps", steps, 1, 2**31)
+            raise InputError(
+                f"schedule must be a Schedule or positive sampling interval(s), got {schedule!r}"
+            ) from None
+    paths = check_int("paths", paths, 1, PATHS_MAX)
+    steps = check_int("steps", steps, 1, 2**31)
     key_words = seed_key_words(seed)
     seed = int(seed)
     try:
@@ -351,11 +358,15 @@ def simulate(
         if x0 is not None:
             raise InputError(f"x0 must be None when init={init!r} (the states are drawn per path)")
         x0a = np.zeros(n)
-    if isinstance(eps, bool) or not isinstance(eps, (int, float, np.floating, np.integer)) \
-            or not math.isfinite(float(eps)) or eps < 0:
+    if (
+        isinstance(eps, bool)
+        or not isinstance(eps, (int, float, np.floating, np.integer))
+        or not math.isfinite(float(eps))
+        or eps < 0
+    ):
         raise InputError(f"eps must be a finite number >= 0, got {eps!r}")
     eps = float(eps)
-    keep = _check_int("keep_paths", keep_paths, 0, min(KEEP_MAX, paths))
+    keep = check_int("keep_paths", keep_paths, 0, min(KEEP_MAX, paths))
     if rounds not in THREEFRY_ROUNDS:
         raise InputError(f"rounds must be one of {THREEFRY_ROUNDS}, got {rounds!r}")
     devs = tuple(jax.devices() if devices is None else devices)
@@ -363,7 +374,7 @@ def simulate(
         raise InputError("devices must not be empty")
     d = len(devs)
     if chunk_size is not None:
-        chunk_size = _check_int("chunk_size", chunk_size, 1)
+        chunk_size = check_int("chunk_size", chunk_size, 1)
     if checkpoint is not None and not isinstance(checkpoint, (str, os.PathLike)):
         raise InputError(f"checkpoint must be a file path or None, got {checkpoint!r}")
     if on_chunk is not None and not callable(on_chunk):
@@ -379,7 +390,9 @@ def simulate(
     # ------------------------------------------------------------------------ chunk geometry
     total_blocks = -(-paths // BLOCK)
     per_dev_paths = -(-paths // d)
-    tile = min(TILE_MAX, 1 << max(BLOCK.bit_length() - 1, math.ceil(math.log2(max(per_dev_paths, 1)))))
+    tile = min(
+        TILE_MAX, 1 << max(BLOCK.bit_length() - 1, math.ceil(math.log2(max(per_dev_paths, 1))))
+    )
     if chunk_size is None:
         nchunks = -(-paths // CHUNK_MAX)
         chunk_size = -(-paths // nchunks)
@@ -387,15 +400,40 @@ def simulate(
     chunk = per_dev * d
     chunk_blocks = chunk // BLOCK
 
-    fp = _fingerprint(model, schedule, None if init != "fixed" else x0a, paths, steps, seed, dt,
-                      eps, init, keep, rounds)
+    fp = _fingerprint(
+        model,
+        schedule,
+        None if init != "fixed" else x0a,
+        paths,
+        steps,
+        seed,
+        dt,
+        eps,
+        init,
+        keep,
+        rounds,
+    )
     metadata = {
-        "seed": seed, "model": model.describe(), "graph": fp["graph"],
-        "schedule": schedule.describe(), "paths": paths, "steps": steps, "dtype": dt.name,
-        "chunk_size": chunk, "tile": tile, "block": BLOCK, "devices": d,
-        "device_kind": devs[0].platform, "init": init, "x0": fp["x0"], "eps": eps,
-        "keep_paths": keep, "prng": prng_name(rounds), "library": "jaxcons",
-        "version": _version(), "statistics": "float64 (per-block pairwise trees, blocks merged "
+        "seed": seed,
+        "model": model.describe(),
+        "graph": fp["graph"],
+        "schedule": schedule.describe(),
+        "paths": paths,
+        "steps": steps,
+        "dtype": dt.name,
+        "chunk_size": chunk,
+        "tile": tile,
+        "block": BLOCK,
+        "devices": d,
+        "device_kind": devs[0].platform,
+        "init": init,
+        "x0": fp["x0"],
+        "eps": eps,
+        "keep_paths": keep,
+        "prng": prng_name(rounds),
+        "library": "jaxcons",
+        "version": _version(),
+        "statistics": "float64 (per-block pairwise trees, blocks merged "
         "in index order on the host)",
     }
 
@@ -408,8 +446,14 @@ def simulate(
     if checkpoint is not None:
         acc, traj = _load_checkpoint_everywhere(checkpoint, fp, acc, keep, n, main)
 
-    cfg = (("steps", steps), ("init", init), ("dtype", dt), ("eps", eps), ("rounds", rounds),
-           ("block", BLOCK))
+    cfg = (
+        ("steps", steps),
+        ("init", init),
+        ("dtype", dt),
+        ("eps", eps),
+        ("rounds", rounds),
+        ("block", BLOCK),
+    )
     with jax.enable_x64(True):
         taus = jnp.asarray(schedule.step_sizes(steps), dt)
         x0j = jnp.asarray(x0a, dt)
@@ -425,9 +469,17 @@ def simulate(
         if progress and main:
             from tqdm.auto import tqdm
 
-            bar = tqdm(total=paths, initial=acc.paths_done, unit="path", unit_scale=True,
-                       desc="simulate", leave=False, dynamic_ncols=True)
+            bar = tqdm(
+                total=paths,
+                initial=acc.paths_done,
+                unit="path",
+                unit_scale=True,
+                desc="simulate",
+                leave=False,
+                dynamic_ncols=True,
+            )
         try:
+
             def submit(first_block):
                 starts = first_block * BLOCK + np.arange(d, dtype=np.int64) * per_dev
                 return run(model, kw, jnp.asarray(starts, jnp.uint32), npj, taus, x0j)

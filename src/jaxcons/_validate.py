@@ -72,3 +72,32 @@ def check_range(
         idx = np.flatnonzero(bad.ravel())[0]
         where = f" (entry {idx})" if arr.size > 1 else ""
         raise error(f"{name} must lie in {interval}, got {float(arr.ravel()[idx]):g}{where}")
+
+
+def check_int(name: str, value, lo: int, hi: int | None = None) -> int:
+    """`value` as an int, or `InputError` naming `name` and the range `[lo, hi]` (`>= lo`)."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
+        raise InputError(f"{name} must be an integer >= {lo}, got {value!r}")
+    value = int(value)
+    if value < lo or (hi is not None and value > hi):
+        rng = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
+        raise InputError(f"{name} must be an integer {rng}, got {value}")
+    return value
+
+
+def check_concrete_model(model, what: str) -> None:
+    """`InputError` unless `model` is a network model with concrete (untraced) parameters."""
+    import jax
+
+    from ._network.base import AbstractNetworkModel
+
+    if not isinstance(model, AbstractNetworkModel):
+        raise InputError(
+            "model must be a jaxcons network model (IIDModel or MarkovModel), "
+            f"got {type(model).__name__}"
+        )
+    for leaf in jax.tree_util.tree_leaves(model):
+        if concrete(leaf) is None:
+            raise InputError(
+                f"model must be concrete: {what} cannot be called on traced parameters"
+            )

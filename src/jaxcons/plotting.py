@@ -7,8 +7,15 @@ import os
 import numpy as np
 
 
-def plot_mean_square(results, path: str | os.PathLike | None = None, *, labels=None, ax=None,
-                     quantity: str = "X2", title: str | None = None):
+def plot_mean_square(
+    results,
+    path: str | os.PathLike | None = None,
+    *,
+    labels=None,
+    ax=None,
+    quantity: str = "X2",
+    title: str | None = None,
+):
     """Draw `E[X^2(k)]` (or `E||d(k)||^2` with `quantity="d2"`) on a log scale with error bands.
 
     **Arguments:**
@@ -43,21 +50,23 @@ def plot_mean_square(results, path: str | os.PathLike | None = None, *, labels=N
         fig, ax = plt.subplots(figsize=(6.4, 4.0))
     else:
         fig = ax.figure
-    for r, lab in zip(results, labels):
+    for r, lab in zip(results, labels, strict=False):
         m = np.asarray(getattr(r, f"mean_{quantity}"), float)
         se = np.nan_to_num(np.asarray(getattr(r, f"se_{quantity}"), float))
         k = np.asarray(r.k)
         ok = np.isfinite(m) & (m > 0)
-        line, = ax.semilogy(k[ok], m[ok], label=lab)
+        (line,) = ax.semilogy(k[ok], m[ok], label=lab)
         lo = np.maximum(m - 2 * se, m * 1e-3)
-        ax.fill_between(k[ok], lo[ok], (m + 2 * se)[ok], color=line.get_color(), alpha=0.25,
-                        linewidth=0)
+        ax.fill_between(
+            k[ok], lo[ok], (m + 2 * se)[ok], color=line.get_color(), alpha=0.25, linewidth=0
+        )
         if r.first_nonfinite_step is not None:
             ax.axvline(r.first_nonfinite_step, color=line.get_color(), ls=":", lw=1)
     ax.set_xlabel("k")
     ax.set_ylabel("E[X(k)^2]" if quantity == "X2" else "E||d(k)||^2")
-    ax.set_title(title or ("Monte Carlo estimate, band = mean +/- 2 s.e., paths = "
-                           f"{results[0].paths:,}"))
+    ax.set_title(
+        title or (f"Monte Carlo estimate, band = mean +/- 2 s.e., paths = {results[0].paths:,}")
+    )
     ax.grid(True, which="both", alpha=0.3)
     ax.legend()
     fig.tight_layout()

@@ -62,8 +62,13 @@ class Verdict(eqx.Module):
     numbers: dict
 
     def to_dict(self) -> dict:
-        return {"regime": self.regime, "holds": self.holds, "status": self.status,
-                "how": self.how, "numbers": self.numbers}
+        return {
+            "regime": self.regime,
+            "holds": self.holds,
+            "status": self.status,
+            "how": self.how,
+            "numbers": self.numbers,
+        }
 
 
 class Classification(eqx.Module):
@@ -88,9 +93,11 @@ class Classification(eqx.Module):
 
     def table(self) -> str:
         w = max(len(r) for r in REGIMES)
-        lines = [f"tau = {self.tau:g}" + (f" (step size s = {self.step_size:g})"
-                                          if self.step_size != self.tau else ""),
-                 f"{'regime':<{w}}  {'verdict':<14}  how"]
+        lines = [
+            f"tau = {self.tau:g}"
+            + (f" (step size s = {self.step_size:g})" if self.step_size != self.tau else ""),
+            f"{'regime':<{w}}  {'verdict':<14}  how",
+        ]
         lines.append("-" * (w + 2 + 14 + 2 + 40))
         for v in self.verdicts:
             lines.append(f"{v.regime:<{w}}  {v.status:<14}  {v.how}")
@@ -181,9 +188,17 @@ def classify(
     td, _ = tau_dagger_or_none(model) if rho is not None else (None, rho_note)
     lyap = None
     if lyapunov:
-        lyap = lyapunov_exponent(model, tau if isinstance(tau, Schedule) else tau_val, paths=paths,
-                                 steps=steps, burn_in=burn_in, seed=seed, chunk_size=chunk_size,
-                                 dtype=dtype, devices=devices)
+        lyap = lyapunov_exponent(
+            model,
+            tau if isinstance(tau, Schedule) else tau_val,
+            paths=paths,
+            steps=steps,
+            burn_in=burn_in,
+            seed=seed,
+            chunk_size=chunk_size,
+            dtype=dtype,
+            devices=devices,
+        )
     below_indeg = s < ind.value
     tdtxt = f", tau_dagger = {td:.6g}" if td is not None else ""
     out = []
@@ -191,15 +206,47 @@ def classify(
     # -- mean square
     if rho is not None:
         if rho < 1:
-            out.append(_verdict(MS_CONSENSUS, True, "holds", f"rho(T_tau) = {rho:.6g} < 1{tdtxt}",
-                                rho=rho, tau_dagger=td))
-            out.append(_verdict(MS_DIVERGENCE, False, "does not hold",
-                                f"rho(T_tau) = {rho:.6g} < 1{tdtxt}", rho=rho, tau_dagger=td))
+            out.append(
+                _verdict(
+                    MS_CONSENSUS,
+                    True,
+                    "holds",
+                    f"rho(T_tau) = {rho:.6g} < 1{tdtxt}",
+                    rho=rho,
+                    tau_dagger=td,
+                )
+            )
+            out.append(
+                _verdict(
+                    MS_DIVERGENCE,
+                    False,
+                    "does not hold",
+                    f"rho(T_tau) = {rho:.6g} < 1{tdtxt}",
+                    rho=rho,
+                    tau_dagger=td,
+                )
+            )
         elif rho > 1:
-            out.append(_verdict(MS_CONSENSUS, False, "does not hold",
-                                f"rho(T_tau) = {rho:.6g} > 1{tdtxt}", rho=rho, tau_dagger=td))
-            out.append(_verdict(MS_DIVERGENCE, True, "holds", f"rho(T_tau) = {rho:.6g} > 1{tdtxt}",
-                                rho=rho, tau_dagger=td))
+            out.append(
+                _verdict(
+                    MS_CONSENSUS,
+                    False,
+                    "does not hold",
+                    f"rho(T_tau) = {rho:.6g} > 1{tdtxt}",
+                    rho=rho,
+                    tau_dagger=td,
+                )
+            )
+            out.append(
+                _verdict(
+                    MS_DIVERGENCE,
+                    True,
+                    "holds",
+                    f"rho(T_tau) = {rho:.6g} > 1{tdtxt}",
+                    rho=rho,
+                    tau_dagger=td,
+                )
+            )
         else:
             how = "rho(T_tau) = 1: at tau = tau_dagger E||d||^2 does not tend to 0 (MATH.md)"
             out.append(_verdict(MS_CONSENSUS, False, "does not hold", how, rho=rho, tau_dagger=td))
@@ -214,33 +261,70 @@ def classify(
 
     # -- a.s. consensus, certified
     if below_indeg:
-        out.append(_verdict(AS_CONSENSUS_CERT, True, "holds",
-                            f"tau = {s:g} < 1/max indeg = {ind.value:g} (Lemma 1, Theorems 1/4)"
-                            + (f"; rho = {rho:.6g}" if rho is not None else ""),
-                            tau_indegree=ind.value, rho=rho, tau_dagger=td))
+        out.append(
+            _verdict(
+                AS_CONSENSUS_CERT,
+                True,
+                "holds",
+                f"tau = {s:g} < 1/max indeg = {ind.value:g} (Lemma 1, Theorems 1/4)"
+                + (f"; rho = {rho:.6g}" if rho is not None else ""),
+                tau_indegree=ind.value,
+                rho=rho,
+                tau_dagger=td,
+            )
+        )
     elif rho is not None and rho < 1:
-        out.append(_verdict(AS_CONSENSUS_CERT, True, "holds",
-                            f"rho(T_tau) = {rho:.6g} < 1{tdtxt} (Theorem 3(i) / 6(i))",
-                            rho=rho, tau_dagger=td, tau_indegree=ind.value))
+        out.append(
+            _verdict(
+                AS_CONSENSUS_CERT,
+                True,
+                "holds",
+                f"rho(T_tau) = {rho:.6g} < 1{tdtxt} (Theorem 3(i) / 6(i))",
+                rho=rho,
+                tau_dagger=td,
+                tau_indegree=ind.value,
+            )
+        )
     elif rho is not None:
-        out.append(_verdict(AS_CONSENSUS_CERT, False, "not certified",
-                            f"rho(T_tau) = {rho:.6g} >= 1{tdtxt} and tau >= 1/max indeg = "
-                            f"{ind.value:g}", rho=rho, tau_dagger=td, tau_indegree=ind.value))
+        out.append(
+            _verdict(
+                AS_CONSENSUS_CERT,
+                False,
+                "not certified",
+                f"rho(T_tau) = {rho:.6g} >= 1{tdtxt} and tau >= 1/max indeg = {ind.value:g}",
+                rho=rho,
+                tau_dagger=td,
+                tau_indegree=ind.value,
+            )
+        )
     else:
-        out.append(_verdict(AS_CONSENSUS_CERT, None, "not computed",
-                            f"tau >= 1/max indeg = {ind.value:g}; {rho_note}",
-                            tau_indegree=ind.value))
+        out.append(
+            _verdict(
+                AS_CONSENSUS_CERT,
+                None,
+                "not computed",
+                f"tau >= 1/max indeg = {ind.value:g}; {rho_note}",
+                tau_indegree=ind.value,
+            )
+        )
 
     # -- a.s. consensus / divergence, Lyapunov
     lyap_num = {}
     if lyap is not None:
         lo, hi = lyap.ci(z)
-        lyap_num = dict(lyapunov=lyap.lyapunov, se=lyap.se, ci=[lo, hi],
-                        frac_exact_consensus=lyap.frac_exact_consensus, paths=lyap.paths,
-                        steps=lyap.steps)
+        lyap_num = dict(
+            lyapunov=lyap.lyapunov,
+            se=lyap.se,
+            ci=[lo, hi],
+            frac_exact_consensus=lyap.frac_exact_consensus,
+            paths=lyap.paths,
+            steps=lyap.steps,
+        )
         if math.isinf(lyap.lyapunov):
-            txt = (f"lambda = -inf: {lyap.frac_exact_consensus:.1%} of paths reached exact "
-                   f"consensus by step {lyap.consensus_step_max}")
+            txt = (
+                f"lambda = -inf: {lyap.frac_exact_consensus:.1%} of paths reached exact "
+                f"consensus by step {lyap.consensus_step_max}"
+            )
         else:
             txt = f"lambda = {lyap.lyapunov:.5g} +- {z * lyap.se:.2g} ({z:.3g} se)"
         if hi < 0:
@@ -261,18 +345,31 @@ def classify(
     if nat is None:
         div = _verdict(AS_DIVERGENCE_CERT, None, "not applicable", nat_note)
     elif s > nat.value:
-        div = _verdict(AS_DIVERGENCE_CERT, True, "holds",
-                       f"tau = {s:g} > tau_natural = {nat.value:.6g}", tau_natural=nat.value)
+        div = _verdict(
+            AS_DIVERGENCE_CERT,
+            True,
+            "holds",
+            f"tau = {s:g} > tau_natural = {nat.value:.6g}",
+            tau_natural=nat.value,
+        )
     else:
         if math.isinf(nat.details["tau_sharp"]):
-            why = (f"tau_natural = inf: tau_sharp = inf for N = {g.n} >= 3 (no tau satisfies "
-                   "s(tau) >= 0, MATH.md), so the theorem certifies nothing")
+            why = (
+                f"tau_natural = inf: tau_sharp = inf for N = {g.n} >= 3 (no tau satisfies "
+                "s(tau) >= 0, MATH.md), so the theorem certifies nothing"
+            )
         elif math.isinf(nat.value):
             why = f"tau_natural = inf: tau_flat = inf ({nat.details['a']:g} = a)"
         else:
             why = f"tau = {s:g} <= tau_natural = {nat.value:.6g}"
-        div = _verdict(AS_DIVERGENCE_CERT, False, "not certified", why, tau_natural=nat.value,
-                       reason=nat.reason)
+        div = _verdict(
+            AS_DIVERGENCE_CERT,
+            False,
+            "not certified",
+            why,
+            tau_natural=nat.value,
+            reason=nat.reason,
+        )
     out.insert(4, div)
 
     by = {v.regime: v for v in out}
@@ -282,8 +379,13 @@ def classify(
     if by[AS_DIVERGENCE_CERT].holds and by[AS_CONSENSUS_LYAP].holds:
         consistent = False
     summary = _summary(by)
-    numbers = {"tau_indegree": ind.value, "rho": rho, "tau_dagger": td,
-               "tau_natural": None if nat is None else nat.value, **lyap_num}
+    numbers = {
+        "tau_indegree": ind.value,
+        "rho": rho,
+        "tau_dagger": td,
+        "tau_natural": None if nat is None else nat.value,
+        **lyap_num,
+    }
     return Classification(
         tau=tau_val,
         step_size=s,
@@ -296,8 +398,13 @@ def classify(
 
 
 def _summary(by) -> str:
-    ms = ("mean-square consensus" if by[MS_CONSENSUS].holds
-          else "mean-square divergence" if by[MS_DIVERGENCE].holds else "mean-square: unknown")
+    ms = (
+        "mean-square consensus"
+        if by[MS_CONSENSUS].holds
+        else "mean-square divergence"
+        if by[MS_DIVERGENCE].holds
+        else "mean-square: unknown"
+    )
     if by[AS_CONSENSUS_CERT].holds:
         asv = "almost-sure consensus (certified)"
     elif by[AS_DIVERGENCE_CERT].holds:

@@ -58,7 +58,7 @@ from .._kernels import (
 )
 from .._network.base import AbstractNetworkModel
 from .._schedule import Schedule
-from .._validate import concrete
+from .._validate import check_concrete_model, check_int
 
 #: Default number of steps between renormalisations (an upper bound: see `_renorm_period`).
 RENORM_EVERY = 16
@@ -361,27 +361,6 @@ def _runner(devices: tuple, per_dev: int, tile: int, cfg: tuple):
 
 
 # ------------------------------------------------------------------------------------- checks
-def _check_int(name: str, value, lo: int, hi: int | None = None) -> int:
-    if isinstance(value, bool) or not isinstance(value, (int, np.integer)):
-        raise InputError(f"{name} must be an integer >= {lo}, got {value!r}")
-    value = int(value)
-    if value < lo or (hi is not None and value > hi):
-        rng = f">= {lo}" if hi is None else f"in [{lo}, {hi}]"
-        raise InputError(f"{name} must be an integer {rng}, got {value}")
-    return value
-
-
-def _check_model(model) -> None:
-    if not isinstance(model, AbstractNetworkModel):
-        raise InputError(
-            "model must be a jaxcons network model (IIDModel or MarkovModel), "
-            f"got {type(model).__name__}"
-        )
-    for leaf in jax.tree_util.tree_leaves(model):
-        if concrete(leaf) is None:
-            raise InputError("model must be concrete: the Lyapunov estimator cannot be traced")
-
-
 def _as_schedules(taus) -> list[Schedule]:
     """A list of schedules of the same period and variant, from floats or `Schedule`s."""
     if isinstance(taus, (Schedule, int, float, np.floating, np.integer)):
@@ -423,11 +402,11 @@ def _renorm_period(step_max: float, lap_norm: float, renorm_every: int, dtype) -
 def _estimate(
     model, scheds, *, paths, steps, burn_in, seed, chunk_size, x0, renorm_every, dtype, devices
 ) -> list[LyapunovResult]:
-    _check_model(model)
-    paths = _check_int("paths", paths, 2, 2**31)
-    steps = _check_int("steps", steps, 1, 2**31)
-    burn_in = _check_int("burn_in", burn_in, 0, 2**31)
-    renorm_every = _check_int("renorm_every", renorm_every, 1, 1024)
+    check_concrete_model(model, "the Lyapunov estimator")
+    paths = check_int("paths", paths, 2, 2**31)
+    steps = check_int("steps", steps, 1, 2**31)
+    burn_in = check_int("burn_in", burn_in, 0, 2**31)
+    renorm_every = check_int("renorm_every", renorm_every, 1, 1024)
     if steps + burn_in >= 2**32 - 1:
         raise InputError("steps + burn_in must be below 2^32 - 1")
     key_words = seed_key_words(seed)
@@ -459,7 +438,7 @@ def _estimate(
         raise InputError("devices must not be empty")
     nd = len(devs)
     if chunk_size is not None:
-        chunk_size = _check_int("chunk_size", chunk_size, 1)
+        chunk_size = check_int("chunk_size", chunk_size, 1)
 
     eff = np.stack([np.asarray(s.effective(), np.float64) for s in scheds])  # (M, K)
     m = eff.shape[0]
@@ -581,8 +560,17 @@ def lyapunov_exponent(
     if len(scheds) != 1:
         raise InputError("lyapunov_exponent takes one schedule; use lyapunov_scan for several")
     return _estimate(
-        model, scheds, paths=paths, steps=steps, burn_in=burn_in, seed=seed,
-        chunk_size=chunk_size, x0=x0, renorm_every=renorm_every, dtype=dtype, devices=devices,
+        model,
+        scheds,
+        paths=paths,
+        steps=steps,
+        burn_in=burn_in,
+        seed=seed,
+        chunk_size=chunk_size,
+        x0=x0,
+        renorm_every=renorm_every,
+        dtype=dtype,
+        devices=devices,
     )[0]
 
 
@@ -612,8 +600,17 @@ def lyapunov_scan(
     """
     scheds = _as_schedules(taus)
     res = _estimate(
-        model, scheds, paths=paths, steps=steps, burn_in=burn_in, seed=seed,
-        chunk_size=chunk_size, x0=x0, renorm_every=renorm_every, dtype=dtype, devices=devices,
+        model,
+        scheds,
+        paths=paths,
+        steps=steps,
+        burn_in=burn_in,
+        seed=seed,
+        chunk_size=chunk_size,
+        x0=x0,
+        renorm_every=renorm_every,
+        dtype=dtype,
+        devices=devices,
     )
     first = [s.taus[0] for s in scheds]
     return LyapunovScan(

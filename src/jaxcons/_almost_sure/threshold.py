@@ -101,8 +101,11 @@ class TauAsResult(eqx.Module):
             "slope": self.slope,
             "tau_dagger": self.tau_dagger,
             "sign_changes": self.sign_changes,
-            "scan": {"tau": self.taus.tolist(), "lyapunov": self.lyapunov.tolist(),
-                     "se": self.se.tolist()},
+            "scan": {
+                "tau": self.taus.tolist(),
+                "lyapunov": self.lyapunov.tolist(),
+                "se": self.se.tolist(),
+            },
             "fit_tau": self.fit_taus.tolist(),
             "jensen": self.jensen,
             "jensen_note": self.jensen_note,
@@ -188,8 +191,15 @@ def tau_as(
         raise InputError(f"levels must be an integer >= 0, got {levels!r}")
     if not (isinstance(z, (int, float)) and math.isfinite(z) and z > 0):
         raise InputError(f"z must be a finite number > 0, got {z!r}")
-    kw = dict(paths=paths, steps=steps, burn_in=burn_in, seed=seed, chunk_size=chunk_size,
-              dtype=dtype, devices=devices)
+    kw = dict(
+        paths=paths,
+        steps=steps,
+        burn_in=burn_in,
+        seed=seed,
+        chunk_size=chunk_size,
+        dtype=dtype,
+        devices=devices,
+    )
     td = tau_dagger_or_none(model)[0] if jensen or tau_range is None else None
     all_t, all_l, all_s = [], [], []
 
@@ -255,8 +265,14 @@ def tau_as(
                 break
             logrho = math.log(rho) if rho > 0 else -math.inf
             two = 2 * l_
-            checks.append({"tau": t_, "two_lambda": two, "log_rho": logrho,
-                           "holds": bool(two <= logrho + 3 * 2 * s_)})
+            checks.append(
+                {
+                    "tau": t_,
+                    "two_lambda": two,
+                    "log_rho": logrho,
+                    "holds": bool(two <= logrho + 3 * 2 * s_),
+                }
+            )
     else:
         note = "not requested"
     return TauAsResult(

@@ -15,7 +15,9 @@ def parse_floats(text: str, what: str) -> list[float]:
     try:
         vals = [float(t) for t in text.split(",") if t.strip()]
     except ValueError:
-        raise InputError(f"{what} must be a comma-separated list of numbers, got {text!r}") from None
+        raise InputError(
+            f"{what} must be a comma-separated list of numbers, got {text!r}"
+        ) from None
     if not vals:
         raise InputError(f"{what} must not be empty")
     return vals
@@ -56,7 +58,9 @@ def add_model_args(p: argparse.ArgumentParser) -> None:
 
 def add_schedule_args(p: argparse.ArgumentParser, required: bool = False) -> None:
     p.add_argument("--tau", type=float, default=None if required else 1.0, help="sampling interval")
-    p.add_argument("--tau-seq", default=None, help="periodic sequence tau_0,tau_1,... (overrides --tau)")
+    p.add_argument(
+        "--tau-seq", default=None, help="periodic sequence tau_0,tau_1,... (overrides --tau)"
+    )
     p.add_argument(
         "--variant",
         choices=["plain", "exp"],
@@ -105,12 +109,21 @@ def add_distributed_args(p: argparse.ArgumentParser) -> None:
         "run the same command on every process; defaults come from JAX_COORDINATOR_ADDRESS, "
         "JAX_NUM_PROCESSES, JAX_PROCESS_ID; only process 0 writes results and progress",
     )
-    g.add_argument("--coordinator", default=None, metavar="HOST:PORT",
-                   help="address of process 0's coordination service")
+    g.add_argument(
+        "--coordinator",
+        default=None,
+        metavar="HOST:PORT",
+        help="address of process 0's coordination service",
+    )
     g.add_argument("--num-processes", type=int, default=None)
     g.add_argument("--process-id", type=int, default=None)
-    g.add_argument("--dist-timeout", type=float, default=None, metavar="SECONDS",
-                   help="give up joining the other processes after this long (default 60)")
+    g.add_argument(
+        "--dist-timeout",
+        type=float,
+        default=None,
+        metavar="SECONDS",
+        help="give up joining the other processes after this long (default 60)",
+    )
 
 
 def start_distributed(args) -> bool:
@@ -141,8 +154,9 @@ def use_all_cpu_cores() -> None:
     starts, and it is skipped when the user set `XLA_FLAGS`/`JAX_NUM_CPU_DEVICES` themselves or
     the backend is already up.
     """
-    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "") or \
-            os.environ.get("JAX_NUM_CPU_DEVICES"):
+    if "xla_force_host_platform_device_count" in os.environ.get("XLA_FLAGS", "") or os.environ.get(
+        "JAX_NUM_CPU_DEVICES"
+    ):
         return
     import jax
 

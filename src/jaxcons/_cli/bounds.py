@@ -18,10 +18,18 @@ def register(sub) -> None:
         "the Markov model on complete graphs), each with how it was computed.",
     )
     add_model_args(p)
-    p.add_argument("--method", choices=["auto", "enumerate"], default="auto",
-                   help="tau_sharp: auto (proof of inf for N >= 3) or exact enumeration (E <= 20)")
-    p.add_argument("--json", default=None, metavar="PATH",
-                   help="write the bounds as JSON to PATH ('-' for stdout: nothing else printed)")
+    p.add_argument(
+        "--method",
+        choices=["auto", "enumerate"],
+        default="auto",
+        help="tau_sharp: auto (proof of inf for N >= 3) or exact enumeration (E <= 20)",
+    )
+    p.add_argument(
+        "--json",
+        default=None,
+        metavar="PATH",
+        help="write the bounds as JSON to PATH ('-' for stdout: nothing else printed)",
+    )
     p.set_defaults(func=run)
 
 
@@ -38,15 +46,24 @@ def run(args) -> int:
     b = as_bounds(model, method=args.method)
     out = {"model": model.describe(), **b.to_dict()}
     if args.json != "-":
-        for name in ("tau_lemma1", "tau_indegree", "tau_sharp", "q_star", "tau_flat",
-                     "tau_natural"):
+        for name in (
+            "tau_lemma1",
+            "tau_indegree",
+            "tau_sharp",
+            "q_star",
+            "tau_flat",
+            "tau_natural",
+        ):
             bound = getattr(b, name)
             if bound is None:
                 print(f"{name:<13} n/a        {b.notes[name]}")
                 continue
             print(f"{name:<13} {_fmt(bound.value):<10} {bound.certifies:<17} {bound.method}")
-            if bound.reason and (name != "tau_sharp" or math.isinf(bound.value)) \
-                    and name != "tau_natural":
+            if (
+                bound.reason
+                and (name != "tau_sharp" or math.isinf(bound.value))
+                and name != "tau_natural"
+            ):
                 print(f"{'':<13} {bound.reason}")
         if b.tau_natural is not None:
             print(f"{'':<13} {b.tau_natural.reason}")

@@ -24,8 +24,11 @@ def register(sub) -> None:
     add_model_args(p)
     add_schedule_args(p)
     add_lyapunov_args(p)
-    p.add_argument("--no-lyapunov", action="store_true",
-                   help="skip the Lyapunov estimate (certified rows only)")
+    p.add_argument(
+        "--no-lyapunov",
+        action="store_true",
+        help="skip the Lyapunov estimate (certified rows only)",
+    )
     p.set_defaults(func=run)
 
 

@@ -9,8 +9,9 @@ from .._errors import InputError
 
 
 def register(sub) -> None:
-    p = sub.add_parser("demo", help="the paper's Section 6.1 example (table + PNG)",
-                       description=__doc__)
+    p = sub.add_parser(
+        "demo", help="the paper's Section 6.1 example (table + PNG)", description=__doc__
+    )
     p.add_argument("--out", default="demo-output", help="output folder (default demo-output)")
     p.add_argument("--paths", type=int, default=1_000_000)
     p.add_argument("--steps", type=int, default=50)
@@ -34,16 +35,27 @@ def run(args) -> int:
     model = IIDModel(paper4(), 0.5)
     results = []
     for tau in (1.0, 1.14):
-        r = simulate(model, tau, [5.0, 2.0, 1.0, 1.0], paths=args.paths, steps=args.steps,
-                     seed=args.seed, progress=not args.quiet)
+        r = simulate(
+            model,
+            tau,
+            [5.0, 2.0, 1.0, 1.0],
+            paths=args.paths,
+            steps=args.steps,
+            seed=args.seed,
+            progress=not args.quiet,
+        )
         results.append(r)
         write_json(os.path.join(args.out, f"demo_tau{tau:g}.json"), r.to_dict())
     print(f"paper4, i.i.d. q = 0.5, x0 = [5, 2, 1, 1], {args.paths:,} paths (seed {args.seed})")
-    print(f"{'k':>4s}  {'E[X^2] tau=1':>14s}  {'s.e.':>10s}  {'E[X^2] tau=1.14':>16s}  {'s.e.':>10s}")
+    print(
+        f"{'k':>4s}  {'E[X^2] tau=1':>14s}  {'s.e.':>10s}  {'E[X^2] tau=1.14':>16s}  {'s.e.':>10s}"
+    )
     for k in range(0, args.steps + 1, max(1, args.steps // 25)):
         a, b = results
-        print(f"{k:>4d}  {a.mean_X2[k]:>14.6g}  {a.se_X2[k]:>10.3g}  {b.mean_X2[k]:>16.6g}  "
-              f"{b.se_X2[k]:>10.3g}")
+        print(
+            f"{k:>4d}  {a.mean_X2[k]:>14.6g}  {a.se_X2[k]:>10.3g}  {b.mean_X2[k]:>16.6g}  "
+            f"{b.se_X2[k]:>10.3g}"
+        )
     for r in results:
         for w in r.warnings:
             print(f"warning (tau={r.metadata['schedule']['tau'][0]:g}): {w}")

@@ -52,21 +52,35 @@ def parse_range(text: str, what: str = "--range") -> tuple[float, float]:
 def add_lyapunov_args(p: argparse.ArgumentParser) -> None:
     """Options of the Lyapunov estimator shared by `lyapunov` and `classify`."""
     p.add_argument("--paths", type=int, default=2000, help="independent paths (default 2000)")
-    p.add_argument("--steps", type=int, default=2000,
-                   help="steps averaged per path, after the burn-in (default 2000)")
+    p.add_argument(
+        "--steps",
+        type=int,
+        default=2000,
+        help="steps averaged per path, after the burn-in (default 2000)",
+    )
     p.add_argument("--burn-in", type=int, default=200, help="steps not counted (default 200)")
     p.add_argument("--seed", type=int, default=0, help="random seed (default 0)")
     p.add_argument("--chunk-size", type=int, default=None, help="paths per device call")
     p.add_argument("--float32", action="store_true", help="float32 states (default float64)")
-    p.add_argument("--json", default=None, metavar="PATH",
-                   help="write the result as JSON to PATH ('-' for stdout: nothing else printed)")
+    p.add_argument(
+        "--json",
+        default=None,
+        metavar="PATH",
+        help="write the result as JSON to PATH ('-' for stdout: nothing else printed)",
+    )
 
 
 def lyapunov_kwargs(args) -> dict:
     import jax.numpy as jnp
 
-    return dict(paths=args.paths, steps=args.steps, burn_in=args.burn_in, seed=args.seed,
-                chunk_size=args.chunk_size, dtype=jnp.float32 if args.float32 else jnp.float64)
+    return dict(
+        paths=args.paths,
+        steps=args.steps,
+        burn_in=args.burn_in,
+        seed=args.seed,
+        chunk_size=args.chunk_size,
+        dtype=jnp.float32 if args.float32 else jnp.float64,
+    )
 
 
 def register(sub) -> None:
@@ -82,10 +96,17 @@ def register(sub) -> None:
     add_lyapunov_args(p)
     g = p.add_mutually_exclusive_group()
     g.add_argument("--scan", default=None, metavar="LO:HI:N", help="a grid of tau values")
-    g.add_argument("--find-threshold", action="store_true",
-                   help="estimate tau_as (root of lambda) with its interval")
-    p.add_argument("--range", default=None, metavar="LO:HI",
-                   help="--find-threshold: search interval (default from tau_dagger)")
+    g.add_argument(
+        "--find-threshold",
+        action="store_true",
+        help="estimate tau_as (root of lambda) with its interval",
+    )
+    p.add_argument(
+        "--range",
+        default=None,
+        metavar="LO:HI",
+        help="--find-threshold: search interval (default from tau_dagger)",
+    )
     p.add_argument("--grid", type=int, default=11, help="--find-threshold: points per grid")
     add_distributed_args(p)
     p.set_defaults(func=run)
@@ -107,14 +128,18 @@ def run(args) -> int:
         res = tau_as(model, tau_range=rng, grid=args.grid, **kw)
         out = {"model": model.describe(), **res.to_dict()}
         if not quiet:
-            print(f"tau_as = {res.tau_as:.6g}   interval [{res.tau_as_lo:.6g}, {res.tau_as_hi:.6g}]"
-                  f" ({res.z:.3g} se)   slope d lambda/d tau = {res.slope:.4g}")
+            print(
+                f"tau_as = {res.tau_as:.6g}   interval [{res.tau_as_lo:.6g}, {res.tau_as_hi:.6g}]"
+                f" ({res.z:.3g} se)   slope d lambda/d tau = {res.slope:.4g}"
+            )
             if res.tau_dagger is not None:
                 print(f"tau_dagger (mean square) = {res.tau_dagger:.6g}")
             if res.jensen:
                 ok = all(c["holds"] for c in res.jensen)
-                print(f"Jensen 2 lambda <= log rho at {len(res.jensen)} points: "
-                      f"{'holds' if ok else 'VIOLATED'}")
+                print(
+                    f"Jensen 2 lambda <= log rho at {len(res.jensen)} points: "
+                    f"{'holds' if ok else 'VIOLATED'}"
+                )
             elif res.jensen_note:
                 print(f"Jensen check: {res.jensen_note}")
             print(f"{len(res.taus)} evaluations of lambda, {res.seconds:.2f} s")
@@ -132,13 +157,20 @@ def run(args) -> int:
         if not quiet:
             lo, hi = res.ci()
             if math.isinf(res.lyapunov):
-                print(f"lambda = -inf: exact consensus on {res.frac_exact_consensus:.1%} of "
-                      f"{res.paths} paths (median step {res.consensus_step_median:g}, all by "
-                      f"step {res.consensus_step_max})")
+                print(
+                    f"lambda = -inf: exact consensus on {res.frac_exact_consensus:.1%} of "
+                    f"{res.paths} paths (median step {res.consensus_step_median:g}, all by "
+                    f"step {res.consensus_step_max})"
+                )
             else:
                 print(f"lambda = {res.lyapunov:.6g}   se = {res.se:.3g}   95% [{lo:.6g}, {hi:.6g}]")
-                verdict = ("a.s. consensus" if hi < 0 else "a.s. divergence" if lo > 0
-                           else "inconclusive (the interval contains 0)")
+                verdict = (
+                    "a.s. consensus"
+                    if hi < 0
+                    else "a.s. divergence"
+                    if lo > 0
+                    else "inconclusive (the interval contains 0)"
+                )
                 print(f"{verdict}; exact consensus on {res.frac_exact_consensus:.1%} of paths")
     if args.json is not None and main:
         write_json(args.json, out)

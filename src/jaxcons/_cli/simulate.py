@@ -20,14 +20,19 @@ from ._common import (
 
 
 def register(sub) -> None:
-    p = sub.add_parser("simulate", help="Monte Carlo estimate of E[X^2(k)] and E||d(k)||^2",
-                       description=__doc__)
+    p = sub.add_parser(
+        "simulate", help="Monte Carlo estimate of E[X^2(k)] and E||d(k)||^2", description=__doc__
+    )
     add_model_args(p)
     add_schedule_args(p)
     p.add_argument("--x0", default=None, help="initial state, comma-separated (one per node)")
-    p.add_argument("--x-init", choices=["fixed", "normal", "uniform"], default=None,
-                   help="initial state: fixed (--x0, the default) or drawn per path "
-                   "(normal: N(0,1), uniform: U(0,1) entries)")
+    p.add_argument(
+        "--x-init",
+        choices=["fixed", "normal", "uniform"],
+        default=None,
+        help="initial state: fixed (--x0, the default) or drawn per path "
+        "(normal: N(0,1), uniform: U(0,1) entries)",
+    )
     p.add_argument("--paths", type=int, default=100_000, help="number of paths (default 1e5)")
     p.add_argument("--steps", type=int, default=50, help="number of steps (default 50)")
     p.add_argument("--seed", type=int, default=0)
@@ -36,7 +41,9 @@ def register(sub) -> None:
     p.add_argument("--eps", type=float, default=1e-6, help="threshold of frac_below_eps")
     p.add_argument("--keep-paths", type=int, default=0, help="trajectories to keep in the JSON")
     p.add_argument("--checkpoint", default=None, help="checkpoint file (resumes if it exists)")
-    p.add_argument("--json", default=None, metavar="FILE", help="write the result as JSON ('-': stdout)")
+    p.add_argument(
+        "--json", default=None, metavar="FILE", help="write the result as JSON ('-': stdout)"
+    )
     p.add_argument("--plot", default=None, metavar="FILE.png", help="draw E[X^2(k)] to a PNG")
     p.add_argument("--every", type=int, default=None, help="table: print every n-th step")
     p.add_argument("--quiet", action="store_true", help="no progress bar, no table")
@@ -108,9 +115,17 @@ def run(args) -> int:
         raise InputError(f"--every must be >= 1, got {args.every}")
     to_stdout = args.json == "-"
     result = simulate(
-        model, schedule, x0, paths=args.paths, steps=args.steps, seed=args.seed,
-        chunk_size=args.chunk_size, dtype=jnp.float64 if args.dtype == "float64" else jnp.float32,
-        eps=args.eps, keep_paths=args.keep_paths, init=init,
+        model,
+        schedule,
+        x0,
+        paths=args.paths,
+        steps=args.steps,
+        seed=args.seed,
+        chunk_size=args.chunk_size,
+        dtype=jnp.float64 if args.dtype == "float64" else jnp.float32,
+        eps=args.eps,
+        keep_paths=args.keep_paths,
+        init=init,
         progress=main and not (args.quiet or to_stdout) and sys.stderr.isatty(),
         checkpoint=args.checkpoint,
     )

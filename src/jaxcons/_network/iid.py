@@ -90,5 +90,3 @@ class IIDModel(AbstractNetworkModel):
 def _to_list(x):
     c = concrete(x)
     return None if c is None else np.asarray(c, dtype=np.float64).tolist()
-
-

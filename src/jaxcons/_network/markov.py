@@ -59,8 +59,14 @@ class MarkovModel(AbstractNetworkModel):
             self.init = init
             self.init_prob = None
         else:
-            check_range("init (per-edge initial on-probabilities)", init, lo=0.0, hi=1.0,
-                        lo_open=False, error=ModelError)
+            check_range(
+                "init (per-edge initial on-probabilities)",
+                init,
+                lo=0.0,
+                hi=1.0,
+                lo_open=False,
+                error=ModelError,
+            )
             self.init = "given"
             self.init_prob = _per_edge("init", init, graph)
 
@@ -87,14 +93,10 @@ class MarkovModel(AbstractNetworkModel):
     def transition_matrices(self) -> Float[Array, "E 2 2"]:
         """Shape `(E, 2, 2)`: `P_e[s, s']`, state 0 = off, 1 = on."""
         p, q = self.p, self.q
-        return jnp.stack(
-            [jnp.stack([1 - q, q], -1), jnp.stack([p, 1 - p], -1)], axis=-2
-        )
+        return jnp.stack([jnp.stack([1 - q, q], -1), jnp.stack([p, 1 - p], -1)], axis=-2)
 
     def describe(self) -> dict:
         out = {"kind": "markov", "p": _to_list(self.p), "q": _to_list(self.q), "init": self.init}
         if self.init_prob is not None:
             out["init_prob"] = _to_list(self.init_prob)
         return out
-
-

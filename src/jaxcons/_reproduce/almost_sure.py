@@ -39,35 +39,73 @@ def compute(size, log=None) -> dict:
     taus = scan_taus(size.lyap_taus)
     if log:
         log(f"  lambda(tau) at {len(taus)} taus: {size.lyap_paths} paths x {size.lyap_steps} steps")
-    scan = api.lyapunov_scan(model, taus, paths=size.lyap_paths, steps=size.lyap_steps,
-                             burn_in=size.lyap_burn_in, seed=size.seed + 30)
+    scan = api.lyapunov_scan(
+        model,
+        taus,
+        paths=size.lyap_paths,
+        steps=size.lyap_steps,
+        burn_in=size.lyap_burn_in,
+        seed=size.seed + 30,
+    )
     scan["seed"] = size.seed + 30
     scan["half_log_rho"] = np.array([0.5 * np.log(api.rho(model, t)) for t in taus])
     if log:
         log("  tau_as: root of lambda(tau) with its interval")
-    tas = api.tau_as(model, paths=size.lyap_paths, steps=size.lyap_steps,
-                     burn_in=size.lyap_burn_in, seed=size.seed + 31, grid=len(taus), levels=1)
+    tas = api.tau_as(
+        model,
+        paths=size.lyap_paths,
+        steps=size.lyap_steps,
+        burn_in=size.lyap_burn_in,
+        seed=size.seed + 31,
+        grid=len(taus),
+        levels=1,
+    )
     tas.update(seed=size.seed + 31, grid=len(taus), levels=1)
     tau_band = 0.5 * (td["value"] + tas["tau_as"])
     keep = min(HIST_MAX, size.band_paths)
     if log:
-        log(f"  simulate in the band, tau = {tau_band:.4f}: {size.band_paths} paths x "
-            f"{size.band_steps} steps")
-    res = api.simulate(model, tau_band, X0, paths=size.band_paths, steps=size.band_steps,
-                       seed=size.seed + 32, keep_paths=keep, float64=True)
-    band = {"tau": tau_band, "seed": size.seed + 32, "rho": api.rho(model, tau_band),
-            **api.mc_series(res)}
+        log(
+            f"  simulate in the band, tau = {tau_band:.4f}: {size.band_paths} paths x "
+            f"{size.band_steps} steps"
+        )
+    res = api.simulate(
+        model,
+        tau_band,
+        X0,
+        paths=size.band_paths,
+        steps=size.band_steps,
+        seed=size.seed + 32,
+        keep_paths=keep,
+        float64=True,
+    )
+    band = {
+        "tau": tau_band,
+        "seed": size.seed + 32,
+        "rho": api.rho(model, tau_band),
+        **api.mc_series(res),
+    }
     band.update(api.exact_d2(model, tau_band, X0, size.band_steps))
     band["kept_X"] = api.kept_X(res)
     band["median_X2"] = np.median(band["kept_X"] ** 2, axis=1)
     ctaus = sorted({*CLASSIFY_TAUS, tau_band})
     if log:
         log(f"  classify at tau = {', '.join(f'{t:.4g}' for t in ctaus)}")
-    table = [api.classify(model, t, paths=size.lyap_paths, steps=size.lyap_steps,
-                          burn_in=size.lyap_burn_in, seed=size.seed + 34) for t in ctaus]
+    table = [
+        api.classify(
+            model,
+            t,
+            paths=size.lyap_paths,
+            steps=size.lyap_steps,
+            burn_in=size.lyap_burn_in,
+            seed=size.seed + 34,
+        )
+        for t in ctaus
+    ]
     at_band = next(c for c in table if c["tau"] == tau_band)
-    band["lyapunov"] = {"lyapunov": [at_band["numbers"]["lyapunov"]],
-                        "se": [at_band["numbers"]["se"]]}
+    band["lyapunov"] = {
+        "lyapunov": [at_band["numbers"]["lyapunov"]],
+        "se": [at_band["numbers"]["se"]],
+    }
     return {
         "graph": "paper4",
         "q": Q,
@@ -79,8 +117,7 @@ def compute(size, log=None) -> dict:
         "band": band,
         "classification": table,
         "classify_seed": size.seed + 34,
-        "lyap": {"paths": size.lyap_paths, "steps": size.lyap_steps,
-                 "burn_in": size.lyap_burn_in},
+        "lyap": {"paths": size.lyap_paths, "steps": size.lyap_steps, "burn_in": size.lyap_burn_in},
         "band_paths": size.band_paths,
         "band_steps": size.band_steps,
     }
@@ -92,42 +129,82 @@ def rows(d) -> list[Row]:
     se_band = float(band["lyapunov"]["se"][0])
     K = d["band_steps"]
     out = [
-        Row("as.tau_lemma1", "a.s.: Lemma 1 bound 1/(N-1) (all notions hold below)", "1/(N-1)",
-            fmt(b["tau_lemma1"]["value"], 6), "jaxcons.as_bounds: " + b["tau_lemma1"]["method"],
-            b["tau_lemma1"]["value"]),
-        Row("as.tau_indegree", "a.s.: graph-aware bound 1/max in-degree", "— (not in the paper)",
-            fmt(b["tau_indegree"]["value"], 6), "jaxcons.as_bounds: " +
-            b["tau_indegree"]["method"], b["tau_indegree"]["value"]),
-        Row("as.tau_natural", "a.s.: Theorem 5's tau_natural (a.s. divergence above)",
-            "max(tau_sharp, tau_flat), finite", fmt(b["tau_natural"]["value"]),
+        Row(
+            "as.tau_lemma1",
+            "a.s.: Lemma 1 bound 1/(N-1) (all notions hold below)",
+            "1/(N-1)",
+            fmt(b["tau_lemma1"]["value"], 6),
+            "jaxcons.as_bounds: " + b["tau_lemma1"]["method"],
+            b["tau_lemma1"]["value"],
+        ),
+        Row(
+            "as.tau_indegree",
+            "a.s.: graph-aware bound 1/max in-degree",
+            "— (not in the paper)",
+            fmt(b["tau_indegree"]["value"], 6),
+            "jaxcons.as_bounds: " + b["tau_indegree"]["method"],
+            b["tau_indegree"]["value"],
+        ),
+        Row(
+            "as.tau_natural",
+            "a.s.: Theorem 5's tau_natural (a.s. divergence above)",
+            "max(tau_sharp, tau_flat), finite",
+            fmt(b["tau_natural"]["value"]),
             "jaxcons.as_bounds: " + (b["tau_natural"]["reason"] or b["tau_natural"]["method"]),
-            b["tau_natural"]["value"]),
-        Row("as.tau_flat", "a.s.: Theorem 5's tau_flat (closed form)", "1 + (N-1)(2N)^((1-a)/a)",
-            fmt(b["tau_flat"]["value"]), "jaxcons.as_bounds: " + b["tau_flat"]["method"],
-            b["tau_flat"]["value"]),
-        Row("as.tau_as", "a.s.: sharp boundary tau_as (lambda(tau) = 0), 95% interval",
+            b["tau_natural"]["value"],
+        ),
+        Row(
+            "as.tau_flat",
+            "a.s.: Theorem 5's tau_flat (closed form)",
+            "1 + (N-1)(2N)^((1-a)/a)",
+            fmt(b["tau_flat"]["value"]),
+            "jaxcons.as_bounds: " + b["tau_flat"]["method"],
+            b["tau_flat"]["value"],
+        ),
+        Row(
+            "as.tau_as",
+            "a.s.: sharp boundary tau_as (lambda(tau) = 0), 95% interval",
             "— (not in the paper)",
             f"{fmt(tas['tau_as'], 5)} [{fmt(tas['lo'], 5)}, {fmt(tas['hi'], 5)}]",
             f"jaxcons.tau_as ({d['lyap']['paths']} paths x {d['lyap']['steps']} steps)",
-            {"tau_as": tas["tau_as"], "lo": tas["lo"], "hi": tas["hi"]}),
-        Row("as.band_lambda", f"a.s.: lambda at tau = {band['tau']:.4f} (in the band)", "—",
+            {"tau_as": tas["tau_as"], "lo": tas["lo"], "hi": tas["hi"]},
+        ),
+        Row(
+            "as.band_lambda",
+            f"a.s.: lambda at tau = {band['tau']:.4f} (in the band)",
+            "—",
             f"{fmt(lam_band, 4)} ± {fmt(se_band, 2)} (< 0: a.s. consensus)",
-            "jaxcons.classify (its Lyapunov estimate)", {"lyapunov": lam_band, "se": se_band}),
-        Row("as.band_rho", f"a.s.: rho at tau = {band['tau']:.4f} (in the band)", "—",
-            f"{fmt(band['rho'], 6)} (> 1: E[X²] diverges)", "jaxcons.spectral_radius",
-            band["rho"]),
-        Row("as.band_median", f"a.s.: median X²({K}) over {band['kept_X'].shape[1]} paths vs "
-            f"exact E||d({K})||²", "—",
+            "jaxcons.classify (its Lyapunov estimate)",
+            {"lyapunov": lam_band, "se": se_band},
+        ),
+        Row(
+            "as.band_rho",
+            f"a.s.: rho at tau = {band['tau']:.4f} (in the band)",
+            "—",
+            f"{fmt(band['rho'], 6)} (> 1: E[X²] diverges)",
+            "jaxcons.spectral_radius",
+            band["rho"],
+        ),
+        Row(
+            "as.band_median",
+            f"a.s.: median X²({K}) over {band['kept_X'].shape[1]} paths vs exact E||d({K})||²",
+            "—",
             f"median {fmt(float(band['median_X2'][K]))}; E||d||² {fmt(float(band['exact_d2'][K]))}",
             "jaxcons.simulate (kept paths) and the exact second moment",
-            {"median_X2": float(band["median_X2"][K]), "exact_d2": float(band["exact_d2"][K])}),
+            {"median_X2": float(band["median_X2"][K]), "exact_d2": float(band["exact_d2"][K])},
+        ),
     ]
     for c in d["classification"]:
-        out.append(Row(
-            f"as.classify_{c['tau']:.4g}", f"a.s.: regimes at tau = {c['tau']:.4g}",
-            "—",
-            c["summary"], "jaxcons.classify",
-            {v["regime"]: v["holds"] for v in c["verdicts"]}))
+        out.append(
+            Row(
+                f"as.classify_{c['tau']:.4g}",
+                f"a.s.: regimes at tau = {c['tau']:.4g}",
+                "—",
+                c["summary"],
+                "jaxcons.classify",
+                {v["regime"]: v["holds"] for v in c["verdicts"]},
+            )
+        )
     return out
 
 

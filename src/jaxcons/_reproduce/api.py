@@ -33,14 +33,24 @@ def finite_or_none(x):
 
 
 # ---------------------------------------------------------------------------- Monte Carlo
-def simulate(model, tau, x0, *, paths: int, steps: int, seed: int, keep_paths: int = 0,
-             float64: bool = False):
+def simulate(
+    model, tau, x0, *, paths: int, steps: int, seed: int, keep_paths: int = 0, float64: bool = False
+):
     """`jc.simulate` without a progress bar (float32 states unless `float64`)."""
     import jax.numpy as jnp
 
     fn = _require("simulate", "issue 2: Monte Carlo")
-    return fn(model, tau, x0, paths=paths, steps=steps, seed=seed, keep_paths=keep_paths,
-              progress=False, dtype=jnp.float64 if float64 else jnp.float32)
+    return fn(
+        model,
+        tau,
+        x0,
+        paths=paths,
+        steps=steps,
+        seed=seed,
+        keep_paths=keep_paths,
+        progress=False,
+        dtype=jnp.float64 if float64 else jnp.float32,
+    )
 
 
 def mc_series(res) -> dict:
@@ -82,9 +92,11 @@ def exact_d2(model, tau, x0, steps: int) -> dict:
     arrays `exact_d2`, `exact_X2_lo`, `exact_X2_hi`."""
     fn = _require("exact_second_moments", "issue 3: exact second moments")
     r = fn(model, float(tau), x0, steps, return_matrices=False)
-    return {"exact_d2": np.asarray(r.d2, np.float64),
-            "exact_X2_lo": np.asarray(r.X2_lo, np.float64),
-            "exact_X2_hi": np.asarray(r.X2_hi, np.float64)}
+    return {
+        "exact_d2": np.asarray(r.d2, np.float64),
+        "exact_X2_lo": np.asarray(r.X2_lo, np.float64),
+        "exact_X2_hi": np.asarray(r.X2_hi, np.float64),
+    }
 
 
 # ---------------------------------------------------------------------- almost sure (issue 4)
@@ -103,17 +115,26 @@ def lyapunov_scan(model, taus, *, paths: int, steps: int, burn_in: int, seed: in
     """lambda(tau) on a grid (common random numbers): arrays `tau`, `lyapunov`, `se`, `frac`."""
     fn = _require("lyapunov_scan", "issue 4: Lyapunov exponents")
     s = fn(model, list(taus), paths=paths, steps=steps, burn_in=burn_in, seed=seed)
-    return {"tau": np.asarray(s.taus), "lyapunov": np.asarray(s.lyapunov),
-            "se": np.asarray(s.se), "frac_exact_consensus": np.asarray(s.frac_exact_consensus)}
+    return {
+        "tau": np.asarray(s.taus),
+        "lyapunov": np.asarray(s.lyapunov),
+        "se": np.asarray(s.se),
+        "frac_exact_consensus": np.asarray(s.frac_exact_consensus),
+    }
 
 
 def tau_as(model, *, paths: int, steps: int, burn_in: int, seed: int, grid: int, levels: int):
     """The almost-sure threshold with its interval: dict `tau_as`, `lo`, `hi`, `seconds`."""
     fn = _require("tau_as", "issue 4: the almost-sure threshold")
     r = fn(model, paths=paths, steps=steps, burn_in=burn_in, seed=seed, grid=grid, levels=levels)
-    return {"tau_as": float(r.tau_as), "lo": float(r.tau_as_lo), "hi": float(r.tau_as_hi),
-            "slope": float(r.slope), "seconds": float(r.seconds),
-            "jensen_holds": all(bool(j["holds"]) for j in r.jensen) if r.jensen else None}
+    return {
+        "tau_as": float(r.tau_as),
+        "lo": float(r.tau_as_lo),
+        "hi": float(r.tau_as_hi),
+        "slope": float(r.slope),
+        "seconds": float(r.seconds),
+        "jensen_holds": all(bool(j["holds"]) for j in r.jensen) if r.jensen else None,
+    }
 
 
 def classify(model, tau, *, paths: int, steps: int, burn_in: int, seed: int) -> dict:
@@ -130,8 +151,10 @@ def _classification_dict(r, tau: float) -> dict:
         "summary": str(r.summary),
         "consistent": bool(r.consistent),
         "numbers": dict(r.numbers),
-        "verdicts": [{"regime": v.regime, "holds": v.holds, "status": v.status, "how": v.how}
-                     for v in r.verdicts],
+        "verdicts": [
+            {"regime": v.regime, "holds": v.holds, "status": v.status, "how": v.how}
+            for v in r.verdicts
+        ],
     }
 
 
@@ -145,8 +168,16 @@ def design_reliabilities(graph, budget: float, *, steps: int) -> dict:
     import optax
 
     fn = _require("design_reliabilities", "issue 3: design with optax")
-    r = fn(jc.IIDModel(graph, budget / graph.num_edges), budget, steps=steps,
-           optimizer=optax.adam(DESIGN_LEARNING_RATE))
-    return {"q": np.asarray(r.values, np.float64), "history": np.asarray(r.history, np.float64),
-            "method": f"optax.adam({DESIGN_LEARNING_RATE})",
-            "tau_dagger": float(r.tau_dagger), "tau_dagger_uniform": float(r.tau_dagger_uniform)}
+    r = fn(
+        jc.IIDModel(graph, budget / graph.num_edges),
+        budget,
+        steps=steps,
+        optimizer=optax.adam(DESIGN_LEARNING_RATE),
+    )
+    return {
+        "q": np.asarray(r.values, np.float64),
+        "history": np.asarray(r.history, np.float64),
+        "method": f"optax.adam({DESIGN_LEARNING_RATE})",
+        "tau_dagger": float(r.tau_dagger),
+        "tau_dagger_uniform": float(r.tau_dagger_uniform),
+    }

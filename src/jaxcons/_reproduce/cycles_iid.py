@@ -37,8 +37,12 @@ def threshold_curve(make_model, ns, log=None, label="") -> dict:
         methods.append(td["method"])
         if log:
             log(f"  {label} N={n}: tau_dagger = {td['value']:.6f} ({secs[-1]:.2f} s)")
-    return {"N": list(ns), "tau_dagger": np.asarray(vals), "seconds": np.asarray(secs),
-            "method": methods}
+    return {
+        "N": list(ns),
+        "tau_dagger": np.asarray(vals),
+        "seconds": np.asarray(secs),
+        "method": methods,
+    }
 
 
 def n3_runs(model, taus, size, seed0: int, log=None) -> list[dict]:
@@ -47,10 +51,10 @@ def n3_runs(model, taus, size, seed0: int, log=None) -> list[dict]:
     for i, tau in enumerate(taus):
         if log:
             log(f"  simulate N=3 tau={tau}: {size.cycle_paths} paths x {size.cycle_steps} steps")
-        res = api.simulate(model, tau, x0, paths=size.cycle_paths, steps=size.cycle_steps,
-                           seed=seed0 + i)
-        run = {"tau": tau, "seed": seed0 + i, "rho": api.rho(model, tau),
-               **api.mc_series(res)}
+        res = api.simulate(
+            model, tau, x0, paths=size.cycle_paths, steps=size.cycle_steps, seed=seed0 + i
+        )
+        run = {"tau": tau, "seed": seed0 + i, "rho": api.rho(model, tau), **api.mc_series(res)}
         ex = api.exact_d2(model, tau, x0, size.cycle_steps)
         run.update(ex)
         runs.append(run)
@@ -78,15 +82,26 @@ def n3_rows(prefix: str, label: str, d, captions: dict) -> list[Row]:
         verdict = "converges" if run["rho"] < 1 else "diverges"
         mc, se = float(run["mean_X2"][K]), float(run["se_X2"][K])
         lo, hi = float(run["exact_X2_lo"][K]), float(run["exact_X2_hi"][K])
-        out.append(Row(
-            f"{prefix}.n3_rho_{tau}", f"{label}, N = 3 run at tau = {tau}: rho", captions[tau],
-            f"{fmt(run['rho'], 5)} ({verdict})",
-            "jaxcons.spectral_radius (< 1: mean-square consensus)", run["rho"]))
-        out.append(Row(
-            f"{prefix}.n3_X2_{tau}", f"{label}, N = 3, tau = {tau}: E[X²({K})]", "—",
-            f"MC {fmt_pm(mc, se)}; exact [{fmt(lo)}, {fmt(hi)}]",
-            f"jaxcons.simulate ({d['paths']} paths, x0 = {d['x0']}) and the exact bracket",
-            {"mean": mc, "se": se, "lo": lo, "hi": hi}))
+        out.append(
+            Row(
+                f"{prefix}.n3_rho_{tau}",
+                f"{label}, N = 3 run at tau = {tau}: rho",
+                captions[tau],
+                f"{fmt(run['rho'], 5)} ({verdict})",
+                "jaxcons.spectral_radius (< 1: mean-square consensus)",
+                run["rho"],
+            )
+        )
+        out.append(
+            Row(
+                f"{prefix}.n3_X2_{tau}",
+                f"{label}, N = 3, tau = {tau}: E[X²({K})]",
+                "—",
+                f"MC {fmt_pm(mc, se)}; exact [{fmt(lo)}, {fmt(hi)}]",
+                f"jaxcons.simulate ({d['paths']} paths, x0 = {d['x0']}) and the exact bracket",
+                {"mean": mc, "se": se, "lo": lo, "hi": hi},
+            )
+        )
     return out
 
 
@@ -94,13 +109,22 @@ def rows(d) -> list[Row]:
     c = d["curve"]
     ns, td = c["N"], np.asarray(c["tau_dagger"])
     out = [
-        Row("c_iid.tau_dagger_N3", "Fig. 5: tau_dagger, cycle N = 3, i.i.d. q = 0.6",
-            "— (figure only)", fmt(td[0], 6),
-            f"jaxcons.tau_dagger ({c['method'][0]}); MATH.md: 15/13", float(td[0])),
-        Row(f"c_iid.tau_dagger_N{ns[-1]}",
-            f"Fig. 5: tau_dagger, cycle N = {ns[-1]} (largest run)", "— (figure only)",
-            fmt(td[-1], 6), f"jaxcons.tau_dagger ({c['method'][-1]}), {c['seconds'][-1]:.1f} s",
-            float(td[-1])),
+        Row(
+            "c_iid.tau_dagger_N3",
+            "Fig. 5: tau_dagger, cycle N = 3, i.i.d. q = 0.6",
+            "— (figure only)",
+            fmt(td[0], 6),
+            f"jaxcons.tau_dagger ({c['method'][0]}); MATH.md: 15/13",
+            float(td[0]),
+        ),
+        Row(
+            f"c_iid.tau_dagger_N{ns[-1]}",
+            f"Fig. 5: tau_dagger, cycle N = {ns[-1]} (largest run)",
+            "— (figure only)",
+            fmt(td[-1], 6),
+            f"jaxcons.tau_dagger ({c['method'][-1]}), {c['seconds'][-1]:.1f} s",
+            float(td[-1]),
+        ),
     ]
     return out + n3_rows("c_iid", "Fig. 5 (i.i.d.)", d, N3_CAPTION)
 

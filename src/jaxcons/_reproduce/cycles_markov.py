@@ -47,20 +47,38 @@ def rows(d) -> list[Row]:
     ns, td = c["N"], np.asarray(c["tau_dagger"])
     iid = np.asarray(d["iid_curve"]["tau_dagger"])
     out = [
-        Row("c_mk.stationary", "Fig. 6: stationary on-probability q/(p+q) of p = 0.6, q = 0.9",
-            "0.6 (matches i.i.d. q = 0.6)", fmt(d["stationary_on_prob"], 6),
-            "MarkovModel.stationary_on_prob", d["stationary_on_prob"]),
-        Row("c_mk.tau_dagger_N3", "Fig. 6: tilde_tau_dagger, cycle N = 3, Markov",
-            "— (figure only)", fmt(td[0], 6),
-            f"jaxcons.tau_dagger on MarkovModel ({c['method'][0]}); MATH.md: 1.0531", float(td[0])),
-        Row(f"c_mk.tau_dagger_N{ns[-1]}",
-            f"Fig. 6: tilde_tau_dagger, cycle N = {ns[-1]} (largest run)", "— (figure only)",
+        Row(
+            "c_mk.stationary",
+            "Fig. 6: stationary on-probability q/(p+q) of p = 0.6, q = 0.9",
+            "0.6 (matches i.i.d. q = 0.6)",
+            fmt(d["stationary_on_prob"], 6),
+            "MarkovModel.stationary_on_prob",
+            d["stationary_on_prob"],
+        ),
+        Row(
+            "c_mk.tau_dagger_N3",
+            "Fig. 6: tilde_tau_dagger, cycle N = 3, Markov",
+            "— (figure only)",
+            fmt(td[0], 6),
+            f"jaxcons.tau_dagger on MarkovModel ({c['method'][0]}); MATH.md: 1.0531",
+            float(td[0]),
+        ),
+        Row(
+            f"c_mk.tau_dagger_N{ns[-1]}",
+            f"Fig. 6: tilde_tau_dagger, cycle N = {ns[-1]} (largest run)",
+            "— (figure only)",
             fmt(td[-1], 6),
             f"jaxcons.tau_dagger ({c['method'][-1]}; 2^N modes), {c['seconds'][-1]:.1f} s",
-            float(td[-1])),
-        Row("c_mk.ratio_N3", "Fig. 6: tilde_tau_dagger / tau_dagger(i.i.d. q = 0.6), N = 3", "—",
-            fmt(td[0] / iid[0], 4), "ratio of the two jaxcons.tau_dagger values",
-            float(td[0] / iid[0])),
+            float(td[-1]),
+        ),
+        Row(
+            "c_mk.ratio_N3",
+            "Fig. 6: tilde_tau_dagger / tau_dagger(i.i.d. q = 0.6), N = 3",
+            "—",
+            fmt(td[0] / iid[0], 4),
+            "ratio of the two jaxcons.tau_dagger values",
+            float(td[0] / iid[0]),
+        ),
     ]
     return out + n3_rows("c_mk", "Fig. 6 (Markov)", d, N3_CAPTION)
 
@@ -90,5 +108,10 @@ def _compare(d) -> str:
 def draw(d, path) -> None:
     from .figures import figure_cycles
 
-    figure_cycles(d, path, title=f"Directed cycles, Markov p = {d['p']}, q = {d['q']}",
-                  compare=d["iid_curve"], compare_label=f"i.i.d. q = {d['q_iid']}")
+    figure_cycles(
+        d,
+        path,
+        title=f"Directed cycles, Markov p = {d['p']}, q = {d['q']}",
+        compare=d["iid_curve"],
+        compare_label=f"i.i.d. q = {d['q_iid']}",
+    )

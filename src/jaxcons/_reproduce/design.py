@@ -41,18 +41,39 @@ def compute(size, log=None) -> dict:
 def rows(d) -> list[Row]:
     gain = d["tau_dagger_designed"] / d["tau_dagger_uniform"] - 1.0
     return [
-        Row("design.uniform", "Design: tau_dagger with uniform q_e = 0.5", "1.07 (Sec. 6.1)",
-            fmt(d["tau_dagger_uniform"], 6), "jaxcons.tau_dagger", d["tau_dagger_uniform"]),
-        Row("design.designed", f"Design: tau_dagger with optimized q_e (sum = {d['budget']:g})",
-            "— (not in the paper)", fmt(d["tau_dagger_designed"], 6),
+        Row(
+            "design.uniform",
+            "Design: tau_dagger with uniform q_e = 0.5",
+            "1.07 (Sec. 6.1)",
+            fmt(d["tau_dagger_uniform"], 6),
+            "jaxcons.tau_dagger",
+            d["tau_dagger_uniform"],
+        ),
+        Row(
+            "design.designed",
+            f"Design: tau_dagger with optimized q_e (sum = {d['budget']:g})",
+            "— (not in the paper)",
+            fmt(d["tau_dagger_designed"], 6),
             f"jaxcons.design_reliabilities ({d['method']}, {d['steps']} steps), then "
-            "jaxcons.tau_dagger", d["tau_dagger_designed"]),
-        Row("design.gain", "Design: relative gain in tau_dagger", "—", f"{100 * gain:+.2f} %",
-            "designed / uniform - 1", gain),
-        Row("design.q", "Design: optimized q_e per edge " + ", ".join(
-            f"{a}->{b}" for a, b in d["edges"]), "—",
-            ", ".join(f"{q:.3f}" for q in d["q_designed"]), "jaxcons.design_reliabilities",
-            [float(q) for q in d["q_designed"]]),
+            "jaxcons.tau_dagger",
+            d["tau_dagger_designed"],
+        ),
+        Row(
+            "design.gain",
+            "Design: relative gain in tau_dagger",
+            "—",
+            f"{100 * gain:+.2f} %",
+            "designed / uniform - 1",
+            gain,
+        ),
+        Row(
+            "design.q",
+            "Design: optimized q_e per edge " + ", ".join(f"{a}->{b}" for a, b in d["edges"]),
+            "—",
+            ", ".join(f"{q:.3f}" for q in d["q_designed"]),
+            "jaxcons.design_reliabilities",
+            [float(q) for q in d["q_designed"]],
+        ),
     ]
 
 

@@ -51,8 +51,15 @@ def _exact_band(ax, run, color="k", label="exact bracket [E‖d‖²/N, 2E‖d�
     if run.get("exact_X2_lo") is None:
         return
     k = np.asarray(run["k"])
-    ax.fill_between(k, _pos(run["exact_X2_lo"]), _pos(run["exact_X2_hi"]), color="0.5",
-                    alpha=0.18, lw=0.0, label=label)
+    ax.fill_between(
+        k,
+        _pos(run["exact_X2_lo"]),
+        _pos(run["exact_X2_hi"]),
+        color="0.5",
+        alpha=0.18,
+        lw=0.0,
+        label=label,
+    )
     ax.plot(k, _pos(run["exact_X2_lo"]), color=color, lw=0.8, ls="--")
     ax.plot(k, _pos(run["exact_X2_hi"]), color=color, lw=0.8, ls="--")
 
@@ -67,8 +74,14 @@ def figure2(d: dict, path) -> None:
         if kept is not None and np.size(kept):
             kept = np.asarray(kept)
             for j in range(kept.shape[1]):
-                ax.plot(run["k"], _pos(kept[:, j]), color="0.6", lw=0.5, alpha=0.6,
-                        label="single paths X²(k)" if j == 0 else None)
+                ax.plot(
+                    run["k"],
+                    _pos(kept[:, j]),
+                    color="0.6",
+                    lw=0.5,
+                    alpha=0.6,
+                    label="single paths X²(k)" if j == 0 else None,
+                )
         _exact_band(ax, run)
         _mc_with_band(ax, run, color, f"Monte Carlo E[X²(k)] ± 2 s.e. ({d['paths']} paths)")
         ax.set_yscale("log")
@@ -80,7 +93,8 @@ def figure2(d: dict, path) -> None:
     axes[-1].set_xlabel("k")
     fig.suptitle(
         f"paper4, i.i.d. q = {d['q']}, x0 = {d['x0']}:  τ† = {d['tau_dagger']:.5f} (paper: 1.07)",
-        fontsize=11)
+        fontsize=11,
+    )
     _save(fig, path)
 
 
@@ -97,15 +111,37 @@ def figure_cycles(d: dict, path, *, title: str, compare=None, compare_label: str
     label = "τ̃† (Markov)" if "p" in d else "τ† (i.i.d.)"
     ax.plot(ns, c["tau_dagger"], "o-", color="k", ms=4, lw=1.2, label=label)
     if compare is not None:
-        ax.plot(compare["N"], compare["tau_dagger"], "s--", color="0.55", ms=3.5, lw=1.0,
-                label=f"τ† ({compare_label})")
+        ax.plot(
+            compare["N"],
+            compare["tau_dagger"],
+            "s--",
+            color="0.55",
+            ms=3.5,
+            lw=1.0,
+            label=f"τ† ({compare_label})",
+        )
     markers = (("s", "tab:red"), ("o", "tab:blue"))
     for run, (m, col) in zip(d["runs"], markers, strict=False):
         verdict = "converges" if run["rho"] < 1 else "diverges"
-        ax.plot([ns[0]], [run["tau"]], m, ms=10, mfc="none", mec=col, mew=2,
-                label=f"N = 3, τ = {run['tau']}: ρ = {run['rho']:.3f}, {verdict}")
-    ax.fill_between(ns, np.full(ns.shape, 0.0), c["tau_dagger"], color="tab:green", alpha=0.08,
-                    lw=0, label="mean-square consensus (τ < threshold)")
+        ax.plot(
+            [ns[0]],
+            [run["tau"]],
+            m,
+            ms=10,
+            mfc="none",
+            mec=col,
+            mew=2,
+            label=f"N = 3, τ = {run['tau']}: ρ = {run['rho']:.3f}, {verdict}",
+        )
+    ax.fill_between(
+        ns,
+        np.full(ns.shape, 0.0),
+        c["tau_dagger"],
+        color="tab:green",
+        alpha=0.08,
+        lw=0,
+        label="mean-square consensus (τ < threshold)",
+    )
     lo = min(min(np.min(c["tau_dagger"]), *(r["tau"] for r in d["runs"])), 1.0)
     hi = max(np.max(c["tau_dagger"]), *(r["tau"] for r in d["runs"]))
     ax.set_ylim(lo - 0.1 * (hi - lo), hi + 0.1 * (hi - lo))
@@ -124,8 +160,14 @@ def figure_cycles(d: dict, path, *, title: str, compare=None, compare_label: str
         _mc_with_band(ax2, run, col, f"τ = {run['tau']}: Monte Carlo ± 2 s.e.")
         k = np.asarray(run["k"])
         ax2.plot(k, _pos(run["exact_X2_lo"]), color=col, lw=0.8, ls="--")
-        ax2.plot(k, _pos(run["exact_X2_hi"]), color=col, lw=0.8, ls="--",
-                 label=f"τ = {run['tau']}: exact bracket")
+        ax2.plot(
+            k,
+            _pos(run["exact_X2_hi"]),
+            color=col,
+            lw=0.8,
+            ls="--",
+            label=f"τ = {run['tau']}: exact bracket",
+        )
     ax2.set_yscale("log")
     ax2.set_xlabel("k")
     ax2.set_ylabel("E[X²(k)]")
@@ -146,17 +188,33 @@ def figure_almost_sure(d: dict, path) -> None:
     se = np.asarray(s["se"], np.float64)
     fin = np.isfinite(lam)
     td, tas = d["tau_dagger"], d["tau_as"]
-    ax.axvspan(td, tas["tau_as"], color="tab:orange", alpha=0.18,
-               label="E[X²] diverges, a.s. consensus")
+    ax.axvspan(
+        td, tas["tau_as"], color="tab:orange", alpha=0.18, label="E[X²] diverges, a.s. consensus"
+    )
     ax.axvspan(tas["lo"], tas["hi"], color="tab:red", alpha=0.25, lw=0)
-    ax.errorbar(tau[fin], lam[fin], yerr=2 * se[fin], fmt="o-", color="k", ms=3.5, lw=1.2,
-                capsize=2, label="λ(τ) ± 2 s.e.")
+    ax.errorbar(
+        tau[fin],
+        lam[fin],
+        yerr=2 * se[fin],
+        fmt="o-",
+        color="k",
+        ms=3.5,
+        lw=1.2,
+        capsize=2,
+        label="λ(τ) ± 2 s.e.",
+    )
     ax.plot(tau, s["half_log_rho"], "--", color="tab:blue", lw=1.2, label="½ log ρ(τ) (Jensen)")
     ymin = np.nanmin(np.concatenate([lam[fin] - 2 * se[fin], np.asarray(s["half_log_rho"])]))
     ybot = ymin - 0.15 * max(1.0, abs(ymin))
     if np.any(~fin):
-        ax.plot(tau[~fin], np.full((~fin).sum(), ybot), "v", color="k", ms=8,
-                label="λ = -∞ (exact consensus)")
+        ax.plot(
+            tau[~fin],
+            np.full((~fin).sum(), ybot),
+            "v",
+            color="k",
+            ms=8,
+            label="λ = -∞ (exact consensus)",
+        )
     ax.axhline(0.0, color="0.3", lw=0.8)
     b = d["bounds"]
     for name, val, col, ls in (
@@ -167,9 +225,14 @@ def figure_almost_sure(d: dict, path) -> None:
     ):
         ax.axvline(val, color=col, ls=ls, lw=1.3, label=f"{name} = {val:.4g}")
     tn = b["tau_natural"]["value"]
-    ax.annotate(f"τ_natural (Thm 5) = {'∞' if not math.isfinite(tn) else f'{tn:.3g}'} →",
-                xy=(0.98, 0.04), xycoords="axes fraction", ha="right", fontsize=8,
-                color="tab:purple")
+    ax.annotate(
+        f"τ_natural (Thm 5) = {'∞' if not math.isfinite(tn) else f'{tn:.3g}'} →",
+        xy=(0.98, 0.04),
+        xycoords="axes fraction",
+        ha="right",
+        fontsize=8,
+        color="tab:purple",
+    )
     ax.set_ylim(bottom=ybot - 0.05 * max(1.0, abs(ybot)))
     ax.set_xlabel("τ")
     ax.set_ylabel("top Lyapunov exponent λ(τ) per step")
@@ -191,18 +254,32 @@ def figure_almost_sure(d: dict, path) -> None:
         ax.hist(v, bins=bins, alpha=0.5, color=col, label=f"k = {k}{extra}")
     ax.set_xlabel("log10 X(k)")
     ax.set_ylabel("paths")
-    ax.set_title(f"(b) X(k) over {X.shape[1]} paths at τ = {band['tau']:.4f} "
-                 f"(ρ = {band['rho']:.4f} > 1)", fontsize=10)
+    ax.set_title(
+        f"(b) X(k) over {X.shape[1]} paths at τ = {band['tau']:.4f} (ρ = {band['rho']:.4f} > 1)",
+        fontsize=10,
+    )
     ax.legend(fontsize=8)
     ax.grid(True, alpha=0.3)
 
     ax = fig.add_subplot(gs[1, 0])
     k = np.asarray(band["k"])
-    ax.fill_between(k, _pos(band["exact_X2_lo"]), _pos(band["exact_X2_hi"]), color="0.5",
-                    alpha=0.25, lw=0, label="exact E[X²] bracket (diverges)")
+    ax.fill_between(
+        k,
+        _pos(band["exact_X2_lo"]),
+        _pos(band["exact_X2_hi"]),
+        color="0.5",
+        alpha=0.25,
+        lw=0,
+        label="exact E[X²] bracket (diverges)",
+    )
     _mc_with_band(ax, band, "tab:red", f"Monte Carlo E[X²] ({d['band_paths']} paths)")
-    ax.plot(k, _pos(band["median_X2"]), color="tab:green", lw=1.8,
-            label=f"median X²(k) over {X.shape[1]} paths")
+    ax.plot(
+        k,
+        _pos(band["median_X2"]),
+        color="tab:green",
+        lw=1.8,
+        label=f"median X²(k) over {X.shape[1]} paths",
+    )
     ax.set_yscale("log")
     ax.set_xlabel("k")
     ax.set_ylabel("X²(k)")
@@ -221,13 +298,24 @@ def figure_almost_sure(d: dict, path) -> None:
         cells.append([_wrap(r, 28)] + [c["verdicts"][i]["status"] for c in table])
         cols.append(["white"] + [colours[c["verdicts"][i]["holds"]] for c in table])
     n = len(table)
-    tb = ax.table(cellText=cells, cellColours=cols,
-                  colLabels=["statement"] + [f"τ = {c['tau']:.4g}" for c in table],
-                  cellLoc="center", colWidths=[0.32] + [0.68 / n] * n, bbox=[0, 0.02, 1, 0.93])
+    tb = ax.table(
+        cellText=cells,
+        cellColours=cols,
+        colLabels=["statement"] + [f"τ = {c['tau']:.4g}" for c in table],
+        cellLoc="center",
+        colWidths=[0.32] + [0.68 / n] * n,
+        bbox=[0, 0.02, 1, 0.93],
+    )
     tb.auto_set_font_size(False)
     tb.set_fontsize(7.5)
-    ax.text(0.0, -0.03, "green: holds; red: does not hold / not certified; yellow: inconclusive",
-            transform=ax.transAxes, fontsize=7, va="top")
+    ax.text(
+        0.0,
+        -0.03,
+        "green: holds; red: does not hold / not certified; yellow: inconclusive",
+        transform=ax.transAxes,
+        fontsize=7,
+        va="top",
+    )
     fig.suptitle(f"paper4, i.i.d. q = {d['q']}: beyond the paper", fontsize=11)
     _save(fig, path)
 
@@ -244,10 +332,20 @@ def figure_design(d: dict, path) -> None:
     ax, ax2 = fig.subplots(1, 2, gridspec_kw={"width_ratios": [1.0, 1.1]})
     e = np.arange(len(d["edges"]))
     w = 0.38
-    ax.bar(e - w / 2, d["q_uniform"], w, color="0.6",
-           label=f"uniform (τ† = {d['tau_dagger_uniform']:.4f})")
-    ax.bar(e + w / 2, d["q_designed"], w, color="tab:green",
-           label=f"optimized (τ† = {d['tau_dagger_designed']:.4f})")
+    ax.bar(
+        e - w / 2,
+        d["q_uniform"],
+        w,
+        color="0.6",
+        label=f"uniform (τ† = {d['tau_dagger_uniform']:.4f})",
+    )
+    ax.bar(
+        e + w / 2,
+        d["q_designed"],
+        w,
+        color="tab:green",
+        label=f"optimized (τ† = {d['tau_dagger_designed']:.4f})",
+    )
     ax.set_xticks(e, [f"{a}→{b}" for a, b in d["edges"]])
     ax.set_xlabel("edge j → i")
     ax.set_ylabel("reliability q_e")
@@ -258,8 +356,9 @@ def figure_design(d: dict, path) -> None:
     h = np.asarray(d["history"], np.float64)
     ax2.plot(np.arange(h.size), h, color="tab:green", lw=1.6, label="optimizer iterate")
     ax2.axhline(d["tau_dagger_uniform"], color="0.5", ls="--", lw=1.0, label="uniform q_e")
-    ax2.axhline(d["tau_dagger_designed"], color="tab:green", ls=":", lw=1.0,
-                label="final (recomputed)")
+    ax2.axhline(
+        d["tau_dagger_designed"], color="tab:green", ls=":", lw=1.0, label="final (recomputed)"
+    )
     ax2.set_xlabel("optimizer step")
     ax2.set_ylabel("τ†")
     ax2.set_title(f"τ† during the optimization ({d['method']})", fontsize=10)

@@ -25,12 +25,20 @@ def compute(size, log=None) -> dict:
     runs = []
     for i, tau in enumerate(TAUS):
         if log:
-            log(f"  simulate paper4 q={Q} tau={tau}: {size.s61_paths} paths x "
-                f"{size.s61_steps} steps")
-        res = api.simulate(model, tau, X0, paths=size.s61_paths, steps=size.s61_steps,
-                           seed=size.seed + i, keep_paths=size.s61_keep)
-        run = {"tau": tau, "seed": size.seed + i, "rho": api.rho(model, tau),
-               **api.mc_series(res)}
+            log(
+                f"  simulate paper4 q={Q} tau={tau}: {size.s61_paths} paths x "
+                f"{size.s61_steps} steps"
+            )
+        res = api.simulate(
+            model,
+            tau,
+            X0,
+            paths=size.s61_paths,
+            steps=size.s61_steps,
+            seed=size.seed + i,
+            keep_paths=size.s61_keep,
+        )
+        run = {"tau": tau, "seed": size.seed + i, "rho": api.rho(model, tau), **api.mc_series(res)}
         run["kept_X2"] = api.kept_X(res) ** 2
         ex = api.exact_d2(model, tau, X0, size.s61_steps)
         run.update(ex)
@@ -51,31 +59,58 @@ def compute(size, log=None) -> dict:
 def rows(d) -> list[Row]:
     K = d["steps"]
     out = [
-        Row("s61.tau_dagger", "Sec. 6.1: mean-square threshold tau_dagger (paper4, q = 0.5)",
-            "tau <= 1.07", fmt(d["tau_dagger"], 6),
-            f"jaxcons.tau_dagger ({d['tau_dagger_method']})", d["tau_dagger"]),
-        Row("s61.rho_at_1.07", "Sec. 6.1: rho(E[W⊗W](J⊗J)) at tau = 1.07",
-            "≤ 1 (1.07 claimed to converge)", fmt(d["rho_at_paper_value"], 6),
-            "jaxcons.spectral_radius; > 1 means tau = 1.07 diverges", d["rho_at_paper_value"]),
+        Row(
+            "s61.tau_dagger",
+            "Sec. 6.1: mean-square threshold tau_dagger (paper4, q = 0.5)",
+            "tau <= 1.07",
+            fmt(d["tau_dagger"], 6),
+            f"jaxcons.tau_dagger ({d['tau_dagger_method']})",
+            d["tau_dagger"],
+        ),
+        Row(
+            "s61.rho_at_1.07",
+            "Sec. 6.1: rho(E[W⊗W](J⊗J)) at tau = 1.07",
+            "≤ 1 (1.07 claimed to converge)",
+            fmt(d["rho_at_paper_value"], 6),
+            "jaxcons.spectral_radius; > 1 means tau = 1.07 diverges",
+            d["rho_at_paper_value"],
+        ),
     ]
     for run in d["runs"]:
         tau = run["tau"]
         verdict = PAPER_VERDICT[tau]
         mc, se = float(run["mean_X2"][K]), float(run["se_X2"][K])
         lo, hi = float(run["exact_X2_lo"][K]), float(run["exact_X2_hi"][K])
-        out.append(Row(
-            f"s61.rho_{tau}", f"Sec. 6.1: rho at tau = {tau}", f"E[X²] {verdict}",
-            fmt(run["rho"], 6), "jaxcons.spectral_radius (< 1: converges, > 1: diverges)",
-            run["rho"]))
-        out.append(Row(
-            f"s61.mc_X2_{tau}", f"Sec. 6.1: E[X²({K})] at tau = {tau}, Monte Carlo",
-            f"{verdict} (Figure 2)", fmt_pm(mc, se),
-            f"jaxcons.simulate, {d['paths']} paths (mean ± 1 s.e.)", {"mean": mc, "se": se}))
-        out.append(Row(
-            f"s61.exact_X2_{tau}", f"Sec. 6.1: exact bracket for E[X²({K})] at tau = {tau}",
-            DASH_NOT_IN_PAPER, f"[{fmt(lo)}, {fmt(hi)}]",
-            "exact E||d(k)||² from the second-moment recursion: [E||d||²/N, 2 E||d||²]",
-            {"lo": lo, "hi": hi}))
+        out.append(
+            Row(
+                f"s61.rho_{tau}",
+                f"Sec. 6.1: rho at tau = {tau}",
+                f"E[X²] {verdict}",
+                fmt(run["rho"], 6),
+                "jaxcons.spectral_radius (< 1: converges, > 1: diverges)",
+                run["rho"],
+            )
+        )
+        out.append(
+            Row(
+                f"s61.mc_X2_{tau}",
+                f"Sec. 6.1: E[X²({K})] at tau = {tau}, Monte Carlo",
+                f"{verdict} (Figure 2)",
+                fmt_pm(mc, se),
+                f"jaxcons.simulate, {d['paths']} paths (mean ± 1 s.e.)",
+                {"mean": mc, "se": se},
+            )
+        )
+        out.append(
+            Row(
+                f"s61.exact_X2_{tau}",
+                f"Sec. 6.1: exact bracket for E[X²({K})] at tau = {tau}",
+                DASH_NOT_IN_PAPER,
+                f"[{fmt(lo)}, {fmt(hi)}]",
+                "exact E||d(k)||² from the second-moment recursion: [E||d||²/N, 2 E||d||²]",
+                {"lo": lo, "hi": hi},
+            )
+        )
     return out
 
 
@@ -97,4 +132,3 @@ def draw(d, path) -> None:
     from .figures import figure2
 
     figure2(d, path)
-

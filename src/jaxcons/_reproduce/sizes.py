@@ -99,8 +99,29 @@ SIZES: dict[str, ReproductionSize] = {
         s61_steps=50,
         s61_keep=20,
         cycle_iid_ns=(
-            3, 4, 5, 6, 8, 10, 12, 16, 20, 25, 32, 40, 50, 64, 80, 100, 128, 160, 200, 256, 320,
-            400, 500,
+            3,
+            4,
+            5,
+            6,
+            8,
+            10,
+            12,
+            16,
+            20,
+            25,
+            32,
+            40,
+            50,
+            64,
+            80,
+            100,
+            128,
+            160,
+            200,
+            256,
+            320,
+            400,
+            500,
         ),
         cycle_markov_ns=(3, 4, 5, 6, 7, 8, 9, 10, 11, 12),
         cycle_paths=1_000_000,
@@ -136,6 +157,4 @@ def reproduction_size(name: str | None = None) -> ReproductionSize:
     try:
         return SIZES[name]
     except (KeyError, TypeError):
-        raise InputError(
-            f"{source} must be one of {', '.join(SIZES)}, got {name!r}"
-        ) from None
+        raise InputError(f"{source} must be one of {', '.join(SIZES)}, got {name!r}") from None

@@ -222,7 +222,7 @@ class IIDCore:
         n = self.n
         Lq, I = self.dense_lq(), np.eye(n)
         out = np.kron(I, I) - tau * (np.kron(Lq, I) + np.kron(I, Lq)) + tau**2 * np.kron(Lq, Lq)
-        for c, L in zip(self.c, self.edge_laplacians()):
+        for c, L in zip(self.c, self.edge_laplacians(), strict=False):
             out += tau**2 * c * np.kron(L, L)
         return out
 
@@ -334,7 +334,8 @@ class MarkovCore:
         return Y
 
     def _mix(self, X: np.ndarray, transpose: bool) -> np.ndarray:
-        """In place. `transpose=True`: `Y_{s'} = sum_s Pi[s, s'] X_s`; else `Y_s = sum_{s'} Pi[s, s'] X_{s'}`.
+        """In place. `transpose=True`: `Y_{s'} = sum_s Pi[s, s'] X_s`;
+        else `Y_s = sum_{s'} Pi[s, s'] X_{s'}`.
 
         Per edge (rows of `P_e` sum to 1): forward `d = q x0 - p x1`, `x0 -= d`, `x1 += d`;
         backward `d = x1 - x0`, `x0 += q d`, `x1 -= p d`. Two half-size buffers, reused.
@@ -405,7 +406,8 @@ class SecondMomentOperator:
 
     For the i.i.d. model the state is an `(n, n)` matrix `S` and
     `apply(S) = J E[W S W'] J`; for the Markov model it is an array of shape `(2,)*E + (n, n)`
-    (the mode-conditioned second moments `Q_s`) and `apply(Q)_{s'} = sum_s Pi[s,s'] J W_s Q_s W_s' J`.
+    (the mode-conditioned second moments `Q_s`) and
+    `apply(Q)_{s'} = sum_s Pi[s,s'] J W_s Q_s W_s' J`.
     `rho(T_tau) < 1` iff mean-square consensus (Propositions 1 and 2 of the paper).
 
     **Methods:** `apply`, `adjoint` (the Hilbert–Schmidt adjoint), `start()` (a PSD start),

@@ -127,3 +127,72 @@ def test_demo_small(tmp_path, capsys):
     out = capsys.readouterr().out
     assert "tau=1.14" in out and (tmp_path / "demo.png").exists()
     assert (tmp_path / "demo_tau1.14.json").exists()
+
+
+def test_killed_process_resumes_to_the_uninterrupted_result(tmp_path):
+    """SIGKILL mid-run (no chance to clean up), then the same command resumes from the checkpoint
+    and gives bitwise the numbers of a run that was never interrupted."""
+    import os
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    ck = tmp_path / "run.ckpt"
+    args = [
+        "simulate",
+        "--graph",
+        "paper4",
+        "--q",
+        "0.5",
+        "--tau",
+        "1.0",
+        "--x0",
+        "5,2,1,1",
+        "--paths",
+        "400000",
+        "--steps",
+        "50",
+        "--chunk-size",
+        "16384",
+        "--quiet",
+    ]
+    env = dict(os.environ, JAX_NUM_CPU_DEVICES="1")
+    cmd = [sys.executable, "-m", "jaxcons", *args]
+    proc = subprocess.Popen(
+        cmd + ["--checkpoint", str(ck)],
+        env=env,
+        stdout=subprocess.DEVNULL,
+        stderr=subprocess.DEVNULL,
+    )
+    try:
+        deadline = time.monotonic() + 120
+        while not ck.exists() and time.monotonic() < deadline and proc.poll() is None:
+            time.sleep(0.05)
+        time.sleep(0.2)  # a few more chunks
+        killed = proc.poll() is None
+        proc.send_signal(signal.SIGKILL)
+    finally:
+        proc.wait(timeout=30)
+    assert ck.exists()
+    assert killed, "the run finished before it could be killed; make it longer"
+    resumed = subprocess.run(
+        cmd + ["--checkpoint", str(ck), "--json", str(tmp_path / "a.json")],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert resumed.returncode == 0, resumed.stderr[-2000:]
+    fresh = subprocess.run(
+        cmd + ["--json", str(tmp_path / "b.json")],
+        env=env,
+        capture_output=True,
+        text=True,
+        timeout=300,
+    )
+    assert fresh.returncode == 0, fresh.stderr[-2000:]
+    a = json.loads((tmp_path / "a.json").read_text())
+    b = json.loads((tmp_path / "b.json").read_text())
+    for key in ("mean_X", "se_X", "mean_X2", "se_X2", "mean_d2", "se_d2", "frac_below_eps"):
+        assert a[key] == b[key], key

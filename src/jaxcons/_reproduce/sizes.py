@@ -78,11 +78,11 @@ SIZES: dict[str, ReproductionSize] = {
     ),
     "default": ReproductionSize(
         name="default",
-        s61_paths=200_000,
+        s61_paths=1_000_000,
         s61_steps=50,
         s61_keep=20,
         cycle_iid_ns=(3, 4, 5, 6, 8, 10, 12, 16, 20, 25, 32, 40, 50, 64, 80, 100, 128, 160, 200),
-        cycle_markov_ns=(3, 4, 5, 6, 7, 8, 9, 10),
+        cycle_markov_ns=(3, 4, 5, 6, 7, 8, 9, 10, 11, 12),
         cycle_paths=100_000,
         cycle_steps=50,
         lyap_taus=21,

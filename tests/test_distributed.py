@@ -17,26 +17,10 @@ import pytest
 from jaxcons._distributed import DistributedConfig, DistributedError, config_from_env
 
 JAXCONS = [sys.executable, "-m", "jaxcons"]
-SIM = [
-    "simulate",
-    "--graph",
-    "paper4",
-    "--q",
-    "0.5",
-    "--tau",
-    "1.0",
-    "--x0",
-    "5,2,1,1",
-    "--paths",
-    "5001",
-    "--steps",
-    "12",
-    "--seed",
-    "7",
-    "--chunk-size",
-    "2048",
-    "--quiet",
-]
+SIM = (
+    "simulate --graph paper4 --q 0.5 --tau 1.0 --x0 5,2,1,1 --paths 5001 --steps 12 --seed 7 "
+    "--chunk-size 2048 --quiet"
+).split()
 
 
 def _free_port() -> int:
@@ -54,6 +38,20 @@ def _env(devices: int) -> dict:
     env["JAX_NUM_CPU_DEVICES"] = str(devices)
     env["JAX_PLATFORMS"] = "cpu"
     return env
+
+
+def _dist(port: int, nproc: int, pid: int, timeout: float = 60) -> list[str]:
+    """The distributed flags of one process."""
+    return [
+        "--coordinator",
+        f"127.0.0.1:{port}",
+        "--num-processes",
+        str(nproc),
+        "--process-id",
+        str(pid),
+        "--dist-timeout",
+        f"{timeout:g}",
+    ]
 
 
 def _run_group(cmds, env, timeout=180):
@@ -134,23 +132,7 @@ def test_two_processes_equal_one_process_bitwise(tmp_path):
     """2 processes x 1 device == 1 process x 1 device, bit for bit (5001 paths: padded)."""
     port = _free_port()
     outs = [tmp_path / f"p{i}.json" for i in range(2)]
-    cmds = [
-        JAXCONS
-        + SIM
-        + [
-            "--coordinator",
-            f"127.0.0.1:{port}",
-            "--num-processes",
-            "2",
-            "--process-id",
-            str(i),
-            "--json",
-            str(outs[i]),
-            "--dist-timeout",
-            "60",
-        ]
-        for i in range(2)
-    ]
+    cmds = [JAXCONS + SIM + _dist(port, 2, i) + ["--json", str(outs[i])] for i in range(2)]
     res = _run_group(cmds, _env(1))
     for rc, _, err in res:
         assert rc == 0, err[-2000:]
@@ -170,24 +152,7 @@ def test_two_processes_equal_one_process_bitwise(tmp_path):
 def test_unreachable_coordinator_fails_fast_with_a_message():
     port = _free_port()  # nothing listens there
     t0 = time.monotonic()
-    ((rc, out, err),) = _run_group(
-        [
-            JAXCONS
-            + SIM
-            + [
-                "--coordinator",
-                f"127.0.0.1:{port}",
-                "--num-processes",
-                "2",
-                "--process-id",
-                "1",
-                "--dist-timeout",
-                "3",
-            ]
-        ],
-        _env(1),
-        timeout=60,
-    )
+    ((rc, out, err),) = _run_group([JAXCONS + SIM + _dist(port, 2, 1, 3)], _env(1), timeout=60)
     assert time.monotonic() - t0 < 45
     assert rc == 2
     assert "cannot reach the coordinator at 127.0.0.1" in err
@@ -198,24 +163,7 @@ def test_missing_peers_time_out_with_a_message():
     """Process 0 started for 2 processes, the other never comes: a bounded, explained failure."""
     port = _free_port()
     t0 = time.monotonic()
-    ((rc, out, err),) = _run_group(
-        [
-            JAXCONS
-            + SIM
-            + [
-                "--coordinator",
-                f"127.0.0.1:{port}",
-                "--num-processes",
-                "2",
-                "--process-id",
-                "0",
-                "--dist-timeout",
-                "3",
-            ]
-        ],
-        _env(1),
-        timeout=60,
-    )
+    ((rc, out, err),) = _run_group([JAXCONS + SIM + _dist(port, 2, 0, 3)], _env(1), timeout=60)
     assert time.monotonic() - t0 < 45
     assert rc == 3
     assert "distributed start-up timed out after 3 s" in err
@@ -228,20 +176,7 @@ def test_mismatched_runs_are_refused(tmp_path):
     for i, paths in enumerate(("5001", "6001")):
         argv = list(SIM)
         argv[argv.index("--paths") + 1] = paths
-        cmds.append(
-            JAXCONS
-            + argv
-            + [
-                "--coordinator",
-                f"127.0.0.1:{port}",
-                "--num-processes",
-                "2",
-                "--process-id",
-                str(i),
-                "--dist-timeout",
-                "60",
-            ]
-        )
+        cmds.append(JAXCONS + argv + _dist(port, 2, i))
     res = _run_group(cmds, _env(1))
     for rc, _, err in res:
         assert rc == 2
@@ -250,39 +185,9 @@ def test_mismatched_runs_are_refused(tmp_path):
 
 def test_lyapunov_two_processes_equal_one_process_bitwise(tmp_path):
     port = _free_port()
-    lya = [
-        "lyapunov",
-        "--graph",
-        "paper4",
-        "--q",
-        "0.5",
-        "--tau",
-        "1.2",
-        "--paths",
-        "1001",
-        "--steps",
-        "200",
-        "--seed",
-        "3",
-    ]
+    lya = "lyapunov --graph paper4 --q 0.5 --tau 1.2 --paths 1001 --steps 200 --seed 3".split()
     outs = [tmp_path / f"l{i}.json" for i in range(2)]
-    cmds = [
-        JAXCONS
-        + lya
-        + [
-            "--coordinator",
-            f"127.0.0.1:{port}",
-            "--num-processes",
-            "2",
-            "--process-id",
-            str(i),
-            "--json",
-            str(outs[i]),
-            "--dist-timeout",
-            "60",
-        ]
-        for i in range(2)
-    ]
+    cmds = [JAXCONS + lya + _dist(port, 2, i) + ["--json", str(outs[i])] for i in range(2)]
     for rc, _, err in _run_group(cmds, _env(1)):
         assert rc == 0, err[-2000:]
     assert outs[0].exists() and not outs[1].exists()

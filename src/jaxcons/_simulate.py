@@ -52,7 +52,7 @@ from ._kernels import (
 )
 from ._network.base import AbstractNetworkModel
 from ._schedule import Schedule, as_schedule
-from ._validate import check_concrete_model, check_int
+from ._validate import check_concrete_model, check_float_dtype, check_int
 
 _INITS = ("fixed", "normal", "uniform")
 #: Largest tile (paths per inner `scan`) per device: large enough that XLA's per-operation
@@ -337,12 +337,7 @@ def simulate(
     steps = check_int("steps", steps, 1, 2**31)
     key_words = seed_key_words(seed)
     seed = int(seed)
-    try:
-        dt = jnp.dtype(dtype)
-    except TypeError:
-        raise InputError(f"dtype must be float32 or float64, got {dtype!r}") from None
-    if dt not in (jnp.dtype(jnp.float32), jnp.dtype(jnp.float64)):
-        raise InputError(f"dtype must be float32 or float64, got {dt.name}")
+    dt = check_float_dtype(dtype)
     if init not in _INITS:
         raise InputError(f"init must be one of {', '.join(_INITS)}, got {init!r}")
     n = model.graph.n

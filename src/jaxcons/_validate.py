@@ -101,3 +101,16 @@ def check_concrete_model(model, what: str) -> None:
             raise InputError(
                 f"model must be concrete: {what} cannot be called on traced parameters"
             )
+
+
+def check_float_dtype(dtype):
+    """`dtype` as a `jnp.dtype`: float32 or float64, else `InputError` naming the choices."""
+    import jax.numpy as jnp
+
+    try:
+        dt = jnp.dtype(dtype)
+    except TypeError:
+        raise InputError(f"dtype must be float32 or float64, got {dtype!r}") from None
+    if dt not in (jnp.dtype(jnp.float32), jnp.dtype(jnp.float64)):
+        raise InputError(f"dtype must be float32 or float64, got {dt.name}")
+    return dt

@@ -58,7 +58,7 @@ from .._kernels import (
 )
 from .._network.base import AbstractNetworkModel
 from .._schedule import Schedule
-from .._validate import check_concrete_model, check_int
+from .._validate import check_concrete_model, check_float_dtype, check_int
 
 #: Default number of steps between renormalisations (an upper bound: see `_renorm_period`).
 RENORM_EVERY = 16
@@ -411,12 +411,7 @@ def _estimate(
         raise InputError("steps + burn_in must be below 2^32 - 1")
     key_words = seed_key_words(seed)
     seed = int(seed)
-    try:
-        dt = jnp.dtype(dtype)
-    except TypeError:
-        raise InputError(f"dtype must be float32 or float64, got {dtype!r}") from None
-    if dt not in (jnp.dtype(jnp.float32), jnp.dtype(jnp.float64)):
-        raise InputError(f"dtype must be float32 or float64, got {dt.name}")
+    dt = check_float_dtype(dtype)
     g = model.graph
     n = g.n
     if x0 is None:

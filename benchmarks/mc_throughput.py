@@ -7,9 +7,10 @@ Markov variant of (a), p = 0.6, q = 0.9; (b) cycle:32, i.i.d. q = 0.6, tau = 1, 
 Implementations (every one on `--threads` threads, default 2):
 
 - `jaxcons`: the public `jaxcons.simulate` on `--threads` host devices (one XLA thread each),
-  once per generator timed (`--rng`; default Threefry-2x32-20 and -13). Its rate is taken from
-  the difference of two run sizes, `(P - P/4) K / (t(P) - t(P/4))`, so that start-up, dispatch
-  and compilation cancel.
+  once per kernel and generator timed (`--kernels`, `--rng`; default: the native kernel and
+  the XLA program with Threefry-2x32-20, and the native kernel with Threefry-2x32-13). Its rate
+  is taken from the difference of two run sizes, `(P - P/4) K / (t(P) - t(P/4))`, so that
+  start-up, dispatch and compilation cancel.
 - `numba_peer`: a lock-step Numba kernel computing every statistic jaxcons reports
   (`peers/numba_peer.py`).
 - `yardstick`: a minimal lock-step Numba kernel, sums of X and X^2 only (`peers/yardstick.py`).
@@ -59,6 +60,11 @@ ap.add_argument("--rounds", type=int, default=None, help="interleaved timing rou
 ap.add_argument("--cases", default="a,am,b", help="comma-separated subset of a,am,b")
 ap.add_argument(
     "--rng", default=None, help="jaxcons generators to time: comma-separated names, or 'all'"
+)
+ap.add_argument(
+    "--kernels",
+    default=None,
+    help="jaxcons kernels to time with the first generator: comma-separated of native,xla",
 )
 ap.add_argument(
     "--out", default=os.path.join(os.path.dirname(__file__), "results", "mc_throughput.json")
@@ -156,6 +162,26 @@ Z_MAX = 5.0
 DEFAULT_RNGS = ("threefry2x32-20", "threefry2x32-13")
 
 
+def _variants() -> list:
+    """`(rng, kernel)` pairs to time: every kernel (`--kernels`; default native, if built, and
+    xla) with the first generator, then the other generators with the first kernel."""
+    rngs = _rngs()
+    if "kernel" not in inspect.signature(jc.simulate).parameters:
+        return [(r, None) for r in rngs]
+    if ARGS.kernels:
+        kernels = ARGS.kernels.split(",")
+    else:
+        from jaxcons import _native
+
+        kernels = (["native"] if _native.available() else []) + ["xla"]
+    return [(rngs[0], k) for k in kernels] + [(r, kernels[0]) for r in rngs[1:]]
+
+
+def _tag(rng, kernel) -> str:
+    parts = [p for p in (kernel, rng) if p is not None]
+    return f"jaxcons[{', '.join(parts)}]" if parts else "jaxcons"
+
+
 def _rngs() -> list:
     """The generators to time (`rng=` of `simulate`), default first; `[None]` if it has none."""
     if "rng" not in inspect.signature(jc.simulate).parameters:
@@ -181,8 +207,10 @@ def _model(case):
     return jc.MarkovModel(g, p=case.p, q=case.q)
 
 
-def _sim(model, case, paths, rng, seed=0, estimator="plain"):
+def _sim(model, case, paths, rng, seed=0, estimator="plain", kernel=None):
     kw = {} if rng is None else {"rng": rng}
+    if kernel is not None:
+        kw["kernel"] = kernel
     extra = {}
     params = inspect.signature(jc.simulate).parameters
     if "estimator" in params:
@@ -268,19 +296,19 @@ def run_case(name):
 
     # ---- answers first (and compilation, timed apart)
     impls = {}
-    for rng in RNGS:
-        tag = "jaxcons" if rng is None else f"jaxcons[{rng}]"
-        t1, r = _timed(lambda rng=rng: _sim(model, case, P, rng))
-        t2, _ = _timed(lambda rng=rng: _sim(model, case, P, rng))
-        _sim(model, case, P_small, rng)  # the small size's compilation
+    for rng, kern in VARIANTS:
+        tag = _tag(rng, kern)
+        t1, r = _timed(lambda rng=rng, kern=kern: _sim(model, case, P, rng, kernel=kern))
+        t2, _ = _timed(lambda rng=rng, kern=kern: _sim(model, case, P, rng, kernel=kern))
+        _sim(model, case, P_small, rng, kernel=kern)  # the small size's compilation
         out["compile_s"][tag] = max(t1 - t2, 0.0)
         z, ks = _z_exact(r.mean_d2, r.se_d2, exact, r.frac_below_eps * P, P)
         out["checks"][tag] = {"max_abs_z_d2_vs_exact": z, "steps_checked": ks}
         out.setdefault("jaxcons_metadata", {})[tag] = {
             k: r.metadata.get(k)
-            for k in ("devices", "chunk_size", "tile", "rng", "prng", "draw_group")
+            for k in ("devices", "chunk_size", "tile", "rng", "prng", "draw_group", "kernel")
         }
-        impls[tag] = ("diff", rng)
+        impls[tag] = ("diff", (rng, kern))
         ref = r
     t1, _ = _timed(lambda: numba_peer.run(case.with_size(paths=256, steps=2)))
     out["compile_s"]["numba_peer"] = t1
@@ -321,11 +349,11 @@ def run_case(name):
 
     # ---- interleaved rounds
     work = {}
-    for tag, (_, rng) in impls.items():
+    for tag, (_, (rng, kern)) in impls.items():
 
-        def jx(rng=rng):
-            (ta, ca), _ = _timed2(lambda: _sim(model, case, P_small, rng, seed=1))
-            (tb, cb), _ = _timed2(lambda: _sim(model, case, P, rng, seed=1))
+        def jx(rng=rng, kern=kern):
+            (ta, ca), _ = _timed2(lambda: _sim(model, case, P_small, rng, seed=1, kernel=kern))
+            (tb, cb), _ = _timed2(lambda: _sim(model, case, P, rng, seed=1, kernel=kern))
             dw = (P - P_small) * K
             if tb - ta < 0.2 * tb:  # the difference is noise: no rate from it
                 return float("nan"), float("nan"), P * K / tb
@@ -427,7 +455,7 @@ def table(results):
     return "\n".join(lines)
 
 
-RNGS = _rngs()
+VARIANTS = _variants()
 
 _MEMORY_CODE = """
 import jax

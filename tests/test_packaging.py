@@ -5,6 +5,7 @@ editable source tree)."""
 from __future__ import annotations
 
 import os
+import shutil
 import site
 import subprocess
 import sys
@@ -58,6 +59,11 @@ def test_wheel_contents(wheel):
     assert "License-Expression: Apache-2.0" in metadata or "License: Apache-2.0" in metadata
     assert "Project-URL: Source, https://github.com/jaxcons/jaxcons" in metadata
     assert "Classifier: Typing :: Typed" in metadata
+    if any(shutil.which(c) for c in ("c++", "g++", "clang++")):
+        # the build hook compiled the native kernel into a platform wheel
+        assert "jaxcons/_native/lib/jaxcons_native.so" in names
+        assert not wheel.name.endswith("-none-any.whl"), wheel.name
+        assert "jaxcons/_native/plain.cc" in names  # the sources it was built from
 
 
 def test_wheel_imports_in_a_clean_venv(wheel, tmp_path):
@@ -92,10 +98,13 @@ def test_wheel_imports_in_a_clean_venv(wheel, tmp_path):
         "from importlib.metadata import entry_points\n"
         "(ep,) = [e for e in entry_points(group='console_scripts') if e.name == 'jaxcons']\n"
         "assert ep.load().__module__ == 'jaxcons._cli'\n"
+        "print(jaxcons.native_status().replace(' ', '_'))\n"
     )
     proc = subprocess.run(
         [py, "-c", code], capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300
     )
     assert proc.returncode == 0, proc.stdout[-2000:] + proc.stderr[-3000:]
-    version, tau = proc.stdout.split()
+    version, tau, native = proc.stdout.split()
     assert version == "0.1.0" and tau == "1.068858"
+    if any(shutil.which(c) for c in ("c++", "g++", "clang++")):
+        assert native.startswith("native_("), native  # the wheel's kernel loads

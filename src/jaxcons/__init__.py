@@ -4,9 +4,9 @@ Importing jaxcons changes no global JAX setting (x64, PRNG implementation, devic
 imports no plotting library. Functions that need float64 say so and check it.
 
 The public names, by topic: graphs and models (`Graph`, the families `paper4`, `cycle`, ...,
-`IIDModel`, `MarkovModel`, `Schedule`); Monte Carlo (`simulate`); mean-square analysis
-(`spectral_radius`, `tau_dagger`, `tau_dagger_value`, `exact_second_moments`, `design_*`);
-almost-sure analysis (`as_bounds`, `lyapunov_exponent`, `tau_as`, `classify`); the paper's
+`IIDModel`, `MarkovModel`, `Schedule`); Monte Carlo (`simulate`, `native_status`); mean-square
+analysis (`spectral_radius`, `tau_dagger`, `tau_dagger_value`, `exact_second_moments`,
+`design_*`); almost-sure analysis (`as_bounds`, `lyapunov_exponent`, `tau_as`, `classify`); the paper's
 reproduction (`reproduce`); multi-process runs (`initialize_distributed`).
 """
 
@@ -60,6 +60,7 @@ from ._graph import from_spec as from_spec
 from ._graph import paper4 as paper4
 from ._graph import path as path
 from ._graph import star as star
+from ._native import native_status as native_status
 from ._network import AbstractNetworkModel as AbstractNetworkModel
 from ._network import IIDModel as IIDModel
 from ._network import MarkovModel as MarkovModel

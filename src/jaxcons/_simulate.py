@@ -36,6 +36,7 @@ from ._validate import check_concrete_model, check_float_dtype, check_int, check
 X_INITS = ("fixed", "normal", "uniform")
 ESTIMATORS = ("plain", "guided", "auto")
 EXACT = ("auto", "on", "off")
+KERNELS = ("auto", "native", "xla")
 #: Default largest chunk (paths per device call, all devices together) ...
 CHUNK_MAX = 1 << 20
 #: ... and largest work per default chunk, in path-steps times (nodes + edges): a chunk is the
@@ -80,12 +81,13 @@ class _Args:
     exact: str
     rng: AbstractGenerator
     chunk_size: int | None
+    kernel: str  # "auto", "native" or "xla", as asked
 
 
 # ------------------------------------------------------------------------------- validation
 def _check_args(
     model, schedule, x0, *, paths, steps, seed, estimator, exact, x_init, chunk_size, dtype, eps,
-    keep_paths, checkpoint, rng, on_chunk,
+    keep_paths, checkpoint, rng, on_chunk, kernel="auto",
 ) -> _Args:  # fmt: skip
     """Every check of `simulate`'s arguments, before any heavy work (`InputError`)."""
     check_concrete_model(model, "simulate()")
@@ -109,6 +111,8 @@ def _check_args(
         raise InputError(f"exact must be one of {', '.join(EXACT)}, got {exact!r}")
     if x_init not in X_INITS:
         raise InputError(f"x_init must be one of {', '.join(X_INITS)}, got {x_init!r}")
+    if not isinstance(kernel, str) or kernel not in KERNELS:
+        raise InputError(f"kernel must be one of {', '.join(KERNELS)}, got {kernel!r}")
     n = model.graph.n
     if x_init == "fixed":
         if x0 is None:
@@ -140,7 +144,7 @@ def _check_args(
     check_drawable(model)
     return _Args(
         schedule, x0a, paths, steps, int(seed), key_words, dt, float(eps), keep, x_init,
-        estimator, exact, gen, chunk_size,
+        estimator, exact, gen, chunk_size, kernel,
     )  # fmt: skip
 
 
@@ -148,7 +152,11 @@ def _check_args(
 def _make_estimator(model, a: _Args) -> tuple[AbstractEstimator, str, list[str]]:
     """The estimator of this run: `(estimator, its name, notes for the result's warnings)`.
 
-    This is the one place where `estimator=` and `exact=` are interpreted."""
+    This is the one place where `estimator=`, `exact=` and `kernel=` are interpreted (the native
+    kernel runs the plain estimator only; `jaxcons._native.resolve`)."""
+    from . import _native
+
+    kernel = _native.resolve(a.kernel, model, a.dtype, a.rng)
     with jax.enable_x64(True):
         taus = jnp.asarray(a.schedule.step_sizes(a.steps), a.dtype)
         est = PlainEstimator(
@@ -159,6 +167,7 @@ def _make_estimator(model, a: _Args) -> tuple[AbstractEstimator, str, list[str]]
             dtype=a.dtype,
             eps=a.eps,
             keep=a.keep,
+            kernel=kernel,
         )
     from ._estimators.guided import choose
 
@@ -183,8 +192,12 @@ def _make_result(model, a: _Args, est, out, metadata: dict, notes) -> Simulation
 
 
 # ------------------------------------------------------------------------ fingerprint, metadata
-def _describe(model, a: _Args, plan: Plan, name: str) -> tuple[dict, dict]:
-    """`(fingerprint, metadata)`: what a checkpoint must match, and what the result records."""
+def _describe(model, a: _Args, plan: Plan, name: str, kernel: str) -> tuple[dict, dict]:
+    """`(fingerprint, metadata)`: what a checkpoint must match, and what the result records.
+    The kernel is in both: the native kernel and the XLA program agree to rounding, not bit
+    for bit, so a run never mixes them."""
+    from . import _native
+
     graph = {
         "n": model.graph.n,
         "edges": [list(e) for e in model.graph.edges],
@@ -206,6 +219,7 @@ def _describe(model, a: _Args, plan: Plan, name: str) -> tuple[dict, dict]:
         "rng": a.rng.name,
         "estimator": name,
         "block": BLOCK,
+        "kernel": kernel,
     }
     metadata = {
         "seed": a.seed,
@@ -232,6 +246,7 @@ def _describe(model, a: _Args, plan: Plan, name: str) -> tuple[dict, dict]:
             f"{a.rng.name} (counter-based; key=(seed hi, seed lo), counter=(path, step/word))",
         ),
         "draw_group": getattr(model, "draw_group", 1),
+        "kernel": _native.status() if kernel == "native" else "xla",
         "edge_order": [list(e) for e in model.graph.edges],
         "library": "jaxcons",
         "version": _version(),
@@ -262,6 +277,7 @@ def simulate(
     devices: Sequence | None = None,
     rng: str = "threefry2x32-20",
     on_chunk: Callable[[int, int], None] | None = None,
+    kernel: str = "auto",
 ) -> SimulationResult:
     """Monte Carlo estimates of `E[X(k)]`, `E[X(k)^2]`, `E||d(k)||^2` for `k = 0..steps`.
 
@@ -298,6 +314,12 @@ def simulate(
       with the same invariances (neither is faster on a CPU).
     - `on_chunk`: called as `on_chunk(paths_done, paths)` after each chunk is merged and
       checkpointed (raise from it to stop the run; the checkpoint stays consistent).
+    - `kernel`: how the plain estimator's tiles run: `"native"` (the compiled CPU kernel built
+      with the package, `jaxcons.native_status()`), `"xla"` (the `lax.scan` program) or `"auto"`
+      (default: native when it is built and covers the run: `IIDModel` / `MarkovModel`, 1 to 64
+      edges, a Threefry generator). Both give the same statistics to rounding (float32 states:
+      relative differences of about `1e-6`), each bitwise reproducible by itself; the result's
+      `metadata["kernel"]` says which ran, and a checkpoint is resumed only by the same kernel.
 
     **Returns:** a `SimulationResult`.
 
@@ -313,7 +335,7 @@ def simulate(
     a = _check_args(
         model, schedule, x0, paths=paths, steps=steps, seed=seed, estimator=estimator,
         exact=exact, x_init=x_init, chunk_size=chunk_size, dtype=dtype, eps=eps,
-        keep_paths=keep_paths, checkpoint=checkpoint, rng=rng, on_chunk=on_chunk,
+        keep_paths=keep_paths, checkpoint=checkpoint, rng=rng, on_chunk=on_chunk, kernel=kernel,
     )  # fmt: skip
     notes = []
     msg = spanning_tree_message(model.graph, "simulate()")
@@ -324,7 +346,7 @@ def simulate(
     est, name, est_notes = _make_estimator(model, a)
     notes.extend(est_notes)
     plan = make_plan(est, a.paths, devices, a.chunk_size, chunk_max=default_chunk(a.steps, model))
-    fp, metadata = _describe(model, a, plan, name)
+    fp, metadata = _describe(model, a, plan, name, getattr(est, "kernel", "xla"))
     check_same_everywhere(json.dumps(fp, sort_keys=True))
 
     traj_fn = None

@@ -72,6 +72,14 @@ def register(sub) -> None:
     p.add_argument(
         "--chunk-size", type=parse_count, default=None, help="paths per device call (capped)"
     )
+    p.add_argument(
+        "--kernel",
+        choices=["auto", "native", "xla"],
+        default="auto",
+        help="how plain Monte Carlo runs: the compiled CPU kernel (native), the XLA program "
+        "(xla), or auto (native where it is built and covers the run; same statistics to "
+        "rounding)",
+    )
     p.add_argument("--eps", type=parse_float, default=1e-6, help="threshold of frac_below_eps")
     p.add_argument(
         "--keep-paths", type=parse_count, default=0, help="trajectories to keep in the JSON"
@@ -146,6 +154,7 @@ def run(args) -> int:
         keep_paths=args.keep_paths,
         progress=main and progress_wanted(args),
         checkpoint=args.checkpoint,
+        kernel=args.kernel,
     )
     result = simulate(model, schedule, x0, **kw)
     if not main:  # only process 0 writes results

@@ -180,6 +180,10 @@ def tile_run(est: AbstractEstimator, ctx: TileContext, block: int = BLOCK):
     (so every fusion reads carried, materialised arrays and nothing is evaluated twice); the
     lanes of the partials are joined once per tile."""
     blocks = est.output == "blocks"
+    if blocks:
+        fused = est.fused_blocks(ctx)
+        if fused is not None:
+            return fused
     ops = tuple(c.op for c in est.columns()) if blocks else ()
     names = tuple(c.name for c in est.columns()) if blocks else ()
 

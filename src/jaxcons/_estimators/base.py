@@ -192,6 +192,12 @@ class AbstractEstimator(eqx.Module):
         """The accumulator saved in a checkpoint as `arrays()`."""
         return type(self.accumulator()).from_arrays(d)
 
+    def fused_blocks(self, ctx: TileContext) -> Array | None:
+        """A `"blocks"` estimator may compute a whole tile in one call (a native kernel) and
+        return its `(C, K + 1, T // BLOCK)` float64 blocks; they must be the scan's, bit for
+        bit. Default `None`: the engine runs `init`, `step` and `observe` in a `lax.scan`."""
+        return None
+
     def tile_bounds(self) -> tuple[int, int]:
         """`(smallest, largest)` tile (paths per inner scan, powers of two). `"blocks"`
         estimators need tiles that are multiples of `BLOCK`."""

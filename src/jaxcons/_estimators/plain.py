@@ -26,7 +26,9 @@ class PlainEstimator(AbstractEstimator):
 
     **Fields:** `model`; `x0` shape `(N,)` (used when `x_init="fixed"`); `step_sizes` shape
     `(K,)`, the `s_k` in the state dtype; static: `x_init` (`"fixed"`, `"normal"`, `"uniform"`),
-    `dtype`, `eps` (threshold of `n_below`), `keep` (trajectories recorded by `trace`).
+    `dtype`, `eps` (threshold of `n_below`), `keep` (trajectories recorded by `trace`),
+    `kernel`: `"xla"` (the engine's scan) or `"native"` (the whole tile in the native CPU kernel,
+    `jaxcons._native`, bitwise the same blocks; see `jaxcons._native.unsupported_reason`).
 
     State of a tile: the state `x(k)` (one `(T,)` array per node for graphs with at most
     `UNROLL_MAX_EDGES` edges, else `(N, T)`), the packed edge states `b(k)` and the generator
@@ -41,6 +43,7 @@ class PlainEstimator(AbstractEstimator):
     dtype: object = eqx.field(static=True)
     eps: float = eqx.field(static=True)
     keep: int = eqx.field(static=True, default=0)
+    kernel: str = eqx.field(static=True, default="xla")
 
     def num_steps(self) -> int:
         return int(self.step_sizes.shape[0])
@@ -74,6 +77,13 @@ class PlainEstimator(AbstractEstimator):
             xn = consensus_step(graph, x, unpack_masks(masks, e), s)
         nxt, rs = ctx.draw_edges(self.model, rs, k + jnp.uint32(1), masks)
         return (xn, nxt, rs), plain_obs(xn, ctx.valid, self.eps)
+
+    def fused_blocks(self, ctx: TileContext):
+        if self.kernel != "native":
+            return None
+        from .._native import plain_blocks
+
+        return plain_blocks(self, ctx)
 
     def observe(self, ctx: TileContext, obs):
         return plain_columns(obs)

@@ -1,0 +1,264 @@
+"""The native CPU kernel of the plain estimator: a whole tile in one XLA FFI call.
+
+The engine's XLA program for a tile is a `lax.scan` over the steps whose body XLA splits into
+some 25 fused loops, each streaming its `(T,)` arrays through memory. The kernel in `plain.cc`
+runs the same tile with the values of a few paths in registers through each step, and returns
+the same `(8, K + 1, T / 512)` block statistics: `PlainEstimator(kernel="native")`, chosen by
+`simulate(kernel="auto")` when the library is built and covers the run (`unsupported_reason`).
+
+**Contract** (`plain_blocks`): the XLA side computes the tile's initial state `x(0)` and edge
+states `b(0)` (`PlainEstimator.init`, so every initial law stays in one place) and the draw
+table (`draw_table`); the kernel takes the steps `k = 0..K-1`: the update of `consensus_rows`,
+the observation of `step_values` / `plain_obs`, the block trees of `jaxcons._engine.reduce`,
+and the edge draws of step `k + 1` from the Threefry-2x32 words `jaxcons._engine.rng.Threefry`
+defines. The edge states, hence the random paths, are the XLA program's bit for bit.
+
+**Rounding.** The kernel is compiled without fast-math and without floating-point contraction,
+so each of its variants (`runnable_isas`: baseline x86-64, AVX2, AVX-512) computes the same bits
+on any CPU. XLA's CPU backend, by contrast, fuses multiplies and adds into FMA instructions where
+the CPU has them, so the two kernels agree to rounding (about `1e-7` relative per float32
+operation), not bit for bit; each is bitwise reproducible by itself across chunk sizes, tiles
+and devices, and the result records which ran (`metadata["kernel"]`).
+
+**Build.** `jaxcons_native.so` is compiled when the package is installed (`build.py`, run by
+the build hook; it needs a C++17 compiler and jaxlib's headers). Without it, or with
+`JAXCONS_NATIVE=0` in the environment, everything runs on the XLA path.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import functools
+import os
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+
+#: The FFI target name of the kernel.
+TARGET = "jaxcons_plain_tile"
+#: Most edges the kernel takes (the packed edge states of a path fit two 32-bit words).
+MAX_EDGES = 64
+#: The instruction sets the library is compiled for (x86-64; elsewhere only "generic").
+#: `JAXCONS_NATIVE_ISA` in the environment picks one instead of the widest the CPU runs.
+ISAS = ("generic", "avx2", "avx512")
+_HERE = Path(__file__).resolve().parent
+_LIBRARY = _HERE / "lib" / "jaxcons_native.so"
+
+
+@functools.lru_cache(maxsize=1)
+def _load() -> tuple[object | None, str]:
+    """`(library, "")` once the kernel is registered with XLA, else `(None, why not)`."""
+    if os.environ.get("JAXCONS_NATIVE", "").strip() == "0":
+        return None, "disabled by JAXCONS_NATIVE=0"
+    if not _LIBRARY.exists():
+        return None, f"the native library was not built ({_LIBRARY.name} is missing)"
+    try:
+        lib = ctypes.CDLL(str(_LIBRARY))
+        lib.jaxcons_native_isa.restype = ctypes.c_char_p
+        lib.jaxcons_native_source_hash.restype = ctypes.c_char_p
+    except OSError as exc:
+        return None, f"the native library could not be loaded ({exc})"
+    built = lib.jaxcons_native_source_hash().decode()
+    try:
+        from .build import source_hash
+
+        current = source_hash()
+    except OSError:  # sources not installed: trust the library
+        current = built
+    if built != current:
+        return None, (
+            "the native library was built from other sources (rebuild it: "
+            "python src/jaxcons/_native/build.py, or reinstall the package)"
+        )
+    handler = lib.jaxcons_plain_tile
+    forced = os.environ.get("JAXCONS_NATIVE_ISA", "").strip()
+    if forced:  # a chosen variant (benchmarks, tests), if this CPU runs it
+        if forced not in ISAS or not lib.jaxcons_native_runs(forced.encode()):
+            return None, f"JAXCONS_NATIVE_ISA={forced!r} is not a variant this CPU runs"
+        handler = getattr(lib, f"{TARGET}_{forced}")
+    try:
+        jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(handler), platform="cpu")
+    except Exception as exc:  # noqa: BLE001 - an XLA without this FFI: run the XLA path
+        return None, f"the native kernel could not be registered with XLA ({exc})"
+    return lib, ""
+
+
+def available() -> bool:
+    """Whether the native kernel is built, loaded and registered."""
+    return _load()[0] is not None
+
+
+def native_status() -> str:
+    """Whether plain Monte Carlo can run in the native CPU kernel: `"native (avx512)"` (or
+    `avx2`, `generic`: the instruction set of the variant in use) when the kernel is built and
+    loaded, else the reason it is not (not built, disabled by `JAXCONS_NATIVE=0`, ...).
+
+    >>> import jaxcons as jc
+    >>> isinstance(jc.native_status(), str)
+    True
+    """
+    lib, why = _load()
+    return f"native ({isa()})" if lib is not None else why
+
+
+status = native_status
+
+
+def runnable_isas() -> tuple[str, ...]:
+    """The compiled variants this CPU runs (all of them compute the same bits)."""
+    lib = _load()[0]
+    if lib is None:
+        return ()
+    return tuple(i for i in ISAS if lib.jaxcons_native_runs(i.encode()))
+
+
+@functools.cache
+def _target(isa: str | None) -> str:
+    """The FFI target of one compiled variant (registered on first use), or the dispatcher's."""
+    if isa is None:
+        return TARGET
+    lib = _load()[0]
+    if isa not in runnable_isas():
+        raise ValueError(f"isa must be one of {runnable_isas()} on this CPU, got {isa!r}")
+    name = f"{TARGET}_{isa}"
+    jax.ffi.register_ffi_target(name, jax.ffi.pycapsule(getattr(lib, name)), platform="cpu")
+    return name
+
+
+def isa() -> str | None:
+    """The instruction set the kernel runs with (`"avx512"`, `"avx2"`, `"generic"`), or None."""
+    lib = _load()[0]
+    if lib is None:
+        return None
+    return os.environ.get("JAXCONS_NATIVE_ISA", "").strip() or lib.jaxcons_native_isa().decode()
+
+
+def unsupported_reason(model, dtype, rng) -> str | None:
+    """Why the kernel cannot run the plain estimator of `model` with state `dtype` and the
+    generator `rng` (None if it can; whether the library is built is `status()`'s business)."""
+    from .._engine.rng import Threefry
+    from .._network.iid import IIDModel
+    from .._network.markov import MarkovModel
+
+    if type(model) not in (IIDModel, MarkovModel):
+        return (
+            "the native kernel draws the edges of IIDModel and MarkovModel only, not "
+            f"{type(model).__name__}"
+        )
+    if not isinstance(rng, Threefry):
+        return f"the native kernel uses Threefry-2x32 words only, not {rng.name}"
+    e = model.graph.num_edges
+    if not 1 <= e <= MAX_EDGES:
+        return f"the native kernel takes graphs with 1 to {MAX_EDGES} edges, this one has {e}"
+    if jnp.dtype(dtype) not in (jnp.dtype(jnp.float32), jnp.dtype(jnp.float64)):
+        return f"the native kernel runs float32 and float64 states, not {jnp.dtype(dtype)}"
+    return None
+
+
+def resolve(kernel: str, model, dtype, rng) -> str:
+    """`"native"` or `"xla"` for `simulate(kernel=...)`: `"auto"` takes the native kernel when
+    it is available and covers the run; `"native"` insists (`InputError` saying why not)."""
+    from .._errors import InputError
+
+    if kernel == "xla":
+        return "xla"
+    why = unsupported_reason(model, dtype, rng)
+    if why is None and not available():
+        why = status()
+    if why is None:
+        return "native"
+    if kernel == "native":
+        raise InputError(f"kernel='native' cannot run: {why}; use kernel='xla' or 'auto'")
+    return "xla"
+
+
+def draw_table(model):
+    """The draw table of the kernel: uint32, shape `(G, R, 2^g)` for `G` groups of `g =
+    model.draw_group` edges and `R` rows (1 for i.i.d. edges; `2^g`, one per previous mode of the
+    group, for two-state chains).
+
+    Row entries: for `g = 1`, `(floor(q 2^32), [q >= 1])` (`jaxcons._kernels.on_thresholds`,
+    the one-edge draw); for `g > 1`, the group's cumulative mode thresholds
+    (`jaxcons._network.base.mode_thresholds`), padded with `2^32 - 1` to `2^g - 1` entries, then
+    the cap of the mode count (`top_mode` for i.i.d. groups; `2^s - 1` for chains, whose rows have
+    no mode of probability 0). Computed with `jnp` from the model's parameter leaves, inside the
+    compiled program."""
+    from .._kernels import on_thresholds
+    from .._network.base import _groups, _mode_cum, _thresholds, _top
+    from .._network.markov import MarkovModel
+
+    g = model.draw_group
+    e = model.graph.num_edges
+    slots = 1 << g
+    markov = isinstance(model, MarkovModel)
+    if markov:
+        p_on = 1.0 - jnp.asarray(model.p, jnp.float64)  # P(on next | on)
+        p_off = jnp.asarray(model.q, jnp.float64)  # P(on next | off)
+    groups = []
+    for e0, s in _groups(e, g):
+        rows = []
+        for r in range(slots if markov else 1):
+            if markov:
+                was_on = np.array([(r >> j) & 1 for j in range(s)], bool)
+                prob = jnp.where(was_on, p_on[e0 : e0 + s], p_off[e0 : e0 + s])
+            else:
+                prob = jnp.asarray(model.q, jnp.float64)[e0 : e0 + s]
+            if g == 1:
+                t, always = on_thresholds(prob)
+                rows.append(jnp.stack([t[0], always[0].astype(jnp.uint32)]))
+            else:
+                cum = _mode_cum(prob)
+                thr = _thresholds(cum)
+                pad = jnp.full((slots - 1 - thr.shape[0],), 0xFFFFFFFF, jnp.uint32)
+                cap = jnp.uint32((1 << s) - 1) if markov else _top(cum)
+                rows.append(jnp.concatenate([thr, pad, jnp.reshape(cap, (1,))]))
+        groups.append(jnp.stack(rows))
+    return jnp.stack(groups)
+
+
+def plain_blocks(est, ctx, isa: str | None = None):
+    """The tile's block statistics, shape `(8, K + 1, T // 512)` float64 in `DEVICE_COLUMNS`
+    order: what `jaxcons._engine.core.tile_run` computes for `est` (to rounding), by the native
+    kernel (`isa`: one compiled variant, `runnable_isas()`; default the widest this CPU runs)."""
+    from .._estimators.base import BLOCK
+    from .._estimators.plain import DEVICE_COLUMNS
+
+    lib, why = _load()
+    if lib is None:
+        raise RuntimeError(f"the native kernel is not available: {why}")
+    # the kernel's fixed layout: 512-path blocks, these columns in this order
+    assert BLOCK == 512 and [c for c, _ in DEVICE_COLUMNS] == [
+        "counts", "sum_X", "sum_X2", "sum_X4", "sum_d2", "sum_d4", "max_X2", "max_d2",
+    ]  # fmt: skip
+    (x, masks, _), _ = est.init(ctx)
+    x0 = jnp.stack(x) if isinstance(x, tuple) else x
+    model = est.model
+    graph = model.graph
+    k = est.num_steps()
+    t = ctx.index.shape[0]
+    call = jax.ffi.ffi_call(
+        _target(isa),
+        jax.ShapeDtypeStruct((8, k + 1, t // BLOCK), jnp.float64),
+        vmap_method="sequential",
+    )
+    from .._network.markov import MarkovModel
+
+    return call(
+        ctx.key,
+        ctx.index,
+        ctx.valid,
+        x0,
+        jnp.stack(masks),
+        est.step_sizes,
+        jnp.asarray(graph.weights, est.dtype),
+        draw_table(model),
+        src=np.asarray(graph.src, np.int64),
+        dst=np.asarray(graph.dst, np.int64),
+        n=np.int64(graph.n),
+        group=np.int64(model.draw_group),
+        markov=isinstance(model, MarkovModel),
+        rounds=np.int64(ctx.rng.rounds),
+        eps=np.float64(est.eps),
+    )

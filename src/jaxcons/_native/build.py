@@ -1,0 +1,114 @@
+"""Compile the native kernel library `jaxcons_native.so` (used by the package build hook).
+
+`plain.cc` is compiled once per instruction set (on x86-64: baseline SSE2, AVX2 and AVX-512;
+elsewhere: the compiler's default) and linked with `dispatch.cc`, which picks the widest set the
+CPU runs. Only the XLA FFI headers that ship with `jaxlib` are needed (`jaxlib/include`), and a
+C++17 compiler (`$CXX`, else `c++` or `g++`). The flags keep IEEE semantics: no fast-math and no
+floating-point contraction, so the kernel's arithmetic is the XLA program's, bit for bit.
+
+Run `python src/jaxcons/_native/build.py` to rebuild the library in place (`lib/`) after
+editing the sources (`pip install -e .` does it too).
+"""
+
+from __future__ import annotations
+
+import concurrent.futures
+import hashlib
+import importlib.util
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+from pathlib import Path
+
+HERE = Path(__file__).resolve().parent
+LIBRARY = "jaxcons_native.so"
+#: Where the library goes inside the package: a folder that is not a Python package, so that
+#: module discovery (`pkgutil`) never takes the library for an extension module.
+SUBDIR = "lib"
+SOURCES = ("plain.cc", "dispatch.cc")
+COMMON = ["-std=c++17", "-O3", "-fPIC", "-fvisibility=hidden", "-w"]
+#: IEEE arithmetic as written: no contraction into FMAs (-ffp-contract=off), no fast-math;
+#: -fno-math-errno only drops errno handling (no call here sets errno).
+COMMON += ["-ffp-contract=off", "-fno-math-errno"]
+#: (variant, flags, register bytes) on x86-64.
+X86_VARIANTS = (
+    ("generic", ["-march=x86-64"], 16),
+    ("avx2", ["-march=x86-64-v3"], 32),
+    ("avx512", ["-march=x86-64-v4", "-mprefer-vector-width=512"], 64),
+)
+
+
+def source_hash(root: Path = HERE) -> str:
+    """The SHA-256 (first 16 hex digits) of the kernel sources: the loader refuses a library
+    built from other sources."""
+    h = hashlib.sha256()
+    for name in SOURCES:
+        h.update((root / name).read_bytes())
+    return h.hexdigest()[:16]
+
+
+def ffi_include_dir() -> Path:
+    """`jaxlib/include` (the XLA FFI headers), found without importing jax."""
+    spec = importlib.util.find_spec("jaxlib")
+    if spec is None or not spec.submodule_search_locations:
+        raise RuntimeError("jaxlib is not installed: its XLA FFI headers are needed")
+    inc = Path(next(iter(spec.submodule_search_locations))) / "include"
+    if not (inc / "xla" / "ffi" / "api" / "ffi.h").exists():
+        raise RuntimeError(f"no XLA FFI headers under {inc}")
+    return inc
+
+
+def compiler() -> str:
+    for cand in (os.environ.get("CXX"), "c++", "g++", "clang++"):
+        if cand and shutil.which(cand):
+            return cand
+    raise RuntimeError("no C++ compiler found (set CXX)")
+
+
+def build(dest: Path, *, verbose: bool = False) -> Path:
+    """Compile the library into the directory `dest` (written atomically); returns its path."""
+    cxx = compiler()
+    inc = ffi_include_dir()
+    digest = source_hash()
+    x86 = platform.machine().lower() in ("x86_64", "amd64")
+    variants = X86_VARIANTS if x86 else (("generic", [], 16),)
+    dest.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory() as tmp:
+        jobs = []
+        for name, flags, vb in variants:
+            obj = Path(tmp) / f"plain_{name}.o"
+            cmd = [cxx, *COMMON, *flags, f"-DJAXCONS_ARCH={name}", f"-DJAXCONS_VECTOR_BYTES={vb}"]
+            jobs.append((cmd + [f"-I{inc}", "-c", str(HERE / "plain.cc"), "-o", str(obj)], obj))
+        disp = Path(tmp) / "dispatch.o"
+        dflags = ["-DJAXCONS_HAVE_X86_VARIANTS"] if x86 else []
+        jobs.append(
+            (
+                [cxx, *COMMON, *dflags, f'-DJAXCONS_SOURCE_HASH="{digest}"', f"-I{inc}", "-c"]
+                + [str(HERE / "dispatch.cc"), "-o", str(disp)],
+                disp,
+            )
+        )
+
+        def run(cmd):
+            if verbose:
+                print(" ".join(cmd), file=sys.stderr)
+            proc = subprocess.run(cmd, capture_output=True, text=True)
+            if proc.returncode != 0:
+                raise RuntimeError(f"{' '.join(cmd)}\n{proc.stdout}{proc.stderr}")
+
+        with concurrent.futures.ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
+            list(pool.map(run, [cmd for cmd, _ in jobs]))
+        tmp_lib = Path(tmp) / LIBRARY
+        run([cxx, "-shared", "-o", str(tmp_lib), *[str(o) for _, o in jobs]])
+        out = dest / LIBRARY
+        part = dest / f".{LIBRARY}.{os.getpid()}.part"
+        shutil.copyfile(tmp_lib, part)
+        os.replace(part, out)
+    return out
+
+
+if __name__ == "__main__":
+    print(build(HERE / SUBDIR, verbose=True))

@@ -1,0 +1,92 @@
+// The exported FFI handler: the plain tile kernel of the widest instruction set this CPU runs
+// (plain.cc compiled once per set; see jaxcons/_native/build.py).
+
+#include "xla/ffi/api/c_api.h"
+
+extern "C" {
+XLA_FFI_Error* jaxcons_plain_tile_generic(XLA_FFI_CallFrame* call_frame);
+#if defined(JAXCONS_HAVE_X86_VARIANTS)
+XLA_FFI_Error* jaxcons_plain_tile_avx2(XLA_FFI_CallFrame* call_frame);
+XLA_FFI_Error* jaxcons_plain_tile_avx512(XLA_FFI_CallFrame* call_frame);
+#endif
+}
+
+namespace {
+
+using Handler = XLA_FFI_Error* (*)(XLA_FFI_CallFrame*);
+
+bool runs_avx512() {
+#if defined(JAXCONS_HAVE_X86_VARIANTS)
+  __builtin_cpu_init();
+  return __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") &&
+         __builtin_cpu_supports("avx512dq") && __builtin_cpu_supports("avx512vl");
+#else
+  return false;
+#endif
+}
+
+bool runs_avx2() {
+#if defined(JAXCONS_HAVE_X86_VARIANTS)
+  __builtin_cpu_init();
+  return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+#else
+  return false;
+#endif
+}
+
+Handler pick() {
+#if defined(JAXCONS_HAVE_X86_VARIANTS)
+  if (runs_avx512()) return jaxcons_plain_tile_avx512;
+  if (runs_avx2()) return jaxcons_plain_tile_avx2;
+#endif
+  return jaxcons_plain_tile_generic;
+}
+
+const char* name_of(Handler h) {
+#if defined(JAXCONS_HAVE_X86_VARIANTS)
+  if (h == jaxcons_plain_tile_avx512) return "avx512";
+  if (h == jaxcons_plain_tile_avx2) return "avx2";
+#endif
+  (void)h;
+  return "generic";
+}
+
+const Handler chosen = pick();
+
+}  // namespace
+
+extern "C" {
+__attribute__((visibility("default"))) XLA_FFI_Error* jaxcons_plain_tile(
+    XLA_FFI_CallFrame* call_frame) {
+  return chosen(call_frame);
+}
+
+// Whether this library has the variant `isa` and this CPU runs it.
+__attribute__((visibility("default"))) int jaxcons_native_runs(const char* isa) {
+  const char* names[3] = {"generic", "avx2", "avx512"};
+  int which = -1;
+  for (int i = 0; i < 3; ++i) {
+    const char* a = names[i];
+    const char* b = isa;
+    while (*a && *a == *b) ++a, ++b;
+    if (*a == 0 && *b == 0) which = i;
+  }
+#if defined(JAXCONS_HAVE_X86_VARIANTS)
+  return which == 0 || (which == 1 && runs_avx2()) || (which == 2 && runs_avx512());
+#else
+  return which == 0;
+#endif
+}
+
+// The instruction set the kernel runs with ("avx512", "avx2" or "generic").
+__attribute__((visibility("default"))) const char* jaxcons_native_isa() { return name_of(chosen); }
+}
+
+#ifndef JAXCONS_SOURCE_HASH
+#define JAXCONS_SOURCE_HASH "unknown"
+#endif
+
+// The hash of the sources this library was built from (jaxcons/_native/build.py).
+extern "C" __attribute__((visibility("default"))) const char* jaxcons_native_source_hash() {
+  return JAXCONS_SOURCE_HASH;
+}

@@ -1,0 +1,535 @@
+// The plain estimator's tile program as one XLA FFI kernel for the CPU.
+//
+// It computes what the engine's XLA program computes for one tile (see
+// jaxcons/_native/__init__.py for the contract): the consensus update of every path, the edge
+// draws of the next step from counter-based Threefry-2x32 words (the same words, so the same
+// edge states, bit for bit), and the per-step block statistics reduced by the same fixed
+// pairwise trees. What it saves is memory traffic: the values of a few paths stay in registers
+// through a whole step, where the XLA program streams every intermediate array of a tile
+// through memory once per fused loop.
+//
+// The arithmetic is the XLA program's, operation for operation: the update is
+// jaxcons._kernels.consensus_rows, the per-path values jaxcons._kernels.step_values and
+// jaxcons._estimators.plain.plain_obs / plain_columns, the trees jaxcons._engine.reduce. It is
+// compiled without fast-math and with -ffp-contract=off (no fused multiply-adds), so every
+// variant gives the same bits on every CPU; XLA contracts multiply-adds into FMAs where the CPU
+// has them, so the two programs agree to rounding.
+//
+// It is compiled once per instruction set (JAXCONS_ARCH, JAXCONS_VECTOR_BYTES: the register
+// width the lane vectors are written for); dispatch.cc picks one at run time.
+
+#include <cstdint>
+#include <cstring>
+#include <type_traits>
+#include <vector>
+
+#if defined(__x86_64__) || defined(__i386__)
+#include <immintrin.h>
+#endif
+
+#include "xla/ffi/api/ffi.h"
+
+namespace ffi = xla::ffi;
+
+#ifndef JAXCONS_ARCH
+#define JAXCONS_ARCH generic
+#endif
+#ifndef JAXCONS_VECTOR_BYTES
+#define JAXCONS_VECTOR_BYTES 16
+#endif
+#define JAXCONS_CAT2(a, b) a##_##b
+#define JAXCONS_CAT(a, b) JAXCONS_CAT2(a, b)
+#define JAXCONS_NS JAXCONS_CAT(jaxcons_plain, JAXCONS_ARCH)
+
+namespace JAXCONS_NS {
+
+constexpr int VB = JAXCONS_VECTOR_BYTES;  // bytes per register
+constexpr int BL = 512;  // paths per statistics block (jaxcons._estimators.base.BLOCK)
+constexpr int NCOL = 8;  // DEVICE_COLUMNS
+constexpr uint32_t PARITY = 0x1BD11BDAu;
+constexpr double COUNT_SCALE = 1048576.0;  // jaxcons._estimate.COUNT_SCALE
+
+// ------------------------------------------------------------------------------ lane vectors
+// GCC vector types of one register: the loops over nodes, edges and groups are scalar loops
+// around whole-vector operations, so the values of a few paths stay in registers through a step.
+template <typename T, int N>
+struct VecT {
+  typedef T type __attribute__((vector_size(N * sizeof(T))));
+};
+template <typename T, int N>
+using Vec = typename VecT<T, N>::type;
+
+constexpr int HD = VB / 8;  // float64 lanes per register
+using vD = Vec<double, HD>;
+
+template <typename V, typename T>
+static inline __attribute__((always_inline)) V load(const T* p) {
+  V v;
+  std::memcpy(&v, p, sizeof(V));
+  return v;
+}
+template <typename V, typename T>
+static inline __attribute__((always_inline)) void store(T* p, const V& v) {
+  std::memcpy(p, &v, sizeof(V));
+}
+template <typename V, typename T>
+static inline __attribute__((always_inline)) V splat(T a) {
+  return V{} + a;
+}
+
+// The state's lanes: one register of F; its float64 values as NH registers of HD lanes.
+template <typename F>
+struct Lanes {
+  static constexpr int W = VB / static_cast<int>(sizeof(F));
+  static constexpr int NH = W / HD;
+  using V = Vec<F, W>;
+  using U = Vec<uint32_t, W>;
+  using I = Vec<std::conditional_t<sizeof(F) == 8, int64_t, int32_t>, W>;  // masks of V
+};
+
+// Half `H` of a float32 state register in float64 (exact); a float64 register as it is.
+template <int H, typename F>
+static inline __attribute__((always_inline)) vD widen(const typename Lanes<F>::V& v) {
+  if constexpr (Lanes<F>::NH == 1) {
+    return v;
+  } else {
+#if defined(__AVX512F__) && defined(__AVX512DQ__) && JAXCONS_VECTOR_BYTES == 64
+    const __m512 r = reinterpret_cast<const __m512&>(v);
+    const __m256 h = H == 0 ? _mm512_castps512_ps256(r) : _mm512_extractf32x8_ps(r, 1);
+    const __m512d d = _mm512_cvtps_pd(h);
+#elif defined(__AVX__) && JAXCONS_VECTOR_BYTES == 32
+    const __m256 r = reinterpret_cast<const __m256&>(v);
+    const __m128 h = H == 0 ? _mm256_castps256_ps128(r) : _mm256_extractf128_ps(r, 1);
+    const __m256d d = _mm256_cvtps_pd(h);
+#elif defined(__SSE2__) && JAXCONS_VECTOR_BYTES == 16
+    const __m128 r = reinterpret_cast<const __m128&>(v);
+    const __m128d d = _mm_cvtps_pd(H == 0 ? r : _mm_movehl_ps(r, r));
+#else
+    vD d;
+    for (int i = 0; i < HD; ++i) d[i] = static_cast<double>(v[H * HD + i]);
+#endif
+    return reinterpret_cast<const vD&>(d);
+  }
+}
+
+// Threefry-2x32 (jaxcons._engine.rng.threefry2x32), elementwise over lane vectors or scalars.
+template <int R, typename U>
+static inline __attribute__((always_inline)) void threefry(uint32_t k0, uint32_t k1, U& x0,
+                                                           U& x1) {
+  constexpr int ROT[8] = {13, 15, 26, 6, 17, 29, 16, 24};
+  const uint32_t ks[3] = {k0, k1, k0 ^ k1 ^ PARITY};
+  x0 += k0;
+  x1 += k1;
+#pragma GCC unroll 20
+  for (int r = 0; r < R; ++r) {
+    x0 += x1;
+    const int s = ROT[r % 8];
+    x1 = (x1 << s) | (x1 >> (32 - s));
+    x1 ^= x0;
+    if (r % 4 == 3) {
+      const int j = (r + 1) / 4;
+      x0 += ks[j % 3];
+      x1 += ks[(j + 1) % 3] + static_cast<uint32_t>(j);
+    }
+  }
+}
+
+// ------------------------------------------------------------------------------ configuration
+template <typename F>
+struct Config {
+  int64_t n, e, words_per_step, group;
+  double eps;
+  // in-edges of every node in edge order (CSR): source offset in the state, mask word offset,
+  // bit, weight
+  std::vector<int64_t> in_ptr, in_src, in_word;
+  std::vector<uint32_t> in_bit;
+  std::vector<F> in_weight;
+};
+
+// ---------------------------------------------------------------------------- step of W paths
+// x <- (1 - s deg) x + s acc per node (consensus_rows: in-edges in edge order, deg and acc start
+// from their first term) for the W paths at `x` (node stride BL), and the observation of the new
+// state (step_values, plain_obs) into ox, oc, od. `m == nullptr`: no update (state 0).
+template <typename F>
+static inline __attribute__((always_inline)) void update_observe(
+    const Config<F>& c, const F* __restrict x, F* __restrict xn, const uint32_t* __restrict m,
+    F s, const double* __restrict valid, double* __restrict ox, double* __restrict oc,
+    double* __restrict od) {
+  using L = Lanes<F>;
+  using V = typename L::V;
+  constexpr int NH = L::NH;
+  const V zero = V{};
+  const V one = splat<V>(F(1));
+  const V vs = splat<V>(s);
+  const int64_t n = c.n;
+  // node i's new state (stored to xn unless m is null)
+  auto node = [&](int64_t i) __attribute__((always_inline)) {
+    const V xi = load<V>(x + i * BL);
+    if (m == nullptr) return xi;
+    const int64_t t0 = c.in_ptr[i], t1 = c.in_ptr[i + 1];
+    V out = xi;
+    if (t0 != t1) {
+      V deg, acc;
+      for (int64_t t = t0; t < t1; ++t) {
+        const V xj = load<V>(x + c.in_src[t]);
+        const typename L::U me = load<typename L::U>(m + c.in_word[t]);
+        const auto on = __builtin_convertvector((me >> c.in_bit[t]) & 1u, typename L::I);
+        const V be = on != 0 ? splat<V>(c.in_weight[t]) : zero;
+        if (t == t0) {
+          deg = be;
+          acc = be * xj;
+        } else {
+          deg = deg + be;
+          acc = acc + be * xj;
+        }
+      }
+      out = (one - vs * deg) * xi + vs * acc;
+    }
+    store(xn + i * BL, out);
+    return out;
+  };
+  const V first = node(0);
+  V hi = first, lo = first;
+  V fin = first - first;  // 0 while every entry is finite, NaN otherwise
+  vD tot0 = widen<0, F>(first), tot1{};
+  if constexpr (NH == 2) tot1 = widen<1, F>(first);
+  for (int64_t i = 1; i < n; ++i) {
+    const V out = node(i);
+    hi = out > hi ? out : hi;
+    lo = out < lo ? out : lo;
+    fin = fin + (out - out);
+    tot0 = tot0 + widen<0, F>(out);
+    if constexpr (NH == 2) tot1 = tot1 + widen<1, F>(out);
+  }
+  const F* st = m != nullptr ? xn : x;
+  // jnp.maximum/minimum order -0 below +0, so X = hi - lo is never -0: adding +0 turns the -0
+  // that a plain compare can leave (hi = -0, lo = +0) into +0 and changes nothing else. The rest
+  // is done in float64, where every float32 value is exact.
+  const V bigf = (hi - lo) + zero;
+  const bool pow2 = (n & (n - 1)) == 0;
+  const double inv = 1.0 / static_cast<double>(n), nd = static_cast<double>(n);
+  const vD vz{};
+#pragma GCC unroll 2
+  for (int h = 0; h < NH; ++h) {
+    // step_values: the mean is tot * (1/n) for a power of two n (exact), else tot / n
+    const vD tot = h == 0 ? tot0 : tot1;
+    const vD mean = pow2 ? tot * inv : tot / nd;
+    auto dev = [&](int64_t i) __attribute__((always_inline)) {
+      const V xi = load<V>(st + i * BL);
+      const vD r = (h == 0 ? widen<0, F>(xi) : widen<NH - 1, F>(xi)) - mean;
+      return r * r;
+    };
+    vD d2 = dev(0);
+    for (int64_t i = 1; i < n; ++i) d2 = d2 + dev(i);
+    const vD big = h == 0 ? widen<0, F>(bigf) : widen<NH - 1, F>(bigf);
+    const vD fh = h == 0 ? widen<0, F>(fin) : widen<NH - 1, F>(fin);
+    vD z = fh + (big - big);  // 0 where all is finite, else NaN
+    if constexpr (sizeof(F) == 8) z = z + (big * big - big * big) + (d2 - d2);
+    const vD u = z == 0.0 ? load<vD>(valid + h * HD) : vz;  // 1 where used, else 0
+    const vD below = big <= c.eps ? u : vz;
+    store(ox + h * HD, u != 0.0 ? big : vz);
+    store(oc + h * HD, u + below * COUNT_SCALE);  // 1 + COUNT_SCALE [X <= eps] where used
+    store(od + h * HD, u != 0.0 ? d2 : vz);
+  }
+}
+
+// The packed edge states of the next step for the W paths at `m` (-> `nm`; word stride BL),
+// from the step key (k0, k1). `table` is (words_per_step, rows, 2^G) uint32: per group and row
+// (the previous mode of the group for chains, else one row), the group's cumulative
+// thresholds and, in the last slot, the cap of its mode count (G > 1), or (threshold, always)
+// for one-edge groups (jaxcons._native.draw_table).
+template <typename F, int ROUNDS, int G, bool MARKOV>
+static inline __attribute__((always_inline)) void draw(const Config<F>& c,
+                                                       const uint32_t* __restrict index,
+                                                       const uint32_t* __restrict m,
+                                                       uint32_t* __restrict nm, uint32_t k0,
+                                                       uint32_t k1,
+                                                       const uint32_t* __restrict table) {
+  using U = typename Lanes<F>::U;
+  constexpr int SLOTS = 1 << G;
+  constexpr int ROWS = MARKOV ? SLOTS : 1;
+  const int64_t nw = c.words_per_step;
+  const int64_t nmw = (c.e + 31) / 32;
+  U acc[2] = {U{}, U{}};  // the words of the carry under construction (E <= 64)
+  const U idx = load<U>(index);
+  const U ones = splat<U>(1u);
+  for (int64_t p = 0; p < (nw + 1) / 2; ++p) {
+    U y[2] = {idx, splat<U>(static_cast<uint32_t>(p))};
+    threefry<ROUNDS>(k0, k1, y[0], y[1]);
+    for (int64_t g = 2 * p; g < 2 * p + 2 && g < nw; ++g) {
+      const U wv = y[g - 2 * p];
+      const int64_t e0 = g * G;
+      const int64_t word = e0 / 32;
+      const uint32_t sh = static_cast<uint32_t>(e0 % 32);
+      const uint32_t* __restrict tab = table + g * ROWS * SLOTS;
+      U bits;
+      if constexpr (G == 1) {
+        if constexpr (MARKOV) {
+          const U on = (load<U>(m + word * BL) >> sh) & 1u;
+          const U t = on != 0 ? splat<U>(tab[2]) : splat<U>(tab[0]);
+          const U a = on != 0 ? splat<U>(tab[3]) : splat<U>(tab[1]);
+          bits = (wv < t ? ones : U{}) | a;
+        } else {
+          bits = (wv < tab[0] ? ones : U{}) | tab[1];
+        }
+      } else if constexpr (MARKOV) {
+        static_assert(G == 2, "two-state chains are drawn in pairs at most");
+        const U r = (load<U>(m + word * BL) >> sh) & 3u;
+        const auto b0 = (r & 1u) != 0;
+        const auto b1 = (r & 2u) != 0;
+        U cnt{};
+        // the row of the previous pair mode r by a tree of selects on its bits (bit 0 first)
+#pragma GCC unroll 4
+        for (int j = 0; j < SLOTS; ++j) {
+          const U lo = b0 ? splat<U>(tab[1 * SLOTS + j]) : splat<U>(tab[0 * SLOTS + j]);
+          const U hi = b0 ? splat<U>(tab[3 * SLOTS + j]) : splat<U>(tab[2 * SLOTS + j]);
+          const U t = b1 ? hi : lo;
+          if (j < SLOTS - 1) {
+            cnt += wv >= t ? ones : U{};
+          } else {
+            cnt = cnt < t ? cnt : t;  // the last slot is the cap
+          }
+        }
+        bits = cnt;
+      } else {
+        U cnt{};
+#pragma GCC unroll 16
+        for (int j = 0; j < SLOTS - 1; ++j) cnt += wv >= tab[j] ? ones : U{};
+        const uint32_t cap = tab[SLOTS - 1];
+        bits = cnt < cap ? cnt : splat<U>(cap);
+      }
+      acc[word] |= bits << sh;
+    }
+  }
+  for (int64_t j = 0; j < nmw; ++j) store(nm + j * BL, acc[j]);
+}
+
+// ---------------------------------------------------------------------------- block reduction
+// One column of a block (BL paths) by the fixed halving tree of jaxcons._engine.reduce: level
+// h pairs path i with path i + h (first half op second half), h = BL/2, ..., 1. With NV = BL/HD
+// registers, the levels h >= HD pair register j with register j + h/HD lane by lane, so the
+// register holding the tree over paths {l + HD * j} is, with the bits of j taken from the lowest
+// (the last level) to the highest (the first), T(p, b) = op(T(p, b + 1), T(p + 2^b, b + 1)).
+constexpr int NV = BL / HD;
+constexpr int LOG_NV = __builtin_ctz(NV);
+
+struct Add {
+  static inline __attribute__((always_inline)) vD op(vD a, vD b) { return a + b; }
+  static inline __attribute__((always_inline)) double op(double a, double b) { return a + b; }
+};
+struct Max {  // the select of jaxcons._engine.reduce._max (a max column holds no NaN)
+  static inline __attribute__((always_inline)) vD op(vD a, vD b) { return a >= b ? a : b; }
+  static inline __attribute__((always_inline)) double op(double a, double b) {
+    return a >= b ? a : b;
+  }
+};
+
+// Leaf values of the columns, from the observation registers (plain_columns).
+struct ColX {
+  static inline vD f(vD x) { return x; }
+};
+struct ColX2 {
+  static inline vD f(vD x) { return x * x; }
+};
+struct ColX4 {
+  static inline vD f(vD x) {
+    const vD x2 = x * x;
+    return x2 * x2;
+  }
+};
+
+template <typename Op, typename Leaf, int B>
+static inline __attribute__((always_inline)) vD tree(const double* __restrict v, int p) {
+  if constexpr (B == LOG_NV) {
+    return Leaf::f(load<vD>(v + p * HD));
+  } else {
+    return Op::op(tree<Op, Leaf, B + 1>(v, p), tree<Op, Leaf, B + 1>(v, p + (1 << B)));
+  }
+}
+
+template <typename Op, typename Leaf>
+static inline double column(const double* __restrict v) {
+  const vD r = tree<Op, Leaf, 0>(v, 0);
+  double u[HD];
+  store(u, r);
+  for (int h = HD / 2; h >= 1; h /= 2)
+    for (int i = 0; i < h; ++i) u[i] = Op::op(u[i], u[i + h]);
+  return u[0];
+}
+
+// The block's statistics in DEVICE_COLUMNS order, `stride` apart in `out`.
+static void reduce(const double* __restrict ox, const double* __restrict oc,
+                   const double* __restrict od, double* out, int64_t stride) {
+  out[0 * stride] = column<Add, ColX>(oc);
+  out[1 * stride] = column<Add, ColX>(ox);
+  out[2 * stride] = column<Add, ColX2>(ox);
+  out[3 * stride] = column<Add, ColX4>(ox);
+  out[4 * stride] = column<Add, ColX>(od);
+  out[5 * stride] = column<Add, ColX2>(od);
+  out[6 * stride] = column<Max, ColX2>(ox);
+  out[7 * stride] = column<Max, ColX>(od);
+}
+
+// ------------------------------------------------------------------------------------ a tile
+template <typename F, int ROUNDS, int G, bool MARKOV>
+static void run_tile(const Config<F>& c, const uint32_t* key, const uint32_t* index,
+                     const bool* valid, const F* x0, const uint32_t* m0, const F* steps,
+                     int64_t K, const uint32_t* table, int64_t T, double* out) {
+  constexpr int W = Lanes<F>::W;
+  const int64_t nb = T / BL;
+  const int64_t nmw = (c.e + 31) / 32;
+  const int64_t stride = (K + 1) * nb;  // between columns of out (C, K + 1, nb)
+  std::vector<F> x(c.n * BL), xn(c.n * BL);
+  std::vector<uint32_t> masks(nmw * BL + 1), nmasks(nmw * BL + 1), idx(BL);
+  std::vector<double> vld(BL), ox(BL), oc(BL), od(BL);
+  for (int64_t b = 0; b < nb; ++b) {
+    const int64_t off = b * BL;
+    for (int l = 0; l < BL; ++l) {
+      idx[l] = index[off + l];
+      vld[l] = valid[off + l] ? 1.0 : 0.0;
+    }
+    for (int64_t i = 0; i < c.n; ++i) std::memcpy(&x[i * BL], x0 + i * T + off, sizeof(F) * BL);
+    for (int64_t j = 0; j < nmw; ++j)
+      std::memcpy(&masks[j * BL], m0 + j * T + off, sizeof(uint32_t) * BL);
+    for (int l = 0; l < BL; l += W)
+      update_observe<F>(c, x.data() + l, nullptr, nullptr, F(0), vld.data() + l, ox.data() + l,
+                        oc.data() + l, od.data() + l);
+    reduce(ox.data(), oc.data(), od.data(), out + b, stride);
+    for (int64_t k = 0; k < K; ++k) {
+      // step k -> k + 1, the observation of state k + 1 and the edge states of step k + 1
+      const bool more = k + 1 < K;
+      uint32_t k0 = static_cast<uint32_t>(k + 1), k1 = 0;  // the step key K_{k+1}
+      threefry<ROUNDS>(key[0], key[1], k0, k1);
+      const F s = steps[k];
+      for (int l = 0; l < BL; l += W) {
+        update_observe<F>(c, x.data() + l, xn.data() + l, masks.data() + l, s, vld.data() + l,
+                          ox.data() + l, oc.data() + l, od.data() + l);
+        if (more)
+          draw<F, ROUNDS, G, MARKOV>(c, idx.data() + l, masks.data() + l, nmasks.data() + l, k0,
+                                     k1, table);
+      }
+      reduce(ox.data(), oc.data(), od.data(), out + (k + 1) * nb + b, stride);
+      x.swap(xn);
+      masks.swap(nmasks);
+    }
+  }
+}
+
+template <typename F, int ROUNDS>
+static bool dispatch_model(const Config<F>& c, bool markov, const uint32_t* key,
+                           const uint32_t* index, const bool* valid, const F* x0,
+                           const uint32_t* m0, const F* steps, int64_t K,
+                           const uint32_t* table, int64_t T, double* out) {
+#define JAXCONS_RUN(G, M) \
+  run_tile<F, ROUNDS, G, M>(c, key, index, valid, x0, m0, steps, K, table, T, out)
+  if (!markov && c.group == 1) JAXCONS_RUN(1, false);
+  else if (!markov && c.group == 2) JAXCONS_RUN(2, false);
+  else if (!markov && c.group == 4) JAXCONS_RUN(4, false);
+  else if (markov && c.group == 1) JAXCONS_RUN(1, true);
+  else if (markov && c.group == 2) JAXCONS_RUN(2, true);
+  else return false;
+#undef JAXCONS_RUN
+  return true;
+}
+
+template <typename F>
+static ffi::Error run_typed(ffi::Buffer<ffi::U32>& key, ffi::Buffer<ffi::U32>& index,
+                            ffi::Buffer<ffi::PRED>& valid, ffi::AnyBuffer& x0,
+                            ffi::Buffer<ffi::U32>& m0, ffi::AnyBuffer& steps,
+                            ffi::AnyBuffer& weight, ffi::Buffer<ffi::U32>& table, double* out,
+                            ffi::Span<const int64_t> src, ffi::Span<const int64_t> dst,
+                            int64_t n, int64_t group, bool markov, int64_t rounds, double eps) {
+  Config<F> c;
+  c.n = n;
+  c.e = static_cast<int64_t>(src.size());
+  c.group = group;
+  c.words_per_step = (c.e + group - 1) / group;
+  c.eps = eps;
+  const F* w = static_cast<const F*>(weight.untyped_data());
+  c.in_ptr.assign(n + 1, 0);
+  for (int64_t e = 0; e < c.e; ++e) c.in_ptr[dst[e] + 1] += 1;
+  for (int64_t i = 0; i < n; ++i) c.in_ptr[i + 1] += c.in_ptr[i];
+  c.in_src.assign(c.e, 0);
+  c.in_word.assign(c.e, 0);
+  c.in_bit.assign(c.e, 0);
+  c.in_weight.assign(c.e, F(0));
+  std::vector<int64_t> fill(c.in_ptr.begin(), c.in_ptr.end() - 1);
+  for (int64_t e = 0; e < c.e; ++e) {
+    const int64_t t = fill[dst[e]]++;
+    c.in_src[t] = src[e] * BL;
+    c.in_word[t] = (e / 32) * BL;
+    c.in_bit[t] = static_cast<uint32_t>(e % 32);
+    c.in_weight[t] = w[e];
+  }
+  const int64_t T = static_cast<int64_t>(index.element_count());
+  const int64_t K = static_cast<int64_t>(steps.element_count());
+  const auto* s = static_cast<const F*>(steps.untyped_data());
+  const auto* x = static_cast<const F*>(x0.untyped_data());
+  bool ok;
+  if (rounds == 20) {
+    ok = dispatch_model<F, 20>(c, markov, key.typed_data(), index.typed_data(),
+                               valid.typed_data(), x, m0.typed_data(), s, K,
+                               table.typed_data(), T, out);
+  } else {
+    ok = dispatch_model<F, 13>(c, markov, key.typed_data(), index.typed_data(),
+                               valid.typed_data(), x, m0.typed_data(), s, K,
+                               table.typed_data(), T, out);
+  }
+  if (!ok) return ffi::Error::InvalidArgument("jaxcons_plain_tile: unsupported draw group");
+  return ffi::Error::Success();
+}
+
+ffi::Error plain_tile(ffi::Buffer<ffi::U32> key, ffi::Buffer<ffi::U32> index,
+                      ffi::Buffer<ffi::PRED> valid, ffi::AnyBuffer x0, ffi::Buffer<ffi::U32> m0,
+                      ffi::AnyBuffer steps, ffi::AnyBuffer weight, ffi::Buffer<ffi::U32> table,
+                      ffi::ResultBuffer<ffi::F64> out, ffi::Span<const int64_t> src,
+                      ffi::Span<const int64_t> dst, int64_t n, int64_t group, bool markov,
+                      int64_t rounds, double eps) {
+  const int64_t e = static_cast<int64_t>(src.size());
+  if (static_cast<int64_t>(dst.size()) != e || e > 64 || n < 1)
+    return ffi::Error::InvalidArgument("jaxcons_plain_tile: needs 1 <= n and at most 64 edges");
+  for (int64_t k = 0; k < e; ++k)
+    if (src[k] < 0 || src[k] >= n || dst[k] < 0 || dst[k] >= n)
+      return ffi::Error::InvalidArgument("jaxcons_plain_tile: edge endpoint out of range");
+  if (rounds != 13 && rounds != 20)
+    return ffi::Error::InvalidArgument("jaxcons_plain_tile: rounds must be 13 or 20");
+  const int64_t T = static_cast<int64_t>(index.element_count());
+  if (T % BL != 0 || T == 0)
+    return ffi::Error::InvalidArgument("jaxcons_plain_tile: tile not a multiple of 512");
+  if (x0.element_count() != static_cast<size_t>(n * T) ||
+      weight.element_count() != static_cast<size_t>(e) ||
+      weight.element_type() != x0.element_type() || steps.element_type() != x0.element_type())
+    return ffi::Error::InvalidArgument("jaxcons_plain_tile: inconsistent operand shapes");
+  if (x0.element_type() == ffi::F64)
+    return run_typed<double>(key, index, valid, x0, m0, steps, weight, table,
+                             out->typed_data(), src, dst, n, group, markov, rounds, eps);
+  if (x0.element_type() == ffi::F32)
+    return run_typed<float>(key, index, valid, x0, m0, steps, weight, table,
+                            out->typed_data(), src, dst, n, group, markov, rounds, eps);
+  return ffi::Error::InvalidArgument("jaxcons_plain_tile: the state must be float32 or float64");
+}
+
+}  // namespace JAXCONS_NS
+
+// Exported (the library is built with hidden visibility): the tests call every variant.
+#pragma GCC visibility push(default)
+XLA_FFI_DEFINE_HANDLER_SYMBOL(JAXCONS_CAT(jaxcons_plain_tile, JAXCONS_ARCH),
+                              JAXCONS_NS::plain_tile,
+                              ffi::Ffi::Bind()
+                                  .Arg<ffi::Buffer<ffi::U32>>()   // key (2,)
+                                  .Arg<ffi::Buffer<ffi::U32>>()   // index (T,)
+                                  .Arg<ffi::Buffer<ffi::PRED>>()  // valid (T,)
+                                  .Arg<ffi::AnyBuffer>()          // x(0) (N, T)
+                                  .Arg<ffi::Buffer<ffi::U32>>()   // edge states b(0) (W, T)
+                                  .Arg<ffi::AnyBuffer>()          // step sizes (K,)
+                                  .Arg<ffi::AnyBuffer>()          // edge weights (E,)
+                                  .Arg<ffi::Buffer<ffi::U32>>()   // draw table
+                                  .Ret<ffi::Buffer<ffi::F64>>()   // blocks (8, K + 1, T / 512)
+                                  .Attr<ffi::Span<const int64_t>>("src")
+                                  .Attr<ffi::Span<const int64_t>>("dst")
+                                  .Attr<int64_t>("n")
+                                  .Attr<int64_t>("group")
+                                  .Attr<bool>("markov")
+                                  .Attr<int64_t>("rounds")
+                                  .Attr<double>("eps"));
+#pragma GCC visibility pop

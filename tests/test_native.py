@@ -1,0 +1,280 @@
+"""The native CPU kernel of the plain estimator (`jaxcons._native`).
+
+Checked against the XLA program on the same paths (to rounding, the XLA CPU backend fusing
+multiply-adds), against the exact second moments, for bitwise agreement of its compiled
+instruction-set variants, for the engine's invariances (chunks, devices), and for how
+`simulate(kernel=...)` chooses and refuses it.
+"""
+
+from __future__ import annotations
+
+import os
+import shutil
+import subprocess
+import sys
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxcons as jc
+from jaxcons import _native
+from jaxcons._engine.core import tile_run
+from jaxcons._engine.rng import Threefry
+from jaxcons._errors import InputError
+from jaxcons._estimators.base import TileContext
+from jaxcons._estimators.plain import PlainEstimator
+
+HAVE_COMPILER = any(shutil.which(c) for c in ("c++", "g++", "clang++"))
+needs_native = pytest.mark.skipif(
+    not _native.available(), reason=f"native kernel: {_native.status()}"
+)
+
+
+def test_the_kernel_is_built_where_a_compiler_is():
+    """A package installed on a machine with a C++ compiler carries the kernel (the build hook
+    compiles it); the library refuses a build from other sources."""
+    if not HAVE_COMPILER or os.environ.get("JAXCONS_NATIVE", "").strip() == "0":
+        pytest.skip("no C++ compiler, or the kernel is disabled")
+    assert _native.available(), _native.status()
+    assert _native.status().startswith("native (")
+    assert "generic" in _native.runnable_isas()
+
+
+def _blocks(model, *, kernel, k=20, t=1024, dtype=jnp.float32, x_init="fixed", x0=None,
+            rounds=20, n_paths=None, steps=None, eps=1e-6, start=0, isa=None):  # fmt: skip
+    """One tile's block statistics `(8, k + 1, t // 512)` by the XLA scan or the native kernel."""
+    n = model.graph.n
+    x0 = np.linspace(-1.0, 2.0, n) if x0 is None else np.asarray(x0, float)
+    s = np.full(k, 0.9) * (1 + 0.1 * np.sin(np.arange(k))) if steps is None else steps
+    est = PlainEstimator(
+        model=model, x0=jnp.asarray(x0, dtype), step_sizes=jnp.asarray(s, dtype), x_init=x_init,
+        dtype=dtype, eps=eps, kernel=kernel,
+    )  # fmt: skip
+    key = jnp.asarray([7, 42], jnp.uint32)
+    n_paths = t - 100 if n_paths is None else n_paths
+
+    def run(first):
+        idx = first + jnp.arange(t, dtype=jnp.uint32)
+        ctx = TileContext(key, idx, idx < n_paths, Threefry(rounds))
+        if isa is not None:
+            return _native.plain_blocks(est, ctx, isa=isa)
+        return tile_run(est, ctx)
+
+    return np.asarray(jax.jit(run)(jnp.uint32(start)))
+
+
+def _counts(b):
+    below = np.floor(b[0] / 2.0**20)
+    return b[0] - below * 2.0**20, below
+
+
+P4 = jc.paper4()
+CASES = {
+    "iid pairs": (jc.IIDModel(P4, 0.5), {}),
+    "iid one edge per word": (jc.IIDModel(P4, 0.5, draw_group=1), {}),
+    "iid four edges per word": (jc.IIDModel(P4, 0.5, draw_group=4), {}),
+    "iid per-edge q with sure edges": (jc.IIDModel(P4, [0.3, 1.0, 0.45, 1.0], draw_group=4), {}),
+    "iid per-edge q, pairs": (jc.IIDModel(P4, [0.3, 1.0, 0.45, 0.7], draw_group=2), {}),
+    "iid per-edge q, one per word": (jc.IIDModel(P4, [0.3, 1.0, 0.45, 0.7], draw_group=1), {}),
+    "markov pairs": (jc.MarkovModel(P4, 0.6, 0.9), {}),
+    "markov one per word": (jc.MarkovModel(P4, 0.6, 0.9, draw_group=1), {}),
+    "markov per edge, started on": (
+        jc.MarkovModel(P4, [0.2, 0.5, 0.7, 0.9], [0.1, 0.3, 0.6, 0.95], init="on"),
+        {},
+    ),
+    "markov started off": (jc.MarkovModel(P4, 0.3, 0.4, init="off"), {}),
+    "float64 iid": (jc.IIDModel(P4, 0.5), {"dtype": jnp.float64}),
+    "float64 markov, normal x0": (
+        jc.MarkovModel(P4, 0.6, 0.9),
+        {"dtype": jnp.float64, "x_init": "normal"},
+    ),
+    "uniform x0": (jc.IIDModel(P4, 0.5), {"x_init": "uniform"}),
+    "threefry 13 rounds": (jc.IIDModel(P4, 0.5), {"rounds": 13}),
+    "odd n and E, pairs": (jc.IIDModel(jc.cycle(5), 0.6, draw_group=2), {}),
+    "odd E, four per word": (jc.IIDModel(jc.cycle(5), 0.6, draw_group=4), {}),
+    "odd E, markov pairs": (jc.MarkovModel(jc.cycle(5), 0.3, 0.6, draw_group=2), {}),
+    "cycle 32": (jc.IIDModel(jc.cycle(32), 0.6), {}),
+    "two carry words, four per word": (jc.IIDModel(jc.cycle(40), 0.6, draw_group=4), {}),
+    "two carry words, markov": (jc.MarkovModel(jc.cycle(36), 0.3, 0.6, draw_group=1), {"k": 4}),
+    "64 edges, markov pairs": (jc.MarkovModel(jc.cycle(64), 0.3, 0.6), {"k": 4}),
+    "complete graph, weights": (jc.IIDModel(jc.complete(5), 0.4), {"steps": np.full(20, 0.15)}),
+    "eps catching paths": (jc.IIDModel(P4, 0.5), {"eps": 0.5}),
+    "one real path": (jc.IIDModel(P4, 0.5), {"n_paths": 1}),
+    "far path indices": (jc.IIDModel(P4, 0.5), {"start": 3_000_000_000}),
+}
+
+
+@needs_native
+@pytest.mark.parametrize("name", list(CASES))
+def test_native_tile_matches_the_xla_program(name):
+    """Same paths, same statistics: integer counts equal (a path right at `eps` may flip), sums
+    and maxima to float32 rounding (float64 states: to float64 rounding)."""
+    model, kw = CASES[name]
+    a = _blocks(model, kernel="xla", **kw)
+    b = _blocks(model, kernel="native", **kw)
+    assert a.shape == b.shape == (8, kw.get("k", 20) + 1, 2)
+    fa, ba = _counts(a)
+    fb, bb = _counts(b)
+    np.testing.assert_array_equal(fa, fb)  # finite paths: no state is near overflow here
+    assert np.abs(ba - bb).max() <= 1
+    # X = max - min cancels near consensus: its rounding is relative to the state's scale,
+    # so each column is compared to rounding of its largest value over the steps
+    tol = 1e-11 if kw.get("dtype") == jnp.float64 else 2e-5
+    for c in range(1, 8):
+        np.testing.assert_allclose(b[c], a[c], rtol=tol, atol=tol * np.abs(a[c]).max())
+
+
+@needs_native
+def test_native_tile_on_non_finite_states():
+    """Overflowing and NaN states leave the counts and sums exactly where the XLA program leaves
+    them: a path stops counting at the step its state stops being finite."""
+    m = jc.IIDModel(P4, 0.9)
+    for kw in (
+        {"steps": np.full(60, 7.0), "k": 60},
+        {"steps": np.full(300, 30.0), "k": 300, "dtype": jnp.float64},
+        {"x0": [np.nan, 1.0, 2.0, 0.0]},
+        {"x0": [np.inf, 1.0, 2.0, 0.0]},
+    ):
+        a = _blocks(m, kernel="xla", **kw)
+        b = _blocks(m, kernel="native", **kw)
+        fa, _ = _counts(a)
+        fb, _ = _counts(b)
+        assert np.abs(fa - fb).max() <= 2  # rounding may move an overflow by a step
+        assert fa[0].sum() == fb[0].sum()
+        both = (fa == fb).all(axis=-1)
+        np.testing.assert_allclose(b[1:, both], a[1:, both], rtol=1e-4)
+
+
+@needs_native
+def test_native_tile_signed_zeros():
+    """X = max - min is +0 for states of zeros of either sign, as `jnp.maximum` orders them."""
+    b = _blocks(jc.IIDModel(P4, 0.5), kernel="native", x0=[0.0, -0.0, 0.0, -0.0])
+    assert not np.signbit(b[1]).any() and (b[1] == 0).all()
+    np.testing.assert_array_equal(b, _blocks(jc.IIDModel(P4, 0.5), kernel="xla",
+                                             x0=[0.0, -0.0, 0.0, -0.0]))  # fmt: skip
+
+
+VARIANT_CASES = [
+    "iid pairs",
+    "markov pairs",
+    "float64 markov, normal x0",
+    "odd E, markov pairs",
+    "two carry words, four per word",
+]
+
+
+@needs_native
+@pytest.mark.parametrize("name", VARIANT_CASES)
+def test_instruction_set_variants_agree_bit_for_bit(name):
+    """Every compiled variant (baseline x86-64, AVX2, AVX-512) gives the same bits: no
+    contraction, no fast-math, the same operation order."""
+    model, kw = CASES[name]
+    isas = _native.runnable_isas()
+    outs = [_blocks(model, kernel="native", isa=i, **kw) for i in isas]
+    for i, o in zip(isas[1:], outs[1:], strict=True):
+        assert np.array_equal(o, outs[0], equal_nan=True), i
+
+
+@needs_native
+@pytest.mark.parametrize(
+    "model",
+    [jc.IIDModel(P4, 0.5), jc.MarkovModel(P4, 0.6, 0.9), jc.IIDModel(jc.cycle(6), 0.7)],
+    ids=["iid", "markov", "cycle6"],
+)
+def test_native_simulation_against_exact_moments(model):
+    """`E||d(k)||^2` of the native kernel within 4.5 standard errors of the exact recursion at
+    every step, and `E X(0)^2` exact."""
+    x0 = 0.5 * np.arange(model.graph.n)  # exact in float32
+    r = jc.simulate(model, 0.8, x0, paths=40_000, steps=25, seed=5, progress=False,
+                    kernel="native", estimator="plain", exact="off")  # fmt: skip
+    assert r.metadata["kernel"].startswith("native (")
+    ex = jc.exact_second_moments(model, 0.8, x0, 25, return_matrices=False).d2
+    z = (r.mean_d2 - ex) / np.where(r.se_d2 > 0, r.se_d2, np.inf)
+    assert np.abs(z).max() < 4.5, np.abs(z).max()
+    assert r.mean_X2[0] == pytest.approx((x0.max() - x0.min()) ** 2, rel=1e-12)
+
+
+@needs_native
+def test_native_and_xla_simulations_agree_to_rounding():
+    m = jc.MarkovModel(P4, 0.6, 0.9)
+    kw = dict(paths=5000, steps=30, seed=11, progress=False, estimator="plain", exact="off")
+    rn = jc.simulate(m, 0.9, [5.0, 2, 1, 1], kernel="native", **kw)
+    rx = jc.simulate(m, 0.9, [5.0, 2, 1, 1], kernel="xla", **kw)
+    assert rx.metadata["kernel"] == "xla"
+    np.testing.assert_allclose(rn.mean_X2, rx.mean_X2, rtol=1e-5)
+    np.testing.assert_allclose(rn.mean_d2, rx.mean_d2, rtol=1e-5)
+    np.testing.assert_allclose(rn.se_X2, rx.se_X2, rtol=1e-4)
+
+
+@needs_native
+def test_native_runs_are_invariant_to_chunks_and_devices():
+    """Bitwise: the blocks are the unit, wherever and in whatever batches they run."""
+    m = jc.IIDModel(jc.cycle(7), 0.6)
+    kw = dict(paths=5000, steps=15, seed=3, progress=False, estimator="plain", kernel="native")
+    a = jc.simulate(m, 0.7, np.arange(7.0), **kw)
+    b = jc.simulate(m, 0.7, np.arange(7.0), chunk_size=1536, **kw)
+    c = jc.simulate(m, 0.7, np.arange(7.0), devices=jax.devices()[:1], chunk_size=700, **kw)
+    for other in (b, c):
+        for f in ("mean_X", "mean_X2", "se_X2", "mean_d2", "se_d2", "frac_below_eps"):
+            np.testing.assert_array_equal(getattr(a, f), getattr(other, f), err_msg=f)
+
+
+def test_kernel_argument_is_checked():
+    m = jc.IIDModel(P4, 0.5)
+    with pytest.raises(InputError, match="kernel must be one of auto, native, xla"):
+        jc.simulate(m, 1.0, [1.0, 0, 0, 0], paths=10, steps=2, kernel="fast", progress=False)
+    with pytest.raises(InputError, match="kernel='native' cannot run: .*xoshiro128"):
+        jc.simulate(m, 1.0, [1.0, 0, 0, 0], paths=10, steps=2, kernel="native",
+                    rng="xoshiro128++", progress=False)  # fmt: skip
+    sys.path.insert(0, os.path.dirname(__file__))
+    from node_failure_model import NodeFailureModel
+
+    nf = NodeFailureModel(P4, 0.8)
+    assert "NodeFailureModel" in _native.unsupported_reason(nf, jnp.float32, Threefry(20))
+    r = jc.simulate(nf, 1.0, [1.0, 0, 0, 0], paths=600, steps=3, progress=False)
+    assert r.metadata["kernel"] == "xla"  # auto falls back
+
+
+@needs_native
+def test_auto_takes_the_native_kernel_and_checkpoints_keep_to_one(tmp_path):
+    m = jc.IIDModel(P4, 0.5)
+    ck = tmp_path / "run.ckpt"
+    kw = dict(paths=3000, steps=5, seed=1, progress=False, estimator="plain", checkpoint=ck)
+    r = jc.simulate(m, 1.0, [5.0, 2, 1, 1], **kw)
+    assert r.metadata["kernel"].startswith("native (")
+    with pytest.raises(jc.CheckpointError):
+        jc.simulate(m, 1.0, [5.0, 2, 1, 1], kernel="xla", **kw)
+
+
+def test_disabled_by_environment():
+    code = (
+        "import jaxcons as jc, jaxcons._native as n;"
+        "r = jc.simulate(jc.IIDModel(jc.paper4(), 0.5), 1.0, [1.0, 0, 0, 0], paths=600, "
+        "steps=2, progress=False); print(n.available(), r.metadata['kernel'])"
+    )
+    env = dict(os.environ, JAXCONS_NATIVE="0")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         timeout=300)  # fmt: skip
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert out.stdout.split() == ["False", "xla"]
+
+
+def test_draw_table_layout():
+    """One-edge groups hold (threshold, always); larger groups their cumulative thresholds, padded
+    with 2^32 - 1, then the cap; chains one row per previous group mode."""
+    with jax.enable_x64(True):
+        t1 = np.asarray(_native.draw_table(jc.IIDModel(P4, [0.25, 1.0, 0.5, 0.5], draw_group=1)))
+        t2 = np.asarray(_native.draw_table(jc.IIDModel(jc.cycle(3), 0.5, draw_group=2)))
+        tm = np.asarray(_native.draw_table(jc.MarkovModel(P4, 0.5, 0.25, draw_group=2)))
+    assert t1.shape == (4, 1, 2)
+    np.testing.assert_array_equal(t1[:, 0], [[2**30, 0], [0, 1], [2**31, 0], [2**31, 0]])
+    assert t2.shape == (2, 1, 4)
+    np.testing.assert_array_equal(t2[0, 0], [2**30, 2**31, 3 * 2**30, 3])
+    np.testing.assert_array_equal(t2[1, 0], [2**31, 2**32 - 1, 2**32 - 1, 1])
+    assert tm.shape == (2, 4, 4)
+    # previous pair mode 0 (both off): each edge on with q = 0.25
+    np.testing.assert_array_equal(tm[0, 0], [9 * 2**28, 12 * 2**28, 15 * 2**28, 3])
+    # previous mode 3 (both on): each on with 1 - p = 0.5
+    np.testing.assert_array_equal(tm[0, 3], [2**30, 2**31, 3 * 2**30, 3])

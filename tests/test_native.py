@@ -43,14 +43,15 @@ def test_the_kernel_is_built_where_a_compiler_is():
 
 
 def _blocks(model, *, kernel, k=20, t=1024, dtype=jnp.float32, x_init="fixed", x0=None,
-            rounds=20, n_paths=None, steps=None, eps=1e-6, start=0, isa=None):  # fmt: skip
+            rounds=20, n_paths=None, steps=None, eps=1e-6, start=0, isa=None,
+            tables=None):  # fmt: skip
     """One tile's block statistics `(8, k + 1, t // 512)` by the XLA scan or the native kernel."""
     n = model.graph.n
     x0 = np.linspace(-1.0, 2.0, n) if x0 is None else np.asarray(x0, float)
     s = np.full(k, 0.9) * (1 + 0.1 * np.sin(np.arange(k))) if steps is None else steps
     est = PlainEstimator(
         model=model, x0=jnp.asarray(x0, dtype), step_sizes=jnp.asarray(s, dtype), x_init=x_init,
-        dtype=dtype, eps=eps, kernel=kernel,
+        dtype=dtype, eps=eps, kernel=kernel, tables=tables,
     )  # fmt: skip
     key = jnp.asarray([7, 42], jnp.uint32)
     n_paths = t - 100 if n_paths is None else n_paths
@@ -263,13 +264,16 @@ def test_disabled_by_environment():
 
 def test_draw_table_layout():
     """One-edge groups hold (threshold, always); larger groups their cumulative thresholds, padded
-    with 2^32 - 1, then the cap; chains one row per previous group mode."""
+    with 2^32 - 1, then the cap; chains one row per previous group mode, and their initial law
+    in one row."""
     with jax.enable_x64(True):
-        t1 = np.asarray(_native.draw_table(jc.IIDModel(P4, [0.25, 1.0, 0.5, 0.5], draw_group=1)))
-        t2 = np.asarray(_native.draw_table(jc.IIDModel(jc.cycle(3), 0.5, draw_group=2)))
-        tm = np.asarray(_native.draw_table(jc.MarkovModel(P4, 0.5, 0.25, draw_group=2)))
+        t1, n1 = _native.draw_tables(jc.IIDModel(P4, [0.25, 1.0, 0.5, 0.5], draw_group=1))
+        t2, _ = _native.draw_tables(jc.IIDModel(jc.cycle(3), 0.5, draw_group=2))
+        t0, tm = _native.draw_tables(jc.MarkovModel(P4, 0.5, 0.25, draw_group=2, init="off"))
+    t1, n1, t2, t0, tm = map(np.asarray, (t1, n1, t2, t0, tm))
     assert t1.shape == (4, 1, 2)
     np.testing.assert_array_equal(t1[:, 0], [[2**30, 0], [0, 1], [2**31, 0], [2**31, 0]])
+    np.testing.assert_array_equal(n1, t1)  # i.i.d.: the same law at every step
     assert t2.shape == (2, 1, 4)
     np.testing.assert_array_equal(t2[0, 0], [2**30, 2**31, 3 * 2**30, 3])
     np.testing.assert_array_equal(t2[1, 0], [2**31, 2**32 - 1, 2**32 - 1, 1])
@@ -278,3 +282,44 @@ def test_draw_table_layout():
     np.testing.assert_array_equal(tm[0, 0], [9 * 2**28, 12 * 2**28, 15 * 2**28, 3])
     # previous mode 3 (both on): each on with 1 - p = 0.5
     np.testing.assert_array_equal(tm[0, 3], [2**30, 2**31, 3 * 2**30, 3])
+    # started off: mode 0 surely, so every threshold is at the top and the cap is mode 0
+    assert t0.shape == (2, 1, 4)
+    np.testing.assert_array_equal(t0[0, 0], [2**32 - 1, 2**32 - 1, 2**32 - 1, 0])
+
+
+@needs_native
+def test_host_tables_give_the_traced_tables_results():
+    """`simulate` hands the kernel tables computed once on the host; computed inside the
+    program instead, the blocks are the same bits."""
+    for model in (jc.MarkovModel(P4, 0.6, 0.9), jc.IIDModel(jc.cycle(5), 0.6, draw_group=4)):
+        with jax.enable_x64(True):
+            tables = tuple(np.asarray(t) for t in _native.draw_tables(model))
+        a = _blocks(model, kernel="native")
+        b = _blocks(model, kernel="native", tables=tables)
+        np.testing.assert_array_equal(a, b)
+
+
+def test_host_tables_equal_the_jnp_tables():
+    """The NumPy tables `simulate` uses are the jnp ones (the XLA program's thresholds), bit for
+    bit, over random and extreme probabilities, every group size and both models."""
+    rng = np.random.default_rng(0)
+    models = []
+    for _ in range(5):
+        e = int(rng.integers(1, 12))
+        g = jc.Graph.from_edges([(i, i + 1) for i in range(e)], n=e + 1)
+        q = rng.choice([rng.uniform(0.01, 0.99), 1.0, 0.5, 1 / 3], size=e)
+        q = np.where(rng.uniform(size=e) < 0.5, rng.uniform(1e-4, 1.0, size=e), q)
+        for grp in (1, 2, 4):
+            models.append(jc.IIDModel(g, q, draw_group=grp))
+        p = rng.uniform(0.05, 0.95, size=e)
+        for grp in (1, 2):
+            for init in ("stationary", "on", "off"):
+                models.append(jc.MarkovModel(g, p, rng.uniform(0.05, 0.95, size=e),
+                                             init=init, draw_group=grp))  # fmt: skip
+    for m in models:
+        with jax.enable_x64(True):
+            ref = [np.asarray(t) for t in jax.jit(_native.draw_tables)(m)]
+        host = _native.host_draw_tables(m)
+        for a, b in zip(ref, host, strict=True):
+            assert a.dtype == b.dtype == np.uint32 and a.shape == b.shape, m
+            np.testing.assert_array_equal(a, b, err_msg=repr(m))

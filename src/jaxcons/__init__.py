@@ -6,8 +6,8 @@ imports no plotting library. Functions that need float64 say so and check it.
 The public names, by topic: graphs and models (`Graph`, the families `paper4`, `cycle`, ...,
 `IIDModel`, `MarkovModel`, `Schedule`); Monte Carlo (`simulate`, `native_status`); mean-square
 analysis (`spectral_radius`, `tau_dagger`, `tau_dagger_value`, `exact_second_moments`,
-`design_*`); almost-sure analysis (`as_bounds`, `lyapunov_exponent`, `tau_as`, `classify`); the paper's
-reproduction (`reproduce`); multi-process runs (`initialize_distributed`).
+`design_*`); almost-sure analysis (`as_bounds`, `lyapunov_exponent`, `tau_as`, `classify`); the
+paper's reproduction (`reproduce`); multi-process runs (`initialize_distributed`).
 """
 
 from importlib.metadata import PackageNotFoundError as _PNF

@@ -168,6 +168,7 @@ def _make_estimator(model, a: _Args) -> tuple[AbstractEstimator, str, list[str]]
             eps=a.eps,
             keep=a.keep,
             kernel=kernel,
+            tables=_native.host_draw_tables(model) if kernel == "native" else None,
         )
     from ._estimators.guided import choose
 

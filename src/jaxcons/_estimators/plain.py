@@ -28,7 +28,9 @@ class PlainEstimator(AbstractEstimator):
     `(K,)`, the `s_k` in the state dtype; static: `x_init` (`"fixed"`, `"normal"`, `"uniform"`),
     `dtype`, `eps` (threshold of `n_below`), `keep` (trajectories recorded by `trace`),
     `kernel`: `"xla"` (the engine's scan) or `"native"` (the whole tile in the native CPU kernel,
-    `jaxcons._native`, bitwise the same blocks; see `jaxcons._native.unsupported_reason`).
+    `jaxcons._native`, the same blocks to rounding; see `jaxcons._native.unsupported_reason`),
+    `tables`: the native kernel's draw tables (`jaxcons._native.draw_tables`), precomputed on
+    the host, or `None` (then computed inside the program).
 
     State of a tile: the state `x(k)` (one `(T,)` array per node for graphs with at most
     `UNROLL_MAX_EDGES` edges, else `(N, T)`), the packed edge states `b(k)` and the generator
@@ -44,6 +46,7 @@ class PlainEstimator(AbstractEstimator):
     eps: float = eqx.field(static=True)
     keep: int = eqx.field(static=True, default=0)
     kernel: str = eqx.field(static=True, default="xla")
+    tables: tuple | None = None
 
     def num_steps(self) -> int:
         return int(self.step_sizes.shape[0])

@@ -6,12 +6,13 @@ runs the same tile with the values of a few paths in registers through each step
 the same `(8, K + 1, T / 512)` block statistics: `PlainEstimator(kernel="native")`, chosen by
 `simulate(kernel="auto")` when the library is built and covers the run (`unsupported_reason`).
 
-**Contract** (`plain_blocks`): the XLA side computes the tile's initial state `x(0)` and edge
-states `b(0)` (`PlainEstimator.init`, so every initial law stays in one place) and the draw
-table (`draw_table`); the kernel takes the steps `k = 0..K-1`: the update of `consensus_rows`,
-the observation of `step_values` / `plain_obs`, the block trees of `jaxcons._engine.reduce`,
-and the edge draws of step `k + 1` from the Threefry-2x32 words `jaxcons._engine.rng.Threefry`
-defines. The edge states, hence the random paths, are the XLA program's bit for bit.
+**Contract** (`plain_blocks`): the XLA side computes the tile's initial state `x(0)`
+(`jaxcons._kernels.initial_states`); the draw tables (`draw_tables`) come with the estimator,
+computed once on the host. The kernel draws `b(0)` and, for `k = 0..K-1`, takes the step: the
+update of `consensus_rows`, the observation of `step_values` / `plain_obs`, the block trees of
+`jaxcons._engine.reduce`, and the edge draws of step `k + 1` from the Threefry-2x32 words that
+`jaxcons._engine.rng.Threefry` defines. The edge states, hence the random paths, are the XLA
+program's bit for bit.
 
 **Rounding.** The kernel is compiled without fast-math and without floating-point contraction,
 so each of its variants (`runnable_isas`: baseline x86-64, AVX2, AVX-512) computes the same bits
@@ -157,9 +158,17 @@ def unsupported_reason(model, dtype, rng) -> str | None:
     return None
 
 
+#: The variants `kernel="auto"` takes. Measured on a 2-core AVX-512 machine (case (a) of
+#: `benchmarks/mc_throughput.py`, raw device program): the AVX-512 variant runs 1.07x the XLA
+#: program, the AVX2 and baseline variants 0.38x and 0.32x of it, so auto leaves those to
+#: `kernel="native"`.
+AUTO_ISAS = ("avx512",)
+
+
 def resolve(kernel: str, model, dtype, rng) -> str:
     """`"native"` or `"xla"` for `simulate(kernel=...)`: `"auto"` takes the native kernel when
-    it is available and covers the run; `"native"` insists (`InputError` saying why not)."""
+    it is available, covers the run and runs a variant in `AUTO_ISAS`; `"native"` insists
+    (`InputError` saying why not)."""
     from .._errors import InputError
 
     if kernel == "xla":
@@ -167,6 +176,8 @@ def resolve(kernel: str, model, dtype, rng) -> str:
     why = unsupported_reason(model, dtype, rng)
     if why is None and not available():
         why = status()
+    if why is None and kernel == "auto" and isa() not in AUTO_ISAS:
+        return "xla"
     if why is None:
         return "native"
     if kernel == "native":
@@ -174,37 +185,22 @@ def resolve(kernel: str, model, dtype, rng) -> str:
     return "xla"
 
 
-def draw_table(model):
-    """The draw table of the kernel: uint32, shape `(G, R, 2^g)` for `G` groups of `g =
-    model.draw_group` edges and `R` rows (1 for i.i.d. edges; `2^g`, one per previous mode of the
-    group, for two-state chains).
-
-    Row entries: for `g = 1`, `(floor(q 2^32), [q >= 1])` (`jaxcons._kernels.on_thresholds`,
-    the one-edge draw); for `g > 1`, the group's cumulative mode thresholds
-    (`jaxcons._network.base.mode_thresholds`), padded with `2^32 - 1` to `2^g - 1` entries, then
-    the cap of the mode count (`top_mode` for i.i.d. groups; `2^s - 1` for chains, whose rows have
-    no mode of probability 0). Computed with `jnp` from the model's parameter leaves, inside the
-    compiled program."""
+def _table(model, prob_rows, caps_top: bool):
+    """The kernel's draw table for groups of `model.draw_group` edges: uint32, shape `(G, R,
+    2^g)`; `prob_rows(e0, s)` gives the `R` rows of on-probabilities (each `(s,)`) of the group
+    of edges `e0 .. e0 + s - 1`. Row entries: for `g = 1`, `(floor(q 2^32), [q >= 1])`
+    (`jaxcons._kernels.on_thresholds`, the one-edge draw); for `g > 1`, the group's cumulative
+    mode thresholds (`jaxcons._network.base.mode_thresholds`) padded with `2^32 - 1` to `2^g - 1`
+    entries, then the cap of the mode count (`top_mode` if `caps_top`, else `2^s - 1`)."""
     from .._kernels import on_thresholds
     from .._network.base import _groups, _mode_cum, _thresholds, _top
-    from .._network.markov import MarkovModel
 
     g = model.draw_group
-    e = model.graph.num_edges
     slots = 1 << g
-    markov = isinstance(model, MarkovModel)
-    if markov:
-        p_on = 1.0 - jnp.asarray(model.p, jnp.float64)  # P(on next | on)
-        p_off = jnp.asarray(model.q, jnp.float64)  # P(on next | off)
     groups = []
-    for e0, s in _groups(e, g):
+    for e0, s in _groups(model.graph.num_edges, g):
         rows = []
-        for r in range(slots if markov else 1):
-            if markov:
-                was_on = np.array([(r >> j) & 1 for j in range(s)], bool)
-                prob = jnp.where(was_on, p_on[e0 : e0 + s], p_off[e0 : e0 + s])
-            else:
-                prob = jnp.asarray(model.q, jnp.float64)[e0 : e0 + s]
+        for prob in prob_rows(e0, s):
             if g == 1:
                 t, always = on_thresholds(prob)
                 rows.append(jnp.stack([t[0], always[0].astype(jnp.uint32)]))
@@ -212,10 +208,87 @@ def draw_table(model):
                 cum = _mode_cum(prob)
                 thr = _thresholds(cum)
                 pad = jnp.full((slots - 1 - thr.shape[0],), 0xFFFFFFFF, jnp.uint32)
-                cap = jnp.uint32((1 << s) - 1) if markov else _top(cum)
+                cap = _top(cum) if caps_top else jnp.uint32((1 << s) - 1)
                 rows.append(jnp.concatenate([thr, pad, jnp.reshape(cap, (1,))]))
         groups.append(jnp.stack(rows))
     return jnp.stack(groups)
+
+
+def draw_tables(model):
+    """`(table0, table)`: the kernel's draw tables of `b(0)` and of `b(k + 1)` given `b(k)`.
+
+    `table0` has one row per group (the initial law, edges independent: `draw_initial`).
+    `table` has one row per group for i.i.d. edges, and for two-state chains `2^g` rows, one per
+    previous mode of the group (`draw_next`: edge `e` on with `1 - p_e` if it was on, else
+    `q_e`; no mode of such a row has probability 0, so the cap is `2^s - 1`). See `_table` for
+    the entries. Computed with `jnp`: concrete parameters give concrete tables (`simulate`
+    computes them once, on the host), traced ones traced tables."""
+    from .._network.markov import MarkovModel
+
+    f64 = jnp.float64
+    init = jnp.asarray(model.initial_on_prob(), f64)
+    table0 = _table(model, lambda e0, s: [init[e0 : e0 + s]], caps_top=True)
+    if not isinstance(model, MarkovModel):
+        return table0, table0
+    p_on = 1.0 - jnp.asarray(model.p, f64)  # P(on next | on)
+    p_off = jnp.asarray(model.q, f64)  # P(on next | off)
+
+    def rows(e0, s):
+        out = []
+        for r in range(1 << model.draw_group):  # previous mode r: bit j = edge e0 + j was on
+            was_on = np.array([(r >> j) & 1 for j in range(s)], bool)
+            out.append(jnp.where(was_on, p_on[e0 : e0 + s], p_off[e0 : e0 + s]))
+        return out
+
+    return table0, _table(model, rows, caps_top=False)
+
+
+def host_draw_tables(model) -> tuple[np.ndarray, np.ndarray]:
+    """`draw_tables(model)` computed in NumPy on the host (no XLA compilation): the same
+    float64 operations in the same order (products over a group's edges left to right, then the
+    running sum of the mode probabilities), hence the same thresholds, bit for bit (tested)."""
+    from .._network.base import _groups
+    from .._network.markov import MarkovModel
+
+    g = model.draw_group
+    slots = 1 << g
+    two32 = 4294967296.0
+
+    def entries(prob, caps_top):
+        prob = np.asarray(prob, np.float64)
+        if g == 1:
+            q = prob[0]
+            always = q >= 1
+            t = 0.0 if always else np.floor(min(max(q, 0.0), 1.0) * two32)
+            return [np.uint32(t), np.uint32(always)]
+        s = prob.shape[0]
+        probs = []
+        for mode in range(1 << s):
+            pm = None
+            for i in range(s):
+                f = prob[i] if (mode >> i) & 1 else 1.0 - prob[i]
+                pm = f if pm is None else pm * f
+            probs.append(pm)
+        cum = np.cumsum(np.asarray(probs, np.float64))[:-1]
+        thr = np.clip(np.floor(np.clip(cum, 0.0, 1.0) * two32), 0, 4294967295.0)
+        cap = np.sum(cum < 1.0) if caps_top else (1 << s) - 1
+        return list(thr.astype(np.uint32)) + [0xFFFFFFFF] * (slots - 1 - thr.shape[0]) + [cap]
+
+    init = np.asarray(model.initial_on_prob(), np.float64)
+    groups = _groups(model.graph.num_edges, g)
+    table0 = np.array([[entries(init[e0 : e0 + s], True)] for e0, s in groups], np.uint32)
+    if not isinstance(model, MarkovModel):
+        return table0, table0
+    p_on = 1.0 - np.asarray(model.p, np.float64)
+    p_off = np.asarray(model.q, np.float64)
+    table = []
+    for e0, s in groups:
+        rows = []
+        for r in range(slots):
+            was_on = np.array([(r >> j) & 1 for j in range(s)], bool)
+            rows.append(entries(np.where(was_on, p_on[e0 : e0 + s], p_off[e0 : e0 + s]), False))
+        table.append(rows)
+    return table0, np.array(table, np.uint32)
 
 
 def plain_blocks(est, ctx, isa: str | None = None):
@@ -232,9 +305,11 @@ def plain_blocks(est, ctx, isa: str | None = None):
     assert BLOCK == 512 and [c for c, _ in DEVICE_COLUMNS] == [
         "counts", "sum_X", "sum_X2", "sum_X4", "sum_d2", "sum_d4", "max_X2", "max_d2",
     ]  # fmt: skip
-    (x, masks, _), _ = est.init(ctx)
-    x0 = jnp.stack(x) if isinstance(x, tuple) else x
+    from .._kernels import initial_states
+
     model = est.model
+    x0 = initial_states(ctx.rng, ctx.key, ctx.index, model.graph.n, est.x_init, est.x0, est.dtype)
+    table0, table = est.tables if est.tables is not None else draw_tables(model)
     graph = model.graph
     k = est.num_steps()
     t = ctx.index.shape[0]
@@ -250,10 +325,10 @@ def plain_blocks(est, ctx, isa: str | None = None):
         ctx.index,
         ctx.valid,
         x0,
-        jnp.stack(masks),
+        jnp.asarray(table0, jnp.uint32),
         est.step_sizes,
         jnp.asarray(graph.weights, est.dtype),
-        draw_table(model),
+        jnp.asarray(table, jnp.uint32),
         src=np.asarray(graph.src, np.int64),
         dst=np.asarray(graph.dst, np.int64),
         n=np.int64(graph.n),

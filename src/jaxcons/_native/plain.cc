@@ -173,7 +173,7 @@ static inline __attribute__((always_inline)) void update_observe(
       for (int64_t t = t0; t < t1; ++t) {
         const V xj = load<V>(x + c.in_src[t]);
         const typename L::U me = load<typename L::U>(m + c.in_word[t]);
-        const auto on = __builtin_convertvector((me >> c.in_bit[t]) & 1u, typename L::I);
+        const auto on = __builtin_convertvector(me & (1u << c.in_bit[t]), typename L::I);
         const V be = on != 0 ? splat<V>(c.in_weight[t]) : zero;
         if (t == t0) {
           deg = be;
@@ -237,15 +237,17 @@ static inline __attribute__((always_inline)) void update_observe(
 // from the step key (k0, k1). `table` is (words_per_step, rows, 2^G) uint32: per group and row
 // (the previous mode of the group for chains, else one row), the group's cumulative
 // thresholds and, in the last slot, the cap of its mode count (G > 1), or (threshold, always)
-// for one-edge groups (jaxcons._native.draw_table).
+// for one-edge groups (jaxcons._native.draw_tables).
 template <typename F, int ROUNDS, int G, bool MARKOV>
 static inline __attribute__((always_inline)) void draw(const Config<F>& c,
                                                        const uint32_t* __restrict index,
                                                        const uint32_t* __restrict m,
                                                        uint32_t* __restrict nm, uint32_t k0,
                                                        uint32_t k1,
-                                                       const uint32_t* __restrict table) {
+                                                       const uint32_t* __restrict table,
+                                                       const uint32_t* __restrict perm) {
   using U = typename Lanes<F>::U;
+  constexpr int W = Lanes<F>::W;
   constexpr int SLOTS = 1 << G;
   constexpr int ROWS = MARKOV ? SLOTS : 1;
   const int64_t nw = c.words_per_step;
@@ -274,23 +276,35 @@ static inline __attribute__((always_inline)) void draw(const Config<F>& c,
         }
       } else if constexpr (MARKOV) {
         static_assert(G == 2, "two-state chains are drawn in pairs at most");
+        // the row of the previous pair mode r (0..3) per lane, by a lane permutation of the
+        // table's column j (`rows`: lane r holds row r's entry j)
         const U r = (load<U>(m + word * BL) >> sh) & 3u;
-        const auto b0 = (r & 1u) != 0;
-        const auto b1 = (r & 2u) != 0;
         U cnt{};
-        // the row of the previous pair mode r by a tree of selects on its bits (bit 0 first)
+        if constexpr (W >= 4) {
+          const uint32_t* __restrict rows = perm + g * SLOTS * W;
 #pragma GCC unroll 4
-        for (int j = 0; j < SLOTS; ++j) {
-          const U lo = b0 ? splat<U>(tab[1 * SLOTS + j]) : splat<U>(tab[0 * SLOTS + j]);
-          const U hi = b0 ? splat<U>(tab[3 * SLOTS + j]) : splat<U>(tab[2 * SLOTS + j]);
-          const U t = b1 ? hi : lo;
-          if (j < SLOTS - 1) {
+          for (int j = 0; j < SLOTS - 1; ++j) {
+            const U t = __builtin_shuffle(load<U>(rows + j * W), r);
             cnt += wv >= t ? ones : U{};
-          } else {
-            cnt = cnt < t ? cnt : t;  // the last slot is the cap
           }
+          const U cap = __builtin_shuffle(load<U>(rows + (SLOTS - 1) * W), r);
+          bits = cnt < cap ? cnt : cap;
+        } else {  // fewer lanes than rows: a tree of selects on the bits of r (bit 0 first)
+          const auto b0 = (r & 1u) != 0;
+          const auto b1 = (r & 2u) != 0;
+#pragma GCC unroll 4
+          for (int j = 0; j < SLOTS; ++j) {
+            const U lo = b0 ? splat<U>(tab[1 * SLOTS + j]) : splat<U>(tab[0 * SLOTS + j]);
+            const U hi = b0 ? splat<U>(tab[3 * SLOTS + j]) : splat<U>(tab[2 * SLOTS + j]);
+            const U t = b1 ? hi : lo;
+            if (j < SLOTS - 1) {
+              cnt += wv >= t ? ones : U{};
+            } else {
+              cnt = cnt < t ? cnt : t;  // the last slot is the cap
+            }
+          }
+          bits = cnt;
         }
-        bits = cnt;
       } else {
         U cnt{};
 #pragma GCC unroll 16
@@ -373,7 +387,7 @@ static void reduce(const double* __restrict ox, const double* __restrict oc,
 // ------------------------------------------------------------------------------------ a tile
 template <typename F, int ROUNDS, int G, bool MARKOV>
 static void run_tile(const Config<F>& c, const uint32_t* key, const uint32_t* index,
-                     const bool* valid, const F* x0, const uint32_t* m0, const F* steps,
+                     const bool* valid, const F* x0, const uint32_t* table0, const F* steps,
                      int64_t K, const uint32_t* table, int64_t T, double* out) {
   constexpr int W = Lanes<F>::W;
   const int64_t nb = T / BL;
@@ -382,6 +396,15 @@ static void run_tile(const Config<F>& c, const uint32_t* key, const uint32_t* in
   std::vector<F> x(c.n * BL), xn(c.n * BL);
   std::vector<uint32_t> masks(nmw * BL + 1), nmasks(nmw * BL + 1), idx(BL);
   std::vector<double> vld(BL), ox(BL), oc(BL), od(BL);
+  // chains in pairs: per group and slot j, the four rows' entries j in lanes 0..3 (draw)
+  constexpr int SLOTS = 1 << G;
+  std::vector<uint32_t> perm(MARKOV && G == 2 ? c.words_per_step * SLOTS * W : 1, 0u);
+  if constexpr (MARKOV && G == 2 && W >= 4) {
+    for (int64_t g = 0; g < c.words_per_step; ++g)
+      for (int j = 0; j < SLOTS; ++j)
+        for (int l = 0; l < W; ++l)
+          perm[(g * SLOTS + j) * W + l] = table[(g * SLOTS + (l < 4 ? l : 0)) * SLOTS + j];
+  }
   for (int64_t b = 0; b < nb; ++b) {
     const int64_t off = b * BL;
     for (int l = 0; l < BL; ++l) {
@@ -389,8 +412,14 @@ static void run_tile(const Config<F>& c, const uint32_t* key, const uint32_t* in
       vld[l] = valid[off + l] ? 1.0 : 0.0;
     }
     for (int64_t i = 0; i < c.n; ++i) std::memcpy(&x[i * BL], x0 + i * T + off, sizeof(F) * BL);
-    for (int64_t j = 0; j < nmw; ++j)
-      std::memcpy(&masks[j * BL], m0 + j * T + off, sizeof(uint32_t) * BL);
+    // b(0): the initial law's groups, drawn from the words of step 0 as independent edges
+    {
+      uint32_t k0 = 0, k1 = 0;  // the step key K_0
+      threefry<ROUNDS>(key[0], key[1], k0, k1);
+      for (int l = 0; l < BL; l += W)
+        draw<F, ROUNDS, G, false>(c, idx.data() + l, nmasks.data() + l, masks.data() + l, k0, k1,
+                                  table0, nullptr);
+    }
     for (int l = 0; l < BL; l += W)
       update_observe<F>(c, x.data() + l, nullptr, nullptr, F(0), vld.data() + l, ox.data() + l,
                         oc.data() + l, od.data() + l);
@@ -406,7 +435,7 @@ static void run_tile(const Config<F>& c, const uint32_t* key, const uint32_t* in
                           ox.data() + l, oc.data() + l, od.data() + l);
         if (more)
           draw<F, ROUNDS, G, MARKOV>(c, idx.data() + l, masks.data() + l, nmasks.data() + l, k0,
-                                     k1, table);
+                                     k1, table, perm.data());
       }
       reduce(ox.data(), oc.data(), od.data(), out + (k + 1) * nb + b, stride);
       x.swap(xn);
@@ -418,10 +447,10 @@ static void run_tile(const Config<F>& c, const uint32_t* key, const uint32_t* in
 template <typename F, int ROUNDS>
 static bool dispatch_model(const Config<F>& c, bool markov, const uint32_t* key,
                            const uint32_t* index, const bool* valid, const F* x0,
-                           const uint32_t* m0, const F* steps, int64_t K,
+                           const uint32_t* table0, const F* steps, int64_t K,
                            const uint32_t* table, int64_t T, double* out) {
 #define JAXCONS_RUN(G, M) \
-  run_tile<F, ROUNDS, G, M>(c, key, index, valid, x0, m0, steps, K, table, T, out)
+  run_tile<F, ROUNDS, G, M>(c, key, index, valid, x0, table0, steps, K, table, T, out)
   if (!markov && c.group == 1) JAXCONS_RUN(1, false);
   else if (!markov && c.group == 2) JAXCONS_RUN(2, false);
   else if (!markov && c.group == 4) JAXCONS_RUN(4, false);
@@ -435,7 +464,7 @@ static bool dispatch_model(const Config<F>& c, bool markov, const uint32_t* key,
 template <typename F>
 static ffi::Error run_typed(ffi::Buffer<ffi::U32>& key, ffi::Buffer<ffi::U32>& index,
                             ffi::Buffer<ffi::PRED>& valid, ffi::AnyBuffer& x0,
-                            ffi::Buffer<ffi::U32>& m0, ffi::AnyBuffer& steps,
+                            ffi::Buffer<ffi::U32>& table0, ffi::AnyBuffer& steps,
                             ffi::AnyBuffer& weight, ffi::Buffer<ffi::U32>& table, double* out,
                             ffi::Span<const int64_t> src, ffi::Span<const int64_t> dst,
                             int64_t n, int64_t group, bool markov, int64_t rounds, double eps) {
@@ -468,11 +497,11 @@ static ffi::Error run_typed(ffi::Buffer<ffi::U32>& key, ffi::Buffer<ffi::U32>& i
   bool ok;
   if (rounds == 20) {
     ok = dispatch_model<F, 20>(c, markov, key.typed_data(), index.typed_data(),
-                               valid.typed_data(), x, m0.typed_data(), s, K,
+                               valid.typed_data(), x, table0.typed_data(), s, K,
                                table.typed_data(), T, out);
   } else {
     ok = dispatch_model<F, 13>(c, markov, key.typed_data(), index.typed_data(),
-                               valid.typed_data(), x, m0.typed_data(), s, K,
+                               valid.typed_data(), x, table0.typed_data(), s, K,
                                table.typed_data(), T, out);
   }
   if (!ok) return ffi::Error::InvalidArgument("jaxcons_plain_tile: unsupported draw group");
@@ -480,7 +509,7 @@ static ffi::Error run_typed(ffi::Buffer<ffi::U32>& key, ffi::Buffer<ffi::U32>& i
 }
 
 ffi::Error plain_tile(ffi::Buffer<ffi::U32> key, ffi::Buffer<ffi::U32> index,
-                      ffi::Buffer<ffi::PRED> valid, ffi::AnyBuffer x0, ffi::Buffer<ffi::U32> m0,
+                      ffi::Buffer<ffi::PRED> valid, ffi::AnyBuffer x0, ffi::Buffer<ffi::U32> table0,
                       ffi::AnyBuffer steps, ffi::AnyBuffer weight, ffi::Buffer<ffi::U32> table,
                       ffi::ResultBuffer<ffi::F64> out, ffi::Span<const int64_t> src,
                       ffi::Span<const int64_t> dst, int64_t n, int64_t group, bool markov,
@@ -493,6 +522,12 @@ ffi::Error plain_tile(ffi::Buffer<ffi::U32> key, ffi::Buffer<ffi::U32> index,
       return ffi::Error::InvalidArgument("jaxcons_plain_tile: edge endpoint out of range");
   if (rounds != 13 && rounds != 20)
     return ffi::Error::InvalidArgument("jaxcons_plain_tile: rounds must be 13 or 20");
+  if (group != 1 && group != 2 && group != 4)
+    return ffi::Error::InvalidArgument("jaxcons_plain_tile: group must be 1, 2 or 4");
+  const int64_t groups = (e + group - 1) / group, slots = int64_t{1} << group;
+  if (static_cast<int64_t>(table0.element_count()) != groups * slots ||
+      static_cast<int64_t>(table.element_count()) != groups * (markov ? slots : 1) * slots)
+    return ffi::Error::InvalidArgument("jaxcons_plain_tile: draw tables of the wrong size");
   const int64_t T = static_cast<int64_t>(index.element_count());
   if (T % BL != 0 || T == 0)
     return ffi::Error::InvalidArgument("jaxcons_plain_tile: tile not a multiple of 512");
@@ -501,10 +536,10 @@ ffi::Error plain_tile(ffi::Buffer<ffi::U32> key, ffi::Buffer<ffi::U32> index,
       weight.element_type() != x0.element_type() || steps.element_type() != x0.element_type())
     return ffi::Error::InvalidArgument("jaxcons_plain_tile: inconsistent operand shapes");
   if (x0.element_type() == ffi::F64)
-    return run_typed<double>(key, index, valid, x0, m0, steps, weight, table,
+    return run_typed<double>(key, index, valid, x0, table0, steps, weight, table,
                              out->typed_data(), src, dst, n, group, markov, rounds, eps);
   if (x0.element_type() == ffi::F32)
-    return run_typed<float>(key, index, valid, x0, m0, steps, weight, table,
+    return run_typed<float>(key, index, valid, x0, table0, steps, weight, table,
                             out->typed_data(), src, dst, n, group, markov, rounds, eps);
   return ffi::Error::InvalidArgument("jaxcons_plain_tile: the state must be float32 or float64");
 }
@@ -520,10 +555,10 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JAXCONS_CAT(jaxcons_plain_tile, JAXCONS_ARCH),
                                   .Arg<ffi::Buffer<ffi::U32>>()   // index (T,)
                                   .Arg<ffi::Buffer<ffi::PRED>>()  // valid (T,)
                                   .Arg<ffi::AnyBuffer>()          // x(0) (N, T)
-                                  .Arg<ffi::Buffer<ffi::U32>>()   // edge states b(0) (W, T)
+                                  .Arg<ffi::Buffer<ffi::U32>>()   // draw table of b(0)
                                   .Arg<ffi::AnyBuffer>()          // step sizes (K,)
                                   .Arg<ffi::AnyBuffer>()          // edge weights (E,)
-                                  .Arg<ffi::Buffer<ffi::U32>>()   // draw table
+                                  .Arg<ffi::Buffer<ffi::U32>>()   // draw table of b(k+1)
                                   .Ret<ffi::Buffer<ffi::F64>>()   // blocks (8, K + 1, T / 512)
                                   .Attr<ffi::Span<const int64_t>>("src")
                                   .Attr<ffi::Span<const int64_t>>("dst")

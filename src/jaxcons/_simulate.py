@@ -317,8 +317,8 @@ def simulate(
       checkpointed (raise from it to stop the run; the checkpoint stays consistent).
     - `kernel`: how the plain estimator's tiles run: `"native"` (the compiled CPU kernel built
       with the package, `jaxcons.native_status()`), `"xla"` (the `lax.scan` program) or `"auto"`
-      (default: native when it is built and covers the run: `IIDModel` / `MarkovModel`, 1 to 64
-      edges, a Threefry generator). Both give the same statistics to rounding (float32 states:
+      (default: native when it is built, covers the run (`IIDModel` / `MarkovModel`, 1 to 64
+      edges, a Threefry generator) and the processor has AVX-512, where it is faster). Both give the same statistics to rounding (float32 states:
       relative differences of about `1e-6`), each bitwise reproducible by itself; the result's
       `metadata["kernel"]` says which ran, and a checkpoint is resumed only by the same kernel.
 

@@ -46,6 +46,10 @@ namespace JAXCONS_NS {
 constexpr int VB = JAXCONS_VECTOR_BYTES;  // bytes per register
 constexpr int BL = 512;  // paths per statistics block (jaxcons._estimators.base.BLOCK)
 constexpr int NCOL = 8;  // DEVICE_COLUMNS
+#ifndef JAXCONS_UNROLL
+#define JAXCONS_UNROLL 2
+#endif
+constexpr int UNROLL = JAXCONS_UNROLL;  // registers per state value in the update (update_observe)
 constexpr uint32_t PARITY = 0x1BD11BDAu;
 constexpr double COUNT_SCALE = 1048576.0;  // jaxcons._estimate.COUNT_SCALE
 
@@ -148,88 +152,107 @@ struct Config {
 
 // ---------------------------------------------------------------------------- step of W paths
 // x <- (1 - s deg) x + s acc per node (consensus_rows: in-edges in edge order, deg and acc start
-// from their first term) for the W paths at `x` (node stride BL), and the observation of the new
-// state (step_values, plain_obs) into ox, oc, od. `m == nullptr`: no update (state 0).
-template <typename F>
+// from their first term) for the U * W paths at `x` (node stride BL; U registers side by side,
+// so that the loops over nodes and edges run once for all of them), and the observation of the
+// new state (step_values, plain_obs) into ox, oc, od. `m == nullptr`: no update (state 0).
+#define JAXCONS_FOR_U _Pragma("GCC unroll 4") for (int u = 0; u < U; ++u)
+template <typename F, int U>
 static inline __attribute__((always_inline)) void update_observe(
     const Config<F>& c, const F* __restrict x, F* __restrict xn, const uint32_t* __restrict m,
     F s, const double* __restrict valid, double* __restrict ox, double* __restrict oc,
     double* __restrict od) {
   using L = Lanes<F>;
   using V = typename L::V;
+  constexpr int W = L::W;
   constexpr int NH = L::NH;
   const V zero = V{};
   const V one = splat<V>(F(1));
   const V vs = splat<V>(s);
   const int64_t n = c.n;
   // node i's new state (stored to xn unless m is null)
-  auto node = [&](int64_t i) __attribute__((always_inline)) {
-    const V xi = load<V>(x + i * BL);
-    if (m == nullptr) return xi;
+  auto node = [&](int64_t i, V* out) __attribute__((always_inline)) {
+    JAXCONS_FOR_U out[u] = load<V>(x + i * BL + u * W);
+    if (m == nullptr) return;
     const int64_t t0 = c.in_ptr[i], t1 = c.in_ptr[i + 1];
-    V out = xi;
     if (t0 != t1) {
-      V deg, acc;
+      V deg[U], acc[U];
       for (int64_t t = t0; t < t1; ++t) {
-        const V xj = load<V>(x + c.in_src[t]);
-        const typename L::U me = load<typename L::U>(m + c.in_word[t]);
-        const auto on = __builtin_convertvector(me & (1u << c.in_bit[t]), typename L::I);
-        const V be = on != 0 ? splat<V>(c.in_weight[t]) : zero;
-        if (t == t0) {
-          deg = be;
-          acc = be * xj;
-        } else {
-          deg = deg + be;
-          acc = acc + be * xj;
+        const V w = splat<V>(c.in_weight[t]);
+        const uint32_t bit = 1u << c.in_bit[t];
+        JAXCONS_FOR_U {
+          const V xj = load<V>(x + c.in_src[t] + u * W);
+          const typename L::U me = load<typename L::U>(m + c.in_word[t] + u * W);
+          const auto on = __builtin_convertvector(me & bit, typename L::I);
+          const V be = on != 0 ? w : zero;
+          if (t == t0) {
+            deg[u] = be;
+            acc[u] = be * xj;
+          } else {
+            deg[u] = deg[u] + be;
+            acc[u] = acc[u] + be * xj;
+          }
         }
       }
-      out = (one - vs * deg) * xi + vs * acc;
+      JAXCONS_FOR_U out[u] = (one - vs * deg[u]) * out[u] + vs * acc[u];
     }
-    store(xn + i * BL, out);
-    return out;
+    JAXCONS_FOR_U store(xn + i * BL + u * W, out[u]);
   };
-  const V first = node(0);
-  V hi = first, lo = first;
-  V fin = first - first;  // 0 while every entry is finite, NaN otherwise
-  vD tot0 = widen<0, F>(first), tot1{};
-  if constexpr (NH == 2) tot1 = widen<1, F>(first);
+  V hi[U], lo[U], fin[U];
+  vD tot0[U], tot1[U];
+  {
+    V first[U];
+    node(0, first);
+    JAXCONS_FOR_U {
+      hi[u] = first[u];
+      lo[u] = first[u];
+      fin[u] = first[u] - first[u];  // 0 while every entry is finite, NaN otherwise
+      tot0[u] = widen<0, F>(first[u]);
+      if constexpr (NH == 2) tot1[u] = widen<1, F>(first[u]);
+    }
+  }
   for (int64_t i = 1; i < n; ++i) {
-    const V out = node(i);
-    hi = out > hi ? out : hi;
-    lo = out < lo ? out : lo;
-    fin = fin + (out - out);
-    tot0 = tot0 + widen<0, F>(out);
-    if constexpr (NH == 2) tot1 = tot1 + widen<1, F>(out);
+    V out[U];
+    node(i, out);
+    JAXCONS_FOR_U {
+      hi[u] = out[u] > hi[u] ? out[u] : hi[u];
+      lo[u] = out[u] < lo[u] ? out[u] : lo[u];
+      fin[u] = fin[u] + (out[u] - out[u]);
+      tot0[u] = tot0[u] + widen<0, F>(out[u]);
+      if constexpr (NH == 2) tot1[u] = tot1[u] + widen<1, F>(out[u]);
+    }
   }
   const F* st = m != nullptr ? xn : x;
-  // jnp.maximum/minimum order -0 below +0, so X = hi - lo is never -0: adding +0 turns the -0
-  // that a plain compare can leave (hi = -0, lo = +0) into +0 and changes nothing else. The rest
-  // is done in float64, where every float32 value is exact.
-  const V bigf = (hi - lo) + zero;
   const bool pow2 = (n & (n - 1)) == 0;
   const double inv = 1.0 / static_cast<double>(n), nd = static_cast<double>(n);
   const vD vz{};
+  JAXCONS_FOR_U {
+    // jnp.maximum/minimum order -0 below +0, so X = hi - lo is never -0: adding +0 turns the
+    // -0 that a plain compare can leave (hi = -0, lo = +0) into +0 and changes nothing else.
+    // The rest is done in float64, where every float32 value is exact.
+    const V bigf = (hi[u] - lo[u]) + zero;
 #pragma GCC unroll 2
-  for (int h = 0; h < NH; ++h) {
-    // step_values: the mean is tot * (1/n) for a power of two n (exact), else tot / n
-    const vD tot = h == 0 ? tot0 : tot1;
-    const vD mean = pow2 ? tot * inv : tot / nd;
-    auto dev = [&](int64_t i) __attribute__((always_inline)) {
-      const V xi = load<V>(st + i * BL);
-      const vD r = (h == 0 ? widen<0, F>(xi) : widen<NH - 1, F>(xi)) - mean;
-      return r * r;
-    };
-    vD d2 = dev(0);
-    for (int64_t i = 1; i < n; ++i) d2 = d2 + dev(i);
-    const vD big = h == 0 ? widen<0, F>(bigf) : widen<NH - 1, F>(bigf);
-    const vD fh = h == 0 ? widen<0, F>(fin) : widen<NH - 1, F>(fin);
-    vD z = fh + (big - big);  // 0 where all is finite, else NaN
-    if constexpr (sizeof(F) == 8) z = z + (big * big - big * big) + (d2 - d2);
-    const vD u = z == 0.0 ? load<vD>(valid + h * HD) : vz;  // 1 where used, else 0
-    const vD below = big <= c.eps ? u : vz;
-    store(ox + h * HD, u != 0.0 ? big : vz);
-    store(oc + h * HD, u + below * COUNT_SCALE);  // 1 + COUNT_SCALE [X <= eps] where used
-    store(od + h * HD, u != 0.0 ? d2 : vz);
+    for (int h = 0; h < NH; ++h) {
+      // step_values: the mean is tot * (1/n) for a power of two n (exact), else tot / n
+      const vD tot = h == 0 ? tot0[u] : tot1[u];
+      const vD mean = pow2 ? tot * inv : tot / nd;
+      auto dev = [&](int64_t i) __attribute__((always_inline)) {
+        const V xi = load<V>(st + i * BL + u * W);
+        const vD r = (h == 0 ? widen<0, F>(xi) : widen<NH - 1, F>(xi)) - mean;
+        return r * r;
+      };
+      vD d2 = dev(0);
+      for (int64_t i = 1; i < n; ++i) d2 = d2 + dev(i);
+      const vD big = h == 0 ? widen<0, F>(bigf) : widen<NH - 1, F>(bigf);
+      const vD fh = h == 0 ? widen<0, F>(fin[u]) : widen<NH - 1, F>(fin[u]);
+      vD z = fh + (big - big);  // 0 where all is finite, else NaN
+      if constexpr (sizeof(F) == 8) z = z + (big * big - big * big) + (d2 - d2);
+      const int off = u * W + h * HD;
+      const vD used = z == 0.0 ? load<vD>(valid + off) : vz;  // 1 where used, else 0
+      const vD below = big <= c.eps ? used : vz;
+      store(ox + off, used != 0.0 ? big : vz);
+      store(oc + off, used + below * COUNT_SCALE);  // 1 + COUNT_SCALE [X <= eps] where used
+      store(od + off, used != 0.0 ? d2 : vz);
+    }
   }
 }
 
@@ -421,8 +444,8 @@ static void run_tile(const Config<F>& c, const uint32_t* key, const uint32_t* in
                                   table0, nullptr);
     }
     for (int l = 0; l < BL; l += W)
-      update_observe<F>(c, x.data() + l, nullptr, nullptr, F(0), vld.data() + l, ox.data() + l,
-                        oc.data() + l, od.data() + l);
+      update_observe<F, 1>(c, x.data() + l, nullptr, nullptr, F(0), vld.data() + l,
+                           ox.data() + l, oc.data() + l, od.data() + l);
     reduce(ox.data(), oc.data(), od.data(), out + b, stride);
     for (int64_t k = 0; k < K; ++k) {
       // step k -> k + 1, the observation of state k + 1 and the edge states of step k + 1
@@ -430,12 +453,15 @@ static void run_tile(const Config<F>& c, const uint32_t* key, const uint32_t* in
       uint32_t k0 = static_cast<uint32_t>(k + 1), k1 = 0;  // the step key K_{k+1}
       threefry<ROUNDS>(key[0], key[1], k0, k1);
       const F s = steps[k];
-      for (int l = 0; l < BL; l += W) {
-        update_observe<F>(c, x.data() + l, xn.data() + l, masks.data() + l, s, vld.data() + l,
-                          ox.data() + l, oc.data() + l, od.data() + l);
-        if (more)
-          draw<F, ROUNDS, G, MARKOV>(c, idx.data() + l, masks.data() + l, nmasks.data() + l, k0,
-                                     k1, table, perm.data());
+      for (int l = 0; l < BL; l += UNROLL * W) {
+        update_observe<F, UNROLL>(c, x.data() + l, xn.data() + l, masks.data() + l, s,
+                                  vld.data() + l, ox.data() + l, oc.data() + l, od.data() + l);
+        if (more) {
+#pragma GCC unroll 4
+          for (int u = 0; u < UNROLL; ++u)
+            draw<F, ROUNDS, G, MARKOV>(c, idx.data() + l + u * W, masks.data() + l + u * W,
+                                       nmasks.data() + l + u * W, k0, k1, table, perm.data());
+        }
       }
       reduce(ox.data(), oc.data(), od.data(), out + (k + 1) * nb + b, stride);
       x.swap(xn);

@@ -19,7 +19,9 @@
 // width the lane vectors are written for); dispatch.cc picks one at run time.
 
 #include <cstdint>
+#include <cstdlib>
 #include <cstring>
+#include <new>
 #include <type_traits>
 #include <vector>
 
@@ -408,6 +410,32 @@ static void reduce(const double* __restrict ox, const double* __restrict oc,
 }
 
 // ------------------------------------------------------------------------------------ a tile
+// A zeroed work array aligned to a cache line (64 bytes): every register load of the lanes is
+// then aligned (glibc's malloc aligns to 16 only; split loads measured 20% slower).
+template <typename T>
+class Buffer {
+ public:
+  explicit Buffer(int64_t n)
+      : n_(n), p_(static_cast<T*>(std::aligned_alloc(64, ((n * sizeof(T) + 63) / 64) * 64))) {
+    if (p_ == nullptr) throw std::bad_alloc();
+    std::memset(static_cast<void*>(p_), 0, n * sizeof(T));
+  }
+  ~Buffer() { std::free(p_); }
+  Buffer(const Buffer&) = delete;
+  Buffer& operator=(const Buffer&) = delete;
+  T* data() { return p_; }
+  const T* data() const { return p_; }
+  T& operator[](int64_t i) { return p_[i]; }
+  void swap(Buffer& o) {
+    std::swap(n_, o.n_);
+    std::swap(p_, o.p_);
+  }
+
+ private:
+  int64_t n_;
+  T* p_;
+};
+
 template <typename F, int ROUNDS, int G, bool MARKOV>
 static void run_tile(const Config<F>& c, const uint32_t* key, const uint32_t* index,
                      const bool* valid, const F* x0, const uint32_t* table0, const F* steps,
@@ -416,9 +444,9 @@ static void run_tile(const Config<F>& c, const uint32_t* key, const uint32_t* in
   const int64_t nb = T / BL;
   const int64_t nmw = (c.e + 31) / 32;
   const int64_t stride = (K + 1) * nb;  // between columns of out (C, K + 1, nb)
-  std::vector<F> x(c.n * BL), xn(c.n * BL);
-  std::vector<uint32_t> masks(nmw * BL + 1), nmasks(nmw * BL + 1), idx(BL);
-  std::vector<double> vld(BL), ox(BL), oc(BL), od(BL);
+  Buffer<F> x(c.n * BL), xn(c.n * BL);
+  Buffer<uint32_t> masks(nmw * BL + 1), nmasks(nmw * BL + 1), idx(BL);
+  Buffer<double> vld(BL), ox(BL), oc(BL), od(BL);
   // chains in pairs: per group and slot j, the four rows' entries j in lanes 0..3 (draw)
   constexpr int SLOTS = 1 << G;
   std::vector<uint32_t> perm(MARKOV && G == 2 ? c.words_per_step * SLOTS * W : 1, 0u);

@@ -219,3 +219,23 @@ def test_exact_column_on_and_off_and_csv(tmp_path, capsys):
     assert [float(x.split(",")[names.index("exact_d2")]) for x in rows] == r.exact_d2.tolist()
     assert main(BASE + ["--exact", "off", "--json", "-"]) == 0
     assert jc.SimulationResult.from_dict(json.loads(capsys.readouterr().out)).exact_d2 is None
+
+
+def test_kernel_option(capsys):
+    """`--kernel xla` runs the XLA program, `--kernel native` the compiled kernel (where it is
+    built; otherwise one line naming why, exit 2); both estimate the same moments."""
+    plain = BASE + ["--estimator", "plain", "--json", "-"]
+    assert main(plain + ["--kernel", "xla"]) == 0
+    dx = json.loads(capsys.readouterr().out)
+    assert dx["metadata"]["kernel"] == "xla"
+    code = main(plain + ["--kernel", "native"])
+    out, err = capsys.readouterr()
+    if not jc.native_status().startswith("native"):
+        assert code == 2 and "kernel='native' cannot run" in err
+        return
+    assert code == 0
+    dn = json.loads(out)
+    assert dn["metadata"]["kernel"].startswith("native (")
+    xn = jc.SimulationResult.from_dict(dn).mean_X2
+    xx = jc.SimulationResult.from_dict(dx).mean_X2
+    np.testing.assert_allclose(xn, xx, rtol=1e-5)

@@ -23,6 +23,7 @@
 #include <cstring>
 #include <new>
 #include <type_traits>
+#include <utility>
 #include <vector>
 
 #if defined(__x86_64__) || defined(__i386__)
@@ -363,50 +364,87 @@ struct Max {  // the select of jaxcons._engine.reduce._max (a max column holds n
   }
 };
 
-// Leaf values of the columns, from the observation registers (plain_columns).
-struct ColX {
-  static inline vD f(vD x) { return x; }
+// Several columns of one observation array reduced together (one load per leaf register):
+// `Cols` gives the leaf values of its columns (plain_columns) and their ops.
+template <int C>
+struct Regs {
+  vD v[C];
 };
-struct ColX2 {
-  static inline vD f(vD x) { return x * x; }
-};
-struct ColX4 {
-  static inline vD f(vD x) {
+
+struct FromX {  // sum_X, sum_X2, sum_X4, max_X2
+  static constexpr int C = 4;
+  static inline __attribute__((always_inline)) Regs<4> leaf(vD x) {
     const vD x2 = x * x;
-    return x2 * x2;
+    return {{x, x2, x2 * x2, x2}};
+  }
+  static inline __attribute__((always_inline)) Regs<4> op(const Regs<4>& a, const Regs<4>& b) {
+    return {{Add::op(a.v[0], b.v[0]), Add::op(a.v[1], b.v[1]), Add::op(a.v[2], b.v[2]),
+             Max::op(a.v[3], b.v[3])}};
+  }
+  template <int I, typename T>
+  static inline T op1(T a, T b) {
+    return I == 3 ? Max::op(a, b) : Add::op(a, b);
   }
 };
 
-template <typename Op, typename Leaf, int B>
-static inline __attribute__((always_inline)) vD tree(const double* __restrict v, int p) {
+struct FromD {  // sum_d2, sum_d4, max_d2 (d is ||d||^2)
+  static constexpr int C = 3;
+  static inline __attribute__((always_inline)) Regs<3> leaf(vD d) { return {{d, d * d, d}}; }
+  static inline __attribute__((always_inline)) Regs<3> op(const Regs<3>& a, const Regs<3>& b) {
+    return {{Add::op(a.v[0], b.v[0]), Add::op(a.v[1], b.v[1]), Max::op(a.v[2], b.v[2])}};
+  }
+  template <int I, typename T>
+  static inline T op1(T a, T b) {
+    return I == 2 ? Max::op(a, b) : Add::op(a, b);
+  }
+};
+
+struct FromCount {  // counts
+  static constexpr int C = 1;
+  static inline __attribute__((always_inline)) Regs<1> leaf(vD c) { return {{c}}; }
+  static inline __attribute__((always_inline)) Regs<1> op(const Regs<1>& a, const Regs<1>& b) {
+    return {{Add::op(a.v[0], b.v[0])}};
+  }
+  template <int I, typename T>
+  static inline T op1(T a, T b) {
+    return Add::op(a, b);
+  }
+};
+
+template <typename Cols, int B>
+static inline __attribute__((always_inline)) Regs<Cols::C> tree(const double* __restrict v,
+                                                                int p) {
   if constexpr (B == LOG_NV) {
-    return Leaf::f(load<vD>(v + p * HD));
+    return Cols::leaf(load<vD>(v + p * HD));
   } else {
-    return Op::op(tree<Op, Leaf, B + 1>(v, p), tree<Op, Leaf, B + 1>(v, p + (1 << B)));
+    return Cols::op(tree<Cols, B + 1>(v, p), tree<Cols, B + 1>(v, p + (1 << B)));
   }
 }
 
-template <typename Op, typename Leaf>
-static inline double column(const double* __restrict v) {
-  const vD r = tree<Op, Leaf, 0>(v, 0);
+// The last levels, inside a register: lane i with lane i + h, h = HD/2, ..., 1.
+template <typename Cols, int I>
+static inline double lanes(const vD& r) {
   double u[HD];
   store(u, r);
   for (int h = HD / 2; h >= 1; h /= 2)
-    for (int i = 0; i < h; ++i) u[i] = Op::op(u[i], u[i + h]);
+    for (int i = 0; i < h; ++i) u[i] = Cols::template op1<I>(u[i], u[i + h]);
   return u[0];
+}
+
+template <typename Cols, std::size_t... I>
+static inline void columns(const double* __restrict v, double* out, const int* slot,
+                           int64_t stride, std::index_sequence<I...>) {
+  const Regs<Cols::C> r = tree<Cols, 0>(v, 0);
+  ((out[slot[I] * stride] = lanes<Cols, static_cast<int>(I)>(r.v[I])), ...);
 }
 
 // The block's statistics in DEVICE_COLUMNS order, `stride` apart in `out`.
 static void reduce(const double* __restrict ox, const double* __restrict oc,
                    const double* __restrict od, double* out, int64_t stride) {
-  out[0 * stride] = column<Add, ColX>(oc);
-  out[1 * stride] = column<Add, ColX>(ox);
-  out[2 * stride] = column<Add, ColX2>(ox);
-  out[3 * stride] = column<Add, ColX4>(ox);
-  out[4 * stride] = column<Add, ColX>(od);
-  out[5 * stride] = column<Add, ColX2>(od);
-  out[6 * stride] = column<Max, ColX2>(ox);
-  out[7 * stride] = column<Max, ColX>(od);
+  static constexpr int count_slot[1] = {0}, x_slots[4] = {1, 2, 3, 6}, d_slots[3] = {4, 5, 7};
+  columns<FromCount>(oc, out, count_slot, stride, std::make_index_sequence<1>{});
+  columns<FromX>(ox, out, x_slots, stride, std::make_index_sequence<4>{});
+  columns<FromD>(od, out, d_slots, stride, std::make_index_sequence<3>{});
 }
 
 // ------------------------------------------------------------------------------------ a tile

@@ -202,6 +202,10 @@ static inline __attribute__((always_inline)) void update_observe(
   };
   V hi[U], lo[U], fin[U];
   vD tot0[U], tot1[U];
+  // float32 states of up to CACHE nodes keep their float64 halves for the second pass
+  constexpr int CACHE = NH == 2 ? 16 : 1;
+  const bool cached = NH == 2 && n <= CACHE;
+  vD wide[CACHE][U][NH];
   {
     V first[U];
     node(0, first);
@@ -210,7 +214,13 @@ static inline __attribute__((always_inline)) void update_observe(
       lo[u] = first[u];
       fin[u] = first[u] - first[u];  // 0 while every entry is finite, NaN otherwise
       tot0[u] = widen<0, F>(first[u]);
-      if constexpr (NH == 2) tot1[u] = widen<1, F>(first[u]);
+      if constexpr (NH == 2) {
+        tot1[u] = widen<1, F>(first[u]);
+        if (cached) {
+          wide[0][u][0] = tot0[u];
+          wide[0][u][1] = tot1[u];
+        }
+      }
     }
   }
   for (int64_t i = 1; i < n; ++i) {
@@ -220,8 +230,16 @@ static inline __attribute__((always_inline)) void update_observe(
       hi[u] = out[u] > hi[u] ? out[u] : hi[u];
       lo[u] = out[u] < lo[u] ? out[u] : lo[u];
       fin[u] = fin[u] + (out[u] - out[u]);
-      tot0[u] = tot0[u] + widen<0, F>(out[u]);
-      if constexpr (NH == 2) tot1[u] = tot1[u] + widen<1, F>(out[u]);
+      const vD w0 = widen<0, F>(out[u]);
+      tot0[u] = tot0[u] + w0;
+      if constexpr (NH == 2) {
+        const vD w1 = widen<1, F>(out[u]);
+        tot1[u] = tot1[u] + w1;
+        if (cached) {
+          wide[i][u][0] = w0;
+          wide[i][u][1] = w1;
+        }
+      }
     }
   }
   const F* st = m != nullptr ? xn : x;
@@ -239,8 +257,14 @@ static inline __attribute__((always_inline)) void update_observe(
       const vD tot = h == 0 ? tot0[u] : tot1[u];
       const vD mean = pow2 ? tot * inv : tot / nd;
       auto dev = [&](int64_t i) __attribute__((always_inline)) {
-        const V xi = load<V>(st + i * BL + u * W);
-        const vD r = (h == 0 ? widen<0, F>(xi) : widen<NH - 1, F>(xi)) - mean;
+        vD xw;
+        if (cached) {
+          xw = wide[i][u][h];
+        } else {
+          const V xi = load<V>(st + i * BL + u * W);
+          xw = h == 0 ? widen<0, F>(xi) : widen<NH - 1, F>(xi);
+        }
+        const vD r = xw - mean;
         return r * r;
       };
       vD d2 = dev(0);

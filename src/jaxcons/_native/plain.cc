@@ -200,7 +200,7 @@ static inline __attribute__((always_inline)) void update_observe(
     }
     JAXCONS_FOR_U store(xn + i * BL + u * W, out[u]);
   };
-  V hi[U], lo[U], fin[U];
+  V hi[U], lo[U];
   vD tot0[U], tot1[U];
   // float32 states of up to CACHE nodes keep their float64 halves for the second pass
   constexpr int CACHE = NH == 2 ? 16 : 1;
@@ -212,7 +212,6 @@ static inline __attribute__((always_inline)) void update_observe(
     JAXCONS_FOR_U {
       hi[u] = first[u];
       lo[u] = first[u];
-      fin[u] = first[u] - first[u];  // 0 while every entry is finite, NaN otherwise
       tot0[u] = widen<0, F>(first[u]);
       if constexpr (NH == 2) {
         tot1[u] = widen<1, F>(first[u]);
@@ -229,7 +228,6 @@ static inline __attribute__((always_inline)) void update_observe(
     JAXCONS_FOR_U {
       hi[u] = out[u] > hi[u] ? out[u] : hi[u];
       lo[u] = out[u] < lo[u] ? out[u] : lo[u];
-      fin[u] = fin[u] + (out[u] - out[u]);
       const vD w0 = widen<0, F>(out[u]);
       tot0[u] = tot0[u] + w0;
       if constexpr (NH == 2) {
@@ -270,8 +268,10 @@ static inline __attribute__((always_inline)) void update_observe(
       vD d2 = dev(0);
       for (int64_t i = 1; i < n; ++i) d2 = d2 + dev(i);
       const vD big = h == 0 ? widen<0, F>(bigf) : widen<NH - 1, F>(bigf);
-      const vD fh = h == 0 ? widen<0, F>(fin[u]) : widen<NH - 1, F>(fin[u]);
-      vD z = fh + (big - big);  // 0 where all is finite, else NaN
+      // 0 where the path is used, else NaN. A non-finite entry makes the float64 sum of the
+      // state non-finite, and X with it (jnp.maximum/minimum propagate NaN); a float32 state's
+      // sum cannot overflow, a float64 state's overflowing sum gives a non-finite ||d||^2.
+      vD z = (tot - tot) + (big - big);
       if constexpr (sizeof(F) == 8) z = z + (big * big - big * big) + (d2 - d2);
       const int off = u * W + h * HD;
       const vD used = z == 0.0 ? load<vD>(valid + off) : vz;  // 1 where used, else 0

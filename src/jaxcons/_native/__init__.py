@@ -48,19 +48,24 @@ _HERE = Path(__file__).resolve().parent
 _LIBRARY = _HERE / "lib" / "jaxcons_native.so"
 
 
-@functools.lru_cache(maxsize=1)
 def _load() -> tuple[object | None, str]:
     """`(library, "")` once the kernel is registered with XLA, else `(None, why not)`."""
+    return _loaded()[:2]
+
+
+@functools.lru_cache(maxsize=1)
+def _loaded() -> tuple[object | None, str, str | None]:
+    """`_load()` and the instruction set of the registered variant, decided once."""
     if os.environ.get("JAXCONS_NATIVE", "").strip() == "0":
-        return None, "disabled by JAXCONS_NATIVE=0"
+        return None, "disabled by JAXCONS_NATIVE=0", None
     if not _LIBRARY.exists():
-        return None, f"the native library was not built ({_LIBRARY.name} is missing)"
+        return None, f"the native library was not built ({_LIBRARY.name} is missing)", None
     try:
         lib = ctypes.CDLL(str(_LIBRARY))
         lib.jaxcons_native_isa.restype = ctypes.c_char_p
         lib.jaxcons_native_source_hash.restype = ctypes.c_char_p
     except OSError as exc:
-        return None, f"the native library could not be loaded ({exc})"
+        return None, f"the native library could not be loaded ({exc})", None
     built = lib.jaxcons_native_source_hash().decode()
     try:
         from .build import source_hash
@@ -69,21 +74,27 @@ def _load() -> tuple[object | None, str]:
     except OSError:  # sources not installed: trust the library
         current = built
     if built != current:
-        return None, (
-            "the native library was built from other sources (rebuild it: "
-            "python src/jaxcons/_native/build.py, or reinstall the package)"
+        return (
+            None,
+            (
+                "the native library was built from other sources (rebuild it: "
+                "python src/jaxcons/_native/build.py, or reinstall the package)"
+            ),
+            None,
         )
     handler = lib.jaxcons_plain_tile
+    chosen = lib.jaxcons_native_isa().decode()
     forced = os.environ.get("JAXCONS_NATIVE_ISA", "").strip()
     if forced:  # a chosen variant (benchmarks, tests), if this CPU runs it
         if forced not in ISAS or not lib.jaxcons_native_runs(forced.encode()):
-            return None, f"JAXCONS_NATIVE_ISA={forced!r} is not a variant this CPU runs"
+            return None, f"JAXCONS_NATIVE_ISA={forced!r} is not a variant this CPU runs", None
         handler = getattr(lib, f"{TARGET}_{forced}")
+        chosen = forced
     try:
         jax.ffi.register_ffi_target(TARGET, jax.ffi.pycapsule(handler), platform="cpu")
     except Exception as exc:  # noqa: BLE001 - an XLA without this FFI: run the XLA path
-        return None, f"the native kernel could not be registered with XLA ({exc})"
-    return lib, ""
+        return None, f"the native kernel could not be registered with XLA ({exc})", None
+    return lib, "", chosen
 
 
 def available() -> bool:
@@ -130,10 +141,7 @@ def _target(isa: str | None) -> str:
 
 def isa() -> str | None:
     """The instruction set the kernel runs with (`"avx512"`, `"avx2"`, `"generic"`), or None."""
-    lib = _load()[0]
-    if lib is None:
-        return None
-    return os.environ.get("JAXCONS_NATIVE_ISA", "").strip() or lib.jaxcons_native_isa().decode()
+    return _loaded()[2]
 
 
 def unsupported_reason(model, dtype, rng) -> str | None:
@@ -159,9 +167,9 @@ def unsupported_reason(model, dtype, rng) -> str | None:
 
 
 #: The variants `kernel="auto"` takes. Measured on a 2-core AVX-512 machine (case (a) of
-#: `benchmarks/mc_throughput.py`, raw device program): the AVX-512 variant runs 1.07x the XLA
-#: program, the AVX2 and baseline variants 0.38x and 0.32x of it, so auto leaves those to
-#: `kernel="native"`.
+#: `benchmarks/mc_throughput.py`, the raw device program on 2 devices): AVX-512 6.1e8
+#: path-steps/s, AVX2 3.1e8, baseline 1.6e8, the XLA program 4.3e8. Only the first is surely
+#: faster than XLA, so auto leaves the others to `kernel="native"`.
 AUTO_ISAS = ("avx512",)
 
 

@@ -323,3 +323,27 @@ def test_host_tables_equal_the_jnp_tables():
         for a, b in zip(ref, host, strict=True):
             assert a.dtype == b.dtype == np.uint32 and a.shape == b.shape, m
             np.testing.assert_array_equal(a, b, err_msg=repr(m))
+
+
+@pytest.mark.skipif(not HAVE_COMPILER, reason="no C++ compiler")
+def test_a_variant_the_compiler_cannot_build_is_left_out(tmp_path, monkeypatch):
+    """A compiler without one instruction set (here: a flag it refuses) still builds the
+    library, without that variant; the dispatcher then never picks it."""
+    import ctypes
+    import platform
+
+    from jaxcons._native import build
+
+    if platform.machine().lower() not in ("x86_64", "amd64"):
+        pytest.skip("the variants are x86-64 ones")
+    variants = tuple(
+        (n, ["-mno-such-instruction-set"] if n == "avx512" else f, vb)
+        for n, f, vb in build.X86_VARIANTS
+    )
+    monkeypatch.setattr(build, "X86_VARIANTS", variants)
+    lib = ctypes.CDLL(str(build.build(tmp_path)))
+    lib.jaxcons_native_isa.restype = ctypes.c_char_p
+    assert lib.jaxcons_native_runs(b"avx512") == 0
+    assert lib.jaxcons_native_runs(b"generic") == 1
+    assert lib.jaxcons_native_isa().decode() in ("avx2", "generic")
+    assert not hasattr(lib, "jaxcons_plain_tile_avx512")

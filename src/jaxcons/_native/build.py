@@ -77,20 +77,6 @@ def build(dest: Path, *, verbose: bool = False) -> Path:
     variants = X86_VARIANTS if x86 else (("generic", [], 16),)
     dest.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory() as tmp:
-        jobs = []
-        for name, flags, vb in variants:
-            obj = Path(tmp) / f"plain_{name}.o"
-            cmd = [cxx, *COMMON, *flags, f"-DJAXCONS_ARCH={name}", f"-DJAXCONS_VECTOR_BYTES={vb}"]
-            jobs.append((cmd + [f"-I{inc}", "-c", str(HERE / "plain.cc"), "-o", str(obj)], obj))
-        disp = Path(tmp) / "dispatch.o"
-        dflags = ["-DJAXCONS_HAVE_X86_VARIANTS"] if x86 else []
-        jobs.append(
-            (
-                [cxx, *COMMON, *dflags, f'-DJAXCONS_SOURCE_HASH="{digest}"', f"-I{inc}", "-c"]
-                + [str(HERE / "dispatch.cc"), "-o", str(disp)],
-                disp,
-            )
-        )
 
         def run(cmd):
             if verbose:
@@ -99,10 +85,30 @@ def build(dest: Path, *, verbose: bool = False) -> Path:
             if proc.returncode != 0:
                 raise RuntimeError(f"{' '.join(cmd)}\n{proc.stdout}{proc.stderr}")
 
+        def variant(spec):
+            name, flags, vb = spec
+            obj = Path(tmp) / f"plain_{name}.o"
+            cmd = [cxx, *COMMON, *flags, f"-DJAXCONS_ARCH={name}", f"-DJAXCONS_VECTOR_BYTES={vb}"]
+            try:
+                run(cmd + [f"-I{inc}", "-c", str(HERE / "plain.cc"), "-o", str(obj)])
+            except RuntimeError as exc:
+                if name == "generic":
+                    raise
+                # a compiler without this instruction set: the library goes without the variant
+                print(f"jaxcons: native variant {name} not built ({exc})", file=sys.stderr)
+                return None
+            return name, obj
+
         with concurrent.futures.ThreadPoolExecutor(max_workers=os.cpu_count() or 1) as pool:
-            list(pool.map(run, [cmd for cmd, _ in jobs]))
+            built = [v for v in pool.map(variant, variants) if v is not None]
+        disp = Path(tmp) / "dispatch.o"
+        have = [f"-DJAXCONS_HAVE_{name.upper()}" for name, _ in built if name != "generic"]
+        run(
+            [cxx, *COMMON, *have, f'-DJAXCONS_SOURCE_HASH="{digest}"', f"-I{inc}", "-c"]
+            + [str(HERE / "dispatch.cc"), "-o", str(disp)]
+        )
         tmp_lib = Path(tmp) / LIBRARY
-        run([cxx, "-shared", "-o", str(tmp_lib), *[str(o) for _, o in jobs]])
+        run([cxx, "-shared", "-o", str(tmp_lib), *[str(o) for _, o in built], str(disp)])
         out = dest / LIBRARY
         part = dest / f".{LIBRARY}.{os.getpid()}.part"
         shutil.copyfile(tmp_lib, part)

@@ -1,12 +1,15 @@
 // The exported FFI handler: the plain tile kernel of the widest instruction set this CPU runs
-// (plain.cc compiled once per set; see jaxcons/_native/build.py).
+// (plain.cc compiled once per set; see jaxcons/_native/build.py, which defines
+// JAXCONS_HAVE_AVX2 / JAXCONS_HAVE_AVX512 for the variants the compiler built).
 
 #include "xla/ffi/api/c_api.h"
 
 extern "C" {
 XLA_FFI_Error* jaxcons_plain_tile_generic(XLA_FFI_CallFrame* call_frame);
-#if defined(JAXCONS_HAVE_X86_VARIANTS)
+#if defined(JAXCONS_HAVE_AVX2)
 XLA_FFI_Error* jaxcons_plain_tile_avx2(XLA_FFI_CallFrame* call_frame);
+#endif
+#if defined(JAXCONS_HAVE_AVX512)
 XLA_FFI_Error* jaxcons_plain_tile_avx512(XLA_FFI_CallFrame* call_frame);
 #endif
 }
@@ -16,7 +19,7 @@ namespace {
 using Handler = XLA_FFI_Error* (*)(XLA_FFI_CallFrame*);
 
 bool runs_avx512() {
-#if defined(JAXCONS_HAVE_X86_VARIANTS)
+#if defined(JAXCONS_HAVE_AVX512)
   __builtin_cpu_init();
   return __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") &&
          __builtin_cpu_supports("avx512dq") && __builtin_cpu_supports("avx512vl");
@@ -26,7 +29,7 @@ bool runs_avx512() {
 }
 
 bool runs_avx2() {
-#if defined(JAXCONS_HAVE_X86_VARIANTS)
+#if defined(JAXCONS_HAVE_AVX2)
   __builtin_cpu_init();
   return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
 #else
@@ -35,16 +38,20 @@ bool runs_avx2() {
 }
 
 Handler pick() {
-#if defined(JAXCONS_HAVE_X86_VARIANTS)
+#if defined(JAXCONS_HAVE_AVX512)
   if (runs_avx512()) return jaxcons_plain_tile_avx512;
+#endif
+#if defined(JAXCONS_HAVE_AVX2)
   if (runs_avx2()) return jaxcons_plain_tile_avx2;
 #endif
   return jaxcons_plain_tile_generic;
 }
 
 const char* name_of(Handler h) {
-#if defined(JAXCONS_HAVE_X86_VARIANTS)
+#if defined(JAXCONS_HAVE_AVX512)
   if (h == jaxcons_plain_tile_avx512) return "avx512";
+#endif
+#if defined(JAXCONS_HAVE_AVX2)
   if (h == jaxcons_plain_tile_avx2) return "avx2";
 #endif
   (void)h;
@@ -71,11 +78,7 @@ __attribute__((visibility("default"))) int jaxcons_native_runs(const char* isa) 
     while (*a && *a == *b) ++a, ++b;
     if (*a == 0 && *b == 0) which = i;
   }
-#if defined(JAXCONS_HAVE_X86_VARIANTS)
   return which == 0 || (which == 1 && runs_avx2()) || (which == 2 && runs_avx512());
-#else
-  return which == 0;
-#endif
 }
 
 // The instruction set the kernel runs with ("avx512", "avx2" or "generic").

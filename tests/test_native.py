@@ -28,7 +28,7 @@ from jaxcons._estimators.plain import PlainEstimator
 
 HAVE_COMPILER = any(shutil.which(c) for c in ("c++", "g++", "clang++"))
 needs_native = pytest.mark.skipif(
-    not _native.available(), reason=f"native kernel: {_native.status()}"
+    not _native.available(), reason=f"native kernel: {_native.native_status()}"
 )
 
 
@@ -37,8 +37,8 @@ def test_the_kernel_is_built_where_a_compiler_is():
     compiles it); the library refuses a build from other sources."""
     if not HAVE_COMPILER or os.environ.get("JAXCONS_NATIVE", "").strip() == "0":
         pytest.skip("no C++ compiler, or the kernel is disabled")
-    assert _native.available(), _native.status()
-    assert _native.status().startswith("native (")
+    assert _native.available(), _native.native_status()
+    assert _native.native_status().startswith("native (")
     assert "generic" in _native.runnable_isas()
 
 

@@ -247,7 +247,7 @@ def _describe(model, a: _Args, plan: Plan, name: str, kernel: str) -> tuple[dict
             f"{a.rng.name} (counter-based; key=(seed hi, seed lo), counter=(path, step/word))",
         ),
         "draw_group": getattr(model, "draw_group", 1),
-        "kernel": _native.status() if kernel == "native" else "xla",
+        "kernel": _native.native_status() if kernel == "native" else "xla",
         "edge_order": [list(e) for e in model.graph.edges],
         "library": "jaxcons",
         "version": _version(),

@@ -115,9 +115,6 @@ def native_status() -> str:
     return f"native ({isa()})" if lib is not None else why
 
 
-status = native_status
-
-
 def runnable_isas() -> tuple[str, ...]:
     """The compiled variants this CPU runs (all of them compute the same bits)."""
     lib = _load()[0]
@@ -146,7 +143,7 @@ def isa() -> str | None:
 
 def unsupported_reason(model, dtype, rng) -> str | None:
     """Why the kernel cannot run the plain estimator of `model` with state `dtype` and the
-    generator `rng` (None if it can; whether the library is built is `status()`'s business)."""
+    generator `rng` (None if it can; whether the library is built: `native_status()`)."""
     from .._engine.rng import Threefry
     from .._network.iid import IIDModel
     from .._network.markov import MarkovModel
@@ -183,7 +180,7 @@ def resolve(kernel: str, model, dtype, rng) -> str:
         return "xla"
     why = unsupported_reason(model, dtype, rng)
     if why is None and not available():
-        why = status()
+        why = native_status()
     if why is None and kernel == "auto" and isa() not in AUTO_ISAS:
         return "xla"
     if why is None:

@@ -48,7 +48,6 @@ namespace JAXCONS_NS {
 
 constexpr int VB = JAXCONS_VECTOR_BYTES;  // bytes per register
 constexpr int BL = 512;  // paths per statistics block (jaxcons._estimators.base.BLOCK)
-constexpr int NCOL = 8;  // DEVICE_COLUMNS
 #ifndef JAXCONS_UNROLL
 #define JAXCONS_UNROLL 2
 #endif

@@ -150,9 +150,9 @@ def test_killed_process_resumes_to_the_uninterrupted_result(tmp_path):
         "--x0",
         "5,2,1,1",
         "--paths",
-        "400000",
+        "2000000",  # long enough to be killed mid-run by the native kernel (~3e8 steps/s)
         "--steps",
-        "50",
+        "100",
         "--chunk-size",
         "16384",
         "--estimator",

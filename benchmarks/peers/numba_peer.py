@@ -15,13 +15,14 @@ Written the way a performance-minded user writes a CPU Monte Carlo kernel:
   relative error at most `2 N` units of the state's roundoff) are taken in the same pass;
 - per step, in float64: the count of finite paths, the count with `X <= eps`, the sums of `X`,
   `X^2`, `X^4`, `||d||^2`, `||d||^4`, and the largest `X^2` and `||d||^2` (non-finite paths
-  excluded, as jaxcons does), accumulated per lane (vertical adds and maxima, no reduction
-  chains) into a buffer per group of `GROUP` blocks and reduced over the lanes once per group;
-- `prange` over groups; the per-block work is a separate function (LLVM vectorises a parfor body
+  excluded, as jaxcons does), reduced over the block's lanes in vectorised loops: the per-lane
+  values first, then the sums (reassociated, so they run in vector accumulators), then the
+  maxima as integer reductions of the bit patterns;
+- `prange` over blocks; the per-block work is a separate function (LLVM vectorises a parfor body
   far less). Fast-math flags without `nnan`/`ninf`, so the finiteness test stays.
 
-The statistics are a pure function of the seed and the case (the groups are fixed, not per
-thread), whatever the thread count.
+The statistics are a pure function of the seed and the case (per block, in a fixed order),
+whatever the thread count.
 """
 
 from __future__ import annotations
@@ -51,28 +52,65 @@ F32_MAX = 3.4028234663852886e38
 f32 = np.float32
 
 
+@njit(error_model="numpy", cache=True)
+def _maxima(a, c):
+    """max(0, a[c, :]) of int64 bit patterns: for float64 values >= 0 (no NaN) the largest value
+    has the largest pattern. An integer reduction vectorises; a float max reduction would need
+    the no-NaN flag, which the finiteness test forbids."""
+    m = np.int64(0)
+    for b in range(a.shape[1]):
+        v = a[c, b]
+        m = v if v > m else m
+    return m
+
+
 @njit(fastmath=FM, error_model="numpy", cache=True)
-def _stats(g, k, mx, mn, s1, s2, w, eps, inv_n):
-    """Vertical (per-lane) accumulation of step k's statistics into g[k, :, lanes]."""
-    for b in range(mx.shape[0]):
+def _stats(acc, tmp, blk, k, mx, mn, s1, s2, w, eps, inv_n):
+    """Step k's statistics of block blk, reduced over the lanes into acc[blk, :, k]."""
+    B = mx.shape[0]
+    for b in range(B):
         X0 = np.float64(mx[b] - mn[b])
         fin = X0 <= F32_MAX
-        okf = (1.0 if fin else 0.0) * w[b]
-        X = (X0 if fin else 0.0) * w[b]
+        okf = w[b] if fin else 0.0
+        X = X0 if fin else 0.0
         dd = np.float64(s2[b] - s1[b] * s1[b] * f32(inv_n))
-        dd = (dd if dd > 0.0 else 0.0) * okf
+        dd = dd if (dd > 0.0 and fin) else 0.0
+        tmp[0, b] = okf
+        tmp[1, b] = X * w[b]
+        tmp[2, b] = dd * w[b]
+        tmp[3, b] = okf if X <= eps else 0.0
+    a0 = 0.0
+    a1 = 0.0
+    a2 = 0.0
+    a3 = 0.0
+    a4 = 0.0
+    a5 = 0.0
+    a6 = 0.0
+    for b in range(B):
+        X = tmp[1, b]
+        dd = tmp[2, b]
         X2 = X * X
-        g[k, 0, b] += okf
-        g[k, 1, b] += okf if X <= eps else 0.0
-        g[k, 2, b] += X
-        g[k, 3, b] += X2
-        g[k, 4, b] += X2 * X2
-        g[k, 5, b] += dd
-        g[k, 6, b] += dd * dd
-        m = g[k, 7, b]
-        g[k, 7, b] = X2 if X2 > m else m
-        m = g[k, 8, b]
-        g[k, 8, b] = dd if dd > m else m
+        a0 += tmp[0, b]
+        a1 += tmp[3, b]
+        a2 += X
+        a3 += X2
+        a4 += X2 * X2
+        a5 += dd
+        a6 += dd * dd
+    acc[blk, 0, k] = a0
+    acc[blk, 1, k] = a1
+    acc[blk, 2, k] = a2
+    acc[blk, 3, k] = a3
+    acc[blk, 4, k] = a4
+    acc[blk, 5, k] = a5
+    acc[blk, 6, k] = a6
+    # the maxima as bit patterns (tmp rows 1, 2 hold no NaN and no negative value), turned back
+    # into float64 through the spare row 3
+    ti = tmp.view(np.int64)
+    ti[3, 0] = _maxima(ti, 1)
+    ti[3, 1] = _maxima(ti, 2)
+    acc[blk, 7, k] = tmp[3, 0] * tmp[3, 0]
+    acc[blk, 8, k] = tmp[3, 1]
 
 
 @njit(fastmath=FM, error_model="numpy", cache=True)
@@ -100,6 +138,7 @@ def _block(
     s2 = np.empty(B, tmpl.dtype)
     dg = np.empty(B, tmpl.dtype)
     ac = np.empty(B, tmpl.dtype)
+    tmp = np.empty((4, B), np.float64)
     for b in range(B):
         pth = blk * B + b
         s0[b], r1[b], r2[b], r3[b] = seed_path(seed, pth)
@@ -125,7 +164,7 @@ def _block(
             dv = v - x[0, b]
             s1[b] += dv
             s2[b] += dv * dv
-    _stats(g, 0, mx, mn, s1, s2, w, eps, inv_n)
+    _stats(g, tmp, blk, 0, mx, mn, s1, s2, w, eps, inv_n)
     for k in range(K):
         if not markov:
             e = 0
@@ -187,7 +226,7 @@ def _block(
                     dv = v - xn[0, b]
                     s1[b] += dv
                     s2[b] += dv * dv
-        _stats(g, k + 1, mx, mn, s1, s2, w, eps, inv_n)
+        _stats(g, tmp, blk, k + 1, mx, mn, s1, s2, w, eps, inv_n)
         x, xn = xn, x
         if markov:
             e = 0
@@ -207,54 +246,36 @@ def _block(
                 e += 2
 
 
-#: Blocks per group: each group accumulates per-lane statistics in its own buffer.
-GROUP = 64
-
-
 @njit(parallel=True, cache=True)
 def _kernel(x0, tmpl, src, indptr, eidx, tau, K, P, markov, t_q, t_pi, t_on, t_off, seed, eps):
     B = tmpl.shape[1]
     nblk = (P + B - 1) // B
-    ngrp = (nblk + GROUP - 1) // GROUP
-    acc = np.zeros((ngrp, len(COLUMNS), K + 1))
-    for gi in prange(ngrp):
-        g = np.zeros((K + 1, len(COLUMNS), B))
-        for blk in range(gi * GROUP, min(nblk, (gi + 1) * GROUP)):
-            _block(
-                blk,
-                g,
-                x0,
-                tmpl,
-                src,
-                indptr,
-                eidx,
-                tau,
-                K,
-                P,
-                markov,
-                t_q,
-                t_pi,
-                t_on,
-                t_off,
-                seed,
-                eps,
-            )
-        for k in range(K + 1):
-            for c in range(7):
-                t = 0.0
-                for b in range(B):
-                    t += g[k, c, b]
-                acc[gi, c, k] = t
-            for c in range(7, 9):
-                t = 0.0
-                for b in range(B):
-                    t = max(t, g[k, c, b])
-                acc[gi, c, k] = t
+    acc = np.zeros((nblk, len(COLUMNS), K + 1))
+    for blk in prange(nblk):
+        _block(
+            blk,
+            acc,
+            x0,
+            tmpl,
+            src,
+            indptr,
+            eidx,
+            tau,
+            K,
+            P,
+            markov,
+            t_q,
+            t_pi,
+            t_on,
+            t_off,
+            seed,
+            eps,
+        )
     return acc
 
 
 def run_blocks(case, seed=0, lanes=LANES, dtype=np.float32, eps=1e-6):
-    """Per-group statistics of `case`: shape `(groups, len(COLUMNS), steps+1)` float64."""
+    """Per-block statistics of `case`: shape `(blocks, len(COLUMNS), steps+1)` float64."""
     indptr, eidx = case.csr_in()
     t_init, t_on, t_off = case.thresholds()
     markov = case.kind == "markov"

@@ -244,9 +244,14 @@ def test_auto_takes_the_native_kernel_and_checkpoints_keep_to_one(tmp_path):
     ck = tmp_path / "run.ckpt"
     kw = dict(paths=3000, steps=5, seed=1, progress=False, estimator="plain", checkpoint=ck)
     r = jc.simulate(m, 1.0, [5.0, 2, 1, 1], **kw)
-    assert r.metadata["kernel"].startswith("native (")
+    if _native.isa() in _native.AUTO_ISAS:
+        assert r.metadata["kernel"] == f"native ({_native.isa()})"
+        other = "xla"
+    else:  # a processor whose native build is not known to beat the XLA program
+        assert r.metadata["kernel"] == "xla"
+        other = "native"
     with pytest.raises(jc.CheckpointError):
-        jc.simulate(m, 1.0, [5.0, 2, 1, 1], kernel="xla", **kw)
+        jc.simulate(m, 1.0, [5.0, 2, 1, 1], kernel=other, **kw)
 
 
 def test_disabled_by_environment():

@@ -163,11 +163,12 @@ def unsupported_reason(model, dtype, rng) -> str | None:
     return None
 
 
-#: The variants `kernel="auto"` takes. Measured on a 2-core AVX-512 machine (case (a) of
-#: `benchmarks/mc_throughput.py`, the raw device program on 2 devices): AVX-512 6.1e8
-#: path-steps/s, AVX2 3.1e8, baseline 1.6e8, the XLA program 4.3e8. Only the first is surely
-#: faster than XLA, so auto leaves the others to `kernel="native"`.
-AUTO_ISAS = ("avx512",)
+#: The variants `kernel="auto"` takes: those measured faster than the XLA program on the same
+#: processor (`benchmarks/mc_throughput.py`, 2 threads, cases (a), (am), (b)): AVX-512 on an
+#: AVX-512 machine, 5.8e8 / 5.5e8 / 8.2e7 path-steps/s against 4.1e8 / 4.0e8 / 5.2e7, and AVX2
+#: on an AVX2-only machine (AMD EPYC), 3.0e8 / 2.6e8 / 5.3e7 against 2.4e8 / 2.4e8 / 3.2e7.
+#: The baseline (SSE2) build is not known to beat XLA, so auto leaves it to `kernel="native"`.
+AUTO_ISAS = ("avx512", "avx2")
 
 
 def resolve(kernel: str, model, dtype, rng) -> str:

@@ -48,10 +48,13 @@ namespace JAXCONS_NS {
 
 constexpr int VB = JAXCONS_VECTOR_BYTES;  // bytes per register
 constexpr int BL = 512;  // paths per statistics block (jaxcons._estimators.base.BLOCK)
+// Registers per state value in the update (update_observe): the paths of UNROLL registers share
+// the loops over nodes and edges. Two with 32 registers (AVX-512), four with 16 (measured).
 #ifndef JAXCONS_UNROLL
-#define JAXCONS_UNROLL 2
+#define JAXCONS_UNROLL (JAXCONS_VECTOR_BYTES == 64 ? 2 : 4)
 #endif
-constexpr int UNROLL = JAXCONS_UNROLL;  // registers per state value in the update (update_observe)
+constexpr int UNROLL = JAXCONS_UNROLL;
+constexpr uint32_t SIGN = 0x80000000u;
 constexpr uint32_t PARITY = 0x1BD11BDAu;
 constexpr double COUNT_SCALE = 1048576.0;  // jaxcons._estimate.COUNT_SCALE
 
@@ -136,6 +139,38 @@ static inline __attribute__((always_inline)) void threefry(uint32_t k0, uint32_t
       const int j = (r + 1) / 4;
       x0 += ks[j % 3];
       x1 += ks[(j + 1) % 3] + static_cast<uint32_t>(j);
+    }
+  }
+}
+
+// Threefry-2x32 of NU independent counter pairs side by side (round by round), so that the NU
+// chains of dependent operations overlap: one chain is bound by its latency.
+template <int R, int NU, typename U>
+static inline __attribute__((always_inline)) void threefry_n(uint32_t k0, uint32_t k1,
+                                                             U (&x0)[NU], U (&x1)[NU]) {
+  constexpr int ROT[8] = {13, 15, 26, 6, 17, 29, 16, 24};
+  const uint32_t ks[3] = {k0, k1, k0 ^ k1 ^ PARITY};
+#pragma GCC unroll 8
+  for (int u = 0; u < NU; ++u) {
+    x0[u] += k0;
+    x1[u] += k1;
+  }
+#pragma GCC unroll 20
+  for (int r = 0; r < R; ++r) {
+    const int s = ROT[r % 8];
+#pragma GCC unroll 8
+    for (int u = 0; u < NU; ++u) {
+      x0[u] += x1[u];
+      x1[u] = (x1[u] << s) | (x1[u] >> (32 - s));
+      x1[u] ^= x0[u];
+    }
+    if (r % 4 == 3) {
+      const int j = (r + 1) / 4;
+#pragma GCC unroll 8
+      for (int u = 0; u < NU; ++u) {
+        x0[u] += ks[j % 3];
+        x1[u] += ks[(j + 1) % 3] + static_cast<uint32_t>(j);
+      }
     }
   }
 }
@@ -243,6 +278,35 @@ static inline __attribute__((always_inline)) void update_observe(
   const bool pow2 = (n & (n - 1)) == 0;
   const double inv = 1.0 / static_cast<double>(n), nd = static_cast<double>(n);
   const vD vz{};
+  // step_values: the mean is tot * (1/n) for a power of two n (exact), else tot / n
+  vD mean[U][NH], d2[U][NH];
+  JAXCONS_FOR_U {
+#pragma GCC unroll 2
+    for (int h = 0; h < NH; ++h) {
+      const vD tot = h == 0 ? tot0[u] : tot1[u];
+      mean[u][h] = pow2 ? tot * inv : tot / nd;
+    }
+  }
+  // ||d||^2 = sum_i (x_i - mean)^2, node by node in order; the loop over nodes is the outer
+  // one, so that the 2 U sums (independent chains of dependent adds) advance side by side
+  for (int64_t i = 0; i < n; ++i) {
+    JAXCONS_FOR_U {
+      vD xw[NH];
+      if (cached) {
+#pragma GCC unroll 2
+        for (int h = 0; h < NH; ++h) xw[h] = wide[i][u][h];
+      } else {
+        const V xi = load<V>(st + i * BL + u * W);
+        xw[0] = widen<0, F>(xi);
+        if constexpr (NH == 2) xw[NH - 1] = widen<NH - 1, F>(xi);
+      }
+#pragma GCC unroll 2
+      for (int h = 0; h < NH; ++h) {
+        const vD r = xw[h] - mean[u][h];
+        d2[u][h] = i == 0 ? r * r : d2[u][h] + r * r;
+      }
+    }
+  }
   JAXCONS_FOR_U {
     // jnp.maximum/minimum order -0 below +0, so X = hi - lo is never -0: adding +0 turns the
     // -0 that a plain compare can leave (hi = -0, lo = +0) into +0 and changes nothing else.
@@ -250,34 +314,19 @@ static inline __attribute__((always_inline)) void update_observe(
     const V bigf = (hi[u] - lo[u]) + zero;
 #pragma GCC unroll 2
     for (int h = 0; h < NH; ++h) {
-      // step_values: the mean is tot * (1/n) for a power of two n (exact), else tot / n
       const vD tot = h == 0 ? tot0[u] : tot1[u];
-      const vD mean = pow2 ? tot * inv : tot / nd;
-      auto dev = [&](int64_t i) __attribute__((always_inline)) {
-        vD xw;
-        if (cached) {
-          xw = wide[i][u][h];
-        } else {
-          const V xi = load<V>(st + i * BL + u * W);
-          xw = h == 0 ? widen<0, F>(xi) : widen<NH - 1, F>(xi);
-        }
-        const vD r = xw - mean;
-        return r * r;
-      };
-      vD d2 = dev(0);
-      for (int64_t i = 1; i < n; ++i) d2 = d2 + dev(i);
       const vD big = h == 0 ? widen<0, F>(bigf) : widen<NH - 1, F>(bigf);
       // 0 where the path is used, else NaN. A non-finite entry makes the float64 sum of the
       // state non-finite, and X with it (jnp.maximum/minimum propagate NaN); a float32 state's
       // sum cannot overflow, a float64 state's overflowing sum gives a non-finite ||d||^2.
       vD z = (tot - tot) + (big - big);
-      if constexpr (sizeof(F) == 8) z = z + (big * big - big * big) + (d2 - d2);
+      if constexpr (sizeof(F) == 8) z = z + (big * big - big * big) + (d2[u][h] - d2[u][h]);
       const int off = u * W + h * HD;
       const vD used = z == 0.0 ? load<vD>(valid + off) : vz;  // 1 where used, else 0
       const vD below = big <= c.eps ? used : vz;
       store(ox + off, used != 0.0 ? big : vz);
       store(oc + off, used + below * COUNT_SCALE);  // 1 + COUNT_SCALE [X <= eps] where used
-      store(od + off, used != 0.0 ? d2 : vz);
+      store(od + off, used != 0.0 ? d2[u][h] : vz);
     }
   }
 }
@@ -287,7 +336,7 @@ static inline __attribute__((always_inline)) void update_observe(
 // (the previous mode of the group for chains, else one row), the group's cumulative
 // thresholds and, in the last slot, the cap of its mode count (G > 1), or (threshold, always)
 // for one-edge groups (jaxcons._native.draw_tables).
-template <typename F, int ROUNDS, int G, bool MARKOV>
+template <typename F, int ROUNDS, int G, bool MARKOV, int NU>
 static inline __attribute__((always_inline)) void draw(const Config<F>& c,
                                                        const uint32_t* __restrict index,
                                                        const uint32_t* __restrict m,
@@ -297,18 +346,35 @@ static inline __attribute__((always_inline)) void draw(const Config<F>& c,
                                                        const uint32_t* __restrict perm) {
   using U = typename Lanes<F>::U;
   constexpr int W = Lanes<F>::W;
+  using S = Vec<int32_t, W>;
   constexpr int SLOTS = 1 << G;
   constexpr int ROWS = MARKOV ? SLOTS : 1;
   const int64_t nw = c.words_per_step;
   const int64_t nmw = (c.e + 31) / 32;
-  U acc[2] = {U{}, U{}};  // the words of the carry under construction (E <= 64)
-  const U idx = load<U>(index);
+  U acc[NU][2];  // the words of the carry under construction (E <= 64)
+  U idx[NU];
+#pragma GCC unroll 8
+  for (int u = 0; u < NU; ++u) {
+    acc[u][0] = U{};
+    acc[u][1] = U{};
+    idx[u] = load<U>(index + u * W);
+  }
   const U ones = splat<U>(1u);
   for (int64_t p = 0; p < (nw + 1) / 2; ++p) {
-    U y[2] = {idx, splat<U>(static_cast<uint32_t>(p))};
-    threefry<ROUNDS>(k0, k1, y[0], y[1]);
+    U y0[NU], y1[NU];
+#pragma GCC unroll 8
+    for (int u = 0; u < NU; ++u) {
+      y0[u] = idx[u];
+      y1[u] = splat<U>(static_cast<uint32_t>(p));
+    }
+    threefry_n<ROUNDS, NU>(k0, k1, y0, y1);
     for (int64_t g = 2 * p; g < 2 * p + 2 && g < nw; ++g) {
-      const U wv = y[g - 2 * p];
+#pragma GCC unroll 8
+     for (int u = 0; u < NU; ++u) {
+      const U wv = g == 2 * p ? y0[u] : y1[u];
+      // x86 before AVX-512 compares only signed lanes: w >= t is NOT (t' > w') for the words
+      // with the sign bit flipped (one compare instead of two or three)
+      const U wsign = wv ^ SIGN;
       const int64_t e0 = g * G;
       const int64_t word = e0 / 32;
       const uint32_t sh = static_cast<uint32_t>(e0 % 32);
@@ -316,7 +382,7 @@ static inline __attribute__((always_inline)) void draw(const Config<F>& c,
       U bits;
       if constexpr (G == 1) {
         if constexpr (MARKOV) {
-          const U on = (load<U>(m + word * BL) >> sh) & 1u;
+          const U on = (load<U>(m + word * BL + u * W) >> sh) & 1u;
           const U t = on != 0 ? splat<U>(tab[2]) : splat<U>(tab[0]);
           const U a = on != 0 ? splat<U>(tab[3]) : splat<U>(tab[1]);
           bits = (wv < t ? ones : U{}) | a;
@@ -327,14 +393,18 @@ static inline __attribute__((always_inline)) void draw(const Config<F>& c,
         static_assert(G == 2, "two-state chains are drawn in pairs at most");
         // the row of the previous pair mode r (0..3) per lane, by a lane permutation of the
         // table's column j (`rows`: lane r holds row r's entry j)
-        const U r = (load<U>(m + word * BL) >> sh) & 3u;
+        const U r = (load<U>(m + word * BL + u * W) >> sh) & 3u;
         U cnt{};
         if constexpr (W >= 4) {
+          // rows j < SLOTS - 1 of perm hold the thresholds with the sign bit flipped
           const uint32_t* __restrict rows = perm + g * SLOTS * W;
+          const S ws = (S)wsign;
+          cnt = splat<U>(static_cast<uint32_t>(SLOTS - 1));
 #pragma GCC unroll 4
           for (int j = 0; j < SLOTS - 1; ++j) {
             const U t = __builtin_shuffle(load<U>(rows + j * W), r);
-            cnt += wv >= t ? ones : U{};
+            const S ts = (S)t;
+            cnt += (U)(ts > ws ? splat<S>(-1) : S{});
           }
           const U cap = __builtin_shuffle(load<U>(rows + (SLOTS - 1) * W), r);
           bits = cnt < cap ? cnt : cap;
@@ -355,16 +425,24 @@ static inline __attribute__((always_inline)) void draw(const Config<F>& c,
           bits = cnt;
         }
       } else {
-        U cnt{};
+        // the number of thresholds <= w: SLOTS - 1 minus the number above it
+        const S ws = (S)wsign;
+        U cnt = splat<U>(static_cast<uint32_t>(SLOTS - 1));
 #pragma GCC unroll 16
-        for (int j = 0; j < SLOTS - 1; ++j) cnt += wv >= tab[j] ? ones : U{};
+        for (int j = 0; j < SLOTS - 1; ++j) {
+          const S ts = splat<S>(static_cast<int32_t>(tab[j] ^ SIGN));
+          cnt += (U)(ts > ws ? splat<S>(-1) : S{});
+        }
         const uint32_t cap = tab[SLOTS - 1];
         bits = cnt < cap ? cnt : splat<U>(cap);
       }
-      acc[word] |= bits << sh;
+      acc[u][word] |= bits << sh;
+     }
     }
   }
-  for (int64_t j = 0; j < nmw; ++j) store(nm + j * BL, acc[j]);
+#pragma GCC unroll 8
+  for (int u = 0; u < NU; ++u)
+    for (int64_t j = 0; j < nmw; ++j) store(nm + j * BL + u * W, acc[u][j]);
 }
 
 // ---------------------------------------------------------------------------- block reduction
@@ -515,7 +593,8 @@ static void run_tile(const Config<F>& c, const uint32_t* key, const uint32_t* in
     for (int64_t g = 0; g < c.words_per_step; ++g)
       for (int j = 0; j < SLOTS; ++j)
         for (int l = 0; l < W; ++l)
-          perm[(g * SLOTS + j) * W + l] = table[(g * SLOTS + (l < 4 ? l : 0)) * SLOTS + j];
+          perm[(g * SLOTS + j) * W + l] =
+              table[(g * SLOTS + (l < 4 ? l : 0)) * SLOTS + j] ^ (j < SLOTS - 1 ? SIGN : 0u);
   }
   for (int64_t b = 0; b < nb; ++b) {
     const int64_t off = b * BL;
@@ -529,7 +608,7 @@ static void run_tile(const Config<F>& c, const uint32_t* key, const uint32_t* in
       uint32_t k0 = 0, k1 = 0;  // the step key K_0
       threefry<ROUNDS>(key[0], key[1], k0, k1);
       for (int l = 0; l < BL; l += W)
-        draw<F, ROUNDS, G, false>(c, idx.data() + l, nmasks.data() + l, masks.data() + l, k0, k1,
+        draw<F, ROUNDS, G, false, 1>(c, idx.data() + l, nmasks.data() + l, masks.data() + l, k0, k1,
                                   table0, nullptr);
     }
     for (int l = 0; l < BL; l += W)
@@ -545,12 +624,9 @@ static void run_tile(const Config<F>& c, const uint32_t* key, const uint32_t* in
       for (int l = 0; l < BL; l += UNROLL * W) {
         update_observe<F, UNROLL>(c, x.data() + l, xn.data() + l, masks.data() + l, s,
                                   vld.data() + l, ox.data() + l, oc.data() + l, od.data() + l);
-        if (more) {
-#pragma GCC unroll 4
-          for (int u = 0; u < UNROLL; ++u)
-            draw<F, ROUNDS, G, MARKOV>(c, idx.data() + l + u * W, masks.data() + l + u * W,
-                                       nmasks.data() + l + u * W, k0, k1, table, perm.data());
-        }
+        if (more)
+          draw<F, ROUNDS, G, MARKOV, UNROLL>(c, idx.data() + l, masks.data() + l,
+                                             nmasks.data() + l, k0, k1, table, perm.data());
       }
       reduce(ox.data(), oc.data(), od.data(), out + (k + 1) * nb + b, stride);
       x.swap(xn);

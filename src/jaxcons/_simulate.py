@@ -318,10 +318,10 @@ def simulate(
     - `kernel`: how the plain estimator's tiles run: `"native"` (the compiled CPU kernel built
       with the package, `jaxcons.native_status()`), `"xla"` (the `lax.scan` program) or `"auto"`
       (default: native when it is built, covers the run (`IIDModel` / `MarkovModel`, 1 to 64
-      edges, a Threefry generator) and the processor has AVX-512, where it is faster). Both
-      give the same statistics to rounding (float32 states: relative differences of about
-      `1e-6`), each bitwise reproducible by itself; the result's `metadata["kernel"]` says
-      which ran, and a checkpoint is resumed only by the same kernel.
+      edges, a Threefry generator) and the processor has AVX-512 or AVX2, where it is
+      faster). Both give the same statistics to rounding (float32 states: relative differences
+      of about `1e-6`), each bitwise reproducible by itself; the result's `metadata["kernel"]`
+      says which ran, and a checkpoint is resumed only by the same kernel.
 
     **Returns:** a `SimulationResult`.
 

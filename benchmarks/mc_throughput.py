@@ -124,9 +124,15 @@ def markdown(results) -> str:
             f"{mem['peak_rss_mb']:.0f} MB."
         )
     lines.append("")
+    where = results["machine"].get("processor")
     lines.append(
         f"{results['threads']} threads each (jaxcons: {results['host_devices']} host devices), "
-        f"{results['rounds']} interleaved rounds, load average {la:.1f} before, {lb:.1f} after."
+        f"{results['rounds']} interleaved rounds, load average {la:.1f} before, {lb:.1f} after"
+        + (
+            f"; processor: {where}, jaxcons kernel {results['machine']['native_kernel']}."
+            if where
+            else "."
+        )
     )
     return "\n".join(lines)
 
@@ -483,6 +489,24 @@ def peak_memory(paths=10**7):
     return {"paths": paths, "peak_rss_mb": rss, "wall_s": time.perf_counter() - t}
 
 
+def _processor() -> str:
+    """The processor's model name and its widest vector extension (Linux), else the platform's
+    word for it."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            info = f.read()
+    except OSError:
+        return platform.processor() or platform.machine()
+    name = next(
+        (ln.split(":", 1)[1].strip() for ln in info.splitlines() if ln.startswith("model name")), ""
+    )
+    flags = next(
+        (ln.split(":", 1)[1].split() for ln in info.splitlines() if ln.startswith("flags")), []
+    )
+    isa = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "no AVX2"
+    return f"{name or platform.machine()}, {isa}"
+
+
 def main():
     t0 = time.perf_counter()
     load0 = os.getloadavg()
@@ -500,6 +524,8 @@ def main():
             "numba": numba.__version__,
             "numpy": np.__version__,
             "jaxcons": jc.__version__,
+            "processor": _processor(),
+            "native_kernel": jc.native_status(),
         },
         "threads": ARGS.threads,
         "host_devices": len(jax.devices()),

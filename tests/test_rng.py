@@ -108,6 +108,23 @@ def test_words_depend_only_on_path_and_step(gen):
     assert np.mean(other_seed == whole) < 0.01
 
 
+@pytest.mark.parametrize("rounds", [20, 13])
+@pytest.mark.parametrize("count", [1, 2, 3, 8, 33])
+def test_threefry_words_are_the_block_function(rounds, count):
+    """Word `2m + j` of step `k` for path `p` is `threefry(K_k, (p, m))[j]` with the step key
+    `K_k = threefry(key, (k, 0))`, for every word count (one block call or all blocks at once)."""
+    gen = R.Threefry(rounds)
+    key = jnp.array([0x243F6A88, 0x85A308D3], jnp.uint32)
+    idx = jnp.arange(7, dtype=jnp.uint32) * jnp.uint32(977) + jnp.uint32(3)
+    for step in (0, 5):
+        got, _ = gen.words(gen.init(key, idx), key, idx, jnp.uint32(step), count)
+        assert len(got) == count
+        k0, k1 = (int(v) for v in R.threefry2x32(key[0], key[1], step, 0, rounds))
+        for w in range(count):
+            want = R.threefry2x32(k0, k1, idx, w // 2, rounds)[w % 2]
+            np.testing.assert_array_equal(np.asarray(got[w]), np.asarray(want))
+
+
 #: Thresholds of the Bernoulli-frequency and pair tests.
 QS = (0.5, 0.9, 0.1, 0.01, 2.0**-12)
 PAIR_QS = (0.5, 0.1)

@@ -112,17 +112,34 @@ def test_words_depend_only_on_path_and_step(gen):
 @pytest.mark.parametrize("count", [1, 2, 3, 8, 33])
 def test_threefry_words_are_the_block_function(rounds, count):
     """Word `2m + j` of step `k` for path `p` is `threefry(K_k, (p, m))[j]` with the step key
-    `K_k = threefry(key, (k, 0))`, for every word count (one block call or all blocks at once)."""
+    `K_k = threefry(key, (k, 0))`, for every word count, as separate words and as one array."""
     gen = R.Threefry(rounds)
     key = jnp.array([0x243F6A88, 0x85A308D3], jnp.uint32)
     idx = jnp.arange(7, dtype=jnp.uint32) * jnp.uint32(977) + jnp.uint32(3)
     for step in (0, 5):
         got, _ = gen.words(gen.init(key, idx), key, idx, jnp.uint32(step), count)
-        assert len(got) == count
+        arr, _ = gen.word_array(gen.init(key, idx), key, idx, jnp.uint32(step), count)
+        assert len(got) == count and arr.shape == (count, idx.shape[0])
+        np.testing.assert_array_equal(np.asarray(arr), np.stack([np.asarray(g) for g in got]))
         k0, k1 = (int(v) for v in R.threefry2x32(key[0], key[1], step, 0, rounds))
         for w in range(count):
             want = R.threefry2x32(k0, k1, idx, w // 2, rounds)[w % 2]
             np.testing.assert_array_equal(np.asarray(got[w]), np.asarray(want))
+
+
+@pytest.mark.parametrize("gen", GENS, ids=IDS)
+@pytest.mark.parametrize("count", [0, 1, 5])
+def test_word_array_stacks_the_words(gen, count):
+    key = jnp.array([3, 9], jnp.uint32)
+    idx = jnp.arange(5, dtype=jnp.uint32)
+    st = gen.init(key, idx)
+    got, st1 = gen.words(st, key, idx, jnp.uint32(2), count)
+    arr, st2 = gen.word_array(st, key, idx, jnp.uint32(2), count)
+    assert arr.shape == (count, 5) and arr.dtype == jnp.uint32
+    want = np.stack([np.asarray(g) for g in got]) if count else np.zeros((0, 5), np.uint32)
+    np.testing.assert_array_equal(np.asarray(arr), want)
+    for a, b in zip(jax.tree_util.tree_leaves(st1), jax.tree_util.tree_leaves(st2), strict=True):
+        np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
 
 
 #: Thresholds of the Bernoulli-frequency and pair tests.

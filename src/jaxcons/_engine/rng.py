@@ -104,6 +104,14 @@ class AbstractGenerator(eqx.Module):
     def words(self, state, key, index, step, count: int):
         """`(words, state)`: `count` uint32 words of shape `(T,)` for every path at `step`."""
 
+    def word_array(self, state, key, index, step, count: int):
+        """`(words, state)`: the words of `words(...)` stacked, shape `(count, T)`, for a
+        consumer that takes them as one array (a generator may compute them more compactly)."""
+        w, state = self.words(state, key, index, step, count)
+        if not w:
+            return jnp.zeros((0,) + jnp.shape(index), jnp.uint32), state
+        return jnp.stack(w), state
+
     @abc.abstractmethod
     def node_words(self, key, index, n: int):
         """`(w0, w1)`, each `(n, T)` uint32: words for random initial states."""
@@ -135,6 +143,18 @@ class Threefry(AbstractGenerator):
             y0, y1 = threefry2x32(k0, k1, p, jnp.uint32(m), self.rounds)
             out.extend((y0, y1))
         return tuple(out[:count]), state
+
+    def word_array(self, state, key, index, step, count: int):
+        # all blocks in one call over a (blocks, T) counter: the same words as `words`, with one
+        # copy of the rounds in the program instead of one per block (XLA's compile time grows
+        # with the copies). Not used where the words feed a fusion directly: XLA then
+        # materialises the (blocks, T) arrays, measured 3x slower for the plain step.
+        k0, k1 = self.step_key(key, step)
+        p = jnp.asarray(index, jnp.uint32)
+        blocks = (count + 1) // 2
+        m = jnp.arange(blocks, dtype=jnp.uint32)[:, None]
+        y0, y1 = threefry2x32(k0, k1, jnp.broadcast_to(p, (blocks,) + p.shape), m, self.rounds)
+        return jnp.stack([y0, y1], axis=1).reshape((2 * blocks,) + p.shape)[:count], state
 
     def node_words(self, key, index, n: int):
         kw = jnp.asarray(key, jnp.uint32)

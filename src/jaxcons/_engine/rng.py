@@ -17,8 +17,9 @@ Domain separation of the counters (all words uint32):
 **The generator interface** (what the engine and the estimators use, so that another generator
 can be swapped in): `init(key, index) -> state` (the per-path generator state carried through the
 scan; an empty tuple for counter-based generators), `words(state, key, index, step, count) ->
-(words, state)` (a tuple of `count` uint32 arrays of shape `(T,)`), `node_words(key, index, n)
--> (w0, w1)` (two `(n, T)` uint32 arrays for random initial states) and `name`.
+(words, state)` (a tuple of `count` uint32 arrays of shape `(T,)`), `word_array(...)` (the same
+words as one `(count, T)` array; by default stacked), `node_words(key, index, n) -> (w0, w1)`
+(two `(n, T)` uint32 arrays for random initial states) and `name`.
 """
 
 from __future__ import annotations

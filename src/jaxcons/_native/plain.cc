@@ -370,74 +370,74 @@ static inline __attribute__((always_inline)) void draw(const Config<F>& c,
     threefry_n<ROUNDS, NU>(k0, k1, y0, y1);
     for (int64_t g = 2 * p; g < 2 * p + 2 && g < nw; ++g) {
 #pragma GCC unroll 8
-     for (int u = 0; u < NU; ++u) {
-      const U wv = g == 2 * p ? y0[u] : y1[u];
-      // x86 before AVX-512 compares only signed lanes: w >= t is NOT (t' > w') for the words
-      // with the sign bit flipped (one compare instead of two or three)
-      const U wsign = wv ^ SIGN;
-      const int64_t e0 = g * G;
-      const int64_t word = e0 / 32;
-      const uint32_t sh = static_cast<uint32_t>(e0 % 32);
-      const uint32_t* __restrict tab = table + g * ROWS * SLOTS;
-      U bits;
-      if constexpr (G == 1) {
-        if constexpr (MARKOV) {
-          const U on = (load<U>(m + word * BL + u * W) >> sh) & 1u;
-          const U t = on != 0 ? splat<U>(tab[2]) : splat<U>(tab[0]);
-          const U a = on != 0 ? splat<U>(tab[3]) : splat<U>(tab[1]);
-          bits = (wv < t ? ones : U{}) | a;
-        } else {
-          bits = (wv < tab[0] ? ones : U{}) | tab[1];
-        }
-      } else if constexpr (MARKOV) {
-        static_assert(G == 2, "two-state chains are drawn in pairs at most");
-        // the row of the previous pair mode r (0..3) per lane, by a lane permutation of the
-        // table's column j (`rows`: lane r holds row r's entry j)
-        const U r = (load<U>(m + word * BL + u * W) >> sh) & 3u;
-        U cnt{};
-        if constexpr (W >= 4) {
-          // rows j < SLOTS - 1 of perm hold the thresholds with the sign bit flipped
-          const uint32_t* __restrict rows = perm + g * SLOTS * W;
-          const S ws = (S)wsign;
-          cnt = splat<U>(static_cast<uint32_t>(SLOTS - 1));
+      for (int u = 0; u < NU; ++u) {
+        const U wv = g == 2 * p ? y0[u] : y1[u];
+        // x86 before AVX-512 compares only signed lanes: w >= t is NOT (t' > w') for the words
+        // with the sign bit flipped (one compare instead of two or three)
+        const U wsign = wv ^ SIGN;
+        const int64_t e0 = g * G;
+        const int64_t word = e0 / 32;
+        const uint32_t sh = static_cast<uint32_t>(e0 % 32);
+        const uint32_t* __restrict tab = table + g * ROWS * SLOTS;
+        U bits;
+        if constexpr (G == 1) {
+          if constexpr (MARKOV) {
+            const U on = (load<U>(m + word * BL + u * W) >> sh) & 1u;
+            const U t = on != 0 ? splat<U>(tab[2]) : splat<U>(tab[0]);
+            const U a = on != 0 ? splat<U>(tab[3]) : splat<U>(tab[1]);
+            bits = (wv < t ? ones : U{}) | a;
+          } else {
+            bits = (wv < tab[0] ? ones : U{}) | tab[1];
+          }
+        } else if constexpr (MARKOV) {
+          static_assert(G == 2, "two-state chains are drawn in pairs at most");
+          // the row of the previous pair mode r (0..3) per lane, by a lane permutation of the
+          // table's column j (`rows`: lane r holds row r's entry j)
+          const U r = (load<U>(m + word * BL + u * W) >> sh) & 3u;
+          U cnt{};
+          if constexpr (W >= 4) {
+            // rows j < SLOTS - 1 of perm hold the thresholds with the sign bit flipped
+            const uint32_t* __restrict rows = perm + g * SLOTS * W;
+            const S ws = (S)wsign;
+            cnt = splat<U>(static_cast<uint32_t>(SLOTS - 1));
 #pragma GCC unroll 4
+            for (int j = 0; j < SLOTS - 1; ++j) {
+              const U t = __builtin_shuffle(load<U>(rows + j * W), r);
+              const S ts = (S)t;
+              cnt += (U)(ts > ws ? splat<S>(-1) : S{});
+            }
+            const U cap = __builtin_shuffle(load<U>(rows + (SLOTS - 1) * W), r);
+            bits = cnt < cap ? cnt : cap;
+          } else {  // fewer lanes than rows: a tree of selects on the bits of r (bit 0 first)
+            const auto b0 = (r & 1u) != 0;
+            const auto b1 = (r & 2u) != 0;
+#pragma GCC unroll 4
+            for (int j = 0; j < SLOTS; ++j) {
+              const U lo = b0 ? splat<U>(tab[1 * SLOTS + j]) : splat<U>(tab[0 * SLOTS + j]);
+              const U hi = b0 ? splat<U>(tab[3 * SLOTS + j]) : splat<U>(tab[2 * SLOTS + j]);
+              const U t = b1 ? hi : lo;
+              if (j < SLOTS - 1) {
+                cnt += wv >= t ? ones : U{};
+              } else {
+                cnt = cnt < t ? cnt : t;  // the last slot is the cap
+              }
+            }
+            bits = cnt;
+          }
+        } else {
+          // the number of thresholds <= w: SLOTS - 1 minus the number above it
+          const S ws = (S)wsign;
+          U cnt = splat<U>(static_cast<uint32_t>(SLOTS - 1));
+#pragma GCC unroll 16
           for (int j = 0; j < SLOTS - 1; ++j) {
-            const U t = __builtin_shuffle(load<U>(rows + j * W), r);
-            const S ts = (S)t;
+            const S ts = splat<S>(static_cast<int32_t>(tab[j] ^ SIGN));
             cnt += (U)(ts > ws ? splat<S>(-1) : S{});
           }
-          const U cap = __builtin_shuffle(load<U>(rows + (SLOTS - 1) * W), r);
-          bits = cnt < cap ? cnt : cap;
-        } else {  // fewer lanes than rows: a tree of selects on the bits of r (bit 0 first)
-          const auto b0 = (r & 1u) != 0;
-          const auto b1 = (r & 2u) != 0;
-#pragma GCC unroll 4
-          for (int j = 0; j < SLOTS; ++j) {
-            const U lo = b0 ? splat<U>(tab[1 * SLOTS + j]) : splat<U>(tab[0 * SLOTS + j]);
-            const U hi = b0 ? splat<U>(tab[3 * SLOTS + j]) : splat<U>(tab[2 * SLOTS + j]);
-            const U t = b1 ? hi : lo;
-            if (j < SLOTS - 1) {
-              cnt += wv >= t ? ones : U{};
-            } else {
-              cnt = cnt < t ? cnt : t;  // the last slot is the cap
-            }
-          }
-          bits = cnt;
+          const uint32_t cap = tab[SLOTS - 1];
+          bits = cnt < cap ? cnt : splat<U>(cap);
         }
-      } else {
-        // the number of thresholds <= w: SLOTS - 1 minus the number above it
-        const S ws = (S)wsign;
-        U cnt = splat<U>(static_cast<uint32_t>(SLOTS - 1));
-#pragma GCC unroll 16
-        for (int j = 0; j < SLOTS - 1; ++j) {
-          const S ts = splat<S>(static_cast<int32_t>(tab[j] ^ SIGN));
-          cnt += (U)(ts > ws ? splat<S>(-1) : S{});
-        }
-        const uint32_t cap = tab[SLOTS - 1];
-        bits = cnt < cap ? cnt : splat<U>(cap);
+        acc[u][word] |= bits << sh;
       }
-      acc[u][word] |= bits << sh;
-     }
     }
   }
 #pragma GCC unroll 8

@@ -57,7 +57,7 @@ def iid_edges_step(
     a: Float[Array, " E"],
     src: np.ndarray,
     dst: np.ndarray,
-    words: tuple | UInt32[Array, "E T"] | None = None,
+    words: UInt32[Array, "E T"] | None = None,
     forced: Bool[Array, "E T"] | None = None,
     delta=0.0,
 ) -> tuple[Bool[Array, "E T"], Float[Array, " T"], Float[Array, " T"]]:
@@ -69,8 +69,7 @@ def iid_edges_step(
     - `H`: shape `(N, N)` float64, `H_{k+1}`.
     - `s`: the step size `s_k`. `q`, `a`: shape `(E,)` float64 on-probabilities and weights.
     - `src`, `dst`: the edges' endpoints (static NumPy arrays; `j -> i` is `(src, dst)`).
-    - `words`: `E` uint32 arrays of shape `(T,)`, one per edge, or one `(E, T)` array
-      (sampling), or
+    - `words`: shape `(E, T)` uint32, one word per edge and path (sampling), or
     - `forced`: shape `(E, T)` bool: evaluate the proposal at these bits with the exact
       (unquantised) probabilities instead (tests, enumeration).
 
@@ -95,7 +94,7 @@ def iid_edges_step(
     if E == 0:
         return jnp.zeros((0, T), bool), jnp.zeros(T, jnp.float64), u0
     sample = forced is None
-    picks = (words if hasattr(words, "shape") else jnp.stack(words)) if sample else forced
+    picks = words if sample else forced  # (E, T)
     Hcols = H.T[np.asarray(dst)]  # (E, N): column i(e) of H (H is symmetric)
     xs = (jnp.asarray(np.asarray(dst), jnp.int32), q, dx, tail, Hcols, hd, picks)
 

@@ -166,7 +166,7 @@ def unsupported_reason(model, dtype, rng) -> str | None:
 #: The variants `kernel="auto"` takes: those measured faster than the XLA program on the same
 #: processor (`benchmarks/mc_throughput.py`, 2 threads, cases (a), (am), (b)): AVX-512 on an
 #: AVX-512 machine, 5.8e8 / 5.5e8 / 8.2e7 path-steps/s against 4.1e8 / 4.0e8 / 5.2e7, and AVX2
-#: on an AVX2-only machine (AMD EPYC), 3.0e8 / 2.6e8 / 5.3e7 against 2.4e8 / 2.4e8 / 3.2e7.
+#: on an AVX2-only machine (AMD EPYC), 3.5e8 / 3.3e8 / 6.1e7 against 2.4e8 / 2.4e8 / 3.1e7.
 #: The baseline (SSE2) build is not known to beat XLA, so auto leaves it to `kernel="native"`.
 AUTO_ISAS = ("avx512", "avx2")
 

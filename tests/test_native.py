@@ -21,7 +21,7 @@ import pytest
 import jaxcons as jc
 from jaxcons import _native
 from jaxcons._engine.core import tile_run
-from jaxcons._engine.rng import Threefry
+from jaxcons._engine.rng import Threefry, Xoshiro128pp
 from jaxcons._errors import InputError
 from jaxcons._estimators.base import TileContext
 from jaxcons._estimators.plain import PlainEstimator
@@ -44,7 +44,7 @@ def test_the_kernel_is_built_where_a_compiler_is():
 
 def _blocks(model, *, kernel, k=20, t=1024, dtype=jnp.float32, x_init="fixed", x0=None,
             rounds=20, n_paths=None, steps=None, eps=1e-6, start=0, isa=None,
-            tables=None):  # fmt: skip
+            tables=None, rng=None):  # fmt: skip
     """One tile's block statistics `(8, k + 1, t // 512)` by the XLA scan or the native kernel."""
     n = model.graph.n
     x0 = np.linspace(-1.0, 2.0, n) if x0 is None else np.asarray(x0, float)
@@ -54,11 +54,13 @@ def _blocks(model, *, kernel, k=20, t=1024, dtype=jnp.float32, x_init="fixed", x
         dtype=dtype, eps=eps, kernel=kernel, tables=tables,
     )  # fmt: skip
     key = jnp.asarray([7, 42], jnp.uint32)
+    # the paths start + 0 .. n_paths - 1 are real, the last ones of the tile padding
     n_paths = t - 100 if n_paths is None else n_paths
 
     def run(first):
         idx = first + jnp.arange(t, dtype=jnp.uint32)
-        ctx = TileContext(key, idx, idx < n_paths, Threefry(rounds))
+        valid = idx - first < jnp.uint32(n_paths)
+        ctx = TileContext(key, idx, valid, Threefry(rounds) if rng is None else rng)
         if isa is not None:
             return _native.plain_blocks(est, ctx, isa=isa)
         return tile_run(est, ctx)
@@ -72,6 +74,7 @@ def _counts(b):
 
 
 P4 = jc.paper4()
+XO = Xoshiro128pp()
 CASES = {
     "iid pairs": (jc.IIDModel(P4, 0.5), {}),
     "iid one edge per word": (jc.IIDModel(P4, 0.5, draw_group=1), {}),
@@ -104,6 +107,21 @@ CASES = {
     "eps catching paths": (jc.IIDModel(P4, 0.5), {"eps": 0.5}),
     "one real path": (jc.IIDModel(P4, 0.5), {"n_paths": 1}),
     "far path indices": (jc.IIDModel(P4, 0.5), {"start": 3_000_000_000}),
+    # the paths' xoshiro128++ streams, seeded and carried inside the kernel
+    "xoshiro iid pairs": (jc.IIDModel(P4, 0.5), {"rng": XO}),
+    "xoshiro iid one edge per word": (jc.IIDModel(P4, 0.3, draw_group=1), {"rng": XO}),
+    "xoshiro markov pairs": (jc.MarkovModel(P4, 0.6, 0.9), {"rng": XO}),
+    "xoshiro markov one per word, started off": (
+        jc.MarkovModel(jc.cycle(5), 0.3, 0.6, draw_group=1, init="off"),
+        {"rng": XO},
+    ),
+    "xoshiro cycle 32, four per word": (jc.IIDModel(jc.cycle(32), 0.6), {"rng": XO}),
+    "xoshiro 64 edges, markov pairs": (jc.MarkovModel(jc.cycle(64), 0.3, 0.6), {"k": 4, "rng": XO}),
+    "xoshiro float64, normal x0": (
+        jc.IIDModel(P4, 0.5),
+        {"dtype": jnp.float64, "x_init": "normal", "rng": XO},
+    ),
+    "xoshiro far path indices": (jc.IIDModel(P4, 0.5), {"start": 4_000_000_000, "rng": XO}),
 }
 
 
@@ -118,6 +136,7 @@ def test_native_tile_matches_the_xla_program(name):
     assert a.shape == b.shape == (8, kw.get("k", 20) + 1, 2)
     fa, ba = _counts(a)
     fb, bb = _counts(b)
+    assert fa[0].sum() == kw.get("n_paths", 1024 - 100)  # the real paths, all finite at step 0
     np.testing.assert_array_equal(fa, fb)  # finite paths: no state is near overflow here
     assert np.abs(ba - bb).max() <= 1
     # X = max - min cancels near consensus: its rounding is relative to the state's scale,
@@ -163,6 +182,8 @@ VARIANT_CASES = [
     "float64 markov, normal x0",
     "odd E, markov pairs",
     "two carry words, four per word",
+    "xoshiro markov pairs",
+    "xoshiro cycle 32, four per word",
 ]
 
 
@@ -184,13 +205,15 @@ def test_instruction_set_variants_agree_bit_for_bit(name):
     [jc.IIDModel(P4, 0.5), jc.MarkovModel(P4, 0.6, 0.9), jc.IIDModel(jc.cycle(6), 0.7)],
     ids=["iid", "markov", "cycle6"],
 )
-def test_native_simulation_against_exact_moments(model):
+@pytest.mark.parametrize("rng", ["threefry2x32-20", "xoshiro128++"])
+def test_native_simulation_against_exact_moments(model, rng):
     """`E||d(k)||^2` of the native kernel within 4.5 standard errors of the exact recursion at
     every step, and `E X(0)^2` exact."""
     x0 = 0.5 * np.arange(model.graph.n)  # exact in float32
     r = jc.simulate(model, 0.8, x0, paths=40_000, steps=25, seed=5, progress=False,
-                    kernel="native", estimator="plain", exact="off")  # fmt: skip
+                    kernel="native", estimator="plain", exact="off", rng=rng)  # fmt: skip
     assert r.metadata["kernel"].startswith("native (")
+    assert r.metadata["rng"] == rng
     ex = jc.exact_second_moments(model, 0.8, x0, 25, return_matrices=False).d2
     z = (r.mean_d2 - ex) / np.where(r.se_d2 > 0, r.se_d2, np.inf)
     assert np.abs(z).max() < 4.5, np.abs(z).max()
@@ -210,10 +233,13 @@ def test_native_and_xla_simulations_agree_to_rounding():
 
 
 @needs_native
-def test_native_runs_are_invariant_to_chunks_and_devices():
-    """Bitwise: the blocks are the unit, wherever and in whatever batches they run."""
+@pytest.mark.parametrize("rng", ["threefry2x32-20", "xoshiro128++"])
+def test_native_runs_are_invariant_to_chunks_and_devices(rng):
+    """Bitwise: the blocks are the unit, wherever and in whatever batches they run (a path's
+    xoshiro128++ stream is seeded from its global index in the kernel)."""
     m = jc.IIDModel(jc.cycle(7), 0.6)
-    kw = dict(paths=5000, steps=15, seed=3, progress=False, estimator="plain", kernel="native")
+    kw = dict(paths=5000, steps=15, seed=3, progress=False, estimator="plain", kernel="native",
+              rng=rng)  # fmt: skip
     a = jc.simulate(m, 0.7, np.arange(7.0), **kw)
     b = jc.simulate(m, 0.7, np.arange(7.0), chunk_size=1536, **kw)
     c = jc.simulate(m, 0.7, np.arange(7.0), devices=jax.devices()[:1], chunk_size=700, **kw)
@@ -226,9 +252,9 @@ def test_kernel_argument_is_checked():
     m = jc.IIDModel(P4, 0.5)
     with pytest.raises(InputError, match="kernel must be one of auto, native, xla"):
         jc.simulate(m, 1.0, [1.0, 0, 0, 0], paths=10, steps=2, kernel="fast", progress=False)
-    with pytest.raises(InputError, match="kernel='native' cannot run: .*xoshiro128"):
+    with pytest.raises(InputError, match="kernel='native' cannot run: .*philox4x32-10"):
         jc.simulate(m, 1.0, [1.0, 0, 0, 0], paths=10, steps=2, kernel="native",
-                    rng="xoshiro128++", progress=False)  # fmt: skip
+                    rng="philox4x32-10", progress=False)  # fmt: skip
     sys.path.insert(0, os.path.dirname(__file__))
     from node_failure_model import NodeFailureModel
 

@@ -10,9 +10,10 @@ the same `(8, K + 1, T / 512)` block statistics: `PlainEstimator(kernel="native"
 (`jaxcons._kernels.initial_states`); the draw tables (`draw_tables`) come with the estimator,
 computed once on the host. The kernel draws `b(0)` and, for `k = 0..K-1`, takes the step: the
 update of `consensus_rows`, the observation of `step_values` / `plain_obs`, the block trees of
-`jaxcons._engine.reduce`, and the edge draws of step `k + 1` from the Threefry-2x32 words that
-`jaxcons._engine.rng.Threefry` defines. The edge states, hence the random paths, are the XLA
-program's bit for bit.
+`jaxcons._engine.reduce`, and the edge draws of step `k + 1` from the words of the run's
+generator: the Threefry-2x32 words that `jaxcons._engine.rng.Threefry` defines, or the paths'
+xoshiro128++ streams of `jaxcons._engine.rng_xoshiro.Xoshiro128pp` (seeded and carried inside the
+kernel). The edge states, hence the random paths, are the XLA program's bit for bit.
 
 **Rounding.** The kernel is compiled without fast-math and without floating-point contraction,
 so each of its variants (`runnable_isas`: baseline x86-64, AVX2, AVX-512) computes the same bits
@@ -144,7 +145,7 @@ def isa() -> str | None:
 def unsupported_reason(model, dtype, rng) -> str | None:
     """Why the kernel cannot run the plain estimator of `model` with state `dtype` and the
     generator `rng` (None if it can; whether the library is built: `native_status()`)."""
-    from .._engine.rng import Threefry
+    from .._engine.rng import Threefry, Xoshiro128pp
     from .._network.iid import IIDModel
     from .._network.markov import MarkovModel
 
@@ -153,8 +154,11 @@ def unsupported_reason(model, dtype, rng) -> str | None:
             "the native kernel draws the edges of IIDModel and MarkovModel only, not "
             f"{type(model).__name__}"
         )
-    if not isinstance(rng, Threefry):
-        return f"the native kernel uses Threefry-2x32 words only, not {rng.name}"
+    if not isinstance(rng, Threefry | Xoshiro128pp):
+        return (
+            "the native kernel draws Threefry-2x32 and xoshiro128++ words only, not "
+            f"{rng.name}"
+        )
     e = model.graph.num_edges
     if not 1 <= e <= MAX_EDGES:
         return f"the native kernel takes graphs with 1 to {MAX_EDGES} edges, this one has {e}"
@@ -324,6 +328,7 @@ def plain_blocks(est, ctx, isa: str | None = None):
         jax.ShapeDtypeStruct((8, k + 1, t // BLOCK), jnp.float64),
         vmap_method="sequential",
     )
+    from .._engine.rng import Threefry
     from .._network.markov import MarkovModel
 
     return call(
@@ -340,6 +345,7 @@ def plain_blocks(est, ctx, isa: str | None = None):
         n=np.int64(graph.n),
         group=np.int64(model.draw_group),
         markov=isinstance(model, MarkovModel),
-        rounds=np.int64(ctx.rng.rounds),
+        rounds=np.int64(getattr(ctx.rng, "rounds", 20)),  # xoshiro128++: seeded by Threefry-20
+        xoshiro=not isinstance(ctx.rng, Threefry),
         eps=np.float64(est.eps),
     )

@@ -175,6 +175,38 @@ static inline __attribute__((always_inline)) void threefry_n(uint32_t k0, uint32
   }
 }
 
+// xoshiro128++ (jaxcons._engine.rng_xoshiro.xoshiro128pp_next), elementwise over lane vectors:
+// the next output of every lane's stream, and its state advanced.
+template <typename U>
+static inline __attribute__((always_inline)) U xoshiro_next(U (&s)[4]) {
+  const U a = s[0] + s[3];
+  const U out = ((a << 7) | (a >> 25)) + s[0];
+  const U t = s[1] << 9;
+  s[2] ^= s[0];
+  s[3] ^= s[1];
+  s[1] ^= s[2];
+  s[0] ^= s[3];
+  s[2] ^= t;
+  s[3] = (s[3] << 11) | (s[3] >> 21);
+  return out;
+}
+
+// The initial xoshiro128++ state of W paths (jaxcons._engine.rng_xoshiro.xoshiro_seed): words
+// threefry-20(K_x, (p, 0)) and threefry-20(K_x, (p, 1)) of the path index p, K_x =
+// threefry-20(key, (2^32 - 1, 2)); an all-zero state gets s0 = 1. `xs`: 4 rows, stride BL.
+template <typename U>
+static inline void xoshiro_seed(uint32_t kx0, uint32_t kx1, const uint32_t* __restrict index,
+                                uint32_t* __restrict xs) {
+  U a = load<U>(index), b = U{}, c = load<U>(index), d = U{} + 1u;
+  threefry<20>(kx0, kx1, a, b);
+  threefry<20>(kx0, kx1, c, d);
+  const U zero = (a | b | c | d) == 0 ? U{} + 1u : U{};
+  store(xs, a | zero);  // a == 0 where zero is 1
+  store(xs + BL, b);
+  store(xs + 2 * BL, c);
+  store(xs + 3 * BL, d);
+}
+
 // ------------------------------------------------------------------------------ configuration
 template <typename F>
 struct Config {
@@ -331,19 +363,23 @@ static inline __attribute__((always_inline)) void update_observe(
   }
 }
 
-// The packed edge states of the next step for the W paths at `m` (-> `nm`; word stride BL),
-// from the step key (k0, k1). `table` is (words_per_step, rows, 2^G) uint32: per group and row
-// (the previous mode of the group for chains, else one row), the group's cumulative
-// thresholds and, in the last slot, the cap of its mode count (G > 1), or (threshold, always)
-// for one-edge groups (jaxcons._native.draw_tables).
-template <typename F, int ROUNDS, int G, bool MARKOV, int NU>
+// The packed edge states of the next step for the W paths at `m` (-> `nm`; word stride BL).
+// The group words come from the step key (k0, k1) by Threefry (XO false: word g of a path is
+// half g % 2 of the block (index, g / 2)) or, XO true, are the next outputs of every path's
+// xoshiro128++ stream, whose state is at `xs` (4 rows, stride BL; advanced in place).
+// `table` is (words_per_step, rows, 2^G) uint32: per group and row (the previous mode of the
+// group for chains, else one row), the group's cumulative thresholds and, in the last slot,
+// the cap of its mode count (G > 1), or (threshold, always) for one-edge groups
+// (jaxcons._native.draw_tables).
+template <typename F, int ROUNDS, int G, bool MARKOV, int NU, bool XO>
 static inline __attribute__((always_inline)) void draw(const Config<F>& c,
                                                        const uint32_t* __restrict index,
                                                        const uint32_t* __restrict m,
                                                        uint32_t* __restrict nm, uint32_t k0,
                                                        uint32_t k1,
                                                        const uint32_t* __restrict table,
-                                                       const uint32_t* __restrict perm) {
+                                                       const uint32_t* __restrict perm,
+                                                       uint32_t* __restrict xs) {
   using U = typename Lanes<F>::U;
   constexpr int W = Lanes<F>::W;
   using S = Vec<int32_t, W>;
@@ -352,91 +388,118 @@ static inline __attribute__((always_inline)) void draw(const Config<F>& c,
   const int64_t nw = c.words_per_step;
   const int64_t nmw = (c.e + 31) / 32;
   U acc[NU][2];  // the words of the carry under construction (E <= 64)
-  U idx[NU];
 #pragma GCC unroll 8
   for (int u = 0; u < NU; ++u) {
     acc[u][0] = U{};
     acc[u][1] = U{};
-    idx[u] = load<U>(index + u * W);
   }
   const U ones = splat<U>(1u);
-  for (int64_t p = 0; p < (nw + 1) / 2; ++p) {
-    U y0[NU], y1[NU];
+  // group g's edge states of register u from its word wv, into acc[u]
+  auto group = [&](int u, int64_t g, const U wv) __attribute__((always_inline)) {
+    const int64_t e0 = g * G;
+    const int64_t word = e0 / 32;
+    const uint32_t sh = static_cast<uint32_t>(e0 % 32);
+    const uint32_t* __restrict tab = table + g * ROWS * SLOTS;
+    // x86 before AVX-512 compares only signed lanes: w >= t is NOT (t' > w') for the words
+    // with the sign bit flipped (one compare instead of two or three)
+    const U wsign = wv ^ SIGN;
+    U bits;
+    if constexpr (G == 1) {
+      if constexpr (MARKOV) {
+        const U on = (load<U>(m + word * BL + u * W) >> sh) & 1u;
+        const U t = on != 0 ? splat<U>(tab[2]) : splat<U>(tab[0]);
+        const U a = on != 0 ? splat<U>(tab[3]) : splat<U>(tab[1]);
+        bits = (wv < t ? ones : U{}) | a;
+      } else {
+        bits = (wv < tab[0] ? ones : U{}) | tab[1];
+      }
+    } else if constexpr (MARKOV) {
+      static_assert(G == 2, "two-state chains are drawn in pairs at most");
+      // the row of the previous pair mode r (0..3) per lane, by a lane permutation of the
+      // table's column j (`rows`: lane r holds row r's entry j)
+      const U r = (load<U>(m + word * BL + u * W) >> sh) & 3u;
+      U cnt{};
+      if constexpr (W >= 4) {
+        // rows j < SLOTS - 1 of perm hold the thresholds with the sign bit flipped
+        const uint32_t* __restrict rows = perm + g * SLOTS * W;
+        const S ws = (S)wsign;
+        cnt = splat<U>(static_cast<uint32_t>(SLOTS - 1));
+#pragma GCC unroll 4
+        for (int j = 0; j < SLOTS - 1; ++j) {
+          const U t = __builtin_shuffle(load<U>(rows + j * W), r);
+          const S ts = (S)t;
+          cnt += (U)(ts > ws ? splat<S>(-1) : S{});
+        }
+        const U cap = __builtin_shuffle(load<U>(rows + (SLOTS - 1) * W), r);
+        bits = cnt < cap ? cnt : cap;
+      } else {  // fewer lanes than rows: a tree of selects on the bits of r (bit 0 first)
+        const auto b0 = (r & 1u) != 0;
+        const auto b1 = (r & 2u) != 0;
+#pragma GCC unroll 4
+        for (int j = 0; j < SLOTS; ++j) {
+          const U lo = b0 ? splat<U>(tab[1 * SLOTS + j]) : splat<U>(tab[0 * SLOTS + j]);
+          const U hi = b0 ? splat<U>(tab[3 * SLOTS + j]) : splat<U>(tab[2 * SLOTS + j]);
+          const U t = b1 ? hi : lo;
+          if (j < SLOTS - 1) {
+            cnt += wv >= t ? ones : U{};
+          } else {
+            cnt = cnt < t ? cnt : t;  // the last slot is the cap
+          }
+        }
+        bits = cnt;
+      }
+    } else {
+      // the number of thresholds <= w: SLOTS - 1 minus the number above it
+      const S ws = (S)wsign;
+      U cnt = splat<U>(static_cast<uint32_t>(SLOTS - 1));
+#pragma GCC unroll 16
+      for (int j = 0; j < SLOTS - 1; ++j) {
+        const S ts = splat<S>(static_cast<int32_t>(tab[j] ^ SIGN));
+        cnt += (U)(ts > ws ? splat<S>(-1) : S{});
+      }
+      const uint32_t cap = tab[SLOTS - 1];
+      bits = cnt < cap ? cnt : splat<U>(cap);
+    }
+    acc[u][word] |= bits << sh;
+  };
+  if constexpr (XO && VB == 64) {
+    // 32 registers: the NU streams advance side by side (their chains of dependent operations
+    // overlap), word by word
+    U st[NU][4];
+#pragma GCC unroll 8
+    for (int u = 0; u < NU; ++u)
+      for (int j = 0; j < 4; ++j) st[u][j] = load<U>(xs + j * BL + u * W);
+    for (int64_t g = 0; g < nw; ++g) {
+#pragma GCC unroll 8
+      for (int u = 0; u < NU; ++u) group(u, g, xoshiro_next(st[u]));
+    }
+#pragma GCC unroll 8
+    for (int u = 0; u < NU; ++u)
+      for (int j = 0; j < 4; ++j) store(xs + j * BL + u * W, st[u][j]);
+  } else if constexpr (XO) {
+    // 16 registers would not hold NU states: one stream at a time (measured 12-15% faster)
 #pragma GCC unroll 8
     for (int u = 0; u < NU; ++u) {
-      y0[u] = idx[u];
-      y1[u] = splat<U>(static_cast<uint32_t>(p));
+      U st[4];
+      for (int j = 0; j < 4; ++j) st[j] = load<U>(xs + j * BL + u * W);
+      for (int64_t g = 0; g < nw; ++g) group(u, g, xoshiro_next(st));
+      for (int j = 0; j < 4; ++j) store(xs + j * BL + u * W, st[j]);
     }
-    threefry_n<ROUNDS, NU>(k0, k1, y0, y1);
-    for (int64_t g = 2 * p; g < 2 * p + 2 && g < nw; ++g) {
+  } else {
+    U idx[NU];
+#pragma GCC unroll 8
+    for (int u = 0; u < NU; ++u) idx[u] = load<U>(index + u * W);
+    for (int64_t p = 0; p < (nw + 1) / 2; ++p) {
+      U y0[NU], y1[NU];
 #pragma GCC unroll 8
       for (int u = 0; u < NU; ++u) {
-        const U wv = g == 2 * p ? y0[u] : y1[u];
-        // x86 before AVX-512 compares only signed lanes: w >= t is NOT (t' > w') for the words
-        // with the sign bit flipped (one compare instead of two or three)
-        const U wsign = wv ^ SIGN;
-        const int64_t e0 = g * G;
-        const int64_t word = e0 / 32;
-        const uint32_t sh = static_cast<uint32_t>(e0 % 32);
-        const uint32_t* __restrict tab = table + g * ROWS * SLOTS;
-        U bits;
-        if constexpr (G == 1) {
-          if constexpr (MARKOV) {
-            const U on = (load<U>(m + word * BL + u * W) >> sh) & 1u;
-            const U t = on != 0 ? splat<U>(tab[2]) : splat<U>(tab[0]);
-            const U a = on != 0 ? splat<U>(tab[3]) : splat<U>(tab[1]);
-            bits = (wv < t ? ones : U{}) | a;
-          } else {
-            bits = (wv < tab[0] ? ones : U{}) | tab[1];
-          }
-        } else if constexpr (MARKOV) {
-          static_assert(G == 2, "two-state chains are drawn in pairs at most");
-          // the row of the previous pair mode r (0..3) per lane, by a lane permutation of the
-          // table's column j (`rows`: lane r holds row r's entry j)
-          const U r = (load<U>(m + word * BL + u * W) >> sh) & 3u;
-          U cnt{};
-          if constexpr (W >= 4) {
-            // rows j < SLOTS - 1 of perm hold the thresholds with the sign bit flipped
-            const uint32_t* __restrict rows = perm + g * SLOTS * W;
-            const S ws = (S)wsign;
-            cnt = splat<U>(static_cast<uint32_t>(SLOTS - 1));
-#pragma GCC unroll 4
-            for (int j = 0; j < SLOTS - 1; ++j) {
-              const U t = __builtin_shuffle(load<U>(rows + j * W), r);
-              const S ts = (S)t;
-              cnt += (U)(ts > ws ? splat<S>(-1) : S{});
-            }
-            const U cap = __builtin_shuffle(load<U>(rows + (SLOTS - 1) * W), r);
-            bits = cnt < cap ? cnt : cap;
-          } else {  // fewer lanes than rows: a tree of selects on the bits of r (bit 0 first)
-            const auto b0 = (r & 1u) != 0;
-            const auto b1 = (r & 2u) != 0;
-#pragma GCC unroll 4
-            for (int j = 0; j < SLOTS; ++j) {
-              const U lo = b0 ? splat<U>(tab[1 * SLOTS + j]) : splat<U>(tab[0 * SLOTS + j]);
-              const U hi = b0 ? splat<U>(tab[3 * SLOTS + j]) : splat<U>(tab[2 * SLOTS + j]);
-              const U t = b1 ? hi : lo;
-              if (j < SLOTS - 1) {
-                cnt += wv >= t ? ones : U{};
-              } else {
-                cnt = cnt < t ? cnt : t;  // the last slot is the cap
-              }
-            }
-            bits = cnt;
-          }
-        } else {
-          // the number of thresholds <= w: SLOTS - 1 minus the number above it
-          const S ws = (S)wsign;
-          U cnt = splat<U>(static_cast<uint32_t>(SLOTS - 1));
-#pragma GCC unroll 16
-          for (int j = 0; j < SLOTS - 1; ++j) {
-            const S ts = splat<S>(static_cast<int32_t>(tab[j] ^ SIGN));
-            cnt += (U)(ts > ws ? splat<S>(-1) : S{});
-          }
-          const uint32_t cap = tab[SLOTS - 1];
-          bits = cnt < cap ? cnt : splat<U>(cap);
-        }
-        acc[u][word] |= bits << sh;
+        y0[u] = idx[u];
+        y1[u] = splat<U>(static_cast<uint32_t>(p));
+      }
+      threefry_n<ROUNDS, NU>(k0, k1, y0, y1);
+      for (int64_t g = 2 * p; g < 2 * p + 2 && g < nw; ++g) {
+#pragma GCC unroll 8
+        for (int u = 0; u < NU; ++u) group(u, g, g == 2 * p ? y0[u] : y1[u]);
       }
     }
   }
@@ -575,7 +638,7 @@ class Buffer {
   T* p_;
 };
 
-template <typename F, int ROUNDS, int G, bool MARKOV>
+template <typename F, int ROUNDS, int G, bool MARKOV, bool XO>
 static void run_tile(const Config<F>& c, const uint32_t* key, const uint32_t* index,
                      const bool* valid, const F* x0, const uint32_t* table0, const F* steps,
                      int64_t K, const uint32_t* table, int64_t T, double* out) {
@@ -586,6 +649,7 @@ static void run_tile(const Config<F>& c, const uint32_t* key, const uint32_t* in
   Buffer<F> x(c.n * BL), xn(c.n * BL);
   Buffer<uint32_t> masks(nmw * BL + 1), nmasks(nmw * BL + 1), idx(BL);
   Buffer<double> vld(BL), ox(BL), oc(BL), od(BL);
+  Buffer<uint32_t> xs(XO ? 4 * BL : 1);  // the paths' xoshiro128++ states
   // chains in pairs: per group and slot j, the four rows' entries j in lanes 0..3 (draw)
   constexpr int SLOTS = 1 << G;
   std::vector<uint32_t> perm(MARKOV && G == 2 ? c.words_per_step * SLOTS * W : 1, 0u);
@@ -603,13 +667,19 @@ static void run_tile(const Config<F>& c, const uint32_t* key, const uint32_t* in
       vld[l] = valid[off + l] ? 1.0 : 0.0;
     }
     for (int64_t i = 0; i < c.n; ++i) std::memcpy(&x[i * BL], x0 + i * T + off, sizeof(F) * BL);
+    if constexpr (XO) {
+      uint32_t kx0 = 0xFFFFFFFFu, kx1 = 2;  // the stream-seeding key K_x
+      threefry<20>(key[0], key[1], kx0, kx1);
+      for (int l = 0; l < BL; l += W)
+        xoshiro_seed<typename Lanes<F>::U>(kx0, kx1, idx.data() + l, xs.data() + l);
+    }
     // b(0): the initial law's groups, drawn from the words of step 0 as independent edges
     {
       uint32_t k0 = 0, k1 = 0;  // the step key K_0
       threefry<ROUNDS>(key[0], key[1], k0, k1);
       for (int l = 0; l < BL; l += W)
-        draw<F, ROUNDS, G, false, 1>(c, idx.data() + l, nmasks.data() + l, masks.data() + l, k0, k1,
-                                  table0, nullptr);
+        draw<F, ROUNDS, G, false, 1, XO>(c, idx.data() + l, nmasks.data() + l, masks.data() + l,
+                                         k0, k1, table0, nullptr, xs.data() + l);
     }
     for (int l = 0; l < BL; l += W)
       update_observe<F, 1>(c, x.data() + l, nullptr, nullptr, F(0), vld.data() + l,
@@ -625,8 +695,9 @@ static void run_tile(const Config<F>& c, const uint32_t* key, const uint32_t* in
         update_observe<F, UNROLL>(c, x.data() + l, xn.data() + l, masks.data() + l, s,
                                   vld.data() + l, ox.data() + l, oc.data() + l, od.data() + l);
         if (more)
-          draw<F, ROUNDS, G, MARKOV, UNROLL>(c, idx.data() + l, masks.data() + l,
-                                             nmasks.data() + l, k0, k1, table, perm.data());
+          draw<F, ROUNDS, G, MARKOV, UNROLL, XO>(c, idx.data() + l, masks.data() + l,
+                                                 nmasks.data() + l, k0, k1, table, perm.data(),
+                                                 xs.data() + l);
       }
       reduce(ox.data(), oc.data(), od.data(), out + (k + 1) * nb + b, stride);
       x.swap(xn);
@@ -635,13 +706,13 @@ static void run_tile(const Config<F>& c, const uint32_t* key, const uint32_t* in
   }
 }
 
-template <typename F, int ROUNDS>
+template <typename F, int ROUNDS, bool XO>
 static bool dispatch_model(const Config<F>& c, bool markov, const uint32_t* key,
                            const uint32_t* index, const bool* valid, const F* x0,
                            const uint32_t* table0, const F* steps, int64_t K,
                            const uint32_t* table, int64_t T, double* out) {
 #define JAXCONS_RUN(G, M) \
-  run_tile<F, ROUNDS, G, M>(c, key, index, valid, x0, table0, steps, K, table, T, out)
+  run_tile<F, ROUNDS, G, M, XO>(c, key, index, valid, x0, table0, steps, K, table, T, out)
   if (!markov && c.group == 1) JAXCONS_RUN(1, false);
   else if (!markov && c.group == 2) JAXCONS_RUN(2, false);
   else if (!markov && c.group == 4) JAXCONS_RUN(4, false);
@@ -658,7 +729,8 @@ static ffi::Error run_typed(ffi::Buffer<ffi::U32>& key, ffi::Buffer<ffi::U32>& i
                             ffi::Buffer<ffi::U32>& table0, ffi::AnyBuffer& steps,
                             ffi::AnyBuffer& weight, ffi::Buffer<ffi::U32>& table, double* out,
                             ffi::Span<const int64_t> src, ffi::Span<const int64_t> dst,
-                            int64_t n, int64_t group, bool markov, int64_t rounds, double eps) {
+                            int64_t n, int64_t group, bool markov, int64_t rounds, bool xoshiro,
+                            double eps) {
   Config<F> c;
   c.n = n;
   c.e = static_cast<int64_t>(src.size());
@@ -686,15 +758,13 @@ static ffi::Error run_typed(ffi::Buffer<ffi::U32>& key, ffi::Buffer<ffi::U32>& i
   const auto* s = static_cast<const F*>(steps.untyped_data());
   const auto* x = static_cast<const F*>(x0.untyped_data());
   bool ok;
-  if (rounds == 20) {
-    ok = dispatch_model<F, 20>(c, markov, key.typed_data(), index.typed_data(),
-                               valid.typed_data(), x, table0.typed_data(), s, K,
-                               table.typed_data(), T, out);
-  } else {
-    ok = dispatch_model<F, 13>(c, markov, key.typed_data(), index.typed_data(),
-                               valid.typed_data(), x, table0.typed_data(), s, K,
-                               table.typed_data(), T, out);
-  }
+#define JAXCONS_MODEL(R, XO)                                                                     \
+  dispatch_model<F, R, XO>(c, markov, key.typed_data(), index.typed_data(), valid.typed_data(), \
+                           x, table0.typed_data(), s, K, table.typed_data(), T, out)
+  if (xoshiro) ok = JAXCONS_MODEL(20, true);  // Threefry-20 seeds the streams
+  else if (rounds == 20) ok = JAXCONS_MODEL(20, false);
+  else ok = JAXCONS_MODEL(13, false);
+#undef JAXCONS_MODEL
   if (!ok) return ffi::Error::InvalidArgument("jaxcons_plain_tile: unsupported draw group");
   return ffi::Error::Success();
 }
@@ -704,7 +774,7 @@ ffi::Error plain_tile(ffi::Buffer<ffi::U32> key, ffi::Buffer<ffi::U32> index,
                       ffi::AnyBuffer steps, ffi::AnyBuffer weight, ffi::Buffer<ffi::U32> table,
                       ffi::ResultBuffer<ffi::F64> out, ffi::Span<const int64_t> src,
                       ffi::Span<const int64_t> dst, int64_t n, int64_t group, bool markov,
-                      int64_t rounds, double eps) {
+                      int64_t rounds, bool xoshiro, double eps) {
   const int64_t e = static_cast<int64_t>(src.size());
   if (static_cast<int64_t>(dst.size()) != e || e > 64 || n < 1)
     return ffi::Error::InvalidArgument("jaxcons_plain_tile: needs 1 <= n and at most 64 edges");
@@ -728,10 +798,12 @@ ffi::Error plain_tile(ffi::Buffer<ffi::U32> key, ffi::Buffer<ffi::U32> index,
     return ffi::Error::InvalidArgument("jaxcons_plain_tile: inconsistent operand shapes");
   if (x0.element_type() == ffi::F64)
     return run_typed<double>(key, index, valid, x0, table0, steps, weight, table,
-                             out->typed_data(), src, dst, n, group, markov, rounds, eps);
+                             out->typed_data(), src, dst, n, group, markov, rounds, xoshiro,
+                             eps);
   if (x0.element_type() == ffi::F32)
     return run_typed<float>(key, index, valid, x0, table0, steps, weight, table,
-                            out->typed_data(), src, dst, n, group, markov, rounds, eps);
+                            out->typed_data(), src, dst, n, group, markov, rounds, xoshiro,
+                             eps);
   return ffi::Error::InvalidArgument("jaxcons_plain_tile: the state must be float32 or float64");
 }
 
@@ -757,5 +829,6 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JAXCONS_CAT(jaxcons_plain_tile, JAXCONS_ARCH),
                                   .Attr<int64_t>("group")
                                   .Attr<bool>("markov")
                                   .Attr<int64_t>("rounds")
+                                  .Attr<bool>("xoshiro")
                                   .Attr<double>("eps"));
 #pragma GCC visibility pop

@@ -8,7 +8,8 @@ Implementations (every one on `--threads` threads, default 2):
 
 - `jaxcons`: the public `jaxcons.simulate` on `--threads` host devices (one XLA thread each),
   once per kernel and generator timed (`--kernels`, `--rng`; default: the native kernel and
-  the XLA program with Threefry-2x32-20, and the native kernel with Threefry-2x32-13). Its rate
+  the XLA program with Threefry-2x32-20, and the native kernel with Threefry-2x32-13 and with
+  xoshiro128++). Its rate
   is taken from the difference of two run sizes, `(P - P/4) K / (t(P) - t(P/4))`, so that
   start-up, dispatch and compilation cancel.
 - `numba_peer`: a lock-step Numba kernel computing every statistic jaxcons reports
@@ -29,7 +30,8 @@ where at least a fraction `CHECK_MIN_ACTIVE` of the paths is not yet in consensu
 Compilation is timed apart (first call). Then `--rounds` rounds run, each timing every
 implementation once, in an order rotated from round to round (interleaved, so a change in the
 machine's load hits all of them alike); reported: the median and the spread (min, max) over rounds
-of path-steps/s, and ratios of medians.
+of path-steps/s, ratios of medians, and the median over rounds of each round's ratio to the
+yardstick (`paired_ratios_to_yardstick`, steadier where the machine's speed drifts).
 
 Also recorded: the peak RSS of a fresh process simulating 10^7 paths of case (a) (skip with
 `--no-memory`), path-steps per CPU-second of the process (a steadier ranking when other work
@@ -86,8 +88,16 @@ def markdown(results) -> str:
     cases = results["cases"]
     cols = list(next(iter(cases.values()))["path_steps_per_s"])
     j = cols[0]
-    head = "| case | " + " | ".join(cols) + f" | {j} / yardstick | {j} / numpy |"
-    lines = [head, "|" + "---|" * (len(cols) + 3)]
+    # ratios to the yardstick: the default run, the other native generators, the Numba peer
+    over = [j] + [c for c in cols[1:] if c.startswith("jaxcons[native")] + ["numba_peer"]
+    over = [c for c in over if c in cols]
+    head = (
+        "| case | "
+        + " | ".join(cols)
+        + "".join(f" | {c} / yardstick" for c in over)
+        + f" | {j} / numpy |"
+    )
+    lines = [head, "|" + "---|" * (len(cols) + len(over) + 2)]
     for name, r in cases.items():
         ps = r["path_steps_per_s"]
         cells = " | ".join(
@@ -95,8 +105,9 @@ def markdown(results) -> str:
         )
         rat = r["ratios_of_medians"]
         lines.append(
-            f"| ({name}) {r['graph']} {r['model']} | {cells} | {rat[f'{j}/yardstick']:.2f} | "
-            f"{rat[f'{j}/numpy']:.1f} |"
+            f"| ({name}) {r['graph']} {r['model']} | {cells} | "
+            + " | ".join(f"{rat[f'{c}/yardstick']:.2f}" for c in over)
+            + f" | {rat[f'{j}/numpy']:.1f} |"
         )
     la, lb = results["load_average_before"][0], results["load_average_after"][0]
     lines.append("")
@@ -165,7 +176,7 @@ Z_MAX = 5.0
 
 
 #: The generators timed by default (`--rng all` times every one `simulate` offers).
-DEFAULT_RNGS = ("threefry2x32-20", "threefry2x32-13")
+DEFAULT_RNGS = ("threefry2x32-20", "threefry2x32-13", "xoshiro128++")
 
 
 def _variants() -> list:
@@ -410,6 +421,14 @@ def run_case(name):
     out["ratios_of_medians"].update(
         {f"{n}/numpy": med[n] / med["numpy"] for n in names if n.startswith("jaxcons[")}
     )
+    # the median over rounds of each round's own ratio: samples of one round are minutes apart
+    # at most, so this ratio is steadier than the ratio of medians where the machine's speed
+    # drifts between rounds
+    out["paired_ratios_to_yardstick"] = {
+        n: float(np.median(np.array(rates[n]) / np.array(rates["yardstick"])))
+        for n in names
+        if n != "yardstick"
+    }
     cmed = {n: out["path_steps_per_cpu_s"][n]["median"] for n in names}
     out["cpu_ratios_of_medians"] = {
         f"{n}/yardstick": cmed[n] / cmed["yardstick"] for n in names if n != "yardstick"

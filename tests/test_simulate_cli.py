@@ -239,3 +239,19 @@ def test_kernel_option(capsys):
     xn = jc.SimulationResult.from_dict(dn).mean_X2
     xx = jc.SimulationResult.from_dict(dx).mean_X2
     np.testing.assert_allclose(xn, xx, rtol=1e-5)
+
+
+def test_rng_option(capsys):
+    """`--rng` picks the generator (recorded in the metadata; other paths than the default's for
+    the same seed), and an unknown name is refused."""
+    plain = BASE + ["--estimator", "plain", "--kernel", "xla", "--json", "-"]
+    assert main(plain + ["--rng", "xoshiro128++"]) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["metadata"]["rng"] == "xoshiro128++"
+    assert main(plain) == 0
+    d0 = json.loads(capsys.readouterr().out)
+    assert d0["metadata"]["rng"] == "threefry2x32-20"
+    a = jc.SimulationResult.from_dict(d).mean_X2
+    assert not np.array_equal(a, jc.SimulationResult.from_dict(d0).mean_X2)
+    assert main(BASE + ["--rng", "mt19937"]) == 2
+    assert "argument --rng: invalid choice: 'mt19937'" in capsys.readouterr().err

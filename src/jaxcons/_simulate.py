@@ -311,17 +311,20 @@ def simulate(
       refused with `CheckpointError`.
     - `devices`: the devices to spread the paths over (default `jax.devices()`).
     - `rng`: the generator, `"threefry2x32-20"` (default) or `"threefry2x32-13"` (faster;
-      smaller safety margin); also `"xoshiro128++"` (a per-path stream) and `"philox4x32-10"`,
-      with the same invariances (neither is faster on a CPU).
+      smaller safety margin); also `"xoshiro128++"` (a per-path stream seeded from the seed and
+      the path's global index, with the same invariances: in the native kernel the fastest,
+      about 1.2-1.5x Threefry-2x32-20 there, while the XLA program runs it slower than
+      Threefry) and `"philox4x32-10"` (no faster on a CPU). Different generators give
+      different (equally valid) paths for the same seed.
     - `on_chunk`: called as `on_chunk(paths_done, paths)` after each chunk is merged and
       checkpointed (raise from it to stop the run; the checkpoint stays consistent).
     - `kernel`: how the plain estimator's tiles run: `"native"` (the compiled CPU kernel built
       with the package, `jaxcons.native_status()`), `"xla"` (the `lax.scan` program) or `"auto"`
       (default: native when it is built, covers the run (`IIDModel` / `MarkovModel`, 1 to 64
-      edges, a Threefry generator) and the processor has AVX-512 or AVX2, where it is
-      faster). Both give the same statistics to rounding (float32 states: relative differences
-      of about `1e-6`), each bitwise reproducible by itself; the result's `metadata["kernel"]`
-      says which ran, and a checkpoint is resumed only by the same kernel.
+      edges, a Threefry or xoshiro128++ generator) and the processor has AVX-512 or AVX2,
+      where it is faster). Both give the same statistics to rounding (float32 states:
+      relative differences of about `1e-6`), each bitwise reproducible by itself; the result's
+      `metadata["kernel"]` says which ran, and a checkpoint is resumed only by the same kernel.
 
     **Returns:** a `SimulationResult`.
 

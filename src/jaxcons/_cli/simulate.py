@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+from .._engine.rng import GENERATORS
 from .._errors import InputError
 from ._common import (
     add_distributed_args,
@@ -80,6 +81,13 @@ def register(sub) -> None:
         "(xla), or auto (native where it is built and covers the run; same statistics to "
         "rounding)",
     )
+    p.add_argument(
+        "--rng",
+        choices=list(GENERATORS),
+        default="threefry2x32-20",
+        help="the random generator (default threefry2x32-20; xoshiro128++ runs fastest in the "
+        "native kernel; each gives other paths for the same seed)",
+    )
     p.add_argument("--eps", type=parse_float, default=1e-6, help="threshold of frac_below_eps")
     p.add_argument(
         "--keep-paths", type=parse_count, default=0, help="trajectories to keep in the JSON"
@@ -155,6 +163,7 @@ def run(args) -> int:
         progress=main and progress_wanted(args),
         checkpoint=args.checkpoint,
         kernel=args.kernel,
+        rng=args.rng,
     )
     result = simulate(model, schedule, x0, **kw)
     if not main:  # only process 0 writes results

@@ -155,10 +155,7 @@ def unsupported_reason(model, dtype, rng) -> str | None:
             f"{type(model).__name__}"
         )
     if not isinstance(rng, Threefry | Xoshiro128pp):
-        return (
-            "the native kernel draws Threefry-2x32 and xoshiro128++ words only, not "
-            f"{rng.name}"
-        )
+        return f"the native kernel draws Threefry-2x32 and xoshiro128++ words only, not {rng.name}"
     e = model.graph.num_edges
     if not 1 <= e <= MAX_EDGES:
         return f"the native kernel takes graphs with 1 to {MAX_EDGES} edges, this one has {e}"

@@ -2,9 +2,9 @@
 //
 // It computes what the engine's XLA program computes for one tile (see
 // jaxcons/_native/__init__.py for the contract): the consensus update of every path, the edge
-// draws of the next step from counter-based Threefry-2x32 words (the same words, so the same
-// edge states, bit for bit), and the per-step block statistics reduced by the same fixed
-// pairwise trees. What it saves is memory traffic: the values of a few paths stay in registers
+// draws of the next step from counter-based Threefry-2x32 words or from each path's
+// xoshiro128++ stream (the same words, so the same edge states, bit for bit), and the per-step
+// block statistics reduced by the same fixed pairwise trees. What it saves is memory traffic: the values of a few paths stay in registers
 // through a whole step, where the XLA program streams every intermediate array of a tile
 // through memory once per fused loop.
 //

@@ -313,7 +313,7 @@ def simulate(
     - `rng`: the generator, `"threefry2x32-20"` (default) or `"threefry2x32-13"` (faster;
       smaller safety margin); also `"xoshiro128++"` (a per-path stream seeded from the seed and
       the path's global index, with the same invariances: in the native kernel the fastest,
-      about 1.2-1.5x Threefry-2x32-20 there, while the XLA program runs it slower than
+      about 1.2-1.3x Threefry-2x32-20 there, while the XLA program runs it slower than
       Threefry) and `"philox4x32-10"` (no faster on a CPU). Different generators give
       different (equally valid) paths for the same seed.
     - `on_chunk`: called as `on_chunk(paths_done, paths)` after each chunk is merged and

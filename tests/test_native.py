@@ -378,3 +378,33 @@ def test_a_variant_the_compiler_cannot_build_is_left_out(tmp_path, monkeypatch):
     assert lib.jaxcons_native_runs(b"generic") == 1
     assert lib.jaxcons_native_isa().decode() in ("avx2", "generic")
     assert not hasattr(lib, "jaxcons_plain_tile_avx512")
+
+
+@needs_native
+def test_native_xoshiro_resumes_exactly(tmp_path):
+    """A native xoshiro128++ run interrupted after a chunk and resumed (with another chunk size)
+    gives the uninterrupted run's numbers bit for bit: each path's stream is seeded from its
+    global index inside the kernel, so a chunk never depends on the chunks before it. A
+    checkpoint is not resumed with another generator."""
+    m = jc.MarkovModel(P4, 0.6, 0.9)
+    one = jax.devices()[:1]
+    kw = dict(paths=3 * 8192 + 700, steps=8, seed=4, progress=False, estimator="plain",
+              kernel="native", rng="xoshiro128++", devices=one)  # fmt: skip
+    ref = jc.simulate(m, 0.9, [5.0, 2, 1, 1], chunk_size=8192, **kw)
+    ck = tmp_path / "run.ckpt"
+
+    def stop(done, total):
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        jc.simulate(m, 0.9, [5.0, 2, 1, 1], chunk_size=8192, checkpoint=ck, on_chunk=stop, **kw)
+    assert ck.exists()
+    seen = []
+    resumed = jc.simulate(m, 0.9, [5.0, 2, 1, 1], chunk_size=16384, checkpoint=ck,
+                          on_chunk=lambda done, total: seen.append(done), **kw)  # fmt: skip
+    assert seen[0] == 8192 + 16384  # it went on from the first chunk
+    for f in ("mean_X", "mean_X2", "se_X2", "mean_d2", "se_d2", "max_d2", "frac_below_eps"):
+        np.testing.assert_array_equal(getattr(resumed, f), getattr(ref, f), err_msg=f)
+    other = dict(kw, rng="threefry2x32-20")
+    with pytest.raises(jc.CheckpointError):
+        jc.simulate(m, 0.9, [5.0, 2, 1, 1], checkpoint=ck, **other)

@@ -312,8 +312,8 @@ def simulate(
     - `devices`: the devices to spread the paths over (default `jax.devices()`).
     - `rng`: the generator, `"threefry2x32-20"` (default) or `"threefry2x32-13"` (faster;
       smaller safety margin); also `"xoshiro128++"` (a per-path stream seeded from the seed and
-      the path's global index, with the same invariances: in the native kernel the fastest,
-      about 1.2-1.3x Threefry-2x32-20 there, while the XLA program runs it slower than
+      the path's global index, with the same invariances: in the native kernel the fastest
+      (figures in the README's throughput table), while the XLA program runs it slower than
       Threefry) and `"philox4x32-10"` (no faster on a CPU). Different generators give
       different (equally valid) paths for the same seed.
     - `on_chunk`: called as `on_chunk(paths_done, paths)` after each chunk is merged and

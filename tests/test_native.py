@@ -408,3 +408,13 @@ def test_native_xoshiro_resumes_exactly(tmp_path):
     other = dict(kw, rng="threefry2x32-20")
     with pytest.raises(jc.CheckpointError):
         jc.simulate(m, 0.9, [5.0, 2, 1, 1], checkpoint=ck, **other)
+
+
+@needs_native
+def test_the_kernel_refuses_other_generators():
+    """Called directly with a generator it does not draw (here Philox-4x32), the kernel refuses
+    instead of drawing other words."""
+    from jaxcons._engine.rng import Philox4x32
+
+    with pytest.raises(ValueError, match="philox4x32-10"):
+        _blocks(jc.IIDModel(P4, 0.5), kernel="native", isa=_native.isa(), rng=Philox4x32())

@@ -325,9 +325,11 @@ def plain_blocks(est, ctx, isa: str | None = None):
         jax.ShapeDtypeStruct((8, k + 1, t // BLOCK), jnp.float64),
         vmap_method="sequential",
     )
-    from .._engine.rng import Threefry
+    from .._engine.rng import Threefry, Xoshiro128pp
     from .._network.markov import MarkovModel
 
+    if not isinstance(ctx.rng, Threefry | Xoshiro128pp):
+        raise ValueError(unsupported_reason(model, est.dtype, ctx.rng))
     return call(
         ctx.key,
         ctx.index,
@@ -343,6 +345,6 @@ def plain_blocks(est, ctx, isa: str | None = None):
         group=np.int64(model.draw_group),
         markov=isinstance(model, MarkovModel),
         rounds=np.int64(getattr(ctx.rng, "rounds", 20)),  # xoshiro128++: seeded by Threefry-20
-        xoshiro=not isinstance(ctx.rng, Threefry),
+        xoshiro=isinstance(ctx.rng, Xoshiro128pp),
         eps=np.float64(est.eps),
     )

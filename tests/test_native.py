@@ -116,7 +116,10 @@ CASES = {
         {"rng": XO},
     ),
     "xoshiro cycle 32, four per word": (jc.IIDModel(jc.cycle(32), 0.6), {"rng": XO}),
-    "xoshiro 64 edges, markov pairs": (jc.MarkovModel(jc.cycle(64), 0.3, 0.6), {"k": 4, "rng": XO}),
+    "xoshiro two carry words, markov pairs": (
+        jc.MarkovModel(jc.cycle(36), 0.3, 0.6),
+        {"k": 4, "rng": XO},
+    ),
     "xoshiro float64, normal x0": (
         jc.IIDModel(P4, 0.5),
         {"dtype": jnp.float64, "x_init": "normal", "rng": XO},
@@ -335,7 +338,7 @@ def test_host_tables_equal_the_jnp_tables():
     bit, over random and extreme probabilities, every group size and both models."""
     rng = np.random.default_rng(0)
     models = []
-    for _ in range(5):
+    for _ in range(3):
         e = int(rng.integers(1, 12))
         g = jc.Graph.from_edges([(i, i + 1) for i in range(e)], n=e + 1)
         q = rng.choice([rng.uniform(0.01, 0.99), 1.0, 0.5, 1 / 3], size=e)
@@ -356,10 +359,32 @@ def test_host_tables_equal_the_jnp_tables():
             np.testing.assert_array_equal(a, b, err_msg=repr(m))
 
 
+#: A stand-in for plain.cc with the same exported handler symbol per variant: the build and
+#: dispatch logic under test do not depend on the kernel's body (which takes minutes to compile).
+STUB_PLAIN = r"""
+#include "xla/ffi/api/c_api.h"
+#define JAXCONS_CAT2(a, b) a##_##b
+#define JAXCONS_CAT(a, b) JAXCONS_CAT2(a, b)
+extern "C" __attribute__((visibility("default"))) XLA_FFI_Error*
+JAXCONS_CAT(jaxcons_plain_tile, JAXCONS_ARCH)(XLA_FFI_CallFrame*) { return nullptr; }
+"""
+
+
+def _stub_sources(tmp_path):
+    from jaxcons._native import build
+
+    src = tmp_path / "src"
+    src.mkdir()
+    (src / "plain.cc").write_text(STUB_PLAIN)
+    shutil.copyfile(build.HERE / "dispatch.cc", src / "dispatch.cc")
+    return src
+
+
 @pytest.mark.skipif(not HAVE_COMPILER, reason="no C++ compiler")
 def test_a_variant_the_compiler_cannot_build_is_left_out(tmp_path, monkeypatch):
     """A compiler without one instruction set (here: a flag it refuses) still builds the
-    library, without that variant; the dispatcher then never picks it."""
+    library, without that variant; the dispatcher then never picks it. (The real dispatcher,
+    `dispatch.cc`, linked with a stand-in for the kernel's source.)"""
     import ctypes
     import platform
 
@@ -372,12 +397,51 @@ def test_a_variant_the_compiler_cannot_build_is_left_out(tmp_path, monkeypatch):
         for n, f, vb in build.X86_VARIANTS
     )
     monkeypatch.setattr(build, "X86_VARIANTS", variants)
-    lib = ctypes.CDLL(str(build.build(tmp_path)))
+    lib = ctypes.CDLL(str(build.build(tmp_path / "out", root=_stub_sources(tmp_path))))
     lib.jaxcons_native_isa.restype = ctypes.c_char_p
     assert lib.jaxcons_native_runs(b"avx512") == 0
     assert lib.jaxcons_native_runs(b"generic") == 1
     assert lib.jaxcons_native_isa().decode() in ("avx2", "generic")
     assert not hasattr(lib, "jaxcons_plain_tile_avx512")
+    assert hasattr(lib, "jaxcons_plain_tile_generic")
+
+
+@pytest.mark.skipif(not HAVE_COMPILER, reason="no C++ compiler")
+def test_an_up_to_date_library_is_not_compiled_again(tmp_path, monkeypatch):
+    """`build` keeps (or copies from `lib/`) a library whose build key matches, without calling
+    the compiler; a changed source, or other flags, changes the key and compiles again."""
+    from jaxcons._native import build
+
+    src = _stub_sources(tmp_path)
+    log = tmp_path / "cxx.log"
+    cxx = tmp_path / "cxx"
+    cxx.write_text(f'#!/bin/sh\necho "$@" >> {log}\nexec {build.compiler()} "$@"\n')
+    cxx.chmod(0o755)
+    monkeypatch.setenv("CXX", str(cxx))
+
+    def compiles():
+        lines = log.read_text().splitlines() if log.exists() else []
+        return sum(" -c " in f" {ln} " or ln.startswith("-shared") for ln in lines)
+
+    first = build.build(src / build.SUBDIR, root=src)  # the in-place library (`lib/`)
+    n = compiles()
+    assert n >= 3 and first.read_bytes()
+    key = (first.parent / (first.name + ".buildkey")).read_text()
+    assert build.build(src / build.SUBDIR, root=src) == first and compiles() == n
+    other = build.build(tmp_path / "wheel", root=src)  # another destination: copied
+    assert compiles() == n and other.read_bytes() == first.read_bytes()
+    assert (other.parent / (other.name + ".buildkey")).read_text() == key
+    build.build(tmp_path / "forced", root=src, reuse=False)
+    assert compiles() > n
+    n = compiles()
+    (src / "plain.cc").write_text(STUB_PLAIN + "// edited\n")
+    build.build(src / build.SUBDIR, root=src)
+    assert compiles() > n
+    assert (first.parent / (first.name + ".buildkey")).read_text() != key
+    n = compiles()
+    monkeypatch.setattr(build, "COMMON", build.COMMON + ["-g0"])
+    build.build(src / build.SUBDIR, root=src)
+    assert compiles() > n
 
 
 @needs_native

@@ -8,6 +8,12 @@ floating-point contraction, so the kernel's arithmetic is the XLA program's, bit
 
 Run `python src/jaxcons/_native/build.py` to rebuild the library in place (`lib/`) after
 editing the sources (`pip install -e .` does it too).
+
+A build is skipped when an up-to-date library is at hand: each library is written with a
+`.buildkey` file next to it, the digest of everything that determines the library's bytes (the
+sources, this file, the compiler and its version, the FFI headers' location, the flags), and
+`build` copies the library of `lib/` (or keeps the one in `dest`) when that key matches instead
+of compiling again (a full build takes one to two minutes on a 2-core machine).
 """
 
 from __future__ import annotations
@@ -61,6 +67,44 @@ def ffi_include_dir() -> Path:
     return inc
 
 
+def build_key(cxx: str, inc: Path, variants, root: Path = HERE) -> str:
+    """The digest of everything a library's bytes depend on (see the module docstring)."""
+    h = hashlib.sha256()
+    for name in SOURCES:
+        h.update((root / name).read_bytes())
+    h.update(Path(__file__).read_bytes())
+    try:
+        version = subprocess.run([cxx, "--version"], capture_output=True, text=True).stdout
+    except OSError:
+        version = ""
+    h.update(repr((shutil.which(cxx), version, str(inc), COMMON, variants)).encode())
+    h.update(platform.machine().encode())
+    return h.hexdigest()
+
+
+def _key_file(lib: Path) -> Path:
+    return lib.with_name(lib.name + ".buildkey")
+
+
+def _has_key(lib: Path, key: str) -> bool:
+    try:
+        return lib.is_file() and _key_file(lib).read_text().strip() == key
+    except OSError:
+        return False
+
+
+def _install(src: Path, dest: Path, key: str) -> Path:
+    """Copy the library `src` to `dest/LIBRARY` with its key file, each written atomically."""
+    out = dest / LIBRARY
+    part = dest / f".{LIBRARY}.{os.getpid()}.part"
+    shutil.copyfile(src, part)
+    os.replace(part, out)
+    kpart = dest / f".{LIBRARY}.{os.getpid()}.key.part"
+    kpart.write_text(key + "\n")
+    os.replace(kpart, _key_file(out))
+    return out
+
+
 def compiler() -> str:
     for cand in (os.environ.get("CXX"), "c++", "g++", "clang++"):
         if cand and shutil.which(cand):
@@ -68,14 +112,23 @@ def compiler() -> str:
     raise RuntimeError("no C++ compiler found (set CXX)")
 
 
-def build(dest: Path, *, verbose: bool = False) -> Path:
-    """Compile the library into the directory `dest` (written atomically); returns its path."""
+def build(dest: Path, *, root: Path = HERE, verbose: bool = False, reuse: bool = True) -> Path:
+    """Compile the library from the sources in `root` into the directory `dest` (written
+    atomically, with its key file); returns its path. With `reuse`, a library with the same
+    build key in `dest` is kept, or one in `root/lib` copied, instead of compiling."""
     cxx = compiler()
     inc = ffi_include_dir()
-    digest = source_hash()
+    digest = source_hash(root)
     x86 = platform.machine().lower() in ("x86_64", "amd64")
     variants = X86_VARIANTS if x86 else (("generic", [], 16),)
     dest.mkdir(parents=True, exist_ok=True)
+    key = build_key(cxx, inc, variants, root)
+    if reuse:
+        for have in (dest / LIBRARY, root / SUBDIR / LIBRARY):
+            if _has_key(have, key):
+                if verbose:
+                    print(f"up to date: {have}", file=sys.stderr)
+                return have if have == dest / LIBRARY else _install(have, dest, key)
     with tempfile.TemporaryDirectory() as tmp:
 
         def run(cmd):
@@ -90,7 +143,7 @@ def build(dest: Path, *, verbose: bool = False) -> Path:
             obj = Path(tmp) / f"plain_{name}.o"
             cmd = [cxx, *COMMON, *flags, f"-DJAXCONS_ARCH={name}", f"-DJAXCONS_VECTOR_BYTES={vb}"]
             try:
-                run(cmd + [f"-I{inc}", "-c", str(HERE / "plain.cc"), "-o", str(obj)])
+                run(cmd + [f"-I{inc}", "-c", str(root / "plain.cc"), "-o", str(obj)])
             except RuntimeError as exc:
                 if name == "generic":
                     raise
@@ -105,16 +158,12 @@ def build(dest: Path, *, verbose: bool = False) -> Path:
         have = [f"-DJAXCONS_HAVE_{name.upper()}" for name, _ in built if name != "generic"]
         run(
             [cxx, *COMMON, *have, f'-DJAXCONS_SOURCE_HASH="{digest}"', f"-I{inc}", "-c"]
-            + [str(HERE / "dispatch.cc"), "-o", str(disp)]
+            + [str(root / "dispatch.cc"), "-o", str(disp)]
         )
         tmp_lib = Path(tmp) / LIBRARY
         run([cxx, "-shared", "-o", str(tmp_lib), *[str(o) for _, o in built], str(disp)])
-        out = dest / LIBRARY
-        part = dest / f".{LIBRARY}.{os.getpid()}.part"
-        shutil.copyfile(tmp_lib, part)
-        os.replace(part, out)
-    return out
+        return _install(tmp_lib, dest, key)
 
 
 if __name__ == "__main__":
-    print(build(HERE / SUBDIR, verbose=True))
+    print(build(HERE / SUBDIR, verbose=True, reuse="--force" not in sys.argv[1:]))

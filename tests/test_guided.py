@@ -146,6 +146,33 @@ def test_iid_proposal_is_prior_times_value():
     np.testing.assert_allclose(total, 1.0, rtol=1e-13)
 
 
+def test_iid_proposal_on_a_graph_past_the_unrolled_size():
+    """Past `UNROLL_EDGES` edges the proposal runs as a loop over the edges (with the rank-one
+    update of `H y` applied one edge late): it is still `P(b) y^T H y / u` for every one of the
+    2^E modes, and sums to 1."""
+    E = G.UNROLL_EDGES + 2
+    g = jc.Graph(6, [(i, (i + 1) % 6) for i in range(6)] + [(0, 3), (4, 1), (2, 5), (5, 2)])
+    assert g.num_edges == E
+    rng = np.random.default_rng(1)
+    q = rng.uniform(0.2, 0.8, size=E)
+    model = jc.IIDModel(g, q)
+    H = guided_tables(model, 0.6, 2, x0=rng.normal(size=6)).H[1]
+    x = rng.normal(size=(6, 3))
+    modes = _modes(E)  # (M, E)
+    M = modes.shape[0]
+    P = np.prod(np.where(modes == 1, q, 1 - q), 1)
+    with jax.enable_x64(True):
+        forced = jnp.asarray(np.repeat(modes.T, 3, axis=1), bool)  # (E, M * 3): mode-major
+        xs = jnp.asarray(np.tile(x, (1, M)))
+        _, lr, u = G.iid_edges_step(xs, jnp.asarray(H), 0.6, q, g.weights, g.src, g.dst,
+                                    forced=forced)  # fmt: skip
+    Qb = P[:, None] * np.exp(-np.asarray(lr)).reshape(M, 3)
+    y = np.einsum("mij,jt->mit", np.stack([_W(g, b, 0.6) for b in modes]), x)
+    want = P[:, None] * np.einsum("mit,ij,mjt->mt", y, H, y) / np.asarray(u).reshape(M, 3)
+    np.testing.assert_allclose(Qb, want, rtol=1e-11)
+    np.testing.assert_allclose(Qb.sum(0), 1.0, rtol=1e-12)
+
+
 def test_markov_proposal_sums_to_one():
     p, q = np.array([0.6, 0.3, 0.5]), np.array([0.9, 0.4, 0.7])
     model = jc.MarkovModel(TRI, p=p, q=q)

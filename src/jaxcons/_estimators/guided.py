@@ -96,14 +96,20 @@ def iid_edges_step(
     sample = forced is None
     picks = words if sample else forced  # (E, T)
     Hcols = H.T[np.asarray(dst)]  # (E, N): column i(e) of H (H is symmetric)
-    xs = (jnp.asarray(np.asarray(dst), jnp.int32), q, dx, tail, Hcols, hd, picks)
+    # The rank-one update of `Hy` by edge e is applied one iteration late (carried `al`, `hcol`),
+    # and edge e reads `Hy[i(e)]` as the not yet updated entry plus `al_{e-1} H[i(e), i(e-1)]`
+    # (the same sum): the `(N, T)` update then only reads carried arrays, so XLA neither
+    # recomputes the per-path chain for each of its N T entries nor copies `Hy` every edge.
+    di = np.asarray(dst)
+    hprev = H[di, np.concatenate([di[:1], di[:-1]])]  # (E,): H[i(e), i(e-1)] (unused at e = 0)
+    xs = (jnp.asarray(di, jnp.int32), q, dx, tail, Hcols, hd, hprev, picks)
 
     def one(carry, xe):
-        yHy, Hy, logr = carry
-        i, qe, de, te, hcol, hii, pick = xe
+        yHy, Hy, logr, al_prev, hcol_prev = carry
+        i, qe, de, te, hcol, hii, hp, pick = xe
         al1 = s * (qe - 1.0) * de
         al0 = s * qe * de
-        hyi = jax.lax.dynamic_index_in_dim(Hy, i, 0, keepdims=False)
+        hyi = jax.lax.dynamic_index_in_dim(Hy, i, 0, keepdims=False) + al_prev * hp
         g1 = jnp.maximum(yHy + 2.0 * al1 * hyi + al1 * al1 * hii + te, 0.0) + delta
         g0 = jnp.maximum(yHy + 2.0 * al0 * hyi + al0 * al0 * hii + te, 0.0) + delta
         n1 = qe * g1
@@ -119,11 +125,13 @@ def iid_edges_step(
         logr = logr + (jnp.log(pp) - jnp.log(pq))
         al = jnp.where(b, al1, al0)
         yHy = yHy + 2.0 * al * hyi + al * al * hii
-        Hy = Hy + al[None, :] * hcol[:, None]
-        return (yHy, Hy, logr), b
+        Hy = Hy + al_prev[None, :] * hcol_prev[:, None]
+        return (yHy, Hy, logr, al, hcol), b
 
     unroll = E if E <= UNROLL_EDGES else 1  # measured: partial unrolling is slower
-    (_, _, logr), b = jax.lax.scan(one, (yHy, Hy, jnp.zeros(T, jnp.float64)), xs, unroll=unroll)
+    zero = jnp.zeros(T, jnp.float64)
+    init = (yHy, Hy, zero, zero, jnp.zeros(x.shape[0], jnp.float64))
+    (_, _, logr, _, _), b = jax.lax.scan(one, init, xs, unroll=unroll)
     return b, logr, u0
 
 

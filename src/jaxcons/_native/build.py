@@ -94,10 +94,13 @@ def _has_key(lib: Path, key: str) -> bool:
 
 
 def _install(src: Path, dest: Path, key: str) -> Path:
-    """Copy the library `src` to `dest/LIBRARY` with its key file, each written atomically."""
+    """Copy the library `src` to `dest/LIBRARY` with its key file, each written atomically (the
+    old key goes first: an interrupted install leaves a library without a key, never a library
+    under another one's key)."""
     out = dest / LIBRARY
     part = dest / f".{LIBRARY}.{os.getpid()}.part"
     shutil.copyfile(src, part)
+    _key_file(out).unlink(missing_ok=True)
     os.replace(part, out)
     kpart = dest / f".{LIBRARY}.{os.getpid()}.key.part"
     kpart.write_text(key + "\n")

@@ -355,6 +355,41 @@ def test_a_failed_rename_leaves_no_file_and_no_temporary(folder, capsys, monkeyp
     assert set(after) - set(before) <= {"old.json"}
 
 
+@pytest.mark.parametrize("when", ["temporary file created", "first file renamed"])
+def test_ctrl_c_while_writing_leaves_no_temporary(tmp_path, monkeypatch, when):
+    """A SIGINT that arrives between creating a temporary file and renaming it (here: sent from
+    inside `mkstemp`, or after the first of two renames) is held back until that phase is
+    over: the KeyboardInterrupt still comes, and no temporary file is left."""
+    import signal
+    import tempfile
+
+    from jaxcons import _io
+
+    real_mkstemp, real_replace = tempfile.mkstemp, os.replace
+
+    def mkstemp(*a, **k):
+        out = real_mkstemp(*a, **k)
+        if when == "temporary file created":
+            os.kill(os.getpid(), signal.SIGINT)
+        return out
+
+    def replace(src, dst):
+        real_replace(src, dst)
+        if when == "first file renamed":
+            os.kill(os.getpid(), signal.SIGINT)
+
+    monkeypatch.setattr(tempfile, "mkstemp", mkstemp)
+    monkeypatch.setattr(os, "replace", replace)
+    items = {"a": (tmp_path / "a.json", b"1"), "b": (tmp_path / "b.json", b"2")}
+    with pytest.raises(KeyboardInterrupt):
+        _io.write_all(items)
+    names = sorted(p.name for p in tmp_path.iterdir())
+    assert not [n for n in names if n.startswith(".tmp-")], names
+    # held during the temporary files: nothing renamed; during the renames: both renamed
+    assert names == ([] if when == "temporary file created" else ["a.json", "b.json"])
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
 def test_devices_and_symlinks_are_written_in_place(folder, capsys):
     (folder / "real.json").write_text("")
     os.symlink("real.json", folder / "link.json")

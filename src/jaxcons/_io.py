@@ -15,14 +15,17 @@ The rules every output of the library and the command line follows:
 
 from __future__ import annotations
 
+import contextlib
 import errno
 import io
 import json
 import math
 import os
+import signal
 import stat
 import sys
 import tempfile
+import threading
 from collections.abc import Mapping
 from typing import Any
 
@@ -242,37 +245,63 @@ def write_bytes(path: str | os.PathLike, data: bytes, what: str | None = None) -
     write_all({what or "output": (path, data)})
 
 
+@contextlib.contextmanager
+def _sigint_held():
+    """Hold Ctrl-C (SIGINT) back while files are written and renamed, and raise the
+    `KeyboardInterrupt` as soon as they are: an interrupt between creating a temporary file and
+    renaming it would otherwise leave the file behind. Only in the main thread and only where
+    SIGINT has Python's default handler (a caller's own handler is left alone)."""
+    if (
+        threading.current_thread() is not threading.main_thread()
+        or signal.getsignal(signal.SIGINT) is not signal.default_int_handler
+    ):
+        yield
+        return
+    caught: list[int] = []
+    previous = signal.signal(signal.SIGINT, lambda signum, frame: caught.append(signum))
+    try:
+        yield
+    finally:
+        signal.signal(signal.SIGINT, previous)
+    if caught:
+        raise KeyboardInterrupt
+
+
 def write_all(items: Mapping[str, tuple[str | os.PathLike, bytes]]) -> None:
     """Write several outputs as one unit: `{what: (path, data)}`.
 
     Every regular file is first written to a temporary file next to it; only when all of them are
     written are they renamed over their targets. A failure before the renames leaves nothing
     behind. Devices, pipes, links and stdout are written in place after the temporary files.
+    A Ctrl-C while the temporary files are written, or renamed, takes effect right after that
+    phase (`_sigint_held`); one while a device or pipe is written, at once.
     """
     temps: list[tuple[str, str]] = []
     in_place: list[tuple[str, str, bytes]] = []
     try:
-        for what, (path, data) in items.items():
-            path = os.fspath(path)
-            if path == STDOUT or _in_place(path):
-                in_place.append((what, path, data))
-            else:
-                temps.append((_write_temp(path, data, what), path))
+        with _sigint_held():
+            for what, (path, data) in items.items():
+                path = os.fspath(path)
+                if path == STDOUT or _in_place(path):
+                    in_place.append((what, path, data))
+                else:
+                    temps.append((_write_temp(path, data, what), path))
         for what, path, data in in_place:
             if path == STDOUT:
                 _write_stdout(data, what)
             else:
                 _write_in_place(path, data, what)
-        for k, (tmp, path) in enumerate(temps):
-            try:
-                os.replace(tmp, path)
-            except OSError as exc:
-                for t, _ in temps[k:]:
-                    _remove(t)
-                temps = []
-                what = next(w for w, (p, _) in items.items() if os.fspath(p) == path)
-                raise OutputError(f"{_label(what, path)}: {_reason(exc)}") from None
-        temps = []
+        with _sigint_held():
+            for k, (tmp, path) in enumerate(temps):
+                try:
+                    os.replace(tmp, path)
+                except OSError as exc:
+                    for t, _ in temps[k:]:
+                        _remove(t)
+                    temps = []
+                    what = next(w for w, (p, _) in items.items() if os.fspath(p) == path)
+                    raise OutputError(f"{_label(what, path)}: {_reason(exc)}") from None
+            temps = []
     finally:
         for tmp, _ in temps:
             _remove(tmp)

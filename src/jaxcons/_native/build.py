@@ -69,9 +69,7 @@ def ffi_include_dir() -> Path:
 
 def build_key(cxx: str, inc: Path, variants, root: Path = HERE) -> str:
     """The digest of everything a library's bytes depend on (see the module docstring)."""
-    h = hashlib.sha256()
-    for name in SOURCES:
-        h.update((root / name).read_bytes())
+    h = hashlib.sha256(source_hash(root).encode())
     h.update(Path(__file__).read_bytes())
     try:
         version = subprocess.run([cxx, "--version"], capture_output=True, text=True).stdout

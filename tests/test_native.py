@@ -444,6 +444,24 @@ def test_an_up_to_date_library_is_not_compiled_again(tmp_path, monkeypatch):
     assert compiles() > n
 
 
+def test_the_build_key_follows_the_headers_contents_not_their_location(tmp_path):
+    """pip builds an install in a fresh temporary environment each time: the same FFI headers
+    under another path must give the same key (else every build compiles again), other header
+    contents another key."""
+    import shutil
+
+    from jaxcons._native import build
+
+    inc = build.ffi_include_dir()
+    a = shutil.copytree(inc, tmp_path / "env-a" / "include")
+    b = shutil.copytree(inc, tmp_path / "env-b" / "include")
+    key = build.build_key("c++", a, build.X86_VARIANTS)
+    assert build.build_key("c++", b, build.X86_VARIANTS) == key
+    with open(b / "xla" / "ffi" / "api" / "ffi.h", "a") as f:
+        f.write("// another jaxlib\n")
+    assert build.build_key("c++", b, build.X86_VARIANTS) != key
+
+
 @needs_native
 def test_native_xoshiro_resumes_exactly(tmp_path):
     """A native xoshiro128++ run interrupted after a chunk and resumed (with another chunk size)

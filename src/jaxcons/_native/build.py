@@ -11,7 +11,7 @@ editing the sources (`pip install -e .` does it too).
 
 A build is skipped when an up-to-date library is at hand: each library is written with a
 `.buildkey` file next to it, the digest of everything that determines the library's bytes (the
-sources, this file, the compiler and its version, the FFI headers' location, the flags), and
+sources, this file, the compiler and its version, the FFI headers, the flags), and
 `build` copies the library of `lib/` (or keeps the one in `dest`) when that key matches instead
 of compiling again (a full build takes one to two minutes on a 2-core machine).
 """
@@ -75,7 +75,11 @@ def build_key(cxx: str, inc: Path, variants, root: Path = HERE) -> str:
         version = subprocess.run([cxx, "--version"], capture_output=True, text=True).stdout
     except OSError:
         version = ""
-    h.update(repr((shutil.which(cxx), version, str(inc), COMMON, variants)).encode())
+    h.update(repr((shutil.which(cxx), version, COMMON, variants)).encode())
+    # the headers' contents, not their location: pip builds in a fresh temporary environment
+    # each time, whose jaxlib has the same headers under another path
+    for f in sorted(p for p in inc.rglob("*") if p.is_file()):
+        h.update(f.relative_to(inc).as_posix().encode() + b"\0" + f.read_bytes())
     h.update(platform.machine().encode())
     return h.hexdigest()
 

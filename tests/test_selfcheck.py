@@ -98,6 +98,39 @@ def test_exact_fourth_moment_random_initial_state(x_init):
     np.testing.assert_allclose(ex, ref2, rtol=1e-10)
 
 
+@pytest.mark.parametrize("kind", ["iid", "markov"])
+def test_exact_fourth_moment_in_batches_of_modes(kind, monkeypatch):
+    """The modes are processed in batches: batches of 3 of the 8 modes (3, 3, 2) give the
+    enumeration's values too, also with an always-on edge (i.i.d.: modes of zero probability
+    are skipped)."""
+    model = (
+        jc.IIDModel(TRI, [0.3, 1.0, 0.8])
+        if kind == "iid"
+        else jc.MarkovModel(TRI, p=[0.6, 0.3, 0.5], q=[0.9, 0.4, 0.7])
+    )
+    x0 = np.array([1.0, -2.0, 0.5])
+    K = 3
+    _, m4 = _brute_moments(model, x0, K)
+    monkeypatch.setattr(sc, "_FOURTH_BATCH_NUMBERS", 3 * 3**4)
+    np.testing.assert_allclose(sc.exact_fourth_moment(model, SCHED, K, x0=x0), m4, rtol=1e-11)
+
+
+def test_exact_auto_skips_a_costly_fourth_moment_with_a_note(monkeypatch):
+    """Under exact='auto' the fourth moment (se_d2_exact) is left out, with a note, when its
+    recursion would take more than AUTO_MAX_WORK operations; exact='on' computes it."""
+    model = jc.IIDModel(TRI, Q3)
+    x0 = np.array([1.0, -2.0, 0.5])
+    kw = dict(paths=256, steps=5, seed=0, progress=False, estimator="plain")
+    assert sc.fourth_work(model, 5) == 4 * 5 * 8 * 3**6
+    monkeypatch.setattr(sc, "AUTO_MAX_WORK", sc.fourth_work(model, 5) - 1)
+    auto = jc.simulate(model, 0.5, x0, **kw)
+    assert auto.se_d2_exact is None and auto.exact_d2 is not None
+    assert any("se_d2_exact not computed" in w for w in auto.warnings)
+    on = jc.simulate(model, 0.5, x0, exact="on", **kw)
+    assert on.se_d2_exact is not None
+    assert not any("se_d2_exact not computed" in w for w in on.warnings)
+
+
 def test_exact_auto_skips_costly_recursion_with_a_note():
     model = jc.MarkovModel(jc.complete(5), p=0.5, q=0.5)  # 20 edges: 2^20 * 25 numbers
     ex, note = sc.exact_moments(model, 1.0, 50, x_init="fixed", x0=np.arange(5.0), exact="auto")

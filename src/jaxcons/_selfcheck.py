@@ -31,7 +31,7 @@ Z_PLAIN = 3.0
 Z_GUIDED = 4.5
 #: Largest N for the exact fourth moment (the state has N^4 numbers).
 FOURTH_MAX_N = 12
-#: Largest work per step, modes * N^5, for the exact fourth moment.
+#: Largest `4 modes N^5` (work per step of the tensor recursion) for the exact fourth moment.
 FOURTH_MAX_WORK = 2e8
 #: Largest float64 numbers of the exact forward recursion's state that `exact="auto"` accepts.
 AUTO_MAX_STATE = 1 << 24
@@ -106,10 +106,21 @@ def _initial_fourth(x_init: str, x0, n: int) -> np.ndarray:
     return T
 
 
-def _apply4(A: np.ndarray, T: np.ndarray) -> np.ndarray:
-    for ax in range(4):
-        T = np.moveaxis(np.tensordot(A, T, axes=([1], [ax])), 0, ax)
-    return T
+def _kron2(A: np.ndarray) -> np.ndarray:
+    """`A ⊗ A` of every mode: `A` shape `(M, n, n)`, returns `(M, n^2, n^2)`."""
+    m, n = A.shape[0], A.shape[1]
+    return (A[:, :, None, :, None] * A[:, None, :, None, :]).reshape(m, n * n, n * n)
+
+
+#: Modes per batch in `exact_fourth_moment`: batches of at most this many float64
+#: numbers (16 MiB).
+_FOURTH_BATCH_NUMBERS = 1 << 21
+
+
+def fourth_work(model, steps: int) -> float:
+    """Operations of `exact_fourth_moment` over `steps` steps: `4 steps 2^|E| N^6`."""
+    n, E = model.graph.n, model.graph.num_edges
+    return 4.0 * steps * float(1 << E) * float(n) ** 6
 
 
 def exact_fourth_moment(model, schedule, steps: int, *, x_init: str = "fixed", x0=None):
@@ -117,7 +128,9 @@ def exact_fourth_moment(model, schedule, steps: int, *, x_init: str = "fixed", x
 
     i.i.d.: `E[d^{⊗4}](k+1) = sum_m P(m) (J W_m)^{⊗4} E[d^{⊗4}](k)`; Markov: mode-conditioned
     tensors `T_t' = sum_s Pi[s, t] (J W_s)^{⊗4} T_s` with `T_s(0)` weighted by the initial law
-    (the mode `s` drawn at step `k` acts on `d(k)`).
+    (the mode `s` drawn at step `k` acts on `d(k)`). With the tensor held as an `n^2 x n^2`
+    matrix `T[(ij), (kl)]`, `A^{⊗4} T` is `B T B'` with `B = A ⊗ A`: matrix products over
+    batches of modes, about `fourth_work(model, steps)` operations.
     """
     from ._schedule import as_schedule
     from ._spectral.operators import host_params, make_core
@@ -131,41 +144,56 @@ def exact_fourth_moment(model, schedule, steps: int, *, x_init: str = "fixed", x
         )
     core = make_core(prm)
     s = np.asarray(as_schedule(schedule).step_sizes(steps), np.float64)
-    modes = np.array(list(itertools.product([0, 1], repeat=E)), dtype=np.float64)
+    modes = np.array(list(itertools.product([0, 1], repeat=E)), dtype=np.float64).reshape(-1, E)
     Le = np.zeros((E, n, n))
     for e, (j, i) in enumerate(prm.edges):
         Le[e, i, i] = prm.w[e]
         Le[e, i, j] = -prm.w[e]
     J = np.eye(n) - 1.0 / n
+    Lm = np.einsum("me,eij->mij", modes, Le)  # L of every mode, (M, n, n)
     T0 = _initial_fourth(x_init, x0, n)
     out = np.empty(steps + 1)
+    batch = max(1, _FOURTH_BATCH_NUMBERS // n**4)
 
-    def norm4(T):
-        return float(np.einsum("iijj->", T))
+    def norm4(T):  # ||d||^4 = sum_ij d_i^2 d_j^2
+        return float(np.einsum("iijj->", T.reshape(n, n, n, n)))
 
+    def kron_ops(k, sel):  # (J W_m) ⊗ (J W_m) for the modes `sel` at step k
+        return _kron2(J @ (np.eye(n) - s[k] * Lm[sel]))
+
+    nn = n * n
     tables_type = model.guided_tables_type()
     law = tables_type.mode_law(prm, core, np.asarray(model.initial_on_prob(), np.float64))
     if not tables_type.mode_dependent:  # the same mode law at every step
-        T = T0
+        live = np.flatnonzero(law > 0)
+        T = T0.reshape(nn, nn)  # symmetric: E[d_i d_j d_k d_l] under any permutation
         for k in range(steps + 1):
             out[k] = norm4(T)
             if k < steps:
-                T = sum(
-                    law[m] * _apply4(J @ (np.eye(n) - s[k] * np.tensordot(modes[m], Le, 1)), T)
-                    for m in range(len(law))
-                    if law[m] > 0
-                )
+                nxt = np.zeros_like(T)
+                for b in range(0, live.size, batch):
+                    sel = live[b : b + batch]
+                    # B_m in the layout (a, m, j): sum_m P_m B_m T B_m' is then two plain matrix
+                    # products, U = B T in the layout (c, m, j) (T' = T) and B U'
+                    At = (J @ (np.eye(n) - s[k] * Lm[sel])).transpose(1, 0, 2)
+                    Bv = (At[:, None, :, :, None] * At[None, :, :, None, :]).reshape(nn, -1, nn)
+                    U = (Bv.reshape(-1, nn) @ T).reshape(nn, -1, nn)
+                    U *= law[sel][None, :, None]
+                    nxt += Bv.reshape(nn, -1) @ U.reshape(nn, -1).T
+                T = nxt
         return out
     Pi = tables_type.mode_transition(core)
-    Ts = law[:, None, None, None, None] * T0[None]
+    Ts = law[:, None, None] * T0.reshape(1, nn, nn)
+    every = np.arange(law.shape[0])
     for k in range(steps + 1):
         out[k] = norm4(Ts.sum(0))
         if k < steps:
-            A = [
-                _apply4(J @ (np.eye(n) - s[k] * np.tensordot(modes[m], Le, 1)), Ts[m])
-                for m in range(len(law))
-            ]
-            Ts = np.einsum("st,sabcd->tabcd", Pi, np.stack(A))
+            A = np.empty_like(Ts)
+            for b in range(0, every.size, batch):
+                sel = every[b : b + batch]
+                B = kron_ops(k, sel)
+                A[sel] = np.matmul(np.matmul(B, Ts[sel]), B.transpose(0, 2, 1))
+            Ts = np.einsum("st,sac->tac", Pi, A)
     return out
 
 
@@ -296,7 +324,14 @@ def attach(result, model, schedule, *, x_init: str, x0, exact: str):
     N = model.graph.n
     fields.update(exact_d2=ex, exact_X2_lo=ex / N, exact_X2_hi=2.0 * ex)
     se_exact = None
-    if result.estimator == "plain" and exact != "off" and fourth_feasible(model):
+    fourth = result.estimator == "plain" and exact != "off" and fourth_feasible(model)
+    if fourth and exact == "auto" and fourth_work(model, steps) > AUTO_MAX_WORK:
+        fourth = False
+        notes.append(
+            f"exact standard error se_d2_exact not computed: the fourth-moment recursion would "
+            f"take about {fourth_work(model, steps):.2g} operations (exact='on' forces it)"
+        )
+    if fourth:
         with np.errstate(over="ignore", invalid="ignore"):  # a diverging run overflows to inf
             m4 = exact_fourth_moment(model, schedule, steps, x_init=x_init, x0=x0)
         with np.errstate(divide="ignore", invalid="ignore", over="ignore"):

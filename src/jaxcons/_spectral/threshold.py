@@ -626,21 +626,32 @@ def threshold_gradient(model, *, variant: str = "plain", method: str = "auto") -
     with jax.enable_x64(True):
         import jax.numpy as jnp
 
-        f = _tau_dagger_fn(core_cls, n, edges, method, 1e-12)
-
-        def value(w, q, p):
-            s = f(w, q, p)
-            if variant == "plain":
-                return s
-            return jnp.where(s < 1.0, -jnp.log1p(-jnp.minimum(s, 0.5 + 0.5 * s)), jnp.inf)
-
         args = tuple(jnp.asarray(a) for a in (arrs[0], arrs[1], p_arr))
-        tau, (gw, gq, gp) = jax.value_and_grad(value, argnums=(0, 1, 2))(*args)
+        fn = _threshold_value_and_grad(core_cls, n, edges, method, variant)
+        tau, (gw, gq, gp) = fn(*args)
         tau = float(tau)
         out = [np.asarray(g, np.float64) for g in (gw, gq, gp)]
     if not np.isfinite(tau):
         out = [np.zeros_like(g) for g in out]
     return ThresholdGradient(tau, out[1], out[2] if has_p else None, out[0])
+
+
+@functools.lru_cache(maxsize=64)
+def _threshold_value_and_grad(core_cls, n, edges, method, variant):
+    """`(w, q, p) -> (tau, (d_w, d_q, d_p))` for one structure, jitted and cached: run eagerly,
+    the derivative's operations were each compiled on their own (over a hundred small programs,
+    several seconds, on the first call). Called under `jax.enable_x64(True)`."""
+    import jax.numpy as jnp
+
+    f = _tau_dagger_fn(core_cls, n, edges, method, 1e-12)
+
+    def value(w, q, p):
+        s = f(w, q, p)
+        if variant == "plain":
+            return s
+        return jnp.where(s < 1.0, -jnp.log1p(-jnp.minimum(s, 0.5 + 0.5 * s)), jnp.inf)
+
+    return jax.jit(jax.value_and_grad(value, argnums=(0, 1, 2)))
 
 
 def concrete_or_fail(x):

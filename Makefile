@@ -16,8 +16,10 @@ $(STAMP): pyproject.toml hatch_build.py src/jaxcons/_native/build.py $(wildcard 
 demo: $(STAMP)
 	$(BIN)/jaxcons reproduce --out demo-output
 
+# The suite runs in parallel (pytest-xdist), one worker per core up to 4, each test file on one
+# worker (module fixtures are built once). `$(BIN)/python -m pytest -q` runs it in one process.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q
+	$(BIN)/python -m pytest -q -n auto --maxprocesses 4 --dist loadfile
 
 # The documentation tools are in the test extra (the test suite builds the site too).
 docs: $(STAMP)

@@ -496,6 +496,36 @@ def test_simulate_guided_result_and_chunk_invariance():
     assert d["metadata"]["estimator"] == "guided"
 
 
+def test_guided_on_a_graph_past_the_row_by_row_update(monkeypatch):
+    """More than `CONSENSUS_UNROLL_NODES` nodes: the guided paths take the gather/segment-sum
+    consensus update; it adds in the same order as the row-by-row update (the same bits) and
+    the estimates agree with the exact moments."""
+    from jaxcons import _kernels as K
+
+    forms = []
+    real = K.consensus_step
+
+    def spy(*args, **kw):
+        forms.append(kw.get("unroll"))
+        return real(*args, **kw)
+
+    monkeypatch.setattr(K, "consensus_step", spy)
+    model = jc.IIDModel(jc.cycle(20), 0.7)
+    kw = dict(paths=2000, steps=15, seed=5, progress=False, estimator="guided")
+    assert model.graph.n > G.CONSENSUS_UNROLL_NODES
+    jax.clear_caches()  # trace again: the form is chosen while tracing
+    seg = jc.simulate(model, 1.0, np.arange(20.0), **kw)
+    assert forms and set(forms) == {False}
+    forms.clear()
+    monkeypatch.setattr(G, "CONSENSUS_UNROLL_NODES", 64)
+    jax.clear_caches()
+    rows = jc.simulate(model, 1.0, np.arange(20.0), **kw)
+    assert forms and set(forms) == {True}
+    for name in ("mean_X", "mean_X2", "mean_d2", "se_d2"):
+        np.testing.assert_array_equal(getattr(seg, name), getattr(rows, name))
+    assert np.all(np.abs(seg.z_d2) < 4.5) and seg.first_untrusted_step is None
+
+
 def test_simulate_estimator_choice_and_refusals():
     plain = _sim(estimator="plain", paths=600, steps=40)
     assert plain.estimator == "plain" and plain.exact_d2 is not None

@@ -139,14 +139,17 @@ def _dense_step(graph, x, b, s):
     [jc.paper4(), jc.Graph(3, [(0, 1), (2, 1), (1, 2)], [0.5, 2.0, 1.5]), jc.complete(9)],
     ids=["paper4", "weighted3", "complete9"],
 )
-def test_consensus_step_matches_dense_matrix(graph):
-    """Unrolled (E <= 64) and gather/segment_sum (complete:9 has 72 edges) updates equal W x."""
+@pytest.mark.parametrize("unroll", [None, True, False])
+def test_consensus_step_matches_dense_matrix(graph, unroll):
+    """Unrolled (default for E <= 64) and gather/segment_sum (complete:9 has 72 edges) updates
+    equal W x, whichever form `unroll` asks for."""
     rng = np.random.default_rng(0)
     t = 16
     x = rng.normal(size=(graph.n, t))
     b = rng.random((graph.num_edges, t)) < 0.5
-    got = np.asarray(K.consensus_step(graph, jnp.asarray(x), jnp.asarray(b), 0.37))
-    np.testing.assert_allclose(got, _dense_step(graph, x, b, 0.37), rtol=1e-12, atol=1e-12)
+    got = K.consensus_step(graph, jnp.asarray(x), jnp.asarray(b), 0.37, unroll=unroll)
+    want = _dense_step(graph, x, b, 0.37)
+    np.testing.assert_allclose(np.asarray(got), want, rtol=1e-12, atol=1e-12)
 
 
 def test_consensus_step_exact_copy():
@@ -154,9 +157,10 @@ def test_consensus_step_exact_copy():
     g = jc.paper4()
     x = jnp.array([[0.1], [0.7], [1.3], [2.9]], jnp.float32)
     b = jnp.array([[True], [False], [False], [True]])
-    y = np.asarray(K.consensus_step(g, x, b, 1.0))
-    assert y[1, 0] == np.float32(0.1) and y[3, 0] == np.float32(1.3)
-    assert y[0, 0] == np.float32(0.1) and y[2, 0] == np.float32(1.3)
+    for unroll in (True, False):
+        y = np.asarray(K.consensus_step(g, x, b, 1.0, unroll=unroll))
+        assert y[1, 0] == np.float32(0.1) and y[3, 0] == np.float32(1.3)
+        assert y[0, 0] == np.float32(0.1) and y[2, 0] == np.float32(1.3)
 
 
 def test_subgraph_helper_sanity():

@@ -92,7 +92,9 @@ def on_thresholds(prob: Float[Array, "..."]) -> tuple[UInt32[Array, "..."], Bool
     return scaled.astype(jnp.uint32), always
 
 
-def consensus_step(graph, x: Float[Array, "N T"], b: Bool[Array, "E T"], s) -> Float[Array, "N T"]:
+def consensus_step(
+    graph, x: Float[Array, "N T"], b: Bool[Array, "E T"], s, unroll: bool | None = None
+) -> Float[Array, "N T"]:
     """One step `x <- W x`, `W = I - s L(k)`, in the exact-copy form.
 
     `x_i <- (1 - s deg_i(k)) x_i + s sum_{e=(j,i)} b_e a_e x_j` with `deg_i(k) = sum b_e a_e`:
@@ -100,13 +102,17 @@ def consensus_step(graph, x: Float[Array, "N T"], b: Bool[Array, "E T"], s) -> F
     finite-time consensus is exact in floating point.
 
     **Arguments:** `graph` (a `Graph`; edges static, weights a leaf), `x` shape `(N, T)`, `b`
-    shape `(E, T)` bool, `s` the step size (scalar). **Returns:** shape `(N, T)`, `x`'s dtype.
+    shape `(E, T)` bool, `s` the step size (scalar), `unroll` (below). **Returns:** shape
+    `(N, T)`, `x`'s dtype.
 
-    O(|E|) per path: a statically unrolled loop over the edges for graphs with at most
-    `UNROLL_MAX_EDGES` edges, gather + `segment_sum` for larger ones. Non-finite states propagate.
+    O(|E|) per path: a statically unrolled loop over the edges (`unroll=True`; the default for
+    graphs with at most `UNROLL_MAX_EDGES` edges), else gather + `segment_sum`, whose program
+    does not grow with the graph. Non-finite states propagate.
     """
     dtype = x.dtype
-    if graph.num_edges <= UNROLL_MAX_EDGES:
+    if unroll is None:
+        unroll = graph.num_edges <= UNROLL_MAX_EDGES
+    if unroll:
         rows = consensus_rows(
             graph, [x[i] for i in range(graph.n)], [b[e] for e in range(graph.num_edges)], s
         )

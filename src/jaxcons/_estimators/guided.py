@@ -41,6 +41,10 @@ TWO32 = 4294967296.0
 #: Graphs with at most this many edges get the edge-by-edge loop unrolled (larger: a loop;
 #: on cycle:32 a loop runs 4x faster than unrolling 4 edges per iteration).
 UNROLL_EDGES = 8
+#: Graphs with at most this many nodes get the consensus update one row per node (one XLA loop
+#: each); larger ones the gather + segment-sum form, whose program does not grow with N
+#: (cycle:32: first call about 20% faster, same path-steps/s; no gain on 16 nodes).
+CONSENSUS_UNROLL_NODES = 16
 
 
 def _quantize(p):
@@ -511,7 +515,9 @@ class GuidedEstimator(AbstractEstimator):
                 )
             b = mode_bits(mode, E)
         logw = logw + jnp.where(ctx.valid, lr, 0.0)
-        xn = consensus_step(self.graph, x, b, s.astype(x.dtype))
+        xn = consensus_step(
+            self.graph, x, b, s.astype(x.dtype), unroll=self.graph.n <= CONSENSUS_UNROLL_NODES
+        )
         return (xn, logw, mode, rng_state), (step_values(xn, ctx.valid), logw)
 
     def accumulator(self):

@@ -338,3 +338,29 @@ def test_node_failure_model_matches_enumeration():
     assert probs.sum() == pytest.approx(1.0)
     both_off = [m for m, b in enumerate(model.modes()) if not b[1] and not b[3]]
     assert probs[both_off].sum() == pytest.approx(0.5)
+
+
+@pytest.mark.parametrize("order", ["as-declared", "ops-interleaved"])
+def test_columns_reduced_stacked_equal_columns_reduced_apart(monkeypatch, order):
+    """`stack_columns`: the columns of one op reduced as one stacked array give each column's
+    own tree, so the statistics equal those reduced column by column (to the rounding of XLA's
+    multiply-add contraction, which the stacked program may place differently), also when the
+    columns of an op are not next to each other."""
+    from jaxcons._estimators.plain import DEVICE_COLUMNS, PlainEstimator
+
+    cols = [Column(n, op) for n, op in DEVICE_COLUMNS]
+    if order == "ops-interleaved":  # max, sums, max, sums
+        maxes = [c for c in cols if c.op == "max"]
+        sums = [c for c in cols if c.op == "sum"]
+        cols = [maxes[0], *sums[:3], maxes[1], *sums[3:]]
+        monkeypatch.setattr(PlainEstimator, "columns", lambda self: tuple(cols))
+    model = jc.IIDModel(jc.paper4(), 0.5)
+    kw = dict(paths=3000, steps=12, seed=4, progress=False, estimator="plain", kernel="xla")
+    jax.clear_caches()  # the patched class attributes are read while tracing
+    apart = jc.simulate(model, 1.1, [5.0, 2.0, 1.0, 1.0], **kw)
+    monkeypatch.setattr(PlainEstimator, "stack_columns", True)
+    jax.clear_caches()
+    stacked = jc.simulate(model, 1.1, [5.0, 2.0, 1.0, 1.0], **kw)
+    for name in ("mean_X", "se_X", "mean_X2", "se_X2", "mean_d2", "se_d2", "max_X2"):
+        np.testing.assert_allclose(getattr(stacked, name), getattr(apart, name), rtol=1e-13)
+    np.testing.assert_array_equal(stacked.n_finite, apart.n_finite)

@@ -186,10 +186,23 @@ def tile_run(est: AbstractEstimator, ctx: TileContext, block: int = BLOCK):
             return fused
     ops = tuple(c.op for c in est.columns()) if blocks else ()
     names = tuple(c.name for c in est.columns()) if blocks else ()
+    # the columns reduced together, one stacked array per op: each column still gets its own
+    # pairwise tree (the same numbers), but the program holds one reduction and one stored
+    # output per op instead of one per column (XLA compiles each into its own kernel)
+    if est.stack_columns:
+        groups = tuple(
+            (op, tuple(c for c in range(len(ops)) if ops[c] == op)) for op in dict.fromkeys(ops)
+        )
+    else:
+        groups = tuple((op, (c,)) for c, op in enumerate(ops))
 
     def reduce(obs):
         vals = est.observe(ctx, obs)
-        return block_partials(tuple(vals[n] for n in names), ops, block)
+        stacked = tuple(
+            jnp.stack([vals[names[c]] for c in cols]) if est.stack_columns else vals[names[cols[0]]]
+            for _, cols in groups
+        )
+        return block_partials(stacked, tuple(op for op, _ in groups), block)
 
     def body(carry, inp):
         state, obs = carry
@@ -203,9 +216,16 @@ def tile_run(est: AbstractEstimator, ctx: TileContext, block: int = BLOCK):
         return est.final(ctx, state)
     last = reduce(obs)
     parts = tuple(
-        jnp.concatenate([o[c] for o in outs] + [last[c][None]]) for c in range(len(names))
+        jnp.concatenate([o[g] for o in outs] + [last[g][None]]) for g in range(len(groups))
     )
-    return jnp.stack(join_lanes(parts, ops))
+    joined = join_lanes(parts, tuple(op for op, _ in groups))
+    if not est.stack_columns:  # (K + 1, T // block) per column
+        return jnp.stack(joined)
+    out = jnp.concatenate(joined, axis=1)  # (K + 1, columns, T // block)
+    order = [c for _, cols in groups for c in cols]
+    if order != sorted(order):  # columns of one op not next to each other: put them back
+        out = out[:, np.argsort(order)]
+    return jnp.moveaxis(out, 1, 0)
 
 
 def _device_run(dyn, key, start, count, n_paths, *, half, rng, per_dev, tile):

@@ -44,12 +44,14 @@ def halve(v, axis: int, width: int, op):
 
 
 def block_partials(values, ops, block: int, lanes: int = LANES) -> tuple:
-    """Partial reductions of one step: for each `(T,)` array of `values` (with its op name in
-    `ops`), an array of shape `(T // block, lanes)`."""
+    """Partial reductions of one step: for each array of `values` (shape `(..., T)`, the paths
+    on the last axis; with its op name in `ops`), an array of shape `(..., T // block, lanes)`
+    (every leading index reduced on its own, by the same tree)."""
     out = []
     for v, op in zip(values, ops, strict=True):
-        t = v.shape[0]
-        out.append(halve(v.reshape(t // block, block), 1, lanes, OPS[op]))
+        t = v.shape[-1]
+        blocked = v.reshape(v.shape[:-1] + (t // block, block))
+        out.append(halve(blocked, blocked.ndim - 1, lanes, OPS[op]))
     return tuple(out)
 
 

@@ -140,6 +140,11 @@ class AbstractEstimator(eqx.Module):
 
     #: `"blocks"` (per-step block statistics) or `"paths"` (per-path final values).
     output: ClassVar[str] = "blocks"
+    #: `"blocks"`: reduce the columns of one op stacked, as one array (a smaller program, faster
+    #: to compile; the same tree per column), instead of one array per column (which lets XLA
+    #: fuse each column's values into its reduction: plain Monte Carlo's cheap step ran 2x
+    #: slower stacked).
+    stack_columns: ClassVar[bool] = False
 
     @abc.abstractmethod
     def num_steps(self) -> int:

@@ -25,7 +25,7 @@ All proposal arithmetic is float64 (the engine runs with float64 enabled).
 
 from __future__ import annotations
 
-from typing import Any
+from typing import Any, ClassVar
 
 import equinox as eqx
 import jax
@@ -357,6 +357,10 @@ class GuidedEstimator(AbstractEstimator):
     and carries its float64 log-likelihood ratio; the block columns are `GUIDED_COLUMNS`.
     Build it with `GuidedEstimator.build`.
     """
+
+    # its step is heavy, its program large: the columns reduced stacked (cycle:32: 70 compiled
+    # kernels instead of 78, first call ~20% faster, path-steps/s unchanged)
+    stack_columns: ClassVar[bool] = True
 
     graph: Any
     q: Any  # (E,) float64 on-probabilities (i.i.d.) / recovery (Markov)

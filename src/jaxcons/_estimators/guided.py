@@ -359,7 +359,7 @@ class GuidedEstimator(AbstractEstimator):
     """
 
     # its step is heavy, its program large: the columns reduced stacked (cycle:32: 70 compiled
-    # kernels instead of 78, first call ~20% faster, path-steps/s unchanged)
+    # kernels instead of 78; with the segment-sum update, compilation ~0.6x in paired runs)
     stack_columns: ClassVar[bool] = True
 
     graph: Any

@@ -210,3 +210,40 @@ def test_groups_pack_across_mask_words():
     # edges 0 and 1 share a group: their co-occurrence is the product law
     co = (bits[0] & bits[1]).mean()
     assert abs(co - q[0] * q[1]) < 5 * np.sqrt(q[0] * q[1] / n)
+
+
+def _group_ok_reference(on_probs, num_edges, group):
+    """Every product of one factor per edge of each group, one at a time (the definition)."""
+    on = np.atleast_2d(np.asarray(on_probs, np.float64))
+    for e0 in range(0, num_edges, group):
+        edges = range(e0, min(e0 + group, num_edges))
+        factors = [np.unique(np.concatenate([on[:, e], 1.0 - on[:, e]])) for e in edges]
+        for pick in itertools.product(*factors):
+            if 0.0 < float(np.prod(pick)) < GROUP_MIN_MODE_PROB:
+                return False
+    return True
+
+
+def test_group_check_against_its_definition():
+    """The vectorised `group_ok` (groups of one size at once) decides as the product-by-product
+    definition, on random rows (1 to 3), edge counts (partial last groups) and probabilities near
+    the bound, at 0 and at 1."""
+    from jaxcons._network.base import group_ok
+
+    rng = np.random.default_rng(11)
+    special = [0.0, 1.0, 0.5, 2.0**-8, 1 - 2.0**-8, 2.0**-9, 2.0**-16, 0.01, 0.99]
+    seen = set()
+    for _ in range(400):
+        E, R = int(rng.integers(1, 12)), int(rng.integers(1, 4))
+        kind = int(rng.integers(0, 3))
+        if kind == 0:
+            p = rng.uniform(0, 1, (R, E))
+        elif kind == 1:
+            p = rng.choice(special, (R, E))
+        else:
+            p = 10.0 ** -rng.uniform(0, 6, (R, E))
+        for g in (2, 4):
+            want = _group_ok_reference(p, E, g)
+            assert group_ok(p, E, g) == want, (p, E, g)
+            seen.add(want)
+    assert seen == {True, False}

@@ -405,19 +405,23 @@ def group_ok(on_probs, num_edges: int, group: int) -> bool:
     """Host check: in every group, every product of one factor per edge (its on-probability in
     any row of `on_probs`, shape `(R, E)` float64, or one minus it) is 0 or at least
     `GROUP_MIN_MODE_PROB`. Those products are the mode probabilities of the group under every
-    row, and under every mix of rows (a chain's next-mode law given any previous mode)."""
-    import itertools
+    row, and under every mix of rows (a chain's next-mode law given any previous mode).
 
-    on_probs = np.atleast_2d(np.asarray(on_probs, np.float64))
-    for e0, s in _groups(num_edges, group):
-        factors = [
-            np.unique(np.concatenate([on_probs[:, e], 1.0 - on_probs[:, e]]))
-            for e in range(e0, e0 + s)
-        ]
-        for pick in itertools.product(*factors):
-            pm = float(np.prod(pick))
-            if 0.0 < pm < GROUP_MIN_MODE_PROB:
-                return False
+    Vectorised over the groups of one size: `(2R)^s` products per group of `s` edges (a factor
+    that appears twice gives a product twice, not another product)."""
+    on = np.atleast_2d(np.asarray(on_probs, np.float64))
+    factors = np.concatenate([on, 1.0 - on])  # (2R, E): the factors of each edge
+    full = num_edges // group
+    parts = [(0, full, group)] if full else []
+    if num_edges % group:
+        parts.append((full * group, 1, num_edges % group))
+    for e0, count, size in parts:
+        f = factors[:, e0 : e0 + count * size].reshape(-1, count, size)  # (2R, groups, s)
+        prod = f[:, :, 0].T  # (groups, picks), multiplied edge by edge in order
+        for i in range(1, size):
+            prod = (prod[:, :, None] * f[:, :, i].T[:, None, :]).reshape(count, -1)
+        if np.any((prod > 0.0) & (prod < GROUP_MIN_MODE_PROB)):
+            return False
     return True
 
 

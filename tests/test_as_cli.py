@@ -163,3 +163,40 @@ def test_progress_spinner_writes_to_stderr_only(capsys):
     with busy("threshold", False):
         pass
     assert capsys.readouterr().err == ""
+
+
+def test_lyapunov_scan_and_threshold_honour_the_variant(capsys):
+    # --scan ... --variant exp is the library's exp scan (the plain scan at s = 1 - exp(-tau)),
+    # not the plain scan at tau
+    d = run_json(capsys, ["lyapunov", "--scan", "1.0:2.0:3", "--variant", "exp", *SMALL])
+    m = jc.IIDModel(jc.paper4(), 0.5)
+    lib = jc.lyapunov_scan(m, [1.0, 1.5, 2.0], variant="exp", paths=256, steps=400, burn_in=400)
+    assert d["variant"] == "exp" and d["lyapunov"] == lib.lyapunov.tolist()
+    assert all(v < 0 for v in d["lyapunov"])  # s < 1 < tau_dagger here: consensus
+    # --find-threshold --variant exp: no boundary, said in words, no number printed
+    assert main(["lyapunov", "--find-threshold", "--variant", "exp", *SMALL]) == 0
+    out = capsys.readouterr().out
+    assert out.startswith("tau_as = inf:") and "no almost-sure boundary" in out
+    d = run_json(capsys, ["lyapunov", "--find-threshold", "--variant", "exp", *SMALL])
+    assert d["tau_as"] == "inf" and d["variant"] == "exp" and d["note"]
+
+
+def test_bounds_cli_rescales_tau_flat_with_the_weights(capsys):
+    d = run_json(capsys, ["bounds", "--graph", "complete:2", "--weights", "0.01,0.01"])
+    assert d["tau_flat"] == pytest.approx(6500.0, rel=1e-12)
+    assert d["tau_natural"] == pytest.approx(6500.0, rel=1e-12)
+    d = run_json(
+        capsys,
+        ["bounds", "--graph", "complete:2", "--weights", "0.01,0.01", "--model", "markov",
+         "--p", "0.6", "--q", "0.9"],
+    )  # fmt: skip
+    assert d["tau_flat"] == pytest.approx((1 + 4**1.5) / 0.01, rel=1e-12)
+
+
+def test_classify_cli_at_tau_dagger_is_undecided(capsys):
+    td = jc.tau_dagger(jc.IIDModel(jc.paper4(), 0.5)).tau
+    d = run_json(capsys, ["classify", "--tau", repr(td), "--no-lyapunov"])
+    for regime in jc.REGIMES[:3]:
+        assert d["regimes"][regime] is None
+    assert main(["classify", "--tau", repr(td), "--no-lyapunov"]) == 0
+    assert "1 < 1" not in capsys.readouterr().out

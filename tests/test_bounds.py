@@ -279,3 +279,56 @@ def test_bounds_on_a_large_graph_finish_or_refuse_up_front():
     # q = 1: only the whole graph can occur, a dense N x N eigenproblem: refused with the figure
     with pytest.raises(jc.ProblemTooLargeError, match=r"GiB.*N <= 3000"):
         jc.tau_sharp(jc.IIDModel(jc.cycle(5000), 1.0))
+
+
+# ------------------------------------------------------------------------- weighted graphs
+def lyapunov_n2_exact(weights, q, tau) -> float:
+    """N = 2, edges 0 -> 1 and 1 -> 0 with weights a, b: d = x1 - x0 is multiplied by
+    1 - tau (b_01 a + b_10 b), so lambda = sum over the 4 patterns of P log|1 - tau (.)|."""
+    a, b = weights
+    lam = 0.0
+    for b1 in (0, 1):
+        for b2 in (0, 1):
+            p = (q if b1 else 1 - q) * (q if b2 else 1 - q)
+            lam += p * math.log(abs(1 - tau * (b1 * a + b2 * b)))
+    return lam
+
+
+@pytest.mark.parametrize("w", [0.01, 0.5, 7.0])
+def test_equal_weights_rescale_every_bound_by_one_over_w(w):
+    # W(k) = I - tau L(k) with every weight w is the unit-weight update at w tau: each bound is
+    # the unit-weight one over w (Theorem 5 and Theorem 7 alike).
+    for g1 in (jc.complete(2), jc.complete(3)):
+        gw = g1.with_weights([w] * g1.num_edges)
+        for make in (lambda g: jc.IIDModel(g, 0.5), lambda g: jc.MarkovModel(g, 0.3, 0.6)):
+            m1, mw = make(g1), make(gw)
+            assert jc.tau_flat(mw).value == pytest.approx(jc.tau_flat(m1).value / w, rel=1e-13)
+            assert jc.tau_natural(mw).value == pytest.approx(
+                jc.tau_natural(m1).value / w, rel=1e-13
+            )
+            assert jc.tau_indegree(mw).value == pytest.approx(jc.tau_indegree(m1).value / w)
+            t = np.array([1.5, 3.0, 40.0]) * jc.tau_flat(m1).value
+            np.testing.assert_allclose(jc.m_function(mw, t / w), jc.m_function(m1, t), rtol=1e-12)
+
+
+@pytest.mark.parametrize("weights", [(0.01, 0.01), (0.01, 0.5), (2.0, 0.3)])
+def test_certified_divergence_is_true_on_weighted_n2(weights):
+    # the verdict against the exact exponent: lambda > 0 just above tau_natural
+    m = jc.IIDModel(jc.complete(2).with_weights(list(weights)), 0.5)
+    nat = jc.tau_natural(m).value
+    assert math.isfinite(nat)
+    for f in (1.0001, 1.5, 10.0):
+        assert lyapunov_n2_exact(weights, 0.5, f * nat) > 0
+    # m(tau_flat) = 0 and m > 0 above: the closed form is the root of the weighted m
+    flat = jc.tau_flat(m).value
+    assert abs(float(jc.m_function(m, flat))) < 1e-12
+    assert float(jc.m_function(m, 1.01 * flat)) > 0
+
+
+def test_unit_weight_tau_flat_would_have_been_wrong_for_small_weights():
+    # weights 0.01: the unit-weight tau_flat = 65 certifies nothing at tau = 66 (lambda < 0
+    # there: consensus); the rescaled bound is 6500
+    m = jc.IIDModel(jc.complete(2).with_weights([0.01, 0.01]), 0.5)
+    assert lyapunov_n2_exact((0.01, 0.01), 0.5, 66.0) < 0
+    assert jc.tau_flat(m).value == pytest.approx(6500.0, rel=1e-13)
+    assert jc.tau_flat(m).details["w_min"] == 0.01

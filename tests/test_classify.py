@@ -169,3 +169,29 @@ def test_classify_bad_inputs():
         jc.classify(jc.IIDModel(jc.Graph(4, [(0, 1), (2, 3)]), 0.5), 1.0)
     with pytest.raises(KeyError, match="no regime"):
         jc.classify(m, 0.4, lyapunov=False)["mean consensus"]
+
+
+def test_tau_inside_the_threshold_bracket_is_undecided():
+    # at tau = tau_dagger (and anywhere strictly inside the solver's bracket) the computed rho
+    # is 1 to the solver's accuracy: no side of the threshold may be certified
+    m = jc.IIDModel(jc.paper4(), 0.5)
+    td = jc.tau_dagger(m)
+    lo, hi = td.bracket
+    for tau in (td.tau, 0.5 * (lo + td.tau), 0.5 * (td.tau + hi)):
+        c = jc.classify(m, tau, lyapunov=False)
+        for regime in jc.REGIMES[:3]:
+            assert c[regime].holds is None and c[regime].status == "inconclusive", regime
+            assert "bracket" in c[regime].how
+        assert "1 < 1" not in c.table() and "holds" not in c.table().split("summary")[0]
+        assert "not decided" in c.summary
+        assert c.numbers["tau_dagger_bracket"] == [lo, hi]
+    # just outside the bracket the verdicts are decided again, with rho printed to enough
+    # digits to show its side of 1 (the truth: rho by enumeration of the 16 subgraphs)
+    width = hi - lo
+    for tau, below in ((lo - 2 * width, True), (hi + 2 * width, False)):
+        c = jc.classify(m, tau, lyapunov=False)
+        rho = ms_radius_brute(jc.paper4(), 0.5, tau)
+        assert (rho < 1) is below
+        assert holds(c, jc.REGIMES[0]) is below and holds(c, jc.REGIMES[1]) is (not below)
+        printed = float(c[jc.REGIMES[0]].how.split("= ")[1].split(" ")[0])
+        assert (printed < 1) is below

@@ -254,3 +254,53 @@ def test_no_spanning_tree_is_refused():
     g = jc.Graph(3, [(0, 1), (2, 1)])
     with pytest.raises(jc.SpanningTreeError, match="Lyapunov exponent"):
         jc.lyapunov_exponent(jc.IIDModel(g, 0.5), 1.0, paths=8, steps=4)
+
+
+# ------------------------------------------------------------- Remark 1's variant (exp)
+def test_exp_variant_scan_is_the_plain_scan_at_the_step_sizes():
+    # the exponent depends on the step size s = 1 - exp(-tau) only: same seed, same draws, so
+    # the exp scan at tau is the plain scan at s, bit for bit, and differs from plain at tau
+    m = jc.IIDModel(jc.paper4(), 0.5)
+    taus = np.array([1.0, 1.5, 2.0])
+    ex = jc.lyapunov_scan(m, taus, variant="exp", paths=P, steps=K, burn_in=B, seed=6)
+    pl = jc.lyapunov_scan(m, -np.expm1(-taus), paths=P, steps=K, burn_in=B, seed=6)
+    np.testing.assert_array_equal(ex.lyapunov, pl.lyapunov)
+    np.testing.assert_array_equal(ex.se, pl.se)
+    assert all(r.variant == "exp" for r in ex.results) and ex.to_dict()["variant"] == "exp"
+    plain_at_tau = jc.lyapunov_scan(m, taus, paths=P, steps=K, burn_in=B, seed=6)
+    assert not np.array_equal(ex.lyapunov, plain_at_tau.lyapunov)
+    one = jc.lyapunov_exponent(m, 1.5, variant="exp", paths=P, steps=K, burn_in=B, seed=6)
+    assert one.lyapunov == ex.lyapunov[1]
+    with pytest.raises(jc.InputError, match="contradicts"):
+        jc.lyapunov_scan(m, [jc.Schedule(1.0, "plain")], variant="exp")
+
+
+def test_exp_variant_without_a_boundary_says_so():
+    # paper4, q = 0.5: tau_dagger of the step size is 1.0689 > 1 > every s = 1 - exp(-tau),
+    # so rho(T_s) < 1 at every tau (checked here by enumeration of the 16 subgraphs, up to
+    # s = 1 - 1e-9): there is no a.s. boundary, and none may be printed
+    m = jc.IIDModel(jc.paper4(), 0.5)
+    for s in (0.5, 0.9, 0.999, 1 - 1e-9):
+        assert ms_radius_brute(jc.paper4(), 0.5, s) < 1
+    r = jc.tau_as(m, variant="exp", paths=P, steps=K, burn_in=B)
+    assert r.tau_as == r.tau_as_lo == r.tau_as_hi == math.inf
+    assert "no almost-sure boundary" in r.note and r.taus.size == 0
+    assert r.to_dict()["variant"] == "exp"
+    # Lemma 1's form: a graph with max in-degree 1 (a cycle) at weight 1: s < 1 = 1/max indeg
+    r = jc.tau_as(jc.IIDModel(jc.cycle(5), 0.5), variant="exp", jensen=False)
+    assert r.tau_as == math.inf and "Lemma 1" in r.note
+
+
+def test_exp_variant_boundary_is_the_plain_boundary_mapped():
+    # complete(3), q = 0.9: the plain tau_as is below 1, so the exp variant has a boundary at
+    # tau with 1 - exp(-tau) = tau_as(plain); the two searches use different grids, so their
+    # intervals (mapped to step sizes) must overlap
+    m = jc.IIDModel(jc.complete(3), 0.9)
+    kw = dict(grid=5, paths=P, steps=K, burn_in=B)
+    pl = jc.tau_as(m, **kw)
+    ex = jc.tau_as(m, variant="exp", **kw)
+    assert pl.tau_as < 1 and ex.note == "" and ex.variant == "exp"
+    s_lo, s_hi = -math.expm1(-ex.tau_as_lo), -math.expm1(-ex.tau_as_hi)
+    assert s_lo <= pl.tau_as_hi and pl.tau_as_lo <= s_hi
+    assert ex.tau_dagger == pytest.approx(-math.log1p(-jc.tau_dagger(m).tau), rel=1e-12)
+    assert all(c["holds"] for c in ex.jensen) and ex.jensen

@@ -460,12 +460,13 @@ def q_star(model) -> Bound:
     )
 
 
-def _flat_closed_form(n: int, a: float) -> float:
-    """`1 + (N-1) (2N)^{(1-a)/a}`: the root of `m(tau) = a log((tau-1)/(N-1)) - (1-a) log(2N)`."""
+def _flat_closed_form(n: int, a: float, w_min: float = 1.0) -> float:
+    """`(1 + (N-1) (2N)^{(1-a)/a}) / w_min`: the root of
+    `m(tau) = a log((w_min tau - 1)/(N-1)) - (1-a) log(2N)`."""
     if a <= 0.0:
         return math.inf
     try:
-        return 1.0 + (n - 1) * float(2 * n) ** ((1.0 - a) / a)
+        return (1.0 + (n - 1) * float(2 * n) ** ((1.0 - a) / a)) / w_min
     except OverflowError:
         return math.inf
 
@@ -474,14 +475,21 @@ def m_function(model, tau) -> np.ndarray:
     """Theorem 5's `m(tau) = a log((tau-1)/(N-1)) + (1-a) log(1/(2N))` for `tau > 1` (i.i.d.), or
     Theorem 7's `q~ log((tau-1)/(N-1)) + (1-q~) log(1/(2N))` (Markov).
 
+    On a weighted graph `tau - 1` becomes `w_min tau - 1`, `w_min` the smallest edge weight: on
+    the event behind the bound the edge `(j, i)` that carries the largest difference is the
+    only one into `i`, and `x_i - x_j` is multiplied by `1 - tau a_ji`, of modulus at least
+    `w_min tau - 1` once `w_min tau > 1` (for equal weights `w` this is the unit-weight bound
+    at `w tau`, exactly).
+
     `m(tau) > 0` certifies (with `s(tau) >= 0`) almost-sure divergence; `tau_flat` is its root.
     """
     model = _model_of(model, "m_function")
     tau = np.asarray(tau, dtype=np.float64)
     a = _flat_rate(model)
     n = model.graph.n
+    w_min = float(_weights(model.graph).min())
     with np.errstate(divide="ignore", invalid="ignore"):
-        return a * np.log((tau - 1.0) / (n - 1)) + (1.0 - a) * np.log(1.0 / (2 * n))
+        return a * np.log((w_min * tau - 1.0) / (n - 1)) + (1.0 - a) * np.log(1.0 / (2 * n))
 
 
 def _flat_rate(model) -> float:
@@ -505,7 +513,10 @@ def _require_complete(g: Graph, what: str) -> None:
 
 
 def tau_flat(model) -> Bound:
-    """`tau_flat`, the root of `m(tau)`, in closed form: `1 + (N-1) (2N)^{(1-a)/a}`.
+    """`tau_flat`, the root of `m(tau)`, in closed form: `1 + (N-1) (2N)^{(1-a)/a}`, divided by
+    the smallest edge weight `w_min` on a weighted graph (see `m_function`; for equal weights
+    `w`, `W(k) = I - tau L(k)` is the unit-weight update at `w tau`, so the bound is exactly the
+    unit-weight one over `w`).
 
     i.i.d. (Theorem 5): `a = q_* q / (1-q)` (see `q_star`). Markov (Theorem 7, complete graphs
     only): `a = q~ = min(1-p, q)` (minimum over edges), giving `tilde_tau_flat`.
@@ -524,13 +535,15 @@ def tau_flat(model) -> Bound:
         _require_complete(g, "Theorem 7 (tilde_tau_flat)")
     g.require_spanning_tree("tau_flat (Theorems 5, 7)")
     a = _flat_rate(model)
-    value = _flat_closed_form(g.n, a)
+    w_min = float(_weights(g).min())
+    value = _flat_closed_form(g.n, a, w_min)
+    over = "" if w_min == 1.0 else ", over w_min = min_e a_e"
     if isinstance(model, IIDModel):
         name_a = "a = q_* q / (1 - q)"
-        method = "closed form 1 + (N-1)(2N)^((1-a)/a), a = q_* q/(1-q) (Theorem 5)"
+        method = f"closed form 1 + (N-1)(2N)^((1-a)/a){over}, a = q_* q/(1-q) (Theorem 5)"
     else:
         name_a = "q~ = min(1 - p, q)"
-        method = "closed form 1 + (N-1)(2N)^((1-q~)/q~), q~ = min(1-p, q) (Theorem 7)"
+        method = f"closed form 1 + (N-1)(2N)^((1-q~)/q~){over}, q~ = min(1-p, q) (Theorem 7)"
     if a <= 0.0:
         reason = (
             f"{name_a} = 0: with q_e = 1 no edge (j, i) has i hearing only j while j hears nobody, "
@@ -538,9 +551,15 @@ def tau_flat(model) -> Bound:
         )
     elif math.isinf(value):
         reason = f"{name_a} = {a:g} is so small that (2N)^((1-a)/a) overflows a float64"
-    else:
+    elif w_min == 1.0:
         reason = "m(tau) = a log((tau-1)/(N-1)) + (1-a) log(1/(2N)) > 0 exactly for tau > tau_flat"
-    return _bound("tau_flat", value, "divergence above", method, reason, a=a, n=g.n)
+    else:
+        reason = (
+            f"m(tau) = a log((w_min tau - 1)/(N-1)) + (1-a) log(1/(2N)) > 0 exactly for "
+            f"tau > tau_flat (w_min = {w_min:g}: the edge that carries the largest difference "
+            "multiplies it by 1 - tau a_e, of modulus >= w_min tau - 1)"
+        )
+    return _bound("tau_flat", value, "divergence above", method, reason, a=a, n=g.n, w_min=w_min)
 
 
 # ------------------------------------------------------------------------------- tau_natural

@@ -35,7 +35,7 @@ from .._graph import require_spanning_tree
 from .._schedule import Schedule
 from .bounds import tau_indegree, tau_natural
 from .lyapunov import Z95, lyapunov_exponent
-from .threshold import spectral_radius_or_none, tau_dagger_or_none
+from .threshold import spectral_radius_or_none, tau_dagger_bracket_or_none
 
 #: `|rho - 1|` up to this is float64 rounding of the eigenvalue near 1.
 _ROUNDING = 1e-13
@@ -192,6 +192,7 @@ class _Facts(NamedTuple):
     rho: float | None
     rho_note: str
     td: float | None
+    bracket: tuple[float, float] | None  # the solver's bracket of tau_dagger
     ind: float  # 1 / max indeg
     nat: float | None  # tau_natural (None: not applicable)
     nat_note: str
@@ -216,12 +217,24 @@ class _Facts(NamedTuple):
         return self.rho is not None
 
     @property
+    def in_bracket(self) -> bool:
+        """`s` lies strictly inside the bracket of `tau_dagger` (`rho(lo) < 1 <= rho(hi)`), or
+        `rho` is 1 to rounding at `s = tau_dagger`: which side `s` is on is not decided."""
+        if not self.has_rho or self.bracket is None:
+            return False
+        lo, hi = self.bracket
+        if lo < self.s < hi:
+            return True
+        return abs(self.rho - 1.0) <= _ROUNDING and abs(self.s - self.td) <= 1e-9 * self.td
+
+    @property
     def rho_is_rounding(self) -> bool:
         """`rho` is 1 to float64 rounding (tiny `q`: `rho = 1 - O(q)`) while `tau` is clearly
         away from `tau_dagger`: then the side of `tau_dagger` decides (Theorems 2, 3)."""
         return (
             self.has_rho
             and self.td is not None
+            and not self.in_bracket
             and abs(self.rho - 1.0) <= _ROUNDING
             and abs(self.s - self.td) > 1e-9 * self.td
         )
@@ -230,6 +243,7 @@ class _Facts(NamedTuple):
         table = {
             "rho": self.rho,
             "tau_dagger": self.td,
+            "tau_dagger_bracket": None if self.bracket is None else list(self.bracket),
             "tau_indegree": self.ind,
             "tau_natural": self.nat,
             "reason": self.nat_reason,
@@ -253,12 +267,30 @@ def _always(f: _Facts) -> bool:
     return True
 
 
+def _fmt_rho(rho: float) -> str:
+    """`rho` with as many digits as it takes to tell it from 1 (`0.9999999998`, not `1`)."""
+    for digits in (6, 9, 12, 15, 17):
+        text = f"{rho:.{digits}g}"
+        if float(text) != 1.0 or rho == 1.0:
+            return text
+    return repr(rho)
+
+
 def _rho_lt(f):
-    return f"rho(T_tau) = {f.rho:.6g} < 1{f.tdtxt}"
+    return f"rho(T_tau) = {_fmt_rho(f.rho)} < 1{f.tdtxt}"
 
 
 def _rho_gt(f):
-    return f"rho(T_tau) = {f.rho:.6g} > 1{f.tdtxt}"
+    return f"rho(T_tau) = {_fmt_rho(f.rho)} > 1{f.tdtxt}"
+
+
+def _undecided(f):
+    lo, hi = f.bracket
+    return (
+        f"tau = {f.s:.17g} lies in the bracket [{lo:.17g}, {hi:.17g}] of tau_dagger = "
+        f"{f.td:.17g} (rho(T_tau) = {_fmt_rho(f.rho)}): which side of the threshold it is on "
+        f"is not decided (at tau = tau_dagger mean-square consensus fails, see {_EQ_DOC})"
+    )
 
 
 def _rho_eq(f):
@@ -278,12 +310,12 @@ def _indeg_ms(f):
 
 
 def _indeg_as(f):
-    rho = f"; rho = {f.rho:.6g}" if f.rho is not None else ""
+    rho = f"; rho = {_fmt_rho(f.rho)}" if f.rho is not None else ""
     return f"tau = {f.s:g} < 1/max indeg = {f.ind:g} (Lemma 1, Theorems 1/4){rho}"
 
 
 def _not_certified_as(f):
-    return f"rho(T_tau) = {f.rho:.6g} >= 1{f.tdtxt} and tau >= 1/max indeg = {f.ind:g}"
+    return f"rho(T_tau) = {_fmt_rho(f.rho)} >= 1{f.tdtxt} and tau >= 1/max indeg = {f.ind:g}"
 
 
 def _why_not_natural(f):
@@ -302,6 +334,7 @@ def _lyap_inconclusive(f):
 
 
 _RHO = ("rho", "tau_dagger")
+_BRACKET = ("rho", "tau_dagger", "tau_dagger_bracket")
 _NOT_COMPUTED_LYAP = Rule(
     lambda f: f.lyap is None, None, "not computed", lambda f: "lyapunov=False"
 )
@@ -309,6 +342,7 @@ _NOT_COMPUTED_LYAP = Rule(
 #: The regime table: for each regime (in table order), its rules, first match wins.
 RULES: dict[str, tuple[Rule, ...]] = {
     MS_CONSENSUS: (
+        Rule(lambda f: f.in_bracket, None, "inconclusive", _undecided, _BRACKET),
         Rule(lambda f: f.rho_is_rounding and f.s < f.td, True, "holds", _by_threshold, _RHO),
         Rule(lambda f: f.rho_is_rounding, False, "does not hold", _by_threshold, _RHO),
         Rule(lambda f: f.has_rho and f.rho < 1, True, "holds", _rho_lt, _RHO),
@@ -318,6 +352,7 @@ RULES: dict[str, tuple[Rule, ...]] = {
         Rule(_always, None, "not computed", lambda f: f.rho_note),
     ),
     MS_DIVERGENCE: (
+        Rule(lambda f: f.in_bracket, None, "inconclusive", _undecided, _BRACKET),
         Rule(
             lambda f: f.rho_is_rounding and f.s < f.td, False, "does not hold", _by_threshold, _RHO
         ),
@@ -335,6 +370,13 @@ RULES: dict[str, tuple[Rule, ...]] = {
             "holds",
             _indeg_as,
             ("tau_indegree", "rho", "tau_dagger"),
+        ),
+        Rule(
+            lambda f: f.in_bracket,
+            None,
+            "inconclusive",
+            lambda f: f"{_undecided(f)}; tau >= 1/max indeg = {f.ind:g}",
+            ("tau_indegree", *_BRACKET),
         ),
         Rule(
             lambda f: f.rho_is_rounding and f.s < f.td,
@@ -447,7 +489,7 @@ def classify(
     except GraphError as exc:  # Theorem 7 off complete graphs
         nat, nat_note = None, str(exc)
     rho, rho_note = spectral_radius_or_none(model, s)
-    td, _ = tau_dagger_or_none(model) if rho is not None else (None, rho_note)
+    td, bracket, _ = tau_dagger_bracket_or_none(model) if rho is not None else (None, None, "")
     lyap = None
     if lyapunov:
         lyap = lyapunov_exponent(
@@ -486,6 +528,7 @@ def classify(
         rho=rho,
         rho_note=rho_note,
         td=td,
+        bracket=bracket,
         ind=ind.value,
         nat=None if nat is None else nat.value,
         nat_note=nat_note,
@@ -510,6 +553,7 @@ def classify(
         "tau_indegree": ind.value,
         "rho": rho,
         "tau_dagger": td,
+        "tau_dagger_bracket": None if bracket is None else list(bracket),
         "tau_natural": None if nat is None else nat.value,
         **lyap_num,
     }
@@ -540,6 +584,8 @@ def _summary(by) -> str:
         asv = "almost-sure consensus (Lyapunov estimate)"
     elif by[AS_DIVERGENCE_LYAP].holds:
         asv = "almost-sure divergence (Lyapunov estimate)"
+    elif by[AS_CONSENSUS_CERT].status == "inconclusive" and by[AS_CONSENSUS_LYAP].holds is None:
+        asv = "almost sure: not decided (tau is within the bracket of tau_dagger)"
     elif by[AS_CONSENSUS_LYAP].status == "inconclusive":
         asv = "almost sure: inconclusive (tau is within the error of tau_as)"
     else:

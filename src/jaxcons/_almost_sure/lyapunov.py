@@ -163,6 +163,7 @@ class LyapunovScan(eqx.Module):
             "lyapunov": self.lyapunov.tolist(),
             "se": self.se.tolist(),
             "frac_exact_consensus": self.frac_exact_consensus.tolist(),
+            "variant": self.results[0].variant,
             "paths": self.results[0].paths,
             "steps": self.results[0].steps,
             "burn_in": self.results[0].burn_in,
@@ -171,8 +172,11 @@ class LyapunovScan(eqx.Module):
 
 
 # ------------------------------------------------------------------------------------- checks
-def _as_schedules(taus) -> list[Schedule]:
-    """A list of schedules of the same period and variant, from floats or `Schedule`s."""
+def _as_schedules(taus, variant: str | None = None) -> list[Schedule]:
+    """A list of schedules of the same period and variant, from floats or `Schedule`s.
+
+    Floats become uniform schedules of `variant` (default `"plain"`); a `Schedule` whose variant
+    differs from a given `variant` is refused (the two requests contradict each other)."""
     if isinstance(taus, (Schedule, int, float, np.floating, np.integer)):
         taus = [taus]
     elif isinstance(taus, np.ndarray) or hasattr(taus, "__array__"):
@@ -193,7 +197,12 @@ def _as_schedules(taus) -> list[Schedule]:
             raise InputError(f"tau must be positive numbers or Schedules, got {it!r}")
         else:
             with jax.enable_x64(True):  # keep the float64 value of a Python float
-                scheds.append(Schedule(float(it)))  # validates tau > 0 (ModelError)
+                scheds.append(Schedule(float(it), variant or "plain"))  # validates tau > 0
+    if variant is not None and any(s.variant != variant for s in scheds):
+        bad = next(s.variant for s in scheds if s.variant != variant)
+        raise InputError(
+            f"variant={variant!r} contradicts a Schedule of variant {bad!r}; give one of them"
+        )
     if len({(s.period, s.variant) for s in scheds}) > 1:
         raise InputError("the schedules of one scan must share their period and variant")
     return scheds
@@ -329,6 +338,7 @@ def lyapunov_exponent(
     dtype=jnp.float64,
     devices: Sequence | None = None,
     progress: bool = False,
+    variant: str | None = None,
 ) -> LyapunovResult:
     """Estimate the top Lyapunov exponent `lambda = lim (1/k) log ||d(k)||` of the consensus error.
 
@@ -351,6 +361,8 @@ def lyapunov_exponent(
       Works without the global x64 flag (scoped `jax.enable_x64`).
     - `devices`: the devices to spread the paths over (default `jax.devices()`).
     - `progress`: a tqdm bar over the paths (stderr).
+    - `variant`: `"plain"` or `"exp"` (Remark 1: step size `s = 1 - exp(-tau)`) for a number
+      `tau`; `None` (default) means `"plain"`, or the variant of a given `Schedule`.
 
     **Returns:** a `LyapunovResult` (`.lyapunov`, `.se`, `.frac_exact_consensus`, ...).
 
@@ -363,7 +375,7 @@ def lyapunov_exponent(
     >>> r.lyapunov, r.frac_exact_consensus
     (-inf, 1.0)
     """
-    scheds = _as_schedules(schedule_or_tau)
+    scheds = _as_schedules(schedule_or_tau, variant)
     if len(scheds) != 1:
         raise InputError("lyapunov_exponent takes one schedule; use lyapunov_scan for several")
     return _estimate(
@@ -396,6 +408,7 @@ def lyapunov_scan(
     dtype=jnp.float64,
     devices: Sequence | None = None,
     progress: bool = False,
+    variant: str | None = None,
 ) -> LyapunovScan:
     """`lambda(tau)` for several sampling intervals, on the same draws (common random numbers).
 
@@ -403,11 +416,12 @@ def lyapunov_scan(
     generated once per path and step and shared, so the curve is smooth in `tau` and costs much
     less than separate calls. The numbers equal those of `lyapunov_exponent` at each `tau` with
     the same seed. Arguments as for `lyapunov_exponent`; `taus` is a sequence of positive
-    numbers (or of `Schedule`s sharing period and variant).
+    numbers (or of `Schedule`s sharing period and variant); `variant="exp"` applies Remark 1's
+    step size `s = 1 - exp(-tau)` to every number of `taus`.
 
     **Returns:** a `LyapunovScan`.
     """
-    scheds = _as_schedules(taus)
+    scheds = _as_schedules(taus, variant)
     res = _estimate(
         model,
         scheds,

@@ -43,13 +43,22 @@ def spectral_radius_or_none(model, tau: float) -> tuple[float | None, str]:
 
 def tau_dagger_or_none(model) -> tuple[float | None, str]:
     """`(tau_dagger, "")` from `jaxcons._spectral`, or `(None, why)`."""
+    td, _, why = tau_dagger_bracket_or_none(model)
+    return td, why
+
+
+def tau_dagger_bracket_or_none(model) -> tuple[float | None, tuple[float, float] | None, str]:
+    """`(tau_dagger, (lo, hi), "")`: the threshold and the solver's bracket, `rho(lo) < 1 <=
+    rho(hi)` (the side of `tau_dagger` is not decided strictly inside it); or
+    `(None, None, why)`."""
     from .._spectral import tau_dagger
 
     try:
         res = tau_dagger(model)
     except (ValueError, MemoryError, SolverError) as exc:
-        return None, f"tau_dagger not computed: {exc}"
-    return float(res.tau), ""
+        return None, None, f"tau_dagger not computed: {exc}"
+    lo, hi = (float(v) for v in res.bracket)
+    return float(res.tau), (min(lo, hi), max(lo, hi)), ""
 
 
 # ------------------------------------------------------------------------------------ result
@@ -69,6 +78,12 @@ class TauAsResult(eqx.Module):
     - `sign_changes`: sign changes seen on the coarse grid (more than 1: `lambda` is not monotone
       there and `tau_as` is the first).
     - `seconds`: wall time; `paths`, `steps`, `burn_in`, `seed`, `z`: settings.
+    - `variant`: `"plain"` or `"exp"` (Remark 1: step size `s = 1 - exp(-tau)`); every `tau`
+      above (`tau_as`, `taus`, `tau_dagger`) is a sampling interval of this variant.
+    - `note`: `""`, or why there is no almost-sure boundary: with `variant="exp"` every step
+      size is below 1, and where a certificate (Lemma 1, or `rho(T_s) < 1` for all `s < 1`)
+      gives consensus for every `s < 1`, `tau_as = tau_as_lo = tau_as_hi = inf` and nothing was
+      estimated.
     """
 
     tau_as: float
@@ -89,6 +104,8 @@ class TauAsResult(eqx.Module):
     burn_in: int
     seed: int
     z: float
+    variant: str = "plain"
+    note: str = ""
 
     def to_dict(self) -> dict:
         return {
@@ -112,6 +129,8 @@ class TauAsResult(eqx.Module):
             "burn_in": self.burn_in,
             "seed": self.seed,
             "z": self.z,
+            "variant": self.variant,
+            "note": self.note,
         }
 
 
@@ -162,6 +181,7 @@ def tau_as(
     dtype=jnp.float64,
     devices=None,
     max_doublings: int = 8,
+    variant: str = "plain",
 ) -> TauAsResult:
     """Estimate the almost-sure threshold `tau_as` (root of the top Lyapunov exponent).
 
@@ -176,8 +196,14 @@ def tau_as(
       `lyapunov_exponent` (the same seed at every `tau`: common random numbers).
     - `z`: normal quantile of the intervals (default 1.96: 95%).
     - `jensen`: check `2 lambda <= log rho` at the evaluated points when `rho` is available.
+    - `variant`: `"plain"` (default) or `"exp"`: Remark 1's step size `s = 1 - exp(-tau) < 1`.
+      The search then runs on `tau` with that step size; `tau_range` and the result are
+      sampling intervals. Where every `s < 1` is certified to give consensus (`1 <= 1/max
+      indeg`, or `1 <= tau_dagger` of the step size) there is no boundary: the result has
+      `tau_as = inf` and says why in `note`, and no Lyapunov exponent is estimated.
 
     **Returns:** a `TauAsResult` (`tau_as`, `tau_as_lo`, `tau_as_hi`, the evaluated curve, ...).
+    `tau_as` is the estimated root; it says nothing about `tau` outside the searched range.
 
     **Raises:** `SpanningTreeError` if the graph has no directed spanning tree; `InputError` if
     no sign change is found in the range.
@@ -190,6 +216,8 @@ def tau_as(
         raise InputError(f"levels must be an integer >= 0, got {levels!r}")
     if not (isinstance(z, (int, float)) and math.isfinite(z) and z > 0):
         raise InputError(f"z must be a finite number > 0, got {z!r}")
+    if variant not in ("plain", "exp"):
+        raise InputError(f"variant must be 'plain' or 'exp', got {variant!r}")
     kw = dict(
         paths=paths,
         steps=steps,
@@ -199,11 +227,26 @@ def tau_as(
         dtype=dtype,
         devices=devices,
     )
-    td = tau_dagger_or_none(model)[0] if jensen or tau_range is None else None
+    settings = dict(paths=int(paths), steps=int(steps), burn_in=int(burn_in), seed=int(seed))
+    td_s = tau_dagger_or_none(model)[0] if jensen or tau_range is None or variant == "exp" else None
+    step = _step_of(variant)
+    if variant == "exp":
+        why = _no_exp_boundary(model, td_s)
+        if why:  # every step size s = 1 - exp(-tau) < 1 is certified: nothing to estimate
+            nothing = np.zeros(0)
+            return TauAsResult(
+                tau_as=math.inf, tau_as_lo=math.inf, tau_as_hi=math.inf, slope=math.nan,
+                taus=nothing, lyapunov=nothing, se=nothing, fit_taus=nothing, jensen=[],
+                jensen_note="no boundary: nothing estimated", tau_dagger=math.inf,
+                sign_changes=0, seconds=time.perf_counter() - t_start, z=float(z),
+                variant=variant, note=why, **settings,
+            )  # fmt: skip
+    # tau_dagger as a sampling interval of this variant (s = 1 - exp(-tau) < 1 for "exp")
+    td = td_s if td_s is None or variant == "plain" else -math.log1p(-td_s)
     all_t, all_l, all_s = [], [], []
 
     def scan(ts):
-        res = lyapunov_scan(model, np.asarray(ts, np.float64), **kw)
+        res = lyapunov_scan(model, np.asarray(ts, np.float64), variant=variant, **kw)
         all_t.extend(res.taus.tolist())
         all_l.extend(res.lyapunov.tolist())
         all_s.extend(res.se.tolist())
@@ -224,7 +267,11 @@ def tau_as(
                 f"(lambda = {res.lyapunov[0]:.4g} .. {res.lyapunov[-1]:.4g}); widen tau_range"
             )
     else:
-        lo = td if td is not None else tau_indegree(model).value
+        if td is not None:
+            lo = td
+        else:  # below the in-degree bound consensus is certain (Lemma 1)
+            ind = tau_indegree(model).value
+            lo = ind if variant == "plain" else -math.log1p(-ind)  # ind < 1 here
         hi = 2.0 * lo
         for _ in range(max_doublings + 1):
             res = scan(np.linspace(lo, hi, grid))
@@ -257,7 +304,7 @@ def tau_as(
     if jensen:
         pts = zip(last.taus.tolist(), last.lyapunov.tolist(), last.se.tolist(), strict=True)
         for t_, l_, s_ in pts:
-            rho, why = spectral_radius_or_none(model, t_)
+            rho, why = spectral_radius_or_none(model, step(t_))
             if rho is None:
                 note = why
                 checks = []
@@ -288,9 +335,39 @@ def tau_as(
         tau_dagger=td,
         sign_changes=int(nchg),
         seconds=time.perf_counter() - t_start,
-        paths=int(paths),
-        steps=int(steps),
-        burn_in=int(burn_in),
-        seed=int(seed),
         z=float(z),
+        variant=variant,
+        note="",
+        **settings,
     )
+
+
+def _step_of(variant: str):
+    """`tau -> s`, the step size that multiplies `L(k)` (Remark 1 for `"exp"`)."""
+    if variant == "exp":
+        return lambda t: -math.expm1(-t)
+    return lambda t: t
+
+
+def _no_exp_boundary(model, td_s: float | None) -> str:
+    """Why Remark 1's variant has no almost-sure boundary on `model` (`""`: it may have one).
+
+    Its step sizes `s = 1 - exp(-tau)` fill `(0, 1)`. Consensus is certain for every `s < 1`
+    when `1 <= 1/max indeg` (Lemma 1: every `W(k)` is stochastic with a positive diagonal), or
+    when `1 <= tau_dagger` of the step size (`rho(T_s) < 1` for `s < tau_dagger` gives
+    mean-square, hence almost-sure, consensus: Theorems 3(i)/6(i))."""
+    ind = tau_indegree(model).value
+    if ind >= 1.0:
+        return (
+            f"with variant='exp' every step size s = 1 - exp(-tau) is below 1 <= 1/max indeg = "
+            f"{ind:.6g}, so every W(k) is stochastic with a positive diagonal and consensus "
+            "holds almost surely at every tau (Lemma 1): there is no almost-sure boundary"
+        )
+    if td_s is not None and td_s >= 1.0:
+        return (
+            f"with variant='exp' every step size s = 1 - exp(-tau) is below 1 <= tau_dagger = "
+            f"{td_s:.6g} (of the step size), so rho(T_s) < 1 and consensus holds in mean "
+            "square, hence almost surely, at every tau (Theorems 3(i)/6(i)): there is no "
+            "almost-sure boundary"
+        )
+    return ""

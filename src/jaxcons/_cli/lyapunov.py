@@ -161,9 +161,11 @@ def run(args) -> int:
     if args.find_threshold:
         rng = parse_range(args.range) if args.range else None
         with busy("tau_as", show):
-            res = tau_as(model, tau_range=rng, grid=args.grid, **kw)
+            res = tau_as(model, tau_range=rng, grid=args.grid, variant=args.variant, **kw)
         out = {"model": model.describe(), **res.to_dict()}
-        if not quiet:
+        if not quiet and res.note:
+            print(f"tau_as = inf: {res.note}", file=stream)
+        elif not quiet:
             print(
                 f"tau_as = {res.tau_as:.6g}   interval [{res.tau_as_lo:.6g}, {res.tau_as_hi:.6g}]"
                 f" ({res.z:.3g} se)   slope d lambda/d tau = {res.slope:.4g}",
@@ -184,7 +186,7 @@ def run(args) -> int:
     elif args.scan is not None:
         grid = parse_grid(args.scan)
         with busy("lyapunov scan", show):
-            res = lyapunov_scan(model, grid, **kw)
+            res = lyapunov_scan(model, grid, variant=args.variant, **kw)
         out = {"model": model.describe(), **res.to_dict()}
         if not quiet:
             print(f"{'tau':>10}  {'lambda':>12}  {'se':>10}  {'frac exact':>10}", file=stream)

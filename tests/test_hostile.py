@@ -104,7 +104,7 @@ CASES = [
     (f"{SIM} --model markov --p 1.5", 2, "p (failure probability) must lie in (0, 1)"),
     (f"{SIM} --plot f.pdf", 2, "--plot must name a .png file"),
     # ---------------------------------------------------------------------------- graphs
-    (f"{SIM} --graph bad.csv", 2, "--graph: bad.csv, line 2"),
+    (f"{SIM} --graph bad.csv", 2, "--graph: bad.csv, line 1: 'a,b,c,d' is neither an edge"),
     ("simulate --graph loop.csv --x0 1,2 --paths 100 --steps 3", 2, "--graph: loop.csv"),
     ("simulate --graph dup.json --x0 1,2 --paths 100 --steps 3", 2, "duplicates edge 0"),
     ("simulate --graph frac.json --x0 1,2 --paths 100 --steps 3", 2, "must be integers"),

@@ -1,4 +1,7 @@
-"""Directed communication graphs: construction, validation, the spanning-tree check, families, I/O.
+"""Directed communication graphs: construction, validation, the spanning-tree check.
+
+Families (`cycle`, `er`, ...) live in `_graph_families`, file readers in `_graph_io`; both are
+re-exported here.
 
 Convention (docs/theory/model.md): an edge ``e = (j, i)`` means ``j -> i``, node ``i``
 listens to node ``j``. Its single-edge Laplacian is ``L_e = a_e e_i (e_i - e_j)'`` with weight
@@ -9,8 +12,6 @@ same convention: ``A[i, j] = a_e`` for ``e = (j, i)`` (row ``i`` lists whom ``i`
 
 from __future__ import annotations
 
-import csv
-import json
 import math
 import os
 from collections.abc import Iterable, Sequence
@@ -62,17 +63,182 @@ def _short(nodes: Sequence[int], limit: int = 20) -> str:
     return f"[{head}, ...] ({len(nodes)} nodes)"
 
 
+class _Frozen:
+    """An immutable NumPy array usable as static pytree metadata: hashable, compared by value.
+
+    A `Graph`'s structure is static (part of a compiled program's cache key); holding it as
+    arrays instead of Python tuples keeps graphs of millions of edges cheap to build, hash and
+    compare. The hash is computed once, on first use.
+    """
+
+    __slots__ = ("array", "_hash")
+
+    def __init__(self, array: np.ndarray):
+        array = np.ascontiguousarray(array)
+        array.setflags(write=False)
+        self.array = array
+        self._hash = None
+
+    def __array__(self, dtype=None, copy=None):
+        return self.array if dtype is None else self.array.astype(dtype)
+
+    def __len__(self) -> int:
+        return len(self.array)
+
+    def __hash__(self) -> int:
+        if self._hash is None:
+            self._hash = hash((self.array.dtype.str, self.array.shape, self.array.tobytes()))
+        return self._hash
+
+    def __eq__(self, other) -> bool:
+        if not isinstance(other, _Frozen):
+            return NotImplemented
+        a, b = self.array, other.array
+        if a.shape != b.shape or a.dtype != b.dtype:
+            return False
+        if hash(self) != hash(other):
+            return False
+        return bool(np.array_equal(a, b, equal_nan=a.dtype.kind == "f"))
+
+    def __repr__(self) -> str:
+        return f"<{self.array.dtype} array of shape {self.array.shape}>"
+
+
+class _EdgeArrays(_Frozen):
+    """The `(E, 2)` int32 array of edges `(j, i)`, with the tuple form built once, on demand."""
+
+    __slots__ = ("_tuple",)
+
+    def __init__(self, pairs: np.ndarray):
+        super().__init__(np.asarray(pairs, dtype=np.int32).reshape(-1, 2))
+        self._tuple = None
+
+    def as_tuple(self) -> tuple[Edge, ...]:
+        if self._tuple is None:
+            self._tuple = tuple(zip(self.array[:, 0].tolist(), self.array[:, 1].tolist()))
+        return self._tuple
+
+
+def _pairs_slow(edges: Sequence) -> np.ndarray:
+    """`edges` (any sequence of pairs) as an `(E, 2)` array, element by element: used only when
+    NumPy cannot read `edges` as a numeric `(E, 2)` array, so that the message names the edge."""
+    out = np.empty((len(edges), 2), dtype=np.int64)
+    for idx, e in enumerate(edges):
+        try:
+            j, i = e
+        except (TypeError, ValueError):
+            raise GraphError(f"edge {idx} must be a pair (j, i), got {e!r}") from None
+        for k, v in enumerate((j, i)):
+            if isinstance(v, (bool, np.bool_, str, bytes)):
+                raise GraphError(f"edge {idx} = {tuple(e)!r}: node ids must be integers")
+            try:
+                ok = float(v).is_integer()
+            except (TypeError, ValueError, OverflowError):
+                ok = False
+            if not ok:
+                raise GraphError(f"edge {idx} = {tuple(e)!r}: node ids must be integers")
+            v = int(v)
+            out[idx, k] = v if -(2**62) < v < 2**62 else -1  # out of range either way
+    return out
+
+
+def _edge_pairs(edges, n: int) -> np.ndarray:
+    """Validate `edges` for `n` nodes with NumPy (no per-edge Python work on valid input).
+
+    **Returns:** shape `(E, 2)` int32, rows `(j, i)` in the given order.
+
+    **Raises:** `GraphError` naming the first offending edge (in edge order): not a pair, a
+    non-integer id, an id outside `[0, n-1]`, a self-loop, a duplicate of an earlier edge.
+    """
+    if isinstance(edges, _EdgeArrays):
+        arr = edges.array
+    elif isinstance(edges, np.ndarray):
+        arr = edges
+    else:
+        if not isinstance(edges, (list, tuple)):
+            try:
+                edges = list(edges)
+            except TypeError:
+                raise GraphError(
+                    f"edges must be a sequence of pairs (j, i), got {type(edges).__name__}"
+                ) from None
+        if len(edges) == 0:
+            raise GraphError("edges must contain at least one edge")
+        try:
+            arr = np.asarray(edges)
+        except (TypeError, ValueError):  # ragged
+            arr = None
+    if arr is not None and arr.size == 0:
+        raise GraphError("edges must contain at least one edge")
+    numeric = arr is not None and arr.dtype.kind in "iuf" and arr.ndim == 2 and arr.shape[1] == 2
+    if not numeric:
+        if arr is not None and arr.dtype.kind in "iufb" and arr.ndim != 2:
+            edges = arr if arr.ndim > 0 else [arr]
+        arr = _pairs_slow(edges if not isinstance(edges, np.ndarray) else list(edges))
+    num = len(arr)
+    problems = []  # (first edge index, message); ties resolved in this order of checks
+    if arr.dtype.kind == "f":
+        bad = ~(np.isfinite(arr).all(1) & (arr == np.round(arr)).all(1))
+        if bad.any():
+            k = int(np.argmax(bad))
+            bad_edge = tuple(arr[k].tolist())
+            problems.append((k, f"edge {k} = {bad_edge!r}: node ids must be integers"))
+    out = (arr < 0).any(1) | (arr >= n).any(1)
+    if out.any():
+        k = int(np.argmax(out))
+        j, i = (int(v) if float(v).is_integer() else v for v in arr[k].tolist())
+        problems.append(
+            (k, f"edge {k} = ({j}, {i}): node ids must lie in [0, {n - 1}] for n = {n}")
+        )
+    if problems:
+        raise GraphError(min(problems, key=lambda p: p[0])[1])
+    pairs = arr.astype(np.int64)
+    loop = pairs[:, 0] == pairs[:, 1]
+    if loop.any():
+        k = int(np.argmax(loop))
+        j, i = pairs[k].tolist()
+        problems.append((k, f"edge {k} = ({j}, {i}) is a self-loop; self-loops are not allowed"))
+    key = pairs[:, 0] * n + pairs[:, 1]
+    order = np.argsort(key, kind="stable")
+    sk = key[order]
+    later = sk[1:] == sk[:-1]  # order[1:][later]: edges equal to an earlier one
+    if later.any():
+        k = int(order[1:][later].min())
+        first = int(np.flatnonzero(key == key[k])[0])
+        j, i = pairs[k].tolist()
+        problems.append(
+            (
+                k,
+                f"edge {k} = ({j}, {i}) duplicates edge {first}; each directed edge may appear "
+                "once",
+            )
+        )
+    if problems:
+        raise GraphError(min(problems, key=lambda p: p[0])[1])
+    del num
+    return pairs.astype(np.int32)
+
+
+def _real_number(x) -> bool:
+    """A real number that is not a boolean (or a string, or None)."""
+    return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(
+        x, (bool, np.bool_)
+    )
+
+
 class Graph(eqx.Module):
     """A directed graph with optional positive edge weights.
 
-    The structure (`n`, `edges`) is static; the weights are a pytree leaf, so `jax.grad` and
-    `jax.vmap` see through a `Graph` to its weights.
+    The structure (`n`, the edges) is static; the weights are a pytree leaf, so `jax.grad` and
+    `jax.vmap` see through a `Graph` to its weights. The edges are held as one int32 array
+    (`src`, `dst`); validation is vectorised, so graphs of millions of edges build in one pass.
 
     **Arguments:**
 
     - `n`: number of nodes, at least 2.
-    - `edges`: a sequence of pairs `(j, i)`, `j -> i` (node `i` listens to `j`), with
-      `0 <= j, i < n`, `j != i` and no duplicates. The order is kept: edge `e` is `edges[e]`.
+    - `edges`: a sequence of pairs `(j, i)`, or an array of shape `(E, 2)`, `j -> i` (node `i`
+      listens to `j`), with `0 <= j, i < n`, `j != i` and no duplicates. The order is kept:
+      edge `e` is `edges[e]`.
     - `weights`: `None` (all ones) or an array of shape `(E,)` of positive finite weights.
     - `edge_attrs`: optional per-edge numbers other than the weight, `{name: (E,) values}` (for
       example `q` or `p` read from a networkx graph); `edge_attribute(name)` gives them back.
@@ -88,15 +254,15 @@ class Graph(eqx.Module):
     """
 
     n: int = eqx.field(static=True)
-    edges: tuple[Edge, ...] = eqx.field(static=True)
+    edge_array: _EdgeArrays = eqx.field(static=True)
     weights: Float[Array, " E"]
-    edge_attrs: tuple[tuple[str, tuple[float, ...]], ...] = eqx.field(static=True)
+    edge_attrs: tuple[tuple[str, _Frozen], ...] = eqx.field(static=True)
     node_labels: tuple | None = eqx.field(static=True)
 
     def __init__(
         self,
         n: int,
-        edges: Iterable[Sequence[int]],
+        edges: Iterable[Sequence[int]] | np.ndarray,
         weights: Any = None,
         *,
         edge_attrs: dict[str, Any] | None = None,
@@ -111,59 +277,36 @@ class Graph(eqx.Module):
             raise GraphError(
                 f"n (number of nodes) must be at most {_MAX_NODES} (node ids are int32), got {n}"
             )
-        edge_list: list[Edge] = []
-        seen: dict[Edge, int] = {}
-        for idx, e in enumerate(edges):
-            try:
-                j, i = e
-            except (TypeError, ValueError):
-                raise GraphError(f"edge {idx} must be a pair (j, i), got {e!r}") from None
-            for v in (j, i):
-                if isinstance(v, bool) or not float(v).is_integer():
-                    raise GraphError(f"edge {idx} = {tuple(e)!r}: node ids must be integers")
-            j, i = int(j), int(i)
-            if not (0 <= j < n and 0 <= i < n):
-                raise GraphError(
-                    f"edge {idx} = ({j}, {i}): node ids must lie in [0, {n - 1}] for n = {n}"
-                )
-            if j == i:
-                raise GraphError(
-                    f"edge {idx} = ({j}, {i}) is a self-loop; self-loops are not allowed"
-                )
-            if (j, i) in seen:
-                raise GraphError(
-                    f"edge {idx} = ({j}, {i}) duplicates edge {seen[(j, i)]}; each directed edge "
-                    "may appear once"
-                )
-            seen[(j, i)] = idx
-            edge_list.append((j, i))
-        if not edge_list:
-            raise GraphError("edges must contain at least one edge")
+        pairs = edges if isinstance(edges, _EdgeArrays) else _EdgeArrays(_edge_pairs(edges, n))
+        num = len(pairs)
         self.n = n
-        self.edges = tuple(edge_list)
+        self.edge_array = pairs
         if weights is None:
-            self.weights = np.ones(len(edge_list), dtype=np.float64)
+            self.weights = np.ones(num, dtype=np.float64)
         else:
-            w = as_float_array(weights)
-            if w.shape != (len(edge_list),):
+            w = as_float_array(weights, "weights")
+            if w.shape != (num,):
                 raise GraphError(
-                    f"weights must have shape ({len(edge_list)},) (one per edge), got {w.shape}"
+                    f"weights must have shape ({num},) (one per edge), got {w.shape}"
                 )
             check_range("weights", w, lo=0.0, error=GraphError)
             self.weights = w
         attrs = []
         for name, values in (edge_attrs or {}).items():
             try:
-                arr = np.asarray(values, dtype=np.float64)
+                arr = np.asarray(values)
+                if arr.dtype.kind not in "iuf":
+                    raise TypeError
+                arr = arr.astype(np.float64)
             except (TypeError, ValueError):
-                raise GraphError(f"edge attribute {name!r} must hold numbers") from None
-            if arr.shape != (len(edge_list),):
+                raise GraphError(f"edge attribute {name!r} must hold real numbers") from None
+            if arr.shape != (num,):
                 raise GraphError(
-                    f"edge attribute {name!r} must have shape ({len(edge_list)},) (one per edge), "
+                    f"edge attribute {name!r} must have shape ({num},) (one per edge), "
                     f"got {arr.shape}"
                 )
-            attrs.append((str(name), tuple(float(v) for v in arr)))
-        self.edge_attrs = tuple(sorted(attrs))
+            attrs.append((str(name), _Frozen(arr)))
+        self.edge_attrs = tuple(sorted(attrs, key=lambda a: a[0]))
         if node_labels is not None:
             node_labels = tuple(node_labels)
             if len(node_labels) != n:
@@ -175,23 +318,28 @@ class Graph(eqx.Module):
     # ----------------------------------------------------------------------------- structure
     @property
     def num_edges(self) -> int:
-        return len(self.edges)
+        return len(self.edge_array)
+
+    @property
+    def edges(self) -> tuple[Edge, ...]:
+        """The edges as a tuple of pairs `(j, i)`, in edge order (built once, on first use)."""
+        return self.edge_array.as_tuple()
 
     @property
     def src(self) -> np.ndarray:
-        """Shape `(E,)` int32: the speaking node `j` of each edge `(j, i)`."""
-        return np.array([e[0] for e in self.edges], dtype=np.int32)
+        """Shape `(E,)` int32 (read-only): the speaking node `j` of each edge `(j, i)`."""
+        return self.edge_array.array[:, 0]
 
     @property
     def dst(self) -> np.ndarray:
-        """Shape `(E,)` int32: the listening node `i` of each edge `(j, i)`."""
-        return np.array([e[1] for e in self.edges], dtype=np.int32)
+        """Shape `(E,)` int32 (read-only): the listening node `i` of each edge `(j, i)`."""
+        return self.edge_array.array[:, 1]
 
     def with_weights(self, weights) -> Graph:
         """The same structure (edge attributes, node labels) with new weights (shape `(E,)`)."""
         return Graph(
             self.n,
-            self.edges,
+            self.edge_array,
             weights,
             edge_attrs=dict(self.edge_attrs),
             node_labels=self.node_labels,
@@ -210,7 +358,7 @@ class Graph(eqx.Module):
         """
         for key, values in self.edge_attrs:
             if key == name:
-                return np.array(values, dtype=np.float64)
+                return np.array(values.array, dtype=np.float64)
         return None
 
     @property
@@ -244,7 +392,7 @@ class Graph(eqx.Module):
 
     def in_neighbours(self) -> list[list[int]]:
         nb: list[list[int]] = [[] for _ in range(self.n)]
-        for j, i in self.edges:
+        for j, i in self.edge_array.array.tolist():
             nb[i].append(j)
         return nb
 
@@ -297,18 +445,30 @@ class Graph(eqx.Module):
     # ------------------------------------------------------------------------- constructors
     @classmethod
     def from_edges(cls, edges, n: int | None = None, weights=None) -> Graph:
-        """From a list of `(j, i)` pairs; `n` defaults to the largest node id + 1."""
-        try:
-            edges = [tuple(e) for e in edges]
-        except TypeError:
-            raise GraphError("edges must be a list of pairs (j, i) of integer node ids") from None
+        """From a list of `(j, i)` pairs (or an `(E, 2)` array); `n` defaults to the largest
+        node id + 1."""
+        if not isinstance(edges, (np.ndarray, list, tuple)):
+            try:
+                edges = list(edges)
+            except TypeError:
+                raise GraphError(
+                    "edges must be a list of pairs (j, i) of integer node ids"
+                ) from None
         if n is None:
-            if not edges:
+            if len(edges) == 0:
                 raise GraphError("edges must contain at least one edge")
             try:
-                n = int(max(max(int(a), int(b)) for a, b in edges)) + 1
+                arr = np.asarray(edges)
             except (TypeError, ValueError):
-                raise GraphError("edges must be pairs (j, i) of integer node ids") from None
+                arr = None
+            if arr is not None and arr.dtype.kind in "iuf" and arr.ndim == 2 and arr.shape[1] == 2:
+                top = float(np.max(arr))
+                n = int(top) + 1 if math.isfinite(top) and top < 2**62 else 0
+            else:
+                try:
+                    n = int(max(max(int(a), int(b)) for a, b in edges)) + 1
+                except (TypeError, ValueError):
+                    raise GraphError("edges must be pairs (j, i) of integer node ids") from None
         return cls(n, edges, weights)
 
     @classmethod
@@ -340,7 +500,13 @@ class Graph(eqx.Module):
         edges, weights, datas = [], [], []
         for u, v, data in g.edges(data=True):
             edges.append((index[u], index[v]))
-            weights.append(data.get("weight", 1.0))
+            w = data.get("weight", 1.0)
+            if not _real_number(w):
+                raise GraphError(
+                    f"networkx edge ({u!r}, {v!r}): the attribute 'weight' must be a real number, "
+                    f"got {w!r} ({type(w).__name__})"
+                )
+            weights.append(w)
             datas.append(data)
         names = sorted(
             {
@@ -377,10 +543,8 @@ class Graph(eqx.Module):
         if np.any(np.diag(a) != 0):
             k = int(np.flatnonzero(np.diag(a))[0])
             raise GraphError(f"adjacency matrix has a self-loop at node {k} (nonzero diagonal)")
-        dst, src = np.nonzero(a)
-        order = np.lexsort((dst, src))
-        edges = [(int(src[k]), int(dst[k])) for k in order]
-        return cls(a.shape[0], edges, [a[dst[k], src[k]] for k in order])
+        src, dst = np.nonzero(a.T)  # row-major over a.T: sorted by source, then destination
+        return cls(a.shape[0], np.stack([src, dst], axis=1), a[dst, src])
 
     @classmethod
     def from_file(cls, path: str | os.PathLike) -> Graph:
@@ -396,25 +560,9 @@ class Graph(eqx.Module):
         note on stderr). With a JSON `n`, ids are kept as given and must lie in `[0, n-1]`.
         Negative ids are refused; devices, pipes and non-UTF-8 files are refused.
         """
-        import stat
+        from ._graph_io import read_graph_file
 
-        path = os.fspath(path)
-        try:
-            if not stat.S_ISREG(os.stat(path).st_mode) and not os.path.isdir(path):
-                raise GraphError(
-                    f"graph file {path!r} is not a regular file (a device or pipe is not read)"
-                )
-            with open(path, encoding="utf-8") as fh:
-                text = fh.read()
-        except OSError as exc:
-            raise GraphError(f"cannot read graph file {path!r}: {exc.strerror}") from None
-        except UnicodeDecodeError:
-            raise GraphError(
-                f"graph file {path!r} is not UTF-8 text (expected a CSV or JSON edge list)"
-            ) from None
-        if path.lower().endswith(".json") or text.lstrip()[:1] in ("[", "{"):
-            return _graph_from_json(path, text)
-        return _graph_from_csv(path, text)
+        return read_graph_file(path)
 
     @classmethod
     def from_spec(cls, spec: str) -> Graph:
@@ -426,9 +574,10 @@ class Graph(eqx.Module):
 
         g = nx.DiGraph()
         g.add_nodes_from(range(self.n))
-        w = np.asarray(self.weights, dtype=np.float64)
-        for (j, i), a in zip(self.edges, w, strict=True):
-            g.add_edge(j, i, weight=float(a))
+        w = np.asarray(self.weights, dtype=np.float64).tolist()
+        g.add_weighted_edges_from(
+            (j, i, a) for (j, i), a in zip(self.edge_array.array.tolist(), w, strict=True)
+        )
         return g
 
     def describe(self) -> str:
@@ -525,229 +674,32 @@ def require_spanning_tree(graph: Graph, what: str) -> None:
         raise SpanningTreeError(msg)
 
 
-# ---------------------------------------------------------------------------------- I/O helpers
-def _graph_from_csv(path: str, text: str) -> Graph:
-    edges, weights = [], []
-    for lineno, row in enumerate(csv.reader(text.splitlines()), start=1):
-        cells = [c.strip() for c in row]
-        if not cells or all(not c for c in cells) or cells[0].startswith("#"):
-            continue
-        if lineno == 1 and not _is_number(cells[0]):
-            continue  # header
-        if len(cells) not in (2, 3):
-            raise GraphError(
-                f"{path}, line {lineno}: expected 'src,dst' or 'src,dst,weight', got {row!r}"
-            )
-        try:
-            j, i = int(cells[0]), int(cells[1])
-            w = float(cells[2]) if len(cells) == 3 else 1.0
-        except ValueError:
-            raise GraphError(
-                f"{path}, line {lineno}: expected integer node ids and a numeric weight, "
-                f"got {row!r}"
-            ) from None
-        if not np.isfinite(w) or w <= 0:
-            raise GraphError(f"{path}, line {lineno}: weight must be finite and > 0, got {w}")
-        edges.append((j, i))
-        weights.append(w)
-    if not edges:
-        raise GraphError(f"{path}: no edges found")
-    edges, n, labels = _renumber(path, edges)
-    try:
-        return Graph(n, edges, weights, node_labels=labels)
-    except GraphError as exc:
-        raise GraphError(f"{path}: {exc}") from None
+# Families and spec parsing build `Graph`s, so they are imported once it is defined.
+from ._graph_families import (  # noqa: E402
+    FAMILIES,
+    complete,
+    cycle,
+    erdos_renyi,
+    from_spec,
+    paper4,
+    path,
+    random_geometric,
+    star,
+)
 
-
-def _graph_from_json(path: str, text: str) -> Graph:
-    try:
-        doc = json.loads(text)
-    except json.JSONDecodeError as exc:
-        raise GraphError(f"{path}, line {exc.lineno}: invalid JSON ({exc.msg})") from None
-    n = None
-    weights = None
-    if isinstance(doc, dict):
-        if "edges" not in doc:
-            raise GraphError(f"{path}: a JSON object must have the key 'edges'")
-        n = doc.get("n")
-        weights = doc.get("weights")
-        doc = doc["edges"]
-    if not isinstance(doc, list):
-        raise GraphError(f"{path}: 'edges' must be a list of [src, dst] or [src, dst, weight]")
-    edges, ws = [], []
-    for k, e in enumerate(doc):
-        if isinstance(e, dict):
-            e = [e.get("src"), e.get("dst")] + ([e["weight"]] if "weight" in e else [])
-        if not isinstance(e, list) or len(e) not in (2, 3):
-            raise GraphError(
-                f"{path}: edge {k} must be [src, dst] or [src, dst, weight], got {e!r}"
-            )
-        if not all(isinstance(v, (int, float)) and not isinstance(v, bool) for v in e):
-            raise GraphError(f"{path}: edge {k} must hold numbers, got {e!r}")
-        edges.append((e[0], e[1]))
-        ws.append(e[2] if len(e) == 3 else 1.0)
-    if weights is None:
-        weights = ws
-    for k, (j, i) in enumerate(edges):
-        if not (float(j).is_integer() and float(i).is_integer()):
-            raise GraphError(f"{path}: edge {k} = [{j}, {i}]: node ids must be integers")
-    edges = [(int(j), int(i)) for j, i in edges]
-    labels = None
-    if n is None:
-        edges, n, labels = _renumber(path, edges)
-    elif isinstance(n, bool) or not isinstance(n, int):
-        raise GraphError(f"{path}: 'n' must be an integer >= 2, got {n!r}")
-    try:
-        return Graph(n, edges, weights, node_labels=labels)
-    except GraphError as exc:
-        raise GraphError(f"{path}: {exc}") from None
-
-
-def _renumber(path: str, edges: list[Edge]) -> tuple[list[Edge], int, tuple[int, ...] | None]:
-    """Map the node ids of a file to `0..n-1` in sorted order when they are not already so.
-
-    A file names its nodes by the ids in its edges (and `n` only where a JSON file gives it). When
-    those ids are exactly `0..n-1` they are kept; otherwise (e.g. ids `5, 7, 9`, or `0, 1, 3`)
-    node `k` is the `k`-th smallest id, `Graph.node_labels` holds the original ids and the
-    graph's `renumbered` note says so. Negative ids are refused.
-    """
-    ids = sorted({v for e in edges for v in e})
-    if ids and ids[0] < 0:
-        raise GraphError(f"{path}: node ids must be >= 0, got {ids[0]}")
-    if ids == list(range(len(ids))):
-        return edges, len(ids), None
-    index = {v: k for k, v in enumerate(ids)}
-    return [(index[j], index[i]) for j, i in edges], len(ids), tuple(ids)
-
-
-def _is_number(s: str) -> bool:
-    try:
-        float(s)
-        return True
-    except ValueError:
-        return False
-
-
-# ------------------------------------------------------------------------------------ families
-def paper4() -> Graph:
-    """The paper's Section 6.1 example: 4 nodes, edges `(0,1), (1,2), (2,1), (2,3)`."""
-    return Graph(4, [(0, 1), (1, 2), (2, 1), (2, 3)])
-
-
-def cycle(n: int) -> Graph:
-    """Directed cycle `i -> i+1 mod n`."""
-    _check_n("cycle", n)
-    return Graph(n, [(i, (i + 1) % n) for i in range(n)])
-
-
-def complete(n: int) -> Graph:
-    """Complete digraph: every ordered pair `(j, i)`, `j != i`."""
-    _check_n("complete", n)
-    return Graph(n, [(j, i) for j in range(n) for i in range(n) if i != j])
-
-
-def path(n: int) -> Graph:
-    """Undirected path `0 - 1 - ... - n-1` (both directions of each link)."""
-    _check_n("path", n)
-    edges = []
-    for i in range(n - 1):
-        edges += [(i, i + 1), (i + 1, i)]
-    return Graph(n, edges)
-
-
-def star(n: int) -> Graph:
-    """Undirected star: hub 0 linked both ways to each of the nodes `1..n-1`."""
-    _check_n("star", n)
-    edges = []
-    for i in range(1, n):
-        edges += [(0, i), (i, 0)]
-    return Graph(n, edges)
-
-
-def erdos_renyi(n: int, p: float, seed: int, max_tries: int = 10_000) -> Graph:
-    """Erdős–Rényi digraph: each ordered pair is an edge with probability `p`, independently.
-
-    Redrawn until it has a directed spanning tree; deterministic in `seed`.
-    """
-    _check_n("er", n)
-    check_range("er: p (edge probability)", p, lo=0.0, hi=1.0, error=GraphError)
-    if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)) or seed < 0:
-        raise GraphError(f"er: seed must be a non-negative integer, got {seed!r}")
-    rng = np.random.default_rng(int(seed))
-    off = ~np.eye(n, dtype=bool)
-    for _ in range(max_tries):
-        mask = (rng.random((n, n)) < p) & off  # mask[i, j]: edge j -> i
-        if not mask.any():
-            continue
-        dst, src = np.nonzero(mask)
-        order = np.lexsort((dst, src))
-        g = Graph(n, [(int(src[k]), int(dst[k])) for k in order])
-        if g.has_spanning_tree():
-            return g
-    raise GraphError(
-        f"er:{n}:{p}:{seed}: no draw with a directed spanning tree in {max_tries} tries; increase p"
-    )
-
-
-def _check_n(family: str, n) -> None:
-    if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or n < 2:
-        raise GraphError(f"{family}: N (number of nodes) must be an integer >= 2, got {n!r}")
-
-
-FAMILIES = {
-    "paper4": "paper4 (the paper's Section 6.1 graph)",
-    "cycle": "cycle:N (directed cycle)",
-    "complete": "complete:N (complete digraph)",
-    "path": "path:N (undirected path)",
-    "star": "star:N (undirected star, hub 0)",
-    "er": "er:N:P:SEED (Erdős–Rényi digraph with a spanning tree)",
-}
-
-
-def from_spec(spec: str) -> Graph:
-    """Parse a graph spec: `paper4`, `cycle:N`, `complete:N`, `path:N`, `star:N`, `er:N:P:SEED`,
-    or the path of an edge-list file (CSV or JSON)."""
-    if not isinstance(spec, str) or not spec:
-        raise GraphError(f"graph spec must be a non-empty string, got {spec!r}")
-    name, *args = spec.split(":")
-    if name in FAMILIES:
-
-        def _int(s: str, what: str) -> int:
-            try:
-                return int(s)
-            except ValueError:
-                pass
-            try:  # scientific notation when integral: cycle:1e3
-                x = float(s)
-            except ValueError:
-                x = math.nan
-            if math.isfinite(x) and x.is_integer() and abs(x) <= 2**53:
-                return int(x)
-            raise GraphError(f"graph spec {spec!r}: {what} must be an integer, got {s!r}")
-
-        if name == "paper4":
-            if args:
-                raise GraphError(f"graph spec {spec!r}: paper4 takes no arguments")
-            return paper4()
-        if name == "er":
-            if len(args) != 3:
-                raise GraphError(f"graph spec {spec!r}: expected er:N:P:SEED")
-            try:
-                p = float(args[1])
-            except ValueError:
-                raise GraphError(
-                    f"graph spec {spec!r}: P must be a number, got {args[1]!r}"
-                ) from None
-            return erdos_renyi(_int(args[0], "N"), p, _int(args[2], "SEED"))
-        if len(args) != 1:
-            raise GraphError(f"graph spec {spec!r}: expected {FAMILIES[name]}")
-        return {"cycle": cycle, "complete": complete, "path": path, "star": star}[name](
-            _int(args[0], "N")
-        )
-    if os.path.exists(spec):
-        return Graph.from_file(spec)
-    raise GraphError(
-        f"unknown graph spec {spec!r}: expected one of "
-        + ", ".join(FAMILIES.values())
-        + ", or the path of an existing CSV/JSON edge-list file"
-    )
+__all__ = [
+    "FAMILIES",
+    "Graph",
+    "SpanningTreeInfo",
+    "as_graph",
+    "complete",
+    "cycle",
+    "erdos_renyi",
+    "from_spec",
+    "paper4",
+    "path",
+    "random_geometric",
+    "require_spanning_tree",
+    "spanning_tree_message",
+    "star",
+]

@@ -7,10 +7,33 @@ differentiating and owns the range).
 
 from __future__ import annotations
 
+import re
+
 import numpy as np
 from jax import core as _core
 
 from ._errors import InputError
+
+
+_NUMBER = re.compile(
+    r"[+-]?(?:(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|inf|infinity|nan)", re.ASCII | re.IGNORECASE
+)
+_INTEGER = re.compile(r"[+-]?\d+", re.ASCII)
+
+
+def parse_number(text: str) -> int | float:
+    """A number written in plain decimal or scientific notation, strictly: `int` for an integer
+    literal (`"12"`), else `float` (`"0.5"`, `"1e-3"`, `"inf"`, `"nan"`; ranges are the caller's).
+
+    Stricter than `float()`: Python's digit separators (`"1_0"`, which `float` reads as 10) and
+    non-ASCII digits are refused. Surrounding whitespace is ignored.
+
+    **Raises:** `ValueError` for anything else.
+    """
+    s = str(text).strip()
+    if not _NUMBER.fullmatch(s):
+        raise ValueError(f"not a number: {text!r}")
+    return int(s) if _INTEGER.fullmatch(s) else float(s)
 
 
 def concrete(x) -> np.ndarray | None:

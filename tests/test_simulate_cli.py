@@ -108,7 +108,7 @@ def test_nonfinite_written_as_strings(tmp_path):
     "extra,msg",
     [
         (["--paths", "0"], "paths must be an integer"),
-        (["--x0", "1,2"], "x0 must have shape"),
+        (["--x0", "1,2"], "--x0 has 2 values, the graph has 4 nodes"),
         (["--x-init", "normal"], "--x0 cannot be combined"),
         (["--plot", "f.pdf"], "--plot must name a .png"),
         (["--dtype", "float64", "--eps", "-1"], "eps must be a finite number"),

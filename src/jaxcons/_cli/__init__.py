@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import re
 import sys
 import traceback
 import warnings
@@ -61,9 +62,44 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def _say(prog: str, kind: str, exc: BaseException) -> None:
+def _say(prog: str, kind: str, exc: BaseException, options: set[str] | None = None) -> None:
     text = " ".join(str(exc).split()) or type(exc).__name__  # one line, whatever the message
+    if options:
+        text = cli_spelling(text, options)
     print(f"{prog}: {kind}: {text}", file=sys.stderr)
+
+
+#: Library keywords whose command-line option is not `--` + the keyword with dashes.
+_OPTION_OF_KEYWORD = {"max_bytes": "--max-gib"}
+_KEYWORD_VALUE = re.compile(r"\b([a-z][a-z0-9_]*)=('[^']*'|\"[^\"]*\"|[\w.+-]+)")
+_KEYWORD = re.compile(r"\b(" + "|".join(_OPTION_OF_KEYWORD) + r")\b(?!=)")  # not its value
+
+
+def cli_spelling(text: str, options: set[str]) -> str:
+    """A library message in the command line's words: `kernel='xla'` becomes `--kernel xla` and
+    `max_bytes` becomes `--max-gib`, where the running subcommand has that option (`options`:
+    its option strings); anything else is left as it is."""
+
+    def keyword_value(m: re.Match) -> str:
+        opt = _OPTION_OF_KEYWORD.get(m.group(1), "--" + m.group(1).replace("_", "-"))
+        if opt not in options or m.group(1) in _OPTION_OF_KEYWORD:
+            return m.group(0)
+        return f"{opt} {m.group(2).strip(chr(39) + chr(34))}"
+
+    def keyword(m: re.Match) -> str:
+        opt = _OPTION_OF_KEYWORD[m.group(1)]
+        return opt if opt in options else m.group(0)
+
+    return _KEYWORD.sub(keyword, _KEYWORD_VALUE.sub(keyword_value, text))
+
+
+def _options(parser: argparse.ArgumentParser, command: str | None) -> set[str]:
+    """The option strings of subcommand `command` (empty when unknown)."""
+    for action in parser._actions:
+        if isinstance(action, argparse._SubParsersAction) and command in action.choices:
+            sub = action.choices[command]
+            return {o for a in sub._actions for o in a.option_strings}
+    return set()
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -126,6 +162,7 @@ def _main(argv: list[str]) -> int:
     debug = "--debug" in argv
     parser = build_parser()
     prog = "jaxcons"
+    options: set[str] = set()
     try:
         args = parser.parse_args(argv)
         debug = debug or bool(getattr(args, "debug", False))
@@ -133,6 +170,7 @@ def _main(argv: list[str]) -> int:
             parser.print_help(sys.stderr)
             return 2
         prog = PROG[0] = f"jaxcons {args.command}"
+        options = _options(parser, args.command)
         status = int(args.func(args) or 0)
         sys.stdout.flush()
         return status
@@ -149,18 +187,26 @@ def _main(argv: list[str]) -> int:
     except InputError as exc:
         if debug:
             traceback.print_exc()
-        _say(prog, "error", exc)
+        _say(prog, "error", exc, options)
         if "stdout" in str(exc):
             _drop_stdout()
         return 2
     except SolverError as exc:
         if debug:
             traceback.print_exc()
-        _say(prog, "solver error", exc)
+        _say(prog, "solver error", exc, options)
         return 1
     except SystemExit as exc:  # --help, --version
         return int(exc.code or 0) if isinstance(exc.code, int) else 0
     except Exception as exc:  # noqa: BLE001 - a bug: show it as one
+        from .._environment import backend_error_message
+
+        backend = backend_error_message(exc)  # not a bug: JAX has no backend to run on
+        if backend is not None:
+            if debug:
+                traceback.print_exc()
+            print(f"{prog}: error: {backend}", file=sys.stderr)
+            return 2
         traceback.print_exc()
         _say(prog, "internal error (a bug in jaxcons; the traceback is above)", exc)
         return 1

@@ -5,11 +5,13 @@ Option names shared by every subcommand that has the concept:
 - `--graph`, `--weights`; `--model iid|markov`, `--q`, `--q-node` (i.i.d. only), `--p` (Markov
   only), `--edge-init stationary|on|off|PROBS` (Markov only: the initial edge state);
 - `--tau` / `--tau-seq`, `--variant plain|exp`;
-- `--x0 VALUES` / `--x-init fixed|normal|uniform` (the initial state of the consensus vector);
+- `--x0 VALUES|FILE` / `--x-init fixed|normal|uniform` (the initial state of the consensus
+  vector; FILE: `.npy` holding a 1-D array, or `.csv` with one number per line);
 - `--dtype float32|float64` (the state dtype), `--quiet`, `--json FILE|-`, `--debug`.
 
-Parsers are strict: no empty list items, counts accept `1e5` when integral, options that do not
-apply to the chosen model are refused.
+Parsers are strict: no empty list items, numbers in plain decimal or scientific notation only
+(`1_0` is refused), counts accept `1e5` when integral, options that do not apply to the chosen
+model (or are overridden by another option) are refused.
 """
 
 from __future__ import annotations
@@ -18,14 +20,18 @@ import argparse
 import contextlib
 import math
 import os
+import stat
 import sys
 import threading
 import time
+
+import numpy as np
 
 from .._errors import InputError
 from .._graph import Graph, from_spec
 from .._network import IIDModel, MarkovModel
 from .._schedule import Schedule
+from .._validate import parse_number
 
 FLOAT32_MAX = 3.4028234663852886e38
 
@@ -90,8 +96,8 @@ def parse_floats(text: str | None, what: str) -> list[float]:
                 "(comma-separated numbers, no empty items)"
             )
         try:
-            vals.append(float(item))
-        except ValueError:
+            vals.append(float(parse_number(item)))
+        except (ValueError, OverflowError):
             raise InputError(
                 f"{what} must be comma-separated numbers, got {item!r} in {text!r}"
             ) from None
@@ -105,17 +111,14 @@ def scalar_or_list(text: str, what: str):
 
 def parse_count(text: str) -> int:
     """An integer count: `100000`, `1e5`, `1.0e3`; refused: `1.5`, `1e400`, `nan`, `""`."""
-    s = text.strip()
     try:
-        return int(s, 10)
-    except ValueError:
-        pass
-    try:
-        x = float(s)
+        x = parse_number(text)
     except ValueError:
         raise argparse.ArgumentTypeError(
             f"expected an integer (e.g. 1000 or 1e5), got {text!r}"
         ) from None
+    if isinstance(x, int):
+        return x
     if not math.isfinite(x) or not x.is_integer():
         raise argparse.ArgumentTypeError(f"expected an integer (e.g. 1000 or 1e5), got {text!r}")
     if abs(x) > 2**53:
@@ -128,8 +131,8 @@ def parse_count(text: str) -> int:
 def parse_float(text: str) -> float:
     """A finite float64 number (ranges are checked by the library)."""
     try:
-        x = float(text)
-    except ValueError:
+        x = float(parse_number(text))
+    except (ValueError, OverflowError):
         raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
     if not math.isfinite(x):
         raise argparse.ArgumentTypeError(f"expected a finite number, got {text!r}")
@@ -194,12 +197,21 @@ def add_graph_args(p: argparse.ArgumentParser) -> None:
     p.add_argument("--weights", default=None, help="per-edge weights, comma-separated")
 
 
+class DefaultText(str):
+    """An option's default value, told apart from the same text typed by the user."""
+
+
+def given(value) -> bool:
+    """Whether an option with a `DefaultText` default was given on the command line."""
+    return value is not None and not isinstance(value, DefaultText)
+
+
 def add_model_args(p: argparse.ArgumentParser) -> None:
     add_graph_args(p)
     p.add_argument("--model", choices=["iid", "markov"], default="iid")
     p.add_argument(
         "--q",
-        default="0.5",
+        default=DefaultText("0.5"),
         help="i.i.d.: on-probability; Markov: recovery probability. A scalar or one per edge "
         "(comma-separated). Default 0.5",
     )
@@ -238,8 +250,9 @@ def add_x0_args(p: argparse.ArgumentParser, choices: tuple[str, ...], default: s
     p.add_argument(
         "--x0",
         default=None,
-        metavar="VALUES",
-        help="initial state, comma-separated (one per node); implies --x-init fixed",
+        metavar="VALUES|FILE",
+        help="initial state, one value per node: comma-separated, or a file (.npy: a 1-D array; "
+        ".csv: one number per line); implies --x-init fixed",
     )
     p.add_argument(
         "--x-init",
@@ -291,6 +304,7 @@ def graph_from_args(args) -> Graph:
     msg = g.renumbered_note()
     if msg is not None:
         note(f"--graph {args.graph}: {msg}")
+    args.graph_nodes = g.n  # the length --x0 must have
     if getattr(args, "weights", None) is not None:
         g = g.with_weights(parse_floats(args.weights, "--weights"))
     return g
@@ -309,6 +323,10 @@ def model_from_args(args, graph: Graph | None = None):
                 "--edge-init is only for --model markov (i.i.d. edges have no initial state)"
             )
         if args.q_node is not None:
+            if given(args.q):
+                raise InputError(
+                    "--q and --q-node: give one of them (--q: per edge, --q-node: per node)"
+                )
             return IIDModel(g, q_node=parse_floats(args.q_node, "--q-node"))
         return IIDModel(g, scalar_or_list(args.q, "--q"))
     if args.p is None:
@@ -333,26 +351,135 @@ def schedule_from_args(args) -> Schedule:
     return Schedule(tau, variant=args.variant)
 
 
-def x0_from_args(args, dtype=None):
-    """`(x_init, x0)` from `--x-init` and `--x0` (strict list; refused if it overflows `dtype`)."""
+def x0_from_args(args, dtype=None, n: int | None = None):
+    """`(x_init, x0)` from `--x-init` and `--x0` (see `x0_values`).
+
+    `n` (default: the node count of the graph `graph_from_args` built last for these `args`)
+    is the length `--x0` must have."""
     x_init = args.x_init
     if args.x0 is not None:
         if x_init not in (None, "fixed"):
             raise InputError(f"--x0 cannot be combined with --x-init {x_init}")
-        x0 = parse_floats(args.x0, "--x0")
-        bad = [k for k, v in enumerate(x0) if not math.isfinite(v)]
-        if bad:
-            raise InputError(f"--x0 must be finite numbers, got {x0[bad[0]]} (item {bad[0] + 1})")
-        if dtype is not None and str(getattr(dtype, "__name__", dtype)).endswith("float32"):
-            big = [k for k, v in enumerate(x0) if abs(v) > FLOAT32_MAX]
-            if big:
-                raise InputError(
-                    f"--x0 item {big[0] + 1} = {x0[big[0]]:g} overflows float32 "
-                    f"(|x| <= {FLOAT32_MAX:.4g}); use --dtype float64"
-                )
-        return "fixed", x0
+        return "fixed", x0_values(args.x0, dtype, n if n is not None else _graph_nodes(args))
     x_init = x_init or args.default_x_init
     return x_init, None
+
+
+#: File types `--x0 FILE` reads.
+X0_FILE_TYPES = (".npy", ".csv")
+
+
+def _graph_nodes(args) -> int | None:
+    return getattr(args, "graph_nodes", None)
+
+
+def x0_is_file(text: str) -> bool:
+    """Whether `--x0 text` names a file: an existing path, a `.npy`/`.csv` name, or anything with
+    a path separator (a list of numbers has none of these)."""
+    t = text.strip()
+    return (
+        os.path.exists(t)
+        or t.lower().endswith(X0_FILE_TYPES)
+        or os.sep in t
+        or (os.altsep is not None and os.altsep in t)
+    )
+
+
+def x0_values(text: str, dtype=None, n: int | None = None, what: str = "--x0"):
+    """The initial state given as `--x0`: comma-separated numbers, or a `.npy` / `.csv` file.
+
+    **Returns:** a list of floats (a comma-separated list) or a float64 `(N,)` array (a file).
+
+    **Raises:** `InputError` naming `what` (and the file, line or entry) for: an unsupported or
+    unreadable file, not a regular file, a `.npy` array that is not 1-D real numbers, a `.csv`
+    line that is not one number, a non-finite value, a length other than `n` (when given), a
+    value that overflows `dtype` float32.
+    """
+    if x0_is_file(text):
+        x0 = _x0_from_file(text.strip(), what)
+        label = f"{what} {text.strip()}"
+    else:
+        x0 = parse_floats(text, what)
+        label = what
+    arr = np.asarray(x0, dtype=np.float64)
+    bad = np.flatnonzero(~np.isfinite(arr))
+    if bad.size:
+        k = int(bad[0])
+        if label == what:
+            raise InputError(f"{what} must be finite numbers, got {arr[k]} (item {k + 1})")
+        raise InputError(f"{label}: values must be finite, got {arr[k]} (value {k + 1})")
+    if n is not None and arr.size != n:
+        raise InputError(
+            f"{label} has {arr.size} values, the graph has {n} nodes (one value per node)"
+        )
+    if dtype is not None and str(getattr(dtype, "__name__", dtype)).endswith("float32"):
+        big = np.flatnonzero(np.abs(arr) > FLOAT32_MAX)
+        if big.size:
+            k = int(big[0])
+            raise InputError(
+                f"{label} item {k + 1} = {arr[k]:g} overflows float32 "
+                f"(|x| <= {FLOAT32_MAX:.4g}); use --dtype float64"
+            )
+    return x0
+
+
+def _x0_from_file(path: str, what: str) -> np.ndarray:
+    kind = os.path.splitext(path)[1].lower()
+    if kind not in X0_FILE_TYPES:
+        raise InputError(
+            f"{what} {path}: unsupported file type {kind or '(none)'!r}; give a .npy file (a 1-D "
+            "array) or a .csv file (one number per line), or comma-separated numbers"
+        )
+    try:
+        if not stat.S_ISREG(os.stat(path).st_mode):
+            raise InputError(f"{what} {path}: not a regular file (a device or pipe is not read)")
+    except OSError as exc:
+        raise InputError(f"{what} {path}: cannot read the file: {exc.strerror}") from None
+    if kind == ".npy":
+        try:
+            arr = np.load(path, allow_pickle=False)
+        except OSError as exc:
+            raise InputError(f"{what} {path}: cannot read the file: {exc.strerror}") from None
+        except ValueError:  # not the .npy format, or an object array
+            raise InputError(
+                f"{what} {path}: not a .npy file of numbers (write it with numpy.save(path, x) "
+                "for a 1-D float array x)"
+            ) from None
+        if not isinstance(arr, np.ndarray):
+            raise InputError(f"{what} {path}: expected one array, got an archive")
+        if arr.ndim != 1:
+            raise InputError(
+                f"{what} {path}: expected a 1-D array (one value per node), got shape "
+                f"{arr.shape}"
+            )
+        if arr.dtype.kind not in "iuf":
+            raise InputError(
+                f"{what} {path}: expected real numbers, got an array of dtype {arr.dtype}"
+            )
+        return arr.astype(np.float64)
+    try:
+        with open(path, encoding="utf-8-sig") as fh:
+            lines = fh.read().splitlines()
+    except OSError as exc:
+        raise InputError(f"{what} {path}: cannot read the file: {exc.strerror}") from None
+    except UnicodeDecodeError:
+        raise InputError(f"{what} {path}: not UTF-8 text (one number per line)") from None
+    vals = []
+    for lineno, line in enumerate(lines, start=1):
+        cell = line.strip()
+        if not cell or cell.startswith("#"):
+            continue
+        try:
+            vals.append(float(parse_number(cell)))
+        except (ValueError, OverflowError):
+            why = "several values" if "," in cell else "not a number"
+            raise InputError(
+                f"{what} {path}, line {lineno}: expected one number per line, got {line!r} "
+                f"({why})"
+            ) from None
+    if not vals:
+        raise InputError(f"{what} {path}: no values found (one number per line)")
+    return np.asarray(vals, dtype=np.float64)
 
 
 def cap_chunk(chunk_size: int | None, paths: int | None) -> int | None:

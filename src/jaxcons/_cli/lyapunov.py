@@ -23,11 +23,11 @@ from ._common import (
     model_from_args,
     out_stream,
     parse_count,
-    parse_floats,
     progress_wanted,
     schedule_from_args,
     start_distributed,
     use_all_cpu_cores,
+    x0_values,
 )
 
 
@@ -82,9 +82,9 @@ def add_lyapunov_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--x0",
         default=None,
-        metavar="VALUES",
-        help="initial state for every path, comma-separated (default: a standard-normal state "
-        "per path)",
+        metavar="VALUES|FILE",
+        help="initial state for every path, comma-separated or a file (.npy: a 1-D array; .csv: "
+        "one number per line) (default: a standard-normal state per path)",
     )
     add_dtype_arg(p, "float64")
     p.add_argument("--float32", action="store_true", help=argparse.SUPPRESS)  # now --dtype
@@ -104,7 +104,7 @@ def lyapunov_kwargs(args) -> dict:
         dtype=dtype_from_args(args),
     )
     if args.x0 is not None:
-        kw["x0"] = parse_floats(args.x0, "--x0")
+        kw["x0"] = x0_values(args.x0, kw["dtype"], getattr(args, "graph_nodes", None))
     return kw
 
 
@@ -132,7 +132,9 @@ def register(sub) -> None:
         metavar="LO:HI",
         help="--find-threshold: search interval (default from tau_dagger)",
     )
-    p.add_argument("--grid", type=parse_count, default=11, help="--find-threshold: points per grid")
+    p.add_argument(
+        "--grid", type=parse_count, default=None, help="--find-threshold: points per grid (11)"
+    )
     add_distributed_args(p)
     p.set_defaults(func=run)
 
@@ -147,7 +149,7 @@ def run(args) -> int:
         for opt in ("tau", "tau_seq"):
             if getattr(args, opt) is not None:
                 raise InputError(f"--{opt.replace('_', '-')} cannot be combined with {which}")
-    if args.grid != 11 and not args.find_threshold:
+    if args.grid is not None and not args.find_threshold:
         raise InputError("--grid is only for --find-threshold")
     check_outputs({"--json": args.json})
     if not start_distributed(args):  # before JAX's backend starts
@@ -161,7 +163,8 @@ def run(args) -> int:
     if args.find_threshold:
         rng = parse_range(args.range) if args.range else None
         with busy("tau_as", show):
-            res = tau_as(model, tau_range=rng, grid=args.grid, variant=args.variant, **kw)
+            grid = 11 if args.grid is None else args.grid
+            res = tau_as(model, tau_range=rng, grid=grid, variant=args.variant, **kw)
         out = {"model": model.describe(), **res.to_dict()}
         if not quiet and res.note:
             print(f"tau_as = inf: {res.note}", file=stream)

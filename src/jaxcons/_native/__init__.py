@@ -24,7 +24,8 @@ and devices, and the result records which ran (`metadata["kernel"]`).
 
 **Build.** `jaxcons_native.so` is compiled when the package is installed (`build.py`, run by
 the build hook; it needs a C++17 compiler and jaxlib's headers). Without it, or with
-`JAXCONS_NATIVE=0` in the environment, everything runs on the XLA path.
+`JAXCONS_NATIVE=0` in the environment, everything runs on the XLA path (`JAXCONS_NATIVE` takes
+`0` or `1`, `JAXCONS_NATIVE_ISA` one of `ISAS`; any other value is an `InputError`).
 """
 
 from __future__ import annotations
@@ -57,7 +58,15 @@ def _load() -> tuple[object | None, str]:
 @functools.lru_cache(maxsize=1)
 def _loaded() -> tuple[object | None, str, str | None]:
     """`_load()` and the instruction set of the registered variant, decided once."""
-    if os.environ.get("JAXCONS_NATIVE", "").strip() == "0":
+    switch = os.environ.get("JAXCONS_NATIVE", "").strip()
+    if switch not in ("", "0", "1"):
+        from .._errors import InputError
+
+        raise InputError(
+            f"JAXCONS_NATIVE={switch!r} in the environment is not a valid value: use 0 (never the "
+            "native kernel) or 1 (the native kernel where it runs; the same as unset)"
+        )
+    if switch == "0":
         return None, "disabled by JAXCONS_NATIVE=0", None
     if not _LIBRARY.exists():
         return None, f"the native library was not built ({_LIBRARY.name} is missing)", None
@@ -86,6 +95,13 @@ def _loaded() -> tuple[object | None, str, str | None]:
     handler = lib.jaxcons_plain_tile
     chosen = lib.jaxcons_native_isa().decode()
     forced = os.environ.get("JAXCONS_NATIVE_ISA", "").strip()
+    if forced and forced not in ISAS:
+        from .._errors import InputError
+
+        raise InputError(
+            f"JAXCONS_NATIVE_ISA={forced!r} in the environment is not a variant: use one of "
+            f"{', '.join(ISAS)}, or unset it (the widest this CPU runs)"
+        )
     if forced:  # a chosen variant (benchmarks, tests), if this CPU runs it
         if forced not in ISAS or not lib.jaxcons_native_runs(forced.encode()):
             return None, f"JAXCONS_NATIVE_ISA={forced!r} is not a variant this CPU runs", None

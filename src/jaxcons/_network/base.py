@@ -107,7 +107,8 @@ def edge_attribute(graph_like, name: str):
     if not isinstance(graph_like, nx.Graph):
         return None
     g = graph_like if graph_like.is_directed() else graph_like.to_directed()
-    vals = [data.get(name) for _, _, data in g.edges(data=True)]
+    edges = list(g.edges(data=True))
+    vals = [data.get(name) for _, _, data in edges]
     if all(v is None for v in vals):
         return None
     missing = [k for k, v in enumerate(vals) if v is None]
@@ -116,6 +117,14 @@ def edge_attribute(graph_like, name: str):
             f"edge attribute {name!r} is set on some edges of the networkx graph but not on "
             f"{len(missing)} of them; give it on every edge or pass {name}= explicitly"
         )
+    for (u, v, _), x in zip(edges, vals, strict=True):  # as for 'weight': numbers, not text
+        if isinstance(x, (bool, np.bool_)) or not isinstance(
+            x, (int, float, np.integer, np.floating)
+        ):
+            raise ModelError(
+                f"networkx edge ({u!r}, {v!r}): the attribute {name!r} must be a real number, "
+                f"got {x!r} ({type(x).__name__})"
+            )
     return np.asarray(vals, dtype=np.float64)
 
 

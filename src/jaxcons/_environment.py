@@ -1,0 +1,47 @@
+"""Checks of the environment variables JAX reads when it is imported, run before `import jax`.
+
+JAX parses some variables at import and fails with a long traceback on a bad value (for example
+`JAX_NUM_CPU_DEVICES=abc`); jaxcons checks them first and raises one `InputError` that names the
+variable and what it takes. Nothing here imports JAX or changes the environment.
+"""
+
+from __future__ import annotations
+
+import os
+
+from ._errors import InputError
+
+
+def check_environment(environ=None) -> None:
+    """Raise `InputError` for a JAX variable JAX itself would refuse at import.
+
+    - `JAX_NUM_CPU_DEVICES`: an integer (the number of CPU devices), when set and not empty.
+    """
+    env = os.environ if environ is None else environ
+    value = env.get("JAX_NUM_CPU_DEVICES")
+    if value is not None and value.strip():
+        try:
+            int(value)
+        except ValueError:
+            raise InputError(
+                f"JAX_NUM_CPU_DEVICES={value!r} in the environment is not an integer: set it to "
+                "the number of CPU devices JAX should make (e.g. 4), or unset it"
+            ) from None
+
+
+def backend_error_message(exc: BaseException) -> str | None:
+    """The one-line explanation when `exc` came from JAX failing to start its backend (for
+    example `JAX_PLATFORMS=cuda` on a machine without a CUDA backend), else `None`."""
+    try:
+        import jax
+
+        jax.devices()
+    except Exception as again:  # noqa: BLE001 - any failure to start a backend
+        platforms = os.environ.get("JAX_PLATFORMS", "").strip()
+        what = f"JAX_PLATFORMS={platforms!r}" if platforms else "this machine"
+        detail = str(again).strip() or type(again).__name__
+        return (
+            f"JAX could not start a backend for {what} ({detail}); install that platform's "
+            "jaxlib plugin, or set JAX_PLATFORMS=cpu (or unset it)"
+        )
+    return None

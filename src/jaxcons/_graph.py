@@ -190,9 +190,10 @@ def _edge_pairs(edges, n: int) -> np.ndarray:
         problems.append(
             (k, f"edge {k} = ({j}, {i}): node ids must lie in [0, {n - 1}] for n = {n}")
         )
-    if problems:
-        raise GraphError(min(problems, key=lambda p: p[0])[1])
-    pairs = arr.astype(np.int64)
+    # Loops and duplicates are looked for on all edges; an edge with an earlier problem (or the
+    # same edge's id problem, listed first) is what is reported.
+    pairs = np.where(np.isfinite(arr), arr, -1).astype(np.int64) if arr.dtype.kind == "f" else arr
+    pairs = pairs.astype(np.int64)
     loop = pairs[:, 0] == pairs[:, 1]
     if loop.any():
         k = int(np.argmax(loop))
@@ -214,7 +215,7 @@ def _edge_pairs(edges, n: int) -> np.ndarray:
             )
         )
     if problems:
-        raise GraphError(min(problems, key=lambda p: p[0])[1])
+        raise GraphError(min(problems, key=lambda p: p[0])[1])  # min: the first of a tie
     del num
     return pairs.astype(np.int32)
 

@@ -216,14 +216,14 @@ def random_geometric(n: int, radius: float, seed: int, max_tries: int | None = N
     edge count) is above `MAX_FAMILY_EDGES`, before anything is drawn, or when no draw is
     connected.
     """
-    from scipy.spatial import cKDTree
-
     _check_n("rgg", n)
     check_range("rgg: R (radius)", radius, lo=0.0, error=GraphError)
     seed = _check_seed("rgg", seed)
     spec = f"rgg:{n}:{radius:g}:{seed}"
     bound = n * (n - 1) * min(1.0, math.pi * float(radius) ** 2)
     check_edge_count(spec, bound, "the expected edge count N (N-1) min(1, pi R^2)")
+    from scipy.spatial import cKDTree
+
     rng = np.random.default_rng(seed)
     tries = _max_tries(n, max_tries)
     for _ in range(tries):

@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 
+import jax.numpy as jnp
 import numpy as np
 import pytest
 from helpers import edge_laplacians_np, subgraphs
@@ -304,3 +305,86 @@ def test_exp_variant_boundary_is_the_plain_boundary_mapped():
     assert s_lo <= pl.tau_as_hi and pl.tau_as_lo <= s_hi
     assert ex.tau_dagger == pytest.approx(-math.log1p(-jc.tau_dagger(m).tau), rel=1e-12)
     assert all(c["holds"] for c in ex.jensen) and ex.jensen
+
+
+# ------------------------------------------------------------------- the interval's coverage
+def test_interval_covers_the_closed_form_over_many_seeds():
+    # N = 2, edges 0 -> 1 and 1 -> 0: d = x1 - x0 is multiplied by 1 - tau (b_01 + b_10), so
+    # lambda = sum over the 4 patterns of P log|1 - tau (.)| exactly, and there is no transient
+    # (d is one number): the 95% interval must cover it in about 95% of independent runs.
+    q, tau = 0.4, 0.7
+    exact = sum(
+        (q if a else 1 - q) * (q if b else 1 - q) * math.log(abs(1 - tau * (a + b)))
+        for a in (0, 1)
+        for b in (0, 1)
+    )
+    m = jc.IIDModel(jc.complete(2), q)
+    seeds = 120
+    hits = 0
+    for seed in range(seeds):
+        r = jc.lyapunov_exponent(m, tau, paths=32, steps=40, burn_in=B, seed=seed)
+        lo, hi = r.ci()
+        hits += lo <= exact <= hi
+        assert not r.warnings
+    # binomial(120, 0.95): mean 114, sd 2.4; the t-quantile for 31 degrees of freedom is a
+    # little above 1.96, so the nominal coverage is slightly below 95%
+    assert 104 <= hits <= 120, hits
+
+
+def test_no_burn_in_is_flagged_where_the_transient_is_outside_the_interval():
+    # paper4, q = 1, tau = 0.5: W is fixed, lambda = log rho(J W) exactly. With no burn-in the
+    # random start biases the estimate by O(1/steps), far outside the interval: the result says
+    # so; with the default burn-in the estimate is the closed form and there is no warning.
+    g = jc.paper4()
+    L = edge_laplacians_np(g).sum(axis=0)
+    J = np.eye(4) - 0.25
+    exact = math.log(max(abs(np.linalg.eigvals(J @ (np.eye(4) - 0.5 * L)))))
+    m = jc.IIDModel(g, 1.0)
+    r0 = jc.lyapunov_exponent(m, 0.5, paths=P, steps=K, burn_in=0)
+    lo, hi = r0.ci()
+    assert not lo <= exact <= hi  # the reason for the warning
+    assert len(r0.warnings) == 1 and "transient" in r0.warnings[0]
+    assert r0.to_dict()["warnings"] == list(r0.warnings)
+    r = jc.lyapunov_exponent(m, 0.5, paths=P, steps=K, burn_in=B)
+    assert abs(r.lyapunov - exact) < 1e-12 and not r.warnings
+
+
+def test_float32_agrees_with_float64_where_no_warning_is_given():
+    # the rounding warning marks where float32 stops following float64 (checked: within 4
+    # combined standard errors at every tau without a warning, flagged where it is far off)
+    m = jc.IIDModel(jc.paper4(), 0.5)
+    taus = [1.5, 30.0, 1e3, 1e7]
+    a = jc.lyapunov_scan(m, taus, paths=P, steps=K, burn_in=B, dtype=jnp.float64)
+    b = jc.lyapunov_scan(m, taus, paths=P, steps=K, burn_in=B, dtype=jnp.float32)
+    for ra, rb in zip(a.results, b.results, strict=True):
+        z = abs(ra.lyapunov - rb.lyapunov) / math.hypot(ra.se, rb.se)
+        assert not ra.warnings
+        if not rb.warnings:
+            assert z < 4, (ra.tau, z)
+    assert b.results[-1].warnings and "rounding" in b.results[-1].warnings[0]
+    big = abs(a.results[-1].lyapunov - b.results[-1].lyapunov)
+    assert big > 4 * math.hypot(a.results[-1].se, b.results[-1].se)  # the warning is needed
+
+
+def test_inputs_that_overflow_the_state_dtype_are_refused_up_front():
+    m = jc.IIDModel(jc.paper4(), 0.5)
+    kw = dict(paths=P, steps=K, burn_in=B)
+    # one step at tau = 1e30 grows ||d|| by ~1e30: its square overflows float32
+    with pytest.raises(jc.InputError, match="tau: .*overflows the state dtype float32"):
+        jc.lyapunov_exponent(m, 1e30, dtype=jnp.float32, **kw)
+    with pytest.raises(jc.InputError, match="x0: item 1 = 1e\\+39 overflows .*float32"):
+        jc.lyapunov_exponent(m, 1.5, x0=[1e39, 0, 0, 0], dtype=jnp.float32, **kw)
+    big = jc.IIDModel(jc.paper4().with_weights([1e39, 1, 1, 1]), 0.5)
+    with pytest.raises(jc.InputError, match="weights: edge 0 has weight 1e\\+39"):
+        jc.lyapunov_exponent(big, 1.0, dtype=jnp.float32, **kw)
+    with pytest.raises(jc.InputError, match="overflows"):
+        jc.classify(m, 1e30, dtype=jnp.float32, **kw)
+    with pytest.raises(jc.InputError, match="overflows"):
+        jc.tau_as(m, tau_range=(1e30, 2e30), grid=3, dtype=jnp.float32, **kw)
+    # float64 holds them; the exponent does not see the scale of x0 (exact prescaling)
+    x = np.array([1.0, 2.0, 3.0, 5.0])
+    r1 = jc.lyapunov_exponent(m, 1.5, x0=x, **kw)
+    r2 = jc.lyapunov_exponent(m, 1.5, x0=x * 2.0**700, **kw)
+    r3 = jc.lyapunov_exponent(m, 1.5, x0=x * 2.0**100, dtype=jnp.float32, **kw)
+    r4 = jc.lyapunov_exponent(m, 1.5, x0=x, dtype=jnp.float32, **kw)
+    assert r1.lyapunov == r2.lyapunov and r3.lyapunov == r4.lyapunov

@@ -31,6 +31,8 @@ import numpy as np
 from .._errors import GraphError, InputError, ModelError
 from .._graph import Graph
 from .._network import AbstractNetworkModel, IIDModel, MarkovModel
+from .._overflow import check_state_fits
+from .._validate import concrete
 
 #: The largest number of random edges whose 2^E subgraphs `tau_sharp` enumerates.
 MAX_ENUMERATED_EDGES = 20
@@ -87,16 +89,25 @@ def _bound(name, value, certifies, method, reason="", **details) -> Bound:
 # ------------------------------------------------------------------------------ input handling
 def _graph_of(obj, what: str) -> Graph:
     if isinstance(obj, Graph):
-        return obj
+        return _fits(obj)
     if isinstance(obj, AbstractNetworkModel):
-        return obj.graph
+        return _fits(obj.graph)
     raise InputError(
         f"{what}: expected a jaxcons.Graph or a network model, got {type(obj).__name__}"
     )
 
 
+def _fits(g: Graph) -> Graph:
+    """The bounds form `L'JL` (squares of the weights, N terms) in float64: refuse weights whose
+    squares overflow there (every bound scales as `1/c` when all weights are multiplied by `c`)."""
+    if isinstance(g.weights, np.ndarray) or concrete(g.weights) is not None:
+        check_state_fits(np.float64, x0=_np(g.weights), names={"x0": "weights", "square": "L'JL"})
+    return g
+
+
 def _model_of(obj, what: str) -> AbstractNetworkModel:
     if isinstance(obj, AbstractNetworkModel):
+        _fits(obj.graph)
         return obj
     raise InputError(
         f"{what}: expected a network model (IIDModel or MarkovModel), got {type(obj).__name__}"

@@ -50,6 +50,7 @@ from .._errors import InputError
 from .._estimators.lyapunov import LyapunovEstimator
 from .._graph import require_spanning_tree
 from .._network.base import AbstractNetworkModel, check_drawable
+from .._overflow import check_model_state_fits
 from .._schedule import Schedule
 from .._validate import check_concrete_model, check_float_dtype, check_int
 
@@ -59,6 +60,14 @@ RENORM_EVERY = 16
 CHUNK_MAX = 1 << 16
 #: Normal quantile of the default two-sided 95% intervals.
 Z95 = 1.959963984540054
+#: Below this burn-in the result carries a warning: the interval `lambda +- z se` covers the
+#: spread across paths, not the start-up transient (a random start is not yet aligned with the
+#: top Oseledets direction; the bias is of order 1/steps and the interval does not contain it).
+BURN_IN_MIN = 100
+#: Above this `s max_i indeg_i eps(dtype)` the result carries a warning: the diagonal entries
+#: `1 - s indeg_i` of `W` cancel against `s sum_j a_ij x_j` with a relative rounding error of
+#: that order, and the exponent depends on exactly those small differences.
+ROUNDING_WARN = 1e-3
 
 
 # ------------------------------------------------------------------------------------ results
@@ -79,6 +88,10 @@ class LyapunovResult(eqx.Module):
     - `lyapunov_finite`, `se_finite`: the mean and standard error over the paths that never reached
       consensus (`None` if all did): a diagnostic when `lyapunov = -inf`.
     - `paths`, `steps`, `burn_in`, `seed`, `renorm_every`, `chunk_size`, `dtype`: how it was run.
+    - `warnings`: why the interval may not be trusted, in words (empty when nothing is known
+      against it): a burn-in below `BURN_IN_MIN` (the start-up transient is not in the
+      interval), or a step size so large that rounding in the state dtype decides the exponent
+      (`s max indeg eps > ROUNDING_WARN`).
     """
 
     tau: list
@@ -97,6 +110,7 @@ class LyapunovResult(eqx.Module):
     renorm_every: int
     chunk_size: int
     dtype: str
+    warnings: tuple = ()
 
     def ci(self, z: float = Z95) -> tuple[float, float]:
         """The interval `lyapunov +- z se` (`(-inf, -inf)` for exact consensus)."""
@@ -141,6 +155,7 @@ class LyapunovResult(eqx.Module):
             "seed": self.seed,
             "renorm_every": self.renorm_every,
             "dtype": self.dtype,
+            "warnings": list(self.warnings),
         }
 
 
@@ -217,6 +232,42 @@ def _renorm_period(step_max: float, lap_norm: float, renorm_every: int, dtype) -
     return r
 
 
+def _warnings(g, eff: np.ndarray, burn_in: int, dt) -> list[list[str]]:
+    """Per schedule: what is known against the interval (see `LyapunovResult.warnings`)."""
+    w = np.abs(np.asarray(g.weights, np.float64))
+    deg = float(np.bincount(np.asarray(g.dst), weights=w, minlength=g.n).max())
+    eps = float(np.finfo(np.dtype(dt)).eps)
+    out = []
+    for row in eff:
+        notes = []
+        if burn_in < BURN_IN_MIN:
+            notes.append(
+                f"burn_in = {burn_in} < {BURN_IN_MIN}: the interval covers the spread across "
+                "paths, not the start-up transient (a random start is not yet aligned with the "
+                "top Oseledets direction); the estimate may be biased by O(1/steps) beyond it"
+            )
+        rel = float(np.max(np.abs(row))) * deg * eps
+        if rel > ROUNDING_WARN:
+            notes.append(
+                f"step size {float(np.max(np.abs(row))):.4g}: s max indeg eps({np.dtype(dt).name})"
+                f" = {rel:.2g} > {ROUNDING_WARN:g}: rounding in the update I - s L decides the "
+                "exponent; the interval does not include that error"
+                + ("; use dtype='float64'" if np.dtype(dt) == np.float32 else "")
+            )
+        out.append(notes)
+    return out
+
+
+def _laplacian_norm(g) -> float:
+    """`||L||_F` of the full graph, from the host's float64 weights (never cast to float32)."""
+    w = np.asarray(g.weights, np.float64)
+    dst, src = np.asarray(g.dst), np.asarray(g.src)
+    L = np.zeros((g.n, g.n))
+    np.add.at(L, (dst, dst), w)
+    np.add.at(L, (dst, src), -w)
+    return float(np.linalg.norm(L))
+
+
 # -------------------------------------------------------------------------------------- driver
 def _estimate(
     model,
@@ -266,8 +317,15 @@ def _estimate(
     require_spanning_tree(g, "the Lyapunov exponent")
 
     eff = np.stack([np.asarray(s.effective(), np.float64) for s in scheds])  # (M, K)
-    lap_norm = float(np.linalg.norm(np.asarray(g.laplacian(), np.float64)))
+    # values the state dtype cannot hold are refused (x0 as given); the state is normalised to
+    # ||d|| = 1 before the first step, and one step's growth must keep ||d||^2 finite
+    check_model_state_fits(model, None, dt, x0=None if x0 is None else x0a, squares=None)
+    check_model_state_fits(model, eff, dt, x_init="unit", squares="state")
+    if x0 is not None:  # exact power-of-two prescaling: the exponent does not see the scale
+        x0a = np.ldexp(x0a, -int(np.frexp(np.max(np.abs(x0a)))[1]))
+    lap_norm = _laplacian_norm(g)
     r = _renorm_period(float(eff.max()), lap_norm, renorm_every, dt)
+    notes = _warnings(g, eff, burn_in, dt)
 
     with jax.enable_x64(True):
         est = LyapunovEstimator(
@@ -319,6 +377,7 @@ def _estimate(
                 renorm_every=r,
                 chunk_size=chunk,
                 dtype=dt.name,
+                warnings=tuple(notes[i]),
             )
         )
     return out

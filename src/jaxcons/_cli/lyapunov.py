@@ -27,6 +27,7 @@ from ._common import (
     schedule_from_args,
     start_distributed,
     use_all_cpu_cores,
+    warn_once,
     x0_values,
 )
 
@@ -217,6 +218,10 @@ def run(args) -> int:
                 )
                 frac = res.frac_exact_consensus
                 print(f"{as_verdict(res)}; exact consensus on {frac:.1%} of paths", file=stream)
+    if main and not args.quiet:
+        results = getattr(res, "results", (res,))
+        for w in dict.fromkeys(w for r in results for w in getattr(r, "warnings", ())):
+            warn_once(w)
     if args.json is not None and main:
         write_json(args.json, out, "--json")
     return 0

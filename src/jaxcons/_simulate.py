@@ -30,6 +30,7 @@ from ._estimators.base import AbstractEstimator
 from ._estimators.plain import PlainEstimator
 from ._graph import spanning_tree_message
 from ._network.base import AbstractNetworkModel, check_drawable
+from ._overflow import check_model_state_fits
 from ._schedule import Schedule, as_schedule
 from ._validate import check_concrete_model, check_float_dtype, check_int, check_vector
 
@@ -142,6 +143,11 @@ def _check_args(
     if on_chunk is not None and not callable(on_chunk):
         raise InputError("on_chunk must be callable or None")
     check_drawable(model)
+    eff = np.asarray(schedule.effective(), np.float64)  # weights, tau, x0 and X^2 fit the dtype
+    check_model_state_fits(
+        model, eff, dt, x0=x0a if x_init == "fixed" else None, x_init=x_init,
+        squares="float64", fourth_powers=True,
+    )  # fmt: skip
     return _Args(
         schedule, x0a, paths, steps, int(seed), key_words, dt, float(eps), keep, x_init,
         estimator, exact, gen, chunk_size, kernel,

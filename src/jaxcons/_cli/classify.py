@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+from .._errors import InputError
 from .._io import check_outputs, write_json
 from ._common import (
     add_model_args,
@@ -40,6 +41,8 @@ def run(args) -> int:
 
     from .. import classify
 
+    if args.x0 is not None:  # classify() draws its own initial states: no x0 to pass
+        raise InputError("--x0 is not an option of classify (its paths start from random states)")
     check_outputs({"--json": args.json})
     use_all_cpu_cores()  # before JAX's backend starts
     model = model_from_args(args)

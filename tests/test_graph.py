@@ -298,3 +298,32 @@ def test_spec_counts_accept_integral_scientific_notation():
     for bad in ("cycle:1.5", "cycle:1e400", "cycle:nan", "cycle:ten"):
         with pytest.raises(jc.GraphError, match="must be an integer"):
             jc.from_spec(bad)
+
+
+def test_from_adjacency_is_the_sorted_loop_definition():
+    rng = np.random.default_rng(2)
+    for _ in range(20):
+        n = int(rng.integers(3, 9))
+        a = rng.uniform(0.5, 2.0, (n, n)) * (rng.random((n, n)) < 0.4)
+        np.fill_diagonal(a, 0.0)
+        if not a.any():
+            continue
+        edges = [(j, i) for j in range(n) for i in range(n) if a[i, j] > 0]  # by source
+        g = jc.Graph.from_adjacency(a)
+        assert g.edges == tuple(edges)
+        np.testing.assert_array_equal(np.asarray(g.weights), [a[i, j] for j, i in edges])
+
+
+def test_networkx_round_trip_keeps_edges_and_weights():
+    g = jc.erdos_renyi(30, 0.2, 1)
+    g = g.with_weights(np.linspace(0.5, 3.0, g.num_edges))
+    back = jc.Graph.from_networkx(g.to_networkx())
+    assert back.edges == g.edges
+    np.testing.assert_array_equal(np.asarray(back.weights), np.asarray(g.weights))
+
+
+def test_from_edges_takes_arrays_and_infers_n():
+    g = jc.Graph.from_edges(np.array([[0, 3], [3, 1]]))
+    assert g.n == 4 and g.edges == ((0, 3), (3, 1))
+    with pytest.raises(jc.GraphError, match="at least one edge"):
+        jc.Graph.from_edges(np.zeros((0, 2), int))

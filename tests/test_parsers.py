@@ -164,3 +164,38 @@ def test_as_float_array_keeps_float64_values_exactly(values):
     with jax.enable_x64(False):  # whatever the flag: parameters live in float64 on the host
         arr = as_float_array(values)
     assert isinstance(arr, np.ndarray) and arr.dtype == np.float64 and arr.tolist() == values
+
+
+# ------------------------------------------------------------------------- strict numbers
+number_text = st.text(alphabet="0123456789.eE+-_ ", max_size=10)
+
+
+@settings(max_examples=2000, deadline=None)
+@given(number_text)
+def test_parse_number_is_float_without_python_only_forms(text):
+    """`parse_number` accepts exactly what `float` accepts, minus digit separators; same value."""
+    from jaxcons._validate import parse_number
+
+    try:
+        want = float(text)
+    except ValueError:
+        want = None
+    if "_" in text:
+        want = None
+    try:
+        got = parse_number(text)
+    except ValueError:
+        got = None
+    assert (got is None) == (want is None), text
+    if got is not None:
+        assert float(got) == want
+        assert isinstance(got, int) == text.strip().lstrip("+-").isdigit()
+
+
+@pytest.mark.parametrize("text", ["1_0", "1_000.5", "١٢", "１", "0x10", "1e", "--1", "1,5"])
+def test_python_only_and_foreign_number_forms_are_refused_by_every_parser(text):
+    with pytest.raises(InputError):
+        parse_floats(text if "," not in text else text + "x", "--q")
+    for parse in (parse_count, parse_float):
+        with pytest.raises(argparse.ArgumentTypeError):
+            parse(text)

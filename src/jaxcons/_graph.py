@@ -551,8 +551,18 @@ class Graph(eqx.Module):
     def from_file(cls, path: str | os.PathLike) -> Graph:
         """From an edge-list file: CSV `src,dst[,weight]` (optional header) or JSON.
 
-        JSON may be a list of `[src, dst]` / `[src, dst, weight]` or an object with keys `edges`,
-        and optionally `n` and `weights`.
+        **CSV:** one edge per line; blank and `#` lines skipped; a UTF-8 byte-order mark is
+        dropped. The first line may be a header naming the columns in any order: `src` (or
+        `source`), `dst` (or `target`), optionally `weight`; columns are read by name. A first
+        line that is neither an edge nor such a header is refused.
+
+        **JSON:** a list of `[src, dst]` / `[src, dst, weight]` / `{"src", "dst", "weight"}`
+        edges, or an object with the key `edges` and optionally `n` and `weights`. Conflicts
+        are refused: a weight given both by `weights` and on an edge, a key twice in one object,
+        unknown keys, values that are not numbers.
+
+        Numbers are plain decimal or scientific notation (`1_0` is refused). Files of millions
+        of edges are parsed by NumPy; every error names the file and the line or edge.
 
         **Node ids.** When the ids in the edges are `0..n-1` they are the nodes. Otherwise (for
         example `5, 7, 9`, or `0, 1, 3`) and unless a JSON `n` is given, the ids are **renumbered

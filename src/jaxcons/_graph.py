@@ -91,6 +91,8 @@ class _Frozen:
         return self._hash
 
     def __eq__(self, other) -> bool:
+        if self is other:  # the common case in a compiled program's cache lookup: no O(E) pass
+            return True
         if not isinstance(other, _Frozen):
             return NotImplemented
         a, b = self.array, other.array

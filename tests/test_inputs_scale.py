@@ -269,3 +269,12 @@ def test_large_files_read_by_numpy_equal_the_line_by_line_reader(tmp_path, monke
         assert a.edges == b.edges == g.edges  # the header dst,src is read by name
         np.testing.assert_array_equal(np.asarray(a.weights), w)
         np.testing.assert_array_equal(np.asarray(b.weights), w)
+
+
+@pytest.mark.parametrize("base", [5, 10**12, 2**70])
+def test_sparse_node_ids_are_renumbered_in_sorted_order_by_every_path(tmp_path, base):
+    ids = [base + 7, base, base + 3]
+    (tmp_path / "g.csv").write_text(f"{ids[0]},{ids[1]}\n{ids[1]},{ids[2]}\n{ids[2]},{ids[0]}\n")
+    g = jc.Graph.from_file(tmp_path / "g.csv")
+    assert g.node_labels == (base, base + 3, base + 7)
+    assert g.edges == ((2, 0), (0, 1), (1, 2))

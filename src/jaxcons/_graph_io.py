@@ -83,9 +83,13 @@ def _renumber(path: str, pairs: np.ndarray):
     node `k` is the `k`-th smallest id, `Graph.node_labels` holds the original ids and the
     graph's `renumbered` note says so. Negative ids are refused.
     """
-    ids = np.unique(pairs)
-    if ids[0] < 0:
-        raise GraphError(f"{path}: node ids must be >= 0, got {int(ids[0])}")
+    low, high = pairs.min(), pairs.max()
+    if low < 0:
+        raise GraphError(f"{path}: node ids must be >= 0, got {int(low)}")
+    if pairs.dtype != object and high < 4 * pairs.size:  # ids by counting: O(E + max id)
+        ids = np.flatnonzero(np.bincount(pairs.ravel(), minlength=int(high) + 1))
+    else:
+        ids = np.unique(pairs)
     if ids[-1] == ids.size - 1:
         return pairs, int(ids.size), None
     return np.searchsorted(ids, pairs), int(ids.size), tuple(ids.tolist())
@@ -299,7 +303,7 @@ def _json_fast(doc: list, text: str):
     """`(pairs, weights or None, has_weight)` from a list of numeric `[src, dst(, weight)]`
     rows, by NumPy; None to fall back to the edge-by-edge reader (booleans, objects, strings,
     ragged rows...)."""
-    if re.search(r"\b(?:true|false|null)\b", text):
+    if "true" in text or "false" in text or "null" in text:  # booleans: the exact reader
         return None
     try:
         arr = np.asarray(doc)

@@ -36,6 +36,7 @@ from jaxtyping import Array, Bool, Float, Int, UInt32
 from .._errors import InputError
 from .._selfcheck import effective_sample_size
 from .base import BLOCK, AbstractEstimator, Column
+from .proposals import iid_grouped_step
 
 TWO32 = 4294967296.0
 #: Graphs with at most this many edges get the edge-by-edge loop unrolled (larger: a loop;
@@ -224,6 +225,16 @@ MODES_MAX_WORK = 4096
 DEFENSIVE = 1.0
 
 
+#: i.i.d. graphs with at least this many nodes sample grouped by destination (`"grouped"`);
+#: below, the rank-one update per edge costs no more than the grouped form's per-node reads.
+GROUPED_MIN_NODES = 64
+#: The samplers of `GuidedEstimator.build(sampler=...)`.
+SAMPLERS = ("edges", "grouped", "modes")
+#: The grouped sampler's tile holds a few `(E, T)` float64 arrays per step: at most this many
+#: edge-path entries per tile (the tile bound; a function of the graph only).
+GROUPED_TILE_ENTRIES = 1 << 23
+
+
 def default_delta(tables, sampler: str) -> float:
     """The defensive constant: `DEFENSIVE * (K + 1)` for the cumulative target with the modes
     sampler (small graphs, where a few modes reach or nearly reach consensus and, without it,
@@ -238,11 +249,14 @@ def default_delta(tables, sampler: str) -> float:
 
 def default_sampler(tables_type, n: int, num_edges: int) -> str:
     """`"modes"` where the model's mode depends on the previous one (`tables_type.mode_dependent`:
-    the Markov model) and for small i.i.d. graphs, else `"edges"`."""
+    the Markov model) and for small i.i.d. graphs; else `"grouped"` (edge by edge grouped by
+    destination, `H y` by matrix products: `proposals.iid_grouped_step`) on graphs with at
+    least `GROUPED_MIN_NODES` nodes, `"edges"` (edge by edge, one rank-one update of `H y` per
+    edge) below."""
     small = num_edges <= 12 and (1 << num_edges) * n * n <= MODES_MAX_WORK
     if tables_type.mode_dependent or small:
         return "modes"
-    return "edges"
+    return "grouped" if n >= GROUPED_MIN_NODES else "edges"
 
 
 #: Block columns of the guided estimator (all float64; `L` the path's likelihood ratio).
@@ -254,24 +268,30 @@ GUIDED_COLUMNS = (
     ("X2_sq", "sum"),  # (L X^2)^2
     ("d2", "sum"),  # L ||d||^2
     ("d2_sq", "sum"),  # (L ||d||^2)^2
-    ("above", "sum"),  # L 1{X > eps}
+    ("above", "sum"),  # L 1{not X <= eps} (non-finite paths included)
+    ("above_sq", "sum"),  # (L 1{not X <= eps})^2
     ("max_X2", "max"),  # largest L X^2
     ("max_d2", "max"),  # largest L ||d||^2
 )
 
 
-def weighted_columns(v0, d2, logw, eps) -> dict:
-    """The guided block columns of one step (`GUIDED_COLUMNS`), each shape `(T,)` float64, from
-    `(v0, d2) = step_values(x, valid)` (`X` or -1 where a path is not used, `||d||^2`) and the
-    log-likelihood ratios `logw`. Unused paths (padding, non-finite) contribute 0.
-    `frac_below_eps` is estimated as `1 - mean(L 1{X > eps})`: the proposal never leads to an
-    exact consensus state that the model reaches (such a state has no future value), so the
-    indicator of `X <= eps` itself is not weighted unbiasedly, its complement is.
+def weighted_columns(v0, d2, logw, eps, valid=None) -> dict:
+    """The guided block columns of one step (`GUIDED_COLUMNS`, and the `"top"` column
+    `tail_d2`), each shape `(T,)` float64, from `(v0, d2) = step_values(x, valid)` (`X` or -1
+    where a path is not used, `||d||^2`) and the log-likelihood ratios `logw`. Unused paths
+    (padding, non-finite) contribute 0 to the moments.
+    `frac_below_eps` is estimated as `1 - mean(L 1{not X <= eps})`: the proposal may never lead
+    to an exact consensus state that the model reaches (such a state has no future value), so
+    the indicator of `X <= eps` itself is not weighted unbiasedly, its complement is. A real
+    path (`valid`; default: the used ones) whose state is not finite is not within `eps`: it
+    counts in the complement with its weight.
     """
     used = v0 >= 0
     X = jnp.maximum(v0, 0).astype(jnp.float64)
     L = jnp.where(used, jnp.exp(logw), 0.0)
     lx, lx2, ld2 = L * X, L * X * X, L * d2
+    real = used if valid is None else valid
+    above = jnp.where(real & ~(used & (X <= eps)), jnp.exp(logw), 0.0)
     return {
         "n": used.astype(jnp.float64),
         "X": lx,
@@ -280,9 +300,11 @@ def weighted_columns(v0, d2, logw, eps) -> dict:
         "X2_sq": lx2 * lx2,
         "d2": ld2,
         "d2_sq": ld2 * ld2,
-        "above": jnp.where(X > eps, L, 0.0),
+        "above": above,
+        "above_sq": above * above,
         "max_X2": lx2,
         "max_d2": ld2,
+        "tail_d2": ld2,
     }
 
 
@@ -295,12 +317,18 @@ class GuidedMoments:
 
     names = tuple(name for name, _ in GUIDED_COLUMNS)
 
-    def __init__(self, steps: int):
+    def __init__(self, steps: int, tail_keep: int = 0):
+        from .._tail import TailTop
+
         self.tot = {name: np.zeros(steps + 1) for name in self.names}
         self.paths_done = 0
         self.blocks_done = 0
+        #: The largest `L ||d||^2` entries of every step (`jaxcons._tail.TailTop`), or None.
+        self.tail = TailTop(steps, tail_keep) if tail_keep else None
 
     def merge(self, blocks: dict, valid) -> None:
+        if "tail_d2" in blocks and self.tail is not None:
+            self.tail.merge(blocks["tail_d2"])
         nb = None
         for name, op in GUIDED_COLUMNS:
             b = np.asarray(blocks[name], np.float64)  # (S, nb)
@@ -318,12 +346,17 @@ class GuidedMoments:
     def arrays(self) -> dict:
         out = {f"g_{k}": v for k, v in self.tot.items()}
         out["counters"] = np.array([self.paths_done, self.blocks_done], dtype=np.int64)
+        if self.tail is not None:
+            out["tail_top"] = self.tail.top
         return out
 
     @classmethod
     def from_arrays(cls, d):
         steps = np.asarray(d["g_n"]).shape[0] - 1
-        acc = cls(steps)
+        top = np.array(d["tail_top"], np.float64) if "tail_top" in d else None
+        acc = cls(steps, 0 if top is None else top.shape[1])
+        if top is not None:
+            acc.tail.top = top
         acc.tot = {k: np.array(d[f"g_{k}"], np.float64) for k in cls.names}
         c = np.asarray(d["counters"])
         acc.paths_done, acc.blocks_done = int(c[0]), int(c[1])
@@ -336,14 +369,23 @@ class GuidedMoments:
         t = self.tot
         n = t["n"]
         out = {}
-        with np.errstate(divide="ignore", invalid="ignore"):
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             for q in ("X", "X2", "d2"):
                 mean = np.where(n > 0, t[q] / n, np.nan)
                 var = (t[q + "_sq"] - n * mean * mean) / (n - 1)
                 se = np.sqrt(np.maximum(var, 0.0) / n)
                 out["mean_" + q] = mean
                 out["se_" + q] = np.where(n > 1, se, np.nan)
-            out["frac_below_eps"] = 1.0 - t["above"] / paths
+            # a probability: the complement's weighted mean, clipped to [0, 1], and its standard
+            # error over all the paths (a non-finite path counts in the complement)
+            above = t["above"] / paths
+            var = (t["above_sq"] - paths * above * above) / max(paths - 1, 1)
+            frac = np.clip(1.0 - above, 0.0, 1.0)
+            se_frac = np.sqrt(np.maximum(var, 0.0) / paths)
+            # no finite path: none is within eps (whatever the weights of the broken proposal)
+            none = n == 0
+            out["frac_below_eps"] = np.where(none, 0.0, frac)
+            out["se_frac_below_eps"] = np.where(none, 0.0, se_frac)
         out["ess"] = effective_sample_size(n, out["mean_d2"], out["se_d2"])
         out["n_finite"] = n
         out["max_X2"], out["max_d2"] = t["max_X2"].copy(), t["max_d2"].copy()
@@ -380,6 +422,8 @@ class GuidedEstimator(AbstractEstimator):
     dtype: Any = eqx.field(static=True)
     src: tuple = eqx.field(static=True)
     dst: tuple = eqx.field(static=True)
+    #: The tail diagnostic's plan `(lanes, m, keep)` (`jaxcons._tail.tail_plan`); lanes 0: none.
+    tail: tuple = eqx.field(static=True, default=(0, 0, 0))
 
     @classmethod
     def build(
@@ -409,8 +453,8 @@ class GuidedEstimator(AbstractEstimator):
             sampler = default_sampler(type(tables), prm.n, prm.num_edges)
         if tables.mode_dependent:
             sampler = "modes"
-        if sampler not in ("edges", "modes"):
-            raise InputError(f"sampler must be 'edges' or 'modes', got {sampler!r}")
+        if sampler not in SAMPLERS:
+            raise InputError(f"sampler must be one of {', '.join(SAMPLERS)}, got {sampler!r}")
         table, P, init = tables.proposal_inputs(prm, sampler)
         x0a = np.zeros(prm.n) if x0 is None else np.asarray(x0, np.float64)
         return cls(
@@ -441,13 +485,23 @@ class GuidedEstimator(AbstractEstimator):
         return (jnp.asarray(self.table), jnp.asarray(self.s64))
 
     def columns(self):
-        return tuple(Column(name, op) for name, op in GUIDED_COLUMNS)
+        cols = tuple(Column(name, op) for name, op in GUIDED_COLUMNS)
+        return cols + ((Column("tail_d2", "top"),) if self.tail_lanes else ())
+
+    @property
+    def tail_lanes(self) -> int:
+        """Entries per block of the `"top"` column `tail_d2` (`L ||d||^2`): 0 for none."""
+        return int(self.tail[0])
 
     def tile_bounds(self):
         if self.mode_dependent:  # the (M, N, T) values of all modes stay small
             m, n = self.table.shape[1], self.table.shape[-1]
             hi = max(BLOCK, min(8192, 1 << max(0, (int(2**22 // (m * n))).bit_length() - 1)))
             return (BLOCK, hi)
+        if self.sampler == "grouped":
+            E = max(1, len(self.src))
+            hi = 1 << max(0, (GROUPED_TILE_ENTRIES // E).bit_length() - 1)
+            return (BLOCK, max(BLOCK, min(8192, hi)))
         return (BLOCK, 8192)
 
     def _initial_states(self, ctx):
@@ -477,7 +531,7 @@ class GuidedEstimator(AbstractEstimator):
 
     def observe(self, ctx, obs):
         (v0, d2), logw = obs
-        return weighted_columns(v0, d2, logw, self.eps)
+        return weighted_columns(v0, d2, logw, self.eps, ctx.valid)
 
     def step(self, ctx, state, k, xs_k):
         from .._kernels import consensus_step, step_values
@@ -485,19 +539,33 @@ class GuidedEstimator(AbstractEstimator):
         x, logw, mode, rng_state = state
         tab, s = xs_k
         E = len(self.src)
-        if self.sampler == "edges":
+        if self.sampler in ("edges", "grouped"):
             words, rng_state = ctx.rng.word_array(rng_state, ctx.key, ctx.index, k, E)
-            b, lr, _ = iid_edges_step(
-                x,
-                tab,
-                s,
-                self.q,
-                self.a,
-                np.array(self.src),
-                np.array(self.dst),
-                words,
-                delta=self.delta,
-            )
+            if self.sampler == "edges":
+                b, lr, _ = iid_edges_step(
+                    x,
+                    tab,
+                    s,
+                    self.q,
+                    self.a,
+                    np.array(self.src),
+                    np.array(self.dst),
+                    words,
+                    delta=self.delta,
+                )
+            else:  # by destination blocks, `H y` by matrix products in the table's dtype
+                b, lr, _ = iid_grouped_step(
+                    x,
+                    tab,
+                    s,
+                    self.q,
+                    self.a,
+                    np.array(self.src),
+                    np.array(self.dst),
+                    words,
+                    delta=self.delta,
+                    gemm_dtype=tab.dtype,
+                )
             if E <= 30:  # the mode index, recorded for `run_tile` (edge 0 most significant)
                 mode = sum(b[e].astype(jnp.int32) << (E - 1 - e) for e in range(E))
         else:
@@ -525,7 +593,7 @@ class GuidedEstimator(AbstractEstimator):
         return (xn, logw, mode, rng_state), (step_values(xn, ctx.valid), logw)
 
     def accumulator(self):
-        return GuidedMoments(self.steps)
+        return GuidedMoments(self.steps, tail_keep=int(self.tail[2]))
 
     def accumulator_from_arrays(self, d):
         return GuidedMoments.from_arrays(d)
@@ -678,4 +746,6 @@ def guided_result(acc: GuidedMoments, paths: int, metadata: dict, notes, m):
         exact_d2=m,
         exact_X2_lo=m / N,
         exact_X2_hi=2.0 * m,
+        se_frac_below_eps=out["se_frac_below_eps"],
+        k_hat=None if acc.tail is None else acc.tail.khat(acc.tail.keep - 1),
     )

@@ -75,7 +75,10 @@ def test_cli_json_loads_with_read_json_numeric_columns(tmp_path):
     # the same frame without pandas' reader
     doc = json.loads(path.read_text())
     df2 = pd.DataFrame(doc["data"]).set_index("k")
-    assert all(pd.api.types.is_numeric_dtype(df2[c]) for c in df2.columns)
+    text = jc.SimulationResult.STRING_SERIES  # the trust statuses: strings, one per step
+    assert all(pd.api.types.is_numeric_dtype(df2[c]) for c in df2.columns if c not in text)
+    assert {f["name"]: f["type"] for f in doc["schema"]["fields"]}["trust_d2"] == "string"
+    assert set(df2["trust_d2"]) <= {"checked", "diagnosed", "unreliable"}
     assert doc["metadata"]["paths"] == 2000 and doc["estimator"] in ("plain", "guided")
 
 
@@ -88,6 +91,9 @@ def test_json_equals_python_result_exactly(tmp_path, result):
     # read by pandas with exact float parsing: bit-for-bit the Python result's frame
     df = pd.read_json(path, orient="table", precise_float=True)
     ours = result.to_dataframe()
+    # strict JSON has no infinities: pandas' reader gives NaN for a null (k_hat is -inf where
+    # the largest contributions are all equal); from_dict restores them from "nonfinite"
+    ours = ours.replace([np.inf, -np.inf], np.nan)
     pd.testing.assert_frame_equal(df[ours.columns], ours, check_exact=True)
 
 

@@ -57,10 +57,35 @@ def split_counts(counts) -> tuple[np.ndarray, np.ndarray]:
     return c - COUNT_SCALE * below, below
 
 
+#: `frac_below_eps` counts `X(k) <= eps_effective` with `eps_effective = max(eps, EPS_ULPS *
+#: eps(dtype) * scale)` (`effective_eps`): a state of magnitude `scale` carries rounding errors of
+#: a few units of its last place, which differ between the native kernel and the XLA program
+#: (multiply-add contraction) and between float32 and float64; a threshold this many units
+#: above them leaves only the paths within a relative `~ 1 / EPS_ULPS` of it to be moved.
+EPS_ULPS = 1024.0
+#: The `scale` of random initial states in `effective_eps`: `x_init="normal"` (N(0, 1) entries:
+#: beyond 8 with probability below 1e-15) and `"uniform"` (U(0, 1)).
+EPS_SCALE = {"normal": 8.0, "uniform": 1.0}
+
+
+def effective_eps(eps: float, dtype, x_init: str, x0) -> float:
+    """The threshold `frac_below_eps` uses: `max(eps, EPS_ULPS * eps(dtype) * scale)`, with
+    `scale = max |x0|` for a fixed initial state (the states of a consensus run stay within it
+    while they converge) and `EPS_SCALE[x_init]` for random ones; never below the state dtype's
+    resolution at the states' magnitude, so that the kernel, the dtype and the device count
+    cannot move the answer beyond its standard error."""
+    if x_init == "fixed":
+        scale = float(np.max(np.abs(np.asarray(x0, np.float64)))) if np.size(x0) else 0.0
+    else:
+        scale = EPS_SCALE[x_init]
+    floor = EPS_ULPS * float(np.finfo(np.dtype(dtype)).eps) * scale
+    return float(max(float(eps), floor))
+
+
 #: For each reported quantity (`X`, `X^2`, `||d||^2`): the columns of its sum and sum of squares.
 _MOMENT_COLUMNS = (("sum_X", "sum_X2"), ("sum_X2", "sum_X4"), ("sum_d2", "sum_d4"))
 #: Version of the checkpoint layout.
-CHECKPOINT_FORMAT = 2
+CHECKPOINT_FORMAT = 3
 
 _QUANTITIES = ("X", "X2", "d2")
 
@@ -87,9 +112,15 @@ class StreamingMoments(AbstractAccumulator):
     max_d2: np.ndarray
     paths_done: int = 0
     blocks_done: int = 0
+    #: The largest `||d||^2` entries of every step (`jaxcons._tail.TailTop`), or None.
+    tail: Any = None
 
     @classmethod
-    def zeros(cls, steps: int) -> StreamingMoments:
+    def zeros(cls, steps: int, tail_keep: int = 0) -> StreamingMoments:
+        """Empty statistics of `steps + 1` steps; `tail_keep > 0`: with a `TailTop` keeping that
+        many of the largest `tail_d2` entries per step."""
+        from ._tail import TailTop
+
         z = np.zeros(steps + 1)
         return cls(
             z.copy(),
@@ -98,6 +129,7 @@ class StreamingMoments(AbstractAccumulator):
             np.zeros((steps + 1, 3)),
             z.copy(),
             z.copy(),
+            tail=TailTop(steps, tail_keep) if tail_keep else None,
         )
 
     @property
@@ -119,12 +151,25 @@ class StreamingMoments(AbstractAccumulator):
         is bitwise the same however the blocks are split into chunks.
         """
         col = {k: np.asarray(v, dtype=np.float64) for k, v in blocks.items()}
+        top = col.pop("tail_d2", None)
+        if top is not None and self.tail is not None:
+            self.tail.merge(top)
         if "counts" in col:  # the device's combined count column
             col["n_finite"], col["n_below"] = split_counts(col.pop("counts"))
         n_b = col["n_finite"]  # (S, nb)
         nblk = n_b.shape[1]
         if nblk == 0:
             return
+        # a diverging run's sums overflow to inf (its statistics say so): no NumPy warnings
+        with np.errstate(over="ignore", invalid="ignore"):
+            self._merge_moments(col, n_b)
+        self.n_below = self.n_below + col["n_below"].sum(axis=1)  # exact integer counts
+        self.max_X2 = np.maximum(self.max_X2, col["max_X2"].max(axis=1))
+        self.max_d2 = np.maximum(self.max_d2, col["max_d2"].max(axis=1))
+        self.paths_done += int(np.sum(valid_paths))
+        self.blocks_done += nblk
+
+    def _merge_moments(self, col, n_b) -> None:
         n_after = self.n[:, None] + np.cumsum(n_b, axis=1)  # exact: integer counts
         n_before = n_after - n_b
         wgt = np.divide(n_before * n_b, n_after, out=np.zeros_like(n_after), where=n_after > 0)
@@ -143,11 +188,6 @@ class StreamingMoments(AbstractAccumulator):
             total[:, q] = tot[:, -1]
         self.total, self.m2 = total, m2
         self.n = n_after[:, -1].copy()
-        self.n_below = self.n_below + col["n_below"].sum(axis=1)  # exact integer counts
-        self.max_X2 = np.maximum(self.max_X2, col["max_X2"].max(axis=1))
-        self.max_d2 = np.maximum(self.max_d2, col["max_d2"].max(axis=1))
-        self.paths_done += int(np.sum(valid_paths))
-        self.blocks_done += nblk
 
     def arrays(self) -> dict[str, np.ndarray]:
         return {
@@ -158,11 +198,19 @@ class StreamingMoments(AbstractAccumulator):
             "max_X2": self.max_X2,
             "max_d2": self.max_d2,
             "counters": np.array([self.paths_done, self.blocks_done], dtype=np.int64),
+            **({"tail_top": self.tail.top} if self.tail is not None else {}),
         }
 
     @classmethod
     def from_arrays(cls, d) -> StreamingMoments:
+        from ._tail import TailTop
+
         c = np.asarray(d["counters"])
+        tail = None
+        if "tail_top" in d:
+            top = np.array(d["tail_top"], np.float64)
+            tail = TailTop(top.shape[0] - 1, top.shape[1])
+            tail.top = top
         return cls(
             np.array(d["n"]),
             np.array(d["n_below"]),
@@ -172,6 +220,7 @@ class StreamingMoments(AbstractAccumulator):
             np.array(d["max_d2"]),
             int(c[0]),
             int(c[1]),
+            tail,
         )
 
 
@@ -241,7 +290,10 @@ class SimulationResult:
     - `k`: the steps.
     - `mean_X`, `se_X`: mean and standard error of `X(k) = max_i x_i - min_i x_i`.
     - `mean_X2`, `se_X2`: of `X(k)^2`; `mean_d2`, `se_d2`: of `||d(k)||^2`, `d = J x`.
-    - `frac_below_eps`: fraction of all paths with `X(k) <= eps`.
+    - `frac_below_eps`: the probability that `X(k) <= eps` (`metadata["eps"]`, the effective
+      threshold `effective_eps`: the requested `eps`, never below `EPS_ULPS` units of the state
+      dtype's last place at the states' magnitude), a number in [0, 1]; a non-finite path is
+      never within it. `se_frac_below_eps` is its standard error.
     - `n_finite`: paths whose state (and squares) are finite at step `k`;
       `frac_nonfinite = 1 - n_finite / paths`; `first_nonfinite_step`: the first `k` with a
       non-finite path, or `None`. **Means and standard errors are over the finite paths only**:
@@ -291,6 +343,21 @@ class SimulationResult:
     #: Plain estimator, small graphs: the true standard error `sqrt((E||d||^4 - m_k^2) / n)`
     #: from the exact fourth moment, or `None`.
     se_d2_exact: np.ndarray | None = None
+    #: The standard error of `frac_below_eps` (binomial for plain runs, of the weighted
+    #: complement for guided ones), or `None`.
+    se_frac_below_eps: np.ndarray | None = None
+    #: The tail diagnostic (`jaxcons._tail`): the Pareto shape estimate of the largest per-path
+    #: contributions to `mean_d2` (plain `||d||^2`, guided `L ||d||^2`) per step; `-inf` where
+    #: the largest are all equal (no tail), NaN where too few paths for a fit; or `None`.
+    k_hat: np.ndarray | None = None
+    #: The trust status of `mean_d2`, `mean_X2`, `mean_X` (and their error bars) per step:
+    #: `"checked"` (an exact reference exists and the estimate agrees with it, and the tail
+    #: diagnostic is quiet), `"diagnosed"` (no exact reference; the tail diagnostic says the
+    #: interval is reliable), `"unreliable"` (a test fails, or nothing could check it); see
+    #: `jaxcons._selfcheck.trust_status`. `None` on results made without it.
+    trust_d2: np.ndarray | None = None
+    trust_X2: np.ndarray | None = None
+    trust_X: np.ndarray | None = None
 
     #: Per-step columns every result has (in this order).
     SERIES = (
@@ -308,9 +375,23 @@ class SimulationResult:
         "max_d2",
     )
     #: Per-step columns present when computed (`None` on the result otherwise).
-    OPTIONAL_SERIES = ("ess", "exact_d2", "exact_X2_lo", "exact_X2_hi", "z_d2", "se_d2_exact")
-    #: Integer columns (all others are float64).
+    OPTIONAL_SERIES = (
+        "ess",
+        "exact_d2",
+        "exact_X2_lo",
+        "exact_X2_hi",
+        "z_d2",
+        "se_d2_exact",
+        "se_frac_below_eps",
+        "k_hat",
+        "trust_d2",
+        "trust_X2",
+        "trust_X",
+    )
+    #: Integer columns (all others are float64, except `STRING_SERIES`).
     INTEGER_SERIES = ("k", "n_finite")
+    #: Text columns (the trust statuses).
+    STRING_SERIES = ("trust_d2", "trust_X2", "trust_X")
     #: Keys of the JSON document besides the table (`schema`, `data`, `nonfinite`).
     DOCUMENT_KEYS = (
         "estimator",
@@ -358,11 +439,14 @@ class SimulationResult:
             ) from exc
         cols = self.columns()
         k = cols.pop("k")
+
+        def typed(name, arr):
+            if name in self.STRING_SERIES:
+                return arr.astype(object)
+            return arr.astype(np.int64 if name in self.INTEGER_SERIES else np.float64)
+
         df = pd.DataFrame(
-            {
-                name: arr.astype(np.int64 if name in self.INTEGER_SERIES else np.float64)
-                for name, arr in cols.items()
-            },
+            {name: typed(name, arr) for name, arr in cols.items()},
             index=pd.Index(k.astype(np.int64), name="k"),
         )
         df.attrs.update({key: getattr(self, key) for key in self.DOCUMENT_KEYS})
@@ -382,6 +466,8 @@ class SimulationResult:
                 v = cols[name][row]
                 if name in self.INTEGER_SERIES:
                     vals.append(str(int(v)))
+                elif name in self.STRING_SERIES:
+                    vals.append(str(v))
                 else:
                     vals.append(repr(float(v)))
             lines.append(",".join(vals))
@@ -402,15 +488,21 @@ class SimulationResult:
         (every `null` has an entry). `from_dict` restores the values exactly.
         """
         cols = self.columns()
-        fields = [
-            {"name": name, "type": "integer" if name in self.INTEGER_SERIES else "number"}
-            for name in cols
-        ]
+
+        def kind(name):
+            if name in self.STRING_SERIES:
+                return "string"
+            return "integer" if name in self.INTEGER_SERIES else "number"
+
+        fields = [{"name": name, "type": kind(name)} for name in cols]
         lists: dict[str, list] = {}
         nonfinite: dict[str, dict[str, str]] = {}
         for name, arr in cols.items():
             if name in self.INTEGER_SERIES:
                 lists[name] = [int(v) for v in arr]
+                continue
+            if name in self.STRING_SERIES:
+                lists[name] = [str(v) for v in arr]
                 continue
             vals = []
             for k, v in enumerate(np.asarray(arr, np.float64).tolist()):
@@ -448,6 +540,9 @@ class SimulationResult:
             raw = [row[name] for row in doc["data"]]
             if name in cls.INTEGER_SERIES:
                 cols[name] = np.asarray(raw, np.int64)
+                continue
+            if name in cls.STRING_SERIES:
+                cols[name] = np.asarray(raw, dtype=str)
                 continue
             fixed = nonfinite.get(name, {})
             cols[name] = np.asarray(
@@ -499,7 +594,7 @@ class SimulationResult:
     ) -> SimulationResult:
         steps = acc.n.shape[0] - 1
         n = acc.n
-        with np.errstate(divide="ignore", invalid="ignore"):
+        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
             means = np.where(n[:, None] > 0, acc.mean, np.nan)
             var = np.where(n[:, None] > 1, acc.m2 / (n[:, None] - 1), np.nan)
             se = np.sqrt(np.maximum(var, 0.0) / n[:, None])
@@ -508,6 +603,11 @@ class SimulationResult:
         bad = np.flatnonzero(nonfinite > 0)
         first = int(bad[0]) if bad.size else None
         warns = list(extra_warnings)
+        frac = acc.n_below / paths
+        se_frac = np.sqrt(np.maximum(frac * (1.0 - frac), 0.0) / paths)
+        k_hat = None
+        if acc.tail is not None:
+            k_hat = acc.tail.khat(acc.tail.keep - 1)
         if first is not None:
             last = float(nonfinite[-1] / paths)
             warns.append(
@@ -530,7 +630,7 @@ class SimulationResult:
             se_X2=se[:, 1],
             mean_d2=means[:, 2],
             se_d2=se[:, 2],
-            frac_below_eps=acc.n_below / paths,
+            frac_below_eps=frac,
             n_finite=n.astype(np.int64),
             frac_nonfinite=nonfinite / paths,
             first_nonfinite_step=first,
@@ -539,4 +639,6 @@ class SimulationResult:
             trajectories=trajectories,
             warnings=tuple(warns),
             metadata=metadata,
+            se_frac_below_eps=se_frac,
+            k_hat=k_hat,
         )

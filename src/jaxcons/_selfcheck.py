@@ -224,7 +224,19 @@ def z_scores(mean_d2, se_d2, exact_d2, dtype=None) -> np.ndarray:
     with np.errstate(divide="ignore", invalid="ignore"):
         z = diff / se_d2
     z = np.where(np.abs(diff) <= tiny, 0.0, z)
-    return np.where(np.isnan(z) & np.isfinite(diff), np.copysign(np.inf, diff), z)
+    z = np.where(np.isnan(z) & np.isfinite(diff), np.copysign(np.inf, diff), z)
+    return np.where(exact_unrepresentable(exact_d2, mean_d2), np.nan, z)
+
+
+def exact_unrepresentable(exact_d2, mean_d2) -> np.ndarray:
+    """Steps where the exact `E||d(k)||^2` is beyond float64 (shape `(steps+1,)` bool): not
+    finite (overflow), or below the smallest normal float64 (underflow, subnormal or 0) while
+    the estimate is positive. There the self-check cannot compare, and `z_d2` is NaN."""
+    ex = np.asarray(exact_d2, np.float64)
+    mean = np.asarray(mean_d2, np.float64)
+    tiny = np.finfo(np.float64).tiny
+    with np.errstate(invalid="ignore"):
+        return ~np.isfinite(ex) | ((np.abs(ex) < tiny) & (np.nan_to_num(mean, nan=1.0) != 0))
 
 
 def first_untrusted(z: np.ndarray, limit: float) -> int | None:
@@ -294,6 +306,123 @@ def effective_sample_size(n, mean_d2, se_d2) -> np.ndarray:
     return np.where(np.isfinite(ess), ess, 0.0)
 
 
+# ------------------------------------------------------------------------ the trust status
+CHECKED, DIAGNOSED, UNRELIABLE = "checked", "diagnosed", "unreliable"
+
+
+def trust_status(
+    *, estimator, paths, n_finite, mean_d2, se_d2, mean_X2, se_X2, mean_X, se_X, k_hat,
+    exact_d2=None, z=None, n_nodes=1,
+) -> dict:  # fmt: skip
+    """The trust status of every step's estimates of `E||d||^2`, `E[X^2]` and `E[X]`.
+
+    **The rule.** A step's estimate of a statistic is
+
+    - `"unreliable"` if any path is non-finite there (the estimate is conditional on the
+      finite paths), if the tail diagnostic fails (`k_hat` above `khat_limit(paths)`, or no fit:
+      fewer than `MIN_TAIL` tail values; the tail of `X^2` has the shape of the tail of
+      `||d||^2`, which is within a factor `2N` of it, and that of `X` half of it), or if an exact
+      reference exists and disagrees;
+    - else `"checked"` where an exact reference exists and agrees: `E||d||^2` within
+      `Z_PLAIN` (plain) or `Z_GUIDED` (guided) standard errors (`z_d2`), and for `E[X^2]` and
+      `E[X]` the exact bounds `E||d||^2 / N <= E[X^2] <= 2 E||d||^2` and `E[X] <=
+      sqrt(2 E||d||^2)` met within the same number of standard errors;
+    - else `"diagnosed"`: no exact reference (not computed, or beyond float64 there), and the
+      tail diagnostic says the interval is reliable.
+
+    `k_hat = -inf` (the largest contributions all equal: no tail) passes the tail test.
+
+    **Returns:** `{"d2", "X2", "X"}`, each an array of shape `(steps+1,)` of the strings.
+    """
+    from ._tail import MIN_TAIL, khat_limit  # noqa: F401 - MIN_TAIL: named in the rule
+
+    limit = khat_limit(int(paths))
+    zlim = Z_PLAIN if estimator == "plain" else Z_GUIDED
+    steps1 = np.asarray(mean_d2).shape[0]
+    kh = np.full(steps1, np.nan) if k_hat is None else np.asarray(k_hat, np.float64)
+    finite = np.asarray(n_finite) >= int(paths)
+    tail_ok = np.where(np.isnan(kh), False, kh <= limit)
+    tail_ok_x = np.where(np.isnan(kh), False, kh / 2.0 <= limit)
+    out = {}
+    if exact_d2 is None:
+        has = np.zeros(steps1, bool)
+        ok = {q: np.ones(steps1, bool) for q in ("d2", "X2", "X")}
+    else:
+        ex = np.asarray(exact_d2, np.float64)
+        zz = np.asarray(z, np.float64)
+        has = ~np.isnan(zz)
+        with np.errstate(invalid="ignore", over="ignore"):
+            m2, s2 = np.asarray(mean_X2, np.float64), np.nan_to_num(np.asarray(se_X2), nan=0.0)
+            m1, s1 = np.asarray(mean_X, np.float64), np.nan_to_num(np.asarray(se_X), nan=0.0)
+            ok = {
+                "d2": np.abs(zz) <= zlim,
+                "X2": (m2 + zlim * s2 >= ex / n_nodes * (1 - 1e-9))
+                & (m2 - zlim * s2 <= 2.0 * ex * (1 + 1e-9)),
+                "X": m1 - zlim * s1 <= np.sqrt(2.0 * ex) * (1 + 1e-9),
+            }
+    for q, tail in (("d2", tail_ok), ("X2", tail_ok), ("X", tail_ok_x)):
+        good = finite & tail & np.where(has, ok[q], True)
+        st = np.where(has, CHECKED, DIAGNOSED)
+        out[q] = np.where(good, st, UNRELIABLE).astype(str)
+    return out
+
+
+def first_unreliable(trust: dict) -> int | None:
+    """The first step at which any statistic is `"unreliable"`, or None."""
+    bad = np.zeros(np.asarray(trust["d2"]).shape[0], bool)
+    for v in trust.values():
+        bad |= np.asarray(v) == UNRELIABLE
+    idx = np.flatnonzero(bad)
+    return int(idx[0]) if idx.size else None
+
+
+def trust_warning(result, trust: dict, first: int, z=None) -> str:
+    """The one warning naming the first unreliable step, why, and what to do."""
+    from ._tail import khat_limit
+
+    k = first
+    names = {"d2": "mean_d2", "X2": "mean_X2", "X": "mean_X"}
+    which = [names[q] for q in ("d2", "X2", "X") if trust[q][k] == UNRELIABLE]
+    paths = result.paths
+    why = []
+    if int(result.n_finite[k]) < paths:
+        why.append("some paths are non-finite there")
+    kh = None if result.k_hat is None else float(result.k_hat[k])
+    limit = khat_limit(paths)
+    if kh is None or math.isnan(kh):
+        why.append(
+            "nothing checked it: no exact value and too few paths for the tail diagnostic"
+            if z is None or math.isnan(float(z[k]))
+            else "too few paths for the tail diagnostic"
+        )
+    elif kh > limit or kh / 2.0 > limit:
+        why.append(f"heavy tail: k_hat = {kh:.3g} > {limit:.3g} at {paths} paths")
+    if z is not None and not math.isnan(float(z[k])):
+        zlim = Z_PLAIN if result.estimator == "plain" else Z_GUIDED
+        if not abs(float(z[k])) <= zlim:
+            ratio = result.mean_d2[k] / result.exact_d2[k] if result.exact_d2[k] > 0 else math.nan
+            why.append(
+                f"the estimate of E||d(k)||^2 disagrees with the exact value (z = {z[k]:.3g}, "
+                f"estimate / exact = {ratio:.3g})"
+            )
+    if not why and result.exact_d2 is not None:
+        why.append("the estimate of E[X^2] or E[X] violates its exact bounds")
+    if result.estimator == "plain":
+        hint = (
+            'use estimator="guided" (--estimator guided), whose error bars stay honest where '
+            "the exact recursion runs"
+            if result.exact_d2 is not None
+            else "more paths raise the limit only slowly under heavy tails; the guided "
+            'estimator (estimator="guided") needs the exact recursion (exact="on")'
+        )
+    else:
+        hint = "please report this run (a guided run's error bars are meant to be honest)"
+    return (
+        f"trust: from step {k} on, {', '.join(which)} and its error bar cannot be trusted "
+        f"({'; '.join(why)}); {hint}. See trust_d2 / trust_X2 / trust_X per step"
+    )
+
+
 def attach(result, model, schedule, *, x_init: str, x0, exact: str):
     """`result` with the exact columns, the self-check and its warnings filled in.
 
@@ -311,7 +440,9 @@ def attach(result, model, schedule, *, x_init: str, x0, exact: str):
     ex = result.exact_d2
     if ex is None:
         try:
-            ex, note = exact_moments(model, schedule, steps, x_init=x_init, x0=x0, exact=exact)
+            # a diverging recursion overflows to inf: the steps beyond float64 are flagged below
+            with np.errstate(over="ignore", invalid="ignore"):
+                ex, note = exact_moments(model, schedule, steps, x_init=x_init, x0=x0, exact=exact)
         except (ModelError, NotImplementedError) as exc:  # a model without the analysis
             if exact != "auto":
                 raise
@@ -320,7 +451,7 @@ def attach(result, model, schedule, *, x_init: str, x0, exact: str):
             notes.append(note)
     fields = {"ess": effective_sample_size(result.n_finite, result.mean_d2, result.se_d2)}
     if ex is None:
-        return dataclasses.replace(result, warnings=tuple(notes), **fields)
+        return _with_trust(dataclasses.replace(result, warnings=tuple(notes), **fields), None)
     N = model.graph.n
     fields.update(exact_d2=ex, exact_X2_lo=ex / N, exact_X2_hi=2.0 * ex)
     se_exact = None
@@ -338,6 +469,41 @@ def attach(result, model, schedule, *, x_init: str, x0, exact: str):
             se_exact = np.sqrt(np.maximum(m4 - ex * ex, 0.0) / np.asarray(result.n_finite))
         fields["se_d2_exact"] = se_exact
     chk = check(result.estimator, result.mean_d2, result.se_d2, ex, se_exact, dtype)
-    notes.extend(chk["warnings"])
-    fields.update(z_d2=chk["z_d2"], first_untrusted_step=chk["first_untrusted_step"])
-    return dataclasses.replace(result, warnings=tuple(notes), **fields)
+    # the z-score's own warning gives way to the trust warning (one for the first bad step);
+    # the fourth moment's note on the sample standard error stays
+    notes.extend(
+        w for w in chk["warnings"] if w.startswith("self-check: from step") and "understates" in w
+    )
+    beyond = np.flatnonzero(exact_unrepresentable(ex, result.mean_d2))
+    if beyond.size:
+        notes.append(
+            f"self-check: the exact E||d(k)||^2 is beyond float64 (overflow or underflow) from "
+            f"step {int(beyond[0])} on ({beyond.size} steps): z_d2 is NaN there, not checked"
+        )
+    fields.update(z_d2=chk["z_d2"])
+    return _with_trust(dataclasses.replace(result, warnings=tuple(notes), **fields), chk["z_d2"])
+
+
+def _with_trust(result, z):
+    """`result` with its trust statuses, `first_untrusted_step` and the trust warning."""
+    import dataclasses
+
+    trust = trust_status(
+        estimator=result.estimator, paths=result.paths, n_finite=result.n_finite,
+        mean_d2=result.mean_d2, se_d2=result.se_d2, mean_X2=result.mean_X2,
+        se_X2=result.se_X2, mean_X=result.mean_X, se_X=result.se_X, k_hat=result.k_hat,
+        exact_d2=result.exact_d2 if z is not None else None, z=z,
+        n_nodes=int(result.metadata["graph"]["n"]),
+    )  # fmt: skip
+    first = first_unreliable(trust)
+    notes = list(result.warnings)
+    if first is not None:
+        notes.append(trust_warning(result, trust, first, z))
+    return dataclasses.replace(
+        result,
+        trust_d2=trust["d2"],
+        trust_X2=trust["X2"],
+        trust_X=trust["X"],
+        first_untrusted_step=first,
+        warnings=tuple(notes),
+    )

@@ -25,13 +25,14 @@ from ._engine import Plan, make_plan, run, trace
 from ._engine.core import check_program_size
 from ._engine.rng import AbstractGenerator, as_generator, seed_key_words
 from ._errors import InputError
-from ._estimate import BLOCK, SimulationResult
+from ._estimate import BLOCK, SimulationResult, effective_eps
 from ._estimators.base import AbstractEstimator
 from ._estimators.plain import PlainEstimator
 from ._graph import spanning_tree_message
 from ._network.base import AbstractNetworkModel, check_drawable
 from ._overflow import check_model_state_fits
 from ._schedule import Schedule, as_schedule
+from ._tail import with_tail
 from ._validate import check_concrete_model, check_float_dtype, check_int, check_vector
 
 X_INITS = ("fixed", "normal", "uniform")
@@ -330,7 +331,11 @@ def simulate(
       and checkpoints, never the numbers.
     - `dtype`: state dtype, `jnp.float32` (default) or `jnp.float64` (works without the global
       x64 flag: the kernels run in a scoped `jax.enable_x64(True)`).
-    - `eps`: threshold of `frac_below_eps` (`X(k) <= eps`), finite and `>= 0`.
+    - `eps`: threshold of `frac_below_eps` (`X(k) <= eps`), finite and `>= 0`; raised to
+      1024 units of the state dtype's last place at the states' magnitude (`max |x0|`; 8 for
+      normal, 1 for uniform initial states) where it is smaller (`metadata["eps"]` is the one
+      used, `"eps_requested"` the argument), so that kernels and dtypes cannot move the answer
+      beyond its standard error.
     - `keep_paths`: keep the full trajectories of paths `0..keep_paths-1` (at most 1024).
     - `progress`: a tqdm bar over the paths (stderr).
     - `checkpoint`: a file; written atomically after every chunk; if it exists, the run resumes
@@ -374,6 +379,8 @@ def simulate(
         exact=exact, x_init=x_init, chunk_size=chunk_size, dtype=dtype, eps=eps,
         keep_paths=keep_paths, checkpoint=checkpoint, rng=rng, on_chunk=on_chunk, kernel=kernel,
     )  # fmt: skip
+    # the threshold of frac_below_eps, never below the state dtype's resolution (_estimate)
+    a = dataclasses.replace(a, eps=effective_eps(a.eps, a.dtype, a.x_init, a.x0))
     notes = []
     msg = spanning_tree_message(model.graph, "simulate()")
     if msg is not None:
@@ -381,9 +388,11 @@ def simulate(
         warnings.warn(msg, UserWarning, stacklevel=2)
         notes.append(msg)
     est, name, est_notes, a = _make_estimator(model, a)
+    est = with_tail(est, a.paths)  # the tail diagnostic's plan (a function of paths only)
     notes.extend(est_notes)
     plan = make_plan(est, a.paths, devices, a.chunk_size, chunk_max=default_chunk(a.steps, model))
     fp, metadata = _describe(model, a, plan, name, getattr(est, "kernel", "xla"))
+    metadata["eps_requested"] = float(eps)
     check_same_everywhere(json.dumps(fp, sort_keys=True))
 
     traj_fn = None

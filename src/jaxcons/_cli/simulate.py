@@ -42,6 +42,8 @@ TABLE_COLUMNS = (
     "exact_X2_lo",
     "exact_X2_hi",
     "z_d2",
+    "k_hat",
+    "trust_d2",
 )
 
 
@@ -116,17 +118,26 @@ def format_table(result, every: int | None = None) -> str:
             continue
         vals = [f"{k:>14d}"]
         for c in names[1:]:
-            vals.append(f"{float(cols[c][k]):>14.6g}")
+            if c in result.STRING_SERIES:
+                vals.append(f"{str(cols[c][k]):>14s}")
+            else:
+                vals.append(f"{float(cols[c][k]):>14.6g}")
         lines.append("  ".join(vals))
     if result.first_untrusted_step is not None:
-        lines.append(f"first untrusted step: {result.first_untrusted_step}")
+        lines.append(
+            f"first untrusted step: {result.first_untrusted_step} (trust: checked = agrees with "
+            "the exact value, diagnosed = the tail diagnostic k_hat is quiet, unreliable = "
+            "neither)"
+        )
     for w in result.warnings:
         lines.append(f"warning: {w}")
     return "\n".join(lines)
 
 
 def run(args) -> int:
-    from .._io import check_outputs, figure_png_bytes, json_bytes, write_all
+    from .._io import (
+        check_outputs, figure_png_bytes, input_files, json_bytes, stdout_alias, write_all,
+    )  # fmt: skip
 
     # Both must happen before JAX's backend starts (building a model already starts it).
     if not start_distributed(args):
@@ -142,9 +153,11 @@ def run(args) -> int:
         raise InputError(f"--plot must name a .png file, got {args.plot!r}")
     if args.every is not None and args.every < 1:
         raise InputError(f"--every must be >= 1, got {args.every}")
+    args.json, args.csv = stdout_alias(args.json), stdout_alias(args.csv)  # /dev/stdout: "-"
     outputs = {"--checkpoint": args.checkpoint, "--json": args.json, "--csv": args.csv}
     outputs["--plot"] = args.plot
-    check_outputs(outputs)  # before the work: writable, not a folder, no file named twice
+    # before the work: writable, not a folder, no file named twice, none of them an input
+    check_outputs(outputs, inputs=input_files(args), regular_only=("--checkpoint",))
     if args.plot is not None:
         import matplotlib  # noqa: F401 - fail now, not after the run, if it is missing
 

@@ -29,7 +29,7 @@ from .._distributed import broadcast_from_main, fetch
 from .._errors import InputError
 from .._estimate import CheckpointError, load_checkpoint, save_checkpoint
 from .._estimators.base import BLOCK, AbstractEstimator, TileContext
-from .reduce import block_partials, join_lanes
+from .reduce import OPS, block_partials, halve, join_lanes
 from .rng import AbstractGenerator
 
 #: XLA options of the engine's executables, set per compilation (`jax.jit(...,
@@ -171,9 +171,42 @@ def _scan_segments(est, ctx, carry, body):
     return carry, outs
 
 
+def tail_lanes(est: AbstractEstimator) -> int:
+    """Entries per block of `est`'s `"top"` columns (`est.tail_lanes`, default 0: none)."""
+    return int(getattr(est, "tail_lanes", 0) or 0)
+
+
+def split_columns(est: AbstractEstimator) -> tuple[tuple, tuple]:
+    """`(block columns, top columns)` of `est.columns()`: the `"sum"`/`"max"` columns reduced
+    per block to one number, and the `"top"` columns, whose per-block output is the maxima of
+    the block's `tail_lanes(est)` interleaved groups of paths (none when it is 0)."""
+    cols = est.columns()
+    top = tuple(c for c in cols if c.op == "top") if tail_lanes(est) else ()
+    return tuple(c for c in cols if c.op != "top"), top
+
+
+def lane_maxima(v, lanes: int, block: int = BLOCK):
+    """The `"top"` reduction of one step: `v` shape `(..., T)` -> `(..., (T // block) lanes)`,
+    entry `l` of block `b` the largest of the block's paths `l, l + lanes, l + 2 lanes, ...`
+    (the halving tree of `reduce.halve` stopped at `lanes`; a maximum does not depend on the
+    order it is taken in, so any kernel computing it gives the same bits)."""
+    t = v.shape[-1]
+    blocked = v.reshape(v.shape[:-1] + (t // block, block))
+    out = halve(blocked, blocked.ndim - 1, lanes, OPS["max"])
+    return out.reshape(v.shape[:-1] + ((t // block) * lanes,))
+
+
 def tile_run(est: AbstractEstimator, ctx: TileContext, block: int = BLOCK):
+    """One tile's `"blocks"` output (`tile_outputs`) without its `"top"` columns."""
+    out = tile_outputs(est, ctx, block)
+    return out[0] if isinstance(out, tuple) else out
+
+
+def tile_outputs(est: AbstractEstimator, ctx: TileContext, block: int = BLOCK):
     """One tile through every step. `"blocks"`: shape `(C, K + 1, T // block)` float64, the
-    columns of `est.columns()` in order; `"paths"`: `est.final(ctx, state)`.
+    block columns (`split_columns`) in order, and, if the estimator has `"top"` columns, the
+    tuple `(blocks, tops)` with `tops` shape `(Ct, K + 1, (T // block) lanes)` (`lane_maxima`);
+    `"paths"`: `est.final(ctx, state)`.
 
     The scan is software-pipelined: iteration `k` carries the state `k` and its compact
     observation, reduces that observation into the block partials of step `k` and takes the step
@@ -184,8 +217,10 @@ def tile_run(est: AbstractEstimator, ctx: TileContext, block: int = BLOCK):
         fused = est.fused_blocks(ctx)
         if fused is not None:
             return fused
-    ops = tuple(c.op for c in est.columns()) if blocks else ()
-    names = tuple(c.name for c in est.columns()) if blocks else ()
+    bcols, tcols = split_columns(est) if blocks else ((), ())
+    ops = tuple(c.op for c in bcols)
+    names = tuple(c.name for c in bcols)
+    lanes = tail_lanes(est)
     # the columns reduced together, one stacked array per op: each column still gets its own
     # pairwise tree (the same numbers), but the program holds one reduction and one stored
     # output per op instead of one per column (XLA compiles each into its own kernel)
@@ -202,7 +237,9 @@ def tile_run(est: AbstractEstimator, ctx: TileContext, block: int = BLOCK):
             jnp.stack([vals[names[c]] for c in cols]) if est.stack_columns else vals[names[cols[0]]]
             for _, cols in groups
         )
-        return block_partials(stacked, tuple(op for op, _ in groups), block)
+        parts = block_partials(stacked, tuple(op for op, _ in groups), block)
+        tops = tuple(lane_maxima(vals[c.name], lanes, block) for c in tcols)
+        return parts, tops
 
     def body(carry, inp):
         state, obs = carry
@@ -214,18 +251,25 @@ def tile_run(est: AbstractEstimator, ctx: TileContext, block: int = BLOCK):
     (state, obs), outs = _scan_segments(est, ctx, est.init(ctx), body)
     if not blocks:
         return est.final(ctx, state)
-    last = reduce(obs)
+    last, last_tops = reduce(obs)
     parts = tuple(
-        jnp.concatenate([o[g] for o in outs] + [last[g][None]]) for g in range(len(groups))
+        jnp.concatenate([o[0][g] for o in outs] + [last[g][None]]) for g in range(len(groups))
     )
     joined = join_lanes(parts, tuple(op for op, _ in groups))
     if not est.stack_columns:  # (K + 1, T // block) per column
-        return jnp.stack(joined)
-    out = jnp.concatenate(joined, axis=1)  # (K + 1, columns, T // block)
-    order = [c for _, cols in groups for c in cols]
-    if order != sorted(order):  # columns of one op not next to each other: put them back
-        out = out[:, np.argsort(order)]
-    return jnp.moveaxis(out, 1, 0)
+        out = jnp.stack(joined)
+    else:
+        out = jnp.concatenate(joined, axis=1)  # (K + 1, columns, T // block)
+        order = [c for _, cols in groups for c in cols]
+        if order != sorted(order):  # columns of one op not next to each other: put them back
+            out = out[:, np.argsort(order)]
+        out = jnp.moveaxis(out, 1, 0)
+    if not tcols:
+        return out
+    tops = jnp.stack(
+        [jnp.concatenate([o[1][c] for o in outs] + [last_tops[c][None]]) for c in range(len(tcols))]
+    )  # (Ct, K + 1, (T // block) lanes)
+    return out, tops
 
 
 def _device_run(dyn, key, start, count, n_paths, *, half, rng, per_dev, tile):
@@ -242,7 +286,7 @@ def _device_run(dyn, key, start, count, n_paths, *, half, rng, per_dev, tile):
 
     def run_tile(t):
         idx = start[0] + t.astype(jnp.uint32) * jnp.uint32(tile) + offs
-        return tile_run(est, TileContext(key, idx, idx < n_paths, rng))
+        return tile_outputs(est, TileContext(key, idx, idx < n_paths, rng))
 
     shapes = _block_shape(est, tile)
     if shapes is None:  # "paths" output: its structure needs a trace
@@ -307,7 +351,9 @@ def _compiled(est: AbstractEstimator, plan: Plan, rng: AbstractGenerator):
     half = _StaticHalf(static)
     dyn_struct = jax.tree_util.tree_map(lambda v: jax.ShapeDtypeStruct(v.shape, v.dtype), dyn)
     leaves, treedef = jax.tree_util.tree_flatten(dyn_struct)
-    out_ndims, out_treedef = _out_structure(half, rng, plan.tile, tuple(leaves), treedef)
+    # the columns key the cache too: the output's structure follows them (block and top)
+    cols = tuple(est.columns()) if est.output == "blocks" else ()
+    out_ndims, out_treedef = _out_structure(half, rng, plan.tile, tuple(leaves), treedef, cols)
     run = _runner(
         plan.devices, plan.per_dev, plan.tile, rng, half, out_ndims, out_treedef, _options(est)
     )
@@ -315,17 +361,22 @@ def _compiled(est: AbstractEstimator, plan: Plan, rng: AbstractGenerator):
 
 
 def _block_shape(est: AbstractEstimator, tile: int):
-    """The shape of one tile's `"blocks"` output, `(C, K + 1, tile // BLOCK)` float64, known
-    without tracing (`tile_run`); `None` for `"paths"` estimators."""
+    """The shape of one tile's `"blocks"` output, `(C, K + 1, tile // BLOCK)` float64 (and the
+    `"top"` columns' `(Ct, K + 1, (tile // BLOCK) lanes)`, see `tile_outputs`), known without
+    tracing; `None` for `"paths"` estimators."""
     if est.output != "blocks":
         return None
-    return jax.ShapeDtypeStruct(
-        (len(est.columns()), est.num_steps() + 1, tile // BLOCK), jnp.float64
-    )
+    bcols, tcols = split_columns(est)
+    k1 = est.num_steps() + 1
+    blocks = jax.ShapeDtypeStruct((len(bcols), k1, tile // BLOCK), jnp.float64)
+    if not tcols:
+        return blocks
+    lanes = tail_lanes(est)
+    return blocks, jax.ShapeDtypeStruct((len(tcols), k1, (tile // BLOCK) * lanes), jnp.float64)
 
 
 @functools.lru_cache(maxsize=64)
-def _out_structure(half, rng, tile: int, dyn_leaves: tuple, dyn_treedef):
+def _out_structure(half, rng, tile: int, dyn_leaves: tuple, dyn_treedef, columns: tuple = ()):
     """`(ndims, treedef)` of one tile's outputs (traced once per estimator structure, except
     for `"blocks"` estimators, whose output shape is known)."""
     dyn = jax.tree_util.tree_unflatten(dyn_treedef, list(dyn_leaves))
@@ -337,7 +388,7 @@ def _out_structure(half, rng, tile: int, dyn_leaves: tuple, dyn_treedef):
     def probe(dyn):
         e = eqx.combine(dyn, half.static)
         idx = jnp.arange(tile, dtype=jnp.uint32)
-        return tile_run(e, TileContext(jnp.zeros(2, jnp.uint32), idx, idx < 1, rng))
+        return tile_outputs(e, TileContext(jnp.zeros(2, jnp.uint32), idx, idx < 1, rng))
 
     leaves, treedef = jax.tree_util.tree_flatten(jax.eval_shape(probe, dyn))
     return tuple(len(s.shape) for s in leaves), treedef
@@ -490,6 +541,18 @@ def run(
             ]
             return [p for p in parts if p.shape[-1]]
 
+        def own_tops(v, first):
+            """The `"top"` entries of the devices' shares: whole blocks (`tail_lanes` entries
+            each) holding a real path, in path order, as `own` cuts the block columns."""
+            _, _, valid = shares(plan, first)
+            lanes = tail_lanes(est)
+            per = plan.per_dev // BLOCK * lanes
+            parts = [
+                v[..., i * per : i * per + _ceil_div(int(n), BLOCK) * lanes]
+                for i, n in enumerate(valid)
+            ]
+            return [p for p in parts if p.shape[-1]]
+
         try:
             pending = None
             nxt = first_path
@@ -509,10 +572,16 @@ def run(
                 if blocks:
                     # (C, K + 1, blocks); gathers across processes
                     b0 = first
-                    for part in own(fetch(out), first, BLOCK):  # device by device, in order
+                    bcols, tcols = split_columns(est)
+                    got = jax.tree_util.tree_map(fetch, out)
+                    bparts = own(got[0] if tcols else got, first, BLOCK)
+                    tparts = own_tops(got[1], first) if tcols else [None] * len(bparts)
+                    for part, tpart in zip(bparts, tparts, strict=True):  # device by device
                         nb = part.shape[-1]
                         valid = np.clip(paths - (b0 + np.arange(nb) * BLOCK), 0, BLOCK)
-                        acc.merge({c.name: part[i] for i, c in enumerate(est.columns())}, valid)
+                        cols = {c.name: part[i] for i, c in enumerate(bcols)}
+                        cols.update({c.name: tpart[i] for i, c in enumerate(tcols)})
+                        acc.merge(cols, valid)
                         b0 += nb * BLOCK
                     if checkpoint is not None and main:
                         save_checkpoint(checkpoint, fingerprint, acc, extra_val)

@@ -36,7 +36,6 @@ from jaxtyping import Array, Bool, Float, Int, UInt32
 from .._errors import InputError
 from .._selfcheck import effective_sample_size
 from .base import BLOCK, AbstractEstimator, Column
-from .proposals import iid_grouped_step
 
 TWO32 = 4294967296.0
 #: Graphs with at most this many edges get the edge-by-edge loop unrolled (larger: a loop;
@@ -225,16 +224,6 @@ MODES_MAX_WORK = 4096
 DEFENSIVE = 1.0
 
 
-#: i.i.d. graphs with at least this many nodes sample grouped by destination (`"grouped"`);
-#: below, the rank-one update per edge costs no more than the grouped form's per-node reads.
-GROUPED_MIN_NODES = 64
-#: The samplers of `GuidedEstimator.build(sampler=...)`.
-SAMPLERS = ("edges", "grouped", "modes")
-#: The grouped sampler's tile holds a few `(E, T)` float64 arrays per step: at most this many
-#: edge-path entries per tile (the tile bound; a function of the graph only).
-GROUPED_TILE_ENTRIES = 1 << 23
-
-
 def default_delta(tables, sampler: str) -> float:
     """The defensive constant: `DEFENSIVE * (K + 1)` for the cumulative target with the modes
     sampler (small graphs, where a few modes reach or nearly reach consensus and, without it,
@@ -249,14 +238,11 @@ def default_delta(tables, sampler: str) -> float:
 
 def default_sampler(tables_type, n: int, num_edges: int) -> str:
     """`"modes"` where the model's mode depends on the previous one (`tables_type.mode_dependent`:
-    the Markov model) and for small i.i.d. graphs; else `"grouped"` (edge by edge grouped by
-    destination, `H y` by matrix products: `proposals.iid_grouped_step`) on graphs with at
-    least `GROUPED_MIN_NODES` nodes, `"edges"` (edge by edge, one rank-one update of `H y` per
-    edge) below."""
+    the Markov model) and for small i.i.d. graphs, else `"edges"`."""
     small = num_edges <= 12 and (1 << num_edges) * n * n <= MODES_MAX_WORK
     if tables_type.mode_dependent or small:
         return "modes"
-    return "grouped" if n >= GROUPED_MIN_NODES else "edges"
+    return "edges"
 
 
 #: Block columns of the guided estimator (all float64; `L` the path's likelihood ratio).
@@ -453,8 +439,8 @@ class GuidedEstimator(AbstractEstimator):
             sampler = default_sampler(type(tables), prm.n, prm.num_edges)
         if tables.mode_dependent:
             sampler = "modes"
-        if sampler not in SAMPLERS:
-            raise InputError(f"sampler must be one of {', '.join(SAMPLERS)}, got {sampler!r}")
+        if sampler not in ("edges", "modes"):
+            raise InputError(f"sampler must be 'edges' or 'modes', got {sampler!r}")
         table, P, init = tables.proposal_inputs(prm, sampler)
         x0a = np.zeros(prm.n) if x0 is None else np.asarray(x0, np.float64)
         return cls(
@@ -498,10 +484,6 @@ class GuidedEstimator(AbstractEstimator):
             m, n = self.table.shape[1], self.table.shape[-1]
             hi = max(BLOCK, min(8192, 1 << max(0, (int(2**22 // (m * n))).bit_length() - 1)))
             return (BLOCK, hi)
-        if self.sampler == "grouped":
-            E = max(1, len(self.src))
-            hi = 1 << max(0, (GROUPED_TILE_ENTRIES // E).bit_length() - 1)
-            return (BLOCK, max(BLOCK, min(8192, hi)))
         return (BLOCK, 8192)
 
     def _initial_states(self, ctx):
@@ -539,33 +521,19 @@ class GuidedEstimator(AbstractEstimator):
         x, logw, mode, rng_state = state
         tab, s = xs_k
         E = len(self.src)
-        if self.sampler in ("edges", "grouped"):
+        if self.sampler == "edges":
             words, rng_state = ctx.rng.word_array(rng_state, ctx.key, ctx.index, k, E)
-            if self.sampler == "edges":
-                b, lr, _ = iid_edges_step(
-                    x,
-                    tab,
-                    s,
-                    self.q,
-                    self.a,
-                    np.array(self.src),
-                    np.array(self.dst),
-                    words,
-                    delta=self.delta,
-                )
-            else:  # by destination blocks, `H y` by matrix products in the table's dtype
-                b, lr, _ = iid_grouped_step(
-                    x,
-                    tab,
-                    s,
-                    self.q,
-                    self.a,
-                    np.array(self.src),
-                    np.array(self.dst),
-                    words,
-                    delta=self.delta,
-                    gemm_dtype=tab.dtype,
-                )
+            b, lr, _ = iid_edges_step(
+                x,
+                tab,
+                s,
+                self.q,
+                self.a,
+                np.array(self.src),
+                np.array(self.dst),
+                words,
+                delta=self.delta,
+            )
             if E <= 30:  # the mode index, recorded for `run_tile` (edge 0 most significant)
                 mode = sum(b[e].astype(jnp.int32) << (E - 1 - e) for e in range(E))
         else:

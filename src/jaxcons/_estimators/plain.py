@@ -47,6 +47,8 @@ class PlainEstimator(AbstractEstimator):
     keep: int = eqx.field(static=True, default=0)
     kernel: str = eqx.field(static=True, default="xla")
     tables: tuple | None = None
+    #: The tail diagnostic's plan `(lanes, m, keep)` (`jaxcons._tail.tail_plan`); lanes 0: none.
+    tail: tuple = eqx.field(static=True, default=(0, 0, 0))
 
     def num_steps(self) -> int:
         return int(self.step_sizes.shape[0])
@@ -55,7 +57,13 @@ class PlainEstimator(AbstractEstimator):
         return self.step_sizes
 
     def columns(self) -> tuple[Column, ...]:
-        return tuple(Column(name, op) for name, op in DEVICE_COLUMNS)
+        cols = tuple(Column(name, op) for name, op in DEVICE_COLUMNS)
+        return cols + ((Column("tail_d2", "top"),) if self.tail_lanes else ())
+
+    @property
+    def tail_lanes(self) -> int:
+        """Entries per block of the `"top"` column `tail_d2` (`||d||^2` per path): 0 for none."""
+        return int(self.tail[0])
 
     @property
     def _unrolled(self) -> bool:
@@ -92,7 +100,7 @@ class PlainEstimator(AbstractEstimator):
         return plain_columns(obs)
 
     def accumulator(self) -> StreamingMoments:
-        return StreamingMoments.zeros(self.num_steps())
+        return StreamingMoments.zeros(self.num_steps(), tail_keep=int(self.tail[2]))
 
     def accumulator_from_arrays(self, d) -> StreamingMoments:
         return StreamingMoments.from_arrays(d)
@@ -142,6 +150,7 @@ def plain_columns(obs) -> dict:
         "sum_d4": d * d,
         "max_X2": x2,
         "max_d2": d,
+        "tail_d2": d,
     }
 
 

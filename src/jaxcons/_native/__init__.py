@@ -316,8 +316,12 @@ def host_draw_tables(model) -> tuple[np.ndarray, np.ndarray]:
 
 def plain_blocks(est, ctx, isa: str | None = None):
     """The tile's block statistics, shape `(8, K + 1, T // 512)` float64 in `DEVICE_COLUMNS`
-    order: what `jaxcons._engine.core.tile_run` computes for `est` (to rounding), by the native
-    kernel (`isa`: one compiled variant, `runnable_isas()`; default the widest this CPU runs)."""
+    order: what `jaxcons._engine.core.tile_outputs` computes for `est` (to rounding), by the
+    native kernel (`isa`: one compiled variant, `runnable_isas()`; default the widest this CPU
+    runs). With the tail diagnostic (`est.tail_lanes > 0`) the tuple `(blocks, tops)`, `tops`
+    shape `(1, K + 1, (T // 512) lanes)`: the lane maxima of `||d||^2` (the `"top"` column
+    `tail_d2`, `jaxcons._engine.core.lane_maxima`), which the kernel takes from the same
+    per-path values as the block columns."""
     from .._estimators.base import BLOCK
     from .._estimators.plain import DEVICE_COLUMNS
 
@@ -336,9 +340,13 @@ def plain_blocks(est, ctx, isa: str | None = None):
     graph = model.graph
     k = est.num_steps()
     t = ctx.index.shape[0]
+    lanes = int(est.tail_lanes)
     call = jax.ffi.ffi_call(
         _target(isa),
-        jax.ShapeDtypeStruct((8, k + 1, t // BLOCK), jnp.float64),
+        (
+            jax.ShapeDtypeStruct((8, k + 1, t // BLOCK), jnp.float64),
+            jax.ShapeDtypeStruct((k + 1, (t // BLOCK) * max(lanes, 1)), jnp.float64),
+        ),
         vmap_method="sequential",
     )
     from .._engine.rng import Threefry, Xoshiro128pp
@@ -346,7 +354,7 @@ def plain_blocks(est, ctx, isa: str | None = None):
 
     if not isinstance(ctx.rng, Threefry | Xoshiro128pp):
         raise ValueError(unsupported_reason(model, est.dtype, ctx.rng))
-    return call(
+    blocks, tops = call(
         ctx.key,
         ctx.index,
         ctx.valid,
@@ -363,4 +371,6 @@ def plain_blocks(est, ctx, isa: str | None = None):
         rounds=np.int64(getattr(ctx.rng, "rounds", 20)),  # xoshiro128++: seeded by Threefry-20
         xoshiro=isinstance(ctx.rng, Xoshiro128pp),
         eps=np.float64(est.eps),
+        lanes=np.int64(max(lanes, 1)),
     )
+    return (blocks, tops[None]) if lanes else blocks

@@ -640,6 +640,14 @@ static void reduce(const double* __restrict ox, const double* __restrict oc,
   columns<FromD>(od, out, d_slots, stride, std::make_index_sequence<3>{});
 }
 
+// The tail column of a block (jaxcons._engine.core.lane_maxima): entry l is the largest of the
+// block's paths l, l + lanes, l + 2 lanes, ... (a maximum: the same bits in any order).
+static inline void lane_maxima(const double* __restrict od, int64_t lanes, double* out) {
+  for (int64_t l = 0; l < lanes; ++l) out[l] = od[l];
+  for (int64_t j = lanes; j < BL; j += lanes)
+    for (int64_t l = 0; l < lanes; ++l) out[l] = Max::op(out[l], od[j + l]);
+}
+
 // ------------------------------------------------------------------------------------ a tile
 // A zeroed work array aligned to a cache line (64 bytes): every register load of the lanes is
 // then aligned (glibc's malloc aligns to 16 only; split loads measured 20% slower).
@@ -670,9 +678,11 @@ class Buffer {
 template <typename F, int ROUNDS, int G, bool MARKOV, bool XO>
 static void run_tile(const Config<F>& c, const uint32_t* key, const uint32_t* index,
                      const bool* valid, const F* x0, const uint32_t* table0, const F* steps,
-                     int64_t K, const uint32_t* table, int64_t T, double* out) {
+                     int64_t K, const uint32_t* table, int64_t T, double* out, double* tail,
+                     int64_t lanes) {
   constexpr int W = Lanes<F>::W;
   const int64_t nb = T / BL;
+  const int64_t tstride = nb * lanes;  // between steps of tail (K + 1, nb * lanes)
   const int64_t nmw = (c.e + 31) / 32;
   const int64_t stride = (K + 1) * nb;  // between columns of out (C, K + 1, nb)
   Buffer<F> x(c.n * BL), xn(c.n * BL);
@@ -715,6 +725,7 @@ static void run_tile(const Config<F>& c, const uint32_t* key, const uint32_t* in
       update_observe<F, 1>(c, x.data() + l, nullptr, nullptr, F(0), vld.data() + l,
                            ox.data() + l, oc.data() + l, od.data() + l);
     reduce(ox.data(), oc.data(), od.data(), out + b, stride);
+    lane_maxima(od.data(), lanes, tail + b * lanes);
     for (int64_t k = 0; k < K; ++k) {
       // step k -> k + 1, the observation of state k + 1 and the edge states of step k + 1
       const bool more = k + 1 < K;
@@ -730,6 +741,7 @@ static void run_tile(const Config<F>& c, const uint32_t* key, const uint32_t* in
                                                  xs.data() + l);
       }
       reduce(ox.data(), oc.data(), od.data(), out + (k + 1) * nb + b, stride);
+      lane_maxima(od.data(), lanes, tail + (k + 1) * tstride + b * lanes);
       x.swap(xn);
       masks.swap(nmasks);
     }
@@ -740,9 +752,11 @@ template <typename F, int ROUNDS, bool XO>
 static bool dispatch_model(const Config<F>& c, bool markov, const uint32_t* key,
                            const uint32_t* index, const bool* valid, const F* x0,
                            const uint32_t* table0, const F* steps, int64_t K,
-                           const uint32_t* table, int64_t T, double* out) {
-#define JAXCONS_RUN(G, M) \
-  run_tile<F, ROUNDS, G, M, XO>(c, key, index, valid, x0, table0, steps, K, table, T, out)
+                           const uint32_t* table, int64_t T, double* out, double* tail,
+                           int64_t lanes) {
+#define JAXCONS_RUN(G, M)                                                                   \
+  run_tile<F, ROUNDS, G, M, XO>(c, key, index, valid, x0, table0, steps, K, table, T, out, \
+                                tail, lanes)
   if (!markov && c.group == 1) JAXCONS_RUN(1, false);
   else if (!markov && c.group == 2) JAXCONS_RUN(2, false);
   else if (!markov && c.group == 4) JAXCONS_RUN(4, false);
@@ -758,7 +772,7 @@ static ffi::Error run_typed(ffi::Buffer<ffi::U32>& key, ffi::Buffer<ffi::U32>& i
                             ffi::Buffer<ffi::PRED>& valid, ffi::AnyBuffer& x0,
                             ffi::Buffer<ffi::U32>& table0, ffi::AnyBuffer& steps,
                             ffi::AnyBuffer& weight, ffi::Buffer<ffi::U32>& table, double* out,
-                            ffi::Span<const int64_t> src, ffi::Span<const int64_t> dst,
+                            double* tail, int64_t lanes, ffi::Span<const int64_t> src, ffi::Span<const int64_t> dst,
                             int64_t n, int64_t group, bool markov, int64_t rounds, bool xoshiro,
                             double eps) {
   Config<F> c;
@@ -782,7 +796,7 @@ static ffi::Error run_typed(ffi::Buffer<ffi::U32>& key, ffi::Buffer<ffi::U32>& i
   bool ok;
 #define JAXCONS_MODEL(R, XO)                                                                     \
   dispatch_model<F, R, XO>(c, markov, key.typed_data(), index.typed_data(), valid.typed_data(), \
-                           x, table0.typed_data(), s, K, table.typed_data(), T, out)
+                           x, table0.typed_data(), s, K, table.typed_data(), T, out, tail, lanes)
   if (xoshiro) ok = JAXCONS_MODEL(20, true);  // Threefry-20 seeds the streams
   else if (rounds == 20) ok = JAXCONS_MODEL(20, false);
   else ok = JAXCONS_MODEL(13, false);
@@ -794,9 +808,10 @@ static ffi::Error run_typed(ffi::Buffer<ffi::U32>& key, ffi::Buffer<ffi::U32>& i
 ffi::Error plain_tile(ffi::Buffer<ffi::U32> key, ffi::Buffer<ffi::U32> index,
                       ffi::Buffer<ffi::PRED> valid, ffi::AnyBuffer x0, ffi::Buffer<ffi::U32> table0,
                       ffi::AnyBuffer steps, ffi::AnyBuffer weight, ffi::Buffer<ffi::U32> table,
-                      ffi::ResultBuffer<ffi::F64> out, ffi::Span<const int64_t> src,
-                      ffi::Span<const int64_t> dst, int64_t n, int64_t group, bool markov,
-                      int64_t rounds, bool xoshiro, double eps) {
+                      ffi::ResultBuffer<ffi::F64> out, ffi::ResultBuffer<ffi::F64> tail,
+                      ffi::Span<const int64_t> src, ffi::Span<const int64_t> dst, int64_t n,
+                      int64_t group, bool markov, int64_t rounds, bool xoshiro, double eps,
+                      int64_t lanes) {
   const int64_t e = static_cast<int64_t>(src.size());
   if (static_cast<int64_t>(dst.size()) != e || e > 64 || n < 1)
     return ffi::Error::InvalidArgument("jaxcons_plain_tile: needs 1 <= n and at most 64 edges");
@@ -814,18 +829,23 @@ ffi::Error plain_tile(ffi::Buffer<ffi::U32> key, ffi::Buffer<ffi::U32> index,
   const int64_t T = static_cast<int64_t>(index.element_count());
   if (T % BL != 0 || T == 0)
     return ffi::Error::InvalidArgument("jaxcons_plain_tile: tile not a multiple of 512");
+  if (lanes < 1 || lanes > BL || (lanes & (lanes - 1)) != 0)
+    return ffi::Error::InvalidArgument("jaxcons_plain_tile: lanes must be a power of two <= 512");
+  const int64_t K1 = static_cast<int64_t>(steps.element_count()) + 1;
+  if (static_cast<int64_t>(tail->element_count()) != K1 * (T / BL) * lanes)
+    return ffi::Error::InvalidArgument("jaxcons_plain_tile: tail output of the wrong size");
   if (x0.element_count() != static_cast<size_t>(n * T) ||
       weight.element_count() != static_cast<size_t>(e) ||
       weight.element_type() != x0.element_type() || steps.element_type() != x0.element_type())
     return ffi::Error::InvalidArgument("jaxcons_plain_tile: inconsistent operand shapes");
   if (x0.element_type() == ffi::F64)
     return run_typed<double>(key, index, valid, x0, table0, steps, weight, table,
-                             out->typed_data(), src, dst, n, group, markov, rounds, xoshiro,
-                             eps);
+                             out->typed_data(), tail->typed_data(), lanes, src, dst, n, group,
+                             markov, rounds, xoshiro, eps);
   if (x0.element_type() == ffi::F32)
     return run_typed<float>(key, index, valid, x0, table0, steps, weight, table,
-                            out->typed_data(), src, dst, n, group, markov, rounds, xoshiro,
-                             eps);
+                            out->typed_data(), tail->typed_data(), lanes, src, dst, n, group,
+                            markov, rounds, xoshiro, eps);
   return ffi::Error::InvalidArgument("jaxcons_plain_tile: the state must be float32 or float64");
 }
 
@@ -845,6 +865,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JAXCONS_CAT(jaxcons_plain_tile, JAXCONS_ARCH),
                                   .Arg<ffi::AnyBuffer>()          // edge weights (E,)
                                   .Arg<ffi::Buffer<ffi::U32>>()   // draw table of b(k+1)
                                   .Ret<ffi::Buffer<ffi::F64>>()   // blocks (8, K + 1, T / 512)
+                                  .Ret<ffi::Buffer<ffi::F64>>()   // tail (K + 1, T / 512 lanes)
                                   .Attr<ffi::Span<const int64_t>>("src")
                                   .Attr<ffi::Span<const int64_t>>("dst")
                                   .Attr<int64_t>("n")
@@ -852,5 +873,6 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JAXCONS_CAT(jaxcons_plain_tile, JAXCONS_ARCH),
                                   .Attr<bool>("markov")
                                   .Attr<int64_t>("rounds")
                                   .Attr<bool>("xoshiro")
-                                  .Attr<double>("eps"));
+                                  .Attr<double>("eps")
+                                  .Attr<int64_t>("lanes"));
 #pragma GCC visibility pop

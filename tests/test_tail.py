@@ -1,0 +1,187 @@
+"""The tail diagnostic (`jaxcons._tail`): the Pareto shape fit, the streaming top merge, and its
+invariance to how the paths are batched."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import scipy.stats as st
+
+import jaxcons as jc
+from jaxcons import _native
+from jaxcons import _tail as T
+
+
+@pytest.mark.parametrize("k", [-0.25, 0.0, 0.25, 0.5, 0.75, 1.0])
+def test_gpd_fit_recovers_the_shape_of_generalized_pareto_samples(k):
+    """On scipy's generalized Pareto samples of known shape: the Zhang-Stephens estimate is
+    unbiased to within its spread over 40 samples of 2000 (mean within 3 standard errors of the
+    truth), and each estimate is as close to the truth as scipy's maximum likelihood fit."""
+    rng = np.random.default_rng(12)
+    est, mle = [], []
+    for i in range(40):
+        x = st.genpareto.rvs(c=k, scale=3.0, size=2000, random_state=rng)
+        est.append(T.gpd_fit(x)[0])
+        if i < 8:
+            mle.append(st.genpareto.fit(x, floc=0)[0])
+    est = np.asarray(est)
+    assert abs(est.mean() - k) < 3 * est.std() / math.sqrt(len(est)) + 0.01
+    # the spread of the estimator: about (1 + k) / sqrt(n) for the MLE; allow 1.5x
+    assert est.std() < 1.5 * (1 + max(k, 0)) / math.sqrt(2000) + 0.01
+    assert np.all(np.abs(np.asarray(mle) - est[:8]) < 0.1)
+
+
+def test_gpd_fit_scale_and_sigma():
+    """The fit is scale-equivariant (values of any magnitude: no overflow) and gives sigma."""
+    x = st.genpareto.rvs(c=0.3, scale=2.0, size=5000, random_state=np.random.default_rng(3))
+    k1, s1 = T.gpd_fit(x)
+    k2, s2 = T.gpd_fit(x * 1e280)
+    assert k1 == pytest.approx(k2, rel=1e-9) and s2 == pytest.approx(s1 * 1e280, rel=1e-9)
+    assert s1 == pytest.approx(2.0, rel=0.1)
+
+
+def test_khat_of_top_uses_the_m_largest_over_the_next():
+    """`khat_of_top` fits the m largest as exceedances over the (m + 1)-th, with the weakly
+    informative prior; edge cases: no tail (all equal), too few values, non-finite values."""
+    rng = np.random.default_rng(5)
+    x = rng.pareto(1 / 0.4, size=20000) + 1.0  # Pareto tail: shape 0.4 above any threshold
+    m = T.tail_size(20000)
+    top = np.sort(x)[::-1][: m + 1]
+    exc = top[:m] - top[m]
+    k, _ = T.gpd_fit(exc)
+    assert T.khat_of_top(rng.permutation(top), m) == pytest.approx(
+        (m * k + 5.0) / (m + 10.0), rel=1e-12
+    )
+    assert abs(T.khat_of_top(top, m) - 0.4) < 0.2
+    assert T.khat_of_top(np.full(m + 1, 7.0), m) == -math.inf
+    assert math.isnan(T.khat_of_top(top[:m], m))  # fewer than m + 1 values
+    assert math.isnan(T.khat_of_top(top[:4], 3))  # m < MIN_TAIL
+    assert T.khat_of_top(np.r_[np.inf, top[:m]], m) == math.inf
+
+
+def test_sizes_and_limit():
+    """PSIS's tail size and sample-size threshold; the group size keeps the tail entries of a
+    run near TAIL_ENTRIES."""
+    assert T.tail_size(100) == 20 and T.tail_size(10**6) == 3000
+    assert T.khat_limit(100) == pytest.approx(0.5) and T.khat_limit(10**6) == 0.7
+    assert T.khat_limit(10) == -math.inf
+    assert T.tail_group(T.TAIL_ENTRIES) == 1 and T.tail_group(T.TAIL_ENTRIES + 1) == 2
+    assert T.tail_group(2**31) == 512
+    for p in (1, 100, 16384, 16385, 10**5, 10**6, 10**8):
+        g = T.tail_group(p)
+        assert g & (g - 1) == 0 and (g == 512 or T.tail_entries(p) <= T.TAIL_ENTRIES)
+
+
+def test_streaming_top_equals_a_one_shot_sort():
+    """Merging entries in any grouping and order keeps exactly the largest `keep` of every step
+    (a one-shot sort of all of them), bit for bit; -inf fills steps with fewer entries."""
+    rng = np.random.default_rng(9)
+    vals = rng.standard_cauchy((6, 5000)) ** 2
+    vals[2, :] = 3.0  # ties
+    keep = 137
+    ref = -np.sort(-vals, axis=1)[:, :keep]
+    for cuts in ([5000], [1, 2, 4997], list(rng.multinomial(5000, np.ones(17) / 17))):
+        perm = rng.permutation(5000)
+        acc = T.TailTop(5, keep)
+        start = 0
+        for c in cuts:
+            acc.merge(vals[:, perm[start : start + c]])
+            start += c
+        assert np.array_equal(acc.top, ref)
+    small = T.TailTop(5, keep)
+    small.merge(vals[:, :10])
+    assert np.all(small.top[:, 10:] == -np.inf)
+    assert np.array_equal(small.top[:, :10], -np.sort(-vals[:, :10], axis=1))
+
+
+def _run(**kw):
+    args = dict(paths=20000, steps=12, seed=4, progress=False, estimator="plain", kernel="xla")
+    args.update(kw)
+    return jc.simulate(jc.IIDModel(jc.paper4(), 0.5), 1.05, [5.0, 2.0, 1.0, 1.0], **args)
+
+
+def test_engine_tail_is_the_lane_maxima_of_the_paths():
+    """The engine's tail (XLA program) equals the one from the kept trajectories: every path's
+    `||d||^2` (runs of at most TAIL_ENTRIES paths), and its k_hat; guided runs have one too."""
+    r = _run(paths=1024, keep_paths=1024)
+    x = r.trajectories.astype(np.float64)  # (K + 1, N, P)
+    d = x - x.mean(1, keepdims=True)
+    d2 = np.einsum("kip,kip->kp", d, d)
+    m = T.tail_size(1024)
+    ref = np.array([T.khat_of_top(row, m) for row in d2])
+    np.testing.assert_allclose(r.k_hat, ref, rtol=1e-6, atol=1e-6)
+    g = jc.simulate(
+        jc.IIDModel(jc.paper4(), 0.5), 1.05, [5.0, 2.0, 1.0, 1.0], paths=2048, steps=12,
+        progress=False, estimator="guided",
+    )  # fmt: skip
+    assert g.k_hat is not None and g.k_hat.shape == (13,) and np.all(g.k_hat[1:] < 0.7)
+
+
+@pytest.mark.parametrize("paths", [12000, 40000])
+def test_tail_bitwise_invariant_to_chunks_and_resumable(paths, tmp_path):
+    """k_hat is bitwise the same for any chunk size (tiles of 8192 paths: one chunk, or chunks
+    of one and of two tiles), every path's value or grouped entries, and a run interrupted
+    after its first chunk and resumed from the checkpoint gives the same bits."""
+    a = _run(paths=paths)
+    b = _run(paths=paths, chunk_size=8192)
+    c = _run(paths=paths, chunk_size=16384)
+    assert a.metadata["tile"] == 8192 and b.metadata["chunk_size"] == 8192
+    assert np.array_equal(a.k_hat, b.k_hat) and np.array_equal(a.k_hat, c.k_hat)
+    ck = tmp_path / "run.ckpt"
+
+    def stop(done, total):
+        if done < total:
+            raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        _run(paths=paths, chunk_size=8192, checkpoint=ck, on_chunk=stop)
+    resumed = _run(paths=paths, chunk_size=8192, checkpoint=ck)
+    assert np.array_equal(resumed.k_hat, a.k_hat)
+    assert list(resumed.trust_d2) == list(a.trust_d2)
+
+
+@pytest.mark.skipif(not _native.available(), reason="native kernel not built")
+def test_native_kernel_gives_the_same_tail():
+    """The native kernel's lane maxima of ||d||^2 give the XLA program's k_hat (float64 states:
+    the same paths, the values equal to rounding)."""
+    import jax.numpy as jnp
+
+    a = _run(paths=40000, dtype=jnp.float64)
+    b = _run(paths=40000, dtype=jnp.float64, kernel="native")
+    assert b.metadata["kernel"].startswith("native")
+    np.testing.assert_allclose(a.k_hat, b.k_hat, rtol=1e-9, atol=1e-12)
+
+
+def test_tail_bitwise_invariant_to_the_device_count():
+    """1, 2 and 4 host devices (a subprocess with 4 CPU devices) give the same k_hat and trust,
+    plain (both kernels) and guided, with more paths than TAIL_ENTRIES (grouped entries)."""
+    import os
+    import subprocess
+    import sys
+    import textwrap
+
+    code = textwrap.dedent("""
+        import jax
+        jax.config.update("jax_num_cpu_devices", 4)
+        import numpy as np, jaxcons as jc
+        m = jc.MarkovModel(jc.paper4(), p=0.3, q=0.6)
+        for kw in (dict(estimator="plain", kernel="xla"), dict(estimator="plain"),
+                   dict(estimator="guided")):
+            paths = 20000 if kw["estimator"] == "plain" else 3000
+            rs = [jc.simulate(m, 1.1, [5, 2, 1, 1], paths=paths, steps=8, seed=4,
+                              progress=False, devices=jax.devices()[:d], **kw)
+                  for d in (1, 2, 4)]
+            for r in rs[1:]:
+                assert np.array_equal(r.k_hat, rs[0].k_hat), kw
+                assert list(r.trust_d2) == list(rs[0].trust_d2), kw
+        print("OK")
+    """)
+    env = dict(os.environ)
+    env.pop("XLA_FLAGS", None)
+    out = subprocess.run(
+        [sys.executable, "-c", code], capture_output=True, text=True, timeout=400, env=env
+    )
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "OK" in out.stdout

@@ -1,0 +1,241 @@
+"""The trust status of every step's estimates and the probability `frac_below_eps`."""
+
+from __future__ import annotations
+
+import itertools
+import math
+
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+import jaxcons as jc
+from jaxcons import _selfcheck as sc
+from jaxcons import _tail
+from jaxcons._estimate import EPS_ULPS, effective_eps
+from jaxcons._estimators import guided as G
+from jaxcons._estimators.tables import guided_tables
+
+X0 = [5.0, 2.0, 1.0, 1.0]
+
+
+def _status(**kw):
+    base = dict(
+        estimator="plain", paths=1000, n_finite=np.full(4, 1000), mean_d2=np.ones(4),
+        se_d2=np.full(4, 0.1), mean_X2=np.ones(4), se_X2=np.full(4, 0.1), mean_X=np.ones(4),
+        se_X=np.full(4, 0.1), k_hat=np.array([-np.inf, 0.2, 0.2, 0.2]), n_nodes=4,
+    )  # fmt: skip
+    base.update(kw)
+    return sc.trust_status(**base)
+
+
+def test_trust_rule_truth_table():
+    """The rule on constructed statistics: each test that fails makes the step unreliable."""
+    lim = _tail.khat_limit(1000)  # 0.667
+    # no exact value, light tail: diagnosed everywhere (k_hat = -inf: no tail at all)
+    t = _status()
+    assert list(t["d2"]) == ["diagnosed"] * 4 and list(t["X"]) == ["diagnosed"] * 4
+    # no exact value, heavy tail at step 2 (X's tail is half as heavy: still quiet there)
+    t = _status(k_hat=np.array([0.1, 0.2, lim + 0.05, 2 * lim + 0.1]))
+    assert list(t["d2"]) == ["diagnosed", "diagnosed", "unreliable", "unreliable"]
+    assert list(t["X2"]) == list(t["d2"])
+    assert list(t["X"]) == ["diagnosed", "diagnosed", "diagnosed", "unreliable"]
+    # no fit (NaN k_hat) and nothing else: unreliable; a non-finite path: unreliable
+    t = _status(k_hat=np.array([np.nan, 0.1, 0.1, 0.1]), n_finite=np.array([1000, 999, 1000, 1000]))
+    assert list(t["d2"]) == ["unreliable", "unreliable", "diagnosed", "diagnosed"]
+    # exact known: agreement -> checked, |z| > 3 -> unreliable, z NaN (exact beyond float64)
+    # -> judged by the tail alone; a heavy tail fails a step whose z agrees
+    ex = np.ones(4)
+    z = np.array([0.0, 3.5, np.nan, 1.0])
+    t = _status(exact_d2=ex, z=z, k_hat=np.array([0.1, 0.1, 0.1, lim + 0.1]))
+    assert list(t["d2"]) == ["checked", "unreliable", "diagnosed", "unreliable"]
+    # E[X^2] must meet the exact bracket [m / N, 2 m] within 3 se
+    t = _status(exact_d2=ex, z=np.zeros(4), mean_X2=np.array([1.0, 0.25 - 0.31, 2.29, 2.31]))
+    assert list(t["X2"]) == ["checked", "unreliable", "checked", "unreliable"]
+    # guided: the wider limit on z
+    t = _status(estimator="guided", exact_d2=ex, z=np.array([0.0, 4.0, 4.6, 0.0]))
+    assert list(t["d2"]) == ["checked", "checked", "unreliable", "checked"]
+    assert sc.first_unreliable(t) == 2 and sc.first_unreliable(_status()) is None
+
+
+def _sim(tau, **kw):
+    base = dict(paths=2000, steps=40, seed=5, progress=False, estimator="plain")
+    base.update(kw)
+    return jc.simulate(jc.IIDModel(jc.paper4(), 0.5), tau, X0, **base)
+
+
+def test_exact_known_and_violated():
+    """Plain Monte Carlo at tau = 1.14 (mean-square divergent), 2000 paths, 40 steps: the
+    estimate drifts below the exact value; those steps are unreliable, the first one named in
+    one warning with the suggestion, and no step that disagrees with the exact value is
+    reported as checked."""
+    r = _sim(1.14)
+    assert r.trust_d2[0] == "checked"
+    bad = np.abs(r.z_d2) > sc.Z_PLAIN
+    assert bad.any()
+    assert np.all(r.trust_d2[bad] == "unreliable")
+    assert r.first_untrusted_step is not None and r.first_untrusted_step <= np.argmax(bad)
+    warns = [w for w in r.warnings if w.startswith("trust:")]
+    assert len(warns) == 1 and f"from step {r.first_untrusted_step} on" in warns[0]
+    assert "guided" in warns[0]
+
+
+def test_exact_unknown_and_heavy_tailed():
+    """The same run without the exact value: nothing compares it, the tail diagnostic flags the
+    late steps (the relative variance of ||d(k)||^2 grows geometrically there)."""
+    r = _sim(1.14, exact="off")
+    assert r.exact_d2 is None and r.z_d2 is None
+    assert set(r.trust_d2) <= {"diagnosed", "unreliable"}
+    assert r.first_untrusted_step is not None
+    assert np.mean(r.trust_d2[30:] == "unreliable") >= 0.8
+    assert np.all(r.k_hat[r.trust_d2 == "unreliable"] > _tail.khat_limit(2000))
+
+
+def test_exact_unknown_and_light_tailed():
+    """A small step (tau = 0.3) and few steps: light tails, every step diagnosed."""
+    r = _sim(0.3, exact="off", steps=8, paths=20000)
+    assert list(r.trust_d2) == ["diagnosed"] * 9, (r.k_hat, r.trust_d2)
+    assert r.first_untrusted_step is None
+    assert not [w for w in r.warnings if w.startswith("trust:")]
+
+
+def test_a_run_nothing_checked_is_not_trusted():
+    """Without the exact value and with too few paths for the tail fit, nothing checks the
+    error bars: first_untrusted_step is not None (the rule the README states)."""
+    r = _sim(1.0, exact="off", paths=8, steps=5)
+    assert list(r.trust_d2) == ["unreliable"] * 6 and r.first_untrusted_step == 0
+    assert any("nothing checked it" in w for w in r.warnings)
+
+
+def test_markov_fallback_run_is_not_silently_trusted():
+    """A Markov run where auto falls back to plain Monte Carlo without the exact column: its
+    steps are diagnosed or unreliable, never checked, and the result says which."""
+    m = jc.MarkovModel(jc.cycle(16), p=0.3, q=0.8)
+    r = jc.simulate(m, 1.2, np.arange(16.0), paths=2000, steps=30, progress=False)
+    assert r.estimator == "plain" and r.exact_d2 is None
+    assert r.trust_d2 is not None and "checked" not in set(r.trust_d2)
+
+
+def test_trust_columns_in_json_csv_and_the_table():
+    r = _sim(1.14, steps=12)
+    doc = r.to_dict()
+    fields = {f["name"]: f["type"] for f in doc["schema"]["fields"]}
+    assert fields["trust_d2"] == "string" and fields["k_hat"] == "number"
+    back = jc.SimulationResult.from_dict(doc)
+    assert list(back.trust_d2) == list(r.trust_d2)
+    assert (
+        np.array_equal(back.k_hat, r.k_hat) and back.first_untrusted_step == r.first_untrusted_step
+    )
+    header, first = r.to_csv().splitlines()[:2]
+    assert "trust_d2" in header.split(",") and "checked" in first.split(",")
+    from jaxcons._cli.simulate import format_table
+
+    table = format_table(r)
+    assert "trust_d2" in table and "k_hat" in table
+
+
+# ------------------------------------------------------------------ frac_below_eps
+def _exact_below(tau, K, eps):
+    """P(X(k) <= eps), k = 0..K, on paper4 with q = 0.5 by enumerating all 16^K mode
+    sequences (float64, the exact-copy update of the engine)."""
+    g = jc.paper4()
+    W = []
+    for b in itertools.product([0, 1], repeat=g.num_edges):
+        L = np.zeros((4, 4))
+        for on, (j, i) in zip(b, g.edges, strict=True):
+            if on:
+                L[i, i] += 1.0
+                L[i, j] -= 1.0
+        W.append(np.eye(4) - tau * L)
+    W = np.asarray(W)
+    x = np.asarray(X0)[None, :]
+    out = []
+    for k in range(K + 1):
+        X = x.max(1) - x.min(1)
+        out.append(np.mean(X <= eps))
+        if k < K:
+            x = np.einsum("mij,pj->pmi", W, x).reshape(-1, 4)
+    return np.asarray(out)
+
+
+def test_frac_below_eps_guided_is_a_probability_with_honest_error_bars():
+    """Guided estimator, paper4 at tau = 1 (exact copies: X(k) = 0 with positive probability)
+    and tau = 1.3: in [0, 1], and its 95% interval covers the exact probability (enumerated)
+    in at least 90% of 200 independent groups of 256 paths at every step k = 1..4."""
+    K, R, n = 4, 200, 256
+    for tau in (1.0, 1.3):
+        model = jc.IIDModel(jc.paper4(), 0.5)
+        tab = guided_tables(model, tau, K, x0=np.asarray(X0))
+        est = G.GuidedEstimator.build(model, tab, x0=np.asarray(X0), dtype=jnp.float64)
+        obs, *_ = G.run_tile(est, 3, R * n)
+        truth = _exact_below(tau, K, est.eps)
+        a = obs["above"].reshape(K + 1, R, n)
+        frac = np.clip(1.0 - a.mean(2), 0.0, 1.0)
+        se = a.std(2, ddof=1) / np.sqrt(n)
+        cover = (np.abs(frac - truth[:, None]) <= 1.96 * se + 1e-12).mean(1)
+        assert np.all((frac >= 0) & (frac <= 1))
+        assert np.all(cover[1:] >= 0.9), (tau, cover, truth)
+        if tau == 1.0:
+            assert truth[2:].max() > 0.05  # the test covers probabilities away from 0
+
+
+def test_frac_below_eps_through_simulate_both_estimators():
+    """Through simulate: in [0, 1] with a standard error, and within 4 se of the exact value,
+    for both estimators; a run whose every path overflows has frac_below_eps = 0 (a non-finite
+    path is never within eps)."""
+    truth = _exact_below(1.0, 4, 1e-6)
+    for est in ("plain", "guided"):
+        r = jc.simulate(
+            jc.IIDModel(jc.paper4(), 0.5), 1.0, X0, paths=4000, steps=4, seed=2,
+            progress=False, estimator=est, dtype=jnp.float64,
+        )  # fmt: skip
+        assert r.se_frac_below_eps is not None
+        assert np.all((r.frac_below_eps >= 0) & (r.frac_below_eps <= 1))
+        assert np.all(np.abs(r.frac_below_eps - truth) <= 4 * r.se_frac_below_eps + 1e-12), est
+    for est in ("plain", "guided"):
+        with np.errstate(over="ignore", invalid="ignore"):  # the guided tables overflow too
+            r = jc.simulate(
+                jc.IIDModel(jc.paper4(), 0.5), 1e30, X0, paths=600, steps=12, seed=2,
+                progress=False, estimator=est,
+            )  # fmt: skip
+        gone = r.n_finite == 0
+        assert gone.any() and np.all(r.frac_below_eps[gone] == 0.0), est
+
+
+def test_effective_eps_and_kernel_independence():
+    """eps is raised to EPS_ULPS units of the dtype's last place at the states' magnitude, so
+    float32 runs of the native kernel and the XLA program (which round differently) agree on
+    frac_below_eps within its standard error."""
+    assert effective_eps(1e-6, np.float64, "fixed", X0) == 1e-6
+    assert effective_eps(1e-6, np.float32, "fixed", X0) == pytest.approx(
+        EPS_ULPS * np.finfo(np.float32).eps * 5.0
+    )
+    assert effective_eps(0.5, np.float32, "normal", None) == 0.5
+    from jaxcons import _native
+
+    if not _native.available():
+        pytest.skip("native kernel not built")
+    m = jc.IIDModel(jc.paper4(), 0.5)
+    kw = dict(paths=20000, steps=80, seed=7, progress=False, estimator="plain")
+    a = jc.simulate(m, 0.6, X0, kernel="xla", **kw)
+    b = jc.simulate(m, 0.6, X0, kernel="native", **kw)
+    assert a.metadata["eps"] == b.metadata["eps"] > 1e-6 and a.metadata["eps_requested"] == 1e-6
+    diff = np.abs(a.frac_below_eps - b.frac_below_eps)
+    assert diff.max() <= a.se_frac_below_eps.max(), diff.max()
+    assert a.frac_below_eps[-1] > 0.05  # the threshold is reached by many paths
+
+
+def test_z_is_nan_where_the_exact_moments_leave_float64():
+    """tau = 1e30: the exact moments overflow; z_d2 is NaN there (not -0.0), with a note."""
+    r = jc.simulate(
+        jc.IIDModel(jc.paper4(), 0.5), 1e30, X0, paths=600, steps=12, progress=False,
+        estimator="plain", dtype=jnp.float64,
+    )  # fmt: skip
+    assert r.exact_d2 is not None
+    beyond = ~np.isfinite(r.exact_d2)
+    assert beyond.any() and np.all(np.isnan(r.z_d2[beyond]))
+    assert not np.any((r.z_d2 == 0) & np.signbit(r.z_d2))
+    assert any("beyond float64" in w for w in r.warnings)
+    assert math.isnan(float(sc.z_scores([1.0], [0.1], [np.inf])[0]))
+    assert math.isnan(float(sc.z_scores([1.0], [0.1], [0.0])[0]))
+    assert float(sc.z_scores([0.0], [0.0], [0.0])[0]) == 0.0

@@ -63,7 +63,7 @@ CASES = [
     (f'{SIM} --weights ""', 2, "--weights must not be empty"),
     (f"{SIM} --weights 1,2", 2, "weights must have shape (4,)"),
     (f"{SIM} --weights 1,,1,1", 2, "--weights: item 2 of 4"),
-    (f"{SIM} --q-node 0.5,0.5", 2, "q_node must have shape (4,)"),
+    (f"{SIM} --q-node 0.5,0.5", 2, "--q-node must have shape (4,)"),
     (f"{SIM} --q 1.5", 2, "q must lie in (0, 1]"),
     (f"{SIM} --q 0", 2, "q must lie in (0, 1]"),
     (f"{SIM} --q 1e-300", 2, "2^-32"),

@@ -368,3 +368,20 @@ def test_a_refused_kernel_is_explained_with_the_flags(folder, capsys):
         "--kernel native cannot run",
     )
     assert "--kernel xla" in line and "kernel='" not in line
+
+
+@pytest.mark.parametrize(
+    "argv, start",
+    [
+        ("threshold --weights 1,2", "--weights must have shape (4,) (one per edge)"),
+        ("threshold --weights 1,2,3,-1", "--weights must lie in (0, inf), got -1 (entry 3)"),
+        ("threshold --q 0.5,0.5", "--q must be a scalar or have shape (4,)"),
+        ("threshold --q 1.5", "--q must lie in (0, 1], got 1.5"),
+        ("threshold --q-node 1,2,1,1", "--q-node must lie in (0, 1], got 2 (entry 1)"),
+        ("threshold --model markov --p 0.3,0.2", "--p must be a scalar or have shape (4,)"),
+        ("threshold --model markov --p 0.3 --edge-init 2", "--edge-init (per-edge initial"),
+    ],
+)
+def test_model_parameter_errors_name_the_option(folder, capsys, argv, start):
+    line = one_line_error(capsys, argv, start)
+    assert line.startswith(f"jaxcons threshold: error: {start}")

@@ -20,6 +20,7 @@ import argparse
 import contextlib
 import math
 import os
+import re
 import stat
 import sys
 import threading
@@ -306,12 +307,47 @@ def graph_from_args(args) -> Graph:
         note(f"--graph {args.graph}: {msg}")
     args.graph_nodes = g.n  # the length --x0 must have
     if getattr(args, "weights", None) is not None:
-        g = g.with_weights(parse_floats(args.weights, "--weights"))
+        with option_names():
+            g = g.with_weights(parse_floats(args.weights, "--weights"))
     return g
+
+
+#: The library's parameter names and the options that give them.
+_OPTION_OF_PARAMETER = {
+    "weights": "--weights",
+    "q_node": "--q-node",
+    "q": "--q",
+    "p": "--p",
+    "init": "--edge-init",
+}
+_LEADING_PARAMETER = re.compile(r"^(" + "|".join(_OPTION_OF_PARAMETER) + r")\b(?=[ (:])")
+
+
+@contextlib.contextmanager
+def option_names():
+    """Re-raise an `InputError` whose message starts with a model parameter's name (`q must lie
+    in ...`) with the option's name instead (`--q must lie in ...`), same class."""
+    try:
+        yield
+    except InputError as exc:
+        text = str(exc)
+        new = _LEADING_PARAMETER.sub(lambda m: _OPTION_OF_PARAMETER[m.group(1)], text, count=1)
+        if new == text:
+            raise
+        try:
+            renamed = type(exc)(new)
+        except TypeError:  # an error class with other arguments: keep it as it is
+            raise exc from None
+        raise renamed from None
 
 
 def model_from_args(args, graph: Graph | None = None):
     """The network model named by `--model`, `--q`, `--q-node`, `--p`, `--edge-init`."""
+    with option_names():
+        return _model_from_args(args, graph)
+
+
+def _model_from_args(args, graph: Graph | None):
     if getattr(args, "init", None) is not None:
         raise InputError("--init was renamed --edge-init (the Markov initial edge state)")
     g = graph_from_args(args) if graph is None else graph

@@ -385,3 +385,9 @@ def test_a_refused_kernel_is_explained_with_the_flags(folder, capsys):
 def test_model_parameter_errors_name_the_option(folder, capsys, argv, start):
     line = one_line_error(capsys, argv, start)
     assert line.startswith(f"jaxcons threshold: error: {start}")
+
+
+def test_quoted_csv_cells_are_read_as_their_contents(folder):
+    (folder / "q.csv").write_text('"src","dst","weight"\n"0","1","2.5"\n1,0,1\n')
+    g = jc.Graph.from_file("q.csv")
+    assert g.edges == ((0, 1), (1, 0)) and np.asarray(g.weights).tolist() == [2.5, 1.0]

@@ -125,7 +125,7 @@ def _graph_from_csv(path: str, text: str) -> Graph:
     roles = None
     start = 0  # index of the first data line
     for k, raw in enumerate(lines):
-        cells = [c.strip() for c in raw.split(",")]
+        cells = _cells(raw)
         if all(not c for c in cells) or cells[0].startswith("#"):
             continue
         if any(_is_number(c) for c in cells) and all(_is_number(c) or not c for c in cells):
@@ -142,6 +142,13 @@ def _graph_from_csv(path: str, text: str) -> Graph:
     else:
         pairs, weights = _csv_slow(path, lines, start, roles)
     return _build(path, pairs, weights, None)
+
+
+def _cells(raw: str) -> list[str]:
+    """The comma-separated cells of a line, stripped, a cell's surrounding double quotes removed
+    (`"0","1"`, as some spreadsheets write numbers)."""
+    cells = [c.strip() for c in raw.split(",")]
+    return [c[1:-1].strip() if len(c) >= 2 and c[0] == c[-1] == '"' else c for c in cells]
 
 
 _CSV_FAST_CHARS = re.compile(r"[^0-9eE+\-., \t\r\n]")
@@ -180,7 +187,7 @@ def _csv_slow(path: str, lines: list[str], start: int, roles):
     pairs, weights = [], []
     for k in range(start, len(lines)):
         raw, lineno = lines[k], k + 1
-        cells = [c.strip() for c in raw.split(",")]
+        cells = _cells(raw)
         if all(not c for c in cells) or cells[0].startswith("#"):
             continue
         if roles is not None:

@@ -85,3 +85,223 @@ def test_the_overflow_check_against_numpy():
         progress=False, dtype=np.float64, estimator="plain",
     )  # fmt: skip
     assert np.isfinite(r.mean_X2[0]) and r.mean_X2[0] == pytest.approx(1e120)
+
+
+# ------------------------------------------------------------------------------ output files
+@pytest.fixture
+def folder(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    return tmp_path
+
+
+BOUNDS = ["bounds", "--graph", "complete:2", "--quiet"]
+
+
+def no_temporaries(*folders):
+    for f in folders:
+        left = [p.name for p in f.iterdir() if p.name.startswith((".tmp-", ".jaxcons-probe-"))]
+        assert not left, left
+
+
+def test_a_symlink_is_followed_and_its_target_replaced_atomically(folder, capsys):
+    # the link lives in one folder, its target in another: the temporary file goes next to the
+    # target (os.replace cannot cross file systems), the link stays a link
+    (folder / "a").mkdir()
+    (folder / "b").mkdir()
+    (folder / "b" / "real.json").write_text("OLD")
+    os.symlink("../b/real.json", folder / "a" / "link.json")
+    assert main([*BOUNDS, "--json", "a/link.json"]) == 0
+    assert os.path.islink(folder / "a" / "link.json")
+    assert json.loads((folder / "b" / "real.json").read_text())["tau_sharp"] == 2.0
+    no_temporaries(folder / "a", folder / "b")
+    # a dangling link creates its target
+    os.symlink("../b/new.json", folder / "a" / "dangling.json")
+    assert main([*BOUNDS, "--json", "a/dangling.json"]) == 0
+    assert json.loads((folder / "b" / "new.json").read_text())["tau_sharp"] == 2.0
+
+
+@pytest.mark.parametrize("failing", ["write", "fsync", "replace"])
+def test_a_failed_write_through_a_symlink_keeps_the_old_content(folder, capsys, monkeypatch,
+                                                                 failing):  # fmt: skip
+    # a full disk (ENOSPC) at any stage: one line, exit 2, the target's old bytes intact, no
+    # temporary file, the link still a link
+    (folder / "real.json").write_text("OLD CONTENT")
+    os.symlink("real.json", folder / "link.json")
+
+    def full(*a, **k):
+        raise OSError(errno.ENOSPC, "No space left on device")
+
+    if failing == "write":
+        real_fdopen = os.fdopen
+
+        class Full:
+            def __init__(self, fh):
+                self.fh = fh
+
+            def __enter__(self):
+                return self
+
+            def __exit__(self, *exc):
+                self.fh.close()
+
+            def write(self, data):
+                self.fh.write(data[: len(data) // 2])
+                raise OSError(errno.ENOSPC, "No space left on device")
+
+        monkeypatch.setattr(_io.os, "fdopen", lambda fd, mode: Full(real_fdopen(fd, mode)))
+    elif failing == "fsync":
+        monkeypatch.setattr(_io.os, "fsync", full)
+    else:
+        monkeypatch.setattr(_io.os, "replace", full)
+    line = one_line_error(capsys, [*BOUNDS, "--json", "link.json"])
+    assert line.endswith("no space left on device") and "link.json" in line
+    assert (folder / "real.json").read_text() == "OLD CONTENT"
+    assert os.path.islink(folder / "link.json")
+    no_temporaries(folder)
+
+
+def test_read_only_targets_are_refused_and_modes_kept(folder, capsys):
+    # decided: an existing file without its owner's write bit is not replaced (it was made
+    # read-only on purpose), even by root; a writable file keeps its mode when replaced
+    ro = folder / "ro.json"
+    ro.write_text("KEEP")
+    ro.chmod(0o444)
+    line = one_line_error(capsys, [*BOUNDS, "--json", "ro.json"])
+    assert "read-only (mode 0444)" in line
+    assert ro.read_text() == "KEEP" and stat.S_IMODE(ro.stat().st_mode) == 0o444
+    os.symlink("ro.json", folder / "ro-link.json")  # through a link as well
+    assert "read-only" in one_line_error(capsys, [*BOUNDS, "--json", "ro-link.json"])
+    rw = folder / "rw.json"
+    rw.write_text("x")
+    rw.chmod(0o640)
+    assert main([*BOUNDS, "--json", "rw.json"]) == 0
+    assert stat.S_IMODE(rw.stat().st_mode) == 0o640 and json.loads(rw.read_text())
+    no_temporaries(folder)
+
+
+GRAPH = '{"n": 2, "edges": [[0, 1], [1, 0]]}'
+
+
+@pytest.mark.parametrize("how", ["same name", "symlink", "hard link", "relative path"])
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["bounds", "--quiet"],
+        ["threshold"],
+        ["lyapunov", *LYA, "--quiet"],
+        ["classify", "--no-lyapunov"],
+        ["simulate", "--x0", "1,2", "--steps", "2", "--paths", "8", "--quiet"],
+    ],
+    ids=lambda c: c[0],
+)
+def test_an_output_that_is_an_input_is_refused(folder, capsys, how, command):
+    (folder / "sub").mkdir()
+    g = folder / "g.json"
+    g.write_text(GRAPH)
+    out = {"same name": "g.json", "relative path": "sub/../g.json"}.get(how, "alias.json")
+    if how == "symlink":
+        os.symlink("g.json", folder / out)
+    elif how == "hard link":
+        os.link(g, folder / out)
+    line = one_line_error(capsys, [*command, "--graph", "g.json", "--json", out])
+    assert "is the input --graph" in line
+    assert g.read_text() == GRAPH  # untouched
+
+
+STREAM_CODE = "import sys; from jaxcons._cli import main; sys.exit(main(sys.argv[1:]))"
+
+
+@pytest.mark.parametrize("name", ["/dev/stdout", "/dev/fd/1", "/dev/stderr"])
+def test_stdout_and_stderr_by_name_are_written_through_the_stream(name):
+    # piped into another program: the JSON is all that reaches the pipe (the text goes to
+    # stderr as with '-'), never a refusal naming /proc/PID/fd
+    p = subprocess.run(
+        [sys.executable, "-c", STREAM_CODE, "bounds", "--graph", "complete:2", "--json", name],
+        capture_output=True, text=True, timeout=120,
+    )  # fmt: skip
+    assert p.returncode == 0, p.stderr
+    doc = json.loads(p.stderr if name == "/dev/stderr" else p.stdout)
+    assert doc["tau_sharp"] == 2.0
+
+
+def test_stdout_named_twice_is_refused(folder, capsys):
+    line = one_line_error(capsys, ["simulate", "--x0", "1,2,3,4", "--json", "-", "--csv", "-"])
+    assert "cannot both write to stdout" in line
+
+
+@pytest.mark.parametrize("command", ["reproduce", "demo"])
+def test_out_folder_on_a_read_only_file_system_is_one_line(folder, capsys, monkeypatch, command):
+    # a read-only file system: creating a folder or a file there fails with EROFS
+    import tempfile
+
+    def erofs(*a, **k):
+        raise OSError(errno.EROFS, "Read-only file system")
+
+    monkeypatch.setattr(tempfile, "mkstemp", erofs)
+    monkeypatch.setattr(os, "makedirs", erofs)
+    argv = [command, "--out", "new/folder"]
+    argv += ["--size", "tiny"] if command == "reproduce" else ["--paths", "10"]
+    line = one_line_error(capsys, argv)
+    assert line.startswith(f"jaxcons {command}: error: --out: cannot create the folder")
+    assert line.endswith("Read-only file system")
+    assert not (folder / "new").exists()
+    (folder / "existing").mkdir()
+    argv[2] = "existing"
+    assert "cannot write in the folder" in one_line_error(capsys, argv)
+
+
+def test_a_fifo_checkpoint_is_refused_without_blocking(folder, capsys):
+    # opening a FIFO to read a checkpoint back would block forever: refused up front, in the
+    # API and on the command line, like --graph
+    os.mkfifo(folder / "fifo")
+    done: list = []
+
+    def api():
+        try:
+            jc.simulate(jc.IIDModel(jc.paper4(), 0.5), 1.0, [5, 2, 1, 1], paths=8, steps=2,
+                        checkpoint="fifo", progress=False)  # fmt: skip
+        except jc.InputError as exc:
+            done.append(str(exc))
+
+    t = threading.Thread(target=api, daemon=True)
+    t.start()
+    t.join(60)
+    assert done and "named pipe (FIFO), not a regular file" in done[0]
+    line = one_line_error(capsys, ["simulate", "--x0", "5,2,1,1", "--checkpoint", "fifo"])
+    assert "--checkpoint: 'fifo' is a named pipe (FIFO)" in line
+    assert "is a device" in one_line_error(
+        capsys, ["simulate", "--x0", "5,2,1,1", "--checkpoint", "/dev/null"]
+    )
+
+
+# ------------------------------------------------------------------ warnings that are noise
+def test_interpreter_and_numpy_warnings_do_not_reach_the_user(folder, capsys, monkeypatch):
+    # a ResourceWarning ("unclosed file") or a NumPy RuntimeWarning ("overflow encountered")
+    # raised inside a command is not printed; the library's own UserWarnings are
+    import warnings
+
+    from jaxcons._cli import bounds as bounds_cli
+
+    real = bounds_cli.run
+
+    def noisy(args):
+        warnings.warn("unclosed file <_io.TextIOWrapper name='g.json'>", ResourceWarning)
+        with np.errstate(over="warn"):
+            np.float32(3e38) * np.float32(10)
+        warnings.warn("a message for the user", UserWarning)
+        return real(args)
+
+    monkeypatch.setattr(bounds_cli, "run", noisy)  # registered by main's parser
+    assert main(BOUNDS) == 0
+    err = capsys.readouterr().err
+    assert "unclosed" not in err and "overflow" not in err
+    assert "warning: a message for the user" in err
+
+
+def test_the_estimator_line_is_information_and_quiet_hides_it(folder, capsys):
+    argv = ["simulate", "--x0", "5,2,1,1", "--steps", "2", "--paths", "64"]
+    assert main([*argv, "--quiet"]) == 0
+    assert "estimator:" not in capsys.readouterr().err
+    assert main([*argv, "--json", "-"]) == 0
+    err = capsys.readouterr().err
+    assert "warning: estimator:" not in err and "note: estimator:" in err

@@ -3,14 +3,25 @@
 The rules every output of the library and the command line follows:
 
 - **Checked before the work** (`check_outputs`): the parent folder exists and is writable (a real
-  probe: a temporary file is created and removed), the path is not a folder, and no file is named
-  twice (`--checkpoint X --json X`).
+  probe: a temporary file is created and removed), the path is not a folder, no file is named
+  twice (`--checkpoint X --json X`, also through links), and no output is one of the command's
+  inputs (`--graph g.json --json g.json`, also through symbolic or hard links).
 - **Regular files are written atomically**: a temporary file in the same folder, flushed and
-  synced, then `os.replace`; a failure leaves the old file (or nothing) and no temporary file.
-- **Devices, pipes and symlinks are written in place** (`/dev/null`, `/dev/stdout`, a FIFO, a link
-  to a file): they are opened and written, never replaced by a regular file.
+  synced, then `os.replace`; a failure (a full disk included) leaves the old file (or nothing)
+  and no temporary file. The replaced file keeps its permission bits.
+- **Symbolic links are followed**: the file they point to is replaced atomically (the link stays
+  a link); a dangling link creates its target.
+- **Read-only files are refused**: an existing file without its owner's write permission
+  (`chmod a-w`, mode 0444) is not replaced, even where the process could (root): it was made
+  read-only on purpose. Make it writable or choose another name.
+- **This process's stdout and stderr** (`-`, `/dev/stdout`, `/dev/stderr`, `/dev/fd/1`, ...: any
+  name of the same open file, a pipe or a terminal included) are written through the stream,
+  never reopened or replaced.
+- **Devices and pipes** (`/dev/null`, a FIFO) are opened and written in place, never replaced
+  by a regular file; outputs that must be regular files (a checkpoint, which is read back) refuse
+  them (`regular_only`).
 - **Every OS error becomes an `OutputError`** naming the option and the path (disk full, I/O error,
-  read-only folder, broken pipe): one line on the command line, exit status 2.
+  read-only folder or file system, broken pipe): one line on the command line, exit status 2.
 """
 
 from __future__ import annotations
@@ -80,29 +91,76 @@ def _label(what: str | None, path: str) -> str:
     return f"{what}: cannot write {path!r}" if what else f"cannot write {path!r}"
 
 
+def _target(path: str) -> str:
+    """The file a write to `path` lands in: symbolic links followed (a dangling one too)."""
+    return os.path.realpath(path) if os.path.islink(path) else path
+
+
+#: Names of an open file of this process (`/dev/stdout` is a link to `/proc/self/fd/1`).
+_FD_NAMES = ("/dev/stdout", "/dev/stderr", "/dev/fd/", "/proc/self/fd/", f"/proc/{os.getpid()}/fd/")
+
+
+def std_stream(path: str) -> str | None:
+    """`"stdout"` or `"stderr"` when `path` is `-` or names this process's stdout or stderr
+    (`/dev/stdout`, `/dev/fd/2`, `/proc/self/fd/1`, ...: a pipe, a terminal or a redirected file
+    alike), else `None`. Such a path is written through the stream: reopening it would fail for a
+    pipe (`/proc/PID/fd/N` is not a folder one can create files in) and truncate a redirected
+    file."""
+    if path == STDOUT:
+        return "stdout"
+    if not path.startswith(_FD_NAMES) and path not in ("/dev/stdout", "/dev/stderr"):
+        return None
+    try:
+        st = os.stat(path)
+    except (OSError, ValueError):
+        return None
+    for fd, name in ((1, "stdout"), (2, "stderr")):
+        try:
+            other = os.fstat(fd)
+        except OSError:
+            continue
+        if (st.st_dev, st.st_ino) == (other.st_dev, other.st_ino):
+            return name
+    return None
+
+
 def _in_place(path: str) -> bool:
-    """True for targets that must be written in place: symlinks, devices, FIFOs, sockets."""
-    if os.path.islink(path):
-        return True
+    """True for targets that must be written in place: existing devices, FIFOs, sockets (links
+    followed)."""
     try:
         mode = os.stat(path).st_mode
-    except FileNotFoundError:
+    except (FileNotFoundError, NotADirectoryError):
         return False
     return not stat.S_ISREG(mode) and not stat.S_ISDIR(mode)
 
 
+def _kind(mode: int) -> str:
+    if stat.S_ISFIFO(mode):
+        return "a named pipe (FIFO)"
+    if stat.S_ISCHR(mode) or stat.S_ISBLK(mode):
+        return "a device"
+    if stat.S_ISSOCK(mode):
+        return "a socket"
+    return "not a regular file"
+
+
 # ------------------------------------------------------------------------------ checks up front
-def check_output_path(path: str | os.PathLike, what: str | None = None) -> str:
+def check_output_path(
+    path: str | os.PathLike, what: str | None = None, *, regular_only: bool = False
+) -> str:
     """Check that `path` can be written, before any heavy work; return it as a string.
 
     **Arguments:**
 
-    - `path`: the output file (`"-"` is stdout and always passes).
+    - `path`: the output file (`"-"` is stdout and always passes, as does any other name of
+      this process's stdout or stderr).
     - `what`: the option or argument name used in the message (e.g. `"--json"`).
+    - `regular_only`: refuse devices, pipes and sockets (an output that is read back, e.g. a
+      checkpoint: opening a FIFO would block).
 
     **Raises:** `OutputError` when the path is empty, is a folder, its parent folder does not
-    exist or cannot be written (probed by creating and removing a temporary file), or an existing
-    file or device cannot be opened for writing.
+    exist or cannot be written (probed by creating and removing a temporary file), an existing
+    file is read-only, or an existing device cannot be opened for writing.
     """
     path = os.fspath(path)
     label = what or "output"
@@ -112,11 +170,20 @@ def check_output_path(path: str | os.PathLike, what: str | None = None) -> str:
         raise OutputError(f"{label}: the path must not be empty")
     if os.path.isdir(path):
         raise OutputError(f"{label}: {path!r} is a folder; give a file name")
-    target = os.path.realpath(path) if os.path.islink(path) else path
+    if std_stream(path) is not None:
+        if regular_only:
+            raise OutputError(f"{label}: {path!r} is this process's output stream; give a file")
+        return path
+    target = _target(path)
     if os.path.isdir(target):
         raise OutputError(f"{label}: {path!r} points to a folder; give a file name")
-    if _in_place(path) and os.path.exists(target):
-        try:  # devices, pipes, link targets are written in place: they must open for writing
+    if _in_place(target):
+        mode = os.stat(target).st_mode
+        if regular_only:
+            raise OutputError(
+                f"{label}: {path!r} is {_kind(mode)}, not a regular file; give a file name"
+            )
+        try:  # devices and pipes are written in place: they must open for writing
             if not os.access(target, os.W_OK):
                 raise PermissionError(errno.EACCES, "permission denied")
         except OSError as exc:
@@ -125,8 +192,13 @@ def check_output_path(path: str | os.PathLike, what: str | None = None) -> str:
     folder = os.path.dirname(os.path.abspath(target)) or "."
     if not os.path.isdir(folder):
         raise OutputError(f"{label}: cannot write {path!r}: the folder {folder!r} does not exist")
-    if os.path.exists(target) and not os.access(target, os.W_OK):
-        raise OutputError(f"{_label(label, path)}: the file is read-only")
+    if os.path.exists(target):
+        mode = os.stat(target).st_mode
+        if not mode & stat.S_IWUSR or not os.access(target, os.W_OK):
+            raise OutputError(
+                f"{_label(label, path)}: the file is read-only (mode {stat.S_IMODE(mode):04o}); "
+                "make it writable or choose another name"
+            )
     try:  # a real probe: catches read-only file systems and permission bits root ignores
         fd, probe = tempfile.mkstemp(prefix=".jaxcons-probe-", dir=folder)
         os.close(fd)
@@ -136,11 +208,31 @@ def check_output_path(path: str | os.PathLike, what: str | None = None) -> str:
     return path
 
 
-def _identity(path: str):
-    """A key equal for two names of the same file: `(device, inode)` if it exists, else the path.
+def check_regular_or_absent(path: str | os.PathLike, what: str) -> None:
+    """Refuse a `path` that exists and is not a regular file (a FIFO, a device, a folder):
+    a file that is read back (a checkpoint) would block or fail there."""
+    path = os.fspath(path)
+    try:
+        mode = os.stat(path).st_mode
+    except (FileNotFoundError, NotADirectoryError):
+        return
+    except OSError as exc:
+        raise OutputError(f"{what}: cannot use {path!r}: {_reason(exc)}") from None
+    if stat.S_ISDIR(mode):
+        raise OutputError(f"{what}: {path!r} is a folder; give a file name")
+    if not stat.S_ISREG(mode):
+        raise OutputError(f"{what}: {path!r} is {_kind(mode)}, not a regular file; give a file")
 
-    `None` for devices and pipes (naming `/dev/null` twice is harmless).
+
+def _identity(path: str):
+    """A key equal for two names of the same file: `(device, inode)` if it exists (links
+    followed), else the resolved path; `"stdout"`/`"stderr"` for this process's streams.
+
+    `None` for other devices and pipes (naming `/dev/null` twice is harmless).
     """
+    stream = std_stream(path)
+    if stream is not None:
+        return stream
     try:
         st = os.stat(path)
     except OSError:
@@ -150,30 +242,133 @@ def _identity(path: str):
     return (st.st_dev, st.st_ino)
 
 
-def check_outputs(outputs: Mapping[str, str | os.PathLike | None]) -> None:
-    """Check every output before the work: each one writable, no file named twice.
+def check_outputs(
+    outputs: Mapping[str, str | os.PathLike | None],
+    inputs: Mapping[str, str | os.PathLike | None] | None = None,
+    *,
+    regular_only: tuple[str, ...] = (),
+) -> None:
+    """Check every output before the work: each one writable, no file named twice, none of
+    them an input.
 
     **Arguments:**
 
     - `outputs`: option name -> path (`None` entries are skipped; `"-"` is stdout, allowed once).
+    - `inputs`: option name -> path of the files the command reads (e.g. `{"--graph": ...}`);
+      entries that are not existing files (a graph family such as `cycle:5`) are skipped.
+    - `regular_only`: the outputs that must be regular files (see `check_output_path`).
 
     **Raises:** `OutputError` naming the option(s) at the first problem.
     """
+    read: dict[Any, tuple[str, str]] = {}
+    for what, path in (inputs or {}).items():
+        if path is None:
+            continue
+        try:
+            st = os.stat(os.fspath(path))
+        except (OSError, ValueError, TypeError):
+            continue
+        if stat.S_ISREG(st.st_mode):
+            read[(st.st_dev, st.st_ino)] = (what, os.fspath(path))
     seen: dict[Any, str] = {}
     for what, path in outputs.items():
         if path is None:
             continue
-        path = check_output_path(path, what)
-        key = STDOUT if path == STDOUT else _identity(path)
+        path = check_output_path(path, what, regular_only=what in regular_only)
+        key = "stdout" if path == STDOUT else _identity(path)
         if key is None:
             continue
+        if key in read:
+            src, src_path = read[key]
+            raise OutputError(
+                f"{what} {path!r} is the input {src} {src_path!r} (the same file); writing it "
+                "would destroy the input: give another output file"
+            )
         if key in seen:
-            if key == STDOUT:
-                raise OutputError(f"{seen[key]} and {what} cannot both write to stdout ('-')")
+            if key in ("stdout", "stderr"):
+                raise OutputError(f"{seen[key]} and {what} cannot both write to {key}")
             raise OutputError(
                 f"{seen[key]} and {what} name the same file {path!r}; give two different files"
             )
         seen[key] = what
+
+
+def prepare_folder(out: str | os.PathLike, what: str = "out") -> bool:
+    """Make sure the output folder `out` exists and can be written, before the work: create it
+    if needed (with its parents) and probe it with a temporary file. Returns whether it was
+    created (so that a failed run can remove it again).
+
+    **Raises:** `InputError` if `out` is an existing file; `OutputError` naming `what` when the
+    folder cannot be created or written (read-only file system, permissions, full disk).
+    """
+    from ._errors import InputError
+
+    out = os.fspath(out)
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise InputError(f"{what} must be a folder, but {out!r} is a file")
+    created = not os.path.exists(out)
+    try:
+        os.makedirs(out, exist_ok=True)
+    except OSError as exc:
+        raise OutputError(f"{what}: cannot create the folder {out!r}: {_reason(exc)}") from None
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".jaxcons-probe-", dir=out)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        if created:
+            try:
+                os.rmdir(out)
+            except OSError:
+                pass
+        raise OutputError(f"{what}: cannot write in the folder {out!r}: {_reason(exc)}") from None
+    return created
+
+
+def check_folder(out: str | os.PathLike, what: str = "out") -> None:
+    """Check, without creating anything, that the folder `out` can be created or written: it is
+    not a file, and its nearest existing ancestor takes a temporary file (a read-only file
+    system or folder is refused here, before the work).
+
+    **Raises:** `InputError` if `out` is a file; `OutputError` naming `what` otherwise.
+    """
+    from ._errors import InputError
+
+    given = os.fspath(out)
+    out = os.path.abspath(given)
+    if os.path.exists(out) and not os.path.isdir(out):
+        raise InputError(f"{what} must be a folder, but {given!r} is a file")
+    base = out
+    while not os.path.exists(base):
+        base = os.path.dirname(base)
+    if not os.path.isdir(base):
+        raise OutputError(f"{what}: cannot create the folder {given!r}: {base!r} is a file")
+    try:
+        fd, probe = tempfile.mkstemp(prefix=".jaxcons-probe-", dir=base)
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        verb = "write in" if base == out else "create"
+        raise OutputError(f"{what}: cannot {verb} the folder {given!r}: {_reason(exc)}") from None
+
+
+def stdout_alias(path):
+    """`"-"` for any name of this process's stdout (`/dev/stdout` piped or redirected), else
+    `path` unchanged: the command line then treats it as `-` (nothing else printed there)."""
+    if path is None or path == STDOUT:
+        return path
+    return STDOUT if std_stream(os.fspath(path)) == "stdout" else path
+
+
+def input_files(args, options=("graph", "x0")) -> dict[str, str]:
+    """`{"--graph": path, ...}`: the command-line options of `args` that may name files the
+    command reads (`check_outputs` skips values that are not existing files, e.g. `paper4`)."""
+    out = {}
+    for name in options:
+        value = getattr(args, name, None)
+        if isinstance(value, (str, os.PathLike)):
+            out["--" + name.replace("_", "-")] = os.fspath(value)
+    return out
 
 
 # ------------------------------------------------------------------------------------- writing
@@ -191,25 +386,32 @@ def _write_in_place(path: str, data: bytes, what: str | None) -> None:
         raise OutputError(f"{_label(what, path)}: {_reason(exc)}") from None
 
 
-def _write_temp(path: str, data: bytes, what: str | None) -> str:
-    """Write `data` to a temporary file next to `path`; return its name (not yet renamed)."""
+def _write_temp(path: str, data: bytes, what: str | None, shown: str | None = None) -> str:
+    """Write `data` to a temporary file next to `path` (a resolved target, not a link); return
+    its name (not yet renamed). It gets the permission bits of the file it will replace, or the
+    usual ones (0666 less the umask) for a new file. Messages name `shown` (the path as given,
+    e.g. a link) when given."""
     folder = os.path.dirname(os.path.abspath(path))
+    try:
+        mode = stat.S_IMODE(os.stat(path).st_mode)
+    except OSError:
+        umask = os.umask(0)
+        os.umask(umask)
+        mode = 0o666 & ~umask
     try:
         fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix="-" + os.path.basename(path), dir=folder)
     except OSError as exc:
-        raise OutputError(f"{_label(what, path)}: {_reason(exc)}") from None
+        raise OutputError(f"{_label(what, shown or path)}: {_reason(exc)}") from None
     try:
         with os.fdopen(fd, "wb") as fh:
             fh.write(data)
             fh.flush()
             os.fsync(fh.fileno())
-        umask = os.umask(0)
-        os.umask(umask)
-        os.chmod(tmp, 0o666 & ~umask)  # mkstemp creates 0600; give the usual permissions
+        os.chmod(tmp, mode)  # mkstemp creates 0600
     except BaseException as exc:
         _remove(tmp)
         if isinstance(exc, OSError):
-            raise OutputError(f"{_label(what, path)}: {_reason(exc)}") from None
+            raise OutputError(f"{_label(what, shown or path)}: {_reason(exc)}") from None
         raise
     return tmp
 
@@ -221,19 +423,24 @@ def _remove(path: str) -> None:
         pass
 
 
-def _write_stdout(data: bytes, what: str | None) -> None:
+def _write_stdout(data: bytes, what: str | None, stream_name: str = "stdout") -> None:
+    """Write `data` to this process's stdout or stderr through the Python stream (so that it
+    stays in order with the other text written there)."""
+    stream = sys.stdout if stream_name == "stdout" else sys.stderr
     try:
-        buf = getattr(sys.stdout, "buffer", None)
+        buf = getattr(stream, "buffer", None)
         buf = buf if isinstance(buf, io.IOBase) or hasattr(buf, "write") else None
         if buf is not None:
-            sys.stdout.flush()
+            stream.flush()
             buf.write(data)
             buf.flush()
         else:  # a text stream (e.g. captured by a test)
-            sys.stdout.write(data.decode("utf-8"))
-            sys.stdout.flush()
+            stream.write(data.decode("utf-8"))
+            stream.flush()
     except OSError as exc:
-        raise OutputError(f"{what or 'output'}: cannot write to stdout: {_reason(exc)}") from None
+        raise OutputError(
+            f"{what or 'output'}: cannot write to {stream_name}: {_reason(exc)}"
+        ) from None
 
 
 def write_bytes(path: str | os.PathLike, data: bytes, what: str | None = None) -> None:
@@ -274,36 +481,38 @@ def write_all(items: Mapping[str, tuple[str | os.PathLike, bytes]]) -> None:
     written are they renamed over their targets. A failure before the renames leaves nothing
     behind. Devices, pipes, links and stdout are written in place after the temporary files.
     A Ctrl-C while the temporary files are written, or renamed, takes effect right after that
-    phase (`_sigint_held`); one while a device or pipe is written, at once.
+    phase (`_sigint_held`); one while a device or pipe is written, at once. A symbolic link is
+    followed: its target is written to a temporary file in the target's folder and replaced.
     """
-    temps: list[tuple[str, str]] = []
+    temps: list[tuple[str, str, str, str]] = []  # (temporary, target, what, path as given)
     in_place: list[tuple[str, str, bytes]] = []
     try:
         with _sigint_held():
             for what, (path, data) in items.items():
                 path = os.fspath(path)
-                if path == STDOUT or _in_place(path):
+                target = path if path == STDOUT else _target(path)
+                if path == STDOUT or std_stream(path) is not None or _in_place(target):
                     in_place.append((what, path, data))
-                else:
-                    temps.append((_write_temp(path, data, what), path))
+                else:  # a link's target is replaced, the link stays
+                    temps.append((_write_temp(target, data, what, path), target, what, path))
         for what, path, data in in_place:
-            if path == STDOUT:
-                _write_stdout(data, what)
+            stream = std_stream(path)
+            if stream is not None:
+                _write_stdout(data, what, stream)
             else:
                 _write_in_place(path, data, what)
         with _sigint_held():
-            for k, (tmp, path) in enumerate(temps):
+            for k, (tmp, target, what, path) in enumerate(temps):
                 try:
-                    os.replace(tmp, path)
+                    os.replace(tmp, target)
                 except OSError as exc:
-                    for t, _ in temps[k:]:
+                    for t, *_ in temps[k:]:
                         _remove(t)
                     temps = []
-                    what = next(w for w, (p, _) in items.items() if os.fspath(p) == path)
                     raise OutputError(f"{_label(what, path)}: {_reason(exc)}") from None
             temps = []
     finally:
-        for tmp, _ in temps:
+        for tmp, *_ in temps:
             _remove(tmp)
 
 
@@ -311,7 +520,7 @@ def atomic_write_bytes(path: str | os.PathLike, data: bytes, what: str | None = 
     """Write `data` to `path` safely (see `write_bytes`); creates the parent folder if needed."""
     path = os.fspath(path)
     if path != STDOUT:
-        folder = os.path.dirname(os.path.abspath(path))
+        folder = os.path.dirname(os.path.abspath(_target(path)))
         try:
             os.makedirs(folder, exist_ok=True)
         except OSError as exc:

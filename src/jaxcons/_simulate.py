@@ -25,6 +25,7 @@ from ._engine import Plan, make_plan, run, trace
 from ._engine.core import check_program_size
 from ._engine.rng import AbstractGenerator, as_generator, seed_key_words
 from ._errors import InputError
+from ._io import check_regular_or_absent
 from ._estimate import BLOCK, SimulationResult, effective_eps
 from ._estimators.base import AbstractEstimator
 from ._estimators.plain import PlainEstimator
@@ -141,6 +142,8 @@ def _check_args(
         chunk_size = check_int("chunk_size", chunk_size, 1)
     if checkpoint is not None and not isinstance(checkpoint, (str, os.PathLike)):
         raise InputError(f"checkpoint must be a file path or None, got {checkpoint!r}")
+    if checkpoint is not None:  # a FIFO would block the read-back, a device fail it
+        check_regular_or_absent(checkpoint, "checkpoint")
     if on_chunk is not None and not callable(on_chunk):
         raise InputError("on_chunk must be callable or None")
     check_drawable(model)

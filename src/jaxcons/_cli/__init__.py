@@ -111,6 +111,18 @@ def main(argv: list[str] | None = None) -> int:
     argv = list(sys.argv[1:] if argv is None else argv)
     with warnings.catch_warnings():
         warnings.simplefilter("default")
+        if "--debug" not in argv:  # the interpreter's and NumPy's own (an unclosed file, an
+            # overflow in a discarded intermediate) are not the user's business: only the
+            # library's UserWarnings are shown; --debug shows them all
+            for category in (
+                ResourceWarning,
+                RuntimeWarning,
+                DeprecationWarning,
+                PendingDeprecationWarning,
+                FutureWarning,
+                ImportWarning,
+            ):
+                warnings.simplefilter("ignore", category)
         PROG[0] = "jaxcons"
         if argv and argv[0] in _SUBCOMMANDS:
             PROG[0] = f"jaxcons {argv[0]}"

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 
-from .._io import check_outputs, write_json
+from .._io import check_outputs, input_files, stdout_alias, write_json
 from ._common import (
     add_json_arg,
     add_model_args,
@@ -48,7 +48,8 @@ def run(args) -> int:
 
     from .. import as_bounds
 
-    check_outputs({"--json": args.json})
+    args.json = stdout_alias(args.json)  # /dev/stdout is "-": nothing else printed there
+    check_outputs({"--json": args.json}, inputs=input_files(args))
     with jax.enable_x64(True):  # the float64 API's numbers (parameters are float64 already)
         model = model_from_args(args)
         with busy("bounds", progress_wanted(args)):

@@ -3,7 +3,7 @@
 from __future__ import annotations
 
 from .._errors import InputError
-from .._io import check_outputs, write_json
+from .._io import check_outputs, input_files, stdout_alias, write_json
 from ._common import (
     add_model_args,
     add_schedule_args,
@@ -43,7 +43,8 @@ def run(args) -> int:
 
     if args.x0 is not None:  # classify() draws its own initial states: no x0 to pass
         raise InputError("--x0 is not an option of classify (its paths start from random states)")
-    check_outputs({"--json": args.json})
+    args.json = stdout_alias(args.json)  # /dev/stdout is "-": nothing else printed there
+    check_outputs({"--json": args.json}, inputs=input_files(args))
     use_all_cpu_cores()  # before JAX's backend starts
     model = model_from_args(args)
     sched = schedule_from_args(args)

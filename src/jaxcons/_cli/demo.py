@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import sys
 
+from .._io import check_folder
 from ._common import add_quiet_arg, parse_count
 
 
@@ -38,6 +39,7 @@ def run(args) -> int:
     def log(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
 
+    check_folder(args.out, "--out")  # one line, before the work: a read-only file system
     d = demo(
         args.out,
         paths=args.paths,

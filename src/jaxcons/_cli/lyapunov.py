@@ -8,7 +8,7 @@ import math
 import numpy as np
 
 from .._errors import InputError
-from .._io import check_outputs, write_json
+from .._io import check_outputs, input_files, stdout_alias, write_json
 from ._common import (
     add_distributed_args,
     add_dtype_arg,
@@ -152,7 +152,8 @@ def run(args) -> int:
                 raise InputError(f"--{opt.replace('_', '-')} cannot be combined with {which}")
     if args.grid is not None and not args.find_threshold:
         raise InputError("--grid is only for --find-threshold")
-    check_outputs({"--json": args.json})
+    args.json = stdout_alias(args.json)  # /dev/stdout is "-": nothing else printed there
+    check_outputs({"--json": args.json}, inputs=input_files(args))
     if not start_distributed(args):  # before JAX's backend starts
         use_all_cpu_cores()
     main = is_main_process()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import sys
 
 from .._errors import InputError
+from .._io import check_folder
 
 
 def register(subparsers) -> None:
@@ -57,6 +58,7 @@ def run(args) -> int:
     def log(msg: str) -> None:
         print(msg, file=sys.stderr, flush=True)
 
+    check_folder(args.out, "--out")  # one line, before the work: a read-only file system
     rep = reproduce(args.out, size, only=only, log=None if args.quiet else log)
     print(rep.table())
     print()

@@ -18,6 +18,7 @@ from ._common import (
     emit,
     is_main_process,
     model_from_args,
+    note,
     parse_count,
     parse_float,
     progress_wanted,
@@ -196,5 +197,9 @@ def run(args) -> int:
         emit(format_table(result, args.every))
     else:
         for w in result.warnings:
-            warn_once(w)
+            if w.startswith("estimator:"):  # which estimator ran: information, not a warning
+                if not args.quiet:
+                    note(w)
+            else:
+                warn_once(w)
     return 0

@@ -81,7 +81,7 @@ def run(args) -> int:
 def _run(args) -> int:
     from .._errors import InputError
     from .._graph import require_spanning_tree
-    from .._io import check_outputs, write_json
+    from .._io import check_outputs, input_files, stdout_alias, write_json
     from .._spectral import spectral_radius, tau_dagger, threshold_gradient
     from ._common import model_from_args, parse_floats
 
@@ -89,7 +89,8 @@ def _run(args) -> int:
         raise InputError(f"--tau must be > 0, got {args.tau:g}")
     if args.grad and args.tau is not None:
         raise InputError("--grad gives the threshold's gradient: use it without --tau")
-    check_outputs({"--json": args.json})
+    args.json = stdout_alias(args.json)  # /dev/stdout is "-": nothing else printed there
+    check_outputs({"--json": args.json}, inputs=input_files(args))
     max_bytes = None if args.max_gib is None else int(args.max_gib * 2**30)
     model = model_from_args(args)
     out = {

@@ -16,7 +16,7 @@ import time
 from collections.abc import Callable
 
 from .._errors import InputError
-from .._io import atomic_write_text, dumps
+from .._io import atomic_write_text, dumps, prepare_folder
 from . import almost_sure, api, cycles_iid, cycles_markov, design, section61
 from .report import FigureEntry, Row, text_table, write_report
 from .sizes import SIZES, ReproductionSize, reproduction_size
@@ -122,10 +122,7 @@ def reproduce(
         if bad:
             raise InputError(f"only must name experiments among {names}, got {bad}")
     out = os.fspath(out)
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise InputError(f"out must be a folder, but {out!r} is a file")
-    created = not os.path.exists(out)
-    os.makedirs(out, exist_ok=True)
+    created = prepare_folder(out)  # a file, a read-only folder or file system: refused now
     written: list[str] = []
     try:
         return _run(out, sz, only, log or (lambda _msg: None), written)

@@ -14,7 +14,7 @@ from collections.abc import Callable
 
 import jaxcons as jc
 
-from .._errors import InputError
+from .._io import prepare_folder
 from . import api
 from .report import Row, fmt, fmt_pm
 
@@ -302,10 +302,7 @@ def demo(
     keep = check_int("keep", keep, 0, min(1024, paths))
     seed = check_int("seed", seed, 0, 2**64 - 2)  # the second run uses seed + 1
     out = os.fspath(out)
-    if os.path.exists(out) and not os.path.isdir(out):
-        raise InputError(f"out must be a folder, but {out!r} is a file")
-    created = not os.path.exists(out)
-    os.makedirs(out, exist_ok=True)
+    created = prepare_folder(out)  # a file, a read-only folder or file system: refused now
     written: list[str] = []
     try:
         import jax

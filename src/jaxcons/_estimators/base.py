@@ -66,7 +66,9 @@ BLOCK = 512
 
 
 class Column(NamedTuple):
-    """A named per-step block statistic: `op` is `"sum"` or `"max"` over the block's paths."""
+    """A named per-step block statistic: `op` is `"sum"` or `"max"` over the block's paths, or
+    `"top"`: the maxima of the block's `est.tail_lanes` interleaved groups of paths (the tail
+    diagnostic's entries, `jaxcons._engine.core.lane_maxima`; merged by the accumulator)."""
 
     name: str
     op: str

@@ -232,10 +232,11 @@ def test_z_is_nan_where_the_exact_moments_leave_float64():
         estimator="plain", dtype=jnp.float64,
     )  # fmt: skip
     assert r.exact_d2 is not None
-    beyond = ~np.isfinite(r.exact_d2)
+    beyond = ~np.isfinite(r.exact_d2) | np.isposinf(r.se_d2)
     assert beyond.any() and np.all(np.isnan(r.z_d2[beyond]))
     assert not np.any((r.z_d2 == 0) & np.signbit(r.z_d2))
     assert any("beyond float64" in w for w in r.warnings)
     assert math.isnan(float(sc.z_scores([1.0], [0.1], [np.inf])[0]))
+    assert math.isnan(float(sc.z_scores([1e300], [np.inf], [2e300])[0]))  # se overflowed
     assert math.isnan(float(sc.z_scores([1.0], [0.1], [0.0])[0]))
     assert float(sc.z_scores([0.0], [0.0], [0.0])[0]) == 0.0

@@ -213,6 +213,7 @@ def z_scores(mean_d2, se_d2, exact_d2, dtype=None) -> np.ndarray:
     `ROUNDING_ULPS * eps(dtype) * (k + 1) * exact_d2[k]` (added in quadrature), so that the
     floating-point error of the paths themselves is not mistaken for a statistical failure."""
     mean_d2, se_d2, exact_d2 = (np.asarray(v, np.float64) for v in (mean_d2, se_d2, exact_d2))
+    se_over = np.isposinf(se_d2)  # the sample variance overflowed: nothing to compare with
     diff = mean_d2 - exact_d2
     tiny = 1e-9 * np.maximum(np.abs(exact_d2), 1e-300)
     if dtype is not None:
@@ -220,12 +221,12 @@ def z_scores(mean_d2, se_d2, exact_d2, dtype=None) -> np.ndarray:
         steps = np.arange(exact_d2.shape[0], dtype=np.float64)
         with np.errstate(over="ignore", invalid="ignore"):
             allow = ROUNDING_ULPS * eps * (steps + 1.0) * np.abs(exact_d2)
-            se_d2 = np.sqrt(se_d2 * se_d2 + allow * allow)
+            se_d2 = np.hypot(se_d2, allow)  # no overflow of the squares
     with np.errstate(divide="ignore", invalid="ignore"):
         z = diff / se_d2
     z = np.where(np.abs(diff) <= tiny, 0.0, z)
     z = np.where(np.isnan(z) & np.isfinite(diff), np.copysign(np.inf, diff), z)
-    return np.where(exact_unrepresentable(exact_d2, mean_d2), np.nan, z)
+    return np.where(exact_unrepresentable(exact_d2, mean_d2) | se_over, np.nan, z)
 
 
 def exact_unrepresentable(exact_d2, mean_d2) -> np.ndarray:
@@ -474,11 +475,14 @@ def attach(result, model, schedule, *, x_init: str, x0, exact: str):
     notes.extend(
         w for w in chk["warnings"] if w.startswith("self-check: from step") and "understates" in w
     )
-    beyond = np.flatnonzero(exact_unrepresentable(ex, result.mean_d2))
+    beyond = np.flatnonzero(
+        exact_unrepresentable(ex, result.mean_d2) | np.isposinf(np.asarray(result.se_d2))
+    )
     if beyond.size:
         notes.append(
-            f"self-check: the exact E||d(k)||^2 is beyond float64 (overflow or underflow) from "
-            f"step {int(beyond[0])} on ({beyond.size} steps): z_d2 is NaN there, not checked"
+            f"self-check: the exact E||d(k)||^2 or the estimate's standard error is beyond "
+            f"float64 (overflow or underflow) from step {int(beyond[0])} on ({beyond.size} "
+            "steps): z_d2 is NaN there, not checked"
         )
     fields.update(z_d2=chk["z_d2"])
     return _with_trust(dataclasses.replace(result, warnings=tuple(notes), **fields), chk["z_d2"])

@@ -200,3 +200,31 @@ def test_classify_cli_at_tau_dagger_is_undecided(capsys):
         assert d["regimes"][regime] is None
     assert main(["classify", "--tau", repr(td), "--no-lyapunov"]) == 0
     assert "1 < 1" not in capsys.readouterr().out
+
+
+def test_long_lyapunov_work_is_announced_before_it_starts(capsys, monkeypatch):
+    # the note comes from the arguments alone (paths x (burn-in + steps) x tau values x edges),
+    # before the work: a threshold at 1e3 edge updates makes the small run "long"
+    from jaxcons._cli import lyapunov as cli
+
+    assert main(["lyapunov", "--tau", "1.5", *SMALL]) == 0
+    assert "note:" not in capsys.readouterr().err  # 256 x 800 x 4 = 8e5 edge updates: quiet
+    monkeypatch.setattr(cli, "LONG_WORK", 1e3)
+    for argv in (["--tau", "1.5"], ["--scan", "1:2:3"], ["--find-threshold", "--grid", "3"]):
+        assert main(["lyapunov", *argv, *SMALL]) == 0
+        err = capsys.readouterr().err
+        work = 256 * 800 * 4 * (3 if "--scan" in argv or "--grid" in argv else 1)
+        work *= 3 if "--find-threshold" in argv else 1
+        assert f"{float(work):.2g} edge updates" in err and "fewer --paths" in err, err
+    assert main(["lyapunov", "--tau", "1.5", *SMALL, "--quiet"]) == 0
+    assert "note:" not in capsys.readouterr().err
+
+
+def test_lyapunov_and_classify_print_the_estimate_warnings(capsys):
+    argv = ["--tau", "1.2", "--paths", "64", "--steps", "50", "--burn-in", "0"]
+    assert main(["lyapunov", *argv]) == 0
+    assert "warning: burn_in = 0 < 100" in capsys.readouterr().err
+    assert main(["classify", *argv]) == 0
+    assert "warning: burn_in = 0 < 100" in capsys.readouterr().err
+    d = run_json(capsys, ["lyapunov", *argv])
+    assert d["warnings"] and "transient" in d["warnings"][0]

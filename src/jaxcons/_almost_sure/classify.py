@@ -514,6 +514,7 @@ def classify(
             frac_exact_consensus=lyap.frac_exact_consensus,
             paths=lyap.paths,
             steps=lyap.steps,
+            warnings=list(lyap.warnings),
         )
         if math.isinf(lyap.lyapunov):
             txt = (

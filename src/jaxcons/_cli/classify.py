@@ -13,8 +13,9 @@ from ._common import (
     progress_wanted,
     schedule_from_args,
     use_all_cpu_cores,
+    warn_once,
 )
-from .lyapunov import add_lyapunov_args, lyapunov_kwargs
+from .lyapunov import add_lyapunov_args, announce_long_work, lyapunov_kwargs
 
 
 def register(sub) -> None:
@@ -49,10 +50,15 @@ def run(args) -> int:
     model = model_from_args(args)
     sched = schedule_from_args(args)
     kw = lyapunov_kwargs(args)
+    if not args.no_lyapunov and not args.quiet:
+        announce_long_work(model, kw, 1, "classify (the Lyapunov estimate)")
     with busy("classify", progress_wanted(args)), jax.enable_x64(True):
         c = classify(model, sched, lyapunov=not args.no_lyapunov, **kw)
     if args.json is not None:
         write_json(args.json, c.to_dict(), "--json")
     if args.json != "-" and not args.quiet:
         print(c.table(), file=out_stream(args))
+    if not args.quiet:
+        for w in c.numbers.get("warnings", ()):
+            warn_once(w)
     return 0

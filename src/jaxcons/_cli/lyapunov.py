@@ -21,6 +21,7 @@ from ._common import (
     dtype_from_args,
     is_main_process,
     model_from_args,
+    note,
     out_stream,
     parse_count,
     progress_wanted,
@@ -30,6 +31,24 @@ from ._common import (
     warn_once,
     x0_values,
 )
+
+
+#: Edge updates (paths x (burn-in + steps) x tau values x edges) above which a run says, before
+#: it starts, how much work it is (a run of this size takes more than a few seconds on a CPU).
+LONG_WORK = 2e9
+
+
+def announce_long_work(model, kw: dict, points: int, label: str, grids: int = 1) -> None:
+    """A note on stderr before a long Lyapunov run: how much work, and how to make it shorter."""
+    work = float(kw["paths"]) * (kw["steps"] + kw["burn_in"]) * points * grids
+    work *= max(1, model.graph.num_edges)
+    if work > LONG_WORK:
+        more = f" x at least {grids} grids" if grids > 1 else ""
+        note(
+            f"{label}: {work:.2g} edge updates (paths x (burn-in + steps) x {points} tau "
+            f"value(s) x {model.graph.num_edges} edges{more}): this may take a while; fewer "
+            "--paths or --steps make it shorter"
+        )
 
 
 def parse_grid(text: str, what: str = "--scan") -> np.ndarray:
@@ -164,8 +183,10 @@ def run(args) -> int:
     stream = out_stream(args)
     if args.find_threshold:
         rng = parse_range(args.range) if args.range else None
+        grid = 11 if args.grid is None else args.grid
+        if main and not args.quiet:
+            announce_long_work(model, kw, grid, "tau_as", grids=3)
         with busy("tau_as", show):
-            grid = 11 if args.grid is None else args.grid
             res = tau_as(model, tau_range=rng, grid=grid, variant=args.variant, **kw)
         out = {"model": model.describe(), **res.to_dict()}
         if not quiet and res.note:
@@ -190,8 +211,9 @@ def run(args) -> int:
             print(f"{len(res.taus)} evaluations of lambda, {res.seconds:.2f} s", file=stream)
     elif args.scan is not None:
         grid = parse_grid(args.scan)
-        with busy("lyapunov scan", show):
-            res = lyapunov_scan(model, grid, variant=args.variant, **kw)
+        if main and not args.quiet:
+            announce_long_work(model, kw, len(grid), "lyapunov --scan")
+        res = lyapunov_scan(model, grid, variant=args.variant, progress=show, **kw)
         out = {"model": model.describe(), **res.to_dict()}
         if not quiet:
             print(f"{'tau':>10}  {'lambda':>12}  {'se':>10}  {'frac exact':>10}", file=stream)
@@ -200,8 +222,9 @@ def run(args) -> int:
                 print(f"{t:10.5g}  {lam:12.6g}  {se:10.3g}  {fr:10.3g}", file=stream)
     else:
         sched = schedule_from_args(args)
-        with busy("lyapunov", show):
-            res = lyapunov_exponent(model, sched, **kw)
+        if main and not args.quiet:
+            announce_long_work(model, kw, 1, "lyapunov")
+        res = lyapunov_exponent(model, sched, progress=show, **kw)
         out = {"model": model.describe(), **res.to_dict()}
         if not quiet:
             lo, hi = res.ci()

@@ -36,6 +36,8 @@ from jaxtyping import Array, Bool, Float, Int, UInt32
 from .._errors import InputError
 from .._selfcheck import effective_sample_size
 from .base import BLOCK, AbstractEstimator, Column
+from .proposals import iid_grouped_step
+from .tables import GROUPED_TABLE_DTYPE
 
 TWO32 = 4294967296.0
 #: Graphs with at most this many edges get the edge-by-edge loop unrolled (larger: a loop;
@@ -224,6 +226,16 @@ MODES_MAX_WORK = 4096
 DEFENSIVE = 1.0
 
 
+#: i.i.d. graphs with at least this many nodes sample grouped by destination (`"grouped"`);
+#: below, the rank-one update per edge costs no more than the grouped form's per-node reads.
+GROUPED_MIN_NODES = 64
+#: The samplers of `GuidedEstimator.build(sampler=...)`.
+SAMPLERS = ("edges", "grouped", "modes", "chain")
+#: The grouped sampler's tile holds a few `(E, T)` float64 arrays per step: at most this many
+#: edge-path entries per tile (the tile bound; a function of the graph only).
+GROUPED_TILE_ENTRIES = 1 << 23
+
+
 def default_delta(tables, sampler: str) -> float:
     """The defensive constant: `DEFENSIVE * (K + 1)` for the cumulative target with the modes
     sampler (small graphs, where a few modes reach or nearly reach consensus and, without it,
@@ -238,11 +250,14 @@ def default_delta(tables, sampler: str) -> float:
 
 def default_sampler(tables_type, n: int, num_edges: int) -> str:
     """`"modes"` where the model's mode depends on the previous one (`tables_type.mode_dependent`:
-    the Markov model) and for small i.i.d. graphs, else `"edges"`."""
+    the Markov model) and for small i.i.d. graphs; else `"grouped"` (edge by edge grouped by
+    destination, `H y` by matrix products: `proposals.iid_grouped_step`) on graphs with at
+    least `GROUPED_MIN_NODES` nodes, `"edges"` (edge by edge, one rank-one update of `H y` per
+    edge) below."""
     small = num_edges <= 12 and (1 << num_edges) * n * n <= MODES_MAX_WORK
     if tables_type.mode_dependent or small:
         return "modes"
-    return "edges"
+    return "grouped" if n >= GROUPED_MIN_NODES else "edges"
 
 
 #: Block columns of the guided estimator (all float64; `L` the path's likelihood ratio).
@@ -435,13 +450,21 @@ class GuidedEstimator(AbstractEstimator):
 
         prm = host_params(model, "the guided estimator")
         K = tables.steps
+        chain = not getattr(tables, "exact", True)  # surrogate tables: the per-edge chains
         if sampler is None:
-            sampler = default_sampler(type(tables), prm.n, prm.num_edges)
+            sampler = "chain" if chain else default_sampler(type(tables), prm.n, prm.num_edges)
         if tables.mode_dependent:
             sampler = "modes"
-        if sampler not in ("edges", "modes"):
-            raise InputError(f"sampler must be 'edges' or 'modes', got {sampler!r}")
-        table, P, init = tables.proposal_inputs(prm, sampler)
+        if chain:
+            sampler = "chain"
+        if sampler not in SAMPLERS:
+            raise InputError(f"sampler must be one of {', '.join(SAMPLERS)}, got {sampler!r}")
+        if chain:  # float32 table where the grouped proposal's products pay
+            big = prm.n >= GROUPED_MIN_NODES
+            table, P, init = tables.proposal_inputs(prm, sampler, GROUPED_TABLE_DTYPE if big
+                                                    else np.float64)  # fmt: skip
+        else:
+            table, P, init = tables.proposal_inputs(prm, sampler)
         x0a = np.zeros(prm.n) if x0 is None else np.asarray(x0, np.float64)
         return cls(
             graph=model.graph,
@@ -452,7 +475,7 @@ class GuidedEstimator(AbstractEstimator):
             x0=x0a,
             table=table,
             s64=np.asarray(tables.step_sizes, np.float64),
-            m=np.asarray(tables.m, np.float64),
+            m=np.asarray(tables.m, np.float64) if not chain else None,
             mode_dependent=tables.mode_dependent,
             sampler=sampler,
             delta=float(default_delta(tables, sampler) if delta is None else delta),
@@ -466,6 +489,13 @@ class GuidedEstimator(AbstractEstimator):
 
     def num_steps(self) -> int:
         return self.steps
+
+    @property
+    def layout(self) -> str:
+        """What ran, for the metadata and the checkpoint's fingerprint: the sampler, the dtype
+        of the table it reads and the defensive constant."""
+        dt = np.dtype(self.table.dtype).name
+        return f"guided-{self.sampler} (table {dt}, delta {self.delta:g})"
 
     def inputs(self):
         return (jnp.asarray(self.table), jnp.asarray(self.s64))
@@ -484,6 +514,10 @@ class GuidedEstimator(AbstractEstimator):
             m, n = self.table.shape[1], self.table.shape[-1]
             hi = max(BLOCK, min(8192, 1 << max(0, (int(2**22 // (m * n))).bit_length() - 1)))
             return (BLOCK, hi)
+        if self.sampler in ("grouped", "chain"):
+            E = max(1, len(self.src))
+            hi = 1 << max(0, (GROUPED_TILE_ENTRIES // E).bit_length() - 1)
+            return (BLOCK, max(BLOCK, min(8192, hi)))
         return (BLOCK, 8192)
 
     def _initial_states(self, ctx):
@@ -507,7 +541,10 @@ class GuidedEstimator(AbstractEstimator):
         x = self._initial_states(ctx)
         t = ctx.index.shape[0]
         logw = jnp.zeros(t, jnp.float64)
-        mode = jnp.zeros(t, jnp.int32)
+        if self.sampler == "chain":  # the current edge states (E, T); unused at step 0
+            mode = jnp.zeros((len(self.src), t), bool)
+        else:
+            mode = jnp.zeros(t, jnp.int32)
         state = (x, logw, mode, ctx.rng.init(ctx.key, ctx.index))
         return state, (step_values(x, ctx.valid), logw)
 
@@ -521,19 +558,51 @@ class GuidedEstimator(AbstractEstimator):
         x, logw, mode, rng_state = state
         tab, s = xs_k
         E = len(self.src)
-        if self.sampler == "edges":
+        if self.sampler == "chain":  # Markov edges given the current ones, a surrogate value
             words, rng_state = ctx.rng.word_array(rng_state, ctx.key, ctx.index, k, E)
-            b, lr, _ = iid_edges_step(
+            P = jnp.asarray(self.P, jnp.float64)
+            nxt = jnp.where(mode, P[:, 1, 1][:, None], P[:, 0, 1][:, None])  # P(on | current)
+            pon = jnp.where(k == 0, jnp.asarray(self.init_modes, jnp.float64)[:, None], nxt)
+            b, lr, _ = iid_grouped_step(
                 x,
                 tab,
                 s,
-                self.q,
+                pon,
                 self.a,
                 np.array(self.src),
                 np.array(self.dst),
                 words,
                 delta=self.delta,
+                gemm_dtype=tab.dtype,
             )
+            mode = b
+        elif self.sampler in ("edges", "grouped"):
+            words, rng_state = ctx.rng.word_array(rng_state, ctx.key, ctx.index, k, E)
+            if self.sampler == "edges":
+                b, lr, _ = iid_edges_step(
+                    x,
+                    tab,
+                    s,
+                    self.q,
+                    self.a,
+                    np.array(self.src),
+                    np.array(self.dst),
+                    words,
+                    delta=self.delta,
+                )
+            else:  # by destination blocks, `H y` by matrix products in the table's dtype
+                b, lr, _ = iid_grouped_step(
+                    x,
+                    tab,
+                    s,
+                    self.q,
+                    self.a,
+                    np.array(self.src),
+                    np.array(self.dst),
+                    words,
+                    delta=self.delta,
+                    gemm_dtype=tab.dtype,
+                )
             if E <= 30:  # the mode index, recorded for `run_tile` (edge 0 most significant)
                 mode = sum(b[e].astype(jnp.int32) << (E - 1 - e) for e in range(E))
         else:
@@ -612,10 +681,16 @@ def run_tile(est: GuidedEstimator, seed: int, paths: int, rng=None):
 MARKOV_MAX_WORK = 1 << 20
 
 
-def guided_feasible(model, steps: int, *, keep: int, x_init: str, x0, exact: str = "auto"):
-    """`None` if the guided estimator can run, else the reason why not (one sentence)."""
+def guided_feasible(
+    model, steps: int, *, keep: int, x_init: str, x0, exact: str = "auto", chain: bool = False
+):
+    """`None` if the guided estimator can run, else the reason why not (one sentence); a
+    function of the arguments only (`MARKOV_MAX_WORK`, `tables.TABLE_BUDGET_BYTES`).
+
+    `chain=True`: the Markov model guided edge by edge with the surrogate value function
+    (`surrogate.chain_tables`: `(K+1) N^2` numbers, no mode tables)."""
     from .._spectral.errors import ProblemTooLargeError
-    from .tables import check_table_memory
+    from .tables import IIDTables, check_table_memory
 
     if keep:
         return "keep_paths > 0 asks for real sample paths (the guided paths are weighted)"
@@ -628,6 +703,10 @@ def guided_feasible(model, steps: int, *, keep: int, x_init: str, x0, exact: str
     except (AttributeError, ModelError):
         return f"the guided estimator supports IIDModel and MarkovModel, not {type(model).__name__}"
     n, E = model.graph.n, model.graph.num_edges
+    if chain:
+        if not tables_type.mode_dependent:
+            return "the surrogate-guided proposal is for MarkovModel"
+        tables_type = IIDTables  # the surrogate's table: one N x N matrix per step
     if tables_type.mode_dependent and (1 << min(E, 62)) * n * n > MARKOV_MAX_WORK:
         return (
             f"the Markov proposal evaluates all 2^|E| modes per path and step: 2^{E} * {n}^2 = "
@@ -656,21 +735,36 @@ def choose(model, schedule, steps, *, estimator, exact, x_init, x0, eps, dtype, 
 
     if estimator == "plain":
         return None, "plain", [], None
-    why = guided_feasible(model, steps, keep=keep, x_init=x_init, x0=x0, exact=exact)
+    kw = dict(keep=keep, x_init=x_init, x0=x0, exact=exact)
+    why = guided_feasible(model, steps, **kw)
+    chain = False
+    if why is not None and guided_feasible(model, steps, chain=True, **kw) is None:
+        chain, modes_why = True, why  # Markov, mode tables infeasible: the per-edge chains
+        why = None
     if why is not None:
         if estimator == "guided":
             raise InputError(f"estimator='guided' cannot run here: {why}; use estimator='plain'")
         return None, "plain", [f"estimator: plain Monte Carlo (auto): {why}"], None
     if x_init == "fixed":  # the initial state as the kernels hold it (state dtype)
         x0 = np.asarray(np.asarray(x0, dtype), np.float64)
-    tables = guided_tables(model, schedule, steps, x_init=x_init, x0=x0)
+    if chain:
+        from .surrogate import chain_tables
+
+        tables = chain_tables(model, schedule, steps, x_init=x_init, x0=x0)
+        note = (
+            "estimator: guided importance sampling, Markov edges drawn edge by edge with a "
+            f"surrogate value function (the exact mode tables are infeasible: {modes_why}); "
+            "unbiased, but its error bars are not bounded by an exact value function"
+        )
+    else:
+        tables = guided_tables(model, schedule, steps, x_init=x_init, x0=x0)
+        note = (
+            "estimator: guided importance sampling (auto: the exact second-moment recursion is "
+            "feasible here, and the guided error bars stay honest at every step)"
+            if estimator == "auto"
+            else "estimator: guided importance sampling"
+        )
     est = GuidedEstimator.build(model, tables, x_init=x_init, x0=x0, eps=eps, dtype=dtype)
-    note = (
-        "estimator: guided importance sampling (auto: the exact second-moment recursion is "
-        "feasible here, and the guided error bars stay honest at every step)"
-        if estimator == "auto"
-        else "estimator: guided importance sampling"
-    )
     return est, "guided", [note], tables
 
 
@@ -690,10 +784,12 @@ def guided_result(acc: GuidedMoments, paths: int, metadata: dict, notes, m):
             f"{float(nonfinite[-1] / paths):.3g} of the paths are non-finite. mean_* and se_* "
             "at those steps are over the finite paths only (see n_finite)"
         )
-    m = np.asarray(m, np.float64)
+    # m None: a surrogate-guided run, whose tables are not the exact moments (the self-check
+    # computes them where it can)
+    m = None if m is None else np.asarray(m, np.float64)
     N = int(metadata["graph"]["n"])
     return SimulationResult(
-        k=np.arange(m.shape[0]),
+        k=np.arange(n.shape[0]),
         mean_X=out["mean_X"],
         se_X=out["se_X"],
         mean_X2=out["mean_X2"],
@@ -712,8 +808,8 @@ def guided_result(acc: GuidedMoments, paths: int, metadata: dict, notes, m):
         estimator="guided",
         ess=out["ess"],
         exact_d2=m,
-        exact_X2_lo=m / N,
-        exact_X2_hi=2.0 * m,
+        exact_X2_lo=None if m is None else m / N,
+        exact_X2_hi=None if m is None else 2.0 * m,
         se_frac_below_eps=out["se_frac_below_eps"],
         k_hat=None if acc.tail is None else acc.tail.khat(acc.tail.keep - 1),
     )

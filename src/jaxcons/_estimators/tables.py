@@ -47,21 +47,36 @@ def _gib(b: float) -> str:
     return f"{b / 2**30:.3g} GiB"
 
 
+#: The guided estimator's table budget (bytes): a fixed constant, so that whether a run is
+#: guided (`estimator="auto"`) depends on its arguments only, never on the machine's free memory.
+TABLE_BUDGET_BYTES = 4 << 30
+#: The dtype of the i.i.d. table the grouped sampler reads (`H_{k+1}` for its matrix products):
+#: half the memory of float64; the likelihood ratios stay exact whatever the table's precision.
+GROUPED_TABLE_DTYPE = np.float32
+
+
 def default_table_bytes() -> int:
-    """The default table budget: a quarter of the available memory, at most 4 GiB."""
-    return min(4 << 30, available_bytes() // 4)
+    """The default table budget, `TABLE_BUDGET_BYTES` (a constant, not the free memory)."""
+    return TABLE_BUDGET_BYTES
+
+
+def table_bytes(tables_type, n: int, num_edges: int, steps: int) -> int:
+    """Bytes of the guided estimator's tables over `steps` steps (`check_table_memory`)."""
+    need = 8 * tables_type.table_numbers(n, num_edges, steps)
+    return need + 8 * tables_type.work_numbers(n, num_edges)
 
 
 def check_table_memory(tables_type, n: int, num_edges: int, steps: int, max_bytes=None) -> int:
     """Raise `ProblemTooLargeError` (before any work) when the `H_k` table of `tables_type`
-    (`IIDTables`, `MarkovTables`: `model.guided_tables_type()`) does not fit.
+    (`IIDTables`, `MarkovTables`: `model.guided_tables_type()`) exceeds the budget `max_bytes`
+    (default `TABLE_BUDGET_BYTES`). A function of the arguments only: the free memory is
+    checked where the tables are built (`check_physical_memory`).
 
     **Returns:** the bytes the table needs.
     """
-    need = 8 * tables_type.table_numbers(n, num_edges, steps)
-    need += 8 * tables_type.work_numbers(n, num_edges)
+    need = table_bytes(tables_type, n, num_edges, steps)
     limit = default_table_bytes() if max_bytes is None else int(max_bytes)
-    cap = "a quarter of available memory, <= 4 GiB" if max_bytes is None else max_bytes
+    cap = "TABLE_BUDGET_BYTES" if max_bytes is None else max_bytes
     if need > limit:
         raise ProblemTooLargeError(
             f"the guided estimator's table H_k needs {tables_type.size_text(n, num_edges, steps)} "
@@ -69,6 +84,17 @@ def check_table_memory(tables_type, n: int, num_edges: int, steps: int, max_byte
             f"(max_bytes={cap}); use fewer steps{tables_type.smaller_hint}, or estimator='plain'"
         )
     return need
+
+
+def check_physical_memory(need: int, what: str = "the guided estimator's tables") -> None:
+    """Raise `ProblemTooLargeError` when `need` bytes exceed this machine's free memory: an
+    error that says what is needed, never a different estimator."""
+    have = available_bytes()
+    if need > have:
+        raise ProblemTooLargeError(
+            f"{what} need about {_gib(need)} of memory and this machine has {_gib(have)} free; "
+            "free memory, use fewer steps, or estimator='plain'"
+        )
 
 
 def initial_second_moment(x_init: str, x0, n: int) -> np.ndarray:
@@ -189,11 +215,13 @@ class IIDTables(GuidedTables):
 
     @staticmethod
     def table_numbers(n: int, num_edges: int, steps: int) -> int:
-        return (steps + 1) * n * n
+        # the float64 H_k, and the proposal's copy of H_1..H_K (float64 for the edge-by-edge
+        # sampler; float32 on the host and on the device for the grouped one)
+        return (2 * steps + 1) * n * n
 
     @staticmethod
     def size_text(n: int, num_edges: int, steps: int) -> str:
-        return f"(K+1) N^2 = {steps + 1} * {n}^2"
+        return f"(K+1) N^2 + K N^2 = {2 * steps + 1} * {n}^2"
 
     @staticmethod
     def exact_cost(n: int, num_edges: int, steps: int) -> tuple[int, float]:
@@ -225,6 +253,8 @@ class IIDTables(GuidedTables):
     def proposal_inputs(self, prm, sampler: str) -> tuple:
         if sampler == "edges":
             return np.asarray(self.H[1:], np.float64), None, None
+        if sampler == "grouped":
+            return np.asarray(self.H[1:], GROUPED_TABLE_DTYPE), None, None
         # by modes: U_k^t = W_t' H_{k+1} W_t for every mode t; the prior P(t) at every step
         E = prm.num_edges
         modes = ((np.arange(1 << E)[:, None] >> (E - 1 - np.arange(E))) & 1).astype(float)
@@ -340,11 +370,12 @@ def guided_tables(
     - `x_init`: `"fixed"` (then `x0`, shape `(N,)`), `"normal"` or `"uniform"`.
     - `target`: `"all"` (every step weighted by `1/m_k`: bounded relative variance at every
       step) or `"last"` (`H_K = J`, no running term: zero variance for `E||d(K)||^2` alone).
-    - `max_bytes`: the table budget (default a quarter of the available memory, <= 4 GiB).
+    - `max_bytes`: the table budget (default `TABLE_BUDGET_BYTES`, a constant).
 
     **Returns:** `GuidedTables`.
 
-    **Raises:** `ProblemTooLargeError` when the table does not fit (before any work),
+    **Raises:** `ProblemTooLargeError` when the table exceeds the budget or the free memory
+    (before any work),
     `InputError` on bad arguments.
     """
     if target not in TARGETS:
@@ -356,7 +387,7 @@ def guided_tables(
     prm = host_params(model, "the guided estimator")
     tables_type = model.guided_tables_type()
     n, E = prm.n, prm.num_edges
-    check_table_memory(tables_type, n, E, steps, max_bytes)
+    check_physical_memory(check_table_memory(tables_type, n, E, steps, max_bytes))
     if x_init == "fixed":
         arr = concrete(x0)
         if arr is None or np.shape(arr) != (n,):

@@ -278,3 +278,22 @@ def test_sparse_node_ids_are_renumbered_in_sorted_order_by_every_path(tmp_path, 
     g = jc.Graph.from_file(tmp_path / "g.csv")
     assert g.node_labels == (base, base + 3, base + 7)
     assert g.edges == ((2, 0), (0, 1), (1, 2))
+
+
+def test_pickled_graphs_rehash_in_the_new_process():
+    """The cached hash of the edge bytes is salted per process: a pickle must not carry it."""
+    import pickle
+    import subprocess
+    import sys
+
+    g = jc.erdos_renyi(30, 0.2, 4)
+    hash(g.edge_array)
+    code = (
+        "import pickle, sys, jaxcons as jc; g = pickle.loads(sys.stdin.buffer.read()); "
+        "h = jc.erdos_renyi(30, 0.2, 4); "
+        "print(hash(g.edge_array) == hash(h.edge_array) and g.edge_array == h.edge_array)"
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], input=pickle.dumps(g), capture_output=True, check=True
+    )
+    assert out.stdout.decode().strip() == "True"

@@ -79,6 +79,10 @@ class _Frozen:
         self.array = array
         self._hash = None
 
+    def __reduce__(self):
+        # Rebuilt from the array alone: the cached hash of bytes is salted per process.
+        return type(self), (np.array(self.array),)
+
     def __array__(self, dtype=None, copy=None):
         return self.array if dtype is None else self.array.astype(dtype)
 

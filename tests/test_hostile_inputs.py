@@ -329,10 +329,9 @@ def test_jax_platforms_cuda_without_a_cuda_backend_is_not_an_internal_error():
         assert r.returncode == 0, r.stderr
 
 
-def test_accepted_native_switch_values_run():
-    for value in ("0", "1"):
-        r = _cli_subprocess({"JAXCONS_NATIVE": value})
-        assert r.returncode == 0, (value, r.stderr)
+def test_the_documented_native_switch_value_1_runs():  # 0 is run by the native tests
+    r = _cli_subprocess({"JAXCONS_NATIVE": "1"})
+    assert r.returncode == 0, r.stderr
 
 
 def test_jax_num_cpu_devices_not_an_integer_is_named_before_jax_reads_it():

@@ -371,6 +371,39 @@ def input_files(args, options=("graph", "x0")) -> dict[str, str]:
     return out
 
 
+def native_stdout_to_stderr() -> bool:
+    """From now on, send what native code writes to file descriptor 1 to stderr, and keep
+    Python's `sys.stdout` on the original stdout (through a duplicate of it).
+
+    For a command whose stdout carries data (`--json -`) while a native library prints there
+    (Gloo's "Rank 0 is connected to 1 peer ranks" line at the first collective of a
+    multi-process run). Returns False, changing nothing, where stdout is not a real file
+    descriptor (a captured stream)."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, ValueError, OSError, io.UnsupportedOperation):
+        return False
+    if fd != 1:
+        return False
+    try:
+        sys.stdout.flush()
+        saved = os.dup(1)
+        os.dup2(2, 1)
+    except OSError:
+        return False
+    stream = io.TextIOWrapper(
+        io.BufferedWriter(io.FileIO(saved, "w", closefd=True)),
+        encoding=getattr(sys.stdout, "encoding", None) or "utf-8",
+        line_buffering=True,
+    )
+    guard = sys.stdout
+    if hasattr(guard, "_stream") and getattr(guard._stream, "fileno", None):
+        guard._stream = stream  # the command line's guarded stdout: keep the guard
+    else:
+        sys.stdout = stream
+    return True
+
+
 # ------------------------------------------------------------------------------------- writing
 def _write_in_place(path: str, data: bytes, what: str | None) -> None:
     try:

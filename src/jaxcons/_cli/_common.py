@@ -595,6 +595,9 @@ def start_distributed(args) -> bool:
     cfg = config_from_env(args.coordinator, args.num_processes, args.process_id, args.dist_timeout)
     if cfg is None or cfg.num_processes == 1:
         return False
+    from .._io import native_stdout_to_stderr
+
+    native_stdout_to_stderr()  # Gloo prints on fd 1, where --json - writes the data
     initialize_distributed(cfg)
     return True
 

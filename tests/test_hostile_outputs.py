@@ -171,6 +171,9 @@ def test_read_only_targets_are_refused_and_modes_kept(folder, capsys):
     assert ro.read_text() == "KEEP" and stat.S_IMODE(ro.stat().st_mode) == 0o444
     os.symlink("ro.json", folder / "ro-link.json")  # through a link as well
     assert "read-only" in one_line_error(capsys, [*BOUNDS, "--json", "ro-link.json"])
+    with pytest.raises(jc.OutputError, match="read-only"):  # the library's writes as well
+        _io.write_json(ro, {"a": 1})
+    assert ro.read_text() == "KEEP"
     rw = folder / "rw.json"
     rw.write_text("x")
     rw.chmod(0o640)

@@ -431,6 +431,12 @@ def _write_temp(path: str, data: bytes, what: str | None, shown: str | None = No
         umask = os.umask(0)
         os.umask(umask)
         mode = 0o666 & ~umask
+    else:
+        if not mode & stat.S_IWUSR:  # read-only on purpose: not replaced (see the module doc)
+            raise OutputError(
+                f"{_label(what, shown or path)}: the file is read-only (mode {mode:04o}); make it "
+                "writable or choose another name"
+            )
     try:
         fd, tmp = tempfile.mkstemp(prefix=".tmp-", suffix="-" + os.path.basename(path), dir=folder)
     except OSError as exc:

@@ -322,3 +322,57 @@ def test_grouped_tile_bound_depends_on_the_graph_only():
     lo, hi = est.tile_bounds()
     assert hi * g.num_edges <= max(G.GROUPED_TILE_ENTRIES, lo * g.num_edges)
     assert hi & (hi - 1) == 0
+
+
+# --------------------------------------------------- choices that depend on the arguments only
+def test_auto_choice_does_not_depend_on_free_memory(monkeypatch):
+    """`guided_feasible` (what `estimator="auto"` asks) compares the table with the fixed
+    `TABLE_BUDGET_BYTES`: the same answer whatever the free memory reads; past the budget it
+    refuses in every case."""
+    from jaxcons._estimators import tables as T
+    from jaxcons._spectral import operators as O
+
+    model = jc.IIDModel(jc.cycle(100), 0.5)
+    x0 = np.arange(100.0)
+    steps = 6000  # (2K+1) N^2 float64: about 0.9 GiB, inside the budget
+    need = T.table_bytes(model.guided_tables_type(), 100, 100, steps)
+    assert 0.5 * 2**30 < need < T.TABLE_BUDGET_BYTES
+    answers = []
+    for free in (2**40, 3 << 30, 1 << 30, 1 << 20):
+        monkeypatch.setattr(T, "available_bytes", lambda free=free: free)
+        monkeypatch.setattr(O, "available_bytes", lambda free=free: free)
+        answers.append(G.guided_feasible(model, steps, keep=0, x_init="fixed", x0=x0))
+        big = G.guided_feasible(model, 40 * steps, keep=0, x_init="fixed", x0=x0)
+        assert big is not None and "TABLE_BUDGET_BYTES" in big
+    assert answers == [None] * 4
+
+
+def test_lack_of_memory_is_an_error_that_says_what_is_needed(monkeypatch):
+    from jaxcons._estimators import tables as T
+
+    model = jc.IIDModel(jc.paper4(), 0.5)
+    monkeypatch.setattr(T, "available_bytes", lambda: 1000)
+    with pytest.raises(jc.ProblemTooLargeError, match=r"need about .* GiB of memory and this "
+                       r"machine has .* GiB free"):  # fmt: skip
+        jc.simulate(model, 1.0, [5.0, 2.0, 1.0, 1.0], paths=100, steps=5, progress=False)
+
+
+def test_same_call_same_numbers_whatever_the_free_memory(monkeypatch):
+    """The same call with the free memory read as plenty and as just enough: the same
+    estimator, the same recorded layout, the same numbers."""
+    from jaxcons._estimators import tables as T
+    from jaxcons._spectral import operators as O
+
+    model = jc.IIDModel(_er20(), 0.7)
+    kw = dict(paths=1000, steps=10, seed=4, progress=False, devices=jax.devices()[:1])
+    runs = []
+    for free in (2**40, 64 << 20):
+        monkeypatch.setattr(T, "available_bytes", lambda free=free: free)
+        monkeypatch.setattr(O, "available_bytes", lambda free=free: free)
+        runs.append(jc.simulate(model, 0.25, np.arange(20.0), **kw))
+    a, b = runs
+    assert a.estimator == b.estimator == "guided"
+    assert a.metadata["layout"] == b.metadata["layout"]
+    assert a.metadata["rng"] == b.metadata["rng"]
+    for name in ("mean_X", "se_X", "mean_X2", "se_X2", "mean_d2", "se_d2"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))

@@ -34,8 +34,9 @@ import numpy as np
 from jaxtyping import Array, Bool, Float, UInt32
 
 TWO32 = 4294967296.0
-#: Nodes per block of the grouped proposal (the inner dimension of its matrix products; larger
-#: blocks make the products faster and the per-node corrections `H[i, blk] Delta` dearer).
+#: Most nodes per block of the grouped proposal (the inner dimension of its matrix products;
+#: larger blocks make the products faster and the per-node corrections `H[i, blk] Delta`
+#: dearer). The nodes are cut into `ceil(N / GROUP_BLOCK)` blocks of equal size.
 GROUP_BLOCK = 64
 
 
@@ -83,8 +84,8 @@ class GroupLayout:
 def _layout_cached(n: int, dst: tuple, block: int) -> GroupLayout:
     d = np.asarray(dst, np.int64)
     E = d.shape[0]
-    B = max(1, min(int(block), n))
-    nb = max(1, math.ceil(n / B))
+    nb = max(1, math.ceil(n / max(1, int(block))))
+    B = math.ceil(n / nb)  # blocks as even as possible (each padded to the fullest one)
     order = np.argsort(d, kind="stable")  # edges by destination, graph order within a node
     ds = d[order]
     bk = ds // B

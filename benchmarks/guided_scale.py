@@ -1,0 +1,265 @@
+"""Guided estimator at scale: time to 1% relative standard error of E[X^2(K)] on Erdos-Renyi
+graphs, the grouped proposal against the edge-by-edge one (the baseline) in the same run.
+
+For each graph (i.i.d. links, q = 0.8, x0 = (0, 1, ..., N-1), tau near tau_dagger so that the
+moments neither grow nor decay geometrically, K = 100 steps) and each sampler:
+
+- `tables_s`: building the exact tables (forward moments and the adjoint `H_k`);
+- a pilot run (`pilot` paths: tables, compilation and the run) and a main run (`paths`;
+  the same compiled program), from which the run time per path, the compilation time, the
+  path-steps/s and the relative standard error of E[X^2(K)] at `paths` follow;
+- `paths_to_1pct = paths (rel_se / 0.01)^2` and `seconds_to_1pct = tables_s + compile_s +
+  paths_to_1pct / paths_per_s` (likewise for 0.2%);
+- `max_abs_z`: the largest |z| of the estimated E||d(k)||^2 against the exact value over
+  k = 1..K (the main run), and whether every step is within 4 standard errors.
+
+The edge-by-edge baseline is skipped above `baseline_max_nodes` nodes (its rank-one update per
+edge makes it far slower there; `null` in the JSON with the reason).
+
+    .venv/bin/python benchmarks/guided_scale.py [--graphs er:80:0.06:1,...] [--quick]
+
+JSON: `benchmarks/results/guided_scale.json` (written atomically); `run(...)` returns the
+same dict (for `benchmarks/scale.py`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import sys
+import tempfile
+import time
+
+import numpy as np
+
+#: graph spec -> (tau, pilot paths, main paths) per sampler
+CASES = {
+    "er:80:0.06:1": {"tau": 0.24, "edges": (1024, 4096), "grouped": (1024, 4096)},
+    "er:300:0.03:1": {"tau": 0.145, "edges": (256, 1024), "grouped": (512, 2048)},
+    "er:1000:0.01:1": {"tau": 0.128, "edges": (128, 256), "grouped": (256, 1024)},
+}
+OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "guided_scale.json")
+
+
+def _write_atomic(path: str, obj) -> None:
+    os.makedirs(os.path.dirname(path), exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=os.path.dirname(path), suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as fh:
+            json.dump(obj, fh, indent=1, sort_keys=True)
+            fh.write("\n")
+        os.replace(tmp, path)
+    except BaseException:
+        os.unlink(tmp)
+        raise
+
+
+def _one(spec: str, sampler: str, tau: float, steps: int, pilot: int, paths: int) -> dict:
+    import jax
+
+    import jaxcons as jc
+    from jaxcons._estimators import guided as G
+    from jaxcons._estimators.tables import guided_tables
+
+    g = jc.from_spec(spec)
+    model = jc.IIDModel(g, 0.8)
+    x0 = np.arange(g.n, dtype=np.float64)
+    old = G.GROUPED_MIN_NODES
+    G.GROUPED_MIN_NODES = 0 if sampler == "grouped" else 1 << 60  # the sampler under test
+    try:
+        t = time.perf_counter()
+        tab = guided_tables(model, tau, steps, x0=x0)
+        t_tab = time.perf_counter() - t
+        kw = dict(steps=steps, seed=1, estimator="guided", progress=False,
+                  devices=jax.devices()[:1])  # fmt: skip
+        t = time.perf_counter()
+        jc.simulate(model, tau, x0, paths=pilot, **kw)
+        t_a = time.perf_counter() - t
+        t = time.perf_counter()
+        r = jc.simulate(model, tau, x0, paths=paths, **kw)
+        t_b = time.perf_counter() - t
+    finally:
+        G.GROUPED_MIN_NODES = old
+    per_path = max(t_b - t_tab, 1e-9) / paths
+    compile_s = max(t_a - t_tab - per_path * pilot, 0.0)
+    rel = float(r.se_X2[-1] / r.mean_X2[-1])
+    z = (r.mean_d2[1:] - tab.m[1:]) / r.se_d2[1:]
+    out = {
+        "graph": spec,
+        "nodes": g.n,
+        "edges": g.num_edges,
+        "sampler": sampler,
+        "layout": r.metadata.get("layout"),
+        "tile": r.metadata["tile"],
+        "tau": tau,
+        "steps": steps,
+        "pilot_paths": pilot,
+        "paths": paths,
+        "tables_s": t_tab,
+        "pilot_wall_s": t_a,
+        "main_wall_s": t_b,
+        "compile_s": compile_s,
+        "path_steps_per_s": steps / per_path,
+        "path_edge_steps_per_s": steps * g.num_edges / per_path,
+        "rel_se_X2_K": rel,
+        "max_abs_z_d2": float(np.nanmax(np.abs(z))),
+        "all_within_4se": bool(np.all(np.abs(z) < 4.0)),
+    }
+    for name, target in (("1pct", 0.01), ("0p2pct", 0.002)):
+        need = paths * (rel / target) ** 2
+        out[f"paths_to_{name}"] = need
+        out[f"seconds_to_{name}"] = t_tab + compile_s + per_path * need
+    return out
+
+
+def run(graphs=None, *, steps: int = 100, baseline_max_nodes: int = 300, quick: bool = False,
+        out: str | None = OUT) -> dict:  # fmt: skip
+    """Measure every graph of `graphs` (default: `CASES`) with both samplers; returns the
+    results dict (and writes it to `out` atomically unless `out` is None)."""
+    import jax
+
+    import jaxcons as jc
+
+    graphs = list(CASES) if graphs is None else list(graphs)
+    rows = []
+    for spec in graphs:
+        case = CASES[spec]
+        n = jc.from_spec(spec).n
+        for sampler in ("edges", "grouped"):
+            pilot, paths = case[sampler]
+            if quick:
+                pilot, paths = max(64, pilot // 4), max(128, paths // 4)
+            if sampler == "edges" and n > baseline_max_nodes:
+                rows.append({"graph": spec, "sampler": "edges", "skipped": (
+                    f"baseline skipped above {baseline_max_nodes} nodes")})  # fmt: skip
+                continue
+            row = _one(spec, sampler, case["tau"], steps, pilot, paths)
+            rows.append(row)
+            print(
+                f"{spec:16s} {sampler:8s} tables {row['tables_s']:6.1f}s compile "
+                f"{row['compile_s']:6.1f}s {row['path_steps_per_s']:9.3g} path-steps/s  "
+                f"rel se {row['rel_se_X2_K']:.4f} at {paths} paths  1%: "
+                f"{row['paths_to_1pct']:9.0f} paths {row['seconds_to_1pct']:8.1f}s  0.2%: "
+                f"{row['seconds_to_0p2pct']:8.1f}s  max|z| {row['max_abs_z_d2']:.2f}",
+                flush=True,
+            )
+    res = {
+        "benchmark": "guided_scale",
+        "model": "iid q=0.8, x0 = 0..N-1, tau near tau_dagger",
+        "steps": steps,
+        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
+                    "jax": jax.__version__, "device": jax.devices()[0].platform},  # fmt: skip
+        "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "rows": rows,
+    }
+    if out is not None:
+        if os.path.exists(out):  # keep the Markov section of an earlier run
+            with open(out) as fh:
+                old = json.load(fh)
+            if "markov" in old:
+                res["markov"] = old["markov"]
+        _write_atomic(out, res)
+    return res
+
+
+#: The Markov cases: directed cycles, p = 0.3, q = 0.8, tau = 1.2, x0 = (0, ..., N-1),
+#: stationary edge start, 60 steps; the surrogate-guided estimator (`estimator="auto"` picks it
+#: where the exact mode tables are infeasible).
+MARKOV = {"n": (16, 24), "p": 0.3, "q": 0.8, "tau": 1.2, "steps": 60, "paths": 20000}
+EXACT_CACHE = os.path.join(os.path.dirname(OUT), "guided_markov_exact.json")
+
+
+def _markov_exact(n: int, steps: int, recompute: bool) -> list | None:
+    """The exact Markov E||d(k)||^2 of cycle:n (the mode recursion, minutes for n = 16),
+    cached in `EXACT_CACHE` (recomputed with `recompute`); `None` past 16 edges."""
+    import jaxcons as jc
+
+    if n > 16:
+        return None
+    key = f"cycle:{n}:p{MARKOV['p']}:q{MARKOV['q']}:tau{MARKOV['tau']}:K{steps}"
+    cache = {}
+    if os.path.exists(EXACT_CACHE):
+        with open(EXACT_CACHE) as fh:
+            cache = json.load(fh)
+    if recompute or key not in cache:
+        m = jc.MarkovModel(jc.cycle(n), p=MARKOV["p"], q=MARKOV["q"])
+        t = time.perf_counter()
+        d2 = jc.exact_second_moments(m, MARKOV["tau"], np.arange(n, dtype=float), steps).d2
+        cache[key] = {"d2": np.asarray(d2).tolist(), "seconds": time.perf_counter() - t}
+        _write_atomic(EXACT_CACHE, cache)
+    return cache[key]["d2"]
+
+
+def run_markov(ns=None, *, paths: int | None = None, recompute_exact: bool = False) -> list:
+    """The surrogate-guided Markov runs of `MARKOV`: wall time, relative se at the last step,
+    and (cycle:16) the largest |z| against the exact moments."""
+    import jax
+
+    import jaxcons as jc
+
+    rows = []
+    K = MARKOV["steps"]
+    for n in ns or MARKOV["n"]:
+        m = jc.MarkovModel(jc.cycle(n), p=MARKOV["p"], q=MARKOV["q"])
+        S = paths or MARKOV["paths"]
+        t = time.perf_counter()
+        r = jc.simulate(m, MARKOV["tau"], np.arange(n, dtype=float), paths=S, steps=K, seed=1,
+                        estimator="auto", progress=False, devices=jax.devices()[:1])  # fmt: skip
+        wall = time.perf_counter() - t
+        row = {
+            "graph": f"cycle:{n}",
+            "paths": S,
+            "steps": K,
+            "layout": r.metadata.get("layout"),
+            "wall_s": wall,
+            "rel_se_d2_K": float(r.se_d2[-1] / r.mean_d2[-1]),
+            "rel_se_X2_K": float(r.se_X2[-1] / r.mean_X2[-1]),
+            "paths_to_1pct_d2": S * float(r.se_d2[-1] / r.mean_d2[-1] / 0.01) ** 2,
+            "ess_K": float(r.ess[-1]),
+        }
+        trust = getattr(r, "trust_d2", None)
+        if trust is not None:
+            row["trust_d2"] = sorted({str(v) for v in np.asarray(trust).tolist()})
+        ex = _markov_exact(n, K, recompute_exact)
+        if ex is not None:
+            z = (r.mean_d2[1:] - np.asarray(ex)[1:]) / r.se_d2[1:]
+            row["max_abs_z_d2"] = float(np.nanmax(np.abs(z)))
+            row["all_within_4se"] = bool(np.all(np.abs(z) < 4.0))
+        rows.append(row)
+        print(f"markov cycle:{n:<3d} {S} paths {wall:6.1f}s  rel se d2(K) {row['rel_se_d2_K']:.4f}"
+              f"  max|z| {row.get('max_abs_z_d2', float('nan')):.2f}", flush=True)  # fmt: skip
+    return rows
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--graphs", default=",".join(CASES), help="comma-separated specs of CASES")
+    ap.add_argument("--steps", type=int, default=100)
+    ap.add_argument("--baseline-max-nodes", type=int, default=300)
+    ap.add_argument("--quick", action="store_true", help="a quarter of the paths")
+    ap.add_argument("--out", default=OUT)
+    ap.add_argument("--markov", action="store_true", help="the Markov cycle cases instead")
+    ap.add_argument("--recompute-exact", action="store_true")
+    a = ap.parse_args(argv)
+    if a.markov:
+        rows = run_markov(recompute_exact=a.recompute_exact)
+        res = {}
+        if os.path.exists(a.out):
+            with open(a.out) as fh:
+                res = json.load(fh)
+        res["markov"] = {"case": {k: v for k, v in MARKOV.items() if k != "n"}, "rows": rows}
+        _write_atomic(a.out, res)
+        return 0
+    graphs = [s for s in a.graphs.split(",") if s]
+    bad = [s for s in graphs if s not in CASES]
+    if bad:
+        ap.error(f"unknown graph(s) {bad}; choose from {list(CASES)}")
+    run(graphs, steps=a.steps, baseline_max_nodes=a.baseline_max_nodes, quick=a.quick,
+        out=a.out)  # fmt: skip
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -340,12 +340,14 @@ def test_device_count_invariance_bitwise():
     assert "OK [1, 2, 4]" in out.stdout
 
 
-def test_graph_too_large_for_the_engine_is_refused_before_tracing():
-    """cycle:2000 would take many minutes to compile: refused at once, naming the edge count."""
-    from jaxcons._engine.core import MAX_EDGES
+def test_a_model_without_array_draws_is_refused_past_the_written_out_size():
+    """Models with array draws have no edge cap; one without (written out edge by edge) is
+    refused at once past ROWS_MAX_EDGES, naming the edge count and what is missing."""
+    from node_failure_model import NodeFailureModel
 
-    big = jc.IIDModel(jc.cycle(MAX_EDGES + 1), 0.5)
-    with pytest.raises(jc.InputError, match=f"{MAX_EDGES + 1} edges.*at most {MAX_EDGES}"):
+    from jaxcons._engine.budget import ROWS_MAX_EDGES
+
+    n = ROWS_MAX_EDGES + 1
+    big = NodeFailureModel(jc.cycle(n), 0.5)
+    with pytest.raises(jc.InputError, match=f"limited to {ROWS_MAX_EDGES} edges.*has {n}"):
         jc.simulate(big, 0.5, None, x_init="normal", paths=10, steps=2, progress=False)
-    with pytest.raises(jc.InputError, match="at most"):
-        jc.lyapunov_exponent(big, 0.5, paths=10, steps=5)

@@ -117,13 +117,30 @@ def consensus_step(
             graph, [x[i] for i in range(graph.n)], [b[e] for e in range(graph.num_edges)], s
         )
         return jnp.stack(rows)
+    order = in_edge_order(graph)
+    return consensus_sorted(graph, x, b[order], s)
+
+
+def in_edge_order(graph) -> np.ndarray:
+    """Shape `(E,)`: the edges sorted by destination node, stably (each node's in-edges in
+    their own order, the order in which `consensus_rows` adds them)."""
+    return np.argsort(np.asarray(graph.dst), kind="stable")
+
+
+def consensus_sorted(graph, x: Float[Array, "N T"], b_sorted: Bool[Array, "E T"], s):
+    """`consensus_step` by gather and sorted segment sums, with the edge indicators given in
+    `in_edge_order(graph)` (row `r` is edge `in_edge_order(graph)[r]`): the array layout's
+    update, whose program does not grow with the graph. Each node adds its in-edges in edge
+    order, as `consensus_rows` does."""
+    dtype = x.dtype
+    order = in_edge_order(graph)
     s = jnp.asarray(s, dtype)
-    a = jnp.asarray(graph.weights, dtype)
-    src = np.asarray(graph.src)
-    dst = np.asarray(graph.dst)
-    be = jnp.where(b, a[:, None], jnp.zeros((), dtype))
-    deg = jax.ops.segment_sum(be, dst, num_segments=graph.n)
-    acc = jax.ops.segment_sum(be * x[src], dst, num_segments=graph.n)
+    a = jnp.asarray(graph.weights, dtype)[order]
+    src = np.asarray(graph.src)[order]
+    dst = np.asarray(graph.dst)[order]
+    be = jnp.where(b_sorted, a[:, None], jnp.zeros((), dtype))
+    deg = jax.ops.segment_sum(be, dst, num_segments=graph.n, indices_are_sorted=True)
+    acc = jax.ops.segment_sum(be * x[src], dst, num_segments=graph.n, indices_are_sorted=True)
     return (1 - s * deg) * x + s * acc
 
 
@@ -167,8 +184,45 @@ def mask_rows(masks, num_edges: int) -> list:
 
 
 def unpack_masks(masks, num_edges: int) -> Bool[Array, "E T"]:
-    """`b` of shape `(E, T)` bool from the packed edge states."""
+    """`b` of shape `(E, T)` bool from the packed edge states (a tuple of rows, or one
+    `(ceil(E / 32), T)` array in the array layout)."""
+    if not isinstance(masks, (tuple, list)):
+        return unpack_edges(masks, np.arange(num_edges))
     return jnp.stack(mask_rows(masks, num_edges))
+
+
+def unpack_edges(masks, edges: np.ndarray) -> Bool[Array, "R T"]:
+    """The indicators of the edges `edges` (shape `(R,)` int, static), in that order, from the
+    packed `(ceil(E / 32), T)` edge states: one gather of rows and a shift."""
+    edges = np.asarray(edges)
+    word = jnp.asarray(masks)[edges // MASK_BITS]
+    shift = jnp.asarray((edges % MASK_BITS)[:, None], jnp.uint32)
+    return ((word >> shift) & jnp.uint32(1)).astype(bool)
+
+
+#: Up to this many nodes, sums over the node axis are written out row by row; beyond, a fixed
+#: pairwise tree over whole arrays (a program of size O(log N)). Either order is a function of
+#: the node count only: XLA may order its own reduction over a major axis by the tile's shape.
+ROWS_UNROLL_NODES = 64
+
+
+def node_sum(a: Float[Array, "N ..."]) -> Float[Array, "..."]:
+    """`a.sum(axis=0)` in an order fixed by `N` alone: written out row by row for
+    `N <= ROWS_UNROLL_NODES`, else a pairwise tree (the rows padded with zeros to a power of
+    two, then halved: `a[:h] + a[h:]`)."""
+    n = a.shape[0]
+    if n <= ROWS_UNROLL_NODES:
+        out = a[0]
+        for i in range(1, n):
+            out = out + a[i]
+        return out
+    m = 1 << (n - 1).bit_length()
+    if m > n:
+        a = jnp.concatenate([a, jnp.zeros((m - n,) + a.shape[1:], a.dtype)])
+    while a.shape[0] > 1:
+        h = a.shape[0] // 2
+        a = a[:h] + a[h:]
+    return a[0]
 
 
 # ------------------------------------------------------------------------------- statistics
@@ -185,6 +239,8 @@ def step_values(x: Float[Array, "N T"], valid: Bool[Array, " T"]):
     for float64 states `X^2` and `||d||^2` are checked too. Needs float64 enabled (the
     simulator runs its kernels inside `jax.enable_x64(True)`).
     """
+    if not isinstance(x, (tuple, list)) and x.shape[0] > ROWS_UNROLL_NODES:
+        return _step_values_tree(x, valid)
     rows = list(x) if isinstance(x, (tuple, list)) else [x[i] for i in range(x.shape[0])]
     n = len(rows)
     dtype = rows[0].dtype
@@ -204,3 +260,132 @@ def step_values(x: Float[Array, "N T"], valid: Bool[Array, " T"]):
     if dtype == jnp.float64:
         use = use & jnp.isfinite(big_x * big_x) & jnp.isfinite(d2)
     return jnp.where(use, big_x, jnp.asarray(-1, dtype)), jnp.where(use, d2, 0.0)
+
+
+def _step_values_tree(x: Float[Array, "N T"], valid: Bool[Array, " T"]):
+    """`step_values` of a large state held as one array: the same values, with the sums over
+    the nodes taken by `node_sum`'s tree (so the last bit of `||d||^2` may differ from the
+    written-out sum; the maximum and minimum are exact either way)."""
+    n = x.shape[0]
+    dtype = x.dtype
+    big_x = jnp.max(x, axis=0) - jnp.min(x, axis=0)
+    rf = x.astype(jnp.float64)
+    tot = node_sum(rf)
+    mean = tot * (1.0 / n) if n & (n - 1) == 0 else tot / n
+    d2 = node_sum((rf - mean[None]) ** 2)
+    use = jnp.isfinite(big_x) & valid
+    if dtype == jnp.float64:
+        use = use & jnp.isfinite(big_x * big_x) & jnp.isfinite(d2)
+    return jnp.where(use, big_x, jnp.asarray(-1, dtype)), jnp.where(use, d2, 0.0)
+
+
+# ------------------------------------------------------------------ the array layout's update
+class InEdgeBuckets:
+    """The in-edges of every node, grouped for a gather-only update (no scatter).
+
+    Nodes are grouped by in-degree into buckets of width `D = 1, 2, 4, ...` (a node of
+    in-degree `d` goes to the bucket with `D = 2^ceil(log2 d)`, so padding at most doubles the
+    work); bucket `j` holds `nodes[j]` (shape `(n_j,)`) and `edges[j]` (shape `(n_j, D_j)`,
+    each node's in-edges in edge order, padded with `-1`). Nodes without in-edges keep their
+    value. `inverse` puts the concatenated buckets back in node order.
+
+    Static NumPy arrays of the graph's structure, computed once per graph (`in_edge_buckets`).
+    """
+
+    def __init__(self, graph):
+        n = graph.n
+        dst = np.asarray(graph.dst, np.int64)
+        order = np.argsort(dst, kind="stable")
+        deg = np.bincount(dst, minlength=n)
+        start = np.concatenate([[0], np.cumsum(deg)[:-1]])
+        width = np.where(deg > 0, 1 << np.ceil(np.log2(np.maximum(deg, 1))).astype(np.int64), 0)
+        self.nodes, self.edges = [], []
+        for w in np.unique(width):
+            nodes = np.nonzero(width == w)[0]
+            if w == 0:
+                self.nodes.append(nodes)
+                self.edges.append(None)
+                continue
+            slot = np.arange(w)[None, :]
+            pos = start[nodes][:, None] + slot
+            real = slot < deg[nodes][:, None]
+            self.nodes.append(nodes)
+            self.edges.append(np.where(real, order[np.where(real, pos, 0)], -1))
+        self.inverse = np.argsort(np.concatenate(self.nodes), kind="stable")
+
+
+_BUCKETS: dict = {}
+
+
+def in_edge_buckets(graph) -> InEdgeBuckets:
+    """`InEdgeBuckets` of `graph`, cached by its structure."""
+    key = (graph.n, graph.edges)
+    got = _BUCKETS.get(key)
+    if got is None:
+        if len(_BUCKETS) > 16:
+            _BUCKETS.clear()
+        got = _BUCKETS[key] = InEdgeBuckets(graph)
+    return got
+
+
+#: Buckets at most this wide add their in-edge slots in written-out code; wider ones (hubs) in a
+#: loop over the slots, so that the program does not grow with the largest in-degree.
+SLOTS_UNROLL = 16
+
+
+def consensus_gather(graph, x: Float[Array, "N T"], masks, s) -> Float[Array, "N T"]:
+    """`consensus_step` in the array layout: `x` shape `(N, T)`, `masks` the packed
+    `(ceil(E / 32), T)` uint32 edge states.
+
+    Gathers only, no scatter (`InEdgeBuckets`): for every bucket of nodes, slot `d` of each
+    node's in-edge list contributes the row gathers of its edge bit, weight and source state,
+    added slot by slot, i.e. in each node's edge order, as `consensus_rows` adds them (the same
+    arithmetic; XLA may contract multiply-adds differently). Every slot is one elementwise
+    expression over `(n_j, T)` that XLA fuses with its gathers into one loop, with no
+    `(E, T)` intermediate. The program grows with the number of buckets (at most
+    `log2(largest in-degree) + 1`) and `SLOTS_UNROLL`, not with the graph."""
+    dtype = x.dtype
+    bk = in_edge_buckets(graph)
+    s = jnp.asarray(s, dtype)
+    a = jnp.asarray(graph.weights, dtype)
+    masks = jnp.asarray(masks)
+    src = np.asarray(graph.src, np.int32)
+
+    def slot(ed, real, xs, deg, acc):
+        # ed: (n,) edge ids (padding: any id, with real False); xs: the sources' states
+        w = masks[ed // MASK_BITS]
+        on = ((w >> (ed % MASK_BITS).astype(jnp.uint32)[:, None]) & jnp.uint32(1)) != 0
+        if real is not None:
+            on = on & real[:, None]
+        ae = a[ed][:, None]
+        be = jnp.where(on, ae, jnp.zeros((), dtype))
+        term = jnp.where(on, ae * xs, jnp.zeros((), dtype))
+        return (be, term) if deg is None else (deg + be, acc + term)
+
+    parts = []
+    for nodes, edges in zip(bk.nodes, bk.edges, strict=True):
+        xi = x[nodes]
+        if edges is None:
+            parts.append(xi)
+            continue
+        full = int((edges >= 0).all(axis=0).sum())  # slots every node of the bucket has
+        e = np.maximum(edges, 0).astype(np.int32)
+        width = e.shape[1]
+        deg = acc = None
+        for d in range(min(width, SLOTS_UNROLL)):
+            real = None if d < full else jnp.asarray(edges[:, d] >= 0)
+            ed = jnp.asarray(e[:, d])
+            deg, acc = slot(ed, real, x[src[e[:, d]]], deg, acc)
+        if width > SLOTS_UNROLL:
+            tab = jnp.asarray(e.T[SLOTS_UNROLL:])  # (slots, n)
+            ok = jnp.asarray((edges >= 0).T[SLOTS_UNROLL:])
+            srcs = jnp.asarray(src)
+
+            def body(d, carry, tab=tab, ok=ok, srcs=srcs):
+                ed = tab[d]
+                return slot(ed, ok[d], x[srcs[ed]], *carry)
+
+            deg, acc = jax.lax.fori_loop(0, width - SLOTS_UNROLL, body, (deg, acc))
+        parts.append((1 - s * deg) * xi + s * acc)
+    out = jnp.concatenate(parts) if len(parts) > 1 else parts[0]
+    return out[bk.inverse]

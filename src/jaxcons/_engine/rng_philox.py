@@ -70,6 +70,16 @@ class Philox4x32(AbstractGenerator):
             out.extend(philox4x32(kw[0], kw[1], p, jnp.uint32(m), k, jnp.uint32(0)))
         return tuple(out[:count]), state
 
+    def word_array(self, state, key, index, step, count: int):
+        # every block in one call over a (blocks, T) counter: the same words as `words`
+        kw = jnp.asarray(key, jnp.uint32)
+        p = jnp.asarray(index, jnp.uint32)
+        blocks = -(-count // 4)
+        m = jnp.arange(blocks, dtype=jnp.uint32)[:, None]
+        k = jnp.asarray(step, jnp.uint32)
+        y = philox4x32(kw[0], kw[1], jnp.broadcast_to(p, (blocks,) + p.shape), m, k, jnp.uint32(0))
+        return jnp.stack(y, axis=1).reshape((4 * blocks,) + p.shape)[:count], state
+
     def node_words(self, key, index, n: int):
         kw = jnp.asarray(key, jnp.uint32)
         p = jnp.asarray(index, jnp.uint32)

@@ -110,6 +110,17 @@ class TileContext(eqx.Module):
             return model.draw_initial(words), rng_state
         return model.draw_next(words, prev), rng_state
 
+    def draw_edge_array(self, model, rng_state, step, prev):
+        """`draw_edges` in the array layout (large graphs): the step's words as one
+        `(words_per_step, T)` array and the masks as one `(ceil(E / 32), T)` uint32 array
+        (`prev` too); the same bits, with a program that does not grow with the edge count."""
+        words, rng_state = self.rng.word_array(
+            rng_state, self.key, self.index, step, model.words_per_step
+        )
+        if prev is None:
+            return model.draw_initial_array(words), rng_state
+        return model.draw_next_array(words, prev), rng_state
+
 
 class AbstractAccumulator(abc.ABC):
     """Host-side merge of per-block statistics (float64 NumPy), for `"blocks"` estimators.

@@ -20,7 +20,14 @@ import jax
 import jax.numpy as jnp
 from jaxtyping import Array, Float
 
-from .._kernels import UNROLL_MAX_EDGES, consensus_step, initial_states, unpack_masks
+from .._kernels import (
+    UNROLL_MAX_EDGES,
+    consensus_gather,
+    consensus_step,
+    initial_states,
+    node_sum,
+    unpack_masks,
+)
 from .._network.base import AbstractNetworkModel
 from .base import AbstractEstimator, TileContext
 
@@ -33,13 +40,9 @@ TILE_ELEMENTS = 1 << 14
 
 
 def _rows_sum(a):
-    """`a.sum(axis=0)`, written out over the rows for small `a.shape[0]`."""
-    if a.shape[0] > ROWS_UNROLL:
-        return jnp.sum(a, axis=0)
-    out = a[0]
-    for i in range(1, a.shape[0]):
-        out = out + a[i]
-    return out
+    """`a.sum(axis=0)` in an order fixed by the node count (`jaxcons._kernels.node_sum`:
+    written out over the rows for small `a.shape[0]`, a pairwise tree beyond)."""
+    return node_sum(a)
 
 
 def _rows_all(a):
@@ -121,6 +124,20 @@ class LyapunovEstimator(AbstractEstimator):
     def _wide(self) -> bool:
         return self.model.graph.num_edges <= UNROLL_MAX_EDGES  # (N, M, T); else (N, M T)
 
+    @property
+    def layout(self) -> str:
+        """`"rows"` (written-out draws; the update unrolled for small graphs) or `"arrays"`
+        (graphs past the unrolled size whose model has array draws: the words, the edge states
+        and the update as whole arrays, a program that does not grow with the graph)."""
+        if not self._wide and self.model.has_array_draws:
+            return "arrays"
+        return "rows"
+
+    def _draw(self, ctx, rs, step, prev):
+        if self.layout == "arrays":
+            return ctx.draw_edge_array(self.model, rs, step, prev)
+        return ctx.draw_edges(self.model, rs, step, prev)
+
     def _cols(self, t: int):
         ss = self.step_sizes.astype(self.dtype)
         if self._wide:
@@ -138,7 +155,7 @@ class LyapunovEstimator(AbstractEstimator):
         d = d / jnp.where(nrm > 0, nrm, 1)
         d = jnp.broadcast_to(d[:, None, :], (n, m, t)) if self._wide else jnp.tile(d, (1, m))
         rs = ctx.rng.init(ctx.key, ctx.index)
-        masks, rs = ctx.draw_edges(self.model, rs, jnp.uint32(0), None)
+        masks, rs = self._draw(ctx, rs, jnp.uint32(0), None)
         expo = jnp.zeros(d.shape[1:], jnp.int64)
         hit = jnp.full(d.shape[1:], -1, jnp.int32)
         ln_b = _log_norm(d, expo) if self.burn_in == 0 else jnp.zeros(d.shape[1:], jnp.float64)
@@ -151,12 +168,15 @@ class LyapunovEstimator(AbstractEstimator):
         period = self.step_sizes.shape[1]
         cols = self._cols(ctx.index.shape[0])
         s = cols[..., 0] if period == 1 else cols[..., k % jnp.uint32(period)]
-        b = unpack_masks(masks, graph.num_edges)
-        xn = consensus_step(graph, d, b if self._wide else jnp.tile(b, (1, m)), s)
+        if self.layout == "arrays":  # the schedules' columns share each path's edge states
+            xn = consensus_gather(graph, d, jnp.tile(masks, (1, m)), s)
+        else:
+            b = unpack_masks(masks, graph.num_edges)
+            xn = consensus_step(graph, d, b if self._wide else jnp.tile(b, (1, m)), s)
         d = xn - xn[:1]
         cons = _rows_all(d == jnp.zeros((), self.dtype))  # (M, T) or (M T,)
         hit = jnp.where((hit < 0) & cons, (k + 1).astype(jnp.int32), hit)
-        nxt, rs = ctx.draw_edges(self.model, rs, k + jnp.uint32(1), masks)
+        nxt, rs = self._draw(ctx, rs, k + jnp.uint32(1), masks)
         return (d, nxt, rs, expo, hit, ln_b), None
 
     def end_period(self, ctx: TileContext, state):

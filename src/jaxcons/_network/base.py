@@ -197,6 +197,25 @@ class AbstractNetworkModel(eqx.Module):
     def draw_next(self, words, prev) -> tuple:
         """The packed `b(k+1)` from `words_per_step` words and the packed `b(k)` (`prev`)."""
 
+    def draw_initial_array(self, words) -> Array:
+        """The packed `b(0)` as one `(ceil(E / 32), T)` array, from the step's words as one
+        `(words_per_step, T)` array: the large-graph layout, whose program does not grow with
+        the edge count. The same bits as `draw_initial` (`jaxcons._network.arrays`)."""
+        raise ModelError(f"{type(self).__name__} has no array layout for its edge draws")
+
+    def draw_next_array(self, words, prev) -> Array:
+        """The packed `b(k+1)` as one `(ceil(E / 32), T)` array, from the `(words_per_step, T)`
+        words and the packed `(ceil(E / 32), T)` `b(k)`; the same bits as `draw_next`."""
+        raise ModelError(f"{type(self).__name__} has no array layout for its edge draws")
+
+    @property
+    def has_array_draws(self) -> bool:
+        """Whether the model implements `draw_initial_array` / `draw_next_array`."""
+        return (
+            type(self).draw_initial_array is not AbstractNetworkModel.draw_initial_array
+            and type(self).draw_next_array is not AbstractNetworkModel.draw_next_array
+        )
+
     @abc.abstractmethod
     def drawn_probabilities(self) -> np.ndarray:
         """All probabilities the draws compare words against (float64, any shape): the engine

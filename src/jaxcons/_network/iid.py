@@ -10,6 +10,7 @@ from jaxtyping import Array, Bool, Float
 from .._errors import ModelError
 from .._graph import Graph
 from .._validate import check_range, concrete
+from . import arrays
 from .base import (
     AbstractNetworkModel,
     as_model_graph,
@@ -108,6 +109,12 @@ class IIDModel(AbstractNetworkModel):
 
     def draw_next(self, words, prev) -> tuple:
         return draw_grouped_independent(words, self.q, self.draw_group)
+
+    def draw_initial_array(self, words):
+        return arrays.draw_independent(words, self.q, self.draw_group)
+
+    def draw_next_array(self, words, prev):
+        return arrays.draw_independent(words, self.q, self.draw_group)
 
     def drawn_probabilities(self) -> np.ndarray:
         return np.asarray(self.q, np.float64)

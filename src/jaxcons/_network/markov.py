@@ -10,6 +10,7 @@ from jaxtyping import Array, Bool, Float
 from .._errors import ModelError
 from .._graph import Graph
 from .._validate import check_range
+from . import arrays
 from .base import (
     AbstractNetworkModel,
     as_model_graph,
@@ -117,6 +118,12 @@ class MarkovModel(AbstractNetworkModel):
 
     def draw_next(self, words, prev) -> tuple:
         return draw_grouped_two_state(words, prev, 1.0 - self.p, self.q, self.draw_group)
+
+    def draw_initial_array(self, words):
+        return arrays.draw_independent(words, self.initial_on_prob(), self.draw_group)
+
+    def draw_next_array(self, words, prev):
+        return arrays.draw_two_state(words, prev, 1.0 - self.p, self.q, self.draw_group)
 
     def drawn_probabilities(self) -> np.ndarray:
         parts = [1.0 - self.p, self.q, self.initial_on_prob()]

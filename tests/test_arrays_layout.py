@@ -51,8 +51,11 @@ def _probs(rng, e):
 def test_independent_array_draws_are_the_written_out_draws(group, num_edges):
     rng = np.random.default_rng(num_edges * 10 + group)
     q = _probs(rng, num_edges)
-    model = jc.IIDModel(jc.cycle(num_edges) if num_edges > 1 else jc.Graph(2, [(0, 1)]), q,
-                        draw_group=group if group == 1 else None)
+    model = jc.IIDModel(
+        jc.cycle(num_edges) if num_edges > 1 else jc.Graph(2, [(0, 1)]),
+        q,
+        draw_group=group if group == 1 else None,
+    )
     g = model.draw_group
     w = _words(rng, model.words_per_step)
     ref = jnp.stack(model.draw_initial(_rows(w)))
@@ -130,7 +133,7 @@ def test_gather_update_is_the_written_out_update(hub):
     first = {}
     for e, (_, i) in enumerate(g.edges):
         first.setdefault(i, e)
-    for i, e in first.items():
+    for e in first.values():
         one[e] = True
     gu = g.with_weights(np.ones(g.num_edges))
     m1 = jnp.stack(pack_bits([jnp.asarray(b) for b in one]))
@@ -204,8 +207,17 @@ def test_mc_matches_the_exact_second_moment_on_a_graph_of_a_thousand_edges():
     m = jc.IIDModel(g, 0.7)
     x0 = np.cos(np.arange(100.0))
     tau = 0.5 / g.in_degree().max()
-    r = jc.simulate(m, tau, x0, paths=4096, steps=15, estimator="plain", exact="on",
-                    progress=False, dtype=jnp.float64)
+    r = jc.simulate(
+        m,
+        tau,
+        x0,
+        paths=4096,
+        steps=15,
+        estimator="plain",
+        exact="on",
+        progress=False,
+        dtype=jnp.float64,
+    )
     assert r.metadata["layout"] == "arrays"
     exact = jc.exact_second_moments(m, tau, x0, 15, return_matrices=False).d2
     z = (r.mean_d2 - exact) / r.se_d2
@@ -222,14 +234,16 @@ def test_xoshiro_and_philox_word_arrays_are_their_words():
             w, st1 = gen.words(st, key, idx, 7, count)
             arr, st2 = gen.word_array(st, key, idx, 7, count)
             np.testing.assert_array_equal(np.asarray(arr), np.asarray(jnp.stack(w)))
-            for u, v in zip(jax.tree_util.tree_leaves(st1), jax.tree_util.tree_leaves(st2),
-                            strict=True):
+            for u, v in zip(
+                jax.tree_util.tree_leaves(st1), jax.tree_util.tree_leaves(st2), strict=True
+            ):
                 np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
 
 
 def test_program_size_does_not_grow_with_the_graph():
     """The compiled step of the array layout has the same number of operations for graphs of
     very different sizes with the same bucket structure."""
+
     def ops(n):
         m = jc.IIDModel(jc.cycle(n), 0.5)
         x = jnp.zeros((n, 512), jnp.float32)

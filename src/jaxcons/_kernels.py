@@ -109,7 +109,6 @@ def consensus_step(
     graphs with at most `UNROLL_MAX_EDGES` edges), else gather + `segment_sum`, whose program
     does not grow with the graph. Non-finite states propagate.
     """
-    dtype = x.dtype
     if unroll is None:
         unroll = graph.num_edges <= UNROLL_MAX_EDGES
     if unroll:

@@ -21,15 +21,15 @@ import jax.numpy as jnp
 import numpy as np
 
 from ._distributed import check_same_everywhere
-from ._engine import Plan, make_plan, run, trace
-from ._engine.core import check_program_size
+from ._engine import Plan, budget, make_plan, run, trace
+from ._engine.budget import check_program_size
 from ._engine.rng import AbstractGenerator, as_generator, seed_key_words
 from ._errors import InputError
-from ._io import check_regular_or_absent
 from ._estimate import BLOCK, SimulationResult, effective_eps
 from ._estimators.base import AbstractEstimator
-from ._estimators.plain import PlainEstimator
+from ._estimators.plain import PlainEstimator, auto_layout
 from ._graph import spanning_tree_message
+from ._io import check_regular_or_absent
 from ._network.base import AbstractNetworkModel, check_drawable
 from ._overflow import check_model_state_fits
 from ._schedule import Schedule, as_schedule
@@ -189,23 +189,27 @@ def _make_estimator(model, a: _Args) -> tuple[AbstractEstimator, str, list[str],
             keep=a.keep,
             kernel=kernel,
             tables=_native.host_draw_tables(model) if kernel == "native" else None,
+            layout="rows" if kernel == "native" else auto_layout(model),
         )
     return est, name, notes, a
 
 
 def auto_generator(model, estimator: str) -> str:
     """The generator `rng="auto"` takes for `estimator` (`"plain"` or `"guided"`) on `model`:
-    `"xoshiro128++"` for the plain estimator of an `IIDModel` or `MarkovModel` with 1 to 64
-    edges (the runs the native kernel covers, where it draws xoshiro128++ words fastest),
-    `"threefry2x32-20"` otherwise (the guided estimator, larger graphs and other models: the
-    XLA program runs Threefry faster). It depends on the model and the estimator only, not on
-    whether the native kernel is built here, so a seed gives the same numbers (to rounding) on
-    every machine."""
+    `"xoshiro128++"` for the plain estimator where it runs fastest, i.e. where the native
+    kernel covers the run (`IIDModel` / `MarkovModel` with 1 to 64 edges) and where the program
+    takes the array layout (models with array draws and more edges: there the generator's
+    words decide the speed, and xoshiro128++ costs a fraction of Threefry's operations);
+    `"threefry2x32-20"` otherwise (the guided estimator, other models). It depends on the model
+    and the estimator only, not on whether the native kernel is built here, so a seed gives the
+    same numbers (to rounding) on every machine."""
     from . import _native
     from ._engine.rng import GENERATORS
 
+    if estimator != "plain":
+        return "threefry2x32-20"
     xo = GENERATORS["xoshiro128++"]
-    if estimator == "plain" and _native.unsupported_reason(model, jnp.float32, xo) is None:
+    if _native.unsupported_reason(model, jnp.float32, xo) is None or auto_layout(model) == "arrays":
         return "xoshiro128++"
     return "threefry2x32-20"
 
@@ -223,13 +227,41 @@ def _make_result(model, a: _Args, est, out, metadata: dict, notes) -> Simulation
     return _selfcheck.attach(res, model, a.schedule, x_init=a.x_init, x0=a.x0, exact=a.exact)
 
 
+def _check_budget(model, a: _Args, est, plan: Plan, progress: bool) -> None:
+    """Memory before the work (an error that says what is needed), and a one-line projection
+    on stderr for a run planned to be long (with `progress`)."""
+    needed = budget.run_bytes(
+        model,
+        tile=plan.tile,
+        devices=len(plan.devices),
+        chunk=plan.chunk,
+        steps=a.steps,
+        columns=max(len(est.columns()), 1),
+    )
+    if a.keep:
+        needed += (a.steps + 1) * model.graph.n * a.keep * 8
+    budget.check_memory(needed, "simulate()")
+    if progress and jax.process_index() == 0:
+        line, secs = budget.projection(
+            model,
+            paths=a.paths,
+            steps=a.steps,
+            devices=len(plan.devices),
+            tile=plan.tile,
+            layout=getattr(est, "layout", "rows"),
+            what="simulate()",
+        )
+        budget.announce(line, secs)
+
+
 # ------------------------------------------------------------------------ fingerprint, metadata
-def _describe(model, a: _Args, plan: Plan, name: str, kernel: str) -> tuple[dict, dict]:
+def _describe(model, a: _Args, plan: Plan, name: str, est) -> tuple[dict, dict]:
     """`(fingerprint, metadata)`: what a checkpoint must match, and what the result records.
     The kernel is in both: the native kernel and the XLA program agree to rounding, not bit
     for bit, so a run never mixes them."""
     from . import _native
 
+    kernel = getattr(est, "kernel", "xla")
     graph = {
         "n": model.graph.n,
         "edges": [list(e) for e in model.graph.edges],
@@ -252,6 +284,7 @@ def _describe(model, a: _Args, plan: Plan, name: str, kernel: str) -> tuple[dict
         "estimator": name,
         "block": BLOCK,
         "kernel": kernel,
+        "layout": getattr(est, "layout", "rows"),
     }
     metadata = {
         "seed": a.seed,
@@ -279,6 +312,7 @@ def _describe(model, a: _Args, plan: Plan, name: str, kernel: str) -> tuple[dict
         ),
         "draw_group": getattr(model, "draw_group", 1),
         "kernel": _native.native_status() if kernel == "native" else "xla",
+        "layout": fp["layout"],
         "edge_order": [list(e) for e in model.graph.edges],
         "library": "jaxcons",
         "version": _version(),
@@ -394,7 +428,8 @@ def simulate(
     est = with_tail(est, a.paths)  # the tail diagnostic's plan (a function of paths only)
     notes.extend(est_notes)
     plan = make_plan(est, a.paths, devices, a.chunk_size, chunk_max=default_chunk(a.steps, model))
-    fp, metadata = _describe(model, a, plan, name, getattr(est, "kernel", "xla"))
+    _check_budget(model, a, est, plan, progress)
+    fp, metadata = _describe(model, a, plan, name, est)
     metadata["eps_requested"] = float(eps)
     check_same_everywhere(json.dumps(fp, sort_keys=True))
 

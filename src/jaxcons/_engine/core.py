@@ -29,6 +29,7 @@ from .._distributed import broadcast_from_main, fetch
 from .._errors import InputError
 from .._estimate import CheckpointError, load_checkpoint, save_checkpoint
 from .._estimators.base import BLOCK, AbstractEstimator, TileContext
+from .budget import check_program_size as check_program_size
 from .reduce import OPS, block_partials, halve, join_lanes
 from .rng import AbstractGenerator
 
@@ -43,23 +44,6 @@ COMPILER_OPTIONS = {
 }
 #: Largest number of paths (global indices are uint32 with room for padding).
 PATHS_MAX = 2**31
-#: Largest number of edges the path engine accepts. Its per-step program is written out edge by
-#: edge (one vectorised loop per edge and node, which is what makes small graphs fast), so its
-#: size and compile time grow with the edge count: measured on a 2-core CPU, 256 edges took 40 s
-#: and 1.2 GB to compile, 512 edges 105 s and 2.4 GB, 1024 edges more than 5 minutes and 6 GB.
-MAX_EDGES = 1024
-
-
-def check_program_size(model, what: str) -> None:
-    """Refuse, before any tracing, a graph too large for the engine's written-out program."""
-    e = model.graph.num_edges
-    if e > MAX_EDGES:
-        raise InputError(
-            f"{what}: the graph has {e} edges; the Monte Carlo engine accepts at most {MAX_EDGES} "
-            "(its compiled per-step program grows with the edge count: 512 edges take about "
-            "2 minutes and 2.4 GB to compile on a 2-core CPU). The mean-square analysis "
-            "(tau_dagger, exact_second_moments) handles much larger graphs"
-        )
 
 
 @functools.lru_cache(maxsize=1)

@@ -10,15 +10,46 @@ from jaxtyping import Array, Float
 from .._estimate import COUNT_SCALE, PLAIN_COLUMNS, StreamingMoments, split_counts
 from .._kernels import (
     UNROLL_MAX_EDGES,
+    consensus_gather,
     consensus_rows,
-    consensus_step,
     initial_states,
     mask_rows,
     step_values,
-    unpack_masks,
 )
 from .._network.base import AbstractNetworkModel
-from .base import AbstractEstimator, Column, TileContext
+from .base import BLOCK, AbstractEstimator, Column, TileContext
+
+#: How a tile's per-step program is laid out: `"rows"` writes the graph out (one array per node
+#: and edge group: fastest for small graphs, but the program grows with the graph), `"arrays"`
+#: holds the state, the edge words and the edge states as whole arrays (gather and sorted
+#: segment sums; the program's size does not depend on the graph).
+LAYOUTS = ("rows", "arrays")
+
+
+#: The array layout's tile: the largest power of two of paths, between `BLOCK` and
+#: `ARRAYS_TILE_MAX`, whose per-step arrays (the state, the step's words and the packed edge
+#: states, 4 bytes an entry) fit `ARRAYS_TILE_BYTES`. Wider tiles amortise the per-operation
+#: overhead of the step's loops (the generator's words are produced one by one); narrower ones
+#: keep the arrays near the cache.
+ARRAYS_TILE_BYTES = 32 << 20
+ARRAYS_TILE_MAX = 4096
+
+
+def arrays_tile(model) -> int:
+    """The tile of the array layout for `model` (a function of the graph's size only)."""
+    rows = model.graph.n + model.words_per_step + -(-model.graph.num_edges // 32)
+    t = BLOCK
+    while t * 2 <= ARRAYS_TILE_MAX and 2 * t * rows * 4 <= ARRAYS_TILE_BYTES:
+        t *= 2
+    return t
+
+
+def auto_layout(model) -> str:
+    """The layout for `model`: `"rows"` for graphs with at most `UNROLL_MAX_EDGES` edges,
+    `"arrays"` beyond (and for models without array draws, `"rows"`)."""
+    if model.graph.num_edges <= UNROLL_MAX_EDGES or not model.has_array_draws:
+        return "rows"
+    return "arrays"
 
 
 class PlainEstimator(AbstractEstimator):
@@ -32,9 +63,12 @@ class PlainEstimator(AbstractEstimator):
     `tables`: the native kernel's draw tables (`jaxcons._native.draw_tables`), precomputed on
     the host, or `None` (then computed inside the program).
 
-    State of a tile: the state `x(k)` (one `(T,)` array per node for graphs with at most
-    `UNROLL_MAX_EDGES` edges, else `(N, T)`), the packed edge states `b(k)` and the generator
-    state. Observation: `plain_obs` (`X`, the counts, `||d||^2` per path), expanded into
+    `layout` (static): `"rows"` or `"arrays"` (`LAYOUTS`, `auto_layout`).
+
+    State of a tile: the state `x(k)` (one `(T,)` array per node in the `"rows"` layout, else
+    `(N, T)`), the packed edge states `b(k)` (a tuple of `(T,)` words, or one
+    `(ceil(E / 32), T)` array) and the generator state. Observation: `plain_obs` (`X`, the
+    counts, `||d||^2` per path), expanded into
     `DEVICE_COLUMNS` by `observe`.
     """
 
@@ -47,8 +81,13 @@ class PlainEstimator(AbstractEstimator):
     keep: int = eqx.field(static=True, default=0)
     kernel: str = eqx.field(static=True, default="xla")
     tables: tuple | None = None
+    layout: str = eqx.field(static=True, default="rows")
     #: The tail diagnostic's plan `(lanes, m, keep)` (`jaxcons._tail.tail_plan`); lanes 0: none.
     tail: tuple = eqx.field(static=True, default=(0, 0, 0))
+
+    def __check_init__(self):
+        if self.layout not in LAYOUTS:
+            raise ValueError(f"layout must be one of {', '.join(LAYOUTS)}, got {self.layout!r}")
 
     def num_steps(self) -> int:
         return int(self.step_sizes.shape[0])
@@ -67,7 +106,18 @@ class PlainEstimator(AbstractEstimator):
 
     @property
     def _unrolled(self) -> bool:
-        return self.model.graph.num_edges <= UNROLL_MAX_EDGES
+        return self.layout == "rows"
+
+    def tile_bounds(self) -> tuple[int, int]:
+        if self.layout == "arrays":
+            t = arrays_tile(self.model)
+            return (t, t)
+        return super().tile_bounds()
+
+    def _draw(self, ctx: TileContext, rs, step, prev):
+        if self._unrolled:
+            return ctx.draw_edges(self.model, rs, step, prev)
+        return ctx.draw_edge_array(self.model, rs, step, prev)
 
     def init(self, ctx: TileContext):
         n = self.model.graph.n
@@ -75,18 +125,17 @@ class PlainEstimator(AbstractEstimator):
         if self._unrolled:  # one array per node: one vectorised loop per node
             x = tuple(x[i] for i in range(n))
         rs = ctx.rng.init(ctx.key, ctx.index)
-        masks, rs = ctx.draw_edges(self.model, rs, jnp.uint32(0), None)
+        masks, rs = self._draw(ctx, rs, jnp.uint32(0), None)
         return (x, masks, rs), plain_obs(x, ctx.valid, self.eps)
 
     def step(self, ctx: TileContext, state, k, s):
         x, masks, rs = state
         graph = self.model.graph
-        e = graph.num_edges
         if self._unrolled:
-            xn = consensus_rows(graph, x, mask_rows(masks, e), s)
+            xn = consensus_rows(graph, x, mask_rows(masks, graph.num_edges), s)
         else:
-            xn = consensus_step(graph, x, unpack_masks(masks, e), s)
-        nxt, rs = ctx.draw_edges(self.model, rs, k + jnp.uint32(1), masks)
+            xn = consensus_gather(graph, x, masks, s)
+        nxt, rs = self._draw(ctx, rs, k + jnp.uint32(1), masks)
         return (xn, nxt, rs), plain_obs(xn, ctx.valid, self.eps)
 
     def fused_blocks(self, ctx: TileContext):

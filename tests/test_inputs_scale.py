@@ -16,7 +16,6 @@ import pytest
 import jaxcons as jc
 from jaxcons import _graph_families as fam
 from jaxcons import _graph_io as gio
-from jaxcons._graph import random_geometric
 
 
 # ---------------------------------------------------------------------- the edge-by-edge truth
@@ -225,7 +224,7 @@ def test_the_edge_limit_is_the_documented_memory_rule():
 # ------------------------------------------------------------------------ random geometric
 def test_rgg_is_networkx_random_geometric_graph_on_the_same_points():
     n, r, seed = 300, 0.12, 3
-    g = random_geometric(n, r, seed)
+    g = jc.random_geometric(n, r, seed)
     rng = np.random.default_rng(seed)
     while True:  # the first connected draw, as the family redraws
         pos = rng.random((n, 2))

@@ -63,6 +63,7 @@ from ._graph import erdos_renyi as erdos_renyi
 from ._graph import from_spec as from_spec
 from ._graph import paper4 as paper4
 from ._graph import path as path
+from ._graph import random_geometric as random_geometric
 from ._graph import star as star
 from ._native import native_status as native_status
 from ._network import AbstractNetworkModel as AbstractNetworkModel

@@ -192,8 +192,8 @@ def add_graph_args(p: argparse.ArgumentParser) -> None:
     p.add_argument(
         "--graph",
         default="paper4",
-        help="paper4, cycle:N, complete:N, path:N, star:N, er:N:P:SEED, or a CSV/JSON edge list "
-        "(default: paper4)",
+        help="paper4, cycle:N, complete:N, path:N, star:N, er:N:P:SEED, rgg:N:R:SEED, or a "
+        "CSV/JSON edge list (default: paper4)",
     )
     p.add_argument("--weights", default=None, help="per-edge weights, comma-separated")
 

@@ -21,7 +21,7 @@ def test_paper_example_and_closed_forms():
     assert abs(jc.tau_dagger(jc.IIDModel(jc.cycle(3), 0.6)).tau - 15 / 13) < 1e-12
     # Markov cycle:3 p = 0.6, q = 0.9 -> 1.0531 (Figure 6's caption values)
     r = jc.tilde_tau_dagger(jc.MarkovModel(jc.cycle(3), p=0.6, q=0.9))
-    assert abs(r.tau - 1.0531) < 5e-5 and r.method == "brent" and r.monotone
+    assert abs(r.tau - 1.0531) < 5e-5 and r.method == "newton" and r.monotone
     # rho(1.07) > 1 on paper4: tau = 1.07 diverges (docs/theory/errata.md)
     assert jc.spectral_radius(jc.IIDModel(jc.paper4(), 0.5), 1.07).rho > 1.002
 
@@ -90,7 +90,7 @@ def test_spanning_tree_required_and_bad_options():
         jc.tau_dagger(jc.IIDModel(g, 0.5))
     m = jc.IIDModel(jc.paper4(), 0.5)
     with pytest.raises(jc.InputError, match="method must be one of"):
-        jc.tau_dagger(m, method="newton")
+        jc.tau_dagger(m, method="secant")
     with pytest.raises(jc.InputError, match="tol"):
         jc.tau_dagger(m, tol=0.5)
     with pytest.raises(jc.InputError, match="does not straddle"):
@@ -138,7 +138,7 @@ def test_small_q_threshold_is_right_or_refused(q):
 def test_markov_threshold_below_float64_resolution_is_refused():
     # recovery probability 1e-300: rho(T_tau) - 1 is rounding noise at every tau; the root
     # finders must say so instead of returning a root of the noise
-    for method in ("brent", "bisect"):
+    for method in ("newton", "brent", "bisect"):
         with pytest.raises(jc.SolverError, match="cannot be resolved in float64"):
             jc.tau_dagger(jc.MarkovModel(jc.paper4(), 0.5, 1e-300), method=method)
 
@@ -196,7 +196,7 @@ def test_size_guard_refuses_before_the_work():
     import time
 
     t0 = time.perf_counter()
-    with pytest.raises(jc.ProblemTooLargeError, match=r"GiB.*hours"):
+    with pytest.raises(jc.ProblemTooLargeError, match=r"8 \* 28 \* 100000\^2 bytes.*GiB"):
         jc.tau_dagger(jc.IIDModel(jc.cycle(100_000), 0.5))
     with pytest.raises(jc.ProblemTooLargeError, match="GiB"):
         jc.spectral_radius(jc.IIDModel(jc.cycle(100_000), 0.5), 1.0)

@@ -104,6 +104,22 @@ def params_from_arrays(core, n, edges, w, q, p=None) -> HostParams:
     )
 
 
+def weight_rescaled(prm):
+    """`(prm', e)`: the parameters with every weight divided by `2^e`, the power of two nearest
+    below the largest weight (`e = 0`: unchanged). `T_tau` with weights `a` is `T_{tau 2^e}`
+    with weights `a / 2^e`, so `rho` and the threshold map exactly (powers of two)."""
+    import dataclasses
+
+    w = prm.w
+    top = float(np.max(w)) if w.size else 1.0
+    if not (np.isfinite(top) and top > 0.0):
+        return prm, 0
+    e = int(np.floor(np.log2(top)))
+    if e == 0:
+        return prm, 0
+    return dataclasses.replace(prm, w=np.ldexp(w, -e)), e
+
+
 def centering(n: int) -> np.ndarray:
     """The `(n, n)` projector `J = I - 11'/n`."""
     return np.eye(n) - np.full((n, n), 1.0 / n)
@@ -145,18 +161,30 @@ def markov_state_numbers(num_edges: int, n: int) -> int:
     return (1 << num_edges) * n * n
 
 
+def _limit(max_bytes: int | None) -> tuple[int, str]:
+    """The byte limit of a size check and how to name it in a message. The default (80% of the
+    free memory) can only refuse a problem, never change which method runs."""
+    if max_bytes is None:
+        return int(0.8 * available_bytes()), "80% of this machine's free memory"
+    return int(max_bytes), f"max_bytes={int(max_bytes)}"
+
+
 def check_markov_memory(num_edges: int, n: int, copies: int, max_bytes: int | None, what: str):
-    """Raise `ProblemTooLargeError` (before any work) if `copies` Markov states do not fit."""
+    """Raise `ProblemTooLargeError` (before any work) if `copies` Markov states do not fit.
+
+    The rule: a solve holds `copies` float64 states of `2^|E| N^2` numbers, so it needs
+    `8 * copies * 2^|E| * N^2` bytes; each further edge doubles it.
+    """
     numbers = markov_state_numbers(num_edges, n)
     need = 8 * numbers * copies
-    limit = int(0.8 * available_bytes()) if max_bytes is None else int(max_bytes)
+    limit, name = _limit(max_bytes)
     if need > limit:
         raise ProblemTooLargeError(
             f"{what}: the Markov state has 2^|E| N^2 = 2^{num_edges} * {n}^2 = {numbers:.4g} "
-            f"numbers ({_gib(8 * numbers)} in float64); with {copies} working copies it needs "
-            f"about {_gib(need)}, more than the {_gib(limit)} allowed "
-            f"(max_bytes={'80% of available memory' if max_bytes is None else max_bytes}). "
-            "Use a graph with fewer edges (|E| <= ~18 on a laptop) or raise max_bytes."
+            f"numbers ({_gib(8 * numbers)} in float64) and the solve holds {copies} of them: "
+            f"it needs 8 * {copies} * 2^{num_edges} * {n}^2 bytes = {_gib(need)}, more than the "
+            f"{_gib(limit)} allowed ({name}). Each edge doubles the need: use a graph with "
+            "fewer edges, or raise max_bytes on a machine with that much memory."
         )
     return need
 
@@ -164,21 +192,19 @@ def check_markov_memory(num_edges: int, n: int, copies: int, max_bytes: int | No
 def check_iid_memory(n: int, num_edges: int, copies: int, max_bytes: int | None, what: str):
     """Raise `ProblemTooLargeError` (before any work) if `copies` `N x N` states do not fit.
 
-    The figure names the memory and a rough time: the threshold's Schur factorisation and every
-    Lyapunov solve cost `O(N^3)`, an application of `T_tau` `O(N |E| + N^2)`.
+    The rule: a solve holds `copies` float64 `N x N` matrices, `8 * copies * N^2` bytes (the
+    threshold's Schur factorisation and each Lyapunov solve also cost `O(N^3)` operations).
     """
     numbers = n * n
     need = 8 * numbers * copies
-    limit = int(0.8 * available_bytes()) if max_bytes is None else int(max_bytes)
+    limit, name = _limit(max_bytes)
     if need > limit:
-        hours = 100.0 * float(n) ** 3 / 1e10 / 3600.0  # ~100 N^3 flops at ~1e10 flop/s
         raise ProblemTooLargeError(
             f"{what}: the i.i.d. second-moment state is an N x N matrix, N^2 = {n}^2 = "
-            f"{numbers:.4g} numbers ({_gib(8 * numbers)} in float64); with {copies} working "
-            f"copies it needs about {_gib(need)}, more than the {_gib(limit)} allowed "
-            f"(max_bytes={'80% of available memory' if max_bytes is None else max_bytes}); "
-            f"the O(N^3) solves would also take of the order of {hours:.3g} hours. "
-            "Use a graph with fewer nodes (N <= ~5000 on a laptop) or raise max_bytes."
+            f"{numbers:.4g} numbers ({_gib(8 * numbers)} in float64), and the solve holds "
+            f"{copies} of them: it needs 8 * {copies} * {n}^2 bytes = {_gib(need)}, more than "
+            f"the {_gib(limit)} allowed ({name}). The need grows as N^2 (the work as N^3): use "
+            "a graph with fewer nodes, or raise max_bytes on a machine with that much memory."
         )
     return need
 
@@ -270,6 +296,26 @@ class IIDCore(HostCore):
         X[np.diag_indices(self.n)] += tau * tau * self.diag_term(S)
         return _project(X)
 
+    def dtau(self, S: np.ndarray, tau: float) -> np.ndarray:
+        """`d T_tau(S) / d tau = J (-(Lq S + S Lq') + 2 tau (Lq S Lq' + D(S))) J`."""
+        LS = self.Lq @ S
+        SL = (self.Lq @ S.T).T
+        X = -(LS + SL) + (2.0 * tau) * (self.Lq @ SL)
+        X[np.diag_indices(self.n)] += (2.0 * tau) * self.diag_term(S)
+        return _project(X)
+
+    def newton_operator(self):
+        """The operator the Newton root find runs on (`apply`, `adjoint`, `dtau`, `start`,
+        `state_shape`, `to_full`): this core itself."""
+        return self
+
+    def to_full(self, X):
+        return X
+
+    def threshold_guess(self):
+        """A first point for the Newton root find, or `None` (then the bracket search)."""
+        return None
+
     def adjoint(self, R: np.ndarray, tau: float) -> np.ndarray:
         """`T_tau^*(R) = E[W' J R J W]` projected: `J E[W' R W] J` for `R = J R J`."""
         R = _project(R)
@@ -344,7 +390,7 @@ class MarkovCore(HostCore):
 
     kind = "markov"
     dense_max = 64
-    threshold_method = "brent"
+    threshold_method = "newton"
     has_geneig = False
     uses_p = True
 
@@ -479,6 +525,28 @@ class MarkovCore(HostCore):
         Y = _project(R)
         Y = _project(self._mix(Y, transpose=False), inplace=True)
         return _project(self._right_w(self._left_wt(Y, tau), tau), inplace=True)
+
+    def newton_operator(self):
+        """The compiled float64 operator (`compiled.CompiledMarkov`) of the Newton root find."""
+        from .compiled import CompiledMarkov
+
+        return CompiledMarkov(self)
+
+    def threshold_guess(self):
+        """The i.i.d. threshold with every edge on w.p. its stationary on-probability: a first
+        point for the Newton root find (exact where `p + q = 1`), or `None` where the i.i.d.
+        solve fails."""
+        iid = IIDCore(
+            params_from_arrays(IIDCore, self.n, self.prm.edges, self.prm.w, self.stationary_on())
+        )
+        ge = GenEigIID(iid)
+        from .radius import solve_radius
+
+        try:
+            r = solve_radius(ge.apply, ge.state_shape, ge.start(), method="arnoldi", tol=1e-8)
+        except Exception:  # noqa: BLE001 - only a starting point: the root find is safeguarded
+            return None
+        return 1.0 / r.rho if r.converged and np.isfinite(r.rho) and r.rho > 0 else None
 
     def mode_w(self, tau: float) -> np.ndarray:
         """Shape `(M, n, n)`: `W_s = I - tau L_s` for every mode (small `E` only)."""

@@ -30,7 +30,7 @@ import scipy.linalg as sla
 from .._errors import InputError, SolverError
 from .._graph import require_spanning_tree
 from .._validate import check_range
-from .operators import IIDCore, MarkovCore, model_core
+from .operators import IIDCore, MarkovCore, host_params, make_core, weight_rescaled
 
 METHODS = ("auto", "dense", "power", "arnoldi")
 DENSE_MAX = IIDCore.dense_max  # i.i.d. state size (numbers) up to which "auto" uses dense
@@ -105,7 +105,7 @@ def _power(apply, x0, tol, maxiter):
     return abs(lam), x, it, res
 
 
-def _arnoldi(apply, shape, x0, tol, maxiter):
+def _arnoldi(apply, shape, x0, tol, maxiter, ncv=ARNOLDI_NCV):
     from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs
 
     size = int(np.prod(shape))
@@ -117,7 +117,7 @@ def _arnoldi(apply, shape, x0, tol, maxiter):
 
     op = LinearOperator((size, size), matvec=mv, dtype=np.float64)
     v0 = np.asarray(x0, np.float64).ravel()
-    ncv = min(ARNOLDI_NCV, size - 1)
+    ncv = min(ncv, size - 1)
     k = 1
     while True:
         try:
@@ -157,10 +157,12 @@ def solve_radius(
     power_maxiter: int = 30,
     v0=None,
     want_vector: bool = False,
+    ncv: int = ARNOLDI_NCV,
 ) -> SpectralRadius:
     """Spectral radius of a PSD-preserving linear map `apply` on arrays of shape `shape`.
 
-    `start` is a PSD start (used when `v0`, a warm start, is not given).
+    `start` is a PSD start (used when `v0`, a warm start, is not given); `ncv` is the Arnoldi
+    basis size (a warm start close to the eigenvector needs fewer).
     """
     if method not in METHODS:
         raise InputError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
@@ -180,7 +182,7 @@ def solve_radius(
         res = _residual(apply, v, rho) if it else res
         conv = res <= tol * 10
     elif method == "arnoldi":
-        rho, v, it, res = _arnoldi(apply, shape, x0, tol, maxiter or 10 * size)
+        rho, v, it, res = _arnoldi(apply, shape, x0, tol, maxiter or 10 * size, ncv)
         conv = res <= max(tol * 1e3, 1e-9)
     else:  # power+arnoldi
         rho, v, it, res = _power(apply, x0, tol, power_maxiter)
@@ -274,12 +276,14 @@ def spectral_radius(
     check_range("tau", tau, lo=0.0)
     if method not in METHODS:
         raise InputError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
-    core = model_core(model, "spectral_radius")
+    prm, e = weight_rescaled(host_params(model, "spectral_radius"))
     require_spanning_tree(model.graph, "spectral_radius")
-    check_memory(core, max_bytes, "spectral_radius")
+    prm.core.check_size(prm.n, prm.num_edges, SOLVER_COPIES, max_bytes, "spectral_radius")
+    core = make_core(prm)
+    # T_tau with weights a is T_{tau 2^e} with weights a / 2^e (exact): no overflow in a^2
     return _core_radius(
         core,
-        float(tau),
+        float(np.ldexp(float(tau), e)),
         method=method,
         tol=tol,
         maxiter=maxiter,

@@ -38,11 +38,15 @@ import numpy as np
 
 from .._errors import InputError, ModelError, SolverError
 from .._graph import require_spanning_tree
-from .operators import GenEigIID, model_core
+from . import radius as _radius
+from .operators import GenEigIID, host_params, make_core, weight_rescaled
 from .radius import (
+    ARNOLDI_NCV,
     SOLVER_COPIES,
+    SpectralRadius,
     _core_radius,
-    check_memory,
+    _normalise,
+    _residual,
     host_call,
     host_core,
     jax_operator,
@@ -52,7 +56,7 @@ from .radius import (
     state_shape,
 )
 
-THRESHOLD_METHODS = ("auto", "geneig", "brent", "bisect")
+THRESHOLD_METHODS = ("auto", "geneig", "newton", "brent", "bisect")
 
 
 class ThresholdResult(eqx.Module):
@@ -62,9 +66,10 @@ class ThresholdResult(eqx.Module):
 
     - `tau`: the threshold (`tau_dagger` or `tilde_tau_dagger`).
     - `bracket`: `(lo, hi)` with `rho(lo) < 1 <= rho(hi)` (geneig: from the eigenvalue residual).
-    - `rho_at_bracket`: `(rho(lo), rho(hi))`, or `(nan, nan)` when not evaluated (geneig on
-      large graphs; pass `verify=True`).
-    - `method`: `"geneig"`, `"brent"` or `"bisect"`; `radius_method`: how each `rho` was found.
+    - `rho_at_bracket`: `(rho(lo), rho(hi))` (geneig above `GENEIG_VERIFY_N` nodes: to first
+      order from the Perron pair at `tau`, see `note`; `(nan, nan)` only with `verify=False`).
+    - `method`: `"geneig"`, `"newton"`, `"brent"` or `"bisect"`; `radius_method`: how each
+      `rho` was found.
     - `evaluations`: spectral-radius evaluations (geneig: 1, the eigenproblem of `A^{-1} B`).
     - `iterations`: operator applications in total; `residual`: of the last eigenproblem.
     - `monotone`: whether the scan saw a single sign change of `rho - 1` (`None`: no scan).
@@ -182,6 +187,9 @@ def _scan(f: _RhoFunction, tau, points: int):
     return pairs, not bad, note
 
 
+#: geneig evaluates rho at both ends of its bracket up to this many nodes (`verify=None`);
+#: above it, rho there comes to first order from the Perron pair at the threshold.
+GENEIG_VERIFY_N = 40
 #: `|rho - 1|` below this is rounding noise of the float64 eigenvalue near 1.
 _RESOLVED = 1e-13
 #: geneig verification on the scaled operator densely up to this state size ((N-1)^2 numbers).
@@ -231,14 +239,304 @@ def _verify_geneig(core, ge, lo, hi, radius_tol):
     )
 
 
+#: Newton: iterations at most; the state size up to which each rho is a dense eigen-solve;
+#: the Arnoldi basis of a warm-started solve (a start close to the eigenvector needs few).
+NEWTON_MAXITER = 60
+NEWTON_DENSE_MAX = 64
+WARM_NCV = 8
+#: from this state size (numbers) on, the eigen-solves run the JAX-side Krylov-Schur of
+#: `krylov.py` (the basis on the JAX side, one compiled program per Arnoldi step); below it,
+#: ARPACK on the host calls the compiled operator (fewer programs to compile).
+KRYLOV_JAX_MIN = 1 << 18
+#: relative accuracy of the left vector behind each Newton slope, of the scan's rho values,
+#: and the distance from 1 below which a scan value is recomputed to `radius_tol`.
+SLOPE_TOL = 1e-8
+SCAN_TOL = 1e-8
+SCAN_CLOSE = 1e-5
+
+
+class _NewtonRho:
+    """`rho(T_tau)`, its left/right Perron vectors and `d rho / d tau` on a Newton operator
+    (`core.newton_operator()`), warm-started, counting applications for the progress report."""
+
+    def __init__(self, op, radius_tol, tracker):
+        self.op = op
+        self.tol = radius_tol
+        self.tracker = tracker
+        self.shape = op.state_shape
+        self.size = int(np.prod(self.shape))
+        self.v = self.u = None
+        self.records: list[tuple[float, float]] = []
+        self.iterations = 0
+        self.residual = 0.0
+        self.methods: set[str] = set()
+
+    def _solve(self, tau, adjoint, v0, tol=None):
+        tol = self.tol if tol is None else tol
+        dense = self.size <= NEWTON_DENSE_MAX
+        if self.size >= KRYLOV_JAX_MIN and hasattr(self.op, "jax_fn"):
+            return self._solve_jax(tau, adjoint, v0, tol)
+        f = self.op.adjoint if adjoint else self.op.apply
+        apply = self.tracker.wrap(lambda x: f(x, tau))
+        r = _radius.solve_radius(
+            apply,
+            self.shape,
+            self.op.start(),
+            method="dense" if dense else "arnoldi",
+            tol=tol,
+            dense_fn=(lambda: _dense_from_apply(apply, self.shape)) if dense else None,
+            v0=v0,
+            want_vector=True,
+            ncv=WARM_NCV if v0 is not None else ARNOLDI_NCV,
+        )
+        if not r.converged:
+            raise not_converged_error(r, f"rho(T_tau) at tau = {tau:.12g}", tol)
+        self.iterations += r.iterations
+        self.methods.add(r.method)
+        return r
+
+    def _solve_jax(self, tau, adjoint, v0, tol):
+        """The compiled operator's Perron pair by the JAX-side Arnoldi (`krylov.py`)."""
+        from .krylov import perron_arnoldi
+
+        raw, args = self.op.jax_fn("adjoint" if adjoint else "apply", tau)
+        start = self.op.start() if v0 is None else v0
+        m = WARM_NCV if v0 is not None else ARNOLDI_NCV
+        counter = self.tracker.tick if self.tracker.enabled else None
+        rho, x, apps, _ = perron_arnoldi(
+            _with_args_last(raw), args, self.shape, start, tol=tol, m=m, counter=counter
+        )
+        v = _normalise(np.asarray(x), self.shape)
+        f = self.op.adjoint if adjoint else self.op.apply
+        res = _residual(lambda y: f(y, tau), v, rho)  # the true residual, one more application
+        self.tracker.tick()
+        r = SpectralRadius(float(rho), "arnoldi", int(apps) + 1, float(res), True, v)
+        if not res <= max(tol * 1e3, 1e-9):
+            r = SpectralRadius(r.rho, r.method, r.iterations, r.residual, False, v)
+            raise not_converged_error(r, f"rho(T_tau) at tau = {tau:.12g}", tol)
+        self.iterations += r.iterations
+        self.methods.add(r.method)
+        return r
+
+    def rho(self, tau: float, record: bool = True, planned: int | None = None) -> float:
+        """`rho(T_tau)` to `radius_tol` (recorded), or, with `record=False` (the scan, where
+        only the side of 1 matters), to `SCAN_TOL` unless it lies within `SCAN_CLOSE` of 1."""
+        if record:
+            r = self._solve(tau, False, self.v)
+            self.residual = r.residual
+            self.records.append((float(tau), float(r.rho)))
+        else:
+            r = self._solve(tau, False, self.v, tol=max(self.tol, SCAN_TOL))
+            if abs(r.rho - 1.0) <= SCAN_CLOSE:
+                r = self._solve(tau, False, r.vector)
+        self.v = r.vector
+        self.tracker.solve_done(planned)
+        return r.rho
+
+    def slope(self, tau: float, planned: int | None = None) -> float:
+        """`d rho / d tau = <U, (dT/dtau) V> / <U, V>` at the last right vector `V` (the left
+        vector `U` to `SLOPE_TOL`: an error `eps` in the slope only slows Newton to a linear
+        rate `eps`)."""
+        r = self._solve(tau, True, self.u, tol=max(self.tol, SLOPE_TOL))
+        self.u = r.vector
+        self.tracker.solve_done(planned)
+        num = float(np.vdot(self.u, self.op.dtau(self.v, tau)))
+        den = float(np.vdot(self.u, self.v))
+        return num / den if den != 0.0 else float("nan")
+
+
+@functools.lru_cache(maxsize=64)
+def _with_args_last(raw):
+    """`raw(lhat, Ks, Y, tau)` as `g(Y, lhat, Ks, tau)` (cached: it keys compiled programs)."""
+
+    def g(Y, lhat, Ks, tau):
+        return raw(lhat, Ks, Y, tau)
+
+    return g
+
+
+def _newton_threshold(core, *, tol, bracket, scan, radius_tol, want_vectors, progress):
+    """Safeguarded Newton on `rho(tau) = 1` with the exact slope from the Perron pair.
+
+    Each step evaluates `rho` (right vector) and `d rho/d tau` (left vector), both warm-started
+    from the previous step's vectors; a step that leaves the current bracket `[lo, hi]`
+    (`rho(lo) < 1 <= rho(hi)`, unbounded until both sides were seen) is replaced by bisection
+    (or by halving / doubling while one side is missing). The first point is
+    `core.threshold_guess()` (Markov: the i.i.d. threshold at the stationary on-probabilities)
+    or the Lemma-1 step. At convergence the final bracket `tau (1 -+ 0.45 tol)` is evaluated,
+    so `rho_at_bracket` is always filled.
+    """
+    import jax
+
+    from .progress import Tracker
+
+    t0 = time.perf_counter()
+    scan = 4 if scan is None else scan
+    tracker = Tracker(progress)
+    with jax.enable_x64(True):
+        if tracker.enabled:
+            tracker.stage("compiling the operator")
+        op = core.newton_operator()
+        f = _NewtonRho(op, radius_tol, tracker)
+        lo = hi = None
+        if bracket is not None:
+            lo, hi = (float(b) for b in bracket)
+            if not (0.0 < lo < hi):
+                raise InputError(f"bracket must be (lo, hi) with 0 < lo < hi, got {bracket!r}")
+            rl, rh = f.rho(lo), f.rho(hi)
+            if not (rl < 1.0 <= rh):
+                raise InputError(
+                    f"bracket ({lo:g}, {hi:g}) does not straddle the threshold: rho = "
+                    f"{rl:.6g} and {rh:.6g} (need rho(lo) < 1 <= rho(hi))"
+                )
+            tau = 0.5 * (lo + hi)
+        else:
+            guess = core.threshold_guess()
+            tau = guess if guess is not None and np.isfinite(guess) else _start_tau(core)
+        tracker.stage("root find", planned=2 * 4 + 2 + scan)
+        converged = False
+        d = None
+        for it in range(NEWTON_MAXITER):
+            rho = f.rho(tau, planned=1 + 2 * max(0, 2 - it) + 1 + scan)
+            if rho < 1.0:
+                lo = tau if lo is None else max(lo, tau)
+            else:
+                hi = tau if hi is None else min(hi, tau)
+            if lo is not None and hi is not None and hi - lo <= tol * hi:
+                converged = True
+                break
+            if d is not None and d > 0.0 and abs(rho - 1.0) <= 0.25 * tol * tau * d:
+                tau = tau - (rho - 1.0) / d  # the step is below tol/4 whatever the slope
+                converged = True
+                break
+            d = f.slope(tau, planned=2 * max(0, 2 - it) + 1 + scan)
+            new = tau - (rho - 1.0) / d if (np.isfinite(d) and d > 0.0) else float("nan")
+            a = 0.0 if lo is None else lo
+            b = np.inf if hi is None else hi
+            if not (a < new < b):
+                if lo is not None and hi is not None:
+                    new = 0.5 * (lo + hi)
+                elif hi is None:
+                    new = 2.0 * tau
+                else:
+                    new = 0.5 * tau
+            step = new - tau
+            tau = new
+            if abs(step) <= 0.25 * tol * tau:  # the final bracket is checked below
+                converged = True
+                break
+        if not converged:
+            raise SolverError(
+                f"the threshold root find (Newton) did not converge in {NEWTON_MAXITER} "
+                f"iterations (last bracket [{lo}, {hi}]): use method='brent' or 'bisect'"
+            )
+        taus = [t for t, _ in f.records]
+        if max(taus) > 1.01 * min(taus):  # far-apart points, all at rho = 1: noise
+            _check_resolved(f.records, "newton")
+        if d is not None and not abs(d) * tol * tau > 8 * np.finfo(np.float64).eps:
+            # rho changes by less than rounding across the final bracket: its sign is noise
+            raise SolverError(
+                f"the threshold cannot be resolved in float64: d rho / d tau = {d:.3g} at tau = "
+                f"{tau:.6g}, so rho(T_tau) - 1 across a bracket of relative width tol={tol:g} is "
+                "below rounding; the edge probabilities are too close to 0 (or loosen tol)"
+            )
+        tracker.stage("verify", planned=2 + scan)
+        (blo, bhi), (rlo, rhi) = _tight_bracket(f.records, tau)
+        if not (np.isfinite(blo) and np.isfinite(bhi) and bhi - blo <= tol * bhi):
+            delta = 0.45 * tol * tau
+            for t in (tau - delta, tau + delta):
+                if not (np.isfinite(blo) and blo >= tau - delta and t < tau) and not (
+                    np.isfinite(bhi) and bhi <= tau + delta and t > tau
+                ):
+                    f.rho(t, planned=scan + 1)
+            (blo, bhi), (rlo, rhi) = _tight_bracket(f.records, tau)
+            while not (np.isfinite(blo) and np.isfinite(bhi) and bhi - blo <= tol * bhi):
+                # rho - 1 at the bracket ends has the other sign than Newton's model said:
+                # bisect on the recorded values (right vectors only)
+                lo_all = max((t for t, r in f.records if r < 1.0), default=np.nan)
+                hi_all = min((t for t, r in f.records if r >= 1.0), default=np.nan)
+                if not (np.isfinite(lo_all) and np.isfinite(hi_all) and lo_all < hi_all):
+                    raise SolverError(
+                        "the threshold cannot be resolved in float64: the signs of "
+                        f"rho(T_tau) - 1 near tau = {tau:.12g} are rounding noise"
+                    )
+                tau = 0.5 * (lo_all + hi_all)
+                f.rho(tau, planned=scan + 1)
+                (blo, bhi), (rlo, rhi) = _tight_bracket(f.records, tau)
+                if len(f.records) > NEWTON_MAXITER + 120:
+                    raise SolverError(
+                        f"the threshold cannot be resolved to tol={tol:g} near tau = {tau:.12g}: "
+                        "rho(T_tau) - 1 is rounding noise there; loosen tol"
+                    )
+        U = V = None
+        if want_vectors:
+            f.v = f._solve(tau, False, f.v).vector
+            f.slope(tau)
+            U, V = op.to_full(f.u), op.to_full(f.v)
+        taus = [t for t, _ in f.records]
+        if max(taus) > 1.01 * min(taus):
+            _check_resolved(f.records, "newton")
+        pairs, mono, note = ((), None, "")
+        if scan:
+            tracker.stage("scan", planned=scan)
+            pairs, mono, note = _scan(f, tau, scan)
+        tracker.stage("done", planned=0)
+    res = ThresholdResult(
+        float(tau),
+        (float(blo), float(bhi)),
+        (float(rlo), float(rhi)),
+        "newton",
+        "+".join(sorted(f.methods)),
+        len(f.records),
+        int(f.iterations),
+        float(f.residual),
+        mono,
+        pairs,
+        note,
+        time.perf_counter() - t0,
+    )
+    return res, U, V
+
+
+def _check_resolved(records, method):
+    spread = max(abs(r - 1.0) for _, r in records)
+    if spread <= 10 * _RESOLVED:  # every evaluation, near or far from the root, is rounding
+        raise SolverError(
+            f"the threshold cannot be resolved in float64: |rho(T_tau) - 1| <= {spread:.3g} at "
+            f"every tau evaluated ({len(records)}, from {min(t for t, _ in records):.3g} to "
+            f"{max(t for t, _ in records):.3g}), so its sign is rounding noise; the edge "
+            f"probabilities are too close to 0 for the {method} root find"
+        )
+
+
 def _host_threshold(
-    core, *, method, tol, bracket, scan, radius_method, radius_tol, verify, want_vectors=False
+    core,
+    *,
+    method,
+    tol,
+    bracket,
+    scan,
+    radius_method,
+    radius_tol,
+    verify,
+    want_vectors=False,
+    progress=None,
 ):
     """Returns `(ThresholdResult, U, V)`: left/right Perron vectors of `T_tau*` when
     `want_vectors` (else `None`; geneig returns `V` always, it comes with the eigenproblem)."""
     t0 = time.perf_counter()
     if method == "auto":
         method = core.threshold_method
+    if method == "newton":
+        return _newton_threshold(
+            core,
+            tol=tol,
+            bracket=bracket,
+            scan=scan,
+            radius_tol=radius_tol,
+            want_vectors=want_vectors,
+            progress=progress,
+        )
     if method == "geneig" and not core.has_geneig:
         raise InputError(
             "method='geneig' (tau = 1/rho(A^-1 B)) is for the i.i.d. model only; "
@@ -246,14 +544,20 @@ def _host_threshold(
         )
     U = V = None
     if method == "geneig":
+        from .progress import Tracker
+
+        tracker = Tracker(progress, per_solve=ARNOLDI_NCV + 2)
+        tracker.stage(f"real Schur factorisation ({core.n - 1} x {core.n - 1})", planned=2)
         ge = GenEigIID(core)
         size = int(np.prod(ge.state_shape))
         rm = radius_method
         if rm == "auto":
             rm = "dense" if size <= 64 else "arnoldi"
-        dfn = (lambda: _dense_from_apply(ge.apply, ge.state_shape)) if rm == "dense" else None
+        tracker.stage("eigen-solve of A^-1 B", planned=1)
+        app = tracker.wrap(ge.apply)
+        dfn = (lambda: _dense_from_apply(app, ge.state_shape)) if rm == "dense" else None
         r = solve_radius(
-            ge.apply,
+            app,
             ge.state_shape,
             ge.start(),
             method=rm,
@@ -263,6 +567,7 @@ def _host_threshold(
         )
         if not r.converged:
             raise not_converged_error(r, "tau_dagger (the eigenproblem of A^-1 B)", radius_tol)
+        tracker.solve_done(planned=0 if verify is False else 1)
         mu = r.rho
         if not (np.isfinite(mu) and mu > 0.0):
             raise SolverError(
@@ -272,32 +577,44 @@ def _host_threshold(
         tau = 1.0 / mu
         delta = max(tol, 10.0 * r.residual)
         lo, hi = tau * (1.0 - delta), tau * (1.0 + delta)
-        if verify is None:
-            verify = core.n <= 40
         rlo = rhi = float("nan")
         note = ""
-        if verify:
-            rlo, rhi, note = _verify_geneig(core, ge, lo, hi, radius_tol)
-        mono, pairs = None, ()
-        if scan:
-            f = _RhoFunction(core, "auto", radius_tol)
-            pairs, mono, snote = _scan(f, tau, scan)
-            note = "; ".join(x for x in (note, snote) if x)
         iters = r.iterations
         V = ge.to_full(r.vector)  # the right Perron vector comes with the eigenproblem
-        if want_vectors:
-            dfa = (lambda: _dense_from_apply(ge.adjoint, ge.state_shape)) if rm == "dense" else None
+        if verify is True or (verify is None and core.n <= GENEIG_VERIFY_N):
+            rlo, rhi, note = _verify_geneig(core, ge, lo, hi, radius_tol)
+        if want_vectors or (verify is None and core.n > GENEIG_VERIFY_N):
+            # the left Perron vector: for the gradient, and for rho at the bracket ends to
+            # first order, rho(t) = 1 + (t - tau) <U, T'V> / <U, V> (the second-order term is
+            # of the order of (t - tau)^2, far below rounding)
+            tracker.stage("eigen-solve of the adjoint", planned=0)
+            adj = tracker.wrap(ge.adjoint)
+            dfa = (lambda: _dense_from_apply(adj, ge.state_shape)) if rm == "dense" else None
             l = solve_radius(
-                ge.adjoint,
+                adj,
                 ge.state_shape,
                 ge.start(),
                 method=rm,
-                tol=radius_tol,
+                tol=radius_tol if want_vectors else max(radius_tol, SLOPE_TOL),
                 dense_fn=dfa,
                 want_vector=True,
             )
             U = ge.to_full(l.vector)
             iters += l.iterations
+            if np.isnan(rlo):
+                den = float(np.vdot(U, V))
+                slope = float(np.vdot(U, core.dtau(V, tau))) / den if den else float("nan")
+                rlo, rhi = 1.0 + (lo - tau) * slope, 1.0 + (hi - tau) * slope
+                note = (
+                    "rho at the bracket ends to first order in (t - tau_dagger), from the Perron "
+                    f"pair at tau_dagger (d rho / d tau = {slope:.6g}), not evaluated"
+                )
+        mono, pairs = None, ()
+        if scan:
+            f = _RhoFunction(core, "auto", radius_tol)
+            pairs, mono, snote = _scan(f, tau, scan)
+            note = "; ".join(x for x in (note, snote) if x)
+        tracker.stage("done", planned=0)
         res = ThresholdResult(
             float(tau),
             (float(lo), float(hi)),
@@ -414,6 +731,7 @@ def tau_dagger(
     radius_tol: float = 1e-12,
     verify: bool | None = None,
     max_bytes: int | None = None,
+    progress=None,
 ) -> ThresholdResult:
     """The mean-square threshold: `tau_dagger` (i.i.d.) or `tilde_tau_dagger` (Markov).
 
@@ -423,14 +741,25 @@ def tau_dagger(
 
     - `model`: an `IIDModel` or `MarkovModel` whose graph has a directed spanning tree (else
       `SpanningTreeError`, naming the unreached nodes).
-    - `method`: `"auto"` (geneig for i.i.d., brent for Markov), `"geneig"`, `"brent"`, `"bisect"`.
+    - `method`: `"auto"` (geneig for i.i.d., newton for Markov), `"geneig"`, `"newton"`
+      (safeguarded Newton with the slope from the left/right Perron vectors, on the compiled
+      operator), `"brent"`, `"bisect"` (both on the host operator, evaluations of `rho` only).
     - `tol`: relative width of the final bracket.
     - `bracket`: optional `(lo, hi)` with `rho(lo) < 1 <= rho(hi)`; found automatically otherwise.
     - `scan`: number of extra points for the monotonicity scan over `(0, 2 tau]` (default 4
       for the root finders, 0 for geneig).
     - `radius_method`: how each `rho` is computed (`"auto"`: dense when tiny, else Arnoldi).
-    - `verify`: geneig: also evaluate `rho` at both ends of the bracket (default: `n <= 40`).
-    - `max_bytes`: Markov memory cap; refused before any work if the state does not fit.
+    - `verify`: geneig: `True` evaluates `rho` at both ends of the bracket; `None` (default)
+      does so up to `GENEIG_VERIFY_N` nodes and above gives `rho` there to first order from the
+      Perron pair (one more eigen-solve, of the adjoint); `False` skips both (`(nan, nan)`).
+    - `max_bytes`: memory cap in bytes (default: 80% of the free memory); a problem whose
+      working copies need more is refused before any work, with the size it needs.
+    - `progress`: `None` (default: silent), `True` (one line on stderr every few seconds, with
+      the estimated time left) or a callable taking a `ThresholdProgress`.
+
+    The threshold scales exactly as `1 / a` when every edge weight is multiplied by `a`: the
+    weights are divided by the power of two nearest below the largest one before the solve
+    (exact), and the result is scaled back.
 
     **Returns:** a `ThresholdResult` (`.tau`, `.bracket`, `.rho_at_bracket`, `.method`, ...).
 
@@ -439,9 +768,12 @@ def tau_dagger(
     1.06886
     """
     _check_options(method, tol)
-    core = model_core(model, "tau_dagger")
+    prm, e = weight_rescaled(host_params(model, "tau_dagger"))
     require_spanning_tree(model.graph, "the mean-square threshold")
-    check_memory(core, max_bytes, "the mean-square threshold")
+    prm.core.check_size(prm.n, prm.num_edges, SOLVER_COPIES, max_bytes, "the mean-square threshold")
+    core = make_core(prm)
+    if bracket is not None and e:
+        bracket = tuple(float(np.ldexp(float(b), e)) for b in bracket)
     res, _, _ = _host_threshold(
         core,
         method=method,
@@ -451,8 +783,39 @@ def tau_dagger(
         radius_method=radius_method,
         radius_tol=radius_tol,
         verify=verify,
+        progress=progress,
     )
-    return res
+    return _unscaled(res, e)
+
+
+def _unscaled(res: ThresholdResult, e: int) -> ThresholdResult:
+    if not e:
+        return res
+    with np.errstate(under="ignore"):  # a threshold below 2^-1022 keeps its subnormal digits
+        return _unscaled_by(res, e)
+
+
+def _unscaled_by(res: ThresholdResult, e: int) -> ThresholdResult:
+    tau = float(np.ldexp(res.tau, -e))
+    if not (np.isfinite(tau) and tau > 0.0):
+        raise InputError(
+            f"the edge weights (largest 2^{e}) put the threshold at {res.tau:.6g} * 2^{-e}, "
+            "outside the float64 range: divide the weights by a common factor (the threshold "
+            "scales as 1 / weight)"
+        )
+    import dataclasses
+
+    def scale(t):
+        return float(np.ldexp(t, -e))
+
+    note = f"weights divided by 2^{e} for the solve (the threshold scales as 1 / weight)"
+    return dataclasses.replace(
+        res,
+        tau=tau,
+        bracket=(scale(res.bracket[0]), scale(res.bracket[1])),
+        scan=tuple((scale(t), r) for t, r in res.scan),
+        note="; ".join(x for x in (res.note, note) if x),
+    )
 
 
 def tilde_tau_dagger(model, **kwargs) -> ThresholdResult:

@@ -1,0 +1,144 @@
+"""The Perron eigenpair of a compiled operator by Krylov-Schur, with the basis in JAX.
+
+The operators here preserve the PSD cone, so their spectral radius is the eigenvalue of
+largest real part (Krein-Rutman). Each cycle extends an `m`-step Arnoldi basis (classical
+Gram-Schmidt with a second pass where the first cancelled; one compiled program per step, the
+basis updated in place), takes the Ritz value of largest real part and stops when its Ritz
+residual `|h_{m+1,m} y_m| / |theta|` is below `tol`; otherwise it restarts from the Schur
+vectors of the `m / 2` Ritz values of largest real part (Krylov-Schur: a restart keeps what
+the basis learnt). A warm start (the previous root-find step's vector) needs a small basis, a
+cold one a larger. The state never leaves the JAX side between applications (no host copies).
+
+Must run under `jax.enable_x64(True)`.
+"""
+
+from __future__ import annotations
+
+import functools
+
+import jax
+import numpy as np
+
+from .._errors import SolverError
+
+
+@functools.lru_cache(maxsize=32)
+def _arnoldi_step(fn, m: int, shape: tuple):
+    """One Arnoldi step as one compiled program: `w = fn(V[j], *args)`, orthogonalised against
+    `V[:j+1]` (classical Gram-Schmidt, a second pass where the first cancelled) and stored,
+    normalised, in `V[j+1]` (in place)."""
+    import jax.numpy as jnp
+
+    def step(V, j, args):
+        w = fn(V[j].reshape(shape), *args).reshape(-1)
+        mask = (jnp.arange(m + 1) <= j).astype(w.dtype)
+        n0 = jnp.linalg.norm(w)
+        h = (V @ w) * mask
+        w = w - h @ V
+        beta = jnp.linalg.norm(w)
+
+        def again(a):  # DGKS: a second pass only where the first cancelled much of w
+            w, h, _ = a
+            h2 = (V @ w) * mask
+            w = w - h2 @ V
+            return w, h + h2, jnp.linalg.norm(w)
+
+        w, h, beta = jax.lax.cond(beta < 0.7071 * n0, again, lambda a: a, (w, h, beta))
+        safe = jnp.where(beta > 0, beta, 1.0)
+        V = V.at[j + 1].set(w / safe)
+        return V, h, beta
+
+    return jax.jit(step, donate_argnums=(0,))
+
+
+@functools.lru_cache(maxsize=32)
+def _restart(m: int, keep: int):
+    import jax.numpy as jnp
+
+    def f(V, Q):  # the kept Schur vectors, then the last basis vector
+        return jnp.zeros_like(V).at[:keep].set(Q @ V[:m]).at[keep].set(V[m])
+
+    return jax.jit(f, donate_argnums=(0,))
+
+
+@functools.lru_cache(maxsize=32)
+def _combine():
+    return jax.jit(lambda y, V: y @ V[: y.shape[0]])
+
+
+@functools.lru_cache(maxsize=32)
+def _first(m: int, size: int):
+    import jax.numpy as jnp
+
+    def f(x):
+        x = x.reshape(-1)
+        return jnp.zeros((m + 1, size), x.dtype).at[0].set(x / jnp.linalg.norm(x))
+
+    return jax.jit(f)
+
+
+def perron_arnoldi(
+    fn, args, shape, v0, *, tol: float, m: int, max_restarts: int = 500, counter=None
+):
+    """`(rho, x, applications, residual)`: the eigenvalue of largest real part of
+    `x -> fn(x, *args)` (a pure JAX function on float64 arrays of `shape`, hashable: it keys
+    the compiled step) and its unit eigenvector (flat), by Krylov-Schur (an `m`-step Arnoldi
+    basis, restarted from the Schur vectors of its `m / 2` Ritz values of largest real part, so
+    a restart keeps what the basis learnt).
+
+    `counter(k)` is called after each application (progress). Raises `SolverError` when
+    `max_restarts` cycles do not reach `tol`.
+    """
+    import jax.numpy as jnp
+    import scipy.linalg as sla
+
+    shape = tuple(shape)
+    size = int(np.prod(shape))
+    m = int(max(3, min(m, size - 1)))
+    step = _arnoldi_step(fn, m, shape)
+    comb = _combine()
+    V = _first(m, size)(jnp.asarray(v0, jnp.float64))
+    H = np.zeros((m + 1, m))
+    k, apps, est, theta = 0, 0, np.inf, np.nan
+    for _ in range(max_restarts):
+        end = m
+        for j in range(k, m):
+            V, h, beta = step(V, j, args)
+            apps += 1
+            if counter is not None:
+                counter(1)
+            H[: j + 1, j] = np.asarray(h)[: j + 1]
+            b = float(beta)
+            H[j + 1, j] = b
+            if b <= 1e-14 * max(1.0, float(np.abs(H[: j + 1, j]).max())):
+                end = j + 1  # an invariant subspace: its Ritz values are exact
+                break
+        Hm = H[:end, :end]
+        vals, vecs = np.linalg.eig(Hm)
+        i = int(np.argmax(vals.real))
+        theta = float(vals[i].real)
+        y = np.real(vecs[:, i])
+        y = y / np.linalg.norm(y)
+        est = abs(H[end, end - 1] * y[end - 1]) / max(abs(theta), 1e-300) if end == m else 0.0
+        if est <= tol:
+            x = np.asarray(comb(jnp.asarray(y), V))
+            return theta, x / np.linalg.norm(x), apps, est
+        # restart: keep the Schur vectors of the m/2 Ritz values of largest real part
+        order = np.sort(vals.real)[::-1]
+        cut = order[max(1, m // 2) - 1] - 1e-9 * max(1.0, float(np.abs(vals).max()))
+        try:
+            T, Z, keep = sla.schur(Hm, output="real", sort=lambda re, im, c=cut: re >= c)
+        except np.linalg.LinAlgError:  # a reordering that rounding upset: plain restart
+            keep = 0
+        if not 1 <= keep <= m - 2:
+            T, Z, keep = np.array([[theta]]), y[:, None], 1
+        V = _restart(m, keep)(V, jnp.asarray(Z[:, :keep].T))
+        Hn = np.zeros((m + 1, m))
+        Hn[:keep, :keep] = T[:keep, :keep]
+        Hn[keep, :keep] = H[m, m - 1] * Z[m - 1, :keep]
+        H, k = Hn, keep
+    raise SolverError(
+        f"the Arnoldi eigen-solve did not converge in {max_restarts} restarts of {m} steps "
+        f"({apps} operator applications; Ritz residual {est:.3g}, tolerance {tol:.3g}): "
+        "loosen radius_tol or use method='brent'"
+    )

@@ -1,0 +1,142 @@
+"""Progress of a long threshold solve: operator applications done, projected, time left.
+
+A solve counts its operator applications (`tick`) and the eigen-solves it still plans
+(`plan`); the remaining time is the elapsed time per application times the applications still
+projected (the mean applications per eigen-solve so far, times the solves still planned). The
+callback gets a `ThresholdProgress` at most every `every` seconds, and once at the end of each
+stage.
+"""
+
+from __future__ import annotations
+
+import sys
+import time
+from typing import NamedTuple
+
+#: seconds between two progress reports (at most one per interval).
+PROGRESS_EVERY = 2.0
+
+
+class ThresholdProgress(NamedTuple):
+    """One progress report of a threshold solve.
+
+    - `stage`: what runs now (`"factorisation"`, `"eigen-solve"`, `"root find"`, `"verify"`,
+      `"scan"`).
+    - `applications`: operator applications so far; `projected`: the projected total.
+    - `solves`: eigen-solves finished; `elapsed`: seconds since the start.
+    - `remaining`: estimated seconds left (`None` before the first application).
+    """
+
+    stage: str
+    applications: int
+    projected: int
+    solves: int
+    elapsed: float
+    remaining: float | None
+
+    def line(self, label: str = "threshold") -> str:
+        left = "estimating" if self.remaining is None else f"about {_dur(self.remaining)} left"
+        return (
+            f"{label}: {self.stage}, {self.applications}/{self.projected} operator applications, "
+            f"{self.solves} eigen-solve(s), {_dur(self.elapsed)} elapsed, {left}"
+        )
+
+
+def _dur(s: float) -> str:
+    if s < 90:
+        return f"{s:.0f} s"
+    if s < 5400:
+        return f"{s / 60:.1f} min"
+    return f"{s / 3600:.1f} h"
+
+
+def stderr_printer(label: str = "threshold"):
+    """A callback that prints each report as one line on stderr."""
+
+    def show(p: ThresholdProgress) -> None:
+        print(p.line(label), file=sys.stderr, flush=True)
+
+    return show
+
+
+class Tracker:
+    """Counts applications and solves; calls `callback` (or nothing when it is `None`)."""
+
+    def __init__(self, callback=None, per_solve: int = 21, every: float | None = None):
+        if callback is True:
+            callback = stderr_printer()
+        if not (callback is None or callback is False or callable(callback)):
+            from .._errors import InputError
+
+            raise InputError(
+                f"progress must be None, True, False or a callable, got {type(callback).__name__}"
+            )
+        self.callback = callback or None
+        self.every = float(PROGRESS_EVERY if every is None else every)
+        self.t0 = time.perf_counter()
+        self.last = self.t0
+        self.applications = 0
+        self.solves = 0
+        self.solve_apps = 0  # applications inside finished solves
+        self.default_per_solve = int(per_solve)
+        self.planned = 0  # solves still planned after the current one
+        self.stage_name = "eigen-solve"
+
+    @property
+    def enabled(self) -> bool:
+        return self.callback is not None
+
+    def wrap(self, apply):
+        """`apply` that counts itself."""
+        if self.callback is None:
+            return apply
+
+        def counted(x):
+            y = apply(x)
+            self.tick()
+            return y
+
+        return counted
+
+    def stage(self, name: str, planned: int | None = None) -> None:
+        self.stage_name = name
+        if planned is not None:
+            self.planned = int(planned)
+        self.report(force=True)
+
+    def solve_done(self, planned: int | None = None) -> None:
+        self.solves += 1
+        self.solve_apps = self.applications
+        if planned is not None:
+            self.planned = int(planned)
+        self.report()
+
+    def tick(self, k: int = 1) -> None:
+        self.applications += k
+        self.report()
+
+    def projected(self) -> int:
+        per = self.solve_apps / self.solves if self.solves else self.default_per_solve
+        current = max(0, per - (self.applications - self.solve_apps))
+        return int(round(self.applications + current + self.planned * per))
+
+    def snapshot(self) -> ThresholdProgress:
+        now = time.perf_counter()
+        el = now - self.t0
+        proj = max(self.projected(), self.applications)
+        rem = None
+        if self.applications:
+            rem = el / self.applications * (proj - self.applications)
+        return ThresholdProgress(self.stage_name, self.applications, proj, self.solves, el, rem)
+
+    def report(self, force: bool = False) -> None:
+        """Call back if `every` seconds passed since the last report; `force` (a new stage)
+        reports at once, but only once the solve has run for `every` seconds (a short solve
+        says nothing)."""
+        if self.callback is None:
+            return
+        now = time.perf_counter()
+        if now - self.t0 < self.every or (not force and now - self.last < self.every):
+            return
+        self.last = now
+        self.callback(self.snapshot())

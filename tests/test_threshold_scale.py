@@ -1,0 +1,207 @@
+"""Mean-square thresholds at scale: the compiled Markov operator, the Newton root find, progress,
+size refusals before allocation, extreme weights and tiny step sizes."""
+
+from __future__ import annotations
+
+import json
+
+import jax
+import numpy as np
+import pytest
+from helpers import zoo
+from test_spectral import bf_markov_matrix, bf_rho_markov
+
+import jaxcons as jc
+from jaxcons._spectral import operators as ops
+from jaxcons._spectral import progress as prog
+from jaxcons._spectral import threshold as thr
+from jaxcons._spectral.compiled import CompiledMarkov
+from jaxcons._spectral.operators import model_core
+
+
+def _sym(rng, shape):
+    x = rng.standard_normal(shape)
+    return x + np.swapaxes(x, -1, -2)
+
+
+@pytest.mark.parametrize("name", ["paper4", "cycle3", "complete3"])
+def test_compiled_operator_matches_host_operator_and_enumeration(name):
+    g = zoo()[name]
+    rng = np.random.default_rng(7)
+    p = rng.uniform(0.2, 0.7, g.num_edges)
+    q = rng.uniform(0.3, 0.9, g.num_edges)
+    g = g.with_weights(rng.uniform(0.5, 1.5, g.num_edges))
+    core = model_core(jc.MarkovModel(g, p, q))
+    with jax.enable_x64(True):
+        op = CompiledMarkov(core, group=2)  # two edges per mixing group: groups of 2 and 1
+        Y, R = _sym(rng, op.state_shape), _sym(rng, op.state_shape)
+        tau = 0.8
+        # T and T^* against the per-edge NumPy operator on the full (2,)*E + (n, n) state
+        np.testing.assert_allclose(
+            op.to_full(op.apply(Y, tau)), core.apply(op.to_full(Y), tau), atol=1e-12
+        )
+        np.testing.assert_allclose(
+            op.to_full(op.adjoint(R, tau)), core.adjoint(op.to_full(R), tau), atol=1e-12
+        )
+        # the adjoint is the Hilbert-Schmidt adjoint
+        assert abs(np.vdot(R, op.apply(Y, tau)) - np.vdot(op.adjoint(R, tau), Y)) < 1e-11
+        # dT/dtau against central differences (T is quadratic in tau: exact up to rounding)
+        h = 1e-4
+        fd = (op.apply(Y, tau + h) - op.apply(Y, tau - h)) / (2 * h)
+        np.testing.assert_allclose(op.dtau(Y, tau), fd, atol=1e-9)
+        # rho on the reduced coordinates equals the enumerated Markov operator's
+        K = thr._dense_from_apply(lambda x: op.apply(x, tau), op.state_shape)
+        rho = np.abs(np.linalg.eigvals(K)).max()
+    assert abs(rho - bf_rho_markov(g, p, q, tau)) < 1e-10
+
+
+@pytest.mark.parametrize("n", range(3, 13))
+def test_newton_against_the_host_root_finders_on_markov_cycles(n):
+    # the reference is the existing host code path (per-edge NumPy operator, ARPACK): bisection
+    # up to cycle:5; above, rho from that path must straddle 1 just around Newton's root (from
+    # cycle:12 on, the state has 2^18 numbers or more: the JAX-side Krylov-Schur runs)
+    m = jc.MarkovModel(jc.cycle(n), p=0.3, q=0.8)
+    nt = jc.tau_dagger(m, tol=1e-10, scan=0)
+    assert nt.method == "newton"
+    lo, hi = nt.bracket
+    assert lo <= nt.tau <= hi and hi - lo <= 1e-10 * hi
+    assert nt.rho_at_bracket[0] < 1 <= nt.rho_at_bracket[1]
+    if n <= 5:
+        bi = jc.tau_dagger(m, method="bisect", tol=1e-10, scan=0)
+        assert abs(nt.tau - bi.tau) <= 2e-10 * bi.tau
+    else:
+        core = model_core(m)
+        for t, side in ((nt.tau * (1 - 2e-10), -1), (nt.tau * (1 + 2e-10), 1)):
+            r = thr._core_radius(core, t, method="arnoldi", tol=1e-13).rho
+            assert (r - 1.0) * side > 0, (n, t, r)
+    # fewer eigen-solves than the old Brent path needs evaluations
+    assert nt.evaluations <= 8
+
+
+def test_rho_slope_against_finite_differences():
+    # d rho / d tau = <U, T' V> / <U, V> from the left/right Perron vectors of the compiled
+    # operator, against central differences of the host rho (an independent code path)
+    g = zoo()["paper4"]
+    m = jc.MarkovModel(g, 0.45, 0.7)
+    core = model_core(m)
+    tau, h = 0.9, 1e-5
+    with jax.enable_x64(True):
+        f = thr._NewtonRho(core.newton_operator(), 1e-13, prog.Tracker())
+        f.rho(tau)
+        d = f.slope(tau)
+    rp = thr._core_radius(core, tau + h, method="dense").rho
+    rm = thr._core_radius(core, tau - h, method="dense").rho
+    assert abs(d - (rp - rm) / (2 * h)) < 1e-7
+    # the i.i.d. operator's dT/dtau too (used by the geneig first-order bracket values)
+    ic = model_core(jc.IIDModel(g, 0.6))
+    S = _sym(np.random.default_rng(2), (g.n, g.n))
+    fd = (ic.apply(S, tau + h) - ic.apply(S, tau - h)) / (2 * h)
+    np.testing.assert_allclose(ic.dtau(S, tau), fd, atol=1e-8)
+
+
+def test_markov_brute_force_small_graphs_newton():
+    # the Newton threshold against the enumerated operator: rho < 1 just below, > 1 just above
+    for name, p, q in (("paper4", 0.6, 0.9), ("cycle4", 0.3, 0.5)):
+        g = zoo()[name]
+        t = jc.tau_dagger(jc.MarkovModel(g, p, q), tol=1e-12).tau
+        assert bf_rho_markov(g, p, q, t * (1 - 1e-8)) < 1 < bf_rho_markov(g, p, q, t * (1 + 1e-8))
+    assert bf_markov_matrix is not None
+
+
+def test_size_refused_before_allocation_and_choice_independent_of_memory(monkeypatch):
+    m = jc.MarkovModel(jc.cycle(16), p=0.3, q=0.8)
+
+    def boom(*a, **k):
+        raise AssertionError("allocated before the size check")
+
+    monkeypatch.setattr(ops, "available_bytes", lambda: 1 << 30)
+    monkeypatch.setattr(CompiledMarkov, "__init__", boom)
+    monkeypatch.setattr(ops.MarkovCore, "__init__", boom)
+    with pytest.raises(jc.ProblemTooLargeError) as exc:
+        jc.tau_dagger(m)
+    msg = str(exc.value)
+    assert "2^16 * 16^2" in msg and "GiB" in msg and "doubles" in msg
+    assert " s " not in msg and "second" not in msg and "laptop" not in msg
+    with pytest.raises(jc.ProblemTooLargeError, match="max_bytes"):
+        jc.tau_dagger(m, max_bytes=10**6)
+    monkeypatch.undo()
+    # the method and the numbers do not depend on the free memory
+    small = jc.MarkovModel(jc.cycle(5), p=0.3, q=0.8)
+    outs = []
+    for free in (1 << 28, 1 << 40):
+        monkeypatch.setattr(ops, "available_bytes", lambda free=free: free)
+        outs.append(jc.tau_dagger(small, scan=0))
+    assert outs[0].method == outs[1].method == "newton"
+    assert outs[0].tau == outs[1].tau and outs[0].bracket == outs[1].bracket
+
+
+@pytest.mark.parametrize("model", ["iid", "markov"])
+def test_extreme_weights_scale_exactly(model):
+    g0 = zoo()["paper4"]
+
+    def make(a):
+        g = g0.with_weights(np.full(g0.num_edges, a))
+        return jc.IIDModel(g, 0.5) if model == "iid" else jc.MarkovModel(g, 0.6, 0.9)
+
+    base = jc.tau_dagger(make(1.0), scan=0)
+    with np.errstate(over="raise", invalid="raise", divide="raise"):  # no overflow anywhere
+        for a in (2.0**600, 1e200, 1e308, 1e150, 1e-150, 2.0**-700):
+            r = jc.tau_dagger(make(a), scan=0)
+            assert r.bracket[0] > 0 and r.bracket[0] < r.tau <= r.bracket[1]
+            assert abs(r.tau * a / base.tau - 1) < 1e-12, (a, r.tau)
+            assert r.rho_at_bracket[0] < 1 <= r.rho_at_bracket[1]
+    # an exact power of two scales bit for bit
+    assert jc.tau_dagger(make(2.0**600), scan=0).tau == base.tau * 2.0**-600
+
+
+def test_geneig_rho_at_bracket_filled_and_first_order_exact(monkeypatch):
+    # above GENEIG_VERIFY_N nodes, rho at the bracket ends comes from the Perron pair to first
+    # order; on a small graph compare it with the dense rho at both ends
+    m = jc.IIDModel(jc.cycle(9), 0.7)
+    monkeypatch.setattr(thr, "GENEIG_VERIFY_N", 3)
+    r = jc.tau_dagger(m)
+    lo, hi = r.bracket
+    assert r.rho_at_bracket[0] < 1 <= r.rho_at_bracket[1] and "first order" in r.note
+    core = model_core(m)
+    for t, v in zip((lo, hi), r.rho_at_bracket, strict=True):
+        assert abs(thr._core_radius(core, t, method="dense").rho - v) < 1e-13
+    assert np.isnan(jc.tau_dagger(m, verify=False).rho_at_bracket[0])
+
+
+def test_progress_reports_remaining_time(monkeypatch):
+    monkeypatch.setattr(prog, "PROGRESS_EVERY", 0.0)
+    seen = []
+    r = jc.tau_dagger(jc.MarkovModel(jc.cycle(6), p=0.3, q=0.8), progress=seen.append)
+    assert seen and seen[-1].stage == "done" and seen[-1].solves >= r.evaluations
+    assert any(p.remaining is not None and p.remaining >= 0 for p in seen)
+    assert "left" in seen[-1].line()
+    assert seen[-1].applications >= r.iterations
+    with pytest.raises(jc.InputError, match="progress"):
+        jc.tau_dagger(jc.IIDModel(jc.cycle(4), 0.5), progress="yes")
+
+
+def test_cli_progress_notice_and_quiet(monkeypatch, capsys):
+    from jaxcons._cli import main
+    from jaxcons._cli import threshold as cli
+
+    monkeypatch.setattr(prog, "PROGRESS_EVERY", 0.0)
+    monkeypatch.setattr(cli, "LONG_MARKOV_NUMBERS", 10)
+    args = ["threshold", "--graph", "cycle:5", "--model", "markov", "--p", "0.3", "--q", "0.8"]
+    assert main(args) == 0
+    err = capsys.readouterr().err
+    assert "a large solve" in err and "left" in err
+    assert main([*args, "--quiet"]) == 0
+    assert capsys.readouterr().err == ""
+
+
+def test_cli_tiny_tau_decided_by_the_threshold(capsys):
+    from jaxcons._cli import main
+
+    for tau in ("1e-17", "1e-300"):
+        args = ["threshold", "--graph", "paper4", "--q", "0.5", "--tau", tau, "--json", "-"]
+        assert main(args) == 0
+        out = json.loads(capsys.readouterr().out)
+        assert out["mean_square_consensus"] is True and "rounding" in out["decided_by"]
+    assert main(["threshold", "--graph", "paper4", "--q", "0.5", "--tau", "1e-17"]) == 0
+    text = capsys.readouterr().out
+    assert "mean square converges" in text and "does not converge" not in text

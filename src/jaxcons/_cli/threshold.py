@@ -10,6 +10,7 @@ A thin layer over `tau_dagger`, `threshold_gradient` and `spectral_radius` (all 
 from __future__ import annotations
 
 import argparse
+import sys
 
 from ._common import (
     add_json_arg,
@@ -42,9 +43,9 @@ def register(subparsers) -> None:
     )
     p.add_argument(
         "--method",
-        choices=["auto", "geneig", "brent", "bisect"],
+        choices=["auto", "geneig", "newton", "brent", "bisect"],
         default="auto",
-        help="threshold method (auto: geneig for iid, brent for markov)",
+        help="threshold method (auto: geneig for iid, newton for markov)",
     )
     p.add_argument(
         "--radius-method",
@@ -57,11 +58,40 @@ def register(subparsers) -> None:
         "--max-gib",
         type=parse_positive,
         default=None,
-        help="Markov memory cap in GiB, > 0 (default: 80%% of available memory)",
+        help="memory cap in GiB, > 0 (default: 80%% of available memory)",
     )
     add_json_arg(p)
-    add_quiet_arg(p, help="no progress on stderr")
+    add_quiet_arg(p, help="no progress (or notice of a long solve) on stderr")
     p.set_defaults(func=run)
+
+
+#: `|rho - 1|` up to this is float64 rounding of the eigenvalue near 1.
+ROUNDING = 1e-13
+#: a solve is announced on stderr before it starts from this many numbers in the Markov
+#: state (`2^|E| N^2`), or this many nodes for the i.i.d. model (`O(N^3)` work).
+LONG_MARKOV_NUMBERS = 1 << 21
+LONG_IID_NODES = 1000
+
+
+def long_solve_notice(model, method: str) -> str:
+    """A one-line notice for a solve that its size makes long, or `""`."""
+    n, E = model.graph.n, model.graph.num_edges
+    if model.describe()["kind"] == "markov":
+        numbers = (1 << E) * n * n
+        if numbers >= LONG_MARKOV_NUMBERS:
+            return (
+                f"a large solve: the Markov state has 2^{E} * {n}^2 = {numbers:.3g} numbers and "
+                "each of some ten eigen-solves applies the operator ten to twenty times; "
+                "progress with the time left follows"
+            )
+        return ""
+    if n >= LONG_IID_NODES and method in ("auto", "geneig"):
+        return (
+            f"a large solve: {n} nodes, an O(N^3) real Schur factorisation and some twenty "
+            f"O(N^3) operator applications ({n - 1}^2 numbers each); progress with the time left "
+            "follows"
+        )
+    return ""
 
 
 def _grad_value(values, given_scalar: bool):
@@ -83,6 +113,7 @@ def _run(args) -> int:
     from .._graph import require_spanning_tree
     from .._io import check_outputs, input_files, stdout_alias, write_json
     from .._spectral import spectral_radius, tau_dagger, threshold_gradient
+    from .._spectral.progress import stderr_printer
     from ._common import model_from_args, parse_floats
 
     if args.tau is not None and not args.tau > 0:
@@ -101,14 +132,18 @@ def _run(args) -> int:
     }
     show = progress_wanted(args)
     if args.tau is None:
-        with busy("threshold", show):
-            res = tau_dagger(
-                model,
-                method=args.method,
-                tol=args.tol,
-                radius_method=args.radius_method,
-                max_bytes=max_bytes,
-            )
+        talk = not getattr(args, "quiet", False)
+        notice = long_solve_notice(model, args.method) if talk else ""
+        if notice:
+            print(f"threshold: {notice}", file=sys.stderr, flush=True)
+        res = tau_dagger(
+            model,
+            method=args.method,
+            tol=args.tol,
+            radius_method=args.radius_method,
+            max_bytes=max_bytes,
+            progress=stderr_printer("threshold") if talk else None,
+        )
         out.update(
             tau_dagger=res.tau,
             method=res.method,
@@ -126,6 +161,23 @@ def _run(args) -> int:
         require_spanning_tree(model.graph, "the mean-square verdict at --tau")
         with busy("spectral radius", show):
             r = spectral_radius(model, args.tau, method=args.radius_method, max_bytes=max_bytes)
+        verdict, why = bool(r.rho < 1.0), ""
+        if abs(r.rho - 1.0) <= ROUNDING:
+            # rho(T_tau) = 1 - O(tau) rounds to 1 for tiny tau (or tiny q): the side of the
+            # threshold decides (mean-square consensus iff tau < tau_dagger)
+            with busy("threshold", show):
+                td = tau_dagger(
+                    model, method=args.method, tol=args.tol, max_bytes=max_bytes, verify=False
+                )
+            lo, hi = td.bracket
+            if args.tau < lo and td.monotone is not False:
+                verdict, why = True, f"tau < tau_dagger = {td.tau:.12g}"
+            elif args.tau >= hi and td.monotone is not False:
+                verdict, why = False, f"tau >= tau_dagger = {td.tau:.12g}"
+            else:
+                verdict = None
+                why = f"tau is within the bracket [{lo:.12g}, {hi:.12g}] of tau_dagger"
+            why = f"rho = 1 to float64 rounding; {why}"
         out.update(
             tau=args.tau,
             rho_at_tau=r.rho,
@@ -133,7 +185,8 @@ def _run(args) -> int:
             iterations=r.iterations,
             residual=r.residual,
             converged=r.converged,
-            mean_square_consensus=bool(r.rho < 1.0),
+            mean_square_consensus=verdict,
+            decided_by=why or "rho",
         )
     if args.grad:
         with busy("gradient", show):
@@ -173,12 +226,15 @@ def _print(out, args) -> None:
         if out["note"]:
             print(f"  note: {out['note']}", file=stream)
     else:
-        verdict = "converges" if out["mean_square_consensus"] else "does not converge"
+        v = out["mean_square_consensus"]
+        verdict = "undecided" if v is None else ("converges" if v else "does not converge")
         print(
             f"rho(tau={out['tau']:g}) = {out['rho_at_tau']:.12g}  (method {out['method']}, "
             f"{out['iterations']} iterations, residual {out['residual']:.2g}): "
             f"mean square {verdict}",
             file=stream,
         )
+        if out["decided_by"] != "rho":
+            print(f"  ({out['decided_by']})", file=stream)
     if "grad" in out:
         print(f"  d {out['grad_of']} / d params = {out['grad']}", file=stream)

@@ -1,0 +1,191 @@
+"""Benchmark: mean-square threshold time against the graph size, new method against the old.
+
+- i.i.d. `tau_dagger`, `cycle:N` and `er:N:P:1` (q = 0.8): geneig (one real Schur factorisation,
+  blocked Lyapunov solves, Arnoldi on A^{-1}B) with its default `verify` (which from
+  `GENEIG_VERIFY_N` nodes adds one adjoint eigen-solve for `rho_at_bracket`), against the same
+  solve with `verify=False` (the old cost: no `rho` at the bracket).
+- Markov `tilde_tau_dagger`, directed `cycle:N` (p = 0.3, q = 0.8): the default `newton`
+  (compiled float64 operator, safeguarded Newton with the slope from the Perron pair) against
+  the old default `brent` (per-edge NumPy operator, ARPACK, Brent) where it is feasible in the
+  time cap, both with the default monotonicity scan.
+
+Every case runs in its own subprocess under a time cap (`timeout`), so the first call's
+compilation is included and the peak memory (`peak_rss_mb`) is per case. The answers of the
+two methods are compared (`rel_diff`). `run(...)` returns the results as a dict (called by the
+scale benchmark); the main writes `benchmarks/results/scale_thresholds.json` atomically and
+prints a table.
+
+    python benchmarks/scale_thresholds.py                  # the default sizes
+    python benchmarks/scale_thresholds.py --quick          # small sizes only
+    python benchmarks/scale_thresholds.py --markov 12,14,16 --iid-cycle 500,1000,2000
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import resource
+import subprocess
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+OUT = os.path.join(HERE, "results", "scale_thresholds.json")
+
+
+def run_case(spec: dict) -> dict:
+    """One threshold solve (in this process); returns its record."""
+    import numpy as np
+
+    import jaxcons as jc
+
+    kind, fam, n, method = spec["kind"], spec["family"], spec["n"], spec["method"]
+    if fam == "cycle":
+        g = jc.cycle(n)
+    else:
+        g = jc.erdos_renyi(n, spec["p"], 1)
+    t0 = time.perf_counter()
+    if kind == "iid":
+        m = jc.IIDModel(g, 0.8)
+        verify = None if method == "geneig" else False
+        r = jc.tau_dagger(m, method="geneig", verify=verify)
+    else:
+        m = jc.MarkovModel(g, p=0.3, q=0.8)
+        r = jc.tau_dagger(m, method=method)
+    wall = time.perf_counter() - t0
+    return dict(
+        spec,
+        num_edges=g.num_edges,
+        tau=r.tau,
+        bracket=list(r.bracket),
+        rho_at_bracket=[None if np.isnan(x) else x for x in r.rho_at_bracket],
+        evaluations=r.evaluations,
+        applications=r.iterations,
+        seconds=wall,
+        peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+    )
+
+
+def spawn(spec: dict, timeout: float) -> dict:
+    cmd = [sys.executable, os.path.abspath(__file__), "--case", json.dumps(spec)]
+    t0 = time.perf_counter()
+    try:
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+    except subprocess.TimeoutExpired:
+        return dict(spec, status="timeout", seconds=timeout)
+    if p.returncode != 0:
+        return dict(spec, status="error", error=p.stderr.strip().splitlines()[-1:], seconds=0.0)
+    rec = json.loads(p.stdout.strip().splitlines()[-1])
+    rec["status"] = "ok"
+    rec["process_seconds"] = time.perf_counter() - t0
+    return rec
+
+
+def run(
+    markov=(8, 10, 12, 14, 16),
+    iid_cycle=(250, 500, 1000, 2000),
+    iid_er=((1000, 0.009), (2000, 0.0045), (3000, 0.003)),
+    old_markov_max: int = 14,
+    timeout: float = 600.0,
+    progress=print,
+) -> dict:
+    """Time the thresholds; returns `{"cases": [...], "meta": {...}}`.
+
+    `old_markov_max`: the largest Markov cycle on which the old `brent` baseline is also run.
+    """
+    cases = []
+
+    def one(spec):
+        rec = spawn(spec, timeout)
+        cases.append(rec)
+        if progress:
+            progress(_row(rec))
+        return rec
+
+    for n in markov:
+        new = one({"kind": "markov", "family": "cycle", "n": n, "method": "newton"})
+        if n <= old_markov_max:
+            old = one({"kind": "markov", "family": "cycle", "n": n, "method": "brent"})
+            _compare(new, old)
+    for n in iid_cycle:
+        new = one({"kind": "iid", "family": "cycle", "n": n, "method": "geneig"})
+        old = one({"kind": "iid", "family": "cycle", "n": n, "method": "geneig-noverify"})
+        _compare(new, old)
+    for n, p in iid_er:
+        new = one({"kind": "iid", "family": "er", "n": n, "p": p, "method": "geneig"})
+        old = one({"kind": "iid", "family": "er", "n": n, "p": p, "method": "geneig-noverify"})
+        _compare(new, old)
+    meta = dict(
+        python=platform.python_version(),
+        machine=platform.machine(),
+        cpus=os.cpu_count(),
+        load_average=list(os.getloadavg()),
+        timeout_s=timeout,
+        date=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    )
+    return {"cases": cases, "meta": meta}
+
+
+def _compare(new: dict, old: dict) -> None:
+    if new.get("status") == old.get("status") == "ok":
+        d = abs(new["tau"] - old["tau"]) / old["tau"]
+        new["rel_diff_to_baseline"] = old["rel_diff_to_baseline"] = d
+        new["speedup"] = old["seconds"] / new["seconds"]
+
+
+def _row(r: dict) -> str:
+    size = f"{r['family']}:{r['n']}"
+    if r.get("status") != "ok":
+        return f"{r['kind']:6s} {size:12s} {r['method']:16s} {r.get('status')}"
+    extra = ""
+    if "speedup" in r:
+        extra = f"  x{r['speedup']:.2f} vs baseline, rel diff {r['rel_diff_to_baseline']:.1e}"
+    return (
+        f"{r['kind']:6s} {size:12s} {r['method']:16s} {r['seconds']:8.2f} s  "
+        f"{r['evaluations']:3d} evals {r['applications']:5d} apps  "
+        f"{r['peak_rss_mb']:7.0f} MB  tau={r['tau']:.12g}{extra}"
+    )
+
+
+def _ints(text):
+    return tuple(int(x) for x in text.split(",") if x)
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--case", help=argparse.SUPPRESS)
+    ap.add_argument("--quick", action="store_true", help="small sizes only")
+    ap.add_argument("--markov", type=_ints, default=None, help="Markov cycle sizes")
+    ap.add_argument("--iid-cycle", type=_ints, default=None, help="i.i.d. cycle sizes")
+    ap.add_argument("--no-er", action="store_true", help="skip the er graphs")
+    ap.add_argument("--old-markov-max", type=int, default=14)
+    ap.add_argument("--timeout", type=float, default=600.0)
+    ap.add_argument("--out", default=OUT)
+    a = ap.parse_args(argv)
+    if a.case:
+        print(json.dumps(run_case(json.loads(a.case))))
+        return 0
+    if a.quick:
+        kw = dict(markov=(6, 8, 10), iid_cycle=(100, 200), iid_er=((300, 0.03),))
+    else:
+        kw = {}
+    if a.markov is not None:
+        kw["markov"] = a.markov
+    if a.iid_cycle is not None:
+        kw["iid_cycle"] = a.iid_cycle
+    if a.no_er:
+        kw["iid_er"] = ()
+    doc = run(old_markov_max=a.old_markov_max, timeout=a.timeout, **kw)
+    sys.path.insert(0, os.path.join(HERE, "..", "src"))
+    from jaxcons._io import atomic_write_bytes
+
+    os.makedirs(os.path.dirname(a.out), exist_ok=True)
+    atomic_write_bytes(a.out, (json.dumps(doc, indent=1) + "\n").encode())
+    print(f"wrote {a.out}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

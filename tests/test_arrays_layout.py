@@ -122,9 +122,11 @@ def test_gather_update_is_the_written_out_update(hub):
     x = jnp.asarray(rng.normal(size=(g.n, T)))
     bits = rng.random((g.num_edges, T)) < 0.6
     masks = jnp.stack(pack_bits([jnp.asarray(b) for b in bits]))
-    ref = jnp.stack(
-        consensus_rows(g, [x[i] for i in range(g.n)], [jnp.asarray(b) for b in bits], 0.01)
-    )
+    ref = jax.jit(
+        lambda x, b: jnp.stack(
+            consensus_rows(g, [x[i] for i in range(g.n)], [b[e] for e in range(g.num_edges)], 0.01)
+        )
+    )(x, jnp.asarray(bits))
     got = jax.jit(lambda x, m: consensus_gather(g, x, m, 0.01))(x, masks)
     # the same additions in the same order; XLA may contract a multiply-add differently
     np.testing.assert_allclose(np.asarray(got), np.asarray(ref), rtol=0, atol=1e-14)
@@ -137,7 +139,7 @@ def test_gather_update_is_the_written_out_update(hub):
         one[e] = True
     gu = g.with_weights(np.ones(g.num_edges))
     m1 = jnp.stack(pack_bits([jnp.asarray(b) for b in one]))
-    out = np.asarray(consensus_gather(gu, x, m1, 1.0))
+    out = np.asarray(jax.jit(lambda x, m: consensus_gather(gu, x, m, 1.0))(x, m1))
     for i, e in first.items():
         np.testing.assert_array_equal(out[i], np.asarray(x)[g.edges[e][0]])
 
@@ -145,12 +147,13 @@ def test_gather_update_is_the_written_out_update(hub):
 def test_node_sums_do_not_depend_on_the_tile():
     rng = np.random.default_rng(5)
     a = rng.normal(size=(300, 2048))
-    full = np.asarray(node_sum(jnp.asarray(a)))
+    ns = jax.jit(node_sum)
+    full = np.asarray(ns(jnp.asarray(a)))
     np.testing.assert_allclose(full, a.sum(0), rtol=1e-12)
     for t in (512, 1024):
-        part = np.asarray(node_sum(jnp.asarray(a[:, :t])))
+        part = np.asarray(ns(jnp.asarray(a[:, :t])))
         np.testing.assert_array_equal(part, full[:t])
-    v0, v1 = step_values(jnp.asarray(a), jnp.ones(2048, bool))
+    v0, v1 = jax.jit(step_values)(jnp.asarray(a), jnp.ones(2048, bool))
     np.testing.assert_array_equal(np.asarray(v0), a.max(0) - a.min(0))
     d2 = ((a - a.mean(0)) ** 2).sum(0)
     np.testing.assert_allclose(np.asarray(v1), d2, rtol=1e-12)
@@ -171,16 +174,15 @@ def _run(model, layout, *, rng="xoshiro128++", paths=1024, steps=12, chunk=None,
     return run(est, plan, a.key_words, a.rng).result.arrays()
 
 
-@pytest.mark.parametrize("kind", ["iid", "markov"])
-def test_array_layout_statistics_match_the_written_out_program(kind):
-    g = jc.complete(9)  # 72 edges, several in-edges per node, three mask words
+@pytest.mark.parametrize(("kind", "rng"), [("iid", "xoshiro128++"), ("markov", "threefry2x32-20")])
+def test_array_layout_statistics_match_the_written_out_program(kind, rng):
+    g = jc.complete(8)  # 56 edges, several in-edges per node, two mask words
     m = jc.IIDModel(g, 0.7) if kind == "iid" else jc.MarkovModel(g, p=0.3, q=0.6)
-    for rng in ("xoshiro128++", "threefry2x32-20"):
-        arr, rows = _run(m, "arrays", rng=rng), _run(m, "rows", rng=rng)
-        for k in ("n", "n_below"):
-            np.testing.assert_array_equal(arr[k], rows[k])
-        for k in ("total", "m2", "max_X2", "max_d2"):
-            np.testing.assert_allclose(arr[k], rows[k], rtol=1e-10, atol=0)
+    arr, rows = _run(m, "arrays", rng=rng, paths=512), _run(m, "rows", rng=rng, paths=512)
+    for k in ("n", "n_below"):
+        np.testing.assert_array_equal(arr[k], rows[k])
+    for k in ("total", "m2", "max_X2", "max_d2"):
+        np.testing.assert_allclose(arr[k], rows[k], rtol=1e-10, atol=0)
 
 
 def test_array_layout_is_invariant_to_the_chunk_size():

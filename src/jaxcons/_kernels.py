@@ -318,7 +318,7 @@ _BUCKETS: dict = {}
 
 def in_edge_buckets(graph) -> InEdgeBuckets:
     """`InEdgeBuckets` of `graph`, cached by its structure."""
-    key = (graph.n, graph.edges)
+    key = (graph.n, graph.edge_array)  # hashed once per graph (the structure's own hash)
     got = _BUCKETS.get(key)
     if got is None:
         if len(_BUCKETS) > 16:

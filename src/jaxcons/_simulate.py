@@ -418,6 +418,14 @@ def simulate(
     )  # fmt: skip
     # the threshold of frac_below_eps, never below the state dtype's resolution (_estimate)
     a = dataclasses.replace(a, eps=effective_eps(a.eps, a.dtype, a.x_init, a.x0))
+    # the host-side memory first (it grows with the steps), before the estimator's arrays
+    budget.check_memory(
+        budget.run_bytes(
+            model, tile=0, devices=0, chunk=min(a.paths, default_chunk(a.steps, model)),
+            steps=a.steps, columns=8,
+        ),
+        "simulate()",
+    )  # fmt: skip
     notes = []
     msg = spanning_tree_message(model.graph, "simulate()")
     if msg is not None:

@@ -63,12 +63,12 @@ def run_bytes(model, *, tile: int, devices: int, chunk: int, steps: int, columns
     (states in float64 at most, the step's words, the edge states and their temporaries); on the
     host, two chunks of block statistics (`columns x (steps + 1) x blocks` float64: the one
     being merged and the one in flight) and the accumulator and result (`(steps + 1)` rows of a
-    few dozen float64 columns)."""
+    few dozen float64 columns, and the step sizes)."""
     g = model.graph
     words = getattr(model, "words_per_step", g.num_edges)
     per_tile = tile * (g.n * 8 * 6 + words * 4 * 2 + (-(-g.num_edges // 32)) * 4 * 4)
     blocks = -(-chunk // 512)
-    host = 2 * columns * (steps + 1) * blocks * 8 + 64 * (steps + 1) * 8
+    host = 2 * columns * (steps + 1) * blocks * 8 + 64 * (steps + 1) * 8 + 16 * steps
     return devices * per_tile + host
 
 

@@ -174,7 +174,10 @@ def unsupported_reason(model, dtype, rng) -> str | None:
         return f"the native kernel draws Threefry-2x32 and xoshiro128++ words only, not {rng.name}"
     e = model.graph.num_edges
     if not 1 <= e <= MAX_EDGES:
-        return f"the native kernel takes graphs with 1 to {MAX_EDGES} edges, this one has {e}"
+        return (
+            f"the native kernel takes graphs with 1 to {MAX_EDGES} edges, this one has {e} "
+            "(larger graphs run in the XLA program's array layout)"
+        )
     if jnp.dtype(dtype) not in (jnp.dtype(jnp.float32), jnp.dtype(jnp.float64)):
         return f"the native kernel runs float32 and float64 states, not {jnp.dtype(dtype)}"
     return None

@@ -1,0 +1,322 @@
+"""Cost against graph size: plain Monte Carlo on graphs of 10^2 to 10^5 edges, beside a Numba peer.
+
+For each case (`cycle:N`, `er:N:P:SEED`, a random geometric graph from networkx), in a fresh
+process per measurement so that compile time and peak memory are the case's own:
+
+- jaxcons `simulate` (plain estimator, default generator and layout, float32, one host device
+  per thread): the first call's wall time (compilation included) and, after it, a timed run of
+  the same shape: path-steps/s and path-edge-steps/s; the process' peak resident memory;
+- the Numba peer written for general graphs (`peers/numba_csr.py`: CSR in-edges, lock-step
+  lanes, one xoshiro128++ stream per path, the same statistics), same threads, its compilation
+  cached and timed apart.
+
+Rounds are interleaved (every case and tool once per round) and medians reported. The guided
+estimator's and the thresholds' scale figures come from `guided_scale.py` and
+`scale_thresholds.py` (`--with-guided`, `--with-thresholds` run them and merge their JSON).
+
+    python benchmarks/scale.py [--rounds 3] [--threads 2] [--quick] [--targets]
+    python benchmarks/scale.py --markdown benchmarks/results/scale.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import tempfile
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+ROOT = os.path.dirname(HERE)
+
+ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+ap.add_argument("--threads", type=int, default=2, help="threads / host devices for everyone")
+ap.add_argument("--rounds", type=int, default=3, help="interleaved timing rounds")
+ap.add_argument("--quick", action="store_true", help="smaller runs, one round (smoke test)")
+ap.add_argument("--cases", default=None, help="comma-separated subset of the case names")
+ap.add_argument(
+    "--targets",
+    action="store_true",
+    help="also time the two reference runs: er:1000:0.01:1 with 10^5 paths x 100 steps and "
+    "cycle:100000 with 10^4 paths x 100 steps (jaxcons only, one round)",
+)
+ap.add_argument("--out", default=os.path.join(HERE, "results", "scale.json"))
+ap.add_argument("--plot", default=os.path.join(ROOT, "docs", "figure_scale.png"))
+ap.add_argument("--markdown", metavar="JSON", help="print the README table from a results file")
+ap.add_argument(
+    "--worker", nargs=4, metavar=("TOOL", "SPEC", "PATHS", "STEPS"), help=argparse.SUPPRESS
+)
+
+#: `(name, graph spec or "rgg:N:R:SEED", steps)`; paths follow from the work per run.
+CASES = (
+    ("cycle:128", "cycle:128", 50),
+    ("er:300", "er:300:0.03:1", 50),
+    ("rgg:2000", "rgg:2000:0.05:1", 30),
+    ("er:1000", "er:1000:0.01:1", 30),
+    ("cycle:100000", "cycle:100000", 10),
+)
+#: Path-(edge + node)-steps per timed run (about a few seconds each).
+WORK = 2.0e9
+Q = 0.8
+
+
+def worker(tool: str, spec: str, paths: int, steps: int, threads: int) -> dict:
+    """One measurement in this (fresh) process: the first call, a second timed call of the
+    same shape, and the process' peak resident memory."""
+    import numpy as np
+
+    if tool == "jaxcons":
+        import jax
+
+        jax.config.update("jax_num_cpu_devices", threads)
+    import jaxcons as jc
+
+    t0 = time.perf_counter()
+    g = build_graph(spec)
+    out = {"n": g.n, "edges": g.num_edges, "build_s": time.perf_counter() - t0}
+    x0 = np.arange(g.n, dtype=np.float64) / g.n
+    tau = 0.5 / float(g.in_degree().max())
+    if tool == "jaxcons":
+        m = jc.IIDModel(g, Q)
+        kw = dict(paths=paths, steps=steps, estimator="plain", exact="off", progress=False)
+        t = time.perf_counter()
+        jc.simulate(m, tau, x0, **kw)
+        out["first_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        r = jc.simulate(m, tau, x0, seed=1, **kw)
+        out["run_s"] = time.perf_counter() - t
+        out.update(layout=r.metadata["layout"], rng=r.metadata["rng"], tile=r.metadata["tile"])
+        out["mean_d2_last"] = float(r.mean_d2[-1])
+    else:
+        from peers import numba_csr as peer
+
+        t = time.perf_counter()
+        peer.simulate(g, Q, x0, tau, paths=peer.LANES, steps=2)
+        out["first_s"] = time.perf_counter() - t
+        t = time.perf_counter()
+        r = peer.simulate(g, Q, x0, tau, paths=paths, steps=steps)
+        out["run_s"] = time.perf_counter() - t
+        out["mean_d2_last"] = float(r["mean_d2"][-1])
+    with open("/proc/self/status") as f:
+        hwm = next(ln.split()[1] for ln in f if ln.startswith("VmHWM"))
+    out["peak_rss_mb"] = int(hwm) / 1024
+    return out
+
+
+def build_graph(spec: str):
+    """A `jaxcons.Graph` from a spec (`jaxcons.from_spec`: `rgg:N:R:SEED` is the random
+    geometric graph on the unit square, both directions of each link)."""
+    import jaxcons as jc
+
+    return jc.from_spec(spec)
+
+
+def _measure(tool, spec, paths, steps, threads):
+    e = dict(os.environ)
+    e.pop("XLA_FLAGS", None)
+    e["NUMBA_NUM_THREADS"] = str(threads)
+    cmd = [sys.executable, os.path.abspath(__file__), "--worker", tool, spec, str(paths),
+           str(steps), "--threads", str(threads)]  # fmt: skip
+    t = time.perf_counter()
+    out = subprocess.run(cmd, capture_output=True, text=True, env=e, timeout=3600)
+    if out.returncode:
+        raise RuntimeError(f"{tool} {spec}: {out.stderr[-2000:]}")
+    res = json.loads(next(ln for ln in out.stdout.splitlines() if ln.startswith("RESULT "))[7:])
+    res["process_s"] = time.perf_counter() - t
+    res["paths"], res["steps"] = paths, steps
+    res["path_steps_per_s"] = paths * steps / res["run_s"]
+    res["path_edge_steps_per_s"] = paths * steps * res["edges"] / res["run_s"]
+    return res
+
+
+def _size(n, e, steps, quick):
+    work = WORK / (8 if quick else 1)
+    paths = int(work / (steps * (n + e)))
+    return max(2048, (paths // 2048) * 2048)
+
+
+def atomic_write(path, text):
+    d = os.path.dirname(os.path.abspath(path))
+    os.makedirs(d, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=os.path.splitext(path)[1])
+    try:
+        with os.fdopen(fd, "w") as f:
+            f.write(text)
+        os.replace(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+
+
+def _med(rs, key):
+    vals = [r[key] for r in rs]
+    return {"median": statistics.median(vals), "min": min(vals), "max": max(vals)}
+
+
+def markdown(results) -> str:
+    lines = [
+        "| graph | nodes | edges | jaxcons path-edge-steps/s | Numba CSR peer | ratio | "
+        "jaxcons first call (s) | jaxcons peak memory (MB) | peer peak memory (MB) |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+    ]
+    for name, c in results["cases"].items():
+        j, p = c["jaxcons"], c["numba_csr"]
+        lines.append(
+            f"| {name} | {c['n']} | {c['edges']} | {j['path_edge_steps_per_s']['median']:.3g} | "
+            f"{p['path_edge_steps_per_s']['median']:.3g} | {c['ratio_median']:.2f} | "
+            f"{j['first_s']['median']:.1f} | {j['peak_rss_mb']['median']:.0f} | "
+            f"{p['peak_rss_mb']['median']:.0f} |"
+        )
+    for t in results.get("targets", []):
+        lines.append(
+            f"\nReference run {t['spec']}, {t['paths']} paths x {t['steps']} steps: "
+            f"{t['total_s']:.0f} s wall (first call, compilation included: {t['first_s']:.1f} s), "
+            f"peak memory {t['peak_rss_mb']:.0f} MB."
+        )
+    lines.append(
+        f"\n{results['machine']['processor']}, {results['threads']} threads, "
+        f"medians of {results['rounds']} interleaved rounds."
+    )
+    return "\n".join(lines)
+
+
+def plot(results, path):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = list(results["cases"])
+    edges = [results["cases"][n]["edges"] for n in names]
+    fig, ax = plt.subplots(1, 2, figsize=(10, 4))
+    for tool, label in (("jaxcons", "jaxcons (array layout)"), ("numba_csr", "Numba CSR peer")):
+        rate = [results["cases"][n][tool]["path_edge_steps_per_s"]["median"] for n in names]
+        first = [results["cases"][n][tool]["first_s"]["median"] for n in names]
+        ax[0].loglog(edges, rate, "o-", label=label)
+        ax[1].loglog(edges, first, "o-", label=label)
+    ax[0].set_xlabel("edges")
+    ax[0].set_ylabel("path-edge-steps per second")
+    ax[0].set_title("Throughput (plain Monte Carlo, float32)")
+    ax[1].set_xlabel("edges")
+    ax[1].set_ylabel("seconds")
+    ax[1].set_title("First call (compilation included)")
+    for a in ax:
+        a.grid(True, which="both", alpha=0.3)
+        a.legend()
+    fig.suptitle(f"{results['machine']['processor']}, {results['threads']} threads", fontsize=9)
+    fig.tight_layout()
+    d = os.path.dirname(os.path.abspath(path))
+    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=".png")
+    os.close(fd)
+    try:
+        fig.savefig(tmp, dpi=110)
+        os.replace(tmp, path)
+    finally:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+
+
+def main(args):
+    import jax
+    import numba
+
+    cases = [c for c in CASES if args.cases is None or c[0] in args.cases.split(",")]
+    rounds = 1 if args.quick else args.rounds
+    sizes = {}
+    for name, spec, steps in cases:
+        g = build_graph(spec)
+        sizes[name] = (g.n, g.num_edges, _size(g.n, g.num_edges, steps, args.quick), steps)
+    runs = {name: {"jaxcons": [], "numba_csr": []} for name, _, _ in cases}
+    t0 = time.perf_counter()
+    for r in range(rounds):
+        for name, spec, _ in cases:
+            n, e, paths, steps = sizes[name]
+            order = ("jaxcons", "numba_csr") if r % 2 == 0 else ("numba_csr", "jaxcons")
+            for tool in order:
+                res = _measure(tool, spec, paths, steps, args.threads)
+                runs[name][tool].append(res)
+                print(
+                    f"round {r + 1} {name:13s} {tool:9s} {res['path_edge_steps_per_s']:.3g} "
+                    f"path-edge-steps/s, first call {res['first_s']:.1f} s, "
+                    f"peak {res['peak_rss_mb']:.0f} MB",
+                    flush=True,
+                )
+    out = {
+        "benchmark": "scale",
+        "threads": args.threads,
+        "rounds": rounds,
+        "quick": args.quick,
+        "model": f"IIDModel q={Q}, tau = 0.5 / max in-degree, float32, plain estimator",
+        "machine": {
+            "processor": _processor(),
+            "python": platform.python_version(),
+            "jax": jax.__version__,
+            "numba": numba.__version__,
+        },
+        "cases": {},
+        "wall_s": None,
+    }
+    for name, spec, _ in cases:
+        n, e, paths, steps = sizes[name]
+        c = {"spec": spec, "n": n, "edges": e, "paths": paths, "steps": steps}
+        for tool in ("jaxcons", "numba_csr"):
+            rs = runs[name][tool]
+            c[tool] = {
+                k: _med(rs, k)
+                for k in ("path_steps_per_s", "path_edge_steps_per_s", "first_s", "peak_rss_mb")
+            }
+            c[tool]["rounds"] = rs
+        ratios = [
+            a["path_edge_steps_per_s"] / b["path_edge_steps_per_s"]
+            for a, b in zip(runs[name]["jaxcons"], runs[name]["numba_csr"], strict=True)
+        ]
+        c["ratio_median"] = statistics.median(ratios)
+        out["cases"][name] = c
+    if args.targets:
+        out["targets"] = []
+        for spec, paths, steps in (("er:1000:0.01:1", 10**5, 100), ("cycle:100000", 10**4, 100)):
+            res = _measure("jaxcons", spec, paths, steps, args.threads)
+            res["spec"] = spec
+            res["total_s"] = res["first_s"]  # the first call is the whole run a user waits for
+            out["targets"].append(res)
+            print(f"target {spec}: first call {res['first_s']:.1f} s", flush=True)
+    out["wall_s"] = time.perf_counter() - t0
+    atomic_write(args.out, json.dumps(out, indent=1) + "\n")
+    print(markdown(out))
+    if args.plot:
+        plot(out, args.plot)
+    print(f"wrote {args.out} and {args.plot}")
+
+
+def _processor() -> str:
+    try:
+        with open("/proc/cpuinfo") as f:
+            info = f.read()
+    except OSError:
+        return platform.processor() or platform.machine()
+    name = next(
+        (ln.split(":", 1)[1].strip() for ln in info.splitlines() if ln.startswith("model name")), ""
+    )
+    flags = next(
+        (ln.split(":", 1)[1].split() for ln in info.splitlines() if ln.startswith("flags")), []
+    )
+    isa = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "no AVX2"
+    return f"{name or platform.machine()}, {isa}"
+
+
+if __name__ == "__main__":
+    a = ap.parse_args()
+    if a.worker:
+        tool, spec, paths, steps = a.worker
+        res = worker(tool, spec, int(paths), int(steps), a.threads)
+        print("RESULT " + json.dumps(res))
+    elif a.markdown:
+        with open(a.markdown) as f:
+            print(markdown(json.load(f)))
+    else:
+        main(a)

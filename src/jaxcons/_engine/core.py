@@ -30,7 +30,7 @@ from .._errors import InputError
 from .._estimate import CheckpointError, load_checkpoint, save_checkpoint
 from .._estimators.base import BLOCK, AbstractEstimator, TileContext
 from .budget import check_program_size as check_program_size
-from .reduce import OPS, block_partials, halve, join_lanes
+from .reduce import block_partials, join_lanes
 from .rng import AbstractGenerator
 
 #: XLA options of the engine's executables, set per compilation (`jax.jit(...,
@@ -172,12 +172,12 @@ def split_columns(est: AbstractEstimator) -> tuple[tuple, tuple]:
 def lane_maxima(v, lanes: int, block: int = BLOCK):
     """The `"top"` reduction of one step: `v` shape `(..., T)` -> `(..., (T // block) lanes)`,
     entry `l` of block `b` the largest of the block's paths `l, l + lanes, l + 2 lanes, ...`
-    (the halving tree of `reduce.halve` stopped at `lanes`; a maximum does not depend on the
-    order it is taken in, so any kernel computing it gives the same bits)."""
+    (one reduction over the groups' axis, which XLA fuses into a single pass; a maximum does
+    not depend on the order it is taken in, so any kernel computing it gives the same bits;
+    the values hold no NaN, as a `"max"` column's)."""
     t = v.shape[-1]
-    blocked = v.reshape(v.shape[:-1] + (t // block, block))
-    out = halve(blocked, blocked.ndim - 1, lanes, OPS["max"])
-    return out.reshape(v.shape[:-1] + ((t // block) * lanes,))
+    grouped = v.reshape(v.shape[:-1] + (t // block, block // lanes, lanes))
+    return jnp.max(grouped, axis=-2).reshape(v.shape[:-1] + ((t // block) * lanes,))
 
 
 def tile_run(est: AbstractEstimator, ctx: TileContext, block: int = BLOCK):

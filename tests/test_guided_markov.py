@@ -190,3 +190,14 @@ def test_auto_picks_the_chain_where_mode_tables_are_infeasible(monkeypatch):
 def test_auto_keeps_the_exact_mode_tables_where_feasible():
     a = _sim(paths=600, steps=10)
     assert a.estimator == "guided" and a.metadata["layout"].startswith("guided-modes")
+
+
+def test_surrogate_run_without_exact_moments_is_not_silently_trusted():
+    """cycle:16 (mode tables infeasible, exact recursion skipped under exact='auto' for its
+    cost): auto runs the surrogate-guided estimator, reports no exact moments of its own, and
+    no step is 'checked'."""
+    m = jc.MarkovModel(jc.cycle(16), p=0.3, q=0.8)
+    r = jc.simulate(m, 1.2, np.arange(16.0), paths=2000, steps=30, progress=False)
+    assert r.estimator == "guided" and r.metadata["layout"].startswith("guided-chain")
+    assert r.exact_d2 is None
+    assert r.trust_d2 is not None and "checked" not in set(r.trust_d2)

@@ -111,7 +111,8 @@ def test_markov_fallback_run_is_not_silently_trusted():
     """A Markov run where auto falls back to plain Monte Carlo without the exact column: its
     steps are diagnosed or unreliable, never checked, and the result says which."""
     m = jc.MarkovModel(jc.cycle(16), p=0.3, q=0.8)
-    r = jc.simulate(m, 1.2, np.arange(16.0), paths=2000, steps=30, progress=False)
+    r = jc.simulate(m, 1.2, np.arange(16.0), paths=2000, steps=30, progress=False,
+                    estimator="plain")  # fmt: skip
     assert r.estimator == "plain" and r.exact_d2 is None
     assert r.trust_d2 is not None and "checked" not in set(r.trust_d2)
 

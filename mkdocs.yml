@@ -83,6 +83,7 @@ nav:
       - Almost-sure analysis: guide/almost-sure.md
       - Design of reliabilities and weights: guide/design.md
       - Reproducing the paper: guide/reproduce.md
+      - Large networks: guide/large-networks.md
       - Scale out: guide/scale-out.md
       - Numerics and JAX settings: guide/numerics.md
       - Command line: guide/cli.md

@@ -60,6 +60,11 @@ DESCRIPTIONS = {
         "`tau_as`, against a vectorised NumPy estimator of the same quantity "
         "(`benchmarks/lyapunov.py`)."
     ),
+    "scale": (
+        "Plain Monte Carlo against graph size (10^2 to 10^5 edges) in the array layout, beside "
+        "a Numba kernel for general graphs: path-edge-steps per second, first-call time and "
+        "peak memory (`benchmarks/scale.py`)."
+    ),
     "scaling": (
         "The same Monte Carlo run on 1 device, 2 host devices and 2 processes: bitwise equal "
         "results and the speed-ups (`benchmarks/scaling.py`)."

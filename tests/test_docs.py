@@ -203,22 +203,16 @@ def test_readme_cites_the_paper_as_the_docs_do():
 
 
 def test_readme_figure_and_links_point_into_this_repository():
-    import tomllib
-
-    urls = tomllib.loads((ROOT / "pyproject.toml").read_text())["project"]["urls"]
-    repo = urls["Source"].rstrip("/")
-    owner_name = repo.removeprefix("https://github.com/")
+    """Links and images are relative paths to files of the repository (they work in a clone and
+    on the repository's host alike); the only absolute links are the paper's."""
     text = (ROOT / "README.md").read_text()
-    raw = f"https://raw.githubusercontent.com/{owner_name}/main/"
-    blob = [f"{repo}/blob/main/", f"{repo}/tree/main/"]
-    for url in re.findall(r"\]\((https://[^)\s]+)\)", text):
-        for prefix in [raw, *blob]:
-            if url.startswith(prefix):
-                assert (ROOT / url[len(prefix) :]).exists(), url
-                break
-        else:
+    targets = re.findall(r"\]\(([^)\s]+)\)", text)
+    assert "docs/figure_almost_sure.png" in targets
+    for url in targets:
+        if url.startswith("https://"):
             assert url.startswith("https://arxiv.org/"), url
-    assert f"]({raw}docs/" in text  # the figure: an absolute URL (works on a package index too)
+        else:
+            assert (ROOT / url.split("#")[0]).exists(), url
 
 
 def test_formulas_are_mathml_and_the_site_needs_no_network(site):

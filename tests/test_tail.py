@@ -185,3 +185,22 @@ def test_tail_bitwise_invariant_to_the_device_count():
     )
     assert out.returncode == 0, out.stderr[-2000:]
     assert "OK" in out.stdout
+
+
+def test_khat_rows_equals_the_fit_row_by_row():
+    """The vectorised fit of all steps equals `khat_of_top` on each row (to rounding), the edge
+    cases included (no tail, non-finite, too few non-zero, missing values)."""
+    rng = np.random.default_rng(21)
+    m = 60
+    rows = [np.sort(rng.pareto(a, 4000) + 1)[::-1][: m + 1] for a in (0.8, 1.5, 3.0, 10.0)]
+    rows += [np.sort(rng.random(4000))[::-1][: m + 1]]
+    rows += [np.full(m + 1, 2.0), np.r_[np.inf, rows[0][1:]], np.r_[rows[1][:30], np.zeros(31)]]
+    rows += [np.r_[rows[2][:50], np.full(11, -np.inf)]]
+    ties = rows[3].copy()
+    ties[40:] = ties[40]
+    rows += [ties]
+    top = np.asarray(rows)
+    got = T.khat_rows(top, m, batch=3)
+    ref = np.array([T.khat_of_top(r, m) for r in rows])
+    np.testing.assert_allclose(got, ref, rtol=1e-10, atol=1e-12)
+    assert np.isinf(got[6]) and got[5] == -np.inf and np.isnan(got[7]) and np.isnan(got[8])

@@ -168,8 +168,51 @@ class TailTop:
         self.top = np.sort(both, axis=1)[:, ::-1].copy()
 
     def khat(self, m: int) -> np.ndarray:
-        """`k_hat` of every step (`khat_of_top`), shape `(steps + 1,)`."""
-        return np.array([khat_of_top(row, m) for row in self.top])
+        """`k_hat` of every step (`khat_of_top`, all steps' fits at once: `khat_rows`), shape
+        `(steps + 1,)`."""
+        return khat_rows(self.top, m)
+
+
+def khat_rows(top: np.ndarray, m: int, batch: int = 64) -> np.ndarray:
+    """`khat_of_top` of every row of `top` (shape `(rows, >= m + 1)`, each row sorted in
+    decreasing order, `-inf` for missing values), the regular fits vectorised over the rows
+    (`batch` at a time): the same estimator as `gpd_fit` / `gpd_khat`, to rounding."""
+    top = np.asarray(top, np.float64)
+    out = np.full(top.shape[0], math.nan)
+    if m < MIN_TAIL or top.shape[1] < m + 1:
+        return out
+    v = top[:, : m + 1]
+    present = np.all(v > -np.inf, axis=1)
+    finite = np.all(np.isfinite(v), axis=1)
+    out[present & ~finite] = math.inf
+    ok = present & finite
+    flat = ok & ~(v[:, 0] - v[:, m] > 0)
+    out[flat] = -math.inf
+    ok &= ~flat & (v[:, m] > 0)  # else NaN: a rare-event estimate (khat_of_top)
+    rows = np.flatnonzero(ok)
+    g = GRID_BASE + int(math.floor(math.sqrt(m)))
+    j = np.arange(1, g + 1, dtype=np.float64)
+    iq = int(math.floor(m / 4.0 + 0.5)) - 1
+    for b0 in range(0, rows.size, batch):
+        r = rows[b0 : b0 + batch]
+        x = (v[r, :m] - v[r, m : m + 1])[:, ::-1]  # increasing exceedances
+        x = x / x[:, -1:]
+        xq = x[:, iq].copy()
+        zero = ~(xq > 0)
+        if zero.any():  # the quartile from the positive exceedances
+            pos = np.where(x > 0, x, np.inf)
+            xq[zero] = pos[zero].min(axis=1)
+        theta = 1.0 / x[:, -1:] + (1.0 - np.sqrt(g / (j - 0.5)))[None, :] / GRID_PRIOR / xq[:, None]
+        k = np.mean(np.log1p(-theta[:, :, None] * x[:, None, :]), axis=2)  # (rows, g)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            prof = m * (np.log(-theta / k) - k - 1.0)
+        prof = np.where(np.isfinite(prof), prof, -np.inf)
+        w = np.exp(prof - prof.max(axis=1, keepdims=True))
+        w /= w.sum(axis=1, keepdims=True)
+        th = np.sum(theta * w, axis=1)
+        kk = np.mean(np.log1p(-th[:, None] * x), axis=1)
+        out[r] = (m * kk + 0.5 * WIP_N) / (m + WIP_N)
+    return out
 
 
 def tail_plan(paths: int) -> tuple[int, int, int]:

@@ -250,6 +250,7 @@ def _check_budget(model, a: _Args, est, plan: Plan, progress: bool) -> None:
             tile=plan.tile,
             layout=getattr(est, "layout", "rows"),
             what="simulate()",
+            needed=needed,
         )
         budget.announce(line, secs)
 

@@ -84,17 +84,29 @@ def check_memory(needed: int, what: str, available: int | None = None) -> None:
 
 
 def projection(
-    model, *, paths: int, steps: int, devices: int, tile: int, layout: str, what: str
+    model,
+    *,
+    paths: int,
+    steps: int,
+    devices: int,
+    tile: int,
+    layout: str,
+    what: str,
+    needed: int | None = None,
 ) -> tuple[str, float]:
-    """`(line, seconds)`: the one-line projection of a run (its work, layout and tile, and a
-    time at `PLANNING_RATE`), and that planned time."""
+    """`(line, seconds)`: the one-line projection of a run (its work; the program's layout,
+    whose size grows with the edges only for `"rows"`; its tile; the memory it holds, `needed`
+    bytes; a time at `PLANNING_RATE`), and that planned time."""
     g = model.graph
     work = float(paths) * steps * (g.num_edges + g.n)
     secs = work / (PLANNING_RATE * max(devices, 1))
+    size = "a program of fixed size" if layout == "arrays" else "a written-out program"
+    mem = f", about {_gib(needed)} of memory" if needed is not None else ""
     line = (
         f"{what}: {g.n} nodes, {g.num_edges} edges, {paths} paths x {steps} steps "
-        f"({work:.3g} path-(edge+node)-steps), {layout} layout, {tile} paths per tile, "
-        f"{devices} device(s); planned at up to ~{secs:.0f} s (the progress bar shows the rate)"
+        f"({work:.3g} path-(edge+node)-steps); {layout} layout ({size}), {tile} paths per "
+        f"tile, {devices} device(s){mem}; planned at up to ~{secs:.0f} s (the progress bar "
+        "shows the real rate)"
     )
     return line, secs
 

@@ -149,7 +149,7 @@ def consensus_rows(graph, rows, b_rows, s) -> tuple:
     same arithmetic as `consensus_step` (which stacks them). Statically unrolled over the edges;
     meant for graphs with at most `UNROLL_MAX_EDGES` edges. Keeping the rows apart lets XLA's
     CPU backend compute each node in its own vectorised loop (a stacked `(N, T)` result becomes
-    one concatenation, several times slower)."""
+    one concatenation, an extra pass over the state)."""
     dtype = rows[0].dtype
     s = jnp.asarray(s, dtype)
     a = jnp.asarray(graph.weights, dtype)

@@ -148,8 +148,8 @@ class Threefry(AbstractGenerator):
     def word_array(self, state, key, index, step, count: int):
         # all blocks in one call over a (blocks, T) counter: the same words as `words`, with one
         # copy of the rounds in the program instead of one per block (XLA's compile time grows
-        # with the copies). Not used where the words feed a fusion directly: XLA then
-        # materialises the (blocks, T) arrays, measured 3x slower for the plain step.
+        # with the copies). The written-out plain step does not use it: there XLA would
+        # materialise the (blocks, T) arrays instead of fusing each word into its use.
         k0, k1 = self.step_key(key, step)
         p = jnp.asarray(index, jnp.uint32)
         blocks = (count + 1) // 2
@@ -170,8 +170,9 @@ class Threefry(AbstractGenerator):
 GENERATORS = {"threefry2x32-20": Threefry(20), "threefry2x32-13": Threefry(13)}
 
 
-# Measured alternatives (`benchmarks/proto/generators.py`; on XLA's CPU backend neither is faster
-# than Threefry-2x32-20, see their modules): a per-path xoshiro128++ stream and Philox-4x32-10.
+# The other generators: a per-path xoshiro128++ stream (the plain estimator's default, see
+# `jaxcons._simulate.auto_generator`) and Philox-4x32-10 (`benchmarks/proto/generators.py`
+# compares them).
 from .rng_philox import Philox4x32  # noqa: E402
 from .rng_xoshiro import Xoshiro128pp  # noqa: E402
 

@@ -155,8 +155,8 @@ class AbstractEstimator(eqx.Module):
     output: ClassVar[str] = "blocks"
     #: `"blocks"`: reduce the columns of one op stacked, as one array (a smaller program, faster
     #: to compile; the same tree per column), instead of one array per column (which lets XLA
-    #: fuse each column's values into its reduction: plain Monte Carlo's cheap step on paper4
-    #: ran up to 2x slower stacked, in noisy measurements).
+    #: fuse each column's values into its reduction, which plain Monte Carlo's cheap step on
+    #: small graphs wants).
     stack_columns: ClassVar[bool] = False
 
     @abc.abstractmethod

@@ -58,7 +58,7 @@ def _rows_all(a):
 def _half_exponent(nrm2):
     """`(h, 2^-h)` with `h = floor(e / 2)` for `nrm2 = f 2^e`, `f` in `[1/2, 1)` (`h = 0` for 0).
 
-    Read from the IEEE bits (`frexp`/`ldexp` are several times slower on XLA's CPU backend), so
+    Read from the IEEE bits (cheaper than `frexp`/`ldexp` on XLA's CPU backend), so
     `x * 2^-h` is exact and `||x 2^-h||^2` lies in `[1/8, 2)`.
     """
     if nrm2.dtype == jnp.float64:

@@ -183,11 +183,9 @@ def unsupported_reason(model, dtype, rng) -> str | None:
     return None
 
 
-#: The variants `kernel="auto"` takes: those measured faster than the XLA program on the same
-#: processor (`benchmarks/mc_throughput.py`, 2 threads, cases (a), (am), (b)): AVX-512 on an
-#: AVX-512 machine, 5.8e8 / 5.5e8 / 8.2e7 path-steps/s against 4.1e8 / 4.0e8 / 5.2e7, and AVX2
-#: on an AVX2-only machine (AMD EPYC), 3.5e8 / 3.3e8 / 6.1e7 against 2.4e8 / 2.4e8 / 3.1e7.
-#: The baseline (SSE2) build is not known to beat XLA, so auto leaves it to `kernel="native"`.
+#: The variants `kernel="auto"` takes: those that beat the XLA program on the processors they
+#: were benchmarked on (`benchmarks/mc_throughput.py` and its results JSON). The baseline (SSE2)
+#: build is not known to beat XLA, so auto leaves it to `kernel="native"`.
 AUTO_ISAS = ("avx512", "avx2")
 
 
@@ -374,6 +372,6 @@ def plain_blocks(est, ctx, isa: str | None = None):
         rounds=np.int64(getattr(ctx.rng, "rounds", 20)),  # xoshiro128++: seeded by Threefry-20
         xoshiro=isinstance(ctx.rng, Xoshiro128pp),
         eps=np.float64(est.eps),
-        lanes=np.int64(max(lanes, 1)),
+        lanes=np.int64(lanes),  # 0: no tail column (its one-entry buffer is not written)
     )
     return (blocks, tops[None]) if lanes else blocks

@@ -13,7 +13,8 @@ Every case runs in its own subprocess under a time cap (`timeout`), so the first
 compilation is included and the peak memory (`peak_rss_mb`) is per case. The answers of the
 two methods are compared (`rel_diff`). `run(...)` returns the results as a dict (called by the
 scale benchmark); the main writes `benchmarks/results/scale_thresholds.json` atomically and
-prints a table.
+prints a table (the JSON is rewritten after every case, with the load average: the
+machine may be shared, so compare a method only with its baseline measured in the same run).
 
     python benchmarks/scale_thresholds.py                  # the default sizes
     python benchmarks/scale_thresholds.py --quick          # small sizes only
@@ -90,18 +91,32 @@ def run(
     old_markov_max: int = 14,
     timeout: float = 600.0,
     progress=print,
+    on_case=None,
 ) -> dict:
     """Time the thresholds; returns `{"cases": [...], "meta": {...}}`.
 
-    `old_markov_max`: the largest Markov cycle on which the old `brent` baseline is also run.
+    `old_markov_max`: the largest Markov cycle on which the old `brent` baseline is also run;
+    `on_case(doc)` is called with the results so far after every case (the main writes them,
+    so a run cut short keeps what it measured).
     """
     cases = []
+    meta = dict(
+        python=platform.python_version(),
+        machine=platform.machine(),
+        cpus=os.cpu_count(),
+        load_average_at_start=list(os.getloadavg()),
+        timeout_s=timeout,
+        date=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    )
 
     def one(spec):
         rec = spawn(spec, timeout)
+        rec["load_average_after"] = list(os.getloadavg())
         cases.append(rec)
         if progress:
             progress(_row(rec))
+        if on_case:
+            on_case({"cases": cases, "meta": meta})
         return rec
 
     for n in markov:
@@ -117,14 +132,6 @@ def run(
         new = one({"kind": "iid", "family": "er", "n": n, "p": p, "method": "geneig"})
         old = one({"kind": "iid", "family": "er", "n": n, "p": p, "method": "geneig-noverify"})
         _compare(new, old)
-    meta = dict(
-        python=platform.python_version(),
-        machine=platform.machine(),
-        cpus=os.cpu_count(),
-        load_average=list(os.getloadavg()),
-        timeout_s=timeout,
-        date=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-    )
     return {"cases": cases, "meta": meta}
 
 
@@ -160,6 +167,7 @@ def main(argv=None) -> int:
     ap.add_argument("--markov", type=_ints, default=None, help="Markov cycle sizes")
     ap.add_argument("--iid-cycle", type=_ints, default=None, help="i.i.d. cycle sizes")
     ap.add_argument("--no-er", action="store_true", help="skip the er graphs")
+    ap.add_argument("--er", default=None, help="er graphs as N:P,N:P (default 1000, 2000, 3000)")
     ap.add_argument("--old-markov-max", type=int, default=14)
     ap.add_argument("--timeout", type=float, default=600.0)
     ap.add_argument("--out", default=OUT)
@@ -177,12 +185,18 @@ def main(argv=None) -> int:
         kw["iid_cycle"] = a.iid_cycle
     if a.no_er:
         kw["iid_er"] = ()
-    doc = run(old_markov_max=a.old_markov_max, timeout=a.timeout, **kw)
-    sys.path.insert(0, os.path.join(HERE, "..", "src"))
+    elif a.er:
+        kw["iid_er"] = tuple(
+            (int(x.split(":")[0]), float(x.split(":")[1])) for x in a.er.split(",") if x
+        )
     from jaxcons._io import atomic_write_bytes
 
     os.makedirs(os.path.dirname(a.out), exist_ok=True)
-    atomic_write_bytes(a.out, (json.dumps(doc, indent=1) + "\n").encode())
+
+    def write(doc):
+        atomic_write_bytes(a.out, (json.dumps(doc, indent=1) + "\n").encode())
+
+    run(old_markov_max=a.old_markov_max, timeout=a.timeout, on_case=write, **kw)
     print(f"wrote {a.out}")
     return 0
 

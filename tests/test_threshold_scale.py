@@ -59,7 +59,8 @@ def test_compiled_operator_matches_host_operator_and_enumeration(name):
 def test_newton_against_the_host_root_finders_on_markov_cycles(n):
     # the reference is the existing host code path (per-edge NumPy operator, ARPACK): bisection
     # up to cycle:5; above, rho from that path must straddle 1 just around Newton's root (from
-    # cycle:12 on, the state has 2^18 numbers or more: the JAX-side Krylov-Schur runs)
+    # cycle:12 on, the state has 2^18 numbers or more: the JAX-side Krylov-Schur runs; below
+    # cycle:10 the Newton iteration runs on the host operator, from cycle:10 on the compiled one)
     m = jc.MarkovModel(jc.cycle(n), p=0.3, q=0.8)
     nt = jc.tau_dagger(m, tol=1e-10, scan=0)
     assert nt.method == "newton"
@@ -85,13 +86,16 @@ def test_rho_slope_against_finite_differences():
     m = jc.MarkovModel(g, 0.45, 0.7)
     core = model_core(m)
     tau, h = 0.9, 1e-5
-    with jax.enable_x64(True):
-        f = thr._NewtonRho(core.newton_operator(), 1e-13, prog.Tracker())
-        f.rho(tau)
-        d = f.slope(tau)
     rp = thr._core_radius(core, tau + h, method="dense").rho
     rm = thr._core_radius(core, tau - h, method="dense").rho
-    assert abs(d - (rp - rm) / (2 * h)) < 1e-7
+    # on the host core (small states) and on the compiled operator (large ones)
+    assert core.newton_operator() is core
+    with jax.enable_x64(True):
+        for op in (core, CompiledMarkov(core)):
+            f = thr._NewtonRho(op, 1e-13, prog.Tracker())
+            f.rho(tau)
+            d = f.slope(tau)
+            assert abs(d - (rp - rm) / (2 * h)) < 1e-7, type(op).__name__
     # the i.i.d. operator's dT/dtau too (used by the geneig first-order bracket values)
     ic = model_core(jc.IIDModel(g, 0.6))
     S = _sym(np.random.default_rng(2), (g.n, g.n))

@@ -526,11 +526,30 @@ class MarkovCore(HostCore):
         Y = _project(self._mix(Y, transpose=False), inplace=True)
         return _project(self._right_w(self._left_wt(Y, tau), tau), inplace=True)
 
+    #: from this state size (`2^|E| N^2` numbers) on, the Newton root find runs on the compiled
+    #: operator (`compiled.CompiledMarkov`); below it, on this host core (no compilation).
+    compiled_min = 1 << 16
+
     def newton_operator(self):
-        """The compiled float64 operator (`compiled.CompiledMarkov`) of the Newton root find."""
+        """The operator of the Newton root find: the compiled float64 one
+        (`compiled.CompiledMarkov`) from `compiled_min` numbers on, else this core."""
+        if markov_state_numbers(self.E, self.n) < self.compiled_min:
+            return self
         from .compiled import CompiledMarkov
 
         return CompiledMarkov(self)
+
+    def to_full(self, X):
+        return X
+
+    def dtau(self, X: np.ndarray, tau: float) -> np.ndarray:
+        """`d T_tau(Q) / d tau`: `sum_s Pi[s, s'] J (-(L_s Q_s W_s' + W_s Q_s L_s')) J`, from
+        `W Q + Q W' - 2 W Q W' = tau (L Q + Q L') - 2 tau^2 L Q L'` (divided by `-tau`)."""
+        A = self._left_w(X, tau)
+        B = self._right_wt(X, tau)
+        C = self._right_wt(A, tau)
+        Y = (A + B - 2.0 * C) / (-tau)
+        return self._mix(_project(Y, inplace=True), transpose=True)
 
     def threshold_guess(self):
         """The i.i.d. threshold with every edge on w.p. its stationary on-probability: a first

@@ -13,6 +13,8 @@ import jaxcons as jc
 from jaxcons import _native
 from jaxcons import _tail as T
 
+X0_TAIL = [5.0, 2.0, 1.0, 1.0]
+
 
 @pytest.mark.parametrize("k", [-0.25, 0.0, 0.25, 0.5, 0.75, 1.0])
 def test_gpd_fit_recovers_the_shape_of_generalized_pareto_samples(k):
@@ -204,3 +206,39 @@ def test_khat_rows_equals_the_fit_row_by_row():
     ref = np.array([T.khat_of_top(r, m) for r in rows])
     np.testing.assert_allclose(got, ref, rtol=1e-10, atol=1e-12)
     assert np.isinf(got[6]) and got[5] == -np.inf and np.isnan(got[7]) and np.isnan(got[8])
+
+
+@pytest.mark.skipif(not _native.available(), reason="native kernel not built")
+@pytest.mark.parametrize("lanes", [1, 2, 16, 512])
+def test_native_lane_maxima_equal_the_xla_program(lanes):
+    """One tile at every group size (lanes 1: 512 paths per group, the largest runs): the
+    native kernel's tail entries equal the XLA program's lane maxima (float64 states: to
+    rounding), and a kernel run without the tail column gives the same block statistics."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxcons._engine.core import tile_outputs
+    from jaxcons._engine.rng import Threefry
+    from jaxcons._estimators.base import TileContext
+    from jaxcons._estimators.plain import PlainEstimator
+
+    model = jc.IIDModel(jc.paper4(), 0.5)
+    kw = dict(
+        model=model, x0=jnp.asarray(X0_TAIL, jnp.float64),
+        step_sizes=jnp.full((12,), 1.05, jnp.float64), x_init="fixed", dtype=jnp.float64,
+        eps=1e-6, tail=(lanes, 5, 6),
+    )  # fmt: skip
+
+    def run(est):
+        idx = jnp.arange(1024, dtype=jnp.uint32)
+        ctx = TileContext(jnp.asarray([3, 9], jnp.uint32), idx, idx < 1000, Threefry())
+        return jax.tree_util.tree_map(np.asarray, jax.jit(lambda e: tile_outputs(e, ctx))(est))
+
+    with jax.enable_x64(True):
+        xb, xt = run(PlainEstimator(kernel="xla", **kw))
+        nb, nt = run(PlainEstimator(kernel="native", **kw))
+        plain = run(PlainEstimator(kernel="native", **{**kw, "tail": (0, 0, 0)}))
+    assert xt.shape == nt.shape == (1, 13, 2 * lanes)
+    # ||d||^2 of a state near consensus cancels: rounding relative to the states' scale
+    np.testing.assert_allclose(nt, xt, rtol=1e-12, atol=1e-14 * float(xt.max()))
+    assert np.array_equal(plain, nb)

@@ -42,9 +42,11 @@ TAIL_ENTRIES = 1 << 14
 MIN_TAIL = 5
 #: The sample-size-independent cap of `khat_limit` (PSIS, Section 3.3).
 KHAT_CAP = 0.7
-#: The Zhang-Stephens grid of the profile likelihood: `GRID_BASE + floor(sqrt(M))` points, and
-#: the prior strength of its spread, as in the PSIS reference implementation.
-GRID_BASE = 80
+#: The Zhang-Stephens grid of the profile likelihood: `GRID_BASE + floor(sqrt(M))` points (their
+#: paper's size; the PSIS reference implementation takes 80 + floor(sqrt(M)), which costs four
+#: times as much for the same estimate to within a small fraction of its standard error), and
+#: the prior strength of its spread.
+GRID_BASE = 20
 GRID_PRIOR = 3.0
 #: The weakly informative prior on `k` (Gaussian at 0.5) of the PSIS reference implementation,
 #: worth this many observations: `k = (M k + WIP_N * 0.5) / (M + WIP_N)`.
@@ -203,7 +205,9 @@ def khat_rows(top: np.ndarray, m: int, batch: int = 64) -> np.ndarray:
             pos = np.where(x > 0, x, np.inf)
             xq[zero] = pos[zero].min(axis=1)
         theta = 1.0 / x[:, -1:] + (1.0 - np.sqrt(g / (j - 0.5)))[None, :] / GRID_PRIOR / xq[:, None]
-        k = np.mean(np.log1p(-theta[:, :, None] * x[:, None, :]), axis=2)  # (rows, g)
+        k = np.empty_like(theta)  # (rows, g), one grid point at a time (no (rows, g, m) array)
+        for i in range(g):
+            k[:, i] = np.mean(np.log1p(-theta[:, i : i + 1] * x), axis=1)
         with np.errstate(divide="ignore", invalid="ignore"):
             prof = m * (np.log(-theta / k) - k - 1.0)
         prof = np.where(np.isfinite(prof), prof, -np.inf)

@@ -641,11 +641,20 @@ static void reduce(const double* __restrict ox, const double* __restrict oc,
 }
 
 // The tail column of a block (jaxcons._engine.core.lane_maxima): entry l is the largest of the
-// block's paths l, l + lanes, l + 2 lanes, ... (a maximum: the same bits in any order).
+// block's paths l, l + lanes, l + 2 lanes, ... (a maximum: the same bits in any order). Taken
+// over at least WIDE running maxima first, then folded down to `lanes`: few lanes would
+// otherwise be one long chain of dependent selects. lanes 0: no tail column.
 static inline void lane_maxima(const double* __restrict od, int64_t lanes, double* out) {
-  for (int64_t l = 0; l < lanes; ++l) out[l] = od[l];
-  for (int64_t j = lanes; j < BL; j += lanes)
-    for (int64_t l = 0; l < lanes; ++l) out[l] = Max::op(out[l], od[j + l]);
+  if (lanes <= 0) return;
+  constexpr int64_t WIDE = 16;
+  const int64_t w = lanes < WIDE ? WIDE : lanes;  // both powers of two: lanes divides w
+  alignas(64) double acc[BL];
+  for (int64_t l = 0; l < w; ++l) acc[l] = od[l];
+  for (int64_t j = w; j < BL; j += w)
+    for (int64_t l = 0; l < w; ++l) acc[l] = Max::op(acc[l], od[j + l]);
+  for (int64_t l = 0; l < lanes; ++l) out[l] = acc[l];
+  for (int64_t i = lanes; i < w; i += lanes)
+    for (int64_t l = 0; l < lanes; ++l) out[l] = Max::op(out[l], acc[i + l]);
 }
 
 // ------------------------------------------------------------------------------------ a tile
@@ -829,10 +838,11 @@ ffi::Error plain_tile(ffi::Buffer<ffi::U32> key, ffi::Buffer<ffi::U32> index,
   const int64_t T = static_cast<int64_t>(index.element_count());
   if (T % BL != 0 || T == 0)
     return ffi::Error::InvalidArgument("jaxcons_plain_tile: tile not a multiple of 512");
-  if (lanes < 1 || lanes > BL || (lanes & (lanes - 1)) != 0)
-    return ffi::Error::InvalidArgument("jaxcons_plain_tile: lanes must be a power of two <= 512");
+  if (lanes < 0 || lanes > BL || (lanes & (lanes - 1)) != 0)
+    return ffi::Error::InvalidArgument(
+        "jaxcons_plain_tile: lanes must be 0 or a power of two <= 512");
   const int64_t K1 = static_cast<int64_t>(steps.element_count()) + 1;
-  if (static_cast<int64_t>(tail->element_count()) != K1 * (T / BL) * lanes)
+  if (static_cast<int64_t>(tail->element_count()) != K1 * (T / BL) * (lanes > 0 ? lanes : 1))
     return ffi::Error::InvalidArgument("jaxcons_plain_tile: tail output of the wrong size");
   if (x0.element_count() != static_cast<size_t>(n * T) ||
       weight.element_count() != static_cast<size_t>(e) ||

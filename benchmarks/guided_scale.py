@@ -5,8 +5,8 @@ For each graph (i.i.d. links, q = 0.8, x0 = (0, 1, ..., N-1), tau near tau_dagge
 moments neither grow nor decay geometrically, K = 100 steps) and each sampler:
 
 - `tables_s`: building the exact tables (forward moments and the adjoint `H_k`);
-- a pilot run (`pilot` paths: tables, compilation and the run) and a main run (`paths`;
-  the same compiled program), from which the run time per path, the compilation time, the
+- a pilot run (one tile of the main run's size: tables, compilation and the run) and a main
+  run (`paths`; the same compiled program), from which the run time per path, the compilation time, the
   path-steps/s and the relative standard error of E[X^2(K)] at `paths` follow;
 - `paths_to_1pct = paths (rel_se / 0.01)^2` and `seconds_to_1pct = tables_s + compile_s +
   paths_to_1pct / paths_per_s` (likewise for 0.2%);
@@ -74,6 +74,9 @@ def _one(spec: str, sampler: str, tau: float, steps: int, pilot: int, paths: int
         t_tab = time.perf_counter() - t
         kw = dict(steps=steps, seed=1, estimator="guided", progress=False,
                   devices=jax.devices()[:1])  # fmt: skip
+        # the pilot runs one tile of the main run's size: the main run reuses its program
+        lo, hi = G.GuidedEstimator.build(model, tab, x0=x0, sampler=sampler).tile_bounds()
+        pilot = min(hi, max(lo, 1 << max(0, (paths - 1).bit_length())), paths)
         t = time.perf_counter()
         jc.simulate(model, tau, x0, paths=pilot, **kw)
         t_a = time.perf_counter() - t

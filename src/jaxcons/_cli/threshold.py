@@ -133,6 +133,16 @@ def _run(args) -> int:
     show = progress_wanted(args)
     if args.tau is None:
         talk = not getattr(args, "quiet", False)
+        if talk:  # refuse a solve that does not fit before announcing it
+            from .._spectral.radius import SOLVER_COPIES
+
+            model.analysis_core().check_size(
+                model.graph.n,
+                model.graph.num_edges,
+                SOLVER_COPIES,
+                max_bytes,
+                "the mean-square threshold",
+            )
         notice = long_solve_notice(model, args.method) if talk else ""
         if notice:
             print(f"threshold: {notice}", file=sys.stderr, flush=True)

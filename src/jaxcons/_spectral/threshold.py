@@ -598,6 +598,8 @@ def _host_threshold(
                 tol=radius_tol if want_vectors else max(radius_tol, SLOPE_TOL),
                 dense_fn=dfa,
                 want_vector=True,
+                v0=r.vector,  # the right vector is a close start (equal for a normal operator)
+                ncv=WARM_NCV,
             )
             U = ge.to_full(l.vector)
             iters += l.iterations

@@ -342,10 +342,10 @@ def test_simulate_records_the_generator():
 
 
 def test_the_default_generator_follows_the_estimator_and_the_model():
-    """`rng="auto"`: xoshiro128++ for plain runs of IID/Markov models with 1 to 64 edges, the
-    same whichever kernel runs them (so a seed gives the same paths with or without the native
-    kernel); Threefry-2x32-20 for the guided estimator and for larger graphs. The default run
-    is the run with the resolved name, bit for bit."""
+    """`rng="auto"`: xoshiro128++ for plain runs of IID/Markov models, the same whichever
+    kernel runs them (so a seed gives the same paths with or without the native kernel);
+    Threefry-2x32-20 for the guided estimator and for models without array draws. The default
+    run is the run with the resolved name, bit for bit."""
     import jaxcons as jc
     from jaxcons._simulate import auto_generator
 
@@ -363,9 +363,14 @@ def test_the_default_generator_follows_the_estimator_and_the_model():
     g = jc.simulate(iid, 1.0, x0, estimator="guided", **{**kw, "exact": "auto"})
     assert g.metadata["rng"] == "threefry2x32-20"
     assert auto_generator(iid, "guided") == "threefry2x32-20"
-    # the edge-count boundary of the native kernel's coverage: 64 edges in, 65 out
+    # either side of the native kernel's 64 edges: xoshiro128++ (past 64 edges the array
+    # layout runs, where the words decide the speed); another model: Threefry
+    from node_failure_model import NodeFailureModel
+
     edges = [(i, (i + 1) % 65) for i in range(65)]
     assert auto_generator(jc.IIDModel(jc.Graph(65, edges[:64]), 0.5), "plain") == "xoshiro128++"
-    assert auto_generator(jc.IIDModel(jc.Graph(65, edges), 0.5), "plain") == "threefry2x32-20"
+    assert auto_generator(jc.IIDModel(jc.Graph(65, edges), 0.5), "plain") == "xoshiro128++"
+    assert auto_generator(jc.MarkovModel(jc.Graph(65, edges), 0.3, 0.5), "plain") == "xoshiro128++"
+    assert auto_generator(NodeFailureModel(jc.Graph(65, edges), 0.5), "plain") == "threefry2x32-20"
     # the statistical tests above draw the most words from the generators the default picks
     assert {r.metadata["rng"], g.metadata["rng"]} == set(DEFAULT_GENS)

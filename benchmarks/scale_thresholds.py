@@ -109,7 +109,7 @@ def run(
         date=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     )
 
-    def one(spec):
+    def one(spec):  # on_case sees a pair's comparison with the next case, and at the end
         rec = spawn(spec, timeout)
         rec["load_average_after"] = list(os.getloadavg())
         cases.append(rec)
@@ -196,7 +196,7 @@ def main(argv=None) -> int:
     def write(doc):
         atomic_write_bytes(a.out, (json.dumps(doc, indent=1) + "\n").encode())
 
-    run(old_markov_max=a.old_markov_max, timeout=a.timeout, on_case=write, **kw)
+    write(run(old_markov_max=a.old_markov_max, timeout=a.timeout, on_case=write, **kw))
     print(f"wrote {a.out}")
     return 0
 

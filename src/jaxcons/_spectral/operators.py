@@ -799,7 +799,15 @@ class GenEigIID:
         c = self.core
         P = self.U @ Y
         Rii = np.einsum("ij,ij->i", P, self.U)[c.dst]
-        Bv = self.s * (self.T.T @ Y @ self.T) + (self.R.T * (self.ca2 * Rii)) @ self.R
+        # sum_e w_e r_e r_e' = U' M U with the sparse M = sum_e w_e (e_i - e_j)(e_i - e_j)':
+        # O(|E| N + N^3) instead of O(|E| N^2)
+        wgt = self.ca2 * Rii
+        i, j = c.dst, c.src
+        M = sp.coo_array(
+            (np.concatenate([wgt, wgt, -wgt, -wgt]), (np.r_[i, j, i, j], np.r_[i, j, j, i])),
+            shape=(c.n, c.n),
+        ).tocsr()
+        Bv = self.s * (self.T.T @ Y @ self.T) + self.U.T @ (M @ self.U)
         Xr = solve_sylvester_triangular(self.Tt_rev, self.Tt_rev, Bv[::-1, ::-1])
         return Xr[::-1, ::-1]
 

@@ -42,7 +42,7 @@ def csr(graph, q):
     return indptr.astype(np.int64), src[order].astype(np.int64), thr
 
 
-@njit(cache=True, fastmath={"reassoc", "contract", "nsz", "arcp", "afn"})
+@njit(fastmath={"reassoc", "contract", "nsz", "arcp", "afn"})
 def _block(indptr, src, thr, x0, tau, steps, seed, first, out):
     n = x0.shape[0]
     x = np.empty((n, LANES), np.float32)
@@ -129,7 +129,7 @@ def _block(indptr, src, thr, x0, tau, steps, seed, first, out):
         x, xn = xn, x
 
 
-@njit(parallel=True, cache=True)
+@njit(parallel=True)
 def _run(indptr, src, thr, x0, tau, steps, seed, blocks):
     out = np.zeros((blocks, steps + 1, 8))
     for blk in prange(blocks):

@@ -47,6 +47,7 @@ ap.add_argument(
 ap.add_argument("--out", default=os.path.join(HERE, "results", "scale.json"))
 ap.add_argument("--plot", default=os.path.join(ROOT, "docs", "figure_scale.png"))
 ap.add_argument("--markdown", metavar="JSON", help="print the README table from a results file")
+ap.add_argument("--resummarize", metavar="JSON", help=argparse.SUPPRESS)
 ap.add_argument(
     "--worker", nargs=4, metavar=("TOOL", "SPEC", "PATHS", "STEPS"), help=argparse.SUPPRESS
 )
@@ -153,6 +154,17 @@ def atomic_write(path, text):
         raise
 
 
+def summary(tool: str, rs: list) -> dict:
+    """Medians over the rounds; `compile_s` is the first call less a warm call of the same shape
+    (jaxcons, whose first call is the whole run) or the first, tiny call (the Numba peer)."""
+    for r in rs:
+        r["compile_s"] = r["first_s"] - r["run_s"] if tool == "jaxcons" else r["first_s"]
+    keys = ("path_steps_per_s", "path_edge_steps_per_s", "first_s", "compile_s", "peak_rss_mb")
+    out = {k: _med(rs, k) for k in keys}
+    out["rounds"] = rs
+    return out
+
+
 def _med(rs, key):
     vals = [r[key] for r in rs]
     return {"median": statistics.median(vals), "min": min(vals), "max": max(vals)}
@@ -161,16 +173,17 @@ def _med(rs, key):
 def markdown(results) -> str:
     lines = [
         "| graph | nodes | edges | jaxcons path-edge-steps/s | Numba CSR peer | ratio | "
-        "jaxcons first call (s) | jaxcons peak memory (MB) | peer peak memory (MB) |",
-        "|---|---:|---:|---:|---:|---:|---:|---:|---:|",
+        "jaxcons compilation (s) | peer compilation (s) | jaxcons peak memory (MB) | "
+        "peer peak memory (MB) |",
+        "|---|---:|---:|---:|---:|---:|---:|---:|---:|---:|",
     ]
     for name, c in results["cases"].items():
         j, p = c["jaxcons"], c["numba_csr"]
         lines.append(
             f"| {name} | {c['n']} | {c['edges']} | {j['path_edge_steps_per_s']['median']:.3g} | "
             f"{p['path_edge_steps_per_s']['median']:.3g} | {c['ratio_median']:.2f} | "
-            f"{j['first_s']['median']:.1f} | {j['peak_rss_mb']['median']:.0f} | "
-            f"{p['peak_rss_mb']['median']:.0f} |"
+            f"{j['compile_s']['median']:.1f} | {p['compile_s']['median']:.1f} | "
+            f"{j['peak_rss_mb']['median']:.0f} | {p['peak_rss_mb']['median']:.0f} |"
         )
     for t in results.get("targets", []):
         lines.append(
@@ -191,12 +204,12 @@ def plot(results, path):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    names = list(results["cases"])
+    names = sorted(results["cases"], key=lambda n: results["cases"][n]["edges"])
     edges = [results["cases"][n]["edges"] for n in names]
     fig, ax = plt.subplots(1, 2, figsize=(10, 4))
     for tool, label in (("jaxcons", "jaxcons (array layout)"), ("numba_csr", "Numba CSR peer")):
         rate = [results["cases"][n][tool]["path_edge_steps_per_s"]["median"] for n in names]
-        first = [results["cases"][n][tool]["first_s"]["median"] for n in names]
+        first = [results["cases"][n][tool]["compile_s"]["median"] for n in names]
         ax[0].loglog(edges, rate, "o-", label=label)
         ax[1].loglog(edges, first, "o-", label=label)
     ax[0].set_xlabel("edges")
@@ -204,7 +217,9 @@ def plot(results, path):
     ax[0].set_title("Throughput (plain Monte Carlo, float32)")
     ax[1].set_xlabel("edges")
     ax[1].set_ylabel("seconds")
-    ax[1].set_title("First call (compilation included)")
+    ax[1].set_title(
+        "Compilation (jaxcons: first call less a warm one; Numba: a tiny first call)", fontsize=9
+    )
     for a in ax:
         a.grid(True, which="both", alpha=0.3)
         a.legend()
@@ -265,12 +280,7 @@ def main(args):
         n, e, paths, steps = sizes[name]
         c = {"spec": spec, "n": n, "edges": e, "paths": paths, "steps": steps}
         for tool in ("jaxcons", "numba_csr"):
-            rs = runs[name][tool]
-            c[tool] = {
-                k: _med(rs, k)
-                for k in ("path_steps_per_s", "path_edge_steps_per_s", "first_s", "peak_rss_mb")
-            }
-            c[tool]["rounds"] = rs
+            c[tool] = summary(tool, runs[name][tool])
         ratios = [
             a["path_edge_steps_per_s"] / b["path_edge_steps_per_s"]
             for a, b in zip(runs[name]["jaxcons"], runs[name]["numba_csr"], strict=True)
@@ -311,7 +321,16 @@ def _processor() -> str:
 
 if __name__ == "__main__":
     a = ap.parse_args()
-    if a.worker:
+    if a.resummarize:
+        with open(a.resummarize) as f:
+            res = json.load(f)
+        for c in res["cases"].values():
+            for tool in ("jaxcons", "numba_csr"):
+                c[tool] = summary(tool, c[tool]["rounds"])
+        atomic_write(a.resummarize, json.dumps(res, indent=1) + "\n")
+        plot(res, a.plot)
+        print(markdown(res))
+    elif a.worker:
         tool, spec, paths, steps = a.worker
         res = worker(tool, spec, int(paths), int(steps), a.threads)
         print("RESULT " + json.dumps(res))

@@ -123,10 +123,10 @@ def main() -> None:
         src, dst = g.src.tolist(), g.dst.tolist()
         csv = os.path.join(tmp, "g.csv")
         with open(csv, "w") as fh:
-            fh.write("src,dst\n" + "\n".join(f"{s},{d}" for s, d in zip(src, dst)) + "\n")
+            fh.write("src,dst\n" + "\n".join(f"{s},{d}" for s, d in zip(src, dst, strict=True)) + "\n")
         js = os.path.join(tmp, "g.json")
         with open(js, "w") as fh:
-            json.dump([[s, d] for s, d in zip(src, dst)], fh)
+            json.dump([[s, d] for s, d in zip(src, dst, strict=True)], fh)
         for path, kind in ((csv, "csv"), (js, "json")):
             h, sec, peak = measure(lambda p=path: jc.Graph.from_file(p))
             assert h.edges == g.edges

@@ -6,8 +6,8 @@ moments neither grow nor decay geometrically, K = 100 steps) and each sampler:
 
 - `tables_s`: building the exact tables (forward moments and the adjoint `H_k`);
 - a pilot run (one tile of the main run's size: tables, compilation and the run) and a main
-  run (`paths`; the same compiled program), from which the run time per path, the compilation time, the
-  path-steps/s and the relative standard error of E[X^2(K)] at `paths` follow;
+  run (`paths`; the same compiled program), from which the run time per path, the compilation
+  time, the path-steps/s and the relative standard error of E[X^2(K)] at `paths` follow;
 - `paths_to_1pct = paths (rel_se / 0.01)^2` and `seconds_to_1pct = tables_s + compile_s +
   paths_to_1pct / paths_per_s` (likewise for 0.2%);
 - `max_abs_z`: the largest |z| of the estimated E||d(k)||^2 against the exact value over

@@ -176,7 +176,7 @@ import jaxcons as jc  # noqa: E402
 
 sys.path.insert(0, os.path.dirname(os.path.abspath(__file__)))
 from peers import numba_peer, numpy_peer, yardstick  # noqa: E402
-from peers.common import make_case  # noqa: E402
+from peers.common import make_case, processor  # noqa: E402
 
 #: `--quick` divides the paths by this (case (b) is small already).
 SCALE = {"a": 10, "am": 10, "b": 4} if ARGS.quick else {"a": 1, "am": 1, "b": 1}
@@ -536,21 +536,7 @@ def peak_memory(paths=10**7):
 
 
 def _processor() -> str:
-    """The processor's model name and its widest vector extension (Linux), else the platform's
-    word for it."""
-    try:
-        with open("/proc/cpuinfo") as f:
-            info = f.read()
-    except OSError:
-        return platform.processor() or platform.machine()
-    name = next(
-        (ln.split(":", 1)[1].strip() for ln in info.splitlines() if ln.startswith("model name")), ""
-    )
-    flags = next(
-        (ln.split(":", 1)[1].split() for ln in info.splitlines() if ln.startswith("flags")), []
-    )
-    isa = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "no AVX2"
-    return f"{name or platform.machine()}, {isa}"
+    return processor()
 
 
 def main():

@@ -32,6 +32,8 @@ import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 ROOT = os.path.dirname(HERE)
+sys.path.insert(0, HERE)
+from peers.common import processor  # noqa: E402
 
 ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
 ap.add_argument("--threads", type=int, default=2, help="threads / host devices for everyone")
@@ -268,7 +270,7 @@ def main(args):
         "quick": args.quick,
         "model": f"IIDModel q={Q}, tau = 0.5 / max in-degree, float32, plain estimator",
         "machine": {
-            "processor": _processor(),
+            "processor": processor(),
             "python": platform.python_version(),
             "jax": jax.__version__,
             "numba": numba.__version__,
@@ -301,22 +303,6 @@ def main(args):
     if args.plot:
         plot(out, args.plot)
     print(f"wrote {args.out} and {args.plot}")
-
-
-def _processor() -> str:
-    try:
-        with open("/proc/cpuinfo") as f:
-            info = f.read()
-    except OSError:
-        return platform.processor() or platform.machine()
-    name = next(
-        (ln.split(":", 1)[1].strip() for ln in info.splitlines() if ln.startswith("model name")), ""
-    )
-    flags = next(
-        (ln.split(":", 1)[1].split() for ln in info.splitlines() if ln.startswith("flags")), []
-    )
-    isa = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "no AVX2"
-    return f"{name or platform.machine()}, {isa}"
 
 
 if __name__ == "__main__":

@@ -3,8 +3,27 @@
 from __future__ import annotations
 
 import dataclasses
+import platform
 
 import numpy as np
+
+
+def processor() -> str:
+    """The processor's model name and its widest vector extension (Linux), else the platform's
+    word for it."""
+    try:
+        with open("/proc/cpuinfo") as f:
+            info = f.read()
+    except OSError:
+        return platform.processor() or platform.machine()
+    name = next(
+        (ln.split(":", 1)[1].strip() for ln in info.splitlines() if ln.startswith("model name")), ""
+    )
+    flags = next(
+        (ln.split(":", 1)[1].split() for ln in info.splitlines() if ln.startswith("flags")), []
+    )
+    isa = "AVX-512" if "avx512f" in flags else "AVX2" if "avx2" in flags else "no AVX2"
+    return f"{name or platform.machine()}, {isa}"
 
 
 @dataclasses.dataclass(frozen=True)

@@ -14,7 +14,6 @@ from jax import core as _core
 
 from ._errors import InputError
 
-
 _NUMBER = re.compile(
     r"[+-]?(?:(?:\d+\.?\d*|\.\d+)(?:[eE][+-]?\d+)?|inf|infinity|nan)", re.ASCII | re.IGNORECASE
 )

@@ -32,7 +32,6 @@ from ._common import (
     x0_values,
 )
 
-
 #: Edge updates (paths x (burn-in + steps) x tau values x edges) above which a run says, before
 #: it starts, how much work it is (a run of this size takes more than a few seconds on a CPU).
 LONG_WORK = 2e9

@@ -121,7 +121,7 @@ class _EdgeArrays(_Frozen):
 
     def as_tuple(self) -> tuple[Edge, ...]:
         if self._tuple is None:
-            self._tuple = tuple(zip(self.array[:, 0].tolist(), self.array[:, 1].tolist()))
+            self._tuple = tuple(zip(self.array[:, 0].tolist(), self.array[:, 1].tolist(), strict=True))
         return self._tuple
 
 

@@ -137,7 +137,12 @@ def format_table(result, every: int | None = None) -> str:
 
 def run(args) -> int:
     from .._io import (
-        check_outputs, figure_png_bytes, input_files, json_bytes, stdout_alias, write_all,
+        check_outputs,
+        figure_png_bytes,
+        input_files,
+        json_bytes,
+        stdout_alias,
+        write_all,
     )  # fmt: skip
 
     # Both must happen before JAX's backend starts (building a model already starts it).

@@ -121,7 +121,9 @@ class _EdgeArrays(_Frozen):
 
     def as_tuple(self) -> tuple[Edge, ...]:
         if self._tuple is None:
-            self._tuple = tuple(zip(self.array[:, 0].tolist(), self.array[:, 1].tolist(), strict=True))
+            self._tuple = tuple(
+                zip(self.array[:, 0].tolist(), self.array[:, 1].tolist(), strict=True)
+            )
         return self._tuple
 
 
@@ -293,9 +295,7 @@ class Graph(eqx.Module):
         else:
             w = as_float_array(weights, "weights")
             if w.shape != (num,):
-                raise GraphError(
-                    f"weights must have shape ({num},) (one per edge), got {w.shape}"
-                )
+                raise GraphError(f"weights must have shape ({num},) (one per edge), got {w.shape}")
             check_range("weights", w, lo=0.0, error=GraphError)
             self.weights = w
         attrs = []

@@ -148,5 +148,9 @@ def test_probabilities_below_two_to_minus_32_are_refused():
     m = jc.IIDModel(jc.paper4(), [0.5, 1e-12, 0.5, 0.5])
     with pytest.raises(jc.ModelError, match="below 2\\^-32"):
         jc.simulate(m, 1.0, [5.0, 2.0, 1.0, 1.0], paths=10, steps=1, progress=False)
-    with pytest.raises(jc.ModelError, match="below 2\\^-32"):
+    with pytest.raises(jc.ModelError, match="below 2\\^-32") as exc:
         jc.lyapunov_exponent(jc.MarkovModel(jc.paper4(), p=1 - 1e-11, q=0.5), 1.0)
+    # the remedy is one the models accept (a probability of 0 is refused by both)
+    assert "use 0" not in str(exc.value) and "at least 2^-32" in str(exc.value)
+    with pytest.raises(jc.ModelError):
+        jc.IIDModel(jc.paper4(), 0.0)

@@ -152,9 +152,9 @@ def check_drawable(model) -> None:
     tiny = (probs > 0) & (probs < 2.0**-32)
     if tiny.any():
         raise ModelError(
-            f"an edge probability of {float(probs[tiny][0]):g} is below 2^-32 (but not 0): the "
-            "simulation draws edges with 32-bit thresholds and would never turn that edge on; "
-            "use 0 or a probability of at least 2^-32"
+            f"an edge probability of {float(probs[tiny][0]):g} (q, or 1 - p for a Markov "
+            "edge) is below 2^-32: the simulation draws edges with 32-bit thresholds and would "
+            "never turn that edge on; use a probability of at least 2^-32 (about 2.33e-10)"
         )
 
 

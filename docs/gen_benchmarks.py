@@ -65,6 +65,32 @@ DESCRIPTIONS = {
         "a Numba kernel for general graphs: path-edge-steps per second, first-call time and "
         "peak memory (`benchmarks/scale.py`)."
     ),
+    "scale_thresholds": (
+        "Mean-square thresholds against graph size: the Markov Newton root find on the compiled "
+        "operator against the previous root finder, and the i.i.d. method with and without the "
+        "bracket's radii (`benchmarks/scale_thresholds.py`)."
+    ),
+    "guided_scale": (
+        "The guided estimator on larger graphs: time to 1% relative standard error with the "
+        "grouped proposal against the edge-by-edge one, and Markov runs guided without mode "
+        "tables (`benchmarks/guided_scale.py`)."
+    ),
+    "guided_markov_exact": (
+        "Exact E||d(k)||^2 of the Markov reference case, cached for `guided_scale.py`."
+    ),
+    "tail_calibration": (
+        "The tail diagnostic k_hat against exact values: of the intervals that miss by more "
+        "than 3 se, the share it flags; of those that cover, the share it leaves quiet "
+        "(`benchmarks/tail_calibration.py`)."
+    ),
+    "tail_overhead": (
+        "Plain Monte Carlo with and without the tail diagnostic, interleaved in one process "
+        "(`benchmarks/tail_overhead.py`)."
+    ),
+    "graph_inputs": (
+        "Graph families and edge-list files at scale against the previous edge-by-edge "
+        "construction (`benchmarks/graph_inputs.py`)."
+    ),
     "scaling": (
         "The same Monte Carlo run on 1 device, 2 host devices and 2 processes: bitwise equal "
         "results and the speed-ups (`benchmarks/scaling.py`)."

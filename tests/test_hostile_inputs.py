@@ -340,12 +340,19 @@ def test_jax_num_cpu_devices_not_an_integer_is_named_before_jax_reads_it():
     check_environment({"JAX_NUM_CPU_DEVICES": "4"})
     check_environment({})
     r = _cli_subprocess({"JAX_NUM_CPU_DEVICES": "abc"})
-    assert r.returncode != 0
-    assert r.stderr.strip().splitlines()[-1].endswith(
-        "JAX_NUM_CPU_DEVICES='abc' in the environment is not an integer: set it to the number "
-        "of CPU devices JAX should make (e.g. 4), or unset it"
+    assert r.returncode == 2
+    # the command line: one line, as its other errors
+    assert r.stderr.strip() == (
+        "jaxcons: error: JAX_NUM_CPU_DEVICES='abc' in the environment is not an integer: set it "
+        "to the number of CPU devices JAX should make (e.g. 4), or unset it"
     )
-    assert "jax/_src" not in r.stderr  # stopped before JAX parsed it
+    # a library import: the InputError itself, before JAX parsed the variable
+    env = dict(os.environ, JAX_NUM_CPU_DEVICES="abc")
+    lib = subprocess.run(
+        [sys.executable, "-c", "import jaxcons"], env=env, capture_output=True, text=True
+    )
+    assert lib.returncode == 1 and "jaxcons._errors.InputError: JAX_NUM_CPU_DEVICES" in lib.stderr
+    assert "jax/_src" not in lib.stderr
 
 
 # ---------------------------------------------------------------- messages in the flags' words

@@ -13,7 +13,7 @@ paper's reproduction (`reproduce`); multi-process runs (`initialize_distributed`
 from importlib.metadata import PackageNotFoundError as _PNF
 from importlib.metadata import version as _version
 
-from ._environment import check_environment as _check_environment
+from ._environment import check_environment_at_import as _check_environment
 
 _check_environment()  # before JAX is imported: a bad JAX_* variable is one clear error
 

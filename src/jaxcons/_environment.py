@@ -8,8 +8,31 @@ variable and what it takes. Nothing here imports JAX or changes the environment.
 from __future__ import annotations
 
 import os
+import sys
 
 from ._errors import InputError
+
+
+def running_command_line() -> bool:
+    """Whether this process is the `jaxcons` command (its console script or `python -m
+    jaxcons`): then a bad environment is reported as the command line reports errors, in one
+    line with exit status 2, instead of an import traceback."""
+    if os.path.basename(sys.argv[0] if sys.argv else "") == "jaxcons":
+        return True
+    argv = list(getattr(sys, "orig_argv", ()))
+    return any(a == "-m" and b == "jaxcons" for a, b in zip(argv, argv[1:], strict=False))
+
+
+def check_environment_at_import() -> None:
+    """`check_environment()` at the package's import: an `InputError` for a library user; for
+    the command line, its one-line message and exit status 2."""
+    try:
+        check_environment()
+    except InputError as exc:
+        if not running_command_line():
+            raise
+        print(f"jaxcons: error: {exc}", file=sys.stderr)
+        raise SystemExit(2) from None
 
 
 def check_environment(environ=None) -> None:

@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import math
 
+import jax
 import numpy as np
 import pytest
 import scipy.stats as st
@@ -99,7 +100,10 @@ def test_streaming_top_equals_a_one_shot_sort():
 
 
 def _run(**kw):
-    args = dict(paths=20000, steps=12, seed=4, progress=False, estimator="plain", kernel="xla")
+    # one device: the chunk sizes below are whole tiles of one device (another test file of
+    # the same worker may have given JAX several host devices)
+    args = dict(paths=20000, steps=12, seed=4, progress=False, estimator="plain", kernel="xla",
+                devices=jax.devices()[:1])  # fmt: skip
     args.update(kw)
     return jc.simulate(jc.IIDModel(jc.paper4(), 0.5), 1.05, [5.0, 2.0, 1.0, 1.0], **args)
 

@@ -188,7 +188,8 @@ def khat_rows(top: np.ndarray, m: int, batch: int = 64) -> np.ndarray:
     finite = np.all(np.isfinite(v), axis=1)
     out[present & ~finite] = math.inf
     ok = present & finite
-    flat = ok & ~(v[:, 0] - v[:, m] > 0)
+    with np.errstate(invalid="ignore"):  # rows without values (-inf - -inf) are not `ok`
+        flat = ok & ~(v[:, 0] - v[:, m] > 0)
     out[flat] = -math.inf
     ok &= ~flat & (v[:, m] > 0)  # else NaN: a rare-event estimate (khat_of_top)
     rows = np.flatnonzero(ok)

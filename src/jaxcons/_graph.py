@@ -21,8 +21,10 @@ import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
+from scipy.sparse import csgraph
 
 from ._errors import GraphError, SpanningTreeError
+from ._graph_io import read_edge_file
 from ._validate import as_float_array, check_range, concrete
 
 Edge = tuple[int, int]
@@ -413,8 +415,6 @@ class Graph(eqx.Module):
         node of each source component (at most `_MAX_SOURCE_SEARCHES` of them, the largest first).
         """
         import scipy.sparse as sp
-        from scipy.sparse import csgraph
-
         src, dst = self.src, self.dst
         a = sp.csr_matrix(
             (np.ones(src.size, dtype=np.int8), (src, dst)), shape=(self.n, self.n)
@@ -577,13 +577,22 @@ class Graph(eqx.Module):
         note on stderr). With a JSON `n`, ids are kept as given and must lie in `[0, n-1]`.
         Negative ids are refused; devices, pipes and non-UTF-8 files are refused.
         """
-        from ._graph_io import read_graph_file
-
-        return read_graph_file(path)
+        data = read_edge_file(path)
+        try:
+            return cls(data.n, data.pairs, data.weights, node_labels=data.labels)
+        except GraphError as exc:
+            raise GraphError(f"{data.path}: {exc}") from None
 
     @classmethod
     def from_spec(cls, spec: str) -> Graph:
-        """From a command-line spec: a family name (see `families`) or a file path."""
+        """Deprecated: use `jaxcons.from_spec(spec)` (the same function)."""
+        import warnings
+
+        from ._graph_families import from_spec  # a deprecated shim: the families sit above
+
+        warnings.warn(
+            "Graph.from_spec is deprecated; use jaxcons.from_spec", DeprecationWarning, stacklevel=2
+        )
         return from_spec(spec)
 
     def to_networkx(self):
@@ -608,57 +617,6 @@ class Graph(eqx.Module):
         if self.node_labels is None:
             return None
         return f"node ids {_short(list(self.node_labels))} renumbered 0..{self.n - 1} in this order"
-
-
-def as_graph(obj) -> Graph:
-    """Coerce a `Graph`, a spec string, a networkx graph, an edge list or an adjacency matrix.
-
-    **Arguments:**
-
-    - `obj`: a `Graph` (returned as is); a spec string or path (see `from_spec`); a networkx
-      graph (`Graph.from_networkx`: nodes in `g.nodes` order, **edges in `g.edges()` order**,
-      i.e. networkx's adjacency order, which per-edge parameters follow; edge attributes other
-      than `weight` are kept, see `Graph.edge_attribute`); a square `(n, n)` matrix with `n > 2`
-      (`Graph.from_adjacency`, edges sorted by source then destination); or a list of `(j, i)`
-      pairs (`Graph.from_edges`, order kept).
-
-    **Returns:** a `Graph`.
-
-    **Raises:** `GraphError` on anything else (for example `None`), naming what was given.
-    """
-    if isinstance(obj, Graph):
-        return obj
-    if obj is None or isinstance(obj, (bool, int, float, complex, bytes, dict, set)):
-        raise GraphError(
-            f"graph must be a jaxcons.Graph, a graph spec (e.g. 'paper4', 'cycle:5'), a networkx "
-            f"graph, an edge list or an adjacency matrix, got {type(obj).__name__}"
-        )
-    if isinstance(obj, (str, os.PathLike)):
-        return from_spec(os.fspath(obj))
-    try:
-        import networkx as nx
-
-        if isinstance(obj, nx.Graph):
-            return Graph.from_networkx(obj)
-    except ImportError:  # pragma: no cover
-        pass
-    try:
-        arr = np.asarray(obj, dtype=object) if not isinstance(obj, np.ndarray) else obj
-    except (TypeError, ValueError):
-        arr = None
-    if arr is not None and arr.ndim == 2 and arr.shape[0] == arr.shape[1] and arr.shape[0] > 2:
-        try:
-            a = np.asarray(obj, dtype=np.float64)
-        except (TypeError, ValueError):
-            raise GraphError("an adjacency matrix must hold numbers") from None
-        return Graph.from_adjacency(a)
-    try:
-        return Graph.from_edges(obj)
-    except TypeError:
-        raise GraphError(
-            f"graph must be a jaxcons.Graph, a graph spec, a networkx graph, an edge list or an "
-            f"adjacency matrix, got {type(obj).__name__}"
-        ) from None
 
 
 _MAX_SOURCE_SEARCHES = 64
@@ -691,32 +649,9 @@ def require_spanning_tree(graph: Graph, what: str) -> None:
         raise SpanningTreeError(msg)
 
 
-# Families and spec parsing build `Graph`s, so they are imported once it is defined.
-from ._graph_families import (  # noqa: E402
-    FAMILIES,
-    complete,
-    cycle,
-    erdos_renyi,
-    from_spec,
-    paper4,
-    path,
-    random_geometric,
-    star,
-)
-
 __all__ = [
-    "FAMILIES",
     "Graph",
     "SpanningTreeInfo",
-    "as_graph",
-    "complete",
-    "cycle",
-    "erdos_renyi",
-    "from_spec",
-    "paper4",
-    "path",
-    "random_geometric",
     "require_spanning_tree",
     "spanning_tree_message",
-    "star",
 ]

@@ -4,10 +4,8 @@ Every family is built with NumPy arrays (no Python loop per edge) and checks its
 a family is refused, before anything is allocated, when its edge count (for the random families,
 its expected edge count) is above `MAX_FAMILY_EDGES`.
 
-**The memory rule.** A graph's host memory is about `GRAPH_BYTES_PER_EDGE` bytes per edge: the
-int32 edge array and the float64 weights (16 bytes), and the tuple form `Graph.edges` that many
-analyses read (a 2-tuple of Python ints and its slot in the outer tuple: 56 + 2 x 28 + 8 = 120
-bytes). `MAX_FAMILY_EDGES` keeps that under `MAX_GRAPH_BYTES` (1 GiB).
+The limits and the memory rule are in `_limits`. `as_graph` (coercion of any graph description,
+spec strings included) lives here because it needs the spec parser.
 """
 
 from __future__ import annotations
@@ -19,29 +17,19 @@ import numpy as np
 
 from ._errors import GraphError
 from ._graph import Graph
+from ._limits import (  # noqa: F401  (re-exported: the families' limits)
+    GRAPH_BYTES_PER_EDGE,
+    MAX_FAMILY_EDGES,
+    MAX_GRAPH_BYTES,
+    check_edge_count,
+)
 from ._validate import check_range, parse_number
 
-#: Host bytes per edge of a `Graph` (arrays and the `Graph.edges` tuple; see the module docstring).
-GRAPH_BYTES_PER_EDGE = 136
-#: Host memory allowed for one graph built from a family or a file.
-MAX_GRAPH_BYTES = 2**30
-#: The largest family or file graph, in edges: `MAX_GRAPH_BYTES // GRAPH_BYTES_PER_EDGE`.
-MAX_FAMILY_EDGES = MAX_GRAPH_BYTES // GRAPH_BYTES_PER_EDGE
 #: `er:N:P:SEED` draws a dense `N x N` matrix of uniforms (the historical draw, so existing seeds
 #: keep their graphs) for `N <= ER_DENSE_MAX_N`, and samples the edges sparsely above.
 ER_DENSE_MAX_N = 4096
 #: Redraws allowed to find a spanning tree (`er`, `rgg`): up to `ER_DENSE_MAX_N` nodes, and above.
 MAX_TRIES_SMALL, MAX_TRIES_LARGE = 10_000, 100
-
-
-def check_edge_count(what: str, edges: float, argument: str, remedy: str = "") -> None:
-    """`GraphError` naming `what` and `argument` when `edges` exceeds `MAX_FAMILY_EDGES`."""
-    if edges > MAX_FAMILY_EDGES:
-        raise GraphError(
-            f"{what}: {argument} is {edges:,.0f} edges, above the limit of {MAX_FAMILY_EDGES:,} "
-            f"edges (about {GRAPH_BYTES_PER_EDGE} bytes of host memory per edge, at most "
-            f"{MAX_GRAPH_BYTES // 2**30} GiB per graph){remedy}"
-        )
 
 
 def _largest_n(edges_of_n) -> int:
@@ -304,3 +292,54 @@ def from_spec(spec: str) -> Graph:
         + ", ".join(FAMILIES.values())
         + ", or the path of an existing CSV/JSON edge-list file"
     )
+
+
+def as_graph(obj) -> Graph:
+    """Coerce a `Graph`, a spec string, a networkx graph, an edge list or an adjacency matrix.
+
+    **Arguments:**
+
+    - `obj`: a `Graph` (returned as is); a spec string or path (see `from_spec`); a networkx
+      graph (`Graph.from_networkx`: nodes in `g.nodes` order, **edges in `g.edges()` order**,
+      i.e. networkx's adjacency order, which per-edge parameters follow; edge attributes other
+      than `weight` are kept, see `Graph.edge_attribute`); a square `(n, n)` matrix with `n > 2`
+      (`Graph.from_adjacency`, edges sorted by source then destination); or a list of `(j, i)`
+      pairs (`Graph.from_edges`, order kept).
+
+    **Returns:** a `Graph`.
+
+    **Raises:** `GraphError` on anything else (for example `None`), naming what was given.
+    """
+    if isinstance(obj, Graph):
+        return obj
+    if obj is None or isinstance(obj, (bool, int, float, complex, bytes, dict, set)):
+        raise GraphError(
+            f"graph must be a jaxcons.Graph, a graph spec (e.g. 'paper4', 'cycle:5'), a networkx "
+            f"graph, an edge list or an adjacency matrix, got {type(obj).__name__}"
+        )
+    if isinstance(obj, (str, os.PathLike)):
+        return from_spec(os.fspath(obj))
+    try:
+        import networkx as nx
+
+        if isinstance(obj, nx.Graph):
+            return Graph.from_networkx(obj)
+    except ImportError:  # pragma: no cover
+        pass
+    try:
+        arr = np.asarray(obj, dtype=object) if not isinstance(obj, np.ndarray) else obj
+    except (TypeError, ValueError):
+        arr = None
+    if arr is not None and arr.ndim == 2 and arr.shape[0] == arr.shape[1] and arr.shape[0] > 2:
+        try:
+            a = np.asarray(obj, dtype=np.float64)
+        except (TypeError, ValueError):
+            raise GraphError("an adjacency matrix must hold numbers") from None
+        return Graph.from_adjacency(a)
+    try:
+        return Graph.from_edges(obj)
+    except TypeError:
+        raise GraphError(
+            f"graph must be a jaxcons.Graph, a graph spec, a networkx graph, an edge list or an "
+            f"adjacency matrix, got {type(obj).__name__}"
+        ) from None

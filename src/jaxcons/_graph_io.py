@@ -15,11 +15,12 @@ import math
 import os
 import re
 import stat
+from typing import NamedTuple
 
 import numpy as np
 
 from ._errors import GraphError
-from ._graph import Graph
+from ._limits import check_edge_count
 from ._validate import parse_number
 
 #: Column names a CSV header may use, in any order (`source`/`target` as pandas and networkx
@@ -38,8 +39,20 @@ JSON_EDGE_KEYS = ("src", "dst", "weight")
 _MAX_EXACT_ID = 2**53
 
 
-def read_graph_file(path: str | os.PathLike) -> Graph:
-    """Read the CSV or JSON edge list at `path` (see `Graph.from_file`)."""
+class EdgeFile(NamedTuple):
+    """What an edge-list file holds: `n` nodes, `pairs` `(E, 2)` `(src, dst)` ids in `[0, n)`,
+    `weights` `(E,)` or `None`, `labels` the original ids when renumbered (else `None`), and the
+    `path` for messages. `Graph.from_file` builds the `Graph` (this module sits below it)."""
+
+    n: int
+    pairs: np.ndarray
+    weights: np.ndarray | None
+    labels: np.ndarray | None
+    path: str
+
+
+def read_edge_file(path: str | os.PathLike) -> EdgeFile:
+    """Read the CSV or JSON edge list at `path` (see `Graph.from_file` for the formats)."""
     path = os.fspath(path)
     try:
         if not stat.S_ISREG(os.stat(path).st_mode) and not os.path.isdir(path):
@@ -59,9 +72,7 @@ def read_graph_file(path: str | os.PathLike) -> Graph:
     return _graph_from_csv(path, text)
 
 
-def _build(path: str, pairs, weights, n: int | None) -> Graph:
-    from ._graph_families import check_edge_count
-
+def _build(path: str, pairs, weights, n: int | None) -> EdgeFile:
     pairs = np.asarray(pairs)
     if pairs.size == 0:
         raise GraphError(f"{path}: no edges found")
@@ -69,10 +80,7 @@ def _build(path: str, pairs, weights, n: int | None) -> Graph:
     labels = None
     if n is None:
         pairs, n, labels = _renumber(path, pairs)
-    try:
-        return Graph(n, pairs, weights, node_labels=labels)
-    except GraphError as exc:
-        raise GraphError(f"{path}: {exc}") from None
+    return EdgeFile(n, pairs, weights, labels, path)
 
 
 def _renumber(path: str, pairs: np.ndarray):
@@ -120,7 +128,7 @@ def _header(path: str, lineno: int, cells: list[str], raw: str) -> list[str]:
     return roles
 
 
-def _graph_from_csv(path: str, text: str) -> Graph:
+def _graph_from_csv(path: str, text: str) -> EdgeFile:
     lines = text.splitlines()
     roles = None
     start = 0  # index of the first data line
@@ -257,7 +265,7 @@ def _number(x) -> bool:
     return isinstance(x, (int, float)) and not isinstance(x, bool)
 
 
-def _graph_from_json(path: str, text: str) -> Graph:
+def _graph_from_json(path: str, text: str) -> EdgeFile:
     try:
         doc = json.loads(text, object_pairs_hook=_no_duplicates)
     except json.JSONDecodeError as exc:

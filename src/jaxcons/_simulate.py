@@ -30,11 +30,11 @@ from ._estimators.base import AbstractEstimator
 from ._estimators.plain import PlainEstimator, auto_layout
 from ._graph import spanning_tree_message
 from ._io import check_regular_or_absent
-from ._network.base import AbstractNetworkModel, check_drawable
+from ._network.base import AbstractNetworkModel, check_concrete_model, check_drawable
 from ._overflow import check_model_state_fits
 from ._schedule import Schedule, as_schedule
 from ._tail import with_tail
-from ._validate import check_concrete_model, check_float_dtype, check_int, check_vector
+from ._validate import check_float_dtype, check_int, check_vector
 
 X_INITS = ("fixed", "normal", "uniform")
 ESTIMATORS = ("plain", "guided", "auto")

@@ -131,24 +131,6 @@ def check_int(name: str, value, lo: int, hi: int | None = None) -> int:
     return value
 
 
-def check_concrete_model(model, what: str) -> None:
-    """`InputError` unless `model` is a network model with concrete (untraced) parameters."""
-    import jax
-
-    from ._network.base import AbstractNetworkModel
-
-    if not isinstance(model, AbstractNetworkModel):
-        raise InputError(
-            "model must be a jaxcons network model (IIDModel or MarkovModel), "
-            f"got {type(model).__name__}"
-        )
-    for leaf in jax.tree_util.tree_leaves(model):
-        if concrete(leaf) is None:
-            raise InputError(
-                f"model must be concrete: {what} cannot be called on traced parameters"
-            )
-
-
 def check_float_dtype(dtype):
     """`dtype` as a `jnp.dtype`: float32 or float64, else `InputError` naming the choices."""
     import jax.numpy as jnp

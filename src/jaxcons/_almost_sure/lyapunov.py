@@ -49,10 +49,10 @@ from .._engine.rng import Threefry, seed_key_words
 from .._errors import InputError
 from .._estimators.lyapunov import LyapunovEstimator
 from .._graph import require_spanning_tree
-from .._network.base import AbstractNetworkModel, check_drawable
+from .._network.base import AbstractNetworkModel, check_concrete_model, check_drawable
 from .._overflow import check_model_state_fits
 from .._schedule import Schedule
-from .._validate import check_concrete_model, check_float_dtype, check_int
+from .._validate import check_float_dtype, check_int
 
 #: Default number of steps between renormalisations (an upper bound: see `_renorm_period`).
 RENORM_EVERY = 16

@@ -29,7 +29,8 @@ import time
 import numpy as np
 
 from .._errors import InputError
-from .._graph import Graph, from_spec
+from .._graph import Graph
+from .._graph_families import from_spec
 from .._network import IIDModel, MarkovModel
 from .._schedule import Schedule
 from .._validate import parse_number

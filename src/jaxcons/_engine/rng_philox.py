@@ -17,7 +17,7 @@ from __future__ import annotations
 import jax
 import jax.numpy as jnp
 
-from .rng import AbstractGenerator
+from .rng_threefry import AbstractGenerator
 
 #: Philox-4x32 multipliers and Weyl key increments (Random123 `philox.h`).
 PHILOX_M = (0xD2511F53, 0xCD9E8D57)

@@ -23,12 +23,14 @@ from __future__ import annotations
 import abc
 
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float
 
-from .._errors import ModelError
+from .._errors import InputError, ModelError
 from .._graph import Graph
+from .._graph_families import as_graph
 from .._kernels import MASK_BITS, on_thresholds
 from .._validate import concrete
 
@@ -130,8 +132,6 @@ def edge_attribute(graph_like, name: str):
 
 def as_model_graph(graph_like) -> Graph:
     """`jaxcons.as_graph(graph_like)` with a `ModelError` for what it cannot take."""
-    from .._graph import as_graph
-
     if isinstance(graph_like, Graph):
         return graph_like
     try:
@@ -276,8 +276,6 @@ class AbstractNetworkModel(eqx.Module):
     def analysis_core(self) -> type:
         """The class of the model's host-side second-moment operator (a
         `jaxcons._spectral.operators.HostCore`: `IIDCore`, `MarkovCore`, ...)."""
-        from .._errors import ModelError
-
         raise ModelError(
             f"{type(self).__name__} has no mean-square analysis (no second-moment operator)"
         )
@@ -295,8 +293,6 @@ class AbstractNetworkModel(eqx.Module):
     def guided_tables_type(self) -> type:
         """The class of the model's exact guided tables (a
         `jaxcons._estimators.tables.GuidedTables`: `IIDTables`, `MarkovTables`, ...)."""
-        from .._errors import ModelError
-
         raise ModelError(
             f"{type(self).__name__} has no guided estimator (no exact second-moment recursion)"
         )
@@ -316,9 +312,13 @@ DRAW_GROUPS = (1, 2, 4)
 GROUP_MIN_MODE_PROB = 2.0**-16
 
 
-def _groups(num_edges: int, group: int):
-    """The groups `(first edge, size)`: consecutive edges, `group` at a time (the last smaller)."""
+def draw_groups(num_edges: int, group: int) -> list[tuple[int, int]]:
+    """The groups a model with `draw_group = group` draws, one word each: `(first edge, size)`
+    for consecutive edges, `group` at a time (the last smaller)."""
     return [(e0, min(group, num_edges - e0)) for e0 in range(0, num_edges, group)]
+
+
+_groups = draw_groups
 
 
 def _mode_probs(on):
@@ -491,3 +491,17 @@ def resolve_draw_group(value, auto, allowed=DRAW_GROUPS) -> int:
             f"got {value!r}"
         )
     return int(value)
+
+
+def check_concrete_model(model, what: str) -> None:
+    """`InputError` unless `model` is a network model with concrete (untraced) parameters."""
+    if not isinstance(model, AbstractNetworkModel):
+        raise InputError(
+            "model must be a jaxcons network model (IIDModel or MarkovModel), "
+            f"got {type(model).__name__}"
+        )
+    for leaf in jax.tree_util.tree_leaves(model):
+        if concrete(leaf) is None:
+            raise InputError(
+                f"model must be concrete: {what} cannot be called on traced parameters"
+            )

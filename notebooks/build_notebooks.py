@@ -564,7 +564,7 @@ NOTEBOOKS["05_almost_sure"] = [
         import numpy as np
 
         model = jc.IIDModel(jc.paper4(), 0.5)
-        b = jc.as_bounds(model)
+        b = jc.almost_sure_bounds(model)
         for bound in (b.tau_lemma1, b.tau_indegree, b.tau_flat, b.tau_natural):
             print(f"{bound.name:13s} = {bound.value:.6g}   {bound.reason or bound.method}")
         assert abs(b.tau_lemma1.value - 1 / 3) < 1e-12  # 1/(N-1), N = 4

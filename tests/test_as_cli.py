@@ -57,7 +57,7 @@ def test_lyapunov_single_scan_and_threshold(capsys):
     assert main(["lyapunov", "--tau", "1.5", *SMALL]) == 0
     lines = capsys.readouterr().out.splitlines()
     assert lines[0].startswith(f"lambda = {api.lyapunov:.6g}")
-    assert lines[1].startswith(jc.as_verdict(api) + ";")
+    assert lines[1].startswith(jc.almost_sure_verdict(api) + ";")
 
 
 def test_bounds_json(capsys):

@@ -229,7 +229,7 @@ def test_bad_inputs_have_specific_errors():
     for f in (jc.tau_lemma1, jc.tau_indegree, jc.tau_sharp):
         with pytest.raises(jc.SpanningTreeError, match="directed spanning tree"):
             f(no_tree)
-    for f in (jc.tau_flat, jc.tau_natural, jc.as_bounds):
+    for f in (jc.tau_flat, jc.tau_natural, jc.almost_sure_bounds):
         with pytest.raises(jc.SpanningTreeError, match=r"does not reach nodes \[2, 3\]"):
             f(jc.IIDModel(no_tree, 0.5))
     with pytest.raises(jc.ModelError, match=r"q must lie in \(0, 1\], got 1.5"):
@@ -241,14 +241,14 @@ def test_bad_inputs_have_specific_errors():
 
 
 def test_as_bounds_collects_everything():
-    b = jc.as_bounds(jc.IIDModel(jc.paper4(), 0.5))
+    b = jc.almost_sure_bounds(jc.IIDModel(jc.paper4(), 0.5))
     d = b.to_dict()
     assert d["tau_lemma1"] == pytest.approx(1 / 3)
     assert d["tau_indegree"] == 0.5
     assert d["tau_sharp"] == math.inf and d["tau_natural"] == math.inf
     assert d["tau_flat"] == 1 + 3 * 8**7
     assert set(d["details"]) >= {"tau_lemma1", "tau_indegree", "tau_sharp", "tau_flat"}
-    bm = jc.as_bounds(jc.MarkovModel(jc.paper4(), 0.6, 0.9))
+    bm = jc.almost_sure_bounds(jc.MarkovModel(jc.paper4(), 0.6, 0.9))
     assert bm.tau_flat is None and "complete graphs only" in bm.notes["tau_natural"]
 
 
@@ -270,7 +270,7 @@ def test_bounds_on_a_large_graph_finish_or_refuse_up_front():
     import time
 
     t0 = time.perf_counter()
-    b = jc.as_bounds(jc.IIDModel(jc.cycle(100_000), 0.5))
+    b = jc.almost_sure_bounds(jc.IIDModel(jc.cycle(100_000), 0.5))
     # closed forms on a cycle: q_* = (1/2)^2, a = q_* q / (1 - q) = 1/4
     assert b.tau_indegree.value == 1.0 and b.q_star.value == 0.25
     assert b.tau_flat.value == pytest.approx(1 + 99_999 * 200_000.0**3, rel=1e-12)

@@ -102,9 +102,9 @@ def test_paper4_regimes_across_tau():
         c = jc.classify(m, tau, paths=P, steps=K, burn_in=B)
         assert holds(c, jc.REGIMES[3]) == (sign < 0) and holds(c, jc.REGIMES[5]) == (sign > 0)
         assert c.numbers["lyapunov"] == pytest.approx(lam, abs=5 * se + 5 * c.numbers["se"])
-        assert jc.as_verdict(jc.lyapunov_exponent(m, tau, paths=P, steps=K, burn_in=B)) == (
-            "a.s. consensus" if sign < 0 else "a.s. divergence"
-        )
+        assert jc.almost_sure_verdict(
+            jc.lyapunov_exponent(m, tau, paths=P, steps=K, burn_in=B)
+        ) == ("a.s. consensus" if sign < 0 else "a.s. divergence")
     c = jc.classify(m, 1.2, paths=P, steps=K, burn_in=B)
     assert "tau_dagger < tau < tau_as" in c.summary
     # tau = 1: a node whose only in-edge is on copies its neighbour; the paths reach exact

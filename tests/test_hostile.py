@@ -277,8 +277,8 @@ def test_internal_errors_show_a_traceback_and_exit_1(folder, capsys, monkeypatch
     def broken(*a, **k):
         raise ValueError("operands could not be broadcast together")
 
-    monkeypatch.setattr(jc, "as_bounds", broken)
-    monkeypatch.setattr(bounds_mod, "as_bounds", broken, raising=False)
+    monkeypatch.setattr(jc, "almost_sure_bounds", broken)
+    monkeypatch.setattr(bounds_mod, "almost_sure_bounds", broken, raising=False)
     assert main(["bounds"]) == 1
     err = capsys.readouterr().err
     assert "Traceback" in err and "ValueError: operands could not be broadcast" in err
@@ -311,7 +311,7 @@ def test_keyboard_interrupt_is_one_line_exit_130(folder, capsys, monkeypatch):
     def interrupted(*a, **k):
         raise KeyboardInterrupt
 
-    monkeypatch.setattr(jc, "as_bounds", interrupted)
+    monkeypatch.setattr(jc, "almost_sure_bounds", interrupted)
     assert main(["bounds"]) == 130
     assert capsys.readouterr().err.strip() == "jaxcons bounds: interrupted"
 

@@ -170,7 +170,7 @@ def test_almost_sure_numbers(run):
     _, _, rows, data = run
     d = data["almost_sure"]
     model = jc.IIDModel(jc.paper4(), 0.5)
-    b = jc.as_bounds(model)
+    b = jc.almost_sure_bounds(model)
     assert rows["as.tau_lemma1"]["value"] == b.tau_lemma1.value
     assert rows["as.tau_indegree"]["value"] == b.tau_indegree.value
     assert _num(rows["as.tau_natural"]["value"]) == b.tau_natural.value == math.inf

@@ -182,7 +182,7 @@ def test_spanning_tree_refused_by_every_mean_square_analysis():
         lambda: jc.tilde_tau_dagger(jc.MarkovModel(g, 0.5, 0.5)),
         lambda: jc.exact_second_moments(m, 1.0, [1.0, 0, 0, 0], 3),
         lambda: jc.threshold_gradient(m),
-        lambda: jc.as_bounds(m),
+        lambda: jc.almost_sure_bounds(m),
         lambda: jc.classify(m, 1.0, lyapunov=False),
         lambda: jc.tau_as(m),
         lambda: jc.design_reliabilities(m, 1.0, steps=1),

@@ -6,8 +6,12 @@ imports no plotting library. Functions that need float64 say so and check it.
 The public names, by topic: graphs and models (`Graph`, the families `paper4`, `cycle`, ...,
 `IIDModel`, `MarkovModel`, `Schedule`); Monte Carlo (`simulate`, `native_status`); mean-square
 analysis (`spectral_radius`, `tau_dagger`, `tau_dagger_value`, `exact_second_moments`,
-`design_*`); almost-sure analysis (`as_bounds`, `lyapunov_exponent`, `tau_as`, `classify`); the
-paper's reproduction (`reproduce`); multi-process runs (`initialize_distributed`).
+`design_*`); almost-sure analysis (`almost_sure_bounds`, `lyapunov_exponent`, `tau_as`,
+`classify`); the paper's reproduction (`reproduce`); multi-process runs (`initialize_distributed`).
+
+Deprecated names (`as_bounds`, `as_verdict`, `AsBounds`: "as" read as "almost sure" beside
+`as_graph` / `as_schedule`, which coerce) still resolve, with a `DeprecationWarning`, for one
+release.
 """
 
 from importlib.metadata import PackageNotFoundError as _PNF
@@ -18,15 +22,15 @@ from ._environment import check_environment_at_import as _check_environment
 _check_environment()  # before JAX is imported: a bad JAX_* variable is one clear error
 
 from ._almost_sure import REGIMES as REGIMES
-from ._almost_sure import AsBounds as AsBounds
+from ._almost_sure import AlmostSureBounds as AlmostSureBounds
 from ._almost_sure import Bound as Bound
 from ._almost_sure import Classification as Classification
 from ._almost_sure import LyapunovResult as LyapunovResult
 from ._almost_sure import LyapunovScan as LyapunovScan
 from ._almost_sure import TauAsResult as TauAsResult
 from ._almost_sure import Verdict as Verdict
-from ._almost_sure import as_bounds as as_bounds
-from ._almost_sure import as_verdict as as_verdict
+from ._almost_sure import almost_sure_bounds as almost_sure_bounds
+from ._almost_sure import almost_sure_verdict as almost_sure_verdict
 from ._almost_sure import classify as classify
 from ._almost_sure import lyapunov_exponent as lyapunov_exponent
 from ._almost_sure import lyapunov_scan as lyapunov_scan
@@ -100,7 +104,23 @@ _LAZY_REPRODUCE = (
 )
 
 
+#: Old public names -> their new names (kept for one release, with a `DeprecationWarning`).
+_DEPRECATED = {
+    "as_bounds": "almost_sure_bounds",
+    "as_verdict": "almost_sure_verdict",
+    "AsBounds": "AlmostSureBounds",
+}
+
+
 def __getattr__(name: str):
+    if name in _DEPRECATED:
+        import warnings
+
+        new = _DEPRECATED[name]
+        warnings.warn(
+            f"jaxcons.{name} is deprecated; use jaxcons.{new}", DeprecationWarning, stacklevel=2
+        )
+        return globals()[new]
     if name in _LAZY_REPRODUCE:
         import importlib
 

@@ -27,6 +27,7 @@ import equinox as eqx
 import numpy as np
 
 from ._errors import InputError
+from ._spectral.threshold import tau_dagger_value
 from ._validate import check_range, concrete
 
 
@@ -174,8 +175,6 @@ def design_reliabilities(
     import jax.numpy as jnp
     import optax
 
-    from ._spectral.threshold import tau_dagger_value
-
     _check_steps(steps, learning_rate, starts)
     E = model.graph.num_edges
     check_range("budget", budget, lo=0.0, hi=float(E), hi_open=True)
@@ -223,8 +222,6 @@ def design_weights(
     import jax
     import jax.numpy as jnp
     import optax
-
-    from ._spectral.threshold import tau_dagger_value
 
     _check_steps(steps, learning_rate, starts)
     E = model.graph.num_edges

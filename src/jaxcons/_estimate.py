@@ -26,6 +26,7 @@ import numpy as np
 from ._errors import InputError
 from ._estimators.base import BLOCK, AbstractAccumulator
 from ._io import atomic_write_bytes
+from ._tail import TailTop
 
 __all__ = ["BLOCK", "PLAIN_COLUMNS"]
 
@@ -119,7 +120,6 @@ class StreamingMoments(AbstractAccumulator):
     def zeros(cls, steps: int, tail_keep: int = 0) -> StreamingMoments:
         """Empty statistics of `steps + 1` steps; `tail_keep > 0`: with a `TailTop` keeping that
         many of the largest `tail_d2` entries per step."""
-        from ._tail import TailTop
 
         z = np.zeros(steps + 1)
         return cls(
@@ -203,7 +203,6 @@ class StreamingMoments(AbstractAccumulator):
 
     @classmethod
     def from_arrays(cls, d) -> StreamingMoments:
-        from ._tail import TailTop
 
         c = np.asarray(d["counters"])
         tail = None

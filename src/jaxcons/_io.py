@@ -42,7 +42,7 @@ from typing import Any
 
 import numpy as np
 
-from ._errors import OutputError
+from ._errors import InputError, OutputError
 
 STDOUT = "-"
 
@@ -301,7 +301,6 @@ def prepare_folder(out: str | os.PathLike, what: str = "out") -> bool:
     **Raises:** `InputError` if `out` is an existing file; `OutputError` naming `what` when the
     folder cannot be created or written (read-only file system, permissions, full disk).
     """
-    from ._errors import InputError
 
     out = os.fspath(out)
     if os.path.exists(out) and not os.path.isdir(out):
@@ -332,7 +331,6 @@ def check_folder(out: str | os.PathLike, what: str = "out") -> None:
 
     **Raises:** `InputError` if `out` is a file; `OutputError` naming `what` otherwise.
     """
-    from ._errors import InputError
 
     given = os.fspath(out)
     out = os.path.abspath(given)

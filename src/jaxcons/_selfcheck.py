@@ -23,6 +23,11 @@ import math
 import numpy as np
 
 from ._errors import InputError, ModelError
+from ._estimators.tables import forward_moments, initial_second_moment
+from ._schedule import as_schedule
+from ._spectral.errors import ProblemTooLargeError
+from ._spectral.operators import host_params, make_core
+from ._tail import khat_limit
 
 #: |z| beyond which the plain estimate of E||d(k)||^2 is flagged as untrustworthy.
 Z_PLAIN = 3.0
@@ -51,10 +56,6 @@ def exact_moments(model, schedule, steps: int, *, x_init: str, x0, exact: str):
     `exact="on"`: compute or raise; `"off"`: `None`; `"auto"`: skip (with a note) when the
     recursion would cost more than `AUTO_MAX_WORK` operations or `AUTO_MAX_STATE` numbers.
     """
-    from ._estimators.tables import forward_moments, initial_second_moment
-    from ._schedule import as_schedule
-    from ._spectral.errors import ProblemTooLargeError
-    from ._spectral.operators import host_params, make_core
 
     if exact not in ("auto", "on", "off"):
         raise InputError(f"exact must be one of auto, on, off, got {exact!r}")
@@ -132,8 +133,6 @@ def exact_fourth_moment(model, schedule, steps: int, *, x_init: str = "fixed", x
     matrix `T[(ij), (kl)]`, `A^{⊗4} T` is `B T B'` with `B = A ⊗ A`: matrix products over
     batches of modes, about `fourth_work(model, steps)` operations.
     """
-    from ._schedule import as_schedule
-    from ._spectral.operators import host_params, make_core
 
     prm = host_params(model, "the exact fourth moment")
     n, E = prm.n, prm.num_edges
@@ -335,7 +334,6 @@ def trust_status(
 
     **Returns:** `{"d2", "X2", "X"}`, each an array of shape `(steps+1,)` of the strings.
     """
-    from ._tail import MIN_TAIL, khat_limit  # noqa: F401 - MIN_TAIL: named in the rule
 
     limit = khat_limit(int(paths))
     zlim = Z_PLAIN if estimator == "plain" else Z_GUIDED
@@ -379,7 +377,6 @@ def first_unreliable(trust: dict) -> int | None:
 
 def trust_warning(result, trust: dict, first: int, z=None) -> str:
     """The one warning naming the first unreliable step, why, and what to do."""
-    from ._tail import khat_limit
 
     k = first
     names = {"d2": "mean_d2", "X2": "mean_X2", "X": "mean_X"}

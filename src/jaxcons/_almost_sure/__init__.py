@@ -1,8 +1,8 @@
 """Almost-sure analysis: the paper's certified bounds, top Lyapunov exponents, tau_as, regimes."""
 
-from .bounds import AsBounds as AsBounds
+from .bounds import AlmostSureBounds as AlmostSureBounds
 from .bounds import Bound as Bound
-from .bounds import as_bounds as as_bounds
+from .bounds import almost_sure_bounds as almost_sure_bounds
 from .bounds import m_function as m_function
 from .bounds import q_star as q_star
 from .bounds import tau_flat as tau_flat
@@ -15,7 +15,7 @@ from .bounds import tilde_tau_natural as tilde_tau_natural
 from .classify import REGIMES as REGIMES
 from .classify import Classification as Classification
 from .classify import Verdict as Verdict
-from .classify import as_verdict as as_verdict
+from .classify import almost_sure_verdict as almost_sure_verdict
 from .classify import classify as classify
 from .lyapunov import LyapunovResult as LyapunovResult
 from .lyapunov import LyapunovScan as LyapunovScan

@@ -32,6 +32,7 @@ from .._errors import GraphError, InputError, ModelError
 from .._graph import Graph
 from .._network import AbstractNetworkModel, IIDModel, MarkovModel
 from .._overflow import check_state_fits
+from .._spectral.errors import ProblemTooLargeError
 from .._validate import concrete
 
 #: The largest number of random edges whose 2^E subgraphs `tau_sharp` enumerates.
@@ -269,8 +270,6 @@ def tau_sharp_subgraphs(model_or_graph, masks=None) -> np.ndarray:
 
 def _check_dense_nodes(n: int, what: str) -> None:
     if n > MAX_DENSE_NODES:
-        from .._spectral.errors import ProblemTooLargeError
-
         raise ProblemTooLargeError(
             f"{what}: each subgraph needs a dense N x N eigenproblem (N^2 = {n * n:.3g} numbers, "
             f"{8 * n * n * 6 / 2**30:.3g} GiB with its work arrays, about {n**3 / 1e10:.3g} s "
@@ -635,7 +634,7 @@ def _natural(model, name: str, thm: str, method: str) -> Bound:
 
 
 # ------------------------------------------------------------------------------- all of them
-class AsBounds(eqx.Module):
+class AlmostSureBounds(eqx.Module):
     """All of the paper's almost-sure thresholds for one model.
 
     **Attributes:** `tau_lemma1`, `tau_indegree`, `tau_sharp`, `tau_flat`, `tau_natural`, `q_star`:
@@ -662,7 +661,7 @@ class AsBounds(eqx.Module):
         return out
 
 
-def as_bounds(model, *, method: str = "auto") -> AsBounds:
+def almost_sure_bounds(model, *, method: str = "auto") -> AlmostSureBounds:
     """Every almost-sure bound of the paper for `model` (`IIDModel` or `MarkovModel`).
 
     Bounds that do not apply (Theorem 7 on a graph that is not complete, `q_star` for a Markov
@@ -672,11 +671,11 @@ def as_bounds(model, *, method: str = "auto") -> AsBounds:
     **Raises:** `SpanningTreeError` without a directed spanning tree (A1).
 
     >>> from jaxcons import IIDModel, paper4
-    >>> b = as_bounds(IIDModel(paper4(), 0.5))
+    >>> b = almost_sure_bounds(IIDModel(paper4(), 0.5))
     >>> b.tau_indegree.value, b.tau_natural.value
     (0.5, inf)
     """
-    model = _model_of(model, "as_bounds")
+    model = _model_of(model, "almost_sure_bounds")
     g = model.graph
     g.require_spanning_tree("the certified almost-sure bounds")
     notes: dict[str, str] = {}
@@ -693,4 +692,4 @@ def as_bounds(model, *, method: str = "auto") -> AsBounds:
         nat = tau_natural(model, method=method)
     except GraphError as exc:
         notes["tau_flat"] = notes["tau_natural"] = str(exc)
-    return AsBounds(lem, ind, sharp, flat, nat, qs, notes)
+    return AlmostSureBounds(lem, ind, sharp, flat, nat, qs, notes)

@@ -160,7 +160,7 @@ def lyapunov_sign(result, z: float = Z95) -> int:
     return -1 if hi < 0 else 1 if lo > 0 else 0
 
 
-def as_verdict(result, z: float = Z95) -> str:
+def almost_sure_verdict(result, z: float = Z95) -> str:
     """The almost-sure verdict of a Lyapunov estimate, in words (as in `classify`).
 
     **Arguments:**
@@ -173,7 +173,7 @@ def as_verdict(result, z: float = Z95) -> str:
 
     >>> import jaxcons as jc
     >>> r = jc.lyapunov_exponent(jc.IIDModel(jc.paper4(), 0.5), 0.4, paths=64, steps=200)
-    >>> jc.as_verdict(r)
+    >>> jc.almost_sure_verdict(r)
     'a.s. consensus'
     """
     return {

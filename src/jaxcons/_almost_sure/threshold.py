@@ -25,6 +25,7 @@ import numpy as np
 
 from .._errors import InputError, SolverError
 from .._graph import require_spanning_tree
+from .._spectral import spectral_radius, tau_dagger
 from .bounds import tau_indegree
 from .lyapunov import Z95, lyapunov_scan
 
@@ -32,7 +33,6 @@ from .lyapunov import Z95, lyapunov_scan
 # ------------------------------------------------------------- bridge to the mean-square module
 def spectral_radius_or_none(model, tau: float) -> tuple[float | None, str]:
     """`(rho(T_tau), "")` from `jaxcons._spectral`, or `(None, why)` where it is unavailable."""
-    from .._spectral import spectral_radius
 
     try:
         res = spectral_radius(model, float(tau))
@@ -51,7 +51,6 @@ def tau_dagger_bracket_or_none(model) -> tuple[float | None, tuple[float, float]
     """`(tau_dagger, (lo, hi), "")`: the threshold and the solver's bracket, `rho(lo) < 1 <=
     rho(hi)` (the side of `tau_dagger` is not decided strictly inside it); or
     `(None, None, why)`."""
-    from .._spectral import tau_dagger
 
     try:
         res = tau_dagger(model)

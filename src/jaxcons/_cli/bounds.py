@@ -46,14 +46,14 @@ def _fmt(v) -> str:
 def run(args) -> int:
     import jax
 
-    from .. import as_bounds
+    from .. import almost_sure_bounds
 
     args.json = stdout_alias(args.json)  # /dev/stdout is "-": nothing else printed there
     check_outputs({"--json": args.json}, inputs=input_files(args))
     with jax.enable_x64(True):  # the float64 API's numbers (parameters are float64 already)
         model = model_from_args(args)
         with busy("bounds", progress_wanted(args)):
-            b = as_bounds(model, method=args.method)
+            b = almost_sure_bounds(model, method=args.method)
         out = {"model": model.describe(), **b.to_dict()}
     if args.json is not None:
         write_json(args.json, out, "--json")

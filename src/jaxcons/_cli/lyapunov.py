@@ -159,7 +159,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from .. import as_verdict, lyapunov_exponent, lyapunov_scan, tau_as
+    from .. import almost_sure_verdict, lyapunov_exponent, lyapunov_scan, tau_as
 
     if args.range is not None and not args.find_threshold:
         raise InputError("--range is only for --find-threshold")
@@ -240,7 +240,10 @@ def run(args) -> int:
                     file=stream,
                 )
                 frac = res.frac_exact_consensus
-                print(f"{as_verdict(res)}; exact consensus on {frac:.1%} of paths", file=stream)
+                print(
+                    f"{almost_sure_verdict(res)}; exact consensus on {frac:.1%} of paths",
+                    file=stream,
+                )
     if main and not args.quiet:
         results = getattr(res, "results", (res,))
         for w in dict.fromkeys(w for r in results for w in getattr(r, "warnings", ())):

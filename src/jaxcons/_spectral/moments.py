@@ -19,6 +19,7 @@ from .._errors import InputError
 from .._graph import require_spanning_tree
 from .._schedule import as_schedule
 from .._validate import concrete
+from .errors import ProblemTooLargeError
 from .operators import host_params, make_core
 
 
@@ -125,7 +126,6 @@ def exact_columns(model, schedule, x0, steps: int, max_bytes: int = 1 << 30) -> 
     concrete `(n,)` array (e.g. a random initial state), the parameters are traced, or the
     Markov state `2^|E| N^2` would need more than `max_bytes` (default 1 GiB).
     """
-    from .errors import ProblemTooLargeError
 
     try:
         prm = host_params(model, "exact_columns")

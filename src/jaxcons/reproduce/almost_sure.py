@@ -128,7 +128,7 @@ def rows(d) -> list[Row]:
             "a.s.: Lemma 1 bound 1/(N-1) (all notions hold below)",
             "1/(N-1)",
             fmt(b["tau_lemma1"]["value"], 6),
-            "jaxcons.as_bounds: " + b["tau_lemma1"]["method"],
+            "jaxcons.almost_sure_bounds: " + b["tau_lemma1"]["method"],
             b["tau_lemma1"]["value"],
         ),
         Row(
@@ -136,7 +136,7 @@ def rows(d) -> list[Row]:
             "a.s.: graph-aware bound 1/max in-degree",
             "— (not in the paper)",
             fmt(b["tau_indegree"]["value"], 6),
-            "jaxcons.as_bounds: " + b["tau_indegree"]["method"],
+            "jaxcons.almost_sure_bounds: " + b["tau_indegree"]["method"],
             b["tau_indegree"]["value"],
         ),
         Row(
@@ -144,7 +144,8 @@ def rows(d) -> list[Row]:
             "a.s.: Theorem 5's tau_natural (a.s. divergence above)",
             "max(tau_sharp, tau_flat), finite",
             fmt(b["tau_natural"]["value"]),
-            "jaxcons.as_bounds: " + (b["tau_natural"]["reason"] or b["tau_natural"]["method"]),
+            "jaxcons.almost_sure_bounds: "
+            + (b["tau_natural"]["reason"] or b["tau_natural"]["method"]),
             b["tau_natural"]["value"],
         ),
         Row(
@@ -152,7 +153,7 @@ def rows(d) -> list[Row]:
             "a.s.: Theorem 5's tau_flat (closed form)",
             "1 + (N-1)(2N)^((1-a)/a)",
             fmt(b["tau_flat"]["value"]),
-            "jaxcons.as_bounds: " + b["tau_flat"]["method"],
+            "jaxcons.almost_sure_bounds: " + b["tau_flat"]["method"],
             b["tau_flat"]["value"],
         ),
         Row(

@@ -211,7 +211,7 @@ def exact_d2(model, tau, x0, steps: int) -> dict:
 # ---------------------------------------------------------------------- almost sure
 def bounds(model) -> dict:
     """The paper's certified almost-sure bounds: name -> (value, method, reason)."""
-    b = jc.as_bounds(model)
+    b = jc.almost_sure_bounds(model)
     out = {}
     for name in ("tau_lemma1", "tau_indegree", "tau_sharp", "tau_flat", "tau_natural"):
         bd = getattr(b, name, None)

@@ -15,6 +15,7 @@ import sys
 import time
 from collections.abc import Callable
 
+from .. import __version__
 from .._errors import InputError
 from .._io import atomic_write_text, dumps, prepare_folder
 from . import almost_sure, api, cycles_iid, cycles_markov, design, section61
@@ -161,8 +162,6 @@ def _run(out: str, sz: ReproductionSize, only, say, written: list[str]) -> Repro
             timings[mod.NAME] = time.perf_counter() - t0
             say(f"[{mod.NAME}] done in {timings[mod.NAME]:.1f} s -> {path}")
     timings["total"] = time.perf_counter() - t_all
-
-    from .. import __version__
 
     header = {
         "command": f"jaxcons reproduce --out {out} --size {sz.name}",

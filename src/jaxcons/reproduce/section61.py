@@ -14,7 +14,8 @@ from collections.abc import Callable
 
 import jaxcons as jc
 
-from .._io import prepare_folder
+from .._io import prepare_folder, write_json
+from .._validate import check_int
 from . import api
 from .report import Row, fmt, fmt_pm
 
@@ -293,8 +294,6 @@ def demo(
 
     **Raises:** `InputError` naming the argument for a bad size or an `out` that is a file.
     """
-    from .._io import write_json
-    from .._validate import check_int
 
     paths = check_int("paths", paths, 1, 2**31)
     guided_paths = check_int("guided_paths", guided_paths, 1, 2**31)

@@ -1,0 +1,44 @@
+"""The public API's names: one meaning per prefix, and deprecated names that still resolve."""
+
+import pytest
+
+import jaxcons as jc
+
+DEPRECATED = [
+    ("as_bounds", "almost_sure_bounds"),
+    ("as_verdict", "almost_sure_verdict"),
+    ("AsBounds", "AlmostSureBounds"),
+]
+
+
+@pytest.mark.parametrize(("old", "new"), DEPRECATED)
+def test_deprecated_names_resolve_with_a_warning(old, new):
+    with pytest.warns(DeprecationWarning, match=f"jaxcons.{new}"):
+        obj = getattr(jc, old)
+    assert obj is getattr(jc, new)
+    assert old not in dir(jc)  # not advertised
+
+
+def test_deprecated_bounds_give_the_same_numbers():
+    m = jc.IIDModel(jc.paper4(), 0.5)
+    with pytest.warns(DeprecationWarning):
+        old = jc.as_bounds(m)
+    assert old.to_dict() == jc.almost_sure_bounds(m).to_dict()
+
+
+def test_graph_from_spec_is_deprecated_for_the_function():
+    with pytest.warns(DeprecationWarning, match="jaxcons.from_spec"):
+        g = jc.Graph.from_spec("cycle:5")
+    assert g.edges == jc.from_spec("cycle:5").edges
+
+
+def test_as_prefix_means_coerce_only():
+    """`as_*` coerces its argument (`as_graph`, `as_schedule`); nothing else public uses it."""
+    public = [n for n in dir(jc) if not n.startswith("_")]
+    assert sorted(n for n in public if n.lower().startswith("as_")) == ["as_graph", "as_schedule"]
+    assert jc.as_graph(jc.cycle(4)) is not None and "almost_sure_bounds" in public
+
+
+def test_unknown_attribute_is_an_attribute_error():
+    with pytest.raises(AttributeError, match="no attribute 'as_nothing'"):
+        jc.as_nothing  # noqa: B018

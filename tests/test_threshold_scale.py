@@ -24,8 +24,9 @@ def _sym(rng, shape):
     return x + np.swapaxes(x, -1, -2)
 
 
+@pytest.mark.parametrize("packed,group", [(True, 3), (False, 2)])
 @pytest.mark.parametrize("name", ["paper4", "cycle3", "complete3"])
-def test_compiled_operator_matches_host_operator_and_enumeration(name):
+def test_compiled_operator_matches_host_operator_and_enumeration(name, packed, group):
     g = zoo()[name]
     rng = np.random.default_rng(7)
     p = rng.uniform(0.2, 0.7, g.num_edges)
@@ -33,26 +34,40 @@ def test_compiled_operator_matches_host_operator_and_enumeration(name):
     g = g.with_weights(rng.uniform(0.5, 1.5, g.num_edges))
     core = model_core(jc.MarkovModel(g, p, q))
     with jax.enable_x64(True):
-        op = CompiledMarkov(core, group=2)  # two edges per mixing group: groups of 2 and 1
-        Y, R = _sym(rng, op.state_shape), _sym(rng, op.state_shape)
-        tau = 0.8
-        # T and T^* against the per-edge NumPy operator on the full (2,)*E + (n, n) state
-        np.testing.assert_allclose(
-            op.to_full(op.apply(Y, tau)), core.apply(op.to_full(Y), tau), atol=1e-12
-        )
-        np.testing.assert_allclose(
-            op.to_full(op.adjoint(R, tau)), core.adjoint(op.to_full(R), tau), atol=1e-12
-        )
-        # the adjoint is the Hilbert-Schmidt adjoint
-        assert abs(np.vdot(R, op.apply(Y, tau)) - np.vdot(op.adjoint(R, tau), Y)) < 1e-11
-        # dT/dtau against central differences (T is quadratic in tau: exact up to rounding)
-        h = 1e-4
-        fd = (op.apply(Y, tau + h) - op.apply(Y, tau - h)) / (2 * h)
-        np.testing.assert_allclose(op.dtau(Y, tau), fd, atol=1e-9)
-        # rho on the reduced coordinates equals the enumerated Markov operator's
-        K = thr._dense_from_apply(lambda x: op.apply(x, tau), op.state_shape)
-        rho = np.abs(np.linalg.eigvals(K)).max()
-    assert abs(rho - bf_rho_markov(g, p, q, tau)) < 1e-10
+        # group 2: mixing groups of 2 edges and 1 or 2 (3 or 4 edges); 3: groups of 3 and 1
+        for op in (CompiledMarkov(core, group=group, packed=packed),):
+            n1 = g.n - 1
+            B = _sym(rng, (op.M, n1, n1))
+            Y, R = op.pack(B), op.pack(_sym(rng, (op.M, n1, n1)))
+            assert Y.shape == op.state_shape
+            # packing is an isometry of the symmetric blocks and unpack inverts it
+            np.testing.assert_allclose(op.unpack(Y), B, atol=1e-14)
+            assert abs(np.vdot(Y, R) - np.vdot(B, op.unpack(R))) < 1e-11
+            tau = 0.8
+            # T and T^* against the per-edge NumPy operator on the full (2,)*E + (n, n) state
+            np.testing.assert_allclose(
+                op.to_full(op.apply(Y, tau)), core.apply(op.to_full(Y), tau), atol=1e-12
+            )
+            # left vectors map back with `left=True` (U with <U, Q> = <R, coordinates of Q>;
+            # the same map here, the coordinates are orthonormal)
+            full_r = op.to_full(R, left=True)
+            np.testing.assert_allclose(
+                op.to_full(op.adjoint(R, tau), left=True), core.adjoint(full_r, tau), atol=1e-12
+            )
+            Qf = op.to_full(Y)
+            assert abs(np.vdot(full_r, Qf) - np.vdot(R, Y)) < 1e-11
+            np.testing.assert_allclose(op.from_full(op.to_full(Y)), Y, atol=1e-12)
+            # the adjoint is the Hilbert-Schmidt adjoint
+            assert abs(np.vdot(R, op.apply(Y, tau)) - np.vdot(op.adjoint(R, tau), Y)) < 1e-11
+            # dT/dtau against central differences (T is quadratic in tau: exact to rounding)
+            h = 1e-4
+            fd = (op.apply(Y, tau + h) - op.apply(Y, tau - h)) / (2 * h)
+            np.testing.assert_allclose(op.dtau(Y, tau), fd, atol=1e-9)
+            # rho on the reduced (packed: symmetric) coordinates equals the enumerated
+            # Markov operator's (its Perron vector is symmetric)
+            K = thr._dense_from_apply(lambda x, op=op: op.apply(x, tau), op.state_shape)
+            rho = np.abs(np.linalg.eigvals(K)).max()
+            assert abs(rho - bf_rho_markov(g, p, q, tau)) < 1e-10
 
 
 @pytest.mark.parametrize("n", range(3, 13))

@@ -77,8 +77,24 @@ def _first(m: int, size: int):
     return jax.jit(f)
 
 
+def _rightmost(Hm):
+    vals, vecs = np.linalg.eig(Hm)
+    i = int(np.argmax(vals.real))
+    y = np.real(vecs[:, i])
+    return float(vals[i].real), y / np.linalg.norm(y)
+
+
 def perron_arnoldi(
-    fn, args, shape, v0, *, tol: float, m: int, max_restarts: int = 500, counter=None
+    fn,
+    args,
+    shape,
+    v0,
+    *,
+    tol: float,
+    m: int,
+    max_restarts: int = 500,
+    counter=None,
+    min_basis: int = 2,
 ):
     """`(rho, x, applications, residual)`: the eigenvalue of largest real part of
     `x -> fn(x, *args)` (a pure JAX function on float64 arrays of `shape`, hashable: it keys
@@ -86,6 +102,8 @@ def perron_arnoldi(
     basis, restarted from the Schur vectors of its `m / 2` Ritz values of largest real part, so
     a restart keeps what the basis learnt).
 
+    The Ritz residual is checked after every step from a basis of `min_basis` vectors on
+    (a warm start close to the eigenvector stops early), and at the end of each cycle.
     `counter(k)` is called after each application (progress). Raises `SolverError` when
     `max_restarts` cycles do not reach `tol`.
     """
@@ -102,6 +120,7 @@ def perron_arnoldi(
     k, apps, est, theta = 0, 0, np.inf, np.nan
     for _ in range(max_restarts):
         end = m
+        invariant = False
         for j in range(k, m):
             V, h, beta = step(V, j, args)
             apps += 1
@@ -111,17 +130,26 @@ def perron_arnoldi(
             b = float(beta)
             H[j + 1, j] = b
             if b <= 1e-14 * max(1.0, float(np.abs(H[: j + 1, j]).max())):
-                end = j + 1  # an invariant subspace: its Ritz values are exact
+                end, invariant = j + 1, True  # an invariant subspace: exact Ritz values
                 break
+            if j + 1 < m and j + 1 >= min_basis:
+                # the Ritz residual after every step, not only at the end of a cycle: a warm
+                # start close to the eigenvector stops after a few applications
+                th, yy = _rightmost(H[: j + 1, : j + 1])
+                if abs(float(H[j + 1, : j + 1] @ yy)) / max(abs(th), 1e-300) <= tol:
+                    end = j + 1
+                    break
         Hm = H[:end, :end]
         vals, vecs = np.linalg.eig(Hm)
         i = int(np.argmax(vals.real))
         theta = float(vals[i].real)
         y = np.real(vecs[:, i])
         y = y / np.linalg.norm(y)
-        est = abs(H[end, end - 1] * y[end - 1]) / max(abs(theta), 1e-300) if end == m else 0.0
+        est = 0.0 if invariant else abs(float(H[end, :end] @ y)) / max(abs(theta), 1e-300)
         if est <= tol:
-            x = np.asarray(comb(jnp.asarray(y), V))
+            yp = np.zeros(m + 1)
+            yp[:end] = y
+            x = np.asarray(comb(jnp.asarray(yp), V))
             return theta, x / np.linalg.norm(x), apps, est
         # restart: keep the Schur vectors of the m/2 Ritz values of largest real part
         order = np.sort(vals.real)[::-1]

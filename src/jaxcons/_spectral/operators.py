@@ -539,7 +539,9 @@ class MarkovCore(HostCore):
 
         return CompiledMarkov(self)
 
-    def to_full(self, X):
+    def to_full(self, X, left: bool = False):
+        """The state itself (the host core works on the full state; `left` as for
+        `compiled.CompiledMarkov.to_full`)."""
         return X
 
     def dtau(self, X: np.ndarray, tau: float) -> np.ndarray:

@@ -251,8 +251,16 @@ KRYLOV_JAX_MIN = 1 << 18
 #: relative accuracy of the left vector behind each Newton slope, of the scan's rho values,
 #: and the distance from 1 below which a scan value is recomputed to `radius_tol`.
 SLOPE_TOL = 1e-8
-SCAN_TOL = 1e-8
-SCAN_CLOSE = 1e-5
+SCAN_TOL = 1e-6
+SCAN_CLOSE = 1e-3
+#: root-find evaluations far from the root: the eigen-solve tolerance is at most `LOOSE_TOL`
+#: and at least `radius_tol`, `LOOSE_FACTOR * |rho_prev - 1|^2` in between (the next Newton or
+#: secant residual is of that order, so a tolerance well below it does not slow the root
+#: find); a value within `LOOSE_MARGIN` tolerances of 1 is recomputed to `radius_tol`, so a
+#: recorded value is on the right side of 1 whatever its tolerance.
+LOOSE_TOL = 1e-8
+LOOSE_FACTOR = 1e-2
+LOOSE_MARGIN = 1e3
 
 
 class _NewtonRho:
@@ -266,6 +274,7 @@ class _NewtonRho:
         self.shape = op.state_shape
         self.size = int(np.prod(self.shape))
         self.v = self.u = None
+        self._hist: list = []  # (tau, right vector) of the last two recorded evaluations
         self.records: list[tuple[float, float]] = []
         self.iterations = 0
         self.residual = 0.0
@@ -318,13 +327,23 @@ class _NewtonRho:
         self.methods.add(r.method)
         return r
 
-    def rho(self, tau: float, record: bool = True, planned: int | None = None) -> float:
+    def rho(
+        self, tau: float, record: bool = True, planned: int | None = None, tol=None
+    ) -> float:
         """`rho(T_tau)` to `radius_tol` (recorded), or, with `record=False` (the scan, where
-        only the side of 1 matters), to `SCAN_TOL` unless it lies within `SCAN_CLOSE` of 1."""
+        only the side of 1 matters), to `SCAN_TOL` unless it lies within `SCAN_CLOSE` of 1.
+
+        A looser `tol` (recorded evaluations far from the root) is used only where the value
+        lies more than `LOOSE_MARGIN * tol` from 1; nearer, it is recomputed to `radius_tol`
+        from the new vector."""
         if record:
-            r = self._solve(tau, False, self.v)
+            loose = tol is not None and tol > self.tol
+            r = self._solve(tau, False, self._start(tau), tol=tol if loose else None)
+            if loose and abs(r.rho - 1.0) <= LOOSE_MARGIN * tol:
+                r = self._solve(tau, False, r.vector)
             self.residual = r.residual
             self.records.append((float(tau), float(r.rho)))
+            self._hist = [*self._hist[-1:], (float(tau), r.vector)]
         else:
             r = self._solve(tau, False, self.v, tol=max(self.tol, SCAN_TOL))
             if abs(r.rho - 1.0) <= SCAN_CLOSE:
@@ -333,11 +352,25 @@ class _NewtonRho:
         self.tracker.solve_done(planned)
         return r.rho
 
+    def _start(self, tau):
+        """The start of a recorded solve: the last right vector, linearly extrapolated in `tau`
+        from the one before (an error of second order in the step instead of first)."""
+        if len(self._hist) < 2 or self._hist[-1][1] is not self.v:
+            return self.v
+        (t0, v0), (t1, v1) = self._hist
+        if t1 == t0 or abs(tau - t1) > 2.0 * abs(t1 - t0):  # no extrapolation far out
+            return self.v
+        v0 = v0 if float(np.vdot(v0, v1)) >= 0 else -v0  # eigenvectors up to sign
+        x = v1 + (tau - t1) / (t1 - t0) * (v1 - v0)
+        return x if np.all(np.isfinite(x)) and np.linalg.norm(x) > 0 else self.v
+
     def slope(self, tau: float, planned: int | None = None) -> float:
         """`d rho / d tau = <U, (dT/dtau) V> / <U, V>` at the last right vector `V` (the left
         vector `U` to `SLOPE_TOL`: an error `eps` in the slope only slows Newton to a linear
         rate `eps`)."""
-        r = self._solve(tau, True, self.u, tol=max(self.tol, SLOPE_TOL))
+        # the first left solve starts from the right vector (equal for a normal operator)
+        u0 = self.u if self.u is not None else self.v
+        r = self._solve(tau, True, u0, tol=max(self.tol, SLOPE_TOL))
         self.u = r.vector
         self.tracker.solve_done(planned)
         num = float(np.vdot(self.u, self.op.dtau(self.v, tau)))
@@ -356,11 +389,15 @@ def _with_args_last(raw):
 
 
 def _newton_threshold(core, *, tol, bracket, scan, radius_tol, want_vectors, progress):
-    """Safeguarded Newton on `rho(tau) = 1` with the exact slope from the Perron pair.
+    """Safeguarded Newton / secant on `rho(tau) = 1`.
 
-    Each step evaluates `rho` (right vector) and `d rho/d tau` (left vector), both warm-started
-    from the previous step's vectors; a step that leaves the current bracket `[lo, hi]`
-    (`rho(lo) < 1 <= rho(hi)`, unbounded until both sides were seen) is replaced by bisection
+    The first step takes the exact slope `d rho/d tau` from the Perron pair (right and left
+    vectors); the later ones the secant slope through the last two evaluations (one
+    eigen-solve a step). Every solve is warm-started from the previous step's vector, and far
+    from the root runs to a looser tolerance (`LOOSE_TOL`, tightened as `|rho - 1|` falls;
+    a value near 1 is always recomputed to `radius_tol`). A step that leaves the current
+    bracket `[lo, hi]` (`rho(lo) < 1 <= rho(hi)`, unbounded until both sides were seen) is
+    replaced by bisection
     (or by halving / doubling while one side is missing). The first point is
     `core.threshold_guess()` (Markov: the i.i.d. threshold at the stationary on-probabilities)
     or the Lemma-1 step. At convergence the final bracket `tau (1 -+ 0.45 tol)` is evaluated,
@@ -393,11 +430,14 @@ def _newton_threshold(core, *, tol, bracket, scan, radius_tol, want_vectors, pro
         else:
             guess = core.threshold_guess()
             tau = guess if guess is not None and np.isfinite(guess) else _start_tau(core)
-        tracker.stage("root find", planned=2 * 4 + 2 + scan)
+        tracker.stage("root find", planned=5 + 1 + scan)
         converged = False
         d = None
+        prev = None  # the last evaluation (tau, rho), for the secant slope
         for it in range(NEWTON_MAXITER):
-            rho = f.rho(tau, planned=1 + 2 * max(0, 2 - it) + 1 + scan)
+            rtol = LOOSE_TOL if prev is None else LOOSE_FACTOR * (prev[1] - 1.0) ** 2
+            rtol = max(radius_tol, min(LOOSE_TOL, rtol))
+            rho = f.rho(tau, planned=max(1, 4 - it) + 1 + scan, tol=rtol)
             if rho < 1.0:
                 lo = tau if lo is None else max(lo, tau)
             else:
@@ -409,7 +449,16 @@ def _newton_threshold(core, *, tol, bracket, scan, radius_tol, want_vectors, pro
                 tau = tau - (rho - 1.0) / d  # the step is below tol/4 whatever the slope
                 converged = True
                 break
-            d = f.slope(tau, planned=2 * max(0, 2 - it) + 1 + scan)
+            # the slope: exact (left Perron vector, one more eigen-solve) at the first point,
+            # then the secant through the last two points (superlinear, order 1.6, for one
+            # eigen-solve a step where Newton's quadratic rate costs two); the exact slope again
+            # where the secant's is not positive
+            d = None
+            if prev is not None and prev[0] != tau:
+                d = (rho - prev[1]) / (tau - prev[0])
+            if d is None or not (np.isfinite(d) and d > 0.0):
+                d = f.slope(tau, planned=max(1, 3 - it) + 1 + scan)
+            prev = (tau, rho)
             new = tau - (rho - 1.0) / d if (np.isfinite(d) and d > 0.0) else float("nan")
             a = 0.0 if lo is None else lo
             b = np.inf if hi is None else hi
@@ -472,7 +521,7 @@ def _newton_threshold(core, *, tol, bracket, scan, radius_tol, want_vectors, pro
         if want_vectors:
             f.v = f._solve(tau, False, f.v).vector
             f.slope(tau)
-            U, V = op.to_full(f.u), op.to_full(f.v)
+            U, V = op.to_full(f.u, left=True), op.to_full(f.v)
         taus = [t for t, _ in f.records]
         if max(taus) > 1.01 * min(taus):
             _check_resolved(f.records, "newton")

@@ -23,7 +23,7 @@ from dataclasses import dataclass
 import numpy as np
 import scipy.linalg as sla
 import scipy.sparse as sp
-from scipy.linalg import lapack
+from scipy.linalg import blas, lapack
 
 from .._errors import InputError, ModelError
 from .._validate import concrete
@@ -706,35 +706,209 @@ def _split(A: np.ndarray, m: int) -> int:
     return k
 
 
+def _sylvester_inplace(A: np.ndarray, B: np.ndarray, X: np.ndarray, block: int) -> None:
+    """Overwrite `X` (a view) with the solution `Y` of `A Y + Y B' = X`."""
+    m, n = X.shape
+    if m <= block and n <= block:
+        Y, scale, info = lapack.dtrsyl(A, B, X, trana="N", tranb="T", isgn=1)
+        if info < 0:
+            raise FloatingPointError(f"dtrsyl failed (info={info})")
+        X[...] = Y / scale if scale != 1.0 else Y
+        return
+    if m >= n:
+        k = _split(A, m)
+        _sylvester_inplace(A[k:, k:], B, X[k:], block)
+        A12 = A[:k, k:]
+        if A12.any():  # zero for a block-diagonal A: no product
+            X[:k] -= A12 @ X[k:]
+        _sylvester_inplace(A[:k, :k], B, X[:k], block)
+    else:
+        k = _split(B, n)
+        _sylvester_inplace(A, B[k:, k:], X[:, k:], block)
+        B12 = B[:k, k:]
+        if B12.any():
+            X[:, :k] -= X[:, k:] @ B12.T
+        _sylvester_inplace(A, B[:k, :k], X[:, :k], block)
+
+
+def _lyapunov_inplace(T: np.ndarray, X: np.ndarray, block: int) -> None:
+    """Overwrite the symmetric `X` (a view, both triangles) with the symmetric solution of
+    `T Y + Y T' = X`: the recursion on the lower-right block, the off-diagonal block (a
+    Sylvester solve) and the upper-left block halves the work of the general solver."""
+    n = X.shape[0]
+    if n <= block:
+        _sylvester_inplace(T, T, X, block)
+        X[...] = 0.5 * (X + X.T)  # symmetric to rounding: exactly
+        return
+    k = _split(T, n)
+    T12 = T[:k, k:]
+    _lyapunov_inplace(T[k:, k:], X[k:, k:], block)
+    X12 = X[:k, k:]
+    if T12.any():
+        X12 -= T12 @ X[k:, k:]
+    _sylvester_inplace(T[:k, :k], T[k:, k:], X12, block)
+    if T12.any():
+        W = T12 @ X12.T
+        X[:k, :k] -= W + W.T
+    _lyapunov_inplace(T[:k, :k], X[:k, :k], block)
+    X[k:, :k] = X12.T
+
+
+def solve_lyapunov_triangular(T: np.ndarray, C: np.ndarray, block: int = 64) -> np.ndarray:
+    """Solve `T X + X T' = C` for upper quasi-triangular `T` and symmetric `C` (its symmetric
+    part is used); the solution is symmetric. About half the work of
+    `solve_sylvester_triangular(T, T, C)`."""
+    X = 0.5 * (np.asarray(C, np.float64) + np.asarray(C, np.float64).T)
+    _lyapunov_inplace(np.asarray(T, np.float64), X, int(block))
+    return X
+
+
 def solve_sylvester_triangular(A: np.ndarray, B: np.ndarray, C: np.ndarray, block: int = 64):
     """Solve `A X + X B' = C` for upper quasi-triangular `A` (m, m) and `B` (n, n).
 
-    Recursive blocking (Jonsson–Kågström): the updates are matrix products (BLAS 3), the leaves
-    LAPACK `dtrsyl`; ~20x faster than one `dtrsyl` call at n = 1000.
+    Recursive blocking (Jonsson–Kågström), solved in place in one output array: the updates
+    are matrix products (BLAS 3), skipped where the off-diagonal block is zero, the leaves
+    LAPACK `dtrsyl`.
     """
-    m, n = C.shape
-    if m <= block and n <= block:
-        X, scale, info = lapack.dtrsyl(A, B, C, trana="N", tranb="T", isgn=1)
-        if info < 0:
-            raise FloatingPointError(f"dtrsyl failed (info={info})")
-        return X / scale if scale != 1.0 else X
-    if m >= n:
-        k = _split(A, m)
-        X2 = solve_sylvester_triangular(A[k:, k:], B, C[k:], block)
-        X1 = solve_sylvester_triangular(A[:k, :k], B, C[:k] - A[:k, k:] @ X2, block)
-        return np.vstack([X1, X2])
-    k = _split(B, n)
-    X2 = solve_sylvester_triangular(A, B[k:, k:], C[:, k:], block)
-    X1 = solve_sylvester_triangular(A, B[:k, :k], C[:, :k] - X2 @ B[:k, k:].T, block)
-    return np.hstack([X1, X2])
+    X = np.array(C, dtype=np.float64, copy=True)
+    _sylvester_inplace(np.asarray(A, np.float64), np.asarray(B, np.float64), X, int(block))
+    return X
+
+
+def _ones_reflector(n: int):
+    """`(u, beta)` of the Householder reflection `H = I - beta u u'` with `H e_0 = 1/sqrt(n)`."""
+    u = np.full(n, 1.0 / np.sqrt(n))
+    u[0] -= 1.0
+    return u, 2.0 / (u @ u)
 
 
 def orthonormal_complement_of_ones(n: int) -> np.ndarray:
     """Shape `(n, n-1)`: an orthonormal basis of `1-perp` (a Householder reflection)."""
-    u = np.full(n, 1.0 / np.sqrt(n))
-    u[0] -= 1.0
-    H = np.eye(n) - 2.0 * np.outer(u, u) / (u @ u)
+    u, beta = _ones_reflector(n)
+    H = np.eye(n) - beta * np.outer(u, u)
     return H[:, 1:]
+
+
+def _diagonal_blocks(T: np.ndarray) -> np.ndarray:
+    """Shape `(n,)`: for each index of a quasi-triangular `T`, the size (1 or 2) of its
+    diagonal block (a 2x2 block where the subdiagonal entry is nonzero)."""
+    n = T.shape[0]
+    sub = np.diag(T, -1) != 0.0
+    size = np.ones(n, np.int64)
+    k = 0
+    while k < n:
+        if k + 1 < n and sub[k]:
+            size[k] = size[k + 1] = 2
+            k += 2
+        else:
+            k += 1
+    return size
+
+
+#: A real Schur form whose part off its diagonal blocks is below this times `n eps ||T||_F`
+#: is block diagonal to within the backward error of the factorisation itself (the matrix is
+#: normal: a directed cycle, any symmetric `Lq`); it is then solved block by block.
+BLOCK_DIAGONAL_RTOL = 8.0
+
+
+class _BlockDiagonal:
+    """Products with and Lyapunov solves `T X + X T' = C` for a block-diagonal `T` ordered
+    with its `n1` 1x1 blocks `t1` first, then its `nb` 2x2 blocks `T2` (shape `(nb, 2, 2)`).
+
+    Every pair of blocks is an independent system of at most 4 unknowns; their inverses are
+    formed once, so a solve is `O(n^2)`.
+    """
+
+    def __init__(self, t1: np.ndarray, T2: np.ndarray):
+        self.t1, self.T2 = t1, T2
+        self.n1, self.nb = len(t1), len(T2)
+        I2 = np.eye(2)
+        self.W11 = 1.0 / (t1[:, None] + t1[None, :])
+        # row block i (1x1), column block J: y (t_i I + T_J') = c
+        self.G12 = np.linalg.inv(t1[:, None, None, None] * I2 + T2.transpose(0, 2, 1)[None])
+        # row block I, column block j (1x1): (T_I + t_j I) y = c
+        self.G21 = np.linalg.inv(T2[:, None] + t1[None, :, None, None] * I2)
+        # 2x2 by 2x2: kron(T_I, I) + kron(I, T_J) on the row-major vec of the block
+        K = np.einsum("iac,bd->iabcd", T2, I2)[:, None] + np.einsum("ac,jbd->jabcd", I2, T2)[None]
+        self.G22 = np.linalg.inv(K.reshape(self.nb, self.nb, 4, 4))
+
+    def left(self, Y: np.ndarray) -> np.ndarray:
+        """`T @ Y`."""
+        out = np.empty_like(Y)
+        n1 = self.n1
+        out[:n1] = self.t1[:, None] * Y[:n1]
+        if self.nb:
+            Y2 = Y[n1:].reshape(self.nb, 2, -1)
+            out[n1:] = np.einsum("kab,kbj->kaj", self.T2, Y2).reshape(2 * self.nb, -1)
+        return out
+
+    def sandwich(self, Y: np.ndarray) -> np.ndarray:
+        """`T Y T'`."""
+        return self.left(self.left(Y).T).T
+
+    def solve(self, C: np.ndarray) -> np.ndarray:
+        n1, nb = self.n1, self.nb
+        X = np.empty_like(C)
+        X[:n1, :n1] = C[:n1, :n1] * self.W11
+        if nb:
+            c12 = C[:n1, n1:].reshape(n1, nb, 2)
+            X[:n1, n1:] = np.einsum("ijb,ijba->ija", c12, self.G12).reshape(n1, 2 * nb)
+            c21 = C[n1:, :n1].reshape(nb, 2, n1).transpose(0, 2, 1)
+            x21 = np.einsum("ijab,ijb->ija", self.G21, c21)
+            X[n1:, :n1] = x21.transpose(0, 2, 1).reshape(2 * nb, n1)
+            c22 = C[n1:, n1:].reshape(nb, 2, nb, 2).transpose(0, 2, 1, 3).reshape(nb, nb, 4)
+            x22 = np.einsum("ijab,ijb->ija", self.G22, c22).reshape(nb, nb, 2, 2)
+            X[n1:, n1:] = x22.transpose(0, 2, 1, 3).reshape(2 * nb, 2 * nb)
+        return X
+
+    def transposed(self) -> _BlockDiagonal:
+        """The same for `T'`."""
+        return _BlockDiagonal(self.t1, self.T2.transpose(0, 2, 1).copy())
+
+
+def _block_diagonal_form(T: np.ndarray, Z: np.ndarray):
+    """`(T, Z, blocks)` reordered (1x1 blocks first) with `T` exactly block diagonal, where
+    the real Schur form `T` is block diagonal to within rounding; else `None`."""
+    n = T.shape[0]
+    size = _diagonal_blocks(T)
+    first = np.flatnonzero(size == 2)[::2]  # the first index of each 2x2 block
+    big = float(np.max(np.abs(T))) if T.size else 0.0
+    if not big > 0.0:
+        return None
+    off = np.triu(T, 1) / big  # scaled: entries near the underflow threshold do not square to 0
+    off[first, first + 1] = 0.0  # inside the 2x2 blocks
+    if not np.linalg.norm(off) <= BLOCK_DIAGONAL_RTOL * n * np.finfo(float).eps * np.linalg.norm(
+        T / big
+    ):
+        return None
+    ones = np.flatnonzero(size == 1)
+    order = np.concatenate([ones, np.stack([first, first + 1], -1).reshape(-1)]).astype(np.int64)
+    t1 = T[ones, ones].copy()
+    T2 = (
+        np.stack(
+            [
+                np.stack([T[first, first], T[first, first + 1]], -1),
+                np.stack([T[first + 1, first], T[first + 1, first + 1]], -1),
+            ],
+            -2,
+        )
+        if len(first)
+        else np.zeros((0, 2, 2))
+    )
+    Tb = np.zeros_like(T)
+    n1 = len(ones)
+    Tb[np.arange(n1), np.arange(n1)] = t1
+    for a in range(2):
+        for b in range(2):
+            Tb[n1 + a + 2 * np.arange(len(first)), n1 + b + 2 * np.arange(len(first))] = T2[:, a, b]
+    return Tb, Z[:, order], _BlockDiagonal(t1, T2)
+
+
+#: numbers per chunk of gathered rows in the edge sums of `GenEigIID.b` (bounds their memory)
+_EDGE_CHUNK_NUMBERS = 1 << 22
+#: the edge sums gather four rows of `n - 1` numbers per edge, or form `S = P U'` (`2 n^3`
+#: flops, at BLAS-3 speed): the product once `|E|` exceeds `n^2` over this
+_EDGE_GATHER_PER_PRODUCT = 200
 
 
 class GenEigIID:
@@ -747,6 +921,11 @@ class GenEigIID:
     `B^*(Y) = T' Y T + sum_e c_e a_e^2 R_ii r_e r_e'`, `r_e = U_i - U_j`.
     `tau_dagger = 1 / rho(A^{-1} B)` (see docs/theory/mean-square.md).
 
+    A symmetric `Lq` is diagonalised (`eigh`: `T` diagonal); a Schur form that is block
+    diagonal to rounding (a normal `M`, e.g. a directed cycle) is made exactly block diagonal
+    (`BLOCK_DIAGONAL_RTOL`). Then `A` is solved and `T Y T'` formed block by block in
+    `O(n^2)`, and an application costs two `O(n^3)` products (`U Y` and `U' D U`).
+
     Scaling: `A` is of order `q` and `B` of order `q^2 + q (1 - q)`, so for small `q` the
     products in `B` underflow and the Lyapunov solves lose their accuracy long before `A^{-1} B`
     (of order 1: `tau_dagger` has a finite limit as `q -> 0`) does. Everything is therefore held
@@ -757,18 +936,35 @@ class GenEigIID:
     def __init__(self, core: IIDCore):
         self.core = core
         n = core.n
-        V = orthonormal_complement_of_ones(n)
-        M = V.T @ (core.Lq @ V)
-        T, Z = sla.schur(M, output="real")
+        u, beta = _ones_reflector(n)
+        # M = V' Lq V = (H Lq H)[1:, 1:] in O(n^2) from the reflection
+        L = core.Lq.toarray()
+        HL = L - beta * np.outer(u, u @ L)
+        M = (HL - beta * np.outer(HL @ u, u))[1:, 1:]
         qa = core.prm.q * core.prm.w
         top = float(np.max(qa)) if qa.size else 1.0
         self.s = float(np.ldexp(1.0, int(np.floor(np.log2(top))))) if top > 0 else 1.0
+        self._bd = None
+        if (core.Lq != core.LqT).nnz == 0:  # symmetric: T diagonal
+            lam, Z = sla.eigh(0.5 * (M + M.T), driver="evd")
+            T = np.diag(lam)
+            self._bd = _BlockDiagonal(lam / self.s, np.zeros((0, 2, 2)))
+        else:
+            T, Z = sla.schur(M, output="real")
+            form = _block_diagonal_form(T, Z)
+            if form is not None:
+                T, Z, bd = form
+                self._bd = _BlockDiagonal(bd.t1 / self.s, bd.T2 / self.s)
         T = T / self.s
+        self._bdt = self._bd.transposed() if self._bd is not None else None
         self.ca2 = core.ca2 / self.s
-        self.T, self.U = T, V @ Z
+        self.T = T
+        # U = V Z = H [0; Z], again from the reflection
+        self.U = np.vstack([np.zeros((1, n - 1)), Z])
+        self.U -= beta * np.outer(u, u[1:] @ Z)
         self.Tt_rev = T.T[::-1, ::-1].copy()  # upper quasi-triangular form of T'
         self.n1 = n - 1
-        self.R = self.U[core.dst] - self.U[core.src]  # (E, n-1)
+        self.block_diagonal = self._bd is not None
 
     state_shape = property(lambda self: (self.n1, self.n1))
 
@@ -781,20 +977,62 @@ class GenEigIID:
     def from_full(self, S):
         return self.U.T @ S @ self.U
 
+    def _edge_sums(self, P: np.ndarray) -> np.ndarray:
+        """Shape `(n,)`: `d_i = sum_{e = (j, i)} c_e a_e^2 / s (S_ii - S_ij - S_ji + S_jj)` for
+        `S = P U'`, i.e. `(P_i - P_j) . (U_i - U_j)`, in chunks of edges."""
+        c = self.core
+        i, j = c.dst, c.src
+        if len(i) * _EDGE_GATHER_PER_PRODUCT > self.n1 * self.n1:
+            # many edges: one product S = P U' and the four entries per edge from it
+            S = P @ self.U.T
+            v = S[i, i] - S[i, j] - S[j, i] + S[j, j]
+            return np.bincount(i, weights=self.ca2 * v, minlength=c.n)
+        v = np.empty(len(i))
+        step = max(1, _EDGE_CHUNK_NUMBERS // max(1, self.n1))
+        for a in range(0, len(i), step):
+            ii, jj = i[a : a + step], j[a : a + step]
+            v[a : a + step] = np.einsum("ij,ij->i", P[ii] - P[jj], self.U[ii] - self.U[jj])
+        return np.bincount(i, weights=self.ca2 * v, minlength=c.n)
+
+    def _gram(self, d: np.ndarray) -> np.ndarray:
+        """`U' diag(d) U` (symmetric: two rank-k updates, the rows with `d > 0` and `d < 0`)."""
+        out = None
+        for mask, sign in ((d > 0, 1.0), (d < 0, -1.0)):
+            if not mask.any():
+                continue
+            a = self.U[mask] * np.sqrt(np.abs(d[mask]))[:, None]
+            if out is None:
+                out = blas.dsyrk(sign, a.T, trans=0)
+            else:
+                out = blas.dsyrk(sign, a.T, beta=1.0, c=out, trans=0, overwrite_c=1)
+        if out is None:
+            return np.zeros((self.n1, self.n1))
+        out = np.triu(out)
+        out += np.triu(out, 1).T
+        return out
+
+    def _sandwich(self, Y):
+        """`T Y T'`."""
+        if self._bd is not None:
+            return self._bd.sandwich(Y)
+        return (self.T @ Y) @ self.T.T
+
     def b(self, Y):
         """`B(Y) / s` in these coordinates."""
-        c = self.core
-        P = self.U @ Y
-        i, j = c.dst, c.src
-        Sii = np.einsum("ij,ij->i", P, self.U)
-        Sij = np.einsum("ij,ij->i", P[i], self.U[j])
-        Sji = np.einsum("ij,ij->i", P[j], self.U[i])
-        d = np.bincount(i, weights=self.ca2 * (Sii[i] - Sij - Sji + Sii[j]), minlength=c.n)
-        return self.s * (self.T @ Y @ self.T.T) + (self.U.T * d) @ self.U
+        d = self._edge_sums(self.U @ Y)
+        out = self._gram(d)
+        out += self.s * self._sandwich(Y)
+        return out
+
+    def solve_a(self, C):
+        """The solution `X` of `T X + X T' = C` (`A^{-1}(C)` in these scaled coordinates)."""
+        if self._bd is not None:
+            return self._bd.solve(C)
+        return solve_lyapunov_triangular(self.T, C)
 
     def apply(self, Y, tau=None):
         """`A^{-1} B (Y)`."""
-        return solve_sylvester_triangular(self.T, self.T, self.b(Y))
+        return self.solve_a(self.b(Y))
 
     def adjoint(self, Y, tau=None):
         """`A^{-*} B^* (Y)`: its Perron vector is the left eigenvector of `T_tau_dagger`."""
@@ -809,9 +1047,12 @@ class GenEigIID:
             (np.concatenate([wgt, wgt, -wgt, -wgt]), (np.r_[i, j, i, j], np.r_[i, j, j, i])),
             shape=(c.n, c.n),
         ).tocsr()
-        Bv = self.s * (self.T.T @ Y @ self.T) + self.U.T @ (M @ self.U)
-        Xr = solve_sylvester_triangular(self.Tt_rev, self.Tt_rev, Bv[::-1, ::-1])
-        return Xr[::-1, ::-1]
+        Bv = self.U.T @ (M @ self.U)
+        if self._bdt is not None:
+            Bv += self.s * self._bdt.sandwich(Y)  # T' Y T
+            return self._bdt.solve(Bv)  # T' X + X T = Bv
+        Bv += self.s * (self.T.T @ Y @ self.T)
+        return solve_lyapunov_triangular(self.Tt_rev, Bv[::-1, ::-1])[::-1, ::-1]
 
     def shifted(self, Y, tau: float):
         """`(T_tau - I)(Y) / s = -tau A(Y)/s + tau^2 B(Y)/s` in these coordinates.

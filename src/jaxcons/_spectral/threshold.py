@@ -39,6 +39,7 @@ import numpy as np
 from .._errors import InputError, ModelError, SolverError
 from .._graph import require_spanning_tree
 from . import radius as _radius
+from .geneig_bracket import forward_bracket_rho
 from .operators import GenEigIID, host_params, make_core, weight_rescaled
 from .radius import (
     ARNOLDI_NCV,
@@ -66,8 +67,10 @@ class ThresholdResult(eqx.Module):
 
     - `tau`: the threshold (`tau_dagger` or `tilde_tau_dagger`).
     - `bracket`: `(lo, hi)` with `rho(lo) < 1 <= rho(hi)` (geneig: from the eigenvalue residual).
-    - `rho_at_bracket`: `(rho(lo), rho(hi))` (geneig above `GENEIG_VERIFY_N` nodes: to first
-      order from the Perron pair at `tau`, see `note`; `(nan, nan)` only with `verify=False`).
+    - `rho_at_bracket`: `(rho(lo), rho(hi))` (geneig above `GENEIG_VERIFY_N` nodes: evaluated
+      on the forward operator from the Perron vector where that converges in a few steps, else
+      to first order from the Perron pair at `tau`, see `note`; `(nan, nan)` only with
+      `verify=False`).
     - `method`: `"geneig"`, `"newton"`, `"brent"` or `"bisect"`; `radius_method`: how each
       `rho` was found.
     - `evaluations`: spectral-radius evaluations (geneig: 1, the eigenproblem of `A^{-1} B`).
@@ -632,7 +635,13 @@ def _host_threshold(
         V = ge.to_full(r.vector)  # the right Perron vector comes with the eigenproblem
         if verify is True or (verify is None and core.n <= GENEIG_VERIFY_N):
             rlo, rhi, note = _verify_geneig(core, ge, lo, hi, radius_tol)
-        if want_vectors or (verify is None and core.n > GENEIG_VERIFY_N):
+        elif verify is None:
+            # rho at both ends on the sparse forward operator from V: a few applications where
+            # T_t has a spectral gap; capped (then nan, and the first-order values below)
+            tracker.stage("rho at the bracket ends", planned=0)
+            rlo, rhi, apps = forward_bracket_rho(core, lo, hi, V, radius_tol, tracker.wrap)
+            iters += apps
+        if want_vectors or (verify is None and np.isnan(rlo)):
             # the left Perron vector: for the gradient, and for rho at the bracket ends to
             # first order, rho(t) = 1 + (t - tau) <U, T'V> / <U, V> (the second-order term is
             # of the order of (t - tau)^2, far below rounding)
@@ -801,8 +810,10 @@ def tau_dagger(
       for the root finders, 0 for geneig).
     - `radius_method`: how each `rho` is computed (`"auto"`: dense when tiny, else Arnoldi).
     - `verify`: geneig: `True` evaluates `rho` at both ends of the bracket; `None` (default)
-      does so up to `GENEIG_VERIFY_N` nodes and above gives `rho` there to first order from the
-      Perron pair (one more eigen-solve, of the adjoint); `False` skips both (`(nan, nan)`).
+      does so up to `GENEIG_VERIFY_N` nodes and above evaluates it by a capped, warm-started
+      solve of the forward operator, or, where that does not converge within its cap, gives it
+      to first order from the Perron pair (one more eigen-solve, of the adjoint); `False` skips
+      both (`(nan, nan)`).
     - `max_bytes`: memory cap in bytes (default: 80% of the free memory); a problem whose
       working copies need more is refused before any work, with the size it needs.
     - `progress`: `None` (default: silent), `True` (one line on stderr every few seconds, with

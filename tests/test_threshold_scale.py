@@ -4,6 +4,7 @@ size refusals before allocation, extreme weights and tiny step sizes."""
 from __future__ import annotations
 
 import json
+import os
 
 import jax
 import numpy as np
@@ -12,6 +13,7 @@ from helpers import zoo
 from test_spectral import bf_markov_matrix, bf_rho_markov
 
 import jaxcons as jc
+from jaxcons._spectral import geneig_bracket as gb
 from jaxcons._spectral import operators as ops
 from jaxcons._spectral import progress as prog
 from jaxcons._spectral import threshold as thr
@@ -70,7 +72,12 @@ def test_compiled_operator_matches_host_operator_and_enumeration(name, packed, g
             assert abs(rho - bf_rho_markov(g, p, q, tau)) < 1e-10
 
 
-@pytest.mark.parametrize("n", range(3, 13))
+_SLOW = pytest.mark.skipif(not os.environ.get("JAXCONS_SLOW"), reason="slow: set JAXCONS_SLOW=1")
+
+
+@pytest.mark.parametrize(
+    "n", [*range(3, 13), pytest.param(13, marks=_SLOW), pytest.param(14, marks=_SLOW)]
+)
 def test_newton_against_the_host_root_finders_on_markov_cycles(n):
     # the reference is the existing host code path (per-edge NumPy operator, ARPACK): bisection
     # up to cycle:5; above, rho from that path must straddle 1 just around Newton's root (from
@@ -178,6 +185,8 @@ def test_geneig_rho_at_bracket_filled_and_first_order_exact(monkeypatch):
     # order; on a small graph compare it with the dense rho at both ends
     m = jc.IIDModel(jc.cycle(9), 0.7)
     monkeypatch.setattr(thr, "GENEIG_VERIFY_N", 3)
+    # the forward operator's values would resolve this small bracket: refuse them here
+    monkeypatch.setattr(gb, "RESOLVE_ABS", 1.0)
     r = jc.tau_dagger(m)
     lo, hi = r.bracket
     assert r.rho_at_bracket[0] < 1 <= r.rho_at_bracket[1] and "first order" in r.note
@@ -224,3 +233,50 @@ def test_cli_tiny_tau_decided_by_the_threshold(capsys):
     assert main(["threshold", "--graph", "paper4", "--q", "0.5", "--tau", "1e-17"]) == 0
     text = capsys.readouterr().out
     assert "mean square converges" in text and "does not converge" not in text
+
+
+def _matvec(x, A):
+    return A @ x
+
+
+def test_perron_arnoldi_against_dense_eig_and_true_residual():
+    # a nonsymmetric positive matrix: the Perron root and vector against numpy's eig; the
+    # residual returned with true_residual is |A x - rho x| / rho, recomputed here; a basis
+    # smaller than the dimension restarts (Krylov-Schur) and still converges
+    from jaxcons._spectral.krylov import perron_arnoldi
+
+    rng = np.random.default_rng(3)
+    A = rng.uniform(0.0, 1.0, (40, 40))
+    vals, vecs = np.linalg.eig(A)
+    i = int(np.argmax(vals.real))
+    with jax.enable_x64(True):
+        import jax.numpy as jnp
+
+        for m, true in ((6, True), (12, False)):
+            rho, x, apps, res = perron_arnoldi(
+                _matvec, (jnp.asarray(A),), (40,), np.ones(40), tol=1e-12, m=m, true_residual=true
+            )
+            assert abs(rho - vals[i].real) < 1e-10 * vals[i].real
+            ref = np.real(vecs[:, i]) / np.linalg.norm(vecs[:, i])
+            assert min(np.linalg.norm(x - ref), np.linalg.norm(x + ref)) < 1e-8
+            if true:
+                assert abs(res - np.linalg.norm(A @ x - rho * x) / rho) < 1e-13
+            assert res < 1e-9 and apps >= 2
+
+
+def test_progress_rate_forgets_the_compilation(monkeypatch):
+    # the first application takes long (compilation), then each takes 1 s: once RATE_WINDOW
+    # applications have passed, the time per application is 1 s, not the all-time mean
+    clock = [0.0]
+    monkeypatch.setattr(prog.time, "perf_counter", lambda: clock[0])
+    t = prog.Tracker(lambda p: None, every=1e9)
+    clock[0] = 100.0
+    t.tick()
+    assert t.per_application() == 100.0
+    for _ in range(prog.RATE_WINDOW):
+        clock[0] += 1.0
+        t.tick()
+    assert t.per_application() == 1.0
+    t.planned = 0
+    snap = t.snapshot()
+    assert snap.remaining == pytest.approx(1.0 * (snap.projected - snap.applications))

@@ -963,6 +963,10 @@ class GenEigIID:
         self.U = np.vstack([np.zeros((1, n - 1)), Z])
         self.U -= beta * np.outer(u, u[1:] @ Z)
         self.Tt_rev = T.T[::-1, ::-1].copy()  # upper quasi-triangular form of T'
+        self._Tu_c = np.triu(T)  # the upper triangle, C and Fortran ordered, and the
+        self._Tu_f = np.asfortranarray(self._Tu_c)  # 2x2 blocks' subdiagonal (k+1, k)
+        k = np.flatnonzero(np.diag(T, -1) != 0.0)
+        self._sub = (k, T[k + 1, k].copy())
         self.n1 = n - 1
         self.block_diagonal = self._bd is not None
 
@@ -1011,11 +1015,25 @@ class GenEigIID:
         out += np.triu(out, 1).T
         return out
 
-    def _sandwich(self, Y):
-        """`T Y T'`."""
+    def _tri_left(self, Y, transpose: bool = False):
+        """`T @ Y` (or `T' @ Y`) for the quasi-triangular `T`: a triangular product (BLAS
+        `trmm`, half the work of a general one) on the transposed Fortran views, plus the
+        subdiagonal entries of the 2x2 blocks."""
+        k, sub = self._sub
+        if transpose:  # (T' Y)' = Y' T: times the upper triangle
+            out = blas.dtrmm(1.0, self._Tu_f, Y.T, side=1, lower=0).T
+            out[k] += sub[:, None] * Y[k + 1]
+        else:  # (T Y)' = Y' T': times the lower triangle T' (the C-ordered T read as Fortran)
+            out = blas.dtrmm(1.0, self._Tu_c.T, Y.T, side=1, lower=1).T
+            out[k + 1] += sub[:, None] * Y[k]
+        return out
+
+    def _sandwich(self, Y, transpose: bool = False):
+        """`T Y T'` (or `T' Y T`)."""
         if self._bd is not None:
-            return self._bd.sandwich(Y)
-        return (self.T @ Y) @ self.T.T
+            return (self._bdt if transpose else self._bd).sandwich(Y)
+        Y = np.asarray(Y, np.float64)
+        return self._tri_left(self._tri_left(Y, transpose).T, transpose).T
 
     def b(self, Y):
         """`B(Y) / s` in these coordinates."""
@@ -1048,10 +1066,9 @@ class GenEigIID:
             shape=(c.n, c.n),
         ).tocsr()
         Bv = self.U.T @ (M @ self.U)
+        Bv += self.s * self._sandwich(Y, transpose=True)  # T' Y T
         if self._bdt is not None:
-            Bv += self.s * self._bdt.sandwich(Y)  # T' Y T
             return self._bdt.solve(Bv)  # T' X + X T = Bv
-        Bv += self.s * (self.T.T @ Y @ self.T)
         return solve_lyapunov_triangular(self.Tt_rev, Bv[::-1, ::-1])[::-1, ::-1]
 
     def shifted(self, Y, tau: float):

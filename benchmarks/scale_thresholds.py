@@ -19,6 +19,11 @@ machine may be shared, so compare a method only with its baseline measured in th
     python benchmarks/scale_thresholds.py                  # the default sizes
     python benchmarks/scale_thresholds.py --quick          # small sizes only
     python benchmarks/scale_thresholds.py --markov 12,14,16 --iid-cycle 500,1000,2000
+    python benchmarks/scale_thresholds.py --markov 12,14,16 --no-er --iid-cycle '' \
+        --old-markov-max 0 --baseline-src /path/to/old/checkout/src --out /tmp/t.json
+
+A Markov `newton` case records its progress reports (`progress`: elapsed seconds and the
+estimated seconds left, per report), so the estimate can be compared with the real end.
 """
 
 from __future__ import annotations
@@ -47,6 +52,7 @@ def run_case(spec: dict) -> dict:
         g = jc.cycle(n)
     else:
         g = jc.erdos_renyi(n, spec["p"], 1)
+    extra = {}
     t0 = time.perf_counter()
     if kind == "iid":
         m = jc.IIDModel(g, 0.8)
@@ -54,10 +60,19 @@ def run_case(spec: dict) -> dict:
         r = jc.tau_dagger(m, method="geneig", verify=verify)
     else:
         m = jc.MarkovModel(g, p=0.3, q=0.8)
-        r = jc.tau_dagger(m, method=method)
+        if method.startswith("newton"):  # the progress reports: elapsed against the estimate
+            seen = []
+            r = jc.tau_dagger(m, method="newton", progress=seen.append)
+            extra["progress"] = [
+                [round(x.elapsed, 2), None if x.remaining is None else round(x.remaining, 2)]
+                for x in seen
+            ]
+        else:
+            r = jc.tau_dagger(m, method=method)
     wall = time.perf_counter() - t0
     return dict(
         spec,
+        **extra,
         num_edges=g.num_edges,
         tau=r.tau,
         bracket=list(r.bracket),
@@ -65,15 +80,21 @@ def run_case(spec: dict) -> dict:
         evaluations=r.evaluations,
         applications=r.iterations,
         seconds=wall,
+        cpu_seconds=time.process_time(),
         peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
     )
 
 
 def spawn(spec: dict, timeout: float) -> dict:
+    """Run one case in a fresh process; `spec["src"]` (the baseline) puts another source tree
+    of the package first on the import path."""
     cmd = [sys.executable, os.path.abspath(__file__), "--case", json.dumps(spec)]
+    env = dict(os.environ)
+    if spec.get("src"):
+        env["PYTHONPATH"] = os.pathsep.join(x for x in (spec["src"], env.get("PYTHONPATH")) if x)
     t0 = time.perf_counter()
     try:
-        p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout)
+        p = subprocess.run(cmd, capture_output=True, text=True, timeout=timeout, env=env)
     except subprocess.TimeoutExpired:
         return dict(spec, status="timeout", seconds=timeout)
     if p.returncode != 0:
@@ -92,10 +113,13 @@ def run(
     timeout: float = 600.0,
     progress=print,
     on_case=None,
+    baseline_src: str | None = None,
 ) -> dict:
     """Time the thresholds; returns `{"cases": [...], "meta": {...}}`.
 
     `old_markov_max`: the largest Markov cycle on which the old `brent` baseline is also run;
+    `baseline_src`: a source tree of an earlier version of the package (its `src` folder):
+    each Markov cycle is also solved by that version's `newton`, in the same run;
     `on_case(doc)` is called with the results so far after every case (the main writes them,
     so a run cut short keeps what it measured).
     """
@@ -121,6 +145,10 @@ def run(
 
     for n in markov:
         new = one({"kind": "markov", "family": "cycle", "n": n, "method": "newton"})
+        if baseline_src:
+            spec = {"kind": "markov", "family": "cycle", "n": n, "method": "newton-baseline"}
+            old = one(dict(spec, src=os.path.abspath(baseline_src)))
+            _compare(new, old)
         if n <= old_markov_max:
             old = one({"kind": "markov", "family": "cycle", "n": n, "method": "brent"})
             _compare(new, old)
@@ -169,6 +197,11 @@ def main(argv=None) -> int:
     ap.add_argument("--no-er", action="store_true", help="skip the er graphs")
     ap.add_argument("--er", default=None, help="er graphs as N:P,N:P (default 1000, 2000, 3000)")
     ap.add_argument("--old-markov-max", type=int, default=14)
+    ap.add_argument(
+        "--baseline-src",
+        default=None,
+        help="src folder of an earlier version: its Markov newton as the baseline",
+    )
     ap.add_argument("--timeout", type=float, default=600.0)
     ap.add_argument("--out", default=OUT)
     a = ap.parse_args(argv)
@@ -196,7 +229,15 @@ def main(argv=None) -> int:
     def write(doc):
         atomic_write_bytes(a.out, (json.dumps(doc, indent=1) + "\n").encode())
 
-    write(run(old_markov_max=a.old_markov_max, timeout=a.timeout, on_case=write, **kw))
+    write(
+        run(
+            old_markov_max=a.old_markov_max,
+            timeout=a.timeout,
+            on_case=write,
+            baseline_src=a.baseline_src,
+            **kw,
+        )
+    )
     print(f"wrote {a.out}")
     return 0
 

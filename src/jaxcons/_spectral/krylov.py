@@ -52,11 +52,13 @@ def _arnoldi_step(fn, m: int, shape: tuple):
 
 
 @functools.lru_cache(maxsize=32)
-def _restart(m: int, keep: int):
+def _restart(m: int):
+    """The kept Schur vectors, then the last basis vector: one program for every `keep` (the
+    rows of `Q` from `keep` on are zero, `keep` is traced)."""
     import jax.numpy as jnp
 
-    def f(V, Q):  # the kept Schur vectors, then the last basis vector
-        return jnp.zeros_like(V).at[:keep].set(Q @ V[:m]).at[keep].set(V[m])
+    def f(V, Q, keep):
+        return jnp.zeros_like(V).at[:m].set(Q @ V[:m]).at[keep].set(V[m])
 
     return jax.jit(f, donate_argnums=(0,))
 
@@ -95,6 +97,7 @@ def perron_arnoldi(
     max_restarts: int = 500,
     counter=None,
     min_basis: int = 2,
+    true_residual: bool = False,
 ):
     """`(rho, x, applications, residual)`: the eigenvalue of largest real part of
     `x -> fn(x, *args)` (a pure JAX function on float64 arrays of `shape`, hashable: it keys
@@ -105,7 +108,9 @@ def perron_arnoldi(
     The Ritz residual is checked after every step from a basis of `min_basis` vectors on
     (a warm start close to the eigenvector stops early), and at the end of each cycle.
     `counter(k)` is called after each application (progress). Raises `SolverError` when
-    `max_restarts` cycles do not reach `tol`.
+    `max_restarts` cycles do not reach `tol`. With `true_residual`, the residual returned is
+    `|fn(x) - rho x| / |rho|` from one more application (counted), by the same compiled step
+    (no other program to compile), instead of the Ritz estimate.
     """
     import jax.numpy as jnp
     import scipy.linalg as sla
@@ -115,7 +120,7 @@ def perron_arnoldi(
     m = int(max(3, min(m, size - 1)))
     step = _arnoldi_step(fn, m, shape)
     comb = _combine()
-    V = _first(m, size)(jnp.asarray(v0, jnp.float64))
+    V = _first(m, size)(jnp.asarray(v0, jnp.float64).reshape(shape))
     H = np.zeros((m + 1, m))
     k, apps, est, theta = 0, 0, np.inf, np.nan
     for _ in range(max_restarts):
@@ -149,7 +154,19 @@ def perron_arnoldi(
         if est <= tol:
             yp = np.zeros(m + 1)
             yp[:end] = y
-            x = np.asarray(comb(jnp.asarray(yp), V))
+            xj = comb(jnp.asarray(yp), V)
+            if true_residual:
+                # one step from x alone: h[0] = <x, fn(x)>, beta = |fn(x) - h[0] x|, so
+                # |fn(x) - theta x|^2 = beta^2 + (h[0] - theta)^2 (x is a unit vector)
+                del V
+                V1, h, beta = step(_first(m, size)(xj.reshape(shape)), 0, args)
+                del V1
+                apps += 1
+                if counter is not None:
+                    counter(1)
+                rq = float(np.asarray(h)[0])
+                est = float(np.hypot(float(beta), rq - theta)) / max(abs(theta), 1e-300)
+            x = np.asarray(xj)
             return theta, x / np.linalg.norm(x), apps, est
         # restart: keep the Schur vectors of the m/2 Ritz values of largest real part
         order = np.sort(vals.real)[::-1]
@@ -160,7 +177,9 @@ def perron_arnoldi(
             keep = 0
         if not 1 <= keep <= m - 2:
             T, Z, keep = np.array([[theta]]), y[:, None], 1
-        V = _restart(m, keep)(V, jnp.asarray(Z[:, :keep].T))
+        Q = np.zeros((m, m))
+        Q[:keep] = Z[:, :keep].T
+        V = _restart(m)(V, jnp.asarray(Q), keep)
         Hn = np.zeros((m + 1, m))
         Hn[:keep, :keep] = T[:keep, :keep]
         Hn[keep, :keep] = H[m, m - 1] * Z[m - 1, :keep]

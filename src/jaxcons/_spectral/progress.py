@@ -1,20 +1,26 @@
 """Progress of a long threshold solve: operator applications done, projected, time left.
 
 A solve counts its operator applications (`tick`) and the eigen-solves it still plans
-(`plan`); the remaining time is the elapsed time per application times the applications still
+(`plan`); the remaining time is the time per application times the applications still
 projected (the mean applications per eigen-solve so far, times the solves still planned). The
+time per application is the mean over the last `RATE_WINDOW` applications once there are that
+many (the first applications of each compiled program include its compilation, which an
+all-time mean would carry to the end), else the mean since the start. The
 callback gets a `ThresholdProgress` at most every `every` seconds, and once at the end of each
 stage.
 """
 
 from __future__ import annotations
 
+import collections
 import sys
 import time
 from typing import NamedTuple
 
 #: seconds between two progress reports (at most one per interval).
 PROGRESS_EVERY = 2.0
+#: applications over which the time per application is averaged.
+RATE_WINDOW = 16
 
 
 class ThresholdProgress(NamedTuple):
@@ -81,6 +87,7 @@ class Tracker:
         self.default_per_solve = int(per_solve)
         self.planned = 0  # solves still planned after the current one
         self.stage_name = "eigen-solve"
+        self.ticks: collections.deque = collections.deque(maxlen=RATE_WINDOW + 1)
 
     @property
     def enabled(self) -> bool:
@@ -113,7 +120,16 @@ class Tracker:
 
     def tick(self, k: int = 1) -> None:
         self.applications += k
+        self.ticks.append((time.perf_counter(), self.applications))
         self.report()
+
+    def per_application(self) -> float:
+        """Seconds per application: over the last `RATE_WINDOW` ones, or since the start."""
+        if len(self.ticks) == self.ticks.maxlen:
+            (t0, a0), (t1, a1) = self.ticks[0], self.ticks[-1]
+            if a1 > a0:
+                return (t1 - t0) / (a1 - a0)
+        return (time.perf_counter() - self.t0) / self.applications
 
     def projected(self) -> int:
         per = self.solve_apps / self.solves if self.solves else self.default_per_solve
@@ -126,7 +142,7 @@ class Tracker:
         proj = max(self.projected(), self.applications)
         rem = None
         if self.applications:
-            rem = el / self.applications * (proj - self.applications)
+            rem = self.per_application() * (proj - self.applications)
         return ThresholdProgress(self.stage_name, self.applications, proj, self.solves, el, rem)
 
     def report(self, force: bool = False) -> None:

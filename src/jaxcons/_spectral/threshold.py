@@ -47,7 +47,6 @@ from .radius import (
     SpectralRadius,
     _core_radius,
     _normalise,
-    _residual,
     host_call,
     host_core,
     jax_operator,
@@ -251,6 +250,8 @@ WARM_NCV = 8
 #: `krylov.py` (the basis on the JAX side, one compiled program per Arnoldi step); below it,
 #: ARPACK on the host calls the compiled operator (fewer programs to compile).
 KRYLOV_JAX_MIN = 1 << 18
+#: the Krylov-Schur basis there, for cold and warm starts alike.
+JAX_NCV = 10
 #: relative accuracy of the left vector behind each Newton slope, of the scan's rho values,
 #: and the distance from 1 below which a scan value is recomputed to `radius_tol`.
 SLOPE_TOL = 1e-8
@@ -313,16 +314,21 @@ class _NewtonRho:
 
         raw, args = self.op.jax_fn("adjoint" if adjoint else "apply", tau)
         start = self.op.start() if v0 is None else v0
-        m = WARM_NCV if v0 is not None else ARNOLDI_NCV
         counter = self.tracker.tick if self.tracker.enabled else None
-        rho, x, apps, _ = perron_arnoldi(
-            _with_args_last(raw), args, self.shape, start, tol=tol, m=m, counter=counter
+        # one basis size for cold and warm starts: one compiled step per direction; the true
+        # residual by that step too (one more application, no other program to compile)
+        rho, x, apps, res = perron_arnoldi(
+            _with_args_last(raw),
+            args,
+            self.shape,
+            start,
+            tol=tol,
+            m=JAX_NCV,
+            counter=counter,
+            true_residual=True,
         )
         v = _normalise(np.asarray(x), self.shape)
-        f = self.op.adjoint if adjoint else self.op.apply
-        res = _residual(lambda y: f(y, tau), v, rho)  # the true residual, one more application
-        self.tracker.tick()
-        r = SpectralRadius(float(rho), "arnoldi", int(apps) + 1, float(res), True, v)
+        r = SpectralRadius(float(rho), "arnoldi", int(apps), float(res), True, v)
         if not res <= max(tol * 1e3, 1e-9):
             r = SpectralRadius(r.rho, r.method, r.iterations, r.residual, False, v)
             raise not_converged_error(r, f"rho(T_tau) at tau = {tau:.12g}", tol)
@@ -330,9 +336,7 @@ class _NewtonRho:
         self.methods.add(r.method)
         return r
 
-    def rho(
-        self, tau: float, record: bool = True, planned: int | None = None, tol=None
-    ) -> float:
+    def rho(self, tau: float, record: bool = True, planned: int | None = None, tol=None) -> float:
         """`rho(T_tau)` to `radius_tol` (recorded), or, with `record=False` (the scan, where
         only the side of 1 matters), to `SCAN_TOL` unless it lies within `SCAN_CLOSE` of 1.
 

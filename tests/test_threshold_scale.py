@@ -280,3 +280,27 @@ def test_progress_rate_forgets_the_compilation(monkeypatch):
     t.planned = 0
     snap = t.snapshot()
     assert snap.remaining == pytest.approx(1.0 * (snap.projected - snap.applications))
+
+
+def test_newton_size_rule_in_the_refusal_and_the_cli(capsys):
+    # the Markov Newton solve is refused by its own rule (NEWTON_COPIES full states), the host
+    # root finders by SOLVER_COPIES; the command line refuses by the same rule as the library
+    from jaxcons._cli import main
+
+    m = jc.MarkovModel(jc.cycle(16), p=0.3, q=0.8)
+    state = 8 * (1 << 16) * 16 * 16
+    need = thr.NEWTON_COPIES * state
+    assert thr.threshold_copies(model_core(jc.MarkovModel(jc.cycle(3), 0.3, 0.8)), "auto") == (
+        thr.NEWTON_COPIES
+    )
+    assert thr.threshold_copies(ops.IIDCore, "geneig") == thr.SOLVER_COPIES
+    with pytest.raises(jc.ProblemTooLargeError) as exc:
+        jc.tau_dagger(m, max_bytes=need - 1)
+    assert f"holds {thr.NEWTON_COPIES} of them" in str(exc.value)
+    with pytest.raises(jc.ProblemTooLargeError) as exc:
+        jc.tau_dagger(m, method="brent", max_bytes=need)
+    assert f"holds {thr.SOLVER_COPIES} of them" in str(exc.value)
+    gib = (need - 1) / 2**30
+    args = ["threshold", "--graph", "cycle:16", "--model", "markov", "--p", "0.3", "--q", "0.8"]
+    assert main([*args, "--max-gib", f"{gib:.12f}"]) != 0
+    assert f"holds {thr.NEWTON_COPIES} of them" in capsys.readouterr().err

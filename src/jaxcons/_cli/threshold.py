@@ -134,12 +134,12 @@ def _run(args) -> int:
     if args.tau is None:
         talk = not getattr(args, "quiet", False)
         if talk:  # refuse a solve that does not fit before announcing it
-            from .._spectral.radius import SOLVER_COPIES
+            from .._spectral.threshold import threshold_copies
 
             model.analysis_core().check_size(
                 model.graph.n,
                 model.graph.num_edges,
-                SOLVER_COPIES,
+                threshold_copies(model.analysis_core(), args.method),
                 max_bytes,
                 "the mean-square threshold",
             )

@@ -252,6 +252,22 @@ WARM_NCV = 8
 KRYLOV_JAX_MIN = 1 << 18
 #: the Krylov-Schur basis there, for cold and warm starts alike.
 JAX_NCV = 10
+#: the memory of the Markov Newton solve, in full Markov states (`2^|E| N^2` float64 numbers
+#: each), the size rule of its refusal: the Krylov-Schur basis (`JAX_NCV + 1` packed states of
+#: a little over half a full one), the operator's working arrays (unpacked blocks) and the host
+#: copies of the vectors (right, left, the two behind the extrapolated start). The scale
+#: benchmark records the peak resident memory (`peak_rss_mb`) beside it.
+NEWTON_COPIES = 16
+
+
+def threshold_copies(core, method: str) -> int:
+    """Full states the threshold solve by `method` holds at its peak (`core`: a host core or
+    its class): `NEWTON_COPIES` for the Markov Newton root find, `SOLVER_COPIES` otherwise."""
+    if getattr(core, "kind", None) == "markov" and method in ("auto", "newton"):
+        return NEWTON_COPIES
+    return SOLVER_COPIES
+
+
 #: relative accuracy of the left vector behind each Newton slope, of the scan's rho values,
 #: and the distance from 1 below which a scan value is recomputed to `radius_tol`.
 SLOPE_TOL = 1e-8
@@ -836,7 +852,8 @@ def tau_dagger(
     _check_options(method, tol)
     prm, e = weight_rescaled(host_params(model, "tau_dagger"))
     require_spanning_tree(model.graph, "the mean-square threshold")
-    prm.core.check_size(prm.n, prm.num_edges, SOLVER_COPIES, max_bytes, "the mean-square threshold")
+    copies = threshold_copies(prm.core, method)
+    prm.core.check_size(prm.n, prm.num_edges, copies, max_bytes, "the mean-square threshold")
     core = make_core(prm)
     if bracket is not None and e:
         bracket = tuple(float(np.ldexp(float(b), e)) for b in bracket)
@@ -925,7 +942,7 @@ def tau_dagger_value(model, *, method: str = "auto", tol: float = 1e-12):
     _check_options(method, tol)
     core, n, edges, w, q, p = model_arrays(model)
     require_spanning_tree(model.graph, "the mean-square threshold")
-    core.check_size(n, len(edges), SOLVER_COPIES, None, "tau_dagger_value")
+    core.check_size(n, len(edges), threshold_copies(core, method), None, "tau_dagger_value")
     return _tau_dagger_jit(w, q, p, core=core, n=n, edges=edges, method=method, tol=float(tol))
 
 
@@ -1051,7 +1068,8 @@ def threshold_gradient(model, *, variant: str = "plain", method: str = "auto") -
     p_arr = np.asarray(concrete_or_fail(p0), np.float64) if has_p else np.zeros_like(arrs[1])
     core_cls, n, edges = model.analysis_core(), model.graph.n, tuple(model.graph.edges)
     require_spanning_tree(model.graph, "threshold_gradient")
-    core_cls.check_size(n, len(edges), SOLVER_COPIES, None, "threshold_gradient")
+    copies = threshold_copies(core_cls, method)
+    core_cls.check_size(n, len(edges), copies, None, "threshold_gradient")
     with jax.enable_x64(True):
         import jax.numpy as jnp
 

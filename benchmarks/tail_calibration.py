@@ -9,6 +9,13 @@ fraction of the covering ones on which it stays quiet (target >= 0.90), and the 
 trust status (`trust_d2`, which adds the exact comparison where it exists and is therefore
 not what is calibrated here).
 
+Beside them, **the best step-level rule** (`oracle_*`): an oracle that knows every step's miss
+rate over the seeds flags the worst steps until it holds 90% of the misses. No diagnostic that
+gives every run of a step the same verdict can be quieter on the covering intervals than it.
+Where it is far below 0.90, the misses and the covers of one step differ only in whether a run
+happened to sample the rare large paths (the covering runs are those that did, with a large
+se): telling them apart needs information the run does not have.
+
 Cases: paper4 (N = 4, x0 = [5, 2, 1, 1]) i.i.d. q = 0.5 at tau = 0.6, 1.0, 1.14 and Markov
 p = 0.6, q = 0.9 at tau = 0.9, 1.1; cycle:32 i.i.d. q = 0.6 at tau = 0.9, 1.2 (x0 = N(0, 1)
 entries, seed 0). Markov cycle:32 has no exact value (2^32 modes), so it cannot be calibrated
@@ -55,6 +62,7 @@ def calibrate(name, model, tau, x0, seeds, paths, steps):
     limit = _tail.khat_limit(paths)
     miss = flag = tmiss = 0
     cover = quiet = tquiet = 0
+    missed_all = []
     t0 = time.perf_counter()
     for seed in range(seeds):
         r = jc.simulate(
@@ -64,6 +72,7 @@ def calibrate(name, model, tau, x0, seeds, paths, steps):
         ks = slice(1, None)
         err = np.abs(r.mean_d2[ks] - r.exact_d2[ks])
         missed = ~(err <= 3.0 * r.se_d2[ks])
+        missed_all.append(missed)
         flagged = ~(r.k_hat[ks] <= limit)  # NaN (no fit) counts as flagged
         untrusted = r.trust_d2[ks] == "unreliable"
         miss += int(missed.sum())
@@ -84,7 +93,30 @@ def calibrate(name, model, tau, x0, seeds, paths, steps):
         "quiet_of_cover": quiet / cover if cover else None,
         "trust_unreliable_of_miss": tmiss / miss if miss else None,
         "trust_quiet_of_cover": tquiet / cover if cover else None,
+        **_step_oracle(np.array(missed_all)),
         "wall_s": time.perf_counter() - t0,
+    }
+
+
+def _step_oracle(missed: np.ndarray, target: float = 0.9) -> dict:
+    """The best any diagnostic that flags whole steps could do: an oracle that knows each
+    step's miss rate over the seeds (`missed`, shape `(seeds, steps)`) and flags the steps with
+    the highest rates until it flags `target` of the misses; its quiet fraction on the covering
+    intervals bounds that of every rule that treats all runs of a step alike."""
+    total = int(missed.sum())
+    if total == 0:
+        return {"oracle_steps": 0, "oracle_flagged_of_miss": None, "oracle_quiet_of_cover": None}
+    rate = missed.mean(axis=0)
+    flagged = np.zeros(missed.shape[1], bool)
+    for j in np.argsort(-rate, kind="stable"):
+        if missed[:, flagged].sum() >= target * total:
+            break
+        flagged[j] = True
+    cover = ~missed
+    return {
+        "oracle_steps": int(flagged.sum()),
+        "oracle_flagged_of_miss": float(missed[:, flagged].sum() / total),
+        "oracle_quiet_of_cover": float(cover[:, ~flagged].sum() / cover.sum()),
     }
 
 
@@ -95,13 +127,14 @@ def _fmt(v):
 def markdown(res) -> str:
     lines = [
         "| case | paths | intervals | missing (> 3 se) | k_hat flags, of the missing | "
-        "k_hat quiet, of the covering |",
-        "|---|---|---|---|---|---|",
+        "k_hat quiet, of the covering | best step-level rule: quiet, of the covering |",
+        "|---|---|---|---|---|---|---|",
     ]
     for r in res["cases"]:
         lines.append(
             f"| {r['case']} | {r['paths']} | {r['intervals']} | {r['miss']} | "
-            f"{_fmt(r['flagged_of_miss'])} | {_fmt(r['quiet_of_cover'])} |"
+            f"{_fmt(r['flagged_of_miss'])} | {_fmt(r['quiet_of_cover'])} | "
+            f"{_fmt(r.get('oracle_quiet_of_cover'))} |"
         )
     return "\n".join(lines)
 

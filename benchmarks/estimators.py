@@ -11,9 +11,12 @@ K = 100)):
   standard error, and its actual error against the exact E||d(K)||^2 (the sample error bar of
   plain Monte Carlo is not to be trusted at long horizons). Where the exact fourth moment is
   cheap (paper4), the paths plain needs for 1% *true* relative standard error of E||d(K)||^2.
-- **coverage** of the 95% interval for E||d(k)||^2 over `R` replicates (one run of `R * n`
-  paths split into `R` groups for the guided estimator; `R` seeds for plain), averaged over k
-  and at k = K.
+- **coverage** of the 95% interval for E||d(k)||^2 over `R = 200` replicates (runs of `R * n`
+  paths split into `R` groups of `n` for the guided estimator; `R` seeds for plain), averaged
+  over k, its minimum over k and at k = K.
+- **defensive schemes** (the modes sampler, small graphs): the default (`guided`, the
+  decaying `delta_k = DECAY * (K - k)`) beside the constant `delta = K + 1` the estimator used
+  before (`guided_constant`), in the same run: paths to 1% and coverage of each.
 
 Writes `benchmarks/results/estimators.json` (atomically) and prints a side-by-side table.
 `--size small` (default) runs in a few minutes on 2 cores; `--size full` uses more paths.
@@ -98,26 +101,60 @@ def bench_case(name, model, tau, x0, K, size):
         m4 = _selfcheck.exact_fourth_moment(model, tau, K, x0=x0)
         plain["paths_to_1pct_true_d2"] = float((m4[-1] - m * m) / (0.01 * m) ** 2)
     # coverage
-    R = 100
+    R = 200
     n_cov = (256 if big else 512) if small else (1024 if big else 2048)
     tab = guided_tables(model, tau, K, x0=x0)
     est = G.GuidedEstimator.build(model, tab, x0=x0)
-    obs, *_ = G.run_tile(est, 7, R * n_cov)
-    v = obs["d2"][1:].reshape(K, R, n_cov)
-    cov_g = (np.abs(v.mean(2) - tab.m[1:, None]) <= 1.96 * v.std(2, ddof=1) / np.sqrt(n_cov)).mean(
-        1
-    )
+    cov_g = _guided_coverage(est, tab, R, n_cov)
+    guided["defense"] = est.defense_name
     n_pc = 2000 if small else 20000
     hits = []
     for seed in range(R):
         r = jc.simulate(model, tau, x0, paths=n_pc, seed=1000 + seed, estimator="plain", **sim)
         hits.append(np.abs(r.mean_d2[1:] - tab.m[1:]) <= 1.96 * r.se_d2[1:])
     cov_p = np.mean(hits, axis=0)
-    guided["coverage"] = {"replicates": R, "paths_each": n_cov, "mean_over_k": cov_g.mean(),
-                          "min_over_k": cov_g.min(), "at_K": cov_g[-1]}  # fmt: skip
+    guided["coverage"] = _cov(cov_g, R, n_cov)
     plain["coverage"] = {"replicates": R, "paths_each": n_pc, "mean_over_k": cov_p.mean(),
                          "min_over_k": cov_p.min(), "at_K": cov_p[-1]}  # fmt: skip
-    return {"case": name, "K": K, "tau": tau, "exact_d2_K": m, "guided": guided, "plain": plain}
+    # the constant defensive term beside the default (the modes sampler only)
+    const = None
+    if est.sampler == "modes":
+        ec = G.GuidedEstimator.build(model, tab, x0=x0, defense="constant")
+        obs, *_ = G.run_tile(ec, 99, n_guided)
+        x2 = obs["X2"][-1]
+        rel_c = x2.std(ddof=1) / np.sqrt(x2.size) / x2.mean()
+        cov_c = _guided_coverage(ec, tab, R, n_cov)
+        const = {"defense": ec.defense_name, "layout": ec.layout, "paths": n_guided,
+                 "rel_se_X2": rel_c, "paths_to_1pct": n_guided * (rel_c / 0.01) ** 2,
+                 "coverage": _cov(cov_c, R, n_cov)}  # fmt: skip
+        # the default's paths to 1% from the same kind of run (run_tile, the same paths)
+        obs, *_ = G.run_tile(est, 99, n_guided)
+        x2 = obs["X2"][-1]
+        rel_t = x2.std(ddof=1) / np.sqrt(x2.size) / x2.mean()
+        guided["paths_to_1pct_tile"] = n_guided * (rel_t / 0.01) ** 2
+    return {"case": name, "K": K, "tau": tau, "exact_d2_K": m, "guided": guided, "plain": plain,
+            "guided_constant": const}  # fmt: skip
+
+
+def _cov(cov, R, n):
+    return {"replicates": R, "paths_each": n, "mean_over_k": cov.mean(), "min_over_k": cov.min(),
+            "at_K": cov[-1]}  # fmt: skip
+
+
+def _guided_coverage(est, tab, R, n, seed=7):
+    """Per-step coverage (k = 1..K) of the guided 95% interval for E||d(k)||^2 over `R`
+    replicates of `n` paths: tiles of whole replicates (a bounded memory), each replicate `n`
+    consecutive paths of one tile."""
+    K = tab.steps
+    per = max(1, (1 << 17) // n)
+    hits = []
+    for b in range(0, R, per):
+        r = min(per, R - b)
+        obs, *_ = G.run_tile(est, seed * 100003 + b, r * n)
+        v = obs["d2"][1:].reshape(K, r, n)
+        se = v.std(2, ddof=1) / np.sqrt(n)
+        hits.append(np.abs(v.mean(2) - tab.m[1:, None]) <= 1.96 * se)
+    return np.concatenate(hits, 1).mean(1)
 
 
 def _clean(o):
@@ -156,15 +193,21 @@ def main(argv=None):
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     atomic_write_bytes(args.out, json.dumps(_clean(doc), indent=1).encode())
     hdr = (
-        f"{'case':36s} {'guided: paths->1%':>17s} {'s->1%':>7s} {'ps/s':>8s} {'cov':>5s} | "
+        f"{'case':36s} {'guided: paths->1%':>17s} {'s->1%':>7s} {'ps/s':>8s} {'cov':>5s} "
+        f"{'min':>5s} | {'constant: paths':>15s} {'cov':>5s} {'min':>5s} | "
         f"{'plain: paths':>12s} {'rel se':>7s} {'est/ex':>7s} {'cov':>5s} {'cov K':>5s}"
     )
     print(hdr)
     for r in rows:
-        g, p = r["guided"], r["plain"]
+        g, p, c = r["guided"], r["plain"], r["guided_constant"]
+        cs = f"{'-':>15s} {'':5s} {'':5s}"
+        if c:
+            cc = c["coverage"]
+            cs = f"{c['paths_to_1pct']:15.3g} {cc['mean_over_k']:5.3f} {cc['min_over_k']:5.3f}"
         print(
             f"{r['case']:36s} {g['paths_to_1pct']:17.3g} {g['wall_s_to_1pct']:7.2f} "
-            f"{g['path_steps_per_s']:8.2g} {g['coverage']['mean_over_k']:5.3f} | "
+            f"{g['path_steps_per_s']:8.2g} {g['coverage']['mean_over_k']:5.3f} "
+            f"{g['coverage']['min_over_k']:5.3f} | {cs} | "
             f"{p['paths']:12d} {p['rel_se_X2_sample']:7.3f} {p['d2_estimate_over_exact']:7.3f} "
             f"{p['coverage']['mean_over_k']:5.3f} {p['coverage']['at_K']:5.2f}"
         )

@@ -13,6 +13,12 @@ moments neither grow nor decay geometrically, K = 100 steps) and each sampler:
 - `max_abs_z`: the largest |z| of the estimated E||d(k)||^2 against the exact value over
   k = 1..K (the main run), and whether every step is within 4 standard errors.
 
+Rows per graph: the edge-by-edge sampler, the grouped sampler with the default generator
+(`rng="auto"`: xoshiro128++ for the edge-by-edge samplers, `guided_generator`) and the grouped
+sampler with Threefry-2x32-20 (the generator the guided estimator used before), all in the same
+run. Every time is also given in process CPU seconds (`*_cpu_s`, `cpu_seconds_to_*`: all
+threads; on a shared machine the wall times follow the load) with the load average.
+
 The edge-by-edge baseline is skipped above `baseline_max_nodes` nodes (its rank-one update per
 edge makes it far slower there; `null` in the JSON with the reason).
 
@@ -56,7 +62,8 @@ def _write_atomic(path: str, obj) -> None:
         raise
 
 
-def _one(spec: str, sampler: str, tau: float, steps: int, pilot: int, paths: int) -> dict:
+def _one(spec: str, sampler: str, tau: float, steps: int, pilot: int, paths: int,
+         rng: str | None = None) -> dict:  # fmt: skip
     import jax
 
     import jaxcons as jc
@@ -73,20 +80,24 @@ def _one(spec: str, sampler: str, tau: float, steps: int, pilot: int, paths: int
         tab = guided_tables(model, tau, steps, x0=x0)
         t_tab = time.perf_counter() - t
         kw = dict(steps=steps, seed=1, estimator="guided", progress=False,
-                  devices=jax.devices()[:1])  # fmt: skip
+                  devices=jax.devices()[:1], rng=rng or "auto")  # fmt: skip
         # the pilot runs one tile of the main run's size: the main run reuses its program
         lo, hi = G.GuidedEstimator.build(model, tab, x0=x0, sampler=sampler).tile_bounds()
         pilot = min(hi, max(lo, 1 << max(0, (paths - 1).bit_length())), paths)
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         jc.simulate(model, tau, x0, paths=pilot, **kw)
-        t_a = time.perf_counter() - t
-        t = time.perf_counter()
+        t_a, c_a = time.perf_counter() - t, time.process_time() - c
+        t, c = time.perf_counter(), time.process_time()
         r = jc.simulate(model, tau, x0, paths=paths, **kw)
-        t_b = time.perf_counter() - t
+        t_b, c_b = time.perf_counter() - t, time.process_time() - c
     finally:
         G.GROUPED_MIN_NODES = old
     per_path = max(t_b - t_tab, 1e-9) / paths
     compile_s = max(t_a - t_tab - per_path * pilot, 0.0)
+    # the same in process CPU seconds (all threads): on a shared machine wall times follow the
+    # load, CPU times much less
+    cpu_path = max(c_b - t_tab, 1e-9) / paths
+    compile_cpu = max(c_a - t_tab - cpu_path * pilot, 0.0)
     rel = float(r.se_X2[-1] / r.mean_X2[-1])
     z = (r.mean_d2[1:] - tab.m[1:]) / r.se_d2[1:]
     out = {
@@ -94,6 +105,7 @@ def _one(spec: str, sampler: str, tau: float, steps: int, pilot: int, paths: int
         "nodes": g.n,
         "edges": g.num_edges,
         "sampler": sampler,
+        "rng": r.metadata.get("rng"),
         "layout": r.metadata.get("layout"),
         "tile": r.metadata["tile"],
         "tau": tau,
@@ -104,6 +116,10 @@ def _one(spec: str, sampler: str, tau: float, steps: int, pilot: int, paths: int
         "pilot_wall_s": t_a,
         "main_wall_s": t_b,
         "compile_s": compile_s,
+        "pilot_cpu_s": c_a,
+        "main_cpu_s": c_b,
+        "compile_cpu_s": compile_cpu,
+        "load_average": list(os.getloadavg()),
         "path_steps_per_s": steps / per_path,
         "path_edge_steps_per_s": steps * g.num_edges / per_path,
         "rel_se_X2_K": rel,
@@ -114,6 +130,7 @@ def _one(spec: str, sampler: str, tau: float, steps: int, pilot: int, paths: int
         need = paths * (rel / target) ** 2
         out[f"paths_to_{name}"] = need
         out[f"seconds_to_{name}"] = t_tab + compile_s + per_path * need
+        out[f"cpu_seconds_to_{name}"] = t_tab + compile_cpu + cpu_path * need
     return out
 
 
@@ -130,7 +147,9 @@ def run(graphs=None, *, steps: int = 100, baseline_max_nodes: int = 300, quick: 
     for spec in graphs:
         case = CASES[spec]
         n = jc.from_spec(spec).n
-        for sampler in ("edges", "grouped"):
+        # the edge-by-edge baseline, the grouped default (rng "auto") and the grouped sampler
+        # with the previous default generator (Threefry), in the same run
+        for sampler, rng in (("edges", None), ("grouped", None), ("grouped", "threefry2x32-20")):
             pilot, paths = case[sampler]
             if quick:
                 pilot, paths = max(64, pilot // 4), max(128, paths // 4)
@@ -138,14 +157,16 @@ def run(graphs=None, *, steps: int = 100, baseline_max_nodes: int = 300, quick: 
                 rows.append({"graph": spec, "sampler": "edges", "skipped": (
                     f"baseline skipped above {baseline_max_nodes} nodes")})  # fmt: skip
                 continue
-            row = _one(spec, sampler, case["tau"], steps, pilot, paths)
+            row = _one(spec, sampler, case["tau"], steps, pilot, paths, rng)
             rows.append(row)
             print(
-                f"{spec:16s} {sampler:8s} tables {row['tables_s']:6.1f}s compile "
+                f"{spec:16s} {sampler:8s} {row['rng']:16s} tables {row['tables_s']:6.1f}s compile "
                 f"{row['compile_s']:6.1f}s {row['path_steps_per_s']:9.3g} path-steps/s  "
                 f"rel se {row['rel_se_X2_K']:.4f} at {paths} paths  1%: "
                 f"{row['paths_to_1pct']:9.0f} paths {row['seconds_to_1pct']:8.1f}s  0.2%: "
-                f"{row['seconds_to_0p2pct']:8.1f}s  max|z| {row['max_abs_z_d2']:.2f}",
+                f"{row['seconds_to_0p2pct']:8.1f}s  (CPU s: 1% {row['cpu_seconds_to_1pct']:.1f}, "
+                f"0.2% {row['cpu_seconds_to_0p2pct']:.1f}, compile {row['compile_cpu_s']:.1f})  "
+                f"max|z| {row['max_abs_z_d2']:.2f}  load {row['load_average'][0]:.1f}",
                 flush=True,
             )
     res = {

@@ -78,6 +78,7 @@ def iid_edges_step(
     - `words`: shape `(E, T)` uint32, one word per edge and path (sampling), or
     - `forced`: shape `(E, T)` bool: evaluate the proposal at these bits with the exact
       (unquantised) probabilities instead (tests, enumeration).
+    - `delta`: the defensive term (a scalar, traced or not): `Q(b | x) ∝ P(b) (U(x, b) + delta)`.
 
     **Returns:** `(b, log_ratio, u)`: `b` shape `(E, T)` bool; `log_ratio` shape `(T,)`,
     `log P(b) - log Q(b | x)`; `u` shape `(T,)`, `E_P[U(x, b)] = V_k(x) - c_k(x)` (the
@@ -178,7 +179,8 @@ def markov_modes_step(
     int32 previous modes (`None` at step 0: the law `init_modes`, shape `(M,)`); `P` shape
     `(E, 2, 2)` per-edge transition matrices (state 0 = off); `word` one uint32 per path
     (sampling) or `forced` modes (exact probabilities; tests); `first` (optional traced bool):
-    use the initial law where true.
+    use the initial law where true. `delta`: the defensive term (a scalar, traced or not):
+    the proposal is `∝ Pi(prev, t) (x' U^t x + delta)`.
 
     **Returns:** `(mode, log_ratio, u)`, each shape `(T,)`: the drawn mode (int32),
     `log Pi(prev, mode) - log Q(mode)`, and the normaliser `sum_t Pi(prev, t) x' U^t x`.
@@ -219,11 +221,35 @@ def markov_modes_step(
 #: i.i.d. graphs with `2^|E| N^2` at most this sample by modes (one word per step), larger ones
 #: edge by edge. Measured on paper4 (`2^4 * 4^2 = 256`): by modes about 3x faster.
 MODES_MAX_WORK = 4096
-#: The defensive constant `delta = DEFENSIVE * (K + 1)` added to the value function in the
-#: proposal (`Q ∝ P (V_{k+1} + delta)`): the likelihood ratios are then bounded,
-#: `L_k <= 1 + (K + 1) / delta`, which removes the rare large weights that make the per-step
-#: estimates skewed (see docs/theory/guided.md).
+#: The constant defensive scheme (`defense="constant"`): `delta = DEFENSIVE * (K + 1)` added to
+#: the value function in the proposal (`Q ∝ P (V_{k+1} + delta)`): the likelihood ratios are
+#: then bounded, `L_k <= 1 + (K + 1) / delta` (see docs/theory/guided.md).
 DEFENSIVE = 1.0
+#: The decaying defensive scheme (`defense="decay"`, the default of the modes sampler):
+#: `delta_k = DECAY * r_k` at step k, `r_k = sum_{j > k} w_j m_j` the expected value of the
+#: future after step k (`K - k` for the cumulative target), so the defensive share of the
+#: proposal stays about `DECAY / (1 + DECAY)` at every step instead of growing to nearly all of
+#: it at the last steps (as a constant does).
+DECAY = 0.4
+#: The defensive schemes of `GuidedEstimator.build(defense=...)`.
+DEFENSES = ("decay", "constant", "none")
+
+
+def defense_terms(tables, scheme: str) -> np.ndarray:
+    """Shape `(K,)` float64: the defensive term `delta_k` of each step under `scheme` (one of
+    `DEFENSES`), non-increasing in k (what the bound `L_k (V_k + delta_k) <= V_0 + delta_0`
+    needs)."""
+    K = tables.steps
+    if scheme == "none":
+        return np.zeros(K)
+    if scheme == "constant":
+        return np.full(K, DEFENSIVE * (K + 1))
+    if scheme == "decay":
+        wm = np.asarray(tables.weights, np.float64) * np.asarray(tables.m, np.float64)
+        after = np.cumsum(wm[::-1])[::-1]  # after[j] = sum_{i >= j} w_i m_i
+        r = np.concatenate([after[1:], [0.0]])[:K]  # r_k = sum_{j > k} w_j m_j
+        return DECAY * np.maximum.accumulate(r[::-1])[::-1]  # non-increasing despite rounding
+    raise InputError(f"defense must be one of {', '.join(DEFENSES)}, got {scheme!r}")
 
 
 #: i.i.d. graphs with at least this many nodes sample grouped by destination (`"grouped"`);
@@ -236,16 +262,17 @@ SAMPLERS = ("edges", "grouped", "modes", "chain")
 GROUPED_TILE_ENTRIES = 1 << 23
 
 
-def default_delta(tables, sampler: str) -> float:
-    """The defensive constant: `DEFENSIVE * (K + 1)` for the cumulative target with the modes
-    sampler (small graphs, where a few modes reach or nearly reach consensus and, without it,
-    rare large weights skew the per-step estimates: measured coverage of the 95% interval on
-    paper4 0.83-0.91 without, 0.94-0.95 with). 0 for the edge-by-edge sampler (large graphs:
-    on cycle:32 the coverage is 0.954 without it, and it would cost 8x in variance) and for
-    `target="last"` (whose zero variance needs the exact value function)."""
+def default_defense(tables, sampler: str) -> str:
+    """The defensive scheme: `"decay"` for the cumulative target with the modes sampler (small
+    graphs, where a few modes reach or nearly reach consensus and, without a defensive term,
+    rare large weights skew the per-step estimates; the constant `"constant"` fixes that at
+    several times the variance, the decaying one at a fraction of it: benchmarks/estimators.py
+    measures both). `"none"` for the edge-by-edge samplers (large graphs, where the coverage
+    holds without it and a defensive term costs variance) and for `target="last"` (whose zero
+    variance needs the exact value function)."""
     if tables.target != "all" or sampler != "modes":
-        return 0.0
-    return DEFENSIVE * (tables.steps + 1)
+        return "none"
+    return "decay"
 
 
 def default_sampler(tables_type, n: int, num_edges: int) -> str:
@@ -258,6 +285,32 @@ def default_sampler(tables_type, n: int, num_edges: int) -> str:
     if tables_type.mode_dependent or small:
         return "modes"
     return "grouped" if n >= GROUPED_MIN_NODES else "edges"
+
+
+def model_sampler(model) -> str:
+    """The sampler `GuidedEstimator.build` takes by default for `model` with the exact tables
+    where they are feasible: `"modes"` or `"chain"` (Markov: by modes where all `2^|E|` modes
+    fit `MARKOV_MAX_WORK`), else `default_sampler`."""
+    tables_type = model.guided_tables_type()
+    n, E = model.graph.n, model.graph.num_edges
+    if tables_type.mode_dependent:
+        return "modes" if (1 << min(E, 62)) * n * n <= MARKOV_MAX_WORK else "chain"
+    return default_sampler(tables_type, n, E)
+
+
+def guided_generator(model) -> str:
+    """The generator `rng="auto"` takes for a guided run of `model`: `"threefry2x32-20"` where
+    the proposal samples whole modes (one word per path-step), `"xoshiro128++"` where it draws
+    edge by edge (one word per edge and path-step: there the words are a large share of the
+    step, and xoshiro128++ costs a fraction of Threefry's operations). Either keeps every word
+    a function of `(seed, path, step, word)`; a function of the model only."""
+    from .._errors import ModelError
+
+    try:
+        sampler = model_sampler(model)
+    except (AttributeError, ModelError):  # no guided tables: the plain fallback's generator
+        return "threefry2x32-20"
+    return "threefry2x32-20" if sampler == "modes" else "xoshiro128++"
 
 
 #: Block columns of the guided estimator (all float64; `L` the path's likelihood ratio).
@@ -399,6 +452,15 @@ class GuidedEstimator(AbstractEstimator):
     Every path draws its random graphs from the proposal (`iid_edges_step`, `markov_modes_step`)
     and carries its float64 log-likelihood ratio; the block columns are `GUIDED_COLUMNS`.
     Build it with `GuidedEstimator.build`.
+
+    **Defensive term.** The proposal of step `k` is `Q ∝ P (V_{k+1} + delta_k)`. The default
+    with the modes sampler (small graphs, `default_defense`) is the decaying
+    `delta_k = DECAY * r_k`, `r_k = sum_{j > k} w_j m_j` the expected value of the future after
+    step `k` (`defense="decay"`); the constant `delta = DEFENSIVE * (K + 1)` of
+    `defense="constant"` has several times its variance; the edge-by-edge samplers take none.
+    Any non-negative `delta_k` keeps the weights the exact likelihood ratios (unbiased); a
+    non-increasing one keeps the bound `L_k (V_k(x_k) + delta_{k-1}) <= V_0(x_0) + delta_0`
+    (docs/theory/guided.md).
     """
 
     # its step is heavy, its program large: the columns reduced stacked (cycle:32: 70 compiled
@@ -425,6 +487,11 @@ class GuidedEstimator(AbstractEstimator):
     dst: tuple = eqx.field(static=True)
     #: The tail diagnostic's plan `(lanes, m, keep)` (`jaxcons._tail.tail_plan`); lanes 0: none.
     tail: tuple = eqx.field(static=True, default=(0, 0, 0))
+    #: (K,) float64 per-step defensive terms `delta_k` of the proposal `Q ∝ P (V_{k+1} +
+    #: delta_k)` (non-increasing in k), or None: the constant `delta` (static)
+    defense: Any = None
+    #: The defensive scheme (`DEFENSES`); with `"decay"`, `delta` holds `DECAY`
+    defense_name: str = eqx.field(static=True, default="constant")
 
     @classmethod
     def build(
@@ -438,13 +505,16 @@ class GuidedEstimator(AbstractEstimator):
         dtype=jnp.float32,
         sampler=None,
         delta=None,
+        defense=None,
     ):
         """The estimator for `model` with the exact `tables` (`guided_tables`).
 
         `sampler`: i.i.d. only, `"edges"` (edge by edge, any `|E|`) or `"modes"` (all `2^|E|`
         modes with one word per step: faster for small graphs); default `default_sampler`.
-        The Markov model always samples by modes. `delta`: the defensive constant of the
-        proposal, `Q ∝ P (V + delta)` (default `default_delta`).
+        The Markov model always samples by modes. `defense`: the defensive scheme of the
+        proposal `Q ∝ P (V_{k+1} + delta_k)`, one of `DEFENSES` (`defense_terms`; default
+        `default_defense`); `delta`: a constant `delta_k = delta` instead (then `defense` must
+        be None).
         """
         from .._spectral.operators import host_params
 
@@ -466,6 +536,19 @@ class GuidedEstimator(AbstractEstimator):
         else:
             table, P, init = tables.proposal_inputs(prm, sampler)
         x0a = np.zeros(prm.n) if x0 is None else np.asarray(x0, np.float64)
+        if delta is not None:
+            if defense is not None:
+                raise InputError("give the defensive term as delta or as defense, not both")
+            dl, terms, name = float(delta), None, "constant"
+            if not (np.isfinite(dl) and dl >= 0):
+                raise InputError(f"delta must be a finite number >= 0, got {delta!r}")
+        else:
+            name = default_defense(tables, sampler) if defense is None else defense
+            steps_delta = defense_terms(tables, name)
+            if name in ("none", "constant"):  # one static constant: the program stays the same
+                dl, terms = float(steps_delta[0]) if K else 0.0, None
+            else:
+                dl, terms = DECAY, steps_delta
         return cls(
             graph=model.graph,
             q=prm.q,
@@ -478,7 +561,9 @@ class GuidedEstimator(AbstractEstimator):
             m=np.asarray(tables.m, np.float64) if not chain else None,
             mode_dependent=tables.mode_dependent,
             sampler=sampler,
-            delta=float(default_delta(tables, sampler) if delta is None else delta),
+            delta=dl,
+            defense=terms,
+            defense_name=name,
             steps=K,
             x_init=x_init,
             eps=float(eps),
@@ -495,10 +580,18 @@ class GuidedEstimator(AbstractEstimator):
         """What ran, for the metadata and the checkpoint's fingerprint: the sampler, the dtype
         of the table it reads and the defensive constant."""
         dt = np.dtype(self.table.dtype).name
-        return f"guided-{self.sampler} (table {dt}, delta {self.delta:g})"
+        if self.defense is None:
+            return f"guided-{self.sampler} (table {dt}, delta {self.delta:g})"
+        return f"guided-{self.sampler} (table {dt}, delta {self.defense_name} {self.delta:g})"
+
+    def step_delta(self, k: int) -> float:
+        """`delta_k`, the defensive term of step `k` (`0 <= k < steps`)."""
+        return float(self.delta if self.defense is None else np.asarray(self.defense)[k])
 
     def inputs(self):
-        return (jnp.asarray(self.table), jnp.asarray(self.s64))
+        if self.defense is None:
+            return (jnp.asarray(self.table), jnp.asarray(self.s64))
+        return (jnp.asarray(self.table), jnp.asarray(self.s64), jnp.asarray(self.defense))
 
     def columns(self):
         cols = tuple(Column(name, op) for name, op in GUIDED_COLUMNS)
@@ -556,7 +649,10 @@ class GuidedEstimator(AbstractEstimator):
         from .._kernels import consensus_step, step_values
 
         x, logw, mode, rng_state = state
-        tab, s = xs_k
+        if self.defense is None:  # the constant defensive term (static)
+            (tab, s), dl = xs_k, self.delta
+        else:  # this step's `delta_k`
+            tab, s, dl = xs_k
         E = len(self.src)
         if self.sampler == "chain":  # Markov edges given the current ones, a surrogate value
             words, rng_state = ctx.rng.word_array(rng_state, ctx.key, ctx.index, k, E)
@@ -572,7 +668,7 @@ class GuidedEstimator(AbstractEstimator):
                 np.array(self.src),
                 np.array(self.dst),
                 words,
-                delta=self.delta,
+                delta=dl,
                 gemm_dtype=tab.dtype,
             )
             mode = b
@@ -588,7 +684,7 @@ class GuidedEstimator(AbstractEstimator):
                     np.array(self.src),
                     np.array(self.dst),
                     words,
-                    delta=self.delta,
+                    delta=dl,
                 )
             else:  # by destination blocks, `H y` by matrix products in the table's dtype
                 b, lr, _ = iid_grouped_step(
@@ -600,7 +696,7 @@ class GuidedEstimator(AbstractEstimator):
                     np.array(self.src),
                     np.array(self.dst),
                     words,
-                    delta=self.delta,
+                    delta=dl,
                     gemm_dtype=tab.dtype,
                 )
             if E <= 30:  # the mode index, recorded for `run_tile` (edge 0 most significant)
@@ -616,11 +712,11 @@ class GuidedEstimator(AbstractEstimator):
                     self.init_modes,
                     words[0],
                     first=k == 0,
-                    delta=self.delta,
+                    delta=dl,
                 )
             else:  # i.i.d. by modes: the prior is the law P(t) at every step
                 mode, lr, _ = markov_modes_step(
-                    x, tab, None, self.P, self.init_modes, words[0], delta=self.delta
+                    x, tab, None, self.P, self.init_modes, words[0], delta=dl
                 )
             b = mode_bits(mode, E)
         logw = logw + jnp.where(ctx.valid, lr, 0.0)

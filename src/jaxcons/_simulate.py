@@ -200,14 +200,17 @@ def auto_generator(model, estimator: str) -> str:
     kernel covers the run (`IIDModel` / `MarkovModel` with 1 to 64 edges) and where the program
     takes the array layout (models with array draws and more edges: there the generator's
     words decide the speed, and xoshiro128++ costs a fraction of Threefry's operations);
-    `"threefry2x32-20"` otherwise (the guided estimator, other models). It depends on the model
+    `"threefry2x32-20"` otherwise (other models; for the guided estimator
+    `guided_generator` says which). It depends on the model
     and the estimator only, not on whether the native kernel is built here, so a seed gives the
     same numbers (to rounding) on every machine."""
     from . import _native
     from ._engine.rng import GENERATORS
 
     if estimator != "plain":
-        return "threefry2x32-20"
+        from ._estimators.guided import guided_generator
+
+        return guided_generator(model)
     xo = GENERATORS["xoshiro128++"]
     if _native.unsupported_reason(model, jnp.float32, xo) is None or auto_layout(model) == "arrays":
         return "xoshiro128++"

@@ -257,7 +257,7 @@ JAX_NCV = 10
 #: a little over half a full one), the operator's working arrays (unpacked blocks) and the host
 #: copies of the vectors (right, left, the two behind the extrapolated start). The scale
 #: benchmark records the peak resident memory (`peak_rss_mb`) beside it.
-NEWTON_COPIES = 16
+NEWTON_COPIES = 18
 
 
 def threshold_copies(core, method: str) -> int:

@@ -862,8 +862,14 @@ class _BlockDiagonal:
         return X
 
     def transposed(self) -> _BlockDiagonal:
-        """The same for `T'`."""
-        return _BlockDiagonal(self.t1, self.T2.transpose(0, 2, 1).copy())
+        """The same for `T'`: every small system is transposed, so are the inverses (views)."""
+        out = object.__new__(_BlockDiagonal)
+        out.t1, out.T2 = self.t1, self.T2.transpose(0, 2, 1)
+        out.n1, out.nb, out.W11 = self.n1, self.nb, self.W11
+        out.G12 = self.G12.transpose(0, 1, 3, 2)
+        out.G21 = self.G21.transpose(0, 1, 3, 2)
+        out.G22 = self.G22.transpose(0, 1, 3, 2)
+        return out
 
 
 def _block_diagonal_form(T: np.ndarray, Z: np.ndarray):

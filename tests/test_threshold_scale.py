@@ -280,6 +280,13 @@ def test_progress_rate_forgets_the_compilation(monkeypatch):
     t.planned = 0
     snap = t.snapshot()
     assert snap.remaining == pytest.approx(1.0 * (snap.projected - snap.applications))
+    # a finished solve without a new plan counts one planned solve off (the scan's solves)
+    t.stage("scan", planned=2)
+    t.solve_done()
+    assert t.planned == 1
+    t.solve_done()
+    t.solve_done()
+    assert t.planned == 0
 
 
 def test_newton_size_rule_in_the_refusal_and_the_cli(capsys):

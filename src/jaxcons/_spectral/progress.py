@@ -112,10 +112,11 @@ class Tracker:
         self.report(force=True)
 
     def solve_done(self, planned: int | None = None) -> None:
+        """One eigen-solve finished; `planned`: the solves still planned after it (default:
+        one fewer than before)."""
         self.solves += 1
         self.solve_apps = self.applications
-        if planned is not None:
-            self.planned = int(planned)
+        self.planned = max(0, self.planned - 1) if planned is None else int(planned)
         self.report()
 
     def tick(self, k: int = 1) -> None:

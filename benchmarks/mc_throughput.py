@@ -557,7 +557,7 @@ def main():
             "numpy": np.__version__,
             "jaxcons": jc.__version__,
             "processor": _processor(),
-            "native_kernel": jc.native_status(),
+            "native_kernel": str(jc.native_status()),
         },
         "threads": ARGS.threads,
         "host_devices": len(jax.devices()),

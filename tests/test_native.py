@@ -37,8 +37,9 @@ def test_the_kernel_is_built_where_a_compiler_is():
     compiles it); the library refuses a build from other sources."""
     if not HAVE_COMPILER or os.environ.get("JAXCONS_NATIVE", "").strip() == "0":
         pytest.skip("no C++ compiler, or the kernel is disabled")
-    assert _native.available(), _native.native_status()
-    assert _native.native_status().startswith("native (")
+    status = _native.native_status()
+    assert _native.available() and status.available, status
+    assert str(status) == f"native ({status.variant})"
     assert "generic" in _native.runnable_isas()
 
 
@@ -215,7 +216,7 @@ def test_native_simulation_against_exact_moments(model, rng):
     x0 = 0.5 * np.arange(model.graph.n)  # exact in float32
     r = jc.simulate(model, 0.8, x0, paths=40_000, steps=25, seed=5, progress=False,
                     kernel="native", estimator="plain", exact="off", rng=rng)  # fmt: skip
-    assert r.metadata["kernel"].startswith("native (")
+    assert r.metadata["kernel"] == f"native ({_native.isa()})"
     assert r.metadata["rng"] == rng
     ex = jc.exact_second_moments(model, 0.8, x0, 25, return_matrices=False).d2
     z = (r.mean_d2 - ex) / np.where(r.se_d2 > 0, r.se_d2, np.inf)
@@ -359,14 +360,18 @@ def test_host_tables_equal_the_jnp_tables():
             np.testing.assert_array_equal(a, b, err_msg=repr(m))
 
 
-#: A stand-in for plain.cc with the same exported handler symbol per variant: the build and
-#: dispatch logic under test do not depend on the kernel's body (which takes minutes to compile).
+#: A stand-in for plain.cc with the same exported handler and probe symbols per variant: the
+#: build and dispatch logic under test do not depend on the kernel's body (which takes minutes
+#: to compile). Its probe returns the reference value (`build.probe_value`).
 STUB_PLAIN = r"""
+#include <cstdint>
 #include "xla/ffi/api/c_api.h"
 #define JAXCONS_CAT2(a, b) a##_##b
 #define JAXCONS_CAT(a, b) JAXCONS_CAT2(a, b)
 extern "C" __attribute__((visibility("default"))) XLA_FFI_Error*
 JAXCONS_CAT(jaxcons_plain_tile, JAXCONS_ARCH)(XLA_FFI_CallFrame*) { return nullptr; }
+extern "C" __attribute__((visibility("default"))) uint32_t
+JAXCONS_CAT(jaxcons_native_probe, JAXCONS_ARCH)() { return PROBE_VALUEu; }
 """
 
 
@@ -375,7 +380,7 @@ def _stub_sources(tmp_path):
 
     src = tmp_path / "src"
     src.mkdir()
-    (src / "plain.cc").write_text(STUB_PLAIN)
+    (src / "plain.cc").write_text(STUB_PLAIN.replace("PROBE_VALUE", str(build.probe_value())))
     shutil.copyfile(build.HERE / "dispatch.cc", src / "dispatch.cc")
     return src
 
@@ -397,6 +402,7 @@ def test_a_variant_the_compiler_cannot_build_is_left_out(tmp_path, monkeypatch):
         for n, f, vb in build.X86_VARIANTS
     )
     monkeypatch.setattr(build, "X86_VARIANTS", variants)
+    monkeypatch.setitem(build.FALLBACK_FLAGS, "avx512", ["-mno-such-instruction-set"])
     lib = ctypes.CDLL(str(build.build(tmp_path / "out", root=_stub_sources(tmp_path))))
     lib.jaxcons_native_isa.restype = ctypes.c_char_p
     assert lib.jaxcons_native_runs(b"avx512") == 0
@@ -434,7 +440,7 @@ def test_an_up_to_date_library_is_not_compiled_again(tmp_path, monkeypatch):
     build.build(tmp_path / "forced", root=src, reuse=False)
     assert compiles() > n
     n = compiles()
-    (src / "plain.cc").write_text(STUB_PLAIN + "// edited\n")
+    (src / "plain.cc").write_text((src / "plain.cc").read_text() + "// edited\n")
     build.build(src / build.SUBDIR, root=src)
     assert compiles() > n
     assert (first.parent / (first.name + ".buildkey")).read_text() != key

@@ -98,7 +98,7 @@ def test_wheel_imports_in_a_clean_venv(wheel, tmp_path):
         "from importlib.metadata import entry_points\n"
         "(ep,) = [e for e in entry_points(group='console_scripts') if e.name == 'jaxcons']\n"
         "assert ep.load().__module__ == 'jaxcons._cli'\n"
-        "print(jaxcons.native_status().replace(' ', '_'))\n"
+        "print(str(jaxcons.native_status()).replace(' ', '_'))\n"
     )
     proc = subprocess.run(
         [py, "-c", code], capture_output=True, text=True, env=env, cwd=tmp_path, timeout=300

@@ -230,7 +230,7 @@ def test_kernel_option(capsys):
     assert dx["metadata"]["kernel"] == "xla"
     code = main(plain + ["--kernel", "native"])
     out, err = capsys.readouterr()
-    if not jc.native_status().startswith("native"):
+    if not jc.native_status().available:
         assert code == 2 and "kernel='native' cannot run" in err
         return
     assert code == 0

@@ -27,7 +27,14 @@ from ._engine.rng import AbstractGenerator, as_generator, seed_key_words
 from ._errors import InputError
 from ._estimate import BLOCK, SimulationResult, effective_eps
 from ._estimators.base import AbstractEstimator
-from ._estimators.plain import PlainEstimator, auto_layout
+from ._estimators.plain import (
+    TILE_KERNELS,
+    PlainEstimator,
+    auto_layout,
+    kernel_names,
+    resolve_kernel,
+    tile_kernel,
+)
 from ._graph import spanning_tree_message
 from ._io import check_regular_or_absent
 from ._network.base import AbstractNetworkModel, check_concrete_model, check_drawable
@@ -39,7 +46,6 @@ from ._validate import check_float_dtype, check_int, check_vector
 X_INITS = ("fixed", "normal", "uniform")
 ESTIMATORS = ("plain", "guided", "auto")
 EXACT = ("auto", "on", "off")
-KERNELS = ("auto", "native", "xla")
 #: Default largest chunk (paths per device call, all devices together) ...
 CHUNK_MAX = 1 << 20
 #: ... and largest work per default chunk, in path-steps times (nodes + edges): a chunk is the
@@ -114,8 +120,8 @@ def _check_args(
         raise InputError(f"exact must be one of {', '.join(EXACT)}, got {exact!r}")
     if x_init not in X_INITS:
         raise InputError(f"x_init must be one of {', '.join(X_INITS)}, got {x_init!r}")
-    if not isinstance(kernel, str) or kernel not in KERNELS:
-        raise InputError(f"kernel must be one of {', '.join(KERNELS)}, got {kernel!r}")
+    if not isinstance(kernel, str) or kernel not in kernel_names():
+        raise InputError(f"kernel must be one of {', '.join(kernel_names())}, got {kernel!r}")
     n = model.graph.n
     if x_init == "fixed":
         if x0 is None:
@@ -164,8 +170,7 @@ def _make_estimator(model, a: _Args) -> tuple[AbstractEstimator, str, list[str],
     arguments with the generator resolved)`.
 
     This is the one place where `estimator=`, `exact=`, `rng="auto"` and `kernel=` are
-    interpreted (the native kernel runs the plain estimator only; `jaxcons._native.resolve`)."""
-    from . import _native
+    interpreted (a tile kernel runs the plain estimator only; `resolve_kernel`)."""
     from ._estimators.guided import choose
 
     guided, name, notes, _ = choose(
@@ -174,7 +179,7 @@ def _make_estimator(model, a: _Args) -> tuple[AbstractEstimator, str, list[str],
     )  # fmt: skip
     if a.rng is None:
         a = dataclasses.replace(a, rng=as_generator(auto_generator(model, name)))
-    kernel = _native.resolve(a.kernel, model, a.dtype, a.rng)  # kernel="native" may refuse
+    kernel = resolve_kernel(a.kernel, model, a.dtype, a.rng)  # kernel="native" may refuse
     if guided is not None:
         return guided, name, notes, a
     with jax.enable_x64(True):
@@ -188,23 +193,23 @@ def _make_estimator(model, a: _Args) -> tuple[AbstractEstimator, str, list[str],
             eps=a.eps,
             keep=a.keep,
             kernel=kernel,
-            tables=_native.host_draw_tables(model) if kernel == "native" else None,
-            layout="rows" if kernel == "native" else auto_layout(model),
+            tables=tile_kernel(kernel).prepare(model),
+            layout="rows" if kernel != "xla" else auto_layout(model),
         )
     return est, name, notes, a
 
 
 def auto_generator(model, estimator: str) -> str:
     """The generator `rng="auto"` takes for `estimator` (`"plain"` or `"guided"`) on `model`:
-    `"xoshiro128++"` for the plain estimator where it runs fastest, i.e. where the native
-    kernel covers the run (`IIDModel` / `MarkovModel` with 1 to 64 edges) and where the program
+    `"xoshiro128++"` for the plain estimator where it runs fastest, i.e. where a compiled tile
+    kernel covers the run (the native kernel: `IIDModel` / `MarkovModel` with 1 to 64 edges;
+    `TILE_KERNELS`) and where the program
     takes the array layout (models with array draws and more edges: there the generator's
     words decide the speed, and xoshiro128++ costs a fraction of Threefry's operations);
     `"threefry2x32-20"` otherwise (other models; for the guided estimator
     `guided_generator` says which). It depends on the model
     and the estimator only, not on whether the native kernel is built here, so a seed gives the
     same numbers (to rounding) on every machine."""
-    from . import _native
     from ._engine.rng import GENERATORS
 
     if estimator != "plain":
@@ -212,7 +217,11 @@ def auto_generator(model, estimator: str) -> str:
 
         return guided_generator(model)
     xo = GENERATORS["xoshiro128++"]
-    if _native.unsupported_reason(model, jnp.float32, xo) is None or auto_layout(model) == "arrays":
+    covered = any(
+        k.auto and k.unsupported_reason(model, jnp.float32, xo) is None
+        for k in TILE_KERNELS.values()
+    )
+    if covered or auto_layout(model) == "arrays":
         return "xoshiro128++"
     return "threefry2x32-20"
 
@@ -263,8 +272,6 @@ def _describe(model, a: _Args, plan: Plan, name: str, est) -> tuple[dict, dict]:
     """`(fingerprint, metadata)`: what a checkpoint must match, and what the result records.
     The kernel is in both: the native kernel and the XLA program agree to rounding, not bit
     for bit, so a run never mixes them."""
-    from . import _native
-
     kernel = getattr(est, "kernel", "xla")
     graph = {
         "n": model.graph.n,
@@ -315,7 +322,8 @@ def _describe(model, a: _Args, plan: Plan, name: str, est) -> tuple[dict, dict]:
             f"{a.rng.name} (counter-based; key=(seed hi, seed lo), counter=(path, step/word))",
         ),
         "draw_group": getattr(model, "draw_group", 1),
-        "kernel": _native.native_status() if kernel == "native" else "xla",
+        "kernel": tile_kernel(kernel).describe(),
+        "kernel_status": tile_kernel(kernel).record(),
         "layout": fp["layout"],
         "edge_order": [list(e) for e in model.graph.edges],
         "library": "jaxcons",

@@ -35,6 +35,7 @@ _SUBCOMMANDS = [
     "classify",
     "reproduce",
     "demo",
+    "info",
 ]
 
 

@@ -58,10 +58,10 @@ class PlainEstimator(AbstractEstimator):
     **Fields:** `model`; `x0` shape `(N,)` (used when `x_init="fixed"`); `step_sizes` shape
     `(K,)`, the `s_k` in the state dtype; static: `x_init` (`"fixed"`, `"normal"`, `"uniform"`),
     `dtype`, `eps` (threshold of `n_below`), `keep` (trajectories recorded by `trace`),
-    `kernel`: `"xla"` (the engine's scan) or `"native"` (the whole tile in the native CPU kernel,
-    `jaxcons._native`, the same blocks to rounding; see `jaxcons._native.unsupported_reason`),
-    `tables`: the native kernel's draw tables (`jaxcons._native.draw_tables`), precomputed on
-    the host, or `None` (then computed inside the program).
+    `kernel`: the name of a registered tile kernel (`TILE_KERNELS`): `"xla"` (the engine's scan)
+    or `"native"` (the whole tile in the native CPU kernel, `jaxcons._native`, the same blocks
+    to rounding), `tables`: that kernel's host-side data (`TileKernel.prepare`; for the native
+    kernel its draw tables), or `None` (then computed inside the program).
 
     `layout` (static): `"rows"` or `"arrays"` (`LAYOUTS`, `auto_layout`).
 
@@ -139,11 +139,7 @@ class PlainEstimator(AbstractEstimator):
         return (xn, nxt, rs), plain_obs(xn, ctx.valid, self.eps)
 
     def fused_blocks(self, ctx: TileContext):
-        if self.kernel != "native":
-            return None
-        from .._native import plain_blocks
-
-        return plain_blocks(self, ctx)
+        return tile_kernel(self.kernel).run(self, ctx)
 
     def observe(self, ctx: TileContext, obs):
         return plain_columns(obs)
@@ -164,6 +160,155 @@ class PlainEstimator(AbstractEstimator):
 DEVICE_COLUMNS = (("counts", "sum"),) + tuple(
     c for c in PLAIN_COLUMNS if c[0] not in ("n_finite", "n_below")
 )
+
+#: The per-path primitives of a step, in this order: what `plain_obs` gives (and what a tile
+#: kernel computes per path and step): `X` (0 where the path is not used), the count word
+#: `1 + COUNT_SCALE [X <= eps]` (0 where not used) and `||d||^2` (0 where not used).
+PRIMITIVES = ("X", "count", "d2")
+
+#: Every column's per-path value, as a monomial of `PRIMITIVES` (their exponents, in order):
+#: the one place where a statistic is defined from the state. The XLA program (`plain_columns`)
+#: and the native kernel (`jaxcons._native`, which computes the primitives and reduces these
+#: monomials by the block trees) both evaluate it with `monomial`. The `"top"` column
+#: `tail_d2` is the tail diagnostic's (`PlainEstimator.columns`).
+MONOMIALS = {
+    "counts": (0, 1, 0),
+    "sum_X": (1, 0, 0),
+    "sum_X2": (2, 0, 0),
+    "sum_X4": (4, 0, 0),
+    "sum_d2": (0, 0, 1),
+    "sum_d4": (0, 0, 2),
+    "max_X2": (2, 0, 0),
+    "max_d2": (0, 0, 1),
+    "tail_d2": (0, 0, 1),
+}
+if not set(MONOMIALS) >= {c for c, _ in DEVICE_COLUMNS}:  # else it fails in a compiled program
+    raise RuntimeError("every device column needs its monomial in MONOMIALS")
+
+
+def power(v, e: int):
+    """`v^e` for an integer `e >= 1` by binary powering, the lowest bit first (`v^4` is
+    `(v v)(v v)`): the order of the products, hence the bits, that a tile kernel follows."""
+    if not isinstance(e, int | np.integer) or e < 1:
+        raise ValueError(f"the exponent must be an integer >= 1, got {e!r}")
+    out, base = None, v
+    while True:
+        if e & 1:
+            out = base if out is None else out * base
+        e >>= 1
+        if not e:
+            return out
+        base = base * base
+
+
+def monomial(prims, exps):
+    """The product of `power(prims[i], exps[i])` over the primitives with `exps[i] > 0`, left
+    to right (at least one exponent is positive)."""
+    out = None
+    for v, e in zip(prims, exps, strict=True):
+        if e:
+            p = power(v, e)
+            out = p if out is None else out * p
+    if out is None:
+        raise ValueError(f"a monomial needs a positive exponent, got {tuple(exps)}")
+    return out
+
+
+# --------------------------------------------------------------------------- tile kernels
+class TileKernel:
+    """How the tiles of a `PlainEstimator` run: the interface a compiled kernel implements to
+    take the place of the engine's `lax.scan` (`register_tile_kernel`; `simulate(kernel=name)`).
+
+    A kernel computes, for every path and step, the per-path `PRIMITIVES`, and reduces the
+    columns' `MONOMIALS` of them by the fixed block trees of `jaxcons._engine.reduce`: the
+    tile's `(C, K + 1, T // BLOCK)` float64 blocks in `est.columns()` order (with the tail
+    diagnostic the tuple `(blocks, tops)`, `jaxcons._engine.core.tile_outputs`), equal to the
+    XLA program's to rounding.
+
+    Subclasses set `name` and override what differs; this base is the XLA program itself."""
+
+    #: The name `simulate(kernel=...)` takes.
+    name: str = "xla"
+    #: Whether `kernel="auto"` may take it (where it covers the run and is available).
+    auto: bool = False
+
+    def unsupported_reason(self, model, dtype, rng) -> str | None:
+        """Why the kernel cannot run the plain estimator of `model` with state `dtype` and the
+        generator `rng`, or None; a function of the arguments only (not of whether the
+        kernel is built here: `unavailable_reason`)."""
+        return None
+
+    def unavailable_reason(self) -> str | None:
+        """Why the kernel cannot run on this machine (not built, disabled, ...), or None."""
+        return None
+
+    def auto_reason(self) -> str | None:
+        """Why `kernel="auto"` does not take this kernel even where it runs, or None."""
+        return None if self.auto else f"kernel='auto' does not take the {self.name} kernel"
+
+    def prepare(self, model):
+        """Host-side data for `PlainEstimator.tables` (computed once per run), or None."""
+        return None
+
+    def describe(self) -> str:
+        """What a result's `metadata["kernel"]` records."""
+        return self.name
+
+    def record(self) -> dict | None:
+        """A JSON-serialisable record of the kernel's build (`metadata["kernel_status"]`), or
+        None."""
+        return None
+
+    def run(self, est: PlainEstimator, ctx: TileContext):
+        """The tile's blocks (see the class docstring); None: the engine runs its scan."""
+        return None
+
+
+#: The registered tile kernels by name: `"xla"` built in; `"native"` registered by
+#: `jaxcons._native` (imported with the package). Registration order is `kernel="auto"`'s
+#: order of preference.
+TILE_KERNELS: dict[str, TileKernel] = {"xla": TileKernel()}
+
+
+def register_tile_kernel(kernel: TileKernel) -> None:
+    """Add (or replace) the tile kernel `kernel.name`."""
+    if not isinstance(kernel, TileKernel) or not isinstance(kernel.name, str):
+        raise TypeError(f"kernel must be a TileKernel with a str name, got {kernel!r}")
+    TILE_KERNELS[kernel.name] = kernel
+
+
+def tile_kernel(name: str) -> TileKernel:
+    """The registered tile kernel `name` (`ValueError` naming the registered ones)."""
+    try:
+        return TILE_KERNELS[name]
+    except KeyError:
+        raise ValueError(
+            f"kernel must be one of {', '.join(sorted(TILE_KERNELS))}, got {name!r}"
+        ) from None
+
+
+def kernel_names() -> tuple[str, ...]:
+    """What `simulate(kernel=...)` takes: `"auto"`, then the registered kernels' names."""
+    return ("auto", *sorted(TILE_KERNELS))
+
+
+def resolve_kernel(kernel: str, model, dtype, rng) -> str:
+    """The registered kernel that runs `simulate(kernel=kernel)`: a named one if it covers the
+    run and is available here (else `InputError` saying why not); for `"auto"`, the first
+    registered kernel with `auto` set that covers the run and is available, else `"xla"`."""
+    from .._errors import InputError
+
+    if kernel != "auto":
+        k = tile_kernel(kernel)
+        why = k.unsupported_reason(model, dtype, rng) or k.unavailable_reason()
+        if why is not None:
+            raise InputError(f"kernel={kernel!r} cannot run: {why}; use kernel='xla' or 'auto'")
+        return kernel
+    for k in TILE_KERNELS.values():
+        if k.auto_reason() is None and k.unsupported_reason(model, dtype, rng) is None:
+            if k.unavailable_reason() is None:
+                return k.name
+    return "xla"
 
 
 def plain_obs(x, valid, eps: float):
@@ -186,21 +331,10 @@ def plain_obs(x, valid, eps: float):
 
 
 def plain_columns(obs) -> dict:
-    """`DEVICE_COLUMNS` per path from `plain_obs`."""
+    """Every column of `MONOMIALS` per path from `plain_obs` (its `PRIMITIVES` in float64)."""
     xf, cnt, d = obs
-    x = xf.astype(jnp.float64)
-    x2 = x * x
-    return {
-        "counts": cnt.astype(jnp.float64),
-        "sum_X": x,
-        "sum_X2": x2,
-        "sum_X4": x2 * x2,
-        "sum_d2": d,
-        "sum_d4": d * d,
-        "max_X2": x2,
-        "max_d2": d,
-        "tail_d2": d,
-    }
+    prims = (xf.astype(jnp.float64), cnt.astype(jnp.float64), d)
+    return {name: monomial(prims, exps) for name, exps in MONOMIALS.items()}
 
 
 def plain_block_statistics(x, valid, eps: float, block: int) -> dict[str, np.ndarray]:

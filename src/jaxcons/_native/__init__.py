@@ -2,42 +2,59 @@
 
 The engine's XLA program for a tile is a `lax.scan` over the steps whose body XLA splits into
 some 25 fused loops, each streaming its `(T,)` arrays through memory. The kernel in `plain.cc`
-runs the same tile with the values of a few paths in registers through each step, and returns
-the same `(8, K + 1, T / 512)` block statistics: `PlainEstimator(kernel="native")`, chosen by
-`simulate(kernel="auto")` when the library is built and covers the run (`unsupported_reason`).
+runs the same tile with the values of a few paths in registers through each step. It is a
+plug-in of the plain estimator: importing this module registers `NativeKernel` as the tile
+kernel `"native"` (`jaxcons._estimators.plain.register_tile_kernel`), which
+`PlainEstimator(kernel="native")` runs and `simulate(kernel="auto")` takes when the library is
+built and covers the run (`unsupported_reason`). The plain estimator does not import this
+module.
 
 **Contract** (`plain_blocks`): the XLA side computes the tile's initial state `x(0)`
 (`jaxcons._kernels.initial_states`); the draw tables (`draw_tables`) come with the estimator,
 computed once on the host. The kernel draws `b(0)` and, for `k = 0..K-1`, takes the step: the
-update of `consensus_rows`, the observation of `step_values` / `plain_obs`, the block trees of
-`jaxcons._engine.reduce`, and the edge draws of step `k + 1` from the words of the run's
-generator: the Threefry-2x32 words that `jaxcons._engine.rng.Threefry` defines, or the paths'
-xoshiro128++ streams of `jaxcons._engine.rng_xoshiro.Xoshiro128pp` (seeded and carried inside the
-kernel). The edge states, hence the random paths, are the XLA program's bit for bit.
+update of `consensus_rows`, the per-path primitives of `plain_obs` (`PRIMITIVES`: `X`, the count
+word, `||d||^2`), the edge draws of step `k + 1` from the words of the run's generator (the
+Threefry-2x32 words that `jaxcons._engine.rng.Threefry` defines, or the paths' xoshiro128++
+streams of `jaxcons._engine.rng_xoshiro.Xoshiro128pp`, seeded and carried inside the kernel).
+Which statistics it reduces is the estimator's: `plain_blocks` hands the kernel each column's
+monomial of the primitives (`jaxcons._estimators.plain.MONOMIALS`) and op (sum or max), and the
+kernel reduces them by the block trees of `jaxcons._engine.reduce`. The edge states, hence the
+random paths, are the XLA program's bit for bit.
 
 **Rounding.** The kernel is compiled without fast-math and without floating-point contraction,
 so each of its variants (`runnable_isas`: baseline x86-64, AVX2, AVX-512) computes the same bits
 on any CPU. XLA's CPU backend, by contrast, fuses multiplies and adds into FMA instructions where
 the CPU has them, so the two kernels agree to rounding (about `1e-7` relative per float32
 operation), not bit for bit; each is bitwise reproducible by itself across chunk sizes, tiles
-and devices, and the result records which ran (`metadata["kernel"]`).
+and devices, and the result records which ran (`metadata["kernel"]`, and the build's record in
+`metadata["kernel_status"]`).
 
 **Build.** `jaxcons_native.so` is compiled when the package is installed (`build.py`, run by
 the build hook; it needs a C++17 compiler and jaxlib's headers). Without it, or with
 `JAXCONS_NATIVE=0` in the environment, everything runs on the XLA path (`JAXCONS_NATIVE` takes
 `0` or `1`, `JAXCONS_NATIVE_ISA` one of `ISAS`; any other value is an `InputError`).
+`native_status()` says which variant runs, or why none does (a failed build leaves its reason
+next to the library's place).
 """
 
 from __future__ import annotations
 
 import ctypes
+import dataclasses
 import functools
 import os
+import platform
 from pathlib import Path
 
 import jax
 import jax.numpy as jnp
 import numpy as np
+
+from .._errors import InputError
+from .._estimate import COUNT_SCALE
+from .._estimators.base import BLOCK
+from .._estimators.plain import MONOMIALS, PRIMITIVES, TileKernel, register_tile_kernel
+from .._network.base import draw_groups, mode_thresholds, top_mode
 
 #: The FFI target name of the kernel.
 TARGET = "jaxcons_plain_tile"
@@ -46,8 +63,73 @@ MAX_EDGES = 64
 #: The instruction sets the library is compiled for (x86-64; elsewhere only "generic").
 #: `JAXCONS_NATIVE_ISA` in the environment picks one instead of the widest the CPU runs.
 ISAS = ("generic", "avx2", "avx512")
+#: What each x86-64 variant needs of the compiler (the reason of a library without it).
+LEVELS = {"avx2": "x86-64-v3", "avx512": "x86-64-v4"}
+#: The variants `kernel="auto"` takes: those that beat the XLA program on the processors they
+#: were benchmarked on (`benchmarks/mc_throughput.py` and its results JSON). The baseline (SSE2)
+#: build is not known to beat XLA, so auto leaves it to `kernel="native"`.
+AUTO_ISAS = ("avx512", "avx2")
+#: The kernel's per-path primitives, in the order it passes them (plain.cc: `NPRIM`).
+KERNEL_PRIMITIVES = ("X", "count", "d2")
 _HERE = Path(__file__).resolve().parent
 _LIBRARY = _HERE / "lib" / "jaxcons_native.so"
+_FAILURE = _HERE / "lib" / "BUILD_FAILED.txt"  # build.FAILURE_FILE
+
+
+@dataclasses.dataclass(frozen=True)
+class NativeStatus:
+    """Whether plain Monte Carlo can run in the native CPU kernel here (`native_status()`).
+
+    **Fields:** `available`: the library is built, loaded and registered with XLA;
+    `variant`: the instruction set of the variant in use (`"avx512"`, `"avx2"`, `"generic"`),
+    None when not available; `reason`: why the kernel is not available, or why
+    `kernel="auto"` does not take it (a variant outside `AUTO_ISAS`; a library built without
+    the wider variants, and why), None when auto takes it; `compiled`: the variants the library
+    has; `runnable`: those this CPU runs; `compiler`: the compiler that built it (None when not
+    loaded). `str()` is the one-line summary: `"native (avx2)"`, or the reason."""
+
+    available: bool
+    variant: str | None
+    reason: str | None
+    compiled: tuple[str, ...] = ()
+    runnable: tuple[str, ...] = ()
+    compiler: str | None = None
+
+    def to_dict(self) -> dict:
+        """The fields as a JSON-serialisable dict (tuples as lists)."""
+        d = dataclasses.asdict(self)
+        d["compiled"] = list(self.compiled)
+        d["runnable"] = list(self.runnable)
+        return d
+
+    def __str__(self) -> str:
+        return f"native ({self.variant})" if self.available else str(self.reason)
+
+
+def _check_environment() -> tuple[str, str]:
+    """`(JAXCONS_NATIVE, JAXCONS_NATIVE_ISA)`, each checked (`InputError` for another value)."""
+    switch = os.environ.get("JAXCONS_NATIVE", "").strip()
+    if switch not in ("", "0", "1"):
+        raise InputError(
+            f"JAXCONS_NATIVE={switch!r} in the environment is not a valid value: use 0 (never the "
+            "native kernel) or 1 (the native kernel where it runs; the same as unset)"
+        )
+    forced = os.environ.get("JAXCONS_NATIVE_ISA", "").strip()
+    if forced and forced not in ISAS:
+        raise InputError(
+            f"JAXCONS_NATIVE_ISA={forced!r} in the environment is not a variant: use one of "
+            f"{', '.join(ISAS)}, or unset it (the widest this CPU runs)"
+        )
+    return switch, forced
+
+
+def _not_built() -> str:
+    why = f"the native library was not built ({_LIBRARY.name} is missing)"
+    try:
+        failure = " ".join(_FAILURE.read_text().split())
+    except OSError:
+        return why
+    return f"{why}: its build failed: {failure[:2000]}"
 
 
 def _load() -> tuple[object | None, str]:
@@ -58,18 +140,11 @@ def _load() -> tuple[object | None, str]:
 @functools.lru_cache(maxsize=1)
 def _loaded() -> tuple[object | None, str, str | None]:
     """`_load()` and the instruction set of the registered variant, decided once."""
-    switch = os.environ.get("JAXCONS_NATIVE", "").strip()
-    if switch not in ("", "0", "1"):
-        from .._errors import InputError
-
-        raise InputError(
-            f"JAXCONS_NATIVE={switch!r} in the environment is not a valid value: use 0 (never the "
-            "native kernel) or 1 (the native kernel where it runs; the same as unset)"
-        )
+    switch, forced = _check_environment()
     if switch == "0":
         return None, "disabled by JAXCONS_NATIVE=0", None
     if not _LIBRARY.exists():
-        return None, f"the native library was not built ({_LIBRARY.name} is missing)", None
+        return None, _not_built(), None
     try:
         lib = ctypes.CDLL(str(_LIBRARY))
         lib.jaxcons_native_isa.restype = ctypes.c_char_p
@@ -94,16 +169,8 @@ def _loaded() -> tuple[object | None, str, str | None]:
         )
     handler = lib.jaxcons_plain_tile
     chosen = lib.jaxcons_native_isa().decode()
-    forced = os.environ.get("JAXCONS_NATIVE_ISA", "").strip()
-    if forced and forced not in ISAS:
-        from .._errors import InputError
-
-        raise InputError(
-            f"JAXCONS_NATIVE_ISA={forced!r} in the environment is not a variant: use one of "
-            f"{', '.join(ISAS)}, or unset it (the widest this CPU runs)"
-        )
     if forced:  # a chosen variant (benchmarks, tests), if this CPU runs it
-        if forced not in ISAS or not lib.jaxcons_native_runs(forced.encode()):
+        if not lib.jaxcons_native_runs(forced.encode()):
             return None, f"JAXCONS_NATIVE_ISA={forced!r} is not a variant this CPU runs", None
         handler = getattr(lib, f"{TARGET}_{forced}")
         chosen = forced
@@ -119,17 +186,69 @@ def available() -> bool:
     return _load()[0] is not None
 
 
-def native_status() -> str:
-    """Whether plain Monte Carlo can run in the native CPU kernel: `"native (avx512)"` (or
-    `avx2`, `generic`: the instruction set of the variant in use) when the kernel is built and
-    loaded, else the reason it is not (not built, disabled by `JAXCONS_NATIVE=0`, ...).
+def _text(lib, name: str) -> str | None:
+    f = getattr(lib, name, None)
+    if f is None:
+        return None
+    f.restype = ctypes.c_char_p
+    return f().decode()
+
+
+def compiled_isas() -> tuple[str, ...]:
+    """The variants the loaded library has (whether or not this CPU runs them)."""
+    lib = _load()[0]
+    if lib is None:
+        return ()
+    text = _text(lib, "jaxcons_native_compiled")
+    return tuple(text.split(",")) if text else ()
+
+
+def native_status() -> NativeStatus:
+    """Whether plain Monte Carlo can run in the native CPU kernel here: a `NativeStatus`
+    (`available`, `variant`: the instruction set in use, `reason`: why it is not available or
+    why `kernel="auto"` does not take it; `str()` of it is `"native (avx2)"` or the reason).
 
     >>> import jaxcons as jc
-    >>> isinstance(jc.native_status(), str)
-    True
+    >>> s = jc.native_status()
+    >>> isinstance(s.available, bool) and sorted(s.to_dict())[:3]
+    ['available', 'compiled', 'compiler']
     """
     lib, why = _load()
-    return f"native ({isa()})" if lib is not None else why
+    if lib is None:
+        return NativeStatus(False, None, why)
+    variant = isa()
+    compiled = compiled_isas()
+    compiler = _text(lib, "jaxcons_native_compiler")
+    x86 = platform.machine().lower() in ("x86_64", "amd64")
+    return NativeStatus(
+        available=True,
+        variant=variant,
+        reason=auto_reason(variant, compiled, compiler, x86=x86),
+        compiled=compiled,
+        runnable=runnable_isas(),
+        compiler=compiler,
+    )
+
+
+def auto_reason(variant: str, compiled, compiler: str | None, *, x86: bool) -> str | None:
+    """Why `kernel="auto"` does not take a library whose variant `variant` runs here (None if
+    it does): a variant outside `AUTO_ISAS`, and, on x86-64, which wider variants the library
+    lacks because its compiler (`compiler`) had no target for them."""
+    if variant in AUTO_ISAS:
+        return None
+    reason = ""
+    missing = [v for v in AUTO_ISAS if v not in compiled]
+    if x86 and missing:
+        levels = "/".join(LEVELS[v] for v in missing)
+        reason = (
+            f"the library was built without the {' and '.join(missing)} variant(s): its "
+            f"compiler ({compiler or 'unknown'}) has no {levels} target (a newer GCC or Clang "
+            "builds them); "
+        )
+    return reason + (
+        f"the {variant} variant runs here, which kernel='auto' does not take (it takes "
+        f"{', '.join(AUTO_ISAS)}; kernel='native' runs it)"
+    )
 
 
 def runnable_isas() -> tuple[str, ...]:
@@ -183,30 +302,35 @@ def unsupported_reason(model, dtype, rng) -> str | None:
     return None
 
 
-#: The variants `kernel="auto"` takes: those that beat the XLA program on the processors they
-#: were benchmarked on (`benchmarks/mc_throughput.py` and its results JSON). The baseline (SSE2)
-#: build is not known to beat XLA, so auto leaves it to `kernel="native"`.
-AUTO_ISAS = ("avx512", "avx2")
+class NativeKernel(TileKernel):
+    """The tile kernel `"native"` (`jaxcons._estimators.plain.TileKernel`): `plain_blocks`."""
+
+    name = "native"
+    auto = True
+
+    def unsupported_reason(self, model, dtype, rng) -> str | None:
+        return unsupported_reason(model, dtype, rng)
+
+    def unavailable_reason(self) -> str | None:
+        return None if available() else str(native_status().reason)
+
+    def auto_reason(self) -> str | None:
+        return native_status().reason
+
+    def prepare(self, model):
+        return host_draw_tables(model)
+
+    def describe(self) -> str:
+        return str(native_status())
+
+    def record(self) -> dict:
+        return native_status().to_dict()
+
+    def run(self, est, ctx):
+        return plain_blocks(est, ctx)
 
 
-def resolve(kernel: str, model, dtype, rng) -> str:
-    """`"native"` or `"xla"` for `simulate(kernel=...)`: `"auto"` takes the native kernel when
-    it is available, covers the run and runs a variant in `AUTO_ISAS`; `"native"` insists
-    (`InputError` saying why not)."""
-    from .._errors import InputError
-
-    if kernel == "xla":
-        return "xla"
-    why = unsupported_reason(model, dtype, rng)
-    if why is None and not available():
-        why = native_status()
-    if why is None and kernel == "auto" and isa() not in AUTO_ISAS:
-        return "xla"
-    if why is None:
-        return "native"
-    if kernel == "native":
-        raise InputError(f"kernel='native' cannot run: {why}; use kernel='xla' or 'auto'")
-    return "xla"
+register_tile_kernel(NativeKernel())
 
 
 def _table(model, prob_rows, caps_top: bool):
@@ -217,22 +341,20 @@ def _table(model, prob_rows, caps_top: bool):
     mode thresholds (`jaxcons._network.base.mode_thresholds`) padded with `2^32 - 1` to `2^g - 1`
     entries, then the cap of the mode count (`top_mode` if `caps_top`, else `2^s - 1`)."""
     from .._kernels import on_thresholds
-    from .._network.base import _groups, _mode_cum, _thresholds, _top
 
     g = model.draw_group
     slots = 1 << g
     groups = []
-    for e0, s in _groups(model.graph.num_edges, g):
+    for e0, s in draw_groups(model.graph.num_edges, g):
         rows = []
         for prob in prob_rows(e0, s):
             if g == 1:
                 t, always = on_thresholds(prob)
                 rows.append(jnp.stack([t[0], always[0].astype(jnp.uint32)]))
             else:
-                cum = _mode_cum(prob)
-                thr = _thresholds(cum)
+                thr = mode_thresholds(prob)
                 pad = jnp.full((slots - 1 - thr.shape[0],), 0xFFFFFFFF, jnp.uint32)
-                cap = _top(cum) if caps_top else jnp.uint32((1 << s) - 1)
+                cap = top_mode(prob) if caps_top else jnp.uint32((1 << s) - 1)
                 rows.append(jnp.concatenate([thr, pad, jnp.reshape(cap, (1,))]))
         groups.append(jnp.stack(rows))
     return jnp.stack(groups)
@@ -271,7 +393,6 @@ def host_draw_tables(model) -> tuple[np.ndarray, np.ndarray]:
     """`draw_tables(model)` computed in NumPy on the host (no XLA compilation): the same
     float64 operations in the same order (products over a group's edges left to right, then the
     running sum of the mode probabilities), hence the same thresholds, bit for bit (tested)."""
-    from .._network.base import _groups
     from .._network.markov import MarkovModel
 
     g = model.draw_group
@@ -299,7 +420,7 @@ def host_draw_tables(model) -> tuple[np.ndarray, np.ndarray]:
         return list(thr.astype(np.uint32)) + [0xFFFFFFFF] * (slots - 1 - thr.shape[0]) + [cap]
 
     init = np.asarray(model.initial_on_prob(), np.float64)
-    groups = _groups(model.graph.num_edges, g)
+    groups = draw_groups(model.graph.num_edges, g)
     table0 = np.array([[entries(init[e0 : e0 + s], True)] for e0, s in groups], np.uint32)
     if not isinstance(model, MarkovModel):
         return table0, table0
@@ -315,25 +436,51 @@ def host_draw_tables(model) -> tuple[np.ndarray, np.ndarray]:
     return table0, np.array(table, np.uint32)
 
 
-def plain_blocks(est, ctx, isa: str | None = None):
-    """The tile's block statistics, shape `(8, K + 1, T // 512)` float64 in `DEVICE_COLUMNS`
-    order: what `jaxcons._engine.core.tile_outputs` computes for `est` (to rounding), by the
-    native kernel (`isa`: one compiled variant, `runnable_isas()`; default the widest this CPU
-    runs). With the tail diagnostic (`est.tail_lanes > 0`) the tuple `(blocks, tops)`, `tops`
-    shape `(1, K + 1, (T // 512) lanes)`: the lane maxima of `||d||^2` (the `"top"` column
-    `tail_d2`, `jaxcons._engine.core.lane_maxima`), which the kernel takes from the same
-    per-path values as the block columns."""
-    from .._estimators.base import BLOCK
-    from .._estimators.plain import DEVICE_COLUMNS
+def statistics_plan(est) -> tuple[list[int], list[int], int]:
+    """The kernel's description of `est.columns()`: `(leaves, columns, top)`. `leaves`: the
+    distinct monomials of the columns (`MONOMIALS`), 3 exponents each (`KERNEL_PRIMITIVES`
+    order), flattened; `columns`: per block column, its leaf and op (0 sum, 1 max), flattened;
+    `top`: the leaf of the `"top"` column (the tail diagnostic), -1 if none."""
+    if tuple(PRIMITIVES) != KERNEL_PRIMITIVES:
+        raise ValueError(f"the kernel computes {KERNEL_PRIMITIVES} per path, not {PRIMITIVES}")
+    leaves: list[tuple[int, ...]] = []
 
+    def leaf(name: str) -> int:
+        if name not in MONOMIALS:
+            raise ValueError(f"the column {name!r} has no monomial (MONOMIALS)")
+        exps = tuple(int(e) for e in MONOMIALS[name])
+        if exps not in leaves:
+            leaves.append(exps)
+        return leaves.index(exps)
+
+    columns: list[int] = []
+    tops = []
+    for c in est.columns():
+        if c.op == "top":
+            tops.append(leaf(c.name))
+        elif c.op in ("sum", "max"):
+            columns += [leaf(c.name), 0 if c.op == "sum" else 1]
+        else:
+            raise ValueError(f"the native kernel reduces sum, max and top columns, not {c.op!r}")
+    if len(tops) > 1:
+        raise ValueError("the native kernel computes one top column at most")
+    return [e for x in leaves for e in x], columns, (tops[0] if tops else -1)
+
+
+def plain_blocks(est, ctx, isa: str | None = None):
+    """The tile's block statistics, shape `(C, K + 1, T // 512)` float64 in the order of
+    `est.columns()` (`statistics_plan`): what `jaxcons._engine.core.tile_outputs` computes for
+    `est` (to rounding), by the native kernel (`isa`: one compiled variant, `runnable_isas()`;
+    default the widest this CPU runs). With the tail diagnostic (`est.tail_lanes > 0`) the
+    tuple `(blocks, tops)`, `tops` shape `(1, K + 1, (T // 512) lanes)`: the lane maxima of the
+    `"top"` column's monomial (`tail_d2`: `||d||^2`; `jaxcons._engine.core.lane_maxima`), which
+    the kernel takes from the same per-path values as the block columns."""
     lib, why = _load()
     if lib is None:
         raise RuntimeError(f"the native kernel is not available: {why}")
-    # the kernel's fixed layout: 512-path blocks, these columns in this order
-    assert BLOCK == 512 and [c for c, _ in DEVICE_COLUMNS] == [
-        "counts", "sum_X", "sum_X2", "sum_X4", "sum_d2", "sum_d4", "max_X2", "max_d2",
-    ]  # fmt: skip
     from .._kernels import initial_states
+
+    leaves, columns, top = statistics_plan(est)
 
     model = est.model
     x0 = initial_states(ctx.rng, ctx.key, ctx.index, model.graph.n, est.x_init, est.x0, est.dtype)
@@ -345,7 +492,7 @@ def plain_blocks(est, ctx, isa: str | None = None):
     call = jax.ffi.ffi_call(
         _target(isa),
         (
-            jax.ShapeDtypeStruct((8, k + 1, t // BLOCK), jnp.float64),
+            jax.ShapeDtypeStruct((len(columns) // 2, k + 1, t // BLOCK), jnp.float64),
             jax.ShapeDtypeStruct((k + 1, (t // BLOCK) * max(lanes, 1)), jnp.float64),
         ),
         vmap_method="sequential",
@@ -373,5 +520,10 @@ def plain_blocks(est, ctx, isa: str | None = None):
         xoshiro=isinstance(ctx.rng, Xoshiro128pp),
         eps=np.float64(est.eps),
         lanes=np.int64(lanes),  # 0: no tail column (its one-entry buffer is not written)
+        leaves=np.asarray(leaves, np.int64),
+        columns=np.asarray(columns, np.int64),
+        top=np.int64(top),
+        count_scale=np.float64(COUNT_SCALE),
+        block=np.int64(BLOCK),
     )
     return (blocks, tops[None]) if lanes else blocks

@@ -18,20 +18,28 @@ namespace {
 
 using Handler = XLA_FFI_Error* (*)(XLA_FFI_CallFrame*);
 
-bool runs_avx512() {
-#if defined(JAXCONS_HAVE_AVX512)
+#if defined(JAXCONS_HAVE_AVX2) || defined(JAXCONS_HAVE_AVX512)
+// AVX2 and the x86-64-v3 features the compiler may emit beside it (FMA, BMI1/2)
+bool cpu_v3() {
   __builtin_cpu_init();
-  return __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") &&
-         __builtin_cpu_supports("avx512dq") && __builtin_cpu_supports("avx512vl");
+  return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma") &&
+         __builtin_cpu_supports("bmi") && __builtin_cpu_supports("bmi2");
+}
+#endif
+
+bool runs_avx2() {
+#if defined(JAXCONS_HAVE_AVX2)
+  return cpu_v3();
 #else
   return false;
 #endif
 }
 
-bool runs_avx2() {
-#if defined(JAXCONS_HAVE_AVX2)
-  __builtin_cpu_init();
-  return __builtin_cpu_supports("avx2") && __builtin_cpu_supports("fma");
+bool runs_avx512() {
+#if defined(JAXCONS_HAVE_AVX512)
+  return cpu_v3() && __builtin_cpu_supports("avx512f") && __builtin_cpu_supports("avx512bw") &&
+         __builtin_cpu_supports("avx512dq") && __builtin_cpu_supports("avx512vl") &&
+         __builtin_cpu_supports("avx512cd");
 #else
   return false;
 #endif
@@ -81,6 +89,18 @@ __attribute__((visibility("default"))) int jaxcons_native_runs(const char* isa) 
   return which == 0 || (which == 1 && runs_avx2()) || (which == 2 && runs_avx512());
 }
 
+// The variants this library has, comma-separated ("generic,avx2,avx512" at most).
+__attribute__((visibility("default"))) const char* jaxcons_native_compiled() {
+  return "generic"
+#if defined(JAXCONS_HAVE_AVX2)
+         ",avx2"
+#endif
+#if defined(JAXCONS_HAVE_AVX512)
+         ",avx512"
+#endif
+      ;
+}
+
 // The instruction set the kernel runs with ("avx512", "avx2" or "generic").
 __attribute__((visibility("default"))) const char* jaxcons_native_isa() { return name_of(chosen); }
 }
@@ -88,8 +108,16 @@ __attribute__((visibility("default"))) const char* jaxcons_native_isa() { return
 #ifndef JAXCONS_SOURCE_HASH
 #define JAXCONS_SOURCE_HASH "unknown"
 #endif
+#ifndef JAXCONS_COMPILER
+#define JAXCONS_COMPILER "unknown"
+#endif
 
 // The hash of the sources this library was built from (jaxcons/_native/build.py).
 extern "C" __attribute__((visibility("default"))) const char* jaxcons_native_source_hash() {
   return JAXCONS_SOURCE_HASH;
+}
+
+// The compiler that built this library (the first line of its --version).
+extern "C" __attribute__((visibility("default"))) const char* jaxcons_native_compiler() {
+  return JAXCONS_COMPILER;
 }

@@ -3,14 +3,17 @@
 // It computes what the engine's XLA program computes for one tile (see
 // jaxcons/_native/__init__.py for the contract): the consensus update of every path, the edge
 // draws of the next step from counter-based Threefry-2x32 words or from each path's
-// xoshiro128++ stream (the same words, so the same edge states, bit for bit), and the per-step
-// block statistics reduced by the same fixed pairwise trees. What it saves is memory traffic: the values of a few paths stay in registers
-// through a whole step, where the XLA program streams every intermediate array of a tile
-// through memory once per fused loop.
+// xoshiro128++ stream (the same words, so the same edge states, bit for bit), the per-path
+// primitives of every step (X, the count word, ||d||^2), and the block statistics the caller
+// defines from them (the "leaves": monomials of the primitives; the "columns": a leaf and a sum
+// or max), reduced by the same fixed pairwise trees. Which statistics there are is the
+// caller's (jaxcons._estimators.plain.MONOMIALS), not this file's. What it saves is memory
+// traffic: the values of a few paths stay in registers through a whole step, where the XLA
+// program streams every intermediate array of a tile through memory once per fused loop.
 //
 // The arithmetic is the XLA program's, operation for operation: the update is
 // jaxcons._kernels.consensus_rows, the per-path values jaxcons._kernels.step_values and
-// jaxcons._estimators.plain.plain_obs / plain_columns, the trees jaxcons._engine.reduce. It is
+// jaxcons._estimators.plain.plain_obs / monomial, the trees jaxcons._engine.reduce. It is
 // compiled without fast-math and with -ffp-contract=off (no fused multiply-adds), so every
 // variant gives the same bits on every CPU; XLA contracts multiply-adds into FMAs where the CPU
 // has them, so the two programs agree to rounding.
@@ -64,7 +67,6 @@ constexpr bool FLIP = false;
 constexpr bool FLIP = true;
 #endif
 constexpr uint32_t PARITY = 0x1BD11BDAu;
-constexpr double COUNT_SCALE = 1048576.0;  // jaxcons._estimate.COUNT_SCALE
 
 // ------------------------------------------------------------------------------ lane vectors
 // GCC vector types of one register: the loops over nodes, edges and groups are scalar loops
@@ -95,6 +97,15 @@ static inline __attribute__((always_inline)) V splat(T a) {
 }
 
 // The state's lanes: one register of F; its float64 values as NH registers of HD lanes.
+// The bits of `f` as a `To` (a register-to-register move, or nothing).
+template <typename To, typename From>
+static inline __attribute__((always_inline)) To bits(const From& f) {
+  static_assert(sizeof(To) == sizeof(From), "a bit copy between types of one size");
+  To t;
+  std::memcpy(&t, &f, sizeof(To));
+  return t;
+}
+
 template <typename F>
 struct Lanes {
   static constexpr int W = VB / static_cast<int>(sizeof(F));
@@ -110,10 +121,13 @@ static inline __attribute__((always_inline)) vD widen(const typename Lanes<F>::V
   if constexpr (Lanes<F>::NH == 1) {
     return v;
   } else {
-#if defined(__AVX512F__) && defined(__AVX512DQ__) && JAXCONS_VECTOR_BYTES == 64
-    const __m512 r = reinterpret_cast<const __m512&>(v);
-    const __m256 h = H == 0 ? _mm512_castps512_ps256(r) : _mm512_extractf32x8_ps(r, 1);
-    const __m512d d = _mm512_cvtps_pd(h);
+#if defined(__AVX512F__) && JAXCONS_VECTOR_BYTES == 64
+    // GCC's vector conversion (vcvtps2pd): GCC 12's _mm512_cvtps_pd warns of an uninitialised
+    // operand inside its own header (a false positive, fixed in GCC 13)
+    using H8 = Vec<float, HD>;
+    H8 h;
+    std::memcpy(&h, reinterpret_cast<const char*>(&v) + H * sizeof(H8), sizeof(H8));
+    const vD d = __builtin_convertvector(h, vD);
 #elif defined(__AVX__) && JAXCONS_VECTOR_BYTES == 32
     const __m256 r = reinterpret_cast<const __m256&>(v);
     const __m128 h = H == 0 ? _mm256_castps256_ps128(r) : _mm256_extractf128_ps(r, 1);
@@ -136,17 +150,13 @@ static inline __attribute__((always_inline)) U minus_above(U cnt, U t, U w) {
   // the lanes of a float32 state (64 bytes) or a float64 one (32 bytes, AVX-512VL)
   static_assert(sizeof(U) == 64 || sizeof(U) == 32, "AVX-512 lane vectors of 16 or 8 words");
   if constexpr (sizeof(U) == 64) {
-    const __m512i c = reinterpret_cast<const __m512i&>(cnt);
-    const __mmask16 k = _mm512_cmpgt_epu32_mask(reinterpret_cast<const __m512i&>(t),
-                                                reinterpret_cast<const __m512i&>(w));
-    const __m512i r = _mm512_mask_sub_epi32(c, k, c, _mm512_set1_epi32(1));
-    return reinterpret_cast<const U&>(r);
+    const __m512i c = bits<__m512i>(cnt);
+    const __mmask16 k = _mm512_cmpgt_epu32_mask(bits<__m512i>(t), bits<__m512i>(w));
+    return bits<U>(_mm512_mask_sub_epi32(c, k, c, _mm512_set1_epi32(1)));
   } else {
-    const __m256i c = reinterpret_cast<const __m256i&>(cnt);
-    const __mmask8 k = _mm256_cmpgt_epu32_mask(reinterpret_cast<const __m256i&>(t),
-                                               reinterpret_cast<const __m256i&>(w));
-    const __m256i r = _mm256_mask_sub_epi32(c, k, c, _mm256_set1_epi32(1));
-    return reinterpret_cast<const U&>(r);
+    const __m256i c = bits<__m256i>(cnt);
+    const __mmask8 k = _mm256_cmpgt_epu32_mask(bits<__m256i>(t), bits<__m256i>(w));
+    return bits<U>(_mm256_mask_sub_epi32(c, k, c, _mm256_set1_epi32(1)));
   }
 #else
   using S = Vec<int32_t, sizeof(U) / 4>;
@@ -241,10 +251,39 @@ static inline void xoshiro_seed(uint32_t kx0, uint32_t kx1, const uint32_t* __re
 }
 
 // ------------------------------------------------------------------------------ configuration
+// The statistics of a block: the caller's monomials of the per-path primitives (X, the count
+// word, ||d||^2; jaxcons._estimators.plain.PRIMITIVES), each reduced by a sum or max tree.
+constexpr int NPRIM = 3;
+// A leaf that is one primitive to a power up to MAX_INLINE is computed inside the trees that
+// read it (from the primitive's values); any other is computed once per block into a buffer.
+constexpr int MAX_INLINE = 4;
+struct Leaf {
+  int64_t exps[NPRIM];  // the exponent of each primitive
+  int prim;             // the one primitive of the monomial (power <= MAX_INLINE), else -1
+  int power;            // the power the trees raise the leaf's values to (1 if stored)
+  bool stored;          // computed into the leaf buffer (not inline)
+};
+// Columns reduced together: up to CHUNK of them with the same op and power, one load per
+// leaf register
+constexpr int CHUNK = 4;
+struct Chunk {
+  bool max;  // the op: max, else sum
+  int power;
+  int count;
+  int leaf[CHUNK];     // the leaf of each column
+  int64_t col[CHUNK];  // its index in the output
+};
+struct Plan {
+  std::vector<Leaf> leaves;
+  std::vector<Chunk> chunks;
+  int top = -1;  // the leaf of the tail column (lane maxima), -1: none
+};
+
 template <typename F>
 struct Config {
   int64_t n, e, words_per_step, group;
-  double eps;
+  double eps, count_scale;
+  Plan plan;
   // in-edges of every node in edge order (CSR: node i's are in[in_ptr[i] .. in_ptr[i + 1]]),
   // one record each: source offset in the state, mask word offset, bit mask, weight
   struct In {
@@ -350,7 +389,7 @@ static inline __attribute__((always_inline)) void update_observe(
   const double inv = 1.0 / static_cast<double>(n), nd = static_cast<double>(n);
   const vD vz{};
   // step_values: the mean is tot * (1/n) for a power of two n (exact), else tot / n
-  vD mean[U][NH], d2[U][NH];
+  vD mean[U][NH], d2[U][NH] = {};  // d2: set at node 0
   JAXCONS_FOR_U {
 #pragma GCC unroll 2
     for (int h = 0; h < NH; ++h) {
@@ -396,7 +435,7 @@ static inline __attribute__((always_inline)) void update_observe(
       const vD used = z == 0.0 ? load<vD>(valid + off) : vz;  // 1 where used, else 0
       const vD below = big <= c.eps ? used : vz;
       store(ox + off, used != 0.0 ? big : vz);
-      store(oc + off, used + below * COUNT_SCALE);  // 1 + COUNT_SCALE [X <= eps] where used
+      store(oc + off, used + below * c.count_scale);  // 1 + scale [X <= eps] where used
       store(od + off, used != 0.0 ? d2[u][h] : vz);
     }
   }
@@ -557,87 +596,147 @@ struct Max {  // the select of jaxcons._engine.reduce._max (a max column holds n
   }
 };
 
-// Several columns of one observation array reduced together (one load per leaf register):
-// `Cols` gives the leaf values of its columns (plain_columns) and their ops.
-template <int C>
-struct Regs {
-  vD v[C];
-};
-
-struct FromX {  // sum_X, sum_X2, sum_X4, max_X2
-  static constexpr int C = 4;
-  static inline __attribute__((always_inline)) Regs<4> leaf(vD x) {
-    const vD x2 = x * x;
-    return {{x, x2, x2 * x2, x2}};
-  }
-  static inline __attribute__((always_inline)) Regs<4> op(const Regs<4>& a, const Regs<4>& b) {
-    return {{Add::op(a.v[0], b.v[0]), Add::op(a.v[1], b.v[1]), Add::op(a.v[2], b.v[2]),
-             Max::op(a.v[3], b.v[3])}};
-  }
-  template <int I, typename T>
-  static inline T op1(T a, T b) {
-    return I == 3 ? Max::op(a, b) : Add::op(a, b);
-  }
-};
-
-struct FromD {  // sum_d2, sum_d4, max_d2 (d is ||d||^2)
-  static constexpr int C = 3;
-  static inline __attribute__((always_inline)) Regs<3> leaf(vD d) { return {{d, d * d, d}}; }
-  static inline __attribute__((always_inline)) Regs<3> op(const Regs<3>& a, const Regs<3>& b) {
-    return {{Add::op(a.v[0], b.v[0]), Add::op(a.v[1], b.v[1]), Max::op(a.v[2], b.v[2])}};
-  }
-  template <int I, typename T>
-  static inline T op1(T a, T b) {
-    return I == 2 ? Max::op(a, b) : Add::op(a, b);
-  }
-};
-
-struct FromCount {  // counts
-  static constexpr int C = 1;
-  static inline __attribute__((always_inline)) Regs<1> leaf(vD c) { return {{c}}; }
-  static inline __attribute__((always_inline)) Regs<1> op(const Regs<1>& a, const Regs<1>& b) {
-    return {{Add::op(a.v[0], b.v[0])}};
-  }
-  template <int I, typename T>
-  static inline T op1(T a, T b) {
-    return Add::op(a, b);
-  }
-};
-
-template <typename Cols, int B>
-static inline __attribute__((always_inline)) Regs<Cols::C> tree(const double* __restrict v,
-                                                                int p) {
-  if constexpr (B == LOG_NV) {
-    return Cols::leaf(load<vD>(v + p * HD));
+// v^E for a compile-time E (the same products as `power`).
+template <int E>
+static inline __attribute__((always_inline)) vD power_of(vD v) {
+  if constexpr (E == 1) {
+    return v;
+  } else if constexpr (E % 2 == 0) {
+    return power_of<E / 2>(v * v);
   } else {
-    return Cols::op(tree<Cols, B + 1>(v, p), tree<Cols, B + 1>(v, p + (1 << B)));
+    return v * power_of<E / 2>(v * v);
+  }
+}
+
+// The trees of N columns together (one leaf register of each per load): `v[j]` is column j's
+// per-path values (BL of them), `Op` the columns' op.
+template <int N>
+struct Regs {
+  vD v[N];
+};
+
+static inline __attribute__((always_inline)) void pin(vD& x) { asm volatile("" : "+x"(x)); }
+
+// (The columns are expanded by parameter packs, not loops. Each pair of leaves passes through
+// an empty asm statement, in order: left free, the compiler computes every leaf's power first
+// and spills them, where the tree needs a few registers at a time.)
+template <typename Op, int N, int E, int B, std::size_t... J>
+static inline __attribute__((always_inline)) Regs<N> tree(const double* const* v, int p,
+                                                          std::index_sequence<J...> js) {
+  if constexpr (B == LOG_NV) {
+    return Regs<N>{{power_of<E>(load<vD>(v[J] + p * HD))...}};
+  } else {
+    const Regs<N> a = tree<Op, N, E, B + 1>(v, p, js);
+    const Regs<N> b = tree<Op, N, E, B + 1>(v, p + (1 << B), js);
+    Regs<N> r{{Op::op(a.v[J], b.v[J])...}};
+    if constexpr (B == LOG_NV - 1 && E > 1) (pin(r.v[J]), ...);
+    return r;
   }
 }
 
 // The last levels, inside a register: lane i with lane i + h, h = HD/2, ..., 1.
-template <typename Cols, int I>
+template <typename Op>
 static inline double lanes(const vD& r) {
   double u[HD];
   store(u, r);
   for (int h = HD / 2; h >= 1; h /= 2)
-    for (int i = 0; i < h; ++i) u[i] = Cols::template op1<I>(u[i], u[i + h]);
+    for (int i = 0; i < h; ++i) u[i] = Op::op(u[i], u[i + h]);
   return u[0];
 }
 
-template <typename Cols, std::size_t... I>
-static inline void columns(const double* __restrict v, double* out, const int* slot,
-                           int64_t stride, std::index_sequence<I...>) {
-  const Regs<Cols::C> r = tree<Cols, 0>(v, 0);
-  ((out[slot[I] * stride] = lanes<Cols, static_cast<int>(I)>(r.v[I])), ...);
+// The trees of N columns (values v[j]^E), into out[col[j] * stride].
+template <typename Op, int N, int E>
+static void columns(const double* const* v, const int64_t* col, double* out, int64_t stride) {
+  const double* w[N];
+  for (int j = 0; j < N; ++j) w[j] = v[j];
+  const Regs<N> r = tree<Op, N, E, 0>(w, 0, std::make_index_sequence<N>{});
+  for (int j = 0; j < N; ++j) out[col[j] * stride] = lanes<Op>(r.v[j]);
 }
 
-// The block's statistics in DEVICE_COLUMNS order, `stride` apart in `out`.
-static void reduce(const double* __restrict ox, const double* __restrict oc,
-                   const double* __restrict od, double* out, int64_t stride) {
-  static constexpr int count_slot[1] = {0}, x_slots[4] = {1, 2, 3, 6}, d_slots[3] = {4, 5, 7};
-  columns<FromCount>(oc, out, count_slot, stride, std::make_index_sequence<1>{});
-  columns<FromX>(ox, out, x_slots, stride, std::make_index_sequence<4>{});
-  columns<FromD>(od, out, d_slots, stride, std::make_index_sequence<3>{});
+template <typename Op, int E>
+static void columns_n(int n, const double* const* v, const int64_t* col, double* out,
+                      int64_t stride) {
+  switch (n) {
+    case 1: return columns<Op, 1, E>(v, col, out, stride);
+    case 2: return columns<Op, 2, E>(v, col, out, stride);
+    case 3: return columns<Op, 3, E>(v, col, out, stride);
+    default: return columns<Op, 4, E>(v, col, out, stride);
+  }
+}
+
+template <typename Op>
+static void columns_of(int n, int e, const double* const* v, const int64_t* col, double* out,
+                       int64_t stride) {
+  static_assert(MAX_INLINE == 4, "one case per inline power");
+  switch (e) {
+    case 1: return columns_n<Op, 1>(n, v, col, out, stride);
+    case 2: return columns_n<Op, 2>(n, v, col, out, stride);
+    case 3: return columns_n<Op, 3>(n, v, col, out, stride);
+    default: return columns_n<Op, 4>(n, v, col, out, stride);
+  }
+}
+
+// v^e, e >= 1, by binary powering, the lowest bit first (jaxcons._estimators.plain.power).
+static inline __attribute__((always_inline)) vD power(vD v, int64_t e) {
+  vD out = v, base = v;
+  bool have = false;
+  for (;;) {
+    if (e & 1) {
+      out = have ? out * base : base;
+      have = true;
+    }
+    e >>= 1;
+    if (e == 0) return out;
+    base = base * base;
+  }
+}
+
+// The distance between two leaves' values in the leaf buffer, and the first one's offset: not a
+// multiple of 4096 bytes from the observation buffers, so that the loads of the primitives
+// and the stores of the leaves never alias in the low 12 address bits (which stalls loads).
+constexpr int64_t LEAF_STRIDE = BL + 40, LEAF_OFFSET = 40;
+
+// Where the trees read each leaf (`at`): a stored leaf's values, computed here into `buf` (the
+// product of the primitives' powers, left to right: jaxcons._estimators.plain.monomial), or
+// the values of an inline leaf's primitive.
+static void leaf_values(const Plan& plan, const double* const* prim, double* __restrict buf,
+                        const double** at) {
+  for (std::size_t l = 0; l < plan.leaves.size(); ++l) {
+    const Leaf& f = plan.leaves[l];
+    if (!f.stored) {
+      at[l] = prim[f.prim];
+      continue;
+    }
+    double* __restrict o = buf + LEAF_OFFSET + l * LEAF_STRIDE;
+    at[l] = o;
+    for (int p = 0; p < BL; p += HD) {
+      vD acc{};
+      bool have = false;
+      for (int i = 0; i < NPRIM; ++i) {
+        if (f.exps[i] == 0) continue;
+        const vD t = power(load<vD>(prim[i] + p), f.exps[i]);
+        acc = have ? acc * t : t;
+        have = true;
+      }
+      store(o + p, acc);
+    }
+  }
+}
+
+// The block's statistics, `stride` apart in `out` (in the caller's column order), from the
+// primitives of its paths; `at` receives the leaves' values (the tail column reads its own).
+static void reduce(const Plan& plan, const double* ox, const double* oc, const double* od,
+                   double* __restrict buf, const double** at, double* out, int64_t stride) {
+  const double* prim[NPRIM] = {ox, oc, od};
+  leaf_values(plan, prim, buf, at);
+  for (const Chunk& k : plan.chunks) {
+    const double* v[CHUNK];
+    for (int j = 0; j < k.count; ++j) v[j] = at[k.leaf[j]];
+    if (k.max)
+      columns_of<Max>(k.count, k.power, v, k.col, out, stride);
+    else
+      columns_of<Add>(k.count, k.power, v, k.col, out, stride);
+  }
 }
 
 // The tail column of a block (jaxcons._engine.core.lane_maxima): entry l is the largest of the
@@ -697,6 +796,9 @@ static void run_tile(const Config<F>& c, const uint32_t* key, const uint32_t* in
   Buffer<F> x(c.n * BL), xn(c.n * BL);
   Buffer<uint32_t> masks(nmw * BL + 1), nmasks(nmw * BL + 1), idx(BL);
   Buffer<double> vld(BL), ox(BL), oc(BL), od(BL);
+  const int64_t nleaves = static_cast<int64_t>(c.plan.leaves.size());
+  Buffer<double> leafbuf(LEAF_OFFSET + nleaves * LEAF_STRIDE);  // leaves that are not primitives
+  std::vector<const double*> at(nleaves);
   Buffer<uint32_t> xs(XO ? 4 * BL : 1);  // the paths' xoshiro128++ states
   // chains in pairs: per group and slot j, the four rows' entries j in lanes 0..3 (draw)
   constexpr int SLOTS = 1 << G;
@@ -733,8 +835,8 @@ static void run_tile(const Config<F>& c, const uint32_t* key, const uint32_t* in
     for (int l = 0; l < BL; l += W)
       update_observe<F, 1>(c, x.data() + l, nullptr, nullptr, F(0), vld.data() + l,
                            ox.data() + l, oc.data() + l, od.data() + l);
-    reduce(ox.data(), oc.data(), od.data(), out + b, stride);
-    lane_maxima(od.data(), lanes, tail + b * lanes);
+    reduce(c.plan, ox.data(), oc.data(), od.data(), leafbuf.data(), at.data(), out + b, stride);
+    if (lanes > 0) lane_maxima(at[c.plan.top], lanes, tail + b * lanes);
     for (int64_t k = 0; k < K; ++k) {
       // step k -> k + 1, the observation of state k + 1 and the edge states of step k + 1
       const bool more = k + 1 < K;
@@ -749,8 +851,9 @@ static void run_tile(const Config<F>& c, const uint32_t* key, const uint32_t* in
                                                  nmasks.data() + l, k0, k1, table, perm.data(),
                                                  xs.data() + l);
       }
-      reduce(ox.data(), oc.data(), od.data(), out + (k + 1) * nb + b, stride);
-      lane_maxima(od.data(), lanes, tail + (k + 1) * tstride + b * lanes);
+      reduce(c.plan, ox.data(), oc.data(), od.data(), leafbuf.data(), at.data(),
+             out + (k + 1) * nb + b, stride);
+      if (lanes > 0) lane_maxima(at[c.plan.top], lanes, tail + (k + 1) * tstride + b * lanes);
       x.swap(xn);
       masks.swap(nmasks);
     }
@@ -781,10 +884,13 @@ static ffi::Error run_typed(ffi::Buffer<ffi::U32>& key, ffi::Buffer<ffi::U32>& i
                             ffi::Buffer<ffi::PRED>& valid, ffi::AnyBuffer& x0,
                             ffi::Buffer<ffi::U32>& table0, ffi::AnyBuffer& steps,
                             ffi::AnyBuffer& weight, ffi::Buffer<ffi::U32>& table, double* out,
-                            double* tail, int64_t lanes, ffi::Span<const int64_t> src, ffi::Span<const int64_t> dst,
-                            int64_t n, int64_t group, bool markov, int64_t rounds, bool xoshiro,
-                            double eps) {
+                            double* tail, int64_t lanes, ffi::Span<const int64_t> src,
+                            ffi::Span<const int64_t> dst, int64_t n, int64_t group, bool markov,
+                            int64_t rounds, bool xoshiro, double eps, double count_scale,
+                            Plan&& plan) {
   Config<F> c;
+  c.plan = std::move(plan);
+  c.count_scale = count_scale;
   c.n = n;
   c.e = static_cast<int64_t>(src.size());
   c.group = group;
@@ -820,8 +926,63 @@ ffi::Error plain_tile(ffi::Buffer<ffi::U32> key, ffi::Buffer<ffi::U32> index,
                       ffi::ResultBuffer<ffi::F64> out, ffi::ResultBuffer<ffi::F64> tail,
                       ffi::Span<const int64_t> src, ffi::Span<const int64_t> dst, int64_t n,
                       int64_t group, bool markov, int64_t rounds, bool xoshiro, double eps,
-                      int64_t lanes) {
+                      int64_t lanes, ffi::Span<const int64_t> leaves,
+                      ffi::Span<const int64_t> columns, int64_t top, double count_scale,
+                      int64_t block) {
   const int64_t e = static_cast<int64_t>(src.size());
+  if (block != BL)
+    return ffi::Error::InvalidArgument("jaxcons_plain_tile: this kernel reduces blocks of 512");
+  // the statistics: leaves (NPRIM exponents each), columns (leaf, op: 0 sum, 1 max)
+  Plan plan;
+  const int64_t nl = static_cast<int64_t>(leaves.size()) / NPRIM;
+  if (static_cast<int64_t>(leaves.size()) != nl * NPRIM || nl < 1)
+    return ffi::Error::InvalidArgument("jaxcons_plain_tile: leaves must be 3 exponents each");
+  for (int64_t l = 0; l < nl; ++l) {
+    Leaf f{};
+    int nz = 0;
+    for (int i = 0; i < NPRIM; ++i) {
+      f.exps[i] = leaves[l * NPRIM + i];
+      if (f.exps[i] < 0 || f.exps[i] > 64)
+        return ffi::Error::InvalidArgument("jaxcons_plain_tile: exponents must be 0 to 64");
+      if (f.exps[i] != 0) ++nz, f.prim = i;
+    }
+    if (nz == 0)
+      return ffi::Error::InvalidArgument("jaxcons_plain_tile: a leaf with no positive exponent");
+    // the tail column reads its leaf's values themselves: stored unless a primitive
+    const bool top_leaf = lanes > 0 && l == top;
+    f.stored = nz > 1 || f.exps[f.prim] > (top_leaf ? 1 : MAX_INLINE);
+    if (f.stored) f.prim = -1;
+    f.power = f.stored ? 1 : static_cast<int>(f.exps[f.prim]);
+    plan.leaves.push_back(f);
+  }
+  const int64_t ncol = static_cast<int64_t>(columns.size()) / 2;
+  if (static_cast<int64_t>(columns.size()) != 2 * ncol || ncol < 1)
+    return ffi::Error::InvalidArgument("jaxcons_plain_tile: columns must be (leaf, op) pairs");
+  for (int64_t j = 0; j < ncol; ++j) {
+    const int64_t leaf = columns[2 * j], cop = columns[2 * j + 1];
+    if (leaf < 0 || leaf >= nl || (cop != 0 && cop != 1))
+      return ffi::Error::InvalidArgument("jaxcons_plain_tile: a column's leaf or op is invalid");
+  }
+  // chunks of the columns of one op and power, in column order
+  for (int op = 0; op < 2; ++op) {
+    for (int e = 1; e <= MAX_INLINE; ++e) {
+      bool open = false;
+      for (int64_t j = 0; j < ncol; ++j) {
+        const int leaf = static_cast<int>(columns[2 * j]);
+        if (columns[2 * j + 1] != op || plan.leaves[leaf].power != e) continue;
+        if (!open || plan.chunks.back().count == CHUNK)
+          plan.chunks.push_back(Chunk{op == 1, e, 0, {}, {}});
+        open = true;
+        Chunk& k = plan.chunks.back();
+        k.leaf[k.count] = leaf;
+        k.col[k.count] = j;
+        k.count += 1;
+      }
+    }
+  }
+  if (lanes > 0 && (top < 0 || top >= nl))
+    return ffi::Error::InvalidArgument("jaxcons_plain_tile: the tail column's leaf is invalid");
+  plan.top = static_cast<int>(top);
   if (static_cast<int64_t>(dst.size()) != e || e > 64 || n < 1)
     return ffi::Error::InvalidArgument("jaxcons_plain_tile: needs 1 <= n and at most 64 edges");
   for (int64_t k = 0; k < e; ++k)
@@ -842,6 +1003,8 @@ ffi::Error plain_tile(ffi::Buffer<ffi::U32> key, ffi::Buffer<ffi::U32> index,
     return ffi::Error::InvalidArgument(
         "jaxcons_plain_tile: lanes must be 0 or a power of two <= 512");
   const int64_t K1 = static_cast<int64_t>(steps.element_count()) + 1;
+  if (static_cast<int64_t>(out->element_count()) != ncol * K1 * (T / BL))
+    return ffi::Error::InvalidArgument("jaxcons_plain_tile: blocks output of the wrong size");
   if (static_cast<int64_t>(tail->element_count()) != K1 * (T / BL) * (lanes > 0 ? lanes : 1))
     return ffi::Error::InvalidArgument("jaxcons_plain_tile: tail output of the wrong size");
   if (x0.element_count() != static_cast<size_t>(n * T) ||
@@ -851,15 +1014,39 @@ ffi::Error plain_tile(ffi::Buffer<ffi::U32> key, ffi::Buffer<ffi::U32> index,
   if (x0.element_type() == ffi::F64)
     return run_typed<double>(key, index, valid, x0, table0, steps, weight, table,
                              out->typed_data(), tail->typed_data(), lanes, src, dst, n, group,
-                             markov, rounds, xoshiro, eps);
+                             markov, rounds, xoshiro, eps, count_scale, std::move(plan));
   if (x0.element_type() == ffi::F32)
     return run_typed<float>(key, index, valid, x0, table0, steps, weight, table,
                             out->typed_data(), tail->typed_data(), lanes, src, dst, n, group,
-                            markov, rounds, xoshiro, eps);
+                            markov, rounds, xoshiro, eps, count_scale, std::move(plan));
   return ffi::Error::InvalidArgument("jaxcons_plain_tile: the state must be float32 or float64");
 }
 
+// A check that this variant's code runs on the machine at hand: the XOR of both words of
+// Threefry-2x32-20 with key (1, 2) at the counters (i, 7), i = 0..15, computed on this
+// variant's lane vectors (jaxcons/_native/build.py compares it with a reference).
+static uint32_t probe() {
+  using U = Lanes<float>::U;
+  constexpr int W = Lanes<float>::W;
+  uint32_t out = 0;
+  for (int i0 = 0; i0 < 16; i0 += W) {
+    U x0, x1;
+    for (int l = 0; l < W; ++l) {
+      x0[l] = static_cast<uint32_t>(i0 + l);
+      x1[l] = 7u;
+    }
+    threefry<20>(1u, 2u, x0, x1);
+    for (int l = 0; l < W; ++l) out ^= x0[l] ^ x1[l];
+  }
+  return out;
+}
+
 }  // namespace JAXCONS_NS
+
+extern "C" __attribute__((visibility("default"))) uint32_t JAXCONS_CAT(jaxcons_native_probe,
+                                                                       JAXCONS_ARCH)() {
+  return JAXCONS_NS::probe();
+}
 
 // Exported (the library is built with hidden visibility): the tests call every variant.
 #pragma GCC visibility push(default)
@@ -874,7 +1061,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JAXCONS_CAT(jaxcons_plain_tile, JAXCONS_ARCH),
                                   .Arg<ffi::AnyBuffer>()          // step sizes (K,)
                                   .Arg<ffi::AnyBuffer>()          // edge weights (E,)
                                   .Arg<ffi::Buffer<ffi::U32>>()   // draw table of b(k+1)
-                                  .Ret<ffi::Buffer<ffi::F64>>()   // blocks (8, K + 1, T / 512)
+                                  .Ret<ffi::Buffer<ffi::F64>>()   // blocks (C, K + 1, T / 512)
                                   .Ret<ffi::Buffer<ffi::F64>>()   // tail (K + 1, T / 512 lanes)
                                   .Attr<ffi::Span<const int64_t>>("src")
                                   .Attr<ffi::Span<const int64_t>>("dst")
@@ -884,5 +1071,10 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JAXCONS_CAT(jaxcons_plain_tile, JAXCONS_ARCH),
                                   .Attr<int64_t>("rounds")
                                   .Attr<bool>("xoshiro")
                                   .Attr<double>("eps")
-                                  .Attr<int64_t>("lanes"));
+                                  .Attr<int64_t>("lanes")
+                                  .Attr<ffi::Span<const int64_t>>("leaves")
+                                  .Attr<ffi::Span<const int64_t>>("columns")
+                                  .Attr<int64_t>("top")
+                                  .Attr<double>("count_scale")
+                                  .Attr<int64_t>("block"));
 #pragma GCC visibility pop

@@ -335,7 +335,7 @@ def test_auto_choice_does_not_depend_on_free_memory(monkeypatch):
     model = jc.IIDModel(jc.cycle(100), 0.5)
     x0 = np.arange(100.0)
     steps = 6000  # (2K+1) N^2 float64: about 0.9 GiB, inside the budget
-    need = T.table_bytes(model.guided_tables_type(), 100, 100, steps)
+    need = T.table_bytes(T.guided_tables_type(model), 100, 100, steps)
     assert 0.5 * 2**30 < need < T.TABLE_BUDGET_BYTES
     answers = []
     for free in (2**40, 3 << 30, 1 << 30, 1 << 20):

@@ -23,7 +23,7 @@ import math
 import numpy as np
 
 from ._errors import InputError, ModelError
-from ._estimators.tables import forward_moments, initial_second_moment
+from ._estimators.tables import forward_moments, guided_tables_type, initial_second_moment
 from ._schedule import as_schedule
 from ._spectral.errors import ProblemTooLargeError
 from ._spectral.operators import host_params, make_core
@@ -47,7 +47,7 @@ AUTO_MAX_WORK = 3e9
 
 def exact_cost(model, steps: int) -> tuple[int, float]:
     """`(state numbers, operations)` of the exact second-moment recursion over `steps` steps."""
-    return model.guided_tables_type().exact_cost(model.graph.n, model.graph.num_edges, steps)
+    return guided_tables_type(model).exact_cost(model.graph.n, model.graph.num_edges, steps)
 
 
 def exact_moments(model, schedule, steps: int, *, x_init: str, x0, exact: str):
@@ -70,7 +70,7 @@ def exact_moments(model, schedule, steps: int, *, x_init: str, x0, exact: str):
     prm = host_params(model, "the exact moments")
     core = make_core(prm)
     try:
-        model.guided_tables_type().check_exact_memory(core, "the exact moments")
+        guided_tables_type(model).check_exact_memory(core, "the exact moments")
     except ProblemTooLargeError:
         if exact == "on":
             raise
@@ -161,7 +161,7 @@ def exact_fourth_moment(model, schedule, steps: int, *, x_init: str = "fixed", x
         return _kron2(J @ (np.eye(n) - s[k] * Lm[sel]))
 
     nn = n * n
-    tables_type = model.guided_tables_type()
+    tables_type = guided_tables_type(model)
     law = tables_type.mode_law(prm, core, np.asarray(model.initial_on_prob(), np.float64))
     if not tables_type.mode_dependent:  # the same mode law at every step
         live = np.flatnonzero(law > 0)

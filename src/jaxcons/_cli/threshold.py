@@ -134,12 +134,13 @@ def _run(args) -> int:
     if args.tau is None:
         talk = not getattr(args, "quiet", False)
         if talk:  # refuse a solve that does not fit before announcing it
+            from .._spectral.operators import analysis_core
             from .._spectral.threshold import threshold_copies
 
-            model.analysis_core().check_size(
+            analysis_core(model).check_size(
                 model.graph.n,
                 model.graph.num_edges,
-                threshold_copies(model.analysis_core(), args.method),
+                threshold_copies(analysis_core(model), args.method),
                 max_bytes,
                 "the mean-square threshold",
             )

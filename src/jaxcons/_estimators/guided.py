@@ -37,7 +37,7 @@ from .._errors import InputError
 from .._selfcheck import effective_sample_size
 from .base import BLOCK, AbstractEstimator, Column
 from .proposals import iid_grouped_step
-from .tables import GROUPED_TABLE_DTYPE
+from .tables import GROUPED_TABLE_DTYPE, guided_tables_type
 
 TWO32 = 4294967296.0
 #: Graphs with at most this many edges get the edge-by-edge loop unrolled (larger: a loop;
@@ -291,7 +291,7 @@ def model_sampler(model) -> str:
     """The sampler `GuidedEstimator.build` takes by default for `model` with the exact tables
     where they are feasible: `"modes"` or `"chain"` (Markov: by modes where all `2^|E|` modes
     fit `MARKOV_MAX_WORK`), else `default_sampler`."""
-    tables_type = model.guided_tables_type()
+    tables_type = guided_tables_type(model)
     n, E = model.graph.n, model.graph.num_edges
     if tables_type.mode_dependent:
         return "modes" if (1 << min(E, 62)) * n * n <= MARKOV_MAX_WORK else "chain"
@@ -795,7 +795,7 @@ def guided_feasible(
     from .._errors import ModelError
 
     try:
-        tables_type = model.guided_tables_type()
+        tables_type = guided_tables_type(model)
     except (AttributeError, ModelError):
         return f"the guided estimator supports IIDModel and MarkovModel, not {type(model).__name__}"
     n, E = model.graph.n, model.graph.num_edges

@@ -15,7 +15,7 @@ the value function `V_k(x) = E[sum_{j >= k} c_j(x_j) | x_k = x] = x' H_k x`:
 variant). Everything here is host side, NumPy float64. The tables need `(K+1) N^2` numbers
 (i.i.d.) or `(K+1) 2^|E| N^2` (Markov); `check_table_memory` refuses before any work when that
 does not fit and says what it needs. The model says which tables it has
-(`model.guided_tables_type()`): `IIDTables` or `MarkovTables`.
+(`guided_tables_type(model)`): `IIDTables` or `MarkovTables`.
 """
 
 from __future__ import annotations
@@ -26,7 +26,8 @@ from typing import ClassVar
 
 import numpy as np
 
-from .._errors import InputError
+from .._errors import InputError, ModelError
+from .._network import IIDModel, MarkovModel
 from .._schedule import as_schedule
 from .._spectral.errors import ProblemTooLargeError
 from .._spectral.operators import (
@@ -68,7 +69,7 @@ def table_bytes(tables_type, n: int, num_edges: int, steps: int) -> int:
 
 def check_table_memory(tables_type, n: int, num_edges: int, steps: int, max_bytes=None) -> int:
     """Raise `ProblemTooLargeError` (before any work) when the `H_k` table of `tables_type`
-    (`IIDTables`, `MarkovTables`: `model.guided_tables_type()`) exceeds the budget `max_bytes`
+    (`IIDTables`, `MarkovTables`: `guided_tables_type(model)`) exceeds the budget `max_bytes`
     (default `TABLE_BUDGET_BYTES`). A function of the arguments only: the free memory is
     checked where the tables are built (`check_physical_memory`).
 
@@ -114,7 +115,7 @@ def initial_second_moment(x_init: str, x0, n: int) -> np.ndarray:
 @dataclasses.dataclass(frozen=True)
 class GuidedTables:
     """The exact tables of the guided estimator (host, float64); the model says which kind it
-    has (`model.guided_tables_type()`: `IIDTables` or `MarkovTables`), and the subclass carries
+    has (`guided_tables_type(model)`: `IIDTables` or `MarkovTables`), and the subclass carries
     what differs between them (table size, the adjoint recursion, the proposal's inputs).
 
     **Attributes:**
@@ -385,7 +386,7 @@ def guided_tables(
     steps = int(steps)
     sched = as_schedule(schedule)
     prm = host_params(model, "the guided estimator")
-    tables_type = model.guided_tables_type()
+    tables_type = guided_tables_type(model)
     n, E = prm.n, prm.num_edges
     check_physical_memory(check_table_memory(tables_type, n, E, steps, max_bytes))
     if x_init == "fixed":
@@ -402,3 +403,26 @@ def guided_tables(
     w = inv if target == "all" else np.where(np.arange(steps + 1) == steps, inv, 0.0)
     init_modes = tables_type.initial_modes(core, on_prob)
     return tables_type.adjoint_recursion(core, w, s, m, init_modes, target)
+
+
+#: The exact guided tables of each model type (`guided_tables_type`); a new model type with an
+#: exact second-moment recursion registers its tables class here (`register_guided_tables`).
+GUIDED_TABLES: dict[type, type] = {IIDModel: IIDTables, MarkovModel: MarkovTables}
+
+
+def register_guided_tables(model_type: type, tables: type) -> None:
+    """Make `tables` (a `GuidedTables` subclass) the exact tables of `model_type`."""
+    if not (isinstance(tables, type) and issubclass(tables, GuidedTables)):
+        raise InputError(f"tables must be a GuidedTables subclass, got {tables!r}")
+    GUIDED_TABLES[model_type] = tables
+
+
+def guided_tables_type(model) -> type:
+    """The `GuidedTables` class of `model` (the registry entry of its type or of the nearest
+    registered base class); `ModelError` for a model without an exact recursion."""
+    for t in type(model).__mro__:
+        if t in GUIDED_TABLES:
+            return GUIDED_TABLES[t]
+    raise ModelError(
+        f"{type(model).__name__} has no guided estimator (no exact second-moment recursion)"
+    )

@@ -269,32 +269,16 @@ class AbstractNetworkModel(eqx.Module):
         """A JSON-serialisable description (with `"kind"`; parameters as lists of floats)."""
 
     # --- analysis interface ---
-    # What the mean-square analysis (`jaxcons._spectral`) needs from a model: its host-side
-    # operator core and the parameter leaves that operator (and its derivative) depends on.
-    # A model without them can still be simulated; the analysis then refuses it.
-
-    def analysis_core(self) -> type:
-        """The class of the model's host-side second-moment operator (a
-        `jaxcons._spectral.operators.HostCore`: `IIDCore`, `MarkovCore`, ...)."""
-        raise ModelError(
-            f"{type(self).__name__} has no mean-square analysis (no second-moment operator)"
-        )
+    # The parameter leaves the mean-square analysis (`jaxcons._spectral`) differentiates. Which
+    # operator a model type has is the analysis' business (`_spectral.operators.analysis_core`,
+    # a registry by model type), as is which exact tables the guided estimator uses
+    # (`_estimators.tables.guided_tables_type`): a model knows its law, not its consumers.
 
     def analysis_leaves(self) -> tuple:
         """`(w, q, p)`: shape `(E,)` edge weights, `q` and `p` (`None` where the model has no
         `p`): the parameters the second-moment operator depends on, traced or concrete."""
-        return self.analysis_core()  # raises the same ModelError
-
-    # --- guided interface ---
-    # What the guided estimator and the exact moments (`jaxcons._estimators`, the self-check)
-    # need from a model: the kind of exact tables its second-moment recursion has. A model
-    # without them is simulated with plain Monte Carlo only.
-
-    def guided_tables_type(self) -> type:
-        """The class of the model's exact guided tables (a
-        `jaxcons._estimators.tables.GuidedTables`: `IIDTables`, `MarkovTables`, ...)."""
         raise ModelError(
-            f"{type(self).__name__} has no guided estimator (no exact second-moment recursion)"
+            f"{type(self).__name__} has no mean-square analysis (no second-moment operator)"
         )
 
 

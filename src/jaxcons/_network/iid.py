@@ -136,19 +136,9 @@ class IIDModel(AbstractNetworkModel):
         return {"kind": "iid", "q": _to_list(self.q), "draw_group": self.draw_group}
 
     # --- analysis interface ---
-    def analysis_core(self) -> type:
-        from .._spectral.operators import IIDCore
-
-        return IIDCore
-
     def analysis_leaves(self) -> tuple:
         return self.graph.weights, self.q, None
 
-    # --- guided interface ---
-    def guided_tables_type(self) -> type:
-        from .._estimators.tables import IIDTables
-
-        return IIDTables
 
 
 def _to_list(x):

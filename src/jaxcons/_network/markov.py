@@ -163,16 +163,5 @@ class MarkovModel(AbstractNetworkModel):
         return out
 
     # --- analysis interface ---
-    def analysis_core(self) -> type:
-        from .._spectral.operators import MarkovCore
-
-        return MarkovCore
-
     def analysis_leaves(self) -> tuple:
         return self.graph.weights, self.q, self.p
-
-    # --- guided interface ---
-    def guided_tables_type(self) -> type:
-        from .._estimators.tables import MarkovTables
-
-        return MarkovTables

@@ -26,6 +26,7 @@ import scipy.sparse as sp
 from scipy.linalg import blas, lapack
 
 from .._errors import InputError, ModelError
+from .._network import AbstractNetworkModel, IIDModel, MarkovModel
 from .._validate import concrete
 from .errors import ProblemTooLargeError
 
@@ -36,8 +37,9 @@ from .errors import ProblemTooLargeError
 class HostParams:
     """Concrete float64 parameters of a model: what the host-side solvers need.
 
-    `core` is the model's host-side core class (`IIDCore`, `MarkovCore`, ...): the model says
-    which operator it has (`model.analysis_core()`), the analysis never asks for its type.
+    `core` is the model's host-side core class (`IIDCore`, `MarkovCore`, ...), looked up by the
+    model's type in `ANALYSIS_CORES` (`analysis_core`); past that lookup the analysis never asks
+    for the model's type.
     """
 
     core: type
@@ -61,8 +63,6 @@ class HostParams:
 
 
 def _analysis_model(model):
-    from .._network import AbstractNetworkModel
-
     if not isinstance(model, AbstractNetworkModel):
         raise ModelError(
             f"model must be a jaxcons IIDModel or MarkovModel, got {type(model).__name__}"
@@ -84,7 +84,7 @@ def host_params(model, what: str = "the mean-square analysis") -> HostParams:
             "entry points (tau_dagger_value, spectral_radius_value, threshold_gradient) there"
         )
     return HostParams(
-        model.analysis_core(),
+        analysis_core(model),
         g.n,
         tuple(g.edges),
         np.asarray(w, np.float64).copy(),
@@ -215,8 +215,9 @@ def check_iid_memory(n: int, num_edges: int, copies: int, max_bytes: int | None,
 class HostCore:
     """The host-side (NumPy float64) second-moment operator of one network model.
 
-    A model names its core class (`model.analysis_core()`); everything the analysis needs to
-    know about the model's operator is here, so the analysis never tests the model's type.
+    A model type's core class is registered in `ANALYSIS_CORES` (`register_analysis_core`);
+    everything the analysis needs to know about the model's operator is here, so the analysis
+    never tests the model's type.
 
     **Class attributes:** `dense_max` (state size up to which `method="auto"` uses the dense
     matrix), `threshold_method` (the default root method of `tau_dagger`), `has_geneig`
@@ -1131,3 +1132,26 @@ def markov_apply_jax(w, p, q, tau, X, *, n: int, src, dst):
         P = jnp.stack([jnp.stack([1 - q[e], q[e]]), jnp.stack([p[e], 1 - p[e]])])
         Z = jnp.moveaxis(jnp.tensordot(P, Z, axes=([0], [e])), 0, e)
     return Z
+
+
+#: The host-side operator core of each model type (`analysis_core`); a new model type with a
+#: second-moment operator registers its core here (`register_analysis_core`).
+ANALYSIS_CORES: dict[type, type] = {IIDModel: IIDCore, MarkovModel: MarkovCore}
+
+
+def register_analysis_core(model_type: type, core: type) -> None:
+    """Make `core` (a `HostCore` subclass) the mean-square operator of `model_type`."""
+    if not (isinstance(core, type) and issubclass(core, HostCore)):
+        raise InputError(f"core must be a HostCore subclass, got {core!r}")
+    ANALYSIS_CORES[model_type] = core
+
+
+def analysis_core(model) -> type:
+    """The `HostCore` class of `model`'s second-moment operator (the registry entry of its type
+    or of the nearest registered base class); `ModelError` for a model without one."""
+    for t in type(model).__mro__:
+        if t in ANALYSIS_CORES:
+            return ANALYSIS_CORES[t]
+    raise ModelError(
+        f"{type(model).__name__} has no mean-square analysis (no second-moment operator)"
+    )

@@ -30,7 +30,15 @@ import scipy.linalg as sla
 from .._errors import InputError, SolverError
 from .._graph import require_spanning_tree
 from .._validate import check_range
-from .operators import IIDCore, MarkovCore, host_params, make_core, weight_rescaled
+from .operators import (
+    IIDCore,
+    MarkovCore,
+    _analysis_model,
+    analysis_core,
+    host_params,
+    make_core,
+    weight_rescaled,
+)
 
 METHODS = ("auto", "dense", "power", "arnoldi")
 DENSE_MAX = IIDCore.dense_max  # i.i.d. state size (numbers) up to which "auto" uses dense
@@ -300,8 +308,6 @@ def model_arrays(model):
     arrays (traced or not); `p` is a zero placeholder for a model without `p`."""
     import jax.numpy as jnp
 
-    from .operators import _analysis_model
-
     model = _analysis_model(model)
     g = model.graph
     w, q, p = model.analysis_leaves()
@@ -309,7 +315,7 @@ def model_arrays(model):
     w = jnp.asarray(w, f64)
     q = jnp.asarray(q, f64)
     p = jnp.zeros_like(q) if p is None else jnp.asarray(p, f64)
-    return model.analysis_core(), g.n, tuple(g.edges), w, q, p
+    return analysis_core(model), g.n, tuple(g.edges), w, q, p
 
 
 def jax_operator(core, n, edges):

@@ -40,7 +40,7 @@ from .._errors import InputError, ModelError, SolverError
 from .._graph import require_spanning_tree
 from . import radius as _radius
 from .geneig_bracket import forward_bracket_rho
-from .operators import GenEigIID, host_params, make_core, weight_rescaled
+from .operators import GenEigIID, analysis_core, host_params, make_core, weight_rescaled
 from .radius import (
     ARNOLDI_NCV,
     SOLVER_COPIES,
@@ -1066,7 +1066,7 @@ def threshold_gradient(model, *, variant: str = "plain", method: str = "auto") -
     has_p = p0 is not None
     arrs = [np.asarray(concrete_or_fail(x), np.float64) for x in (w0, q0)]
     p_arr = np.asarray(concrete_or_fail(p0), np.float64) if has_p else np.zeros_like(arrs[1])
-    core_cls, n, edges = model.analysis_core(), model.graph.n, tuple(model.graph.edges)
+    core_cls, n, edges = analysis_core(model), model.graph.n, tuple(model.graph.edges)
     require_spanning_tree(model.graph, "threshold_gradient")
     copies = threshold_copies(core_cls, method)
     core_cls.check_size(n, len(edges), copies, None, "threshold_gradient")

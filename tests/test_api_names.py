@@ -42,3 +42,21 @@ def test_as_prefix_means_coerce_only():
 def test_unknown_attribute_is_an_attribute_error():
     with pytest.raises(AttributeError, match="no attribute 'as_nothing'"):
         jc.as_nothing  # noqa: B018
+
+
+def test_the_suite_runs_the_default_configuration():
+    """Unmarked tests see what users get: x64 off, so float arrays are float32."""
+    import jax
+    import jax.numpy as jnp
+
+    assert not jax.config.jax_enable_x64
+    assert jnp.asarray(1.0).dtype == jnp.float32
+
+
+@pytest.mark.float64
+def test_the_float64_marker_enables_x64_for_its_test():
+    import jax
+    import jax.numpy as jnp
+
+    assert jax.config.jax_enable_x64
+    assert jnp.asarray(1.0).dtype == jnp.float64

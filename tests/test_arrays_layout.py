@@ -46,6 +46,7 @@ def _probs(rng, e):
     return q
 
 
+@pytest.mark.float64
 @pytest.mark.parametrize("group", [1, 2, 4])
 @pytest.mark.parametrize("num_edges", [1, 3, 33, 70])
 def test_independent_array_draws_are_the_written_out_draws(group, num_edges):
@@ -71,6 +72,7 @@ def test_independent_array_draws_are_the_written_out_draws(group, num_edges):
     assert g in (1, 2, 4)
 
 
+@pytest.mark.float64
 @pytest.mark.parametrize("group", [1, 2])
 @pytest.mark.parametrize("num_edges", [2, 5, 40, 67])
 def test_two_state_array_draws_are_the_written_out_draws(group, num_edges):
@@ -89,6 +91,7 @@ def test_two_state_array_draws_are_the_written_out_draws(group, num_edges):
         np.testing.assert_array_equal(np.asarray(got), np.asarray(ref))
 
 
+@pytest.mark.float64
 def test_markov_model_array_draws_follow_the_model():
     rng = np.random.default_rng(3)
     m = jc.MarkovModel(jc.cycle(45), p=rng.uniform(0.2, 0.6, 45), q=rng.uniform(0.2, 0.8, 45))
@@ -112,6 +115,7 @@ def _random_graph(rng, n, p, hub=False):
     return jc.Graph(n, list(zip(src[perm].tolist(), dst[perm].tolist(), strict=True)))
 
 
+@pytest.mark.float64
 @pytest.mark.parametrize("hub", [False, True])
 def test_gather_update_is_the_written_out_update(hub):
     rng = np.random.default_rng(11 + hub)
@@ -144,6 +148,7 @@ def test_gather_update_is_the_written_out_update(hub):
         np.testing.assert_array_equal(out[i], np.asarray(x)[g.edges[e][0]])
 
 
+@pytest.mark.float64
 def test_node_sums_do_not_depend_on_the_tile():
     rng = np.random.default_rng(5)
     a = rng.normal(size=(300, 2048))
@@ -242,6 +247,7 @@ def test_xoshiro_and_philox_word_arrays_are_their_words():
                 np.testing.assert_array_equal(np.asarray(u), np.asarray(v))
 
 
+@pytest.mark.float64
 def test_program_size_does_not_grow_with_the_graph():
     """The compiled step of the array layout has the same number of operations for graphs of
     very different sizes with the same bucket structure."""

@@ -11,6 +11,7 @@ import jaxcons as jc
 from jaxcons._design import capped_simplex
 
 
+@pytest.mark.float64
 def test_capped_simplex_constraint_and_derivative():
     z = jnp.array([0.3, -1.2, 2.0, 0.1])
     q = capped_simplex(z, 2.5)

@@ -20,6 +20,7 @@ def test_paper4_structure():
     np.testing.assert_array_equal(g.in_degree(), [0, 2, 1, 1])
 
 
+@pytest.mark.float64
 @pytest.mark.parametrize("name", sorted(zoo()))
 def test_laplacian_is_sum_of_edge_laplacians(name):
     g = zoo()[name].with_weights(np.linspace(0.5, 2.0, zoo()[name].num_edges))

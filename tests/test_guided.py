@@ -520,16 +520,14 @@ def test_guided_on_a_graph_past_the_row_by_row_update(monkeypatch):
     """More than `CONSENSUS_UNROLL_NODES` nodes: the guided paths take the gather/segment-sum
     consensus update; it adds in the same order as the row-by-row update (the same bits) and
     the estimates agree with the exact moments."""
-    from jaxcons import _kernels as K
-
     forms = []
-    real = K.consensus_step
+    real = G.consensus_step
 
     def spy(*args, **kw):
         forms.append(kw.get("unroll"))
         return real(*args, **kw)
 
-    monkeypatch.setattr(K, "consensus_step", spy)
+    monkeypatch.setattr(G, "consensus_step", spy)
     model = jc.IIDModel(jc.cycle(20), 0.7)
     kw = dict(paths=2000, steps=15, seed=5, progress=False, estimator="guided")
     assert model.graph.n > G.CONSENSUS_UNROLL_NODES

@@ -139,6 +139,7 @@ def _dense_step(graph, x, b, s):
     [jc.paper4(), jc.Graph(3, [(0, 1), (2, 1), (1, 2)], [0.5, 2.0, 1.5]), jc.complete(9)],
     ids=["paper4", "weighted3", "complete9"],
 )
+@pytest.mark.float64
 @pytest.mark.parametrize("unroll", [None, True, False])
 def test_consensus_step_matches_dense_matrix(graph, unroll):
     """Unrolled (default for E <= 64) and gather/segment_sum (complete:9 has 72 edges) updates

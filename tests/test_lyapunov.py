@@ -258,6 +258,7 @@ def test_no_spanning_tree_is_refused():
 
 
 # ------------------------------------------------------------- Remark 1's variant (exp)
+@pytest.mark.float64
 def test_exp_variant_scan_is_the_plain_scan_at_the_step_sizes():
     # the exponent depends on the step size s = 1 - exp(-tau) only: same seed, same draws, so
     # the exp scan at tau is the plain scan at s, bit for bit, and differs from plain at tau

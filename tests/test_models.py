@@ -46,6 +46,7 @@ def test_markov_memoryless_equals_iid_probabilities():
     np.testing.assert_allclose(mk.initial_on_prob(), iid.initial_on_prob(), atol=1e-15)
 
 
+@pytest.mark.float64
 def test_models_are_pytrees_for_grad_and_vmap():
     g = jc.paper4()
     f = lambda q: jnp.sum(jc.IIDModel(g, q).q ** 2)  # noqa: E731
@@ -89,6 +90,7 @@ def test_model_errors(build, match):
         build(jc.paper4())
 
 
+@pytest.mark.float64
 def test_schedule():
     s = jc.Schedule([0.5, 1.2])
     np.testing.assert_allclose(s.step_sizes(5), [0.5, 1.2, 0.5, 1.2, 0.5])
@@ -125,6 +127,7 @@ def test_networkx_graph_and_edge_attributes():
         jc.IIDModel(nx.DiGraph([(0, 1), (1, 0)]))
 
 
+@pytest.mark.float64
 def test_mode_laws_against_enumeration():
     g = jc.Graph(3, [(0, 1), (1, 2), (2, 0)])
     m = jc.MarkovModel(g, p=[0.6, 0.2, 0.5], q=[0.9, 0.3, 0.5], init=[0.1, 0.8, 0.5])

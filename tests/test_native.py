@@ -129,6 +129,7 @@ CASES = {
 }
 
 
+@pytest.mark.float64
 @needs_native
 @pytest.mark.parametrize("name", list(CASES))
 def test_native_tile_matches_the_xla_program(name):
@@ -150,6 +151,7 @@ def test_native_tile_matches_the_xla_program(name):
         np.testing.assert_allclose(b[c], a[c], rtol=tol, atol=tol * np.abs(a[c]).max())
 
 
+@pytest.mark.float64
 @needs_native
 def test_native_tile_on_non_finite_states():
     """Overflowing and NaN states leave the counts and sums exactly where the XLA program leaves
@@ -171,6 +173,7 @@ def test_native_tile_on_non_finite_states():
         np.testing.assert_allclose(b[1:, both], a[1:, both], rtol=1e-4)
 
 
+@pytest.mark.float64
 @needs_native
 def test_native_tile_signed_zeros():
     """X = max - min is +0 for states of zeros of either sign, as `jnp.maximum` orders them."""
@@ -191,6 +194,7 @@ VARIANT_CASES = [
 ]
 
 
+@pytest.mark.float64
 @needs_native
 @pytest.mark.parametrize("name", VARIANT_CASES)
 def test_instruction_set_variants_agree_bit_for_bit(name):
@@ -322,6 +326,7 @@ def test_draw_table_layout():
     np.testing.assert_array_equal(t0[0, 0], [2**32 - 1, 2**32 - 1, 2**32 - 1, 0])
 
 
+@pytest.mark.float64
 @needs_native
 def test_host_tables_give_the_traced_tables_results():
     """`simulate` hands the kernel tables computed once on the host; computed inside the
@@ -498,6 +503,7 @@ def test_native_xoshiro_resumes_exactly(tmp_path):
         jc.simulate(m, 0.9, [5.0, 2, 1, 1], checkpoint=ck, **other)
 
 
+@pytest.mark.float64
 @needs_native
 def test_the_kernel_refuses_other_generators():
     """Called directly with a generator it does not draw (here Philox-4x32), the kernel refuses

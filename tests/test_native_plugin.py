@@ -165,7 +165,9 @@ EXTRA = {"sum_X3": (3, 0, 0), "sum_Xd2": (1, 0, 1), "max_X4": (4, 0, 0)}
 
 
 @needs_native
-@pytest.mark.parametrize("dtype", [jnp.float32, jnp.float64])
+@pytest.mark.parametrize(
+    "dtype", [jnp.float32, pytest.param(jnp.float64, marks=pytest.mark.float64)]
+)
 def test_a_statistic_added_in_python_runs_in_the_kernel(monkeypatch, dtype):
     """New columns (a third power, a product of two primitives, a maximum of a fourth power)
     need one entry each in `MONOMIALS`: the native kernel's blocks then agree with the XLA

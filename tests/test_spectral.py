@@ -231,6 +231,7 @@ def _solve_A_adj(ge, Z):
     return X[::-1, ::-1]
 
 
+@pytest.mark.float64
 def test_jax_operators_match_host():
     g = jc.paper4().with_weights([1.0, 0.5, 2.0, 1.5])
     q = np.array([0.4, 0.6, 0.7, 0.5])
@@ -257,6 +258,7 @@ def test_jax_operators_match_host():
     np.testing.assert_allclose(np.asarray(out), mc.apply(X, 0.8), atol=1e-13)
 
 
+@pytest.mark.float64
 def test_spectral_radius_value_gradient_matches_finite_differences():
     g = jc.paper4()
     f = lambda q, t: jc.spectral_radius_value(jc.IIDModel(g, q), t)  # noqa: E731

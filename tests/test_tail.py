@@ -212,6 +212,7 @@ def test_khat_rows_equals_the_fit_row_by_row():
     assert np.isinf(got[6]) and got[5] == -np.inf and np.isnan(got[7]) and np.isnan(got[8])
 
 
+@pytest.mark.float64
 @pytest.mark.skipif(not _native.available(), reason="native kernel not built")
 @pytest.mark.parametrize("lanes", [1, 2, 16, 512])
 def test_native_lane_maxima_equal_the_xla_program(lanes):

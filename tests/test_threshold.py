@@ -217,6 +217,7 @@ def _close(a, b, rel=1e-4):
     assert np.all(np.abs(a - b) <= rel * np.maximum(np.abs(b), 1e-3)), (a, b)
 
 
+@pytest.mark.float64
 def test_gradient_scalar_and_per_edge_q_iid():
     g = jc.paper4().with_weights([1.0, 0.7, 1.3, 1.1])
     d = jax.grad(lambda q: jc.tau_dagger_value(jc.IIDModel(g, q)))(0.5)
@@ -248,6 +249,7 @@ def test_gradient_scalar_and_per_edge_q_iid():
     _close(jr, fd_n)
 
 
+@pytest.mark.float64
 def test_gradient_markov_p_q_weights():
     g = jc.cycle(3).with_weights([1.0, 1.2, 0.8])
     p0, q0 = np.array([0.6, 0.5, 0.7]), np.array([0.9, 0.8, 0.85])
@@ -272,6 +274,7 @@ def test_gradient_markov_p_q_weights():
     _close(dp, _fd(lambda p: _host_tau(jc.MarkovModel(jc.cycle(3), p, 0.9)), 0.6, 1e-5))
 
 
+@pytest.mark.float64
 def test_jit_and_vmap_over_parameters():
     g = jc.paper4()
     f = lambda q: jc.tau_dagger_value(jc.IIDModel(g, q))  # noqa: E731

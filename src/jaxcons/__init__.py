@@ -14,9 +14,6 @@ Deprecated names (`as_bounds`, `as_verdict`, `AsBounds`: "as" read as "almost su
 release.
 """
 
-from importlib.metadata import PackageNotFoundError as _PNF
-from importlib.metadata import version as _version
-
 from ._environment import check_environment_at_import as _check_environment
 
 _check_environment()  # before JAX is imported: a bad JAX_* variable is one clear error
@@ -133,7 +130,4 @@ def __dir__():
     return sorted(set(globals()) | set(_LAZY_REPRODUCE))
 
 
-try:
-    __version__ = _version("jaxcons")
-except _PNF:  # pragma: no cover - running from a source tree without installation
-    __version__ = "0+unknown"
+from ._version import __version__ as __version__

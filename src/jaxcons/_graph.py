@@ -362,7 +362,7 @@ class Graph(eqx.Module):
 
         >>> import networkx as nx
         >>> g = nx.DiGraph(); g.add_edge(0, 1, q=0.3); g.add_edge(1, 0, q=0.8)
-        >>> as_graph(g).edge_attribute("q").tolist()
+        >>> Graph.from_networkx(g).edge_attribute("q").tolist()
         [0.3, 0.8]
         """
         for key, values in self.edge_attrs:

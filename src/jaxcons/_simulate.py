@@ -20,13 +20,15 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from . import _selfcheck
 from ._distributed import check_same_everywhere
 from ._engine import Plan, budget, make_plan, run, trace
 from ._engine.budget import check_program_size
-from ._engine.rng import AbstractGenerator, as_generator, seed_key_words
+from ._engine.rng import GENERATORS, AbstractGenerator, as_generator, seed_key_words
 from ._errors import InputError
 from ._estimate import BLOCK, SimulationResult, effective_eps
 from ._estimators.base import AbstractEstimator
+from ._estimators.guided import GuidedEstimator, choose, guided_generator, guided_result
 from ._estimators.plain import (
     TILE_KERNELS,
     PlainEstimator,
@@ -42,6 +44,7 @@ from ._overflow import check_model_state_fits
 from ._schedule import Schedule, as_schedule
 from ._tail import with_tail
 from ._validate import check_float_dtype, check_int, check_vector
+from ._version import __version__
 
 X_INITS = ("fixed", "normal", "uniform")
 ESTIMATORS = ("plain", "guided", "auto")
@@ -67,8 +70,6 @@ PATHS_MAX = 2**31
 
 
 def _version() -> str:
-    from . import __version__
-
     return __version__
 
 
@@ -171,7 +172,6 @@ def _make_estimator(model, a: _Args) -> tuple[AbstractEstimator, str, list[str],
 
     This is the one place where `estimator=`, `exact=`, `rng="auto"` and `kernel=` are
     interpreted (a tile kernel runs the plain estimator only; `resolve_kernel`)."""
-    from ._estimators.guided import choose
 
     guided, name, notes, _ = choose(
         model, a.schedule, a.steps, estimator=a.estimator, exact=a.exact, x_init=a.x_init,
@@ -210,11 +210,8 @@ def auto_generator(model, estimator: str) -> str:
     `guided_generator` says which). It depends on the model
     and the estimator only, not on whether the native kernel is built here, so a seed gives the
     same numbers (to rounding) on every machine."""
-    from ._engine.rng import GENERATORS
 
     if estimator != "plain":
-        from ._estimators.guided import guided_generator
-
         return guided_generator(model)
     xo = GENERATORS["xoshiro128++"]
     covered = any(
@@ -229,8 +226,6 @@ def auto_generator(model, estimator: str) -> str:
 def _make_result(model, a: _Args, est, out, metadata: dict, notes) -> SimulationResult:
     """The result of the run: the estimator's statistics, then the self-check against the exact
     moments (`jaxcons._selfcheck.attach`). The other place where `estimator=`/`exact=` act."""
-    from . import _selfcheck
-    from ._estimators.guided import GuidedEstimator, guided_result
 
     if isinstance(est, GuidedEstimator):
         res = guided_result(out.result, a.paths, metadata, notes, est.m)

@@ -33,11 +33,24 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, Int, UInt32
 
-from .._errors import InputError
+from .._engine.rng import Threefry, seed_key_words
+from .._errors import InputError, ModelError
+from .._estimate import SimulationResult
+from .._kernels import consensus_step, open_uniform, step_values
 from .._selfcheck import effective_sample_size
-from .base import BLOCK, AbstractEstimator, Column
+from .._spectral.errors import ProblemTooLargeError
+from .._spectral.operators import host_params
+from .._tail import TailTop
+from .base import BLOCK, AbstractEstimator, Column, TileContext
 from .proposals import iid_grouped_step
-from .tables import GROUPED_TABLE_DTYPE, guided_tables_type
+from .surrogate import chain_tables
+from .tables import (
+    GROUPED_TABLE_DTYPE,
+    IIDTables,
+    check_table_memory,
+    guided_tables,
+    guided_tables_type,
+)
 
 TWO32 = 4294967296.0
 #: Graphs with at most this many edges get the edge-by-edge loop unrolled (larger: a loop;
@@ -304,7 +317,6 @@ def guided_generator(model) -> str:
     edge by edge (one word per edge and path-step: there the words are a large share of the
     step, and xoshiro128++ costs a fraction of Threefry's operations). Either keeps every word
     a function of `(seed, path, step, word)`; a function of the model only."""
-    from .._errors import ModelError
 
     try:
         sampler = model_sampler(model)
@@ -372,8 +384,6 @@ class GuidedMoments:
     names = tuple(name for name, _ in GUIDED_COLUMNS)
 
     def __init__(self, steps: int, tail_keep: int = 0):
-        from .._tail import TailTop
-
         self.tot = {name: np.zeros(steps + 1) for name in self.names}
         self.paths_done = 0
         self.blocks_done = 0
@@ -516,7 +526,6 @@ class GuidedEstimator(AbstractEstimator):
         `default_defense`); `delta`: a constant `delta_k = delta` instead (then `defense` must
         be None).
         """
-        from .._spectral.operators import host_params
 
         prm = host_params(model, "the guided estimator")
         K = tables.steps
@@ -614,8 +623,6 @@ class GuidedEstimator(AbstractEstimator):
         return (BLOCK, 8192)
 
     def _initial_states(self, ctx):
-        from .._kernels import open_uniform
-
         n = self.x0.shape[0]
         t = ctx.index.shape[0]
         if self.x_init == "fixed":
@@ -629,8 +636,6 @@ class GuidedEstimator(AbstractEstimator):
         return ndtri(u).astype(self.dtype)
 
     def init(self, ctx):
-        from .._kernels import step_values
-
         x = self._initial_states(ctx)
         t = ctx.index.shape[0]
         logw = jnp.zeros(t, jnp.float64)
@@ -646,8 +651,6 @@ class GuidedEstimator(AbstractEstimator):
         return weighted_columns(v0, d2, logw, self.eps, ctx.valid)
 
     def step(self, ctx, state, k, xs_k):
-        from .._kernels import consensus_step, step_values
-
         x, logw, mode, rng_state = state
         if self.defense is None:  # the constant defensive term (static)
             (tab, s), dl = xs_k, self.delta
@@ -759,8 +762,6 @@ def run_tile(est: GuidedEstimator, seed: int, paths: int, rng=None):
     each step; `x` shape `(steps+1, N, paths)` the states; `modes` shape `(steps, paths)` the
     Markov modes drawn at steps `0..steps-1` (zeros for the i.i.d. model).
     """
-    from .._engine.rng import Threefry, seed_key_words
-    from .base import TileContext
 
     rng = Threefry(20) if rng is None else rng
     with jax.enable_x64(True):
@@ -785,14 +786,11 @@ def guided_feasible(
 
     `chain=True`: the Markov model guided edge by edge with the surrogate value function
     (`surrogate.chain_tables`: `(K+1) N^2` numbers, no mode tables)."""
-    from .._spectral.errors import ProblemTooLargeError
-    from .tables import IIDTables, check_table_memory
 
     if keep:
         return "keep_paths > 0 asks for real sample paths (the guided paths are weighted)"
     if exact == "off":
         return "exact='off' rules out the exact recursion the guided estimator is built on"
-    from .._errors import ModelError
 
     try:
         tables_type = guided_tables_type(model)
@@ -826,8 +824,6 @@ def choose(model, schedule, steps, *, estimator, exact, x_init, x0, eps, dtype, 
     the reason in the notes); `"guided"`: guided or an `InputError` with the reason; `"plain"`:
     `None` (the caller builds the plain estimator).
     """
-    from .._errors import InputError
-    from .tables import guided_tables
 
     if estimator == "plain":
         return None, "plain", [], None
@@ -844,8 +840,6 @@ def choose(model, schedule, steps, *, estimator, exact, x_init, x0, eps, dtype, 
     if x_init == "fixed":  # the initial state as the kernels hold it (state dtype)
         x0 = np.asarray(np.asarray(x0, dtype), np.float64)
     if chain:
-        from .surrogate import chain_tables
-
         tables = chain_tables(model, schedule, steps, x_init=x_init, x0=x0)
         note = (
             "estimator: guided importance sampling, Markov edges drawn edge by edge with a "
@@ -866,7 +860,6 @@ def choose(model, schedule, steps, *, estimator, exact, x_init, x0, eps, dtype, 
 
 def guided_result(acc: GuidedMoments, paths: int, metadata: dict, notes, m):
     """The `SimulationResult` of a guided run; `m` the exact `E||d(k)||^2` (the tables')."""
-    from .._estimate import SimulationResult
 
     out = acc.summary(paths)
     n = out["n_finite"]

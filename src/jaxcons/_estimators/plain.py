@@ -7,6 +7,8 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
+from .._engine.reduce import block_partials, join_lanes
+from .._errors import InputError
 from .._estimate import COUNT_SCALE, PLAIN_COLUMNS, StreamingMoments, split_counts
 from .._kernels import (
     UNROLL_MAX_EDGES,
@@ -296,7 +298,6 @@ def resolve_kernel(kernel: str, model, dtype, rng) -> str:
     """The registered kernel that runs `simulate(kernel=kernel)`: a named one if it covers the
     run and is available here (else `InputError` saying why not); for `"auto"`, the first
     registered kernel with `auto` set that covers the run and is available, else `"xla"`."""
-    from .._errors import InputError
 
     if kernel != "auto":
         k = tile_kernel(kernel)
@@ -340,7 +341,6 @@ def plain_columns(obs) -> dict:
 def plain_block_statistics(x, valid, eps: float, block: int) -> dict[str, np.ndarray]:
     """Reference: the named block columns of one state `x` (shape `(N, T)`), as the engine
     computes them (`step_values`, `plain_columns`, the pairwise block trees). Needs float64."""
-    from .._engine.reduce import block_partials, join_lanes
 
     vals = plain_columns(plain_obs(x, valid, eps))
     ops = tuple(op for _, op in DEVICE_COLUMNS)

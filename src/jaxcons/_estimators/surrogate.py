@@ -24,7 +24,7 @@ import numpy as np
 
 from .._errors import InputError
 from .._schedule import as_schedule
-from .._spectral.operators import IIDCore, centering, host_params, params_from_arrays
+from .._spectral.operators import IIDCore, centering, host_params, make_core, params_from_arrays
 from .._validate import concrete
 from .tables import IIDTables, check_physical_memory, check_table_memory, initial_second_moment
 
@@ -63,7 +63,6 @@ class ChainTables:
     def proposal_inputs(self, prm, sampler: str, dtype=np.float64) -> tuple:
         """`(table, P, init_on)`: `H~_1..H~_K` (`(K, N, N)`, `dtype`), the `(E, 2, 2)`
         transition matrices of the edges (state 0 = off) and the initial on-probabilities."""
-        from .._spectral.operators import make_core
 
         P = make_core(prm).transition_matrices()
         return np.asarray(self.H[1:], dtype), P, np.asarray(self.init_on, np.float64)

@@ -332,8 +332,6 @@ class MarkovTables(GuidedTables):
         return float(self.init_modes @ np.einsum("i,sij,j->s", x, self.H_at(0), x))
 
     def proposal_inputs(self, prm, sampler: str) -> tuple:
-        from .._spectral.operators import make_core
-
         table = np.asarray(self.U[: self.steps], np.float64)
         P = make_core(prm).transition_matrices()
         return table, P, np.asarray(self.init_modes, np.float64)

@@ -50,11 +50,16 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._engine.rng import Threefry, Xoshiro128pp
 from .._errors import InputError
 from .._estimate import COUNT_SCALE
 from .._estimators.base import BLOCK
 from .._estimators.plain import MONOMIALS, PRIMITIVES, TileKernel, register_tile_kernel
+from .._kernels import initial_states, on_thresholds
 from .._network.base import draw_groups, mode_thresholds, top_mode
+from .._network.iid import IIDModel
+from .._network.markov import MarkovModel
+from .build import source_hash
 
 #: The FFI target name of the kernel.
 TARGET = "jaxcons_plain_tile"
@@ -153,8 +158,6 @@ def _loaded() -> tuple[object | None, str, str | None]:
         return None, f"the native library could not be loaded ({exc})", None
     built = lib.jaxcons_native_source_hash().decode()
     try:
-        from .build import source_hash
-
         current = source_hash()
     except OSError:  # sources not installed: trust the library
         current = built
@@ -280,9 +283,6 @@ def isa() -> str | None:
 def unsupported_reason(model, dtype, rng) -> str | None:
     """Why the kernel cannot run the plain estimator of `model` with state `dtype` and the
     generator `rng` (None if it can; whether the library is built: `native_status()`)."""
-    from .._engine.rng import Threefry, Xoshiro128pp
-    from .._network.iid import IIDModel
-    from .._network.markov import MarkovModel
 
     if type(model) not in (IIDModel, MarkovModel):
         return (
@@ -340,7 +340,6 @@ def _table(model, prob_rows, caps_top: bool):
     (`jaxcons._kernels.on_thresholds`, the one-edge draw); for `g > 1`, the group's cumulative
     mode thresholds (`jaxcons._network.base.mode_thresholds`) padded with `2^32 - 1` to `2^g - 1`
     entries, then the cap of the mode count (`top_mode` if `caps_top`, else `2^s - 1`)."""
-    from .._kernels import on_thresholds
 
     g = model.draw_group
     slots = 1 << g
@@ -369,7 +368,6 @@ def draw_tables(model):
     `q_e`; no mode of such a row has probability 0, so the cap is `2^s - 1`). See `_table` for
     the entries. Computed with `jnp`: concrete parameters give concrete tables (`simulate`
     computes them once, on the host), traced ones traced tables."""
-    from .._network.markov import MarkovModel
 
     f64 = jnp.float64
     init = jnp.asarray(model.initial_on_prob(), f64)
@@ -393,7 +391,6 @@ def host_draw_tables(model) -> tuple[np.ndarray, np.ndarray]:
     """`draw_tables(model)` computed in NumPy on the host (no XLA compilation): the same
     float64 operations in the same order (products over a group's edges left to right, then the
     running sum of the mode probabilities), hence the same thresholds, bit for bit (tested)."""
-    from .._network.markov import MarkovModel
 
     g = model.draw_group
     slots = 1 << g
@@ -478,7 +475,6 @@ def plain_blocks(est, ctx, isa: str | None = None):
     lib, why = _load()
     if lib is None:
         raise RuntimeError(f"the native kernel is not available: {why}")
-    from .._kernels import initial_states
 
     leaves, columns, top = statistics_plan(est)
 
@@ -497,8 +493,6 @@ def plain_blocks(est, ctx, isa: str | None = None):
         ),
         vmap_method="sequential",
     )
-    from .._engine.rng import Threefry, Xoshiro128pp
-    from .._network.markov import MarkovModel
 
     if not isinstance(ctx.rng, Threefry | Xoshiro128pp):
         raise ValueError(unsupported_reason(model, est.dtype, ctx.rng))

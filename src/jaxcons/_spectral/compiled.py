@@ -29,7 +29,7 @@ import functools
 import jax
 import numpy as np
 
-from .operators import orthonormal_complement_of_ones
+from .basis import orthonormal_complement_of_ones
 
 #: edges per group of the mode mixing (one fused pass over the state per group, `2^g` terms
 #: per output: fewer passes against more arithmetic per number).

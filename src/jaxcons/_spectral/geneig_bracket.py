@@ -16,7 +16,7 @@ from __future__ import annotations
 import numpy as np
 
 from .._errors import SolverError
-from .radius import solve_radius
+from .eigensolve import solve_radius
 
 #: the Arnoldi basis of a bracket-end solve (started from the Perron vector at the threshold)
 FORWARD_NCV = 8

@@ -27,7 +27,10 @@ from scipy.linalg import blas, lapack
 
 from .._errors import InputError, ModelError
 from .._network import AbstractNetworkModel, IIDModel, MarkovModel
-from .._validate import concrete
+from .._validate import check_range, concrete
+from .basis import _ones_reflector, orthonormal_complement_of_ones  # noqa: F401
+from .compiled import CompiledMarkov
+from .eigensolve import DENSE_MAX, solve_radius
 from .errors import ProblemTooLargeError
 
 # ------------------------------------------------------------------------------------ params
@@ -230,7 +233,7 @@ class HostCore:
     """
 
     kind: str = ""  # a label for messages and metadata; never dispatched on
-    dense_max: int = 256
+    dense_max: int = DENSE_MAX
     threshold_method: str = "brent"
     has_geneig: bool = False
 
@@ -260,7 +263,7 @@ class IIDCore(HostCore):
     """Host-side i.i.d. second-moment maps for fixed `(q, a)`; `tau` is an argument."""
 
     kind = "iid"
-    dense_max = 256
+    dense_max = DENSE_MAX
     threshold_method = "geneig"
     has_geneig = True
     uses_p = False
@@ -536,8 +539,6 @@ class MarkovCore(HostCore):
         (`compiled.CompiledMarkov`) from `compiled_min` numbers on, else this core."""
         if markov_state_numbers(self.E, self.n) < self.compiled_min:
             return self
-        from .compiled import CompiledMarkov
-
         return CompiledMarkov(self)
 
     def to_full(self, X, left: bool = False):
@@ -562,8 +563,6 @@ class MarkovCore(HostCore):
             params_from_arrays(IIDCore, self.n, self.prm.edges, self.prm.w, self.stationary_on())
         )
         ge = GenEigIID(iid)
-        from .radius import solve_radius
-
         try:
             r = solve_radius(ge.apply, ge.state_shape, ge.start(), method="arnoldi", tol=1e-8)
         except Exception:  # noqa: BLE001 - only a starting point: the root find is safeguarded
@@ -691,7 +690,6 @@ def second_moment_operator(model, tau: float, *, pi: str = "edgewise") -> Second
     >>> op.state_shape, op.dense().shape
     ((4, 4), (16, 16))
     """
-    from .._validate import check_range
 
     check_range("tau", tau, lo=0.0)
     return SecondMomentOperator(make_core(host_params(model), pi=pi), tau)
@@ -774,20 +772,6 @@ def solve_sylvester_triangular(A: np.ndarray, B: np.ndarray, C: np.ndarray, bloc
     X = np.array(C, dtype=np.float64, copy=True)
     _sylvester_inplace(np.asarray(A, np.float64), np.asarray(B, np.float64), X, int(block))
     return X
-
-
-def _ones_reflector(n: int):
-    """`(u, beta)` of the Householder reflection `H = I - beta u u'` with `H e_0 = 1/sqrt(n)`."""
-    u = np.full(n, 1.0 / np.sqrt(n))
-    u[0] -= 1.0
-    return u, 2.0 / (u @ u)
-
-
-def orthonormal_complement_of_ones(n: int) -> np.ndarray:
-    """Shape `(n, n-1)`: an orthonormal basis of `1-perp` (a Householder reflection)."""
-    u, beta = _ones_reflector(n)
-    H = np.eye(n) - beta * np.outer(u, u)
-    return H[:, 1:]
 
 
 def _diagonal_blocks(T: np.ndarray) -> np.ndarray:

@@ -17,6 +17,8 @@ import sys
 import time
 from typing import NamedTuple
 
+from .._errors import InputError
+
 #: seconds between two progress reports (at most one per interval).
 PROGRESS_EVERY = 2.0
 #: applications over which the time per application is averaged.
@@ -72,7 +74,6 @@ class Tracker:
         if callback is True:
             callback = stderr_printer()
         if not (callback is None or callback is False or callable(callback)):
-            from .._errors import InputError
 
             raise InputError(
                 f"progress must be None, True, False or a callable, got {type(callback).__name__}"

@@ -22,14 +22,26 @@ from __future__ import annotations
 
 import functools
 
-import equinox as eqx
 import jax
 import numpy as np
-import scipy.linalg as sla
 
-from .._errors import InputError, SolverError
+from .._errors import InputError
 from .._graph import require_spanning_tree
 from .._validate import check_range
+from .eigensolve import (  # noqa: F401  (re-exported)
+    ARNOLDI_NCV,
+    METHODS,
+    SOLVER_COPIES,
+    SpectralRadius,
+    _arnoldi,
+    _dense,
+    _normalise,
+    _power,
+    _residual,
+    not_converged_error,
+    solve_radius,
+)
+from .errors import require_x64
 from .operators import (
     IIDCore,
     MarkovCore,
@@ -40,181 +52,8 @@ from .operators import (
     weight_rescaled,
 )
 
-METHODS = ("auto", "dense", "power", "arnoldi")
 DENSE_MAX = IIDCore.dense_max  # i.i.d. state size (numbers) up to which "auto" uses dense
 DENSE_MAX_MARKOV = MarkovCore.dense_max  # the same for the Markov state
-ARNOLDI_NCV = 20
-# working copies of the state that a solve may hold (Arnoldi basis + temporaries)
-SOLVER_COPIES = ARNOLDI_NCV + 8
-
-
-class SpectralRadius(eqx.Module):
-    """A spectral radius with its provenance.
-
-    **Attributes:**
-
-    - `rho`: the spectral radius (float).
-    - `method`: `"dense"`, `"power"`, `"arnoldi"` or `"power+arnoldi"`.
-    - `iterations`: operator applications (dense: 0).
-    - `residual`: `||T v - rho v|| / (rho ||v||)` for the returned eigenvector `v`.
-    - `converged`: whether `residual <= tol` (dense: always).
-    - `vector`: the (right) Perron eigenvector, shape of the state, unit Frobenius norm with
-      positive trace; `None` unless asked for.
-    """
-
-    rho: float
-    method: str = eqx.field(static=True)
-    iterations: int
-    residual: float
-    converged: bool
-    vector: np.ndarray | None = None
-
-
-def _normalise(v: np.ndarray, shape) -> np.ndarray:
-    v = np.real(np.asarray(v)).reshape(shape)
-    nrm = np.linalg.norm(v)
-    if nrm == 0.0 or not np.isfinite(nrm):
-        return v
-    v = v / nrm
-    tr = np.trace(v, axis1=-2, axis2=-1).sum()
-    return -v if tr < 0 else v
-
-
-def _residual(apply, v, rho) -> float:
-    r = apply(v) - rho * v
-    return float(np.linalg.norm(r) / max(abs(rho) * np.linalg.norm(v), 1e-300))
-
-
-def _dense(dense_fn, shape, apply):
-    K = dense_fn()
-    w, vr = sla.eig(K)
-    mod = np.abs(w)
-    rho = float(mod.max())
-    cand = np.flatnonzero(mod >= rho * (1 - 1e-9) - 1e-300)
-    k = cand[np.argmax(w[cand].real)]
-    v = _normalise(vr[:, k], shape)
-    return rho, v, 0, _residual(apply, v, rho)
-
-
-def _power(apply, x0, tol, maxiter):
-    x = np.asarray(x0, np.float64)
-    x = x / np.linalg.norm(x)
-    lam, res = np.nan, np.inf
-    for it in range(1, maxiter + 1):
-        y = apply(x)
-        lam = float(np.vdot(x, y))
-        ny = np.linalg.norm(y)
-        if ny == 0.0:
-            return 0.0, x, it, 0.0
-        res = float(np.linalg.norm(y - lam * x) / max(abs(lam), 1e-300))
-        x = y / ny
-        if res <= tol:
-            break
-    return abs(lam), x, it, res
-
-
-def _arnoldi(apply, shape, x0, tol, maxiter, ncv=ARNOLDI_NCV):
-    from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs
-
-    size = int(np.prod(shape))
-    count = [0]
-
-    def mv(v):
-        count[0] += 1
-        return apply(v.reshape(shape)).ravel()
-
-    op = LinearOperator((size, size), matvec=mv, dtype=np.float64)
-    v0 = np.asarray(x0, np.float64).ravel()
-    ncv = min(ncv, size - 1)
-    k = 1
-    while True:
-        try:
-            vals, vecs = eigs(
-                op, k=k, which="LM", v0=v0, tol=tol, maxiter=maxiter, ncv=max(ncv, 2 * k + 1)
-            )
-        except ArpackNoConvergence as exc:
-            vals, vecs = exc.eigenvalues, exc.eigenvectors
-            if len(vals) == 0:
-                raise SolverError(
-                    f"the Arnoldi eigen-solve (ARPACK) did not converge in maxiter={maxiter} "
-                    f"restarts ({count[0]} operator applications) on a state of {size} numbers: "
-                    "raise maxiter, loosen tol, or use another method (method='dense' for small "
-                    "problems, 'power')"
-                ) from None
-        mod = np.abs(vals)
-        rho = float(mod.max())
-        cand = np.flatnonzero(mod >= rho * (1 - 1e-8))
-        idx = cand[np.argmax(vals[cand].real)]
-        if abs(vals[idx].imag) <= 1e-8 * rho or k >= 3 or size <= 8:
-            break
-        k = 3  # the largest-modulus Ritz value was complex: look at a few more
-    v = _normalise(vecs[:, idx], shape)
-    return rho, v, count[0], _residual(apply, v, rho)
-
-
-def solve_radius(
-    apply,
-    shape,
-    start,
-    *,
-    method: str = "auto",
-    tol: float = 1e-12,
-    maxiter: int | None = None,
-    dense_fn=None,
-    dense_max: int = DENSE_MAX,
-    power_maxiter: int = 30,
-    v0=None,
-    want_vector: bool = False,
-    ncv: int = ARNOLDI_NCV,
-) -> SpectralRadius:
-    """Spectral radius of a PSD-preserving linear map `apply` on arrays of shape `shape`.
-
-    `start` is a PSD start (used when `v0`, a warm start, is not given); `ncv` is the Arnoldi
-    basis size (a warm start close to the eigenvector needs fewer).
-    """
-    if method not in METHODS:
-        raise InputError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
-    size = int(np.prod(shape))
-    x0 = start if v0 is None else v0
-    if method == "auto":
-        method = "dense" if (dense_fn is not None and size <= dense_max) else "power+arnoldi"
-
-    if method == "dense":
-        if dense_fn is None:
-            raise InputError("method='dense' is not available for this operator")
-        rho, v, it, res = _dense(dense_fn, shape, apply)
-        conv = True
-    elif method == "power":
-        rho, v, it, res = _power(apply, x0, tol, maxiter or 100_000)
-        v = _normalise(v, shape)
-        res = _residual(apply, v, rho) if it else res
-        conv = res <= tol * 10
-    elif method == "arnoldi":
-        rho, v, it, res = _arnoldi(apply, shape, x0, tol, maxiter or 10 * size, ncv)
-        conv = res <= max(tol * 1e3, 1e-9)
-    else:  # power+arnoldi
-        rho, v, it, res = _power(apply, x0, tol, power_maxiter)
-        if res <= tol:
-            method, conv = "power", True
-            v = _normalise(v, shape)
-        else:
-            rho, v, it2, res = _arnoldi(apply, shape, v, tol, maxiter or 10 * size)
-            it += it2
-            conv = res <= max(tol * 1e3, 1e-9)
-    return SpectralRadius(
-        float(rho), method, int(it), float(res), bool(conv), v if want_vector else None
-    )
-
-
-def not_converged_error(r: SpectralRadius, what: str, tol: float) -> SolverError:
-    return SolverError(
-        f"{what}: the {r.method} eigen-solve did not converge (relative residual "
-        f"{r.residual:.3g} after {r.iterations} operator applications, tolerance {tol:.3g}); "
-        "raise maxiter, loosen tol, or choose another method ('arnoldi', or 'dense' for small "
-        "problems)"
-    )
-
-
 def _dense_fn(core, tau, adjoint=False):
     if adjoint:
         return lambda: core.dense(tau).T
@@ -379,7 +218,6 @@ def spectral_radius_value(model, tau, *, method: str = "auto", tol: float = 1e-1
     >>> positive
     True
     """
-    from .errors import require_x64
 
     require_x64("spectral_radius_value")
     if method not in METHODS:

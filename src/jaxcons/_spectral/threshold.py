@@ -38,9 +38,21 @@ import numpy as np
 
 from .._errors import InputError, ModelError, SolverError
 from .._graph import require_spanning_tree
+from .._network import MarkovModel
+from .._validate import concrete
 from . import radius as _radius
+from .errors import require_x64
 from .geneig_bracket import forward_bracket_rho
-from .operators import GenEigIID, analysis_core, host_params, make_core, weight_rescaled
+from .krylov import perron_arnoldi
+from .operators import (
+    GenEigIID,
+    _analysis_model,
+    analysis_core,
+    host_params,
+    make_core,
+    weight_rescaled,
+)
+from .progress import Tracker
 from .radius import (
     ARNOLDI_NCV,
     SOLVER_COPIES,
@@ -326,7 +338,6 @@ class _NewtonRho:
 
     def _solve_jax(self, tau, adjoint, v0, tol):
         """The compiled operator's Perron pair by the JAX-side Arnoldi (`krylov.py`)."""
-        from .krylov import perron_arnoldi
 
         raw, args = self.op.jax_fn("adjoint" if adjoint else "apply", tau)
         start = self.op.start() if v0 is None else v0
@@ -428,7 +439,6 @@ def _newton_threshold(core, *, tol, bracket, scan, radius_tol, want_vectors, pro
     """
     import jax
 
-    from .progress import Tracker
 
     t0 = time.perf_counter()
     scan = 4 if scan is None else scan
@@ -616,8 +626,6 @@ def _host_threshold(
         )
     U = V = None
     if method == "geneig":
-        from .progress import Tracker
-
         tracker = Tracker(progress, per_solve=ARNOLDI_NCV + 2)
         tracker.stage(f"real Schur factorisation ({core.n - 1} x {core.n - 1})", planned=2)
         ge = GenEigIID(core)
@@ -908,7 +916,6 @@ def tilde_tau_dagger(model, **kwargs) -> ThresholdResult:
     >>> round(jc.tilde_tau_dagger(jc.MarkovModel(jc.cycle(3), p=0.6, q=0.9)).tau, 4)
     1.0531
     """
-    from .._network import MarkovModel
 
     if not isinstance(model, MarkovModel):
         raise ModelError(
@@ -936,7 +943,6 @@ def tau_dagger_value(model, *, method: str = "auto", tol: float = 1e-12):
     >>> negative
     True
     """
-    from .errors import require_x64
 
     require_x64("tau_dagger_value")
     _check_options(method, tol)
@@ -1056,7 +1062,6 @@ def threshold_gradient(model, *, variant: str = "plain", method: str = "auto") -
     >>> round(g.tau, 5), g.d_q.shape, g.d_p is None, bool(g.d_q.sum() < 0)
     (1.06886, (4,), True, True)
     """
-    from .operators import _analysis_model
 
     if variant not in VARIANTS:
         raise InputError(f"variant must be one of {', '.join(VARIANTS)}, got {variant!r}")
@@ -1102,8 +1107,6 @@ def _threshold_value_and_grad(core_cls, n, edges, method, variant):
 
 
 def concrete_or_fail(x):
-    from .._validate import concrete
-
     c = concrete(x)
     if c is None:
         raise InputError(

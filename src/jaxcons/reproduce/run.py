@@ -15,9 +15,9 @@ import sys
 import time
 from collections.abc import Callable
 
-from .. import __version__
 from .._errors import InputError
 from .._io import atomic_write_text, dumps, prepare_folder
+from .._version import __version__
 from . import almost_sure, api, cycles_iid, cycles_markov, design, section61
 from .report import FigureEntry, Row, text_table, write_report
 from .sizes import SIZES, ReproductionSize, reproduction_size

@@ -60,3 +60,13 @@ def test_the_float64_marker_enables_x64_for_its_test():
 
     assert jax.config.jax_enable_x64
     assert jnp.asarray(1.0).dtype == jnp.float64
+
+
+def test_a_named_tile_kernel_with_the_guided_estimator_is_refused():
+    m = jc.IIDModel(jc.paper4(), 0.5)
+    kw = dict(paths=64, steps=3, progress=False)
+    why = "runs the plain estimator only" if jc.native_status().available else "cannot run"
+    with pytest.raises(jc.InputError, match=f"kernel='native' {why}"):
+        jc.simulate(m, 1.0, [5.0, 2.0, 1.0, 1.0], estimator="guided", kernel="native", **kw)
+    r = jc.simulate(m, 1.0, [5.0, 2.0, 1.0, 1.0], estimator="guided", kernel="xla", **kw)
+    assert r.estimator == "guided" and r.metadata["kernel"] == "xla"

@@ -180,6 +180,12 @@ def _make_estimator(model, a: _Args) -> tuple[AbstractEstimator, str, list[str],
     if a.rng is None:
         a = dataclasses.replace(a, rng=as_generator(auto_generator(model, name)))
     kernel = resolve_kernel(a.kernel, model, a.dtype, a.rng)  # kernel="native" may refuse
+    if guided is not None and a.kernel not in ("auto", "xla"):
+        # a tile kernel runs the plain estimator only: a named one with the guided is a conflict
+        raise InputError(
+            f"kernel={a.kernel!r} runs the plain estimator only, and this run is guided "
+            f"(estimator={a.estimator!r}); use estimator='plain' with it, or kernel='auto'"
+        )
     if guided is not None:
         return guided, name, notes, a
     with jax.enable_x64(True):
@@ -406,6 +412,8 @@ def simulate(
       where it is faster). Both give the same statistics to rounding (float32 states:
       relative differences of about `1e-6`), each bitwise reproducible by itself; the result's
       `metadata["kernel"]` says which ran, and a checkpoint is resumed only by the same kernel.
+      A guided run has no tile kernel: `kernel="native"` with a guided run (asked for or
+      chosen by `estimator="auto"`) is refused; `"auto"` and `"xla"` run it.
 
     **Returns:** a `SimulationResult`.
 

@@ -7,8 +7,6 @@ from __future__ import annotations
 import ast
 import pathlib
 
-import pytest
-
 SRC = pathlib.Path(__file__).resolve().parents[1] / "src"
 PKG = "jaxcons"
 
@@ -146,13 +144,19 @@ def test_the_checker_sees_imports():
     assert _cycles({"a": {"b"}, "b": {"a"}, "c": set()}) == [["a", "b"]]
 
 
-@pytest.mark.parametrize(
-    "mod", [m for m in MODULES if not m.startswith(f"{PKG}.reproduce") and m != f"{PKG}.__main__"]
-)
-def test_module_imports_alone(mod):
-    """Each module imports in a fresh interpreter by itself (no load-bearing import order)."""
+def test_every_module_imports_alone():
+    """Each module imports by itself, with no package module loaded before it (no load-bearing
+    import order); one interpreter, the package's modules dropped between imports."""
     import subprocess
     import sys
 
-    r = subprocess.run([sys.executable, "-c", f"import {mod}"], capture_output=True, text=True)
+    mods = [m for m in MODULES if not m.startswith(f"{PKG}.reproduce") and m != f"{PKG}.__main__"]
+    script = (
+        "import importlib, sys\n"
+        f"for m in {mods!r}:\n"
+        "    for k in [k for k in sys.modules if k == 'jaxcons' or k.startswith('jaxcons.')]:\n"
+        "        del sys.modules[k]\n"
+        "    importlib.import_module(m)\n"
+    )
+    r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-2000:]

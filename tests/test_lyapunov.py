@@ -200,23 +200,45 @@ def test_bad_inputs_have_specific_errors():
         jc.IIDModel(jc.paper4(), 0.0)
 
 
-def test_flat_layout_for_large_graphs_gives_the_same_numbers(monkeypatch):
+@pytest.mark.parametrize("layout", ["sorted", "arrays"])
+def test_flat_layouts_give_the_same_numbers(monkeypatch, layout):
     # Graphs beyond the kernel's unrolled size run with the schedules flattened into the path
-    # axis; force that layout on paper4 and compare with the broadcast layout.
-    import jaxcons._engine.core as core
-    import jaxcons._estimators.lyapunov as lyap
+    # axis; force each of those layouts on paper4 and compare with the broadcast layout. The
+    # layout is a static field of the estimator (part of the compiled program's cache key), so
+    # no cache needs clearing.
+    import jaxcons._almost_sure.lyapunov as alyap
 
     m = jc.IIDModel(jc.paper4(), 0.5)
     taus = [0.9, 1.5, 2.0]
     a = jc.lyapunov_scan(m, taus, paths=P, steps=K, burn_in=B, seed=6)
-    monkeypatch.setattr(lyap, "UNROLL_MAX_EDGES", 0)
-    core._runner.cache_clear()
-    try:
-        b = jc.lyapunov_scan(m, taus, paths=P, steps=K, burn_in=B, seed=6)
-    finally:
-        core._runner.cache_clear()
+    assert a.results[0].layout == "rows" and a.results[0].to_dict()["layout"] == "rows"
+    monkeypatch.setattr(alyap, "lyapunov_layout", lambda model: layout)
+    b = jc.lyapunov_scan(m, taus, paths=P, steps=K, burn_in=B, seed=6)
+    assert b.results[0].layout == layout
     for ra, rb in zip(a.results, b.results, strict=True):
         np.testing.assert_allclose(ra.per_path, rb.per_path, rtol=1e-12, atol=1e-12)
+
+
+def test_layout_is_chosen_from_the_graph_and_the_model_type():
+    from jaxcons._estimators.lyapunov import LAYOUTS, LyapunovEstimator, lyapunov_layout
+    from jaxcons._kernels import UNROLL_MAX_EDGES
+
+    small = jc.IIDModel(jc.paper4(), 0.5)
+    big = jc.IIDModel(jc.from_spec(f"cycle:{UNROLL_MAX_EDGES + 1}"), 0.5)
+    assert lyapunov_layout(small) == "rows" and lyapunov_layout(big) == "arrays"
+    assert set(LAYOUTS) == {"rows", "sorted", "arrays"}
+    with pytest.raises(ValueError, match="layout must be one of"):
+        LyapunovEstimator(
+            model=small,
+            step_sizes=jnp.ones((1, 1)),
+            x0=jnp.zeros(4),
+            x_init="normal",
+            dtype=jnp.float32,
+            steps=1,
+            burn_in=0,
+            renorm=1,
+            layout="wide",
+        )
 
 
 def test_device_count_does_not_change_the_numbers():

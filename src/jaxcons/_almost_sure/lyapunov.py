@@ -47,7 +47,7 @@ from .._engine import make_plan, run
 from .._engine.core import check_program_size
 from .._engine.rng import Threefry, seed_key_words
 from .._errors import InputError
-from .._estimators.lyapunov import LyapunovEstimator
+from .._estimators.lyapunov import LyapunovEstimator, lyapunov_layout
 from .._graph import require_spanning_tree
 from .._network.base import AbstractNetworkModel, check_concrete_model, check_drawable
 from .._overflow import check_model_state_fits
@@ -87,7 +87,9 @@ class LyapunovResult(eqx.Module):
     - `per_path`: shape `(paths,)` float64: each path's exponent (`-inf` for exact consensus).
     - `lyapunov_finite`, `se_finite`: the mean and standard error over the paths that never reached
       consensus (`None` if all did): a diagnostic when `lyapunov = -inf`.
-    - `paths`, `steps`, `burn_in`, `seed`, `renorm_every`, `chunk_size`, `dtype`: how it was run.
+    - `paths`, `steps`, `burn_in`, `seed`, `renorm_every`, `chunk_size`, `dtype`: how it was run;
+      `layout`: the program layout that ran (`jaxcons._estimators.lyapunov.LAYOUTS`, chosen
+      from the graph's size and the model type only).
     - `warnings`: why the interval may not be trusted, in words (empty when nothing is known
       against it): a burn-in below `BURN_IN_MIN` (the start-up transient is not in the
       interval), or a step size so large that rounding in the state dtype decides the exponent
@@ -110,6 +112,7 @@ class LyapunovResult(eqx.Module):
     renorm_every: int
     chunk_size: int
     dtype: str
+    layout: str
     warnings: tuple = ()
 
     def ci(self, z: float = Z95) -> tuple[float, float]:
@@ -155,6 +158,7 @@ class LyapunovResult(eqx.Module):
             "seed": self.seed,
             "renorm_every": self.renorm_every,
             "dtype": self.dtype,
+            "layout": self.layout,
             "warnings": list(self.warnings),
         }
 
@@ -337,6 +341,7 @@ def _estimate(
             steps=steps,
             burn_in=burn_in,
             renorm=r,
+            layout=lyapunov_layout(model),
         )
     plan = make_plan(est, paths, devices, chunk_size, chunk_max=CHUNK_MAX)
     out_run = run(est, plan, key_words, Threefry(20), progress=progress, desc="lyapunov")
@@ -377,6 +382,7 @@ def _estimate(
                 renorm_every=r,
                 chunk_size=chunk,
                 dtype=dt.name,
+                layout=est.layout,
                 warnings=tuple(notes[i]),
             )
         )

@@ -39,6 +39,23 @@ TILE_MAX = 1024
 TILE_ELEMENTS = 1 << 14
 
 
+#: The program layouts: `"rows"` (written-out draws, the update unrolled edge by edge, the
+#: state `(N, M, T)`), `"sorted"` (written-out draws, the update by gather and sorted segment
+#: sums, the state `(N, M T)`: graphs past the unrolled size whose model has no array draws)
+#: and `"arrays"` (the words, edge states and update as whole arrays, a program that does not
+#: grow with the graph; the state `(N, M T)`).
+LAYOUTS = ("rows", "sorted", "arrays")
+
+
+def lyapunov_layout(model: AbstractNetworkModel) -> str:
+    """The layout for `model` (a function of the graph's size and the model type only):
+    `"rows"` up to `UNROLL_MAX_EDGES` edges, else `"arrays"` where the model has array draws,
+    else `"sorted"`."""
+    if model.graph.num_edges <= UNROLL_MAX_EDGES:
+        return "rows"
+    return "arrays" if model.has_array_draws else "sorted"
+
+
 def _rows_sum(a):
     """`a.sum(axis=0)` in an order fixed by the node count (`jaxcons._kernels.node_sum`:
     written out over the rows for small `a.shape[0]`, a pairwise tree beyond)."""
@@ -87,7 +104,9 @@ class LyapunovEstimator(AbstractEstimator):
 
     **Fields:** `model`; `step_sizes` shape `(M, K)` (M schedules of period K, state dtype);
     `x0` shape `(N,)`; static: `x_init` (`"normal"` or `"fixed"`), `dtype`, `steps`, `burn_in`,
-    `renorm` (steps between renormalisations).
+    `renorm` (steps between renormalisations), `layout` (`LAYOUTS`; `lyapunov_layout` gives
+    the one for a model). The layout is a static field, so it is part of the compiled
+    program's cache key.
 
     Output (`"paths"`): `(logsum, hit)`, each `(M, T)`: the sum of log-growths after `burn_in`
     (float64) and the first step with `d = 0` exactly (int32, `-1`: never).
@@ -103,6 +122,11 @@ class LyapunovEstimator(AbstractEstimator):
     steps: int = eqx.field(static=True)
     burn_in: int = eqx.field(static=True)
     renorm: int = eqx.field(static=True)
+    layout: str = eqx.field(static=True)
+
+    def __check_init__(self):
+        if self.layout not in LAYOUTS:
+            raise ValueError(f"layout must be one of {', '.join(LAYOUTS)}, got {self.layout!r}")
 
     def num_steps(self) -> int:
         return self.burn_in + self.steps
@@ -122,16 +146,7 @@ class LyapunovEstimator(AbstractEstimator):
 
     @property
     def _wide(self) -> bool:
-        return self.model.graph.num_edges <= UNROLL_MAX_EDGES  # (N, M, T); else (N, M T)
-
-    @property
-    def layout(self) -> str:
-        """`"rows"` (written-out draws; the update unrolled for small graphs) or `"arrays"`
-        (graphs past the unrolled size whose model has array draws: the words, the edge states
-        and the update as whole arrays, a program that does not grow with the graph)."""
-        if not self._wide and self.model.has_array_draws:
-            return "arrays"
-        return "rows"
+        return self.layout == "rows"  # (N, M, T); else (N, M T)
 
     def _draw(self, ctx, rs, step, prev):
         if self.layout == "arrays":
@@ -172,7 +187,8 @@ class LyapunovEstimator(AbstractEstimator):
             xn = consensus_gather(graph, d, jnp.tile(masks, (1, m)), s)
         else:
             b = unpack_masks(masks, graph.num_edges)
-            xn = consensus_step(graph, d, b if self._wide else jnp.tile(b, (1, m)), s)
+            b = b if self._wide else jnp.tile(b, (1, m))
+            xn = consensus_step(graph, d, b, s, unroll=self._wide)
         d = xn - xn[:1]
         cons = _rows_all(d == jnp.zeros((), self.dtype))  # (M, T) or (M T,)
         hit = jnp.where((hit < 0) & cons, (k + 1).astype(jnp.int32), hit)

@@ -140,10 +140,10 @@ def _dense_step(graph, x, b, s):
     ids=["paper4", "weighted3", "complete9"],
 )
 @pytest.mark.float64
-@pytest.mark.parametrize("unroll", [None, True, False])
+@pytest.mark.parametrize("unroll", [True, False])
 def test_consensus_step_matches_dense_matrix(graph, unroll):
-    """Unrolled (default for E <= 64) and gather/segment_sum (complete:9 has 72 edges) updates
-    equal W x, whichever form `unroll` asks for."""
+    """Unrolled and gather/segment_sum updates equal W x, whichever form `unroll` asks for
+    (complete:9 has 72 edges, past the size the callers unroll)."""
     rng = np.random.default_rng(0)
     t = 16
     x = rng.normal(size=(graph.n, t))

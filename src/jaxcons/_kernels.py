@@ -93,7 +93,7 @@ def on_thresholds(prob: Float[Array, "..."]) -> tuple[UInt32[Array, "..."], Bool
 
 
 def consensus_step(
-    graph, x: Float[Array, "N T"], b: Bool[Array, "E T"], s, unroll: bool | None = None
+    graph, x: Float[Array, "N T"], b: Bool[Array, "E T"], s, *, unroll: bool
 ) -> Float[Array, "N T"]:
     """One step `x <- W x`, `W = I - s L(k)`, in the exact-copy form.
 
@@ -105,12 +105,11 @@ def consensus_step(
     shape `(E, T)` bool, `s` the step size (scalar), `unroll` (below). **Returns:** shape
     `(N, T)`, `x`'s dtype.
 
-    O(|E|) per path: a statically unrolled loop over the edges (`unroll=True`; the default for
-    graphs with at most `UNROLL_MAX_EDGES` edges), else gather + `segment_sum`, whose program
-    does not grow with the graph. Non-finite states propagate.
+    O(|E|) per path: a statically unrolled loop over the edges (`unroll=True`; the callers
+    choose it for graphs with at most `UNROLL_MAX_EDGES` edges, before tracing, so that the
+    choice is part of the estimator's static fields), else gather + `segment_sum`, whose
+    program does not grow with the graph. Non-finite states propagate.
     """
-    if unroll is None:
-        unroll = graph.num_edges <= UNROLL_MAX_EDGES
     if unroll:
         rows = consensus_rows(
             graph, [x[i] for i in range(graph.n)], [b[e] for e in range(graph.num_edges)], s

@@ -27,11 +27,12 @@ import equinox as eqx
 import numpy as np
 
 from ._errors import InputError
+from ._results import AbstractResult
 from ._spectral.threshold import tau_dagger_value
 from ._validate import check_range, concrete
 
 
-class DesignResult(eqx.Module):
+class DesignResult(AbstractResult):
     """Outcome of a design run.
 
     **Attributes:**
@@ -55,6 +56,15 @@ class DesignResult(eqx.Module):
     relative_gain: float
     history: np.ndarray
     starts: int = 1
+
+    def columns(self) -> dict[str, np.ndarray]:
+        """One row per edge: `edge` (its index), `value` (the allocation found), `uniform`.
+        `history` is in `to_dict()`."""
+        return {
+            "edge": np.arange(len(self.values)),
+            "value": np.asarray(self.values, np.float64),
+            "uniform": np.asarray(self.uniform, np.float64),
+        }
 
 
 def capped_simplex(z, budget: float):

@@ -25,13 +25,14 @@ from scipy.sparse import csgraph
 
 from ._errors import GraphError, SpanningTreeError
 from ._graph_io import read_edge_file
+from ._results import AbstractResult
 from ._validate import as_float_array, check_range, concrete
 
 Edge = tuple[int, int]
 _MAX_NODES = 2**31 - 1
 
 
-class SpanningTreeInfo(eqx.Module):
+class SpanningTreeInfo(AbstractResult):
     """Outcome of the check of assumption (A1).
 
     **Attributes:**

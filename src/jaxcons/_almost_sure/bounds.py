@@ -32,6 +32,7 @@ from .._errors import GraphError, InputError, ModelError
 from .._graph import Graph
 from .._network import AbstractNetworkModel, IIDModel, MarkovModel
 from .._overflow import check_state_fits
+from .._results import AbstractResult
 from .._spectral.errors import ProblemTooLargeError
 from .._validate import concrete
 
@@ -46,7 +47,7 @@ MAX_DENSE_NODES = 3000
 _CHUNK = 4096
 
 
-class Bound(eqx.Module):
+class Bound(AbstractResult):
     """One of the paper's thresholds on the sampling interval, with how it was obtained.
 
     **Attributes:**
@@ -634,7 +635,7 @@ def _natural(model, name: str, thm: str, method: str) -> Bound:
 
 
 # ------------------------------------------------------------------------------- all of them
-class AlmostSureBounds(eqx.Module):
+class AlmostSureBounds(AbstractResult):
     """All of the paper's almost-sure thresholds for one model.
 
     **Attributes:** `tau_lemma1`, `tau_indegree`, `tau_sharp`, `tau_flat`, `tau_natural`, `q_star`:
@@ -659,6 +660,20 @@ class AlmostSureBounds(eqx.Module):
             details[name] = b.to_dict() if b is not None else {"not_applicable": self.notes[name]}
         out["details"] = details
         return out
+
+    def columns(self) -> dict[str, list]:
+        """One row per bound of the paper (`name`, `value`, `certifies`, `method`, `reason`;
+        `value` is `None` where the bound does not apply)."""
+        names = ("tau_lemma1", "tau_indegree", "tau_sharp", "tau_flat", "tau_natural", "q_star")
+        cols: dict[str, list] = {k: [] for k in ("name", "value", "certifies", "method", "reason")}
+        for name in names:
+            b = getattr(self, name)
+            cols["name"].append(name)
+            cols["value"].append(None if b is None else b.value)
+            cols["certifies"].append(None if b is None else b.certifies)
+            cols["method"].append(None if b is None else b.method)
+            cols["reason"].append(self.notes[name] if b is None else b.reason)
+        return cols
 
 
 def almost_sure_bounds(model, *, method: str = "auto") -> AlmostSureBounds:

@@ -32,6 +32,7 @@ import jax.numpy as jnp
 
 from .._errors import GraphError, InputError
 from .._graph import require_spanning_tree
+from .._results import AbstractResult
 from .._schedule import Schedule
 from .bounds import tau_indegree, tau_natural
 from .lyapunov import Z95, lyapunov_exponent
@@ -60,7 +61,7 @@ REGIMES = (
 )
 
 
-class Verdict(eqx.Module):
+class Verdict(AbstractResult):
     """One row of the table.
 
     **Attributes:** `regime` (one of `REGIMES`); `holds` (`True`, `False` or `None`); `status`
@@ -84,7 +85,7 @@ class Verdict(eqx.Module):
         }
 
 
-class Classification(eqx.Module):
+class Classification(AbstractResult):
     """The regimes at one `tau`. `verdicts` in the order of `REGIMES`; `summary` in words.
 
     `classification[regime]` gives the `Verdict` of a regime; `table()` the printable table.
@@ -130,6 +131,12 @@ class Classification(eqx.Module):
             "consistent": self.consistent,
             "numbers": self.numbers,
         }
+
+    def columns(self) -> dict[str, list]:
+        """One row per regime (`regime`, `holds`, `status`, `how`), in the order of
+        `REGIMES`."""
+        keys = ("regime", "holds", "status", "how")
+        return {k: [getattr(v, k) for v in self.verdicts] for k in keys}
 
 
 def _verdict(regime, holds, status, how, **numbers) -> Verdict:

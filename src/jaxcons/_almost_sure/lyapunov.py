@@ -38,7 +38,6 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
-import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -51,6 +50,7 @@ from .._estimators.lyapunov import LyapunovEstimator, lyapunov_layout
 from .._graph import require_spanning_tree
 from .._network.base import AbstractNetworkModel, check_concrete_model, check_drawable
 from .._overflow import check_model_state_fits
+from .._results import AbstractResult
 from .._schedule import Schedule
 from .._validate import check_float_dtype, check_int
 
@@ -71,7 +71,7 @@ ROUNDING_WARN = 1e-3
 
 
 # ------------------------------------------------------------------------------------ results
-class LyapunovResult(eqx.Module):
+class LyapunovResult(AbstractResult):
     """An estimate of the top Lyapunov exponent at one schedule.
 
     **Attributes:**
@@ -163,7 +163,7 @@ class LyapunovResult(eqx.Module):
         }
 
 
-class LyapunovScan(eqx.Module):
+class LyapunovScan(AbstractResult):
     """`lambda(tau)` on a grid of sampling intervals, all on the same random draws.
 
     **Attributes:** `taus` shape `(M,)` (uniform sampling) ; `lyapunov`, `se`,
@@ -187,6 +187,15 @@ class LyapunovScan(eqx.Module):
             "steps": self.results[0].steps,
             "burn_in": self.results[0].burn_in,
             "seed": self.results[0].seed,
+        }
+
+    def columns(self) -> dict[str, np.ndarray]:
+        """One row per sampling interval: `tau`, `lyapunov`, `se`, `frac_exact_consensus`."""
+        return {
+            "tau": np.asarray(self.taus, np.float64),
+            "lyapunov": np.asarray(self.lyapunov, np.float64),
+            "se": np.asarray(self.se, np.float64),
+            "frac_exact_consensus": np.asarray(self.frac_exact_consensus, np.float64),
         }
 
 

@@ -19,12 +19,12 @@ import math
 import time
 from collections.abc import Sequence
 
-import equinox as eqx
 import jax.numpy as jnp
 import numpy as np
 
 from .._errors import InputError, SolverError
 from .._graph import require_spanning_tree
+from .._results import AbstractResult
 from .._spectral import spectral_radius, tau_dagger
 from .bounds import tau_indegree
 from .lyapunov import Z95, lyapunov_scan
@@ -61,7 +61,7 @@ def tau_dagger_bracket_or_none(model) -> tuple[float | None, tuple[float, float]
 
 
 # ------------------------------------------------------------------------------------ result
-class TauAsResult(eqx.Module):
+class TauAsResult(AbstractResult):
     """The almost-sure threshold with its interval and the evidence behind it.
 
     **Attributes:**
@@ -130,6 +130,14 @@ class TauAsResult(eqx.Module):
             "z": self.z,
             "variant": self.variant,
             "note": self.note,
+        }
+
+    def columns(self) -> dict[str, np.ndarray]:
+        """The scan, one row per sampling interval: `tau`, `lyapunov`, `se`."""
+        return {
+            "tau": np.asarray(self.taus, np.float64),
+            "lyapunov": np.asarray(self.lyapunov, np.float64),
+            "se": np.asarray(self.se, np.float64),
         }
 
 

@@ -12,6 +12,7 @@ import numpy as np
 import scipy.linalg as sla
 
 from .._errors import InputError, SolverError
+from .._results import AbstractResult
 
 #: The eigen-solver methods of `solve_radius`.
 METHODS = ("auto", "dense", "power", "arnoldi")
@@ -22,7 +23,7 @@ ARNOLDI_NCV = 20
 SOLVER_COPIES = ARNOLDI_NCV + 8
 
 
-class SpectralRadius(eqx.Module):
+class SpectralRadius(AbstractResult):
     """A spectral radius with its provenance.
 
     **Attributes:**

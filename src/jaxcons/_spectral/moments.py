@@ -12,18 +12,18 @@ variant included). Host side, NumPy float64.
 
 from __future__ import annotations
 
-import equinox as eqx
 import numpy as np
 
 from .._errors import InputError
 from .._graph import require_spanning_tree
+from .._results import AbstractResult
 from .._schedule import as_schedule
 from .._validate import concrete
 from .errors import ProblemTooLargeError
 from .operators import host_params, make_core
 
 
-class SecondMoments(eqx.Module):
+class SecondMoments(AbstractResult):
     """Exact second moments along a schedule.
 
     **Attributes:**
@@ -37,6 +37,11 @@ class SecondMoments(eqx.Module):
     dd: np.ndarray | None
     X2_lo: np.ndarray
     X2_hi: np.ndarray
+
+    def columns(self) -> dict[str, np.ndarray]:
+        """One row per step: `k`, `d2`, `X2_lo`, `X2_hi` (`dd` is in `to_dict()` only)."""
+        k = np.arange(len(self.d2))
+        return {"k": k, "d2": self.d2, "X2_lo": self.X2_lo, "X2_hi": self.X2_hi}
 
 
 def _x0_array(x0, n):

@@ -39,6 +39,7 @@ import numpy as np
 from .._errors import InputError, ModelError, SolverError
 from .._graph import require_spanning_tree
 from .._network import MarkovModel
+from .._results import AbstractResult
 from .._validate import concrete
 from . import radius as _radius
 from .errors import require_x64
@@ -71,7 +72,7 @@ from .radius import (
 THRESHOLD_METHODS = ("auto", "geneig", "newton", "brent", "bisect")
 
 
-class ThresholdResult(eqx.Module):
+class ThresholdResult(AbstractResult):
     """A mean-square threshold with its provenance.
 
     **Attributes:**
@@ -1007,7 +1008,7 @@ def _tau_dagger_fn(core_cls, n, edges, method, tol):
 # ------------------------------------------------------------------------- public gradient
 
 
-class ThresholdGradient(eqx.Module):
+class ThresholdGradient(AbstractResult):
     """The mean-square threshold and its derivatives with respect to every parameter.
 
     **Attributes:**
@@ -1034,6 +1035,15 @@ class ThresholdGradient(eqx.Module):
             "d_p": None if self.d_p is None else self.d_p.tolist(),
             "d_weights": self.d_weights.tolist(),
         }
+
+    def columns(self) -> dict[str, np.ndarray]:
+        """One row per edge: `edge` (its index), `d_q`, `d_weights`, and `d_p` for a Markov
+        model."""
+        cols = {"edge": np.arange(len(self.d_q)), "d_q": np.asarray(self.d_q, np.float64)}
+        if self.d_p is not None:
+            cols["d_p"] = np.asarray(self.d_p, np.float64)
+        cols["d_weights"] = np.asarray(self.d_weights, np.float64)
+        return cols
 
 
 VARIANTS = ("plain", "exp")

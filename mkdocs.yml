@@ -68,6 +68,7 @@ plugins:
             show_source: false
             show_signature_annotations: false
             separate_signature: true
+            line_length: 88  # signatures are formatted (by ruff, a docs dependency) to this width
             members_order: source
             heading_level: 3
             filters: ["!^_"]

@@ -290,9 +290,46 @@ def api_markdown(spec: str, claimed: set[str]) -> str:
         mods = [m for m in wanted if m in by_module]
     out: list[str] = []
     for mod in mods:
-        for name in by_module[mod]:
+        kinds = _kinds(mod)
+        # functions first, then classes, error classes last; source order within each kind
+        names = sorted(by_module[mod], key=lambda n: _KIND_ORDER[kinds.get(n, "function")])
+        for name in names:
             out += [f"::: jaxcons.{name}", ""]
     return "\n".join(out) if out else "(No public name comes from these modules.)\n"
+
+
+_KIND_ORDER = {"function": 0, "class": 1, "error": 2}
+
+
+def _kinds(mod: str) -> dict[str, str]:
+    """Name -> `"function"`, `"class"` or `"error"` for the top-level definitions of the
+    private module or package `mod` (read from the source; nothing is imported). A class is
+    an error when it derives, directly or through a class of the same files, from a name
+    ending in `Error`, `Exception` or `Warning`."""
+    base = INIT.parent / mod
+    files = sorted(base.rglob("*.py")) if base.is_dir() else [base.with_suffix(".py")]
+    bases: dict[str, list[str]] = {}
+    kinds: dict[str, str] = {}
+    for path in files:
+        for node in ast.parse(path.read_text()).body:
+            if isinstance(node, ast.ClassDef):
+                names = []
+                for b in node.bases:
+                    names.append(b.attr if isinstance(b, ast.Attribute) else getattr(b, "id", ""))
+                bases[node.name] = names
+                kinds[node.name] = "class"
+            elif isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef)):
+                kinds.setdefault(node.name, "function")
+
+    def is_error(name: str, seen: frozenset = frozenset()) -> bool:
+        if name.endswith(("Error", "Exception", "Warning")):
+            return True
+        return any(b not in seen and is_error(b, seen | {name}) for b in bases.get(name, ()))
+
+    for name in bases:
+        if is_error(name):
+            kinds[name] = "error"
+    return kinds
 
 
 def _claimed_modules(docs_dir: Path) -> set[str]:

@@ -67,6 +67,22 @@ def test_api_reference_covers_every_public_name(site):
     assert 'id="jaxcons.reproduce"' in html
 
 
+def test_api_signatures_are_formatted_and_functions_come_first(site):
+    """Long signatures are broken one argument per line (the docs build formats them), and on
+    each API page the functions precede the classes, which precede the error classes."""
+    html = (site / "api" / "simulation" / "index.html").read_text()
+    start = html.index('id="jaxcons.simulate"')
+    sig = re.sub(r"<[^>]+>", "", html[html.index("doc-signature", start) :])[:2000]
+    assert re.search(r"simulate\(\n {4}model,\n {4}schedule,", sig), sig[:300]
+    page = (site / "api" / "mean-square" / "index.html").read_text()
+
+    def at(name):
+        return page.index(f'id="jaxcons.{name}"')
+
+    assert at("tau_dagger") < at("ThresholdResult") < at("ProblemTooLargeError")
+    assert at("spectral_radius") < at("SpectralRadius")
+
+
 def test_readme_throughput_table_is_the_benchmark_json():
     """The README's throughput section is what `mc_throughput.py --markdown` prints from the
     committed results file, line for line (no hand-edited figures)."""

@@ -70,3 +70,36 @@ def test_a_named_tile_kernel_with_the_guided_estimator_is_refused():
         jc.simulate(m, 1.0, [5.0, 2.0, 1.0, 1.0], estimator="guided", kernel="native", **kw)
     r = jc.simulate(m, 1.0, [5.0, 2.0, 1.0, 1.0], estimator="guided", kernel="xla", **kw)
     assert r.estimator == "guided" and r.metadata["kernel"] == "xla"
+
+
+def test_every_error_type_is_defined_in_one_module():
+    """All public error classes come from `jaxcons._errors`, and no other module of the
+    package defines an exception class that API users could meet (private helper exceptions,
+    which never leave their module, and the command line's syntax error, which its entry point
+    turns into one line and exit status 2, excepted)."""
+    import ast
+    import inspect
+    from pathlib import Path
+
+    public = [
+        obj
+        for name in dir(jc)
+        if not name.startswith("_")
+        and inspect.isclass(obj := getattr(jc, name))
+        and issubclass(obj, BaseException)
+    ]
+    assert len(public) >= 10
+    assert {c.__module__ for c in public} == {"jaxcons._errors"}, {
+        c.__name__: c.__module__ for c in public
+    }
+    src = Path(jc.__file__).parent
+    stray = []
+    for path in src.rglob("*.py"):
+        if path.name == "_errors.py" or path.relative_to(src).parts[0] == "_cli":
+            continue
+        for node in ast.walk(ast.parse(path.read_text())):
+            if isinstance(node, ast.ClassDef) and not node.name.startswith("_"):
+                bases = {getattr(b, "id", getattr(b, "attr", "")) for b in node.bases}
+                if any(b.endswith(("Error", "Exception")) for b in bases):
+                    stray.append(f"{path.relative_to(src)}:{node.name}")
+    assert not stray, stray

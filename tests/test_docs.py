@@ -68,8 +68,8 @@ def test_api_reference_covers_every_public_name(site):
 
 
 def test_api_signatures_are_formatted_and_functions_come_first(site):
-    """Long signatures are broken one argument per line (the docs build formats them), and on
-    each API page the functions precede the classes, which precede the error classes."""
+    """Long signatures are broken one argument per line (the docs build formats them); on an
+    API page the functions precede the classes; every error class is on the errors page."""
     html = (site / "api" / "simulation" / "index.html").read_text()
     start = html.index('id="jaxcons.simulate"')
     sig = re.sub(r"<[^>]+>", "", html[html.index("doc-signature", start) :])[:2000]
@@ -79,8 +79,10 @@ def test_api_signatures_are_formatted_and_functions_come_first(site):
     def at(name):
         return page.index(f'id="jaxcons.{name}"')
 
-    assert at("tau_dagger") < at("ThresholdResult") < at("ProblemTooLargeError")
-    assert at("spectral_radius") < at("SpectralRadius")
+    assert at("tau_dagger") < at("ThresholdResult") and at("spectral_radius") < at("SpectralRadius")
+    errors = (site / "api" / "errors" / "index.html").read_text()
+    for name in ("InputError", "ProblemTooLargeError", "CheckpointError", "DistributedError"):
+        assert f'id="jaxcons.{name}"' in errors and f'id="jaxcons.{name}"' not in page, name
 
 
 def test_readme_throughput_table_is_the_benchmark_json():

@@ -19,11 +19,7 @@ import sys
 import threading
 import time
 
-from ._errors import InputError
-
-
-class DistributedError(InputError):
-    """A misconfigured or failed distributed start-up."""
+from ._errors import DistributedError as DistributedError
 
 
 @dataclasses.dataclass(frozen=True)

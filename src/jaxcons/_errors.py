@@ -1,4 +1,4 @@
-"""Error types raised on bad user input.
+"""Every error type of the package, in one module.
 
 Every check on user input raises a subclass of :class:`InputError` (itself a ``ValueError``) with a
 message that names the argument and its allowed range. The command line prints such errors as one
@@ -31,6 +31,22 @@ class OutputError(InputError):
     folder, a directory given as a file, the same file named twice), and for OS errors while
     writing (disk full, I/O error, broken pipe).
     """
+
+
+class CheckpointError(InputError):
+    """A checkpoint file that cannot be used: unreadable, or made with different parameters."""
+
+
+class DistributedError(InputError):
+    """A misconfigured or failed distributed start-up."""
+
+
+class Float64RequiredError(InputError):
+    """A differentiable (JAX-traced) analysis entry point was called with float64 disabled."""
+
+
+class ProblemTooLargeError(InputError):
+    """The exact analysis would need more memory than allowed (`max_bytes`)."""
 
 
 class SolverError(RuntimeError):

@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from ._errors import InputError
+from ._errors import CheckpointError as CheckpointError
 from ._estimators.base import BLOCK, AbstractAccumulator
 from ._io import atomic_write_bytes
 from ._tail import TailTop
@@ -89,10 +89,6 @@ _MOMENT_COLUMNS = (("sum_X", "sum_X2"), ("sum_X2", "sum_X4"), ("sum_d2", "sum_d4
 CHECKPOINT_FORMAT = 3
 
 _QUANTITIES = ("X", "X2", "d2")
-
-
-class CheckpointError(InputError):
-    """A checkpoint file that cannot be used: unreadable, or made with different parameters."""
 
 
 @dataclasses.dataclass

@@ -1,16 +1,9 @@
-"""Errors raised by the mean-square analysis before any heavy work starts."""
+"""The float64 check of the mean-square analysis (the error types live in `jaxcons._errors`)."""
 
 from __future__ import annotations
 
-from .._errors import InputError
-
-
-class Float64RequiredError(InputError):
-    """A differentiable (JAX-traced) analysis entry point was called with float64 disabled."""
-
-
-class ProblemTooLargeError(InputError):
-    """The exact analysis would need more memory than allowed (`max_bytes`)."""
+from .._errors import Float64RequiredError as Float64RequiredError
+from .._errors import ProblemTooLargeError as ProblemTooLargeError
 
 
 def require_x64(what: str) -> None:

@@ -206,6 +206,69 @@ def test_a_statistic_added_in_python_runs_in_the_kernel(monkeypatch, dtype):
     np.testing.assert_allclose(nat[10, 0], big**4, rtol=1e-12)
 
 
+class _Permuted(PlainEstimator):
+    """The usual columns in reverse order with a product of two primitives (a leaf the kernel
+    stores) among them: a plan whose columns of each primitive still match the kernel's
+    compiled signatures (fused passes), the product left to the chunks."""
+
+    def columns(self):
+        cols = PlainEstimator.columns(self)
+        usual, top = cols[: len(plain.DEVICE_COLUMNS)][::-1], cols[len(plain.DEVICE_COLUMNS) :]
+        return usual[:3] + (Column("sum_Xd2", "sum"),) + usual[3:] + top
+
+
+@needs_native
+@pytest.mark.parametrize(
+    "dtype", [jnp.float32, pytest.param(jnp.float64, marks=pytest.mark.float64)]
+)
+@pytest.mark.parametrize("markov", [False, True])
+def test_fused_passes_give_the_bits_of_the_chunks(monkeypatch, dtype, markov):
+    """The kernel reduces the columns of one primitive in one pass where their (power, op)
+    pairs match a compiled signature, whatever their order among the columns, and every other
+    column by chunks of one op and power: both are the same trees on the same leaves, so a
+    plan run with and without the fused passes gives the same bits, and the permuted plan the
+    usual plan's columns."""
+    monkeypatch.setitem(plain.MONOMIALS, "sum_Xd2", (1, 0, 1))
+    model = jc.MarkovModel(jc.paper4(), 0.6, 0.9) if markov else jc.IIDModel(jc.cycle(5), 0.6)
+    n = model.graph.n
+    kw = dict(model=model, x0=jnp.linspace(-1.0, 3.0, n, dtype=dtype),
+              step_sizes=jnp.full(9, 0.45, dtype), x_init="normal", dtype=dtype, eps=0.3,
+              tail=(8, 0, 0))  # fmt: skip
+    permuted = _Permuted(kernel="native", **kw)
+    usual = PlainEstimator(kernel="native", **kw)
+    assert _native.fused_columns(usual) == len(plain.DEVICE_COLUMNS)
+    assert _native.fused_columns(permuted) == len(plain.DEVICE_COLUMNS)  # not sum_Xd2
+    assert _native.fused_columns(permuted, fuse=False) == 0
+    more = _MoreStatistics(kernel="native", **kw)
+    for k, v in EXTRA.items():
+        monkeypatch.setitem(plain.MONOMIALS, k, v)
+    assert _native.fused_columns(more) == 4  # the count word's and ||d||^2's; X has 6 columns
+    t = 1536
+    key = jnp.asarray([5, 1], jnp.uint32)
+
+    def run(est, fuse):
+        def go(first):
+            idx = first + jnp.arange(t, dtype=jnp.uint32)
+            ctx = TileContext(key, idx, idx < jnp.uint32(t - 77), Xoshiro128pp())
+            return _native.plain_blocks(est, ctx, fuse=fuse)
+
+        return [np.asarray(a) for a in jax.jit(go)(jnp.uint32(11))]
+
+    with jax.enable_x64(True):
+        fused, fused_top = run(permuted, True)
+        chunks, chunks_top = run(permuted, False)
+        ref, ref_top = run(usual, True)
+    assert np.isfinite(fused).all() and fused.shape == (9, 10, 3)
+    np.testing.assert_array_equal(fused, chunks)
+    np.testing.assert_array_equal(fused_top, chunks_top)
+    np.testing.assert_array_equal(fused_top, ref_top)
+    names = [c.name for c in permuted.columns() if c.op != "top"]
+    usual_names = [name for name, _ in plain.DEVICE_COLUMNS]
+    for j, name in enumerate(names):
+        if name != "sum_Xd2":
+            np.testing.assert_array_equal(fused[j], ref[usual_names.index(name)])
+
+
 def test_a_column_without_a_monomial_is_refused_before_the_kernel_runs():
     class Unknown(PlainEstimator):
         def columns(self):

@@ -464,14 +464,40 @@ def statistics_plan(est) -> tuple[list[int], list[int], int]:
     return [e for x in leaves for e in x], columns, (tops[0] if tops else -1)
 
 
-def plain_blocks(est, ctx, isa: str | None = None):
+def fused_columns(est, *, fuse: bool = True) -> int:
+    """How many of `est.columns()`'s block columns the kernel reduces in fused passes (the
+    columns of one primitive in one pass where they match a compiled signature; the others go
+    by chunks of one op and power, the same bits): a check of the kernel's choice of passes."""
+    lib, why = _load()
+    if lib is None:
+        raise RuntimeError(f"the native kernel is not available: {why}")
+    leaves, columns, top = statistics_plan(est)
+    f = getattr(lib, f"jaxcons_native_fused_columns_{isa()}")
+    f.restype = ctypes.c_int64
+    p = ctypes.POINTER(ctypes.c_int64)
+    f.argtypes = [p, ctypes.c_int64, p, ctypes.c_int64, ctypes.c_int64, ctypes.c_int64]
+    f.argtypes += [ctypes.c_bool]
+    lv = np.ascontiguousarray(leaves, np.int64)
+    cv = np.ascontiguousarray(columns, np.int64)
+    got = f(lv.ctypes.data_as(p), lv.size, cv.ctypes.data_as(p), cv.size, top,
+            int(est.tail_lanes), bool(fuse))  # fmt: skip
+    if got < 0:
+        raise ValueError("the kernel refuses this statistics plan")
+    return int(got)
+
+
+def plain_blocks(est, ctx, isa: str | None = None, *, fuse: bool = True):
     """The tile's block statistics, shape `(C, K + 1, T // 512)` float64 in the order of
     `est.columns()` (`statistics_plan`): what `jaxcons._engine.core.tile_outputs` computes for
     `est` (to rounding), by the native kernel (`isa`: one compiled variant, `runnable_isas()`;
     default the widest this CPU runs). With the tail diagnostic (`est.tail_lanes > 0`) the
     tuple `(blocks, tops)`, `tops` shape `(1, K + 1, (T // 512) lanes)`: the lane maxima of the
     `"top"` column's monomial (`tail_d2`: `||d||^2`; `jaxcons._engine.core.lane_maxima`), which
-    the kernel takes from the same per-path values as the block columns."""
+    the kernel takes from the same per-path values as the block columns.
+
+    `fuse`: the kernel reduces the columns of a primitive whose (power, op) pairs match one of
+    its compiled signatures in one pass (plain.cc: `SIGNATURES`), the others in chunks of one
+    op and power; False: the chunks only (the same bits: tested)."""
     lib, why = _load()
     if lib is None:
         raise RuntimeError(f"the native kernel is not available: {why}")
@@ -519,5 +545,6 @@ def plain_blocks(est, ctx, isa: str | None = None):
         top=np.int64(top),
         count_scale=np.float64(COUNT_SCALE),
         block=np.int64(BLOCK),
+        fuse=bool(fuse),
     )
     return (blocks, tops[None]) if lanes else blocks

@@ -23,8 +23,10 @@
 
 #include <cstdint>
 #include <cstdlib>
+#include <algorithm>
 #include <cstring>
 #include <new>
+#include <tuple>
 #include <type_traits>
 #include <utility>
 #include <vector>
@@ -273,10 +275,22 @@ struct Chunk {
   int leaf[CHUNK];     // the leaf of each column
   int64_t col[CHUNK];  // its index in the output
 };
+// All the columns of one primitive's inline leaves in one pass (one load per register of the
+// primitive, its powers shared between the columns): the columns of a signature (SIGNATURES),
+// in the signature's order.
+constexpr int MAX_FUSED = 4;
+struct Pass {
+  int prim;
+  int sig;                 // the index of the signature in SIGNATURES
+  int64_t col[MAX_FUSED];  // each column's index in the output
+};
 struct Plan {
   std::vector<Leaf> leaves;
+  std::vector<Pass> passes;  // the fused passes, then the chunks of the other columns
   std::vector<Chunk> chunks;
+  bool stored = false;  // a leaf is stored
   int top = -1;  // the leaf of the tail column (lane maxima), -1: none
+  int64_t ncol = 0;
 };
 
 template <typename F>
@@ -385,6 +399,8 @@ static inline __attribute__((always_inline)) void update_observe(
     }
   }
   const F* st = m != nullptr ? xn : x;
+  // read once: the stores below may alias c (they are typeless, memcpy) and would reload them
+  const vD eps = splat<vD>(c.eps), scale = splat<vD>(c.count_scale);
   const bool pow2 = (n & (n - 1)) == 0;
   const double inv = 1.0 / static_cast<double>(n), nd = static_cast<double>(n);
   const vD vz{};
@@ -433,9 +449,9 @@ static inline __attribute__((always_inline)) void update_observe(
       if constexpr (sizeof(F) == 8) z = z + (big * big - big * big) + (d2[u][h] - d2[u][h]);
       const int off = u * W + h * HD;
       const vD used = z == 0.0 ? load<vD>(valid + off) : vz;  // 1 where used, else 0
-      const vD below = big <= c.eps ? used : vz;
+      const vD below = big <= eps ? used : vz;
       store(ox + off, used != 0.0 ? big : vz);
-      store(oc + off, used + below * c.count_scale);  // 1 + scale [X <= eps] where used
+      store(oc + off, used + below * scale);  // 1 + scale [X <= eps] where used
       store(od + off, used != 0.0 ? d2[u][h] : vz);
     }
   }
@@ -676,6 +692,75 @@ static void columns_of(int n, int e, const double* const* v, const int64_t* col,
   }
 }
 
+// ------------------------------------------------------------- fused passes (column signatures)
+// A column of a fused pass: the power E of the pass's primitive, reduced by a max (MAX) or sum.
+template <int E, bool MAX>
+struct Col {
+  static constexpr int power = E;
+  static constexpr bool max = MAX;
+  using Op = std::conditional_t<MAX, Max, Add>;
+};
+
+// The trees of the columns Cs of one primitive together, from one load per register: the
+// powers of a loaded register are common subexpressions of the columns (v^4 = (v v)(v v)
+// reuses v v), so each is computed once. Every column's leaves and tree are those of `tree`
+// (the same products, the same pairs in the same order): the same bits as the chunks.
+template <typename... Cs>
+struct Fused {
+  static constexpr int N = sizeof...(Cs);
+  static_assert(N <= MAX_FUSED, "a pass's columns fit Pass::col");
+  using Cols = std::tuple<Cs...>;
+  template <std::size_t J>
+  using Op = typename std::tuple_element_t<J, Cols>::Op;
+
+  template <int B, std::size_t... J>
+  static inline __attribute__((always_inline)) Regs<N> tree(const double* __restrict v, int p,
+                                                           std::index_sequence<J...> js) {
+    if constexpr (B == LOG_NV) {
+      const vD x = load<vD>(v + p * HD);
+      return Regs<N>{{power_of<Cs::power>(x)...}};
+    } else {
+      const Regs<N> a = tree<B + 1>(v, p, js);
+      const Regs<N> b = tree<B + 1>(v, p + (1 << B), js);
+      return Regs<N>{{Op<J>::op(a.v[J], b.v[J])...}};
+    }
+  }
+
+  template <std::size_t... J>
+  static void run_(const double* v, const int64_t* col, double* out, int64_t stride,
+                   std::index_sequence<J...> js) {
+    const Regs<N> r = tree<0>(v, 0, js);
+    ((out[col[J] * stride] = lanes<Op<J>>(r.v[J])), ...);
+  }
+  // The N columns of the values v (BL of them), into out[col[j] * stride].
+  static void run(const double* v, const int64_t* col, double* out, int64_t stride) {
+    run_(v, col, out, stride, std::make_index_sequence<N>{});
+  }
+  static constexpr int power[N] = {Cs::power...};
+  static constexpr bool max[N] = {Cs::max...};
+};
+
+// The signatures compiled as fused passes: the columns of MONOMIALS by primitive (the count
+// word; X: sum_X, sum_X2, max_X2, sum_X4; ||d||^2: sum_d2, max_d2, sum_d4), each in the order
+// (power, sum before max) in which the plan matches them. A primitive whose columns match none
+// of them is reduced by the chunks (the same bits, more passes).
+struct Signature {
+  int n;
+  const int* power;
+  const bool* max;
+  void (*run)(const double*, const int64_t*, double*, int64_t);
+};
+template <typename S>
+constexpr Signature signature() {
+  return Signature{S::N, S::power, S::max, &S::run};
+}
+using SigCount = Fused<Col<1, false>>;
+using SigX = Fused<Col<1, false>, Col<2, false>, Col<2, true>, Col<4, false>>;
+using SigD = Fused<Col<1, false>, Col<1, true>, Col<2, false>>;
+constexpr Signature SIGNATURES[] = {signature<SigCount>(), signature<SigX>(), signature<SigD>()};
+// (reduce calls each signature's pass directly, in this order)
+constexpr int NSIG = sizeof(SIGNATURES) / sizeof(SIGNATURES[0]);
+
 // v^e, e >= 1, by binary powering, the lowest bit first (jaxcons._estimators.plain.power).
 static inline __attribute__((always_inline)) vD power(vD v, int64_t e) {
   vD out = v, base = v;
@@ -696,19 +781,23 @@ static inline __attribute__((always_inline)) vD power(vD v, int64_t e) {
 // and the stores of the leaves never alias in the low 12 address bits (which stalls loads).
 constexpr int64_t LEAF_STRIDE = BL + 40, LEAF_OFFSET = 40;
 
-// Where the trees read each leaf (`at`): a stored leaf's values, computed here into `buf` (the
-// product of the primitives' powers, left to right: jaxcons._estimators.plain.monomial), or
+// Where the trees read each leaf (`at`, once per tile): a stored leaf's values in `buf`, or
 // the values of an inline leaf's primitive.
-static void leaf_values(const Plan& plan, const double* const* prim, double* __restrict buf,
+static void leaf_places(const Plan& plan, const double* const* prim, double* buf,
                         const double** at) {
   for (std::size_t l = 0; l < plan.leaves.size(); ++l) {
     const Leaf& f = plan.leaves[l];
-    if (!f.stored) {
-      at[l] = prim[f.prim];
-      continue;
-    }
+    at[l] = f.stored ? buf + LEAF_OFFSET + l * LEAF_STRIDE : prim[f.prim];
+  }
+}
+
+// The stored leaves' values of a block, into `buf` (the product of the primitives' powers,
+// left to right: jaxcons._estimators.plain.monomial).
+static void leaf_values(const Plan& plan, const double* const* prim, double* __restrict buf) {
+  for (std::size_t l = 0; l < plan.leaves.size(); ++l) {
+    const Leaf& f = plan.leaves[l];
+    if (!f.stored) continue;
     double* __restrict o = buf + LEAF_OFFSET + l * LEAF_STRIDE;
-    at[l] = o;
     for (int p = 0; p < BL; p += HD) {
       vD acc{};
       bool have = false;
@@ -724,11 +813,20 @@ static void leaf_values(const Plan& plan, const double* const* prim, double* __r
 }
 
 // The block's statistics, `stride` apart in `out` (in the caller's column order), from the
-// primitives of its paths; `at` receives the leaves' values (the tail column reads its own).
-static void reduce(const Plan& plan, const double* ox, const double* oc, const double* od,
-                   double* __restrict buf, const double** at, double* out, int64_t stride) {
-  const double* prim[NPRIM] = {ox, oc, od};
-  leaf_values(plan, prim, buf, at);
+// primitives of its paths (`prim`; the leaves at `at`, leaf_places). The fused passes are
+// direct calls (one per signature), which the compiler inlines here.
+static void reduce(const Plan& plan, const double* const* prim, double* __restrict buf,
+                   const double* const* at, double* out, int64_t stride) {
+  if (plan.stored) leaf_values(plan, prim, buf);
+  static_assert(NSIG == 3, "one case per signature");
+  for (const Pass& f : plan.passes) {
+    const double* v = prim[f.prim];
+    switch (f.sig) {
+      case 0: SigCount::run(v, f.col, out, stride); break;
+      case 1: SigX::run(v, f.col, out, stride); break;
+      default: SigD::run(v, f.col, out, stride); break;
+    }
+  }
   for (const Chunk& k : plan.chunks) {
     const double* v[CHUNK];
     for (int j = 0; j < k.count; ++j) v[j] = at[k.leaf[j]];
@@ -799,6 +897,8 @@ static void run_tile(const Config<F>& c, const uint32_t* key, const uint32_t* in
   const int64_t nleaves = static_cast<int64_t>(c.plan.leaves.size());
   Buffer<double> leafbuf(LEAF_OFFSET + nleaves * LEAF_STRIDE);  // leaves that are not primitives
   std::vector<const double*> at(nleaves);
+  const double* prim[NPRIM] = {ox.data(), oc.data(), od.data()};
+  leaf_places(c.plan, prim, leafbuf.data(), at.data());
   Buffer<uint32_t> xs(XO ? 4 * BL : 1);  // the paths' xoshiro128++ states
   // chains in pairs: per group and slot j, the four rows' entries j in lanes 0..3 (draw)
   constexpr int SLOTS = 1 << G;
@@ -835,7 +935,7 @@ static void run_tile(const Config<F>& c, const uint32_t* key, const uint32_t* in
     for (int l = 0; l < BL; l += W)
       update_observe<F, 1>(c, x.data() + l, nullptr, nullptr, F(0), vld.data() + l,
                            ox.data() + l, oc.data() + l, od.data() + l);
-    reduce(c.plan, ox.data(), oc.data(), od.data(), leafbuf.data(), at.data(), out + b, stride);
+    reduce(c.plan, prim, leafbuf.data(), at.data(), out + b, stride);
     if (lanes > 0) lane_maxima(at[c.plan.top], lanes, tail + b * lanes);
     for (int64_t k = 0; k < K; ++k) {
       // step k -> k + 1, the observation of state k + 1 and the edge states of step k + 1
@@ -851,8 +951,7 @@ static void run_tile(const Config<F>& c, const uint32_t* key, const uint32_t* in
                                                  nmasks.data() + l, k0, k1, table, perm.data(),
                                                  xs.data() + l);
       }
-      reduce(c.plan, ox.data(), oc.data(), od.data(), leafbuf.data(), at.data(),
-             out + (k + 1) * nb + b, stride);
+      reduce(c.plan, prim, leafbuf.data(), at.data(), out + (k + 1) * nb + b, stride);
       if (lanes > 0) lane_maxima(at[c.plan.top], lanes, tail + (k + 1) * tstride + b * lanes);
       x.swap(xn);
       masks.swap(nmasks);
@@ -920,56 +1019,76 @@ static ffi::Error run_typed(ffi::Buffer<ffi::U32>& key, ffi::Buffer<ffi::U32>& i
   return ffi::Error::Success();
 }
 
-ffi::Error plain_tile(ffi::Buffer<ffi::U32> key, ffi::Buffer<ffi::U32> index,
-                      ffi::Buffer<ffi::PRED> valid, ffi::AnyBuffer x0, ffi::Buffer<ffi::U32> table0,
-                      ffi::AnyBuffer steps, ffi::AnyBuffer weight, ffi::Buffer<ffi::U32> table,
-                      ffi::ResultBuffer<ffi::F64> out, ffi::ResultBuffer<ffi::F64> tail,
-                      ffi::Span<const int64_t> src, ffi::Span<const int64_t> dst, int64_t n,
-                      int64_t group, bool markov, int64_t rounds, bool xoshiro, double eps,
-                      int64_t lanes, ffi::Span<const int64_t> leaves,
-                      ffi::Span<const int64_t> columns, int64_t top, double count_scale,
-                      int64_t block) {
-  const int64_t e = static_cast<int64_t>(src.size());
-  if (block != BL)
-    return ffi::Error::InvalidArgument("jaxcons_plain_tile: this kernel reduces blocks of 512");
-  // the statistics: leaves (NPRIM exponents each), columns (leaf, op: 0 sum, 1 max)
-  Plan plan;
-  const int64_t nl = static_cast<int64_t>(leaves.size()) / NPRIM;
-  if (static_cast<int64_t>(leaves.size()) != nl * NPRIM || nl < 1)
-    return ffi::Error::InvalidArgument("jaxcons_plain_tile: leaves must be 3 exponents each");
+// The plan of the statistics (leaves: NPRIM exponents each; columns: (leaf, op: 0 sum, 1 max)
+// pairs; top: the tail column's leaf where lanes > 0; fuse: fused passes where the columns of a
+// primitive match a signature), or the reason it is invalid (plan then partly filled).
+static const char* make_plan(const int64_t* leaves, int64_t nleaves, const int64_t* columns,
+                             int64_t ncolumns, int64_t top, int64_t lanes, bool fuse,
+                             Plan& plan) {
+  const int64_t nl = nleaves / NPRIM;
+  if (nleaves != nl * NPRIM || nl < 1)
+    return "jaxcons_plain_tile: leaves must be 3 exponents each";
   for (int64_t l = 0; l < nl; ++l) {
     Leaf f{};
     int nz = 0;
     for (int i = 0; i < NPRIM; ++i) {
       f.exps[i] = leaves[l * NPRIM + i];
       if (f.exps[i] < 0 || f.exps[i] > 64)
-        return ffi::Error::InvalidArgument("jaxcons_plain_tile: exponents must be 0 to 64");
+        return "jaxcons_plain_tile: exponents must be 0 to 64";
       if (f.exps[i] != 0) ++nz, f.prim = i;
     }
     if (nz == 0)
-      return ffi::Error::InvalidArgument("jaxcons_plain_tile: a leaf with no positive exponent");
+      return "jaxcons_plain_tile: a leaf with no positive exponent";
     // the tail column reads its leaf's values themselves: stored unless a primitive
     const bool top_leaf = lanes > 0 && l == top;
     f.stored = nz > 1 || f.exps[f.prim] > (top_leaf ? 1 : MAX_INLINE);
     if (f.stored) f.prim = -1;
     f.power = f.stored ? 1 : static_cast<int>(f.exps[f.prim]);
+    plan.stored = plan.stored || f.stored;
     plan.leaves.push_back(f);
   }
-  const int64_t ncol = static_cast<int64_t>(columns.size()) / 2;
-  if (static_cast<int64_t>(columns.size()) != 2 * ncol || ncol < 1)
-    return ffi::Error::InvalidArgument("jaxcons_plain_tile: columns must be (leaf, op) pairs");
+  const int64_t ncol = ncolumns / 2;
+  if (ncolumns != 2 * ncol || ncol < 1)
+    return "jaxcons_plain_tile: columns must be (leaf, op) pairs";
   for (int64_t j = 0; j < ncol; ++j) {
     const int64_t leaf = columns[2 * j], cop = columns[2 * j + 1];
     if (leaf < 0 || leaf >= nl || (cop != 0 && cop != 1))
-      return ffi::Error::InvalidArgument("jaxcons_plain_tile: a column's leaf or op is invalid");
+      return "jaxcons_plain_tile: a column's leaf or op is invalid";
   }
-  // chunks of the columns of one op and power, in column order
+  // fused passes: the columns of each primitive's inline leaves, in the order (power, sum
+  // before max), where they match a signature
+  std::vector<bool> fused(ncol, false);
+  for (int p = 0; fuse && p < NPRIM; ++p) {
+    std::vector<std::pair<std::pair<int, int>, int64_t>> mine;  // ((power, op), column)
+    for (int64_t j = 0; j < ncol; ++j) {
+      const Leaf& f = plan.leaves[columns[2 * j]];
+      if (!f.stored && f.prim == p)
+        mine.push_back({{f.power, static_cast<int>(columns[2 * j + 1])}, j});
+    }
+    std::stable_sort(mine.begin(), mine.end(),
+                     [](const auto& a, const auto& b) { return a.first < b.first; });
+    for (int g = 0; g < NSIG; ++g) {
+      const Signature& sg = SIGNATURES[g];
+      bool match = static_cast<int>(mine.size()) == sg.n;
+      for (int i = 0; match && i < sg.n; ++i)
+        match = mine[i].first == std::make_pair(sg.power[i], sg.max[i] ? 1 : 0);
+      if (!match) continue;
+      Pass pass{p, g, {}};
+      for (int i = 0; i < sg.n; ++i) {
+        pass.col[i] = mine[i].second;
+        fused[mine[i].second] = true;
+      }
+      plan.passes.push_back(pass);
+      break;
+    }
+  }
+  // chunks of the other columns, of one op and power, in column order
   for (int op = 0; op < 2; ++op) {
     for (int e = 1; e <= MAX_INLINE; ++e) {
       bool open = false;
       for (int64_t j = 0; j < ncol; ++j) {
         const int leaf = static_cast<int>(columns[2 * j]);
-        if (columns[2 * j + 1] != op || plan.leaves[leaf].power != e) continue;
+        if (fused[j] || columns[2 * j + 1] != op || plan.leaves[leaf].power != e) continue;
         if (!open || plan.chunks.back().count == CHUNK)
           plan.chunks.push_back(Chunk{op == 1, e, 0, {}, {}});
         open = true;
@@ -981,8 +1100,30 @@ ffi::Error plain_tile(ffi::Buffer<ffi::U32> key, ffi::Buffer<ffi::U32> index,
     }
   }
   if (lanes > 0 && (top < 0 || top >= nl))
-    return ffi::Error::InvalidArgument("jaxcons_plain_tile: the tail column's leaf is invalid");
+    return "jaxcons_plain_tile: the tail column's leaf is invalid";
   plan.top = static_cast<int>(top);
+  plan.ncol = ncol;
+  return nullptr;
+}
+
+ffi::Error plain_tile(ffi::Buffer<ffi::U32> key, ffi::Buffer<ffi::U32> index,
+                      ffi::Buffer<ffi::PRED> valid, ffi::AnyBuffer x0, ffi::Buffer<ffi::U32> table0,
+                      ffi::AnyBuffer steps, ffi::AnyBuffer weight, ffi::Buffer<ffi::U32> table,
+                      ffi::ResultBuffer<ffi::F64> out, ffi::ResultBuffer<ffi::F64> tail,
+                      ffi::Span<const int64_t> src, ffi::Span<const int64_t> dst, int64_t n,
+                      int64_t group, bool markov, int64_t rounds, bool xoshiro, double eps,
+                      int64_t lanes, ffi::Span<const int64_t> leaves,
+                      ffi::Span<const int64_t> columns, int64_t top, double count_scale,
+                      int64_t block, bool fuse) {
+  const int64_t e = static_cast<int64_t>(src.size());
+  if (block != BL)
+    return ffi::Error::InvalidArgument("jaxcons_plain_tile: this kernel reduces blocks of 512");
+  Plan plan;
+  if (const char* why = make_plan(leaves.begin(), static_cast<int64_t>(leaves.size()),
+                                  columns.begin(), static_cast<int64_t>(columns.size()), top,
+                                  lanes, fuse, plan))
+    return ffi::Error::InvalidArgument(why);
+  const int64_t ncol = static_cast<int64_t>(plan.ncol);
   if (static_cast<int64_t>(dst.size()) != e || e > 64 || n < 1)
     return ffi::Error::InvalidArgument("jaxcons_plain_tile: needs 1 <= n and at most 64 edges");
   for (int64_t k = 0; k < e; ++k)
@@ -1041,7 +1182,25 @@ static uint32_t probe() {
   return out;
 }
 
+// The number of columns of a plan that the fused passes reduce (-1: an invalid plan): what
+// the tests check the choice of passes with (jaxcons._native.fused_columns).
+static int64_t fused_columns(const int64_t* leaves, int64_t nleaves, const int64_t* columns,
+                             int64_t ncolumns, int64_t top, int64_t lanes, bool fuse) {
+  Plan plan;
+  if (make_plan(leaves, nleaves, columns, ncolumns, top, lanes, fuse, plan) != nullptr) return -1;
+  int64_t out = 0;
+  for (const Pass& f : plan.passes) out += SIGNATURES[f.sig].n;
+  return out;
+}
+
 }  // namespace JAXCONS_NS
+
+extern "C" __attribute__((visibility("default"))) int64_t JAXCONS_CAT(jaxcons_native_fused_columns,
+                                                                      JAXCONS_ARCH)(
+    const int64_t* leaves, int64_t nleaves, const int64_t* columns, int64_t ncolumns,
+    int64_t top, int64_t lanes, bool fuse) {
+  return JAXCONS_NS::fused_columns(leaves, nleaves, columns, ncolumns, top, lanes, fuse);
+}
 
 extern "C" __attribute__((visibility("default"))) uint32_t JAXCONS_CAT(jaxcons_native_probe,
                                                                        JAXCONS_ARCH)() {
@@ -1076,5 +1235,6 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JAXCONS_CAT(jaxcons_plain_tile, JAXCONS_ARCH),
                                   .Attr<ffi::Span<const int64_t>>("columns")
                                   .Attr<int64_t>("top")
                                   .Attr<double>("count_scale")
-                                  .Attr<int64_t>("block"));
+                                  .Attr<int64_t>("block")
+                                  .Attr<bool>("fuse"));
 #pragma GCC visibility pop

@@ -160,3 +160,22 @@ def test_every_module_imports_alone():
     )
     r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-2000:]
+
+
+def test_every_limit_is_defined_once_in_the_limits_module():
+    """The size limits live in `jaxcons._limits`; other modules import them (under the same
+    or a local name) and never assign a name of their own to one of those values."""
+    import jaxcons._limits as limits
+
+    names = {n for n in vars(limits) if n.isupper()}
+    assert {"PATHS_MAX", "KEEP_MAX", "ROWS_MAX_EDGES", "MODES_MAX_EDGES"} <= names
+    redefined = []
+    for path in (SRC / PKG).rglob("*.py"):
+        if path.name == "_limits.py":
+            continue
+        for node in ast.parse(path.read_text()).body:
+            targets = node.targets if isinstance(node, ast.Assign) else []
+            for t in targets:
+                if isinstance(t, ast.Name) and t.id in names:
+                    redefined.append(f"{path.relative_to(SRC / PKG)}:{t.id}")
+    assert not redefined, redefined

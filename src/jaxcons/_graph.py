@@ -25,11 +25,11 @@ from scipy.sparse import csgraph
 
 from ._errors import GraphError, SpanningTreeError
 from ._graph_io import read_edge_file
+from ._limits import MAX_NODES as _MAX_NODES
 from ._results import AbstractResult
 from ._validate import as_float_array, check_range, concrete
 
 Edge = tuple[int, int]
-_MAX_NODES = 2**31 - 1
 
 
 class SpanningTreeInfo(AbstractResult):

@@ -39,6 +39,9 @@ from ._estimators.plain import (
 )
 from ._graph import spanning_tree_message
 from ._io import check_regular_or_absent
+from ._limits import KEEP_MAX as KEEP_MAX
+from ._limits import PATHS_MAX as PATHS_MAX
+from ._limits import SIMULATE_CHUNK_MAX as CHUNK_MAX
 from ._network.base import AbstractNetworkModel, check_concrete_model, check_drawable
 from ._overflow import check_model_state_fits
 from ._schedule import Schedule, as_schedule
@@ -49,9 +52,7 @@ from ._version import __version__
 X_INITS = ("fixed", "normal", "uniform")
 ESTIMATORS = ("plain", "guided", "auto")
 EXACT = ("auto", "on", "off")
-#: Default largest chunk (paths per device call, all devices together) ...
-CHUNK_MAX = 1 << 20
-#: ... and largest work per default chunk, in path-steps times (nodes + edges): a chunk is the
+#: Largest work per default chunk, in path-steps times (nodes + edges): a chunk is the
 #: unit of progress, checkpoints and host memory (its per-step block statistics), so long
 #: horizons and large graphs get chunks of fewer paths.
 CHUNK_WORK = 2**31
@@ -61,12 +62,6 @@ def default_chunk(steps: int, model) -> int:
     """The default chunk size (paths) for `steps` steps of `model`."""
     per_path = max(steps, 1) * (model.graph.n + model.graph.num_edges)
     return max(1, min(CHUNK_MAX, CHUNK_WORK // per_path))
-
-
-#: Most trajectories `keep_paths` may keep.
-KEEP_MAX = 1024
-#: Largest number of paths (global indices are uint32 with room for padding).
-PATHS_MAX = 2**31
 
 
 def _version() -> str:

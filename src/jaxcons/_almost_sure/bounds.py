@@ -30,14 +30,13 @@ import numpy as np
 
 from .._errors import GraphError, InputError, ModelError
 from .._graph import Graph
+from .._limits import MAX_ENUMERATED_EDGES as MAX_ENUMERATED_EDGES
 from .._network import AbstractNetworkModel, IIDModel, MarkovModel
 from .._overflow import check_state_fits
 from .._results import AbstractResult
 from .._spectral.errors import ProblemTooLargeError
 from .._validate import concrete
 
-#: The largest number of random edges whose 2^E subgraphs `tau_sharp` enumerates.
-MAX_ENUMERATED_EDGES = 20
 #: The single-edge confirmation of `tau_sharp = inf` costs `E N^3`; above this it is skipped
 #: (the proof for `N >= 3` does not need it).
 MAX_CONFIRM_WORK = 2e9

@@ -48,6 +48,7 @@ from .._engine.rng import Threefry, seed_key_words
 from .._errors import InputError
 from .._estimators.lyapunov import LyapunovEstimator, lyapunov_layout
 from .._graph import require_spanning_tree
+from .._limits import LYAPUNOV_CHUNK_MAX as CHUNK_MAX
 from .._network.base import AbstractNetworkModel, check_concrete_model, check_drawable
 from .._overflow import check_model_state_fits
 from .._results import AbstractResult
@@ -56,8 +57,6 @@ from .._validate import check_float_dtype, check_int
 
 #: Default number of steps between renormalisations (an upper bound: see `_renorm_period`).
 RENORM_EVERY = 16
-#: Default largest chunk (paths per device call, all devices together).
-CHUNK_MAX = 1 << 16
 #: Normal quantile of the default two-sided 95% intervals.
 Z95 = 1.959963984540054
 #: Below this burn-in the result carries a warning: the interval `lambda +- z se` covers the

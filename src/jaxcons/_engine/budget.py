@@ -14,11 +14,8 @@ import os
 import sys
 
 from .._errors import InputError
+from .._limits import ROWS_MAX_EDGES as ROWS_MAX_EDGES
 
-#: Largest edge count for the written-out program, for models without array draws (its size
-#: and compile time grow with the edges). Models with array draws (`IIDModel`, `MarkovModel`)
-#: take the array layout past `jaxcons._kernels.UNROLL_MAX_EDGES` edges and have no such limit.
-ROWS_MAX_EDGES = 1024
 #: A deliberately low planning throughput, in path-(edge + node)-steps per second and device,
 #: used only to decide whether a run deserves a projection line before it starts and to word
 #: it; the progress bar then shows the real rate.

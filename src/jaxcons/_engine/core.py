@@ -42,8 +42,6 @@ COMPILER_OPTIONS = {
     "xla_cpu_prefer_vector_width": 512,
     "xla_cpu_copy_insertion_use_region_analysis": True,
 }
-#: Largest number of paths (global indices are uint32 with room for padding).
-PATHS_MAX = 2**31
 
 
 @functools.lru_cache(maxsize=1)

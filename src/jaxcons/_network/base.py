@@ -32,10 +32,8 @@ from .._errors import InputError, ModelError
 from .._graph import Graph
 from .._graph_families import as_graph
 from .._kernels import MASK_BITS, on_thresholds
+from .._limits import MODES_MAX_EDGES as MODES_MAX_EDGES
 from .._validate import concrete
-
-#: Largest number of edges for which `modes()` and the mode laws are enumerated.
-MODES_MAX_EDGES = 20
 
 
 def _short_repr(value, limit: int = 6) -> str:

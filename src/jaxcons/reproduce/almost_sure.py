@@ -12,6 +12,7 @@ from __future__ import annotations
 import numpy as np
 
 import jaxcons as jc
+from jaxcons._limits import KEEP_MAX as HIST_MAX  # kept trajectories per simulation
 
 from . import api
 from .report import Row, fmt
@@ -25,7 +26,6 @@ X0 = (5.0, 2.0, 1.0, 1.0)
 TAU_GRID = (0.5, 2.5)  # the lambda(tau) scan range
 #: The sampling intervals of the classification table (the band's tau is added at run time).
 CLASSIFY_TAUS = (0.4, 1.0, 2.0)
-HIST_MAX = 1024  # kept trajectories per simulation (the simulator's limit)
 
 
 def scan_taus(n: int) -> np.ndarray:

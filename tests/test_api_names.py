@@ -11,6 +11,16 @@ DEPRECATED = [
 ]
 
 
+def test_tilde_tau_dagger_is_deprecated_for_tau_dagger_and_keeps_its_check():
+    markov = jc.MarkovModel(jc.cycle(3), p=0.6, q=0.9)
+    with pytest.warns(DeprecationWarning, match="jaxcons.tau_dagger"):
+        old = jc.tilde_tau_dagger
+    assert old(markov).tau == jc.tau_dagger(markov).tau
+    assert "tilde_tau_dagger" not in dir(jc)
+    with pytest.raises(jc.ModelError, match="MarkovModel"):
+        old(jc.IIDModel(jc.cycle(3), 0.6))
+
+
 @pytest.mark.parametrize(("old", "new"), DEPRECATED)
 def test_deprecated_names_resolve_with_a_warning(old, new):
     with pytest.warns(DeprecationWarning, match=f"jaxcons.{new}"):

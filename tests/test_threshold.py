@@ -20,7 +20,7 @@ def test_paper_example_and_closed_forms():
     assert abs(jc.tau_dagger(jc.IIDModel(jc.paper4(), 0.5)).tau - 1.06886) < 1e-5
     assert abs(jc.tau_dagger(jc.IIDModel(jc.cycle(3), 0.6)).tau - 15 / 13) < 1e-12
     # Markov cycle:3 p = 0.6, q = 0.9 -> 1.0531 (Figure 6's caption values)
-    r = jc.tilde_tau_dagger(jc.MarkovModel(jc.cycle(3), p=0.6, q=0.9))
+    r = jc.tau_dagger(jc.MarkovModel(jc.cycle(3), p=0.6, q=0.9))  # tilde_tau_dagger
     assert abs(r.tau - 1.0531) < 5e-5 and r.method == "newton" and r.monotone
     # rho(1.07) > 1 on paper4: tau = 1.07 diverges (docs/theory/errata.md)
     assert jc.spectral_radius(jc.IIDModel(jc.paper4(), 0.5), 1.07).rho > 1.002
@@ -97,8 +97,6 @@ def test_spanning_tree_required_and_bad_options():
         jc.tau_dagger(m, method="bisect", bracket=(0.1, 0.2))
     with pytest.raises(jc.InputError, match="i.i.d. model only"):
         jc.tau_dagger(jc.MarkovModel(jc.paper4(), 0.5, 0.5), method="geneig")
-    with pytest.raises(jc.ModelError, match="MarkovModel"):
-        jc.tilde_tau_dagger(m)
 
 
 def test_float64_policy():
@@ -179,7 +177,7 @@ def test_spanning_tree_refused_by_every_mean_square_analysis():
     calls = [
         lambda: jc.spectral_radius(m, 1.0),
         lambda: jc.tau_dagger(m),
-        lambda: jc.tilde_tau_dagger(jc.MarkovModel(g, 0.5, 0.5)),
+        lambda: jc.tau_dagger(jc.MarkovModel(g, 0.5, 0.5)),
         lambda: jc.exact_second_moments(m, 1.0, [1.0, 0, 0, 0], 3),
         lambda: jc.threshold_gradient(m),
         lambda: jc.almost_sure_bounds(m),

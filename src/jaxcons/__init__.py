@@ -87,8 +87,8 @@ from ._spectral import spectral_radius as spectral_radius
 from ._spectral import spectral_radius_value as spectral_radius_value
 from ._spectral import tau_dagger as tau_dagger
 from ._spectral import tau_dagger_value as tau_dagger_value
+from ._spectral import threshold as _spectral_threshold
 from ._spectral import threshold_gradient as threshold_gradient
-from ._spectral import tilde_tau_dagger as tilde_tau_dagger
 
 #: Names served by the `jaxcons.reproduce` subpackage, imported on first use (module `__getattr__`,
 #: PEP 562) so that `import jaxcons` does not load the reproduction or its plotting code.
@@ -106,7 +106,11 @@ _DEPRECATED = {
     "as_bounds": "almost_sure_bounds",
     "as_verdict": "almost_sure_verdict",
     "AsBounds": "AlmostSureBounds",
+    # one threshold function for both models: tau_dagger gives tilde_tau_dagger of a MarkovModel
+    "tilde_tau_dagger": "tau_dagger",
 }
+#: Deprecated names whose object is not the new name's (the old function keeps its checks).
+_DEPRECATED_OBJECTS = {"tilde_tau_dagger": _spectral_threshold.tilde_tau_dagger}
 
 
 def __getattr__(name: str):
@@ -117,7 +121,7 @@ def __getattr__(name: str):
         warnings.warn(
             f"jaxcons.{name} is deprecated; use jaxcons.{new}", DeprecationWarning, stacklevel=2
         )
-        return globals()[new]
+        return _DEPRECATED_OBJECTS.get(name, globals()[new])
     if name in _LAZY_REPRODUCE:
         import importlib
 

@@ -911,10 +911,12 @@ def _unscaled_by(res: ThresholdResult, e: int) -> ThresholdResult:
 
 
 def tilde_tau_dagger(model, **kwargs) -> ThresholdResult:
-    """`tilde_tau_dagger` of a `MarkovModel` (Theorem 3); see `tau_dagger` for the options.
+    """`tilde_tau_dagger` of a `MarkovModel` (Theorem 3): `tau_dagger` with a check that the
+    model is a `MarkovModel`. Deprecated as `jaxcons.tilde_tau_dagger`: `jaxcons.tau_dagger`
+    gives the threshold of either model.
 
     >>> import jaxcons as jc
-    >>> round(jc.tilde_tau_dagger(jc.MarkovModel(jc.cycle(3), p=0.6, q=0.9)).tau, 4)
+    >>> round(jc.tau_dagger(jc.MarkovModel(jc.cycle(3), p=0.6, q=0.9)).tau, 4)
     1.0531
     """
 

@@ -56,7 +56,6 @@ from ._errors import OutputError as OutputError
 from ._errors import ProblemTooLargeError as ProblemTooLargeError
 from ._errors import SolverError as SolverError
 from ._errors import SpanningTreeError as SpanningTreeError
-from ._estimate import SimulationResult as SimulationResult
 from ._graph import Graph as Graph
 from ._graph import SpanningTreeInfo as SpanningTreeInfo
 from ._graph_families import as_graph as as_graph
@@ -75,6 +74,7 @@ from ._network import MarkovModel as MarkovModel
 from ._schedule import Schedule as Schedule
 from ._schedule import as_schedule as as_schedule
 from ._simulate import simulate as simulate
+from ._simulation_result import SimulationResult as SimulationResult
 from ._spectral import SecondMomentOperator as SecondMomentOperator
 from ._spectral import SecondMoments as SecondMoments
 from ._spectral import SpectralRadius as SpectralRadius

@@ -25,7 +25,7 @@ from scipy.sparse import csgraph
 
 from ._errors import GraphError, SpanningTreeError
 from ._graph_io import read_edge_file
-from ._limits import MAX_NODES as _MAX_NODES
+from ._limits import GRAPH_MAX_NODES as _MAX_NODES
 from ._results import AbstractResult
 from ._validate import as_float_array, check_range, concrete
 

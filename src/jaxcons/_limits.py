@@ -21,7 +21,7 @@ MAX_GRAPH_BYTES = 2**30
 #: The largest family or file graph, in edges: `MAX_GRAPH_BYTES // GRAPH_BYTES_PER_EDGE`.
 MAX_FAMILY_EDGES = MAX_GRAPH_BYTES // GRAPH_BYTES_PER_EDGE
 #: Largest node count of a graph (node ids are int32).
-MAX_NODES = 2**31 - 1
+GRAPH_MAX_NODES = 2**31 - 1
 
 # ------------------------------------------------------------------------------ runs
 #: Largest number of paths of a simulation or Lyapunov run (global path indices are uint32

@@ -26,7 +26,7 @@ from ._engine import Plan, budget, make_plan, run, trace
 from ._engine.budget import check_program_size
 from ._engine.rng import GENERATORS, AbstractGenerator, as_generator, seed_key_words
 from ._errors import InputError
-from ._estimate import BLOCK, SimulationResult, effective_eps
+from ._estimate import BLOCK, effective_eps
 from ._estimators.base import AbstractEstimator
 from ._estimators.guided import GuidedEstimator, choose, guided_generator, guided_result
 from ._estimators.plain import (
@@ -45,6 +45,7 @@ from ._limits import SIMULATE_CHUNK_MAX as CHUNK_MAX
 from ._network.base import AbstractNetworkModel, check_concrete_model, check_drawable
 from ._overflow import check_model_state_fits
 from ._schedule import Schedule, as_schedule
+from ._simulation_result import SimulationResult
 from ._tail import with_tail
 from ._validate import check_float_dtype, check_int, check_vector
 from ._version import __version__

@@ -25,9 +25,9 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from .._checkpoint import load_checkpoint, save_checkpoint
 from .._distributed import broadcast_from_main, fetch
-from .._errors import InputError
-from .._estimate import CheckpointError, load_checkpoint, save_checkpoint
+from .._errors import CheckpointError, InputError
 from .._estimators.base import BLOCK, AbstractEstimator, TileContext
 from .budget import check_program_size as check_program_size
 from .reduce import block_partials, join_lanes

@@ -35,9 +35,9 @@ from jaxtyping import Array, Bool, Float, Int, UInt32
 
 from .._engine.rng import Threefry, seed_key_words
 from .._errors import InputError, ModelError
-from .._estimate import SimulationResult
 from .._kernels import consensus_step, open_uniform, step_values
 from .._selfcheck import effective_sample_size
+from .._simulation_result import SimulationResult
 from .._spectral.errors import ProblemTooLargeError
 from .._spectral.operators import host_params
 from .._tail import TailTop

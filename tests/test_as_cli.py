@@ -154,7 +154,7 @@ def test_threshold_grad_on_a_graph_past_the_dense_solver(capsys):
 def test_progress_spinner_writes_to_stderr_only(capsys):
     import time
 
-    from jaxcons._cli._common import busy
+    from jaxcons._cli._messages import busy
 
     with busy("threshold", True):
         time.sleep(0.7)

@@ -11,7 +11,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from jaxcons import InputError
-from jaxcons._cli._common import parse_count, parse_float, parse_floats, parse_positive
+from jaxcons._cli._options import parse_count, parse_float, parse_floats, parse_positive
 from jaxcons._cli.lyapunov import parse_grid, parse_range
 
 finite = st.floats(allow_nan=False, allow_infinity=False, width=64)

@@ -24,7 +24,8 @@ import sys
 import traceback
 import warnings
 
-from ._common import PROG, SHOWN_WARNINGS, CliParser, UsageError, add_debug_arg, warn_once
+from ._messages import PROG, SHOWN_WARNINGS, warn_once
+from ._options import CliParser, UsageError, add_debug_arg
 
 # One module per subcommand, in the order `jaxcons --help` lists them.
 _SUBCOMMANDS = [

@@ -5,15 +5,9 @@ from __future__ import annotations
 import math
 
 from .._io import check_outputs, input_files, stdout_alias, write_json
-from ._common import (
-    add_json_arg,
-    add_model_args,
-    add_quiet_arg,
-    busy,
-    model_from_args,
-    out_stream,
-    progress_wanted,
-)
+from ._inputs import model_from_args
+from ._messages import busy, out_stream, progress_wanted
+from ._options import add_json_arg, add_model_args, add_quiet_arg
 
 
 def register(sub) -> None:

@@ -4,17 +4,10 @@ from __future__ import annotations
 
 from .._errors import InputError
 from .._io import check_outputs, input_files, stdout_alias, write_json
-from ._common import (
-    add_model_args,
-    add_schedule_args,
-    busy,
-    model_from_args,
-    out_stream,
-    progress_wanted,
-    schedule_from_args,
-    use_all_cpu_cores,
-    warn_once,
-)
+from ._inputs import model_from_args, schedule_from_args
+from ._messages import busy, out_stream, progress_wanted, warn_once
+from ._options import add_model_args, add_schedule_args
+from ._runtime import use_all_cpu_cores
 from .lyapunov import add_lyapunov_args, announce_long_work, lyapunov_kwargs
 
 

@@ -7,7 +7,7 @@ from __future__ import annotations
 import sys
 
 from .._io import check_folder
-from ._common import add_quiet_arg, parse_count
+from ._options import add_quiet_arg, parse_count
 
 
 def register(sub) -> None:
@@ -31,7 +31,7 @@ def register(sub) -> None:
 
 
 def run(args) -> int:
-    from ._common import use_all_cpu_cores
+    from ._runtime import use_all_cpu_cores
 
     use_all_cpu_cores()  # before JAX's backend starts
     from ..reproduce import demo

@@ -64,7 +64,7 @@ def _print(rec: dict, out) -> None:
 
 
 def run(args) -> int:
-    from ._common import use_all_cpu_cores
+    from ._runtime import use_all_cpu_cores
 
     use_all_cpu_cores()  # before JAX's backend starts: the devices `jaxcons simulate` uses
     args.json = stdout_alias(args.json)  # /dev/stdout is "-": nothing else printed there

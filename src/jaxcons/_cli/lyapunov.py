@@ -9,28 +9,19 @@ import numpy as np
 
 from .._errors import InputError
 from .._io import check_outputs, input_files, stdout_alias, write_json
-from ._common import (
+from ._inputs import cap_chunk, model_from_args, schedule_from_args, x0_values
+from ._messages import busy, note, out_stream, progress_wanted, warn_once
+from ._options import (
     add_distributed_args,
     add_dtype_arg,
     add_json_arg,
     add_model_args,
     add_quiet_arg,
     add_schedule_args,
-    busy,
-    cap_chunk,
     dtype_from_args,
-    is_main_process,
-    model_from_args,
-    note,
-    out_stream,
     parse_count,
-    progress_wanted,
-    schedule_from_args,
-    start_distributed,
-    use_all_cpu_cores,
-    warn_once,
-    x0_values,
 )
+from ._runtime import is_main_process, start_distributed, use_all_cpu_cores
 
 #: Edge updates (paths x (burn-in + steps) x tau values x edges) above which a run says, before
 #: it starts, how much work it is (a run of this size takes more than a few seconds on a CPU).

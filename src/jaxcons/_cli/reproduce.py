@@ -10,7 +10,7 @@ from .._io import check_folder
 
 def register(subparsers) -> None:
     from ..reproduce import SIZES
-    from ._common import add_quiet_arg
+    from ._options import add_quiet_arg
 
     p = subparsers.add_parser(
         "reproduce",

@@ -5,7 +5,9 @@ from __future__ import annotations
 
 from .._engine.rng import GENERATORS
 from .._errors import InputError
-from ._common import (
+from ._inputs import cap_chunk, model_from_args, schedule_from_args, x0_from_args
+from ._messages import emit, note, progress_wanted, warn_once
+from ._options import (
     add_distributed_args,
     add_dtype_arg,
     add_json_arg,
@@ -13,21 +15,11 @@ from ._common import (
     add_quiet_arg,
     add_schedule_args,
     add_x0_args,
-    cap_chunk,
     dtype_from_args,
-    emit,
-    is_main_process,
-    model_from_args,
-    note,
     parse_count,
     parse_float,
-    progress_wanted,
-    schedule_from_args,
-    start_distributed,
-    use_all_cpu_cores,
-    warn_once,
-    x0_from_args,
 )
+from ._runtime import is_main_process, start_distributed, use_all_cpu_cores
 
 __all__ = ["register", "run", "use_all_cpu_cores"]
 

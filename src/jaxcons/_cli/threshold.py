@@ -12,15 +12,8 @@ from __future__ import annotations
 import argparse
 import sys
 
-from ._common import (
-    add_json_arg,
-    add_model_args,
-    add_quiet_arg,
-    busy,
-    parse_float,
-    parse_positive,
-    progress_wanted,
-)
+from ._messages import busy, progress_wanted
+from ._options import add_json_arg, add_model_args, add_quiet_arg, parse_float, parse_positive
 
 
 def register(subparsers) -> None:
@@ -114,7 +107,8 @@ def _run(args) -> int:
     from .._io import check_outputs, input_files, stdout_alias, write_json
     from .._spectral import spectral_radius, tau_dagger, threshold_gradient
     from .._spectral.progress import stderr_printer
-    from ._common import model_from_args, parse_floats
+    from ._inputs import model_from_args
+    from ._options import parse_floats
 
     if args.tau is not None and not args.tau > 0:
         raise InputError(f"--tau must be > 0, got {args.tau:g}")
@@ -216,7 +210,7 @@ def _run(args) -> int:
 
 
 def _print(out, args) -> None:
-    from ._common import out_stream
+    from ._messages import out_stream
 
     stream = out_stream(args)
     name = "tilde_tau_dagger" if out["model"]["kind"] == "markov" else "tau_dagger"

@@ -64,6 +64,27 @@ def test_khat_of_top_uses_the_m_largest_over_the_next():
     assert T.khat_of_top(np.r_[np.inf, top[:m]], m) == math.inf
 
 
+def test_a_threshold_inside_an_atom_is_moved_to_its_top():
+    """Copies of one contribution (equal up to rounding) at the threshold are an atom, not a
+    tail: the fit uses the exceedances above the atom's top, so a light tail above an atom
+    reads as light (a continuous fit to the near-zero exceedances reads as an extreme shape)."""
+    rng = np.random.default_rng(8)
+    m = 95
+    atom = 1.0 + 1e-9 * rng.random(60)  # one value, as float32 rounding spreads it
+    tail = 1.0 + 0.05 + st.genpareto.rvs(c=-0.2, scale=0.1, size=m + 1 - 60, random_state=rng)
+    top = np.r_[tail, atom]
+    got = T.khat_of_top(top, m)
+    above = np.sort(tail)[::-1]
+    want = T.gpd_khat(above - atom.max())
+    assert got == pytest.approx(want, rel=1e-12) and got < 0.5
+    naive = T.gpd_khat(np.sort(top)[::-1][:m] - np.sort(top)[::-1][m])
+    assert naive > 2.0  # what the fit to all m exceedances says: the defect this rule removes
+    assert T.khat_rows(np.sort(top)[::-1][None], m)[0] == pytest.approx(got, rel=1e-12)
+    # an atom with fewer than MIN_TAIL values above it: no tail
+    few = np.r_[1.5, 1.4, 1.3, np.full(m - 2, 1.0)]
+    assert T.khat_of_top(few, m) == -math.inf == T.khat_rows(few[None], m)[0]
+
+
 def test_sizes_and_limit():
     """PSIS's tail size and sample-size threshold; the group size keeps the tail entries of a
     run near TAIL_ENTRIES."""

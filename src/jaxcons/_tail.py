@@ -51,6 +51,10 @@ GRID_PRIOR = 3.0
 #: The weakly informative prior on `k` (Gaussian at 0.5) of the PSIS reference implementation,
 #: worth this many observations: `k = (M k + WIP_N * 0.5) / (M + WIP_N)`.
 WIP_N = 10.0
+#: Values within `TIE_RTOL` times the largest of the threshold (the `(m + 1)`-th largest) are
+#: part of the threshold's atom: copies of one contribution, equal up to a few units of the
+#: state dtype's last place (float32's is `2^-24`). See `khat_of_top`.
+TIE_RTOL = 2.0**-20
 
 
 def tail_group(paths: int) -> int:
@@ -127,6 +131,13 @@ def khat_of_top(top: np.ndarray, m: int) -> float:
     """`k_hat` of one step from its largest values `top` (shape `(>= m + 1,)`, any order; `-inf`
     entries are missing values): the fit to the `m` largest as exceedances over the next one.
 
+    **Atoms.** Where the contributions take few distinct values (a small graph's paths repeat,
+    so copies of one contribution recur, equal up to rounding), the threshold may sit inside
+    an atom: many exceedances at (nearly) zero, which a continuous fit reads as an extreme
+    shape. The values within `TIE_RTOL * max` of the threshold are therefore taken as the
+    atom, the threshold is moved to its top, and the fit uses the exceedances above it (fewer
+    than `m`). An atom that leaves fewer than `MIN_TAIL` values above it is no tail (`-inf`).
+
     `-inf` when the `m + 1` values are all equal (no tail: an atom at the maximum), `inf` when
     one of them is not finite (an overflowing contribution), NaN when `m < MIN_TAIL`, fewer
     than `m + 1` values are present, or fewer than `m + 1` are positive (the mean then rests on
@@ -138,12 +149,15 @@ def khat_of_top(top: np.ndarray, m: int) -> float:
     v = v[: m + 1]
     if not np.all(np.isfinite(v)):
         return math.inf
-    exc = v[:m] - v[m]
-    if not exc[0] > 0:
+    if not v[0] - v[m] > 0:
         return -math.inf
     if not v[m] > 0:  # fewer than m + 1 non-zero contributions: a rare-event estimate
         return math.nan
-    return gpd_khat(exc)
+    above = v[:m] - v[m] > TIE_RTOL * v[0]
+    if above.sum() < MIN_TAIL:
+        return -math.inf
+    u = v[m] if above.all() else v[:m][~above][0]  # the top of the threshold's atom
+    return gpd_khat(v[:m][above] - u)
 
 
 class TailTop:
@@ -192,6 +206,11 @@ def khat_rows(top: np.ndarray, m: int, batch: int = 64) -> np.ndarray:
         flat = ok & ~(v[:, 0] - v[:, m] > 0)
     out[flat] = -math.inf
     ok &= ~flat & (v[:, m] > 0)  # else NaN: a rare-event estimate (khat_of_top)
+    with np.errstate(invalid="ignore"):
+        atom = ok & (v[:, m - 1] - v[:, m] <= TIE_RTOL * v[:, 0])
+    for r in np.flatnonzero(atom):  # a threshold inside an atom: fewer exceedances, one by one
+        out[r] = khat_of_top(v[r], m)
+    ok &= ~atom
     rows = np.flatnonzero(ok)
     g = GRID_BASE + int(math.floor(math.sqrt(m)))
     j = np.arange(1, g + 1, dtype=np.float64)

@@ -13,6 +13,7 @@ from helpers import zoo
 from test_spectral import bf_markov_matrix, bf_rho_markov
 
 import jaxcons as jc
+from jaxcons._spectral import compiled
 from jaxcons._spectral import geneig_bracket as gb
 from jaxcons._spectral import operators as ops
 from jaxcons._spectral import progress as prog
@@ -26,9 +27,22 @@ def _sym(rng, shape):
     return x + np.swapaxes(x, -1, -2)
 
 
-@pytest.mark.parametrize("packed,group", [(True, 3), (False, 2)])
-@pytest.mark.parametrize("name", ["paper4", "cycle3", "complete3"])
-def test_compiled_operator_matches_host_operator_and_enumeration(name, packed, group):
+@pytest.mark.parametrize(
+    "name,packed,group,chunk",
+    [
+        ("paper4", True, 3, 8),
+        ("cycle3", True, 3, 8),
+        ("complete3", True, 2, 1),
+        ("paper4", False, 2, 1),
+        ("star4", True, 3, 1),
+        ("path4", False, 2, 8),
+    ],
+)
+def test_compiled_operator_matches_host_operator_and_enumeration(
+    name, packed, group, chunk, monkeypatch
+):
+    # chunk 1: chunks of two modes, so the mixing runs both on the chunk index and inside
+    monkeypatch.setattr(compiled, "CHUNK_BITS", chunk)
     g = zoo()[name]
     rng = np.random.default_rng(7)
     p = rng.uniform(0.2, 0.7, g.num_edges)
@@ -50,8 +64,7 @@ def test_compiled_operator_matches_host_operator_and_enumeration(name, packed, g
             np.testing.assert_allclose(
                 op.to_full(op.apply(Y, tau)), core.apply(op.to_full(Y), tau), atol=1e-12
             )
-            # left vectors map back with `left=True` (U with <U, Q> = <R, coordinates of Q>;
-            # the same map here, the coordinates are orthonormal)
+            # left vectors map back with `left=True` (U with <U, Q> = <R, coordinates of Q>)
             full_r = op.to_full(R, left=True)
             np.testing.assert_allclose(
                 op.to_full(op.adjoint(R, tau), left=True), core.adjoint(full_r, tau), atol=1e-12
@@ -59,6 +72,8 @@ def test_compiled_operator_matches_host_operator_and_enumeration(name, packed, g
             Qf = op.to_full(Y)
             assert abs(np.vdot(full_r, Qf) - np.vdot(R, Y)) < 1e-11
             np.testing.assert_allclose(op.from_full(op.to_full(Y)), Y, atol=1e-12)
+            # the left start is the same full matrix in left coordinates
+            np.testing.assert_allclose(op.to_full(op.left_start(Y), left=True), Qf, atol=1e-12)
             # the adjoint is the Hilbert-Schmidt adjoint
             assert abs(np.vdot(R, op.apply(Y, tau)) - np.vdot(op.adjoint(R, tau), Y)) < 1e-11
             # dT/dtau against central differences (T is quadratic in tau: exact to rounding)
@@ -99,6 +114,42 @@ def test_newton_against_the_host_root_finders_on_markov_cycles(n):
             assert (r - 1.0) * side > 0, (n, t, r)
     # fewer eigen-solves than the old Brent path needs evaluations
     assert nt.evaluations <= 8
+
+
+@pytest.mark.parametrize("name", ["paper4", "complete3", "star4"])
+def test_compiled_newton_on_general_graphs_against_enumeration_and_bisection(name, monkeypatch):
+    # the compiled operator and the JAX-side Krylov-Schur (forced on these small states) on
+    # graphs with edges into and out of the last node, weights and per-edge chains: the root
+    # against the enumerated operator and the host bisection
+    monkeypatch.setattr(ops.MarkovCore, "compiled_min", 0)
+    monkeypatch.setattr(thr, "KRYLOV_JAX_MIN", 0)
+    monkeypatch.setattr(compiled, "CHUNK_BITS", 2)
+    g = zoo()[name]
+    rng = np.random.default_rng(len(name))
+    p = rng.uniform(0.2, 0.7, g.num_edges)
+    q = rng.uniform(0.3, 0.9, g.num_edges)
+    g = g.with_weights(rng.uniform(0.5, 1.5, g.num_edges))
+    m = jc.MarkovModel(g, p, q)
+    assert isinstance(model_core(m).newton_operator(), CompiledMarkov)
+    nt = jc.tau_dagger(m, tol=1e-10, scan=0)
+    assert nt.method == "newton" and nt.radius_method == "arnoldi"
+    t = nt.tau
+    assert bf_rho_markov(g, p, q, t * (1 - 1e-8)) < 1 < bf_rho_markov(g, p, q, t * (1 + 1e-8))
+    bi = jc.tau_dagger(m, method="bisect", tol=1e-10, scan=0)
+    assert abs(t - bi.tau) <= 2e-10 * bi.tau
+
+
+def test_markov_guess_slope_is_the_slope_where_the_chain_is_iid():
+    # p + q = 1: each edge is on w.p. q at every step whatever it was, so the i.i.d. model of
+    # guess_slope is the Markov model itself and its slope is the Markov operator's
+    g = zoo()["paper4"]
+    g = g.with_weights(np.linspace(0.7, 1.2, g.num_edges))
+    q = np.linspace(0.4, 0.8, g.num_edges)
+    m = jc.MarkovModel(g, 1.0 - q, q)
+    core = model_core(m)
+    tau, h = jc.tau_dagger(m, scan=0).tau, 1e-5  # where the slope is positive
+    fd = (bf_rho_markov(g, 1 - q, q, tau + h) - bf_rho_markov(g, 1 - q, q, tau - h)) / (2 * h)
+    assert abs(core.guess_slope(tau) - fd) < 1e-6 * abs(fd)
 
 
 def test_rho_slope_against_finite_differences():

@@ -26,10 +26,14 @@ from .._errors import SolverError
 def _arnoldi_step(fn, m: int, shape: tuple):
     """One Arnoldi step as one compiled program: `w = fn(V[j], *args)`, orthogonalised against
     `V[:j+1]` (classical Gram-Schmidt, a second pass where the first cancelled) and stored,
-    normalised, in `V[j+1]` (in place)."""
+    normalised, in `V[j+1]` (in place: the store is a second program, `_store`, so that the
+    step only reads the basis and XLA need not copy it to update it). The new vector is
+    written into a donated buffer of the caller (`scratch`, the previous step's vector, already
+    stored): no fresh allocation of a state per step."""
     import jax.numpy as jnp
 
-    def step(V, j, args):
+    def step(V, j, args, scratch):
+        del scratch  # its buffer holds the result
         w = fn(V[j].reshape(shape), *args).reshape(-1)
         mask = (jnp.arange(m + 1) <= j).astype(w.dtype)
         n0 = jnp.linalg.norm(w)
@@ -45,10 +49,23 @@ def _arnoldi_step(fn, m: int, shape: tuple):
 
         w, h, beta = jax.lax.cond(beta < 0.7071 * n0, again, lambda a: a, (w, h, beta))
         safe = jnp.where(beta > 0, beta, 1.0)
-        V = V.at[j + 1].set(w / safe)
-        return V, h, beta
+        return w / safe, h, beta
 
-    return jax.jit(step, donate_argnums=(0,))
+    run = jax.jit(step, donate_argnums=(3,))
+    store = _store()
+
+    def f(V, j, args, scratch):
+        """`(V, h, beta, q)`; `scratch` (a flat state, donated) is not valid afterwards, `q`
+        (the new vector, also in `V[j+1]`) is the next step's `scratch`."""
+        q, h, beta = run(V, j, args, scratch)
+        return store(V, q, j + 1), h, beta, q
+
+    return f
+
+
+@functools.lru_cache(maxsize=1)
+def _store():
+    return jax.jit(lambda V, q, i: V.at[i].set(q), donate_argnums=(0,))
 
 
 @functools.lru_cache(maxsize=32)
@@ -121,13 +138,14 @@ def perron_arnoldi(
     step = _arnoldi_step(fn, m, shape)
     comb = _combine()
     V = _first(m, size)(jnp.asarray(v0, jnp.float64).reshape(shape))
+    scratch = jnp.zeros(size, jnp.float64)
     H = np.zeros((m + 1, m))
     k, apps, est, theta = 0, 0, np.inf, np.nan
     for _ in range(max_restarts):
         end = m
         invariant = False
         for j in range(k, m):
-            V, h, beta = step(V, j, args)
+            V, h, beta, scratch = step(V, j, args, scratch)
             apps += 1
             if counter is not None:
                 counter(1)
@@ -159,8 +177,8 @@ def perron_arnoldi(
                 # one step from x alone: h[0] = <x, fn(x)>, beta = |fn(x) - h[0] x|, so
                 # |fn(x) - theta x|^2 = beta^2 + (h[0] - theta)^2 (x is a unit vector)
                 del V
-                V1, h, beta = step(_first(m, size)(xj.reshape(shape)), 0, args)
-                del V1
+                V1, h, beta, scratch = step(_first(m, size)(xj.reshape(shape)), 0, args, scratch)
+                del V1, scratch
                 apps += 1
                 if counter is not None:
                     counter(1)

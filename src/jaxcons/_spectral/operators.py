@@ -569,6 +569,30 @@ class MarkovCore(HostCore):
             return None
         return 1.0 / r.rho if r.converged and np.isfinite(r.rho) and r.rho > 0 else None
 
+    #: `guess_slope` forms the i.i.d. matrix up to this many nodes (`n^2 x n^2`, dense).
+    guess_slope_max_n = 32
+
+    def guess_slope(self, tau: float):
+        """`d rho / d tau` at `tau` of the i.i.d. model of `threshold_guess` (dense, central
+        differences; `None` above `guess_slope_max_n` nodes): a first slope for the Newton
+        root find in place of the left Perron vector of this operator. The root find does
+        not rely on it: its later steps are secant steps, each value is an eigen-solve of
+        this operator, and the final bracket is checked."""
+        if self.n > self.guess_slope_max_n:
+            return None
+        iid = IIDCore(
+            params_from_arrays(IIDCore, self.n, self.prm.edges, self.prm.w, self.stationary_on())
+        )
+        VV = np.kron(*(2 * (orthonormal_complement_of_ones(self.n),)))
+
+        def rho(t):  # on (1-perp)⊗(1-perp): the projection's zero eigenvalues left out
+            return np.abs(np.linalg.eigvals(VV.T @ iid.expected_kron(t) @ VV)).max()
+
+        h = 1e-4 * tau
+        rp, rm = rho(tau + h), rho(tau - h)
+        d = float((rp - rm) / (2.0 * h))
+        return d if np.isfinite(d) and d > 0.0 else None
+
     def mode_w(self, tau: float) -> np.ndarray:
         """Shape `(M, n, n)`: `W_s = I - tau L_s` for every mode (small `E` only)."""
         M, n = self.num_modes, self.n

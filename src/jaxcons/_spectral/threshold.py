@@ -286,6 +286,10 @@ def threshold_copies(core, method: str) -> int:
 SLOPE_TOL = 1e-8
 SCAN_TOL = 1e-6
 SCAN_CLOSE = 1e-3
+#: a scan value is first solved to `SCAN_LOOSE_TOL` and kept where it lies more than
+#: `SCAN_LOOSE_MARGIN` such tolerances from 1 (else solved again to `SCAN_TOL`).
+SCAN_LOOSE_TOL = 1e-5
+SCAN_LOOSE_MARGIN = 1e3
 #: root-find evaluations far from the root: the eigen-solve tolerance is at most `LOOSE_TOL`
 #: and at least `radius_tol`, `LOOSE_FACTOR * |rho_prev - 1|^2` in between (the next Newton or
 #: secant residual is of that order, so a tolerance well below it does not slow the root
@@ -380,7 +384,11 @@ class _NewtonRho:
             self.records.append((float(tau), float(r.rho)))
             self._hist = [*self._hist[-1:], (float(tau), r.vector)]
         else:
-            r = self._solve(tau, False, self.v, tol=max(self.tol, SCAN_TOL))
+            # the side of 1 only: a loose solve first, tightened where rho is near 1 (the
+            # eigenvalue's error is of the order of the residual times its condition number)
+            r = self._solve(tau, False, self.v, tol=max(self.tol, SCAN_LOOSE_TOL))
+            if abs(r.rho - 1.0) <= SCAN_LOOSE_MARGIN * SCAN_LOOSE_TOL:
+                r = self._solve(tau, False, r.vector, tol=max(self.tol, SCAN_TOL))
             if abs(r.rho - 1.0) <= SCAN_CLOSE:
                 r = self._solve(tau, False, r.vector)
         self.v = r.vector
@@ -403,8 +411,11 @@ class _NewtonRho:
         """`d rho / d tau = <U, (dT/dtau) V> / <U, V>` at the last right vector `V` (the left
         vector `U` to `SLOPE_TOL`: an error `eps` in the slope only slows Newton to a linear
         rate `eps`)."""
-        # the first left solve starts from the right vector (equal for a normal operator)
-        u0 = self.u if self.u is not None else self.v
+        # the first left solve starts from the right vector (equal for a normal operator),
+        # in the left coordinates of the operator where they differ (`left_start`)
+        u0 = self.u
+        if u0 is None:
+            u0 = self.op.left_start(self.v) if hasattr(self.op, "left_start") else self.v
         r = self._solve(tau, True, u0, tol=max(self.tol, SLOPE_TOL))
         self.u = r.vector
         self.tracker.solve_done(planned)
@@ -426,14 +437,16 @@ def _with_args_last(raw):
 def _newton_threshold(core, *, tol, bracket, scan, radius_tol, want_vectors, progress):
     """Safeguarded Newton / secant on `rho(tau) = 1`.
 
-    The first step takes the exact slope `d rho/d tau` from the Perron pair (right and left
-    vectors); the later ones the secant slope through the last two evaluations (one
-    eigen-solve a step). Every solve is warm-started from the previous step's vector, and far
-    from the root runs to a looser tolerance (`LOOSE_TOL`, tightened as `|rho - 1|` falls;
-    a value near 1 is always recomputed to `radius_tol`). A step that leaves the current
-    bracket `[lo, hi]` (`rho(lo) < 1 <= rho(hi)`, unbounded until both sides were seen) is
-    replaced by bisection
-    (or by halving / doubling while one side is missing). The first point is
+    The first step takes the core's first slope where it has one (`guess_slope`, Markov: the
+    slope of the i.i.d. model of `threshold_guess`, no left eigen-solve), else the exact slope
+    `d rho/d tau` from the Perron pair (right and left vectors); the later ones the secant
+    slope through the last two evaluations (one eigen-solve a step; the exact slope where
+    the secant's is not positive). Every solve is warm-started from the previous step's
+    vector, and far from the root runs to a looser tolerance (`LOOSE_TOL`, tightened as
+    `|rho - 1|` falls; a value near 1 is always recomputed to `radius_tol`). A step that
+    leaves the current bracket `[lo, hi]` (`rho(lo) < 1 <= rho(hi)`, unbounded until both
+    sides were seen) is replaced by bisection (or by halving / doubling while one side is
+    missing). The first point is
     `core.threshold_guess()` (Markov: the i.i.d. threshold at the stationary on-probabilities)
     or the Lemma-1 step. At convergence the final bracket `tau (1 -+ 0.45 tol)` is evaluated,
     so `rho_at_bracket` is always filled.
@@ -490,6 +503,8 @@ def _newton_threshold(core, *, tol, bracket, scan, radius_tol, want_vectors, pro
             d = None
             if prev is not None and prev[0] != tau:
                 d = (rho - prev[1]) / (tau - prev[0])
+            if d is None and prev is None and hasattr(core, "guess_slope"):
+                d = core.guess_slope(tau)  # Markov: a first slope without the left solve
             if d is None or not (np.isfinite(d) and d > 0.0):
                 d = f.slope(tau, planned=max(1, 3 - it) + 1 + scan)
             prev = (tau, rho)

@@ -1,9 +1,11 @@
 """Benchmark: mean-square threshold time against the graph size, new method against the old.
 
-- i.i.d. `tau_dagger`, `cycle:N` and `er:N:P:1` (q = 0.8): geneig (one real Schur factorisation,
-  blocked Lyapunov solves, Arnoldi on A^{-1}B) with its default `verify` (which from
-  `GENEIG_VERIFY_N` nodes adds one adjoint eigen-solve for `rho_at_bracket`), against the same
-  solve with `verify=False` (the old cost: no `rho` at the bracket).
+- i.i.d. `tau_dagger`, `cycle:N` and `er:N:P:1` (q = 0.8): the default `method="auto"` (geneig,
+  `1 / rho(A^{-1}B)` with one real Schur factorisation, for small graphs and graphs of large hop
+  radius such as cycles; the Newton root find on the sparse forward operator for the others;
+  the row's `result_method` says which ran), against the default of an earlier source tree
+  (`--baseline-src`: its `auto`) or, without one, against `method="geneig"` of this tree, in
+  the same run. Every i.i.d. case records its progress reports.
 - Markov `tilde_tau_dagger`, directed `cycle:N` (p = 0.3, q = 0.8): the default `newton`
   (compiled float64 operator, safeguarded Newton with the slope from the Perron pair) against
   the old default `brent` (per-edge NumPy operator, ARPACK, Brent) where it is feasible in the
@@ -21,6 +23,11 @@ machine may be shared, so compare a method only with its baseline measured in th
     python benchmarks/scale_thresholds.py --markov 12,14,16 --iid-cycle 500,1000,2000
     python benchmarks/scale_thresholds.py --markov 12,14,16 --no-er --iid-cycle '' \
         --old-markov-max 0 --baseline-src /path/to/old/checkout/src --out /tmp/t.json
+    python benchmarks/scale_thresholds.py --markov '' --iid-cycle 2000 --er 1000:0.009,3000:0.003 \
+        --baseline-src /path/to/old/checkout/src --merge   # i.i.d. rows only, the rest kept
+
+`--merge` replaces only the rows of the kinds this run measures (`iid`, `markov`) in the
+existing JSON and keeps the others, with the `meta` of their run under `meta["kept"][kind]`.
 
 A Markov `newton` case records its progress reports (`progress`: elapsed seconds and the
 estimated seconds left, per report), so the estimate can be compared with the real end.
@@ -56,8 +63,17 @@ def run_case(spec: dict) -> dict:
     t0 = time.perf_counter()
     if kind == "iid":
         m = jc.IIDModel(g, 0.8)
-        verify = None if method == "geneig" else False
-        r = jc.tau_dagger(m, method="geneig", verify=verify)
+        seen = []
+        if method == "geneig-noverify":
+            r = jc.tau_dagger(m, method="geneig", verify=False, progress=seen.append)
+        else:  # "auto", "auto-baseline" (the baseline tree's default), "geneig", "newton"
+            name = "auto" if method.startswith("auto") else method
+            r = jc.tau_dagger(m, method=name, progress=seen.append)
+        extra["progress"] = [
+            [round(x.elapsed, 2), None if x.remaining is None else round(x.remaining, 2)]
+            for x in seen
+        ]
+        extra["result_method"] = r.method
     else:
         m = jc.MarkovModel(g, p=0.3, q=0.8)
         if method.startswith("newton"):  # the progress reports: elapsed against the estimate
@@ -152,15 +168,32 @@ def run(
         if n <= old_markov_max:
             old = one({"kind": "markov", "family": "cycle", "n": n, "method": "brent"})
             _compare(new, old)
-    for n in iid_cycle:
-        new = one({"kind": "iid", "family": "cycle", "n": n, "method": "geneig"})
-        old = one({"kind": "iid", "family": "cycle", "n": n, "method": "geneig-noverify"})
-        _compare(new, old)
-    for n, p in iid_er:
-        new = one({"kind": "iid", "family": "er", "n": n, "p": p, "method": "geneig"})
-        old = one({"kind": "iid", "family": "er", "n": n, "p": p, "method": "geneig-noverify"})
+    iid = [{"family": "cycle", "n": n} for n in iid_cycle]
+    iid += [{"family": "er", "n": n, "p": p} for n, p in iid_er]
+    for g in iid:
+        new = one(dict(g, kind="iid", method="auto"))
+        if baseline_src:
+            old = one(
+                dict(g, kind="iid", method="auto-baseline", src=os.path.abspath(baseline_src))
+            )
+        else:
+            old = one(dict(g, kind="iid", method="geneig"))
         _compare(new, old)
     return {"cases": cases, "meta": meta}
+
+
+def kept_rows(path: str, kinds: set) -> tuple[list, dict]:
+    """The rows of the JSON at `path` whose kind is not in `kinds`, and, per kept kind, the
+    `meta` of the run that measured it."""
+    if not os.path.exists(path):
+        return [], {}
+    with open(path) as fh:
+        old = json.load(fh)
+    rows = [c for c in old.get("cases", []) if c.get("kind") not in kinds]
+    prev = dict(old.get("meta", {}))
+    earlier = prev.pop("kept", {})
+    meta = {k: earlier.get(k, prev) for k in sorted({c["kind"] for c in rows})}
+    return rows, meta
 
 
 def _compare(new: dict, old: dict) -> None:
@@ -204,6 +237,11 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--timeout", type=float, default=600.0)
     ap.add_argument("--out", default=OUT)
+    ap.add_argument(
+        "--merge",
+        action="store_true",
+        help="keep the rows of the kinds not measured in this run from the existing --out file",
+    )
     a = ap.parse_args(argv)
     if a.case:
         print(json.dumps(run_case(json.loads(a.case))))
@@ -226,7 +264,15 @@ def main(argv=None) -> int:
 
     os.makedirs(os.path.dirname(a.out), exist_ok=True)
 
+    markov = kw.get("markov", (8, 10, 12, 14, 16))
+    kinds = {"markov"} if markov else set()
+    if kw.get("iid_cycle", (1,)) or kw.get("iid_er", (1,)):
+        kinds.add("iid")
+    rows, kept = kept_rows(a.out, kinds) if a.merge else ([], {})
+
     def write(doc):
+        if a.merge:  # the other kinds' rows as they were when this run started
+            doc = {"cases": rows + doc["cases"], "meta": dict(doc["meta"], kept=kept)}
         atomic_write_bytes(a.out, (json.dumps(doc, indent=1) + "\n").encode())
 
     write(

@@ -9,6 +9,8 @@ import scipy.linalg as sla
 
 import jaxcons as jc
 from jaxcons._spectral import geneig_bracket as gb
+from jaxcons._spectral import iid_forward
+from jaxcons._spectral import progress as prog
 from jaxcons._spectral import threshold as thr
 from jaxcons._spectral.operators import (
     GenEigIID,
@@ -174,3 +176,162 @@ def test_forward_bracket_solve_is_capped(monkeypatch):
     rlo, rhi, apps = gb.forward_bracket_rho(core, 0.999 * tau, 1.001 * tau, core.start(), 1e-12)
     assert np.isnan(rlo) and np.isnan(rhi)
     assert 0 < apps <= 4 * gb.FORWARD_NCV
+
+
+# ------------------------------------------------------- the Newton root find on T_tau itself
+
+
+def _undirected(g):
+    e = np.asarray(g.edges)
+    both = np.unique(np.concatenate([e, e[:, ::-1]]), axis=0)
+    return jc.Graph.from_edges(both, n=g.n)
+
+
+def _forward_models():
+    rng = np.random.default_rng(7)
+    er = jc.erdos_renyi(40, 0.15, 3)
+    weighted = er.with_weights(rng.uniform(0.5, 2.0, er.num_edges))
+    return {
+        "cycle": jc.IIDModel(jc.cycle(12), 0.6),
+        "path (undirected)": jc.IIDModel(jc.path(10), 0.7),
+        "er directed": jc.IIDModel(jc.erdos_renyi(60, 0.1, 1), 0.8),
+        "er undirected": jc.IIDModel(_undirected(jc.erdos_renyi(50, 0.06, 2)), 0.5),
+        "er weighted, per-edge q": jc.IIDModel(weighted, rng.uniform(0.2, 0.95, er.num_edges)),
+    }
+
+
+def _sym_in_complement(rng, n):
+    S = rng.standard_normal((n, n))
+    S = S + S.T
+    J = np.eye(n) - 1.0 / n
+    return J @ S @ J
+
+
+def _small_models():
+    rng = np.random.default_rng(8)
+    er = jc.erdos_renyi(14, 0.3, 4)
+    weighted = er.with_weights(rng.uniform(0.5, 2.0, er.num_edges))
+    return {
+        "cycle": jc.IIDModel(jc.cycle(9), 0.6),
+        "er undirected": jc.IIDModel(_undirected(jc.erdos_renyi(12, 0.2, 2)), 0.5),
+        "er weighted, per-edge q": jc.IIDModel(weighted, rng.uniform(0.2, 0.95, er.num_edges)),
+    }
+
+
+@pytest.mark.parametrize("name", list(_small_models()))
+def test_forward_operator_matches_the_dense_matrix(name):
+    # IIDForward (two sparse products, symmetrised output) against the N^2 x N^2 matrix
+    # (J⊗J) E[W⊗W] (J⊗J) in closed form, and its adjoint against the transpose; dT/dtau and the
+    # split T_t = I - t A + t^2 B against the same matrix at three values of t
+    m = _small_models()[name]
+    core = model_core(m)
+    op = iid_forward.IIDForward(core)
+    n = core.n
+    rng = np.random.default_rng(3)
+    S, R = _sym_in_complement(rng, n), _sym_in_complement(rng, n)
+    tau, h = 0.37, 1e-4
+    K = core.dense(tau)
+    np.testing.assert_allclose(op.apply(S, tau).ravel(), K @ S.ravel(), atol=1e-12)
+    np.testing.assert_allclose(op.adjoint(R, tau).ravel(), K.T @ R.ravel(), atol=1e-12)
+    dK = (core.dense(tau + h) - core.dense(tau - h)) / (2 * h)  # exact: quadratic in tau
+    np.testing.assert_allclose(op.dtau(S, tau).ravel(), dK @ S.ravel(), atol=1e-9)
+    A, B = op.parts(S)
+    for t in (0.1, 0.5, 1.3):
+        np.testing.assert_allclose(S - t * A + t * t * B, op.apply(S, t), atol=1e-12)
+
+
+@pytest.mark.float64
+@pytest.mark.parametrize("name", list(_forward_models()))
+def test_newton_threshold_matches_geneig(name):
+    # the root find on the forward operator and geneig (1 / rho(A^-1 B)) agree to the
+    # solvers' tolerance; the newton bracket is straddled by the dense rho where N^2 is small
+    m = _forward_models()[name]
+    ge = jc.tau_dagger(m, method="geneig", verify=False)
+    nt = jc.tau_dagger(m, method="newton")
+    assert nt.method == "newton" and ge.method == "geneig"
+    assert abs(nt.tau - ge.tau) <= 2e-10 * ge.tau
+    lo, hi = nt.bracket
+    assert lo < nt.tau < hi and hi - lo <= 1e-10 * hi
+    assert nt.rho_at_bracket[0] < 1.0 <= nt.rho_at_bracket[1]
+    assert nt.monotone is None and nt.scan == ()  # i.i.d.: the stable set is an interval
+    if m.graph.n <= 12:
+        core = model_core(m)
+        rho = [np.max(np.abs(np.linalg.eigvals(core.dense(t)))) for t in (lo, hi)]
+        assert rho[0] < 1.0 <= rho[1] + 1e-14
+
+
+@pytest.mark.float64
+@pytest.mark.parametrize("name", ["er directed", "er weighted, per-edge q"])
+def test_slope_and_quadratic_model_against_finite_differences(name):
+    # d rho / d tau = <U, T'V> / <U, V> from the forward operator's Perron pair against
+    # central differences of rho (dense eigenvalues, a separate code path); the quadratic model
+    # <U, T_t V> / <U, V> has rho's value and slope at its point and follows it to second order
+    m = _forward_models()[name]
+    core = model_core(m)
+    op = core.newton_operator()
+    tau = 0.8 * jc.tau_dagger(m, method="geneig", verify=False).tau
+    f = thr._NewtonRho(op, 1e-13, prog.Tracker())
+    rho = f.rho(tau)
+    d = f.slope(tau)
+
+    def rho_at(t):
+        return thr._core_radius(core, t, method="arnoldi", tol=1e-14).rho
+
+    h = 1e-5 * tau
+    fd = (rho_at(tau + h) - rho_at(tau - h)) / (2 * h)
+    assert abs(d - fd) <= 1e-6 * abs(fd)
+    model = op.quadratic_model(f.u, f.v)
+    assert model.valid
+    assert abs(model.value(tau) - rho) <= 1e-11
+    assert abs(model.slope(tau) - d) <= 1e-9 * abs(d)
+    for dt in (0.02, 0.04):  # the model's error is of second order in t - tau
+        err = abs(model.value(tau * (1 + dt)) - rho_at(tau * (1 + dt)))
+        assert err <= 50.0 * (dt * tau) ** 2 * abs(d) / tau
+    # the model's first root a / b is a root of m(t) = 1 other than 0, and root() finds it
+    r = model.first_root()
+    assert abs(model.value(r) - 1.0) <= 1e-12 and r > 0
+    assert abs(model.root(r * 1.01, 0.0, 0.0) - r) <= 1e-12 * r
+
+
+def test_hop_radius_and_auto_rule_depend_on_the_graph_only():
+    cyc = jc.cycle(2000)
+    src, dst = np.asarray(cyc.src), np.asarray(cyc.dst)
+    assert iid_forward.hop_radius(cyc.n, src, dst) == 1000
+    p = jc.path(9)
+    assert iid_forward.hop_radius(9, np.asarray(p.src), np.asarray(p.dst)) == 8
+    # a node no edge reaches: radius n
+    assert iid_forward.hop_radius(4, np.array([0, 1]), np.array([1, 2])) == 4
+    assert iid_forward.auto_method(cyc.n, src, dst) == "geneig"  # long cycle: no gap
+    er = jc.erdos_renyi(3000, 0.003, 1)
+    assert iid_forward.auto_method(er.n, np.asarray(er.src), np.asarray(er.dst)) == "newton"
+    small = jc.erdos_renyi(100, 0.1, 1)
+    assert iid_forward.auto_method(100, np.asarray(small.src), np.asarray(small.dst)) == "geneig"
+    # the rule reads the graph, not q, the weights or the machine: the same for other q
+    for q in (0.1, 0.9):
+        assert model_core(jc.IIDModel(er, q)).threshold_method == "newton"
+        assert model_core(jc.IIDModel(small, q)).threshold_method == "geneig"
+
+
+@pytest.mark.float64
+def test_auto_runs_newton_above_the_size_rule_and_records_it(monkeypatch):
+    monkeypatch.setattr(iid_forward, "FORWARD_MIN_N", 30)
+    m = _forward_models()["er directed"]
+    auto = jc.tau_dagger(m)
+    assert auto.method == "newton"
+    ge = jc.tau_dagger(m, method="geneig", verify=False)
+    assert abs(auto.tau - ge.tau) <= 2e-10 * ge.tau
+    assert jc.tau_dagger(_forward_models()["cycle"]).method == "geneig"
+
+
+@pytest.mark.float64
+def test_newton_gradient_matches_geneig_gradient():
+    # the implicit derivative with the forward operator's Perron pair (method="newton") equals
+    # the one from geneig's, per edge, for q and the weights
+    m = _forward_models()["er weighted, per-edge q"]
+    gn = jc.threshold_gradient(m, method="newton")
+    gg = jc.threshold_gradient(m, method="geneig")
+    assert abs(gn.tau - gg.tau) <= 2e-10 * gg.tau
+    np.testing.assert_allclose(gn.d_q, gg.d_q, rtol=1e-6, atol=1e-9 * np.abs(gg.d_q).max())
+    np.testing.assert_allclose(
+        gn.d_weights, gg.d_weights, rtol=1e-6, atol=1e-9 * np.abs(gg.d_weights).max()
+    )

@@ -38,7 +38,8 @@ def register(subparsers) -> None:
         "--method",
         choices=["auto", "geneig", "newton", "brent", "bisect"],
         default="auto",
-        help="threshold method (auto: geneig for iid, newton for markov)",
+        help="threshold method (auto: newton for markov; for iid, newton on large graphs of "
+        "small hop radius, geneig otherwise)",
     )
     p.add_argument(
         "--radius-method",
@@ -78,11 +79,26 @@ def long_solve_notice(model, method: str) -> str:
                 "progress with the time left follows"
             )
         return ""
-    if n >= LONG_IID_NODES and method in ("auto", "geneig"):
+    if n < LONG_IID_NODES:
+        return ""
+    if method == "auto":
+        import numpy as np
+
+        from .._spectral.iid_forward import auto_method
+
+        g = model.graph
+        method = auto_method(n, np.asarray(g.src), np.asarray(g.dst))
+    if method == "geneig":
         return (
             f"a large solve: {n} nodes, an O(N^3) real Schur factorisation and some twenty "
             f"O(N^3) operator applications ({n - 1}^2 numbers each); progress with the time left "
             "follows"
+        )
+    if method == "newton":
+        return (
+            f"a large solve: {n} nodes, a root find on the sparse forward operator, some hundred "
+            f"applications of O(N |E| + N^2) each ({n}^2 numbers, {E} edges); progress with the "
+            "time left follows"
         )
     return ""
 

@@ -32,6 +32,7 @@ from .basis import _ones_reflector, orthonormal_complement_of_ones  # noqa: F401
 from .compiled import CompiledMarkov
 from .eigensolve import DENSE_MAX, solve_radius
 from .errors import ProblemTooLargeError
+from .iid_forward import IIDForward, auto_method
 
 # ------------------------------------------------------------------------------------ params
 
@@ -264,7 +265,6 @@ class IIDCore(HostCore):
 
     kind = "iid"
     dense_max = DENSE_MAX
-    threshold_method = "geneig"
     has_geneig = True
     uses_p = False
 
@@ -308,17 +308,26 @@ class IIDCore(HostCore):
         X[np.diag_indices(self.n)] += (2.0 * tau) * self.diag_term(S)
         return _project(X)
 
+    @property
+    def threshold_method(self) -> str:
+        """`method="auto"` of the threshold: `iid_forward.auto_method` (geneig, or newton on
+        the forward operator for a large graph of small hop radius), from the graph only."""
+        return auto_method(self.n, self.src, self.dst)
+
     def newton_operator(self):
         """The operator the Newton root find runs on (`apply`, `adjoint`, `dtau`, `start`,
-        `state_shape`, `to_full`): this core itself."""
-        return self
+        `state_shape`, `to_full`): `IIDForward`, the same maps on symmetric states with two
+        sparse products an application."""
+        return IIDForward(self)
 
-    def to_full(self, X):
+    def to_full(self, X, left: bool = False):
         return X
 
     def threshold_guess(self):
-        """A first point for the Newton root find, or `None` (then the bracket search)."""
-        return None
+        """A first point for the Newton root find: `<J, A(J)> / <J, B(J)>`, the step at which
+        the uniform second moment `J` keeps its size to first order (`T_tau = I - tau A +
+        tau^2 B`); the root itself where `J` is the Perron vector (a directed cycle)."""
+        return IIDForward(self).rayleigh_tau(self.start())
 
     def adjoint(self, R: np.ndarray, tau: float) -> np.ndarray:
         """`T_tau^*(R) = E[W' J R J W]` projected: `J E[W' R W] J` for `R = J R J`."""

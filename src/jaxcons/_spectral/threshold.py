@@ -3,9 +3,17 @@ Theorem 3): roots of `rho(T_tau) = 1`, and their derivatives by implicit differe
 
 Methods:
 
-- `"geneig"` (i.i.d. only, the default there): `tau_dagger = 1 / rho(A^{-1} B)`, with
-  one real Schur factorisation of `V' Lq V` reused for every Lyapunov solve (Bartels–Stewart,
-  blocked) and Arnoldi on `A^{-1} B`. No bisection.
+- `"geneig"` (i.i.d. only): `tau_dagger = 1 / rho(A^{-1} B)`, with one real Schur
+  factorisation of `V' Lq V` reused for every Lyapunov solve (Bartels–Stewart, blocked) and
+  Arnoldi on `A^{-1} B`. No bisection; `O(N^3)` an application.
+- `"newton"`: a safeguarded root find on `rho(T_tau) = 1` with the slope from the left/right
+  Perron vectors. Markov: on the compiled operator. i.i.d.: on the sparse forward operator
+  (`iid_forward.IIDForward`, `O(N |E| + N^2)` an application), where `T_tau` is quadratic in
+  `tau`: the steps are roots of the two-sided model `<U, T_t V> / <U, V>` from the Perron pair
+  at the first point, corrected by the value at the last one.
+- `"auto"`: newton for Markov; for i.i.d., newton from `FORWARD_MIN_N` nodes on graphs whose
+  hop radius is at most `FORWARD_MAX_HOPS` (the forward eigen-solves need a spectral gap, which
+  long cycles and lattices lack), geneig otherwise: a function of the graph only.
 - `"brent"` (the default for Markov): a smooth, safeguarded root finder (secant / inverse
   quadratic interpolation with bisection fallback, `scipy.optimize.brentq`) on `rho(tau) - 1`,
   each `rho` warm-started from the previous eigenvector.
@@ -434,6 +442,32 @@ def _with_args_last(raw):
     return g
 
 
+def _quadratic_step(f, model, tm, tau, rho, first_tol, planned):
+    """One root-find step on the operator's quadratic model of `rho` (i.i.d.; `f.op` has
+    `quadratic_model`): returns `(new tau, the model's slope there, model, tm)`, with
+    `d = None` where the model is not usable (then the secant / exact slope step).
+
+    At the first point `tm` the left vector is solved (to `first_tol`, like the right one) and
+    the model `m(t) = <U, T_t V> / <U, V>` built; its root `<U, A V> / <U, B V>` is the step.
+    `m` has `rho`'s value and slope at `tm`, so `rho - m = c (t - tm)^2 + O((t - tm)^3)`: each
+    later step is the root of `m(t) + c (t - tm)^2 = 1` with `c` from the last point (the
+    corrected model is exact there; one eigen-solve a step)."""
+    if model is None:
+        r = f._solve(tau, True, f.u if f.u is not None else f.v, tol=max(f.tol, first_tol))
+        f.u = r.vector
+        f.tracker.solve_done(planned)
+        model = f.op.quadratic_model(f.u, f.v)
+        if not model.valid:
+            return float("nan"), None, model, tau
+        new = model.first_root()
+        return new, model.slope(new), model, tau
+    if not model.valid:
+        return float("nan"), None, model, tm
+    c = (rho - model.value(tau)) / (tau - tm) ** 2 if tau != tm else 0.0
+    new = model.root(tau, tm, c)
+    return new, model.slope(new) + 2.0 * c * (new - tm), model, tm
+
+
 def _newton_threshold(core, *, tol, bracket, scan, radius_tol, want_vectors, progress):
     """Safeguarded Newton / secant on `rho(tau) = 1`.
 
@@ -452,7 +486,6 @@ def _newton_threshold(core, *, tol, bracket, scan, radius_tol, want_vectors, pro
     so `rho_at_bracket` is always filled.
     """
     import jax
-
 
     t0 = time.perf_counter()
     scan = 4 if scan is None else scan
@@ -481,9 +514,14 @@ def _newton_threshold(core, *, tol, bracket, scan, radius_tol, want_vectors, pro
         converged = False
         d = None
         prev = None  # the last evaluation (tau, rho), for the secant slope
+        model = tm = None  # i.i.d.: the quadratic model of rho and the point it is from
+        first_tol = getattr(op, "first_tol", LOOSE_TOL)
         for it in range(NEWTON_MAXITER):
-            rtol = LOOSE_TOL if prev is None else LOOSE_FACTOR * (prev[1] - 1.0) ** 2
-            rtol = max(radius_tol, min(LOOSE_TOL, rtol))
+            if prev is None:
+                rtol = first_tol
+            else:
+                rtol = min(LOOSE_TOL, LOOSE_FACTOR * (prev[1] - 1.0) ** 2)
+            rtol = max(radius_tol, rtol)
             rho = f.rho(tau, planned=max(1, 4 - it) + 1 + scan, tol=rtol)
             if rho < 1.0:
                 lo = tau if lo is None else max(lo, tau)
@@ -501,14 +539,21 @@ def _newton_threshold(core, *, tol, bracket, scan, radius_tol, want_vectors, pro
             # eigen-solve a step where Newton's quadratic rate costs two); the exact slope again
             # where the secant's is not positive
             d = None
-            if prev is not None and prev[0] != tau:
-                d = (rho - prev[1]) / (tau - prev[0])
-            if d is None and prev is None and hasattr(core, "guess_slope"):
-                d = core.guess_slope(tau)  # Markov: a first slope without the left solve
-            if d is None or not (np.isfinite(d) and d > 0.0):
-                d = f.slope(tau, planned=max(1, 3 - it) + 1 + scan)
+            if hasattr(op, "quadratic_model"):  # i.i.d.: T_tau is quadratic in tau
+                plan = max(1, 3 - it) + 1 + scan
+                new, d, model, tm = _quadratic_step(f, model, tm, tau, rho, first_tol, plan)
+                if d is not None and abs(new - tau) <= 0.25 * tol * tau:
+                    tau, converged = new, True  # the final bracket is checked below
+                    break
+            if d is None:
+                if prev is not None and prev[0] != tau:
+                    d = (rho - prev[1]) / (tau - prev[0])
+                if d is None and prev is None and hasattr(core, "guess_slope"):
+                    d = core.guess_slope(tau)  # Markov: a first slope without the left solve
+                if d is None or not (np.isfinite(d) and d > 0.0):
+                    d = f.slope(tau, planned=max(1, 3 - it) + 1 + scan)
+                new = tau - (rho - 1.0) / d if (np.isfinite(d) and d > 0.0) else float("nan")
             prev = (tau, rho)
-            new = tau - (rho - 1.0) / d if (np.isfinite(d) and d > 0.0) else float("nan")
             a = 0.0 if lo is None else lo
             b = np.inf if hi is None else hi
             if not (a < new < b):
@@ -626,6 +671,8 @@ def _host_threshold(
     if method == "auto":
         method = core.threshold_method
     if method == "newton":
+        if scan is None and core.has_geneig:
+            scan = 0  # i.i.d.: the stable set is provably the interval (0, tau_dagger)
         return _newton_threshold(
             core,
             tol=tol,
@@ -845,13 +892,19 @@ def tau_dagger(
 
     - `model`: an `IIDModel` or `MarkovModel` whose graph has a directed spanning tree (else
       `SpanningTreeError`, naming the unreached nodes).
-    - `method`: `"auto"` (geneig for i.i.d., newton for Markov), `"geneig"`, `"newton"`
-      (safeguarded Newton with the slope from the left/right Perron vectors, on the compiled
-      operator), `"brent"`, `"bisect"` (both on the host operator, evaluations of `rho` only).
+    - `method`: `"auto"` (newton for Markov; for i.i.d., newton on graphs of at least
+      `FORWARD_MIN_N` nodes and hop radius at most `FORWARD_MAX_HOPS`, geneig otherwise; a
+      function of the graph only, `.method` says which ran), `"geneig"` (i.i.d.:
+      `1 / rho(A^{-1} B)`, `O(N^3)` an application), `"newton"` (safeguarded Newton with the
+      slope from the left/right Perron vectors; Markov: on the compiled operator; i.i.d.: on
+      the sparse forward operator, `O(N |E| + N^2)` an application, no scan by default: the
+      stable set is an interval), `"brent"`, `"bisect"` (both on the host operator,
+      evaluations of `rho` only).
     - `tol`: relative width of the final bracket.
     - `bracket`: optional `(lo, hi)` with `rho(lo) < 1 <= rho(hi)`; found automatically otherwise.
     - `scan`: number of extra points for the monotonicity scan over `(0, 2 tau]` (default 4
-      for the root finders, 0 for geneig).
+      for the root finders, 0 for geneig and the i.i.d. newton: the i.i.d. stable set is
+      provably an interval).
     - `radius_method`: how each `rho` is computed (`"auto"`: dense when tiny, else Arnoldi).
     - `verify`: geneig: `True` evaluates `rho` at both ends of the bracket; `None` (default)
       does so up to `GENEIG_VERIFY_N` nodes and above evaluates it by a capped, warm-started
@@ -1080,7 +1133,8 @@ def threshold_gradient(model, *, variant: str = "plain", method: str = "auto") -
     - `variant`: `"plain"` (default): the threshold on the step size `tau`. `"exp"` (Remark 1,
       continuous self-access, step `s = 1 - exp(-tau)`): the threshold on `tau`,
       `-log(1 - s_dagger)`, and its gradient (`inf` with zero gradient when `s_dagger >= 1`).
-    - `method`: the threshold method (`"auto"`, `"geneig"`, `"brent"`, `"bisect"`).
+    - `method`: the threshold method (`"auto"`, `"geneig"`, `"newton"`, `"brent"`,
+      `"bisect"`; see `tau_dagger`).
 
     **Returns:** a `ThresholdGradient` (`.tau`, `.d_q`, `.d_p`, `.d_weights`; per edge).
 

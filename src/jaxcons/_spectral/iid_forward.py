@@ -1,0 +1,231 @@
+"""The i.i.d. second-moment operator on symmetric states, for the Newton threshold root find.
+
+`T_tau(S) = J (S - tau A0(S) + tau^2 B0(S)) J` with `A0(S) = Lq S + S Lq'` and
+`B0(S) = Lq S Lq' + D(S)` (`D` the diagonal edge-variance term, see `operators.py`). On a
+symmetric `S`, `S Lq' = (Lq S)'` and `Lq S Lq' = Lq (Lq S)'`, so one application is two sparse
+products `P = Lq S`, `Lq P'` (`O((|E| + N) N)`) and a few `O(N^2)` passes, against the
+`O(N^3)` dense products of the generalized-eigenvalue form (`GenEigIID`). The symmetric part of
+`J (c0 S + 2 c1 P + c2 B0(S)) J` is `J (c0 S + c1 A0(S) + c2 B0(S)) J`, so the transpose of `P`
+is never added explicitly: the output is symmetrised once instead.
+
+The operator is a map of symmetric matrices (the second moments; its spectral radius there is
+the radius on all matrices, the Perron vector being PSD). Its adjoint for the Frobenius inner
+product is `T_tau^*(R) = J (R - tau (Lq' R + R Lq) + tau^2 (Lq' R Lq + D^*(R))) J`,
+`D^*(R) = sum_e c_e a_e^2 R_ii (e_i - e_j)(e_i - e_j)'` for `e = (j, i)`.
+
+`auto_method` is the i.i.d. threshold's `method="auto"` rule: a function of the graph only.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from jaxtyping import Float
+
+#: `method="auto"` for the i.i.d. threshold: the Newton root find on this operator from this
+#: many nodes on (below, geneig's `O(N^3)` dense work is small and it needs no root find) ...
+FORWARD_MIN_N = 256
+#: ... on graphs whose hop radius from node 0 (edges taken both ways) is at most this. The
+#: forward eigen-solves converge at the rate of `T_tau`'s spectral gap, which the slow
+#: (smooth) modes close like the inverse square of the graph's length scale: a long cycle or a
+#: lattice has eigenvalues `1 - O(1/N^2)` next to the Perron value, where geneig (whose
+#: operator `A^{-1} B` has no such cluster) is the method that converges.
+FORWARD_MAX_HOPS = 12
+
+
+def hop_radius(n: int, src: np.ndarray, dst: np.ndarray) -> int:
+    """Largest breadth-first distance from node 0 on the graph with every edge taken both
+    ways (`n` if some node is unreached). `O(N + |E|)`."""
+    import scipy.sparse as sp
+    from scipy.sparse.csgraph import breadth_first_order
+
+    if n <= 1:
+        return 0
+    adj = sp.coo_array((np.ones(len(src)), (src, dst)), shape=(n, n)).tocsr()
+    adj = (adj + adj.T).tocsr()
+    order, pred = breadth_first_order(adj, 0, directed=True, return_predecessors=True)
+    if len(order) < n:
+        return n
+    depth = np.zeros(n, np.int64)
+    for v in order[1:]:  # breadth-first order: a node's predecessor comes before it
+        depth[v] = depth[pred[v]] + 1
+    return int(depth.max())
+
+
+def auto_method(n: int, src: np.ndarray, dst: np.ndarray) -> str:
+    """`"newton"` (the forward operator) for a large graph of small hop radius, `"geneig"`
+    otherwise (`FORWARD_MIN_N`, `FORWARD_MAX_HOPS`)."""
+    if n < FORWARD_MIN_N:
+        return "geneig"
+    return "newton" if hop_radius(n, src, dst) <= FORWARD_MAX_HOPS else "geneig"
+
+
+#: the tile of the blocked transposes (in cache, where NumPy's strided transpose is not)
+_TILE = 256
+
+
+def _center(X: np.ndarray) -> np.ndarray:
+    """`J X J` in place."""
+    X -= X.mean(axis=1, keepdims=True)
+    X -= X.mean(axis=0, keepdims=True)
+    return X
+
+
+def _transposed(X: np.ndarray) -> np.ndarray:
+    """`X'` as a C-ordered copy, in row tiles."""
+    out = np.empty((X.shape[1], X.shape[0]))
+    for a in range(0, X.shape[0], _TILE):
+        out[:, a : a + _TILE] = X[a : a + _TILE].T
+    return out
+
+
+def _symmetrised(X: np.ndarray) -> np.ndarray:
+    """`(X + X') / 2` in place (square `X`), tile pair by tile pair."""
+    n = X.shape[0]
+    for a in range(0, n, _TILE):
+        D = X[a : a + _TILE, a : a + _TILE]
+        D += D.T.copy()
+        D *= 0.5
+        for b in range(a + _TILE, n, _TILE):
+            U, L = X[a : a + _TILE, b : b + _TILE], X[b : b + _TILE, a : a + _TILE]
+            U += L.T
+            U *= 0.5
+            L[...] = U.T
+    return X
+
+
+class IIDForward:
+    """`T_tau`, `T_tau^*` and `d T_tau / d tau` on symmetric `(n, n)` states of an `IIDCore`.
+
+    The operator interface of the Newton root find: `apply(S, tau)`, `adjoint(R, tau)`,
+    `dtau(S, tau)`, `start()`, `state_shape`, `to_full(X, left=False)`; and `parts(S)`, the
+    pair `(A(S), B(S))` with `T_tau = I - tau A + tau^2 B` on `J S J = S`.
+    """
+
+    def __init__(self, core):
+        self.core = core
+        self.n = core.n
+        self.Lq, self.LqT = core.Lq, core.LqT
+        i, j = core.dst, core.src
+        self._i, self._j, self._ca2 = i, j, core.ca2
+        self._diag = np.diag_indices(core.n)
+
+    state_shape = property(lambda self: (self.n, self.n))
+
+    def start(self) -> Float[np.ndarray, "n n"]:
+        return self.core.start()
+
+    def to_full(self, X, left: bool = False):
+        return X
+
+    def _diag_term(self, S):
+        i, j = self._i, self._j
+        v = self._ca2 * (S[i, i] - S[i, j] - S[j, i] + S[j, j])
+        return np.bincount(i, weights=v, minlength=self.n)
+
+    def _combine(self, S, c0: float, c1: float, c2: float) -> Float[np.ndarray, "n n"]:
+        """`J (c0 S + c1 A0(S) + c2 B0(S)) J` for a symmetric `(n, n)` `S`."""
+        P = self.Lq @ S
+        if c2 != 0.0:
+            X = self.Lq @ _transposed(P)  # Lq S Lq'
+            X *= c2
+            X[self._diag] += c2 * self._diag_term(S)
+            if c1 != 0.0:
+                P *= 2.0 * c1
+                X += P
+        else:
+            X = P
+            X *= 2.0 * c1
+        if c0 != 0.0:
+            X += c0 * S if c0 != 1.0 else S
+        return _symmetrised(_center(X))
+
+    def apply(self, S, tau: float) -> Float[np.ndarray, "n n"]:
+        """`T_tau(S)` for a symmetric `S = J S J`."""
+        return self._combine(S, 1.0, -tau, tau * tau)
+
+    def dtau(self, S, tau: float) -> Float[np.ndarray, "n n"]:
+        """`d T_tau(S) / d tau = J (-A0(S) + 2 tau B0(S)) J`."""
+        return self._combine(S, 0.0, -1.0, 2.0 * tau)
+
+    def parts(self, S) -> tuple[Float[np.ndarray, "n n"], Float[np.ndarray, "n n"]]:
+        """`(J A0(S) J, J B0(S) J)`."""
+        return self._combine(S, 0.0, 1.0, 0.0), self._combine(S, 0.0, 0.0, 1.0)
+
+    def adjoint(self, R, tau: float) -> Float[np.ndarray, "n n"]:
+        """`T_tau^*(R)` for a symmetric `R` (projected first: `T^*(J R J)`)."""
+        R = _center(np.array(R, np.float64))
+        P = self.LqT @ R
+        X = self.LqT @ _transposed(P)  # Lq' R Lq
+        X *= tau * tau
+        P *= -2.0 * tau
+        X += P
+        X += R
+        i, j = self._i, self._j
+        wgt = (tau * tau) * self._ca2 * R[i, i]
+        n = self.n
+        d = np.bincount(i, weights=wgt, minlength=n) + np.bincount(j, weights=wgt, minlength=n)
+        X[self._diag] += d
+        flat = X.reshape(-1)
+        np.subtract.at(flat, i * n + j, wgt)
+        np.subtract.at(flat, j * n + i, wgt)
+        return _symmetrised(_center(X))
+
+    #: the tolerance of the Newton root find's first eigen-solves (see `FIRST_TOL`)
+    first_tol = property(lambda self: FIRST_TOL)
+
+    def quadratic_model(self, U, V) -> QuadraticModel:
+        """The model `<U, T_t V> / <U, V>` of `rho(t)` from a left/right Perron pair."""
+        return QuadraticModel(self, U, V)
+
+    def rayleigh_tau(self, S) -> float:
+        """`<S, A(S)> / <S, B(S)>`: the `tau` at which `<S, T_tau(S)> = <S, S>` (the root of
+        the quadratic `1 - tau a + tau^2 b = 1`); at an eigenvector of `T` with eigenvalue 1 it
+        is the threshold itself. `nan` when `<S, B(S)> <= 0`."""
+        a, b = self.parts(S)
+        den = float(np.vdot(S, b))
+        return float(np.vdot(S, a)) / den if den > 0.0 else float("nan")
+
+
+#: the tolerance of the first eigen-solves (right and left vectors at the first point): the
+#: quadratic model's root is accurate to second order in their error, and the later solves
+#: are warm-started near the root
+FIRST_TOL = 1e-4
+
+
+class QuadraticModel:
+    """`rho(t) ~ m(t) = <U, T_t V> / <U, V> = 1 - a t + b t^2` from a left/right Perron pair
+    `(U, V)` at one point `tm` (`T_t = I - t A + t^2 B` is quadratic in `t`): `m` has `rho`'s
+    value and slope at `tm` (the eigenvalue's first-order perturbation), so
+    `rho - m = O((t - tm)^2)`. `first_root()` is `a / b`, the root other than `t = 0` of
+    `m(t) = 1` (the two-sided generalized Rayleigh quotient `<U, A V> / <U, B V>`);
+    `root(t0, tm, c)` the root nearest `t0` of `m(t) + c (t - tm)^2 = 1`.
+    """
+
+    def __init__(self, op: IIDForward, U, V):
+        A, B = op.parts(V)
+        n0 = float(np.vdot(U, V))
+        self.a = float(np.vdot(U, A)) / n0 if n0 else float("nan")
+        self.b = float(np.vdot(U, B)) / n0 if n0 else float("nan")
+        self.valid = bool(np.isfinite(self.a) and np.isfinite(self.b) and self.a > 0 < self.b)
+
+    def value(self, t: float) -> float:
+        return 1.0 - self.a * t + self.b * t * t
+
+    def slope(self, t: float) -> float:
+        return -self.a + 2.0 * self.b * t
+
+    def first_root(self) -> float:
+        return self.a / self.b
+
+    def root(self, t0: float, tm: float, c: float) -> float:
+        """Root nearest `t0` of `(b + c) t^2 - (a + 2 c tm) t + c tm^2 = 0` (nan if none)."""
+        k2, k1, k0 = self.b + c, -(self.a + 2.0 * c * tm), c * tm * tm
+        disc = k1 * k1 - 4.0 * k2 * k0
+        if not (disc >= 0.0 and k2 != 0.0):
+            return float("nan")
+        # the two roots without cancellation: w = -(k1 + sign(k1) sqrt(disc)) / 2, roots
+        # w / k2 and k0 / w
+        w = -0.5 * (k1 + np.copysign(np.sqrt(disc), k1))
+        roots = [w / k2, k0 / w if w != 0.0 else float("nan")]
+        roots = [x for x in roots if np.isfinite(x)]
+        return float(min(roots, key=lambda x: abs(x - t0))) if roots else float("nan")

@@ -104,6 +104,7 @@ nav:
       - Reproduction: api/reproduce.md
       - Distributed runs: api/distributed.md
       - Errors: api/errors.md
+      - Extending: api/extend.md
       - Other: api/other.md
   - Citing: citing.md
   - Changelog: changelog.md

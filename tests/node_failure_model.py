@@ -1,6 +1,7 @@
 """A third network model in one file: every node fails independently with probability `r_i` at
 every step, and a failed node hears nobody (all its in-edges are off). Used by the tests to show
-that the path engine simulates a new model without any change elsewhere."""
+that the path engine simulates a new model without any change elsewhere, written with the
+public extension names of `jaxcons.extend` only."""
 
 from __future__ import annotations
 
@@ -8,9 +9,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
 
-from jaxcons._graph import Graph
-from jaxcons._kernels import on_thresholds
-from jaxcons._network.base import AbstractNetworkModel, as_param, pack_bits
+from jaxcons.extend import AbstractNetworkModel, Graph, as_param, on_thresholds, pack_bits
 
 
 class NodeFailureModel(AbstractNetworkModel):

@@ -113,3 +113,21 @@ def test_every_error_type_is_defined_in_one_module():
                 if any(b.endswith(("Error", "Exception")) for b in bases):
                     stray.append(f"{path.relative_to(src)}:{node.name}")
     assert not stray, stray
+
+
+def test_a_new_model_needs_only_the_public_extension_names():
+    """The example model of the test suite imports nothing private: `jaxcons` and
+    `jaxcons.extend` are the whole extension surface, and every name of `jaxcons.extend`
+    is what its `__all__` says."""
+    import ast
+    from pathlib import Path
+
+    import jaxcons.extend as ext
+
+    src = (Path(__file__).parent / "node_failure_model.py").read_text()
+    mods = {
+        n.module for n in ast.walk(ast.parse(src)) if isinstance(n, ast.ImportFrom) and n.module
+    }
+    assert {m for m in mods if m.startswith("jaxcons")} <= {"jaxcons", "jaxcons.extend"}, mods
+    assert sorted(ext.__all__) == sorted(n for n in vars(ext) if not n.startswith("_"))
+    assert ext.AbstractNetworkModel is jc.AbstractNetworkModel and ext.Graph is jc.Graph

@@ -83,6 +83,9 @@ def test_api_signatures_are_formatted_and_functions_come_first(site):
     errors = (site / "api" / "errors" / "index.html").read_text()
     for name in ("InputError", "ProblemTooLargeError", "CheckpointError", "DistributedError"):
         assert f'id="jaxcons.{name}"' in errors and f'id="jaxcons.{name}"' not in page, name
+    extend = (site / "api" / "extend" / "index.html").read_text()
+    for name in ("AbstractNetworkModel", "register_analysis_core", "register_tile_kernel"):
+        assert f'id="jaxcons.extend.{name}"' in extend, name
 
 
 def test_readme_throughput_table_is_the_benchmark_json():

@@ -17,9 +17,10 @@ demo: $(STAMP)
 	$(BIN)/jaxcons reproduce --out demo-output
 
 # The suite runs in parallel (pytest-xdist), one worker per core up to 4, each test file on one
-# worker (module fixtures are built once). `$(BIN)/python -m pytest -q` runs it in one process.
+# worker (module fixtures are built once), and lists its 30 slowest tests (to keep it short).
+# `$(BIN)/python -m pytest -q` runs it in one process.
 test: $(STAMP)
-	$(BIN)/python -m pytest -q -n auto --maxprocesses 4 --dist loadfile
+	$(BIN)/python -m pytest -q -n auto --maxprocesses 4 --dist loadfile --durations=30
 
 # The documentation tools are in the test extra (the test suite builds the site too).
 docs: $(STAMP)

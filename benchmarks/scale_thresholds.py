@@ -7,9 +7,10 @@
   (`--baseline-src`: its `auto`) or, without one, against `method="geneig"` of this tree, in
   the same run. Every i.i.d. case records its progress reports.
 - Markov `tilde_tau_dagger`, directed `cycle:N` (p = 0.3, q = 0.8): the default `newton`
-  (compiled float64 operator, safeguarded Newton with the slope from the Perron pair) against
-  the old default `brent` (per-edge NumPy operator, ARPACK, Brent) where it is feasible in the
-  time cap, both with the default monotonicity scan.
+  (compiled float64 operator in grounded coordinates, safeguarded Newton / secant steps, the
+  first slope from the i.i.d. model), with `--baseline-src` also an earlier tree's `newton`
+  (the rows `newton-baseline`), and the old default `brent` (per-edge NumPy operator, ARPACK,
+  Brent) up to `--old-markov-max` edges, all with the default monotonicity scan.
 
 Every case runs in its own subprocess under a time cap (`timeout`), so the first call's
 compilation is included and the peak memory (`peak_rss_mb`) is per case. The answers of the

@@ -275,10 +275,12 @@ KRYLOV_JAX_MIN = 1 << 18
 JAX_NCV = 10
 #: the memory of the Markov Newton solve, in full Markov states (`2^|E| N^2` float64 numbers
 #: each), the size rule of its refusal: the Krylov-Schur basis (`JAX_NCV + 1` packed states of
-#: a little over half a full one), the operator's working arrays (unpacked blocks) and the host
-#: copies of the vectors (right, left, the two behind the extrapolated start). The scale
-#: benchmark records the peak resident memory (`peak_rss_mb`) beside it.
-NEWTON_COPIES = 18
+#: a little under half a full one), the operator's outputs and the Arnoldi step's vector (the
+#: block products themselves run chunk by chunk), and the host copies of the vectors (right,
+#: left, the two behind the extrapolated start); from the measured peak of the cycle:16 solve
+#: (resident memory less the interpreter's), rounded up. The scale benchmark records the peak
+#: resident memory (`peak_rss_mb`) beside it.
+NEWTON_COPIES = 17
 
 
 def threshold_copies(core, method: str) -> int:

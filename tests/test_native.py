@@ -24,7 +24,7 @@ from jaxcons._engine.core import tile_run
 from jaxcons._engine.rng import Threefry, Xoshiro128pp
 from jaxcons._errors import InputError
 from jaxcons._estimators.base import TileContext
-from jaxcons._estimators.plain import PlainEstimator
+from jaxcons._estimators.plain import PlainEstimator, arrays_tile
 
 HAVE_COMPILER = any(shutil.which(c) for c in ("c++", "g++", "clang++"))
 needs_native = pytest.mark.skipif(
@@ -45,14 +45,14 @@ def test_the_kernel_is_built_where_a_compiler_is():
 
 def _blocks(model, *, kernel, k=20, t=1024, dtype=jnp.float32, x_init="fixed", x0=None,
             rounds=20, n_paths=None, steps=None, eps=1e-6, start=0, isa=None,
-            tables=None, rng=None):  # fmt: skip
+            tables=None, rng=None, layout="rows"):  # fmt: skip
     """One tile's block statistics `(8, k + 1, t // 512)` by the XLA scan or the native kernel."""
     n = model.graph.n
     x0 = np.linspace(-1.0, 2.0, n) if x0 is None else np.asarray(x0, float)
     s = np.full(k, 0.9) * (1 + 0.1 * np.sin(np.arange(k))) if steps is None else steps
     est = PlainEstimator(
         model=model, x0=jnp.asarray(x0, dtype), step_sizes=jnp.asarray(s, dtype), x_init=x_init,
-        dtype=dtype, eps=eps, kernel=kernel, tables=tables,
+        dtype=dtype, eps=eps, kernel=kernel, tables=tables, layout=layout,
     )  # fmt: skip
     key = jnp.asarray([7, 42], jnp.uint32)
     # the paths start + 0 .. n_paths - 1 are real, the last ones of the tile padding
@@ -126,6 +126,27 @@ CASES = {
         {"dtype": jnp.float64, "x_init": "normal", "rng": XO},
     ),
     "xoshiro far path indices": (jc.IIDModel(P4, 0.5), {"start": 4_000_000_000, "rng": XO}),
+    # past 64 edges (the XLA program in its array layout): carry words built one by one, the
+    # last one partly filled
+    "100 edges, four per word": (jc.IIDModel(jc.cycle(100), 0.6), {"k": 6, "layout": "arrays"}),
+    "xoshiro 97 edges, markov one per word": (
+        jc.MarkovModel(jc.cycle(97), 0.3, 0.6, draw_group=1),
+        {"k": 6, "rng": XO, "layout": "arrays"},
+    ),
+    "xoshiro random graph, 321 edges, markov pairs": (
+        jc.MarkovModel(jc.from_spec("er:40:0.2:3"), 0.3, 0.6),
+        {"k": 6, "rng": XO, "layout": "arrays", "steps": np.full(6, 0.05)},
+    ),
+    "random graph, 321 edges, pairs, threefry 13": (
+        jc.IIDModel(jc.from_spec("er:40:0.2:3"), 0.7, draw_group=2),
+        {"k": 6, "rounds": 13, "layout": "arrays", "steps": np.full(6, 0.05)},
+    ),
+    "xoshiro float64 random graph, normal x0": (
+        jc.IIDModel(jc.from_spec("er:40:0.2:3"), 0.8),
+        dict(
+            k=5, rng=XO, layout="arrays", steps=np.full(5, 0.05), x_init="normal", dtype=jnp.float64
+        ),
+    ),
 }
 
 
@@ -191,6 +212,8 @@ VARIANT_CASES = [
     "two carry words, four per word",
     "xoshiro markov pairs",
     "xoshiro cycle 32, four per word",
+    "xoshiro random graph, 321 edges, markov pairs",
+    "random graph, 321 edges, pairs, threefry 13",
 ]
 
 
@@ -254,6 +277,27 @@ def test_native_runs_are_invariant_to_chunks_and_devices(rng):
     for other in (b, c):
         for f in ("mean_X", "mean_X2", "se_X2", "mean_d2", "se_d2", "frac_below_eps"):
             np.testing.assert_array_equal(getattr(a, f), getattr(other, f), err_msg=f)
+
+
+@needs_native
+def test_native_past_64_edges_runs_in_the_array_layouts_tiles():
+    """Past 64 edges `kernel="auto"` takes the native kernel too (a function of the model), in
+    the array layout's tiles (the initial states come from XLA one tile at a time): the XLA
+    array layout's numbers to rounding, and bitwise the same whatever the chunks."""
+    m = jc.IIDModel(jc.from_spec("er:60:0.1:2"), 0.8)
+    assert m.graph.num_edges > 64
+    x0 = np.linspace(0.0, 1.0, 60)
+    kw = dict(paths=1500, steps=12, seed=5, progress=False, estimator="plain", exact="off")
+    rn = jc.simulate(m, 0.05, x0, **kw)
+    assert rn.metadata["kernel"] == str(_native.native_status())
+    assert rn.metadata["tile"] == arrays_tile(m)
+    rx = jc.simulate(m, 0.05, x0, kernel="xla", **kw)
+    assert rx.metadata["layout"] == "arrays" and rx.metadata["rng"] == rn.metadata["rng"]
+    np.testing.assert_allclose(rn.mean_X2, rx.mean_X2, rtol=1e-5)
+    np.testing.assert_allclose(rn.mean_d2, rx.mean_d2, rtol=1e-5)
+    rc = jc.simulate(m, 0.05, x0, chunk_size=600, **kw)
+    for f in ("mean_X", "mean_X2", "se_X2", "mean_d2", "se_d2", "frac_below_eps"):
+        np.testing.assert_array_equal(getattr(rn, f), getattr(rc, f), err_msg=f)
 
 
 def test_kernel_argument_is_checked():

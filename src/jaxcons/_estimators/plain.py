@@ -111,6 +111,9 @@ class PlainEstimator(AbstractEstimator):
         return self.layout == "rows"
 
     def tile_bounds(self) -> tuple[int, int]:
+        bounds = tile_kernel(self.kernel).tile_bounds(self)
+        if bounds is not None:
+            return bounds
         if self.layout == "arrays":
             t = arrays_tile(self.model)
             return (t, t)
@@ -250,6 +253,11 @@ class TileKernel:
 
     def prepare(self, model):
         """Host-side data for `PlainEstimator.tables` (computed once per run), or None."""
+        return None
+
+    def tile_bounds(self, est: PlainEstimator) -> tuple[int, int] | None:
+        """The tiles (`AbstractEstimator.tile_bounds`) `est` runs in with this kernel, or None:
+        the estimator's own (a function of `est` only: the tile never changes the numbers)."""
         return None
 
     def describe(self) -> str:

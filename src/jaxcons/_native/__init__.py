@@ -19,7 +19,9 @@ streams of `jaxcons._engine.rng_xoshiro.Xoshiro128pp`, seeded and carried inside
 Which statistics it reduces is the estimator's: `plain_blocks` hands the kernel each column's
 monomial of the primitives (`jaxcons._estimators.plain.MONOMIALS`) and op (sum or max), and the
 kernel reduces them by the block trees of `jaxcons._engine.reduce`. The edge states, hence the
-random paths, are the XLA program's bit for bit.
+random paths, are the XLA program's bit for bit. It takes graphs of any size up to `MAX_NODES`
+nodes and `MAX_EDGES` edges (in-edge lists by destination, CSR); on those the XLA program runs
+in its array layout, the kernel runs in that layout's tiles (`NativeKernel.tile_bounds`).
 
 **Rounding.** The kernel is compiled without fast-math and without floating-point contraction,
 so each of its variants (`runnable_isas`: baseline x86-64, AVX2, AVX-512) computes the same bits
@@ -54,7 +56,14 @@ from .._engine.rng import Threefry, Xoshiro128pp
 from .._errors import InputError
 from .._estimate import COUNT_SCALE
 from .._estimators.base import BLOCK
-from .._estimators.plain import MONOMIALS, PRIMITIVES, TileKernel, register_tile_kernel
+from .._estimators.plain import (
+    MONOMIALS,
+    PRIMITIVES,
+    TileKernel,
+    arrays_tile,
+    auto_layout,
+    register_tile_kernel,
+)
 from .._kernels import initial_states, on_thresholds
 from .._network.base import draw_groups, mode_thresholds, top_mode
 from .._network.iid import IIDModel
@@ -63,8 +72,10 @@ from .build import source_hash
 
 #: The FFI target name of the kernel.
 TARGET = "jaxcons_plain_tile"
-#: Most edges the kernel takes (the packed edge states of a path fit two 32-bit words).
-MAX_EDGES = 64
+#: Most nodes and edges the kernel takes (plain.cc: `MAX_NODES`, `MAX_EDGES`; a block of 512
+#: paths holds `512 N` states and `512 ceil(E / 32)` words of edge states, twice).
+MAX_NODES = 1 << 24
+MAX_EDGES = 1 << 26
 #: The instruction sets the library is compiled for (x86-64; elsewhere only "generic").
 #: `JAXCONS_NATIVE_ISA` in the environment picks one instead of the widest the CPU runs.
 ISAS = ("generic", "avx2", "avx512")
@@ -291,11 +302,11 @@ def unsupported_reason(model, dtype, rng) -> str | None:
         )
     if not isinstance(rng, Threefry | Xoshiro128pp):
         return f"the native kernel draws Threefry-2x32 and xoshiro128++ words only, not {rng.name}"
-    e = model.graph.num_edges
-    if not 1 <= e <= MAX_EDGES:
+    e, n = model.graph.num_edges, model.graph.n
+    if not 1 <= e <= MAX_EDGES or n > MAX_NODES:
         return (
-            f"the native kernel takes graphs with 1 to {MAX_EDGES} edges, this one has {e} "
-            "(larger graphs run in the XLA program's array layout)"
+            f"the native kernel takes graphs with 1 to {MAX_EDGES} edges and at most "
+            f"{MAX_NODES} nodes, this one has {e} edges and {n} nodes"
         )
     if jnp.dtype(dtype) not in (jnp.dtype(jnp.float32), jnp.dtype(jnp.float64)):
         return f"the native kernel runs float32 and float64 states, not {jnp.dtype(dtype)}"
@@ -319,6 +330,14 @@ class NativeKernel(TileKernel):
 
     def prepare(self, model):
         return host_draw_tables(model)
+
+    def tile_bounds(self, est):
+        # the initial states of a tile come from XLA as one (N, T) array: on the graphs the XLA
+        # program runs in the array layout, the array layout's tile bounds it
+        if auto_layout(est.model) == "arrays":
+            t = arrays_tile(est.model)
+            return (t, t)
+        return None
 
     def describe(self) -> str:
         return str(native_status())

@@ -53,6 +53,9 @@ namespace JAXCONS_NS {
 
 constexpr int VB = JAXCONS_VECTOR_BYTES;  // bytes per register
 constexpr int BL = 512;  // paths per statistics block (jaxcons._estimators.base.BLOCK)
+// The largest graphs taken (jaxcons._native.MAX_NODES, MAX_EDGES): a block's states and edge
+// states are n BL and ceil(E / 32) BL words, its in-edge records 24 bytes each
+constexpr int64_t MAX_NODES = int64_t{1} << 24, MAX_EDGES = int64_t{1} << 26;
 // Registers per state value in the update (update_observe): the paths of UNROLL registers share
 // the loops over nodes and edges. Two with 32 registers (AVX-512), four with 16 (measured).
 #ifndef JAXCONS_UNROLL
@@ -480,15 +483,12 @@ static inline __attribute__((always_inline)) void draw(const Config<F>& c,
   constexpr int ROWS = MARKOV ? SLOTS : 1;
   const int64_t nw = c.words_per_step;
   const int64_t nmw = (c.e + 31) / 32;
-  U acc[NU][2];  // the words of the carry under construction (E <= 64)
-#pragma GCC unroll 8
-  for (int u = 0; u < NU; ++u) {
-    acc[u][0] = U{};
-    acc[u][1] = U{};
-  }
+  // the carry is built word by word: the groups of word w are w * PER .. (w + 1) * PER - 1
+  // (G divides 32, and PER is even: the two words of one Threefry block share a carry word)
+  constexpr int64_t PER = 32 / G;
   const U ones = splat<U>(1u);
-  // group g's edge states of register u from its word wv, into acc[u]
-  auto group = [&](int u, int64_t g, const U wv) __attribute__((always_inline)) {
+  // group g's edge states of register u from its word wv, shifted to their place in the word
+  auto group = [&](int u, int64_t g, const U wv) __attribute__((always_inline)) -> U {
     const int64_t e0 = g * G;
     const int64_t word = e0 / 32;
     const uint32_t sh = static_cast<uint32_t>(e0 % 32);
@@ -544,7 +544,7 @@ static inline __attribute__((always_inline)) void draw(const Config<F>& c,
       const uint32_t cap = tab[SLOTS - 1];
       bits = cnt < cap ? cnt : splat<U>(cap);
     }
-    acc[u][word] |= bits << sh;
+    return bits << sh;
   };
   if constexpr (XO && VB == 64) {
     // 32 registers: the NU streams advance side by side (their chains of dependent operations
@@ -553,9 +553,14 @@ static inline __attribute__((always_inline)) void draw(const Config<F>& c,
 #pragma GCC unroll 8
     for (int u = 0; u < NU; ++u)
       for (int j = 0; j < 4; ++j) st[u][j] = load<U>(xs + j * BL + u * W);
-    for (int64_t g = 0; g < nw; ++g) {
+    for (int64_t w = 0; w < nmw; ++w) {
+      U acc[NU] = {};
+      for (int64_t g = w * PER; g < nw && g < (w + 1) * PER; ++g) {
 #pragma GCC unroll 8
-      for (int u = 0; u < NU; ++u) group(u, g, xoshiro_next(st[u]));
+        for (int u = 0; u < NU; ++u) acc[u] |= group(u, g, xoshiro_next(st[u]));
+      }
+#pragma GCC unroll 8
+      for (int u = 0; u < NU; ++u) store(nm + w * BL + u * W, acc[u]);
     }
 #pragma GCC unroll 8
     for (int u = 0; u < NU; ++u)
@@ -566,30 +571,38 @@ static inline __attribute__((always_inline)) void draw(const Config<F>& c,
     for (int u = 0; u < NU; ++u) {
       U st[4];
       for (int j = 0; j < 4; ++j) st[j] = load<U>(xs + j * BL + u * W);
-      for (int64_t g = 0; g < nw; ++g) group(u, g, xoshiro_next(st));
+      for (int64_t w = 0; w < nmw; ++w) {
+        U acc{};
+        for (int64_t g = w * PER; g < nw && g < (w + 1) * PER; ++g)
+          acc |= group(u, g, xoshiro_next(st));
+        store(nm + w * BL + u * W, acc);
+      }
       for (int j = 0; j < 4; ++j) store(xs + j * BL + u * W, st[j]);
     }
   } else {
     U idx[NU];
 #pragma GCC unroll 8
     for (int u = 0; u < NU; ++u) idx[u] = load<U>(index + u * W);
-    for (int64_t p = 0; p < (nw + 1) / 2; ++p) {
-      U y0[NU], y1[NU];
+    for (int64_t w = 0; w < nmw; ++w) {
+      U acc[NU] = {};
+      const int64_t g1 = nw < (w + 1) * PER ? nw : (w + 1) * PER;
+      for (int64_t p = w * PER / 2; p < (g1 + 1) / 2; ++p) {
+        U y0[NU], y1[NU];
 #pragma GCC unroll 8
-      for (int u = 0; u < NU; ++u) {
-        y0[u] = idx[u];
-        y1[u] = splat<U>(static_cast<uint32_t>(p));
-      }
-      threefry_n<ROUNDS, NU>(k0, k1, y0, y1);
-      for (int64_t g = 2 * p; g < 2 * p + 2 && g < nw; ++g) {
+        for (int u = 0; u < NU; ++u) {
+          y0[u] = idx[u];
+          y1[u] = splat<U>(static_cast<uint32_t>(p));
+        }
+        threefry_n<ROUNDS, NU>(k0, k1, y0, y1);
+        for (int64_t g = 2 * p; g < 2 * p + 2 && g < g1; ++g) {
 #pragma GCC unroll 8
-        for (int u = 0; u < NU; ++u) group(u, g, g == 2 * p ? y0[u] : y1[u]);
+          for (int u = 0; u < NU; ++u) acc[u] |= group(u, g, g == 2 * p ? y0[u] : y1[u]);
+        }
       }
+#pragma GCC unroll 8
+      for (int u = 0; u < NU; ++u) store(nm + w * BL + u * W, acc[u]);
     }
   }
-#pragma GCC unroll 8
-  for (int u = 0; u < NU; ++u)
-    for (int64_t j = 0; j < nmw; ++j) store(nm + j * BL + u * W, acc[u][j]);
 }
 
 // ---------------------------------------------------------------------------- block reduction
@@ -748,11 +761,10 @@ struct Signature {
   int n;
   const int* power;
   const bool* max;
-  void (*run)(const double*, const int64_t*, double*, int64_t);
 };
 template <typename S>
 constexpr Signature signature() {
-  return Signature{S::N, S::power, S::max, &S::run};
+  return Signature{S::N, S::power, S::max};
 }
 using SigCount = Fused<Col<1, false>>;
 using SigX = Fused<Col<1, false>, Col<2, false>, Col<2, true>, Col<4, false>>;
@@ -1124,8 +1136,9 @@ ffi::Error plain_tile(ffi::Buffer<ffi::U32> key, ffi::Buffer<ffi::U32> index,
                                   lanes, fuse, plan))
     return ffi::Error::InvalidArgument(why);
   const int64_t ncol = static_cast<int64_t>(plan.ncol);
-  if (static_cast<int64_t>(dst.size()) != e || e > 64 || n < 1)
-    return ffi::Error::InvalidArgument("jaxcons_plain_tile: needs 1 <= n and at most 64 edges");
+  if (static_cast<int64_t>(dst.size()) != e || e < 1 || e > MAX_EDGES || n < 1 || n > MAX_NODES)
+    return ffi::Error::InvalidArgument(
+        "jaxcons_plain_tile: needs 1 <= n <= 2^24 and 1 <= E <= 2^26 edges");
   for (int64_t k = 0; k < e; ++k)
     if (src[k] < 0 || src[k] >= n || dst[k] < 0 || dst[k] >= n)
       return ffi::Error::InvalidArgument("jaxcons_plain_tile: edge endpoint out of range");

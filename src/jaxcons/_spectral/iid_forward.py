@@ -19,7 +19,9 @@ product is `T_tau^*(R) = J (R - tau (Lq' R + R Lq) + tau^2 (Lq' R Lq + D^*(R))) 
 from __future__ import annotations
 
 import numpy as np
+import scipy.sparse as sp
 from jaxtyping import Float
+from scipy.sparse.csgraph import breadth_first_order
 
 #: `method="auto"` for the i.i.d. threshold: the Newton root find on this operator from this
 #: many nodes on (below, geneig's `O(N^3)` dense work is small and it needs no root find) ...
@@ -35,9 +37,6 @@ FORWARD_MAX_HOPS = 12
 def hop_radius(n: int, src: np.ndarray, dst: np.ndarray) -> int:
     """Largest breadth-first distance from node 0 on the graph with every edge taken both
     ways (`n` if some node is unreached). `O(N + |E|)`."""
-    import scipy.sparse as sp
-    from scipy.sparse.csgraph import breadth_first_order
-
     if n <= 1:
         return 0
     adj = sp.coo_array((np.ones(len(src)), (src, dst)), shape=(n, n)).tocsr()

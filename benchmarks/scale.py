@@ -3,9 +3,10 @@
 For each case (`cycle:N`, `er:N:P:SEED`, a random geometric graph from networkx), in a fresh
 process per measurement so that compile time and peak memory are the case's own:
 
-- jaxcons `simulate` (plain estimator, default generator and layout, float32, one host device
-  per thread): the first call's wall time (compilation included) and, after it, a timed run of
-  the same shape: path-steps/s and path-edge-steps/s; the process' peak resident memory;
+- jaxcons `simulate` (plain estimator, default generator, layout and kernel: `kernel="auto"`,
+  the native kernel where it is built, recorded per measurement; float32, one host device per
+  thread): the first call's wall and CPU time (compilation included) and, after it, a timed run
+  of the same shape: path-steps/s and path-edge-steps/s; the process' peak resident memory;
 - the Numba peer written for general graphs (`peers/numba_csr.py`: CSR in-edges, lock-step
   lanes, one xoshiro128++ stream per path, the same statistics), same threads, its compilation
   cached and timed apart.
@@ -44,7 +45,8 @@ ap.add_argument(
     "--targets",
     action="store_true",
     help="also time the two reference runs: er:1000:0.01:1 with 10^5 paths x 100 steps and "
-    "cycle:100000 with 10^4 paths x 100 steps (jaxcons only, one round)",
+    "cycle:100000 with 10^4 paths x 100 steps (jaxcons, default kernel and kernel='xla', one "
+    "round)",
 )
 ap.add_argument("--out", default=os.path.join(HERE, "results", "scale.json"))
 ap.add_argument("--plot", default=os.path.join(ROOT, "docs", "figure_scale.png"))
@@ -69,8 +71,12 @@ Q = 0.8
 
 def worker(tool: str, spec: str, paths: int, steps: int, threads: int) -> dict:
     """One measurement in this (fresh) process: the first call, a second timed call of the
-    same shape, and the process' peak resident memory."""
+    same shape, and the process' peak resident memory. `tool`: `"jaxcons"` (kernel="auto"),
+    `"jaxcons:KERNEL"` (that kernel) or `"numba_csr"`."""
     import numpy as np
+
+    tool, _, kernel = tool.partition(":")
+    kernel = kernel or "auto"
 
     if tool == "jaxcons":
         import jax
@@ -86,13 +92,17 @@ def worker(tool: str, spec: str, paths: int, steps: int, threads: int) -> dict:
     if tool == "jaxcons":
         m = jc.IIDModel(g, Q)
         kw = dict(paths=paths, steps=steps, estimator="plain", exact="off", progress=False)
-        t = time.perf_counter()
+        kw["kernel"] = kernel
+        t, c = time.perf_counter(), time.process_time()
         jc.simulate(m, tau, x0, **kw)
         out["first_s"] = time.perf_counter() - t
-        t = time.perf_counter()
+        out["first_cpu_s"] = time.process_time() - c
+        t, c = time.perf_counter(), time.process_time()
         r = jc.simulate(m, tau, x0, seed=1, **kw)
         out["run_s"] = time.perf_counter() - t
+        out["run_cpu_s"] = time.process_time() - c
         out.update(layout=r.metadata["layout"], rng=r.metadata["rng"], tile=r.metadata["tile"])
+        out["kernel"] = r.metadata["kernel"]
         out["mean_d2_last"] = float(r.mean_d2[-1])
     else:
         from peers import numba_csr as peer
@@ -189,7 +199,8 @@ def markdown(results) -> str:
         )
     for t in results.get("targets", []):
         lines.append(
-            f"\nReference run {t['spec']}, {t['paths']} paths x {t['steps']} steps: "
+            f"\nReference run {t['spec']}, {t['paths']} paths x {t['steps']} steps, kernel "
+            f"{t.get('kernel', 'auto')}: "
             f"{t['total_s']:.0f} s wall (first call, compilation included: {t['first_s']:.1f} s), "
             f"peak memory {t['peak_rss_mb']:.0f} MB."
         )
@@ -209,7 +220,7 @@ def plot(results, path):
     names = sorted(results["cases"], key=lambda n: results["cases"][n]["edges"])
     edges = [results["cases"][n]["edges"] for n in names]
     fig, ax = plt.subplots(1, 2, figsize=(10, 4))
-    for tool, label in (("jaxcons", "jaxcons (array layout)"), ("numba_csr", "Numba CSR peer")):
+    for tool, label in (("jaxcons", "jaxcons (default kernel)"), ("numba_csr", "Numba CSR peer")):
         rate = [results["cases"][n][tool]["path_edge_steps_per_s"]["median"] for n in names]
         first = [results["cases"][n][tool]["compile_s"]["median"] for n in names]
         ax[0].loglog(edges, rate, "o-", label=label)
@@ -291,12 +302,19 @@ def main(args):
         out["cases"][name] = c
     if args.targets:
         out["targets"] = []
+        # the default run (kernel="auto": the native kernel where it is built) beside the XLA
+        # program (its array layout), in the same run
         for spec, paths, steps in (("er:1000:0.01:1", 10**5, 100), ("cycle:100000", 10**4, 100)):
-            res = _measure("jaxcons", spec, paths, steps, args.threads)
-            res["spec"] = spec
-            res["total_s"] = res["first_s"]  # the first call is the whole run a user waits for
-            out["targets"].append(res)
-            print(f"target {spec}: first call {res['first_s']:.1f} s", flush=True)
+            for tool in ("jaxcons", "jaxcons:xla"):
+                res = _measure(tool, spec, paths, steps, args.threads)
+                res["spec"], res["tool"] = spec, tool
+                res["total_s"] = res["first_s"]  # the first call is the whole run a user waits
+                out["targets"].append(res)
+                print(
+                    f"target {spec} {tool} ({res['kernel']}): first call {res['first_s']:.1f} s "
+                    f"({res['first_cpu_s']:.1f} CPU-s), peak {res['peak_rss_mb']:.0f} MB",
+                    flush=True,
+                )
     out["wall_s"] = time.perf_counter() - t0
     atomic_write(args.out, json.dumps(out, indent=1) + "\n")
     print(markdown(out))

@@ -5,7 +5,7 @@ VENV := .venv
 BIN := $(VENV)/bin
 STAMP := $(VENV)/.installed
 
-.PHONY: demo test docs docs-serve bench lint clean
+.PHONY: demo test test-floors docs docs-serve bench lint clean
 
 $(STAMP): pyproject.toml hatch_build.py src/jaxcons/_native/build.py $(wildcard src/jaxcons/_native/*.cc)
 	test -x $(BIN)/python || $(PY) -m venv $(VENV)
@@ -21,6 +21,18 @@ demo: $(STAMP)
 # `$(BIN)/python -m pytest -q` runs it in one process.
 test: $(STAMP)
 	$(BIN)/python -m pytest -q -n auto --maxprocesses 4 --dist loadfile --durations=30
+
+# The core of the suite at the oldest dependency versions pyproject.toml allows (.ci/floors.txt),
+# in its own environment.
+FLOORS_VENV := .venv-floors
+FLOORS_TESTS := tests/test_models.py tests/test_graph.py tests/test_spectral.py \
+	tests/test_threshold.py tests/test_moments.py tests/test_simulate.py tests/test_guided.py \
+	tests/test_engine.py tests/test_design.py tests/test_lyapunov.py tests/test_results_convention.py
+test-floors:
+	test -x $(FLOORS_VENV)/bin/python || $(PY) -m venv $(FLOORS_VENV)
+	$(FLOORS_VENV)/bin/python -m pip install -q --upgrade pip
+	$(FLOORS_VENV)/bin/python -m pip install -q -c .ci/floors.txt -e ".[test]"
+	$(FLOORS_VENV)/bin/python -m pytest -q -n auto --maxprocesses 4 --dist loadfile $(FLOORS_TESTS)
 
 # The documentation tools are in the test extra (the test suite builds the site too).
 docs: $(STAMP)
@@ -39,4 +51,4 @@ lint: $(STAMP)
 	$(BIN)/ruff format --check src tests benchmarks docs/gen_benchmarks.py
 
 clean:
-	rm -rf $(VENV) demo-output site
+	rm -rf $(VENV) $(FLOORS_VENV) demo-output site

@@ -108,3 +108,33 @@ def test_wheel_imports_in_a_clean_venv(wheel, tmp_path):
     assert version == "0.1.0" and tau == "1.068858"
     if any(shutil.which(c) for c in ("c++", "g++", "clang++")):
         assert native.startswith("native_("), native  # the wheel's kernel loads
+
+
+def test_the_floors_file_pins_exactly_the_declared_floors():
+    """`make test-floors` installs `.ci/floors.txt`; every runtime dependency's floor in
+    pyproject.toml is pinned there at that version, so the floors that are claimed are the ones
+    that are tested."""
+    import tomllib
+
+    root = Path(__file__).resolve().parents[1]
+    deps = tomllib.loads((root / "pyproject.toml").read_text())["project"]["dependencies"]
+    floors = {}
+    for d in deps:
+        name, _, version = d.partition(">=")
+        assert version, f"{d}: every dependency has a floor"
+        floors[name.strip().lower()] = version.strip()
+    pins = {}
+    for line in (root / ".ci" / "floors.txt").read_text().splitlines():
+        line = line.split("#")[0].strip()
+        if line:
+            name, _, version = line.partition("==")
+            pins[name.strip().lower()] = version.strip()
+    assert set(pins) == set(floors), set(pins) ^ set(floors)
+
+    def release(v):
+        return tuple(int(x) for x in v.split("."))
+
+    for name, v in floors.items():
+        got, want = release(pins[name]), release(v)
+        same = got[: len(want)] == want and all(x == 0 for x in got[len(want) :])
+        assert same, f"{name}: pinned {pins[name]} but the floor is {v}"

@@ -453,32 +453,51 @@ def test_sampled_estimates_agree_with_exact(kind, tau):
 
 
 # ------------------------------------------------------------------ coverage (an error bar)
-def _coverage(kind, tau, R, n, K=50, seed=1):
-    """Coverage of the guided 95% interval for E||d(k)||^2, k = 1..K: one run of R * n paths
-    split into R groups of n consecutive paths (R independent replicates)."""
+def _replicates(kind, tau, R, n, K=50, seed=1, defense=None):
+    """R independent replicates of n paths of the guided estimate of E||d(k)||^2, k = 1..K
+    (`guided.replicate_d2`): `(mean, se, exact)`, the first two shape `(K, R)`."""
     model = _model(kind)
     x0 = np.array([5.0, 2.0, 1.0, 1.0])
     tab = guided_tables(model, tau, K, x0=x0)
-    est = G.GuidedEstimator.build(model, tab, x0=x0)
-    obs, *_ = G.run_tile(est, seed, R * n)
-    v = obs["d2"][1:].reshape(K, R, n)
-    mean, se = v.mean(2), v.std(2, ddof=1) / np.sqrt(n)
-    return (np.abs(mean - tab.m[1:, None]) <= 1.96 * se).mean(1)
+    est = G.GuidedEstimator.build(model, tab, x0=x0, defense=defense)
+    mean, se = G.replicate_d2(est, seed, R, n)
+    return mean, se, tab.m[1:, None]
+
+
+def _coverage(mean, se, exact, se_factor=1.0):
+    """Per-step coverage of the 95% interval `mean +- 1.96 se_factor se`."""
+    return (np.abs(mean - exact) <= 1.96 * se_factor * se).mean(1)
+
+
+#: Replicates of the coverage test: a step's coverage estimate has sd 0.010 at 0.93.
+COVERAGE_REPLICATES = 600
+#: Every step: at most 10% of the replicates miss. A step that truly covers 0.93 (about the
+#: lowest per-step coverage of the default scheme, measured with 2000 replicates) has more than
+#: 60 misses of 600 with binomial probability 0.0015; the interval without a defensive term
+#: (`defense="none"`) and an interval 15% too narrow fall below it.
+COVERAGE_MIN = 0.90
 
 
 def _check_coverage(cov):
-    # R = 200: a coverage estimate has sd 0.0154 at 0.95. The default (decaying) defensive term
-    # leaves the per-step estimates slightly skewed at n = 512 (a true coverage of about 0.94 at
-    # some steps), so the minimum over 50 correlated steps may reach 0.94 - 3 sd = 0.894; below
-    # 0.88 the intervals are wrong (as without a defensive term). The mean over
-    # the steps is the sharper check: within 0.95 - 0.02 and 0.95 + 0.02.
-    assert cov.min() >= 0.88, cov
+    assert cov.min() >= COVERAGE_MIN, (cov.min(), int(cov.argmin()) + 1, cov)
+    # the mean over the steps (50 correlated estimates, sd about 0.004): within 0.02 of 0.95
     assert abs(cov.mean() - 0.95) <= 0.02, cov.mean()
 
 
 @pytest.mark.parametrize(("kind", "tau"), [("iid-modes", 1.14), ("markov", 1.0)])
 def test_guided_interval_coverage(kind, tau):
-    _check_coverage(_coverage(kind, tau, R=200, n=512))
+    """The default scheme passes; the same replicates with a standard error 15% too small
+    fail the same check (the check can tell a wrong interval)."""
+    reps = _replicates(kind, tau, R=COVERAGE_REPLICATES, n=512)
+    _check_coverage(_coverage(*reps))
+    with pytest.raises(AssertionError):
+        _check_coverage(_coverage(*reps, se_factor=0.85))
+
+
+def test_coverage_check_fails_without_the_defensive_term():
+    reps = _replicates("markov", 1.0, R=COVERAGE_REPLICATES, n=512, defense="none")
+    with pytest.raises(AssertionError):
+        _check_coverage(_coverage(*reps))
 
 
 @pytest.mark.slow
@@ -486,7 +505,7 @@ def test_guided_interval_coverage(kind, tau):
 @pytest.mark.parametrize("kind", ["iid-modes", "iid-edges", "markov"])
 @pytest.mark.parametrize("tau", [1.0, 1.14])
 def test_guided_interval_coverage_slow(kind, tau):
-    _check_coverage(_coverage(kind, tau, R=200, n=1024, seed=5))
+    _check_coverage(_coverage(*_replicates(kind, tau, R=COVERAGE_REPLICATES, n=1024, seed=5)))
 
 
 # -------------------------------------------------------- through simulate(): invariances

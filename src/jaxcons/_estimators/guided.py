@@ -25,6 +25,7 @@ All proposal arithmetic is float64 (the engine runs with float64 enabled).
 
 from __future__ import annotations
 
+import functools
 from typing import Any, ClassVar
 
 import equinox as eqx
@@ -42,7 +43,7 @@ from .._spectral.errors import ProblemTooLargeError
 from .._spectral.operators import host_params
 from .._tail import TailTop
 from .base import BLOCK, AbstractEstimator, Column, TileContext
-from .proposals import iid_grouped_step
+from .proposals import iid_grouped_step, iid_nodes_step
 from .surrogate import chain_tables
 from .tables import (
     GROUPED_TABLE_DTYPE,
@@ -242,8 +243,10 @@ DEFENSIVE = 1.0
 #: `delta_k = DECAY * r_k` at step k, `r_k = sum_{j > k} w_j m_j` the expected value of the
 #: future after step k (`K - k` for the cumulative target), so the defensive share of the
 #: proposal stays about `DECAY / (1 + DECAY)` at every step instead of growing to nearly all of
-#: it at the last steps (as a constant does).
-DECAY = 0.4
+#: it at the last steps (as a constant does). A share of one half: a smaller one leaves the
+#: mid-horizon per-step intervals under-covering on the Markov paper4 case (a skewed estimate
+#: at a few hundred paths; benchmarks/estimators.py measures the coverage per step).
+DECAY = 1.0
 #: The defensive schemes of `GuidedEstimator.build(defense=...)`.
 DEFENSES = ("decay", "constant", "none")
 
@@ -265,14 +268,18 @@ def defense_terms(tables, scheme: str) -> np.ndarray:
     raise InputError(f"defense must be one of {', '.join(DEFENSES)}, got {scheme!r}")
 
 
-#: i.i.d. graphs with at least this many nodes sample grouped by destination (`"grouped"`);
-#: below, the rank-one update per edge costs no more than the grouped form's per-node reads.
+#: i.i.d. graphs with at least this many nodes sample by destination (`"nodes"`:
+#: `proposals.iid_nodes_step`); below, the rank-one update per edge costs no more than its
+#: per-step matrix products.
 GROUPED_MIN_NODES = 64
 #: The samplers of `GuidedEstimator.build(sampler=...)`.
-SAMPLERS = ("edges", "grouped", "modes", "chain")
+SAMPLERS = ("edges", "grouped", "nodes", "modes", "chain")
 #: The grouped sampler's tile holds a few `(E, T)` float64 arrays per step: at most this many
 #: edge-path entries per tile (the tile bound; a function of the graph only).
 GROUPED_TILE_ENTRIES = 1 << 23
+#: The nodes sampler forms each edge's values inside its loop from the `(N, T)` states: at most
+#: this many node-path entries per tile keep them in cache (the tile bound; the graph only).
+NODES_TILE_ENTRIES = 1 << 17
 
 
 def default_defense(tables, sampler: str) -> str:
@@ -290,14 +297,15 @@ def default_defense(tables, sampler: str) -> str:
 
 def default_sampler(tables_type, n: int, num_edges: int) -> str:
     """`"modes"` where the model's mode depends on the previous one (`tables_type.mode_dependent`:
-    the Markov model) and for small i.i.d. graphs; else `"grouped"` (edge by edge grouped by
-    destination, `H y` by matrix products: `proposals.iid_grouped_step`) on graphs with at
-    least `GROUPED_MIN_NODES` nodes, `"edges"` (edge by edge, one rank-one update of `H y` per
-    edge) below."""
+    the Markov model) and for small i.i.d. graphs; else `"nodes"` (edge by edge by
+    destination node, `H y` by matrix products, each edge's values formed in the loop:
+    `proposals.iid_nodes_step`) on graphs with at least `GROUPED_MIN_NODES` nodes, `"edges"`
+    (edge by edge, one rank-one update of `H y` per edge) below. `"grouped"`
+    (`proposals.iid_grouped_step`, the same law as both) is there on request."""
     small = num_edges <= 12 and (1 << num_edges) * n * n <= MODES_MAX_WORK
     if tables_type.mode_dependent or small:
         return "modes"
-    return "grouped" if n >= GROUPED_MIN_NODES else "edges"
+    return "nodes" if n >= GROUPED_MIN_NODES else "edges"
 
 
 def model_sampler(model) -> str:
@@ -487,7 +495,7 @@ class GuidedEstimator(AbstractEstimator):
     s64: Any  # (K,) float64 step sizes
     m: Any  # (K+1,) float64 exact E||d(k)||^2 (reported with the result)
     mode_dependent: bool = eqx.field(static=True)  # the prior of a mode depends on the previous
-    sampler: str = eqx.field(static=True)  # "edges" (i.i.d., edge by edge) or "modes"
+    sampler: str = eqx.field(static=True)  # one of SAMPLERS
     delta: float = eqx.field(static=True)  # defensive constant added to the value function
     steps: int = eqx.field(static=True)
     x_init: str = eqx.field(static=True)
@@ -519,8 +527,9 @@ class GuidedEstimator(AbstractEstimator):
     ):
         """The estimator for `model` with the exact `tables` (`guided_tables`).
 
-        `sampler`: i.i.d. only, `"edges"` (edge by edge, any `|E|`) or `"modes"` (all `2^|E|`
-        modes with one word per step: faster for small graphs); default `default_sampler`.
+        `sampler`: i.i.d. only, `"edges"` (edge by edge, any `|E|`), `"nodes"` / `"grouped"`
+        (edge by edge by destination, `H y` by matrix products: large graphs) or `"modes"`
+        (all `2^|E|` modes with one word per step: small graphs); default `default_sampler`.
         The Markov model always samples by modes. `defense`: the defensive scheme of the
         proposal `Q ∝ P (V_{k+1} + delta_k)`, one of `DEFENSES` (`defense_terms`; default
         `default_defense`); `delta`: a constant `delta_k = delta` instead (then `defense` must
@@ -616,6 +625,10 @@ class GuidedEstimator(AbstractEstimator):
             m, n = self.table.shape[1], self.table.shape[-1]
             hi = max(BLOCK, min(8192, 1 << max(0, (int(2**22 // (m * n))).bit_length() - 1)))
             return (BLOCK, hi)
+        if self.sampler == "nodes":
+            n = max(1, self.graph.n)
+            hi = 1 << max(0, (NODES_TILE_ENTRIES // n).bit_length() - 1)
+            return (BLOCK, max(BLOCK, min(8192, hi)))
         if self.sampler in ("grouped", "chain"):
             E = max(1, len(self.src))
             hi = 1 << max(0, (GROUPED_TILE_ENTRIES // E).bit_length() - 1)
@@ -675,7 +688,7 @@ class GuidedEstimator(AbstractEstimator):
                 gemm_dtype=tab.dtype,
             )
             mode = b
-        elif self.sampler in ("edges", "grouped"):
+        elif self.sampler in ("edges", "grouped", "nodes"):
             words, rng_state = ctx.rng.word_array(rng_state, ctx.key, ctx.index, k, E)
             if self.sampler == "edges":
                 b, lr, _ = iid_edges_step(
@@ -688,6 +701,20 @@ class GuidedEstimator(AbstractEstimator):
                     np.array(self.dst),
                     words,
                     delta=dl,
+                )
+            elif self.sampler == "nodes":  # by destination node; it returns W_b x too
+                b, lr, _, xn = iid_nodes_step(
+                    x,
+                    tab,
+                    s,
+                    self.q,
+                    self.a,
+                    np.array(self.src),
+                    np.array(self.dst),
+                    words,
+                    delta=dl,
+                    gemm_dtype=tab.dtype,
+                    bits=E <= 30,
                 )
             else:  # by destination blocks, `H y` by matrix products in the table's dtype
                 b, lr, _ = iid_grouped_step(
@@ -723,6 +750,9 @@ class GuidedEstimator(AbstractEstimator):
                 )
             b = mode_bits(mode, E)
         logw = logw + jnp.where(ctx.valid, lr, 0.0)
+        if self.sampler == "nodes":
+            xn = xn.astype(x.dtype)
+            return (xn, logw, mode, rng_state), (step_values(xn, ctx.valid), logw)
         xn = consensus_step(
             self.graph, x, b, s.astype(x.dtype), unroll=self.graph.n <= CONSENSUS_UNROLL_NODES
         )
@@ -771,6 +801,52 @@ def run_tile(est: GuidedEstimator, seed: int, paths: int, rng=None):
         obs, lw, xs, modes = _run_tile_jit(est, ctx)
         obs = {n: np.asarray(v) for n, v in obs.items()}
         return obs, np.asarray(lw), np.asarray(xs), np.asarray(modes)
+
+
+#: Paths per tile of `replicate_d2` (whole replicates).
+REPLICATE_TILE = 1 << 12
+
+
+@functools.partial(jax.jit, static_argnums=2)
+def _replicate_sums_jit(est, ctx, n: int):
+    state, _ = est.init(ctx)
+
+    def body(st, kx):
+        k, xs = kx
+        st, ((_, d2), logw) = est.step(ctx, st, k, xs)
+        c = (jnp.exp(logw) * d2).reshape(-1, n)
+        return st, (jnp.sum(c, 1), jnp.sum(c * c, 1))
+
+    ks = jnp.arange(est.num_steps(), dtype=jnp.uint32)
+    _, out = jax.lax.scan(body, state, (ks, est.inputs()))
+    return out
+
+
+def replicate_d2(est: GuidedEstimator, seed: int, replicates: int, paths_each: int, rng=None):
+    """Independent replicates of the guided estimate of `E||d(k)||^2` (coverage studies).
+
+    Replicate `r` is the paths `r n .. (r + 1) n - 1` (`n = paths_each`) of the run `seed`,
+    run in tiles of whole replicates (at most `REPLICATE_TILE` paths), only `L ||d||^2` reduced.
+
+    **Returns:** `(mean, se)`, each shape `(steps, replicates)` float64: each replicate's
+    estimate of `E||d(k)||^2`, `k = 1..steps`, and its standard error.
+    """
+    rng = Threefry(20) if rng is None else rng
+    n = int(paths_each)
+    per = max(1, REPLICATE_TILE // n)
+    s1, s2 = [], []
+    with jax.enable_x64(True):
+        key = jnp.asarray(seed_key_words(seed), jnp.uint32)
+        for r0 in range(0, replicates, per):
+            r = min(per, replicates - r0)
+            idx = jnp.arange(r0 * n, (r0 + r) * n, dtype=jnp.uint32)
+            a, b = _replicate_sums_jit(est, TileContext(key, idx, jnp.ones(r * n, bool), rng), n)
+            s1.append(np.asarray(a))
+            s2.append(np.asarray(b))
+    s1, s2 = np.concatenate(s1, 1), np.concatenate(s2, 1)
+    mean = s1 / n
+    se = np.sqrt(np.maximum(s2 - n * mean * mean, 0.0) / (n - 1) / n)
+    return mean, se
 
 
 # --------------------------------------------------------------------- simulate() plumbing

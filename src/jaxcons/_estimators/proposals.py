@@ -239,3 +239,234 @@ def iid_grouped_step(
     (_, _, logr), bits = jax.lax.scan(block, init, xs)  # bits: (nb, P, T)
     b = bits.reshape(nb * P, T)[jnp.asarray(lay.pos)]
     return b, logr, u0
+
+
+# ------------------------------------------------------------------ nodes drawn side by side
+#: Nodes per lane block of `iid_nodes_step`: the nodes of a block draw their in-edges side by
+#: side, each from its own conditional law given the block's start. 1: every edge from its
+#: exact conditional (the law of the other samplers). On CPU (er:80) wider blocks ran no
+#: faster per edge, once the per-edge values are formed in the loop, and cost variance.
+NODE_BLOCK = 1
+
+
+@dataclasses.dataclass(frozen=True)
+class NodeLayout:
+    """The static layout of the node-parallel proposal (host NumPy; built by `node_layout`).
+
+    The nodes, ordered by in-degree (most first, ties by index), fill lanes of `block`; the
+    first `blocks` blocks hold every node with in-edges (the others have none and never move).
+
+    - `n`: nodes; `perm`: shape `(Np,)`, `Np = ceil(n / block) block`, the node of each lane
+      (`n` for padding); `inv`: shape `(n,)`, the lane of each node;
+    - `start`, `depth`: shape `(blocks,)`, each block's first row and number of rows (the most
+      in-edges of one of its lanes: the block's sequential draws);
+    - `edge`: shape `(rows, block)`, `rows = sum(depth)`: the edge drawn at each (row, lane),
+      a node's in-edges in the graph's order; `E` for padding (weight 0, `q = 0`: "off" with
+      probability 1, no change, no contribution);
+    - `src`: shape `(rows, block)`, the lane of each edge's source (`Np - 1`, any lane, for
+      padding); `pos`: shape `(E,)`, the flat position of each edge in `edge`.
+    """
+
+    n: int
+    block: int
+    blocks: int
+    perm: np.ndarray
+    inv: np.ndarray
+    start: np.ndarray
+    depth: np.ndarray
+    edge: np.ndarray
+    src: np.ndarray
+    pos: np.ndarray
+
+    @property
+    def padded_nodes(self) -> int:
+        return int(self.perm.shape[0])
+
+    @property
+    def rows(self) -> int:
+        return int(self.edge.shape[0])
+
+
+@functools.lru_cache(maxsize=16)
+def _node_layout_cached(n: int, src: tuple, dst: tuple, block: int) -> NodeLayout:
+    d = np.asarray(dst, np.int64)
+    sr = np.asarray(src, np.int64)
+    E = d.shape[0]
+    deg = np.bincount(d, minlength=n)
+    nodes = np.argsort(-deg, kind="stable")  # most in-edges first
+    B = max(1, int(block))
+    Np = math.ceil(n / B) * B
+    perm = np.full(Np, n, np.int64)
+    perm[:n] = nodes
+    inv = np.empty(n, np.int64)
+    inv[nodes] = np.arange(n)
+    nb = max(1, math.ceil(int(np.count_nonzero(deg)) / B))
+    depth = np.concatenate([deg, [0]])[perm[: nb * B]].reshape(nb, B).max(1)
+    start = np.concatenate([[0], np.cumsum(depth)[:-1]]).astype(np.int64)
+    R = max(1, int(depth.sum()))
+    edge = np.full((R, B), E, np.int64)
+    srcl = np.full((R, B), Np - 1, np.int64)
+    pos = np.empty(E, np.int64)
+    seen = np.zeros(n, np.int64)
+    for e in range(E):  # a node's in-edges in the graph's order, one row each
+        lane = inv[d[e]]
+        row = start[lane // B] + seen[d[e]]
+        seen[d[e]] += 1
+        edge[row, lane % B] = e
+        srcl[row, lane % B] = inv[sr[e]]
+        pos[e] = row * B + lane % B
+    return NodeLayout(n, B, nb, perm, inv, start, depth.astype(np.int64), edge, srcl, pos)
+
+
+def node_layout(n: int, src, dst, block: int | None = None) -> NodeLayout:
+    """The `NodeLayout` of a graph with `n` nodes and edges `src -> dst`, `block` lanes per
+    block (default `NODE_BLOCK`; cached)."""
+    block = NODE_BLOCK if block is None else block
+    return _node_layout_cached(
+        int(n), tuple(int(v) for v in src), tuple(int(v) for v in dst), int(block)
+    )
+
+
+def iid_nodes_step(
+    x: Float[Array, "N T"],
+    H: Float[Array, "N N"],
+    s,
+    q: Float[Array, " E"],
+    a: Float[Array, " E"],
+    src: np.ndarray,
+    dst: np.ndarray,
+    words: UInt32[Array, "E T"] | None = None,
+    forced: Bool[Array, "E T"] | None = None,
+    delta=0.0,
+    layout: NodeLayout | None = None,
+    gemm_dtype=jnp.float64,
+    bits: bool = True,
+):
+    """Draw the edge bits of one i.i.d. step, the nodes of a block side by side.
+
+    The arguments are those of `iid_grouped_step` (`q` shape `(E,)` only; `layout` a
+    `NodeLayout`; `bits=False`: `b` is not assembled, `None`). The proposal: block after block
+    (`node_layout`), each node `i` of the block draws its in-edges one after the other from
+    the law `Q_i(b_i) ∝ P(b_i) (E[V_{k+1} | b_i] + delta)`, the conditional expectation given
+    node `i`'s own bits only (the other nodes of the block and the later blocks still random:
+    `E[V | b_i] = y' H y + 2 D_i g_i + D_i^2 H_ii + the variance of the edges not drawn`, `D_i`
+    the change of `y_i`, `g = H y` at the block's start). Given the block's start its nodes
+    are independent, so they draw side by side (the sequential draws of a step: the sum of the
+    blocks' depths instead of `|E|`); after the block `y' H y` and `g` take its changes
+    exactly. With one lane per block it is the law of `iid_grouped_step` (each edge from its
+    exact conditional); with more it is another law, and the likelihood ratio is that of the
+    law actually drawn (its quantised probabilities): the estimator is unbiased either way.
+
+    The per-edge values are formed row by row inside the loop from `(N, T)` arrays (no
+    `(E, T)` intermediate besides the words); the conditional mean `y = E[W] x` and the total
+    variance `x' C x` of the edges are matrix products.
+
+    **Returns:** `(b, log_ratio, u, x_next)`: `b`, `log_ratio`, `u` as `iid_grouped_step`;
+    `x_next` shape `(N, T)` float64, `W_b x` (the drawn graph's update of `x`).
+    """
+    N, T = x.shape
+    E = int(len(src))
+    lay = node_layout(N, src, dst) if layout is None else layout
+    B, nb, Np = lay.block, lay.blocks, lay.padded_nodes
+    f64 = jnp.float64
+    x = x.astype(f64)
+    mean = jnp.mean(x, 0, keepdims=True)
+    s = jnp.asarray(s, f64)
+    q = jnp.asarray(q, f64)
+    a = jnp.asarray(a, f64)
+    src, dst = np.asarray(src), np.asarray(dst)
+    perm, inv = np.asarray(lay.perm), np.asarray(lay.inv)
+    Hd = jnp.asarray(H)
+    hd = jnp.diagonal(Hd).astype(f64)
+    # E[W] and C (x' C x = the variance of E[V] over the bits) as dense N x N matrices
+    cq = s * q * a
+    EW = jnp.eye(N, dtype=f64).at[dst, dst].add(-cq).at[dst, src].add(cq)
+    cv = q * (1.0 - q) * (s * s) * hd[dst] * a * a
+    C = (jnp.zeros((N, N), f64).at[dst, dst].add(cv).at[src, src].add(cv)
+         .at[dst, src].add(-cv).at[src, dst].add(-cv))  # fmt: skip
+    # lane order (H 1 = 0: centred states keep g's rounding relative); padding: zero rows
+    pad = ((0, Np - N), (0, 0))
+    xc = x - mean
+    xl = jnp.pad(xc, pad)[np.argsort(np.concatenate([inv, np.arange(N, Np)]))]
+    EWp = jnp.pad(EW, ((0, Np - N), (0, Np - N)))[perm % Np][:, perm % Np]
+    yl = jnp.dot(EWp, xl, precision="highest")  # (Np, T)
+    Hp = jnp.pad(Hd.astype(gemm_dtype), ((0, Np - N), (0, Np - N)))[perm % Np][:, perm % Np]
+    pmask = (perm < N)[:, None]
+    Hp = jnp.where(pmask & pmask.T, Hp, 0)
+    yl = jnp.where(pmask, yl, 0.0)
+    g = jnp.dot(Hp, yl.astype(gemm_dtype), precision="highest")  # (Np, T)
+    yHy = jnp.sum(yl * g.astype(f64), 0)
+    var = jnp.sum(xc * jnp.dot(C, xc, precision="highest"), 0)  # (T,)
+    u0 = yHy + var
+    if E == 0:
+        return (jnp.zeros((0, T), bool) if bits else None), jnp.zeros(T, f64), u0, x
+    sample = forced is None
+    picks = words if sample else forced
+    picks = jnp.concatenate([picks, jnp.zeros((1, T), picks.dtype)])  # (E + 1, T)
+    qx = jnp.concatenate([q, jnp.zeros(1, f64)])
+    ax = jnp.concatenate([a, jnp.zeros(1, f64)])
+    hl = jnp.where(pmask[:, 0], jnp.diagonal(Hp).astype(f64), 0.0)  # (Np,)
+    edge = jnp.asarray(lay.edge, jnp.int32)  # (R, B)
+    srcl = jnp.asarray(lay.src, jnp.int32)
+    R = lay.rows
+    xs = (jnp.asarray(lay.start[:nb] * 0 + np.arange(nb) * B, jnp.int32),
+          jnp.asarray(lay.start, jnp.int32), jnp.asarray(lay.depth, jnp.int32))  # fmt: skip
+
+    def block(carry, xb):
+        yl, g, yHy, rest, logr, bt = carry
+        j0, r0, dep = xb
+        gi = jax.lax.dynamic_slice_in_dim(g, j0, B, 0).astype(f64)  # (B, T) at the start
+        xi = jax.lax.dynamic_slice_in_dim(xl, j0, B, 0)  # the lanes' own states
+        hii = jax.lax.dynamic_slice_in_dim(hl, j0, B, 0)[:, None]  # (B, 1)
+        base = (yHy + rest)[None, :]  # y' H y and the variance of every edge not drawn
+
+        def row(r, c):
+            D, own, ratio, bt = c  # (B, T): change of y_i, variance of i's drawn, ratio
+            er = jax.lax.dynamic_index_in_dim(edge, r, 0, keepdims=False)  # (B,)
+            sr = jax.lax.dynamic_index_in_dim(srcl, r, 0, keepdims=False)
+            qe, ae = qx[er][:, None], ax[er][:, None]
+            de = ae * (xi - xl[sr])  # (B, T)
+            own = own + qe * (1.0 - qe) * (s * s) * hii * de * de
+            D1 = D + s * (qe - 1.0) * de
+            D0 = D + s * qe * de
+            lvl = base - own
+            g1 = jnp.maximum(lvl + D1 * (2.0 * gi + D1 * hii), 0.0) + delta
+            g0 = jnp.maximum(lvl + D0 * (2.0 * gi + D0 * hii), 0.0) + delta
+            n1 = qe * g1
+            z = n1 + (1.0 - qe) * g0
+            p1 = jnp.where(z > 0, n1 / jnp.where(z > 0, z, 1.0), qe)
+            pick = picks[er]  # (B, T)
+            if sample:
+                thr, pa = _quantize(p1)
+                b = pick.astype(f64) < thr
+            else:
+                b, pa = pick, p1
+            pq = jnp.where(b, pa, 1.0 - pa)
+            pp = jnp.where(b, qe, 1.0 - qe)
+            ratio = ratio * (pp / pq)  # a node's edges as one product: one log per node
+            D = jnp.where(b, D1, D0)
+            if bits:
+                bt = jax.lax.dynamic_update_index_in_dim(bt, b, r, 0)
+            return D, own, ratio, bt
+
+        zero = jnp.zeros((B, T), f64)
+        c0 = (zero, zero, jnp.ones((B, T), f64), bt)
+        # a loop over the block's own rows: the shallower blocks stop early
+        D, own, ratio, bt = jax.lax.fori_loop(r0, r0 + dep, row, c0)
+        logr = logr + jnp.sum(jnp.log(ratio), 0)
+        Hcol = jax.lax.dynamic_slice_in_dim(Hp, j0, B, 1)  # (Np, B)
+        Hbb = jax.lax.dynamic_slice_in_dim(Hcol, j0, B, 0).astype(f64)  # (B, B)
+        yHy = yHy + jnp.sum(D * (2.0 * gi + jnp.dot(Hbb, D, precision="highest")), 0)
+        g = g + jnp.dot(Hcol, D.astype(gemm_dtype), precision="highest")
+        rest = rest - jnp.sum(own, 0)
+        yi = jax.lax.dynamic_slice_in_dim(yl, j0, B, 0)
+        yl = jax.lax.dynamic_update_slice_in_dim(yl, yi + D, j0, 0)  # y + D = W_b x there
+        return (yl, g, yHy, rest, logr, bt), None
+
+    bt0 = jnp.zeros((R, B, T) if bits else (1, 1, 1), bool)
+    init = (yl, g, yHy, var, jnp.zeros(T, f64), bt0)
+    (xn, _, _, _, logr, bt), _ = jax.lax.scan(block, init, xs)
+    xn = jnp.where(pmask, xn, xl)  # lanes without in-edges keep their state
+    xn = xn[inv] + mean
+    b = bt.reshape(R * B, T)[jnp.asarray(lay.pos)] if bits else None
+    return b, logr, u0, xn

@@ -254,7 +254,7 @@ class IIDTables(GuidedTables):
     def proposal_inputs(self, prm, sampler: str) -> tuple:
         if sampler == "edges":
             return np.asarray(self.H[1:], np.float64), None, None
-        if sampler == "grouped":
+        if sampler in ("grouped", "nodes"):
             return np.asarray(self.H[1:], GROUPED_TABLE_DTYPE), None, None
         # by modes: U_k^t = W_t' H_{k+1} W_t for every mode t; the prior P(t) at every step
         E = prm.num_edges

@@ -1,0 +1,267 @@
+"""The by-destination i.i.d. proposal (`proposals.iid_nodes_step`, the `"nodes"` sampler)
+against the truth.
+
+Truth first: its law `Q(b | x)` over all `2^|E|` edge subsets against an independent NumPy
+reference built from conditional expectations enumerated over the subsets (one lane per block:
+`P(b) V(W_b x) / E_P[V]`, the law of the edge-by-edge proposal; wider blocks: the product over
+each block's nodes of `P(b_i) E[V | b_i] / E[V]` given the earlier blocks); the sampled bits
+and log-ratio against thresholds recomputed in NumPy; `W_b x` against the dense update; exact
+unbiasedness of every weighted statistic as a sum over all edge sequences; through
+`simulate`: agreement with the exact moments and bitwise invariance to the chunk size.
+"""
+
+from __future__ import annotations
+
+import itertools
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+from helpers import edge_laplacians_np
+
+import jaxcons as jc
+from jaxcons._estimators import guided as G
+from jaxcons._estimators import proposals as P
+from jaxcons._estimators.tables import guided_tables
+
+# 6 nodes, 11 edges, in-degrees 0..4 (node 0 has none)
+G6 = jc.Graph(
+    6,
+    [(0, 1), (1, 2), (2, 3), (3, 4), (4, 5), (5, 1), (0, 3), (4, 1), (2, 5), (1, 3), (4, 3)],
+    weights=[1.0, 0.7, 1.3, 0.9, 1.1, 0.8, 1.2, 0.6, 1.0, 1.4, 0.5],
+)
+MODES = np.array(list(itertools.product([0, 1], repeat=G6.num_edges)), dtype=np.int64)
+
+
+def _setup(seed=1, cols=3):
+    rng = np.random.default_rng(seed)
+    q = rng.uniform(0.15, 0.85, size=G6.num_edges)
+    H = guided_tables(jc.IIDModel(G6, q), 0.6, 2, x0=rng.normal(size=6)).H[1]
+    return q, H, rng.normal(size=(6, cols))
+
+
+def _values(x, H, s):
+    """V(W_b x) for every subset b: shape (M, T)."""
+    Le = edge_laplacians_np(G6)
+    W = np.eye(6)[None] - s * np.einsum("me,eij->mij", MODES.astype(float), Le)
+    y = np.einsum("mij,jt->mit", W, x)
+    return np.einsum("mit,ij,mjt->mt", y, H, y)
+
+
+def _cond(V, q, fixed):
+    """E[V | the bits in `fixed`], the others at their prior, for every subset: (M, T)."""
+    free = [e for e in range(len(q)) if e not in fixed]
+    pf = np.prod(np.where(MODES[:, free] == 1, q[free], 1 - q[free]), 1)
+    key = MODES[:, sorted(fixed)] @ (1 << np.arange(len(fixed))) if fixed else np.zeros(
+        len(MODES), np.int64)  # fmt: skip
+    out = np.empty_like(V)
+    for t in range(V.shape[1]):
+        out[:, t] = np.bincount(key, weights=pf * V[:, t], minlength=key.max() + 1)[key]
+    return out
+
+
+def _reference_law(V, q, lay, delta=0.0):
+    """The node-parallel law: block after block, each node of the block from
+    `P(b_i) (E[V | earlier blocks, b_i] + delta) / (E[V | earlier blocks] + delta)`."""
+    E = len(q)
+    Q = np.ones_like(V)
+    done: set[int] = set()
+    for b in range(lay.blocks):
+        es = lay.edge[lay.start[b] : lay.start[b] + lay.depth[b]]  # (depth, block)
+        base = _cond(V, q, done) + delta
+        for lane in range(lay.block):
+            own = [int(e) for e in es[:, lane] if e < E]
+            if not own:
+                continue
+            pr = np.prod(np.where(MODES[:, own] == 1, q[own], 1 - q[own]), 1)[:, None]
+            Q *= pr * (_cond(V, q, done | set(own)) + delta) / base
+        done |= {int(e) for e in es.reshape(-1) if e < E}
+    return Q
+
+
+def _nodes(x, H, s, q, lay, **kw):
+    with jax.enable_x64(True):
+        return P.iid_nodes_step(jnp.asarray(x), jnp.asarray(H), s, q, G6.weights, G6.src,
+                                G6.dst, layout=lay, **kw)  # fmt: skip
+
+
+def test_layout_covers_every_edge_once_by_destination():
+    for block in (1, 2, 4, 16):
+        lay = P.node_layout(6, G6.src, G6.dst, block)
+        E = G6.num_edges
+        flat = lay.edge.reshape(-1)
+        assert sorted(flat[flat < E].tolist()) == list(range(E))
+        np.testing.assert_array_equal(flat[lay.pos], np.arange(E))
+        np.testing.assert_array_equal(np.sort(lay.perm[:6]), np.arange(6))
+        np.testing.assert_array_equal(lay.perm[lay.inv], np.arange(6))
+        for b in range(lay.blocks):
+            rows = lay.edge[lay.start[b] : lay.start[b] + lay.depth[b]]
+            for lane in range(block):
+                es = rows[:, lane][rows[:, lane] < E]
+                node = lay.perm[b * block + lane]
+                # the lane's node's in-edges, in the graph's order, sources by lane
+                np.testing.assert_array_equal(es, np.flatnonzero(np.asarray(G6.dst) == node))
+                src_l = lay.src[lay.start[b] : lay.start[b] + lay.depth[b], lane][: es.size]
+                np.testing.assert_array_equal(lay.perm[src_l], np.asarray(G6.src)[es])
+
+
+@pytest.mark.parametrize(("block", "delta"), [(1, 0.0), (1, 3.0), (2, 0.0), (16, 3.0)])
+def test_nodes_law_over_all_subsets(block, delta):
+    """For every one of the 2^11 subsets: Q(b | x) (from the returned log-ratio) is the
+    reference law, sums to 1, and the normaliser is E_P[V(W_b x)]; one lane per block: the law
+    of the edge-by-edge proposal."""
+    q, H, x = _setup()
+    M = MODES.shape[0]
+    V = _values(x, H, 0.6)
+    Pb = np.prod(np.where(MODES == 1, q, 1 - q), 1)[:, None]
+    lay = P.node_layout(6, G6.src, G6.dst, block)
+    forced = jnp.asarray(np.repeat(MODES.T, 3, axis=1), bool)  # (E, M*3), mode-major
+    b, lr, u, _ = _nodes(np.tile(x, (1, M)), H, 0.6, q, lay, forced=forced, delta=delta)
+    np.testing.assert_array_equal(np.asarray(b), np.asarray(forced))
+    Q = Pb * np.exp(-np.asarray(lr)).reshape(M, 3)
+    np.testing.assert_allclose(Q.sum(0), 1.0, rtol=1e-12)
+    np.testing.assert_allclose(Q, _reference_law(V, q, lay, delta), rtol=1e-10)
+    np.testing.assert_allclose(np.asarray(u).reshape(M, 3)[0], (Pb * V).sum(0), rtol=1e-12)
+    if block == 1:
+        np.testing.assert_allclose(Q, Pb * (V + delta) / ((Pb * V).sum(0) + delta), rtol=1e-10)
+        with jax.enable_x64(True):
+            _, lr_e, _ = G.iid_edges_step(jnp.asarray(np.tile(x, (1, M))), jnp.asarray(H), 0.6,
+                                          q, G6.weights, G6.src, G6.dst, forced=forced,
+                                          delta=delta)  # fmt: skip
+        np.testing.assert_allclose(np.asarray(lr), np.asarray(lr_e), rtol=0, atol=1e-11)
+
+
+@pytest.mark.parametrize("block", [1, 2])
+def test_sampled_bits_ratio_and_next_state(block):
+    """A sampled draw: each bit is `word < floor(p 2^32)` with `p` the reference conditional
+    probability of that edge given the bits it conditions on, the log-ratio is
+    `sum log(P / Qhat)` with the quantised probabilities, and `x_next = W_b x`."""
+    q, H, x = _setup(seed=2, cols=5)
+    E = G6.num_edges
+    s = 0.7
+    words = np.random.default_rng(7).integers(0, 2**32, size=(E, 5), dtype=np.uint32)
+    lay = P.node_layout(6, G6.src, G6.dst, block)
+    b, lr, _, xn = _nodes(x, H, s, q, lay, words=jnp.asarray(words))
+    b = np.asarray(b)
+    V = _values(x, H, s)
+    for t in range(5):
+        m = np.flatnonzero((MODES == b[:, t]).all(1))[0]  # the drawn subset
+        want, done = 0.0, set()
+        for bk in range(lay.blocks):
+            rows = lay.edge[lay.start[bk] : lay.start[bk] + lay.depth[bk]]
+            for lane in range(block):
+                seen = set(done)
+                for e in [int(e) for e in rows[:, lane] if e < E]:
+                    g = []
+                    for be in (0, 1):  # E[V | the block's earlier bits of this node, b_e]
+                        sel = (MODES[:, e] == be) & (MODES[:, sorted(seen)] ==
+                                                     MODES[m, sorted(seen)]).all(1)  # fmt: skip
+                        g.append(_cond(V[:, t : t + 1], q, seen | {e})[sel][0, 0])
+                    p1 = q[e] * g[1] / (q[e] * g[1] + (1 - q[e]) * g[0])
+                    thr = np.floor(p1 * 2.0**32)
+                    on = int(words[e, t] < thr)
+                    assert on == b[e, t]
+                    qhat = thr / 2.0**32 if on else 1 - thr / 2.0**32
+                    want += np.log(q[e] if on else 1 - q[e]) - np.log(qhat)
+                    seen.add(e)
+            done |= {int(e) for e in rows.reshape(-1) if e < E}
+        assert np.asarray(lr)[t] == pytest.approx(want, rel=1e-11, abs=1e-12)
+    W = np.eye(6)[None] - s * np.einsum("et,eij->tij", b.astype(float), edge_laplacians_np(G6))
+    np.testing.assert_allclose(np.asarray(xn), np.einsum("tij,jt->it", W, x), rtol=1e-13,
+                               atol=1e-13)  # fmt: skip
+
+
+TRI = jc.Graph(3, [(0, 1), (1, 2), (2, 0), (0, 2)], weights=[1.0, 0.7, 1.3, 0.9])
+
+
+@pytest.mark.parametrize("block", [1, 2])
+def test_nodes_weighted_statistics_exactly_unbiased(block, monkeypatch):
+    """Every edge sequence of 3 steps through the estimator's step (float32 table as the
+    estimator reads it): sum Q L f(x_k) = sum P f(x_k) for d2, X, X^2 and the indicator of
+    X > eps, and sum Q L ||d(k)||^2 = m_k (the exact recursion)."""
+    monkeypatch.setattr(P, "NODE_BLOCK", block)
+    q = np.array([0.3, 0.6, 0.8, 0.45])
+    x0 = np.array([1.0, -2.0, 0.5])
+    model = jc.IIDModel(TRI, q)
+    K = 3
+    sched = jc.Schedule([0.7, 1.3])
+    tab = guided_tables(model, sched, K, x0=x0)
+    est = G.GuidedEstimator.build(model, tab, x0=x0, sampler="nodes")
+    assert est.table.dtype == np.float32 and est.sampler == "nodes"
+    E = TRI.num_edges
+    modes = np.array(list(itertools.product([0, 1], repeat=E)), dtype=np.int64)
+    M = modes.shape[0]
+    x = x0[:, None]
+    Pp, Qp, Lk = np.ones(1), np.ones(1), np.ones(1)
+    lay = P.node_layout(3, TRI.src, TRI.dst, block)
+    Le = edge_laplacians_np(TRI)
+    with jax.enable_x64(True):
+        for k in range(K + 1):
+            d = x - x.mean(0)
+            X = x.max(0) - x.min(0)
+            f = {"d2": (d * d).sum(0), "X": X, "X2": X * X, "above": (X > 1e-6) * 1.0}
+            assert Qp.sum() == pytest.approx(1.0, rel=1e-12)
+            np.testing.assert_allclose(Qp * Lk, Pp, rtol=1e-10, atol=1e-300)
+            for v in f.values():
+                assert np.sum(Qp * Lk * v) == pytest.approx(np.sum(Pp * v), rel=1e-10)
+            assert np.sum(Qp * Lk * f["d2"]) == pytest.approx(tab.m[k], rel=1e-10)
+            if k == K:
+                break
+            xr = np.repeat(x, M, axis=1)
+            tr = np.tile(np.arange(M), x.shape[1])
+            s = tab.step_sizes[k]
+            _, lr, _, xn = P.iid_nodes_step(
+                jnp.asarray(xr), jnp.asarray(est.table[k]), s, q, TRI.weights, TRI.src,
+                TRI.dst, forced=jnp.asarray(modes[tr].T.astype(bool)), layout=lay,
+                gemm_dtype=jnp.float32,
+            )  # fmt: skip
+            lr = np.asarray(lr)
+            pstep = np.prod(np.where(modes[tr] == 1, q, 1 - q), 1)
+            x = np.stack([(np.eye(3) - s * np.tensordot(modes[t], Le, 1)) @ xr[:, c]
+                          for c, t in enumerate(tr)], 1)  # fmt: skip
+            np.testing.assert_allclose(np.asarray(xn), x, rtol=1e-12, atol=1e-12)
+            Pp = np.repeat(Pp, M) * pstep
+            Qp = np.repeat(Qp, M) * pstep * np.exp(-lr)
+            Lk = np.repeat(Lk, M) * np.exp(lr)
+
+
+# ----------------------------------------------------------------- sampled paths, simulate
+def _er20():
+    rng = np.random.default_rng(11)
+    edges = [(j, i) for i in range(20) for j in range(20) if i != j and rng.random() < 0.12]
+    return jc.Graph(20, edges)
+
+
+def test_default_sampler_by_size():
+    model = jc.IIDModel(jc.from_spec("er:80:0.06:1"), 0.8)
+    assert G.model_sampler(model) == "nodes" and G.guided_generator(model) == "xoshiro128++"
+    assert G.model_sampler(jc.IIDModel(_er20(), 0.7)) == "edges"
+
+
+def test_simulate_nodes_agrees_with_exact_and_is_chunk_invariant(monkeypatch):
+    monkeypatch.setattr(G, "GROUPED_MIN_NODES", 16)
+    model = jc.IIDModel(_er20(), 0.7)
+    # tiles of 1024 paths (the bound scales with the nodes): chunks of one and of three tiles
+    monkeypatch.setattr(G, "NODES_TILE_ENTRIES", 1024 * model.graph.n)
+    kw = dict(paths=3000, steps=25, seed=3, progress=False, estimator="guided",
+              devices=jax.devices()[:1])  # fmt: skip
+    a = jc.simulate(model, 0.25, np.arange(20.0), **kw)
+    b = jc.simulate(model, 0.25, np.arange(20.0), chunk_size=1024, **kw)
+    assert a.metadata["layout"].startswith("guided-nodes")
+    assert a.metadata["tile"] == 1024 and a.metadata["chunk_size"] != b.metadata["chunk_size"]
+    for name in ("mean_X", "se_X", "mean_X2", "se_X2", "mean_d2", "se_d2", "ess"):
+        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+    ref = jc.exact_second_moments(model, 0.25, np.arange(20.0), 25).d2
+    np.testing.assert_allclose(a.exact_d2, ref, rtol=1e-12)
+    assert np.all(np.abs(a.z_d2[1:]) < 4.5)
+
+
+def test_nodes_tile_bound_depends_on_the_graph_only():
+    g = _er20()
+    model = jc.IIDModel(g, 0.7)
+    tab = guided_tables(model, 0.25, 3, x0=np.arange(20.0))
+    est = G.GuidedEstimator.build(model, tab, x0=np.arange(20.0), sampler="nodes")
+    lo, hi = est.tile_bounds()
+    assert hi * g.n <= max(G.NODES_TILE_ENTRIES, lo * g.n)
+    assert hi & (hi - 1) == 0

@@ -1,5 +1,5 @@
 """Guided estimator at scale: time to 1% relative standard error of E[X^2(K)] on Erdos-Renyi
-graphs, the grouped proposal against the edge-by-edge one (the baseline) in the same run.
+graphs, the default sampler against the baselines in the same run.
 
 For each graph (i.i.d. links, q = 0.8, x0 = (0, 1, ..., N-1), tau near tau_dagger so that the
 moments neither grow nor decay geometrically, K = 100 steps) and each sampler:
@@ -13,19 +13,19 @@ moments neither grow nor decay geometrically, K = 100 steps) and each sampler:
 - `max_abs_z`: the largest |z| of the estimated E||d(k)||^2 against the exact value over
   k = 1..K (the main run), and whether every step is within 4 standard errors.
 
-Rows per graph: the edge-by-edge sampler, the grouped sampler with the default generator
-(`rng="auto"`: xoshiro128++ for the edge-by-edge samplers, `guided_generator`) and the grouped
-sampler with Threefry-2x32-20 (the generator the guided estimator used before), all in the same
-run. Every time is also given in process CPU seconds (`*_cpu_s`, `cpu_seconds_to_*`: all
-threads; on a shared machine the wall times follow the load) with the load average.
-
-The edge-by-edge baseline is skipped above `baseline_max_nodes` nodes (its rank-one update per
-edge makes it far slower there; `null` in the JSON with the reason).
+Rows per graph, interleaved in the same run, each in a fresh interpreter (its own compilation):
+the default sampler of this tree (`"nodes"`: `proposals.iid_nodes_step`) and, with
+`--baseline-src DIR`, the default sampler of an earlier source tree (`DIR/src`: the baseline;
+`commit` records each row's tree), both with the default generator (`rng="auto"`).
+`--rounds R` repeats the interleaved rows R times. Every time is also given in process CPU
+seconds (`*_cpu_s`, `cpu_seconds_to_*`: all threads; on a shared machine the wall times follow
+the load) with the load average.
 
     .venv/bin/python benchmarks/guided_scale.py [--graphs er:80:0.06:1,...] [--quick]
+        [--baseline-src DIR] [--rounds R] [--paths N]
 
-JSON: `benchmarks/results/guided_scale.json` (written atomically); `run(...)` returns the
-same dict (for `benchmarks/scale.py`).
+JSON: `benchmarks/results/guided_scale.json` (written atomically; rows of graphs not rerun are
+kept from the file); `run(...)` returns the same dict (for `benchmarks/scale.py`).
 """
 
 from __future__ import annotations
@@ -46,6 +46,9 @@ CASES = {
     "er:300:0.03:1": {"tau": 0.145, "edges": (256, 1024), "grouped": (512, 2048)},
     "er:1000:0.01:1": {"tau": 0.128, "edges": (128, 256), "grouped": (256, 1024)},
 }
+for _c in CASES.values():  # the by-destination samplers run the same sizes
+    _c["nodes"] = _c["default"] = _c["grouped"]
+HERE = os.path.dirname(os.path.dirname(os.path.abspath(__file__)))
 OUT = os.path.join(os.path.dirname(os.path.abspath(__file__)), "results", "guided_scale.json")
 
 
@@ -73,8 +76,9 @@ def _one(spec: str, sampler: str, tau: float, steps: int, pilot: int, paths: int
     g = jc.from_spec(spec)
     model = jc.IIDModel(g, 0.8)
     x0 = np.arange(g.n, dtype=np.float64)
-    old = G.GROUPED_MIN_NODES
-    G.GROUPED_MIN_NODES = 0 if sampler == "grouped" else 1 << 60  # the sampler under test
+    old = G.default_sampler
+    if sampler != "default":  # the sampler under test (else the tree's own choice)
+        G.default_sampler = lambda *a, **k: sampler
     try:
         t = time.perf_counter()
         tab = guided_tables(model, tau, steps, x0=x0)
@@ -82,7 +86,7 @@ def _one(spec: str, sampler: str, tau: float, steps: int, pilot: int, paths: int
         kw = dict(steps=steps, seed=1, estimator="guided", progress=False,
                   devices=jax.devices()[:1], rng=rng or "auto")  # fmt: skip
         # the pilot runs one tile of the main run's size: the main run reuses its program
-        lo, hi = G.GuidedEstimator.build(model, tab, x0=x0, sampler=sampler).tile_bounds()
+        lo, hi = G.GuidedEstimator.build(model, tab, x0=x0).tile_bounds()
         pilot = min(hi, max(lo, 1 << max(0, (paths - 1).bit_length())), paths)
         t, c = time.perf_counter(), time.process_time()
         jc.simulate(model, tau, x0, paths=pilot, **kw)
@@ -91,7 +95,7 @@ def _one(spec: str, sampler: str, tau: float, steps: int, pilot: int, paths: int
         r = jc.simulate(model, tau, x0, paths=paths, **kw)
         t_b, c_b = time.perf_counter() - t, time.process_time() - c
     finally:
-        G.GROUPED_MIN_NODES = old
+        G.default_sampler = old
     per_path = max(t_b - t_tab, 1e-9) / paths
     compile_s = max(t_a - t_tab - per_path * pilot, 0.0)
     # the same in process CPU seconds (all threads): on a shared machine wall times follow the
@@ -104,7 +108,7 @@ def _one(spec: str, sampler: str, tau: float, steps: int, pilot: int, paths: int
         "graph": spec,
         "nodes": g.n,
         "edges": g.num_edges,
-        "sampler": sampler,
+        "sampler": r.metadata.get("layout", "").split(" ")[0].replace("guided-", ""),
         "rng": r.metadata.get("rng"),
         "layout": r.metadata.get("layout"),
         "tile": r.metadata["tile"],
@@ -134,56 +138,95 @@ def _one(spec: str, sampler: str, tau: float, steps: int, pilot: int, paths: int
     return out
 
 
-def run(graphs=None, *, steps: int = 100, baseline_max_nodes: int = 300, quick: bool = False,
-        out: str | None = OUT) -> dict:  # fmt: skip
-    """Measure every graph of `graphs` (default: `CASES`) with both samplers; returns the
-    results dict (and writes it to `out` atomically unless `out` is None)."""
-    import jax
+def _commit(src: str) -> str:
+    """The git commit of the source tree `src` (with "+changes" where its files differ)."""
+    import subprocess
 
-    import jaxcons as jc
+    def git(*a):
+        return subprocess.run(["git", "-C", src, *a], capture_output=True, text=True).stdout
+
+    head = git("rev-parse", "--short", "HEAD").strip() or "unknown"
+    return head + ("+changes" if git("status", "--porcelain", "--untracked-files=no").strip()
+                   else "")  # fmt: skip
+
+
+def _one_in_subprocess(src: str, spec: str, sampler: str, tau: float, steps: int, pilot: int,
+                       paths: int) -> dict:  # fmt: skip
+    """`_one` in a fresh interpreter importing jaxcons from `src` (its own compilation)."""
+    import subprocess
+
+    code = (
+        "import json, sys\n"
+        f"sys.path.insert(0, {os.path.dirname(os.path.abspath(__file__))!r})\n"
+        "import guided_scale as B\n"
+        f"print(json.dumps(B._one({spec!r}, {sampler!r}, {tau!r}, {steps!r}, {pilot!r}, "
+        f"{paths!r})))\n"
+    )
+    env = dict(os.environ, PYTHONPATH=os.path.join(src, "src"))
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
+                         check=True)  # fmt: skip
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def run(graphs=None, *, steps: int = 100, baseline_max_nodes: int = 300, quick: bool = False,
+        out: str | None = OUT, baseline_src: str | None = None, rounds: int = 1,
+        paths: int | None = None) -> dict:  # fmt: skip
+    """Measure every graph of `graphs` (default: `CASES`): this tree's default and grouped
+    samplers and, with `baseline_src`, that tree's default, interleaved over `rounds`; returns
+    the results dict (and writes it to `out` atomically unless `out` is None)."""
+    import jax
 
     graphs = list(CASES) if graphs is None else list(graphs)
     rows = []
-    for spec in graphs:
-        case = CASES[spec]
-        n = jc.from_spec(spec).n
-        # the edge-by-edge baseline, the grouped default (rng "auto") and the grouped sampler
-        # with the previous default generator (Threefry), in the same run
-        for sampler, rng in (("edges", None), ("grouped", None), ("grouped", "threefry2x32-20")):
-            pilot, paths = case[sampler]
-            if quick:
-                pilot, paths = max(64, pilot // 4), max(128, paths // 4)
-            if sampler == "edges" and n > baseline_max_nodes:
-                rows.append({"graph": spec, "sampler": "edges", "skipped": (
-                    f"baseline skipped above {baseline_max_nodes} nodes")})  # fmt: skip
-                continue
-            row = _one(spec, sampler, case["tau"], steps, pilot, paths, rng)
-            rows.append(row)
-            print(
-                f"{spec:16s} {sampler:8s} {row['rng']:16s} tables {row['tables_s']:6.1f}s compile "
-                f"{row['compile_s']:6.1f}s {row['path_steps_per_s']:9.3g} path-steps/s  "
-                f"rel se {row['rel_se_X2_K']:.4f} at {paths} paths  1%: "
-                f"{row['paths_to_1pct']:9.0f} paths {row['seconds_to_1pct']:8.1f}s  0.2%: "
-                f"{row['seconds_to_0p2pct']:8.1f}s  (CPU s: 1% {row['cpu_seconds_to_1pct']:.1f}, "
-                f"0.2% {row['cpu_seconds_to_0p2pct']:.1f}, compile {row['compile_cpu_s']:.1f})  "
-                f"max|z| {row['max_abs_z_d2']:.2f}  load {row['load_average'][0]:.1f}",
-                flush=True,
-            )
+    trees = [("this", HERE, "default")]
+    if baseline_src:
+        trees.insert(0, ("baseline", baseline_src, "default"))
+    for rnd in range(rounds):
+        for spec in graphs:
+            case = CASES[spec]
+            for tree, src, sampler in trees:
+                pilot, main = case[sampler]
+                main = paths or main
+                if quick:
+                    pilot, main = max(64, pilot // 4), max(128, main // 4)
+                row = _one_in_subprocess(src, spec, sampler, case["tau"], steps, pilot, main)
+                row.update(tree=tree, commit=_commit(src), round=rnd)
+                rows.append(row)
+                print(
+                    f"{spec:14s} {tree:8s} {row['sampler']:7s} {row['rng']:12s} tables "
+                    f"{row['tables_s']:5.1f}s compile {row['compile_s']:6.1f}s "
+                    f"{row['path_steps_per_s']:9.3g} path-steps/s  rel se {row['rel_se_X2_K']:.4f}"
+                    f" at {main}  1%: {row['paths_to_1pct']:7.0f} paths "
+                    f"{row['seconds_to_1pct']:7.1f}s"
+                    f"  0.2%: {row['seconds_to_0p2pct']:7.1f}s  (CPU s: 1% "
+                    f"{row['cpu_seconds_to_1pct']:.1f}, 0.2% {row['cpu_seconds_to_0p2pct']:.1f}, "
+                    f"compile {row['compile_cpu_s']:.1f})  max|z| {row['max_abs_z_d2']:.2f}  load "
+                    f"{row['load_average'][0]:.1f}",
+                    flush=True,
+                )
     res = {
         "benchmark": "guided_scale",
         "model": "iid q=0.8, x0 = 0..N-1, tau near tau_dagger",
         "steps": steps,
-        "machine": {"platform": platform.platform(), "cpus": os.cpu_count(),
-                    "jax": jax.__version__, "device": jax.devices()[0].platform},  # fmt: skip
+        "machine": {
+            "platform": platform.platform(),
+            "cpus": os.cpu_count(),
+            "jax": jax.__version__,
+            "device": jax.devices()[0].platform,
+        },  # fmt: skip
         "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         "rows": rows,
     }
     if out is not None:
-        if os.path.exists(out):  # keep the Markov section of an earlier run
+        if os.path.exists(out):  # keep the Markov section and the graphs not rerun
             with open(out) as fh:
                 old = json.load(fh)
             if "markov" in old:
                 res["markov"] = old["markov"]
+            kept = [r for r in old.get("rows", []) if r.get("graph") not in graphs]
+            for r in kept:
+                r.setdefault("from_earlier_run", old.get("time_utc", "unknown"))
+            res["rows"] = rows + kept
         _write_atomic(out, res)
     return res
 
@@ -266,6 +309,13 @@ def main(argv=None) -> int:
     ap.add_argument("--out", default=OUT)
     ap.add_argument("--markov", action="store_true", help="the Markov cycle cases instead")
     ap.add_argument("--recompute-exact", action="store_true")
+    ap.add_argument(
+        "--baseline-src",
+        default=None,
+        help="an earlier source tree (its src/ is imported) run as the baseline",
+    )
+    ap.add_argument("--rounds", type=int, default=1, help="interleaved repetitions")
+    ap.add_argument("--paths", type=int, default=None, help="main-run paths (all rows)")
     a = ap.parse_args(argv)
     if a.markov:
         rows = run_markov(recompute_exact=a.recompute_exact)
@@ -281,7 +331,7 @@ def main(argv=None) -> int:
     if bad:
         ap.error(f"unknown graph(s) {bad}; choose from {list(CASES)}")
     run(graphs, steps=a.steps, baseline_max_nodes=a.baseline_max_nodes, quick=a.quick,
-        out=a.out)  # fmt: skip
+        out=a.out, baseline_src=a.baseline_src, rounds=a.rounds, paths=a.paths)  # fmt: skip
     return 0
 
 

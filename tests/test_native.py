@@ -24,7 +24,7 @@ from jaxcons._engine.core import tile_run
 from jaxcons._engine.rng import Threefry, Xoshiro128pp
 from jaxcons._errors import InputError
 from jaxcons._estimators.base import TileContext
-from jaxcons._estimators.plain import PlainEstimator, arrays_tile
+from jaxcons._estimators.plain import PlainEstimator, arrays_tile, resolve_kernel
 
 HAVE_COMPILER = any(shutil.which(c) for c in ("c++", "g++", "clang++"))
 needs_native = pytest.mark.skipif(
@@ -281,21 +281,26 @@ def test_native_runs_are_invariant_to_chunks_and_devices(rng):
 
 @needs_native
 def test_native_past_64_edges_runs_in_the_array_layouts_tiles():
-    """Past 64 edges `kernel="auto"` takes the native kernel too (a function of the model), in
-    the array layout's tiles (the initial states come from XLA one tile at a time): the XLA
-    array layout's numbers to rounding, and bitwise the same whatever the chunks."""
+    """Past 64 edges `kernel="native"` runs the kernel in the array layout's tiles (the initial
+    states come from XLA one tile at a time): the XLA array layout's numbers to rounding, and
+    bitwise the same whatever the chunks. `kernel="auto"` keeps the XLA program there (a
+    function of the model)."""
     m = jc.IIDModel(jc.from_spec("er:60:0.1:2"), 0.8)
-    assert m.graph.num_edges > 64
+    assert m.graph.num_edges > _native.AUTO_MAX_EDGES
     x0 = np.linspace(0.0, 1.0, 60)
     kw = dict(paths=1500, steps=12, seed=5, progress=False, estimator="plain", exact="off")
-    rn = jc.simulate(m, 0.05, x0, **kw)
+    rn = jc.simulate(m, 0.05, x0, kernel="native", **kw)
     assert rn.metadata["kernel"] == str(_native.native_status())
     assert rn.metadata["tile"] == arrays_tile(m)
-    rx = jc.simulate(m, 0.05, x0, kernel="xla", **kw)
+    assert resolve_kernel("auto", m, jnp.float32, XO) == "xla"
+    if _native.native_status().reason is None:  # auto takes this variant up to 64 edges
+        assert resolve_kernel("auto", jc.IIDModel(jc.cycle(64), 0.8), jnp.float32, XO) == "native"
+    rx = jc.simulate(m, 0.05, x0, kernel="auto", **kw)
+    assert rx.metadata["kernel"] == "xla"
     assert rx.metadata["layout"] == "arrays" and rx.metadata["rng"] == rn.metadata["rng"]
     np.testing.assert_allclose(rn.mean_X2, rx.mean_X2, rtol=1e-5)
     np.testing.assert_allclose(rn.mean_d2, rx.mean_d2, rtol=1e-5)
-    rc = jc.simulate(m, 0.05, x0, chunk_size=600, **kw)
+    rc = jc.simulate(m, 0.05, x0, kernel="native", chunk_size=600, **kw)
     for f in ("mean_X", "mean_X2", "se_X2", "mean_d2", "se_d2", "frac_below_eps"):
         np.testing.assert_array_equal(getattr(rn, f), getattr(rc, f), err_msg=f)
 

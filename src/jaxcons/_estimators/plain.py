@@ -251,6 +251,11 @@ class TileKernel:
         """Why `kernel="auto"` does not take this kernel even where it runs, or None."""
         return None if self.auto else f"kernel='auto' does not take the {self.name} kernel"
 
+    def auto_unsupported_reason(self, model, dtype, rng) -> str | None:
+        """Why `kernel="auto"` does not take this kernel for this run although it covers it
+        (by name it runs), or None; a function of the arguments only."""
+        return None
+
     def prepare(self, model):
         """Host-side data for `PlainEstimator.tables` (computed once per run), or None."""
         return None
@@ -305,7 +310,8 @@ def kernel_names() -> tuple[str, ...]:
 def resolve_kernel(kernel: str, model, dtype, rng) -> str:
     """The registered kernel that runs `simulate(kernel=kernel)`: a named one if it covers the
     run and is available here (else `InputError` saying why not); for `"auto"`, the first
-    registered kernel with `auto` set that covers the run and is available, else `"xla"`."""
+    registered kernel with `auto` set that covers the run, takes it under `"auto"`
+    (`auto_unsupported_reason`) and is available, else `"xla"`."""
 
     if kernel != "auto":
         k = tile_kernel(kernel)
@@ -315,8 +321,9 @@ def resolve_kernel(kernel: str, model, dtype, rng) -> str:
         return kernel
     for k in TILE_KERNELS.values():
         if k.auto_reason() is None and k.unsupported_reason(model, dtype, rng) is None:
-            if k.unavailable_reason() is None:
-                return k.name
+            if k.auto_unsupported_reason(model, dtype, rng) is None:
+                if k.unavailable_reason() is None:
+                    return k.name
     return "xla"
 
 

@@ -21,7 +21,8 @@ monomial of the primitives (`jaxcons._estimators.plain.MONOMIALS`) and op (sum o
 kernel reduces them by the block trees of `jaxcons._engine.reduce`. The edge states, hence the
 random paths, are the XLA program's bit for bit. It takes graphs of any size up to `MAX_NODES`
 nodes and `MAX_EDGES` edges (in-edge lists by destination, CSR); on those the XLA program runs
-in its array layout, the kernel runs in that layout's tiles (`NativeKernel.tile_bounds`).
+in its array layout, the kernel runs in that layout's tiles (`NativeKernel.tile_bounds`), and
+`kernel="auto"` takes it up to `AUTO_MAX_EDGES` edges only (`kernel="native"` beyond).
 
 **Rounding.** The kernel is compiled without fast-math and without floating-point contraction,
 so each of its variants (`runnable_isas`: baseline x86-64, AVX2, AVX-512) computes the same bits
@@ -76,6 +77,8 @@ TARGET = "jaxcons_plain_tile"
 #: paths holds `512 N` states and `512 ceil(E / 32)` words of edge states, twice).
 MAX_NODES = 1 << 24
 MAX_EDGES = 1 << 26
+#: Most edges on which `kernel="auto"` takes the kernel (`NativeKernel.auto_unsupported_reason`).
+AUTO_MAX_EDGES = 64
 #: The instruction sets the library is compiled for (x86-64; elsewhere only "generic").
 #: `JAXCONS_NATIVE_ISA` in the environment picks one instead of the widest the CPU runs.
 ISAS = ("generic", "avx2", "avx512")
@@ -327,6 +330,18 @@ class NativeKernel(TileKernel):
 
     def auto_reason(self) -> str | None:
         return native_status().reason
+
+    def auto_unsupported_reason(self, model, dtype, rng) -> str | None:
+        # past AUTO_MAX_EDGES kernel="auto" keeps the XLA program's array layout for now (the
+        # result's metadata, documentation and tests of that layout assume it); by name the
+        # kernel runs any graph it covers
+        e = model.graph.num_edges
+        if e > AUTO_MAX_EDGES:
+            return (
+                f"kernel='auto' takes the native kernel on graphs of up to {AUTO_MAX_EDGES} "
+                f"edges (this one has {e}); kernel='native' runs it"
+            )
+        return None
 
     def prepare(self, model):
         return host_draw_tables(model)

@@ -45,7 +45,7 @@ ap.add_argument(
     "--targets",
     action="store_true",
     help="also time the two reference runs: er:1000:0.01:1 with 10^5 paths x 100 steps and "
-    "cycle:100000 with 10^4 paths x 100 steps (jaxcons, default kernel and kernel='xla', one "
+    "cycle:100000 with 10^4 paths x 100 steps (jaxcons, kernel='native' and kernel='xla', one "
     "round)",
 )
 ap.add_argument("--out", default=os.path.join(HERE, "results", "scale.json"))
@@ -302,10 +302,10 @@ def main(args):
         out["cases"][name] = c
     if args.targets:
         out["targets"] = []
-        # the default run (kernel="auto": the native kernel where it is built) beside the XLA
-        # program (its array layout), in the same run
+        # the native kernel (asked for by name: kernel="auto" keeps the XLA program past 64
+        # edges) beside the XLA program's array layout, in the same run
         for spec, paths, steps in (("er:1000:0.01:1", 10**5, 100), ("cycle:100000", 10**4, 100)):
-            for tool in ("jaxcons", "jaxcons:xla"):
+            for tool in ("jaxcons:native", "jaxcons:xla"):
                 res = _measure(tool, spec, paths, steps, args.threads)
                 res["spec"], res["tool"] = spec, tool
                 res["total_s"] = res["first_s"]  # the first call is the whole run a user waits

@@ -11,15 +11,18 @@ K = 100)):
   standard error, and its actual error against the exact E||d(K)||^2 (the sample error bar of
   plain Monte Carlo is not to be trusted at long horizons). Where the exact fourth moment is
   cheap (paper4), the paths plain needs for 1% *true* relative standard error of E||d(K)||^2.
-- **coverage** of the 95% interval for E||d(k)||^2 over `R = 200` replicates (runs of `R * n`
-  paths split into `R` groups of `n` for the guided estimator; `R` seeds for plain), averaged
-  over k, its minimum over k and at k = K.
+- **coverage** of the 95% interval for E||d(k)||^2, averaged over k, its minimum over k and at
+  k = K: guided over `GUIDED_REPLICATES` replicates of `n` paths (`guided.replicate_d2`; a
+  step's coverage then has sd about 0.007, so the minimum over 50 steps sits about 0.015 below
+  the lowest true per-step coverage), plain over `PLAIN_REPLICATES` seeds.
 - **defensive schemes** (the modes sampler, small graphs): the default (`guided`, the
   decaying `delta_k = DECAY * (K - k)`) beside the constant `delta = K + 1` the estimator used
   before (`guided_constant`), in the same run: paths to 1% and coverage of each.
 
-Writes `benchmarks/results/estimators.json` (atomically) and prints a side-by-side table.
+Writes `benchmarks/results/estimators.json` (atomically; with `--only`, the cases not rerun are
+kept from the file, marked `from_earlier_run`) and prints a side-by-side table.
 `--size small` (default) runs in a few minutes on 2 cores; `--size full` uses more paths.
+`--markdown FILE` prints the README's table from a results file.
 """
 
 from __future__ import annotations
@@ -39,6 +42,9 @@ from jaxcons._estimators.tables import guided_tables
 from jaxcons._io import atomic_write_bytes
 
 X0 = [5.0, 2.0, 1.0, 1.0]
+#: Replicates of the guided coverage (per case and scheme) and seeds of the plain one.
+GUIDED_REPLICATES = 1000
+PLAIN_REPLICATES = 200
 
 
 def cases():
@@ -101,11 +107,11 @@ def bench_case(name, model, tau, x0, K, size):
         m4 = _selfcheck.exact_fourth_moment(model, tau, K, x0=x0)
         plain["paths_to_1pct_true_d2"] = float((m4[-1] - m * m) / (0.01 * m) ** 2)
     # coverage
-    R = 200
+    R = PLAIN_REPLICATES
     n_cov = (256 if big else 512) if small else (1024 if big else 2048)
     tab = guided_tables(model, tau, K, x0=x0)
     est = G.GuidedEstimator.build(model, tab, x0=x0)
-    cov_g = _guided_coverage(est, tab, R, n_cov)
+    cov_g = _guided_coverage(est, tab, GUIDED_REPLICATES, n_cov)
     guided["defense"] = est.defense_name
     n_pc = 2000 if small else 20000
     hits = []
@@ -113,7 +119,7 @@ def bench_case(name, model, tau, x0, K, size):
         r = jc.simulate(model, tau, x0, paths=n_pc, seed=1000 + seed, estimator="plain", **sim)
         hits.append(np.abs(r.mean_d2[1:] - tab.m[1:]) <= 1.96 * r.se_d2[1:])
     cov_p = np.mean(hits, axis=0)
-    guided["coverage"] = _cov(cov_g, R, n_cov)
+    guided["coverage"] = _cov(cov_g, GUIDED_REPLICATES, n_cov)
     plain["coverage"] = {"replicates": R, "paths_each": n_pc, "mean_over_k": cov_p.mean(),
                          "min_over_k": cov_p.min(), "at_K": cov_p[-1]}  # fmt: skip
     # the constant defensive term beside the default (the modes sampler only)
@@ -123,10 +129,10 @@ def bench_case(name, model, tau, x0, K, size):
         obs, *_ = G.run_tile(ec, 99, n_guided)
         x2 = obs["X2"][-1]
         rel_c = x2.std(ddof=1) / np.sqrt(x2.size) / x2.mean()
-        cov_c = _guided_coverage(ec, tab, R, n_cov)
+        cov_c = _guided_coverage(ec, tab, GUIDED_REPLICATES, n_cov)
         const = {"defense": ec.defense_name, "layout": ec.layout, "paths": n_guided,
                  "rel_se_X2": rel_c, "paths_to_1pct": n_guided * (rel_c / 0.01) ** 2,
-                 "coverage": _cov(cov_c, R, n_cov)}  # fmt: skip
+                 "coverage": _cov(cov_c, GUIDED_REPLICATES, n_cov)}  # fmt: skip
         # the default's paths to 1% from the same kind of run (run_tile, the same paths)
         obs, *_ = G.run_tile(est, 99, n_guided)
         x2 = obs["X2"][-1]
@@ -143,18 +149,35 @@ def _cov(cov, R, n):
 
 def _guided_coverage(est, tab, R, n, seed=7):
     """Per-step coverage (k = 1..K) of the guided 95% interval for E||d(k)||^2 over `R`
-    replicates of `n` paths: tiles of whole replicates (a bounded memory), each replicate `n`
-    consecutive paths of one tile."""
-    K = tab.steps
-    per = max(1, (1 << 17) // n)
-    hits = []
-    for b in range(0, R, per):
-        r = min(per, R - b)
-        obs, *_ = G.run_tile(est, seed * 100003 + b, r * n)
-        v = obs["d2"][1:].reshape(K, r, n)
-        se = v.std(2, ddof=1) / np.sqrt(n)
-        hits.append(np.abs(v.mean(2) - tab.m[1:, None]) <= 1.96 * se)
-    return np.concatenate(hits, 1).mean(1)
+    replicates of `n` paths (`guided.replicate_d2`)."""
+    mean, se = G.replicate_d2(est, seed, R, n)
+    return (np.abs(mean - tab.m[1:, None]) <= 1.96 * se).mean(1)
+
+
+def markdown(path) -> str:
+    """The README's table from a results file."""
+    with open(path) as fh:
+        doc = json.load(fh)
+    out = [
+        "| case | guided: paths to 1% rel. se | guided: s to 1% | guided coverage, mean / min "
+        "over k | constant delta: paths to 1%, coverage mean / min over k | plain: estimate / "
+        "exact at k = K | plain coverage, mean over k / at k = K |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in doc["cases"]:
+        g, p, c = r["guided"], r["plain"], r.get("guided_constant")
+        gc, pc = g["coverage"], p["coverage"]
+        cs = "-"
+        if c:
+            cc = c["coverage"]
+            cs = f"{c['paths_to_1pct']:.2e}, {cc['mean_over_k']:.3f} / {cc['min_over_k']:.3f}"
+        out.append(
+            f"| {r['case']}, K={r['K']} | {g['paths_to_1pct']:.2e} | {g['wall_s_to_1pct']:.2f} | "
+            f"{gc['mean_over_k']:.3f} / {gc['min_over_k']:.3f} ({gc['replicates']} x "
+            f"{gc['paths_each']}) | {cs} | {p['d2_estimate_over_exact']:.3g} | "
+            f"{pc['mean_over_k']:.3f} / {pc['at_K']:.2f} |"
+        )
+    return "\n".join(out)
 
 
 def _clean(o):
@@ -170,10 +193,14 @@ def _clean(o):
 def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--size", choices=("small", "full"), default="small")
+    ap.add_argument("--markdown", default=None, help="print the README table of this file")
     ap.add_argument("--only", default=None, help="run only cases whose name contains this")
     ap.add_argument("--out", default=os.path.join(os.path.dirname(__file__), "results",
                                                   "estimators.json"))  # fmt: skip
     args = ap.parse_args(argv)
+    if args.markdown:
+        print(markdown(args.markdown))
+        return
     rows = []
     t0 = time.perf_counter()
     for name, model, tau, x0, K in cases():
@@ -190,6 +217,15 @@ def main(argv=None):
         "jaxcons": jc.__version__,
         "cases": rows,
     }
+    if args.only and os.path.exists(args.out):  # keep the cases not rerun
+        with open(args.out) as fh:
+            old = json.load(fh)
+        names = {r["case"] for r in rows}
+        kept = [r for r in old.get("cases", []) if r["case"] not in names]
+        for r in kept:
+            r.setdefault("from_earlier_run", True)
+        order = [name for name, *_ in cases()]
+        doc["cases"] = sorted(rows + kept, key=lambda r: order.index(r["case"]))
     os.makedirs(os.path.dirname(args.out), exist_ok=True)
     atomic_write_bytes(args.out, json.dumps(_clean(doc), indent=1).encode())
     hdr = (

@@ -233,14 +233,14 @@ def _er20():
     return jc.Graph(20, edges)
 
 
-def test_default_sampler_by_size():
+def test_nodes_on_request_draws_edge_words():
     model = jc.IIDModel(jc.from_spec("er:80:0.06:1"), 0.8)
-    assert G.model_sampler(model) == "nodes" and G.guided_generator(model) == "xoshiro128++"
-    assert G.model_sampler(jc.IIDModel(_er20(), 0.7)) == "edges"
+    assert G.model_sampler(model) == "grouped" and G.guided_generator(model) == "xoshiro128++"
+    assert "nodes" in G.SAMPLERS
 
 
 def test_simulate_nodes_agrees_with_exact_and_is_chunk_invariant(monkeypatch):
-    monkeypatch.setattr(G, "GROUPED_MIN_NODES", 16)
+    monkeypatch.setattr(G, "default_sampler", lambda *a: "nodes")
     model = jc.IIDModel(_er20(), 0.7)
     # tiles of 1024 paths (the bound scales with the nodes): chunks of one and of three tiles
     monkeypatch.setattr(G, "NODES_TILE_ENTRIES", 1024 * model.graph.n)

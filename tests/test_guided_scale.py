@@ -264,7 +264,7 @@ def _sim(model, **kw):
 
 
 def test_simulate_grouped_agrees_with_exact_and_is_chunk_invariant(monkeypatch):
-    monkeypatch.setattr(G, "default_sampler", lambda *a: "grouped")  # (the default: "nodes")
+    monkeypatch.setattr(G, "GROUPED_MIN_NODES", 16)
     model = jc.IIDModel(_er20(), 0.7)
     # tiles of 1024 paths (the bound scales with the edges): chunks of one and of three tiles
     monkeypatch.setattr(G, "GROUPED_TILE_ENTRIES", 1024 * model.graph.num_edges)

@@ -268,9 +268,8 @@ def defense_terms(tables, scheme: str) -> np.ndarray:
     raise InputError(f"defense must be one of {', '.join(DEFENSES)}, got {scheme!r}")
 
 
-#: i.i.d. graphs with at least this many nodes sample by destination (`"nodes"`:
-#: `proposals.iid_nodes_step`); below, the rank-one update per edge costs no more than its
-#: per-step matrix products.
+#: i.i.d. graphs with at least this many nodes sample grouped by destination (`"grouped"`);
+#: below, the rank-one update per edge costs no more than the grouped form's per-node reads.
 GROUPED_MIN_NODES = 64
 #: The samplers of `GuidedEstimator.build(sampler=...)`.
 SAMPLERS = ("edges", "grouped", "nodes", "modes", "chain")
@@ -297,15 +296,16 @@ def default_defense(tables, sampler: str) -> str:
 
 def default_sampler(tables_type, n: int, num_edges: int) -> str:
     """`"modes"` where the model's mode depends on the previous one (`tables_type.mode_dependent`:
-    the Markov model) and for small i.i.d. graphs; else `"nodes"` (edge by edge by
-    destination node, `H y` by matrix products, each edge's values formed in the loop:
-    `proposals.iid_nodes_step`) on graphs with at least `GROUPED_MIN_NODES` nodes, `"edges"`
-    (edge by edge, one rank-one update of `H y` per edge) below. `"grouped"`
-    (`proposals.iid_grouped_step`, the same law as both) is there on request."""
+    the Markov model) and for small i.i.d. graphs; else `"grouped"` (edge by edge grouped by
+    destination, `H y` by matrix products: `proposals.iid_grouped_step`) on graphs with at
+    least `GROUPED_MIN_NODES` nodes, `"edges"` (edge by edge, one rank-one update of `H y` per
+    edge) below. `"nodes"` (`proposals.iid_nodes_step`, the same law, each edge's values formed
+    in the loop) is there on request: its results are not yet bitwise the same for every
+    device count, so it is not a default."""
     small = num_edges <= 12 and (1 << num_edges) * n * n <= MODES_MAX_WORK
     if tables_type.mode_dependent or small:
         return "modes"
-    return "nodes" if n >= GROUPED_MIN_NODES else "edges"
+    return "grouped" if n >= GROUPED_MIN_NODES else "edges"
 
 
 def model_sampler(model) -> str:
@@ -702,8 +702,8 @@ class GuidedEstimator(AbstractEstimator):
                     words,
                     delta=dl,
                 )
-            elif self.sampler == "nodes":  # by destination node; it returns W_b x too
-                b, lr, _, xn = iid_nodes_step(
+            elif self.sampler == "nodes":  # by destination node
+                b, lr, _, _ = iid_nodes_step(
                     x,
                     tab,
                     s,
@@ -714,7 +714,6 @@ class GuidedEstimator(AbstractEstimator):
                     words,
                     delta=dl,
                     gemm_dtype=tab.dtype,
-                    bits=E <= 30,
                 )
             else:  # by destination blocks, `H y` by matrix products in the table's dtype
                 b, lr, _ = iid_grouped_step(
@@ -750,9 +749,6 @@ class GuidedEstimator(AbstractEstimator):
                 )
             b = mode_bits(mode, E)
         logw = logw + jnp.where(ctx.valid, lr, 0.0)
-        if self.sampler == "nodes":
-            xn = xn.astype(x.dtype)
-            return (xn, logw, mode, rng_state), (step_values(xn, ctx.valid), logw)
         xn = consensus_step(
             self.graph, x, b, s.astype(x.dtype), unroll=self.graph.n <= CONSENSUS_UNROLL_NODES
         )

@@ -357,9 +357,8 @@ def iid_nodes_step(
     exact conditional); with more it is another law, and the likelihood ratio is that of the
     law actually drawn (its quantised probabilities): the estimator is unbiased either way.
 
-    The per-edge values are formed row by row inside the loop from `(N, T)` arrays (no
-    `(E, T)` intermediate besides the words); the conditional mean `y = E[W] x` and the total
-    variance `x' C x` of the edges are matrix products.
+    The per-edge values are formed row by row inside the loop from `(N, T)` arrays (no padded
+    per-block copies of the edges' arrays).
 
     **Returns:** `(b, log_ratio, u, x_next)`: `b`, `log_ratio`, `u` as `iid_grouped_step`;
     `x_next` shape `(N, T)` float64, `W_b x` (the drawn graph's update of `x`).
@@ -367,7 +366,7 @@ def iid_nodes_step(
     N, T = x.shape
     E = int(len(src))
     lay = node_layout(N, src, dst) if layout is None else layout
-    B, nb, Np = lay.block, lay.blocks, lay.padded_nodes
+    B, nb = lay.block, lay.blocks
     f64 = jnp.float64
     x = x.astype(f64)
     mean = jnp.mean(x, 0, keepdims=True)
@@ -378,25 +377,20 @@ def iid_nodes_step(
     perm, inv = np.asarray(lay.perm), np.asarray(lay.inv)
     Hd = jnp.asarray(H)
     hd = jnp.diagonal(Hd).astype(f64)
-    # E[W] and C (x' C x = the variance of E[V] over the bits) as dense N x N matrices
-    cq = s * q * a
-    EW = jnp.eye(N, dtype=f64).at[dst, dst].add(-cq).at[dst, src].add(cq)
-    cv = q * (1.0 - q) * (s * s) * hd[dst] * a * a
-    C = (jnp.zeros((N, N), f64).at[dst, dst].add(cv).at[src, src].add(cv)
-         .at[dst, src].add(-cv).at[src, dst].add(-cv))  # fmt: skip
-    # lane order (H 1 = 0: centred states keep g's rounding relative); padding: zero rows
-    pad = ((0, Np - N), (0, 0))
-    xc = x - mean
-    xl = jnp.pad(xc, pad)[np.argsort(np.concatenate([inv, np.arange(N, Np)]))]
-    EWp = jnp.pad(EW, ((0, Np - N), (0, Np - N)))[perm % Np][:, perm % Np]
-    yl = jnp.dot(EWp, xl, precision="highest")  # (Np, T)
-    Hp = jnp.pad(Hd.astype(gemm_dtype), ((0, Np - N), (0, Np - N)))[perm % Np][:, perm % Np]
+    # the conditional mean y = E[W] x and the variance of E[V] over the bits, elementwise (no
+    # float64 matrix product: its summation order may follow the threads of the device)
+    xc = x - mean  # H 1 = 0: centred states keep g's rounding relative
+    dx = a[:, None] * (xc[dst] - xc[src])  # (E, T)
+    var = jnp.sum((q * (1.0 - q) * (s * s) * hd[dst])[:, None] * dx * dx, 0)  # (T,)
+    y = xc - s * jax.ops.segment_sum(q[:, None] * dx, dst, num_segments=N)
+    # lane order; padding lanes: zero rows and columns
+    pidx = np.where(perm < N, perm, 0)
     pmask = (perm < N)[:, None]
-    Hp = jnp.where(pmask & pmask.T, Hp, 0)
-    yl = jnp.where(pmask, yl, 0.0)
+    xl = jnp.where(pmask, xc[pidx], 0.0)  # (Np, T)
+    yl = jnp.where(pmask, y[pidx], 0.0)
+    Hp = jnp.where(pmask & pmask.T, Hd.astype(gemm_dtype)[pidx][:, pidx], 0)  # (Np, Np)
     g = jnp.dot(Hp, yl.astype(gemm_dtype), precision="highest")  # (Np, T)
     yHy = jnp.sum(yl * g.astype(f64), 0)
-    var = jnp.sum(xc * jnp.dot(C, xc, precision="highest"), 0)  # (T,)
     u0 = yHy + var
     if E == 0:
         return (jnp.zeros((0, T), bool) if bits else None), jnp.zeros(T, f64), u0, x
@@ -441,6 +435,9 @@ def iid_nodes_step(
                 b = pick.astype(f64) < thr
             else:
                 b, pa = pick, p1
+            # the draw materialised once: every use reads the same bits and probability
+            both = jax.lax.optimization_barrier(jnp.stack([b.astype(f64), pa]))
+            b, pa = both[0] > 0.5, both[1]
             pq = jnp.where(b, pa, 1.0 - pa)
             pp = jnp.where(b, qe, 1.0 - qe)
             ratio = ratio * (pp / pq)  # a node's edges as one product: one log per node
@@ -456,7 +453,8 @@ def iid_nodes_step(
         logr = logr + jnp.sum(jnp.log(ratio), 0)
         Hcol = jax.lax.dynamic_slice_in_dim(Hp, j0, B, 1)  # (Np, B)
         Hbb = jax.lax.dynamic_slice_in_dim(Hcol, j0, B, 0).astype(f64)  # (B, B)
-        yHy = yHy + jnp.sum(D * (2.0 * gi + jnp.dot(Hbb, D, precision="highest")), 0)
+        HD = jnp.sum(Hbb[:, :, None] * D[None, :, :], 1)  # elementwise (B is small)
+        yHy = yHy + jnp.sum(D * (2.0 * gi + HD), 0)
         g = g + jnp.dot(Hcol, D.astype(gemm_dtype), precision="highest")
         rest = rest - jnp.sum(own, 0)
         yi = jax.lax.dynamic_slice_in_dim(yl, j0, B, 0)

@@ -550,12 +550,13 @@ def test_guided_on_a_graph_past_the_row_by_row_update(monkeypatch):
     model = jc.IIDModel(jc.cycle(20), 0.7)
     kw = dict(paths=2000, steps=15, seed=5, progress=False, estimator="guided")
     assert model.graph.n > G.CONSENSUS_UNROLL_NODES
-    jax.clear_caches()  # trace again: the form is chosen while tracing
+    jax.clear_caches()  # the spy sees a trace, not a cached program
     seg = jc.simulate(model, 1.0, np.arange(20.0), **kw)
     assert forms and set(forms) == {False}
     forms.clear()
+    # the form is a static field chosen by build(): a new choice is a new program, no cache
+    # clearing needed
     monkeypatch.setattr(G, "CONSENSUS_UNROLL_NODES", 64)
-    jax.clear_caches()
     rows = jc.simulate(model, 1.0, np.arange(20.0), **kw)
     assert forms and set(forms) == {True}
     for name in ("mean_X", "mean_X2", "mean_d2", "se_d2"):

@@ -54,12 +54,13 @@ from .tables import (
 )
 
 TWO32 = 4294967296.0
-#: Graphs with at most this many edges get the edge-by-edge loop unrolled (larger: a loop;
-#: on cycle:32 a loop runs 4x faster than unrolling 4 edges per iteration).
+#: Graphs with at most this many edges get the edge-by-edge loop unrolled; larger ones a loop
+#: (partial unrolling measured slower than a plain loop). Read by `GuidedEstimator.build`
+#: (the static field `unroll_edges`), never while tracing.
 UNROLL_EDGES = 8
 #: Graphs with at most this many nodes get the consensus update one row per node (one XLA loop
-#: each); larger ones the gather + segment-sum form, whose program does not grow with N
-#: (cycle:32: first call about 20% faster, same path-steps/s; no gain on 16 nodes).
+#: each); larger ones the gather + segment-sum form, whose program does not grow with N.
+#: Read by `GuidedEstimator.build` (the static field `unroll_nodes`).
 CONSENSUS_UNROLL_NODES = 16
 
 
@@ -80,6 +81,7 @@ def iid_edges_step(
     words: UInt32[Array, "E T"] | None = None,
     forced: Bool[Array, "E T"] | None = None,
     delta=0.0,
+    unroll: bool | None = None,
 ) -> tuple[Bool[Array, "E T"], Float[Array, " T"], Float[Array, " T"]]:
     """Draw the edge bits of one i.i.d. step from the guided proposal, edge by edge.
 
@@ -93,6 +95,8 @@ def iid_edges_step(
     - `forced`: shape `(E, T)` bool: evaluate the proposal at these bits with the exact
       (unquantised) probabilities instead (tests, enumeration).
     - `delta`: the defensive term (a scalar, traced or not): `Q(b | x) ∝ P(b) (U(x, b) + delta)`.
+    - `unroll`: unroll the loop over the edges (static; `None`: for at most `UNROLL_EDGES`
+      edges). The same numbers either way.
 
     **Returns:** `(b, log_ratio, u)`: `b` shape `(E, T)` bool; `log_ratio` shape `(T,)`,
     `log P(b) - log Q(b | x)`; `u` shape `(T,)`, `E_P[U(x, b)] = V_k(x) - c_k(x)` (the
@@ -149,7 +153,9 @@ def iid_edges_step(
         Hy = Hy + al_prev[None, :] * hcol_prev[:, None]
         return (yHy, Hy, logr, al, hcol), b
 
-    unroll = E if E <= UNROLL_EDGES else 1  # measured: partial unrolling is slower
+    if unroll is None:  # direct calls; the estimator passes its static choice
+        unroll = E <= UNROLL_EDGES
+    unroll = E if unroll else 1
     zero = jnp.zeros(T, jnp.float64)
     init = (yHy, Hy, zero, zero, jnp.zeros(x.shape[0], jnp.float64))
     (_, _, logr, _, _), b = jax.lax.scan(one, init, xs, unroll=unroll)
@@ -510,6 +516,10 @@ class GuidedEstimator(AbstractEstimator):
     defense: Any = None
     #: The defensive scheme (`DEFENSES`); with `"decay"`, `delta` holds `DECAY`
     defense_name: str = eqx.field(static=True, default="constant")
+    #: Program-form switches, chosen in `build` from the graph's size (`UNROLL_EDGES`,
+    #: `CONSENSUS_UNROLL_NODES`): static, so part of the compiled program's cache key.
+    unroll_edges: bool = eqx.field(static=True, default=False)
+    unroll_nodes: bool = eqx.field(static=True, default=False)
 
     @classmethod
     def build(
@@ -588,6 +598,8 @@ class GuidedEstimator(AbstractEstimator):
             dtype=jnp.dtype(dtype),
             src=tuple(int(v) for v in prm.src),
             dst=tuple(int(v) for v in prm.dst),
+            unroll_edges=len(prm.src) <= UNROLL_EDGES,
+            unroll_nodes=model.graph.n <= CONSENSUS_UNROLL_NODES,
         )
 
     def num_steps(self) -> int:
@@ -701,6 +713,7 @@ class GuidedEstimator(AbstractEstimator):
                     np.array(self.dst),
                     words,
                     delta=dl,
+                    unroll=self.unroll_edges,
                 )
             elif self.sampler == "nodes":  # by destination node
                 b, lr, _, _ = iid_nodes_step(
@@ -749,9 +762,7 @@ class GuidedEstimator(AbstractEstimator):
                 )
             b = mode_bits(mode, E)
         logw = logw + jnp.where(ctx.valid, lr, 0.0)
-        xn = consensus_step(
-            self.graph, x, b, s.astype(x.dtype), unroll=self.graph.n <= CONSENSUS_UNROLL_NODES
-        )
+        xn = consensus_step(self.graph, x, b, s.astype(x.dtype), unroll=self.unroll_nodes)
         return (xn, logw, mode, rng_state), (step_values(xn, ctx.valid), logw)
 
     def accumulator(self):

@@ -370,7 +370,9 @@ def test_library_spellings_become_the_options_of_the_running_subcommand():
 
 def test_a_refused_kernel_is_explained_with_the_flags(folder, capsys):
     line = one_line_error(
-        capsys, "simulate --graph cycle:70 --x-init normal --kernel native --paths 8 --steps 2",
+        capsys,
+        "simulate --graph paper4 --x-init normal --kernel native --rng philox4x32-10 "
+        "--estimator plain --paths 8 --steps 2",
         "--kernel native cannot run",
     )
     assert "--kernel xla" in line and "kernel='" not in line

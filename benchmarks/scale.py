@@ -231,7 +231,7 @@ def plot(results, path):
     ax[1].set_xlabel("edges")
     ax[1].set_ylabel("seconds")
     ax[1].set_title(
-        "Compilation (jaxcons: first call less a warm one; Numba: a tiny first call)", fontsize=9
+        "Compilation\n(jaxcons: first call less a warm one; Numba: a tiny first call)", fontsize=9
     )
     for a in ax:
         a.grid(True, which="both", alpha=0.3)

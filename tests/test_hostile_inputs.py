@@ -129,7 +129,7 @@ def test_integral_ids_written_as_floats_are_read_the_same_by_both_readers(folder
         ('[{"source": 0, "target": 1}]', "edge 0 must have the keys 'src', 'dst'"),
         ('{"edges": [[0, 1], [1, 0]], "weights": ["1", "2"]}', "'weights' entry 0 must be a"),
         ('{"edges": [[0, 1], [1, 0]], "weights": [1, true]}', "'weights' entry 1 must be a number"),
-        ('[[0, 1], [1, true]]', "edge 1 must hold numbers"),
+        ("[[0, 1], [1, true]]", "edge 1 must hold numbers"),
         ('[[0, 1], [1, "0"]]', "edge 1 must hold numbers"),
         ('{"edges": [[0, 1], [1, 0]], "weights": [1, -2]}', "weights must lie in (0, inf)"),
     ],

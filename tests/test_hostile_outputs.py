@@ -288,10 +288,12 @@ def test_interpreter_and_numpy_warnings_do_not_reach_the_user(folder, capsys, mo
     real = bounds_cli.run
 
     def noisy(args):
-        warnings.warn("unclosed file <_io.TextIOWrapper name='g.json'>", ResourceWarning)
+        warnings.warn(
+            "unclosed file <_io.TextIOWrapper name='g.json'>", ResourceWarning, stacklevel=2
+        )
         with np.errstate(over="warn"):
             np.float32(3e38) * np.float32(10)
-        warnings.warn("a message for the user", UserWarning)
+        warnings.warn("a message for the user", UserWarning, stacklevel=2)
         return real(args)
 
     monkeypatch.setattr(bounds_cli, "run", noisy)  # registered by main's parser

@@ -49,12 +49,9 @@ def run_case(spec: dict) -> dict:
     jax.config.update("jax_enable_x64", True)
 
     import jaxcons as jc
-    from jaxcons._spectral.operators import (
-        GenEigIID,
-        host_params,
-        make_core,
-        solve_sylvester_triangular,
-    )
+    from jaxcons._spectral.geneig import GenEigIID
+    from jaxcons._spectral.operators import host_params, make_core
+    from jaxcons._spectral.sylvester import solve_sylvester_triangular
     from jaxcons._spectral.threshold import _host_threshold
 
     base_rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024

@@ -330,7 +330,7 @@ def test_auto_choice_does_not_depend_on_free_memory(monkeypatch):
     `TABLE_BUDGET_BYTES`: the same answer whatever the free memory reads; past the budget it
     refuses in every case."""
     from jaxcons._estimators import tables as T
-    from jaxcons._spectral import operators as O
+    from jaxcons._spectral import memory as O
 
     model = jc.IIDModel(jc.cycle(100), 0.5)
     x0 = np.arange(100.0)
@@ -361,7 +361,7 @@ def test_same_call_same_numbers_whatever_the_free_memory(monkeypatch):
     """The same call with the free memory read as plenty and as just enough: the same
     estimator, the same recorded layout, the same numbers."""
     from jaxcons._estimators import tables as T
-    from jaxcons._spectral import operators as O
+    from jaxcons._spectral import memory as O
 
     model = jc.IIDModel(_er20(), 0.7)
     kw = dict(paths=1000, steps=10, seed=4, progress=False, devices=jax.devices()[:1])

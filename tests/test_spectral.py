@@ -13,14 +13,10 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 import jaxcons as jc
-from jaxcons._spectral.operators import (
-    GenEigIID,
-    host_params,
-    iid_apply_jax,
-    make_core,
-    markov_apply_jax,
-    solve_sylvester_triangular,
-)
+from jaxcons._spectral.geneig import GenEigIID
+from jaxcons._spectral.jax_apply import iid_apply_jax, markov_apply_jax
+from jaxcons._spectral.operators import host_params, make_core
+from jaxcons._spectral.sylvester import solve_sylvester_triangular
 
 
 # ------------------------------------------------------------------ brute force (enumeration)

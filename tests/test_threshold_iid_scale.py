@@ -12,13 +12,11 @@ from jaxcons._spectral import geneig_bracket as gb
 from jaxcons._spectral import iid_forward
 from jaxcons._spectral import progress as prog
 from jaxcons._spectral import threshold as thr
-from jaxcons._spectral.operators import (
-    GenEigIID,
+from jaxcons._spectral.basis import orthonormal_complement_of_ones
+from jaxcons._spectral.geneig import GenEigIID
+from jaxcons._spectral.operators import host_params, make_core, model_core
+from jaxcons._spectral.sylvester import (
     _block_diagonal_form,
-    host_params,
-    make_core,
-    model_core,
-    orthonormal_complement_of_ones,
     solve_lyapunov_triangular,
     solve_sylvester_triangular,
 )

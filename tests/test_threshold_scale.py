@@ -15,6 +15,7 @@ from test_spectral import bf_markov_matrix, bf_rho_markov
 import jaxcons as jc
 from jaxcons._spectral import compiled
 from jaxcons._spectral import geneig_bracket as gb
+from jaxcons._spectral import memory
 from jaxcons._spectral import operators as ops
 from jaxcons._spectral import progress as prog
 from jaxcons._spectral import threshold as thr
@@ -191,7 +192,7 @@ def test_size_refused_before_allocation_and_choice_independent_of_memory(monkeyp
     def boom(*a, **k):
         raise AssertionError("allocated before the size check")
 
-    monkeypatch.setattr(ops, "available_bytes", lambda: 1 << 30)
+    monkeypatch.setattr(memory, "available_bytes", lambda: 1 << 30)
     monkeypatch.setattr(CompiledMarkov, "__init__", boom)
     monkeypatch.setattr(ops.MarkovCore, "__init__", boom)
     with pytest.raises(jc.ProblemTooLargeError) as exc:
@@ -206,7 +207,7 @@ def test_size_refused_before_allocation_and_choice_independent_of_memory(monkeyp
     small = jc.MarkovModel(jc.cycle(5), p=0.3, q=0.8)
     outs = []
     for free in (1 << 28, 1 << 40):
-        monkeypatch.setattr(ops, "available_bytes", lambda free=free: free)
+        monkeypatch.setattr(memory, "available_bytes", lambda free=free: free)
         outs.append(jc.tau_dagger(small, scan=0))
     assert outs[0].method == outs[1].method == "newton"
     assert outs[0].tau == outs[1].tau and outs[0].bracket == outs[1].bracket

@@ -24,7 +24,8 @@ import numpy as np
 
 from .._errors import InputError
 from .._schedule import as_schedule
-from .._spectral.operators import IIDCore, centering, host_params, make_core, params_from_arrays
+from .._spectral.operators import IIDCore, host_params, make_core
+from .._spectral.params import centering, params_from_arrays
 from .._validate import concrete
 from .tables import IIDTables, check_physical_memory, check_table_memory, initial_second_moment
 

@@ -30,13 +30,9 @@ from .._errors import InputError, ModelError
 from .._network import IIDModel, MarkovModel
 from .._schedule import as_schedule
 from .._spectral.errors import ProblemTooLargeError
-from .._spectral.operators import (
-    available_bytes,
-    centering,
-    check_markov_memory,
-    host_params,
-    make_core,
-)
+from .._spectral.memory import available_bytes, check_markov_memory
+from .._spectral.operators import host_params, make_core
+from .._spectral.params import centering
 from .._validate import concrete
 
 #: Initial-state laws and their second moments `E[x0 x0']` (only `J E[x0 x0'] J` matters).

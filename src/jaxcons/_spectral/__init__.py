@@ -1,10 +1,11 @@
 """Mean-square analysis: second-moment operators, spectral radius, thresholds, exact moments.
 
-Files: `operators.py` (the maps `T_tau`, their adjoints, dense references, the generalized
-eigenvalue form), `radius.py` (spectral radius: dense / power / Arnoldi, and its derivative),
-`threshold.py` (`tau_dagger`, `tilde_tau_dagger`, the differentiable `tau_dagger_value` and
-`threshold_gradient`),
-`moments.py` (exact `E[d d']`, `E||d||^2`), `errors.py`.
+Files: `operators.py` (the maps `T_tau`, their adjoints, dense references; the registry of a
+model type's operator), `params.py`, `memory.py` (size checks), `geneig.py` and `sylvester.py`
+(the i.i.d. generalized-eigenvalue form), `compiled.py`, `iid_forward.py`, `jax_apply.py`,
+`radius.py` (spectral radius: dense / power / Arnoldi, and its derivative), `threshold.py`
+(`tau_dagger`, `tilde_tau_dagger`, the differentiable `tau_dagger_value` and
+`threshold_gradient`), `moments.py` (exact `E[d d']`, `E||d||^2`), `errors.py`.
 """
 
 from .errors import Float64RequiredError as Float64RequiredError

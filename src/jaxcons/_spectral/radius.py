@@ -42,18 +42,13 @@ from .eigensolve import (  # noqa: F401  (re-exported)
     solve_radius,
 )
 from .errors import require_x64
-from .operators import (
-    IIDCore,
-    MarkovCore,
-    _analysis_model,
-    analysis_core,
-    host_params,
-    make_core,
-    weight_rescaled,
-)
+from .operators import IIDCore, MarkovCore, analysis_core, host_params, make_core
+from .params import _analysis_model, weight_rescaled
 
 DENSE_MAX = IIDCore.dense_max  # i.i.d. state size (numbers) up to which "auto" uses dense
 DENSE_MAX_MARKOV = MarkovCore.dense_max  # the same for the Markov state
+
+
 def _dense_fn(core, tau, adjoint=False):
     if adjoint:
         return lambda: core.dense(tau).T

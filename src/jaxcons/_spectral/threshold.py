@@ -51,16 +51,11 @@ from .._results import AbstractResult
 from .._validate import concrete
 from . import radius as _radius
 from .errors import require_x64
+from .geneig import GenEigIID
 from .geneig_bracket import forward_bracket_rho
 from .krylov import perron_arnoldi
-from .operators import (
-    GenEigIID,
-    _analysis_model,
-    analysis_core,
-    host_params,
-    make_core,
-    weight_rescaled,
-)
+from .operators import analysis_core, host_params, make_core
+from .params import _analysis_model, weight_rescaled
 from .progress import Tracker
 from .radius import (
     ARNOLDI_NCV,

@@ -355,6 +355,15 @@ def test_jax_num_cpu_devices_not_an_integer_is_named_before_jax_reads_it():
     assert "jax/_src" not in lib.stderr
 
 
+@pytest.mark.parametrize("value", ["0", "-2"])
+def test_jax_num_cpu_devices_below_one_is_named_before_jax_reads_it(value):
+    # JAX reads these at its first computation and fails to start its CPU backend, which the
+    # command line then reported as a missing jaxlib plugin
+    with pytest.raises(jc.InputError, match=r"must be an integer >= 1 \(or -1, JAX's default\)"):
+        check_environment({"JAX_NUM_CPU_DEVICES": value})
+    check_environment({"JAX_NUM_CPU_DEVICES": "-1"})  # JAX's own default
+
+
 # ---------------------------------------------------------------- messages in the flags' words
 def test_library_spellings_become_the_options_of_the_running_subcommand():
     opts = {"--kernel", "--estimator", "--max-gib"}
@@ -399,3 +408,45 @@ def test_quoted_csv_cells_are_read_as_their_contents(folder):
     (folder / "q.csv").write_text('"src","dst","weight"\n"0","1","2.5"\n1,0,1\n')
     g = jc.Graph.from_file("q.csv")
     assert g.edges == ((0, 1), (1, 0)) and np.asarray(g.weights).tolist() == [2.5, 1.0]
+
+
+# ----------------------------------------------------------- probabilities near float64's floor
+@pytest.mark.float64
+def test_tiny_probabilities_give_the_small_q_limit_or_are_refused():
+    # tau_dagger(q) has a finite limit as q -> 0 (A and B of the generalized eigenproblem are
+    # both O(q)): at q = 1e-8 the threshold is that limit to about the distance q
+    limit = float(jc.tau_dagger_value(jc.IIDModel(jc.paper4(), 1e-8)))
+    at_floor = float(jc.tau_dagger_value(jc.IIDModel(jc.paper4(), 1e-300)))
+    assert at_floor == pytest.approx(limit, rel=1e-7)
+    # below the floor the products of the analysis leave the normal float64 range (at 3e-308
+    # the threshold came out orders of magnitude off, exit 0): refused, naming the floor
+    for make in (
+        lambda: jc.IIDModel(jc.paper4(), 3e-308),
+        lambda: jc.IIDModel(jc.paper4(), 1e-320),
+        lambda: jc.IIDModel(jc.paper4(), q_node=[0.5, 0.5, 1e-301, 0.5]),
+        lambda: jc.MarkovModel(jc.paper4(), 1e-310, 0.5),
+        lambda: jc.MarkovModel(jc.paper4(), 0.5, [0.5, 0.5, 0.5, 1e-320]),
+    ):
+        with pytest.raises(jc.ModelError, match=r"must lie in .* and be at least 1e-300"):
+            make()
+
+
+def test_subnormal_weights_are_refused():
+    with pytest.raises(jc.GraphError, match=r"weights must lie in \(0, inf\) and be at least 2.22"):
+        jc.Graph(2, [(0, 1), (1, 0)], weights=[1.0, 1e-320])
+
+
+def test_tiny_probabilities_on_the_command_line_are_one_line(folder, capsys):
+    for argv in ("threshold --q 1e-320", "bounds --q 3e-308", "classify --q 1e-310"):
+        line = one_line_error(capsys, argv, "--q must lie in (0, 1] and be at least 1e-300")
+        assert line.startswith(f"jaxcons {argv.split()[0]}: error:")
+
+
+def test_help_says_each_default_once(capsys):
+    # threshold adds "(default: ...)" to every option: not to one whose help already says its
+    # default, nor "None" / "False" for options without one
+    assert main(["threshold", "--help"]) == 0
+    text = " ".join(capsys.readouterr().out.split())
+    assert text.count("(default: paper4)") == 1 and "Default 0.5 (default: 0.5)" not in text
+    assert "(default: None)" not in text and "(default: False)" not in text
+    assert "relative bracket width (default: 1e-10)" in text

@@ -310,6 +310,9 @@ def test_the_estimator_line_is_information_and_quiet_hides_it(folder, capsys):
     assert main([*argv, "--json", "-"]) == 0
     err = capsys.readouterr().err
     assert "warning: estimator:" not in err and "note: estimator:" in err
+    assert main(argv) == 0  # the printed table says it the same way
+    out = capsys.readouterr().out
+    assert "warning: estimator:" not in out and "note: estimator:" in out
 
 
 def test_json_to_stdout_in_a_two_process_run_is_only_json():
@@ -325,3 +328,36 @@ def test_json_to_stdout_in_a_two_process_run_is_only_json():
     assert out0.startswith("{") and json.loads(out0)["paths"] == 101
     assert out1 == ""  # only process 0 writes results
     assert "Gloo" not in out0
+
+
+# ----------------------------------------------------------- outputs too large to build
+def test_an_output_too_large_for_memory_is_refused_before_the_work(
+    tmp_path, capsys, monkeypatch
+):
+    # the run itself is small (10 paths); the JSON of every step is what would not fit: refused
+    # before the work instead of failing after it
+    from jaxcons import _simulate
+    from jaxcons._cli import simulate as sim_cli
+    from jaxcons._engine import budget
+
+    monkeypatch.chdir(tmp_path)
+    monkeypatch.setattr(budget, "available_bytes", lambda: 2**30)
+
+    def no_work(*a, **k):
+        raise AssertionError("the run started")
+
+    monkeypatch.setattr(_simulate, "simulate", no_work)
+    rows = 2**30 // sim_cli.JSON_ROW_BYTES + 1  # one row more than 1 GiB holds
+    argv = ["simulate", "--x0", "5,2,1,1", "--paths", "10", "--steps", str(rows - 1), "--quiet"]
+    line = one_line_error(capsys, [*argv, "--json", "o.json"])
+    assert f"--json of {rows} rows (one per step) needs about 1.00 GiB" in line
+    assert "1.00 GiB free: use fewer --steps" in line
+    assert not (tmp_path / "o.json").exists()
+    # the CSV is smaller per row: the same steps fit
+    sim_cli.check_output_memory(
+        type("A", (), {"steps": rows - 1, "json": None, "csv": "o.csv", "keep_paths": 0}), 4
+    )
+    # kept paths count in the JSON
+    a = type("A", (), {"steps": 9, "json": "o.json", "csv": None, "keep_paths": 10**6})
+    with pytest.raises(jc.InputError, match="--json of 10 rows"):
+        sim_cli.check_output_memory(a, 4, available=2**30)

@@ -38,18 +38,26 @@ def check_environment_at_import() -> None:
 def check_environment(environ=None) -> None:
     """Raise `InputError` for a JAX variable JAX itself would refuse at import.
 
-    - `JAX_NUM_CPU_DEVICES`: an integer (the number of CPU devices), when set and not empty.
+    - `JAX_NUM_CPU_DEVICES`: an integer >= 1 (the number of CPU devices) or -1 (JAX's own
+      default), when set and not empty; JAX reads 0 and other negative values at its first
+      computation and fails to start its CPU backend.
     """
     env = os.environ if environ is None else environ
     value = env.get("JAX_NUM_CPU_DEVICES")
     if value is not None and value.strip():
         try:
-            int(value)
+            count = int(value)
         except ValueError:
             raise InputError(
                 f"JAX_NUM_CPU_DEVICES={value!r} in the environment is not an integer: set it to "
                 "the number of CPU devices JAX should make (e.g. 4), or unset it"
             ) from None
+        if count < 1 and count != -1:
+            raise InputError(
+                f"JAX_NUM_CPU_DEVICES={value!r} in the environment must be an integer >= 1 (or "
+                "-1, JAX's default): set it to the number of CPU devices JAX should make (e.g. "
+                "4), or unset it"
+            )
 
 
 def backend_error_message(exc: BaseException) -> str | None:

@@ -27,7 +27,7 @@ from ._errors import GraphError, SpanningTreeError
 from ._graph_io import read_edge_file
 from ._limits import GRAPH_MAX_NODES as _MAX_NODES
 from ._results import AbstractResult
-from ._validate import as_float_array, check_range, concrete
+from ._validate import SMALLEST_NORMAL, as_float_array, check_range, concrete
 
 Edge = tuple[int, int]
 
@@ -299,7 +299,7 @@ class Graph(eqx.Module):
             w = as_float_array(weights, "weights")
             if w.shape != (num,):
                 raise GraphError(f"weights must have shape ({num},) (one per edge), got {w.shape}")
-            check_range("weights", w, lo=0.0, error=GraphError)
+            check_range("weights", w, lo=0.0, floor=SMALLEST_NORMAL, error=GraphError)
             self.weights = w
         attrs = []
         for name, values in (edge_attrs or {}).items():
@@ -416,6 +416,7 @@ class Graph(eqx.Module):
         node of each source component (at most `_MAX_SOURCE_SEARCHES` of them, the largest first).
         """
         import scipy.sparse as sp
+
         src, dst = self.src, self.dst
         a = sp.csr_matrix(
             (np.ones(src.size, dtype=np.int8), (src, dst)), shape=(self.n, self.n)

@@ -20,6 +20,21 @@ _NUMBER = re.compile(
 _INTEGER = re.compile(r"[+-]?\d+", re.ASCII)
 
 
+#: The smallest normal float64 (2^-1022): below it a number keeps fewer significant bits.
+SMALLEST_NORMAL = float(np.finfo(np.float64).tiny)
+#: The smallest nonzero probability (q, p, q_node) a model takes. The analysis forms products of
+#: the probabilities with the operator's entries (and the Lyapunov solve their reciprocals), and
+#: within a few decades of `SMALLEST_NORMAL` those products lose their significant digits (the
+#: threshold then comes out wrong by orders of magnitude, with no error).
+MIN_PROBABILITY = 1e-300
+_FLOOR_REASONS = {
+    SMALLEST_NORMAL: " (the smallest normal float64: below it a value keeps fewer significant "
+    "bits)",
+    MIN_PROBABILITY: " (the smallest probability the analysis resolves: its products with the "
+    "operator's entries would leave the normal float64 range)",
+}
+
+
 def parse_number(text: str) -> int | float:
     """A number written in plain decimal or scientific notation, strictly: `int` for an integer
     literal (`"12"`), else `float` (`"0.5"`, `"1e-3"`, `"inf"`, `"nan"`; ranges are the caller's).
@@ -89,11 +104,14 @@ def check_range(
     hi: float | None = None,
     lo_open: bool = True,
     hi_open: bool = False,
+    floor: float | None = None,
     error: type[InputError] = InputError,
 ) -> None:
     """Raise ``error`` unless every entry of ``value`` is finite and in the interval.
 
     The interval is ``(lo, hi]`` by default; ``lo_open``/``hi_open`` choose the brackets.
+    ``floor`` also refuses nonzero entries of smaller magnitude (`SMALLEST_NORMAL`: a subnormal
+    number keeps fewer significant bits than float64 rounding promises; `MIN_PROBABILITY`).
     Tracers are not checked.
     """
     arr = concrete(value)
@@ -118,6 +136,16 @@ def check_range(
         idx = np.flatnonzero(bad.ravel())[0]
         where = f" (entry {idx})" if arr.size > 1 else ""
         raise error(f"{name} must lie in {interval}, got {float(arr.ravel()[idx]):g}{where}")
+    if floor is not None:
+        sub = (arr != 0) & (np.abs(arr) < floor)
+        if sub.any():
+            idx = np.flatnonzero(sub.ravel())[0]
+            where = f" (entry {idx})" if arr.size > 1 else ""
+            why = _FLOOR_REASONS.get(floor, "")
+            raise error(
+                f"{name} must lie in {interval} and be at least {floor:.6g}{why}, got "
+                f"{float(arr.ravel()[idx]):g}{where}"
+            )
 
 
 def check_int(name: str, value, lo: int, hi: int | None = None) -> int:

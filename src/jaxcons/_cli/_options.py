@@ -26,6 +26,17 @@ from .._validate import parse_number
 FLOAT32_MAX = 3.4028234663852886e38
 
 
+class DefaultsHelpFormatter(argparse.ArgumentDefaultsHelpFormatter):
+    """Adds "(default: ...)" to an option's help unless the help already says its default or
+    there is none to say (no value, a flag that is off)."""
+
+    def _get_help_string(self, action):
+        text = action.help or ""
+        if "default" in text.lower() or action.default in (None, False, argparse.SUPPRESS):
+            return text
+        return super()._get_help_string(action)
+
+
 class UsageError(InputError):
     """A command-line syntax error (unknown option, bad choice, bad number): one line, exit 2."""
 

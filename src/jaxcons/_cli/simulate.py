@@ -23,6 +23,36 @@ from ._runtime import is_main_process, start_distributed, use_all_cpu_cores
 
 __all__ = ["register", "run", "use_all_cpu_cores"]
 
+#: Upper estimates of the host memory that building an output takes per table row (one row per
+#: step): the JSON's rows as Python dicts plus its text (the guided estimator's columns
+#: included), the CSV's text; and per kept path value (`--keep-paths`).
+JSON_ROW_BYTES = 12 * 1024
+CSV_ROW_BYTES = 1024
+KEPT_VALUE_BYTES = 64
+
+
+def check_output_memory(args, n: int, available: int | None = None) -> None:
+    """Before the work: `InputError` when the `--json` / `--csv` outputs alone would need more
+    memory to build than this machine has free (the run's own arrays are checked by
+    `simulate`). It never changes what runs."""
+    from .._engine.budget import available_bytes
+
+    rows = args.steps + 1
+    need = 0
+    if args.json is not None:
+        need += rows * JSON_ROW_BYTES + rows * n * args.keep_paths * KEPT_VALUE_BYTES
+    if args.csv is not None:
+        need += rows * CSV_ROW_BYTES
+    avail = available_bytes() if available is None else available
+    if need and avail is not None and need > avail:
+        which = " and ".join(o for o, v in (("--json", args.json), ("--csv", args.csv)) if v)
+        raise InputError(
+            f"{which} of {rows} rows (one per step) needs about {need / 2**30:.2f} GiB of memory "
+            f"to build and this machine has {avail / 2**30:.2f} GiB free: use fewer --steps, "
+            "or run without the output"
+        )
+
+
 #: Columns of the printed table (those the result holds), after `k`.
 TABLE_COLUMNS = (
     "mean_X2",
@@ -122,8 +152,8 @@ def format_table(result, every: int | None = None) -> str:
             "the exact value, diagnosed = the tail diagnostic k_hat is quiet, unreliable = "
             "neither)"
         )
-    for w in result.warnings:
-        lines.append(f"warning: {w}")
+    for w in result.warnings:  # which estimator ran is information, not a warning
+        lines.append(f"{'note' if w.startswith('estimator:') else 'warning'}: {w}")
     return "\n".join(lines)
 
 
@@ -156,6 +186,7 @@ def run(args) -> int:
     outputs["--plot"] = args.plot
     # before the work: writable, not a folder, no file named twice, none of them an input
     check_outputs(outputs, inputs=input_files(args), regular_only=("--checkpoint",))
+    check_output_memory(args, model.graph.n)
     if args.plot is not None:
         import matplotlib  # noqa: F401 - fail now, not after the run, if it is missing
 

@@ -9,11 +9,17 @@ A thin layer over `tau_dagger`, `threshold_gradient` and `spectral_radius` (all 
 
 from __future__ import annotations
 
-import argparse
 import sys
 
 from ._messages import busy, progress_wanted
-from ._options import add_json_arg, add_model_args, add_quiet_arg, parse_float, parse_positive
+from ._options import (
+    DefaultsHelpFormatter,
+    add_json_arg,
+    add_model_args,
+    add_quiet_arg,
+    parse_float,
+    parse_positive,
+)
 
 
 def register(subparsers) -> None:
@@ -22,7 +28,7 @@ def register(subparsers) -> None:
         help="mean-square threshold tau_dagger / tilde_tau_dagger (or rho at --tau)",
         description="Mean-square threshold: tau_dagger (i.i.d., Theorem 2) or tilde_tau_dagger "
         "(Markov, Theorem 3). Mean-square consensus iff tau < threshold.",
-        formatter_class=argparse.ArgumentDefaultsHelpFormatter,
+        formatter_class=DefaultsHelpFormatter,
     )
     add_model_args(p)
     p.add_argument(

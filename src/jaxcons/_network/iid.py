@@ -9,7 +9,7 @@ from jaxtyping import Array, Bool, Float
 
 from .._errors import ModelError
 from .._graph import Graph
-from .._validate import check_range, concrete
+from .._validate import MIN_PROBABILITY, check_range, concrete
 from . import arrays
 from .base import (
     AbstractNetworkModel,
@@ -82,10 +82,10 @@ class IIDModel(AbstractNetworkModel):
         if (q is None) == (q_node is None):
             raise ModelError("give exactly one of q (scalar or per edge) and q_node (per node)")
         if q is not None:
-            check_range("q", q, lo=0.0, hi=1.0, error=ModelError)
+            check_range("q", q, lo=0.0, hi=1.0, floor=MIN_PROBABILITY, error=ModelError)
             self.q = _per_edge("q", q, graph)
         else:
-            check_range("q_node", q_node, lo=0.0, hi=1.0, error=ModelError)
+            check_range("q_node", q_node, lo=0.0, hi=1.0, floor=MIN_PROBABILITY, error=ModelError)
             self.q = _per_node("q_node", q_node, graph)
         self.graph = graph
         self.draw_group = resolve_draw_group(
@@ -138,7 +138,6 @@ class IIDModel(AbstractNetworkModel):
     # --- analysis interface ---
     def analysis_leaves(self) -> tuple:
         return self.graph.weights, self.q, None
-
 
 
 def _to_list(x):

@@ -9,7 +9,7 @@ from jaxtyping import Array, Bool, Float
 
 from .._errors import ModelError
 from .._graph import Graph
-from .._validate import check_range
+from .._validate import MIN_PROBABILITY, check_range
 from . import arrays
 from .base import (
     AbstractNetworkModel,
@@ -70,8 +70,24 @@ class MarkovModel(AbstractNetworkModel):
                 "give p and q (scalars or per edge), or a networkx graph with "
                 "edge attributes p and q"
             )
-        check_range("p (failure probability)", p, lo=0.0, hi=1.0, hi_open=True, error=ModelError)
-        check_range("q (recovery probability)", q, lo=0.0, hi=1.0, hi_open=True, error=ModelError)
+        check_range(
+            "p (failure probability)",
+            p,
+            lo=0.0,
+            hi=1.0,
+            hi_open=True,
+            floor=MIN_PROBABILITY,
+            error=ModelError,
+        )
+        check_range(
+            "q (recovery probability)",
+            q,
+            lo=0.0,
+            hi=1.0,
+            hi_open=True,
+            floor=MIN_PROBABILITY,
+            error=ModelError,
+        )
         self.graph = graph
         self.p = _per_edge("p", p, graph)
         self.q = _per_edge("q", q, graph)

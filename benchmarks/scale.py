@@ -15,6 +15,13 @@ Rounds are interleaved (every case and tool once per round) and medians reported
 estimator's and the thresholds' scale figures come from `guided_scale.py` and
 `scale_thresholds.py` (`--with-guided`, `--with-thresholds` run them and merge their JSON).
 
+With `--targets`, the two reference runs (`er:1000:0.01:1`, 10^5 paths x 100 steps;
+`cycle:100000`, 10^4 paths x 100 steps) are timed once each, first call only (the whole run a
+user waits, compilation included), with `kernel="auto"` beside `kernel="xla"` in the same run,
+and beside the native kernel of an earlier tree where `--baseline-src` names one (a source
+tree with its library built, put first on the `PYTHONPATH`; `--baseline-commit` is recorded).
+Every measurement records the load average before it and its CPU time.
+
     python benchmarks/scale.py [--rounds 3] [--threads 2] [--quick] [--targets]
     python benchmarks/scale.py --markdown benchmarks/results/scale.json
 """
@@ -45,9 +52,23 @@ ap.add_argument(
     "--targets",
     action="store_true",
     help="also time the two reference runs: er:1000:0.01:1 with 10^5 paths x 100 steps and "
-    "cycle:100000 with 10^4 paths x 100 steps (jaxcons, kernel='native' and kernel='xla', one "
-    "round)",
+    "cycle:100000 with 10^4 paths x 100 steps (jaxcons, kernel='auto' and kernel='xla', one "
+    "round, first call only)",
 )
+ap.add_argument(
+    "--targets-only",
+    action="store_true",
+    help="the reference runs alone; the cases of the results file are kept",
+)
+ap.add_argument(
+    "--baseline-src",
+    default=None,
+    metavar="DIR",
+    help="an earlier tree's src/ (its native library built): its kernel='native' "
+    "beside the reference runs",
+)
+ap.add_argument("--baseline-commit", default=None, help="the commit of --baseline-src (recorded)")
+ap.add_argument("--first-only", action="store_true", help=argparse.SUPPRESS)
 ap.add_argument("--out", default=os.path.join(HERE, "results", "scale.json"))
 ap.add_argument("--plot", default=os.path.join(ROOT, "docs", "figure_scale.png"))
 ap.add_argument("--markdown", metavar="JSON", help="print the README table from a results file")
@@ -69,10 +90,10 @@ WORK = 2.0e9
 Q = 0.8
 
 
-def worker(tool: str, spec: str, paths: int, steps: int, threads: int) -> dict:
+def worker(tool: str, spec: str, paths: int, steps: int, threads: int, first_only=False) -> dict:
     """One measurement in this (fresh) process: the first call, a second timed call of the
-    same shape, and the process' peak resident memory. `tool`: `"jaxcons"` (kernel="auto"),
-    `"jaxcons:KERNEL"` (that kernel) or `"numba_csr"`."""
+    same shape (unless `first_only`), and the process' peak resident memory. `tool`:
+    `"jaxcons"` (kernel="auto"), `"jaxcons:KERNEL"` (that kernel) or `"numba_csr"`."""
     import numpy as np
 
     tool, _, kernel = tool.partition(":")
@@ -94,13 +115,14 @@ def worker(tool: str, spec: str, paths: int, steps: int, threads: int) -> dict:
         kw = dict(paths=paths, steps=steps, estimator="plain", exact="off", progress=False)
         kw["kernel"] = kernel
         t, c = time.perf_counter(), time.process_time()
-        jc.simulate(m, tau, x0, **kw)
+        r = jc.simulate(m, tau, x0, seed=1, **kw)
         out["first_s"] = time.perf_counter() - t
         out["first_cpu_s"] = time.process_time() - c
-        t, c = time.perf_counter(), time.process_time()
-        r = jc.simulate(m, tau, x0, seed=1, **kw)
-        out["run_s"] = time.perf_counter() - t
-        out["run_cpu_s"] = time.process_time() - c
+        if not first_only:
+            t, c = time.perf_counter(), time.process_time()
+            r = jc.simulate(m, tau, x0, seed=1, **kw)
+            out["run_s"] = time.perf_counter() - t
+            out["run_cpu_s"] = time.process_time() - c
         out.update(layout=r.metadata["layout"], rng=r.metadata["rng"], tile=r.metadata["tile"])
         out["kernel"] = r.metadata["kernel"]
         out["mean_d2_last"] = float(r.mean_d2[-1])
@@ -128,21 +150,28 @@ def build_graph(spec: str):
     return jc.from_spec(spec)
 
 
-def _measure(tool, spec, paths, steps, threads):
+def _measure(tool, spec, paths, steps, threads, *, first_only=False, src=None):
     e = dict(os.environ)
     e.pop("XLA_FLAGS", None)
     e["NUMBA_NUM_THREADS"] = str(threads)
+    if src is not None:  # an earlier tree's package first on the path
+        e["PYTHONPATH"] = os.pathsep.join([src, *filter(None, [e.get("PYTHONPATH")])])
     cmd = [sys.executable, os.path.abspath(__file__), "--worker", tool, spec, str(paths),
            str(steps), "--threads", str(threads)]  # fmt: skip
+    if first_only:
+        cmd.append("--first-only")
+    load = os.getloadavg()[0]
     t = time.perf_counter()
     out = subprocess.run(cmd, capture_output=True, text=True, env=e, timeout=3600)
     if out.returncode:
         raise RuntimeError(f"{tool} {spec}: {out.stderr[-2000:]}")
     res = json.loads(next(ln for ln in out.stdout.splitlines() if ln.startswith("RESULT "))[7:])
     res["process_s"] = time.perf_counter() - t
+    res["load_before"], res["load_after"] = load, os.getloadavg()[0]
     res["paths"], res["steps"] = paths, steps
-    res["path_steps_per_s"] = paths * steps / res["run_s"]
-    res["path_edge_steps_per_s"] = paths * steps * res["edges"] / res["run_s"]
+    run = res.get("run_s", res["first_s"])
+    res["path_steps_per_s"] = paths * steps / run
+    res["path_edge_steps_per_s"] = paths * steps * res["edges"] / run
     return res
 
 
@@ -197,16 +226,27 @@ def markdown(results) -> str:
             f"{j['compile_s']['median']:.1f} | {p['compile_s']['median']:.1f} | "
             f"{j['peak_rss_mb']['median']:.0f} | {p['peak_rss_mb']['median']:.0f} |"
         )
-    for t in results.get("targets", []):
+    if results.get("targets"):
         lines.append(
-            f"\nReference run {t['spec']}, {t['paths']} paths x {t['steps']} steps, kernel "
-            f"{t.get('kernel', 'auto')}: "
-            f"{t['total_s']:.0f} s wall (first call, compilation included: {t['first_s']:.1f} s), "
-            f"peak memory {t['peak_rss_mb']:.0f} MB."
+            "\nReference runs (one first call each, compilation included; load average before "
+            "it):\n\n| run | kernel | wall (s) | CPU (s) | peak memory (MB) | load |\n"
+            "|---|---|---:|---:|---:|---:|"
         )
+    for t in results.get("targets", []):
+        who = t.get("tree", "this tree")
+        lines.append(
+            f"| {t['spec']}, {t['paths']} x {t['steps']} | {t['kernel']} ({who}) | "
+            f"{t['total_s']:.1f} | {t['first_cpu_s']:.1f} | {t['peak_rss_mb']:.0f} | "
+            f"{t.get('load_before', float('nan')):.1f} |"
+        )
+    rounds = [r for c in results["cases"].values() for r in c["jaxcons"]["rounds"]]
+    kernels = sorted({r.get("kernel", "xla") for r in rounds})
+    loads = [r["load_before"] for r in rounds if "load_before" in r]
+    load = f", load average {min(loads):.1f} to {max(loads):.1f}" if loads else ""
     lines.append(
         f"\n{results['machine']['processor']}, {results['threads']} threads, "
-        f"medians of {results['rounds']} interleaved rounds."
+        f"medians of {results['rounds']} interleaved rounds{load}; jaxcons kernel: "
+        f"{', '.join(kernels)}."
     )
     return "\n".join(lines)
 
@@ -254,6 +294,11 @@ def main(args):
     import numba
 
     cases = [c for c in CASES if args.cases is None or c[0] in args.cases.split(",")]
+    kept = None
+    if args.targets_only:  # the cases of the results file stay as they are
+        cases = []
+        with open(args.out) as f:
+            kept = json.load(f)
     rounds = 1 if args.quick else args.rounds
     sizes = {}
     for name, spec, steps in cases:
@@ -300,19 +345,28 @@ def main(args):
         ]
         c["ratio_median"] = statistics.median(ratios)
         out["cases"][name] = c
-    if args.targets:
+    if kept is not None:
+        for k in ("cases", "rounds", "threads", "machine", "model", "quick"):
+            out[k] = kept[k]
+        out["cases_wall_s"] = kept.get("cases_wall_s", kept.get("wall_s"))
+    if args.targets or args.targets_only:
         out["targets"] = []
-        # the native kernel (asked for by name: kernel="auto" keeps the XLA program past 64
-        # edges) beside the XLA program's array layout, in the same run
+        # kernel="auto" (the native kernel where it is built) beside the XLA program's array
+        # layout and, if given, an earlier tree's native kernel, in the same run
+        tools = [("jaxcons", None, "this tree"), ("jaxcons:xla", None, "this tree")]
+        if args.baseline_src:
+            tree = f"commit {args.baseline_commit}" if args.baseline_commit else "baseline"
+            tools.insert(1, ("jaxcons:native", args.baseline_src, tree))
         for spec, paths, steps in (("er:1000:0.01:1", 10**5, 100), ("cycle:100000", 10**4, 100)):
-            for tool in ("jaxcons:native", "jaxcons:xla"):
-                res = _measure(tool, spec, paths, steps, args.threads)
-                res["spec"], res["tool"] = spec, tool
+            for tool, src, tree in tools:
+                res = _measure(tool, spec, paths, steps, args.threads, first_only=True, src=src)
+                res["spec"], res["tool"], res["tree"] = spec, tool, tree
                 res["total_s"] = res["first_s"]  # the first call is the whole run a user waits
                 out["targets"].append(res)
                 print(
-                    f"target {spec} {tool} ({res['kernel']}): first call {res['first_s']:.1f} s "
-                    f"({res['first_cpu_s']:.1f} CPU-s), peak {res['peak_rss_mb']:.0f} MB",
+                    f"target {spec} {tool} ({res['kernel']}, {tree}): first call "
+                    f"{res['first_s']:.1f} s ({res['first_cpu_s']:.1f} CPU-s), peak "
+                    f"{res['peak_rss_mb']:.0f} MB, load {res['load_before']:.1f}",
                     flush=True,
                 )
     out["wall_s"] = time.perf_counter() - t0
@@ -336,7 +390,7 @@ if __name__ == "__main__":
         print(markdown(res))
     elif a.worker:
         tool, spec, paths, steps = a.worker
-        res = worker(tool, spec, int(paths), int(steps), a.threads)
+        res = worker(tool, spec, int(paths), int(steps), a.threads, a.first_only)
         print("RESULT " + json.dumps(res))
     elif a.markdown:
         with open(a.markdown) as f:

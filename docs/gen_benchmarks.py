@@ -61,9 +61,9 @@ DESCRIPTIONS = {
         "(`benchmarks/lyapunov.py`)."
     ),
     "scale": (
-        "Plain Monte Carlo against graph size (10^2 to 10^5 edges) in the array layout, beside "
-        "a Numba kernel for general graphs: path-edge-steps per second, first-call time and "
-        "peak memory (`benchmarks/scale.py`)."
+        "Plain Monte Carlo against graph size (10^2 to 10^5 edges) with the default kernel, "
+        "beside a Numba kernel for general graphs: path-edge-steps per second, first-call time "
+        "and peak memory, and two reference runs beside the XLA program (`benchmarks/scale.py`)."
     ),
     "scale_thresholds": (
         "Mean-square thresholds against graph size: the Markov Newton root find on the compiled "

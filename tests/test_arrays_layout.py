@@ -208,7 +208,10 @@ def test_simulate_takes_the_array_layout_past_the_unrolled_size_and_records_it()
     assert r.metadata["tile"] >= 512
 
 
-def test_mc_matches_the_exact_second_moment_on_a_graph_of_a_thousand_edges():
+@pytest.mark.parametrize("kernel", ["xla", "auto"])
+def test_mc_matches_the_exact_second_moment_on_a_graph_of_a_thousand_edges(kernel):
+    """The XLA program's array layout, and whatever `kernel="auto"` runs in its tiles (the
+    native kernel where it is built), against the exact recursion."""
     g = jc.from_spec("er:100:0.1:2")
     assert g.num_edges > 900
     m = jc.IIDModel(g, 0.7)
@@ -224,11 +227,15 @@ def test_mc_matches_the_exact_second_moment_on_a_graph_of_a_thousand_edges():
         exact="on",
         progress=False,
         dtype=jnp.float64,
+        kernel=kernel,
     )
     assert r.metadata["layout"] == "arrays"
     exact = jc.exact_second_moments(m, tau, x0, 15, return_matrices=False).d2
-    z = (r.mean_d2 - exact) / r.se_d2
-    assert np.all(np.abs(z[1:]) < 4.5), z
+    # step 0: every path at x0, E||d(0)||^2 exact (its standard error 0, or rounding)
+    np.testing.assert_allclose(r.mean_d2[0], exact[0], rtol=1e-12)
+    z = (r.mean_d2[1:] - exact[1:]) / r.se_d2[1:]
+    assert np.all(r.se_d2[1:] > 0)
+    assert np.all(np.abs(z) < 4.5), z
 
 
 def test_xoshiro_and_philox_word_arrays_are_their_words():

@@ -8,6 +8,7 @@ instruction-set variants, for the engine's invariances (chunks, devices), and fo
 
 from __future__ import annotations
 
+import json
 import os
 import shutil
 import subprocess
@@ -45,9 +46,13 @@ def test_the_kernel_is_built_where_a_compiler_is():
 
 def _blocks(model, *, kernel, k=20, t=1024, dtype=jnp.float32, x_init="fixed", x0=None,
             rounds=20, n_paths=None, steps=None, eps=1e-6, start=0, isa=None,
-            tables=None, rng=None, layout="rows"):  # fmt: skip
-    """One tile's block statistics `(8, k + 1, t // 512)` by the XLA scan or the native kernel."""
+            tables="host", rng=None, layout="rows"):  # fmt: skip
+    """One tile's block statistics `(8, k + 1, t // 512)` by the XLA scan or the native kernel.
+    `tables`: the native kernel's draw tables, `"host"` (computed on the host, as `simulate`
+    does), `"traced"` (inside the program) or given."""
     n = model.graph.n
+    if isinstance(tables, str):
+        tables = _native.host_draw_tables(model) if tables == "host" else None
     x0 = np.linspace(-1.0, 2.0, n) if x0 is None else np.asarray(x0, float)
     s = np.full(k, 0.9) * (1 + 0.1 * np.sin(np.arange(k))) if steps is None else steps
     est = PlainEstimator(
@@ -76,6 +81,7 @@ def _counts(b):
 
 P4 = jc.paper4()
 XO = Xoshiro128pp()
+ER112 = jc.from_spec("er:24:0.2:1")
 CASES = {
     "iid pairs": (jc.IIDModel(P4, 0.5), {}),
     "iid one edge per word": (jc.IIDModel(P4, 0.5, draw_group=1), {}),
@@ -104,6 +110,11 @@ CASES = {
     "two carry words, four per word": (jc.IIDModel(jc.cycle(40), 0.6, draw_group=4), {}),
     "two carry words, markov": (jc.MarkovModel(jc.cycle(36), 0.3, 0.6, draw_group=1), {"k": 4}),
     "64 edges, markov pairs": (jc.MarkovModel(jc.cycle(64), 0.3, 0.6), {"k": 4}),
+    # more states than one segment of steps holds (plain.cc: SEGMENT), the last one partial
+    "xoshiro markov pairs, three segments of steps": (
+        jc.MarkovModel(P4, 0.6, 0.9),
+        {"k": 290, "rng": XO, "steps": np.full(290, 0.05)},
+    ),
     "complete graph, weights": (jc.IIDModel(jc.complete(5), 0.4), {"steps": np.full(20, 0.15)}),
     "eps catching paths": (jc.IIDModel(P4, 0.5), {"eps": 0.5}),
     "one real path": (jc.IIDModel(P4, 0.5), {"n_paths": 1}),
@@ -133,16 +144,17 @@ CASES = {
         jc.MarkovModel(jc.cycle(97), 0.3, 0.6, draw_group=1),
         {"k": 6, "rng": XO, "layout": "arrays"},
     ),
-    "xoshiro random graph, 321 edges, markov pairs": (
-        jc.MarkovModel(jc.from_spec("er:40:0.2:3"), 0.3, 0.6),
+    # a random graph (in-degrees 2 to 10, 3.5 carry words): 112 edges
+    "xoshiro random graph, 112 edges, markov pairs": (
+        jc.MarkovModel(ER112, 0.3, 0.6),
         {"k": 6, "rng": XO, "layout": "arrays", "steps": np.full(6, 0.05)},
     ),
-    "random graph, 321 edges, pairs, threefry 13": (
-        jc.IIDModel(jc.from_spec("er:40:0.2:3"), 0.7, draw_group=2),
+    "random graph, 112 edges, pairs, threefry 13": (
+        jc.IIDModel(ER112, 0.7, draw_group=2),
         {"k": 6, "rounds": 13, "layout": "arrays", "steps": np.full(6, 0.05)},
     ),
     "xoshiro float64 random graph, normal x0": (
-        jc.IIDModel(jc.from_spec("er:40:0.2:3"), 0.8),
+        jc.IIDModel(ER112, 0.8),
         dict(
             k=5, rng=XO, layout="arrays", steps=np.full(5, 0.05), x_init="normal", dtype=jnp.float64
         ),
@@ -212,8 +224,9 @@ VARIANT_CASES = [
     "two carry words, four per word",
     "xoshiro markov pairs",
     "xoshiro cycle 32, four per word",
-    "xoshiro random graph, 321 edges, markov pairs",
-    "random graph, 321 edges, pairs, threefry 13",
+    "xoshiro markov pairs, three segments of steps",
+    "xoshiro random graph, 112 edges, markov pairs",
+    "random graph, 112 edges, pairs, threefry 13",
 ]
 
 
@@ -281,21 +294,23 @@ def test_native_runs_are_invariant_to_chunks_and_devices(rng):
 
 @needs_native
 def test_native_past_64_edges_runs_in_the_array_layouts_tiles():
-    """Past 64 edges `kernel="native"` runs the kernel in the array layout's tiles (the initial
-    states come from XLA one tile at a time): the XLA array layout's numbers to rounding, and
-    bitwise the same whatever the chunks. `kernel="auto"` keeps the XLA program there (a
-    function of the model)."""
+    """Past 64 edges the native kernel runs in the array layout's tiles (the initial states come
+    from XLA one tile at a time) and the result records that layout: the XLA array layout's
+    numbers to rounding, and bitwise the same whatever the chunks. `kernel="auto"` takes it
+    there (a function of the arguments) wherever the variant is one auto takes."""
     m = jc.IIDModel(jc.from_spec("er:60:0.1:2"), 0.8)
-    assert m.graph.num_edges > _native.AUTO_MAX_EDGES
+    assert m.graph.num_edges > 64
     x0 = np.linspace(0.0, 1.0, 60)
     kw = dict(paths=1500, steps=12, seed=5, progress=False, estimator="plain", exact="off")
     rn = jc.simulate(m, 0.05, x0, kernel="native", **kw)
     assert rn.metadata["kernel"] == str(_native.native_status())
     assert rn.metadata["tile"] == arrays_tile(m)
-    assert resolve_kernel("auto", m, jnp.float32, XO) == "xla"
-    if _native.native_status().reason is None:  # auto takes this variant up to 64 edges
-        assert resolve_kernel("auto", jc.IIDModel(jc.cycle(64), 0.8), jnp.float32, XO) == "native"
-    rx = jc.simulate(m, 0.05, x0, kernel="auto", **kw)
+    assert rn.metadata["layout"] == "arrays"
+    ra = jc.simulate(m, 0.05, x0, kernel="auto", **kw)
+    auto = "native" if _native.native_status().reason is None else "xla"
+    assert resolve_kernel("auto", m, jnp.float32, XO) == auto
+    assert ra.metadata["kernel"] == (rn.metadata["kernel"] if auto == "native" else "xla")
+    rx = jc.simulate(m, 0.05, x0, kernel="xla", **kw)
     assert rx.metadata["kernel"] == "xla"
     assert rx.metadata["layout"] == "arrays" and rx.metadata["rng"] == rn.metadata["rng"]
     np.testing.assert_allclose(rn.mean_X2, rx.mean_X2, rtol=1e-5)
@@ -338,16 +353,30 @@ def test_auto_takes_the_native_kernel_and_checkpoints_keep_to_one(tmp_path):
 
 
 def test_disabled_by_environment():
+    """Without the kernel (`JAXCONS_NATIVE=0`, as where the library is not built) `kernel="auto"`
+    runs the XLA program, in the layout of the graph's size, with the generator it would have
+    had: the same paths, the statistics to rounding."""
+    big = jc.IIDModel(jc.from_spec("er:60:0.1:2"), 0.8)
+    kw = dict(paths=1500, steps=12, seed=5, progress=False, estimator="plain", exact="off")
     code = (
-        "import jaxcons as jc, jaxcons._native as n;"
+        "import json, numpy as np, jaxcons as jc, jaxcons._native as n;"
         "r = jc.simulate(jc.IIDModel(jc.paper4(), 0.5), 1.0, [1.0, 0, 0, 0], paths=600, "
-        "steps=2, progress=False); print(n.available(), r.metadata['kernel'])"
+        "steps=2, progress=False);"
+        "b = jc.simulate(jc.IIDModel(jc.from_spec('er:60:0.1:2'), 0.8), 0.05, "
+        f"np.linspace(0.0, 1.0, 60), **{kw!r});"
+        "print(json.dumps([n.available(), r.metadata['kernel'], b.metadata['kernel'], "
+        "b.metadata['layout'], b.metadata['rng'], b.mean_X2.tolist(), b.mean_d2.tolist()]))"
     )
     env = dict(os.environ, JAXCONS_NATIVE="0")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                          timeout=300)  # fmt: skip
     assert out.returncode == 0, out.stderr[-2000:]
-    assert out.stdout.split() == ["False", "xla"]
+    avail, small, kernel, layout, rng, x2, d2 = json.loads(out.stdout.splitlines()[-1])
+    assert [avail, small, kernel, layout] == [False, "xla", "xla", "arrays"]
+    here = jc.simulate(big, 0.05, np.linspace(0.0, 1.0, 60), **kw)  # auto, with the kernel
+    assert rng == here.metadata["rng"] == "xoshiro128++"
+    np.testing.assert_allclose(x2, here.mean_X2, rtol=1e-5)
+    np.testing.assert_allclose(d2, here.mean_d2, rtol=1e-5)
 
 
 def test_draw_table_layout():
@@ -383,7 +412,7 @@ def test_host_tables_give_the_traced_tables_results():
     for model in (jc.MarkovModel(P4, 0.6, 0.9), jc.IIDModel(jc.cycle(5), 0.6, draw_group=4)):
         with jax.enable_x64(True):
             tables = tuple(np.asarray(t) for t in _native.draw_tables(model))
-        a = _blocks(model, kernel="native")
+        a = _blocks(model, kernel="native", tables="traced")
         b = _blocks(model, kernel="native", tables=tables)
         np.testing.assert_array_equal(a, b)
 

@@ -196,7 +196,9 @@ def _make_estimator(model, a: _Args) -> tuple[AbstractEstimator, str, list[str],
             keep=a.keep,
             kernel=kernel,
             tables=tile_kernel(kernel).prepare(model),
-            layout="rows" if kernel != "xla" else auto_layout(model),
+            # a tile kernel runs in the layout's tiles, its initial states and trajectories
+            # (keep_paths) come from the XLA program in that layout: the result records it
+            layout=auto_layout(model),
         )
     return est, name, notes, a
 
@@ -204,7 +206,7 @@ def _make_estimator(model, a: _Args) -> tuple[AbstractEstimator, str, list[str],
 def auto_generator(model, estimator: str) -> str:
     """The generator `rng="auto"` takes for `estimator` (`"plain"` or `"guided"`) on `model`:
     `"xoshiro128++"` for the plain estimator where it runs fastest, i.e. where a compiled tile
-    kernel covers the run (the native kernel: `IIDModel` / `MarkovModel` with 1 to 64 edges;
+    kernel covers the run (the native kernel: `IIDModel` / `MarkovModel` of any size it takes;
     `TILE_KERNELS`) and where the program
     takes the array layout (models with array draws and more edges: there the generator's
     words decide the speed, and xoshiro128++ costs a fraction of Threefry's operations);
@@ -389,8 +391,9 @@ def simulate(
       refused with `CheckpointError`.
     - `devices`: the devices to spread the paths over (default `jax.devices()`).
     - `rng`: the generator. `"auto"` (default): `"xoshiro128++"` for the plain estimator on the
-      graphs the native kernel covers (`IIDModel` / `MarkovModel` with 1 to 64 edges; there it
-      is the fastest), `"threefry2x32-20"` for the guided estimator and everywhere else; the
+      graphs the native kernel or the XLA program's array layout covers (`IIDModel` /
+      `MarkovModel`; there it is the fastest), `"threefry2x32-20"` for the guided estimator and
+      everywhere else; the
       choice depends on the model and the estimator only, so a seed gives the same numbers on
       every machine, with or without the native kernel. By name:
       `"threefry2x32-20"` (counter-based, JAX's and Random123's default), `"threefry2x32-13"`
@@ -403,9 +406,10 @@ def simulate(
       checkpointed (raise from it to stop the run; the checkpoint stays consistent).
     - `kernel`: how the plain estimator's tiles run: `"native"` (the compiled CPU kernel built
       with the package, `jaxcons.native_status()`), `"xla"` (the `lax.scan` program) or `"auto"`
-      (default: native when it is built, covers the run (`IIDModel` / `MarkovModel`, 1 to 64
-      edges, a Threefry or xoshiro128++ generator) and the processor has AVX-512 or AVX2,
-      where it is faster). Both give the same statistics to rounding (float32 states:
+      (default: native when it is built, covers the run (`IIDModel` / `MarkovModel` of any
+      size up to 2^24 nodes and 2^26 edges, a Threefry or xoshiro128++ generator) and the
+      processor has AVX-512 or AVX2, where it is faster; else the XLA program on the same
+      paths). Both give the same statistics to rounding (float32 states:
       relative differences of about `1e-6`), each bitwise reproducible by itself; the result's
       `metadata["kernel"]` says which ran, and a checkpoint is resumed only by the same kernel.
       A guided run has no tile kernel: `kernel="native"` with a guided run (asked for or

@@ -110,8 +110,9 @@ def register(sub) -> None:
         "--rng",
         choices=["auto", *GENERATORS],
         default="auto",
-        help="the random generator (default auto: xoshiro128++ for plain Monte Carlo on graphs "
-        "of up to 64 edges, where the native kernel runs it fastest, else threefry2x32-20; "
+        help="the random generator (default auto: xoshiro128++ for plain Monte Carlo of the "
+        "iid and markov models, where it runs fastest, and guided runs that draw edge by edge, "
+        "else threefry2x32-20; "
         "each gives other paths for the same seed)",
     )
     p.add_argument("--eps", type=parse_float, default=1e-6, help="threshold of frac_below_eps")

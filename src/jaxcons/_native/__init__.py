@@ -21,8 +21,14 @@ monomial of the primitives (`jaxcons._estimators.plain.MONOMIALS`) and op (sum o
 kernel reduces them by the block trees of `jaxcons._engine.reduce`. The edge states, hence the
 random paths, are the XLA program's bit for bit. It takes graphs of any size up to `MAX_NODES`
 nodes and `MAX_EDGES` edges (in-edge lists by destination, CSR); on those the XLA program runs
-in its array layout, the kernel runs in that layout's tiles (`NativeKernel.tile_bounds`), and
-`kernel="auto"` takes it up to `AUTO_MAX_EDGES` edges only (`kernel="native"` beyond).
+in its array layout, the kernel runs in that layout's tiles (`NativeKernel.tile_bounds`) and the
+result records that layout. Inside a tile it runs chunk by chunk (the paths of a few registers),
+each chunk through a segment of steps at a time with its states node by node in a compact
+slot, so a graph of a thousand nodes keeps a chunk's states in the core's cache and a huge graph
+streams them in order. `kernel="auto"` takes it on every run it covers
+(`NativeKernel.auto_unsupported_reason`): on the graphs the scale benchmark measures, from 10^2
+to 10^5 edges, memory-bound ones included, it runs faster than the XLA program
+(`benchmarks/scale.py --targets`, `benchmarks/results/scale.json`).
 
 **Rounding.** The kernel is compiled without fast-math and without floating-point contraction,
 so each of its variants (`runnable_isas`: baseline x86-64, AVX2, AVX-512) computes the same bits
@@ -74,11 +80,10 @@ from .build import source_hash
 #: The FFI target name of the kernel.
 TARGET = "jaxcons_plain_tile"
 #: Most nodes and edges the kernel takes (plain.cc: `MAX_NODES`, `MAX_EDGES`; a block of 512
-#: paths holds `512 N` states and `512 ceil(E / 32)` words of edge states, twice).
+#: paths holds `(512 + C) N` states and `(512 + C) ceil(E / 32)` words of edge states, `C` the
+#: paths of one chunk: 16 to 32).
 MAX_NODES = 1 << 24
 MAX_EDGES = 1 << 26
-#: Most edges on which `kernel="auto"` takes the kernel (`NativeKernel.auto_unsupported_reason`).
-AUTO_MAX_EDGES = 64
 #: The instruction sets the library is compiled for (x86-64; elsewhere only "generic").
 #: `JAXCONS_NATIVE_ISA` in the environment picks one instead of the widest the CPU runs.
 ISAS = ("generic", "avx2", "avx512")
@@ -332,15 +337,10 @@ class NativeKernel(TileKernel):
         return native_status().reason
 
     def auto_unsupported_reason(self, model, dtype, rng) -> str | None:
-        # past AUTO_MAX_EDGES kernel="auto" keeps the XLA program's array layout for now (the
-        # result's metadata, documentation and tests of that layout assume it); by name the
-        # kernel runs any graph it covers
-        e = model.graph.num_edges
-        if e > AUTO_MAX_EDGES:
-            return (
-                f"kernel='auto' takes the native kernel on graphs of up to {AUTO_MAX_EDGES} "
-                f"edges (this one has {e}); kernel='native' runs it"
-            )
+        # auto takes the kernel wherever it covers the run (unsupported_reason): it beats the
+        # XLA program in both of its layouts on every graph size measured, the memory-bound
+        # ones included (benchmarks/scale.py); where the library is not built, auto runs the
+        # XLA program on the same paths (resolve_kernel: unavailable_reason)
         return None
 
     def prepare(self, model):

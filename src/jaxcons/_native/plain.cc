@@ -54,7 +54,8 @@ namespace JAXCONS_NS {
 constexpr int VB = JAXCONS_VECTOR_BYTES;  // bytes per register
 constexpr int BL = 512;  // paths per statistics block (jaxcons._estimators.base.BLOCK)
 // The largest graphs taken (jaxcons._native.MAX_NODES, MAX_EDGES): a block's states and edge
-// states are n BL and ceil(E / 32) BL words, its in-edge records 24 bytes each
+// states are n (BL + CW) and ceil(E / 32) (BL + CW) words (run_tile), its in-edge records 24
+// bytes each
 constexpr int64_t MAX_NODES = int64_t{1} << 24, MAX_EDGES = int64_t{1} << 26;
 // Registers per state value in the update (update_observe): the paths of UNROLL registers share
 // the loops over nodes and edges. Two with 32 registers (AVX-512), four with 16 (measured).
@@ -119,6 +120,14 @@ struct Lanes {
   using U = Vec<uint32_t, W>;
   using I = Vec<std::conditional_t<sizeof(F) == 8, int64_t, int32_t>, W>;  // masks of V
 };
+
+// The paths of one chunk: the UNROLL registers that one pass over the nodes updates. A tile runs
+// chunk by chunk, a segment of steps of a chunk in a row (run_tile), its states and edge states
+// node by node, CW<F> apart: a chunk's two copies of the state are contiguous, small enough for
+// the core's cache on graphs of a thousand nodes, and streamed in order on huge graphs (states
+// BL apart put a chunk's values of every other node on a new page).
+template <typename F>
+constexpr int CW = UNROLL * Lanes<F>::W;
 
 // Half `H` of a float32 state register in float64 (exact); a float64 register as it is.
 template <int H, typename F>
@@ -241,8 +250,8 @@ static inline __attribute__((always_inline)) U xoshiro_next(U (&s)[4]) {
 
 // The initial xoshiro128++ state of W paths (jaxcons._engine.rng_xoshiro.xoshiro_seed): words
 // threefry-20(K_x, (p, 0)) and threefry-20(K_x, (p, 1)) of the path index p, K_x =
-// threefry-20(key, (2^32 - 1, 2)); an all-zero state gets s0 = 1. `xs`: 4 rows, stride BL.
-template <typename U>
+// threefry-20(key, (2^32 - 1, 2)); an all-zero state gets s0 = 1. `xs`: 4 rows, stride S.
+template <typename U, int S>
 static inline void xoshiro_seed(uint32_t kx0, uint32_t kx1, const uint32_t* __restrict index,
                                 uint32_t* __restrict xs) {
   U a = load<U>(index), b = U{}, c = load<U>(index), d = U{} + 1u;
@@ -250,9 +259,9 @@ static inline void xoshiro_seed(uint32_t kx0, uint32_t kx1, const uint32_t* __re
   threefry<20>(kx0, kx1, c, d);
   const U zero = (a | b | c | d) == 0 ? U{} + 1u : U{};
   store(xs, a | zero);  // a == 0 where zero is 1
-  store(xs + BL, b);
-  store(xs + 2 * BL, c);
-  store(xs + 3 * BL, d);
+  store(xs + S, b);
+  store(xs + 2 * S, c);
+  store(xs + 3 * S, d);
 }
 
 // ------------------------------------------------------------------------------ configuration
@@ -314,7 +323,7 @@ struct Config {
 
 // ---------------------------------------------------------------------------- step of W paths
 // x <- (1 - s deg) x + s acc per node (consensus_rows: in-edges in edge order, deg and acc start
-// from their first term) for the U * W paths at `x` (node stride BL; U registers side by side,
+// from their first term) for the U * W paths at `x` (node stride CW<F>; U registers side by side,
 // so that the loops over nodes and edges run once for all of them), and the observation of the
 // new state (step_values, plain_obs) into ox, oc, od. `m == nullptr`: no update (state 0).
 #define JAXCONS_FOR_U _Pragma("GCC unroll 4") for (int u = 0; u < U; ++u)
@@ -333,7 +342,7 @@ static inline __attribute__((always_inline)) void update_observe(
   const int64_t n = c.n;
   // node i's new state (stored to xn unless m is null)
   auto node = [&](int64_t i, V* out) __attribute__((always_inline)) {
-    JAXCONS_FOR_U out[u] = load<V>(x + i * BL + u * W);
+    JAXCONS_FOR_U out[u] = load<V>(x + i * CW<F> + u * W);
     if (m == nullptr) return;
     const int64_t t0 = c.in_ptr[i], t1 = c.in_ptr[i + 1];
     if (t0 != t1) {
@@ -359,7 +368,7 @@ static inline __attribute__((always_inline)) void update_observe(
       }
       JAXCONS_FOR_U out[u] = (one - vs * deg[u]) * out[u] + vs * acc[u];
     }
-    JAXCONS_FOR_U store(xn + i * BL + u * W, out[u]);
+    JAXCONS_FOR_U store(xn + i * CW<F> + u * W, out[u]);
   };
   V hi[U], lo[U];
   vD tot0[U], tot1[U];
@@ -425,7 +434,7 @@ static inline __attribute__((always_inline)) void update_observe(
 #pragma GCC unroll 2
         for (int h = 0; h < NH; ++h) xw[h] = wide[i][u][h];
       } else {
-        const V xi = load<V>(st + i * BL + u * W);
+        const V xi = load<V>(st + i * CW<F> + u * W);
         xw[0] = widen<0, F>(xi);
         if constexpr (NH == 2) xw[NH - 1] = widen<NH - 1, F>(xi);
       }
@@ -460,10 +469,10 @@ static inline __attribute__((always_inline)) void update_observe(
   }
 }
 
-// The packed edge states of the next step for the W paths at `m` (-> `nm`; word stride BL).
+// The packed edge states of the next step for the W paths at `m` (-> `nm`; word stride CW<F>).
 // The group words come from the step key (k0, k1) by Threefry (XO false: word g of a path is
 // half g % 2 of the block (index, g / 2)) or, XO true, are the next outputs of every path's
-// xoshiro128++ stream, whose state is at `xs` (4 rows, stride BL; advanced in place).
+// xoshiro128++ stream, whose state is at `xs` (4 rows, stride CW<F>; advanced in place).
 // `table` is (words_per_step, rows, 2^G) uint32: per group and row (the previous mode of the
 // group for chains, else one row), the group's cumulative thresholds and, in the last slot,
 // the cap of its mode count (G > 1), or (threshold, always) for one-edge groups
@@ -497,7 +506,7 @@ static inline __attribute__((always_inline)) void draw(const Config<F>& c,
     U bits;
     if constexpr (G == 1) {
       if constexpr (MARKOV) {
-        const U on = (load<U>(m + word * BL + u * W) >> sh) & 1u;
+        const U on = (load<U>(m + word * CW<F> + u * W) >> sh) & 1u;
         const U t = on != 0 ? splat<U>(tab[2]) : splat<U>(tab[0]);
         const U a = on != 0 ? splat<U>(tab[3]) : splat<U>(tab[1]);
         bits = (wv < t ? ones : U{}) | a;
@@ -508,7 +517,7 @@ static inline __attribute__((always_inline)) void draw(const Config<F>& c,
       static_assert(G == 2, "two-state chains are drawn in pairs at most");
       // the row of the previous pair mode r (0..3) per lane, by a lane permutation of the
       // table's column j (`rows`: lane r holds row r's entry j)
-      const U r = (load<U>(m + word * BL + u * W) >> sh) & 3u;
+      const U r = (load<U>(m + word * CW<F> + u * W) >> sh) & 3u;
       U cnt{};
       if constexpr (W >= 4) {
         // rows j < SLOTS - 1 of perm hold the thresholds (sign bit flipped where FLIP)
@@ -552,7 +561,7 @@ static inline __attribute__((always_inline)) void draw(const Config<F>& c,
     U st[NU][4];
 #pragma GCC unroll 8
     for (int u = 0; u < NU; ++u)
-      for (int j = 0; j < 4; ++j) st[u][j] = load<U>(xs + j * BL + u * W);
+      for (int j = 0; j < 4; ++j) st[u][j] = load<U>(xs + j * CW<F> + u * W);
     for (int64_t w = 0; w < nmw; ++w) {
       U acc[NU] = {};
       for (int64_t g = w * PER; g < nw && g < (w + 1) * PER; ++g) {
@@ -560,24 +569,24 @@ static inline __attribute__((always_inline)) void draw(const Config<F>& c,
         for (int u = 0; u < NU; ++u) acc[u] |= group(u, g, xoshiro_next(st[u]));
       }
 #pragma GCC unroll 8
-      for (int u = 0; u < NU; ++u) store(nm + w * BL + u * W, acc[u]);
+      for (int u = 0; u < NU; ++u) store(nm + w * CW<F> + u * W, acc[u]);
     }
 #pragma GCC unroll 8
     for (int u = 0; u < NU; ++u)
-      for (int j = 0; j < 4; ++j) store(xs + j * BL + u * W, st[u][j]);
+      for (int j = 0; j < 4; ++j) store(xs + j * CW<F> + u * W, st[u][j]);
   } else if constexpr (XO) {
     // 16 registers would not hold NU states: one stream at a time (measured 12-15% faster)
 #pragma GCC unroll 8
     for (int u = 0; u < NU; ++u) {
       U st[4];
-      for (int j = 0; j < 4; ++j) st[j] = load<U>(xs + j * BL + u * W);
+      for (int j = 0; j < 4; ++j) st[j] = load<U>(xs + j * CW<F> + u * W);
       for (int64_t w = 0; w < nmw; ++w) {
         U acc{};
         for (int64_t g = w * PER; g < nw && g < (w + 1) * PER; ++g)
           acc |= group(u, g, xoshiro_next(st));
-        store(nm + w * BL + u * W, acc);
+        store(nm + w * CW<F> + u * W, acc);
       }
-      for (int j = 0; j < 4; ++j) store(xs + j * BL + u * W, st[j]);
+      for (int j = 0; j < 4; ++j) store(xs + j * CW<F> + u * W, st[j]);
     }
   } else {
     U idx[NU];
@@ -600,7 +609,7 @@ static inline __attribute__((always_inline)) void draw(const Config<F>& c,
         }
       }
 #pragma GCC unroll 8
-      for (int u = 0; u < NU; ++u) store(nm + w * BL + u * W, acc[u]);
+      for (int u = 0; u < NU; ++u) store(nm + w * CW<F> + u * W, acc[u]);
     }
   }
 }
@@ -893,25 +902,47 @@ class Buffer {
   T* p_;
 };
 
+// The rows of primitives held per segment of steps (run_tile): 3 SEGMENT BL doubles.
+constexpr int64_t SEGMENT = 128;
+
+// One tile, block by block (BL paths) and, inside a block, chunk by chunk (CW<F> paths): a chunk
+// takes the steps of a segment (up to SEGMENT states) one after the other, its state and edge
+// states in a pool of slots of the block (one slot more than there are chunks: each step writes
+// the spare slot and frees the chunk's old one), and writes its paths' primitives of every state
+// of the segment; the block's statistics of those states are then reduced row by row. Each
+// path's values are computed as in a step-by-step loop (the same operations on the same values):
+// the order of the chunks changes no bit.
 template <typename F, int ROUNDS, int G, bool MARKOV, bool XO>
 static void run_tile(const Config<F>& c, const uint32_t* key, const uint32_t* index,
                      const bool* valid, const F* x0, const uint32_t* table0, const F* steps,
                      int64_t K, const uint32_t* table, int64_t T, double* out, double* tail,
                      int64_t lanes) {
   constexpr int W = Lanes<F>::W;
+  constexpr int C = CW<F>;
+  constexpr int NC = BL / C;  // chunks per block
   const int64_t nb = T / BL;
   const int64_t tstride = nb * lanes;  // between steps of tail (K + 1, nb * lanes)
   const int64_t nmw = (c.e + 31) / 32;
   const int64_t stride = (K + 1) * nb;  // between columns of out (C, K + 1, nb)
-  Buffer<F> x(c.n * BL), xn(c.n * BL);
-  Buffer<uint32_t> masks(nmw * BL + 1), nmasks(nmw * BL + 1), idx(BL);
-  Buffer<double> vld(BL), ox(BL), oc(BL), od(BL);
+  // slot sizes in elements, whole cache lines (every register load aligned)
+  const int64_t xslot = ((c.n * C * static_cast<int64_t>(sizeof(F)) + 63) / 64) * 64 / sizeof(F);
+  const int64_t mslot = ((nmw * C * 4 + 63) / 64) * 16;
+  Buffer<F> xpool((NC + 1) * xslot);
+  Buffer<uint32_t> mpool((NC + 1) * mslot), idx(BL);
+  const int64_t rows = K + 1 < SEGMENT ? K + 1 : SEGMENT;
+  Buffer<double> vld(BL), ox(rows * BL), oc(rows * BL), od(rows * BL);
   const int64_t nleaves = static_cast<int64_t>(c.plan.leaves.size());
   Buffer<double> leafbuf(LEAF_OFFSET + nleaves * LEAF_STRIDE);  // leaves that are not primitives
   std::vector<const double*> at(nleaves);
-  const double* prim[NPRIM] = {ox.data(), oc.data(), od.data()};
-  leaf_places(c.plan, prim, leafbuf.data(), at.data());
-  Buffer<uint32_t> xs(XO ? 4 * BL : 1);  // the paths' xoshiro128++ states
+  Buffer<uint32_t> xs(XO ? NC * 4 * C : 1);  // the paths' xoshiro128++ states, chunk by chunk
+  // the step keys K_k = threefry(key, (k, 0)), k = 0..K
+  std::vector<uint32_t> keys(2 * (K + 1));
+  for (int64_t k = 0; k <= K; ++k) {
+    uint32_t k0 = static_cast<uint32_t>(k), k1 = 0;
+    threefry<ROUNDS>(key[0], key[1], k0, k1);
+    keys[2 * k] = k0;
+    keys[2 * k + 1] = k1;
+  }
   // chains in pairs: per group and slot j, the four rows' entries j in lanes 0..3 (draw)
   constexpr int SLOTS = 1 << G;
   std::vector<uint32_t> perm(MARKOV && G == 2 ? c.words_per_step * SLOTS * W : 1, 0u);
@@ -923,50 +954,62 @@ static void run_tile(const Config<F>& c, const uint32_t* key, const uint32_t* in
               table[(g * SLOTS + (l < 4 ? l : 0)) * SLOTS + j] ^
               (FLIP && j < SLOTS - 1 ? SIGN : 0u);
   }
+  F* xc[NC];  // each chunk's state (a slot of xpool) and edge states (of mpool)
+  uint32_t* mc[NC];
   for (int64_t b = 0; b < nb; ++b) {
     const int64_t off = b * BL;
     for (int l = 0; l < BL; ++l) {
       idx[l] = index[off + l];
       vld[l] = valid[off + l] ? 1.0 : 0.0;
     }
-    for (int64_t i = 0; i < c.n; ++i) std::memcpy(&x[i * BL], x0 + i * T + off, sizeof(F) * BL);
-    if constexpr (XO) {
-      uint32_t kx0 = 0xFFFFFFFFu, kx1 = 2;  // the stream-seeding key K_x
-      threefry<20>(key[0], key[1], kx0, kx1);
-      for (int l = 0; l < BL; l += W)
-        xoshiro_seed<typename Lanes<F>::U>(kx0, kx1, idx.data() + l, xs.data() + l);
+    F* xspare = xpool.data() + NC * xslot;
+    uint32_t* mspare = mpool.data() + NC * mslot;
+    for (int h = 0; h < NC; ++h) {
+      xc[h] = xpool.data() + h * xslot;
+      mc[h] = mpool.data() + h * mslot;
     }
-    // b(0): the initial law's groups, drawn from the words of step 0 as independent edges
-    {
-      uint32_t k0 = 0, k1 = 0;  // the step key K_0
-      threefry<ROUNDS>(key[0], key[1], k0, k1);
-      for (int l = 0; l < BL; l += W)
-        draw<F, ROUNDS, G, false, 1, XO>(c, idx.data() + l, nmasks.data() + l, masks.data() + l,
-                                         k0, k1, table0, nullptr, xs.data() + l);
-    }
-    for (int l = 0; l < BL; l += W)
-      update_observe<F, 1>(c, x.data() + l, nullptr, nullptr, F(0), vld.data() + l,
-                           ox.data() + l, oc.data() + l, od.data() + l);
-    reduce(c.plan, prim, leafbuf.data(), at.data(), out + b, stride);
-    if (lanes > 0) lane_maxima(at[c.plan.top], lanes, tail + b * lanes);
-    for (int64_t k = 0; k < K; ++k) {
-      // step k -> k + 1, the observation of state k + 1 and the edge states of step k + 1
-      const bool more = k + 1 < K;
-      uint32_t k0 = static_cast<uint32_t>(k + 1), k1 = 0;  // the step key K_{k+1}
-      threefry<ROUNDS>(key[0], key[1], k0, k1);
-      const F s = steps[k];
-      for (int l = 0; l < BL; l += UNROLL * W) {
-        update_observe<F, UNROLL>(c, x.data() + l, xn.data() + l, masks.data() + l, s,
-                                  vld.data() + l, ox.data() + l, oc.data() + l, od.data() + l);
-        if (more)
-          draw<F, ROUNDS, G, MARKOV, UNROLL, XO>(c, idx.data() + l, masks.data() + l,
-                                                 nmasks.data() + l, k0, k1, table, perm.data(),
-                                                 xs.data() + l);
+    for (int64_t a = 0; a <= K; a += rows) {  // the states a .. z - 1 (row r: state a + r)
+      const int64_t z = a + rows < K + 1 ? a + rows : K + 1;
+      for (int h = 0; h < NC; ++h) {
+        const int l = h * C;
+        uint32_t* xsc = xs.data() + h * 4 * C;
+        if (a == 0) {
+          for (int64_t i = 0; i < c.n; ++i)
+            std::memcpy(xc[h] + i * C, x0 + i * T + off + l, sizeof(F) * C);
+          if constexpr (XO) {
+            uint32_t kx0 = 0xFFFFFFFFu, kx1 = 2;  // the stream-seeding key K_x
+            threefry<20>(key[0], key[1], kx0, kx1);
+            for (int u = 0; u < C; u += W)
+              xoshiro_seed<typename Lanes<F>::U, C>(kx0, kx1, idx.data() + l + u, xsc + u);
+          }
+          // b(0): the initial law's groups, drawn from the words of step 0 as independent edges
+          for (int u = 0; u < C; u += W)
+            draw<F, ROUNDS, G, false, 1, XO>(c, idx.data() + l + u, mspare + u, mc[h] + u,
+                                             keys[0], keys[1], table0, nullptr, xsc + u);
+          for (int u = 0; u < C; u += W)
+            update_observe<F, 1>(c, xc[h] + u, nullptr, nullptr, F(0), vld.data() + l + u,
+                                 ox.data() + l + u, oc.data() + l + u, od.data() + l + u);
+        }
+        for (int64_t st = a == 0 ? 1 : a; st < z; ++st) {
+          // step k = st - 1 -> state st, its observation and the edge states of step st
+          const int64_t k = st - 1, r = (st - a) * BL + l;
+          update_observe<F, UNROLL>(c, xc[h], xspare, mc[h], steps[k], vld.data() + l,
+                                    ox.data() + r, oc.data() + r, od.data() + r);
+          if (st < K)
+            draw<F, ROUNDS, G, MARKOV, UNROLL, XO>(c, idx.data() + l, mc[h], mspare,
+                                                   keys[2 * st], keys[2 * st + 1], table,
+                                                   perm.data(), xsc);
+          std::swap(xc[h], xspare);
+          if (st < K) std::swap(mc[h], mspare);
+        }
       }
-      reduce(c.plan, prim, leafbuf.data(), at.data(), out + (k + 1) * nb + b, stride);
-      if (lanes > 0) lane_maxima(at[c.plan.top], lanes, tail + (k + 1) * tstride + b * lanes);
-      x.swap(xn);
-      masks.swap(nmasks);
+      for (int64_t st = a; st < z; ++st) {
+        const int64_t r = (st - a) * BL;
+        const double* prim[NPRIM] = {ox.data() + r, oc.data() + r, od.data() + r};
+        leaf_places(c.plan, prim, leafbuf.data(), at.data());
+        reduce(c.plan, prim, leafbuf.data(), at.data(), out + st * nb + b, stride);
+        if (lanes > 0) lane_maxima(at[c.plan.top], lanes, tail + st * tstride + b * lanes);
+      }
     }
   }
 }
@@ -1014,7 +1057,7 @@ static ffi::Error run_typed(ffi::Buffer<ffi::U32>& key, ffi::Buffer<ffi::U32>& i
   c.in.assign(c.e, typename Config<F>::In{});
   std::vector<int64_t> fill(c.in_ptr.begin(), c.in_ptr.end() - 1);
   for (int64_t e = 0; e < c.e; ++e)
-    c.in[fill[dst[e]]++] = {src[e] * BL, (e / 32) * BL, 1u << (e % 32), w[e]};
+    c.in[fill[dst[e]]++] = {src[e] * CW<F>, (e / 32) * CW<F>, 1u << (e % 32), w[e]};
   const int64_t T = static_cast<int64_t>(index.element_count());
   const int64_t K = static_cast<int64_t>(steps.element_count());
   const auto* s = static_cast<const F*>(steps.untyped_data());

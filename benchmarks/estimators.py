@@ -12,7 +12,7 @@ K = 100)):
   plain Monte Carlo is not to be trusted at long horizons). Where the exact fourth moment is
   cheap (paper4), the paths plain needs for 1% *true* relative standard error of E||d(K)||^2.
 - **coverage** of the 95% interval for E||d(k)||^2, averaged over k, its minimum over k and at
-  k = K: guided over `GUIDED_REPLICATES` replicates of `n` paths (`guided.replicate_d2`; a
+  k = K: guided over `GUIDED_REPLICATES` replicates of `n` paths (`guided_harness.replicate_d2`; a
   step's coverage then has sd about 0.007, so the minimum over 50 steps sits about 0.015 below
   the lowest true per-step coverage), plain over `PLAIN_REPLICATES` seeds.
 - **defensive schemes** (the modes sampler, small graphs): the default (`guided`, the
@@ -38,6 +38,7 @@ import numpy as np
 import jaxcons as jc
 from jaxcons import _selfcheck
 from jaxcons._estimators import guided as G
+from jaxcons._estimators import guided_harness as GH
 from jaxcons._estimators.tables import guided_tables
 from jaxcons._io import atomic_write_bytes
 
@@ -126,7 +127,7 @@ def bench_case(name, model, tau, x0, K, size):
     const = None
     if est.sampler == "modes":
         ec = G.GuidedEstimator.build(model, tab, x0=x0, defense="constant")
-        obs, *_ = G.run_tile(ec, 99, n_guided)
+        obs, *_ = GH.run_tile(ec, 99, n_guided)
         x2 = obs["X2"][-1]
         rel_c = x2.std(ddof=1) / np.sqrt(x2.size) / x2.mean()
         cov_c = _guided_coverage(ec, tab, GUIDED_REPLICATES, n_cov)
@@ -134,7 +135,7 @@ def bench_case(name, model, tau, x0, K, size):
                  "rel_se_X2": rel_c, "paths_to_1pct": n_guided * (rel_c / 0.01) ** 2,
                  "coverage": _cov(cov_c, GUIDED_REPLICATES, n_cov)}  # fmt: skip
         # the default's paths to 1% from the same kind of run (run_tile, the same paths)
-        obs, *_ = G.run_tile(est, 99, n_guided)
+        obs, *_ = GH.run_tile(est, 99, n_guided)
         x2 = obs["X2"][-1]
         rel_t = x2.std(ddof=1) / np.sqrt(x2.size) / x2.mean()
         guided["paths_to_1pct_tile"] = n_guided * (rel_t / 0.01) ** 2
@@ -149,8 +150,8 @@ def _cov(cov, R, n):
 
 def _guided_coverage(est, tab, R, n, seed=7):
     """Per-step coverage (k = 1..K) of the guided 95% interval for E||d(k)||^2 over `R`
-    replicates of `n` paths (`guided.replicate_d2`)."""
-    mean, se = G.replicate_d2(est, seed, R, n)
+    replicates of `n` paths (`guided_harness.replicate_d2`)."""
+    mean, se = GH.replicate_d2(est, seed, R, n)
     return (np.abs(mean - tab.m[1:, None]) <= 1.96 * se).mean(1)
 
 

@@ -73,12 +73,17 @@ def _one(spec: str, sampler: str, tau: float, steps: int, pilot: int, paths: int
     from jaxcons._estimators import guided as G
     from jaxcons._estimators.tables import guided_tables
 
+    try:
+        from jaxcons._estimators import guided_dispatch as D
+    except ImportError:  # a baseline tree from before the split: the choice lived in guided
+        D = G
+
     g = jc.from_spec(spec)
     model = jc.IIDModel(g, 0.8)
     x0 = np.arange(g.n, dtype=np.float64)
-    old = G.default_sampler
+    old = D.default_sampler
     if sampler != "default":  # the sampler under test (else the tree's own choice)
-        G.default_sampler = lambda *a, **k: sampler
+        D.default_sampler = lambda *a, **k: sampler
     try:
         t = time.perf_counter()
         tab = guided_tables(model, tau, steps, x0=x0)
@@ -95,7 +100,7 @@ def _one(spec: str, sampler: str, tau: float, steps: int, pilot: int, paths: int
         r = jc.simulate(model, tau, x0, paths=paths, **kw)
         t_b, c_b = time.perf_counter() - t, time.process_time() - c
     finally:
-        G.default_sampler = old
+        D.default_sampler = old
     per_path = max(t_b - t_tab, 1e-9) / paths
     compile_s = max(t_a - t_tab - per_path * pilot, 0.0)
     # the same in process CPU seconds (all threads): on a shared machine wall times follow the

@@ -20,6 +20,10 @@ from helpers import edge_laplacians_np
 
 import jaxcons as jc
 from jaxcons._estimators import guided as G
+from jaxcons._estimators import guided_edges as GE
+from jaxcons._estimators import guided_harness as GH
+from jaxcons._estimators import guided_modes as GM
+from jaxcons._estimators import guided_moments as GMo
 from jaxcons._estimators.tables import guided_tables
 
 TRI = jc.Graph(3, [(0, 1), (1, 2), (2, 0)], weights=[1.0, 0.7, 1.3])
@@ -129,7 +133,7 @@ def test_iid_proposal_is_prior_times_value():
     with jax.enable_x64(True):
         for t in range(8):
             forced = jnp.broadcast_to(jnp.asarray(modes[t], bool)[:, None], (3, 6))
-            _, lr, u = G.iid_edges_step(
+            _, lr, u = GE.iid_edges_step(
                 jnp.asarray(x),
                 jnp.asarray(H),
                 1.1,
@@ -150,7 +154,7 @@ def test_iid_proposal_on_a_graph_past_the_unrolled_size():
     """Past `UNROLL_EDGES` edges the proposal runs as a loop over the edges (with the rank-one
     update of `H y` applied one edge late): it is still `P(b) y^T H y / u` for every one of the
     2^E modes, and sums to 1."""
-    E = G.UNROLL_EDGES + 2
+    E = GE.UNROLL_EDGES + 2
     g = jc.Graph(6, [(i, (i + 1) % 6) for i in range(6)] + [(0, 3), (4, 1), (2, 5), (5, 2)])
     assert g.num_edges == E
     rng = np.random.default_rng(1)
@@ -164,7 +168,7 @@ def test_iid_proposal_on_a_graph_past_the_unrolled_size():
     with jax.enable_x64(True):
         forced = jnp.asarray(np.repeat(modes.T, 3, axis=1), bool)  # (E, M * 3): mode-major
         xs = jnp.asarray(np.tile(x, (1, M)))
-        _, lr, u = G.iid_edges_step(xs, jnp.asarray(H), 0.6, q, g.weights, g.src, g.dst,
+        _, lr, u = GE.iid_edges_step(xs, jnp.asarray(H), 0.6, q, g.weights, g.src, g.dst,
                                     forced=forced)  # fmt: skip
     Qb = P[:, None] * np.exp(-np.asarray(lr)).reshape(M, 3)
     y = np.einsum("mij,jt->mit", np.stack([_W(g, b, 0.6) for b in modes]), x)
@@ -185,7 +189,7 @@ def test_markov_proposal_sums_to_one():
     with jax.enable_x64(True):
         for t in range(8):
             forced = jnp.full((5,), t, jnp.int32)
-            _, lr, _ = G.markov_modes_step(
+            _, lr, _ = GM.markov_modes_step(
                 jnp.asarray(x), jnp.asarray(tab.U[1]), prev, est.P, est.init_modes, forced=forced
             )
             prior = Pi[np.asarray(prev), t]
@@ -218,7 +222,7 @@ def _enumerate(model, tab, x0, est):
             tr = np.tile(np.arange(M), S)
             s = tab.step_sizes[k]
             if model.kind == "iid" and est.sampler == "modes":
-                _, lr, _ = G.markov_modes_step(
+                _, lr, _ = GM.markov_modes_step(
                     jnp.asarray(xr),
                     jnp.asarray(est.table[k]),
                     None,
@@ -230,7 +234,7 @@ def _enumerate(model, tab, x0, est):
                 pstep = np.prod(np.where(modes[tr] == 1, est.q, 1 - est.q), 1)
             elif model.kind == "iid":
                 forced = jnp.asarray(modes[tr].T.astype(bool))
-                _, lr, _ = G.iid_edges_step(
+                _, lr, _ = GE.iid_edges_step(
                     jnp.asarray(xr),
                     jnp.asarray(tab.H[k + 1]),
                     s,
@@ -244,7 +248,7 @@ def _enumerate(model, tab, x0, est):
                 pstep = np.prod(np.where(modes[tr] == 1, est.q, 1 - est.q), 1)
             else:
                 pr = np.repeat(prev, M)
-                _, lr, _ = G.markov_modes_step(
+                _, lr, _ = GM.markov_modes_step(
                     jnp.asarray(xr),
                     jnp.asarray(tab.U[k]),
                     jnp.asarray(pr, jnp.int32) if k else None,
@@ -346,7 +350,7 @@ def _tile(model, sched, K, paths, seed=0, sampler=None, delta=None, defense=None
     est = G.GuidedEstimator.build(
         model, tab, x0=x0, dtype=jnp.float64, sampler=sampler, delta=delta, defense=defense
     )
-    return tab, est, G.run_tile(est, seed, paths)
+    return tab, est, GH.run_tile(est, seed, paths)
 
 
 @pytest.mark.parametrize("kind", ["iid-edges", "iid-modes", "markov"])
@@ -363,8 +367,8 @@ def test_sampled_likelihood_ratio_matches_proposal(kind):
         for k in range(6):
             x = jnp.asarray(xs[k])
             if model.kind == "iid":
-                b = G.mode_bits(jnp.asarray(modes[k]), g.num_edges)
-                _, lr, _ = G.iid_edges_step(
+                b = GM.mode_bits(jnp.asarray(modes[k]), g.num_edges)
+                _, lr, _ = GE.iid_edges_step(
                     x,
                     jnp.asarray(tab.H[k + 1]),
                     tab.step_sizes[k],
@@ -376,7 +380,7 @@ def test_sampled_likelihood_ratio_matches_proposal(kind):
                     delta=est.step_delta(k),
                 )
             else:
-                _, lr, _ = G.markov_modes_step(
+                _, lr, _ = GM.markov_modes_step(
                     x,
                     jnp.asarray(tab.U[k]),
                     jnp.asarray(modes[k - 1]) if k else None,
@@ -436,11 +440,11 @@ def test_sampled_estimates_agree_with_exact(kind, tau):
     K = 30
     sampler = kind.split("-")[1] if kind.startswith("iid") else None
     tab, est, (obs, *_) = _tile(model, tau, K, 2048, seed=11, sampler=sampler)
-    acc = G.GuidedMoments(K)
+    acc = GMo.GuidedMoments(K)
     acc.merge(
         {
             n: obs[n].sum(1, keepdims=True) if op == "sum" else obs[n].max(1, keepdims=True)
-            for n, op in G.GUIDED_COLUMNS
+            for n, op in GMo.GUIDED_COLUMNS
         },
         np.array([2048]),
     )
@@ -455,12 +459,12 @@ def test_sampled_estimates_agree_with_exact(kind, tau):
 # ------------------------------------------------------------------ coverage (an error bar)
 def _replicates(kind, tau, R, n, K=50, seed=1, defense=None):
     """R independent replicates of n paths of the guided estimate of E||d(k)||^2, k = 1..K
-    (`guided.replicate_d2`): `(mean, se, exact)`, the first two shape `(K, R)`."""
+    (`guided_harness.replicate_d2`): `(mean, se, exact)`, the first two shape `(K, R)`."""
     model = _model(kind)
     x0 = np.array([5.0, 2.0, 1.0, 1.0])
     tab = guided_tables(model, tau, K, x0=x0)
     est = G.GuidedEstimator.build(model, tab, x0=x0, defense=defense)
-    mean, se = G.replicate_d2(est, seed, R, n)
+    mean, se = GH.replicate_d2(est, seed, R, n)
     return mean, se, tab.m[1:, None]
 
 

@@ -10,27 +10,18 @@ exact moments, chunk invariance, and the resolved choice recorded.
 
 from __future__ import annotations
 
-import itertools
-
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-from helpers import edge_laplacians_np
+from guided_cases import W, all_modes, statistics
 
 import jaxcons as jc
 from jaxcons._estimators import guided as G
+from jaxcons._estimators import guided_dispatch as D
 from jaxcons._estimators import proposals as P
 from jaxcons._estimators.surrogate import chain_tables, marginal_on_probs
 from jaxcons._estimators.tables import guided_tables
-
-
-def _modes(E):
-    return np.array(list(itertools.product([0, 1], repeat=E)), dtype=np.int64)
-
-
-def _W(graph, mode, s):
-    return np.eye(graph.n) - s * np.tensordot(mode, edge_laplacians_np(graph), 1)
 
 
 def _chain_law(p, q, prev, nxt):
@@ -76,16 +67,14 @@ def test_chain_guided_exactly_unbiased(name, tau, init):
     p, q = np.asarray(model.p), np.asarray(model.q)
     r0 = np.asarray(model.initial_on_prob(), float)
     E = g.num_edges
-    modes = _modes(E)
+    modes = all_modes(E)
     M = modes.shape[0]
     x = x0[:, None]
     prev = np.zeros((1, E), np.int64)
     Pp, Qp, Lk = np.ones(1), np.ones(1), np.ones(1)
     with jax.enable_x64(True):
         for k in range(K + 1):
-            d = x - x.mean(0)
-            X = x.max(0) - x.min(0)
-            f = {"d2": (d * d).sum(0), "X": X, "X2": X * X, "above": (X > 1e-6) * 1.0}
+            f = statistics(x)
             assert Qp.sum() == pytest.approx(1.0, rel=1e-12)
             # sequences the proposal never takes are those into an exact consensus state (no
             # future value), where every statistic is 0
@@ -105,17 +94,21 @@ def test_chain_guided_exactly_unbiased(name, tau, init):
             pr = np.repeat(prev, M, axis=0)  # (S M, E)
             tr = np.tile(np.arange(M), S)
             nxt = modes[tr]
-            pon = r0[:, None] * np.ones((1, S * M)) if k == 0 else np.where(pr.T == 1, 1 - p[:, None], q[:, None])
+            if k == 0:  # the initial law, then the chains' transitions
+                pon = r0[:, None] * np.ones((1, S * M))
+                pstep = np.prod(np.where(nxt == 1, r0, 1 - r0), 1)
+            else:
+                pon = np.where(pr.T == 1, 1 - p[:, None], q[:, None])
+                pstep = _chain_law(p, q, pr, nxt)
             _, lr, _ = P.iid_grouped_step(
                 jnp.asarray(xr), jnp.asarray(est.table[k]), tab.step_sizes[k], jnp.asarray(pon),
                 est.a, g.src, g.dst, forced=jnp.asarray(nxt.T.astype(bool)),
             )  # fmt: skip
-            pstep = np.prod(np.where(nxt == 1, r0, 1 - r0), 1) if k == 0 else _chain_law(p, q, pr, nxt)
             # a sequence the model cannot take (an edge forced on with probability 0) the
             # proposal cannot take either (the sampler never draws it: its threshold is 0)
             lr = np.where(pstep > 0, np.asarray(lr), 0.0)
             s = tab.step_sizes[k]
-            x = np.stack([_W(g, nxt[c], s) @ xr[:, c] for c in range(S * M)], 1)
+            x = np.stack([W(g, nxt[c], s) @ xr[:, c] for c in range(S * M)], 1)
             Pp = np.repeat(Pp, M) * pstep
             Qp = np.repeat(Qp, M) * pstep * np.exp(-lr)
             Lk = np.repeat(Lk, M) * np.exp(lr)
@@ -170,8 +163,8 @@ def test_auto_picks_the_chain_where_mode_tables_are_infeasible(monkeypatch):
     per-edge chains with the surrogate, record it, agree with the exact Markov moments (which
     the self-check computes: the surrogate's moments are not reported as exact), and give the
     same bits for any chunk size."""
-    monkeypatch.setattr(G, "MARKOV_MAX_WORK", 64)
-    monkeypatch.setattr(G, "GROUPED_TILE_ENTRIES", 1024 * 6)  # tiles of 1024 paths
+    monkeypatch.setattr(D, "MARKOV_MAX_WORK", 64)
+    monkeypatch.setattr(D, "GROUPED_TILE_ENTRIES", 1024 * 6)  # tiles of 1024 paths
     a = _sim(devices=jax.devices()[:1])
     assert a.estimator == "guided"
     assert a.metadata["layout"].startswith("guided-chain")

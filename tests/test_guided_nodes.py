@@ -6,39 +6,34 @@ reference built from conditional expectations enumerated over the subsets (one l
 `P(b) V(W_b x) / E_P[V]`, the law of the edge-by-edge proposal; wider blocks: the product over
 each block's nodes of `P(b_i) E[V | b_i] / E[V]` given the earlier blocks); the sampled bits
 and log-ratio against thresholds recomputed in NumPy; `W_b x` against the dense update; exact
-unbiasedness of every weighted statistic as a sum over all edge sequences; through
-`simulate`: agreement with the exact moments and bitwise invariance to the chunk size.
+unbiasedness of every weighted statistic as a sum over all edge sequences; the default rule.
+Through `simulate` (agreement with the exact moments, bitwise invariance to the chunk size and
+the device count): tests/test_guided_scale.py, beside the grouped sampler.
 """
 
 from __future__ import annotations
-
-import itertools
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from guided_cases import (
+    G6,
+    TRI,
+    all_modes,
+    check_iid_exactly_unbiased,
+    step_inputs,
+)
 from helpers import edge_laplacians_np
 
 import jaxcons as jc
 from jaxcons._estimators import guided as G
+from jaxcons._estimators import guided_dispatch as D
+from jaxcons._estimators import guided_edges as GE
 from jaxcons._estimators import proposals as P
 from jaxcons._estimators.tables import guided_tables
 
-# 6 nodes, 11 edges, in-degrees 0..4 (node 0 has none)
-G6 = jc.Graph(
-    6,
-    [(0, 1), (1, 2), (2, 3), (3, 4), (4, 5), (5, 1), (0, 3), (4, 1), (2, 5), (1, 3), (4, 3)],
-    weights=[1.0, 0.7, 1.3, 0.9, 1.1, 0.8, 1.2, 0.6, 1.0, 1.4, 0.5],
-)
-MODES = np.array(list(itertools.product([0, 1], repeat=G6.num_edges)), dtype=np.int64)
-
-
-def _setup(seed=1, cols=3):
-    rng = np.random.default_rng(seed)
-    q = rng.uniform(0.15, 0.85, size=G6.num_edges)
-    H = guided_tables(jc.IIDModel(G6, q), 0.6, 2, x0=rng.normal(size=6)).H[1]
-    return q, H, rng.normal(size=(6, cols))
+MODES = all_modes(G6.num_edges)
 
 
 def _values(x, H, s):
@@ -111,7 +106,7 @@ def test_nodes_law_over_all_subsets(block, delta):
     """For every one of the 2^11 subsets: Q(b | x) (from the returned log-ratio) is the
     reference law, sums to 1, and the normaliser is E_P[V(W_b x)]; one lane per block: the law
     of the edge-by-edge proposal."""
-    q, H, x = _setup()
+    q, H, x = step_inputs()
     M = MODES.shape[0]
     V = _values(x, H, 0.6)
     Pb = np.prod(np.where(MODES == 1, q, 1 - q), 1)[:, None]
@@ -126,7 +121,7 @@ def test_nodes_law_over_all_subsets(block, delta):
     if block == 1:
         np.testing.assert_allclose(Q, Pb * (V + delta) / ((Pb * V).sum(0) + delta), rtol=1e-10)
         with jax.enable_x64(True):
-            _, lr_e, _ = G.iid_edges_step(jnp.asarray(np.tile(x, (1, M))), jnp.asarray(H), 0.6,
+            _, lr_e, _ = GE.iid_edges_step(jnp.asarray(np.tile(x, (1, M))), jnp.asarray(H), 0.6,
                                           q, G6.weights, G6.src, G6.dst, forced=forced,
                                           delta=delta)  # fmt: skip
         np.testing.assert_allclose(np.asarray(lr), np.asarray(lr_e), rtol=0, atol=1e-11)
@@ -137,7 +132,7 @@ def test_sampled_bits_ratio_and_next_state(block):
     """A sampled draw: each bit is `word < floor(p 2^32)` with `p` the reference conditional
     probability of that edge given the bits it conditions on, the log-ratio is
     `sum log(P / Qhat)` with the quantised probabilities, and `x_next = W_b x`."""
-    q, H, x = _setup(seed=2, cols=5)
+    q, H, x = step_inputs(seed=2, cols=5)
     E = G6.num_edges
     s = 0.7
     words = np.random.default_rng(7).integers(0, 2**32, size=(E, 5), dtype=np.uint32)
@@ -172,9 +167,6 @@ def test_sampled_bits_ratio_and_next_state(block):
                                atol=1e-13)  # fmt: skip
 
 
-TRI = jc.Graph(3, [(0, 1), (1, 2), (2, 0), (0, 2)], weights=[1.0, 0.7, 1.3, 0.9])
-
-
 @pytest.mark.parametrize("block", [1, 2])
 def test_nodes_weighted_statistics_exactly_unbiased(block, monkeypatch):
     """Every edge sequence of 3 steps through the estimator's step (float32 table as the
@@ -189,79 +181,25 @@ def test_nodes_weighted_statistics_exactly_unbiased(block, monkeypatch):
     tab = guided_tables(model, sched, K, x0=x0)
     est = G.GuidedEstimator.build(model, tab, x0=x0, sampler="nodes")
     assert est.table.dtype == np.float32 and est.sampler == "nodes"
-    E = TRI.num_edges
-    modes = np.array(list(itertools.product([0, 1], repeat=E)), dtype=np.int64)
-    M = modes.shape[0]
-    x = x0[:, None]
-    Pp, Qp, Lk = np.ones(1), np.ones(1), np.ones(1)
     lay = P.node_layout(3, TRI.src, TRI.dst, block)
-    Le = edge_laplacians_np(TRI)
-    with jax.enable_x64(True):
-        for k in range(K + 1):
-            d = x - x.mean(0)
-            X = x.max(0) - x.min(0)
-            f = {"d2": (d * d).sum(0), "X": X, "X2": X * X, "above": (X > 1e-6) * 1.0}
-            assert Qp.sum() == pytest.approx(1.0, rel=1e-12)
-            np.testing.assert_allclose(Qp * Lk, Pp, rtol=1e-10, atol=1e-300)
-            for v in f.values():
-                assert np.sum(Qp * Lk * v) == pytest.approx(np.sum(Pp * v), rel=1e-10)
-            assert np.sum(Qp * Lk * f["d2"]) == pytest.approx(tab.m[k], rel=1e-10)
-            if k == K:
-                break
-            xr = np.repeat(x, M, axis=1)
-            tr = np.tile(np.arange(M), x.shape[1])
-            s = tab.step_sizes[k]
-            _, lr, _, xn = P.iid_nodes_step(
-                jnp.asarray(xr), jnp.asarray(est.table[k]), s, q, TRI.weights, TRI.src,
-                TRI.dst, forced=jnp.asarray(modes[tr].T.astype(bool)), layout=lay,
-                gemm_dtype=jnp.float32,
-            )  # fmt: skip
-            lr = np.asarray(lr)
-            pstep = np.prod(np.where(modes[tr] == 1, q, 1 - q), 1)
-            x = np.stack([(np.eye(3) - s * np.tensordot(modes[t], Le, 1)) @ xr[:, c]
-                          for c, t in enumerate(tr)], 1)  # fmt: skip
-            np.testing.assert_allclose(np.asarray(xn), x, rtol=1e-12, atol=1e-12)
-            Pp = np.repeat(Pp, M) * pstep
-            Qp = np.repeat(Qp, M) * pstep * np.exp(-lr)
-            Lk = np.repeat(Lk, M) * np.exp(lr)
+
+    def step(k, x, forced):
+        _, lr, _, xn = P.iid_nodes_step(
+            jnp.asarray(x), jnp.asarray(est.table[k]), tab.step_sizes[k], q, TRI.weights,
+            TRI.src, TRI.dst, forced=forced, layout=lay, gemm_dtype=jnp.float32,
+        )  # fmt: skip
+        return lr, xn
+
+    check_iid_exactly_unbiased(TRI, q, tab, x0, step)
 
 
 # ----------------------------------------------------------------- sampled paths, simulate
-def _er20():
-    rng = np.random.default_rng(11)
-    edges = [(j, i) for i in range(20) for j in range(20) if i != j and rng.random() < 0.12]
-    return jc.Graph(20, edges)
-
-
-def test_nodes_on_request_draws_edge_words():
-    model = jc.IIDModel(jc.from_spec("er:80:0.06:1"), 0.8)
-    assert G.model_sampler(model) == "grouped" and G.guided_generator(model) == "xoshiro128++"
-    assert "nodes" in G.SAMPLERS
-
-
-def test_simulate_nodes_agrees_with_exact_and_is_chunk_invariant(monkeypatch):
-    monkeypatch.setattr(G, "default_sampler", lambda *a: "nodes")
-    model = jc.IIDModel(_er20(), 0.7)
-    # tiles of 1024 paths (the bound scales with the nodes): chunks of one and of three tiles
-    monkeypatch.setattr(G, "NODES_TILE_ENTRIES", 1024 * model.graph.n)
-    kw = dict(paths=3000, steps=25, seed=3, progress=False, estimator="guided",
-              devices=jax.devices()[:1])  # fmt: skip
-    a = jc.simulate(model, 0.25, np.arange(20.0), **kw)
-    b = jc.simulate(model, 0.25, np.arange(20.0), chunk_size=1024, **kw)
-    assert a.metadata["layout"].startswith("guided-nodes")
-    assert a.metadata["tile"] == 1024 and a.metadata["chunk_size"] != b.metadata["chunk_size"]
-    for name in ("mean_X", "se_X", "mean_X2", "se_X2", "mean_d2", "se_d2", "ess"):
-        np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
-    ref = jc.exact_second_moments(model, 0.25, np.arange(20.0), 25).d2
-    np.testing.assert_allclose(a.exact_d2, ref, rtol=1e-12)
-    assert np.all(np.abs(a.z_d2[1:]) < 4.5)
-
-
-def test_nodes_tile_bound_depends_on_the_graph_only():
-    g = _er20()
-    model = jc.IIDModel(g, 0.7)
-    tab = guided_tables(model, 0.25, 3, x0=np.arange(20.0))
-    est = G.GuidedEstimator.build(model, tab, x0=np.arange(20.0), sampler="nodes")
-    lo, hi = est.tile_bounds()
-    assert hi * g.n <= max(G.NODES_TILE_ENTRIES, lo * g.n)
-    assert hi & (hi - 1) == 0
+def test_nodes_is_the_default_past_the_modes():
+    """By destination node on every i.i.d. graph too large to sample by modes, one word per
+    edge and path-step; small graphs by modes."""
+    for spec in ("er:80:0.06:1", "er:300:0.03:1", "er:40:0.1:1", "cycle:20"):
+        model = jc.IIDModel(jc.from_spec(spec), 0.8)
+        assert D.model_sampler(model) == "nodes", spec
+        assert D.guided_generator(model) == "xoshiro128++"
+    assert D.model_sampler(jc.IIDModel(jc.paper4(), 0.8)) == "modes"
+    assert {"nodes", "grouped", "edges"} <= set(D.SAMPLERS)

@@ -4,53 +4,42 @@ Truth first: its law `Q(b | x)` against `P(b) V(W_b x) / E_P[V]` enumerated over
 edge subsets (it sums to 1), and against the edge-by-edge proposal (the same law, edge for
 edge); the log-ratio a sampled path carries against the proposal's quantised probabilities
 recomputed in NumPy; exact unbiasedness of every weighted statistic as a sum over all edge
-sequences; and through `simulate`: agreement with the exact moments and bitwise invariance to
-the chunk size and the device count.
+sequences; and through `simulate`, for the grouped and the nodes (by destination node)
+samplers: agreement with the exact moments and bitwise invariance to the chunk size and the
+device count.
 """
 
 from __future__ import annotations
 
 import itertools
-import json
-import os
-import subprocess
-import sys
 
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from guided_cases import (
+    G6,
+    TRI,
+    W,
+    all_modes,
+    check_iid_exactly_unbiased,
+    er20,
+    sim,
+    step_inputs,
+    two_device_run,
+)
 from helpers import edge_laplacians_np
 
 import jaxcons as jc
 from jaxcons._estimators import guided as G
+from jaxcons._estimators import guided_dispatch as D
+from jaxcons._estimators import guided_edges as GE
+from jaxcons._estimators import guided_harness as GH
+from jaxcons._estimators import guided_simulate as GS
 from jaxcons._estimators import proposals as P
 from jaxcons._estimators.tables import guided_tables
 
-# 6 nodes, 11 edges, in-degrees 0..3 (node 0 has none): blocks, nodes without edges, nodes
-# with several edges
-G6 = jc.Graph(
-    6,
-    [(0, 1), (1, 2), (2, 3), (3, 4), (4, 5), (5, 1), (0, 3), (4, 1), (2, 5), (1, 3), (4, 3)],
-    weights=[1.0, 0.7, 1.3, 0.9, 1.1, 0.8, 1.2, 0.6, 1.0, 1.4, 0.5],
-)
 LAYOUTS = [P.GROUP_BLOCK, 1, 2, 4]
-
-
-def _modes(E):
-    return np.array(list(itertools.product([0, 1], repeat=E)), dtype=np.int64)
-
-
-def _W(graph, mode, s):
-    return np.eye(graph.n) - s * np.tensordot(mode, edge_laplacians_np(graph), 1)
-
-
-def _setup(seed=1, cols=3):
-    rng = np.random.default_rng(seed)
-    q = rng.uniform(0.15, 0.85, size=G6.num_edges)
-    model = jc.IIDModel(G6, q)
-    H = guided_tables(model, 0.6, 2, x0=rng.normal(size=6)).H[1]
-    return q, H, rng.normal(size=(6, cols))
 
 
 def test_layout_covers_every_edge_once_by_destination():
@@ -75,12 +64,12 @@ def test_grouped_law_is_prior_times_value_over_all_subsets(block, gemm):
     """For every one of the 2^11 edge subsets b: Q(b | x) = P(b) V(W_b x) / E_P[V(W_b x)] (the
     normaliser returned is E_P[V]); the law sums to 1; with float32 matrix products Q is still
     a law (each edge drawn from a Bernoulli) and close to the exact one."""
-    q, H, x = _setup()
+    q, H, x = step_inputs()
     E = G6.num_edges
-    modes = _modes(E)
+    modes = all_modes(E)
     M = modes.shape[0]
     Pb = np.prod(np.where(modes == 1, q, 1 - q), 1)
-    y = np.einsum("mij,jt->mit", np.stack([_W(G6, b, 0.6) for b in modes]), x)
+    y = np.einsum("mij,jt->mit", np.stack([W(G6, b, 0.6) for b in modes]), x)
     V = np.einsum("mit,ij,mjt->mt", y, H, y)  # (M, 3)
     u_true = np.einsum("m,mt->t", Pb, V)
     lay = P.group_layout(G6.n, G6.dst, block)
@@ -88,7 +77,8 @@ def test_grouped_law_is_prior_times_value_over_all_subsets(block, gemm):
         forced = jnp.asarray(np.repeat(modes.T, 3, axis=1), bool)  # (E, M*3), mode-major
         xs = jnp.asarray(np.tile(x, (1, M)))
         b, lr, u = P.iid_grouped_step(xs, jnp.asarray(H), 0.6, q, G6.weights, G6.src, G6.dst,
-                                      forced=forced, layout=lay, gemm_dtype=jnp.dtype(gemm))  # fmt: skip
+                                      forced=forced, layout=lay,
+                                      gemm_dtype=jnp.dtype(gemm))  # fmt: skip
     np.testing.assert_array_equal(np.asarray(b), np.asarray(forced))
     Q = Pb[:, None] * np.exp(-np.asarray(lr)).reshape(M, 3)
     np.testing.assert_allclose(Q.sum(0), 1.0, rtol=1e-12)
@@ -101,14 +91,14 @@ def test_grouped_law_is_prior_times_value_over_all_subsets(block, gemm):
 def test_grouped_and_edge_by_edge_proposals_have_the_same_law():
     """Edge for edge: the same Q(b | x) for every subset b (the draw order differs, the law
     does not), also with a defensive constant."""
-    q, H, x = _setup(seed=4, cols=2)
-    modes = _modes(G6.num_edges)
+    q, H, x = step_inputs(seed=4, cols=2)
+    modes = all_modes(G6.num_edges)
     M = modes.shape[0]
     with jax.enable_x64(True):
         forced = jnp.asarray(np.repeat(modes.T, 2, axis=1), bool)
         xs = jnp.asarray(np.tile(x, (1, M)))
         for delta in (0.0, 3.0):
-            _, lr_e, u_e = G.iid_edges_step(xs, jnp.asarray(H), 0.8, q, G6.weights, G6.src,
+            _, lr_e, u_e = GE.iid_edges_step(xs, jnp.asarray(H), 0.8, q, G6.weights, G6.src,
                                             G6.dst, forced=forced, delta=delta)  # fmt: skip
             _, lr_g, u_g = P.iid_grouped_step(xs, jnp.asarray(H), 0.8, q, G6.weights, G6.src,
                                               G6.dst, forced=forced, delta=delta,
@@ -122,7 +112,7 @@ def test_sampled_ratio_uses_the_quantised_probabilities():
     """A sampled draw: the bits are `word < floor(p 2^32)` edge after edge in the layout's
     order, and the log-ratio is `sum log(P / Qhat)` with `Qhat` the quantised probabilities
     actually used, recomputed here in NumPy from the exact conditional law."""
-    q, H, x = _setup(seed=2, cols=5)
+    q, H, x = step_inputs(seed=2, cols=5)
     E = G6.num_edges
     s = 0.7
     words = np.random.default_rng(7).integers(0, 2**32, size=(E, 5), dtype=np.uint32)
@@ -162,7 +152,6 @@ def test_sampled_ratio_uses_the_quantised_probabilities():
 
 
 # ------------------------------------------------------------- exact unbiasedness (no MC)
-TRI = jc.Graph(3, [(0, 1), (1, 2), (2, 0), (0, 2)], weights=[1.0, 0.7, 1.3, 0.9])
 
 
 @pytest.mark.parametrize("block", [1, 2, P.GROUP_BLOCK])
@@ -179,61 +168,32 @@ def test_grouped_weighted_statistics_exactly_unbiased(block, sched, monkeypatch)
     tab = guided_tables(model, sched, K, x0=x0)
     est = G.GuidedEstimator.build(model, tab, x0=x0, sampler="grouped")
     assert est.table.dtype == np.float32
-    E = TRI.num_edges
-    modes = _modes(E)
-    M = modes.shape[0]
-    x = x0[:, None]
-    Pp, Qp, Lk = np.ones(1), np.ones(1), np.ones(1)
     lay = P.group_layout(3, TRI.dst, block)
-    with jax.enable_x64(True):
-        for k in range(K + 1):
-            d = x - x.mean(0)
-            X = x.max(0) - x.min(0)
-            f = {"d2": (d * d).sum(0), "X": X, "X2": X * X, "above": (X > 1e-6) * 1.0}
-            assert Qp.sum() == pytest.approx(1.0, rel=1e-12)
-            np.testing.assert_allclose(Qp * Lk, Pp, rtol=1e-10, atol=1e-300)
-            for name, v in f.items():
-                assert np.sum(Qp * Lk * v) == pytest.approx(np.sum(Pp * v), rel=1e-10)
-            assert np.sum(Qp * Lk * f["d2"]) == pytest.approx(tab.m[k], rel=1e-10)
-            if k == K:
-                break
-            S = x.shape[1]
-            xr = np.repeat(x, M, axis=1)
-            tr = np.tile(np.arange(M), S)
-            s = tab.step_sizes[k]
-            _, lr, _ = P.iid_grouped_step(
-                jnp.asarray(xr), jnp.asarray(est.table[k]), s, q, TRI.weights, TRI.src, TRI.dst,
-                forced=jnp.asarray(modes[tr].T.astype(bool)), layout=lay,
-                gemm_dtype=jnp.float32,
-            )  # fmt: skip
-            lr = np.asarray(lr)
-            pstep = np.prod(np.where(modes[tr] == 1, q, 1 - q), 1)
-            x = np.stack([_W(TRI, modes[t], s) @ xr[:, c] for c, t in enumerate(tr)], 1)
-            Pp = np.repeat(Pp, M) * pstep
-            Qp = np.repeat(Qp, M) * pstep * np.exp(-lr)
-            Lk = np.repeat(Lk, M) * np.exp(lr)
+
+    def step(k, x, forced):
+        _, lr, _ = P.iid_grouped_step(
+            jnp.asarray(x), jnp.asarray(est.table[k]), tab.step_sizes[k], q, TRI.weights, TRI.src,
+            TRI.dst, forced=forced, layout=lay, gemm_dtype=jnp.float32,
+        )  # fmt: skip
+        return lr, None
+
+    check_iid_exactly_unbiased(TRI, q, tab, x0, step)
 
 
 # ----------------------------------------------------------------- sampled paths, simulate
-def _er20():
-    rng = np.random.default_rng(11)
-    edges = [(j, i) for i in range(20) for j in range(20) if i != j and rng.random() < 0.12]
-    return jc.Graph(20, edges)
-
-
 def test_sampled_tile_ratio_matches_the_exact_proposal():
     """A tile of sampled paths (float32 table): each step's bits take x_k to x_{k+1}, and the
     log-ratio each path carries is that of its own draws under the exact float64 proposal
     (the edge-by-edge one), to the float32 table's rounding and the quantisation."""
     from jaxcons._engine.rng import Threefry, seed_key_words
 
-    g = _er20()
+    g = er20()
     model = jc.IIDModel(g, 0.7)
     x0 = np.arange(20.0)
     K = 8
     tab = guided_tables(model, 0.25, K, x0=x0)
     est = G.GuidedEstimator.build(model, tab, x0=x0, dtype=jnp.float64, sampler="grouped")
-    obs, lw, xs, _ = G.run_tile(est, 3, 256)
+    obs, lw, xs, _ = GH.run_tile(est, 3, 256)
     assert np.all(np.isfinite(lw))
     rng = Threefry(20)
     with jax.enable_x64(True):
@@ -251,35 +211,34 @@ def test_sampled_tile_ratio_matches_the_exact_proposal():
             )
             np.testing.assert_allclose(xs[k + 1], np.einsum("tij,jt->it", W, xs[k]), rtol=1e-12,
                                        atol=1e-9)  # fmt: skip
-            _, lr, _ = G.iid_edges_step(x, jnp.asarray(tab.H[k + 1]), tab.step_sizes[k], est.q,
+            _, lr, _ = GE.iid_edges_step(x, jnp.asarray(tab.H[k + 1]), tab.step_sizes[k], est.q,
                                         est.a, g.src, g.dst, forced=b)  # fmt: skip
             acc += np.asarray(lr)
             np.testing.assert_allclose(lw[k + 1], acc, rtol=0, atol=1e-4)
 
 
-def _sim(model, **kw):
-    base = dict(paths=3000, steps=25, seed=3, progress=False, estimator="guided")
-    base.update(kw)
-    return jc.simulate(model, 0.25, np.arange(20.0), **base)
-
-
-def test_simulate_grouped_agrees_with_exact_and_is_chunk_invariant(monkeypatch):
-    monkeypatch.setattr(G, "GROUPED_MIN_NODES", 16)
-    model = jc.IIDModel(_er20(), 0.7)
-    # tiles of 1024 paths (the bound scales with the edges): chunks of one and of three tiles
-    monkeypatch.setattr(G, "GROUPED_TILE_ENTRIES", 1024 * model.graph.num_edges)
+@pytest.mark.parametrize("sampler", ["grouped", "nodes"])
+def test_simulate_by_destination_agrees_with_exact_and_is_chunk_invariant(sampler, monkeypatch):
+    monkeypatch.setattr(D, "default_sampler", lambda *a: sampler)
+    model = jc.IIDModel(er20(), 0.7)
+    # tiles of 1024 paths (the bounds scale with the edges, the nodes): chunks of one and of
+    # three tiles
+    monkeypatch.setattr(D, "GROUPED_TILE_ENTRIES", 1024 * model.graph.num_edges)
+    monkeypatch.setattr(D, "NODES_TILE_ENTRIES", 1024 * model.graph.n)
+    name = {"grouped": "iid_grouped_step", "nodes": "iid_nodes_step"}[sampler]
     seen = []
-    real = P.iid_grouped_step
+    real = getattr(P, name)
 
     def spy(*a, **k):
         seen.append(True)
         return real(*a, **k)
 
-    monkeypatch.setattr(G, "iid_grouped_step", spy)
+    monkeypatch.setattr(P, name, spy)
     one = jax.devices()[:1]
-    a = _sim(model, devices=one)
-    assert seen, "the grouped sampler did not run"
-    b = _sim(model, devices=one, chunk_size=1024)
+    a = sim(model, devices=one)
+    assert seen, f"the {sampler} sampler did not run"
+    assert a.metadata["layout"].startswith(f"guided-{sampler} ")
+    b = sim(model, devices=one, chunk_size=1024)
     assert a.metadata["tile"] == 1024 and a.metadata["chunk_size"] != b.metadata["chunk_size"]
     for name in ("mean_X", "se_X", "mean_X2", "se_X2", "mean_d2", "se_d2", "ess"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
@@ -288,39 +247,29 @@ def test_simulate_grouped_agrees_with_exact_and_is_chunk_invariant(monkeypatch):
     assert np.all(np.abs(a.z_d2) < 4.5)
 
 
-def test_simulate_grouped_device_count_invariance():
+@pytest.mark.parametrize("sampler", ["grouped", "nodes"])
+def test_simulate_by_destination_device_count_invariance(sampler, monkeypatch):
     """1 versus 2 host devices (subprocess): the same bits."""
-    code = (
-        "import json, numpy as np, jaxcons as jc\n"
-        "from jaxcons._estimators import guided as G\n"
-        "G.GROUPED_MIN_NODES = 16\n"
-        "rng = np.random.default_rng(11)\n"
-        "edges = [(j, i) for i in range(20) for j in range(20) if i != j and rng.random() < 0.12]\n"
-        "m = jc.IIDModel(jc.Graph(20, edges), 0.7)\n"
-        "r = jc.simulate(m, 0.25, np.arange(20.0), paths=3000, steps=25, seed=3,"
-        " progress=False, estimator='guided')\n"
-        "print(json.dumps([r.mean_d2.tolist(), r.se_d2.tolist(), r.metadata['devices']]))\n"
-    )
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
-    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
-                         check=True, timeout=300)  # fmt: skip
-    mean_d2, se_d2, devices = json.loads(out.stdout.strip().splitlines()[-1])
-    assert devices == 2
-    G.GROUPED_MIN_NODES, old = 16, G.GROUPED_MIN_NODES
-    try:
-        one = _sim(jc.IIDModel(_er20(), 0.7), devices=jax.devices()[:1])
-    finally:
-        G.GROUPED_MIN_NODES = old
+    mean_d2, se_d2, devices, layout = two_device_run(sampler)
+    assert devices == 2 and layout.startswith(f"guided-{sampler} ")
+    monkeypatch.setattr(D, "default_sampler", lambda *a: sampler)
+    one = sim(jc.IIDModel(er20(), 0.7), devices=jax.devices()[:1])
+    assert one.metadata["layout"] == layout
     assert mean_d2 == one.mean_d2.tolist() and se_d2 == one.se_d2.tolist()
 
 
-def test_grouped_tile_bound_depends_on_the_graph_only():
-    g = _er20()
+@pytest.mark.parametrize("sampler", ["grouped", "nodes"])
+def test_by_destination_tile_bound_depends_on_the_graph_only(sampler):
+    """The tile bound: at most `GROUPED_TILE_ENTRIES` edge-path entries (grouped) or
+    `NODES_TILE_ENTRIES` node-path entries (nodes) per tile, a power of two."""
+    g = er20()
     model = jc.IIDModel(g, 0.7)
     tab = guided_tables(model, 0.25, 3, x0=np.arange(20.0))
-    est = G.GuidedEstimator.build(model, tab, x0=np.arange(20.0), sampler="grouped")
+    est = G.GuidedEstimator.build(model, tab, x0=np.arange(20.0), sampler=sampler)
     lo, hi = est.tile_bounds()
-    assert hi * g.num_edges <= max(G.GROUPED_TILE_ENTRIES, lo * g.num_edges)
+    size, entries = {"grouped": (g.num_edges, D.GROUPED_TILE_ENTRIES),
+                     "nodes": (g.n, D.NODES_TILE_ENTRIES)}[sampler]  # fmt: skip
+    assert hi * size <= max(entries, lo * size)
     assert hi & (hi - 1) == 0
 
 
@@ -341,8 +290,8 @@ def test_auto_choice_does_not_depend_on_free_memory(monkeypatch):
     for free in (2**40, 3 << 30, 1 << 30, 1 << 20):
         monkeypatch.setattr(T, "available_bytes", lambda free=free: free)
         monkeypatch.setattr(O, "available_bytes", lambda free=free: free)
-        answers.append(G.guided_feasible(model, steps, keep=0, x_init="fixed", x0=x0))
-        big = G.guided_feasible(model, 40 * steps, keep=0, x_init="fixed", x0=x0)
+        answers.append(GS.guided_feasible(model, steps, keep=0, x_init="fixed", x0=x0))
+        big = GS.guided_feasible(model, 40 * steps, keep=0, x_init="fixed", x0=x0)
         assert big is not None and "TABLE_BUDGET_BYTES" in big
     assert answers == [None] * 4
 
@@ -363,7 +312,7 @@ def test_same_call_same_numbers_whatever_the_free_memory(monkeypatch):
     from jaxcons._estimators import tables as T
     from jaxcons._spectral import memory as O
 
-    model = jc.IIDModel(_er20(), 0.7)
+    model = jc.IIDModel(er20(), 0.7)
     kw = dict(paths=1000, steps=10, seed=4, progress=False, devices=jax.devices()[:1])
     runs = []
     for free in (2**40, 64 << 20):

@@ -14,6 +14,7 @@ from jaxcons import _selfcheck as sc
 from jaxcons import _tail
 from jaxcons._estimate import EPS_ULPS, effective_eps
 from jaxcons._estimators import guided as G
+from jaxcons._estimators import guided_harness as GH
 from jaxcons._estimators.tables import guided_tables
 
 X0 = [5.0, 2.0, 1.0, 1.0]
@@ -168,7 +169,7 @@ def test_frac_below_eps_guided_is_a_probability_with_honest_error_bars():
         model = jc.IIDModel(jc.paper4(), 0.5)
         tab = guided_tables(model, tau, K, x0=np.asarray(X0))
         est = G.GuidedEstimator.build(model, tab, x0=np.asarray(X0), dtype=jnp.float64)
-        obs, *_ = G.run_tile(est, 3, R * n)
+        obs, *_ = GH.run_tile(est, 3, R * n)
         truth = _exact_below(tau, K, est.eps)
         a = obs["above"].reshape(K + 1, R, n)
         frac = np.clip(1.0 - a.mean(2), 0.0, 1.0)

@@ -28,7 +28,9 @@ from ._engine.rng import GENERATORS, AbstractGenerator, as_generator, seed_key_w
 from ._errors import InputError
 from ._estimate import BLOCK, effective_eps
 from ._estimators.base import AbstractEstimator
-from ._estimators.guided import GuidedEstimator, choose, guided_generator, guided_result
+from ._estimators.guided import GuidedEstimator
+from ._estimators.guided_dispatch import guided_generator
+from ._estimators.guided_simulate import choose, guided_result
 from ._estimators.plain import (
     TILE_KERNELS,
     PlainEstimator,

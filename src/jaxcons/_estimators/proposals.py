@@ -1,6 +1,6 @@
 """The grouped i.i.d. proposal: the edge-by-edge sampler with `H y` kept per node block.
 
-`iid_edges_step` (in `guided`) draws the edges one after the other and keeps `g = H y` exact
+`iid_edges_step` (in `guided_edges`) draws the edges one after the other and keeps `g = H y` exact
 with one rank-one update per edge: `O(|E| N)` per path-step. Every edge `e = (j, i)` changes only
 `y_i`, so with the edges ordered by destination (`GroupLayout`):
 
@@ -33,17 +33,12 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, UInt32
 
-TWO32 = 4294967296.0
+from .guided_draw import bit_ratio, draw_bit, edge_setup
+
 #: Most nodes per block of the grouped proposal (the inner dimension of its matrix products;
 #: larger blocks make the products faster and the per-node corrections `H[i, blk] Delta`
 #: dearer). The nodes are cut into `ceil(N / GROUP_BLOCK)` blocks of equal size.
 GROUP_BLOCK = 64
-
-
-def _quantize(p):
-    """`(threshold, actual probability)` of a Bernoulli(`p`) draw by `w < floor(p 2^32)`."""
-    thr = jnp.floor(jnp.clip(p, 0.0, 1.0) * TWO32)
-    return thr, thr * (1.0 / TWO32)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -127,7 +122,7 @@ def iid_grouped_step(
 ) -> tuple[Bool[Array, "E T"], Float[Array, " T"], Float[Array, " T"]]:
     """Draw the edge bits of one i.i.d. step from the guided proposal, grouped by destination.
 
-    The arguments and returns are those of `guided.iid_edges_step` (`b` shape `(E, T)` in the
+    The arguments and returns are those of `guided_edges.iid_edges_step` (`b` shape `(E, T)` in the
     graph's edge order, `log_ratio = log P(b) - log Q(b | x)`, `u = E_P[V_{k+1}(W_b x)]`), plus
     `q` may also have shape `(E, T)`: each path's own on-probabilities (independent edges
     given the path, as a Markov step given the current edge states), plus
@@ -141,17 +136,10 @@ def iid_grouped_step(
     B, nb = lay.block, lay.blocks
     Np = lay.padded_nodes
     f64 = jnp.float64
-    x = x.astype(f64)
-    x = x - jnp.mean(x, 0, keepdims=True)  # H 1 = 0: centred states keep g's rounding relative
+    # q: (E, 1), or (E, T): per-path probabilities
+    _, _, q, dx, _, var, y = edge_setup(x, H, s, q, a, src, dst)
     s = jnp.asarray(s, f64)
-    q = jnp.asarray(q, f64)
-    q = q[:, None] if q.ndim == 1 else q  # (E, 1), or (E, T): per-path probabilities
-    src, dst = np.asarray(src), np.asarray(dst)
-    dx = jnp.asarray(a, f64)[:, None] * (x[dst] - x[src])  # (E, T)
     Hd = jnp.asarray(H)
-    hd = jnp.diagonal(Hd).astype(f64)[dst]  # (E,)
-    var = q * (1.0 - q) * (hd * (s * s))[:, None] * dx * dx  # (E, T)
-    y = x - s * jax.ops.segment_sum(q * dx, dst, num_segments=N)
     Hg = jnp.pad(Hd.astype(gemm_dtype), ((0, Np - N), (0, Np - N)))
     yp = jnp.pad(y, ((0, Np - N), (0, 0)))
     g = jnp.dot(Hg, yp.astype(gemm_dtype), precision="highest")  # (Np, T)
@@ -201,26 +189,12 @@ def iid_grouped_step(
             hyi, logr, ratio = jax.lax.cond(fe, read, lambda _: (hyi, logr, ratio), None)
             al1 = s * (qe - 1.0) * de
             al0 = s * qe * de
-            g1 = jnp.maximum(yHy + 2.0 * al1 * hyi + al1 * al1 * hii + te, 0.0) + delta
-            g0 = jnp.maximum(yHy + 2.0 * al0 * hyi + al0 * al0 * hii + te, 0.0) + delta
-            n1 = qe * g1
-            z = n1 + (1.0 - qe) * g0
-            p1 = jnp.where(z > 0, n1 / jnp.where(z > 0, z, 1.0), qe)
-            if sample:
-                thr, pa = _quantize(p1)
-                b = pick.astype(f64) < thr
-            else:
-                b, pa = pick, p1
-            # one materialised (2, T) array for the draw: else XLA recomputes the draw's chain
-            # (a division and a compare) in every fusion that reads it
-            both = jax.lax.optimization_barrier(jnp.stack([b.astype(f64), pa]))
-            b, pa = both[0] > 0.5, both[1]
-            pq = jnp.where(b, pa, 1.0 - pa)
-            pp = jnp.where(b, qe, 1.0 - qe)
-            # the ratio of one node's edges as a product (each factor is in
-            # [min(q, 1 - q), 2^32], a node's product far inside float64's range): one log per
-            # node instead of two per edge
-            ratio = ratio * (pp / pq)
+            v1 = yHy + 2.0 * al1 * hyi + al1 * al1 * hii + te
+            v0 = yHy + 2.0 * al0 * hyi + al0 * al0 * hii + te
+            b, pa = draw_bit(qe, v1, v0, pick, sample, delta, materialise=True)
+            # the ratio of one node's edges as a product (a node's product far inside
+            # float64's range): one log per node instead of one per edge
+            ratio = ratio * bit_ratio(b, pa, qe)
             al = jnp.where(b, al1, al0)
             yHy = yHy + 2.0 * al * hyi + al * al * hii
             row = jax.lax.dynamic_index_in_dim(Dl, li, 0, keepdims=False)
@@ -368,21 +342,13 @@ def iid_nodes_step(
     lay = node_layout(N, src, dst) if layout is None else layout
     B, nb = lay.block, lay.blocks
     f64 = jnp.float64
-    x = x.astype(f64)
-    mean = jnp.mean(x, 0, keepdims=True)
+    xc, mean, _, _, _, var, y = edge_setup(x, H, s, q, a, src, dst)
+    var = jnp.sum(var, 0)  # (T,): the variance of E[V] over all the bits
     s = jnp.asarray(s, f64)
     q = jnp.asarray(q, f64)
     a = jnp.asarray(a, f64)
-    src, dst = np.asarray(src), np.asarray(dst)
     perm, inv = np.asarray(lay.perm), np.asarray(lay.inv)
     Hd = jnp.asarray(H)
-    hd = jnp.diagonal(Hd).astype(f64)
-    # the conditional mean y = E[W] x and the variance of E[V] over the bits, elementwise (no
-    # float64 matrix product: its summation order may follow the threads of the device)
-    xc = x - mean  # H 1 = 0: centred states keep g's rounding relative
-    dx = a[:, None] * (xc[dst] - xc[src])  # (E, T)
-    var = jnp.sum((q * (1.0 - q) * (s * s) * hd[dst])[:, None] * dx * dx, 0)  # (T,)
-    y = xc - s * jax.ops.segment_sum(q[:, None] * dx, dst, num_segments=N)
     # lane order; padding lanes: zero rows and columns
     pidx = np.where(perm < N, perm, 0)
     pmask = (perm < N)[:, None]
@@ -424,23 +390,10 @@ def iid_nodes_step(
             D1 = D + s * (qe - 1.0) * de
             D0 = D + s * qe * de
             lvl = base - own
-            g1 = jnp.maximum(lvl + D1 * (2.0 * gi + D1 * hii), 0.0) + delta
-            g0 = jnp.maximum(lvl + D0 * (2.0 * gi + D0 * hii), 0.0) + delta
-            n1 = qe * g1
-            z = n1 + (1.0 - qe) * g0
-            p1 = jnp.where(z > 0, n1 / jnp.where(z > 0, z, 1.0), qe)
-            pick = picks[er]  # (B, T)
-            if sample:
-                thr, pa = _quantize(p1)
-                b = pick.astype(f64) < thr
-            else:
-                b, pa = pick, p1
-            # the draw materialised once: every use reads the same bits and probability
-            both = jax.lax.optimization_barrier(jnp.stack([b.astype(f64), pa]))
-            b, pa = both[0] > 0.5, both[1]
-            pq = jnp.where(b, pa, 1.0 - pa)
-            pp = jnp.where(b, qe, 1.0 - qe)
-            ratio = ratio * (pp / pq)  # a node's edges as one product: one log per node
+            v1 = lvl + D1 * (2.0 * gi + D1 * hii)
+            v0 = lvl + D0 * (2.0 * gi + D0 * hii)
+            b, pa = draw_bit(qe, v1, v0, picks[er], sample, delta, materialise=True)
+            ratio = ratio * bit_ratio(b, pa, qe)  # a node's edges as one product: one log
             D = jnp.where(b, D1, D0)
             if bits:
                 bt = jax.lax.dynamic_update_index_in_dim(bt, b, r, 0)

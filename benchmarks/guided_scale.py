@@ -6,8 +6,9 @@ moments neither grow nor decay geometrically, K = 100 steps) and each sampler:
 
 - `tables_s`: building the exact tables (forward moments and the adjoint `H_k`);
 - a pilot run (one tile of the main run's size: tables, compilation and the run) and a main
-  run (`paths`; the same compiled program), from which the run time per path, the compilation
-  time, the path-steps/s and the relative standard error of E[X^2(K)] at `paths` follow;
+  run (`paths`, in chunks of the pilot's size: the same compiled program), from which the run
+  time per path, the compilation time, the path-steps/s and the relative standard error of
+  E[X^2(K)] at `paths` follow;
 - `paths_to_1pct = paths (rel_se / 0.01)^2` and `seconds_to_1pct = tables_s + compile_s +
   paths_to_1pct / paths_per_s` (likewise for 0.2%);
 - `max_abs_z`: the largest |z| of the estimated E||d(k)||^2 against the exact value over
@@ -93,6 +94,9 @@ def _one(spec: str, sampler: str, tau: float, steps: int, pilot: int, paths: int
         # the pilot runs one tile of the main run's size: the main run reuses its program
         lo, hi = G.GuidedEstimator.build(model, tab, x0=x0).tile_bounds()
         pilot = min(hi, max(lo, 1 << max(0, (paths - 1).bit_length())), paths)
+        # both runs in chunks of the pilot's size: the program is compiled for a chunk's
+        # paths per device, so a larger main chunk would compile again inside the main run
+        kw["chunk_size"] = pilot
         t, c = time.perf_counter(), time.process_time()
         jc.simulate(model, tau, x0, paths=pilot, **kw)
         t_a, c_a = time.perf_counter() - t, time.process_time() - c

@@ -116,6 +116,13 @@ def test_integral_ids_written_as_floats_are_read_the_same_by_both_readers(folder
     (folder / "g.csv").write_text("0.0,1\n1,2e0\n2,0\n")
     (folder / "g.json").write_text("[[0.0, 1], [1, 2.0], [2, 0]]")
     assert jc.Graph.from_file("g.csv").edges == jc.Graph.from_file("g.json").edges
+    # the node count too: `4.0` as the ids may be written; `4.5`, `true`, `-1` refused
+    (folder / "n.json").write_text('{"n": 4.0, "edges": [[0, 1], [1, 2], [2, 3], [3, 0]]}')
+    assert jc.Graph.from_file("n.json").n == 4
+    for n in ("4.5", "true", "-1", "1e300"):
+        (folder / "n.json").write_text(f'{{"n": {n}, "edges": [[0, 1], [1, 0]]}}')
+        with pytest.raises(jc.GraphError, match=r"n.json: ('n' must be an integer|n \(number)"):
+            jc.Graph.from_file("n.json")
 
 
 @pytest.mark.parametrize(
@@ -442,6 +449,18 @@ def test_tiny_probabilities_on_the_command_line_are_one_line(folder, capsys):
         assert line.startswith(f"jaxcons {argv.split()[0]}: error:")
 
 
+def test_a_message_about_a_parameter_starts_with_its_option(folder, capsys):
+    # the library says "guided_paths must be ..."; the command line names the flag it was given
+    one_line_error(
+        capsys, "demo --out d --paths 100 --guided-paths 0 --quiet", "--guided-paths must"
+    )
+    one_line_error(capsys, "lyapunov --burn-in=-1 --paths 8 --steps 8", "--burn-in must be")
+    opts = {"--paths", "--guided-paths"}
+    assert cli_spelling("paths must be an integer", opts) == "--paths must be an integer"
+    assert cli_spelling("graph must be connected", opts) == "graph must be connected"  # no such
+    assert cli_spelling("the paths must be", opts) == "the paths must be"  # not the subject
+
+
 def test_help_says_each_default_once(capsys):
     # threshold adds "(default: ...)" to every option: not to one whose help already says its
     # default, nor "None" / "False" for options without one
@@ -450,3 +469,13 @@ def test_help_says_each_default_once(capsys):
     assert text.count("(default: paper4)") == 1 and "Default 0.5 (default: 0.5)" not in text
     assert "(default: None)" not in text and "(default: False)" not in text
     assert "relative bracket width (default: 1e-10)" in text
+
+
+@pytest.mark.float64
+@pytest.mark.parametrize("tau", [-1.0, 0.0, float("nan"), float("inf")])
+def test_spectral_radius_value_refuses_the_taus_spectral_radius_refuses(tau):
+    # it returned rho(T_tau) of the formula at tau = -1 (a number > 1) with no error
+    m = jc.IIDModel(jc.paper4(), 0.5)
+    for f in (jc.spectral_radius, jc.spectral_radius_value):
+        with pytest.raises(jc.InputError, match=r"tau must lie in \(0, inf\)"):
+            f(m, tau)

@@ -357,7 +357,7 @@ def test_demo_bad_arguments_leave_nothing(tmp_path, capsys):
     # Validated before the folder is made: a bad argument leaves no (empty) folder behind.
     for argv, msg in (
         (["--paths", "0"], "paths must be"),
-        (["--guided-paths", "-3"], "guided_paths must be"),
+        (["--guided-paths", "-3"], "--guided-paths must be"),
         (["--steps", "0"], "steps must be"),
         (["--seed", "-1"], "seed must be"),
     ):

@@ -309,6 +309,8 @@ def _graph_from_json(path: str, text: str) -> EdgeFile:
             )
     elif has.any():
         weights = ws  # an edge without a weight has weight 1, as in a CSV file
+    if isinstance(n, float) and n.is_integer() and abs(n) <= _MAX_EXACT_ID:
+        n = int(n)  # `4.0`, as node ids may be written (both readers take them)
     if n is not None and (isinstance(n, bool) or not isinstance(n, int)):
         raise GraphError(f"{path}: 'n' must be an integer >= 2, got {n!r}")
     return _build(path, pairs, weights, n)

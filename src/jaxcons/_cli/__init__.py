@@ -75,12 +75,16 @@ def _say(prog: str, kind: str, exc: BaseException, options: set[str] | None = No
 _OPTION_OF_KEYWORD = {"max_bytes": "--max-gib"}
 _KEYWORD_VALUE = re.compile(r"\b([a-z][a-z0-9_]*)=('[^']*'|\"[^\"]*\"|[\w.+-]+)")
 _KEYWORD = re.compile(r"\b(" + "|".join(_OPTION_OF_KEYWORD) + r")\b(?!=)")  # not its value
+#: A message whose subject is a parameter: "guided_paths must be an integer ..."
+_SUBJECT = re.compile(r"^([a-z][a-z0-9_]*)((?: \([^)]*\))? must )")
 
 
 def cli_spelling(text: str, options: set[str]) -> str:
-    """A library message in the command line's words: `kernel='xla'` becomes `--kernel xla` and
-    `max_bytes` becomes `--max-gib`, where the running subcommand has that option (`options`:
-    its option strings); anything else is left as it is."""
+    """A library message in the command line's words: `kernel='xla'` becomes `--kernel xla`,
+    `max_bytes` becomes `--max-gib`, and a message that starts with a parameter's name
+    (`guided_paths must be ...`) starts with its option (`--guided-paths must be ...`), where
+    the running subcommand has that option (`options`: its option strings); anything else is
+    left as it is."""
 
     def keyword_value(m: re.Match) -> str:
         opt = _OPTION_OF_KEYWORD.get(m.group(1), "--" + m.group(1).replace("_", "-"))
@@ -92,7 +96,12 @@ def cli_spelling(text: str, options: set[str]) -> str:
         opt = _OPTION_OF_KEYWORD[m.group(1)]
         return opt if opt in options else m.group(0)
 
-    return _KEYWORD.sub(keyword, _KEYWORD_VALUE.sub(keyword_value, text))
+    def subject(m: re.Match) -> str:
+        opt = _OPTION_OF_KEYWORD.get(m.group(1), "--" + m.group(1).replace("_", "-"))
+        return opt + m.group(2) if opt in options else m.group(0)
+
+    text = _KEYWORD.sub(keyword, _KEYWORD_VALUE.sub(keyword_value, text))
+    return _SUBJECT.sub(subject, text)
 
 
 def _options(parser: argparse.ArgumentParser, command: str | None) -> set[str]:

@@ -217,6 +217,7 @@ def spectral_radius_value(model, tau, *, method: str = "auto", tol: float = 1e-1
     require_x64("spectral_radius_value")
     if method not in METHODS:
         raise InputError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    check_range("tau", tau, lo=0.0)  # as spectral_radius (a traced tau is not checked)
     core, n, edges, w, q, p = model_arrays(model)
     require_spanning_tree(model.graph, "spectral_radius_value")
     core.check_size(n, len(edges), SOLVER_COPIES, None, "spectral_radius_value")

@@ -71,9 +71,10 @@ DESCRIPTIONS = {
         "bracket's radii (`benchmarks/scale_thresholds.py`)."
     ),
     "guided_scale": (
-        "The guided estimator on larger graphs: time to 1% relative standard error with the "
-        "grouped proposal against the edge-by-edge one, and Markov runs guided without mode "
-        "tables (`benchmarks/guided_scale.py`)."
+        "The guided estimator on larger graphs: time and CPU time to 1% and 0.2% relative "
+        "standard error of this tree's default sampler beside an earlier tree's default in the "
+        "same run (rows `tree`, `commit`, `round`), and Markov runs guided without mode tables "
+        "(`benchmarks/guided_scale.py`)."
     ),
     "guided_markov_exact": (
         "Exact E||d(k)||^2 of the Markov reference case, cached for `guided_scale.py`."

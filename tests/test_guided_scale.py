@@ -248,6 +248,33 @@ def test_simulate_by_destination_agrees_with_exact_and_is_chunk_invariant(sample
 
 
 @pytest.mark.parametrize("sampler", ["grouped", "nodes"])
+def test_simulate_by_destination_resumes_to_the_uninterrupted_result(sampler, monkeypatch,
+                                                                     tmp_path):  # fmt: skip
+    """A checkpointed run stopped after one chunk and resumed (in other chunks) gives the bits
+    of the uninterrupted run."""
+    monkeypatch.setattr(D, "default_sampler", lambda *a: sampler)
+    model = jc.IIDModel(er20(), 0.7)
+    monkeypatch.setattr(D, "GROUPED_TILE_ENTRIES", 1024 * model.graph.num_edges)
+    monkeypatch.setattr(D, "NODES_TILE_ENTRIES", 1024 * model.graph.n)
+    one = jax.devices()[:1]
+    ref = sim(model, devices=one, chunk_size=1024)
+    ck = tmp_path / "run.ckpt"
+    calls = []
+
+    def stop_after_one(done, total):
+        calls.append(done)
+        raise KeyboardInterrupt
+
+    with pytest.raises(KeyboardInterrupt):
+        sim(model, devices=one, chunk_size=1024, checkpoint=ck, on_chunk=stop_after_one)
+    assert ck.exists() and calls == [1024]
+    resumed = sim(model, devices=one, chunk_size=2048, checkpoint=ck)
+    assert resumed.metadata["layout"].startswith(f"guided-{sampler} ")
+    for name in ("mean_X", "se_X", "mean_X2", "se_X2", "mean_d2", "se_d2", "ess"):
+        np.testing.assert_array_equal(getattr(ref, name), getattr(resumed, name))
+
+
+@pytest.mark.parametrize("sampler", ["grouped", "nodes"])
 def test_simulate_by_destination_device_count_invariance(sampler, monkeypatch):
     """1 versus 2 host devices (subprocess): the same bits."""
     mean_d2, se_d2, devices, layout = two_device_run(sampler)

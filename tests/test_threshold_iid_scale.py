@@ -165,6 +165,27 @@ def test_rho_at_bracket_falls_back_to_first_order(monkeypatch):
         assert abs(np.max(np.abs(np.linalg.eigvals(core.dense(t)))) - v) < 1e-12
 
 
+def test_uniform_left_vector_of_a_directed_cycle():
+    # on a directed cycle T_tau^* J = J at the threshold N / (N - 1 + q): the one-application
+    # left pair of geneig's adjoint is J, checked against the transposed dense N^2 x N^2
+    # matrix; on an er graph J is not the left vector and the check declines (None)
+    n, q = 12, 0.6
+    core = model_core(jc.IIDModel(jc.cycle(n), q))
+    ge = GenEigIID(core)
+    tau = n / (n - 1 + q)
+    left = thr._uniform_left(ge.adjoint, ge.start(), 1.0 / tau, 1e-10)
+    assert left is not None and abs(left.rho - 1.0 / tau) <= 1e-12 / tau
+    U = ge.to_full(left.vector)
+    J = np.eye(n) - 1.0 / n
+    np.testing.assert_allclose(U / U[0, 0], J / J[0, 0], atol=1e-12)
+    K = core.dense(tau)
+    np.testing.assert_allclose(K.T @ U.ravel(), U.ravel(), atol=1e-12 * np.abs(U).max())
+    er = model_core(jc.IIDModel(jc.erdos_renyi(12, 0.3, 2), q))
+    ge = GenEigIID(er)
+    mu = thr.solve_radius(ge.apply, ge.state_shape, ge.start(), method="arnoldi", tol=1e-12).rho
+    assert thr._uniform_left(ge.adjoint, ge.start(), mu, 1e-8) is None
+
+
 def test_forward_bracket_solve_is_capped(monkeypatch):
     # a cycle's forward operator has little spectral gap: from a cold start one restart of the
     # small basis cannot reach the tolerance; the attempt stops there (nan) and counts its work

@@ -13,9 +13,8 @@ from helpers import zoo
 from test_spectral import bf_markov_matrix, bf_rho_markov
 
 import jaxcons as jc
-from jaxcons._spectral import compiled
+from jaxcons._spectral import compiled, memory
 from jaxcons._spectral import geneig_bracket as gb
-from jaxcons._spectral import memory
 from jaxcons._spectral import operators as ops
 from jaxcons._spectral import progress as prog
 from jaxcons._spectral import threshold as thr
@@ -314,6 +313,34 @@ def test_perron_arnoldi_against_dense_eig_and_true_residual():
             if true:
                 assert abs(res - np.linalg.norm(A @ x - rho * x) / rho) < 1e-13
             assert res < 1e-9 and apps >= 2
+
+
+def test_krylov_restart_in_place_matches_the_product(monkeypatch):
+    # the restart rewrites the donated basis block by block: the kept Schur vectors Q V[:m]
+    # (rows of Q from keep on are zero), V[m] in row keep, zeros after it; against NumPy, for
+    # one block, several blocks, blocks of one column and the unblocked program (a prime
+    # size: no divisor large enough)
+    from jaxcons._spectral import krylov
+
+    rng = np.random.default_rng(5)
+    m = 6
+    for size, block in ((48, 1 << 15), (48, 8), (47, 8), (32771, 1 << 15)):
+        monkeypatch.setattr(krylov, "RESTART_BLOCK", block)
+        krylov._restart.cache_clear()
+        V = rng.standard_normal((m + 1, size))
+        keep = 3
+        Q = np.zeros((m, m))
+        Q[:keep] = rng.standard_normal((keep, m))
+        ref = np.zeros_like(V)
+        ref[:m] = Q @ V[:m]
+        ref[keep] = V[m]
+        with jax.enable_x64(True):
+            import jax.numpy as jnp
+
+            out = krylov._restart(m, size)(jnp.asarray(V), jnp.asarray(Q), keep)
+        np.testing.assert_allclose(np.asarray(out), ref, rtol=0, atol=1e-13)
+        assert krylov._block_of(size) == {48: min(48, block), 47: 1, 32771: None}[size]
+    krylov._restart.cache_clear()
 
 
 def test_progress_rate_forgets_the_compilation(monkeypatch):

@@ -180,7 +180,7 @@ class CompiledMarkov:
     def jax_fn(self, which: str, tau: float):
         """`(fn, args)`: `fn(w, Ks, Y, tau)` with `args = (w, Ks, tau)` is `T_tau Y`
         (`which="apply"`) or `T_tau^* Y` (`"adjoint"`) as a pure JAX function on `state_shape`,
-        for the Arnoldi of `krylov.py` (traced inside its compiled step; no host copies). `fn`
+        for the Arnoldi of `krylov.py` (traced inside its compiled cycle; no host copies). `fn`
         depends on the graph's structure only: `tau` and the parameters are arguments."""
         import jax.numpy as jnp
 

@@ -14,9 +14,9 @@ Methods:
 - `"auto"`: newton for Markov; for i.i.d., newton from `FORWARD_MIN_N` nodes on graphs whose
   hop radius is at most `FORWARD_MAX_HOPS` (the forward eigen-solves need a spectral gap, which
   long cycles and lattices lack), geneig otherwise: a function of the graph only.
-- `"brent"` (the default for Markov): a smooth, safeguarded root finder (secant / inverse
-  quadratic interpolation with bisection fallback, `scipy.optimize.brentq`) on `rho(tau) - 1`,
-  each `rho` warm-started from the previous eigenvector.
+- `"brent"`: a smooth, safeguarded root finder (secant / inverse quadratic interpolation with
+  bisection fallback, `scipy.optimize.brentq`) on `rho(tau) - 1` of the host operator, each
+  `rho` warm-started from the previous eigenvector.
 - `"bisect"`: plain bisection on `rho(tau) - 1`.
 
 Bracket: `rho(0) = 1` is degenerate, so the search starts at `0.5 / max_i indeg_i` (where every
@@ -214,6 +214,24 @@ _RESOLVED = 1e-13
 _SHIFTED_DENSE_MAX = 4096
 
 
+def _uniform_left(adj, start, mu: float, tol: float) -> SpectralRadius | None:
+    """The adjoint's Perron pair where it is the uniform second moment `J` (coordinates
+    `start`, positive definite), from one application, or `None` (that application spent).
+
+    On a directed cycle `J` is the left Perron vector of `T_tau` at the threshold, where an
+    Arnoldi solve from the right vector would need to undo the right vector's slow modes. A
+    positive definite eigenvector of a cone-preserving operator belongs to its spectral radius
+    (pair it with the dual Perron vector), so a residual below `tol` whose Rayleigh quotient
+    agrees with `mu` (the right solve's eigenvalue) is the pair."""
+    y = adj(start)
+    nrm = float(np.vdot(start, start))
+    rq = float(np.vdot(start, y)) / nrm
+    res = float(np.linalg.norm(y - rq * start)) / max(abs(rq) * np.sqrt(nrm), 1e-300)
+    if not (res <= tol and abs(rq - mu) <= 1e3 * tol * abs(mu)):
+        return None
+    return SpectralRadius(rq, "arnoldi", 1, res, True, _normalise(start, start.shape))
+
+
 def _verify_geneig(core, ge, lo, hi, radius_tol):
     """Check `rho(T_lo) < 1 <= rho(T_hi)`; returns `(rho(lo), rho(hi), note)`.
 
@@ -262,15 +280,20 @@ def _verify_geneig(core, ge, lo, hi, radius_tol):
 NEWTON_MAXITER = 60
 NEWTON_DENSE_MAX = 64
 WARM_NCV = 8
+#: the ARPACK basis of a root-find step's solve on the i.i.d. forward operator: a step moves
+#: `tau` by more than the slow modes of `T_tau` (eigenvalues close to the Perron value on a
+#: large graph) let a small restarted basis follow; `WARM_NCV` then needs many restarts.
+#: Within `SOLVER_COPIES`, the memory rule of the i.i.d. solves.
+STEP_NCV = ARNOLDI_NCV
 #: from this state size (numbers) on, the eigen-solves run the JAX-side Krylov-Schur of
-#: `krylov.py` (the basis on the JAX side, one compiled program per Arnoldi step); below it,
+#: `krylov.py` (the basis on the JAX side, one compiled program per Arnoldi cycle); below it,
 #: ARPACK on the host calls the compiled operator (fewer programs to compile).
 KRYLOV_JAX_MIN = 1 << 18
 #: the Krylov-Schur basis there, for cold and warm starts alike.
 JAX_NCV = 10
 #: the memory of the Markov Newton solve, in full Markov states (`2^|E| N^2` float64 numbers
 #: each), the size rule of its refusal: the Krylov-Schur basis (`JAX_NCV + 1` packed states of
-#: a little under half a full one), the operator's outputs and the Arnoldi step's vector (the
+#: a little under half a full one), the operator's outputs and the Arnoldi loop's vector (the
 #: block products themselves run chunk by chunk), and the host copies of the vectors (right,
 #: left, the two behind the extrapolated start); from the measured peak of the cycle:16 solve
 #: (resident memory less the interpreter's), rounded up. The scale benchmark records the peak
@@ -321,8 +344,9 @@ class _NewtonRho:
         self.iterations = 0
         self.residual = 0.0
         self.methods: set[str] = set()
+        self.step_ncv = STEP_NCV if hasattr(op, "quadratic_model") else WARM_NCV
 
-    def _solve(self, tau, adjoint, v0, tol=None):
+    def _solve(self, tau, adjoint, v0, tol=None, ncv=WARM_NCV):
         tol = self.tol if tol is None else tol
         dense = self.size <= NEWTON_DENSE_MAX
         if self.size >= KRYLOV_JAX_MIN and hasattr(self.op, "jax_fn"):
@@ -338,7 +362,7 @@ class _NewtonRho:
             dense_fn=(lambda: _dense_from_apply(apply, self.shape)) if dense else None,
             v0=v0,
             want_vector=True,
-            ncv=WARM_NCV if v0 is not None else ARNOLDI_NCV,
+            ncv=ncv if v0 is not None else ARNOLDI_NCV,
         )
         if not r.converged:
             raise not_converged_error(r, f"rho(T_tau) at tau = {tau:.12g}", tol)
@@ -352,8 +376,8 @@ class _NewtonRho:
         raw, args = self.op.jax_fn("adjoint" if adjoint else "apply", tau)
         start = self.op.start() if v0 is None else v0
         counter = self.tracker.tick if self.tracker.enabled else None
-        # one basis size for cold and warm starts: one compiled step per direction; the true
-        # residual by that step too (one more application, no other program to compile)
+        # one basis size for cold and warm starts: one compiled cycle per direction; the true
+        # residual by that program too (one more application, no other program to compile)
         rho, x, apps, res = perron_arnoldi(
             _with_args_last(raw),
             args,
@@ -373,16 +397,23 @@ class _NewtonRho:
         self.methods.add(r.method)
         return r
 
-    def rho(self, tau: float, record: bool = True, planned: int | None = None, tol=None) -> float:
+    def rho(
+        self, tau: float, record: bool = True, planned: int | None = None, tol=None, near=False
+    ) -> float:
         """`rho(T_tau)` to `radius_tol` (recorded), or, with `record=False` (the scan, where
         only the side of 1 matters), to `SCAN_TOL` unless it lies within `SCAN_CLOSE` of 1.
 
         A looser `tol` (recorded evaluations far from the root) is used only where the value
         lies more than `LOOSE_MARGIN * tol` from 1; nearer, it is recomputed to `radius_tol`
-        from the new vector."""
+        from the new vector.
+
+        `near`: `tau` is within the root find's tolerance of the last point (the final
+        bracket), so its start is close and the small warm basis (`WARM_NCV`) suffices;
+        otherwise a root-find step of the i.i.d. operator runs with `STEP_NCV`."""
         if record:
             loose = tol is not None and tol > self.tol
-            r = self._solve(tau, False, self._start(tau), tol=tol if loose else None)
+            ncv = WARM_NCV if near else self.step_ncv
+            r = self._solve(tau, False, self._start(tau), tol=tol if loose else None, ncv=ncv)
             if loose and abs(r.rho - 1.0) <= LOOSE_MARGIN * tol:
                 r = self._solve(tau, False, r.vector)
             self.residual = r.residual
@@ -588,7 +619,7 @@ def _newton_threshold(core, *, tol, bracket, scan, radius_tol, want_vectors, pro
                 if not (np.isfinite(blo) and blo >= tau - delta and t < tau) and not (
                     np.isfinite(bhi) and bhi <= tau + delta and t > tau
                 ):
-                    f.rho(t, planned=scan + 1)
+                    f.rho(t, planned=scan + 1, near=True)
             (blo, bhi), (rlo, rhi) = _tight_bracket(f.records, tau)
             while not (np.isfinite(blo) and np.isfinite(bhi) and bhi - blo <= tol * bhi):
                 # rho - 1 at the bracket ends has the other sign than Newton's model said:
@@ -736,17 +767,26 @@ def _host_threshold(
             tracker.stage("eigen-solve of the adjoint", planned=0)
             adj = tracker.wrap(ge.adjoint)
             dfa = (lambda: _dense_from_apply(adj, ge.state_shape)) if rm == "dense" else None
-            l = solve_radius(
-                adj,
-                ge.state_shape,
-                ge.start(),
-                method=rm,
-                tol=radius_tol if want_vectors else max(radius_tol, SLOPE_TOL),
-                dense_fn=dfa,
-                want_vector=True,
-                v0=r.vector,  # the right vector is a close start (equal for a normal operator)
-                ncv=WARM_NCV,
-            )
+            ltol = radius_tol if want_vectors else max(radius_tol, SLOPE_TOL)
+            # where the uniform moment is the left vector (a directed cycle) one application
+            # finds it; otherwise that application is counted and Arnoldi runs
+            l = _uniform_left(adj, ge.start(), mu, ltol) if rm != "dense" else None
+            checked = int(rm != "dense")
+            if l is None:
+                l = solve_radius(
+                    adj,
+                    ge.state_shape,
+                    ge.start(),
+                    method=rm,
+                    tol=ltol,
+                    dense_fn=dfa,
+                    want_vector=True,
+                    v0=r.vector,  # a close start (equal for a normal operator)
+                    ncv=WARM_NCV,
+                )
+                l = SpectralRadius(
+                    l.rho, l.method, l.iterations + checked, l.residual, l.converged, l.vector
+                )
             U = ge.to_full(l.vector)
             iters += l.iterations
             if np.isnan(rlo):

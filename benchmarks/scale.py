@@ -369,6 +369,14 @@ def main(args):
                     f"{res['peak_rss_mb']:.0f} MB, load {res['load_before']:.1f}",
                     flush=True,
                 )
+    elif os.path.exists(args.out):  # the reference runs of the results file stay
+        with open(args.out) as f:
+            old = json.load(f)
+        if old.get("targets"):
+            out["targets"] = old["targets"]
+            out["targets_wall_s"] = old.get("targets_wall_s", old.get("wall_s"))
+    if args.targets or args.targets_only:
+        out["targets_wall_s"] = time.perf_counter() - t0
     out["wall_s"] = time.perf_counter() - t0
     atomic_write(args.out, json.dumps(out, indent=1) + "\n")
     print(markdown(out))

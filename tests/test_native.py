@@ -110,8 +110,8 @@ CASES = {
     "two carry words, four per word": (jc.IIDModel(jc.cycle(40), 0.6, draw_group=4), {}),
     "two carry words, markov": (jc.MarkovModel(jc.cycle(36), 0.3, 0.6, draw_group=1), {"k": 4}),
     "64 edges, markov pairs": (jc.MarkovModel(jc.cycle(64), 0.3, 0.6), {"k": 4}),
-    # more states than one segment of steps holds (plain.cc: SEGMENT), the last one partial
-    "xoshiro markov pairs, three segments of steps": (
+    # many segments of steps (plain.cc: SEGMENT), the last one partial
+    "xoshiro markov pairs, a long run": (
         jc.MarkovModel(P4, 0.6, 0.9),
         {"k": 290, "rng": XO, "steps": np.full(290, 0.05)},
     ),
@@ -224,7 +224,7 @@ VARIANT_CASES = [
     "two carry words, four per word",
     "xoshiro markov pairs",
     "xoshiro cycle 32, four per word",
-    "xoshiro markov pairs, three segments of steps",
+    "xoshiro markov pairs, a long run",
     "xoshiro random graph, 112 edges, markov pairs",
     "random graph, 112 edges, pairs, threefry 13",
 ]

@@ -903,7 +903,7 @@ class Buffer {
 };
 
 // The rows of primitives held per segment of steps (run_tile): 3 SEGMENT BL doubles.
-constexpr int64_t SEGMENT = 128;
+constexpr int64_t SEGMENT = 8;
 
 // One tile, block by block (BL paths) and, inside a block, chunk by chunk (CW<F> paths): a chunk
 // takes the steps of a segment (up to SEGMENT states) one after the other, its state and edge

@@ -514,3 +514,25 @@ def test_full_stdout_and_debug_in_a_real_process(tmp_path):
     r = _run(["--debug", "bounds", "--q", "0"], cwd=tmp_path)
     assert r.returncode == 2 and "Traceback (most recent call last)" in r.stderr
     assert list(tmp_path.iterdir()) == []
+
+
+# ------------------------------------------- tau_as where the paths are deterministic (q = 1)
+@pytest.mark.float64
+def test_tau_as_with_identical_paths_brackets_the_exact_root():
+    # q = 1: W = I - tau L every step, lambda(tau) = log of the largest |1 - tau mu| over the
+    # nonzero eigenvalues mu of L (paper4: mu = 1, (3 +- sqrt 5)/2), so tau_as = tau_dagger =
+    # 2 / ((3 + sqrt 5) / 2). The search from tau_dagger refused ("lambda >= 0 at the lower
+    # end"), and a given range gave a zero-width interval beside the root (standard errors ~0,
+    # the fit's curvature ignored; se = 0 made the weighted fit fail)
+    import numpy as np
+
+    exact = 2.0 / ((3.0 + 5.0**0.5) / 2.0)
+    mu = np.linalg.eigvals(np.asarray(jc.paper4().laplacian()))
+    mu = mu[np.abs(mu) > 1e-9]  # the consensus direction's 0 does not count
+    assert np.isclose(max(abs(1 - exact * m) for m in mu), 1.0)
+    model = jc.IIDModel(jc.paper4(), 1.0)
+    kw = dict(paths=4, steps=200, burn_in=50, grid=5, levels=1, jensen=False)
+    for rng in (None, (0.5, 1.0)):
+        r = jc.tau_as(model, tau_range=rng, **kw)
+        assert r.tau_as_lo < r.tau_as_hi and r.tau_as_lo <= exact <= r.tau_as_hi, (rng, r)
+        assert r.tau_as_hi - r.tau_as_lo < 0.05 * exact  # not a vacuous interval

@@ -50,6 +50,10 @@ def one_line_error(capsys, argv, status=2):
         # a float64 x0 whose square / fourth power (in the statistics) overflows float64
         (["simulate", "--dtype", "float64", "--x0", "1e200,0,0,0"], "x0"),
         (["simulate", "--dtype", "float64", "--x0", "1e100,0,0,0"], "x0"),
+        # a float64 run whose first step's growth (tau times the weighted in-degree) overflows
+        # the statistics: the weights are named beside tau
+        (["simulate", "--dtype", "float64", "--weights", "1e300,1,1,1", "--x0", "5,2,1,1"],
+         "tau and weights"),
         # the bounds form L'JL: weights whose squares overflow float64
         (["bounds", "--weights", "1e200,1,1,1"], "weights"),
     ],
@@ -331,9 +335,7 @@ def test_json_to_stdout_in_a_two_process_run_is_only_json():
 
 
 # ----------------------------------------------------------- outputs too large to build
-def test_an_output_too_large_for_memory_is_refused_before_the_work(
-    tmp_path, capsys, monkeypatch
-):
+def test_an_output_too_large_for_memory_is_refused_before_the_work(tmp_path, capsys, monkeypatch):
     # the run itself is small (10 paths); the JSON of every step is what would not fit: refused
     # before the work instead of failing after it
     from jaxcons import _simulate

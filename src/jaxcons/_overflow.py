@@ -146,10 +146,14 @@ def check_state_fits(
         x_big = {"normal": NORMAL_BOUND, "uniform": 1.0}.get(x_init, 1.0)
     if s_max is not None and in_degree_max is not None and x_big > 0:
         growth = 1.0 + 2.0 * s_max * float(in_degree_max)  # ||W||_inf bound
+        # the in-degree is weighted: weights above 1 take part in the growth, name them too
+        who = names["tau"]
+        if w is not None and w.size and float(w.max()) > 1.0:
+            who = f"{names['tau']} and {names['weights']}"
         if not math.isfinite(growth):
-            refuse(names["tau"], f"one step's growth bound 1 + 2 s max indeg = {growth:g}")
+            refuse(who, f"one step's growth bound 1 + 2 s max indeg = {growth:g}")
         check_powers(
-            names["tau"],
+            who,
             _log_abs(growth) + _log_abs(x_big),
             f"one step's bound (1 + 2 s max indeg) max |x| = {growth:.4g} x {x_big:g}",
             n,

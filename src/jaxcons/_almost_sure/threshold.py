@@ -155,7 +155,10 @@ def _fit_root(taus, lam, se, z):
     t, y, s = taus[ok], lam[ok], se[ok]
     if t.size < 2:
         raise InputError("tau_as: fewer than two finite Lyapunov estimates near the crossing")
-    w = 1.0 / np.maximum(s, 1e-300) ** 2
+    # a standard error of 0 (identical paths: q = 1) weighs as the most precise other point
+    # (all 0: equal weights); 1 / 1e-300^2 overflowed to inf and the fit failed
+    pos = s[s > 0]
+    w = 1.0 / np.maximum(s, pos.min() if pos.size else 1.0) ** 2
     t0 = float(np.average(t, weights=w))
     A = np.stack([np.ones_like(t), t - t0], axis=1)
     coef, *_ = np.linalg.lstsq(A * np.sqrt(w)[:, None], y * np.sqrt(w), rcond=None)
@@ -166,9 +169,15 @@ def _fit_root(taus, lam, se, z):
             "tau_range or raise paths/steps"
         )
     root = t0 - alpha / beta
-    # se(tau) near the root: linear interpolation of the per-point errors.
+    # se(tau) near the root: linear interpolation of the per-point errors, and at least the
+    # fit's lack of fit (the rms residual about the line), which the errors do not hold: a
+    # curved lambda(tau) with tiny errors (q = 1: identical paths) gave a zero-width interval
+    # beside the root
     order = np.argsort(t)
     se_at = float(np.interp(root, t[order], s[order]))
+    if t.size > 2:
+        resid = y - (alpha + beta * (t - t0))
+        se_at = max(se_at, float(np.sqrt(np.sum(resid**2) / (t.size - 2))))
     return root, root - z * se_at / beta, root + z * se_at / beta, beta
 
 
@@ -280,11 +289,18 @@ def tau_as(
             ind = tau_indegree(model).value
             lo = ind if variant == "plain" else -math.log1p(-ind)  # ind < 1 here
         hi = 2.0 * lo
+        below = td is not None  # lambda(tau_dagger) >= 0 gets one search from below it
         for _ in range(max_doublings + 1):
             res = scan(np.linspace(lo, hi, grid))
             i, nchg = _first_crossing(res.lyapunov)
             if i is not None:
                 break
+            if res.lyapunov[0] >= 0 and below:
+                # 2 lambda <= log rho(T_tau) (Jensen) makes lambda(tau_dagger) <= 0, and < 0
+                # below it: an estimate >= 0 at tau_dagger puts the root there (q = 1, where
+                # the paths are deterministic, has tau_as = tau_dagger); search from below
+                lo, hi, below = lo / 2.0, lo, False
+                continue
             if res.lyapunov[0] >= 0:
                 raise InputError(
                     f"tau_as: lambda({lo:g}) = {res.lyapunov[0]:.4g} >= 0 at the lower end of "

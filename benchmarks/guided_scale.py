@@ -5,10 +5,9 @@ For each graph (i.i.d. links, q = 0.8, x0 = (0, 1, ..., N-1), tau near tau_dagge
 moments neither grow nor decay geometrically, K = 100 steps) and each sampler:
 
 - `tables_s`: building the exact tables (forward moments and the adjoint `H_k`);
-- a pilot run (one tile of the main run's size: tables, compilation and the run) and a main
-  run (`paths`, in chunks of the pilot's size: the same compiled program), from which the run
-  time per path, the compilation time, the path-steps/s and the relative standard error of
-  E[X^2(K)] at `paths` follow;
+- a pilot run (tables, compilation and the run of `paths`) and the main run, the same call
+  again (the same compiled program): the run time per path, the compilation time (pilot minus
+  main), the path-steps/s and the relative standard error of E[X^2(K)] at `paths` follow;
 - `paths_to_1pct = paths (rel_se / 0.01)^2` and `seconds_to_1pct = tables_s + compile_s +
   paths_to_1pct / paths_per_s` (likewise for 0.2%);
 - `max_abs_z`: the largest |z| of the estimated E||d(k)||^2 against the exact value over
@@ -91,12 +90,10 @@ def _one(spec: str, sampler: str, tau: float, steps: int, pilot: int, paths: int
         t_tab = time.perf_counter() - t
         kw = dict(steps=steps, seed=1, estimator="guided", progress=False,
                   devices=jax.devices()[:1], rng=rng or "auto")  # fmt: skip
-        # the pilot runs one tile of the main run's size: the main run reuses its program
-        lo, hi = G.GuidedEstimator.build(model, tab, x0=x0).tile_bounds()
-        pilot = min(hi, max(lo, 1 << max(0, (paths - 1).bit_length())), paths)
-        # both runs in chunks of the pilot's size: the program is compiled for a chunk's
-        # paths per device, so a larger main chunk would compile again inside the main run
-        kw["chunk_size"] = pilot
+        # the pilot is the main run itself (`paths`): the compiled program depends on the
+        # run's size (with a one-tile pilot, even in chunks of the pilot's size, the main run
+        # took about a first call's CPU time: it compiled again inside its timed run)
+        pilot = paths
         t, c = time.perf_counter(), time.process_time()
         jc.simulate(model, tau, x0, paths=pilot, **kw)
         t_a, c_a = time.perf_counter() - t, time.process_time() - c
@@ -106,11 +103,11 @@ def _one(spec: str, sampler: str, tau: float, steps: int, pilot: int, paths: int
     finally:
         D.default_sampler = old
     per_path = max(t_b - t_tab, 1e-9) / paths
-    compile_s = max(t_a - t_tab - per_path * pilot, 0.0)
+    compile_s = max(t_a - t_b, 0.0)
     # the same in process CPU seconds (all threads): on a shared machine wall times follow the
     # load, CPU times much less
     cpu_path = max(c_b - t_tab, 1e-9) / paths
-    compile_cpu = max(c_a - t_tab - cpu_path * pilot, 0.0)
+    compile_cpu = max(c_a - c_b, 0.0)
     rel = float(r.se_X2[-1] / r.mean_X2[-1])
     z = (r.mean_d2[1:] - tab.m[1:]) / r.se_d2[1:]
     out = {

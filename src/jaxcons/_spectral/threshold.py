@@ -321,8 +321,9 @@ SCAN_LOOSE_MARGIN = 1e3
 #: root-find evaluations far from the root: the eigen-solve tolerance is at most `LOOSE_TOL`
 #: and at least `radius_tol`, `LOOSE_FACTOR * |rho_prev - 1|^2` in between (the next Newton or
 #: secant residual is of that order, so a tolerance well below it does not slow the root
-#: find); a value within `LOOSE_MARGIN` tolerances of 1 is recomputed to `radius_tol`, so a
-#: recorded value is on the right side of 1 whatever its tolerance.
+#: find); a value within `LOOSE_MARGIN` tolerances of 1 is not recorded (its side of 1 is
+#: uncertain): it only steers the next step, whose tolerance is tighter, so a recorded value
+#: is on the right side of 1 whatever its tolerance.
 LOOSE_TOL = 1e-8
 LOOSE_FACTOR = 1e-2
 LOOSE_MARGIN = 1e3
@@ -341,6 +342,8 @@ class _NewtonRho:
         self.v = self.u = None
         self._hist: list = []  # (tau, right vector) of the last two recorded evaluations
         self.records: list[tuple[float, float]] = []
+        self.steered = 0  # root-find values near 1 to a loose tolerance: not recorded
+        self.sure = True
         self.iterations = 0
         self.residual = 0.0
         self.methods: set[str] = set()
@@ -398,7 +401,13 @@ class _NewtonRho:
         return r
 
     def rho(
-        self, tau: float, record: bool = True, planned: int | None = None, tol=None, near=False
+        self,
+        tau: float,
+        record: bool = True,
+        planned: int | None = None,
+        tol=None,
+        near=False,
+        steer=False,
     ) -> float:
         """`rho(T_tau)` to `radius_tol` (recorded), or, with `record=False` (the scan, where
         only the side of 1 matters), to `SCAN_TOL` unless it lies within `SCAN_CLOSE` of 1.
@@ -407,17 +416,27 @@ class _NewtonRho:
         lies more than `LOOSE_MARGIN * tol` from 1; nearer, it is recomputed to `radius_tol`
         from the new vector.
 
+        `steer` (a root-find step): such a value is not recomputed but returned unrecorded,
+        with `sure = False`: it steers the next step (whose solve is tighter) and takes no
+        part in the bracket, which only values whose side of 1 is certain decide.
+
         `near`: `tau` is within the root find's tolerance of the last point (the final
         bracket), so its start is close and the small warm basis (`WARM_NCV`) suffices;
         otherwise a root-find step of the i.i.d. operator runs with `STEP_NCV`."""
+        self.sure = True
         if record:
             loose = tol is not None and tol > self.tol
             ncv = WARM_NCV if near else self.step_ncv
             r = self._solve(tau, False, self._start(tau), tol=tol if loose else None, ncv=ncv)
             if loose and abs(r.rho - 1.0) <= LOOSE_MARGIN * tol:
-                r = self._solve(tau, False, r.vector)
+                if steer:
+                    self.sure = False
+                    self.steered += 1
+                else:
+                    r = self._solve(tau, False, r.vector)
             self.residual = r.residual
-            self.records.append((float(tau), float(r.rho)))
+            if self.sure:
+                self.records.append((float(tau), float(r.rho)))
             self._hist = [*self._hist[-1:], (float(tau), r.vector)]
         else:
             # the side of 1 only: a loose solve first, tightened where rho is near 1 (the
@@ -505,10 +524,10 @@ def _newton_threshold(core, *, tol, bracket, scan, radius_tol, want_vectors, pro
     slope through the last two evaluations (one eigen-solve a step; the exact slope where
     the secant's is not positive). Every solve is warm-started from the previous step's
     vector, and far from the root runs to a looser tolerance (`LOOSE_TOL`, tightened as
-    `|rho - 1|` falls; a value near 1 is always recomputed to `radius_tol`). A step that
-    leaves the current bracket `[lo, hi]` (`rho(lo) < 1 <= rho(hi)`, unbounded until both
-    sides were seen) is replaced by bisection (or by halving / doubling while one side is
-    missing). The first point is
+    `|rho - 1|` falls; a loose value near 1 steers the next step only, outside the bracket).
+    A step that leaves the current bracket `[lo, hi]` (`rho(lo) < 1 <= rho(hi)`, unbounded
+    until both sides were seen) is replaced by bisection (or by halving / doubling while one
+    side is missing). The first point is
     `core.threshold_guess()` (Markov: the i.i.d. threshold at the stationary on-probabilities)
     or the Lemma-1 step. At convergence the final bracket `tau (1 -+ 0.45 tol)` is evaluated,
     so `rho_at_bracket` is always filled.
@@ -550,8 +569,12 @@ def _newton_threshold(core, *, tol, bracket, scan, radius_tol, want_vectors, pro
             else:
                 rtol = min(LOOSE_TOL, LOOSE_FACTOR * (prev[1] - 1.0) ** 2)
             rtol = max(radius_tol, rtol)
-            rho = f.rho(tau, planned=max(1, 4 - it) + 1 + scan, tol=rtol)
-            if rho < 1.0:
+            # a step within a few final brackets of the last point starts close to its vector
+            near = prev is not None and abs(tau - prev[0]) <= 4.0 * tol * tau
+            rho = f.rho(tau, planned=max(1, 4 - it) + 1 + scan, tol=rtol, steer=True, near=near)
+            if not f.sure:  # a loose value near 1: it steers the step, the bracket stays
+                pass
+            elif rho < 1.0:
                 lo = tau if lo is None else max(lo, tau)
             else:
                 hi = tau if hi is None else min(hi, tau)
@@ -602,7 +625,7 @@ def _newton_threshold(core, *, tol, bracket, scan, radius_tol, want_vectors, pro
                 f"iterations (last bracket [{lo}, {hi}]): use method='brent' or 'bisect'"
             )
         taus = [t for t, _ in f.records]
-        if max(taus) > 1.01 * min(taus):  # far-apart points, all at rho = 1: noise
+        if taus and max(taus) > 1.01 * min(taus):  # far-apart points, all at rho = 1: noise
             _check_resolved(f.records, "newton")
         if d is not None and not abs(d) * tol * tau > 8 * np.finfo(np.float64).eps:
             # rho changes by less than rounding across the final bracket: its sign is noise
@@ -658,7 +681,7 @@ def _newton_threshold(core, *, tol, bracket, scan, radius_tol, want_vectors, pro
         (float(rlo), float(rhi)),
         "newton",
         "+".join(sorted(f.methods)),
-        len(f.records),
+        len(f.records) + f.steered,
         int(f.iterations),
         float(f.residual),
         mono,

@@ -146,20 +146,32 @@ def test_the_checker_sees_imports():
 
 def test_every_module_imports_alone():
     """Each module imports by itself, with no package module loaded before it (no load-bearing
-    import order); one interpreter, the package's modules dropped between imports."""
+    import order); one interpreter, the package's modules dropped between imports.
+
+    Importing any submodule runs the package's `__init__` first, so for every module that
+    `import jaxcons` itself loads, a fresh import of it is a fresh `import jaxcons`: that is
+    checked once, and only the modules it does not load are imported one by one."""
     import subprocess
     import sys
 
     mods = [m for m in MODULES if not m.startswith(f"{PKG}.reproduce") and m != f"{PKG}.__main__"]
     script = (
         "import importlib, sys\n"
-        f"for m in {mods!r}:\n"
+        "def drop():\n"
         "    for k in [k for k in sys.modules if k == 'jaxcons' or k.startswith('jaxcons.')]:\n"
         "        del sys.modules[k]\n"
+        "import jaxcons\n"
+        "loaded = set(sys.modules)\n"
+        f"rest = [m for m in {mods!r} if m not in loaded]\n"
+        "assert len(rest) < len(loaded), rest\n"
+        "for m in rest:\n"
+        "    drop()\n"
         "    importlib.import_module(m)\n"
+        "print(len(rest))\n"
     )
     r = subprocess.run([sys.executable, "-c", script], capture_output=True, text=True)
     assert r.returncode == 0, r.stderr[-2000:]
+    assert int(r.stdout.split()[-1]) > 0  # the package has modules `import jaxcons` does not load
 
 
 def test_every_limit_is_defined_once_in_the_limits_module():

@@ -29,6 +29,8 @@ machine may be shared, so compare a method only with its baseline measured in th
 
 `--merge` replaces only the rows of the kinds this run measures (`iid`, `markov`) in the
 existing JSON and keeps the others, with the `meta` of their run under `meta["kept"][kind]`.
+`--combine A.json B.json` writes the rows of separate runs (each written with its own
+`--out`) into `--out`, keeping the existing rows of graphs neither run measured (`kept`).
 
 A Markov `newton` case records its progress reports (`progress`: elapsed seconds and the
 estimated seconds left, per report), so the estimate can be compared with the real end.
@@ -131,6 +133,7 @@ def run(
     progress=print,
     on_case=None,
     baseline_src: str | None = None,
+    labels: dict | None = None,
 ) -> dict:
     """Time the thresholds; returns `{"cases": [...], "meta": {...}}`.
 
@@ -148,6 +151,7 @@ def run(
         load_average_at_start=list(os.getloadavg()),
         timeout_s=timeout,
         date=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        **(labels or {}),
     )
 
     def one(spec):  # on_case sees a pair's comparison with the next case, and at the end
@@ -197,6 +201,29 @@ def kept_rows(path: str, kinds: set) -> tuple[list, dict]:
     return rows, meta
 
 
+def _key(c: dict) -> tuple:
+    return (c.get("kind"), c.get("family"), c.get("n"), c.get("p"))
+
+
+def combine(runs: list, path: str) -> dict:
+    """One document from several runs' files (`runs`, written by `--out`) and the existing
+    JSON at `path`: every row of the runs, and the existing rows of graphs no run measured
+    (each with `kept: true`); `meta["runs"]` holds each run's meta, `meta["kept"]` the existing
+    file's meta (the runs whose rows were kept)."""
+    docs = []
+    for r in runs:
+        with open(r) as fh:
+            docs.append(json.load(fh))
+    cases = [c for d in docs for c in d["cases"]]
+    seen = {_key(c) for c in cases}
+    old = {"cases": [], "meta": {}}
+    if os.path.exists(path):
+        with open(path) as fh:
+            old = json.load(fh)
+    kept = [dict(c, kept=True) for c in old["cases"] if _key(c) not in seen]
+    return {"cases": cases + kept, "meta": {"runs": [d["meta"] for d in docs], "kept": old["meta"]}}
+
+
 def _compare(new: dict, old: dict) -> None:
     if new.get("status") == old.get("status") == "ok":
         d = abs(new["tau"] - old["tau"]) / old["tau"]
@@ -212,7 +239,8 @@ def _row(r: dict) -> str:
     if "speedup" in r:
         extra = f"  x{r['speedup']:.2f} vs baseline, rel diff {r['rel_diff_to_baseline']:.1e}"
     return (
-        f"{r['kind']:6s} {size:12s} {r['method']:16s} {r['seconds']:8.2f} s  "
+        f"{r['kind']:6s} {size:12s} {r['method']:16s} {r['seconds']:8.2f} s "
+        f"{r.get('cpu_seconds', float('nan')):7.1f} cpu s  "
         f"{r['evaluations']:3d} evals {r['applications']:5d} apps  "
         f"{r['peak_rss_mb']:7.0f} MB  tau={r['tau']:.12g}{extra}"
     )
@@ -237,7 +265,19 @@ def main(argv=None) -> int:
         help="src folder of an earlier version: its Markov newton as the baseline",
     )
     ap.add_argument("--timeout", type=float, default=600.0)
+    ap.add_argument(
+        "--tree", default=None, help="a label of the tree measured (a commit), kept in meta"
+    )
+    ap.add_argument(
+        "--baseline-tree", default=None, help="a label of the baseline tree, kept in meta"
+    )
     ap.add_argument("--out", default=OUT)
+    ap.add_argument(
+        "--combine",
+        nargs="+",
+        default=None,
+        help="runs' files (--out of separate runs): write them with --out's rows of other graphs",
+    )
     ap.add_argument(
         "--merge",
         action="store_true",
@@ -246,6 +286,15 @@ def main(argv=None) -> int:
     a = ap.parse_args(argv)
     if a.case:
         print(json.dumps(run_case(json.loads(a.case))))
+        return 0
+    if a.combine:
+        from jaxcons._io import atomic_write_bytes
+
+        doc = combine(a.combine, a.out)
+        atomic_write_bytes(a.out, (json.dumps(doc, indent=1) + "\n").encode())
+        for r in doc["cases"]:
+            print(_row(r))
+        print(f"wrote {a.out}")
         return 0
     if a.quick:
         kw = dict(markov=(6, 8, 10), iid_cycle=(100, 200), iid_er=((300, 0.03),))
@@ -282,6 +331,11 @@ def main(argv=None) -> int:
             timeout=a.timeout,
             on_case=write,
             baseline_src=a.baseline_src,
+            labels={
+                k: v
+                for k, v in (("tree", a.tree), ("baseline_tree", a.baseline_tree))
+                if v is not None
+            },
             **kw,
         )
     )

@@ -242,3 +242,22 @@ def test_z_is_nan_where_the_exact_moments_leave_float64():
     assert math.isnan(float(sc.z_scores([1e300], [np.inf], [2e300])[0]))  # se overflowed
     assert math.isnan(float(sc.z_scores([1.0], [0.1], [0.0])[0]))
     assert float(sc.z_scores([0.0], [0.0], [0.0])[0]) == 0.0
+
+
+def test_guided_warning_asks_for_a_report_only_when_the_weights_fail():
+    """A guided step flagged by the tail diagnostic alone (few paths) asks for more paths; one
+    whose estimate disagrees with the exact value asks for a report (the weights are exact, so
+    a disagreement beyond Z_GUIDED is a defect)."""
+    import dataclasses
+
+    r = jc.simulate(
+        jc.IIDModel(jc.paper4(), 0.5), 1.0, X0, paths=64, steps=6, seed=3, progress=False,
+        estimator="guided",
+    )  # fmt: skip
+    K = len(r.mean_d2)
+    unrel = {q: np.array(["unreliable"] * K) for q in ("d2", "X2", "X")}
+    heavy = dataclasses.replace(r, k_hat=np.full(K, 5.0))
+    w = sc.trust_warning(heavy, unrel, 2, z=np.zeros(K))
+    assert "heavy tail" in w and "more paths" in w and "report" not in w
+    w = sc.trust_warning(heavy, unrel, 2, z=np.full(K, 10.0 * sc.Z_GUIDED))
+    assert "disagrees with the exact value" in w and "please report" in w

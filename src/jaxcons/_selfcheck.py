@@ -395,15 +395,18 @@ def trust_warning(result, trust: dict, first: int, z=None) -> str:
         )
     elif kh > limit or kh / 2.0 > limit:
         why.append(f"heavy tail: k_hat = {kh:.3g} > {limit:.3g} at {paths} paths")
+    z_failed = False
     if z is not None and not math.isnan(float(z[k])):
         zlim = Z_PLAIN if result.estimator == "plain" else Z_GUIDED
         if not abs(float(z[k])) <= zlim:
+            z_failed = True
             ratio = result.mean_d2[k] / result.exact_d2[k] if result.exact_d2[k] > 0 else math.nan
             why.append(
                 f"the estimate of E||d(k)||^2 disagrees with the exact value (z = {z[k]:.3g}, "
                 f"estimate / exact = {ratio:.3g})"
             )
     if not why and result.exact_d2 is not None:
+        z_failed = True
         why.append("the estimate of E[X^2] or E[X] violates its exact bounds")
     if result.estimator == "plain":
         hint = (
@@ -413,8 +416,10 @@ def trust_warning(result, trust: dict, first: int, z=None) -> str:
             else "more paths raise the limit only slowly under heavy tails; the guided "
             'estimator (estimator="guided") needs the exact recursion (exact="on")'
         )
-    else:
+    elif z_failed:
         hint = "please report this run (a guided run's error bars are meant to be honest)"
+    else:  # only the tail diagnostic or a non-finite path: not a failure of the weights
+        hint = "a run with more paths gives the tail diagnostic more to judge"
     return (
         f"trust: from step {k} on, {', '.join(which)} and its error bar cannot be trusted "
         f"({'; '.join(why)}); {hint}. See trust_d2 / trust_X2 / trust_X per step"

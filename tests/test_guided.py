@@ -498,6 +498,21 @@ def test_guided_interval_coverage(kind, tau):
         _check_coverage(_coverage(*reps, se_factor=0.85))
 
 
+def test_guided_interval_coverage_nodes_default():
+    """The sampler the default takes past the small-graph bound (`"nodes"`, i.i.d. cycle:14,
+    q = 0.6, tau = 1.2 where E||d(k)||^2 grows): the same per-step coverage check."""
+    model = jc.IIDModel(jc.cycle(14), 0.6)
+    x0 = np.arange(14.0)
+    tab = guided_tables(model, 1.2, 50, x0=x0)
+    est = G.GuidedEstimator.build(model, tab, x0=x0)
+    assert est.sampler == "nodes"
+    mean, se = GH.replicate_d2(est, 2, COVERAGE_REPLICATES, 512)
+    cov = _coverage(mean, se, tab.m[1:, None])
+    _check_coverage(cov)
+    with pytest.raises(AssertionError):
+        _check_coverage(_coverage(mean, se, tab.m[1:, None], se_factor=0.85))
+
+
 def test_coverage_check_fails_without_the_defensive_term():
     reps = _replicates("markov", 1.0, R=COVERAGE_REPLICATES, n=512, defense="none")
     with pytest.raises(AssertionError):

@@ -363,8 +363,8 @@ def test_the_default_generator_follows_the_estimator_and_the_model():
     g = jc.simulate(iid, 1.0, x0, estimator="guided", **{**kw, "exact": "auto"})
     assert g.metadata["rng"] == "threefry2x32-20"
     assert auto_generator(iid, "guided") == "threefry2x32-20"
-    # either side of the native kernel's 64 edges: xoshiro128++ (past 64 edges the array
-    # layout runs, where the words decide the speed); another model: Threefry
+    # either side of the written-out program's 64 edges: xoshiro128++ (the native kernel and
+    # the array layout past it draw the same words); another model: Threefry
     from node_failure_model import NodeFailureModel
 
     edges = [(i, (i + 1) % 65) for i in range(65)]

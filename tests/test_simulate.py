@@ -326,13 +326,18 @@ def test_device_count_invariance_bitwise():
         rs = [jc.simulate(m, 1.0, [5, 2, 1, 1], paths=9000, steps=5, seed=4, progress=False,
                           estimator="plain",
                           devices=jax.devices()[:d]) for d in (1, 2, 4)]
-        # and the array layout (a graph past the written-out size)
+        # and a graph past the written-out size: the native kernel (auto) and the XLA
+        # program's array layout (the fallback without the library)
         big = jc.MarkovModel(jc.cycle(100), p=0.3, q=0.6)
-        rb = [jc.simulate(big, 0.4, np.arange(100.0), paths=2500, steps=3, seed=4,
-                          progress=False, estimator="plain", exact="off",
-                          devices=jax.devices()[:d]) for d in (1, 2, 4)]
-        assert rb[0].metadata["layout"] == "arrays"
-        for group in (rs, rb):
+        groups = [rs]
+        for kernel in ("auto", "xla"):
+            rb = [jc.simulate(big, 0.4, np.arange(100.0), paths=2500, steps=3, seed=4,
+                              progress=False, estimator="plain", exact="off", kernel=kernel,
+                              devices=jax.devices()[:d]) for d in (1, 2, 4)]
+            assert rb[0].metadata["layout"] == "arrays"
+            groups.append(rb)
+        assert groups[2][0].metadata["kernel"] == "xla"
+        for group in groups:
             for r in group[1:]:
                 for k in jc.SimulationResult.SERIES:
                     assert np.array_equal(getattr(r, k), getattr(group[0], k), equal_nan=True), k

@@ -207,14 +207,25 @@ def _key(c: dict) -> tuple:
 
 def combine(runs: list, path: str) -> dict:
     """One document from several runs' files (`runs`, written by `--out`) and the existing
-    JSON at `path`: every row of the runs, and the existing rows of graphs no run measured
-    (each with `kept: true`); `meta["runs"]` holds each run's meta, `meta["kept"]` the existing
-    file's meta (the runs whose rows were kept)."""
+    JSON at `path`: every row of the runs (with `run`, its index in `meta["runs"]`), and the
+    existing rows of graphs no run measured (each with `kept: true`); `meta["runs"]` holds
+    each run's meta, `meta["kept"]` the existing file's meta (the runs whose rows were
+    kept)."""
     docs = []
     for r in runs:
         with open(r) as fh:
             docs.append(json.load(fh))
-    cases = [c for d in docs for c in d["cases"]]
+    # each row names its run (the index in meta["runs"]); a graph may be measured by several
+    cases = [dict(c, run=i) for i, d in enumerate(docs) for c in d["cases"]]
+    for c in cases:  # (again: a run cut short after a pair wrote it before comparing it)
+        if "baseline" not in c.get("method", ""):
+            old = [
+                b
+                for b in cases
+                if _key(b) == _key(c) and b["run"] == c["run"] and "baseline" in b["method"]
+            ]
+            if old:
+                _compare(c, old[0])
     seen = {_key(c) for c in cases}
     old = {"cases": [], "meta": {}}
     if os.path.exists(path):
@@ -229,6 +240,8 @@ def _compare(new: dict, old: dict) -> None:
         d = abs(new["tau"] - old["tau"]) / old["tau"]
         new["rel_diff_to_baseline"] = old["rel_diff_to_baseline"] = d
         new["speedup"] = old["seconds"] / new["seconds"]
+        if new.get("cpu_seconds") and old.get("cpu_seconds"):  # less sensitive to the load
+            new["cpu_speedup"] = old["cpu_seconds"] / new["cpu_seconds"]
 
 
 def _row(r: dict) -> str:
@@ -238,6 +251,8 @@ def _row(r: dict) -> str:
     extra = ""
     if "speedup" in r:
         extra = f"  x{r['speedup']:.2f} vs baseline, rel diff {r['rel_diff_to_baseline']:.1e}"
+        if "cpu_speedup" in r:
+            extra += f", CPU x{r['cpu_speedup']:.2f}"
     return (
         f"{r['kind']:6s} {size:12s} {r['method']:16s} {r['seconds']:8.2f} s "
         f"{r.get('cpu_seconds', float('nan')):7.1f} cpu s  "

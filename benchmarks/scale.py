@@ -61,6 +61,12 @@ ap.add_argument(
     help="the reference runs alone; the cases of the results file are kept",
 )
 ap.add_argument(
+    "--targets-tools",
+    default="auto,xla",
+    help="the kernels of the reference runs, of auto, xla (a run of some of them keeps the "
+    "results file's rows of the others, marked kept)",
+)
+ap.add_argument(
     "--baseline-src",
     default=None,
     metavar="DIR",
@@ -233,7 +239,7 @@ def markdown(results) -> str:
             "|---|---|---:|---:|---:|---:|"
         )
     for t in results.get("targets", []):
-        who = t.get("tree", "this tree")
+        who = t.get("tree", "this tree") + (", an earlier run" if t.get("kept") else "")
         lines.append(
             f"| {t['spec']}, {t['paths']} x {t['steps']} | {t['kernel']} ({who}) | "
             f"{t['total_s']:.1f} | {t['first_cpu_s']:.1f} | {t['peak_rss_mb']:.0f} | "
@@ -353,7 +359,21 @@ def main(args):
         out["targets"] = []
         # kernel="auto" (the native kernel where it is built) beside the XLA program's array
         # layout and, if given, an earlier tree's native kernel, in the same run
-        tools = [("jaxcons", None, "this tree"), ("jaxcons:xla", None, "this tree")]
+        wanted = set(args.targets_tools.split(","))
+        if not wanted <= {"auto", "xla"}:
+            raise SystemExit(f"--targets-tools: auto and/or xla, got {args.targets_tools!r}")
+        tools = [
+            (tool, None, "this tree")
+            for tool, k in (("jaxcons", "auto"), ("jaxcons:xla", "xla"))
+            if k in wanted
+        ]
+        if wanted != {"auto", "xla"} and os.path.exists(args.out):
+            with open(args.out) as f:
+                prev = json.load(f).get("targets", [])
+            names = {t for t, _, _ in tools}
+            for row in prev:
+                if row.get("tool") not in names and row.get("tree") == "this tree":
+                    out["targets"].append({**row, "kept": True})
         if args.baseline_src:
             tree = f"commit {args.baseline_commit}" if args.baseline_commit else "baseline"
             tools.insert(1, ("jaxcons:native", args.baseline_src, tree))

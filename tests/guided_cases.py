@@ -54,6 +54,17 @@ def statistics(x) -> dict:
     return {"d2": (d * d).sum(0), "X": X, "X2": X * X, "above": (X > 1e-6) * 1.0}
 
 
+def quantised_draw(q_e: float, g0: float, g1: float, word: int) -> tuple[int, float]:
+    """The reference of one guided edge draw: the proposal's on-probability from the
+    conditional values `g0`, `g1` (edge off / on), quantised to the 32-bit threshold the
+    kernels compare the word with. Returns `(on, log P(b_e) - log Q(b_e))`."""
+    p1 = q_e * g1 / (q_e * g1 + (1 - q_e) * g0)
+    thr = np.floor(p1 * 2.0**32)
+    on = int(word < thr)
+    qhat = thr / 2.0**32 if on else 1 - thr / 2.0**32
+    return on, float(np.log(q_e if on else 1 - q_e) - np.log(qhat))
+
+
 def check_iid_exactly_unbiased(graph, q, tab, x0, step):
     """Every edge sequence of `tab.steps` i.i.d. steps from `x0`: the proposal's law sums to 1,
     `Q L = P` sequence by sequence, `sum Q L f(x_k) = sum P f(x_k)` for every statistic and

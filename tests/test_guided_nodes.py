@@ -22,6 +22,7 @@ from guided_cases import (
     TRI,
     all_modes,
     check_iid_exactly_unbiased,
+    quantised_draw,
     step_inputs,
 )
 from helpers import edge_laplacians_np
@@ -153,12 +154,9 @@ def test_sampled_bits_ratio_and_next_state(block):
                         sel = (MODES[:, e] == be) & (MODES[:, sorted(seen)] ==
                                                      MODES[m, sorted(seen)]).all(1)  # fmt: skip
                         g.append(_cond(V[:, t : t + 1], q, seen | {e})[sel][0, 0])
-                    p1 = q[e] * g[1] / (q[e] * g[1] + (1 - q[e]) * g[0])
-                    thr = np.floor(p1 * 2.0**32)
-                    on = int(words[e, t] < thr)
+                    on, dlr = quantised_draw(q[e], g[0], g[1], words[e, t])
                     assert on == b[e, t]
-                    qhat = thr / 2.0**32 if on else 1 - thr / 2.0**32
-                    want += np.log(q[e] if on else 1 - q[e]) - np.log(qhat)
+                    want += dlr
                     seen.add(e)
             done |= {int(e) for e in rows.reshape(-1) if e < E}
         assert np.asarray(lr)[t] == pytest.approx(want, rel=1e-11, abs=1e-12)

@@ -24,6 +24,7 @@ from guided_cases import (
     all_modes,
     check_iid_exactly_unbiased,
     er20,
+    quantised_draw,
     sim,
     step_inputs,
     two_device_run,
@@ -141,12 +142,9 @@ def test_sampled_ratio_uses_the_quantised_probabilities():
                     y = (np.eye(6) - s * np.tensordot(m, Le, 1)) @ x[:, t]
                     tot += pr * y @ H @ y
                 g.append(tot)
-            p1 = q[e] * g[1] / (q[e] * g[1] + (1 - q[e]) * g[0])
-            thr = np.floor(p1 * 2.0**32)
-            on = int(words[e, t] < thr)
+            on, dlr = quantised_draw(q[e], g[0], g[1], words[e, t])
             assert on == b[e, t]
-            qhat = thr / 2.0**32 if on else 1 - thr / 2.0**32
-            want += np.log(q[e] if on else 1 - q[e]) - np.log(qhat)
+            want += dlr
             fixed[e] = on
         assert np.asarray(lr)[t] == pytest.approx(want, rel=1e-11, abs=1e-12)
 

@@ -299,6 +299,8 @@ def main(args):
     import jax
     import numba
 
+    if not set(args.targets_tools.split(",")) <= {"auto", "xla"}:  # before any run
+        raise SystemExit(f"--targets-tools: auto and/or xla, got {args.targets_tools!r}")
     cases = [c for c in CASES if args.cases is None or c[0] in args.cases.split(",")]
     kept = None
     if args.targets_only:  # the cases of the results file stay as they are
@@ -360,8 +362,6 @@ def main(args):
         # kernel="auto" (the native kernel where it is built) beside the XLA program's array
         # layout and, if given, an earlier tree's native kernel, in the same run
         wanted = set(args.targets_tools.split(","))
-        if not wanted <= {"auto", "xla"}:
-            raise SystemExit(f"--targets-tools: auto and/or xla, got {args.targets_tools!r}")
         tools = [
             (tool, None, "this tree")
             for tool, k in (("jaxcons", "auto"), ("jaxcons:xla", "xla"))

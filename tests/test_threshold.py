@@ -75,7 +75,7 @@ def test_markov_memoryless_gives_the_iid_threshold():
 def test_cycle_matrix_free_geneig_against_brent_and_dense_rho():
     # N = 20: the state has 400 numbers, so both methods run matrix-free (Arnoldi)
     m = jc.IIDModel(jc.cycle(20), 0.6)
-    ge = jc.tau_dagger(m)
+    ge = jc.tau_dagger(m, method="geneig")
     ar = jc.tau_dagger(m, method="brent", tol=1e-12, scan=0)
     assert ge.radius_method == "arnoldi" and ar.radius_method == "arnoldi"
     assert abs(ge.tau - ar.tau) < 1e-9
@@ -148,7 +148,7 @@ def test_unverifiable_threshold_is_an_error(monkeypatch):
     # must refuse, not return the number with a note
     monkeypatch.setattr(thr, "_SHIFTED_DENSE_MAX", 0)
     with pytest.raises(jc.SolverError, match="could not be verified"):
-        jc.tau_dagger(jc.IIDModel(jc.cycle(5), 1e-12), verify=True)
+        jc.tau_dagger(jc.IIDModel(jc.cycle(5), 1e-12), method="geneig", verify=True)
 
 
 def test_solver_non_convergence_raises_or_is_marked(monkeypatch):
@@ -195,7 +195,7 @@ def test_size_guard_refuses_before_the_work():
 
     t0 = time.perf_counter()
     with pytest.raises(jc.ProblemTooLargeError, match=r"8 \* 28 \* 100000\^2 bytes.*GiB"):
-        jc.tau_dagger(jc.IIDModel(jc.cycle(100_000), 0.5))
+        jc.tau_dagger(jc.IIDModel(jc.cycle(100_000), 0.5), method="geneig")
     with pytest.raises(jc.ProblemTooLargeError, match="GiB"):
         jc.spectral_radius(jc.IIDModel(jc.cycle(100_000), 0.5), 1.0)
     assert time.perf_counter() - t0 < 30
@@ -310,7 +310,7 @@ def test_cli_threshold(capsys):
         == 0
     )
     out = json.loads(capsys.readouterr().out)
-    assert abs(out["tau_dagger"] - 15 / 13) < 1e-12 and out["method"] == "geneig"
+    assert abs(out["tau_dagger"] - 15 / 13) < 1e-12 and out["method"] == "circulant"
     # d/dq of the scalar q is the sum of the per-edge derivatives
     with jax.enable_x64(True):
         ref = jax.grad(lambda q: jc.tau_dagger_value(jc.IIDModel(jc.cycle(3), q)))(0.6)

@@ -158,7 +158,7 @@ def test_rho_at_bracket_falls_back_to_first_order(monkeypatch):
     monkeypatch.setattr(thr, "GENEIG_VERIFY_N", 3)
     monkeypatch.setattr(gb, "RESOLVE_ABS", 1.0)
     m = jc.IIDModel(jc.cycle(14), 0.6)
-    r = jc.tau_dagger(m)
+    r = jc.tau_dagger(m, method="geneig")
     assert "first order" in r.note and r.rho_at_bracket[0] < 1 <= r.rho_at_bracket[1]
     core = model_core(m)
     for t, v in zip(r.bracket, r.rho_at_bracket, strict=True):
@@ -339,7 +339,8 @@ def test_auto_runs_newton_above_the_size_rule_and_records_it(monkeypatch):
     assert auto.method == "newton"
     ge = jc.tau_dagger(m, method="geneig", verify=False)
     assert abs(auto.tau - ge.tau) <= 2e-10 * ge.tau
-    assert jc.tau_dagger(_forward_models()["cycle"]).method == "geneig"
+    assert jc.tau_dagger(_forward_models()["path (undirected)"]).method == "geneig"
+    assert jc.tau_dagger(_forward_models()["cycle"]).method == "circulant"
 
 
 @pytest.mark.float64

@@ -42,10 +42,11 @@ def register(subparsers) -> None:
     )
     p.add_argument(
         "--method",
-        choices=["auto", "geneig", "newton", "brent", "bisect"],
+        choices=["auto", "circulant", "geneig", "newton", "brent", "bisect"],
         default="auto",
-        help="threshold method (auto: newton for markov; for iid, newton on large graphs of "
-        "small hop radius, geneig otherwise)",
+        help="threshold method (auto: newton for markov; for iid, circulant on a circulant "
+        "network such as a directed cycle, newton on large graphs of small hop radius, geneig "
+        "otherwise)",
     )
     p.add_argument(
         "--radius-method",
@@ -88,12 +89,9 @@ def long_solve_notice(model, method: str) -> str:
     if n < LONG_IID_NODES:
         return ""
     if method == "auto":
-        import numpy as np
+        from .._spectral.threshold import threshold_method_of
 
-        from .._spectral.iid_forward import auto_method
-
-        g = model.graph
-        method = auto_method(n, np.asarray(g.src), np.asarray(g.dst))
+        method = threshold_method_of(model)  # circulant: no notice (O(N D) work)
     if method == "geneig":
         return (
             f"a large solve: {n} nodes, an O(N^3) real Schur factorisation and some twenty "
@@ -150,16 +148,9 @@ def _run(args) -> int:
     if args.tau is None:
         talk = not getattr(args, "quiet", False)
         if talk:  # refuse a solve that does not fit before announcing it
-            from .._spectral.operators import analysis_core
-            from .._spectral.threshold import threshold_copies
+            from .._spectral.threshold import check_threshold_memory
 
-            analysis_core(model).check_size(
-                model.graph.n,
-                model.graph.num_edges,
-                threshold_copies(analysis_core(model), args.method),
-                max_bytes,
-                "the mean-square threshold",
-            )
+            check_threshold_memory(model, args.method, max_bytes, "the mean-square threshold")
         notice = long_solve_notice(model, args.method) if talk else ""
         if notice:
             print(f"threshold: {notice}", file=sys.stderr, flush=True)

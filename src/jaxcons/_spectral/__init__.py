@@ -2,7 +2,8 @@
 
 Files: `operators.py` (the maps `T_tau`, their adjoints, dense references; the registry of a
 model type's operator), `params.py`, `memory.py` (size checks), `geneig.py` and `sylvester.py`
-(the i.i.d. generalized-eigenvalue form), `compiled.py`, `iid_forward.py`, `jax_apply.py`,
+(the i.i.d. generalized-eigenvalue form), `circulant.py` (the Fourier reduction of a
+circulant i.i.d. network), `compiled.py`, `iid_forward.py`, `jax_apply.py`,
 `radius.py` (spectral radius: dense / power / Arnoldi, and its derivative), `threshold.py`
 (`tau_dagger`, `tilde_tau_dagger`, the differentiable `tau_dagger_value` and
 `threshold_gradient`), `moments.py` (exact `E[d d']`, `E||d||^2`), `errors.py`.

@@ -25,6 +25,7 @@ from .._errors import InputError, ModelError
 from .._network import IIDModel, MarkovModel
 from .._validate import check_range, concrete
 from .basis import orthonormal_complement_of_ones
+from .circulant import circulant_core
 from .compiled import CompiledMarkov
 from .eigensolve import DENSE_MAX, solve_radius
 from .geneig import GenEigIID
@@ -152,9 +153,20 @@ class IIDCore(HostCore):
 
     @property
     def threshold_method(self) -> str:
-        """`method="auto"` of the threshold: `iid_forward.auto_method` (geneig, or newton on
-        the forward operator for a large graph of small hop radius), from the graph only."""
+        """`method="auto"` of the threshold: `"circulant"` where the network is circulant
+        (`circulant.py`: the Fourier reduction, from the graph, `q` and the weights), else
+        `iid_forward.auto_method` (geneig, or newton on the forward operator for a large graph
+        of small hop radius), from the graph only."""
+        if self.circulant() is not None:
+            return "circulant"
         return auto_method(self.n, self.src, self.dst)
+
+    def circulant(self):
+        """The Fourier-reduced operator (`circulant.CirculantIID`) where the network is
+        circulant, else `None` (computed once)."""
+        if not hasattr(self, "_circulant"):
+            self._circulant = circulant_core(self)
+        return self._circulant
 
     def newton_operator(self):
         """The operator the Newton root find runs on (`apply`, `adjoint`, `dtau`, `start`,

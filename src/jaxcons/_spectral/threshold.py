@@ -11,9 +11,15 @@ Methods:
   (`iid_forward.IIDForward`, `O(N |E| + N^2)` an application), where `T_tau` is quadratic in
   `tau`: the steps are roots of the two-sided model `<U, T_t V> / <U, V>` from the Perron pair
   at the first point, corrected by the value at the last one.
-- `"auto"`: newton for Markov; for i.i.d., newton from `FORWARD_MIN_N` nodes on graphs whose
-  hop radius is at most `FORWARD_MAX_HOPS` (the forward eigen-solves need a spectral gap, which
-  long cycles and lattices lack), geneig otherwise: a function of the graph only.
+- `"circulant"` (i.i.d. only, a circulant network: each edge offset `i - d -> i` present at
+  every node with one `q` and one weight, e.g. a directed cycle): the Fourier reduction of
+  `circulant.py`, `rho(T_tau)` from a diagonal-plus-rank-one map on the `N - 1` Fourier
+  modes and `tau_dagger` from a scalar secular equation, `O(N D)` an evaluation for `D`
+  offsets, no operator application (a directed cycle: `N / (N - 1 + q)`).
+- `"auto"`: newton for Markov; for i.i.d., circulant on a circulant network, else newton from
+  `FORWARD_MIN_N` nodes on graphs whose hop radius is at most `FORWARD_MAX_HOPS` (the forward
+  eigen-solves need a spectral gap, which long cycles and lattices lack), geneig otherwise: a
+  function of the model's graph and parameters only.
 - `"brent"`: a smooth, safeguarded root finder (secant / inverse quadratic interpolation with
   bisection fallback, `scipy.optimize.brentq`) on `rho(tau) - 1` of the host operator, each
   `rho` warm-started from the previous eigenvector.
@@ -72,7 +78,7 @@ from .radius import (
     state_shape,
 )
 
-THRESHOLD_METHODS = ("auto", "geneig", "newton", "brent", "bisect")
+THRESHOLD_METHODS = ("auto", "circulant", "geneig", "newton", "brent", "bisect")
 
 
 class ThresholdResult(AbstractResult):
@@ -86,10 +92,12 @@ class ThresholdResult(AbstractResult):
       on the forward operator from the Perron vector where that converges in a few steps, else
       to first order from the Perron pair at `tau`, see `note`; `(nan, nan)` only with
       `verify=False`).
-    - `method`: `"geneig"`, `"newton"`, `"brent"` or `"bisect"`; `radius_method`: how each
-      `rho` was found.
-    - `evaluations`: spectral-radius evaluations (geneig: 1, the eigenproblem of `A^{-1} B`).
-    - `iterations`: operator applications in total; `residual`: of the last eigenproblem.
+    - `method`: `"circulant"`, `"geneig"`, `"newton"`, `"brent"` or `"bisect"`;
+      `radius_method`: how each `rho` was found (`"secular"`: the circulant reduction).
+    - `evaluations`: spectral-radius evaluations (geneig: 1, the eigenproblem of `A^{-1} B`;
+      circulant: of the secular function, the bracket ends included).
+    - `iterations`: operator applications in total (circulant: 0); `residual`: of the last
+      eigenproblem (circulant: `|rho(T_tau) - 1|` at `tau`).
     - `monotone`: whether the scan saw a single sign change of `rho - 1` (`None`: no scan).
     - `scan`: the `(tau, rho)` pairs of the scan; `note`: a human-readable remark or `""`.
     - `seconds`: wall time.
@@ -299,6 +307,38 @@ JAX_NCV = 10
 #: (resident memory less the interpreter's), rounded up. The scale benchmark records the peak
 #: resident memory (`peak_rss_mb`) beside it.
 NEWTON_COPIES = 17
+
+
+def _resolved_method(core, method: str) -> str:
+    """The method `method` runs as on a host core (`"auto"` resolved)."""
+    return core.threshold_method if method == "auto" else method
+
+
+def _may_be_circulant(core_cls, method: str) -> bool:
+    return method in ("auto", "circulant") and bool(getattr(core_cls, "has_geneig", False))
+
+
+def check_threshold_memory(model, method: str, max_bytes, what: str) -> None:
+    """Raise `ProblemTooLargeError` before any work where the threshold solve of `model` by
+    `method` does not fit (`max_bytes`, default 80% of the free memory); a circulant i.i.d.
+    network (`method="auto"` or `"circulant"`) needs no `N x N` state and always passes."""
+    cls = analysis_core(model)
+    if _may_be_circulant(cls, method):
+        prm = host_params(model, what)
+        if _resolved_method(make_core(prm), method) == "circulant":
+            return
+    cls.check_size(
+        model.graph.n, model.graph.num_edges, threshold_copies(cls, method), max_bytes, what
+    )
+
+
+def threshold_method_of(model, method: str = "auto") -> str:
+    """The method `tau_dagger(model, method=method)` runs (`"auto"` resolved: a function of
+    the model's graph and parameters)."""
+    cls = analysis_core(model)
+    if method != "auto" or not cls.has_geneig:
+        return cls.threshold_method if method == "auto" else method
+    return make_core(host_params(model, "the mean-square threshold")).threshold_method
 
 
 def threshold_copies(core, method: str) -> int:
@@ -703,6 +743,85 @@ def _check_resolved(records, method):
         )
 
 
+class _SecularRho:
+    """`tau -> rho(T_tau)` of a circulant network (`circulant.CirculantIID`), with the record
+    the scan reads."""
+
+    def __init__(self, circ):
+        self.circ = circ
+        self.records: list[tuple[float, float]] = []
+        self.evaluations = 0
+
+    def rho(self, tau: float, record: bool = True) -> float:
+        self.evaluations += 1
+        r = self.circ.rho(tau)
+        if record:
+            self.records.append((float(tau), float(r)))
+        return r
+
+
+def _circulant_threshold(circ, *, tol, bracket, scan, want_vectors, t0):
+    """The threshold of a circulant network from its Fourier reduction (`circulant.py`):
+    the root of the secular function, and `rho` at the bracket ends `tau (1 -+ 0.45 tol)`
+    from the secular equation (exact to rounding, no eigen-solve)."""
+    f = _SecularRho(circ)
+    if bracket is not None:
+        lo, hi = (float(b) for b in bracket)
+        if not (0.0 < lo < hi):
+            raise InputError(f"bracket must be (lo, hi) with 0 < lo < hi, got {bracket!r}")
+        rl, rh = f.rho(lo, record=False), f.rho(hi, record=False)
+        if not (rl < 1.0 <= rh):
+            raise InputError(
+                f"bracket ({lo:g}, {hi:g}) does not straddle the threshold: rho = "
+                f"{rl:.6g} and {rh:.6g} (need rho(lo) < 1 <= rho(hi))"
+            )
+    tau, evals, which = circ.threshold()
+    delta = max(0.45 * tol * tau, 4.0 * np.spacing(tau))
+    lo, hi = tau - delta, tau + delta
+    # the side of 1 from rho - 1 itself (no cancellation: exact in sign where 1 + (rho - 1)
+    # rounds to 1, as it does for edge probabilities near 0)
+    (slo, sc_lo), (shi, sc_hi) = circ.scaled_rho_minus_one(lo), circ.scaled_rho_minus_one(hi)
+    dlo, dhi = slo * sc_lo, shi * sc_hi
+    f.evaluations += 2
+    if not (slo < 0.0 <= shi):
+        raise SolverError(
+            f"the threshold cannot be resolved in float64: rho - 1 = {dlo:.6g} at "
+            f"tau = {lo:.17g} and {dhi:.6g} at {hi:.17g} (need < 0 then >= 0); loosen tol"
+        )
+    rlo, rhi = 1.0 + dlo, 1.0 + dhi
+    note = (
+        f"circulant network ({circ.num_offsets} edge offset(s)): rho from the {circ.n - 1} "
+        "Fourier modes of T_tau (a diagonal plus a rank-one map), tau_dagger the root of the "
+        "secular function"
+    )
+    if which == "mean":
+        note += " (here the mean part's own bound: the edge variance stays below it)"
+    if not rlo < 1.0 <= rhi:
+        note += f"; rho - 1 at the bracket ends: {dlo:.6g}, {dhi:.6g} (below float64 rounding)"
+    pairs, mono = (), None
+    if scan:
+        pairs, mono, snote = _scan(f, tau, scan)
+        note = "; ".join(x for x in (note, snote) if x)
+    U = V = None
+    if want_vectors:
+        U, V = circ.vectors(tau)
+    res = ThresholdResult(
+        float(tau),
+        (float(lo), float(hi)),
+        (float(rlo), float(rhi)),
+        "circulant",
+        "secular",
+        evals + f.evaluations,
+        0,
+        abs(circ.rho_minus_one(tau)),
+        mono,
+        pairs,
+        note,
+        time.perf_counter() - t0,
+    )
+    return res, U, V
+
+
 def _host_threshold(
     core,
     *,
@@ -721,6 +840,17 @@ def _host_threshold(
     t0 = time.perf_counter()
     if method == "auto":
         method = core.threshold_method
+    if method == "circulant":
+        circ = core.circulant() if hasattr(core, "circulant") else None
+        if circ is None:
+            raise InputError(
+                "method='circulant' is for an i.i.d. model on a circulant network (every edge "
+                "offset i - d -> i present at every node, with one q and one weight per offset, "
+                "e.g. a directed cycle): use 'auto'"
+            )
+        return _circulant_threshold(
+            circ, tol=tol, bracket=bracket, scan=scan, want_vectors=want_vectors, t0=t0
+        )
     if method == "newton":
         if scan is None and core.has_geneig:
             scan = 0  # i.i.d.: the stable set is provably the interval (0, tau_dagger)
@@ -952,9 +1082,11 @@ def tau_dagger(
 
     - `model`: an `IIDModel` or `MarkovModel` whose graph has a directed spanning tree (else
       `SpanningTreeError`, naming the unreached nodes).
-    - `method`: `"auto"` (newton for Markov; for i.i.d., newton on graphs of at least
-      `FORWARD_MIN_N` nodes and hop radius at most `FORWARD_MAX_HOPS`, geneig otherwise; a
-      function of the graph only, `.method` says which ran), `"geneig"` (i.i.d.:
+    - `method`: `"auto"` (newton for Markov; for i.i.d., circulant on a circulant network,
+      else newton on graphs of at least `FORWARD_MIN_N` nodes and hop radius at most
+      `FORWARD_MAX_HOPS`, geneig otherwise; a function of the model only, `.method` says which
+      ran), `"circulant"` (i.i.d. on a circulant network, e.g. a directed cycle: the Fourier
+      reduction, `O(N D)` for `D` edge offsets, exact to rounding), `"geneig"` (i.i.d.:
       `1 / rho(A^{-1} B)`, `O(N^3)` an application), `"newton"` (safeguarded Newton with the
       slope from the left/right Perron vectors; Markov: on the compiled operator; i.i.d.: on
       the sparse forward operator, `O(N |E| + N^2)` an application, no scan by default: the
@@ -989,9 +1121,13 @@ def tau_dagger(
     _check_options(method, tol)
     prm, e = weight_rescaled(host_params(model, "tau_dagger"))
     require_spanning_tree(model.graph, "the mean-square threshold")
-    copies = threshold_copies(prm.core, method)
-    prm.core.check_size(prm.n, prm.num_edges, copies, max_bytes, "the mean-square threshold")
-    core = make_core(prm)
+    # an i.i.d. core is the sparse operator only (O(N + |E|), no N x N state): built first to
+    # tell a circulant network (O(N D) work, a few N-vectors: no state to check) from the rest
+    core = make_core(prm) if _may_be_circulant(prm.core, method) else None
+    if core is None or _resolved_method(core, method) != "circulant":
+        copies = threshold_copies(prm.core, method)
+        prm.core.check_size(prm.n, prm.num_edges, copies, max_bytes, "the mean-square threshold")
+        core = make_core(prm) if core is None else core
     if bracket is not None and e:
         bracket = tuple(float(np.ldexp(float(b), e)) for b in bracket)
     res, _, _ = _host_threshold(

@@ -1,11 +1,12 @@
 """Benchmark: mean-square threshold time against the graph size, new method against the old.
 
-- i.i.d. `tau_dagger`, `cycle:N` and `er:N:P:1` (q = 0.8): the default `method="auto"` (geneig,
-  `1 / rho(A^{-1}B)` with one real Schur factorisation, for small graphs and graphs of large hop
-  radius such as cycles; the Newton root find on the sparse forward operator for the others;
-  the row's `result_method` says which ran), against the default of an earlier source tree
-  (`--baseline-src`: its `auto`) or, without one, against `method="geneig"` of this tree, in
-  the same run. Every i.i.d. case records its progress reports.
+- i.i.d. `tau_dagger`, `cycle:N` and `er:N:P:1` (q = 0.8, or `--q`; the rows record it, rows
+  without `q` have 0.8): the default `method="auto"` (the Fourier reduction on a circulant
+  network such as a cycle; geneig, `1 / rho(A^{-1}B)` with one real Schur factorisation, for
+  small graphs and graphs of large hop radius; the Newton root find on the sparse forward
+  operator for the others; the row's `result_method` says which ran), against the default of
+  an earlier source tree (`--baseline-src`: its `auto`) or, without one, against
+  `method="geneig"` of this tree, in the same run. Every i.i.d. case records its progress reports.
 - Markov `tilde_tau_dagger`, directed `cycle:N` (p = 0.3, q = 0.8): the default `newton`
   (compiled float64 operator in grounded coordinates, safeguarded Newton / secant steps, the
   first slope from the i.i.d. model), with `--baseline-src` also an earlier tree's `newton`
@@ -65,7 +66,7 @@ def run_case(spec: dict) -> dict:
     extra = {}
     t0 = time.perf_counter()
     if kind == "iid":
-        m = jc.IIDModel(g, 0.8)
+        m = jc.IIDModel(g, spec.get("q", 0.8))
         seen = []
         if method == "geneig-noverify":
             r = jc.tau_dagger(m, method="geneig", verify=False, progress=seen.append)
@@ -134,6 +135,7 @@ def run(
     on_case=None,
     baseline_src: str | None = None,
     labels: dict | None = None,
+    q: float = 0.8,
 ) -> dict:
     """Time the thresholds; returns `{"cases": [...], "meta": {...}}`.
 
@@ -173,8 +175,8 @@ def run(
         if n <= old_markov_max:
             old = one({"kind": "markov", "family": "cycle", "n": n, "method": "brent"})
             _compare(new, old)
-    iid = [{"family": "cycle", "n": n} for n in iid_cycle]
-    iid += [{"family": "er", "n": n, "p": p} for n, p in iid_er]
+    iid = [{"family": "cycle", "n": n, "q": q} for n in iid_cycle]
+    iid += [{"family": "er", "n": n, "p": p, "q": q} for n, p in iid_er]
     for g in iid:
         new = one(dict(g, kind="iid", method="auto"))
         if baseline_src:
@@ -202,7 +204,8 @@ def kept_rows(path: str, kinds: set) -> tuple[list, dict]:
 
 
 def _key(c: dict) -> tuple:
-    return (c.get("kind"), c.get("family"), c.get("n"), c.get("p"))
+    q = c.get("q", 0.8) if c.get("kind") == "iid" else None
+    return (c.get("kind"), c.get("family"), c.get("n"), c.get("p"), q)
 
 
 def combine(runs: list, path: str) -> dict:
@@ -245,7 +248,7 @@ def _compare(new: dict, old: dict) -> None:
 
 
 def _row(r: dict) -> str:
-    size = f"{r['family']}:{r['n']}"
+    size = f"{r['family']}:{r['n']}" + (f" q={r['q']:g}" if "q" in r else "")
     if r.get("status") != "ok":
         return f"{r['kind']:6s} {size:12s} {r['method']:16s} {r.get('status')}"
     extra = ""
@@ -280,6 +283,7 @@ def main(argv=None) -> int:
         help="src folder of an earlier version: its Markov newton as the baseline",
     )
     ap.add_argument("--timeout", type=float, default=600.0)
+    ap.add_argument("--q", type=float, default=0.8, help="i.i.d. on-probability of every edge")
     ap.add_argument(
         "--tree", default=None, help="a label of the tree measured (a commit), kept in meta"
     )
@@ -346,6 +350,7 @@ def main(argv=None) -> int:
             timeout=a.timeout,
             on_case=write,
             baseline_src=a.baseline_src,
+            q=a.q,
             labels={
                 k: v
                 for k, v in (("tree", a.tree), ("baseline_tree", a.baseline_tree))

@@ -238,13 +238,13 @@ def test_geneig_rho_at_bracket_filled_and_first_order_exact(monkeypatch):
     monkeypatch.setattr(thr, "GENEIG_VERIFY_N", 3)
     # the forward operator's values would resolve this small bracket: refuse them here
     monkeypatch.setattr(gb, "RESOLVE_ABS", 1.0)
-    r = jc.tau_dagger(m)
+    r = jc.tau_dagger(m, method="geneig")
     lo, hi = r.bracket
     assert r.rho_at_bracket[0] < 1 <= r.rho_at_bracket[1] and "first order" in r.note
     core = model_core(m)
     for t, v in zip((lo, hi), r.rho_at_bracket, strict=True):
         assert abs(thr._core_radius(core, t, method="dense").rho - v) < 1e-13
-    assert np.isnan(jc.tau_dagger(m, verify=False).rho_at_bracket[0])
+    assert np.isnan(jc.tau_dagger(m, method="geneig", verify=False).rho_at_bracket[0])
 
 
 def test_progress_reports_remaining_time(monkeypatch):

@@ -18,6 +18,8 @@ product is `T_tau^*(R) = J (R - tau (Lq' R + R Lq) + tau^2 (Lq' R Lq + D^*(R))) 
 
 from __future__ import annotations
 
+import os
+
 import numpy as np
 import scipy.sparse as sp
 from jaxtyping import Float
@@ -92,6 +94,40 @@ def _symmetrised(X: np.ndarray) -> np.ndarray:
     return X
 
 
+#: threads of the sparse-times-dense products (row blocks: each output row is computed as
+#: in one product, so the result does not depend on the count); SciPy releases the GIL there
+SPARSE_THREADS = max(1, min(4, os.cpu_count() or 1))
+#: rows per block from which the products are split
+_SPLIT_MIN_ROWS = 512
+_POOL: list = []
+
+
+def _row_blocks(L) -> list:
+    """`[(a, b, L[a:b])]`: `L` (CSR) cut into `SPARSE_THREADS` row blocks of similar size."""
+    n = L.shape[0]
+    k = SPARSE_THREADS if n >= _SPLIT_MIN_ROWS * SPARSE_THREADS else 1
+    cuts = np.linspace(0, n, k + 1).astype(int)
+    return [(int(a), int(b), L[a:b]) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
+
+
+def _sparse_times_dense(blocks, X: np.ndarray) -> np.ndarray:
+    """`L @ X` (dense C-ordered output) from `L`'s row blocks, one thread a block."""
+    if len(blocks) == 1:
+        return blocks[0][2] @ X
+    if not _POOL:
+        from concurrent.futures import ThreadPoolExecutor
+
+        _POOL.append(ThreadPoolExecutor(SPARSE_THREADS, thread_name_prefix="jaxcons-spmm"))
+    out = np.empty((blocks[-1][1], X.shape[1]))
+
+    def one(blk):
+        a, b, L = blk
+        out[a:b] = L @ X
+
+    list(_POOL[0].map(one, blocks))
+    return out
+
+
 class IIDForward:
     """`T_tau`, `T_tau^*` and `d T_tau / d tau` on symmetric `(n, n)` states of an `IIDCore`.
 
@@ -104,6 +140,7 @@ class IIDForward:
         self.core = core
         self.n = core.n
         self.Lq, self.LqT = core.Lq, core.LqT
+        self._rows = _row_blocks(self.Lq), _row_blocks(self.LqT)
         i, j = core.dst, core.src
         self._i, self._j, self._ca2 = i, j, core.ca2
         self._diag = np.diag_indices(core.n)
@@ -116,6 +153,12 @@ class IIDForward:
     def to_full(self, X, left: bool = False):
         return X
 
+    def _lq(self, X):
+        return _sparse_times_dense(self._rows[0], X)
+
+    def _lqt(self, X):
+        return _sparse_times_dense(self._rows[1], X)
+
     def _diag_term(self, S):
         i, j = self._i, self._j
         v = self._ca2 * (S[i, i] - S[i, j] - S[j, i] + S[j, j])
@@ -123,9 +166,9 @@ class IIDForward:
 
     def _combine(self, S, c0: float, c1: float, c2: float) -> Float[np.ndarray, "n n"]:
         """`J (c0 S + c1 A0(S) + c2 B0(S)) J` for a symmetric `(n, n)` `S`."""
-        P = self.Lq @ S
+        P = self._lq(S)
         if c2 != 0.0:
-            X = self.Lq @ _transposed(P)  # Lq S Lq'
+            X = self._lq(_transposed(P))  # Lq S Lq'
             X *= c2
             X[self._diag] += c2 * self._diag_term(S)
             if c1 != 0.0:
@@ -147,14 +190,53 @@ class IIDForward:
         return self._combine(S, 0.0, -1.0, 2.0 * tau)
 
     def parts(self, S) -> tuple[Float[np.ndarray, "n n"], Float[np.ndarray, "n n"]]:
-        """`(J A0(S) J, J B0(S) J)`."""
-        return self._combine(S, 0.0, 1.0, 0.0), self._combine(S, 0.0, 0.0, 1.0)
+        """`(J A0(S) J, J B0(S) J)` (symmetric parts, from one product `Lq S`)."""
+        P = self._lq(S)
+        B = self._lq(_transposed(P))  # Lq S Lq'
+        B[self._diag] += self._diag_term(S)
+        P *= 2.0
+        return _symmetrised(_center(P)), _symmetrised(_center(B))
+
+    def power_start(self, steps: int, rtol: float, counter=None):
+        """`(t, S, applications)`: a first point and vector for the root find, by the
+        nonlinear power iteration `t_k = <S_k, A S_k> / <S_k, B S_k>` (the root of
+        `<S, T_t S> = <S, S>`), `S_{k+1} = T_{t_k}(S_k) / |.|` from `S_0 = J`, one `parts` a
+        step (`T_t` for any `t` from them), until `t` moves by less than `rtol` relatively or
+        after `steps` steps. At the Perron vector of the threshold `t_k` is the threshold;
+        each step brings `S` closer to it at the power method's rate, without a Krylov basis.
+        `counter()` is called after each step."""
+        S = self.start().copy()
+        S /= np.linalg.norm(S)
+        t = float("nan")
+        done = 0
+        for _ in range(steps):
+            A, B = self.parts(S)
+            done += 1
+            if counter is not None:
+                counter()
+            den = float(np.vdot(S, B))
+            new = float(np.vdot(S, A)) / den if den > 0.0 else float("nan")
+            if not (np.isfinite(new) and new > 0.0):
+                break
+            B *= new * new
+            A *= -new
+            B += A
+            B += S  # T_t(S)
+            nrm = np.linalg.norm(B)
+            if not (np.isfinite(nrm) and nrm > 0.0):
+                break
+            S, B = B / nrm, None
+            close = np.isfinite(t) and abs(new - t) <= rtol * new
+            t = new
+            if close:
+                break
+        return t, S, done
 
     def adjoint(self, R, tau: float) -> Float[np.ndarray, "n n"]:
         """`T_tau^*(R)` for a symmetric `R` (projected first: `T^*(J R J)`)."""
         R = _center(np.array(R, np.float64))
-        P = self.LqT @ R
-        X = self.LqT @ _transposed(P)  # Lq' R Lq
+        P = self._lqt(R)
+        X = self._lqt(_transposed(P))  # Lq' R Lq
         X *= tau * tau
         P *= -2.0 * tau
         X += P

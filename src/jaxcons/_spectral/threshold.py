@@ -59,6 +59,7 @@ from . import radius as _radius
 from .errors import require_x64
 from .geneig import GenEigIID
 from .geneig_bracket import forward_bracket_rho
+from .host_krylov import perron_krylov
 from .krylov import perron_arnoldi
 from .operators import analysis_core, host_params, make_core
 from .params import _analysis_model, weight_rescaled
@@ -288,11 +289,12 @@ def _verify_geneig(core, ge, lo, hi, radius_tol):
 NEWTON_MAXITER = 60
 NEWTON_DENSE_MAX = 64
 WARM_NCV = 8
-#: the ARPACK basis of a root-find step's solve on the i.i.d. forward operator: a step moves
-#: `tau` by more than the slow modes of `T_tau` (eigenvalues close to the Perron value on a
-#: large graph) let a small restarted basis follow; `WARM_NCV` then needs many restarts.
-#: Within `SOLVER_COPIES`, the memory rule of the i.i.d. solves.
-STEP_NCV = ARNOLDI_NCV
+#: the Krylov-Schur basis of a root-find step's solve on the i.i.d. forward operator (and
+#: of its cold solves): a step moves `tau` by more than the slow modes of `T_tau` (on a large
+#: graph, eigenvalues within a fraction of a percent of the Perron value) let the smallest
+#: basis follow, while each basis vector costs passes over a state in every orthogonalisation
+#: (on a large state as much as the application itself, for a basis of twenty)
+STEP_NCV = 10
 #: from this state size (numbers) on, the eigen-solves run the JAX-side Krylov-Schur of
 #: `krylov.py` (the basis on the JAX side, one compiled program per Arnoldi cycle); below it,
 #: ARPACK on the host calls the compiled operator (fewer programs to compile).
@@ -349,6 +351,12 @@ def threshold_copies(core, method: str) -> int:
     return SOLVER_COPIES
 
 
+#: the i.i.d. root find's first point: at most `POWER_STEPS` steps of the nonlinear power
+#: iteration (`IIDForward.power_start`), until the point moves by less than `POWER_RTOL`
+#: relatively (it approaches the root at the power method's rate; the root find's own
+#: steps converge far faster once near)
+POWER_STEPS = 12
+POWER_RTOL = 2e-3
 #: relative accuracy of the left vector behind each Newton slope, of the scan's rho values,
 #: and the distance from 1 below which a scan value is recomputed to `radius_tol`.
 SLOPE_TOL = 1e-8
@@ -396,6 +404,9 @@ class _NewtonRho:
             return self._solve_jax(tau, adjoint, v0, tol)
         f = self.op.adjoint if adjoint else self.op.apply
         apply = self.tracker.wrap(lambda x: f(x, tau))
+        if not dense and hasattr(self.op, "quadratic_model"):
+            m = ncv if v0 is not None else STEP_NCV
+            return self._solve_host(apply, tau, adjoint, v0, tol, m)
         r = _radius.solve_radius(
             apply,
             self.shape,
@@ -408,6 +419,22 @@ class _NewtonRho:
             ncv=ncv if v0 is not None else ARNOLDI_NCV,
         )
         if not r.converged:
+            raise not_converged_error(r, f"rho(T_tau) at tau = {tau:.12g}", tol)
+        self.iterations += r.iterations
+        self.methods.add(r.method)
+        return r
+
+    def _solve_host(self, apply, tau, adjoint, v0, tol, ncv):
+        """The Perron pair by the host Krylov-Schur (`host_krylov.py`: it stops at the first
+        step whose Ritz residual reaches `tol`, where ARPACK fills its basis first), and the
+        true residual from one more application (counted)."""
+        start = self.op.start() if v0 is None else v0
+        rho, x, apps, _ = perron_krylov(apply, self.shape, start, tol=tol, m=ncv)
+        v = _normalise(x, self.shape)
+        res = float(np.linalg.norm(apply(v) - rho * v)) / max(abs(rho), 1e-300)
+        r = SpectralRadius(float(rho), "arnoldi", int(apps) + 1, res, True, v)
+        if not res <= max(tol * 1e3, 1e-9):
+            r = SpectralRadius(r.rho, r.method, r.iterations, r.residual, False, v)
             raise not_converged_error(r, f"rho(T_tau) at tau = {tau:.12g}", tol)
         self.iterations += r.iterations
         self.methods.add(r.method)
@@ -540,7 +567,8 @@ def _quadratic_step(f, model, tm, tau, rho, first_tol, planned):
     later step is the root of `m(t) + c (t - tm)^2 = 1` with `c` from the last point (the
     corrected model is exact there; one eigen-solve a step)."""
     if model is None:
-        r = f._solve(tau, True, f.u if f.u is not None else f.v, tol=max(f.tol, first_tol))
+        u0 = f.u if f.u is not None else f.v
+        r = f._solve(tau, True, u0, tol=max(f.tol, first_tol), ncv=f.step_ncv)
         f.u = r.vector
         f.tracker.solve_done(planned)
         model = f.op.quadratic_model(f.u, f.v)
@@ -594,6 +622,17 @@ def _newton_threshold(core, *, tol, bracket, scan, radius_tol, want_vectors, pro
                     f"{rl:.6g} and {rh:.6g} (need rho(lo) < 1 <= rho(hi))"
                 )
             tau = 0.5 * (lo + hi)
+        elif hasattr(op, "power_start"):
+            # i.i.d.: a first point near the root, and a vector near its Perron vector, from
+            # the nonlinear power iteration (no Krylov basis; one application a step)
+            tracker.stage("first point", planned=5 + 1 + scan)
+            counter = tracker.tick if tracker.enabled else None
+            guess, v, steps = op.power_start(POWER_STEPS, POWER_RTOL, counter=counter)
+            f.iterations += steps
+            if np.isfinite(guess) and guess > 0.0:
+                tau, f.v = guess, v
+            else:
+                tau = _start_tau(core)
         else:
             guess = core.threshold_guess()
             tau = guess if guess is not None and np.isfinite(guess) else _start_tau(core)
@@ -606,6 +645,11 @@ def _newton_threshold(core, *, tol, bracket, scan, radius_tol, want_vectors, pro
         for it in range(NEWTON_MAXITER):
             if prev is None:
                 rtol = first_tol
+            elif model is not None and model.valid:
+                # i.i.d.: the quadratic model's root is second-order accurate (within a few
+                # final brackets of the root from a first point near it), so the solve there
+                # is the tight one: a loose solve first would only be repeated
+                rtol = radius_tol
             else:
                 rtol = min(LOOSE_TOL, LOOSE_FACTOR * (prev[1] - 1.0) ** 2)
             rtol = max(radius_tol, rtol)
@@ -848,6 +892,7 @@ def _host_threshold(
                 "offset i - d -> i present at every node, with one q and one weight per offset, "
                 "e.g. a directed cycle): use 'auto'"
             )
+        Tracker(progress)  # the argument is checked; a solve this short reports nothing
         return _circulant_threshold(
             circ, tol=tol, bracket=bracket, scan=scan, want_vectors=want_vectors, t0=t0
         )

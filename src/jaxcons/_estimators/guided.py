@@ -23,6 +23,7 @@ from .._errors import InputError
 from .._kernels import consensus_step, open_uniform, step_values
 from .._spectral.operators import host_params
 from . import guided_dispatch as dispatch
+from . import proposals
 from .base import BLOCK, AbstractEstimator, Column
 from .guided_edges import UNROLL_EDGES
 from .guided_modes import markov_modes_step, mode_bits
@@ -267,7 +268,20 @@ class GuidedEstimator(AbstractEstimator):
         else:  # this step's `delta_k`
             tab, s, dl = xs_k
         E = len(self.src)
-        if self.sampler in ("edges", "grouped", "nodes", "chain"):
+        xn = None
+        if self.sampler == "nodes" and self.dtype.itemsize < 8:
+            # the proposal's own `W_b x` (float64, rounded once to the state dtype: a node
+            # copying a neighbour gets its value exactly, as in the exact-copy form) instead of a
+            # second update; the bits only where the mode index is recorded
+            words, rng_state = ctx.rng.word_array(rng_state, ctx.key, ctx.index, k, E)
+            b, lr, _, xn = proposals.iid_nodes_step(
+                x, tab, s, self.q, self.a, np.array(self.src), np.array(self.dst), words,
+                delta=dl, gemm_dtype=tab.dtype, bits=E <= 30,
+            )  # fmt: skip
+            xn = xn.astype(x.dtype)
+            if E <= 30:
+                mode = sum(b[e].astype(jnp.int32) << (E - 1 - e) for e in range(E))
+        elif self.sampler in ("edges", "grouped", "nodes", "chain"):
             words, rng_state = ctx.rng.word_array(rng_state, ctx.key, ctx.index, k, E)
             q = self.q
             if self.sampler == "chain":  # Markov edges given the current ones, a surrogate value
@@ -290,7 +304,8 @@ class GuidedEstimator(AbstractEstimator):
                                             delta=dl)  # fmt: skip
             b = mode_bits(mode, E)
         logw = logw + jnp.where(ctx.valid, lr, 0.0)
-        xn = consensus_step(self.graph, x, b, s.astype(x.dtype), unroll=self.unroll_nodes)
+        if xn is None:
+            xn = consensus_step(self.graph, x, b, s.astype(x.dtype), unroll=self.unroll_nodes)
         return (xn, logw, mode, rng_state), (step_values(xn, ctx.valid), logw)
 
     def xla_options(self) -> dict:

@@ -58,9 +58,11 @@ SAMPLERS = ("edges", "grouped", "nodes", "modes", "chain")
 #: The grouped sampler's tile holds a few `(E, T)` float64 arrays per step: at most this many
 #: edge-path entries per tile (the tile bound; a function of the graph only).
 GROUPED_TILE_ENTRIES = 1 << 23
-#: The nodes sampler forms each edge's values inside its loop from the `(N, T)` states: at most
-#: this many node-path entries per tile keep them in cache (the tile bound; the graph only).
-NODES_TILE_ENTRIES = 1 << 17
+#: The nodes sampler forms each edge's values inside its loop from the `(N, T)` states and
+#: updates the `(N, T)` products `H y` after every node: at most this many node-path entries per
+#: tile keep those arrays (a few float64 and float32 copies) in a core's cache (the tile bound;
+#: the graph only). On er:80 the 512-path tile this gives ran faster per path than 1024 paths.
+NODES_TILE_ENTRIES = 1 << 16
 
 
 def default_defense(tables, sampler: str) -> str:

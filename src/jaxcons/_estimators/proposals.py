@@ -408,7 +408,11 @@ def iid_nodes_step(
         Hbb = jax.lax.dynamic_slice_in_dim(Hcol, j0, B, 0).astype(f64)  # (B, B)
         HD = jnp.sum(Hbb[:, :, None] * D[None, :, :], 1)  # elementwise (B is small)
         yHy = yHy + jnp.sum(D * (2.0 * gi + HD), 0)
-        g = g + jnp.dot(Hcol, D.astype(gemm_dtype), precision="highest")
+        if B == 1:  # an outer product: one fused multiply-add over `g` (a library call for
+            # a product with an inner dimension of 1 costs more than the arithmetic)
+            g = g + Hcol * D.astype(gemm_dtype)
+        else:
+            g = g + jnp.dot(Hcol, D.astype(gemm_dtype), precision="highest")
         rest = rest - jnp.sum(own, 0)
         yi = jax.lax.dynamic_slice_in_dim(yl, j0, B, 0)
         yl = jax.lax.dynamic_update_slice_in_dim(yl, yi + D, j0, 0)  # y + D = W_b x there

@@ -20,11 +20,13 @@ from helpers import edge_laplacians_np
 
 import jaxcons as jc
 from jaxcons._estimators import guided as G
+from jaxcons._estimators import guided_dispatch as GD
 from jaxcons._estimators import guided_edges as GE
 from jaxcons._estimators import guided_harness as GH
 from jaxcons._estimators import guided_modes as GM
 from jaxcons._estimators import guided_moments as GMo
 from jaxcons._estimators.tables import guided_tables
+from jaxcons._spectral.operators import host_params
 
 TRI = jc.Graph(3, [(0, 1), (1, 2), (2, 0)], weights=[1.0, 0.7, 1.3])
 Q3 = np.array([0.3, 0.6, 0.8])
@@ -236,7 +238,7 @@ def _enumerate(model, tab, x0, est):
                 forced = jnp.asarray(modes[tr].T.astype(bool))
                 _, lr, _ = GE.iid_edges_step(
                     jnp.asarray(xr),
-                    jnp.asarray(tab.H[k + 1]),
+                    jnp.asarray(est.table[k]),
                     s,
                     est.q,
                     est.a,
@@ -250,7 +252,7 @@ def _enumerate(model, tab, x0, est):
                 pr = np.repeat(prev, M)
                 _, lr, _ = GM.markov_modes_step(
                     jnp.asarray(xr),
-                    jnp.asarray(tab.U[k]),
+                    jnp.asarray(est.table[k]),
                     jnp.asarray(pr, jnp.int32) if k else None,
                     est.P,
                     est.init_modes,
@@ -267,6 +269,12 @@ def _enumerate(model, tab, x0, est):
             prev = tr
             out.append((x, Pp, Qp, Lk))
     return out
+
+
+def _proposal_tables(model, tab, est):
+    """The tables whose value function `est`'s proposal follows (`"terminal"`: the last step
+    weighted more; otherwise `tab`)."""
+    return GD.proposal_tables(host_params(model, "the guided estimator"), tab, est.defense_name)
 
 
 def _deltas(est, k):
@@ -298,7 +306,8 @@ def test_weighted_statistics_exactly_unbiased(kind, sched, target):
     tab = guided_tables(model, SCHEDULES[sched], K, x0=X0, target=target)
     sampler = kind.split("-")[1] if kind.startswith("iid") else None
     est = G.GuidedEstimator.build(model, tab, x0=X0, sampler=sampler)
-    V0 = tab.value0(X0)
+    ptab = _proposal_tables(model, tab, est)
+    V0 = ptab.value0(X0)
     for k, (x, P, Q, L) in enumerate(_enumerate(model, tab, X0, est)):
         assert Q.sum() == pytest.approx(1.0, rel=1e-12)
         np.testing.assert_allclose(Q * L, P, rtol=1e-10, atol=1e-300)
@@ -308,14 +317,15 @@ def test_weighted_statistics_exactly_unbiased(kind, sched, target):
             truth = np.sum(P * f[name])
             assert guided == pytest.approx(truth, rel=1e-10), (k, name)
         assert np.sum(Q * L * f["d2"]) == pytest.approx(tab.m[k], rel=1e-10)
-        # the bound, per term, with the (non-increasing) defensive terms delta_k:
+        # the bound, per term, with the (non-increasing) defensive terms delta_k and the value
+        # function V the proposal follows (its weights w_k >= 1 / m_k):
         # L_k (||d(k)||^2 / m_k + delta_{k-1}) <= L_k (V_k(x_k) + delta_{k-1}) <= V_0 + delta_0
         d0, dl = _deltas(est, k)
         if target == "all":
             lhs = L[Q > 0] * (f["d2"][Q > 0] / tab.m[k] + dl)
             assert np.all(lhs <= (V0 + d0) * (1 + 1e-9))
         if model.kind == "iid" and target == "all":
-            Vk = np.einsum("it,ij,jt->t", x, tab.H[k], x)
+            Vk = np.einsum("it,ij,jt->t", x, ptab.H[k], x)
             assert np.all(L[Q > 0] * (Vk[Q > 0] + dl) <= (V0 + d0) * (1 + 1e-9))
         if target == "last" and k == K:  # zero variance: every term equals m_K
             np.testing.assert_allclose(L[Q > 0] * f["d2"][Q > 0], tab.m[K], rtol=1e-9)
@@ -362,6 +372,7 @@ def test_sampled_likelihood_ratio_matches_proposal(kind):
     model = _model(kind)
     sampler = kind.split("-")[1] if kind.startswith("iid") else None
     tab, est, (obs, lw, xs, modes) = _tile(model, 1.14, 6, 64, sampler=sampler)
+    ptab = _proposal_tables(model, tab, est)  # the value function the proposal follows
     with jax.enable_x64(True):
         acc = np.zeros(64)
         for k in range(6):
@@ -370,7 +381,7 @@ def test_sampled_likelihood_ratio_matches_proposal(kind):
                 b = GM.mode_bits(jnp.asarray(modes[k]), g.num_edges)
                 _, lr, _ = GE.iid_edges_step(
                     x,
-                    jnp.asarray(tab.H[k + 1]),
+                    jnp.asarray(ptab.H[k + 1]),
                     tab.step_sizes[k],
                     est.q,
                     est.a,
@@ -382,7 +393,7 @@ def test_sampled_likelihood_ratio_matches_proposal(kind):
             else:
                 _, lr, _ = GM.markov_modes_step(
                     x,
-                    jnp.asarray(tab.U[k]),
+                    jnp.asarray(ptab.U[k]),
                     jnp.asarray(modes[k - 1]) if k else None,
                     est.P,
                     est.init_modes,
@@ -408,16 +419,24 @@ def test_bound_on_every_sampled_path(kind):
         dk = np.array([_deltas(est, k)[1] for k in range(K + 1)])[:, None]
         d0 = est.step_delta(0)
         assert np.all(np.diff(dk[:, 0]) <= 0)
-        if defense == "decay" or (delta is None and defense is None and sampler != "edges"):
-            assert est.defense_name == "decay" and dk[-1, 0] < dk[1, 0]
-        # L_k (c_k(x_k) + delta_{k-1}) <= V_0 + delta_0 = K + 1 + delta_0, so
-        # L_k <= (K + 1 + delta_0) / delta_{k-1}
-        assert np.all(obs["d2"] / tab.m[:, None] + dk * L <= (K + 1 + d0) * (1 + 1e-9))
+        if est.defense_name in ("decay", "terminal"):
+            assert dk[-1, 0] < dk[1, 0]
+        if delta is None and defense is None:  # the defaults
+            want = {"edges": "none", "modes": "terminal", None: "decay"}[sampler]
+            assert est.defense_name == want
+        # V the value function the proposal follows: V_0 = K + 1 (the cumulative target) or
+        # K + TERMINAL ("terminal": the last step weighted TERMINAL times)
+        ptab = _proposal_tables(model, tab, est)
+        V0 = ptab.value0(np.array([5.0, 2.0, 1.0, 1.0]))
+        last = GD.TERMINAL if est.defense_name == "terminal" else 1.0
+        assert V0 == pytest.approx(K + last, rel=1e-9)
+        # L_k (c_k(x_k) + delta_{k-1}) <= V_0 + delta_0, so L_k <= (V_0 + delta_0) / delta_{k-1}
+        assert np.all(obs["d2"] / tab.m[:, None] + dk * L <= (V0 + d0) * (1 + 1e-9))
         if d0:
-            assert np.all(L * dk <= (K + 1 + d0) * (1 + 1e-9))
+            assert np.all(L * dk <= (V0 + d0) * (1 + 1e-9))
         if model.kind == "iid":
-            Vk = np.einsum("kit,kij,kjt->kt", xs, tab.H, xs)
-            assert np.all(L * (Vk + dk) <= (K + 1 + d0) * (1 + 1e-9))
+            Vk = np.einsum("kit,kij,kjt->kt", xs, ptab.H, xs)
+            assert np.all(L * (Vk + dk) <= (V0 + d0) * (1 + 1e-9))
 
 
 def test_last_step_target_has_zero_variance():

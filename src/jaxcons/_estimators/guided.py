@@ -62,10 +62,14 @@ class GuidedEstimator(AbstractEstimator):
     Build it with `GuidedEstimator.build`.
 
     **Defensive term.** The proposal of step `k` is `Q ∝ P (V_{k+1} + delta_k)`. The default
-    with the modes sampler (small graphs, `default_defense`) is the decaying
-    `delta_k = DECAY * r_k`, `r_k = sum_{j > k} w_j m_j` the expected value of the future after
-    step `k` (`defense="decay"`); the constant `delta = DEFENSIVE * (K + 1)` of
-    `defense="constant"` has several times its variance; the edge-by-edge samplers take none.
+    with the modes sampler (small graphs, `default_defense`) is, for the i.i.d. model,
+    `defense="terminal"`: `V` the value function of the cumulative target with the last step
+    weighted `TERMINAL` times (`proposal_tables`) and the decaying
+    `delta_k = TERMINAL_DECAY * r_k`, `r_k = sum_{j > k} w_j m_j` the expected value of the
+    future after step `k` under those weights; for the Markov model `defense="decay"` (the
+    cumulative target's own `V`, `delta_k = DECAY * r_k`). The constant
+    `delta = DEFENSIVE * (K + 1)` of `defense="constant"` has more variance at `k = K` than
+    either; the edge-by-edge samplers take none.
     Any non-negative `delta_k` keeps the weights the exact likelihood ratios (unbiased); a
     non-increasing one keeps the bound `L_k (V_k(x_k) + delta_{k-1}) <= V_0(x_0) + delta_0`
     (docs/theory/guided.md).
@@ -126,7 +130,8 @@ class GuidedEstimator(AbstractEstimator):
         (all `2^|E|` modes with one word per step: small graphs); default `default_sampler`.
         The Markov model always samples by modes. `defense`: the defensive scheme of the
         proposal `Q ∝ P (V_{k+1} + delta_k)`, one of `DEFENSES` (`defense_terms`; default
-        `default_defense`); `delta`: a constant `delta_k = delta` instead (then `defense` must
+        `default_defense`; `"terminal"` also weights the last step more in `V`:
+        `proposal_tables`); `delta`: a constant `delta_k = delta` instead (then `defense` must
         be None).
         """
 
@@ -143,12 +148,6 @@ class GuidedEstimator(AbstractEstimator):
             raise InputError(
                 f"sampler must be one of {', '.join(dispatch.SAMPLERS)}, got {sampler!r}"
             )
-        if chain:  # float32 table where the grouped proposal's products pay
-            big = prm.n >= dispatch.GROUPED_MIN_NODES
-            table, P, init = tables.proposal_inputs(prm, sampler, GROUPED_TABLE_DTYPE if big
-                                                    else np.float64)  # fmt: skip
-        else:
-            table, P, init = tables.proposal_inputs(prm, sampler)
         x0a = np.zeros(prm.n) if x0 is None else np.asarray(x0, np.float64)
         if delta is not None:
             if defense is not None:
@@ -162,7 +161,16 @@ class GuidedEstimator(AbstractEstimator):
             if name in ("none", "constant"):  # one static constant: the program stays the same
                 dl, terms = float(steps_delta[0]) if K else 0.0, None
             else:
-                dl, terms = dispatch.DECAY, steps_delta
+                dl = dispatch.DECAY if name == "decay" else dispatch.TERMINAL_DECAY
+                terms = steps_delta
+        # the value function the proposal follows (`"terminal"`: the last step weighted more)
+        ptab = tables if delta is not None else dispatch.proposal_tables(prm, tables, name)
+        if chain:  # float32 table where the grouped proposal's products pay
+            big = prm.n >= dispatch.GROUPED_MIN_NODES
+            table, P, init = ptab.proposal_inputs(prm, sampler, GROUPED_TABLE_DTYPE if big
+                                                  else np.float64)  # fmt: skip
+        else:
+            table, P, init = ptab.proposal_inputs(prm, sampler)
         return cls(
             graph=model.graph,
             q=prm.q,
@@ -198,7 +206,10 @@ class GuidedEstimator(AbstractEstimator):
         dt = np.dtype(self.table.dtype).name
         if self.defense is None:
             return f"guided-{self.sampler} (table {dt}, delta {self.delta:g})"
-        return f"guided-{self.sampler} (table {dt}, delta {self.defense_name} {self.delta:g})"
+        lay = f"guided-{self.sampler} (table {dt}, delta {self.defense_name} {self.delta:g}"
+        if self.defense_name == "terminal":
+            lay += f", last step weight x{dispatch.TERMINAL:g}"
+        return lay + ")"
 
     def step_delta(self, k: int) -> float:
         """`delta_k`, the defensive term of step `k` (`0 <= k < steps`)."""

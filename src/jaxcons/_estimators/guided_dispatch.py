@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from .._errors import InputError, ModelError
+from .._spectral.operators import make_core
 from . import guided_edges, proposals
 from .tables import guided_tables_type
 
@@ -21,32 +22,63 @@ MODES_MAX_WORK = 4096
 #: the value function in the proposal (`Q ∝ P (V_{k+1} + delta)`): the likelihood ratios are
 #: then bounded, `L_k <= 1 + (K + 1) / delta` (see docs/theory/guided.md).
 DEFENSIVE = 1.0
-#: The decaying defensive scheme (`defense="decay"`, the default of the modes sampler):
-#: `delta_k = DECAY * r_k` at step k, `r_k = sum_{j > k} w_j m_j` the expected value of the
-#: future after step k (`K - k` for the cumulative target), so the defensive share of the
-#: proposal stays about `DECAY / (1 + DECAY)` at every step instead of growing to nearly all of
-#: it at the last steps (as a constant does). A share of one half: a smaller one leaves the
-#: mid-horizon per-step intervals under-covering on the Markov paper4 case (a skewed estimate
-#: at a few hundred paths; benchmarks/estimators.py measures the coverage per step).
+#: The decaying defensive scheme (`defense="decay"`): `delta_k = DECAY * r_k` at step k,
+#: `r_k = sum_{j > k} w_j m_j` the expected value of the future after step k (`K - k` for the
+#: cumulative target), so the defensive share of the proposal stays about `DECAY / (1 + DECAY)`
+#: at every step instead of growing to nearly all of it at the last steps (as a constant does).
 DECAY = 1.0
+#: The terminal scheme (`defense="terminal"`, the default of the i.i.d. modes sampler): the
+#: proposal follows the value function of the cumulative target with the last step's weight
+#: `w_K` multiplied by `TERMINAL` (`proposal_weights`), and the decaying term
+#: `delta_k = TERMINAL_DECAY * r_k` of those weights. Most of the variance of the estimate at
+#: k = K comes from the defensive share of the first steps (a path that a model-drawn mode
+#: took towards consensus early contributes nearly nothing at K); the weight on the last step
+#: steers the proposal towards it, and with it a smaller defensive share keeps the i.i.d.
+#: paper4 cases' per-step intervals covering (benchmarks/estimators.py measures the schemes).
+TERMINAL = 5.0
+TERMINAL_DECAY = 0.4
 #: The defensive schemes of `GuidedEstimator.build(defense=...)`.
-DEFENSES = ("decay", "constant", "none")
+DEFENSES = ("terminal", "decay", "constant", "none")
+
+
+def proposal_weights(tables, scheme: str) -> np.ndarray:
+    """Shape `(K+1,)` float64: the running-cost weights of the value function the proposal of
+    `scheme` follows: `tables.weights`, with `w_K` times `TERMINAL` for `"terminal"`."""
+    w = np.array(tables.weights, np.float64)
+    if scheme == "terminal":
+        w[-1] *= TERMINAL
+    return w
+
+
+def proposal_tables(prm, tables, scheme: str):
+    """The tables whose value function the proposal of `scheme` follows: `tables` itself, or
+    for `"terminal"` the adjoint recursion again with `proposal_weights` (the same model
+    `prm`, step sizes and exact moments `m_k`; the estimates stay those of `tables`)."""
+    if scheme != "terminal":
+        return tables
+    if not getattr(tables, "exact", True):
+        raise InputError("defense='terminal' needs the exact tables (guided_tables)")
+    w = proposal_weights(tables, scheme)
+    s = np.asarray(tables.step_sizes, np.float64)
+    m = np.asarray(tables.m, np.float64)
+    return type(tables).adjoint_recursion(make_core(prm), w, s, m, tables.init_modes, tables.target)
 
 
 def defense_terms(tables, scheme: str) -> np.ndarray:
     """Shape `(K,)` float64: the defensive term `delta_k` of each step under `scheme` (one of
     `DEFENSES`), non-increasing in k (what the bound `L_k (V_k + delta_k) <= V_0 + delta_0`
-    needs)."""
+    needs, `V` the value function of `proposal_tables`)."""
     K = tables.steps
     if scheme == "none":
         return np.zeros(K)
     if scheme == "constant":
         return np.full(K, DEFENSIVE * (K + 1))
-    if scheme == "decay":
-        wm = np.asarray(tables.weights, np.float64) * np.asarray(tables.m, np.float64)
+    if scheme in ("decay", "terminal"):
+        wm = proposal_weights(tables, scheme) * np.asarray(tables.m, np.float64)
         after = np.cumsum(wm[::-1])[::-1]  # after[j] = sum_{i >= j} w_i m_i
         r = np.concatenate([after[1:], [0.0]])[:K]  # r_k = sum_{j > k} w_j m_j
-        return DECAY * np.maximum.accumulate(r[::-1])[::-1]  # non-increasing despite rounding
+        c = DECAY if scheme == "decay" else TERMINAL_DECAY
+        return c * np.maximum.accumulate(r[::-1])[::-1]  # non-increasing despite rounding
     raise InputError(f"defense must be one of {', '.join(DEFENSES)}, got {scheme!r}")
 
 
@@ -66,16 +98,17 @@ NODES_TILE_ENTRIES = 1 << 16
 
 
 def default_defense(tables, sampler: str) -> str:
-    """The defensive scheme: `"decay"` for the cumulative target with the modes sampler (small
-    graphs, where a few modes reach or nearly reach consensus and, without a defensive term,
-    rare large weights skew the per-step estimates; the constant `"constant"` fixes that at
-    several times the variance, the decaying one at a fraction of it: benchmarks/estimators.py
-    measures both). `"none"` for the edge-by-edge samplers (large graphs, where the coverage
-    holds without it and a defensive term costs variance) and for `target="last"` (whose zero
-    variance needs the exact value function)."""
+    """The defensive scheme: with the modes sampler and the cumulative target (small graphs,
+    where a few modes reach or nearly reach consensus and, without a defensive term, rare large
+    weights skew the per-step estimates) `"terminal"` for the i.i.d. model and `"decay"` for
+    the Markov one (the smaller defensive share of `"terminal"` leaves the intervals of its
+    middle steps under-covering on the Markov paper4 cases; benchmarks/estimators.py measures
+    the schemes side by side). `"none"` for the edge-by-edge samplers (large graphs, where the
+    coverage holds without it and a defensive term costs variance) and for `target="last"`
+    (whose zero variance needs the exact value function)."""
     if tables.target != "all" or sampler != "modes":
         return "none"
-    return "decay"
+    return "decay" if tables.mode_dependent else "terminal"
 
 
 def default_sampler(tables_type, n: int, num_edges: int) -> str:

@@ -576,7 +576,8 @@ def test_simulate_guided_result_and_chunk_invariance():
 def test_guided_on_a_graph_past_the_row_by_row_update(monkeypatch):
     """More than `CONSENSUS_UNROLL_NODES` nodes: the guided paths take the gather/segment-sum
     consensus update; it adds in the same order as the row-by-row update (the same bits) and
-    the estimates agree with the exact moments."""
+    the estimates agree with the exact moments. Float64 states: with float32 states the nodes
+    sampler (the default here) takes its proposal's own update instead."""
     forms = []
     real = G.consensus_step
 
@@ -586,7 +587,7 @@ def test_guided_on_a_graph_past_the_row_by_row_update(monkeypatch):
 
     monkeypatch.setattr(G, "consensus_step", spy)
     model = jc.IIDModel(jc.cycle(20), 0.7)
-    kw = dict(paths=2000, steps=15, seed=5, progress=False, estimator="guided")
+    kw = dict(paths=2000, steps=15, seed=5, progress=False, estimator="guided", dtype=jnp.float64)
     assert model.graph.n > G.CONSENSUS_UNROLL_NODES
     jax.clear_caches()  # the spy sees a trace, not a cached program
     seg = jc.simulate(model, 1.0, np.arange(20.0), **kw)

@@ -1,7 +1,7 @@
 """Plain versus guided Monte Carlo: paths and time to 1% relative standard error, and coverage.
 
 For each case (E[X^2(K)] on paper4 at tau = 1.0, 1.14, 1.3 (i.i.d., q = 0.5), Markov p = 0.6,
-q = 0.9 at tau = 0.9, 1.1 (K = 50, x0 = [5, 2, 1, 1]), and cycle:32 (q = 0.6, tau = 1.1,
+q = 0.9 at tau = 0.9, 1.0, 1.1 (K = 50, x0 = [5, 2, 1, 1]), and cycle:32 (q = 0.6, tau = 1.1,
 K = 100)):
 
 - **guided**: a timed run (after a warm-up compile) gives the relative standard error of
@@ -15,9 +15,13 @@ K = 100)):
   k = K: guided over `GUIDED_REPLICATES` replicates of `n` paths (`guided_harness.replicate_d2`; a
   step's coverage then has sd about 0.007, so the minimum over 50 steps sits about 0.015 below
   the lowest true per-step coverage), plain over `PLAIN_REPLICATES` seeds.
-- **defensive schemes** (the modes sampler, small graphs): the default (`guided`, the
-  decaying `delta_k = DECAY * (K - k)`) beside the constant `delta = K + 1` the estimator used
-  before (`guided_constant`), in the same run: paths to 1% and coverage of each.
+- **defensive schemes** (the modes sampler, small graphs): the i.i.d. default (`guided`,
+  `defense="terminal"`: the last step weighted `TERMINAL` times in the proposal's value function
+  and `delta_k = TERMINAL_DECAY * r_k`) beside the previous default (`guided_decay`, the
+  decaying `delta_k = DECAY * (K - k)`, still the Markov default) and the constant
+  `delta = K + 1` before it (`guided_constant`), in the same run: paths to 1% from one tile
+  of the same paths and seed for each (`paths_to_1pct_tile` for the default) and the per-step
+  coverage of each over the same replicates.
 
 Writes `benchmarks/results/estimators.json` (atomically; with `--only`, the cases not rerun are
 kept from the file, marked `from_earlier_run`) and prints a side-by-side table.
@@ -46,6 +50,10 @@ X0 = [5.0, 2.0, 1.0, 1.0]
 #: Replicates of the guided coverage (per case and scheme) and seeds of the plain one.
 GUIDED_REPLICATES = 1000
 PLAIN_REPLICATES = 200
+#: The defensive schemes measured beside the default with the modes sampler (each but the
+#: default itself: i.i.d. `"terminal"` beside the previous default and the one before it;
+#: Markov `"decay"` beside the constant term and `"terminal"`).
+BASELINE_SCHEMES = ("decay", "constant", "terminal")
 
 
 def cases():
@@ -53,7 +61,7 @@ def cases():
     out = []
     for tau in (1.0, 1.14, 1.3):
         out.append((f"paper4 iid q=0.5 tau={tau}", jc.IIDModel(g, 0.5), tau, X0, 50))
-    for tau in (0.9, 1.1):
+    for tau in (0.9, 1.0, 1.1):
         out.append(
             (f"paper4 markov p=0.6 q=0.9 tau={tau}", jc.MarkovModel(g, p=0.6, q=0.9), tau, X0, 50)
         )
@@ -69,6 +77,7 @@ def timed(fn):
 
 
 def bench_case(name, model, tau, x0, K, size):
+    load = os.getloadavg()
     small = size == "small"
     big = model.graph.n > 8
     n_guided = (2000 if big else 20000) if small else (20000 if big else 100000)
@@ -123,29 +132,44 @@ def bench_case(name, model, tau, x0, K, size):
     guided["coverage"] = _cov(cov_g, GUIDED_REPLICATES, n_cov)
     plain["coverage"] = {"replicates": R, "paths_each": n_pc, "mean_over_k": cov_p.mean(),
                          "min_over_k": cov_p.min(), "at_K": cov_p[-1]}  # fmt: skip
-    # the constant defensive term beside the default (the modes sampler only)
-    const = None
+    # the earlier defensive schemes beside the default, in the same run (the modes sampler only)
+    out = {"case": name, "K": K, "tau": tau, "exact_d2_K": m, "guided": guided, "plain": plain,
+           "load_average_at_start": load}  # fmt: skip
+    for scheme in BASELINE_SCHEMES:
+        out[f"guided_{scheme}"] = None
     if est.sampler == "modes":
-        ec = G.GuidedEstimator.build(model, tab, x0=x0, defense="constant")
-        obs, *_ = GH.run_tile(ec, 99, n_guided)
-        x2 = obs["X2"][-1]
-        rel_c = x2.std(ddof=1) / np.sqrt(x2.size) / x2.mean()
-        cov_c = _guided_coverage(ec, tab, GUIDED_REPLICATES, n_cov)
-        const = {"defense": ec.defense_name, "layout": ec.layout, "paths": n_guided,
-                 "rel_se_X2": rel_c, "paths_to_1pct": n_guided * (rel_c / 0.01) ** 2,
-                 "coverage": _cov(cov_c, GUIDED_REPLICATES, n_cov)}  # fmt: skip
-        # the default's paths to 1% from the same kind of run (run_tile, the same paths)
-        obs, *_ = GH.run_tile(est, 99, n_guided)
-        x2 = obs["X2"][-1]
-        rel_t = x2.std(ddof=1) / np.sqrt(x2.size) / x2.mean()
-        guided["paths_to_1pct_tile"] = n_guided * (rel_t / 0.01) ** 2
-    return {"case": name, "K": K, "tau": tau, "exact_d2_K": m, "guided": guided, "plain": plain,
-            "guided_constant": const}  # fmt: skip
+        guided["layout"] = est.layout
+        guided["paths_to_1pct_tile"] = _tile_paths_to_1pct(est, n_guided)
+        for scheme in BASELINE_SCHEMES:
+            if scheme == est.defense_name:  # the default itself (the Markov model: "decay")
+                continue
+            eb = G.GuidedEstimator.build(model, tab, x0=x0, defense=scheme)
+            cov_b = _guided_coverage(eb, tab, GUIDED_REPLICATES, n_cov)
+            p1 = _tile_paths_to_1pct(eb, n_guided)
+            out[f"guided_{scheme}"] = {
+                "defense": eb.defense_name,
+                "layout": eb.layout,
+                "paths": n_guided,
+                "rel_se_X2": 0.01 * np.sqrt(p1 / n_guided),
+                "paths_to_1pct": p1,
+                "coverage": _cov(cov_b, GUIDED_REPLICATES, n_cov),
+            }
+    return out
+
+
+def _tile_paths_to_1pct(est, paths, seed=99):
+    """Paths to 1% relative standard error of E[X^2(K)] from one tile of `paths` paths
+    (`guided_harness.run_tile`, the same seed and paths for every scheme)."""
+    obs, *_ = GH.run_tile(est, seed, paths)
+    x2 = obs["X2"][-1]
+    rel = x2.std(ddof=1) / np.sqrt(x2.size) / x2.mean()
+    return paths * (rel / 0.01) ** 2
 
 
 def _cov(cov, R, n):
     return {"replicates": R, "paths_each": n, "mean_over_k": cov.mean(), "min_over_k": cov.min(),
-            "at_K": cov[-1]}  # fmt: skip
+            "argmin_k": int(cov.argmin()) + 1, "at_K": cov[-1],
+            "per_step": [round(float(c), 4) for c in cov]}  # fmt: skip
 
 
 def _guided_coverage(est, tab, R, n, seed=7):
@@ -161,21 +185,28 @@ def markdown(path) -> str:
         doc = json.load(fh)
     out = [
         "| case | guided: paths to 1% rel. se | guided: s to 1% | guided coverage, mean / min "
-        "over k | constant delta: paths to 1%, coverage mean / min over k | plain: estimate / "
-        "exact at k = K | plain coverage, mean over k / at k = K |",
-        "|---|---|---|---|---|---|---|",
+        "over k | previous default (decay): paths to 1%, coverage mean / min over k | constant "
+        "delta: paths to 1%, coverage mean / min over k | terminal (Markov): paths to 1%, "
+        "coverage mean / min over k | plain: estimate / exact at k = K | plain coverage, mean "
+        "over k / at k = K |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in doc["cases"]:
-        g, p, c = r["guided"], r["plain"], r.get("guided_constant")
+        g, p = r["guided"], r["plain"]
         gc, pc = g["coverage"], p["coverage"]
-        cs = "-"
-        if c:
-            cc = c["coverage"]
-            cs = f"{c['paths_to_1pct']:.2e}, {cc['mean_over_k']:.3f} / {cc['min_over_k']:.3f}"
+        cols = []
+        for scheme in BASELINE_SCHEMES:
+            c = r.get(f"guided_{scheme}")
+            cc = c["coverage"] if c else None
+            cols.append(f"{c['paths_to_1pct']:.2e}, {cc['mean_over_k']:.3f} / "
+                        f"{cc['min_over_k']:.3f}" if c else
+                        "(the default)" if g.get("defense") == scheme else "-")  # fmt: skip
+        p1 = g.get("paths_to_1pct_tile", g["paths_to_1pct"])
         out.append(
-            f"| {r['case']}, K={r['K']} | {g['paths_to_1pct']:.2e} | {g['wall_s_to_1pct']:.2f} | "
+            f"| {r['case']}, K={r['K']} | {p1:.2e} | {g['wall_s_to_1pct']:.2f} | "
             f"{gc['mean_over_k']:.3f} / {gc['min_over_k']:.3f} ({gc['replicates']} x "
-            f"{gc['paths_each']}) | {cs} | {p['d2_estimate_over_exact']:.3g} | "
+            f"{gc['paths_each']}) | {cols[0]} | {cols[1]} | {cols[2]} | "
+            f"{p['d2_estimate_over_exact']:.3g} | "
             f"{pc['mean_over_k']:.3f} / {pc['at_K']:.2f} |"
         )
     return "\n".join(out)
@@ -231,20 +262,28 @@ def main(argv=None):
     atomic_write_bytes(args.out, json.dumps(_clean(doc), indent=1).encode())
     hdr = (
         f"{'case':36s} {'guided: paths->1%':>17s} {'s->1%':>7s} {'ps/s':>8s} {'cov':>5s} "
-        f"{'min':>5s} | {'constant: paths':>15s} {'cov':>5s} {'min':>5s} | "
-        f"{'plain: paths':>12s} {'rel se':>7s} {'est/ex':>7s} {'cov':>5s} {'cov K':>5s}"
+        f"{'min':>5s} | {'decay: paths':>12s} {'cov':>5s} {'min':>5s} | "
+        f"{'constant: paths':>15s} {'cov':>5s} {'min':>5s} | "
+        f"{'terminal: paths':>14s} {'cov':>5s} {'min':>5s} | {'plain: paths':>12s} "
+        f"{'rel se':>7s} {'est/ex':>7s} {'cov':>5s} {'cov K':>5s}"
     )
     print(hdr)
     for r in rows:
-        g, p, c = r["guided"], r["plain"], r["guided_constant"]
-        cs = f"{'-':>15s} {'':5s} {'':5s}"
-        if c:
-            cc = c["coverage"]
-            cs = f"{c['paths_to_1pct']:15.3g} {cc['mean_over_k']:5.3f} {cc['min_over_k']:5.3f}"
+        g, p = r["guided"], r["plain"]
+        cols = []
+        for scheme, w in zip(BASELINE_SCHEMES, (12, 15, 14), strict=True):
+            c = r[f"guided_{scheme}"]
+            if c:
+                cc = c["coverage"]
+                cols.append(f"{c['paths_to_1pct']:{w}.3g} {cc['mean_over_k']:5.3f} "
+                            f"{cc['min_over_k']:5.3f}")  # fmt: skip
+            else:
+                cols.append(f"{'-':>{w}s} {'':5s} {'':5s}")
+        p1 = g.get("paths_to_1pct_tile", g["paths_to_1pct"])
         print(
-            f"{r['case']:36s} {g['paths_to_1pct']:17.3g} {g['wall_s_to_1pct']:7.2f} "
+            f"{r['case']:36s} {p1:17.3g} {g['wall_s_to_1pct']:7.2f} "
             f"{g['path_steps_per_s']:8.2g} {g['coverage']['mean_over_k']:5.3f} "
-            f"{g['coverage']['min_over_k']:5.3f} | {cs} | "
+            f"{g['coverage']['min_over_k']:5.3f} | {cols[0]} | {cols[1]} | {cols[2]} | "
             f"{p['paths']:12d} {p['rel_se_X2_sample']:7.3f} {p['d2_estimate_over_exact']:7.3f} "
             f"{p['coverage']['mean_over_k']:5.3f} {p['coverage']['at_K']:5.2f}"
         )

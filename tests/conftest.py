@@ -5,10 +5,23 @@ off, float32 states). A test that compares against closed forms to float64 accur
 float64 explicitly with the ``float64`` marker (``pytestmark = pytest.mark.float64`` for a
 whole module, whose module-scoped fixtures then run in float64 too); the marked code runs
 inside ``with jax.enable_x64(True):``. The library itself never changes `jax_enable_x64`.
+
+BLAS threads: the suite runs on as many workers as the machine has cores, so each worker's
+NumPy/SciPy BLAS runs one thread (a pool per worker would oversubscribe the cores, and OpenBLAS
+threads spin while they wait for work). Subprocesses started by tests inherit the setting.
 """
 
-import jax
-import pytest
+import os
+
+# libraries loaded from now on (SciPy's own BLAS, subprocesses) read the variable; those
+# already loaded (NumPy's, loaded by a plugin) are limited at run time
+os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
+
+import jax  # noqa: E402
+import pytest  # noqa: E402
+import threadpoolctl  # noqa: E402
+
+threadpoolctl.threadpool_limits(int(os.environ["OPENBLAS_NUM_THREADS"]), user_api="blas")
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -15,6 +15,7 @@ import jaxcons as jc
 from jaxcons import _simulate as S
 from jaxcons._engine import make_plan, run
 from jaxcons._engine.rng import GENERATORS
+from jaxcons._engine.rng_xoshiro import UNROLL_WORDS
 from jaxcons._kernels import (
     SLOTS_UNROLL,
     consensus_gather,
@@ -244,7 +245,9 @@ def test_xoshiro_and_philox_word_arrays_are_their_words():
     for name in ("xoshiro128++", "philox4x32-10", "threefry2x32-20"):
         gen = GENERATORS[name]
         st = gen.init(key, idx)
-        for count in (5, 64, 65, 203):
+        # xoshiro128++: written out up to the bound, a loop past it; odd counts end in half a
+        # block of the counter-based generators
+        for count in (5, UNROLL_WORDS, UNROLL_WORDS + 1, 37):
             w, st1 = gen.words(st, key, idx, 7, count)
             arr, st2 = gen.word_array(st, key, idx, 7, count)
             np.testing.assert_array_equal(np.asarray(arr), np.asarray(jnp.stack(w)))

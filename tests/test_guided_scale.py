@@ -198,19 +198,28 @@ def test_sampled_tile_ratio_matches_the_exact_proposal():
         key = jnp.asarray(seed_key_words(3), jnp.uint32)
         idx = jnp.arange(256, dtype=jnp.uint32)
         acc = np.zeros(256)
+
+        # one compiled program per proposal for all steps (eager, each step costs more)
+        @jax.jit
+        def grouped(x, H, s, k):
+            words, _ = rng.word_array(None, key, idx, k, g.num_edges)
+            return P.iid_grouped_step(x, H, s, est.q, est.a, g.src, g.dst, words=words,
+                                      gemm_dtype=jnp.float32)[0]  # fmt: skip
+
+        @jax.jit
+        def edges(x, H, s, b):
+            return GE.iid_edges_step(x, H, s, est.q, est.a, g.src, g.dst, forced=b)[1]
+
         for k in range(K):
             x = jnp.asarray(xs[k])
-            words, _ = rng.word_array(None, key, idx, jnp.uint32(k), g.num_edges)
-            b, _, _ = P.iid_grouped_step(x, jnp.asarray(est.table[k]), tab.step_sizes[k], est.q,
-                                         est.a, g.src, g.dst, words=words,
-                                         gemm_dtype=jnp.float32)  # fmt: skip
+            s_k = jnp.float64(tab.step_sizes[k])
+            b = grouped(x, jnp.asarray(est.table[k]), s_k, jnp.uint32(k))
             W = np.eye(20)[None] - tab.step_sizes[k] * np.einsum(
                 "et,eij->tij", np.asarray(b, float), edge_laplacians_np(g)
             )
             np.testing.assert_allclose(xs[k + 1], np.einsum("tij,jt->it", W, xs[k]), rtol=1e-12,
                                        atol=1e-9)  # fmt: skip
-            _, lr, _ = GE.iid_edges_step(x, jnp.asarray(tab.H[k + 1]), tab.step_sizes[k], est.q,
-                                        est.a, g.src, g.dst, forced=b)  # fmt: skip
+            lr = edges(x, jnp.asarray(tab.H[k + 1]), s_k, b)
             acc += np.asarray(lr)
             np.testing.assert_allclose(lw[k + 1], acc, rtol=0, atol=1e-4)
 

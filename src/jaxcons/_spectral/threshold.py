@@ -432,13 +432,7 @@ class _NewtonRho:
         rho, x, apps, _ = perron_krylov(apply, self.shape, start, tol=tol, m=ncv)
         v = _normalise(x, self.shape)
         res = float(np.linalg.norm(apply(v) - rho * v)) / max(abs(rho), 1e-300)
-        r = SpectralRadius(float(rho), "arnoldi", int(apps) + 1, res, True, v)
-        if not res <= max(tol * 1e3, 1e-9):
-            r = SpectralRadius(r.rho, r.method, r.iterations, r.residual, False, v)
-            raise not_converged_error(r, f"rho(T_tau) at tau = {tau:.12g}", tol)
-        self.iterations += r.iterations
-        self.methods.add(r.method)
-        return r
+        return self._accept(float(rho), int(apps) + 1, res, v, tau, tol)
 
     def _solve_jax(self, tau, adjoint, v0, tol):
         """The compiled operator's Perron pair by the JAX-side Arnoldi (`krylov.py`)."""
@@ -459,10 +453,15 @@ class _NewtonRho:
             true_residual=True,
         )
         v = _normalise(np.asarray(x), self.shape)
-        r = SpectralRadius(float(rho), "arnoldi", int(apps), float(res), True, v)
+        return self._accept(float(rho), int(apps), float(res), v, tau, tol)
+
+    def _accept(self, rho, apps, res, v, tau, tol) -> SpectralRadius:
+        """The Arnoldi pair as a `SpectralRadius`, counted; refused where its true residual
+        `res` exceeds the solver's allowance."""
         if not res <= max(tol * 1e3, 1e-9):
-            r = SpectralRadius(r.rho, r.method, r.iterations, r.residual, False, v)
+            r = SpectralRadius(rho, "arnoldi", apps, res, False, v)
             raise not_converged_error(r, f"rho(T_tau) at tau = {tau:.12g}", tol)
+        r = SpectralRadius(rho, "arnoldi", apps, res, True, v)
         self.iterations += r.iterations
         self.methods.add(r.method)
         return r

@@ -110,8 +110,10 @@ def main() -> None:
         row = {"case": spec, "edges": g.num_edges, "seconds": sec, "peak_bytes": peak}
         name, *a = spec.split(":")
         dense_ok = name != "er" or int(a[0]) <= args.baseline_max_dense
-        if name in ("cycle", "complete", "er") and g.num_edges <= args.baseline_max_edges and (
-            dense_ok
+        if (
+            name in ("cycle", "complete", "er")
+            and g.num_edges <= args.baseline_max_edges
+            and dense_ok
         ):
             edges, bsec, bpeak = measure(lambda s=spec: old_family(s))
             if name != "er" or int(a[0]) <= 4096:  # the dense draw is kept there: same graph
@@ -123,7 +125,9 @@ def main() -> None:
         src, dst = g.src.tolist(), g.dst.tolist()
         csv = os.path.join(tmp, "g.csv")
         with open(csv, "w") as fh:
-            fh.write("src,dst\n" + "\n".join(f"{s},{d}" for s, d in zip(src, dst, strict=True)) + "\n")
+            fh.write(
+                "src,dst\n" + "\n".join(f"{s},{d}" for s, d in zip(src, dst, strict=True)) + "\n"
+            )
         js = os.path.join(tmp, "g.json")
         with open(js, "w") as fh:
             json.dump([[s, d] for s, d in zip(src, dst, strict=True)], fh)

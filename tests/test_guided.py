@@ -494,10 +494,11 @@ def _coverage(mean, se, exact, se_factor=1.0):
 
 #: Replicates of the coverage test: a step's coverage estimate has sd 0.010 at 0.93.
 COVERAGE_REPLICATES = 600
-#: Every step: at most 10% of the replicates miss. A step that truly covers 0.93 (about the
-#: lowest per-step coverage of the default scheme, measured with 2000 replicates) has more than
-#: 60 misses of 600 with binomial probability 0.0015; the interval without a defensive term
-#: (`defense="none"`) and an interval 15% too narrow fall below it.
+#: Every step: at most 10% of the replicates miss. A step that truly covers 0.93 has more than
+#: 60 misses of 600 with binomial probability 0.0025 (the defaults' lowest per-step coverage over
+#: 1000 replicates is in benchmarks/results/estimators.json); the seeds are fixed, so a pass is
+#: reproducible. The interval without a defensive term (`defense="none"`) and an interval 15%
+#: too narrow fall below it.
 COVERAGE_MIN = 0.90
 
 

@@ -74,7 +74,6 @@ class Tracker:
         if callback is True:
             callback = stderr_printer()
         if not (callback is None or callback is False or callable(callback)):
-
             raise InputError(
                 f"progress must be None, True, False or a callable, got {type(callback).__name__}"
             )

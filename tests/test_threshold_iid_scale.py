@@ -355,3 +355,44 @@ def test_newton_gradient_matches_geneig_gradient():
     np.testing.assert_allclose(
         gn.d_weights, gg.d_weights, rtol=1e-6, atol=1e-9 * np.abs(gg.d_weights).max()
     )
+
+
+@pytest.mark.float64
+@pytest.mark.parametrize("name", ["er undirected", "er weighted, per-edge q"])
+def test_forward_operator_and_krylov_same_bits_whatever_the_threads(name, monkeypatch):
+    # the tiled assembly, the row-block sparse products and the chunked reductions, cut far
+    # finer than in use (partial tiles and chunks), against the dense N^2 x N^2 matrix, and
+    # bitwise the same for one and three pool threads: the operator, the Krylov-Schur pair
+    # and the inner products (BLAS's dot splits its sums by thread count, these do not)
+    from jaxcons._spectral import fixed_sums
+    from jaxcons._spectral.host_krylov import perron_krylov
+
+    m = _small_models()[name]
+    core = model_core(m)
+    n = core.n
+    monkeypatch.setattr(iid_forward, "_TILE", 5)
+    monkeypatch.setattr(iid_forward, "_SPLIT_MIN_ROWS", 2)
+    monkeypatch.setattr(fixed_sums, "_PARALLEL_MIN", 0)
+    monkeypatch.setattr(fixed_sums, "CHUNK", 7)
+    rng = np.random.default_rng(5)
+    S, R = _sym_in_complement(rng, n), _sym_in_complement(rng, n)
+    tau = 0.31
+    K = core.dense(tau)
+    runs = []
+    for threads in (1, 3):
+        monkeypatch.setattr(fixed_sums, "POOL_THREADS", threads)
+        monkeypatch.setattr(iid_forward, "POOL_THREADS", threads)
+        op = iid_forward.IIDForward(core)
+        assert len(op._rows[0]) == threads
+        out = [op.apply(S, tau), op.adjoint(R, tau), op.dtau(S, tau), *op.parts(S)]
+        np.testing.assert_allclose(out[0].ravel(), K @ S.ravel(), atol=1e-12)
+        np.testing.assert_allclose(out[1].ravel(), K.T @ R.ravel(), atol=1e-12)
+        assert all(np.array_equal(x, x.T) for x in out)  # exactly symmetric
+        rho, x, apps, _ = perron_krylov(
+            lambda v: op.apply(v, tau), (n, n), op.start(), tol=1e-10, m=6
+        )
+        out += [np.array([rho]), x, np.array([fixed_sums.fdot(S, R)])]
+        runs.append(out)
+    assert all(np.array_equal(a, b) for a, b in zip(*runs, strict=True))
+    dense = np.linalg.eigvals(K)
+    assert abs(rho - dense.real.max()) <= 1e-9

@@ -13,6 +13,7 @@ import scipy.linalg as sla
 
 from .._errors import InputError, SolverError
 from .._results import AbstractResult
+from .fixed_sums import fnorm
 
 #: The eigen-solver methods of `solve_radius`.
 METHODS = ("auto", "dense", "power", "arnoldi")
@@ -47,7 +48,7 @@ class SpectralRadius(AbstractResult):
 
 def _normalise(v: np.ndarray, shape) -> np.ndarray:
     v = np.real(np.asarray(v)).reshape(shape)
-    nrm = np.linalg.norm(v)
+    nrm = fnorm(v)
     if nrm == 0.0 or not np.isfinite(nrm):
         return v
     v = v / nrm

@@ -16,9 +16,10 @@ import numpy as np
 import scipy.linalg as sla
 
 from .._errors import SolverError
+from .fixed_sums import combination_into, fnorm, projections, run_chunks, subtract_combination
 
 #: columns per block of the in-place restart
-_RESTART_COLUMNS = 1 << 16
+_RESTART_COLUMNS = 1 << 14
 
 
 def _ritz(H: np.ndarray, end: int):
@@ -57,19 +58,21 @@ def perron_krylov(
     min_basis: int = 2,
     max_restarts: int = 500,
     counter=None,
+    monitor=None,
 ):
     """`(rho, x, applications, ritz_residual)` of `x -> apply(x)` on float64 arrays of
     `shape`: the eigenvalue of largest real part and its unit eigenvector (shape `shape`), by
     Krylov-Schur with an `m`-step basis. The Ritz residual `|h_{j+1,j} y_j| / |theta|` is
     checked after every application from `min_basis` vectors on (a warm start close to the
-    eigenvector stops after a few). `counter()` is called after each application. Raises
+    eigenvector stops after a few). `counter()` is called after each application, and
+    `monitor(residual)` after each Ritz residual (for a progress estimate). Raises
     `SolverError` when `max_restarts` cycles do not reach `tol`."""
     shape = tuple(shape)
     size = int(np.prod(shape))
     m = int(max(3, min(m, size - 1)))
     V = np.empty((m + 1, size))
     x = np.asarray(v0, np.float64).reshape(-1)
-    V[0] = x / np.linalg.norm(x)
+    V[0] = x / fnorm(x)
     H = np.zeros((m + 1, m))
     k, apps, est = 0, 0, np.inf
     for _ in range(max_restarts):
@@ -78,35 +81,43 @@ def perron_krylov(
             apps += 1
             if counter is not None:
                 counter()
-            n0 = np.linalg.norm(w)
+            n0 = fnorm(w)
             Vj = V[: j + 1]
-            h = Vj @ w
-            w -= h @ Vj
-            beta = np.linalg.norm(w)
+            h = projections(Vj, w)
+            subtract_combination(w, h, Vj)
+            beta = fnorm(w)
             if beta < 0.7071 * n0:  # DGKS: a second pass where the first cancelled much of w
-                h2 = Vj @ w
-                w -= h2 @ Vj
+                h2 = projections(Vj, w)
+                subtract_combination(w, h2, Vj)
                 h += h2
-                beta = np.linalg.norm(w)
+                beta = fnorm(w)
             H[: j + 1, j] = h
             H[j + 1, j] = beta
             invariant = beta <= 1e-14 * max(1.0, float(np.max(np.abs(h))))
-            V[j + 1] = w / beta if not invariant else 0.0
+            if invariant:
+                V[j + 1] = 0.0
+            else:
+                np.divide(w, beta, out=V[j + 1])
+            del w
             if invariant or j + 1 >= min_basis:
                 theta, y, _ = _ritz(H, j + 1)
                 est = 0.0 if invariant else abs(beta * y[j]) / max(abs(theta), 1e-300)
+                if monitor is not None:
+                    monitor(est)
                 if est <= tol:
-                    x = y @ V[: j + 1]
-                    return theta, (x / np.linalg.norm(x)).reshape(shape), apps, est
+                    x = combination_into(y, V[: j + 1], np.empty(size))
+                    return theta, (x / fnorm(x)).reshape(shape), apps, est
         # restart: keep the Schur vectors of the m/2 Ritz values of largest real part
         T, Z, keep = _schur_sorted(H[:m, :m], max(1, m // 2))
         if keep > m - 2:  # (rounding put nearly every Ritz value above the cut) plain restart
             theta, y, _ = _ritz(H, m)
             T, Z, keep = np.array([[theta]]), y[:, None], 1
         Q = Z[:, :keep].T  # (keep, m)
-        for a in range(0, size, _RESTART_COLUMNS):
-            blk = V[:m, a : a + _RESTART_COLUMNS]
-            V[:keep, a : a + _RESTART_COLUMNS] = Q @ blk
+
+        def rewrite(a, b, Q=Q, keep=keep):  # columns a:b; each sum runs over the m rows only
+            V[:keep, a:b] = np.einsum("ij,jk->ik", Q, V[:m, a:b])
+
+        run_chunks(rewrite, size, _RESTART_COLUMNS)
         V[keep] = V[m]
         Hn = np.zeros((m + 1, m))
         Hn[:keep, :keep] = T[:keep, :keep]

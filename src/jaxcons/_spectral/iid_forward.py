@@ -6,7 +6,11 @@ symmetric `S`, `S Lq' = (Lq S)'` and `Lq S Lq' = Lq (Lq S)'`, so one application
 products `P = Lq S`, `Lq P'` (`O((|E| + N) N)`) and a few `O(N^2)` passes, against the
 `O(N^3)` dense products of the generalized-eigenvalue form (`GenEigIID`). The symmetric part of
 `J (c0 S + 2 c1 P + c2 B0(S)) J` is `J (c0 S + c1 A0(S) + c2 B0(S)) J`, so the transpose of `P`
-is never added explicitly: the output is symmetrised once instead.
+is never added explicitly: the output is assembled symmetric, tile pair by tile pair, from three
+work arrays kept between applications (no fresh `(N, N)` array but the output), and centred.
+Every step is split between a few threads in a way that leaves the bits alone (row blocks of
+the sparse products, row tiles of the passes; the reductions of `fixed_sums.py`), so the same
+call gives the same numbers whatever the machine's thread count.
 
 The operator is a map of symmetric matrices (the second moments; its spectral radius there is
 the radius on all matrices, the Perron vector being PSD). Its adjoint for the Frobenius inner
@@ -18,12 +22,13 @@ product is `T_tau^*(R) = J (R - tau (Lq' R + R Lq) + tau^2 (Lq' R Lq + D^*(R))) 
 
 from __future__ import annotations
 
-import os
-
 import numpy as np
 import scipy.sparse as sp
 from jaxtyping import Float
+from scipy.sparse import _sparsetools
 from scipy.sparse.csgraph import breadth_first_order
+
+from .fixed_sums import POOL_THREADS, fdot, fnorm, pool
 
 #: `method="auto"` for the i.i.d. threshold: the Newton root find on this operator from this
 #: many nodes on (below, geneig's `O(N^3)` dense work is small and it needs no root find) ...
@@ -60,7 +65,8 @@ def auto_method(n: int, src: np.ndarray, dst: np.ndarray) -> str:
     return "newton" if hop_radius(n, src, dst) <= FORWARD_MAX_HOPS else "geneig"
 
 
-#: the tile of the blocked transposes (in cache, where NumPy's strided transpose is not)
+#: the tile of the blocked transposes and of the symmetrised assembly (in cache, where
+#: NumPy's strided transpose is not)
 _TILE = 256
 
 
@@ -71,60 +77,116 @@ def _center(X: np.ndarray) -> np.ndarray:
     return X
 
 
-def _transposed(X: np.ndarray) -> np.ndarray:
-    """`X'` as a C-ordered copy, in row tiles."""
-    out = np.empty((X.shape[1], X.shape[0]))
-    for a in range(0, X.shape[0], _TILE):
-        out[:, a : a + _TILE] = X[a : a + _TILE].T
-    return out
+def _tiles(fn, n: int) -> None:
+    """`fn(a)` for every row tile start `a` of an `(n, n)` state, shared among the pool's
+    threads (each writes its own entries: the result does not depend on the count)."""
+    starts = range(0, n, _TILE)
+    if n < 2 * _TILE or POOL_THREADS == 1:
+        for a in starts:
+            fn(a)
+    else:
+        list(pool().map(fn, starts))
 
 
-def _symmetrised(X: np.ndarray) -> np.ndarray:
-    """`(X + X') / 2` in place (square `X`), tile pair by tile pair."""
+def _center_symmetric(X: np.ndarray) -> np.ndarray:
+    """`J X J` in place for an exactly symmetric `X`: `X_ij - ((r_i + r_j) - mu)` with `r` the
+    row means and `mu` their mean (one read and one write pass; the result is exactly
+    symmetric, `r_i + r_j` being commutative)."""
     n = X.shape[0]
-    for a in range(0, n, _TILE):
-        D = X[a : a + _TILE, a : a + _TILE]
-        D += D.T.copy()
-        D *= 0.5
-        for b in range(a + _TILE, n, _TILE):
-            U, L = X[a : a + _TILE, b : b + _TILE], X[b : b + _TILE, a : a + _TILE]
-            U += L.T
-            U *= 0.5
-            L[...] = U.T
+    r = np.empty(n)
+
+    def means(a):
+        r[a : a + _TILE] = X[a : a + _TILE].mean(axis=1)
+
+    _tiles(means, n)
+    mu = r.mean()
+
+    def sub(a):
+        X[a : a + _TILE] -= (r[a : a + _TILE, None] + r[None, :]) - mu
+
+    _tiles(sub, n)
     return X
 
 
-#: threads of the sparse-times-dense products (row blocks: each output row is computed as
-#: in one product, so the result does not depend on the count); SciPy releases the GIL there
-SPARSE_THREADS = max(1, min(4, os.cpu_count() or 1))
-#: rows per block from which the products are split
+def _transpose_into(X: np.ndarray, out: np.ndarray) -> np.ndarray:
+    """`X'` written into `out` (C-ordered), in row tiles."""
+
+    def one(a):
+        out[:, a : a + _TILE] = X[a : a + _TILE].T
+
+    _tiles(one, X.shape[0])
+    return out
+
+
+def _assembled(terms, out: np.ndarray) -> np.ndarray:
+    """The symmetric part of `sum_k c_k M_k` (`terms`: pairs `(c_k, M_k)` of square arrays)
+    written into `out`, tile pair by tile pair (one read of each `M_k`, one write of `out`,
+    no full-size temporary); `out` is exactly symmetric."""
+    n = out.shape[0]
+
+    def tile(rs, cs):
+        acc = None
+        for c, M in terms:
+            t = M[rs, cs] * c if c != 1.0 else M[rs, cs].copy()
+            if acc is None:
+                acc = t
+            else:
+                acc += t
+        return acc
+
+    def row(a):
+        ra = slice(a, min(n, a + _TILE))
+        D = tile(ra, ra)
+        D += D.T.copy()
+        D *= 0.5
+        out[ra, ra] = D
+        for b in range(a + _TILE, n, _TILE):
+            rb = slice(b, min(n, b + _TILE))
+            U = tile(ra, rb)
+            U += tile(rb, ra).T
+            U *= 0.5
+            out[ra, rb] = U
+            out[rb, ra] = U.T
+
+    _tiles(row, n)
+    return out
+
+
+#: rows per block from which the sparse products are split between the pool's threads (row
+#: blocks: each output row is computed as in one product, so the result does not depend on
+#: the count; SciPy releases the GIL there)
 _SPLIT_MIN_ROWS = 512
-_POOL: list = []
 
 
 def _row_blocks(L) -> list:
-    """`[(a, b, L[a:b])]`: `L` (CSR) cut into `SPARSE_THREADS` row blocks of similar size."""
+    """`[(a, b, L[a:b])]`: `L` (CSR) cut into `POOL_THREADS` row blocks of similar size."""
     n = L.shape[0]
-    k = SPARSE_THREADS if n >= _SPLIT_MIN_ROWS * SPARSE_THREADS else 1
+    k = POOL_THREADS if n >= _SPLIT_MIN_ROWS * POOL_THREADS else 1
     cuts = np.linspace(0, n, k + 1).astype(int)
-    return [(int(a), int(b), L[a:b]) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
+    return [(int(a), int(b), L[a:b].tocsr()) for a, b in zip(cuts[:-1], cuts[1:], strict=True)]
 
 
-def _sparse_times_dense(blocks, X: np.ndarray) -> np.ndarray:
-    """`L @ X` (dense C-ordered output) from `L`'s row blocks, one thread a block."""
+def _block_product(blk, X: np.ndarray, out: np.ndarray) -> None:
+    """`out[a:b] = L[a:b] @ X` in place (SciPy's CSR kernel, accumulating into the zeroed
+    rows: no new array, so no fresh pages to fault in an application)."""
+    a, b, L = blk
+    Y = out[a:b]
+    Y.fill(0.0)
+    _sparsetools.csr_matvecs(
+        b - a, X.shape[0], X.shape[1], L.indptr, L.indices, L.data, X.reshape(-1), Y.reshape(-1)
+    )
+
+
+def _sparse_times_dense(blocks, X: np.ndarray, out: np.ndarray | None = None) -> np.ndarray:
+    """`L @ X` (dense C-ordered, written into `out` when given) from `L`'s row blocks, one
+    thread a block."""
+    X = np.ascontiguousarray(X, np.float64)
+    if out is None:
+        out = np.empty((blocks[-1][1], X.shape[1]))
     if len(blocks) == 1:
-        return blocks[0][2] @ X
-    if not _POOL:
-        from concurrent.futures import ThreadPoolExecutor
-
-        _POOL.append(ThreadPoolExecutor(SPARSE_THREADS, thread_name_prefix="jaxcons-spmm"))
-    out = np.empty((blocks[-1][1], X.shape[1]))
-
-    def one(blk):
-        a, b, L = blk
-        out[a:b] = L @ X
-
-    list(_POOL[0].map(one, blocks))
+        _block_product(blocks[0], X, out)
+        return out
+    list(pool().map(lambda blk: _block_product(blk, X, out), blocks))
     return out
 
 
@@ -144,6 +206,7 @@ class IIDForward:
         i, j = core.dst, core.src
         self._i, self._j, self._ca2 = i, j, core.ca2
         self._diag = np.diag_indices(core.n)
+        self._work = None
 
     state_shape = property(lambda self: (self.n, self.n))
 
@@ -153,33 +216,44 @@ class IIDForward:
     def to_full(self, X, left: bool = False):
         return X
 
-    def _lq(self, X):
-        return _sparse_times_dense(self._rows[0], X)
+    def _scratch(self):
+        """`(P, Pt, X)`: the operator's three `(n, n)` work arrays, allocated once and reused
+        by every application (a fresh array would be page-faulted in each time)."""
+        if self._work is None:
+            self._work = tuple(np.empty((self.n, self.n)) for _ in range(3))
+        return self._work
 
-    def _lqt(self, X):
-        return _sparse_times_dense(self._rows[1], X)
+    def _lq(self, X, out=None):
+        return _sparse_times_dense(self._rows[0], X, out)
+
+    def _lqt(self, X, out=None):
+        return _sparse_times_dense(self._rows[1], X, out)
 
     def _diag_term(self, S):
         i, j = self._i, self._j
         v = self._ca2 * (S[i, i] - S[i, j] - S[j, i] + S[j, j])
         return np.bincount(i, weights=v, minlength=self.n)
 
+    def _products(self, S, second: bool = True):
+        """`(P, X)` = `(Lq S, Lq S Lq' + D(S))` in the work arrays (`X` is `None` without
+        `second`); `S Lq' = (Lq S)'` on a symmetric `S`."""
+        P, Pt, X = self._scratch()
+        self._lq(S, P)
+        if not second:
+            return P, None
+        self._lq(_transpose_into(P, Pt), X)  # Lq S Lq'
+        X[self._diag] += self._diag_term(S)
+        return P, X
+
     def _combine(self, S, c0: float, c1: float, c2: float) -> Float[np.ndarray, "n n"]:
-        """`J (c0 S + c1 A0(S) + c2 B0(S)) J` for a symmetric `(n, n)` `S`."""
-        P = self._lq(S)
-        if c2 != 0.0:
-            X = self._lq(_transposed(P))  # Lq S Lq'
-            X *= c2
-            X[self._diag] += c2 * self._diag_term(S)
-            if c1 != 0.0:
-                P *= 2.0 * c1
-                X += P
-        else:
-            X = P
-            X *= 2.0 * c1
-        if c0 != 0.0:
-            X += c0 * S if c0 != 1.0 else S
-        return _symmetrised(_center(X))
+        """`J (c0 S + c1 A0(S) + c2 B0(S)) J` for a symmetric `(n, n)` `S` (a new array).
+
+        The symmetric part of `c0 S + 2 c1 P + c2 X` is assembled tile by tile from the work
+        arrays, then centred."""
+        S = np.ascontiguousarray(S, np.float64)
+        P, X = self._products(S, second=c2 != 0.0)
+        terms = [(c, M) for c, M in ((c0, S), (2.0 * c1, P), (c2, X)) if c != 0.0]
+        return _center_symmetric(_assembled(terms, np.empty((self.n, self.n))))
 
     def apply(self, S, tau: float) -> Float[np.ndarray, "n n"]:
         """`T_tau(S)` for a symmetric `S = J S J`."""
@@ -190,12 +264,11 @@ class IIDForward:
         return self._combine(S, 0.0, -1.0, 2.0 * tau)
 
     def parts(self, S) -> tuple[Float[np.ndarray, "n n"], Float[np.ndarray, "n n"]]:
-        """`(J A0(S) J, J B0(S) J)` (symmetric parts, from one product `Lq S`)."""
-        P = self._lq(S)
-        B = self._lq(_transposed(P))  # Lq S Lq'
-        B[self._diag] += self._diag_term(S)
-        P *= 2.0
-        return _symmetrised(_center(P)), _symmetrised(_center(B))
+        """`(J A0(S) J, J B0(S) J)` (symmetric parts, from one product `Lq S`; new arrays)."""
+        P, X = self._products(np.ascontiguousarray(S, np.float64))
+        A = _center_symmetric(_assembled([(2.0, P)], np.empty((self.n, self.n))))
+        B = _center_symmetric(_assembled([(1.0, X)], np.empty((self.n, self.n))))
+        return A, B
 
     def power_start(self, steps: int, rtol: float, counter=None):
         """`(t, S, applications)`: a first point and vector for the root find, by the
@@ -206,7 +279,7 @@ class IIDForward:
         each step brings `S` closer to it at the power method's rate, without a Krylov basis.
         `counter()` is called after each step."""
         S = self.start().copy()
-        S /= np.linalg.norm(S)
+        S /= fnorm(S)
         t = float("nan")
         done = 0
         for _ in range(steps):
@@ -214,15 +287,15 @@ class IIDForward:
             done += 1
             if counter is not None:
                 counter()
-            den = float(np.vdot(S, B))
-            new = float(np.vdot(S, A)) / den if den > 0.0 else float("nan")
+            den = fdot(S, B)
+            new = fdot(S, A) / den if den > 0.0 else float("nan")
             if not (np.isfinite(new) and new > 0.0):
                 break
             B *= new * new
             A *= -new
             B += A
             B += S  # T_t(S)
-            nrm = np.linalg.norm(B)
+            nrm = fnorm(B)
             if not (np.isfinite(nrm) and nrm > 0.0):
                 break
             S, B = B / nrm, None
@@ -233,23 +306,21 @@ class IIDForward:
         return t, S, done
 
     def adjoint(self, R, tau: float) -> Float[np.ndarray, "n n"]:
-        """`T_tau^*(R)` for a symmetric `R` (projected first: `T^*(J R J)`)."""
+        """`T_tau^*(R)` for a symmetric `R` (projected first: `T^*(J R J)`; a new array)."""
         R = _center(np.array(R, np.float64))
-        P = self._lqt(R)
-        X = self._lqt(_transposed(P))  # Lq' R Lq
-        X *= tau * tau
-        P *= -2.0 * tau
-        X += P
-        X += R
+        P, Pt, X = self._scratch()
+        self._lqt(R, P)
+        self._lqt(_transpose_into(P, Pt), X)  # Lq' R Lq
         i, j = self._i, self._j
-        wgt = (tau * tau) * self._ca2 * R[i, i]
+        wgt = self._ca2 * R[i, i]
         n = self.n
         d = np.bincount(i, weights=wgt, minlength=n) + np.bincount(j, weights=wgt, minlength=n)
         X[self._diag] += d
         flat = X.reshape(-1)
         np.subtract.at(flat, i * n + j, wgt)
         np.subtract.at(flat, j * n + i, wgt)
-        return _symmetrised(_center(X))
+        terms = ((1.0, R), (-2.0 * tau, P), (tau * tau, X))
+        return _center_symmetric(_assembled(terms, np.empty((n, n))))
 
     #: the tolerance of the Newton root find's first eigen-solves (see `FIRST_TOL`)
     first_tol = property(lambda self: FIRST_TOL)
@@ -263,8 +334,8 @@ class IIDForward:
         the quadratic `1 - tau a + tau^2 b = 1`); at an eigenvector of `T` with eigenvalue 1 it
         is the threshold itself. `nan` when `<S, B(S)> <= 0`."""
         a, b = self.parts(S)
-        den = float(np.vdot(S, b))
-        return float(np.vdot(S, a)) / den if den > 0.0 else float("nan")
+        den = fdot(S, b)
+        return fdot(S, a) / den if den > 0.0 else float("nan")
 
 
 #: the tolerance of the first eigen-solves (right and left vectors at the first point): the
@@ -284,9 +355,9 @@ class QuadraticModel:
 
     def __init__(self, op: IIDForward, U, V):
         A, B = op.parts(V)
-        n0 = float(np.vdot(U, V))
-        self.a = float(np.vdot(U, A)) / n0 if n0 else float("nan")
-        self.b = float(np.vdot(U, B)) / n0 if n0 else float("nan")
+        n0 = fdot(U, V)
+        self.a = fdot(U, A) / n0 if n0 else float("nan")
+        self.b = fdot(U, B) / n0 if n0 else float("nan")
         self.valid = bool(np.isfinite(self.a) and np.isfinite(self.b) and self.a > 0 < self.b)
 
     def value(self, t: float) -> float:

@@ -13,6 +13,7 @@ stage.
 from __future__ import annotations
 
 import collections
+import math
 import sys
 import time
 from typing import NamedTuple
@@ -88,6 +89,10 @@ class Tracker:
         self.planned = 0  # solves still planned after the current one
         self.stage_name = "eigen-solve"
         self.ticks: collections.deque = collections.deque(maxlen=RATE_WINDOW + 1)
+        self.first_residual = None  # (applications, log10 residual) of the current solve
+        self.current_left = None  # applications the residual's decay projects for it
+        self.after = None  # applications expected after the current solve (`expect`)
+        self.current_expected = None  # ... and in it
 
     @property
     def enabled(self) -> bool:
@@ -117,7 +122,27 @@ class Tracker:
         self.solves += 1
         self.solve_apps = self.applications
         self.planned = max(0, self.planned - 1) if planned is None else int(planned)
+        self.first_residual = self.current_left = self.current_expected = None
         self.report()
+
+    def expect(self, after: float | None, current: float | None = None) -> None:
+        """The applications expected after the current solve, and in it (`current`, until its
+        residuals say more); `None`: the mean per solve times the solves planned."""
+        self.after = None if after is None else max(0.0, float(after))
+        self.current_expected = None if current is None else max(0.0, float(current))
+
+    def residual(self, est: float, tol: float) -> None:
+        """The current solve's residual `est` after its latest application, and its target
+        `tol`: the solve's remaining applications are projected from the decay so far."""
+        if not (est > 0.0 and tol > 0.0 and math.isfinite(est)):
+            return
+        here = (self.applications, math.log10(est))
+        if self.first_residual is None:
+            self.first_residual = here
+            return
+        (a0, l0), (a1, l1) = self.first_residual, here
+        if a1 > a0 and l1 < l0:
+            self.current_left = max(0.0, (l1 - math.log10(tol)) * (a1 - a0) / (l0 - l1))
 
     def tick(self, k: int = 1) -> None:
         self.applications += k
@@ -135,7 +160,12 @@ class Tracker:
     def projected(self) -> int:
         per = self.solve_apps / self.solves if self.solves else self.default_per_solve
         current = max(0, per - (self.applications - self.solve_apps))
-        return int(round(self.applications + current + self.planned * per))
+        if self.current_left is not None:
+            current = self.current_left
+        elif self.current_expected is not None:
+            current = max(0.0, self.current_expected - (self.applications - self.solve_apps))
+        later = self.planned * per if self.after is None else self.after
+        return int(round(self.applications + current + later))
 
     def snapshot(self) -> ThresholdProgress:
         now = time.perf_counter()

@@ -57,6 +57,7 @@ from .._results import AbstractResult
 from .._validate import concrete
 from . import radius as _radius
 from .errors import require_x64
+from .fixed_sums import fdot, fnorm
 from .geneig import GenEigIID
 from .geneig_bracket import forward_bracket_rho
 from .host_krylov import perron_krylov
@@ -375,6 +376,9 @@ SCAN_LOOSE_MARGIN = 1e3
 LOOSE_TOL = 1e-8
 LOOSE_FACTOR = 1e-2
 LOOSE_MARGIN = 1e3
+#: the progress estimate's applications of a solve at a final-bracket end (warm-started a
+#: bracket width away: a few applications and the true residual)
+NEAR_APPS = 3
 
 
 class _NewtonRho:
@@ -429,9 +433,11 @@ class _NewtonRho:
         step whose Ritz residual reaches `tol`, where ARPACK fills its basis first), and the
         true residual from one more application (counted)."""
         start = self.op.start() if v0 is None else v0
-        rho, x, apps, _ = perron_krylov(apply, self.shape, start, tol=tol, m=ncv)
+        tr = self.tracker
+        monitor = (lambda est: tr.residual(est, tol)) if tr.enabled else None
+        rho, x, apps, _ = perron_krylov(apply, self.shape, start, tol=tol, m=ncv, monitor=monitor)
         v = _normalise(x, self.shape)
-        res = float(np.linalg.norm(apply(v) - rho * v)) / max(abs(rho), 1e-300)
+        res = fnorm(apply(v) - rho * v) / max(abs(rho), 1e-300)
         return self._accept(float(rho), int(apps) + 1, res, v, tau, tol)
 
     def _solve_jax(self, tau, adjoint, v0, tol):
@@ -524,9 +530,9 @@ class _NewtonRho:
         (t0, v0), (t1, v1) = self._hist
         if t1 == t0 or abs(tau - t1) > 2.0 * abs(t1 - t0):  # no extrapolation far out
             return self.v
-        v0 = v0 if float(np.vdot(v0, v1)) >= 0 else -v0  # eigenvectors up to sign
+        v0 = v0 if fdot(v0, v1) >= 0 else -v0  # eigenvectors up to sign
         x = v1 + (tau - t1) / (t1 - t0) * (v1 - v0)
-        return x if np.all(np.isfinite(x)) and np.linalg.norm(x) > 0 else self.v
+        return x if np.all(np.isfinite(x)) and fnorm(x) > 0 else self.v
 
     def slope(self, tau: float, planned: int | None = None) -> float:
         """`d rho / d tau = <U, (dT/dtau) V> / <U, V>` at the last right vector `V` (the left
@@ -540,8 +546,8 @@ class _NewtonRho:
         r = self._solve(tau, True, u0, tol=max(self.tol, SLOPE_TOL))
         self.u = r.vector
         self.tracker.solve_done(planned)
-        num = float(np.vdot(self.u, self.op.dtau(self.v, tau)))
-        den = float(np.vdot(self.u, self.v))
+        num = fdot(self.u, self.op.dtau(self.v, tau))
+        den = fdot(self.u, self.v)
         return num / den if den != 0.0 else float("nan")
 
 
@@ -641,6 +647,8 @@ def _newton_threshold(core, *, tol, bracket, scan, radius_tol, want_vectors, pro
         prev = None  # the last evaluation (tau, rho), for the secant slope
         model = tm = None  # i.i.d.: the quadratic model of rho and the point it is from
         first_tol = getattr(op, "first_tol", LOOSE_TOL)
+        iid = hasattr(op, "quadratic_model") and tracker.enabled
+        tight = 0.0
         for it in range(NEWTON_MAXITER):
             if prev is None:
                 rtol = first_tol
@@ -654,7 +662,16 @@ def _newton_threshold(core, *, tol, bracket, scan, radius_tol, want_vectors, pro
             rtol = max(radius_tol, rtol)
             # a step within a few final brackets of the last point starts close to its vector
             near = prev is not None and abs(tau - prev[0]) <= 4.0 * tol * tau
+            a0 = tracker.applications
             rho = f.rho(tau, planned=max(1, 4 - it) + 1 + scan, tol=rtol, steer=True, near=near)
+            if iid and it == 0:
+                # the solves to come, in applications, from this one's rate per decade of
+                # residual: the left solve to the same tolerance, the tight solve, the ends
+                rate = (tracker.applications - a0) / max(1.0, -np.log10(first_tol))
+                tight = rate * max(0.0, np.log10(first_tol / radius_tol)) + 1
+                tracker.expect(after=tight + 2 * NEAR_APPS, current=tracker.applications - a0)
+            elif iid:
+                tracker.expect(after=NEAR_APPS, current=NEAR_APPS)
             if not f.sure:  # a loose value near 1: it steers the step, the bracket stays
                 pass
             elif rho < 1.0:
@@ -676,6 +693,8 @@ def _newton_threshold(core, *, tol, bracket, scan, radius_tol, want_vectors, pro
             if hasattr(op, "quadratic_model"):  # i.i.d.: T_tau is quadratic in tau
                 plan = max(1, 3 - it) + 1 + scan
                 new, d, model, tm = _quadratic_step(f, model, tm, tau, rho, first_tol, plan)
+                if it == 0:
+                    tracker.expect(after=2 * NEAR_APPS, current=tight)
                 if d is not None and abs(new - tau) <= 0.25 * tol * tau:
                     tau, converged = new, True  # the final bracket is checked below
                     break
@@ -721,11 +740,16 @@ def _newton_threshold(core, *, tol, bracket, scan, radius_tol, want_vectors, pro
         (blo, bhi), (rlo, rhi) = _tight_bracket(f.records, tau)
         if not (np.isfinite(blo) and np.isfinite(bhi) and bhi - blo <= tol * bhi):
             delta = 0.45 * tol * tau
-            for t in (tau - delta, tau + delta):
-                if not (np.isfinite(blo) and blo >= tau - delta and t < tau) and not (
-                    np.isfinite(bhi) and bhi <= tau + delta and t > tau
-                ):
-                    f.rho(t, planned=scan + 1, near=True)
+            ends = [
+                t
+                for t in (tau - delta, tau + delta)
+                if not (np.isfinite(blo) and blo >= tau - delta and t < tau)
+                and not (np.isfinite(bhi) and bhi <= tau + delta and t > tau)
+            ]
+            for i, t in enumerate(ends):
+                if iid:
+                    tracker.expect(after=NEAR_APPS * (len(ends) - 1 - i), current=NEAR_APPS)
+                f.rho(t, planned=scan + 1, near=True)
             (blo, bhi), (rlo, rhi) = _tight_bracket(f.records, tau)
             while not (np.isfinite(blo) and np.isfinite(bhi) and bhi - blo <= tol * bhi):
                 # rho - 1 at the bracket ends has the other sign than Newton's model said:
@@ -757,6 +781,7 @@ def _newton_threshold(core, *, tol, bracket, scan, radius_tol, want_vectors, pro
         if scan:
             tracker.stage("scan", planned=scan)
             pairs, mono, note = _scan(f, tau, scan)
+        tracker.expect(after=0, current=0)
         tracker.stage("done", planned=0)
     res = ThresholdResult(
         float(tau),

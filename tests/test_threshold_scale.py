@@ -390,3 +390,26 @@ def test_newton_size_rule_in_the_refusal_and_the_cli(capsys):
     args = ["threshold", "--graph", "cycle:16", "--model", "markov", "--p", "0.3", "--q", "0.8"]
     assert main([*args, "--max-gib", f"{gib:.12f}"]) != 0
     assert f"holds {thr.NEWTON_COPIES} of them" in capsys.readouterr().err
+
+
+def test_progress_projects_a_solve_from_its_residual_decay():
+    # a solve whose residual falls one decade every 2 applications, from 1e-2 to a 1e-12
+    # target: after 4 applications (1e-2 -> 1e-4) the projection is the 16 applications of
+    # the 8 decades left, plus what the caller expects after it; a stalled start is capped at
+    # DECAY_CAP times the expected size; a finished solve forgets the projection
+    t = prog.Tracker(lambda p: None, every=1e9)
+    t.expect(after=10, current=30)
+    assert t.projected() == 40
+    t.residual(1e-2, 1e-12)
+    for k in range(1, 5):
+        t.tick()
+        t.residual(10.0 ** (-2 - k / 2), 1e-12)
+    assert t.projected() == 4 + 16 + 10
+    t.solve_done()
+    assert t.current_left is None and t.first_residual is None
+    t.expect(after=0, current=5)
+    t.residual(1.0, 1e-12)
+    for _ in range(4):
+        t.tick()
+        t.residual(0.99, 1e-12)  # hardly falls: the raw projection is thousands
+    assert t.projected() == 8 + prog.DECAY_CAP * 5

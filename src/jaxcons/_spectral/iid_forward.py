@@ -118,25 +118,25 @@ def _transpose_into(X: np.ndarray, out: np.ndarray) -> np.ndarray:
     return out
 
 
-def _assembled(terms, out: np.ndarray) -> np.ndarray:
-    """The symmetric part of `sum_k c_k M_k` (`terms`: pairs `(c_k, M_k)` of square arrays)
-    written into `out`, tile pair by tile pair (one read of each `M_k`, one write of `out`,
-    no full-size temporary); `out` is exactly symmetric."""
+def _assembled(terms, out: np.ndarray, upper=None) -> np.ndarray:
+    """The symmetric part of `sum_k c_k M_k` (`terms`: pairs `(c_k, M_k)` of square arrays),
+    plus `c M` for `upper = (c, M)`, a symmetric `M` of which only the tiles on and above the
+    diagonal are filled (`_upper_product`), written into `out` tile pair by tile pair (one
+    read of each array, one write of `out`, no full-size temporary); `out` is exactly
+    symmetric."""
     n = out.shape[0]
 
     def tile(rs, cs):
-        acc = None
+        acc = np.zeros((rs.stop - rs.start, cs.stop - cs.start))
         for c, M in terms:
-            t = M[rs, cs] * c if c != 1.0 else M[rs, cs].copy()
-            if acc is None:
-                acc = t
-            else:
-                acc += t
+            acc += M[rs, cs] * c if c != 1.0 else M[rs, cs]
         return acc
 
     def row(a):
         ra = slice(a, min(n, a + _TILE))
         D = tile(ra, ra)
+        if upper is not None:
+            D += upper[1][ra, ra] * upper[0]
         D += D.T.copy()
         D *= 0.5
         out[ra, ra] = D
@@ -145,6 +145,8 @@ def _assembled(terms, out: np.ndarray) -> np.ndarray:
             U = tile(ra, rb)
             U += tile(rb, ra).T
             U *= 0.5
+            if upper is not None:
+                U += upper[1][ra, rb] * upper[0]
             out[ra, rb] = U
             out[rb, ra] = U.T
 
@@ -203,6 +205,7 @@ class IIDForward:
         self.n = core.n
         self.Lq, self.LqT = core.Lq, core.LqT
         self._rows = _row_blocks(self.Lq), _row_blocks(self.LqT)
+        self._csr = self.Lq.tocsr()
         i, j = core.dst, core.src
         self._i, self._j, self._ca2 = i, j, core.ca2
         self._diag = np.diag_indices(core.n)
@@ -236,14 +239,33 @@ class IIDForward:
 
     def _products(self, S, second: bool = True):
         """`(P, X)` = `(Lq S, Lq S Lq' + D(S))` in the work arrays (`X` is `None` without
-        `second`); `S Lq' = (Lq S)'` on a symmetric `S`."""
-        P, Pt, X = self._scratch()
+        `second`; only its tiles on and above the diagonal are filled, `_upper_product`);
+        `S Lq' = (Lq S)'` on a symmetric `S`."""
+        P, _, X = self._scratch()
         self._lq(S, P)
         if not second:
             return P, None
-        self._lq(_transpose_into(P, Pt), X)  # Lq S Lq'
+        self._upper_product(P, X)
         X[self._diag] += self._diag_term(S)
         return P, X
+
+    def _upper_product(self, P, X) -> None:
+        """The tiles on and above the diagonal of `X = Lq P'` (symmetric when `P = Lq S`,
+        `S` symmetric: half the work of the full product). Column tile `c:d` is
+        `Lq[:d] @ P[c:d]'` (a column block of `P'` is a transposed row block of `P`: no full
+        transpose); each entry is one row of one product, whatever the threads."""
+        L, n = self._csr, self.n
+
+        def one(c):
+            d = min(n, c + _TILE)
+            Z = np.ascontiguousarray(P[c:d].T)
+            Y = np.zeros((d, d - c))
+            _sparsetools.csr_matvecs(
+                d, n, d - c, L.indptr, L.indices, L.data, Z.reshape(-1), Y.reshape(-1)
+            )
+            X[:d, c:d] = Y
+
+        _tiles(one, n)
 
     def _combine(self, S, c0: float, c1: float, c2: float) -> Float[np.ndarray, "n n"]:
         """`J (c0 S + c1 A0(S) + c2 B0(S)) J` for a symmetric `(n, n)` `S` (a new array).
@@ -252,8 +274,9 @@ class IIDForward:
         arrays, then centred."""
         S = np.ascontiguousarray(S, np.float64)
         P, X = self._products(S, second=c2 != 0.0)
-        terms = [(c, M) for c, M in ((c0, S), (2.0 * c1, P), (c2, X)) if c != 0.0]
-        return _center_symmetric(_assembled(terms, np.empty((self.n, self.n))))
+        terms = [(c, M) for c, M in ((c0, S), (2.0 * c1, P)) if c != 0.0]
+        upper = (c2, X) if c2 != 0.0 else None
+        return _center_symmetric(_assembled(terms, np.empty((self.n, self.n)), upper))
 
     def apply(self, S, tau: float) -> Float[np.ndarray, "n n"]:
         """`T_tau(S)` for a symmetric `S = J S J`."""
@@ -267,7 +290,7 @@ class IIDForward:
         """`(J A0(S) J, J B0(S) J)` (symmetric parts, from one product `Lq S`; new arrays)."""
         P, X = self._products(np.ascontiguousarray(S, np.float64))
         A = _center_symmetric(_assembled([(2.0, P)], np.empty((self.n, self.n))))
-        B = _center_symmetric(_assembled([(1.0, X)], np.empty((self.n, self.n))))
+        B = _center_symmetric(_assembled([], np.empty((self.n, self.n)), (1.0, X)))
         return A, B
 
     def power_start(self, steps: int, rtol: float, counter=None):

@@ -24,6 +24,11 @@ from .._errors import InputError
 PROGRESS_EVERY = 2.0
 #: applications over which the time per application is averaged.
 RATE_WINDOW = 16
+#: a solve's residual decay projects its end from this many applications on, and at most
+#: `DECAY_CAP` times the applications expected for it (a Krylov residual may stall before
+#: it falls)
+DECAY_MIN = 4
+DECAY_CAP = 2.0
 
 
 class ThresholdProgress(NamedTuple):
@@ -141,8 +146,11 @@ class Tracker:
             self.first_residual = here
             return
         (a0, l0), (a1, l1) = self.first_residual, here
-        if a1 > a0 and l1 < l0:
-            self.current_left = max(0.0, (l1 - math.log10(tol)) * (a1 - a0) / (l0 - l1))
+        if a1 - a0 >= DECAY_MIN and l1 < l0:
+            left = max(0.0, (l1 - math.log10(tol)) * (a1 - a0) / (l0 - l1))
+            if self.current_expected is not None:  # a residual that stalls at first
+                left = min(left, DECAY_CAP * self.current_expected)
+            self.current_left = left
 
     def tick(self, k: int = 1) -> None:
         self.applications += k

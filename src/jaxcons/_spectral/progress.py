@@ -8,6 +8,11 @@ many (the first applications of each compiled program include its compilation, w
 all-time mean would carry to the end), else the mean since the start. The
 callback gets a `ThresholdProgress` at most every `every` seconds, and once at the end of each
 stage.
+
+A solve that reports its residual after each application (`residual`) is projected from the
+residual's own decay instead: the decades still to go at the rate of its last few (a Krylov
+solve's residual falls about geometrically); a caller that knows the sizes of the solves to
+come says so in applications (`expect`), in place of the mean per solve.
 """
 
 from __future__ import annotations
@@ -29,6 +34,9 @@ RATE_WINDOW = 16
 #: it falls)
 DECAY_MIN = 4
 DECAY_CAP = 2.0
+#: residuals over which the decay is measured (the last ones: a Krylov residual falls
+#: faster once the Ritz values near the Perron value have separated)
+DECAY_WINDOW = 8
 
 
 class ThresholdProgress(NamedTuple):
@@ -94,7 +102,7 @@ class Tracker:
         self.planned = 0  # solves still planned after the current one
         self.stage_name = "eigen-solve"
         self.ticks: collections.deque = collections.deque(maxlen=RATE_WINDOW + 1)
-        self.first_residual = None  # (applications, log10 residual) of the current solve
+        self.first_residual = None  # the last (applications, log10 residual) of the solve
         self.current_left = None  # applications the residual's decay projects for it
         self.after = None  # applications expected after the current solve (`expect`)
         self.current_expected = None  # ... and in it
@@ -143,9 +151,9 @@ class Tracker:
             return
         here = (self.applications, math.log10(est))
         if self.first_residual is None:
-            self.first_residual = here
-            return
-        (a0, l0), (a1, l1) = self.first_residual, here
+            self.first_residual = collections.deque(maxlen=DECAY_WINDOW)
+        self.first_residual.append(here)
+        (a0, l0), (a1, l1) = self.first_residual[0], here
         if a1 - a0 >= DECAY_MIN and l1 < l0:
             left = max(0.0, (l1 - math.log10(tol)) * (a1 - a0) / (l0 - l1))
             if self.current_expected is not None:  # a residual that stalls at first

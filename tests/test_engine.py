@@ -253,7 +253,8 @@ def test_lyapunov_chunk_and_tile_invariance():
 
 
 def test_device_count_invariance_all_estimators():
-    """1, 2 and 4 host devices: the test estimator, plain statistics and Lyapunov, bitwise."""
+    """1 and 3 host devices (uneven shares of the tiles): the test estimator, plain statistics and
+    Lyapunov, bitwise."""
     code = textwrap.dedent(
         """
         import sys
@@ -263,10 +264,10 @@ def test_device_count_invariance_all_estimators():
         import numpy as np, jaxcons as jc
         from test_engine import Walk, WalkPaths, _walk, KEY
         from jaxcons._engine import Threefry, make_plan, run
-        assert len(jax.devices()) == 4
+        assert len(jax.devices()) == 3
         m = jc.MarkovModel(jc.paper4(), p=0.3, q=0.6)
         out = {}
-        for d in (1, 2, 4):
+        for d in (1, 3):
             dev = jax.devices()[:d]
             r = jc.simulate(m, 0.9, [5, 2, 1, 1], paths=3000, steps=4, seed=4, progress=False,
                             devices=dev, estimator="plain")
@@ -274,20 +275,20 @@ def test_device_count_invariance_all_estimators():
             w = run(Walk(3), make_plan(Walk(3), 1500, dev), KEY, Threefry()).result.cols
             wp = run(WalkPaths(3, ((3, 2),), 64, 128), make_plan(WalkPaths(3), 300, dev),
                      KEY, Threefry()).result
-            # full chunks of 2048 and a last one of 852 paths: tile shares [1, 1, 0, 0] on 4
+            # a full chunk of 1536 and a last one of 600 paths: tile shares [1, 1, 0] on 3
             small = Walk(3, lo=512, hi=512)
-            ws = run(small, make_plan(small, 2900, dev, 2048), KEY, Threefry())
+            ws = run(small, make_plan(small, 2136, dev, 1536), KEY, Threefry())
             assert ws.chunks_run == 2
             out[d] = ([getattr(r, k) for k in jc.SimulationResult.SERIES]
                       + [x.per_path for x in lam.results] + list(w.values()) + list(wp)
                       + list(ws.result.cols.values()))
-        for d in (2, 4):
+        for d in (3,):
             for x, y in zip(out[1], out[d], strict=True):
                 assert np.array_equal(x, y, equal_nan=True)
         print("OK")
     """
     ).replace("TESTS_DIR", repr(os.path.dirname(__file__)))
-    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4")
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=3")
     env.pop("JAX_NUM_CPU_DEVICES", None)
     out = subprocess.run(
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=400, env=env

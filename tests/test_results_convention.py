@@ -23,7 +23,8 @@ X0 = [5.0, 2.0, 1.0, 1.0]
 def _instances():
     """One instance of every public result type, from the cheapest call that returns it."""
     bounds = jc.almost_sure_bounds(MODEL)
-    cls = jc.classify(MODEL, 0.5, paths=64, steps=60, burn_in=20)
+    # the three Lyapunov runs share one shape (one compiled program)
+    cls = jc.classify(MODEL, 0.5, paths=32, steps=40, burn_in=10)
     scan = jc.lyapunov_scan(MODEL, [0.5, 1.0], paths=32, steps=40, burn_in=10)
     return {
         "Bound": bounds.tau_indegree,

@@ -317,15 +317,16 @@ def test_no_spanning_tree_warns():
 
 # --------------------------------------------------------------------------------- devices
 def test_device_count_invariance_bitwise():
-    """1, 2 and 4 host devices (one subprocess with 4 CPU devices) give identical results."""
+    """1 and 3 host devices (one subprocess with 3 CPU devices: uneven shares of the tiles)
+    give identical results."""
     code = textwrap.dedent("""
         import jax
-        jax.config.update("jax_num_cpu_devices", 4)
+        jax.config.update("jax_num_cpu_devices", 3)
         import numpy as np, jaxcons as jc
         m = jc.MarkovModel(jc.paper4(), p=0.3, q=0.6)
         rs = [jc.simulate(m, 1.0, [5, 2, 1, 1], paths=9000, steps=5, seed=4, progress=False,
                           estimator="plain",
-                          devices=jax.devices()[:d]) for d in (1, 2, 4)]
+                          devices=jax.devices()[:d]) for d in (1, 3)]
         # and a graph past the written-out size: the native kernel (auto) and the XLA
         # program's array layout (the fallback without the library)
         big = jc.MarkovModel(jc.cycle(100), p=0.3, q=0.6)
@@ -333,7 +334,7 @@ def test_device_count_invariance_bitwise():
         for kernel in ("auto", "xla"):
             rb = [jc.simulate(big, 0.4, np.arange(100.0), paths=2500, steps=3, seed=4,
                               progress=False, estimator="plain", exact="off", kernel=kernel,
-                              devices=jax.devices()[:d]) for d in (1, 2, 4)]
+                              devices=jax.devices()[:d]) for d in (1, 3)]
             assert rb[0].metadata["layout"] == "arrays"
             groups.append(rb)
         assert groups[2][0].metadata["kernel"] == "xla"
@@ -349,7 +350,7 @@ def test_device_count_invariance_bitwise():
         [sys.executable, "-c", code], capture_output=True, text=True, timeout=300, env=env
     )
     assert out.returncode == 0, out.stderr[-2000:]
-    assert "OK [1, 2, 4]" in out.stdout
+    assert "OK [1, 3]" in out.stdout
 
 
 def test_a_model_without_array_draws_is_refused_past_the_written_out_size():

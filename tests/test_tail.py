@@ -182,8 +182,9 @@ def test_native_kernel_gives_the_same_tail():
 
 
 def test_tail_bitwise_invariant_to_the_device_count():
-    """1, 2 and 4 host devices (a subprocess with 4 CPU devices) give the same k_hat and trust,
-    plain (both kernels) and guided, with more paths than TAIL_ENTRIES (grouped entries)."""
+    """1 and 3 host devices (a subprocess with 3 CPU devices: uneven shares) give the same k_hat
+    and trust, plain (both kernels) and guided, with more paths than TAIL_ENTRIES (grouped
+    entries)."""
     import os
     import subprocess
     import sys
@@ -191,7 +192,7 @@ def test_tail_bitwise_invariant_to_the_device_count():
 
     code = textwrap.dedent("""
         import jax
-        jax.config.update("jax_num_cpu_devices", 4)
+        jax.config.update("jax_num_cpu_devices", 3)
         import numpy as np, jaxcons as jc
         m = jc.MarkovModel(jc.paper4(), p=0.3, q=0.6)
         for kw in (dict(estimator="plain", kernel="xla"), dict(estimator="plain"),
@@ -199,7 +200,7 @@ def test_tail_bitwise_invariant_to_the_device_count():
             paths = 20000 if kw["estimator"] == "plain" else 3000
             rs = [jc.simulate(m, 1.1, [5, 2, 1, 1], paths=paths, steps=8, seed=4,
                               progress=False, devices=jax.devices()[:d], **kw)
-                  for d in (1, 2, 4)]
+                  for d in (1, 3)]
             for r in rs[1:]:
                 assert np.array_equal(r.k_hat, rs[0].k_hat), kw
                 assert list(r.trust_d2) == list(rs[0].trust_d2), kw

@@ -17,12 +17,14 @@ Rows per graph, interleaved in the same run, each in a fresh interpreter (its ow
 the default sampler of this tree (`"nodes"`: `proposals.iid_nodes_step`) and, with
 `--baseline-src DIR`, the default sampler of an earlier source tree (`DIR/src`: the baseline;
 `commit` records each row's tree), both with the default generator (`rng="auto"`).
-`--rounds R` repeats the interleaved rows R times. Every time is also given in process CPU
-seconds (`*_cpu_s`, `cpu_seconds_to_*`: all threads; on a shared machine the wall times follow
-the load) with the load average.
+`--rounds R` repeats the interleaved rows R times. `--user-call`: each row also times a
+user's call for 1% (`user_call_1pct`: `simulate` with the defaults and the paths the row
+estimates, in a fresh interpreter: tables, compilation and the run, imports apart). Every
+time is also given in process CPU seconds (`*_cpu_s`, `cpu_seconds_to_*`: all threads; on a
+shared machine the wall times follow the load) with the load average.
 
     .venv/bin/python benchmarks/guided_scale.py [--graphs er:80:0.06:1,...] [--quick]
-        [--baseline-src DIR] [--rounds R] [--paths N]
+        [--baseline-src DIR] [--rounds R] [--paths N] [--user-call]
 
 JSON: `benchmarks/results/guided_scale.json` (written atomically; rows of graphs not rerun are
 kept from the file); `run(...)` returns the same dict (for `benchmarks/scale.py`).
@@ -32,6 +34,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import platform
 import sys
@@ -85,9 +88,9 @@ def _one(spec: str, sampler: str, tau: float, steps: int, pilot: int, paths: int
     if sampler != "default":  # the sampler under test (else the tree's own choice)
         D.default_sampler = lambda *a, **k: sampler
     try:
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         tab = guided_tables(model, tau, steps, x0=x0)
-        t_tab = time.perf_counter() - t
+        t_tab, c_tab = time.perf_counter() - t, time.process_time() - c
         kw = dict(steps=steps, seed=1, estimator="guided", progress=False,
                   devices=jax.devices()[:1], rng=rng or "auto")  # fmt: skip
         # the pilot is the main run itself (`paths`): the compiled program depends on the
@@ -105,8 +108,8 @@ def _one(spec: str, sampler: str, tau: float, steps: int, pilot: int, paths: int
     per_path = max(t_b - t_tab, 1e-9) / paths
     compile_s = max(t_a - t_b, 0.0)
     # the same in process CPU seconds (all threads): on a shared machine wall times follow the
-    # load, CPU times much less
-    cpu_path = max(c_b - t_tab, 1e-9) / paths
+    # load, CPU times much less (the tables' own CPU seconds, not their wall time, come off)
+    cpu_path = max(c_b - c_tab, 1e-9) / paths
     compile_cpu = max(c_a - c_b, 0.0)
     rel = float(r.se_X2[-1] / r.mean_X2[-1])
     z = (r.mean_d2[1:] - tab.m[1:]) / r.se_d2[1:]
@@ -123,6 +126,7 @@ def _one(spec: str, sampler: str, tau: float, steps: int, pilot: int, paths: int
         "pilot_paths": pilot,
         "paths": paths,
         "tables_s": t_tab,
+        "tables_cpu_s": c_tab,
         "pilot_wall_s": t_a,
         "main_wall_s": t_b,
         "compile_s": compile_s,
@@ -140,8 +144,27 @@ def _one(spec: str, sampler: str, tau: float, steps: int, pilot: int, paths: int
         need = paths * (rel / target) ** 2
         out[f"paths_to_{name}"] = need
         out[f"seconds_to_{name}"] = t_tab + compile_s + per_path * need
-        out[f"cpu_seconds_to_{name}"] = t_tab + compile_cpu + cpu_path * need
+        out[f"cpu_seconds_to_{name}"] = c_tab + compile_cpu + cpu_path * need
     return out
+
+
+def _user_call(spec: str, tau: float, steps: int, paths: int) -> dict:
+    """A user's call in this (fresh) interpreter: `simulate(..., estimator="guided",
+    paths=paths)` with every other argument at its default, its wall and process CPU seconds
+    (tables, compilation and the run; the imports before it are timed apart)."""
+    t = time.perf_counter()
+    import jaxcons as jc
+
+    t_imp = time.perf_counter() - t
+    g = jc.from_spec(spec)
+    model = jc.IIDModel(g, 0.8)
+    x0 = np.arange(g.n, dtype=np.float64)
+    t, c = time.perf_counter(), time.process_time()
+    r = jc.simulate(model, tau, x0, estimator="guided", paths=paths, steps=steps, progress=False)
+    wall, cpu = time.perf_counter() - t, time.process_time() - c
+    return {"paths": paths, "wall_s": wall, "cpu_s": cpu, "import_s": t_imp,
+            "rel_se_X2_K": float(r.se_X2[-1] / r.mean_X2[-1]),
+            "load_average": list(os.getloadavg())}  # fmt: skip
 
 
 def _commit(src: str) -> str:
@@ -157,16 +180,18 @@ def _commit(src: str) -> str:
 
 
 def _one_in_subprocess(src: str, spec: str, sampler: str, tau: float, steps: int, pilot: int,
-                       paths: int) -> dict:  # fmt: skip
-    """`_one` in a fresh interpreter importing jaxcons from `src` (its own compilation)."""
+                       paths: int, call: str = "_one") -> dict:  # fmt: skip
+    """`_one` (or `_user_call`: `call`) in a fresh interpreter importing jaxcons from `src`
+    (its own compilation)."""
     import subprocess
 
+    args = (spec, tau, steps, paths) if call == "_user_call" else (spec, sampler, tau, steps,
+                                                                   pilot, paths)  # fmt: skip
     code = (
         "import json, sys\n"
         f"sys.path.insert(0, {os.path.dirname(os.path.abspath(__file__))!r})\n"
         "import guided_scale as B\n"
-        f"print(json.dumps(B._one({spec!r}, {sampler!r}, {tau!r}, {steps!r}, {pilot!r}, "
-        f"{paths!r})))\n"
+        f"print(json.dumps(B.{call}(*{args!r})))\n"
     )
     env = dict(os.environ, PYTHONPATH=os.path.join(src, "src"))
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
@@ -176,7 +201,7 @@ def _one_in_subprocess(src: str, spec: str, sampler: str, tau: float, steps: int
 
 def run(graphs=None, *, steps: int = 100, baseline_max_nodes: int = 300, quick: bool = False,
         out: str | None = OUT, baseline_src: str | None = None, rounds: int = 1,
-        paths: int | None = None) -> dict:  # fmt: skip
+        paths: int | None = None, user_call: bool = False) -> dict:  # fmt: skip
     """Measure every graph of `graphs` (default: `CASES`): this tree's default and grouped
     samplers and, with `baseline_src`, that tree's default, interleaved over `rounds`; returns
     the results dict (and writes it to `out` atomically unless `out` is None)."""
@@ -197,6 +222,11 @@ def run(graphs=None, *, steps: int = 100, baseline_max_nodes: int = 300, quick: 
                     pilot, main = max(64, pilot // 4), max(128, main // 4)
                 row = _one_in_subprocess(src, spec, sampler, case["tau"], steps, pilot, main)
                 row.update(tree=tree, commit=_commit(src), round=rnd)
+                if user_call:  # a user's call for 1%, at the paths this row estimates
+                    need = int(math.ceil(row["paths_to_1pct"]))
+                    row["user_call_1pct"] = _one_in_subprocess(
+                        src, spec, sampler, case["tau"], steps, 0, need, call="_user_call"
+                    )
                 rows.append(row)
                 print(
                     f"{spec:14s} {tree:8s} {row['sampler']:7s} {row['rng']:12s} tables "
@@ -210,6 +240,11 @@ def run(graphs=None, *, steps: int = 100, baseline_max_nodes: int = 300, quick: 
                     f"{row['load_average'][0]:.1f}",
                     flush=True,
                 )
+                if user_call:
+                    u = row["user_call_1pct"]
+                    print(f"{'':14s} {tree:8s} user's call, {u['paths']} paths: {u['wall_s']:.1f} s"
+                          f" wall, {u['cpu_s']:.1f} CPU s, rel se {u['rel_se_X2_K']:.4f}, load "
+                          f"{u['load_average'][0]:.1f}", flush=True)  # fmt: skip
     res = {
         "benchmark": "guided_scale",
         "model": "iid q=0.8, x0 = 0..N-1, tau near tau_dagger",
@@ -322,6 +357,11 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--rounds", type=int, default=1, help="interleaved repetitions")
     ap.add_argument("--paths", type=int, default=None, help="main-run paths (all rows)")
+    ap.add_argument(
+        "--user-call",
+        action="store_true",
+        help="also time a user's call for 1%% in a fresh interpreter (per row)",
+    )
     a = ap.parse_args(argv)
     if a.markov:
         rows = run_markov(recompute_exact=a.recompute_exact)
@@ -337,7 +377,8 @@ def main(argv=None) -> int:
     if bad:
         ap.error(f"unknown graph(s) {bad}; choose from {list(CASES)}")
     run(graphs, steps=a.steps, baseline_max_nodes=a.baseline_max_nodes, quick=a.quick,
-        out=a.out, baseline_src=a.baseline_src, rounds=a.rounds, paths=a.paths)  # fmt: skip
+        out=a.out, baseline_src=a.baseline_src, rounds=a.rounds, paths=a.paths,
+        user_call=a.user_call)  # fmt: skip
     return 0
 
 

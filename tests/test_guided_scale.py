@@ -359,3 +359,45 @@ def test_same_call_same_numbers_whatever_the_free_memory(monkeypatch):
     assert a.metadata["rng"] == b.metadata["rng"]
     for name in ("mean_X", "se_X", "mean_X2", "se_X2", "mean_d2", "se_d2"):
         np.testing.assert_array_equal(getattr(a, name), getattr(b, name))
+
+
+def _tile_case(sampler):
+    """An estimator with the tail diagnostic and a tile of `2 BLOCK` paths, the last 100
+    padding: `(est, ctx)`."""
+    from jaxcons._engine.rng import Threefry, seed_key_words
+    from jaxcons._estimators.base import BLOCK, TileContext
+    from jaxcons._tail import with_tail
+
+    g = er20() if sampler == "nodes" else TRI
+    model = jc.IIDModel(g, 0.7)
+    x0 = np.arange(float(g.n))
+    tab = guided_tables(model, 0.25, 6, x0=x0)
+    est = with_tail(G.GuidedEstimator.build(model, tab, x0=x0, sampler=sampler), 100_000)
+    assert est.columns_after and est.tail_lanes > 0
+    with jax.enable_x64(True):
+        key = jnp.asarray(seed_key_words(5), jnp.uint32)
+        idx = jnp.arange(2 * BLOCK, dtype=jnp.uint32)
+        ctx = TileContext(key, idx, idx < 2 * BLOCK - 100, Threefry(20))
+    return est, ctx
+
+
+@pytest.mark.parametrize("sampler", ["nodes", "modes"])
+def test_columns_after_the_steps_are_the_scans_bit_for_bit(sampler):
+    """The block columns of every step evaluated once after the steps (`fused_blocks`, the
+    default) against the engine's scan, which reduces each step's columns inside its loop:
+    the same bits, the tail diagnostic's lane maxima included, with padding paths in the
+    tile."""
+    import dataclasses
+
+    from jaxcons._engine.core import tile_outputs
+    from jaxcons._estimators.base import BLOCK
+
+    est, ctx = _tile_case(sampler)
+    old = dataclasses.replace(est, columns_after=False)
+    with jax.enable_x64(True):
+        run = jax.jit(lambda e: tile_outputs(e, ctx))
+        (a, ta), (b, tb) = run(est), run(old)
+    assert a.shape == b.shape == (len(G.GUIDED_COLUMNS), 7, 2) and ta.shape == tb.shape
+    np.testing.assert_array_equal(np.asarray(a), np.asarray(b))
+    np.testing.assert_array_equal(np.asarray(ta), np.asarray(tb))
+    np.testing.assert_array_equal(np.asarray(a)[0], [[BLOCK, BLOCK - 100]] * 7)  # "n"

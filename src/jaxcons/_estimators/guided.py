@@ -18,7 +18,14 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from .._engine.core import compiler_options
+from .._engine.core import (
+    COMPILER_OPTIONS,
+    compiler_options,
+    lane_maxima,
+    split_columns,
+    tail_lanes,
+)
+from .._engine.reduce import block_partials, join_lanes
 from .._errors import InputError
 from .._kernels import consensus_step, open_uniform, step_values
 from .._spectral.operators import host_params
@@ -45,13 +52,22 @@ LIBRARY_OFF = {"xla_cpu_experimental_ynn_fusion_type": ""}
 @functools.lru_cache(maxsize=1)
 def guided_compiler_options() -> dict:
     """The engine's `compiler_options()` with `LIBRARY_OFF`, if this XLA knows that option
-    (probed once on a trivial program; an XLA without it has no such library to avoid)."""
+    (probed once on a trivial program; an XLA without it has no such library to avoid). The
+    engine's own options are probed together with it first (one trivial compilation where
+    this XLA knows them all), on their own only if that fails."""
+
+    def accepts(opts):
+        try:
+            jax.jit(lambda v: v + 1, compiler_options=opts).lower(np.float32(0)).compile()
+        except Exception:  # noqa: BLE001 - an older or other XLA
+            return False
+        return True
+
+    every = dict(COMPILER_OPTIONS, **LIBRARY_OFF)
+    if accepts(every):
+        return every
     opts = dict(compiler_options(), **LIBRARY_OFF)
-    try:
-        jax.jit(lambda v: v + 1, compiler_options=opts).lower(np.float32(0)).compile()
-    except Exception:  # noqa: BLE001 - an older or other XLA: the engine's options
-        return compiler_options()
-    return opts
+    return opts if accepts(opts) else compiler_options()
 
 
 class GuidedEstimator(AbstractEstimator):
@@ -108,6 +124,13 @@ class GuidedEstimator(AbstractEstimator):
     #: `CONSENSUS_UNROLL_NODES`): static, so part of the compiled program's cache key.
     unroll_edges: bool = eqx.field(static=True, default=False)
     unroll_nodes: bool = eqx.field(static=True, default=False)
+    #: The block columns of all steps at once after the steps (`fused_blocks`), or, False, per
+    #: step inside the engine's scan (tests compare the two).
+    columns_after: bool = eqx.field(static=True, default=True)
+    #: The nodes sampler's lane order (`proposals.node_layout`'s `perm`: the node held in each
+    #: row of the state) where the states are held relabelled in it (`build`; then `x0`,
+    #: `table`, `src` and `dst` are in lane order too), else None (the graph's labels).
+    lanes: tuple | None = eqx.field(static=True, default=None)
 
     @classmethod
     def build(
@@ -171,6 +194,19 @@ class GuidedEstimator(AbstractEstimator):
                                                   else np.float64)  # fmt: skip
         else:
             table, P, init = ptab.proposal_inputs(prm, sampler)
+        src, dst = np.asarray(prm.src), np.asarray(prm.dst)
+        perm = None
+        if sampler == "nodes" and jnp.dtype(dtype).itemsize < 8 and prm.n:
+            # the states held in the nodes sampler's lane order (by in-degree): the nodes
+            # relabelled once here, so that its step reads `x`, `H` and writes `W_b x` without
+            # a permutation (float32 states only: they take the proposal's own `W_b x`, no
+            # `consensus_step` on the graph's labels)
+            lay = proposals.node_layout(prm.n, src, dst)
+            if lay.padded_nodes == prm.n:
+                perm = lay.perm
+                src, dst = lay.inv[src], lay.inv[dst]
+                x0a = x0a[perm]
+                table = np.asarray(table)[:, perm][:, :, perm]
         return cls(
             graph=model.graph,
             q=prm.q,
@@ -190,8 +226,9 @@ class GuidedEstimator(AbstractEstimator):
             x_init=x_init,
             eps=float(eps),
             dtype=jnp.dtype(dtype),
-            src=tuple(int(v) for v in prm.src),
-            dst=tuple(int(v) for v in prm.dst),
+            src=tuple(int(v) for v in src),
+            dst=tuple(int(v) for v in dst),
+            lanes=None if perm is None else tuple(int(v) for v in perm),
             unroll_edges=len(prm.src) <= UNROLL_EDGES,
             unroll_nodes=model.graph.n <= CONSENSUS_UNROLL_NODES,
         )
@@ -202,14 +239,16 @@ class GuidedEstimator(AbstractEstimator):
     @property
     def layout(self) -> str:
         """What ran, for the metadata and the checkpoint's fingerprint: the sampler, the dtype
-        of the table it reads and the defensive constant."""
+        of the table it reads, the defensive constant and whether the states are held in the
+        nodes sampler's lane order."""
         dt = np.dtype(self.table.dtype).name
+        lanes = "" if self.lanes is None else ", nodes in lane order"
         if self.defense is None:
-            return f"guided-{self.sampler} (table {dt}, delta {self.delta:g})"
+            return f"guided-{self.sampler} (table {dt}, delta {self.delta:g}{lanes})"
         lay = f"guided-{self.sampler} (table {dt}, delta {self.defense_name} {self.delta:g}"
         if self.defense_name == "terminal":
             lay += f", last step weight x{dispatch.TERMINAL:g}"
-        return lay + ")"
+        return lay + lanes + ")"
 
     def step_delta(self, k: int) -> float:
         """`delta_k`, the defensive term of step `k` (`0 <= k < steps`)."""
@@ -251,6 +290,8 @@ class GuidedEstimator(AbstractEstimator):
             return jnp.broadcast_to(jnp.asarray(self.x0, self.dtype)[:, None], (n, t))
         w0, w1 = ctx.rng.node_words(ctx.key, ctx.index, n)
         u = open_uniform(w0, w1, self.dtype)
+        if self.lanes is not None:  # node i's words, in its lane
+            u = u[np.asarray(self.lanes)]
         if self.x_init == "uniform":
             return u.astype(self.dtype)
         from jax.scipy.special import ndtri
@@ -318,6 +359,48 @@ class GuidedEstimator(AbstractEstimator):
         if xn is None:
             xn = consensus_step(self.graph, x, b, s.astype(x.dtype), unroll=self.unroll_nodes)
         return (xn, logw, mode, rng_state), (step_values(xn, ctx.valid), logw)
+
+    def fused_blocks(self, ctx):
+        """The tile's block columns (`AbstractEstimator.fused_blocks`): the steps' compact
+        observations `(X, ||d||^2, log L)` are stacked, shape `(K + 1, T)` each, and the
+        columns (`weighted_columns`) and their block trees (`block_partials`, `join_lanes`,
+        `lane_maxima`) are evaluated once over all the steps instead of inside the step loop,
+        from one set of kernels instead of two (the engine reduces step 0's observation outside
+        its loop, and the loop body holds the columns again). Elementwise operations and the
+        same fixed trees on the same values: the bits of the engine's scan (tests compare
+        them). (Keeping the `(K + 1, N, T)` states to take their values after the steps too made
+        the program smaller still, but not measurably faster to compile, and the run slower;
+        XLA then also fuses, and contracts multiply-adds, differently from the scan.)"""
+        if not self.columns_after:
+            return None
+        state, obs0 = self.init(ctx)
+        if self.steps:
+
+            def body(state, inp):
+                k, xs_k = inp
+                return self.step(ctx, state, k, xs_k)
+
+            ks = jnp.arange(self.steps, dtype=jnp.uint32)
+            _, obs = jax.lax.scan(body, state, (ks, self.inputs()))
+            obs = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), obs0, obs)
+        else:
+            obs = jax.tree_util.tree_map(lambda a: a[None], obs0)
+        vals = self.observe(ctx, obs)  # (K + 1, T) each
+        bcols, tcols = split_columns(self)
+        ops = tuple(c.op for c in bcols)
+        groups = tuple(
+            (op, tuple(c for c in range(len(ops)) if ops[c] == op)) for op in dict.fromkeys(ops)
+        )
+        stacked = tuple(jnp.stack([vals[bcols[c].name] for c in cols]) for _, cols in groups)
+        parts = block_partials(stacked, tuple(op for op, _ in groups), BLOCK)
+        out = jnp.concatenate(join_lanes(parts, tuple(op for op, _ in groups)))  # (C, K+1, nb)
+        order = [c for _, cols in groups for c in cols]
+        if order != sorted(order):
+            out = out[np.argsort(order)]
+        if not tcols:
+            return out
+        lanes = tail_lanes(self)
+        return out, jnp.stack([lane_maxima(vals[c.name], lanes, BLOCK) for c in tcols])
 
     def xla_options(self) -> dict:
         return guided_compiler_options()

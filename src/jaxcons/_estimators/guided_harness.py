@@ -50,7 +50,10 @@ def run_tile(est: GuidedEstimator, seed: int, paths: int, rng=None):
         ctx = TileContext(key, idx, jnp.ones(paths, bool), rng)
         obs, lw, xs, modes = _run_tile_jit(est, ctx)
         obs = {n: np.asarray(v) for n, v in obs.items()}
-        return obs, np.asarray(lw), np.asarray(xs), np.asarray(modes)
+        xs = np.asarray(xs)
+        if est.lanes is not None:  # states held in lane order: back to the graph's labels
+            xs = xs[:, np.argsort(np.asarray(est.lanes))]
+        return obs, np.asarray(lw), xs, np.asarray(modes)
 
 
 #: Paths per tile of `replicate_d2` (whole replicates).

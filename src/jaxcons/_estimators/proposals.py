@@ -349,12 +349,16 @@ def iid_nodes_step(
     a = jnp.asarray(a, f64)
     perm, inv = np.asarray(lay.perm), np.asarray(lay.inv)
     Hd = jnp.asarray(H)
-    # lane order; padding lanes: zero rows and columns
-    pidx = np.where(perm < N, perm, 0)
+    # the nodes already in lane order (a graph relabelled by it): no permutation
+    ordered = perm.shape[0] == N and np.array_equal(perm, np.arange(N))
     pmask = (perm < N)[:, None]
-    xl = jnp.where(pmask, xc[pidx], 0.0)  # (Np, T)
-    yl = jnp.where(pmask, y[pidx], 0.0)
-    Hp = jnp.where(pmask & pmask.T, Hd.astype(gemm_dtype)[pidx][:, pidx], 0)  # (Np, Np)
+    if ordered:
+        xl, yl, Hp = xc, y, Hd.astype(gemm_dtype)
+    else:  # lane order; padding lanes: zero rows and columns
+        pidx = np.where(perm < N, perm, 0)
+        xl = jnp.where(pmask, xc[pidx], 0.0)  # (Np, T)
+        yl = jnp.where(pmask, y[pidx], 0.0)
+        Hp = jnp.where(pmask & pmask.T, Hd.astype(gemm_dtype)[pidx][:, pidx], 0)  # (Np, Np)
     g = jnp.dot(Hp, yl.astype(gemm_dtype), precision="highest")  # (Np, T)
     yHy = jnp.sum(yl * g.astype(f64), 0)
     u0 = yHy + var
@@ -362,10 +366,11 @@ def iid_nodes_step(
         return (jnp.zeros((0, T), bool) if bits else None), jnp.zeros(T, f64), u0, x
     sample = forced is None
     picks = words if sample else forced
-    picks = jnp.concatenate([picks, jnp.zeros((1, T), picks.dtype)])  # (E + 1, T)
+    if np.any(lay.edge >= E):  # padding positions read row E: nothing drawn there
+        picks = jnp.concatenate([picks, jnp.zeros((1, T), picks.dtype)])  # (E + 1, T)
     qx = jnp.concatenate([q, jnp.zeros(1, f64)])
     ax = jnp.concatenate([a, jnp.zeros(1, f64)])
-    hl = jnp.where(pmask[:, 0], jnp.diagonal(Hp).astype(f64), 0.0)  # (Np,)
+    hl = jnp.diagonal(Hp).astype(f64)  # (Np,); padding lanes: 0
     edge = jnp.asarray(lay.edge, jnp.int32)  # (R, B)
     srcl = jnp.asarray(lay.src, jnp.int32)
     R = lay.rows
@@ -421,7 +426,8 @@ def iid_nodes_step(
     bt0 = jnp.zeros((R, B, T) if bits else (1, 1, 1), bool)
     init = (yl, g, yHy, var, jnp.zeros(T, f64), bt0)
     (xn, _, _, _, logr, bt), _ = jax.lax.scan(block, init, xs)
-    xn = jnp.where(pmask, xn, xl)  # lanes without in-edges keep their state
-    xn = xn[inv] + mean
+    if not ordered:
+        xn = jnp.where(pmask, xn, xl)[inv]
+    xn = xn + mean
     b = bt.reshape(R * B, T)[jnp.asarray(lay.pos)] if bits else None
     return b, logr, u0, xn

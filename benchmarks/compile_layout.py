@@ -22,7 +22,6 @@ import platform
 import statistics
 import subprocess
 import sys
-import tempfile
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -99,20 +98,6 @@ def measure(spec, model, unroll, threads):
     return res
 
 
-def atomic_write(path, text):
-    d = os.path.dirname(os.path.abspath(path))
-    os.makedirs(d, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(dir=d, prefix=".tmp-", suffix=os.path.splitext(path)[1])
-    try:
-        with os.fdopen(fd, "w") as f:
-            f.write(text)
-        os.replace(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
 def markdown(results) -> str:
     lines = [
         "| graph | edges | words per step | first call CPU s, now | all written out | ratio |",
@@ -186,7 +171,9 @@ def main(args):
         ]
         c["ratio_median"] = statistics.median(ratios)  # CPU s, all written out / now
         out["cases"][name] = c
-    atomic_write(args.out, json.dumps(out, indent=1) + "\n")
+    from jaxcons._io import atomic_write_bytes
+
+    atomic_write_bytes(args.out, (json.dumps(out, indent=1) + "\n").encode())
     print(markdown(out))
     print(f"wrote {args.out}")
 

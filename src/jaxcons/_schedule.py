@@ -70,7 +70,8 @@ class Schedule(eqx.Module):
     def step_sizes(self, steps: int) -> Float[Array, " steps"]:
         """Shape `(steps,)`: `s_0, ..., s_{steps-1}`."""
         eff = self.effective()
-        return eff[jnp.arange(steps) % self.period]
+        # the index on the host: one gather, instead of device programs for the index too
+        return eff[np.arange(steps) % self.period]
 
     def as_plain(self) -> Schedule:
         """The plain schedule with the same step sizes (maps the `exp` variant to its `tau`)."""

@@ -485,8 +485,10 @@ def run(
             if checkpoint is not None and main:
                 save_checkpoint(checkpoint, fingerprint, acc, extra_val)
         run_fn, dyn = _compiled(est, plan, rng)
-        kw = jnp.asarray(key_words, jnp.uint32)
-        npj = jnp.asarray(paths, jnp.uint32)
+        # host arrays: the jitted program takes them as they are (a conversion on the device
+        # would be a program of its own)
+        kw = np.asarray(key_words, np.uint32)
+        npj = np.uint32(paths)
         outputs = []
         bar = None
         first_path = acc.blocks_done * BLOCK if blocks else 0
@@ -508,8 +510,8 @@ def run(
             return run_fn(
                 dyn,
                 kw,
-                jnp.asarray(starts, jnp.uint32),
-                jnp.asarray(counts, jnp.int32),
+                np.asarray(starts, np.uint32),
+                np.asarray(counts, np.int32),
                 npj,
             )
 

@@ -335,6 +335,9 @@ class GuidedEstimator(AbstractEstimator):
                 mode = sum(b[e].astype(jnp.int32) << (E - 1 - e) for e in range(E))
         elif self.sampler in ("edges", "grouped", "nodes", "chain"):
             words, rng_state = ctx.rng.word_array(rng_state, ctx.key, ctx.index, k, E)
+            # computed once, read by every edge's draw (else XLA copies the generator's rounds
+            # into each consumer's kernel: a larger program, slower to compile)
+            words = jax.lax.optimization_barrier(words)
             q = self.q
             if self.sampler == "chain":  # Markov edges given the current ones, a surrogate value
                 P = jnp.asarray(self.P, jnp.float64)

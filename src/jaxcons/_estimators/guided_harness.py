@@ -19,19 +19,20 @@ from .guided import GuidedEstimator
 def _run_tile_jit(est, ctx):
     state, obs0 = est.init(ctx)
 
-    obs0 = est.observe(ctx, obs0)
-
     def body(st, kx):
         k, xs = kx
         st, ob = est.step(ctx, st, k, xs)
-        return st, (est.observe(ctx, ob), st[1], st[0], st[2])
+        return st, (ob, st[0], st[2])
 
     ks = jnp.arange(est.num_steps(), dtype=jnp.uint32)
-    _, (obs, lw, xs, modes) = jax.lax.scan(body, state, (ks, est.inputs()))
-    obs = {n: jnp.concatenate([obs0[n][None], obs[n]]) for n in obs0}
-    lw = jnp.concatenate([state[1][None], lw])
+    _, (obs, xs, modes) = jax.lax.scan(body, state, (ks, est.inputs()))
+    # the columns of all steps at once after the loop, as `GuidedEstimator.fused_blocks` does
+    # (elementwise: the same values): inside the loop XLA fuses the step into every column's
+    # output and compiles it once per column
+    obs = jax.tree_util.tree_map(lambda a, b: jnp.concatenate([a[None], b]), obs0, obs)
+    lw = obs[1]
     xs = jnp.concatenate([state[0][None], xs])
-    return obs, lw, xs, modes
+    return est.observe(ctx, obs), lw, xs, modes
 
 
 def run_tile(est: GuidedEstimator, seed: int, paths: int, rng=None):

@@ -116,13 +116,16 @@ def test_the_floors_file_pins_exactly_the_declared_floors():
     that are tested."""
     import tomllib
 
+    from packaging.requirements import Requirement
+
     root = Path(__file__).resolve().parents[1]
     deps = tomllib.loads((root / "pyproject.toml").read_text())["project"]["dependencies"]
     floors = {}
     for d in deps:
-        name, _, version = d.partition(">=")
-        assert version, f"{d}: every dependency has a floor"
-        floors[name.strip().lower()] = version.strip()
+        req = Requirement(d)
+        low = [s.version for s in req.specifier if s.operator == ">="]
+        assert len(low) == 1, f"{d}: every dependency has one floor"
+        floors[req.name.lower()] = low[0]
     pins = {}
     for line in (root / ".ci" / "floors.txt").read_text().splitlines():
         line = line.split("#")[0].strip()

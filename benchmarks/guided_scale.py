@@ -19,12 +19,16 @@ the default sampler of this tree (`"nodes"`: `proposals.iid_nodes_step`) and, wi
 `commit` records each row's tree), both with the default generator (`rng="auto"`).
 `--rounds R` repeats the interleaved rows R times. `--user-call`: each row also times a
 user's call for 1% (`user_call_1pct`: `simulate` with the defaults and the paths the row
-estimates, in a fresh interpreter: tables, compilation and the run, imports apart). Every
+estimates, in a fresh interpreter: tables, compilation and the run, imports apart).
+`--cli-call REL_SE`: each row of this tree also runs the command line for that relative
+standard error (`cli_call`: `jaxcons simulate --estimator guided` in a fresh process, imports
+included; the command line gives JAX one host device per core) with the paths the row
+estimates times `CLI_MARGIN`, and records the standard error it reached. Every
 time is also given in process CPU seconds (`*_cpu_s`, `cpu_seconds_to_*`: all threads; on a
 shared machine the wall times follow the load) with the load average.
 
     .venv/bin/python benchmarks/guided_scale.py [--graphs er:80:0.06:1,...] [--quick]
-        [--baseline-src DIR] [--rounds R] [--paths N] [--user-call]
+        [--baseline-src DIR] [--rounds R] [--paths N] [--user-call] [--cli-call 0.002]
 
 JSON: `benchmarks/results/guided_scale.json` (written atomically; rows of graphs not rerun are
 kept from the file); `run(...)` returns the same dict (for `benchmarks/scale.py`).
@@ -167,6 +171,49 @@ def _user_call(spec: str, tau: float, steps: int, paths: int) -> dict:
             "load_average": list(os.getloadavg())}  # fmt: skip
 
 
+#: `--cli-call`: the paths of the command-line run are the row's estimate for the target times
+#: this margin (the standard error of a run varies from seed to seed around the estimate)
+CLI_MARGIN = 1.15
+
+
+def _cli_call(src: str, spec: str, tau: float, steps: int, paths: int) -> dict:
+    """The command line as a user runs it, `jaxcons simulate --estimator guided` in a fresh
+    process (which gives JAX one host device per core), with `x0 = 0..N-1` from a file: the
+    process's wall and CPU seconds, imports included, and what its JSON reports."""
+    import resource
+    import subprocess
+
+    n = int(spec.split(":")[1])
+    with tempfile.TemporaryDirectory() as tmp:
+        x0, js = os.path.join(tmp, "x0.npy"), os.path.join(tmp, "out.json")
+        np.save(x0, np.arange(n, dtype=np.float64))
+        argv = ["simulate", "--graph", spec, "--q", "0.8", "--tau", repr(tau), "--x0", x0,
+                "--estimator", "guided", "--paths", str(paths), "--steps", str(steps),
+                "--json", js, "--quiet"]  # fmt: skip
+        code = "import sys; from jaxcons._cli import main; sys.exit(main(sys.argv[1:]))"
+        env = dict(os.environ, PYTHONPATH=os.path.join(src, "src"))
+        env.pop("XLA_FLAGS", None)
+        env.pop("JAX_NUM_CPU_DEVICES", None)
+        load = os.getloadavg()[0]
+        before = resource.getrusage(resource.RUSAGE_CHILDREN)
+        t = time.perf_counter()
+        subprocess.run([sys.executable, "-c", code, *argv], env=env, check=True,
+                       capture_output=True, text=True)  # fmt: skip
+        wall = time.perf_counter() - t
+        after = resource.getrusage(resource.RUSAGE_CHILDREN)
+        with open(js) as fh:
+            d = json.load(fh)
+    last = d["data"][-1]
+    trust = [r["trust_X2"] for r in d["data"]]
+    return {"paths": paths, "argv": ["jaxcons", *argv[:7], "X0.npy", *argv[8:-3], "--quiet"],
+            "wall_s": wall,
+            "cpu_s": (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime),
+            "devices": d["metadata"].get("devices"),
+            "rel_se_X2_K": float(last["se_X2"] / last["mean_X2"]),
+            "trust_X2_counts": {k: trust.count(k) for k in sorted(set(trust))},
+            "load_before": load, "load_after": os.getloadavg()[0]}  # fmt: skip
+
+
 def _commit(src: str) -> str:
     """The git commit of the source tree `src` (with "+changes" where its files differ)."""
     import subprocess
@@ -201,7 +248,8 @@ def _one_in_subprocess(src: str, spec: str, sampler: str, tau: float, steps: int
 
 def run(graphs=None, *, steps: int = 100, baseline_max_nodes: int = 300, quick: bool = False,
         out: str | None = OUT, baseline_src: str | None = None, rounds: int = 1,
-        paths: int | None = None, user_call: bool = False) -> dict:  # fmt: skip
+        paths: int | None = None, user_call: bool = False,
+        cli_call: float | None = None) -> dict:  # fmt: skip
     """Measure every graph of `graphs` (default: `CASES`): this tree's default and grouped
     samplers and, with `baseline_src`, that tree's default, interleaved over `rounds`; returns
     the results dict (and writes it to `out` atomically unless `out` is None)."""
@@ -227,6 +275,12 @@ def run(graphs=None, *, steps: int = 100, baseline_max_nodes: int = 300, quick: 
                     row["user_call_1pct"] = _one_in_subprocess(
                         src, spec, sampler, case["tau"], steps, 0, need, call="_user_call"
                     )
+                if cli_call and tree == "this":  # the command line to `cli_call` rel. se
+                    est = row["paths"] * (row["rel_se_X2_K"] / cli_call) ** 2
+                    row["cli_call"] = dict(
+                        _cli_call(src, spec, case["tau"], steps, int(math.ceil(CLI_MARGIN * est))),
+                        target_rel_se=cli_call,
+                    )
                 rows.append(row)
                 print(
                     f"{spec:14s} {tree:8s} {row['sampler']:7s} {row['rng']:12s} tables "
@@ -240,6 +294,13 @@ def run(graphs=None, *, steps: int = 100, baseline_max_nodes: int = 300, quick: 
                     f"{row['load_average'][0]:.1f}",
                     flush=True,
                 )
+                if "cli_call" in row:
+                    u = row["cli_call"]
+                    print(f"{'':14s} {tree:8s} command line, {u['paths']} paths on "
+                          f"{u['devices']} devices: {u['wall_s']:.1f} s wall (imports included), "
+                          f"{u['cpu_s']:.1f} CPU s, rel se {u['rel_se_X2_K']:.4f} (target "
+                          f"{cli_call}), trust {u['trust_X2_counts']}, load "
+                          f"{u['load_before']:.1f}", flush=True)  # fmt: skip
                 if user_call:
                     u = row["user_call_1pct"]
                     print(f"{'':14s} {tree:8s} user's call, {u['paths']} paths: {u['wall_s']:.1f} s"
@@ -362,6 +423,14 @@ def main(argv=None) -> int:
         action="store_true",
         help="also time a user's call for 1%% in a fresh interpreter (per row)",
     )
+    ap.add_argument(
+        "--cli-call",
+        type=float,
+        default=None,
+        metavar="REL_SE",
+        help="also time the command line (fresh process, imports included, one device per "
+        "core) for this relative standard error, e.g. 0.002 (per row of this tree)",
+    )
     a = ap.parse_args(argv)
     if a.markov:
         rows = run_markov(recompute_exact=a.recompute_exact)
@@ -378,7 +447,7 @@ def main(argv=None) -> int:
         ap.error(f"unknown graph(s) {bad}; choose from {list(CASES)}")
     run(graphs, steps=a.steps, baseline_max_nodes=a.baseline_max_nodes, quick=a.quick,
         out=a.out, baseline_src=a.baseline_src, rounds=a.rounds, paths=a.paths,
-        user_call=a.user_call)  # fmt: skip
+        user_call=a.user_call, cli_call=a.cli_call)  # fmt: skip
     return 0
 
 

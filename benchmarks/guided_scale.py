@@ -264,6 +264,8 @@ def run(graphs=None, *, steps: int = 100, baseline_max_nodes: int = 300, quick: 
         for spec in graphs:
             case = CASES[spec]
             for tree, src, sampler in trees:
+                if tree == "baseline" and int(spec.split(":")[1]) > baseline_max_nodes:
+                    continue  # the baseline's rows of the largest graphs take too long
                 pilot, main = case[sampler]
                 main = paths or main
                 if quick:

@@ -26,7 +26,7 @@ import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-from peers.common import processor  # noqa: E402
+from peers.common import processor, spread, write_results  # noqa: E402
 
 #: (name, graph spec, model): graphs whose array layout needs 9 to 64 words per step (i.i.d.
 #: links: four edges per word; Markov: two), and one past 64 (both variants loop: a control)
@@ -155,14 +155,7 @@ def main(args):
         c["words_per_step"] = first["words_per_step"]
         c["layout"], c["rng"], c["kernel"] = first["layout"], first["rng"], first["kernel"]
         for v in VARIANTS:
-            c[v] = {
-                k: {
-                    "median": statistics.median(x[k] for x in rs[v]),
-                    "min": min(x[k] for x in rs[v]),
-                    "max": max(x[k] for x in rs[v]),
-                }
-                for k in ("first_s", "first_cpu_s")
-            }
+            c[v] = spread(rs[v], ("first_s", "first_cpu_s"))
             c[v]["unroll_words"] = rs[v][0]["unroll_words"]
             c[v]["rounds"] = rs[v]
         ratios = [
@@ -171,11 +164,7 @@ def main(args):
         ]
         c["ratio_median"] = statistics.median(ratios)  # CPU s, all written out / now
         out["cases"][name] = c
-    from jaxcons._io import atomic_write_bytes
-
-    atomic_write_bytes(args.out, (json.dumps(out, indent=1) + "\n").encode())
-    print(markdown(out))
-    print(f"wrote {args.out}")
+    write_results(args.out, out, markdown(out))
 
 
 if __name__ == "__main__":

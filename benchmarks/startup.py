@@ -19,14 +19,13 @@ import json
 import os
 import platform
 import resource
-import statistics
 import subprocess
 import sys
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-from peers.common import processor  # noqa: E402
+from peers.common import processor, spread, write_results  # noqa: E402
 
 #: (name, Python code run in a fresh interpreter)
 COMMANDS = [
@@ -119,21 +118,10 @@ def main(args):
         cmds = {}
         for cmd, _ in COMMANDS:
             xs = runs[name][cmd]
-            cmds[cmd] = {
-                k: {
-                    "median": statistics.median(x[k] for x in xs),
-                    "min": min(x[k] for x in xs),
-                    "max": max(x[k] for x in xs),
-                }
-                for k in ("wall_s", "cpu_s")
-            }
+            cmds[cmd] = spread(xs, ("wall_s", "cpu_s"))
             cmds[cmd]["load_max"] = max(x["load"] for x in xs)
         out["variants"][name] = {"ml_dtypes": versions[name], "commands": cmds}
-    from jaxcons._io import atomic_write_bytes
-
-    atomic_write_bytes(args.out, (json.dumps(out, indent=1) + "\n").encode())
-    print(markdown(out))
-    print(f"wrote {args.out}")
+    write_results(args.out, out, markdown(out))
 
 
 if __name__ == "__main__":

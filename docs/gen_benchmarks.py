@@ -92,6 +92,11 @@ DESCRIPTIONS = {
         "Graph families and edge-list files at scale against the previous edge-by-edge "
         "construction (`benchmarks/graph_inputs.py`)."
     ),
+    "startup": (
+        "Start-up time of a fresh process (`import ml_dtypes`, `import jaxcons`, "
+        "`jaxcons --help`) with the installed ml_dtypes beside another release "
+        "(`benchmarks/startup.py`)."
+    ),
     "scaling": (
         "The same Monte Carlo run on 1 device, 2 host devices and 2 processes: bitwise equal "
         "results and the speed-ups (`benchmarks/scaling.py`)."

@@ -26,6 +26,31 @@ def processor() -> str:
     return f"{name or platform.machine()}, {isa}"
 
 
+def spread(xs, keys) -> dict:
+    """`{key: {"median", "min", "max"}}` of the measurements `xs` (dicts) for each key."""
+    import statistics
+
+    return {
+        k: {
+            "median": statistics.median(x[k] for x in xs),
+            "min": min(x[k] for x in xs),
+            "max": max(x[k] for x in xs),
+        }
+        for k in keys
+    }
+
+
+def write_results(path: str, out: dict, table: str) -> None:
+    """Write `out` as JSON to `path` atomically, then print its table and where it went."""
+    import json
+
+    from jaxcons._io import atomic_write_bytes
+
+    atomic_write_bytes(path, (json.dumps(out, indent=1) + "\n").encode())
+    print(table)
+    print(f"wrote {path}")
+
+
 @dataclasses.dataclass(frozen=True)
 class Case:
     """One Monte Carlo problem: graph, model, step size, initial state, size.

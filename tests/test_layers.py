@@ -5,6 +5,7 @@ libraries, deprecated shims)."""
 from __future__ import annotations
 
 import ast
+import functools
 import pathlib
 
 SRC = pathlib.Path(__file__).resolve().parents[1] / "src"
@@ -80,7 +81,10 @@ def _imports():
     return rows
 
 
-IMPORTS = _imports()
+@functools.cache
+def imports():
+    # parsed when a test asks (not at collection, which every test worker does)
+    return _imports()
 
 
 def _cycles(edges: dict[str, set[str]]) -> list[list[str]]:
@@ -119,7 +123,7 @@ def _cycles(edges: dict[str, set[str]]) -> list[list[str]]:
 
 def test_no_import_cycle():
     edges: dict[str, set[str]] = {m: set() for m in MODULES}
-    for mod, t, _, _, on_purpose in IMPORTS:
+    for mod, t, _, _, on_purpose in imports():
         # a package's __init__ re-exporting its submodules is not a dependency of theirs on it
         if not on_purpose and t != mod and not t.startswith(mod + "."):
             edges[mod].add(t)
@@ -128,7 +132,7 @@ def test_no_import_cycle():
 
 def test_function_local_imports_only_on_purpose():
     counts: dict[str, list[int]] = {}
-    for mod, _, line, local, on_purpose in IMPORTS:
+    for mod, _, line, local, on_purpose in imports():
         if local and not on_purpose:
             counts.setdefault(mod, []).append(line)
     grown = {m: lines for m, lines in counts.items() if len(lines) > REMAINING_LOCAL.get(m, 0)}
@@ -138,9 +142,9 @@ def test_function_local_imports_only_on_purpose():
 def test_the_checker_sees_imports():
     """The analysis itself: it finds the package's top-level imports and classifies a deferred
     command-line import as on purpose."""
-    top = {(m, t) for m, t, _, local, _ in IMPORTS if not local}
+    top = {(m, t) for m, t, _, local, _ in imports() if not local}
     assert (f"{PKG}._graph_families", f"{PKG}._graph") in top
-    assert any(m.startswith(f"{PKG}._cli") and local and ok for m, _, _, local, ok in IMPORTS)
+    assert any(m.startswith(f"{PKG}._cli") and local and ok for m, _, _, local, ok in imports())
     assert _cycles({"a": {"b"}, "b": {"a"}, "c": set()}) == [["a", "b"]]
 
 

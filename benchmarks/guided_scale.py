@@ -205,7 +205,9 @@ def _cli_call(src: str, spec: str, tau: float, steps: int, paths: int) -> dict:
             d = json.load(fh)
     last = d["data"][-1]
     trust = [r["trust_X2"] for r in d["data"]]
-    return {"paths": paths, "argv": ["jaxcons", *argv[:7], "X0.npy", *argv[8:-3], "--quiet"],
+    shown = ["X0.npy" if a == x0 else a for a in argv if a != js]  # no temporary paths
+    shown.remove("--json")
+    return {"paths": paths, "argv": ["jaxcons", *shown],
             "wall_s": wall,
             "cpu_s": (after.ru_utime + after.ru_stime) - (before.ru_utime + before.ru_stime),
             "devices": d["metadata"].get("devices"),
@@ -434,6 +436,8 @@ def main(argv=None) -> int:
         "core) for this relative standard error, e.g. 0.002 (per row of this tree)",
     )
     a = ap.parse_args(argv)
+    if a.cli_call is not None and not 0 < a.cli_call < 1:
+        ap.error(f"--cli-call must be a relative standard error in (0, 1), got {a.cli_call}")
     if a.markov:
         rows = run_markov(recompute_exact=a.recompute_exact)
         res = {}

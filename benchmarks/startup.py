@@ -84,6 +84,10 @@ def markdown(res) -> str:
 
 
 def main(args):
+    if args.alt_site and not os.path.isdir(os.path.join(args.alt_site, "ml_dtypes")):
+        ap.error(f"--alt-site must be a directory holding ml_dtypes, got {args.alt_site!r}")
+    if args.rounds < 1:
+        ap.error(f"--rounds must be >= 1, got {args.rounds}")
     import jax
 
     variants = {"installed": None}

@@ -11,6 +11,7 @@ NumPy/SciPy BLAS runs one thread (a pool per worker would oversubscribe the core
 threads spin while they wait for work). Subprocesses started by tests inherit the setting.
 """
 
+import gc
 import os
 
 # libraries loaded from now on (SciPy's own BLAS, subprocesses) read the variable; those
@@ -20,6 +21,14 @@ os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 import jax  # noqa: E402
 import pytest  # noqa: E402
 import threadpoolctl  # noqa: E402
+
+# Python's cyclic garbage collector: tracing and lowering create many short-lived objects, and
+# with the default thresholds a full collection walks every live object (JAX's, SciPy's,
+# pytest's) every few seconds of compiling. Collections are made rarer and the objects alive
+# after the imports are kept out of them (`gc.freeze`); memory still comes back by reference
+# counting, and cycles at the next, rarer collection.
+gc.set_threshold(50_000, 20, 10)
+gc.freeze()
 
 threadpoolctl.threadpool_limits(int(os.environ["OPENBLAS_NUM_THREADS"]), user_api="blas")
 

@@ -79,6 +79,9 @@ def check_iid_exactly_unbiased(graph, q, tab, x0, step):
     M = mm.shape[0]
     x = x0[:, None]
     Pp, Qp, Lk = np.ones(1), np.ones(1), np.ones(1)
+    # one compiled program per step (its shape grows with k); op by op, each of the step's
+    # operations would compile on its own at every shape
+    step = jax.jit(step, static_argnums=0)
     with jax.enable_x64(True):
         for k in range(tab.steps + 1):
             f = statistics(x)

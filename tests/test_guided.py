@@ -217,6 +217,23 @@ def _enumerate(model, tab, x0, est):
     if model.kind == "markov":
         Pi = _markov_pi(np.asarray(model.p), np.asarray(model.q))
         mu = np.asarray(tab.init_modes)
+
+    # the steps compiled, one program per step's shape (op by op, every operation of a step
+    # would compile on its own at every shape)
+    @jax.jit
+    def modes_step(x, table, prev, forced, delta):
+        return GM.markov_modes_step(
+            x, table, prev, jnp.asarray(est.P), jnp.asarray(est.init_modes), forced=forced,
+            delta=delta,
+        )[1]  # fmt: skip
+
+    @jax.jit
+    def edges_step(x, table, s, forced, delta):
+        g = model.graph
+        return GE.iid_edges_step(
+            x, table, s, est.q, est.a, g.src, g.dst, forced=forced, delta=delta
+        )[1]
+
     with jax.enable_x64(True):
         for k in range(K):
             S = x.shape[1]
@@ -224,41 +241,16 @@ def _enumerate(model, tab, x0, est):
             tr = np.tile(np.arange(M), S)
             s = tab.step_sizes[k]
             if model.kind == "iid" and est.sampler == "modes":
-                _, lr, _ = GM.markov_modes_step(
-                    jnp.asarray(xr),
-                    jnp.asarray(est.table[k]),
-                    None,
-                    est.P,
-                    est.init_modes,
-                    forced=jnp.asarray(tr, jnp.int32),
-                    delta=est.step_delta(k),
-                )
+                lr = modes_step(xr, est.table[k], None, tr.astype(np.int32), est.step_delta(k))
                 pstep = np.prod(np.where(modes[tr] == 1, est.q, 1 - est.q), 1)
             elif model.kind == "iid":
-                forced = jnp.asarray(modes[tr].T.astype(bool))
-                _, lr, _ = GE.iid_edges_step(
-                    jnp.asarray(xr),
-                    jnp.asarray(est.table[k]),
-                    s,
-                    est.q,
-                    est.a,
-                    model.graph.src,
-                    model.graph.dst,
-                    forced=forced,
-                    delta=est.step_delta(k),
-                )
+                forced = modes[tr].T.astype(bool)
+                lr = edges_step(xr, est.table[k], s, forced, est.step_delta(k))
                 pstep = np.prod(np.where(modes[tr] == 1, est.q, 1 - est.q), 1)
             else:
                 pr = np.repeat(prev, M)
-                _, lr, _ = GM.markov_modes_step(
-                    jnp.asarray(xr),
-                    jnp.asarray(est.table[k]),
-                    jnp.asarray(pr, jnp.int32) if k else None,
-                    est.P,
-                    est.init_modes,
-                    forced=jnp.asarray(tr, jnp.int32),
-                    delta=est.step_delta(k),
-                )
+                prev_k = pr.astype(np.int32) if k else None
+                lr = modes_step(xr, est.table[k], prev_k, tr.astype(np.int32), est.step_delta(k))
                 pstep = Pi[pr, tr] if k else mu[tr]
             lr = np.asarray(lr)
             qstep = pstep * np.exp(-lr)

@@ -72,6 +72,11 @@ def test_chain_guided_exactly_unbiased(name, tau, init):
     x = x0[:, None]
     prev = np.zeros((1, E), np.int64)
     Pp, Qp, Lk = np.ones(1), np.ones(1), np.ones(1)
+
+    @jax.jit  # one program per step's shape, not one per operation and shape
+    def step(x, table, s, pon, forced):
+        return P.iid_grouped_step(x, table, s, pon, est.a, g.src, g.dst, forced=forced)[1]
+
     with jax.enable_x64(True):
         for k in range(K + 1):
             f = statistics(x)
@@ -100,10 +105,7 @@ def test_chain_guided_exactly_unbiased(name, tau, init):
             else:
                 pon = np.where(pr.T == 1, 1 - p[:, None], q[:, None])
                 pstep = _chain_law(p, q, pr, nxt)
-            _, lr, _ = P.iid_grouped_step(
-                jnp.asarray(xr), jnp.asarray(est.table[k]), tab.step_sizes[k], jnp.asarray(pon),
-                est.a, g.src, g.dst, forced=jnp.asarray(nxt.T.astype(bool)),
-            )  # fmt: skip
+            lr = step(xr, est.table[k], tab.step_sizes[k], pon, nxt.T.astype(bool))
             # a sequence the model cannot take (an edge forced on with probability 0) the
             # proposal cannot take either (the sampler never draws it: its threshold is 0)
             lr = np.where(pstep > 0, np.asarray(lr), 0.0)

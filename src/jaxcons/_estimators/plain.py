@@ -2,7 +2,10 @@
 
 from __future__ import annotations
 
+import functools
+
 import equinox as eqx
+import jax
 import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Float
@@ -353,14 +356,20 @@ def plain_columns(obs) -> dict:
     return {name: monomial(prims, exps) for name, exps in MONOMIALS.items()}
 
 
+@functools.partial(jax.jit, static_argnums=3)
+def _block_columns(x, valid, eps, block: int):
+    # compiled, as in the engine (op by op, each operation would compile on its own)
+    vals = plain_columns(plain_obs(x, valid, eps))
+    ops = tuple(op for _, op in DEVICE_COLUMNS)
+    parts = block_partials(tuple(vals[n] for n, _ in DEVICE_COLUMNS), ops, block)
+    return join_lanes(parts, ops)
+
+
 def plain_block_statistics(x, valid, eps: float, block: int) -> dict[str, np.ndarray]:
     """Reference: the named block columns of one state `x` (shape `(N, T)`), as the engine
     computes them (`step_values`, `plain_columns`, the pairwise block trees). Needs float64."""
 
-    vals = plain_columns(plain_obs(x, valid, eps))
-    ops = tuple(op for _, op in DEVICE_COLUMNS)
-    parts = block_partials(tuple(vals[n] for n, _ in DEVICE_COLUMNS), ops, block)
-    out = join_lanes(parts, ops)
+    out = _block_columns(x, valid, eps, block)
     res = {n: np.asarray(v) for (n, _), v in zip(DEVICE_COLUMNS, out, strict=True)}
     res["n_finite"], res["n_below"] = split_counts(res.pop("counts"))
     return res

@@ -41,6 +41,16 @@ def _rows(w):
     return tuple(jnp.asarray(w[i]) for i in range(w.shape[0]))
 
 
+def _unstack(w):
+    return tuple(w[i] for i in range(w.shape[0]))
+
+
+def _compiled(fn):
+    """`fn` compiled, as the engine runs the draws (op by op, each of the many operations of
+    a written-out draw would compile on its own)."""
+    return jax.jit(fn)
+
+
 def _probs(rng, e):
     q = rng.uniform(0.05, 0.95, e)
     q[rng.random(e) < 0.1] = 1.0  # always on
@@ -60,16 +70,17 @@ def test_independent_array_draws_are_the_written_out_draws(group, num_edges):
     )
     g = model.draw_group
     w = _words(rng, model.words_per_step)
-    ref = jnp.stack(model.draw_initial(_rows(w)))
-    got = model.draw_initial_array(jnp.asarray(w))
+    got, ref = _compiled(lambda w: (model.draw_initial_array(w), jnp.stack(model.draw_initial(
+        _unstack(w)))))(w)  # fmt: skip
     np.testing.assert_array_equal(np.asarray(got), np.asarray(ref))
     # and the low-level function for every group size, including a shorter last group
     ng = -(-num_edges // group)
     w = _words(rng, ng)
     from jaxcons._network.base import draw_grouped_independent
 
-    ref = jnp.stack(draw_grouped_independent(_rows(w), q, group))
-    np.testing.assert_array_equal(np.asarray(A.draw_independent(jnp.asarray(w), q, group)), ref)
+    got, ref = _compiled(lambda w: (A.draw_independent(w, q, group), jnp.stack(
+        draw_grouped_independent(_unstack(w), q, group))))(w)  # fmt: skip
+    np.testing.assert_array_equal(np.asarray(got), np.asarray(ref))
     assert g in (1, 2, 4)
 
 
@@ -83,12 +94,16 @@ def test_two_state_array_draws_are_the_written_out_draws(group, num_edges):
     p_on = rng.uniform(0.1, 0.9, num_edges)
     p_off = rng.uniform(0.1, 0.9, num_edges)
     ng = -(-num_edges // group)
+
+    @_compiled
+    def both(w, prev_bits):
+        prev = pack_bits(list(prev_bits))
+        ref = jnp.stack(draw_grouped_two_state(_unstack(w), prev, p_on, p_off, group))
+        return A.draw_two_state(w, jnp.stack(prev), p_on, p_off, group), ref
+
     for _ in range(3):
         prev_bits = rng.random((num_edges, T)) < 0.5
-        prev = pack_bits([jnp.asarray(b) for b in prev_bits])
-        w = _words(rng, ng)
-        ref = jnp.stack(draw_grouped_two_state(_rows(w), prev, p_on, p_off, group))
-        got = A.draw_two_state(jnp.asarray(w), jnp.stack(prev), p_on, p_off, group)
+        got, ref = both(_words(rng, ng), prev_bits)
         np.testing.assert_array_equal(np.asarray(got), np.asarray(ref))
 
 
@@ -96,14 +111,17 @@ def test_two_state_array_draws_are_the_written_out_draws(group, num_edges):
 def test_markov_model_array_draws_follow_the_model():
     rng = np.random.default_rng(3)
     m = jc.MarkovModel(jc.cycle(45), p=rng.uniform(0.2, 0.6, 45), q=rng.uniform(0.2, 0.8, 45))
-    w = _words(rng, m.words_per_step)
-    b0 = m.draw_initial(_rows(w))
-    np.testing.assert_array_equal(np.asarray(m.draw_initial_array(jnp.asarray(w))), jnp.stack(b0))
-    w = _words(rng, m.words_per_step)
-    np.testing.assert_array_equal(
-        np.asarray(m.draw_next_array(jnp.asarray(w), jnp.stack(b0))),
-        np.asarray(jnp.stack(m.draw_next(_rows(w), b0))),
-    )
+
+    @_compiled
+    def both(w0, w1):
+        b0 = m.draw_initial(_unstack(w0))
+        first = (m.draw_initial_array(w0), jnp.stack(b0))
+        nxt = (m.draw_next_array(w1, jnp.stack(b0)), jnp.stack(m.draw_next(_unstack(w1), b0)))
+        return first, nxt
+
+    first, nxt = both(_words(rng, m.words_per_step), _words(rng, m.words_per_step))
+    np.testing.assert_array_equal(np.asarray(first[0]), np.asarray(first[1]))
+    np.testing.assert_array_equal(np.asarray(nxt[0]), np.asarray(nxt[1]))
 
 
 def _random_graph(rng, n, p, hub=False):

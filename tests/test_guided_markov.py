@@ -11,7 +11,6 @@ exact moments, chunk invariance, and the resolved choice recorded.
 from __future__ import annotations
 
 import jax
-import jax.numpy as jnp
 import numpy as np
 import pytest
 from guided_cases import W, all_modes, statistics

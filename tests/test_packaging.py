@@ -115,7 +115,6 @@ def test_the_floors_file_pins_exactly_the_declared_floors():
     pyproject.toml is pinned there at that version, so the floors that are claimed are the ones
     that are tested."""
     import tomllib
-
     from packaging.requirements import Requirement
 
     root = Path(__file__).resolve().parents[1]

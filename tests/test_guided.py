@@ -132,19 +132,16 @@ def test_iid_proposal_is_prior_times_value():
     modes = _modes(3)
     P = np.prod(np.where(modes == 1, Q3, 1 - Q3), 1)
     total = np.zeros(6)
+
+    @jax.jit  # one program for the 8 modes (op by op, every operation compiles on its own)
+    def step(forced):
+        return GE.iid_edges_step(
+            jnp.asarray(x), jnp.asarray(H), 1.1, Q3, TRI.weights, TRI.src, TRI.dst, forced=forced
+        )[1:]
+
     with jax.enable_x64(True):
         for t in range(8):
-            forced = jnp.broadcast_to(jnp.asarray(modes[t], bool)[:, None], (3, 6))
-            _, lr, u = GE.iid_edges_step(
-                jnp.asarray(x),
-                jnp.asarray(H),
-                1.1,
-                Q3,
-                TRI.weights,
-                TRI.src,
-                TRI.dst,
-                forced=forced,
-            )
+            lr, u = step(np.broadcast_to(modes[t].astype(bool)[:, None], (3, 6)))
             Qb = P[t] * np.exp(-np.asarray(lr))
             y = _W(TRI, modes[t], 1.1) @ x
             np.testing.assert_allclose(Qb, P[t] * np.einsum("it,ij,jt->t", y, H, y) / u, rtol=1e-12)
@@ -188,12 +185,17 @@ def test_markov_proposal_sums_to_one():
     x = np.random.default_rng(1).normal(size=(3, 5))
     prev = jnp.asarray([0, 3, 5, 7, 2], jnp.int32)
     tot = np.zeros(5)
+
+    @jax.jit  # one program for the 8 modes (op by op, every operation compiles on its own)
+    def step(forced):
+        return GM.markov_modes_step(
+            jnp.asarray(x), jnp.asarray(tab.U[1]), prev, jnp.asarray(est.P),
+            jnp.asarray(est.init_modes), forced=forced,
+        )[1]  # fmt: skip
+
     with jax.enable_x64(True):
         for t in range(8):
-            forced = jnp.full((5,), t, jnp.int32)
-            _, lr, _ = GM.markov_modes_step(
-                jnp.asarray(x), jnp.asarray(tab.U[1]), prev, est.P, est.init_modes, forced=forced
-            )
+            lr = step(np.full((5,), t, np.int32))
             prior = Pi[np.asarray(prev), t]
             tot += prior * np.exp(-np.asarray(lr))
     np.testing.assert_allclose(tot, 1.0, rtol=1e-13)
@@ -365,33 +367,27 @@ def test_sampled_likelihood_ratio_matches_proposal(kind):
     sampler = kind.split("-")[1] if kind.startswith("iid") else None
     tab, est, (obs, lw, xs, modes) = _tile(model, 1.14, 6, 64, sampler=sampler)
     ptab = _proposal_tables(model, tab, est)  # the value function the proposal follows
+
+    # the steps compiled, one program for all steps (op by op, every operation compiles alone)
+    @jax.jit
+    def edges_step(x, H, s, mode, delta):
+        b = GM.mode_bits(mode, g.num_edges)
+        return GE.iid_edges_step(x, H, s, est.q, est.a, g.src, g.dst, forced=b, delta=delta)[1]
+
+    @jax.jit
+    def modes_step(x, U, prev, mode, delta):
+        P_, init = jnp.asarray(est.P), jnp.asarray(est.init_modes)
+        return GM.markov_modes_step(x, U, prev, P_, init, forced=mode, delta=delta)[1]
+
     with jax.enable_x64(True):
         acc = np.zeros(64)
         for k in range(6):
-            x = jnp.asarray(xs[k])
+            x = xs[k]
             if model.kind == "iid":
-                b = GM.mode_bits(jnp.asarray(modes[k]), g.num_edges)
-                _, lr, _ = GE.iid_edges_step(
-                    x,
-                    jnp.asarray(ptab.H[k + 1]),
-                    tab.step_sizes[k],
-                    est.q,
-                    est.a,
-                    g.src,
-                    g.dst,
-                    forced=b,
-                    delta=est.step_delta(k),
-                )
+                lr = edges_step(x, ptab.H[k + 1], tab.step_sizes[k], modes[k], est.step_delta(k))
             else:
-                _, lr, _ = GM.markov_modes_step(
-                    x,
-                    jnp.asarray(ptab.U[k]),
-                    jnp.asarray(modes[k - 1]) if k else None,
-                    est.P,
-                    est.init_modes,
-                    forced=jnp.asarray(modes[k]),
-                    delta=est.step_delta(k),
-                )
+                prev = modes[k - 1] if k else None
+                lr = modes_step(x, ptab.U[k], prev, modes[k], est.step_delta(k))
             acc += np.asarray(lr)
             np.testing.assert_allclose(lw[k + 1], acc, rtol=0, atol=1e-6)
 

@@ -77,9 +77,14 @@ def _reference_law(V, q, lay, delta=0.0):
 
 
 def _nodes(x, H, s, q, lay, **kw):
+    """The step compiled, as the estimator runs it (op by op, each of its many operations
+    would compile on its own); `kw`: the step's array arguments (`forced`, `words`, `delta`)."""
+
+    def step(x, H, s, kw):
+        return P.iid_nodes_step(x, H, s, q, G6.weights, G6.src, G6.dst, layout=lay, **kw)
+
     with jax.enable_x64(True):
-        return P.iid_nodes_step(jnp.asarray(x), jnp.asarray(H), s, q, G6.weights, G6.src,
-                                G6.dst, layout=lay, **kw)  # fmt: skip
+        return jax.jit(step)(jnp.asarray(x), jnp.asarray(H), s, kw)
 
 
 def test_layout_covers_every_edge_once_by_destination():

@@ -59,6 +59,12 @@ def test_layout_covers_every_edge_once_by_destination():
             np.testing.assert_array_equal(lay.first[j][: es.size], first)
 
 
+def _compiled(fn):
+    """`fn` compiled, as the estimator runs its steps (op by op, each of a step's many
+    operations would compile on its own)."""
+    return jax.jit(fn)
+
+
 @pytest.mark.parametrize("block", LAYOUTS)
 @pytest.mark.parametrize("gemm", ["float64", "float32"])
 def test_grouped_law_is_prior_times_value_over_all_subsets(block, gemm):
@@ -77,9 +83,9 @@ def test_grouped_law_is_prior_times_value_over_all_subsets(block, gemm):
     with jax.enable_x64(True):
         forced = jnp.asarray(np.repeat(modes.T, 3, axis=1), bool)  # (E, M*3), mode-major
         xs = jnp.asarray(np.tile(x, (1, M)))
-        b, lr, u = P.iid_grouped_step(xs, jnp.asarray(H), 0.6, q, G6.weights, G6.src, G6.dst,
-                                      forced=forced, layout=lay,
-                                      gemm_dtype=jnp.dtype(gemm))  # fmt: skip
+        b, lr, u = _compiled(lambda xs, H, forced: P.iid_grouped_step(
+            xs, H, 0.6, q, G6.weights, G6.src, G6.dst, forced=forced, layout=lay,
+            gemm_dtype=jnp.dtype(gemm)))(xs, jnp.asarray(H), forced)  # fmt: skip
     np.testing.assert_array_equal(np.asarray(b), np.asarray(forced))
     Q = Pb[:, None] * np.exp(-np.asarray(lr)).reshape(M, 3)
     np.testing.assert_allclose(Q.sum(0), 1.0, rtol=1e-12)
@@ -98,12 +104,18 @@ def test_grouped_and_edge_by_edge_proposals_have_the_same_law():
     with jax.enable_x64(True):
         forced = jnp.asarray(np.repeat(modes.T, 2, axis=1), bool)
         xs = jnp.asarray(np.tile(x, (1, M)))
+        lay = P.group_layout(6, G6.dst, 2)
+
+        @_compiled
+        def both(xs, H, forced, delta):
+            _, lr_e, u_e = GE.iid_edges_step(xs, H, 0.8, q, G6.weights, G6.src, G6.dst,
+                                            forced=forced, delta=delta)  # fmt: skip
+            _, lr_g, u_g = P.iid_grouped_step(xs, H, 0.8, q, G6.weights, G6.src, G6.dst,
+                                              forced=forced, delta=delta, layout=lay)  # fmt: skip
+            return lr_e, u_e, lr_g, u_g
+
         for delta in (0.0, 3.0):
-            _, lr_e, u_e = GE.iid_edges_step(xs, jnp.asarray(H), 0.8, q, G6.weights, G6.src,
-                                            G6.dst, forced=forced, delta=delta)  # fmt: skip
-            _, lr_g, u_g = P.iid_grouped_step(xs, jnp.asarray(H), 0.8, q, G6.weights, G6.src,
-                                              G6.dst, forced=forced, delta=delta,
-                                              layout=P.group_layout(6, G6.dst, 2))  # fmt: skip
+            lr_e, u_e, lr_g, u_g = both(xs, jnp.asarray(H), forced, delta)
             np.testing.assert_allclose(np.exp(-np.asarray(lr_g)), np.exp(-np.asarray(lr_e)),
                                        rtol=1e-11)  # fmt: skip
             np.testing.assert_allclose(np.asarray(u_g), np.asarray(u_e), rtol=1e-12)

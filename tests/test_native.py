@@ -383,10 +383,15 @@ def test_draw_table_layout():
     """One-edge groups hold (threshold, always); larger groups their cumulative thresholds, padded
     with 2^32 - 1, then the cap; chains one row per previous group mode, and their initial law
     in one row."""
+
+    # compiled, as the tables are inside the program (op by op, every operation would compile)
+    def tables(model):
+        return jax.jit(lambda: _native.draw_tables(model))()
+
     with jax.enable_x64(True):
-        t1, n1 = _native.draw_tables(jc.IIDModel(P4, [0.25, 1.0, 0.5, 0.5], draw_group=1))
-        t2, _ = _native.draw_tables(jc.IIDModel(jc.cycle(3), 0.5, draw_group=2))
-        t0, tm = _native.draw_tables(jc.MarkovModel(P4, 0.5, 0.25, draw_group=2, init="off"))
+        t1, n1 = tables(jc.IIDModel(P4, [0.25, 1.0, 0.5, 0.5], draw_group=1))
+        t2, _ = tables(jc.IIDModel(jc.cycle(3), 0.5, draw_group=2))
+        t0, tm = tables(jc.MarkovModel(P4, 0.5, 0.25, draw_group=2, init="off"))
     t1, n1, t2, t0, tm = map(np.asarray, (t1, n1, t2, t0, tm))
     assert t1.shape == (4, 1, 2)
     np.testing.assert_array_equal(t1[:, 0], [[2**30, 0], [0, 1], [2**31, 0], [2**31, 0]])

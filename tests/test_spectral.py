@@ -235,22 +235,16 @@ def test_jax_operators_match_host():
     rng = np.random.default_rng(0)
     core = make_core(host_params(jc.IIDModel(g, q)))
     S = rng.standard_normal((4, 4))
-    out = iid_apply_jax(
-        jnp.asarray(g.weights), jnp.asarray(q), 0.8, jnp.asarray(S), n=4, src=core.src, dst=core.dst
-    )
+    # compiled, as the solvers run them (op by op, every operation would compile on its own)
+    iid = jax.jit(lambda w, q, s, S: iid_apply_jax(w, q, s, S, n=4, src=core.src, dst=core.dst))
+    out = iid(jnp.asarray(g.weights), jnp.asarray(q), 0.8, jnp.asarray(S))
     np.testing.assert_allclose(np.asarray(out), core.apply(S, 0.8), atol=1e-13)
     mc = make_core(host_params(jc.MarkovModel(g, p, q)))
     X = rng.standard_normal(mc.state_shape)
-    out = markov_apply_jax(
-        jnp.asarray(g.weights),
-        jnp.asarray(p),
-        jnp.asarray(q),
-        0.8,
-        jnp.asarray(X),
-        n=4,
-        src=mc.src,
-        dst=mc.dst,
+    markov = jax.jit(
+        lambda w, p, q, s, X: markov_apply_jax(w, p, q, s, X, n=4, src=mc.src, dst=mc.dst)
     )
+    out = markov(jnp.asarray(g.weights), jnp.asarray(p), jnp.asarray(q), 0.8, jnp.asarray(X))
     np.testing.assert_allclose(np.asarray(out), mc.apply(X, 0.8), atol=1e-13)
 
 

@@ -41,14 +41,10 @@ def _rows(w):
     return tuple(jnp.asarray(w[i]) for i in range(w.shape[0]))
 
 
+# The draw checks run under jax.jit, as the engine runs the draws: op by op, each of the many
+# operations of a written-out draw would compile on its own.
 def _unstack(w):
     return tuple(w[i] for i in range(w.shape[0]))
-
-
-def _compiled(fn):
-    """`fn` compiled, as the engine runs the draws (op by op, each of the many operations of
-    a written-out draw would compile on its own)."""
-    return jax.jit(fn)
 
 
 def _probs(rng, e):
@@ -70,7 +66,7 @@ def test_independent_array_draws_are_the_written_out_draws(group, num_edges):
     )
     g = model.draw_group
     w = _words(rng, model.words_per_step)
-    got, ref = _compiled(lambda w: (model.draw_initial_array(w), jnp.stack(model.draw_initial(
+    got, ref = jax.jit(lambda w: (model.draw_initial_array(w), jnp.stack(model.draw_initial(
         _unstack(w)))))(w)  # fmt: skip
     np.testing.assert_array_equal(np.asarray(got), np.asarray(ref))
     # and the low-level function for every group size, including a shorter last group
@@ -78,7 +74,7 @@ def test_independent_array_draws_are_the_written_out_draws(group, num_edges):
     w = _words(rng, ng)
     from jaxcons._network.base import draw_grouped_independent
 
-    got, ref = _compiled(lambda w: (A.draw_independent(w, q, group), jnp.stack(
+    got, ref = jax.jit(lambda w: (A.draw_independent(w, q, group), jnp.stack(
         draw_grouped_independent(_unstack(w), q, group))))(w)  # fmt: skip
     np.testing.assert_array_equal(np.asarray(got), np.asarray(ref))
     assert g in (1, 2, 4)
@@ -95,7 +91,7 @@ def test_two_state_array_draws_are_the_written_out_draws(group, num_edges):
     p_off = rng.uniform(0.1, 0.9, num_edges)
     ng = -(-num_edges // group)
 
-    @_compiled
+    @jax.jit
     def both(w, prev_bits):
         prev = pack_bits(list(prev_bits))
         ref = jnp.stack(draw_grouped_two_state(_unstack(w), prev, p_on, p_off, group))
@@ -112,7 +108,7 @@ def test_markov_model_array_draws_follow_the_model():
     rng = np.random.default_rng(3)
     m = jc.MarkovModel(jc.cycle(45), p=rng.uniform(0.2, 0.6, 45), q=rng.uniform(0.2, 0.8, 45))
 
-    @_compiled
+    @jax.jit
     def both(w0, w1):
         b0 = m.draw_initial(_unstack(w0))
         first = (m.draw_initial_array(w0), jnp.stack(b0))

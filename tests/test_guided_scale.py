@@ -59,12 +59,8 @@ def test_layout_covers_every_edge_once_by_destination():
             np.testing.assert_array_equal(lay.first[j][: es.size], first)
 
 
-def _compiled(fn):
-    """`fn` compiled, as the estimator runs its steps (op by op, each of a step's many
-    operations would compile on its own)."""
-    return jax.jit(fn)
-
-
+# The step checks below run under jax.jit, as the estimator runs its steps: op by op, each of
+# a step's many operations would compile on its own.
 @pytest.mark.parametrize("block", LAYOUTS)
 @pytest.mark.parametrize("gemm", ["float64", "float32"])
 def test_grouped_law_is_prior_times_value_over_all_subsets(block, gemm):
@@ -83,7 +79,7 @@ def test_grouped_law_is_prior_times_value_over_all_subsets(block, gemm):
     with jax.enable_x64(True):
         forced = jnp.asarray(np.repeat(modes.T, 3, axis=1), bool)  # (E, M*3), mode-major
         xs = jnp.asarray(np.tile(x, (1, M)))
-        b, lr, u = _compiled(lambda xs, H, forced: P.iid_grouped_step(
+        b, lr, u = jax.jit(lambda xs, H, forced: P.iid_grouped_step(
             xs, H, 0.6, q, G6.weights, G6.src, G6.dst, forced=forced, layout=lay,
             gemm_dtype=jnp.dtype(gemm)))(xs, jnp.asarray(H), forced)  # fmt: skip
     np.testing.assert_array_equal(np.asarray(b), np.asarray(forced))
@@ -106,7 +102,7 @@ def test_grouped_and_edge_by_edge_proposals_have_the_same_law():
         xs = jnp.asarray(np.tile(x, (1, M)))
         lay = P.group_layout(6, G6.dst, 2)
 
-        @_compiled
+        @jax.jit
         def both(xs, H, forced, delta):
             _, lr_e, u_e = GE.iid_edges_step(xs, H, 0.8, q, G6.weights, G6.src, G6.dst,
                                             forced=forced, delta=delta)  # fmt: skip

@@ -18,8 +18,12 @@ demo: $(STAMP)
 
 # The suite runs in parallel (pytest-xdist), one worker per core up to 4, each test file on one
 # worker (module fixtures are built once), and lists its 30 slowest tests (to keep it short).
-# `$(BIN)/python -m pytest -q` runs it in one process.
+# `$(BIN)/python -m pytest -q` runs it in one process. The package's bytecode is written first:
+# the suite starts many Python processes (command lines, notebook kernels, several devices), and
+# where the environment sets PYTHONDONTWRITEBYTECODE each of them would otherwise compile every
+# module of the package from source.
 test: $(STAMP)
+	$(BIN)/python -m compileall -q src/jaxcons
 	$(BIN)/python -m pytest -q -n auto --maxprocesses 4 --dist loadfile --durations=30
 
 # The core of the suite at the oldest dependency versions pyproject.toml allows (.ci/floors.txt),

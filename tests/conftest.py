@@ -9,6 +9,9 @@ inside ``with jax.enable_x64(True):``. The library itself never changes `jax_ena
 BLAS threads: the suite runs on as many workers as the machine has cores, so each worker's
 NumPy/SciPy BLAS runs one thread (a pool per worker would oversubscribe the cores, and OpenBLAS
 threads spin while they wait for work). Subprocesses started by tests inherit the setting.
+
+Devices: JAX's backend starts when this file is imported, with one CPU device (the API's
+default), whatever test a worker runs first.
 """
 
 import gc
@@ -31,6 +34,12 @@ gc.set_threshold(50_000, 20, 10)
 gc.freeze()
 
 threadpoolctl.threadpool_limits(int(os.environ["OPENBLAS_NUM_THREADS"]), user_api="blas")
+
+# JAX's backend starts now, with the library's default for API users (one CPU device unless the
+# environment says otherwise). Started later, its device count would depend on which test ran
+# first in a worker: the command line, called in-process by a test before anything else started
+# the backend, gives JAX one device per core for the rest of that worker's life.
+jax.devices()
 
 
 @pytest.fixture(autouse=True, scope="module")

@@ -101,8 +101,7 @@ CASES = {
         jc.MarkovModel(P4, 0.6, 0.9),
         {"dtype": jnp.float64, "x_init": "normal"},
     ),
-    "uniform x0": (jc.IIDModel(P4, 0.5), {"x_init": "uniform"}),
-    "threefry 13 rounds": (jc.IIDModel(P4, 0.5), {"rounds": 13}),
+    "uniform x0, threefry 13 rounds": (jc.IIDModel(P4, 0.5), {"x_init": "uniform", "rounds": 13}),
     "odd n and E, pairs": (jc.IIDModel(jc.cycle(5), 0.6, draw_group=2), {}),
     "odd E, four per word": (jc.IIDModel(jc.cycle(5), 0.6, draw_group=4), {}),
     "odd E, markov pairs": (jc.MarkovModel(jc.cycle(5), 0.3, 0.6, draw_group=2), {}),
@@ -116,11 +115,16 @@ CASES = {
         {"k": 290, "rng": XO, "steps": np.full(290, 0.05)},
     ),
     "complete graph, weights": (jc.IIDModel(jc.complete(5), 0.4), {"steps": np.full(20, 0.15)}),
-    "eps catching paths": (jc.IIDModel(P4, 0.5), {"eps": 0.5}),
     "one real path": (jc.IIDModel(P4, 0.5), {"n_paths": 1}),
-    "far path indices": (jc.IIDModel(P4, 0.5), {"start": 3_000_000_000}),
+    "far path indices, eps catching paths": (
+        jc.IIDModel(P4, 0.5),
+        {"start": 3_000_000_000, "eps": 0.5},
+    ),
     # the paths' xoshiro128++ streams, seeded and carried inside the kernel
-    "xoshiro iid pairs": (jc.IIDModel(P4, 0.5), {"rng": XO}),
+    "xoshiro iid pairs, far path indices": (
+        jc.IIDModel(P4, 0.5),
+        {"start": 4_000_000_000, "rng": XO},
+    ),
     "xoshiro iid one edge per word": (jc.IIDModel(P4, 0.3, draw_group=1), {"rng": XO}),
     "xoshiro markov pairs": (jc.MarkovModel(P4, 0.6, 0.9), {"rng": XO}),
     "xoshiro markov one per word, started off": (
@@ -136,7 +140,6 @@ CASES = {
         jc.IIDModel(P4, 0.5),
         {"dtype": jnp.float64, "x_init": "normal", "rng": XO},
     ),
-    "xoshiro far path indices": (jc.IIDModel(P4, 0.5), {"start": 4_000_000_000, "rng": XO}),
     # past 64 edges (the XLA program in its array layout): carry words built one by one, the
     # last one partly filled
     "100 edges, four per word": (jc.IIDModel(jc.cycle(100), 0.6), {"k": 6, "layout": "arrays"}),
@@ -167,9 +170,14 @@ CASES = {
 @pytest.mark.parametrize("name", list(CASES))
 def test_native_tile_matches_the_xla_program(name):
     """Same paths, same statistics: integer counts equal (a path right at `eps` may flip), sums
-    and maxima to float32 rounding (float64 states: to float64 rounding)."""
+    and maxima to float32 rounding (float64 states: to float64 rounding).
+
+    From 32 edges on, the XLA reference runs in its array layout whatever layout the native
+    kernel runs: the written-out program compiles in time growing with the edges, and the two
+    XLA layouts give the same statistics to float64 rounding (test_arrays_layout.py)."""
     model, kw = CASES[name]
-    a = _blocks(model, kernel="xla", **kw)
+    ref = dict(kw, layout="arrays") if model.graph.num_edges >= 32 else kw
+    a = _blocks(model, kernel="xla", **ref)
     b = _blocks(model, kernel="native", **kw)
     assert a.shape == b.shape == (8, kw.get("k", 20) + 1, 2)
     fa, ba = _counts(a)

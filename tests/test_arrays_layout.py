@@ -196,7 +196,7 @@ def _run(model, layout, *, rng="xoshiro128++", paths=1024, steps=12, chunk=None,
 
 @pytest.mark.parametrize(("kind", "rng"), [("iid", "xoshiro128++"), ("markov", "threefry2x32-20")])
 def test_array_layout_statistics_match_the_written_out_program(kind, rng):
-    g = jc.complete(8)  # 56 edges, several in-edges per node, two mask words
+    g = jc.complete(7)  # 42 edges, several in-edges per node, two mask words
     m = jc.IIDModel(g, 0.7) if kind == "iid" else jc.MarkovModel(g, p=0.3, q=0.6)
     arr, rows = _run(m, "arrays", rng=rng, paths=512), _run(m, "rows", rng=rng, paths=512)
     for k in ("n", "n_below"):

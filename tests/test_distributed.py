@@ -14,6 +14,7 @@ import time
 
 import pytest
 
+from jaxcons._cli import main
 from jaxcons._distributed import DistributedConfig, DistributedError, config_from_env
 
 JAXCONS = [sys.executable, "-m", "jaxcons"]
@@ -138,10 +139,10 @@ def test_two_processes_equal_one_process_bitwise(tmp_path):
         assert rc == 0, err[-2000:]
     assert outs[0].exists() and not outs[1].exists()  # only process 0 writes
     multi = json.loads(outs[0].read_text())
-    # (1, 2 and 4 devices in one process are compared in test_simulate.py.)
+    # (1, 2 and 4 devices in one process are compared in test_simulate.py.) The one-process
+    # reference runs in this process: one CPU device, as in the processes above.
     single_path = tmp_path / "single.json"
-    ((rc, _, err),) = _run_group([JAXCONS + SIM + ["--json", str(single_path)]], _env(1))
-    assert rc == 0, err[-2000:]
+    assert main(SIM + ["--json", str(single_path)]) == 0
     single = json.loads(single_path.read_text())
     assert (single["metadata"]["devices"], multi["metadata"]["devices"]) == (1, 2)
     for key in ("mean_X", "se_X", "mean_X2", "se_X2", "mean_d2", "se_d2", "frac_below_eps"):
@@ -152,7 +153,7 @@ def test_two_processes_equal_one_process_bitwise(tmp_path):
 def test_unreachable_coordinator_fails_fast_with_a_message():
     port = _free_port()  # nothing listens there
     t0 = time.monotonic()
-    ((rc, out, err),) = _run_group([JAXCONS + SIM + _dist(port, 2, 1, 3)], _env(1), timeout=60)
+    ((rc, out, err),) = _run_group([JAXCONS + SIM + _dist(port, 2, 1, 1)], _env(1), timeout=60)
     assert time.monotonic() - t0 < 45
     assert rc == 2
     assert "cannot reach the coordinator at 127.0.0.1" in err
@@ -163,10 +164,10 @@ def test_missing_peers_time_out_with_a_message():
     """Process 0 started for 2 processes, the other never comes: a bounded, explained failure."""
     port = _free_port()
     t0 = time.monotonic()
-    ((rc, out, err),) = _run_group([JAXCONS + SIM + _dist(port, 2, 0, 3)], _env(1), timeout=60)
+    ((rc, out, err),) = _run_group([JAXCONS + SIM + _dist(port, 2, 0, 1)], _env(1), timeout=60)
     assert time.monotonic() - t0 < 45
     assert rc == 3
-    assert "distributed start-up timed out after 3 s" in err
+    assert "distributed start-up timed out after 1 s" in err
     assert "not all 2 processes joined" in err
 
 
@@ -192,8 +193,7 @@ def test_lyapunov_two_processes_equal_one_process_bitwise(tmp_path):
         assert rc == 0, err[-2000:]
     assert outs[0].exists() and not outs[1].exists()
     single = tmp_path / "single.json"
-    ((rc, _, err),) = _run_group([JAXCONS + lya + ["--json", str(single)]], _env(1))
-    assert rc == 0, err[-2000:]
+    assert main(lya + ["--json", str(single)]) == 0  # in this process, on its one device
     a, b = json.loads(outs[0].read_text()), json.loads(single.read_text())
     for key in ("lyapunov", "se", "frac_exact_consensus"):
         assert a[key] == b[key], key

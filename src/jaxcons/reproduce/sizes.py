@@ -65,10 +65,10 @@ class ReproductionSize:
 SIZES: dict[str, ReproductionSize] = {
     "tiny": ReproductionSize(
         name="tiny",
-        s61_paths=2_000,
+        s61_paths=1_000,  # = band_paths: one tile size, so that runs of one model share programs
         s61_steps=20,
         s61_keep=4,
-        s61_guided_paths=2_000,
+        s61_guided_paths=1_000,
         cycle_iid_ns=(3, 4, 6),
         cycle_markov_ns=(3, 4),
         cycle_paths=1_000,

@@ -23,9 +23,10 @@ X0 = [5.0, 2.0, 1.0, 1.0]
 def _instances():
     """One instance of every public result type, from the cheapest call that returns it."""
     bounds = jc.almost_sure_bounds(MODEL)
-    # the three Lyapunov runs share one shape (one compiled program)
+    # the scan has as many values of tau as `tau_as`'s grid: one shape, one compiled program
+    taus = np.linspace(0.3, 1.3, 11)
     cls = jc.classify(MODEL, 0.5, paths=32, steps=40, burn_in=10)
-    scan = jc.lyapunov_scan(MODEL, [0.5, 1.0], paths=32, steps=40, burn_in=10)
+    scan = jc.lyapunov_scan(MODEL, taus, paths=32, steps=40, burn_in=10)
     return {
         "Bound": bounds.tau_indegree,
         "AlmostSureBounds": bounds,
@@ -33,7 +34,7 @@ def _instances():
         "Classification": cls,
         "LyapunovResult": scan.results[0],
         "LyapunovScan": scan,
-        "TauAsResult": jc.tau_as(MODEL, paths=32, steps=40, burn_in=10),
+        "TauAsResult": jc.tau_as(MODEL, paths=32, steps=40, burn_in=10, grid=len(taus)),
         "ThresholdResult": jc.tau_dagger(MODEL),
         "ThresholdGradient": jc.threshold_gradient(MARKOV),
         "SpectralRadius": jc.spectral_radius(MODEL, 0.5),

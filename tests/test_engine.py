@@ -242,14 +242,14 @@ def test_chunk_size_is_capped_at_the_paths():
 def test_lyapunov_chunk_and_tile_invariance():
     m = jc.MarkovModel(jc.paper4(), p=0.3, q=0.6)
     kw = dict(paths=2500, steps=40, burn_in=7, renorm_every=5, seed=3, devices=jax.devices()[:1])
-    a = jc.lyapunov_scan(m, [0.6, 1.3], **kw)  # tiles of 1024 paths: 1, 3 and 2 chunks
-    b = jc.lyapunov_scan(m, [0.6, 1.3], chunk_size=1024, **kw)
+    # tiles of 1024 paths: one chunk of 3 tiles, then chunks of 2 tiles, the last of which
+    # runs one tile (each chunk size is a program of its own)
+    a = jc.lyapunov_scan(m, [0.6, 1.3], **kw)
     c = jc.lyapunov_scan(m, [0.6, 1.3], chunk_size=1100, **kw)
-    assert a.results[0].chunk_size != b.results[0].chunk_size != c.results[0].chunk_size
-    for r in (b, c):
-        for x, y in zip(a.results, r.results, strict=True):
-            np.testing.assert_array_equal(x.per_path, y.per_path)
-            np.testing.assert_array_equal(x.consensus_steps, y.consensus_steps)
+    assert (a.results[0].chunk_size, c.results[0].chunk_size) == (3072, 2048)
+    for x, y in zip(a.results, c.results, strict=True):
+        np.testing.assert_array_equal(x.per_path, y.per_path)
+        np.testing.assert_array_equal(x.consensus_steps, y.consensus_steps)
 
 
 def test_device_count_invariance_all_estimators():

@@ -17,6 +17,7 @@ import pytest
 from helpers import edge_laplacians_np
 
 import jaxcons as jc
+from jaxcons._estimators import guided_dispatch as D
 from jaxcons._estimators.tables import guided_tables
 
 # 6 nodes, 11 edges, in-degrees 0..4 (node 0 has none): blocks, nodes without edges, nodes
@@ -121,9 +122,16 @@ def sim(model, **kw):
     return jc.simulate(model, 0.25, np.arange(20.0), **dict(SIM, **kw))
 
 
+def small_tiles(monkeypatch, model):
+    """Tiles of 1024 paths for the by-destination samplers on `model` (their bounds scale with
+    the edges, the nodes): `sim`'s 3000 paths then fill three tiles."""
+    monkeypatch.setattr(D, "GROUPED_TILE_ENTRIES", 1024 * model.graph.num_edges)
+    monkeypatch.setattr(D, "NODES_TILE_ENTRIES", 1024 * model.graph.n)
+
+
 def two_device_run(sampler: str) -> tuple[list, list, int, str]:
-    """The `er20` run of `sim` with `sampler` on 2 host devices (a subprocess): `(mean_d2,
-    se_d2, devices, layout)`."""
+    """The `er20` run of `sim` with `sampler` and `small_tiles` on 2 host devices (a subprocess;
+    the three tiles shared two and one): `(mean_d2, se_d2, devices, layout)`."""
     code = (
         "import json, numpy as np, jaxcons as jc\n"
         "from jaxcons._estimators import guided_dispatch as D\n"
@@ -131,6 +139,8 @@ def two_device_run(sampler: str) -> tuple[list, list, int, str]:
         "rng = np.random.default_rng(11)\n"
         "edges = [(j, i) for i in range(20) for j in range(20) if i != j and rng.random() < 0.12]\n"
         "m = jc.IIDModel(jc.Graph(20, edges), 0.7)\n"
+        "D.GROUPED_TILE_ENTRIES = 1024 * m.graph.num_edges\n"
+        "D.NODES_TILE_ENTRIES = 1024 * m.graph.n\n"
         f"r = jc.simulate(m, 0.25, np.arange(20.0), **{SIM!r})\n"
         "print(json.dumps([r.mean_d2.tolist(), r.se_d2.tolist(), r.metadata['devices'],"
         " r.metadata['layout']]))\n"

@@ -26,6 +26,7 @@ from guided_cases import (
     er20,
     quantised_draw,
     sim,
+    small_tiles,
     step_inputs,
     two_device_run,
 )
@@ -236,10 +237,7 @@ def test_sampled_tile_ratio_matches_the_exact_proposal():
 def test_simulate_by_destination_agrees_with_exact_and_is_chunk_invariant(sampler, monkeypatch):
     monkeypatch.setattr(D, "default_sampler", lambda *a: sampler)
     model = jc.IIDModel(er20(), 0.7)
-    # tiles of 1024 paths (the bounds scale with the edges, the nodes): chunks of one and of
-    # three tiles
-    monkeypatch.setattr(D, "GROUPED_TILE_ENTRIES", 1024 * model.graph.num_edges)
-    monkeypatch.setattr(D, "NODES_TILE_ENTRIES", 1024 * model.graph.n)
+    small_tiles(monkeypatch, model)  # chunks of one and of three tiles
     name = {"grouped": "iid_grouped_step", "nodes": "iid_nodes_step"}[sampler]
     seen = []
     real = getattr(P, name)
@@ -291,11 +289,15 @@ def test_simulate_by_destination_resumes_to_the_uninterrupted_result(sampler, mo
 
 @pytest.mark.parametrize("sampler", ["grouped", "nodes"])
 def test_simulate_by_destination_device_count_invariance(sampler, monkeypatch):
-    """1 versus 2 host devices (subprocess): the same bits."""
+    """1 versus 2 host devices (subprocess): the same bits. (The one-device run is the program
+    of the chunk-invariance test above.)"""
     mean_d2, se_d2, devices, layout = two_device_run(sampler)
     assert devices == 2 and layout.startswith(f"guided-{sampler} ")
     monkeypatch.setattr(D, "default_sampler", lambda *a: sampler)
-    one = sim(jc.IIDModel(er20(), 0.7), devices=jax.devices()[:1])
+    model = jc.IIDModel(er20(), 0.7)
+    small_tiles(monkeypatch, model)
+    one = sim(model, devices=jax.devices()[:1])
+    assert one.metadata["tile"] == 1024
     assert one.metadata["layout"] == layout
     assert mean_d2 == one.mean_d2.tolist() and se_d2 == one.se_d2.tolist()
 

@@ -153,7 +153,7 @@ def reproduction_size(name: str | None = None) -> ReproductionSize:
     **Raises:** `InputError` naming the allowed presets for any other name.
 
     >>> reproduction_size("tiny").s61_paths
-    2000
+    1000
     """
     source = "size"
     if name is None:

@@ -18,6 +18,7 @@ from node_failure_model import NodeFailureModel
 
 import jaxcons as jc
 from jaxcons._engine import Threefry, make_plan, run
+from jaxcons._engine import core as engine_core
 from jaxcons._estimators.base import BLOCK, AbstractAccumulator, AbstractEstimator, Column
 
 KEY = np.array([7, 11], np.uint32)
@@ -357,10 +358,12 @@ def test_columns_reduced_stacked_equal_columns_reduced_apart(monkeypatch, order)
         monkeypatch.setattr(PlainEstimator, "columns", lambda self: tuple(cols))
     model = jc.IIDModel(jc.paper4(), 0.5)
     kw = dict(paths=3000, steps=12, seed=4, progress=False, estimator="plain", kernel="xla")
-    jax.clear_caches()  # the patched class attributes are read while tracing
+    # the patched class attributes are read while tracing: the engine's programs are built anew
+    # (the rest of JAX's caches, which later tests use, are kept)
+    engine_core._runner.cache_clear()
     apart = jc.simulate(model, 1.1, [5.0, 2.0, 1.0, 1.0], **kw)
     monkeypatch.setattr(PlainEstimator, "stack_columns", True)
-    jax.clear_caches()
+    engine_core._runner.cache_clear()
     stacked = jc.simulate(model, 1.1, [5.0, 2.0, 1.0, 1.0], **kw)
     for name in ("mean_X", "se_X", "mean_X2", "se_X2", "mean_d2", "se_d2", "max_X2"):
         np.testing.assert_allclose(getattr(stacked, name), getattr(apart, name), rtol=1e-13)

@@ -19,6 +19,7 @@ import pytest
 from helpers import edge_laplacians_np
 
 import jaxcons as jc
+from jaxcons._engine import core as engine_core
 from jaxcons._estimators import guided as G
 from jaxcons._estimators import guided_dispatch as GD
 from jaxcons._estimators import guided_edges as GE
@@ -578,7 +579,9 @@ def test_guided_on_a_graph_past_the_row_by_row_update(monkeypatch):
     model = jc.IIDModel(jc.cycle(20), 0.7)
     kw = dict(paths=2000, steps=15, seed=5, progress=False, estimator="guided", dtype=jnp.float64)
     assert model.graph.n > G.CONSENSUS_UNROLL_NODES
-    jax.clear_caches()  # the spy sees a trace, not a cached program
+    # the spy sees a trace, not a cached program: the engine's programs are built anew (the rest
+    # of JAX's caches, which later tests use, are kept)
+    engine_core._runner.cache_clear()
     seg = jc.simulate(model, 1.0, np.arange(20.0), **kw)
     assert forms and set(forms) == {False}
     forms.clear()

@@ -3,6 +3,7 @@ invariance to how the paths are batched."""
 
 from __future__ import annotations
 
+import functools
 import math
 
 import jax
@@ -234,14 +235,9 @@ def test_khat_rows_equals_the_fit_row_by_row():
     assert np.isinf(got[6]) and got[5] == -np.inf and np.isnan(got[7]) and np.isnan(got[8])
 
 
-@pytest.mark.float64
-@pytest.mark.skipif(not _native.available(), reason="native kernel not built")
-@pytest.mark.parametrize("lanes", [1, 2, 16, 512])
-def test_native_lane_maxima_equal_the_xla_program(lanes):
-    """One tile at every group size (lanes 1: 512 paths per group, the largest runs): the
-    native kernel's tail entries equal the XLA program's lane maxima (float64 states: to
-    rounding), and a kernel run without the tail column gives the same block statistics."""
-    import jax
+def _lane_tile(kernel: str, lanes: int):
+    """One tile (1024 paths, 1000 real) of the plain estimator on paper4 with tail entries of
+    `lanes` per block, float64 states: `(blocks, tops)`, or the blocks alone for `lanes = 0`."""
     import jax.numpy as jnp
 
     from jaxcons._engine.core import tile_outputs
@@ -249,23 +245,40 @@ def test_native_lane_maxima_equal_the_xla_program(lanes):
     from jaxcons._estimators.base import TileContext
     from jaxcons._estimators.plain import PlainEstimator
 
-    model = jc.IIDModel(jc.paper4(), 0.5)
-    kw = dict(
-        model=model, x0=jnp.asarray(X0_TAIL, jnp.float64),
-        step_sizes=jnp.full((12,), 1.05, jnp.float64), x_init="fixed", dtype=jnp.float64,
-        eps=1e-6, tail=(lanes, 5, 6),
-    )  # fmt: skip
-
-    def run(est):
+    with jax.enable_x64(True):
+        est = PlainEstimator(
+            model=jc.IIDModel(jc.paper4(), 0.5), x0=jnp.asarray(X0_TAIL, jnp.float64),
+            step_sizes=jnp.full((12,), 1.05, jnp.float64), x_init="fixed", dtype=jnp.float64,
+            eps=1e-6, tail=(lanes, 5, 6) if lanes else (0, 0, 0), kernel=kernel,
+        )  # fmt: skip
         idx = jnp.arange(1024, dtype=jnp.uint32)
         ctx = TileContext(jnp.asarray([3, 9], jnp.uint32), idx, idx < 1000, Threefry())
-        return jax.tree_util.tree_map(np.asarray, jax.jit(lambda e: tile_outputs(e, ctx))(est))
+        out = jax.jit(lambda e: tile_outputs(e, ctx))(est)
+        return jax.tree_util.tree_map(np.asarray, out)
 
-    with jax.enable_x64(True):
-        xb, xt = run(PlainEstimator(kernel="xla", **kw))
-        nb, nt = run(PlainEstimator(kernel="native", **kw))
-        plain = run(PlainEstimator(kernel="native", **{**kw, "tail": (0, 0, 0)}))
-    assert xt.shape == nt.shape == (1, 13, 2 * lanes)
+
+@functools.lru_cache(maxsize=1)
+def _xla_lanes_512():
+    # compiled once for every group size: at 512 lanes each path is its own group, and the
+    # maxima of larger groups are maxima of these entries (a maximum does not depend on order)
+    return _lane_tile("xla", 512)
+
+
+@pytest.mark.float64
+@pytest.mark.skipif(not _native.available(), reason="native kernel not built")
+@pytest.mark.parametrize("lanes", [1, 2, 16, 512])
+def test_native_lane_maxima_equal_the_xla_program(lanes):
+    """One tile at every group size (lanes 1: 512 paths per group, the largest runs): the
+    native kernel's tail entries equal the XLA program's lane maxima (float64 states: to
+    rounding), and a kernel run without the tail column gives the same block statistics."""
+    xb, per_path = _xla_lanes_512()
+    assert per_path.shape == (1, 13, 1024)
+    # entry l of block b: the largest of the block's paths l, l + lanes, l + 2 lanes, ...
+    xt = per_path.reshape(1, 13, 2, 512 // lanes, lanes).max(axis=3).reshape(1, 13, 2 * lanes)
+    nb, nt = _lane_tile("native", lanes)
+    plain = _lane_tile("native", 0)
+    assert nt.shape == (1, 13, 2 * lanes)
+    np.testing.assert_array_equal(nb, plain)
+    np.testing.assert_allclose(nb, xb, rtol=1e-11, atol=1e-11 * np.abs(xb).max())
     # ||d||^2 of a state near consensus cancels: rounding relative to the states' scale
     np.testing.assert_allclose(nt, xt, rtol=1e-12, atol=1e-14 * float(xt.max()))
-    assert np.array_equal(plain, nb)

@@ -235,6 +235,21 @@ def test_khat_rows_equals_the_fit_row_by_row():
     assert np.isinf(got[6]) and got[5] == -np.inf and np.isnan(got[7]) and np.isnan(got[8])
 
 
+@pytest.mark.parametrize("lanes", [1, 2, 16, 512])
+def test_lane_maxima_are_the_groups_maxima(lanes):
+    """The XLA program's `"top"` reduction: entry `l` of block `b` is the largest of the block's
+    paths `l, l + lanes, l + 2 lanes, ...`, against a loop over the groups."""
+    from jaxcons._engine.core import lane_maxima
+
+    v = np.random.default_rng(lanes).standard_normal((3, 2048)).astype(np.float32)
+    got = np.asarray(lane_maxima(jax.numpy.asarray(v), lanes))
+    want = np.empty((3, 4 * lanes), np.float32)
+    for b in range(4):
+        for lane in range(lanes):
+            want[:, b * lanes + lane] = v[:, b * 512 + lane : (b + 1) * 512 : lanes].max(axis=1)
+    np.testing.assert_array_equal(got, want)
+
+
 def _lane_tile(kernel: str, lanes: int):
     """One tile (1024 paths, 1000 real) of the plain estimator on paper4 with tail entries of
     `lanes` per block, float64 states: `(blocks, tops)`, or the blocks alone for `lanes = 0`."""

@@ -51,7 +51,7 @@ class Schedule(eqx.Module):
 
     @classmethod
     def periodic(cls, taus, variant: str = "plain") -> Schedule:
-        return cls(jnp.asarray(taus), variant)
+        return cls(taus, variant)
 
     @property
     def period(self) -> int:
@@ -64,6 +64,10 @@ class Schedule(eqx.Module):
     def effective(self) -> Float[Array, " K"]:
         """Shape `(K,)`: the step sizes `s_k` that multiply `L(k)` over one period."""
         if self.variant == "exp":
+            # on the host in float64 where tau is concrete: `jnp` would round the step sizes
+            # to float32 when x64 is off, and every exact moment built on them with it
+            if isinstance(self.taus, np.ndarray):
+                return -np.expm1(-self.taus)
             return -jnp.expm1(-self.taus)
         return self.taus
 

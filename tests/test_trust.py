@@ -261,3 +261,42 @@ def test_guided_warning_asks_for_a_report_only_when_the_weights_fail():
     assert "heavy tail" in w and "more paths" in w and "report" not in w
     w = sc.trust_warning(heavy, unrel, 2, z=np.full(K, 10.0 * sc.Z_GUIDED))
     assert "disagrees with the exact value" in w and "please report" in w
+    # the same disagreement where some paths overflowed: the overflow explains it
+    few = dataclasses.replace(r, n_finite=np.where(np.arange(K) >= 2, r.paths - 5, r.paths))
+    w = sc.trust_warning(few, unrel, 2, z=np.full(K, 10.0 * sc.Z_GUIDED))
+    assert "non-finite" in w and "overflow" in w and "report" not in w
+
+
+def test_underflowing_exact_values_and_error_bars_are_not_checks():
+    """An exact E||d||^2 below float64's normal range (subnormal) is not compared with an
+    estimate that reads 0 there, and one below sqrt(tiny) has a sample variance that underflows:
+    z is NaN at such steps, never 0 or a spurious disagreement."""
+    tiny = np.finfo(np.float64).tiny
+    assert math.isnan(float(sc.z_scores([0.0], [0.0], [1e-319])[0]))  # subnormal exact, 0 read
+    assert math.isnan(float(sc.z_scores([0.99e-160], [0.0], [1e-160])[0]))  # se underflowed
+    assert float(sc.z_scores([1.0e-150], [1e-152], [1.0e-150])[0]) == 0.0  # still comparable
+    assert sc.se_underflows(np.array([0.0, 1e-160, math.sqrt(tiny) * 2])).tolist() == [
+        False, True, False,
+    ]  # fmt: skip
+
+
+def test_all_zero_contributions_are_not_a_light_tail():
+    """Every path at 0 gives no tail fit (NaN, not -inf): where the truth is positive that is a
+    rare-event estimate. Where the truth is 0 too (consensus), the step is checked."""
+    m = 20
+    assert math.isnan(_tail.khat_of_top(np.zeros(m + 1), m))
+    assert math.isnan(float(_tail.khat_rows(np.zeros((1, m + 1)), m)[0]))
+    assert _tail.khat_of_top(np.full(m + 1, 3.0), m) == -math.inf
+    z4 = np.zeros(4)
+    nan4 = np.full(4, np.nan)
+    # truth 0 and every path 0: checked; truth positive and every path 0, no z: unreliable
+    t = _status(mean_d2=z4, se_d2=z4, k_hat=nan4, exact_d2=z4, z=z4)
+    assert list(t["d2"]) == ["checked"] * 4
+    t = _status(mean_d2=z4, se_d2=z4, k_hat=nan4, exact_d2=np.full(4, 1e-319), z=nan4)
+    assert list(t["d2"]) == ["unreliable"] * 4
+    # a consensus x0 through simulate: every step checked
+    r = jc.simulate(
+        jc.IIDModel(jc.paper4(), 0.5), 1.0, [2.0] * 4, paths=256, steps=5, progress=False,
+        estimator="plain",
+    )  # fmt: skip
+    assert list(r.trust_d2) == ["checked"] * 6 and r.first_untrusted_step is None

@@ -16,8 +16,13 @@ bounds) on the host, in float64, before anything is cast or compiled. It refuses
   the statistics' error bars square it again in float64 (`fourth_powers=True`: `simulate`),
   `N^2` times their fourth power.
 
-It does not refuse runs that overflow later because the process diverges: that is a result
-(reported per step), not an input error.
+With `underflow=True` (`simulate`) it also refuses a fixed `x0` whose numbers vanish: a nonzero
+entry below the state dtype's smallest normal number (the kernels flush subnormal numbers to
+0), or a disagreement `J x0 != 0` whose fourth power `||J x0||^4` is below float64's (the
+error bars square `||J x||^2` in float64; below that they read 0 at `k = 0` already).
+
+It does not refuse runs that overflow or underflow later because the process diverges or
+converges: that is a result (reported per step), not an input error.
 """
 
 from __future__ import annotations
@@ -69,6 +74,7 @@ def check_state_fits(
     x_init: str = "fixed",
     squares: str | None = "state",
     fourth_powers: bool = False,
+    underflow: bool = False,
     names: dict | None = None,
 ) -> None:
     """Refuse inputs whose first step does not fit the state dtype (see the module docstring).
@@ -86,6 +92,8 @@ def check_state_fits(
       statistics of `simulate`, formed in float64), or `None` (not formed).
     - `fourth_powers`: also require `N^2 |x|^4` to be finite in float64 (the statistics' error
       bars square `||J x||^2` in float64).
+    - `underflow`: also refuse a fixed `x0` that vanishes in the state dtype or the fourth
+      power of whose disagreement vanishes in float64 (see the module docstring).
     - `names`: how to call the inputs in the message: keys `"weights"`, `"tau"`, `"x0"`
       (defaults: the API's names), and `"square"`: what the square is formed in.
 
@@ -138,10 +146,12 @@ def check_state_fits(
         n = max(1, x.size)
         k = int(np.argmax(x)) if x.size else 0
         if x.size and (not math.isfinite(x[k]) or x[k] > top):
-            refuse(names["x0"], f"item {k + 1} = {x[k]:g}")
+            refuse(names["x0"], f"index {k} = {x[k]:g}")
         x_big = float(x.max()) if x.size else 0.0
         if x_big > 0:
             check_powers(names["x0"], _log_abs(x_big), f"max |{names['x0']}| = {x_big:g}", n)
+        if underflow and x.size:
+            _check_no_underflow(dtype, np.asarray(x0, np.float64).reshape(-1), names["x0"])
     else:
         x_big = {"normal": NORMAL_BOUND, "uniform": 1.0}.get(x_init, 1.0)
     if s_max is not None and in_degree_max is not None and x_big > 0:
@@ -160,9 +170,34 @@ def check_state_fits(
         )
 
 
+def _check_no_underflow(dtype, x: np.ndarray, name: str) -> None:
+    """`InputError` for an `x0` whose entries or whose disagreement's square vanish."""
+    tiny = float(np.finfo(_np_dtype(dtype)).tiny)
+    small = np.flatnonzero((x != 0) & (np.abs(x) < tiny))
+    if small.size:
+        k = int(small[0])
+        raise InputError(
+            f"{name}: index {k} = {x[k]:g} underflows the state dtype {_name(dtype)} (nonzero "
+            f"|x| >= {tiny:.4g}; smaller numbers are flushed to 0); scale {name} up (the "
+            "statistics scale with it)"
+        )
+    d = np.abs(x - x.mean())
+    d_big = float(d.max())
+    tiny64 = float(np.finfo(np.float64).tiny)
+    # ||J x0||^4 <= N^2 max|d_i|^4, in logarithms (the powers themselves would underflow): the
+    # error bars square ||J x||^2 in float64
+    if d_big > 0 and 4 * math.log(d_big) + 2 * math.log(x.size) < math.log(tiny64):
+        raise InputError(
+            f"{name}: the fourth power of its disagreement, ||J {name}||^4 <= (N max|{name}_i "
+            f"- mean|^2)^2 = ({x.size} x {d_big:g}^2)^2, underflows float64 (smallest normal "
+            f"{tiny64:.4g}; the error bars of the statistics square ||J x||^2); scale {name} up "
+            "(E||d(k)||^2 scales as its square)"
+        )
+
+
 def check_model_state_fits(
     model, step_sizes, dtype, *, x0=None, x_init="fixed", squares="state", fourth_powers=False,
-    names=None,
+    underflow=False, names=None,
 ) -> None:  # fmt: skip
     """`check_state_fits` with the weights and the in-degree read from `model.graph`."""
     g = model.graph
@@ -177,5 +212,6 @@ def check_model_state_fits(
         x_init=x_init,
         squares=squares,
         fourth_powers=fourth_powers,
+        underflow=underflow,
         names=names,
     )

@@ -212,7 +212,9 @@ def z_scores(mean_d2, se_d2, exact_d2, dtype=None) -> np.ndarray:
     `ROUNDING_ULPS * eps(dtype) * (k + 1) * exact_d2[k]` (added in quadrature), so that the
     floating-point error of the paths themselves is not mistaken for a statistical failure."""
     mean_d2, se_d2, exact_d2 = (np.asarray(v, np.float64) for v in (mean_d2, se_d2, exact_d2))
-    se_over = np.isposinf(se_d2)  # the sample variance overflowed: nothing to compare with
+    # the sample variance overflowed, or underflowed (it squares values below sqrt(tiny)):
+    # nothing to compare with
+    se_over = np.isposinf(se_d2) | se_underflows(exact_d2)
     diff = mean_d2 - exact_d2
     tiny = 1e-9 * np.maximum(np.abs(exact_d2), 1e-300)
     if dtype is not None:
@@ -228,15 +230,26 @@ def z_scores(mean_d2, se_d2, exact_d2, dtype=None) -> np.ndarray:
     return np.where(exact_unrepresentable(exact_d2, mean_d2) | se_over, np.nan, z)
 
 
+def se_underflows(exact_d2) -> np.ndarray:
+    """Steps where `E||d(k)||^2` is positive but below the square root of the smallest normal
+    float64 (shape `(steps+1,)` bool): the sample variance squares numbers of that size, so the
+    standard error underflows (reads 0 or loses its digits)."""
+    ex = np.abs(np.asarray(exact_d2, np.float64))
+    with np.errstate(invalid="ignore"):
+        return (ex > 0) & (ex < math.sqrt(np.finfo(np.float64).tiny))
+
+
 def exact_unrepresentable(exact_d2, mean_d2) -> np.ndarray:
     """Steps where the exact `E||d(k)||^2` is beyond float64 (shape `(steps+1,)` bool): not
-    finite (overflow), or below the smallest normal float64 (underflow, subnormal or 0) while
-    the estimate is positive. There the self-check cannot compare, and `z_d2` is NaN."""
+    finite (overflow), or below the smallest normal float64 (underflow: subnormal, or 0 while
+    the estimate is positive; the paths' squares are flushed to 0 there). There the self-check
+    cannot compare, and `z_d2` is NaN. An exact 0 with an estimate of 0 (consensus) compares."""
     ex = np.asarray(exact_d2, np.float64)
     mean = np.asarray(mean_d2, np.float64)
     tiny = np.finfo(np.float64).tiny
     with np.errstate(invalid="ignore"):
-        return ~np.isfinite(ex) | ((np.abs(ex) < tiny) & (np.nan_to_num(mean, nan=1.0) != 0))
+        under = (np.abs(ex) < tiny) & ((ex != 0) | (np.nan_to_num(mean, nan=1.0) != 0))
+        return ~np.isfinite(ex) | under
 
 
 def first_untrusted(z: np.ndarray, limit: float) -> int | None:
@@ -330,7 +343,10 @@ def trust_status(
     - else `"diagnosed"`: no exact reference (not computed, or beyond float64 there), and the
       tail diagnostic says the interval is reliable.
 
-    `k_hat = -inf` (the largest contributions all equal: no tail) passes the tail test.
+    `k_hat = -inf` (the largest contributions all equal: no tail) passes the tail test, and so
+    does a step at which the exact value, the estimate and its standard error are all 0 (every
+    path and the truth at consensus: nothing random to judge; all contributions 0 otherwise
+    give `k_hat = NaN`).
 
     **Returns:** `{"d2", "X2", "X"}`, each an array of shape `(steps+1,)` of the strings.
     """
@@ -359,6 +375,10 @@ def trust_status(
                 & (m2 - zlim * s2 <= 2.0 * ex * (1 + 1e-9)),
                 "X": m1 - zlim * s1 <= np.sqrt(2.0 * ex) * (1 + 1e-9),
             }
+    if exact_d2 is not None:
+        with np.errstate(invalid="ignore"):
+            still = (ex == 0) & (np.asarray(mean_d2) == 0) & (np.nan_to_num(se_d2, nan=1.0) == 0)
+        tail_ok, tail_ok_x = tail_ok | still, tail_ok_x | still
     for q, tail in (("d2", tail_ok), ("X2", tail_ok), ("X", tail_ok_x)):
         good = finite & tail & np.where(has, ok[q], True)
         st = np.where(has, CHECKED, DIAGNOSED)
@@ -383,7 +403,8 @@ def trust_warning(result, trust: dict, first: int, z=None) -> str:
     which = [names[q] for q in ("d2", "X2", "X") if trust[q][k] == UNRELIABLE]
     paths = result.paths
     why = []
-    if int(result.n_finite[k]) < paths:
+    nonfinite = int(result.n_finite[k]) < paths
+    if nonfinite:
         why.append("some paths are non-finite there")
     kh = None if result.k_hat is None else float(result.k_hat[k])
     limit = khat_limit(paths)
@@ -408,7 +429,14 @@ def trust_warning(result, trust: dict, first: int, z=None) -> str:
     if not why and result.exact_d2 is not None:
         z_failed = True
         why.append("the estimate of E[X^2] or E[X] violates its exact bounds")
-    if result.estimator == "plain":
+    dtype = str((result.metadata or {}).get("dtype") or "")
+    if nonfinite:  # overflow explains any disagreement: the means are over the finite paths
+        hint = "the states overflow there" + (
+            " (float64 states, dtype=float64 / --dtype float64, reach further)"
+            if dtype == "float32"
+            else ""
+        )
+    elif result.estimator == "plain":
         hint = (
             'use estimator="guided" (--estimator guided), whose error bars stay honest where '
             "the exact recursion runs"
@@ -478,7 +506,9 @@ def attach(result, model, schedule, *, x_init: str, x0, exact: str):
         w for w in chk["warnings"] if w.startswith("self-check: from step") and "understates" in w
     )
     beyond = np.flatnonzero(
-        exact_unrepresentable(ex, result.mean_d2) | np.isposinf(np.asarray(result.se_d2))
+        exact_unrepresentable(ex, result.mean_d2)
+        | np.isposinf(np.asarray(result.se_d2))
+        | se_underflows(ex)
     )
     if beyond.size:
         notes.append(

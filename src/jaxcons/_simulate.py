@@ -155,7 +155,7 @@ def _check_args(
     eff = np.asarray(schedule.effective(), np.float64)  # weights, tau, x0 and X^2 fit the dtype
     check_model_state_fits(
         model, eff, dt, x0=x0a if x_init == "fixed" else None, x_init=x_init,
-        squares="float64", fourth_powers=True,
+        squares="float64", fourth_powers=True, underflow=True,
     )  # fmt: skip
     return _Args(
         schedule, x0a, paths, steps, int(seed), key_words, dt, float(eps), keep, x_init,

@@ -138,10 +138,11 @@ def khat_of_top(top: np.ndarray, m: int) -> float:
     atom, the threshold is moved to its top, and the fit uses the exceedances above it (fewer
     than `m`). An atom that leaves fewer than `MIN_TAIL` values above it is no tail (`-inf`).
 
-    `-inf` when the `m + 1` values are all equal (no tail: an atom at the maximum), `inf` when
-    one of them is not finite (an overflowing contribution), NaN when `m < MIN_TAIL`, fewer
-    than `m + 1` values are present, or fewer than `m + 1` are positive (the mean then rests on
-    fewer non-zero contributions than the fit needs: a rare-event estimate, not diagnosable)."""
+    `-inf` when the `m + 1` values are all equal and positive (no tail: an atom at the
+    maximum), `inf` when one of them is not finite (an overflowing contribution), NaN when
+    `m < MIN_TAIL`, fewer than `m + 1` values are present, or fewer than `m + 1` are positive
+    (the mean then rests on fewer non-zero contributions than the fit needs: a rare-event
+    estimate, not diagnosable; all of them 0 included)."""
     v = np.sort(np.asarray(top, np.float64))[::-1]
     v = v[v > -np.inf]
     if m < MIN_TAIL or v.shape[0] < m + 1:
@@ -149,8 +150,6 @@ def khat_of_top(top: np.ndarray, m: int) -> float:
     v = v[: m + 1]
     if not np.all(np.isfinite(v)):
         return math.inf
-    if not v[0] - v[m] > 0:
-        return -math.inf
     if not v[m] > 0:  # fewer than m + 1 non-zero contributions: a rare-event estimate
         return math.nan
     above = v[:m] - v[m] > TIE_RTOL * v[0]
@@ -203,7 +202,7 @@ def khat_rows(top: np.ndarray, m: int, batch: int = 64) -> np.ndarray:
     out[present & ~finite] = math.inf
     ok = present & finite
     with np.errstate(invalid="ignore"):  # rows without values (-inf - -inf) are not `ok`
-        flat = ok & ~(v[:, 0] - v[:, m] > 0)
+        flat = ok & ~(v[:, 0] - v[:, m] > 0) & (v[:, m] > 0)
     out[flat] = -math.inf
     ok &= ~flat & (v[:, m] > 0)  # else NaN: a rare-event estimate (khat_of_top)
     with np.errstate(invalid="ignore"):

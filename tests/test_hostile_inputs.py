@@ -134,8 +134,8 @@ def test_integral_ids_written_as_floats_are_read_the_same_by_both_readers(folder
         ('[{"src": 0, "dst": 1, "src": 1}]', "the key 'src' appears twice"),
         ('{"edges": [[0, 1], [1, 0]], "wieghts": [1, 2]}', "unknown key 'wieghts'"),
         ('[{"source": 0, "target": 1}]', "edge 0 must have the keys 'src', 'dst'"),
-        ('{"edges": [[0, 1], [1, 0]], "weights": ["1", "2"]}', "'weights' entry 0 must be a"),
-        ('{"edges": [[0, 1], [1, 0]], "weights": [1, true]}', "'weights' entry 1 must be a number"),
+        ('{"edges": [[0, 1], [1, 0]], "weights": ["1", "2"]}', "'weights' index 0 must be a"),
+        ('{"edges": [[0, 1], [1, 0]], "weights": [1, true]}', "'weights' index 1 must be a number"),
         ("[[0, 1], [1, true]]", "edge 1 must hold numbers"),
         ('[[0, 1], [1, "0"]]', "edge 1 must hold numbers"),
         ('{"edges": [[0, 1], [1, 0]], "weights": [1, -2]}', "weights must lie in (0, inf)"),
@@ -152,7 +152,7 @@ def test_graph_file_errors_on_the_command_line_are_one_line(folder, capsys):
     (folder / "g.csv").write_text("O,1\n0,1\n1,0\n")
     one_line_error(capsys, f"{SIM} --x0 1,2 --graph g.csv", "--graph: g.csv, line 1: 'O,1'")
     (folder / "w.json").write_text('{"edges": [[0, 1], [1, 0]], "weights": ["1", "2"]}')
-    one_line_error(capsys, "threshold --graph w.json", "--graph: w.json: 'weights' entry 0")
+    one_line_error(capsys, "threshold --graph w.json", "--graph: w.json: 'weights' item 1")
 
 
 # ------------------------------------------------------------------------------ numbers, CLI
@@ -398,10 +398,10 @@ def test_a_refused_kernel_is_explained_with_the_flags(folder, capsys):
     "argv, start",
     [
         ("threshold --weights 1,2", "--weights must have shape (4,) (one per edge)"),
-        ("threshold --weights 1,2,3,-1", "--weights must lie in (0, inf), got -1 (entry 3)"),
+        ("threshold --weights 1,2,3,-1", "--weights must lie in (0, inf), got -1 (item 4)"),
         ("threshold --q 0.5,0.5", "--q must be a scalar or have shape (4,)"),
         ("threshold --q 1.5", "--q must lie in (0, 1], got 1.5"),
-        ("threshold --q-node 1,2,1,1", "--q-node must lie in (0, 1], got 2 (entry 1)"),
+        ("threshold --q-node 1,2,1,1", "--q-node must lie in (0, 1], got 2 (item 2)"),
         ("threshold --model markov --p 0.3,0.2", "--p must be a scalar or have shape (4,)"),
         ("threshold --model markov --p 0.3 --edge-init 2", "--edge-init (per-edge initial"),
     ],

@@ -395,7 +395,7 @@ def test_inputs_that_overflow_the_state_dtype_are_refused_up_front():
     # one step at tau = 1e30 grows ||d|| by ~1e30: its square overflows float32
     with pytest.raises(jc.InputError, match="tau: .*overflows the state dtype float32"):
         jc.lyapunov_exponent(m, 1e30, dtype=jnp.float32, **kw)
-    with pytest.raises(jc.InputError, match="x0: item 1 = 1e\\+39 overflows .*float32"):
+    with pytest.raises(jc.InputError, match="x0: index 0 = 1e\\+39 overflows .*float32"):
         jc.lyapunov_exponent(m, 1.5, x0=[1e39, 0, 0, 0], dtype=jnp.float32, **kw)
     big = jc.IIDModel(jc.paper4().with_weights([1e39, 1, 1, 1]), 0.5)
     with pytest.raises(jc.InputError, match="weights: edge 0 has weight 1e\\+39"):

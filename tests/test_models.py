@@ -69,7 +69,7 @@ def test_models_are_pytrees_for_grad_and_vmap():
         (lambda g: jc.IIDModel(g, 1.2), r"q must lie in \(0, 1\]"),
         (
             lambda g: jc.IIDModel(g, [0.5, 0.5, np.nan, 0.5]),
-            r"q must lie in \(0, 1\], got nan \(entry 2\)",
+            r"q must lie in \(0, 1\], got nan \(index 2\)",
         ),
         (lambda g: jc.IIDModel(g, [0.5, 0.5]), r"q must be a scalar or have shape \(4,\)"),
         (lambda g: jc.IIDModel(g, q_node=[0.5] * 3), r"q_node must have shape \(4,\)"),
@@ -79,7 +79,7 @@ def test_models_are_pytrees_for_grad_and_vmap():
         (lambda g: jc.MarkovModel(g, 0.5, 0.5, init="maybe"), "init must be one of"),
         (lambda g: jc.MarkovModel(g, 0.5, 0.5, init=[2, 0, 0, 0]), r"init .* must lie in \[0, 1\]"),
         (lambda g: jc.Schedule(0.0), r"tau \(sampling interval\) must lie in \(0, inf\)"),
-        (lambda g: jc.Schedule([1.0, -2.0]), r"got -2 \(entry 1\)"),
+        (lambda g: jc.Schedule([1.0, -2.0]), r"got -2 \(index 1\)"),
         (lambda g: jc.Schedule(np.inf), r"tau \(sampling interval\) must lie in \(0, inf\)"),
         (lambda g: jc.Schedule([]), "non-empty"),
         (lambda g: jc.Schedule(1.0, variant="log"), "variant must be one of plain, exp"),

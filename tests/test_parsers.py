@@ -143,7 +143,7 @@ def test_malformed_ranges_are_refused(text):
     [
         ("5,2,1,1", "x0 must be numbers .* got the string '5,2,1,1'"),
         ([1, 2], r"x0 must have shape \(4,\)"),
-        ([1, 2, 3, float("inf")], r"x0 must be finite, got inf \(entry 3\)"),
+        ([1, 2, 3, float("inf")], r"x0 must be finite, got inf \(index 3\)"),
         (["a", "b", "c", "d"], "x0 must be real numbers"),
         ([1 + 2j, 0, 0, 0], "x0 must be real numbers"),
     ],

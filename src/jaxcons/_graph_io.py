@@ -305,7 +305,7 @@ def _graph_from_json(path: str, text: str) -> EdgeFile:
         bad = [k for k, w in enumerate(weights) if not _number(w)]
         if bad:
             raise GraphError(
-                f"{path}: 'weights' entry {bad[0]} must be a number, got {weights[bad[0]]!r}"
+                f"{path}: 'weights' index {bad[0]} must be a number, got {weights[bad[0]]!r}"
             )
     elif has.any():
         weights = ws  # an edge without a weight has weight 1, as in a CSV file

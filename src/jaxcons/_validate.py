@@ -134,13 +134,13 @@ def check_range(
         bad |= (arr >= hi) if hi_open else (arr > hi)
     if bad.any():
         idx = np.flatnonzero(bad.ravel())[0]
-        where = f" (entry {idx})" if arr.size > 1 else ""
+        where = f" (index {idx})" if arr.size > 1 else ""
         raise error(f"{name} must lie in {interval}, got {float(arr.ravel()[idx]):g}{where}")
     if floor is not None:
         sub = (arr != 0) & (np.abs(arr) < floor)
         if sub.any():
             idx = np.flatnonzero(sub.ravel())[0]
-            where = f" (entry {idx})" if arr.size > 1 else ""
+            where = f" (index {idx})" if arr.size > 1 else ""
             why = _FLOOR_REASONS.get(floor, "")
             raise error(
                 f"{name} must lie in {interval} and be at least {floor:.6g}{why}, got "
@@ -188,5 +188,5 @@ def check_vector(name: str, value, n: int, *, error: type[InputError] = InputErr
         raise error(f"{name} must have shape ({n},) (one value per node), got shape {arr.shape}")
     bad = np.flatnonzero(~np.isfinite(arr))
     if bad.size:
-        raise error(f"{name} must be finite, got {arr[bad[0]]} (entry {int(bad[0])})")
+        raise error(f"{name} must be finite, got {arr[bad[0]]} (index {int(bad[0])})")
     return arr

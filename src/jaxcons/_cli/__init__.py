@@ -75,16 +75,20 @@ def _say(prog: str, kind: str, exc: BaseException, options: set[str] | None = No
 _OPTION_OF_KEYWORD = {"max_bytes": "--max-gib"}
 _KEYWORD_VALUE = re.compile(r"\b([a-z][a-z0-9_]*)=('[^']*'|\"[^\"]*\"|[\w.+-]+)")
 _KEYWORD = re.compile(r"\b(" + "|".join(_OPTION_OF_KEYWORD) + r")\b(?!=)")  # not its value
-#: A message whose subject is a parameter: "guided_paths must be an integer ..."
-_SUBJECT = re.compile(r"^([a-z][a-z0-9_]*)((?: \([^)]*\))? must )")
+#: A library message's entry index, counted from 0: "(index 3)", "x0: index 3 = 1e+39"
+_INDEX = re.compile(r"\bindex (\d+)\b")
+#: A message whose subject is a parameter: "guided_paths must be an integer ...", "x0: ..."
+_SUBJECT = re.compile(r"^([a-z][a-z0-9_]*)((?: \([^)]*\))? must |: )")
 
 
 def cli_spelling(text: str, options: set[str]) -> str:
     """A library message in the command line's words: `kernel='xla'` becomes `--kernel xla`,
     `max_bytes` becomes `--max-gib`, and a message that starts with a parameter's name
-    (`guided_paths must be ...`) starts with its option (`--guided-paths must be ...`), where
-    the running subcommand has that option (`options`: its option strings); anything else is
-    left as it is."""
+    (`guided_paths must be ...`, `tau: ...`) starts with its option (`--guided-paths must be
+    ...`, `--tau: ...`), where the running subcommand has that option (`options`: its option
+    strings); an entry's index, counted from 0 in the library (`index 3`), becomes the list
+    item counted from 1 (`item 4`), as the command line's own messages count; anything else
+    is left as it is."""
 
     def keyword_value(m: re.Match) -> str:
         opt = _OPTION_OF_KEYWORD.get(m.group(1), "--" + m.group(1).replace("_", "-"))
@@ -101,6 +105,7 @@ def cli_spelling(text: str, options: set[str]) -> str:
         return opt + m.group(2) if opt in options else m.group(0)
 
     text = _KEYWORD.sub(keyword, _KEYWORD_VALUE.sub(keyword_value, text))
+    text = _INDEX.sub(lambda m: f"item {int(m.group(1)) + 1}", text)
     return _SUBJECT.sub(subject, text)
 
 

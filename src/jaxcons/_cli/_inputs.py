@@ -15,7 +15,7 @@ from .._graph import Graph
 from .._graph_families import from_spec
 from .._network import IIDModel, MarkovModel
 from .._schedule import Schedule
-from .._validate import parse_number
+from .._validate import check_range, parse_number
 from ._messages import note
 from ._options import FLOAT32_MAX, given, parse_floats, scalar_or_list
 
@@ -107,7 +107,9 @@ def schedule_from_args(args) -> Schedule:
     if args.tau_seq is not None:
         if args.tau is not None:
             raise InputError("--tau and --tau-seq: give one of them")
-        return Schedule(parse_floats(args.tau_seq, "--tau-seq"), variant=args.variant)
+        taus = parse_floats(args.tau_seq, "--tau-seq")
+        check_range("--tau-seq", taus, lo=0.0)  # named here: the schedule would say "tau"
+        return Schedule(taus, variant=args.variant)
     tau = args.tau if args.tau is not None else getattr(args, "default_tau", None)
     if tau is None:
         raise InputError("--tau is required (or --tau-seq)")

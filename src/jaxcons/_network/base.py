@@ -145,15 +145,29 @@ def as_model_graph(graph_like) -> Graph:
 
 def check_drawable(model) -> None:
     """`ModelError` for a drawn probability in `(0, 2^-32)`: no uint32 threshold represents it
-    (the edge would never turn on)."""
+    (the edge would never turn on). The message names the parameter it came from where the
+    model has it (`q`, or `p` through `1 - p`)."""
     probs = np.asarray(model.drawn_probabilities(), np.float64)
     tiny = (probs > 0) & (probs < 2.0**-32)
-    if tiny.any():
-        raise ModelError(
-            f"an edge probability of {float(probs[tiny][0]):g} (q, or 1 - p for a Markov "
-            "edge) is below 2^-32: the simulation draws edges with 32-bit thresholds and would "
-            "never turn that edge on; use a probability of at least 2^-32 (about 2.33e-10)"
-        )
+    if not tiny.any():
+        return
+    v = float(probs[tiny][0])
+    what = f"an edge probability of {v:g} (q, or 1 - p for a Markov edge)"
+    for name, on in (("q", getattr(model, "q", None)), ("p", getattr(model, "p", None))):
+        if on is None:
+            continue
+        on = np.asarray(on, np.float64).reshape(-1)
+        on = 1.0 - on if name == "p" else on
+        hit = np.flatnonzero(on == v)
+        if hit.size:
+            edge = f" at edge {int(hit[0])}" if on.size > 1 else ""
+            value = f"1 - p = {v:g}" if name == "p" else f"{v:g}"
+            what = f"{name}: the edge probability {value}{edge}"
+            break
+    raise ModelError(
+        f"{what} is below 2^-32: the simulation draws edges with 32-bit thresholds and would "
+        "never turn that edge on; use a probability of at least 2^-32 (about 2.33e-10)"
+    )
 
 
 class AbstractNetworkModel(eqx.Module):

@@ -30,6 +30,11 @@ def test_tau_as_single_edge_closed_form():
         assert c["log_rho"] == pytest.approx(math.log(q * (1 - t) ** 2 + 1 - q), rel=1e-9)
     d = r.to_dict()
     assert {"tau_as", "tau_as_lo", "tau_as_hi", "scan", "jensen"} <= set(d)
+    # the default range starts at tau_dagger = 2, the root itself, where every path has
+    # lambda = 0 exactly (its error is at rounding level): the fit still finds the root there
+    r = jc.tau_as(m, grid=3, levels=4, paths=P, steps=K, burn_in=B, seed=3)
+    assert r.tau_as_lo <= 2.0 <= r.tau_as_hi and r.tau_as_hi - r.tau_as_lo < 0.05
+    assert r.slope == pytest.approx(q, rel=0.1)
 
 
 def test_tau_as_paper4_brackets_an_independent_evaluation():

@@ -159,10 +159,14 @@ def _fit_root(taus, lam, se, z):
     # (all 0: equal weights); 1 / 1e-300^2 overflowed to inf and the fit failed
     pos = s[s > 0]
     w = 1.0 / np.maximum(s, pos.min() if pos.size else 1.0) ** 2
+    # the weighted fit in closed form about the weighted means: a least-squares solver's rank
+    # cut-off dropped the slope where one point's error is at rounding level (a tau at which
+    # every path has lambda = 0 exactly) and its weight dwarfs the others'
+    w = w / w.max()
     t0 = float(np.average(t, weights=w))
-    A = np.stack([np.ones_like(t), t - t0], axis=1)
-    coef, *_ = np.linalg.lstsq(A * np.sqrt(w)[:, None], y * np.sqrt(w), rcond=None)
-    alpha, beta = float(coef[0]), float(coef[1])
+    alpha = float(np.average(y, weights=w))
+    sxx = float(np.sum(w * (t - t0) ** 2))
+    beta = float(np.sum(w * (t - t0) * (y - alpha)) / sxx) if sxx > 0 else math.nan
     if not beta > 0:
         raise InputError(
             "tau_as: lambda(tau) is not increasing across the bracket (slope <= 0); widen "

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import itertools
 import json
 
 import equinox as eqx
@@ -9,6 +10,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+import scipy.linalg
 from helpers import zoo
 from test_spectral import bf_rho_iid, bf_rho_markov
 
@@ -131,6 +133,99 @@ def test_small_q_threshold_is_right_or_refused(q):
     r = jc.tau_dagger(jc.IIDModel(jc.paper4(), q))
     ref = jc.tau_dagger(jc.IIDModel(jc.paper4(), 1e-3), method="brent", tol=1e-13).tau
     assert abs(r.tau - ref) < 2e-3 and abs(r.tau - 1.3944487245) < 1e-6 + 2 * q
+
+
+def _paper4_T(tau, q, w):
+    """The matrix of T_tau on paper4 by enumeration (independent of the library)."""
+    g = jc.paper4()
+    n = g.n
+    J = np.eye(n) - 1.0 / n
+    T = np.zeros((n * n, n * n))
+    for bits in itertools.product([0, 1], repeat=g.num_edges):
+        pr = np.prod([qq if b else 1 - qq for b, qq in zip(bits, q, strict=True)])
+        L = np.zeros((n, n))
+        for b, ww, (j, i) in zip(bits, w, g.edges, strict=True):
+            if b:
+                L[i, i] += ww
+                L[i, j] -= ww
+        W = np.eye(n) - tau * L
+        T += pr * np.kron(W, W)
+    return T @ np.kron(J, J)
+
+
+def _near_zero_limit(kind):
+    """tau_dagger as edge 0's q (or weight) tends to 0 on paper4, from first-order perturbation
+    theory: edge 0 is node 0's only link, so at 0 the operator has the eigenvalue 1 (the
+    followers' offset from the leader), and for a small eps it is 1 + eps h(tau) with h(tau) =
+    <l, D r> / <l, r> (l, r its left and right eigenvectors, D the derivative of T in eps,
+    exact: T is affine in q and quadratic in the weight). The threshold tends to the root of h
+    or to the threshold of the followers' own network (the other eigenvalues of the operator
+    at 0), whichever comes first."""
+    from scipy.optimize import brentq
+
+    def T(tau, e):
+        return _paper4_T(tau, [e, 0.5, 0.5, 0.5], [1.0] * 4) if kind == "q" else (
+            _paper4_T(tau, [0.5] * 4, [e, 1.0, 1.0, 1.0]))  # fmt: skip
+
+    def h(tau):
+        T0 = T(tau, 0.0)
+        D = T(tau, 1.0) - T0 if kind == "q" else (T(tau, 1.0) - T(tau, -1.0)) / 2.0
+        ev, vl, vr = scipy.linalg.eig(T0, left=True, right=True)
+        i = int(np.argmin(np.abs(ev - 1.0)))
+        r, l = vr[:, i], vl[:, i]
+        return float((np.vdot(l, D @ r) / np.vdot(l, r)).real)
+
+    def rest(tau):  # the other eigenvalues: those of the followers' own network
+        ev = np.linalg.eigvals(T(tau, 0.0))
+        return float(np.delete(np.abs(ev), int(np.argmin(np.abs(ev - 1.0)))).max() - 1.0)
+
+    grid = np.linspace(0.3, 3.0, 55)
+    roots = []
+    for fn in (h, rest):
+        vals = [fn(t) for t in grid]
+        i = next((k for k in range(len(grid) - 1) if vals[k] < 0 <= vals[k + 1]), None)
+        if i is not None:
+            roots.append(brentq(fn, grid[i], grid[i + 1], xtol=1e-14))
+    return min(roots)
+
+
+@pytest.mark.parametrize("kind,eps", [("q", 1e-12), ("q", 1e-6), ("w", 1e-9), ("w", 1e-6)])
+def test_threshold_with_an_edge_near_zero_brackets_the_truth(kind, eps):
+    """One edge (node 0's only link) with a q or a weight close to 0: rho(T_tau) - 1 is of the
+    order of eps near the root, so float64 resolves the threshold only so far. The bracket is
+    the claim: it holds the truth (the eps -> 0 limit from perturbation theory, which the
+    threshold approaches as O(eps); at eps = 1e-6 also the root of the enumerated rho, which
+    float64 still resolves), and a bracket wider than tol says why in the note."""
+    from scipy.optimize import brentq
+
+    q = [eps, 0.5, 0.5, 0.5] if kind == "q" else [0.5] * 4
+    w = [1.0] * 4 if kind == "q" else [eps, 1.0, 1.0, 1.0]
+    r = jc.tau_dagger(jc.IIDModel(jc.paper4().with_weights(w), q))
+    lo, hi = r.bracket
+    assert 0 < lo <= r.tau <= hi
+    limit = _near_zero_limit(kind)
+    if eps < 1e-8:  # the O(eps) shift is far inside the resolution
+        assert lo <= limit <= hi, (limit, r.bracket)
+    else:
+        rho = lambda t: np.abs(np.linalg.eigvals(_paper4_T(t, q, w))).max() - 1.0  # noqa: E731
+        ref = brentq(rho, limit - 1e-3, limit + 1e-3, xtol=1e-15)
+        assert abs(ref - limit) < 100 * eps  # the reference is the perturbed root
+        assert lo - 1e-10 <= ref <= hi + 1e-10 and abs(r.tau - ref) < 1e-8
+    if hi - lo > 4 * 1e-10 * hi:
+        assert "resolves the threshold only" in r.note
+
+
+def test_root_at_the_end_of_the_first_bracket():
+    """A memoryless chain (p + q = 1) is the i.i.d. model: on path:3 at q = 0.5 the threshold
+    is 1, the first bracket's upper end, where rho is 1 to rounding (brent refused it when an
+    iterative solve gave the other sign there on a second evaluation)."""
+    iid = jc.tau_dagger(jc.IIDModel(jc.path(3), 0.5), method="brent", tol=1e-12).tau
+    assert abs(iid - 1.0) < 1e-10
+    for method in ("brent", "bisect", "newton"):
+        r = jc.tau_dagger(jc.MarkovModel(jc.path(3), 0.5, 0.5), method=method)
+        lo, hi = r.bracket
+        assert lo <= 1.0 <= hi and hi - lo < 1e-8, (method, r.bracket)
+        assert r.rho_at_bracket[0] < 1.0 < r.rho_at_bracket[1]
 
 
 def test_markov_threshold_below_float64_resolution_is_refused():

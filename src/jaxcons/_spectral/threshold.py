@@ -43,6 +43,7 @@ parameters). `tau_dagger_value`, the differentiable JAX entry point, needs float
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 import time
 
@@ -199,11 +200,94 @@ def _tight_bracket(records, tau):
     return (lo[0], hi[0]), (lo[1], hi[1])
 
 
-def _scan(f: _RhoFunction, tau, points: int):
+def _rho_noise(methods, radius_tol: float) -> float:
+    """How far from 1 a computed `rho(T_tau)` must be for its side of 1 to be certain: a few
+    units of rounding for a dense eigen-solve (a simple eigenvalue near 1 is computed to about
+    that), the requested relative accuracy `radius_tol` for an iterative one."""
+    dense = 8.0 * float(np.finfo(np.float64).eps)
+    return dense if set(methods) <= {"dense"} else max(dense, float(radius_tol))
+
+
+def _dense_noise(core, tau: float) -> float:
+    """The rounding error of the dense `rho(T_tau)` at `tau`: the condition number of the
+    Perron eigenvalue (left and right eigenvectors) times the matrix's size in units of
+    float64's epsilon. Large where eigenvalues near `rho` nearly coincide (a near-defective
+    cluster: a weight close to 0 at `tau` near `2 / weight` of the others), where a computed
+    eigenvalue is off by far more than a few units of rounding."""
+    import scipy.linalg
+
+    T = core.dense(tau)
+    ev, vl, vr = scipy.linalg.eig(T, left=True, right=True)
+    i = int(np.argmax(np.abs(ev)))
+    x, y = vr[:, i], vl[:, i]
+    den = abs(np.vdot(y, x))
+    kappa = np.linalg.norm(x) * np.linalg.norm(y) / den if den > 0 else np.inf
+    return float(kappa * np.finfo(np.float64).eps * np.linalg.norm(T, 2))
+
+
+def _resolved_bracket(f: _RhoFunction, tau: float, bracket, rhos, noise: float, tol: float):
+    """The root finder's bracket, with ends at which `rho` is on its side of 1 by more than
+    `noise`: `((lo, hi), (rho(lo), rho(hi)), note)`.
+
+    Where `rho(T_tau) - 1` changes slowly at the root (an edge with a tiny `q` or weight: near
+    the root `rho - 1` is of the order of that `q` times `tau - tau_dagger`), the root finder's
+    final bracket is narrower than what float64 can tell: its ends are within rounding of 1,
+    and which side each falls on is noise. Such an end is moved out from `tau` (steps of `tol
+    tau`, doubling) to the nearest point whose side is certain, down to the smallest point
+    evaluated if none below is; an end that is certain but farther than the asked width (a
+    root at the end of the first bracket) is moved in the same way. The note says so where
+    the bracket is wider than `tol` asked."""
+    (lo, hi), (rlo, rhi) = bracket, rhos
+    if not (np.isfinite(lo) and np.isfinite(hi)):
+        return bracket, rhos, ""
+    d0 = max(tol * tau, 4.0 * np.finfo(np.float64).eps * tau)
+    below = [(t, r) for t, r in f.records if r < 1.0 - noise and t <= tau]
+    above = [(t, r) for t, r in f.records if r > 1.0 + noise and t >= tau]
+    far_lo = max(below) if below else None
+    far_hi = min(above) if above else None
+
+    def side(sign, end, r_end, far):
+        sure = (r_end < 1.0 - noise) if sign < 0 else (r_end > 1.0 + noise)
+        if sure and abs(end - tau) <= 4.0 * d0:
+            return end, r_end, True
+        last = (end, r_end)
+        d = d0
+        while True:
+            t = tau + sign * d
+            if far is not None and sign * (t - far[0]) >= 0:
+                return far[0], far[1], True
+            if t <= 0:
+                return last[0], last[1], sure
+            r = f.rho(t)
+            if (r < 1.0 - noise) if sign < 0 else (r > 1.0 + noise):
+                return t, r, True
+            last = (t, r)
+            d *= 2.0
+
+    lo, rlo, lo_sure = side(-1, lo, rlo, far_lo)
+    hi, rhi, _ = side(+1, hi, rhi, far_hi)
+    note = ""
+    if hi - lo > 4.0 * tol * hi:
+        sure = "" if lo_sure else f"; below {lo:.6g} too"
+        note = (
+            f"float64 resolves the threshold only to [{lo:.12g}, {hi:.12g}] (relative width "
+            f"{(hi - lo) / tau:.2g}, wider than tol): rho(T_tau) - 1 is within the rounding of "
+            f"rho ({noise:.2g}) of 0 in between{sure} (it changes slowly near the root, or "
+            "eigenvalues near rho nearly coincide: an edge probability or weight close to 0)"
+        )
+    return (float(lo), float(hi)), (float(rlo), float(rhi)), note
+
+
+def _scan(f: _RhoFunction, tau, points: int, noise: float = 0.0):
+    """The monotonicity scan: `rho` at `points` points of `(0, 2 tau]` away from `tau`; with
+    the evaluations of the root find, any on the wrong side of 1 by more than `noise` (the
+    rounding of `rho`) makes the crossing non-monotone. `(pairs, monotone, note)`."""
     grid = [t for t in np.linspace(0.0, 2.0 * tau, points + 2)[1:-1] if abs(t - tau) > 0.02 * tau]
     pairs = tuple((float(t), float(f.rho(t, record=False))) for t in grid)
     every = sorted(set(pairs) | set(f.records))
-    bad = [(t, r) for t, r in every if (t < tau and r >= 1.0) or (t > tau and r < 1.0)]
+    bad = [
+        (t, r) for t, r in every if (t < tau and r >= 1.0 + noise) or (t > tau and r < 1.0 - noise)
+    ]
     note = ""
     if bad:
         note = (
@@ -252,7 +336,8 @@ def _verify_geneig(core, ge, lo, hi, radius_tol):
     """
     rlo = _core_radius(core, lo, tol=radius_tol).rho
     rhi = _core_radius(core, hi, tol=radius_tol).rho
-    if rlo < 1.0 <= rhi:
+    noise = 8.0 * float(np.finfo(np.float64).eps)  # a dense eigenvalue's rounding near 1
+    if rlo < 1.0 - noise and rhi > 1.0 + noise:
         return rlo, rhi, ""
     unresolved = abs(rlo - 1.0) <= _RESOLVED and abs(rhi - 1.0) <= _RESOLVED
     size = ge.n1 * ge.n1
@@ -277,7 +362,7 @@ def _verify_geneig(core, ge, lo, hi, radius_tol):
         "rho - 1 is below float64 rounding at both ends (parameters too close to 0) and the "
         f"state of {size} numbers is too large for the scaled dense check"
         if unresolved
-        else "they do not straddle 1"
+        else "they do not straddle 1 by more than rounding"
     )
     raise SolverError(
         f"tau_dagger could not be verified: rho({lo:.12g}) = {rlo:.15g}, rho({hi:.12g}) = "
@@ -904,8 +989,27 @@ def _host_threshold(
     progress=None,
 ):
     """Returns `(ThresholdResult, U, V)`: left/right Perron vectors of `T_tau*` when
-    `want_vectors` (else `None`; geneig returns `V` always, it comes with the eigenproblem)."""
+    `want_vectors` (else `None`; geneig returns `V` always, it comes with the eigenproblem).
+
+    `method="auto"` runs `core.threshold_method`; where that is geneig and its root fails its
+    check (`SolverError`: `A` is ill-conditioned when an edge's `q` or weight is tiny and the
+    rest of the graph has no spanning tree, and the eigenproblem of `A^{-1} B` then loses its
+    digits), the root is found again by brent on `rho(T_tau)` itself, and the note says so."""
     t0 = time.perf_counter()
+    if method == "auto" and core.threshold_method == "geneig":
+        kw = dict(
+            tol=tol, bracket=bracket, scan=scan, radius_method=radius_method,
+            radius_tol=radius_tol, verify=verify, want_vectors=want_vectors, progress=progress,
+        )  # fmt: skip
+        try:
+            return _host_threshold(core, method="geneig", **kw)
+        except SolverError as exc:
+            res, U, V = _host_threshold(core, method="brent", **kw)
+            why = " ".join(str(exc).split())
+            note = f"geneig's root failed its check ({why}): found by brent on rho(T_tau)"
+            note = "; ".join(x for x in (note, res.note) if x)
+            res = dataclasses.replace(res, note=note, seconds=time.perf_counter() - t0)
+            return res, U, V
     if method == "auto":
         method = core.threshold_method
     if method == "circulant":
@@ -982,6 +1086,12 @@ def _host_threshold(
             tracker.stage("rho at the bracket ends", planned=0)
             rlo, rhi, apps = forward_bracket_rho(core, lo, hi, V, radius_tol, tracker.wrap)
             iters += apps
+            if not np.isnan(rlo) and not np.isnan(rhi) and not rlo < 1.0 <= rhi:
+                raise SolverError(
+                    f"tau_dagger could not be verified: rho({lo:.12g}) = {rlo:.15g}, "
+                    f"rho({hi:.12g}) = {rhi:.15g} on the forward operator (they do not "
+                    "straddle 1); try method='brent', a looser tol, or verify=False"
+                )
         if want_vectors or (verify is None and np.isnan(rlo)):
             # the left Perron vector: for the gradient, and for rho at the bracket ends to
             # first order, rho(t) = 1 + (t - tau) <U, T'V> / <U, V> (the second-order term is
@@ -1069,9 +1179,19 @@ def _host_threshold(
     elif method == "brent":
         from scipy.optimize import brentq
 
+        # rho at a point already evaluated is taken from the record, not solved again: an
+        # iterative solve's rounding can give the other sign at the same tau (a root at the
+        # bracket's end, where rho is 1 to rounding), which brentq would refuse
+        memo = {t: r - 1.0 for t, r in f.records}
+
+        def g(t):
+            if t not in memo:
+                memo[t] = f(t)
+            return memo[t]
+
         try:
             tau, info = brentq(
-                f, lo, hi, xtol=tol * hi, rtol=8.9e-16, maxiter=200, full_output=True, disp=False
+                g, lo, hi, xtol=tol * hi, rtol=8.9e-16, maxiter=200, full_output=True, disp=False
             )
         except ValueError:  # rho(lo) - 1, rho(hi) - 1 changed sign between evaluations: noise
             raise SolverError(
@@ -1096,11 +1216,16 @@ def _host_threshold(
             f"{max(t for t, _ in f.records):.3g}), so its sign is rounding noise; the edge "
             f"probabilities are too close to 0 for the {method} root find"
         )
+    noise = _rho_noise(f.methods, radius_tol)
+    if set(f.methods) <= {"dense"} and hasattr(core, "dense"):
+        noise = max(noise, _dense_noise(core, tau))
+    (blo, bhi), (rlo, rhi), rnote = _resolved_bracket(f, tau, (blo, bhi), (rlo, rhi), noise, tol)
     if scan is None:
         scan = 4
     pairs, mono, note = ((), None, "")
     if scan:
-        pairs, mono, note = _scan(f, tau, scan)
+        pairs, mono, note = _scan(f, tau, scan, noise)
+    note = "; ".join(x for x in (rnote, note) if x)
     evals = len(f.records)
     if want_vectors:
         r = _core_radius(core, tau, method=rm, tol=radius_tol, want_vector=True, v0=f.v)

@@ -252,7 +252,7 @@ def _resolved_bracket(f: _RhoFunction, tau: float, bracket, rhos, noise: float, 
             return end, r_end, True
         last = (end, r_end)
         d = d0
-        while True:
+        for _ in range(64):  # d0 2^64 is past any bracket the root finders start from
             t = tau + sign * d
             if far is not None and sign * (t - far[0]) >= 0:
                 return far[0], far[1], True
@@ -263,6 +263,7 @@ def _resolved_bracket(f: _RhoFunction, tau: float, bracket, rhos, noise: float, 
                 return t, r, True
             last = (t, r)
             d *= 2.0
+        return (end, r_end, sure) if sure else (last[0], last[1], False)
 
     lo, rlo, lo_sure = side(-1, lo, rlo, far_lo)
     hi, rhi, _ = side(+1, hi, rhi, far_hi)

@@ -153,19 +153,21 @@ def _paper4_T(tau, q, w):
     return T @ np.kron(J, J)
 
 
-def _near_zero_limit(kind):
-    """tau_dagger as edge 0's q (or weight) tends to 0 on paper4, from first-order perturbation
-    theory: edge 0 is node 0's only link, so at 0 the operator has the eigenvalue 1 (the
-    followers' offset from the leader), and for a small eps it is 1 + eps h(tau) with h(tau) =
-    <l, D r> / <l, r> (l, r its left and right eigenvectors, D the derivative of T in eps,
-    exact: T is affine in q and quadratic in the weight). The threshold tends to the root of h
-    or to the threshold of the followers' own network (the other eigenvalues of the operator
-    at 0), whichever comes first."""
+def _near_zero_limit(kind, edge=0):
+    """tau_dagger as one edge's q (or weight) tends to 0 on paper4, from first-order
+    perturbation theory: the edge is its node's only link, so at 0 the operator has the
+    eigenvalue 1 (the offset between the two parts that no longer reach each other), and for a
+    small eps it is 1 + eps h(tau) with h(tau) = <l, D r> / <l, r> (l, r its left and right
+    eigenvectors, D the derivative of T in eps, exact: T is affine in q and quadratic in the
+    weight). The threshold tends to the root of h or to the threshold of the rest of the
+    network (the other eigenvalues of the operator at 0), whichever comes first."""
     from scipy.optimize import brentq
 
     def T(tau, e):
-        return _paper4_T(tau, [e, 0.5, 0.5, 0.5], [1.0] * 4) if kind == "q" else (
-            _paper4_T(tau, [0.5] * 4, [e, 1.0, 1.0, 1.0]))  # fmt: skip
+        small = [e if i == edge else v for i, v in enumerate([0.5] * 4)]
+        if kind == "q":
+            return _paper4_T(tau, small, [1.0] * 4)
+        return _paper4_T(tau, [0.5] * 4, [e if i == edge else 1.0 for i in range(4)])
 
     def h(tau):
         T0 = T(tau, 0.0)
@@ -189,21 +191,25 @@ def _near_zero_limit(kind):
     return min(roots)
 
 
-@pytest.mark.parametrize("kind,eps", [("q", 1e-12), ("q", 1e-6), ("w", 1e-9), ("w", 1e-6)])
-def test_threshold_with_an_edge_near_zero_brackets_the_truth(kind, eps):
-    """One edge (node 0's only link) with a q or a weight close to 0: rho(T_tau) - 1 is of the
-    order of eps near the root, so float64 resolves the threshold only so far. The bracket is
-    the claim: it holds the truth (the eps -> 0 limit from perturbation theory, which the
-    threshold approaches as O(eps); at eps = 1e-6 also the root of the enumerated rho, which
-    float64 still resolves), and a bracket wider than tol says why in the note."""
+@pytest.mark.parametrize(
+    "kind,edge,eps",
+    [("q", 0, 1e-12), ("q", 0, 1e-6), ("q", 1, 1e-12), ("w", 0, 1e-9), ("w", 0, 1e-6)],
+)
+def test_threshold_with_an_edge_near_zero_brackets_the_truth(kind, edge, eps):
+    """One edge (the only link into its node) with a q or a weight close to 0: rho(T_tau) - 1
+    is of the order of eps near the root, so float64 resolves the threshold only so far. The
+    bracket is the claim: it holds the truth (the eps -> 0 limit from perturbation theory,
+    which the threshold approaches as O(eps); at eps = 1e-6 also the root of the enumerated
+    rho, which float64 still resolves), and a bracket wider than tol says why in the note."""
     from scipy.optimize import brentq
 
-    q = [eps, 0.5, 0.5, 0.5] if kind == "q" else [0.5] * 4
-    w = [1.0] * 4 if kind == "q" else [eps, 1.0, 1.0, 1.0]
+    small = [eps if i == edge else 1.0 for i in range(4)]
+    q = [v * 0.5 if v == 1.0 else v for v in small] if kind == "q" else [0.5] * 4
+    w = [1.0] * 4 if kind == "q" else small
     r = jc.tau_dagger(jc.IIDModel(jc.paper4().with_weights(w), q))
     lo, hi = r.bracket
     assert 0 < lo <= r.tau <= hi
-    limit = _near_zero_limit(kind)
+    limit = _near_zero_limit(kind, edge)
     if eps < 1e-8:  # the O(eps) shift is far inside the resolution
         assert lo <= limit <= hi, (limit, r.bracket)
     else:

@@ -184,9 +184,9 @@ def _run(args) -> int:
             # rho(T_tau) = 1 - O(tau) rounds to 1 for tiny tau (or tiny q): the side of the
             # threshold decides (mean-square consensus iff tau < tau_dagger)
             with busy("threshold", show):
-                td = tau_dagger(
-                    model, method=args.method, tol=args.tol, max_bytes=max_bytes, verify=False
-                )
+                # verified (the default): an unchecked geneig root can be far off where an
+                # edge is close to 0, the very case in which rho rounds to 1
+                td = tau_dagger(model, method=args.method, tol=args.tol, max_bytes=max_bytes)
             lo, hi = td.bracket
             if args.tau < lo and td.monotone is not False:
                 verdict, why = True, f"tau < tau_dagger = {td.tau:.12g}"

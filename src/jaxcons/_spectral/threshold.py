@@ -201,17 +201,26 @@ def _tight_bracket(records, tau):
 
 
 def _rho_noise(methods, radius_tol: float) -> float:
-    """How far from 1 a computed `rho(T_tau)` must be for its side of 1 to be certain: a few
-    units of rounding for a dense eigen-solve (a simple eigenvalue near 1 is computed to about
-    that), the requested relative accuracy `radius_tol` for an iterative one."""
-    dense = 8.0 * float(np.finfo(np.float64).eps)
+    """How far from 1 a computed `rho(T_tau)` must be for its side of 1 to be certain: for a
+    dense eigen-solve `DENSE_ULPS` units of rounding (the matrix itself is a sum of rounded
+    terms, and the eigen-solve adds its own), the requested relative accuracy `radius_tol` for
+    an iterative one."""
+    dense = DENSE_ULPS * float(np.finfo(np.float64).eps)
     return dense if set(methods) <= {"dense"} else max(dense, float(radius_tol))
 
 
+#: The rounding of a dense `rho(T_tau)` near 1, in units of float64's epsilon (times the
+#: eigenvalue's condition number and the matrix's norm): forming `T_tau` from its `2^|E|` or
+#: `|E|` terms rounds each entry, and the eigen-solve's backward error adds to it; wrong signs
+#: of `rho - 1` of some ten units were seen where that difference is of the order of a tiny
+#: edge probability.
+DENSE_ULPS = 64.0
+
+
 def _dense_noise(core, tau: float) -> float:
-    """The rounding error of the dense `rho(T_tau)` at `tau`: the condition number of the
-    Perron eigenvalue (left and right eigenvectors) times the matrix's size in units of
-    float64's epsilon. Large where eigenvalues near `rho` nearly coincide (a near-defective
+    """The rounding error of the dense `rho(T_tau)` at `tau`: `DENSE_ULPS` units of float64's
+    epsilon times the condition number of the Perron eigenvalue (left and right eigenvectors)
+    and the matrix's norm. Large where eigenvalues near `rho` nearly coincide (a near-defective
     cluster: a weight close to 0 at `tau` near `2 / weight` of the others), where a computed
     eigenvalue is off by far more than a few units of rounding."""
     import scipy.linalg
@@ -222,7 +231,7 @@ def _dense_noise(core, tau: float) -> float:
     x, y = vr[:, i], vl[:, i]
     den = abs(np.vdot(y, x))
     kappa = np.linalg.norm(x) * np.linalg.norm(y) / den if den > 0 else np.inf
-    return float(kappa * np.finfo(np.float64).eps * np.linalg.norm(T, 2))
+    return float(DENSE_ULPS * np.finfo(np.float64).eps * max(1.0, kappa * np.linalg.norm(T, 2)))
 
 
 def _resolved_bracket(f: _RhoFunction, tau: float, bracket, rhos, noise: float, tol: float):
@@ -343,11 +352,14 @@ def _verify_geneig(core, ge, lo, hi, radius_tol):
     unresolved = abs(rlo - 1.0) <= _RESOLVED and abs(rhi - 1.0) <= _RESOLVED
     size = ge.n1 * ge.n1
     if unresolved and size <= _SHIFTED_DENSE_MAX:
-        lam = []
+        lam, knoise = [], []
         for t in (lo, hi):
             K = _dense_from_apply(lambda Y, t=t: ge.shifted(Y, t), ge.state_shape)
             lam.append(float(np.max(np.linalg.eigvals(K).real)))
-        if lam[0] < 0.0 <= lam[1]:
+            knoise.append(8.0 * float(np.finfo(np.float64).eps) * float(np.linalg.norm(K, 2)))
+        # the scaled check has no cancellation only where every edge is small alike (then s
+        # is small too); an eigenvalue within the rounding of K is no verdict either
+        if lam[0] < -knoise[0] and lam[1] > knoise[1]:
             note = (
                 f"verified on (T_tau - I)/s, s = {ge.s:.3g} (rho - 1 is below float64 rounding "
                 f"here): rightmost eigenvalues {lam[0]:.6g} at tau = {lo:.12g} and "
@@ -357,7 +369,7 @@ def _verify_geneig(core, ge, lo, hi, radius_tol):
         raise SolverError(
             f"tau_dagger could not be verified: the rightmost eigenvalues of (T_tau - I)/s are "
             f"{lam[0]:.6g} at tau = {lo:.12g} and {lam[1]:.6g} at tau = {hi:.12g} (need < 0 "
-            "then >= 0); try method='brent' or a looser tol"
+            "then > 0, by more than rounding); try method='brent' or a looser tol"
         )
     why = (
         "rho - 1 is below float64 rounding at both ends (parameters too close to 0) and the "
@@ -1076,11 +1088,17 @@ def _host_threshold(
         delta = max(tol, 10.0 * r.residual)
         lo, hi = tau * (1.0 - delta), tau * (1.0 + delta)
         rlo = rhi = float("nan")
-        note = ""
+        note = (
+            f"the bracket is tau (1 -+ {delta:.2g}), from the eigen-solve's residual "
+            f"({r.residual:.2g}), wider than tol"
+            if delta > tol
+            else ""
+        )
         iters = r.iterations
         V = ge.to_full(r.vector)  # the right Perron vector comes with the eigenproblem
         if verify is True or (verify is None and core.n <= GENEIG_VERIFY_N):
-            rlo, rhi, note = _verify_geneig(core, ge, lo, hi, radius_tol)
+            rlo, rhi, vnote = _verify_geneig(core, ge, lo, hi, radius_tol)
+            note = "; ".join(x for x in (note, vnote) if x)
         elif verify is None:
             # rho at both ends on the sparse forward operator from V: a few applications where
             # T_t has a spectral gap; capped (then nan, and the first-order values below)
@@ -1126,10 +1144,11 @@ def _host_threshold(
                 den = float(np.vdot(U, V))
                 slope = float(np.vdot(U, core.dtau(V, tau))) / den if den else float("nan")
                 rlo, rhi = 1.0 + (lo - tau) * slope, 1.0 + (hi - tau) * slope
-                note = (
+                first = (
                     "rho at the bracket ends to first order in (t - tau_dagger), from the Perron "
                     f"pair at tau_dagger (d rho / d tau = {slope:.6g}), not evaluated"
                 )
+                note = "; ".join(x for x in (note, first) if x)
         mono, pairs = None, ()
         if scan:
             f = _RhoFunction(core, "auto", radius_tol)

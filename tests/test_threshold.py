@@ -489,3 +489,20 @@ def test_threshold_gradient_exp_variant_and_errors():
     _close(e.d_q, plain.d_q / (1 - plain.tau), rel=1e-9)
     with pytest.raises(jc.InputError, match="variant"):
         jc.threshold_gradient(m, variant="log")
+
+
+def test_verdict_at_tau_near_an_edge_close_to_zero_uses_the_verified_bracket(capsys):
+    """`threshold --tau` where rho rounds to 1 decides by the side of tau_dagger: that must be
+    the verified threshold (an unverified geneig root was 0.0054 here, and tau = 1.1711 was
+    called divergent), so a tau inside its float64 bracket is undecided."""
+    import json as _json
+
+    from jaxcons._cli import main
+
+    assert main(["threshold", "--graph", "paper4", "--q", "1e-12,0.5,0.5,0.5", "--tau", "1.1711",
+                 "--json", "-"]) == 0  # fmt: skip
+    d = _json.loads(capsys.readouterr().out)
+    assert d["mean_square_consensus"] is None and "within the bracket" in d["decided_by"]
+    assert main(["threshold", "--graph", "paper4", "--q", "1e-12,0.5,0.5,0.5", "--tau", "0.9",
+                 "--json", "-"]) == 0  # fmt: skip
+    assert _json.loads(capsys.readouterr().out)["mean_square_consensus"] is True

@@ -67,7 +67,7 @@ CASES = [
     (f"{SIM} --q 1.5", 2, "q must lie in (0, 1]"),
     (f"{SIM} --q 0", 2, "q must lie in (0, 1]"),
     (f"{SIM} --q 1e-300", 2, "2^-32"),
-    (f"{SIM} --q 0.5,1e-12,0.5,0.5", 2, "--q: the edge probability 1e-12 at edge 1 is below 2^-32"),
+    (f"{SIM} --q 0.5,1e-12,0.5,0.5", 2, "--q: the edge probability 1e-12 (item 2) is below 2^-32"),
     (f"{SIM} --model markov --q 0.5 --p 0.9999999999999", 2, "--p: the edge probability 1 - p ="),
     ("simulate --x0 5e-40,2,1,1 --paths 100 --steps 3", 2, "--x0: item 1 = 5e-40 underflows"),
     (

@@ -506,3 +506,9 @@ def test_verdict_at_tau_near_an_edge_close_to_zero_uses_the_verified_bracket(cap
     assert main(["threshold", "--graph", "paper4", "--q", "1e-12,0.5,0.5,0.5", "--tau", "0.9",
                  "--json", "-"]) == 0  # fmt: skip
     assert _json.loads(capsys.readouterr().out)["mean_square_consensus"] is True
+    # eigenvalues near rho nearly coincide (a weight 1e-6 at tau near 2): rho's own rounding
+    # is far above float64's epsilon, and its side of 1 decides nothing
+    assert main(["threshold", "--graph", "paper4", "--q", "0.5", "--weights", "1,1,1e-6,1",
+                 "--tau", "1.9999936810307961", "--json", "-"]) == 0  # fmt: skip
+    d = _json.loads(capsys.readouterr().out)
+    assert d["mean_square_consensus"] is None, d["decided_by"]

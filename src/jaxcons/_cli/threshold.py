@@ -127,6 +127,7 @@ def _run(args) -> int:
     from .._io import check_outputs, input_files, stdout_alias, write_json
     from .._spectral import spectral_radius, tau_dagger, threshold_gradient
     from .._spectral.progress import stderr_printer
+    from .._spectral.threshold import rho_rounding
     from ._inputs import model_from_args
     from ._options import parse_floats
 
@@ -180,7 +181,9 @@ def _run(args) -> int:
         with busy("spectral radius", show):
             r = spectral_radius(model, args.tau, method=args.radius_method, max_bytes=max_bytes)
         verdict, why = bool(r.rho < 1.0), ""
-        if abs(r.rho - 1.0) <= ROUNDING:
+        # where rho's own rounding is larger (eigenvalues near rho nearly coincide) the side of
+        # 1 it is on is no verdict either
+        if abs(r.rho - 1.0) <= max(ROUNDING, rho_rounding(model, args.tau)):
             # rho(T_tau) = 1 - O(tau) rounds to 1 for tiny tau (or tiny q): the side of the
             # threshold decides (mean-square consensus iff tau < tau_dagger)
             with busy("threshold", show):

@@ -160,7 +160,7 @@ def check_drawable(model) -> None:
         on = 1.0 - on if name == "p" else on
         hit = np.flatnonzero(on == v)
         if hit.size:
-            edge = f" at edge {int(hit[0])}" if on.size > 1 else ""
+            edge = f" (index {int(hit[0])})" if on.size > 1 else ""
             value = f"1 - p = {v:g}" if name == "p" else f"{v:g}"
             what = f"{name}: the edge probability {value}{edge}"
             break

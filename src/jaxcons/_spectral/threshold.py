@@ -234,6 +234,19 @@ def _dense_noise(core, tau: float) -> float:
     return float(DENSE_ULPS * np.finfo(np.float64).eps * max(1.0, kappa * np.linalg.norm(T, 2)))
 
 
+def rho_rounding(model, tau: float) -> float:
+    """How far from 1 `rho(T_tau)` of `model` must be for its side of 1 to be certain, where
+    the dense matrix is small enough to form (`_dense_noise`; else the rounding of a
+    well-conditioned eigenvalue): near-coinciding eigenvalues near `rho` (an edge weight close
+    to 0) make a computed `rho` uncertain far beyond float64's epsilon."""
+    floor = DENSE_ULPS * float(np.finfo(np.float64).eps)
+    prm, e = weight_rescaled(host_params(model, "the spectral radius"))
+    core = make_core(prm)
+    if not hasattr(core, "dense") or int(np.prod(core.state_shape)) > core.dense_max:
+        return floor
+    return max(floor, _dense_noise(core, float(np.ldexp(float(tau), e))))  # T_tau at a / 2^e
+
+
 def _resolved_bracket(f: _RhoFunction, tau: float, bracket, rhos, noise: float, tol: float):
     """The root finder's bracket, with ends at which `rho` is on its side of 1 by more than
     `noise`: `((lo, hi), (rho(lo), rho(hi)), note)`.
@@ -832,7 +845,8 @@ def _newton_threshold(core, *, tol, bracket, scan, radius_tol, want_vectors, pro
             raise SolverError(
                 f"the threshold cannot be resolved in float64: d rho / d tau = {d:.3g} at tau = "
                 f"{tau:.6g}, so rho(T_tau) - 1 across a bracket of relative width tol={tol:g} is "
-                "below rounding; the edge probabilities are too close to 0 (or loosen tol)"
+                "below rounding; the edge probabilities are too close to 0 (or loosen tol, "
+                "or use method='brent', whose bracket widens to what float64 resolves)"
             )
         tracker.stage("verify", planned=2 + scan)
         (blo, bhi), (rlo, rhi) = _tight_bracket(f.records, tau)

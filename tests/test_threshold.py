@@ -512,3 +512,26 @@ def test_verdict_at_tau_near_an_edge_close_to_zero_uses_the_verified_bracket(cap
                  "--tau", "1.9999936810307961", "--json", "-"]) == 0  # fmt: skip
     d = _json.loads(capsys.readouterr().out)
     assert d["mean_square_consensus"] is None, d["decided_by"]
+
+
+@pytest.mark.parametrize(
+    "weights,q",
+    [([1e-7, 1.0, 1.0], 0.9), ([1.0, 1.0, 1.0], 1e-9)],
+    ids=["weight-1e-7", "q-1e-9"],
+)
+def test_markov_threshold_near_zero_brackets_hold_by_enumeration(weights, q):
+    """Markov cycle:3 with a weight 1e-7 (near-coinciding eigenvalues at tau ~ 2, where an
+    Arnoldi rho is off by far more than radius_tol: the Newton bracket excluded the root) and
+    with q = 1e-9 (Newton refused; auto now falls back to brent's widened bracket): rho of the
+    enumerated operator is below 1 at the bracket's lower end and above 1 at its upper end."""
+    g = jc.cycle(3).with_weights(weights)
+    r = jc.tau_dagger(jc.MarkovModel(g, 0.6 if q == 0.9 else 0.5, q))
+    lo, hi = r.bracket
+    assert 0 < lo <= r.tau <= hi
+    assert (
+        bf_rho_markov(g, 0.6 if q == 0.9 else 0.5, q, lo)
+        < 1.0
+        < bf_rho_markov(g, 0.6 if q == 0.9 else 0.5, q, hi)
+    )
+    if hi - lo > 4e-10 * hi:
+        assert "resolves the threshold only" in r.note

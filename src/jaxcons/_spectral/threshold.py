@@ -254,7 +254,7 @@ def _resolved_bracket(f: _RhoFunction, tau: float, bracket, rhos, noise: float, 
     Where `rho(T_tau) - 1` changes slowly at the root (an edge with a tiny `q` or weight: near
     the root `rho - 1` is of the order of that `q` times `tau - tau_dagger`), the root finder's
     final bracket is narrower than what float64 can tell: its ends are within rounding of 1,
-    and which side each falls on is noise. Such an end is moved out from `tau` (steps of `tol
+    and which side each falls on is noise. Such an end is moved out from `tau` (first step `0.45 tol
     tau`, doubling) to the nearest point whose side is certain, down to the smallest point
     evaluated if none below is; an end that is certain but farther than the asked width (a
     root at the end of the first bracket) is moved in the same way. The note says so where
@@ -262,7 +262,8 @@ def _resolved_bracket(f: _RhoFunction, tau: float, bracket, rhos, noise: float, 
     (lo, hi), (rlo, rhi) = bracket, rhos
     if not (np.isfinite(lo) and np.isfinite(hi)):
         return bracket, rhos, ""
-    d0 = max(tol * tau, 4.0 * np.finfo(np.float64).eps * tau)
+    # the first step keeps a bracket of both ends moved within the width tol asks for
+    d0 = max(0.45 * tol * tau, 4.0 * np.finfo(np.float64).eps * tau)
     below = [(t, r) for t, r in f.records if r < 1.0 - noise and t <= tau]
     above = [(t, r) for t, r in f.records if r > 1.0 + noise and t >= tau]
     far_lo = max(below) if below else None
@@ -400,6 +401,10 @@ def _verify_geneig(core, ge, lo, hi, radius_tol):
 #: the Arnoldi basis of a warm-started solve (a start close to the eigenvector needs few).
 NEWTON_MAXITER = 60
 NEWTON_DENSE_MAX = 64
+#: Newton: the state size (numbers) up to which the rounding of rho at the root is judged from
+#: the dense matrix's eigenvalue condition (`_dense_noise`, one dense eigen-solve with left
+#: vectors); above it, from `radius_tol` alone.
+NEWTON_NOISE_DENSE_MAX = 512
 WARM_NCV = 8
 #: the Krylov-Schur basis of a root-find step's solve on the i.i.d. forward operator (and
 #: of its cold solves): a step moves `tau` by more than the slow modes of `T_tau` (on a large
@@ -881,6 +886,17 @@ def _newton_threshold(core, *, tol, bracket, scan, radius_tol, want_vectors, pro
                         f"the threshold cannot be resolved to tol={tol:g} near tau = {tau:.12g}: "
                         "rho(T_tau) - 1 is rounding noise there; loosen tol"
                     )
+        # the bracket's ends must be on their side of 1 by more than rho's rounding: radius_tol
+        # for the iterative solves, and where the dense matrix is small enough to form, the
+        # rounding its eigenvalue's condition allows (eigenvalues near rho nearly coincide
+        # where an edge weight is close to 0, and an Arnoldi value is then off by far more
+        # than radius_tol)
+        noise = _rho_noise(f.methods, radius_tol)
+        if hasattr(core, "dense") and int(np.prod(core.state_shape)) <= NEWTON_NOISE_DENSE_MAX:
+            noise = max(noise, _dense_noise(core, tau))
+        (blo, bhi), (rlo, rhi), rnote = _resolved_bracket(
+            f, tau, (blo, bhi), (rlo, rhi), noise, tol
+        )
         U = V = None
         if want_vectors:
             f.v = f._solve(tau, False, f.v).vector
@@ -892,7 +908,8 @@ def _newton_threshold(core, *, tol, bracket, scan, radius_tol, want_vectors, pro
         pairs, mono, note = ((), None, "")
         if scan:
             tracker.stage("scan", planned=scan)
-            pairs, mono, note = _scan(f, tau, scan)
+            pairs, mono, note = _scan(f, tau, scan, noise)
+        note = "; ".join(x for x in (rnote, note) if x)
         tracker.expect(after=0, current=0)
         tracker.stage("done", planned=0)
     res = ThresholdResult(
@@ -1021,19 +1038,25 @@ def _host_threshold(
     `method="auto"` runs `core.threshold_method`; where that is geneig and its root fails its
     check (`SolverError`: `A` is ill-conditioned when an edge's `q` or weight is tiny and the
     rest of the graph has no spanning tree, and the eigenproblem of `A^{-1} B` then loses its
-    digits), the root is found again by brent on `rho(T_tau)` itself, and the note says so."""
+    digits), or newton on a state of at most `NEWTON_NOISE_DENSE_MAX` numbers and it cannot
+    resolve the root to `tol`, the root is found again by brent on `rho(T_tau)` itself (whose
+    bracket widens to what float64 resolves), and the note says so."""
     t0 = time.perf_counter()
-    if method == "auto" and core.threshold_method == "geneig":
+    small = int(np.prod(core.state_shape)) <= NEWTON_NOISE_DENSE_MAX
+    first = core.threshold_method
+    if method == "auto" and (first == "geneig" or (first == "newton" and small)):
         kw = dict(
             tol=tol, bracket=bracket, scan=scan, radius_method=radius_method,
             radius_tol=radius_tol, verify=verify, want_vectors=want_vectors, progress=progress,
         )  # fmt: skip
         try:
-            return _host_threshold(core, method="geneig", **kw)
+            return _host_threshold(core, method=first, **kw)
         except SolverError as exc:
+            if first == "newton" and "cannot be resolved" not in str(exc):
+                raise
             res, U, V = _host_threshold(core, method="brent", **kw)
             why = " ".join(str(exc).split())
-            note = f"geneig's root failed its check ({why}): found by brent on rho(T_tau)"
+            note = f"{first}'s root failed its check ({why}): found by brent on rho(T_tau)"
             note = "; ".join(x for x in (note, res.note) if x)
             res = dataclasses.replace(res, note=note, seconds=time.perf_counter() - t0)
             return res, U, V

@@ -404,7 +404,7 @@ NEWTON_DENSE_MAX = 64
 #: Newton: the state size (numbers) up to which the rounding of rho at the root is judged from
 #: the dense matrix's eigenvalue condition (`_dense_noise`, one dense eigen-solve with left
 #: vectors); above it, from `radius_tol` alone.
-NEWTON_NOISE_DENSE_MAX = 512
+NEWTON_NOISE_DENSE_MAX = 128
 WARM_NCV = 8
 #: the Krylov-Schur basis of a root-find step's solve on the i.i.d. forward operator (and
 #: of its cold solves): a step moves `tau` by more than the slow modes of `T_tau` (on a large

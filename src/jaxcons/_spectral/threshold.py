@@ -211,9 +211,9 @@ def _rho_noise(methods, radius_tol: float) -> float:
 
 #: The rounding of a dense `rho(T_tau)` near 1, in units of float64's epsilon (times the
 #: eigenvalue's condition number and the matrix's norm): forming `T_tau` from its `2^|E|` or
-#: `|E|` terms rounds each entry, and the eigen-solve's backward error adds to it; wrong signs
-#: of `rho - 1` of some ten units were seen where that difference is of the order of a tiny
-#: edge probability.
+#: `|E|` terms rounds each entry, and the eigen-solve's backward error adds to it, so a margin
+#: of a few units would let the sign of `rho - 1` be noise where that difference is of the
+#: order of a tiny edge probability.
 DENSE_ULPS = 64.0
 
 

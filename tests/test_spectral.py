@@ -310,3 +310,72 @@ def test_random_digraphs_rho_and_threshold_markov(gq, p):
     assert abs(jc.spectral_radius(m, 0.7).rho - bf_rho_markov(g, p, q, 0.7)) < 1e-9
     t = jc.tau_dagger(m).tau
     assert bf_rho_markov(g, p, q, t * (1 - 1e-7)) < 1 < bf_rho_markov(g, p, q, t * (1 + 1e-7))
+
+
+def _rho_multiprecision(graph, q, tau, dps=60):
+    """rho(E[W⊗W](J⊗J)) with every term formed and the eigenvalues found at `dps` digits:
+    the 2^|E| subgraphs enumerated, `W = I - tau L(subgraph)`."""
+    import mpmath as mp
+
+    n = graph.n
+    with mp.workdps(dps):
+        Ls = [mp.matrix(L.tolist()) for L in edge_laplacians_np(graph)]
+        qs = [mp.mpf(v) for v in q]
+        J = mp.eye(n) - mp.ones(n, n) / n
+        EWW = mp.zeros(n * n, n * n)
+        for on in subgraphs(graph.num_edges):
+            prob = mp.mpf(1)
+            L = mp.zeros(n, n)
+            for e, b in enumerate(on):
+                prob *= qs[e] if b else 1 - qs[e]
+                if b:
+                    L += Ls[e]
+            W = mp.eye(n) - mp.mpf(tau) * L
+            for a in range(n):
+                for b in range(n):
+                    for c in range(n):
+                        for d in range(n):
+                            EWW[a * n + c, b * n + d] += prob * W[a, b] * W[c, d]
+        JJ = mp.zeros(n * n, n * n)
+        for a in range(n):
+            for b in range(n):
+                for c in range(n):
+                    for d in range(n):
+                        JJ[a * n + c, b * n + d] = J[a, b] * J[c, d]
+        ev = mp.eig(EWW * JJ, left=False, right=False)
+        return max(abs(v) for v in ev)
+
+
+@pytest.mark.parametrize(
+    "graph, q, taus",
+    [
+        # one edge close to 0 on a cycle: near tau_dagger the Perron eigenvalue is badly
+        # conditioned and rho - 1 is wrong in its leading digits while the residual is tiny
+        (jc.cycle(3), [1e-12, 0.5, 0.5], [1.9, 1.99999, 1.99999717167, 2.0, 2.1]),
+        (jc.paper4(), [0.5, 0.5, 0.5, 0.5], [0.5, 1.0688, 1.5]),
+        (jc.path(3), [0.9, 1e-9, 0.5, 0.5], [0.3, 1.0, 2.2]),
+    ],
+)
+def test_spectral_radius_rounding_bounds_its_error(graph, q, taus):
+    """`SpectralRadius.rounding` bounds the error of the dense rho against a 60-digit
+    reference, and `|rho - 1| > rounding` tells the side of 1 correctly."""
+    model = jc.IIDModel(graph, np.asarray(q))
+    for tau in taus:
+        r = jc.spectral_radius(model, tau)
+        ref = float(_rho_multiprecision(graph, q, tau))
+        assert r.method == "dense" and np.isfinite(r.rounding)
+        assert abs(r.rho - ref) <= r.rounding, (tau, r.rho, ref, r.rounding)
+        if abs(r.rho - 1.0) > r.rounding:
+            assert (r.rho > 1.0) == (ref > 1.0)
+    well = jc.spectral_radius(jc.IIDModel(jc.paper4(), 0.5), 1.0)
+    assert well.rounding < 1e-12  # a well-conditioned eigenvalue: a few units of rounding
+
+
+def test_iterative_rounding_covers_the_dense_value():
+    """Power / Arnoldi: `rounding` (the residual times rho) covers the dense eigenvalue of a
+    well-conditioned problem."""
+    model = jc.IIDModel(jc.cycle(12), 0.6)
+    dense = jc.spectral_radius(model, 1.3, method="dense")
+    for method in ("power", "arnoldi"):
+        r = jc.spectral_radius(model, 1.3, method=method)
+        assert abs(r.rho - dense.rho) <= r.rounding + dense.rounding, (method, r, dense)

@@ -300,3 +300,26 @@ def test_all_zero_contributions_are_not_a_light_tail():
         estimator="plain",
     )  # fmt: skip
     assert list(r.trust_d2) == ["checked"] * 6 and r.first_untrusted_step is None
+
+
+@pytest.mark.parametrize("dtype", ["float32", "float64"])
+@pytest.mark.parametrize("kernel", ["xla", "native"])
+def test_consensus_x0_whose_mean_rounds_is_exactly_zero(dtype, kernel):
+    """Three entries 0.1: their float64 mean is 0.1 + 2^-56, not 0.1, so `x - mean(x)` is a
+    tiny nonzero while the state is a consensus state (`L x = 0` exactly, it never moves):
+    every moment is 0, exact and estimated, and nothing warns."""
+    if kernel == "native" and not jc.native_status().available:
+        pytest.skip("native kernel not built")
+    x0 = [0.1] * 3
+    assert np.mean(x0) != 0.1  # the case this test is about
+    model = jc.IIDModel(jc.cycle(3), 0.5)
+    ex = jc.exact_second_moments(model, 1.0, x0, steps=4)
+    assert np.all(np.asarray(ex.d2) == 0.0)
+    r = jc.simulate(
+        model, 1.0, x0, paths=256, steps=4, progress=False, estimator="plain", dtype=dtype,
+        kernel=kernel, exact="on",
+    )  # fmt: skip
+    assert np.all(r.mean_d2 == 0.0) and np.all(r.exact_d2 == 0.0)
+    assert np.all(np.asarray(r.se_d2_exact) == 0.0)
+    assert list(r.trust_d2) == ["checked"] * 5 and r.first_untrusted_step is None
+    assert [w for w in r.warnings if not w.startswith("estimator:")] == []

@@ -231,7 +231,7 @@ def step_values(x: Float[Array, "N T"], valid: Bool[Array, " T"]):
 
     `v0 = X = max_i x_i - min_i x_i` in `x`'s dtype where the path is used, `-1` elsewhere;
     `v1 = ||d||^2 = sum_i (x_i - mean(x))^2` evaluated in float64 (exact two-pass from the
-    state's values), `0` where the path is not used. A path is used where `valid` and its state
+    state's values; exactly 0 where `X = 0`), `0` where the path is not used. A path is used where `valid` and its state
     and squares are finite: for float32 states that is `isfinite(X)` (a NaN or infinite entry
     makes `X` non-finite, and `X^2`, `||d||^2` of finite float32 values cannot overflow float64);
     for float64 states `X^2` and `||d||^2` are checked too. Needs float64 enabled (the
@@ -254,6 +254,7 @@ def step_values(x: Float[Array, "N T"], valid: Bool[Array, " T"]):
     d2 = (rf[0] - mean) ** 2
     for r in rf[1:]:
         d2 = d2 + (r - mean) ** 2
+    d2 = jnp.where(big_x == 0, 0.0, d2)  # equal entries: d = 0 (their rounded mean need not be)
     use = jnp.isfinite(big_x) & valid
     if dtype == jnp.float64:
         use = use & jnp.isfinite(big_x * big_x) & jnp.isfinite(d2)
@@ -271,6 +272,7 @@ def _step_values_tree(x: Float[Array, "N T"], valid: Bool[Array, " T"]):
     tot = node_sum(rf)
     mean = tot * (1.0 / n) if n & (n - 1) == 0 else tot / n
     d2 = node_sum((rf - mean[None]) ** 2)
+    d2 = jnp.where(big_x == 0, 0.0, d2)
     use = jnp.isfinite(big_x) & valid
     if dtype == jnp.float64:
         use = use & jnp.isfinite(big_x * big_x) & jnp.isfinite(d2)

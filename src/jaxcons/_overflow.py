@@ -181,7 +181,8 @@ def _check_no_underflow(dtype, x: np.ndarray, name: str) -> None:
             f"|x| >= {tiny:.4g}; smaller numbers are flushed to 0); scale {name} up (the "
             "statistics scale with it)"
         )
-    d = np.abs(x - x.mean())
+    # equal entries: d = 0 exactly (a rounded mean would make it a tiny nonzero)
+    d = np.zeros_like(x) if np.ptp(x) == 0 else np.abs(x - x.mean())
     d_big = float(d.max())
     tiny64 = float(np.finfo(np.float64).tiny)
     # ||J x0||^4 <= N^2 max|d_i|^4, in logarithms (the powers themselves would underflow): the

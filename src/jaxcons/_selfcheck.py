@@ -27,6 +27,7 @@ from ._estimators.tables import forward_moments, guided_tables_type, initial_sec
 from ._schedule import as_schedule
 from ._spectral.errors import ProblemTooLargeError
 from ._spectral.operators import host_params, make_core
+from ._spectral.params import disagreement
 from ._tail import khat_limit
 
 #: |z| beyond which the plain estimate of E||d(k)||^2 is flagged as untrustworthy.
@@ -91,7 +92,7 @@ def _initial_fourth(x_init: str, x0, n: int) -> np.ndarray:
     """`E[d0^{⊗4}]` with `d0 = J x0`, shape `(n,)*4`."""
     J = np.eye(n) - 1.0 / n
     if x_init == "fixed":
-        d = J @ np.asarray(x0, np.float64)
+        d = disagreement(x0)
         T = np.einsum("i,j,k,l->ijkl", d, d, d, d)
         return T
     mu = {"normal": (0.0, 1.0, 0.0, 3.0), "uniform": (0.5, 1 / 3, 0.25, 0.2)}[x_init]

@@ -36,7 +36,7 @@ from .._results import AbstractResult
 from .._schedule import Schedule
 from .bounds import tau_indegree, tau_natural
 from .lyapunov import Z95, lyapunov_exponent
-from .threshold import spectral_radius_or_none, tau_dagger_bracket_or_none
+from .threshold import radius_result_or_none, tau_dagger_bracket_or_none
 
 #: `|rho - 1|` up to this is float64 rounding of the eigenvalue near 1.
 _ROUNDING = 1e-13
@@ -197,6 +197,7 @@ class _Facts(NamedTuple):
     s: float  # the step size
     n: int
     rho: float | None
+    rho_rounding: float  # how far from 1 rho must be for its side of 1 to be certain
     rho_note: str
     td: float | None
     bracket: tuple[float, float] | None  # the solver's bracket of tau_dagger
@@ -232,17 +233,18 @@ class _Facts(NamedTuple):
         lo, hi = self.bracket
         if lo < self.s < hi:
             return True
-        return abs(self.rho - 1.0) <= _ROUNDING and abs(self.s - self.td) <= 1e-9 * self.td
+        return abs(self.rho - 1.0) <= self.rho_rounding and abs(self.s - self.td) <= 1e-9 * self.td
 
     @property
     def rho_is_rounding(self) -> bool:
-        """`rho` is 1 to float64 rounding (tiny `q`: `rho = 1 - O(q)`) while `tau` is clearly
+        """`rho` is within its rounding of 1 (tiny `q`: `rho = 1 - O(q)`; or an edge's `q` or
+        weight close to 0, which makes the eigenvalue badly conditioned) while `tau` is clearly
         away from `tau_dagger`: then the side of `tau_dagger` decides (Theorems 2, 3)."""
         return (
             self.has_rho
             and self.td is not None
             and not self.in_bracket
-            and abs(self.rho - 1.0) <= _ROUNDING
+            and abs(self.rho - 1.0) <= self.rho_rounding
             and abs(self.s - self.td) > 1e-9 * self.td
         )
 
@@ -307,7 +309,7 @@ def _rho_eq(f):
 def _by_threshold(f):
     side = "<" if f.s < f.td else ">"
     return (
-        f"rho(T_tau) = {f.rho:.17g} is 1 to float64 rounding (rho - 1 is of the order of q here); "
+        f"rho(T_tau) = {f.rho:.17g} is 1 to its rounding ({f.rho_rounding:.2g}); "
         f"tau = {f.s:g} {side} tau_dagger = {f.td:.6g} decides"
     )
 
@@ -495,7 +497,8 @@ def classify(
         nat_note = ""
     except GraphError as exc:  # Theorem 7 off complete graphs
         nat, nat_note = None, str(exc)
-    rho, rho_note = spectral_radius_or_none(model, s)
+    radius, rho_note = radius_result_or_none(model, s)
+    rho = None if radius is None else float(radius.rho)
     td, bracket, _ = tau_dagger_bracket_or_none(model) if rho is not None else (None, None, "")
     lyap = None
     if lyapunov:
@@ -534,6 +537,7 @@ def classify(
         s=s,
         n=g.n,
         rho=rho,
+        rho_rounding=_ROUNDING if radius is None else max(_ROUNDING, float(radius.rounding)),
         rho_note=rho_note,
         td=td,
         bracket=bracket,

@@ -33,12 +33,17 @@ from .lyapunov import Z95, lyapunov_scan
 # ------------------------------------------------------------- bridge to the mean-square module
 def spectral_radius_or_none(model, tau: float) -> tuple[float | None, str]:
     """`(rho(T_tau), "")` from `jaxcons._spectral`, or `(None, why)` where it is unavailable."""
+    res, why = radius_result_or_none(model, tau)
+    return (None, why) if res is None else (float(res.rho), "")
 
+
+def radius_result_or_none(model, tau: float):
+    """`(SpectralRadius, "")` (its `.rounding` included), or `(None, why)`."""
     try:
         res = spectral_radius(model, float(tau))
     except (ValueError, MemoryError, SolverError) as exc:  # e.g. too large for the state
         return None, f"rho not computed: {exc}"
-    return float(res.rho), ""
+    return res, ""
 
 
 def tau_dagger_or_none(model) -> tuple[float | None, str]:

@@ -127,7 +127,6 @@ def _run(args) -> int:
     from .._io import check_outputs, input_files, stdout_alias, write_json
     from .._spectral import spectral_radius, tau_dagger, threshold_gradient
     from .._spectral.progress import stderr_printer
-    from .._spectral.threshold import rho_rounding
     from ._inputs import model_from_args
     from ._options import parse_floats
 
@@ -183,7 +182,7 @@ def _run(args) -> int:
         verdict, why = bool(r.rho < 1.0), ""
         # where rho's own rounding is larger (eigenvalues near rho nearly coincide) the side of
         # 1 it is on is no verdict either
-        if abs(r.rho - 1.0) <= max(ROUNDING, rho_rounding(model, args.tau)):
+        if abs(r.rho - 1.0) <= max(ROUNDING, r.rounding):
             # rho(T_tau) = 1 - O(tau) rounds to 1 for tiny tau (or tiny q): the side of the
             # threshold decides (mean-square consensus iff tau < tau_dagger)
             with busy("threshold", show):
@@ -198,10 +197,11 @@ def _run(args) -> int:
             else:
                 verdict = None
                 why = f"tau is within the bracket [{lo:.12g}, {hi:.12g}] of tau_dagger"
-            why = f"rho = 1 to float64 rounding; {why}"
+            why = f"rho is within its rounding ({max(ROUNDING, r.rounding):.2g}) of 1; {why}"
         out.update(
             tau=args.tau,
             rho_at_tau=r.rho,
+            rho_rounding=r.rounding,
             method=r.method,
             iterations=r.iterations,
             residual=r.residual,
@@ -250,8 +250,9 @@ def _print(out, args) -> None:
         v = out["mean_square_consensus"]
         verdict = "undecided" if v is None else ("converges" if v else "does not converge")
         print(
-            f"rho(tau={out['tau']:g}) = {out['rho_at_tau']:.12g}  (method {out['method']}, "
-            f"{out['iterations']} iterations, residual {out['residual']:.2g}): "
+            f"rho(tau={out['tau']:.12g}) = {out['rho_at_tau']:.12g}  (method {out['method']}, "
+            f"{out['iterations']} iterations, residual {out['residual']:.2g}, rounding "
+            f"{out['rho_rounding']:.2g}): "
             f"mean square {verdict}",
             file=stream,
         )

@@ -32,7 +32,7 @@ from .._schedule import as_schedule
 from .._spectral.errors import ProblemTooLargeError
 from .._spectral.memory import available_bytes, check_markov_memory
 from .._spectral.operators import host_params, make_core
-from .._spectral.params import centering
+from .._spectral.params import centering, disagreement
 from .._validate import concrete
 
 #: Initial-state laws and their second moments `E[x0 x0']` (only `J E[x0 x0'] J` matters).
@@ -99,7 +99,7 @@ def initial_second_moment(x_init: str, x0, n: int) -> np.ndarray:
     `"uniform"` (`I/12 + 11'/4`)."""
     J = centering(n)
     if x_init == "fixed":
-        d = np.asarray(x0, np.float64) - np.mean(np.asarray(x0, np.float64))
+        d = disagreement(x0)
         return np.outer(d, d)
     if x_init == "normal":
         return J.copy()

@@ -464,7 +464,8 @@ static inline __attribute__((always_inline)) void update_observe(
       const vD below = big <= eps ? used : vz;
       store(ox + off, used != 0.0 ? big : vz);
       store(oc + off, used + below * scale);  // 1 + scale [X <= eps] where used
-      store(od + off, used != 0.0 ? d2[u][h] : vz);
+      // equal entries (X = 0): d = 0, whatever the rounding of their mean (step_values)
+      store(od + off, used != 0.0 && big != 0.0 ? d2[u][h] : vz);
     }
   }
 }

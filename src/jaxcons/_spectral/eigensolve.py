@@ -23,6 +23,13 @@ ARNOLDI_NCV = 20
 # working copies of the state that a solve may hold (Arnoldi basis + temporaries)
 SOLVER_COPIES = ARNOLDI_NCV + 8
 
+#: The rounding of a dense `rho(T_tau)`, in units of float64's epsilon (times the eigenvalue's
+#: condition number and the matrix's norm): forming `T_tau` from its `2^|E|` or `|E|` terms
+#: rounds each entry, and the eigen-solve's backward error adds to it, so a margin of a few
+#: units would let the sign of `rho - 1` be noise where that difference is of the order of a
+#: tiny edge probability.
+DENSE_ULPS = 64.0
+
 
 class SpectralRadius(AbstractResult):
     """A spectral radius with its provenance.
@@ -36,6 +43,14 @@ class SpectralRadius(AbstractResult):
     - `converged`: whether `residual <= tol` (dense: always).
     - `vector`: the (right) Perron eigenvector, shape of the state, unit Frobenius norm with
       positive trace; `None` unless asked for.
+    - `rounding`: an estimate of the absolute error of `rho` from floating point. Dense:
+      `DENSE_ULPS` units of float64's epsilon times the Perron eigenvalue's condition number
+      (from its left and right eigenvectors) and the matrix's 2-norm: large where eigenvalues
+      near `rho` nearly coincide (an edge probability or weight close to 0), so that `rho - 1`
+      can be wrong in its leading digits while the residual is tiny. Power / Arnoldi:
+      `rho` times the larger of the residual and `DENSE_ULPS` epsilons, which bounds the error
+      only for a well-conditioned eigenvalue. NaN where not computed (inside the threshold
+      solvers).
     """
 
     rho: float
@@ -44,6 +59,7 @@ class SpectralRadius(AbstractResult):
     residual: float
     converged: bool
     vector: np.ndarray | None = None
+    rounding: float = float("nan")
 
 
 def _normalise(v: np.ndarray, shape) -> np.ndarray:
@@ -61,15 +77,35 @@ def _residual(apply, v, rho) -> float:
     return float(np.linalg.norm(r) / max(abs(rho) * np.linalg.norm(v), 1e-300))
 
 
-def _dense(dense_fn, shape, apply):
-    K = dense_fn()
-    w, vr = sla.eig(K)
+def eigenvalue_rounding(K: np.ndarray, x: np.ndarray, y: np.ndarray) -> float:
+    """The rounding error of an eigenvalue of the dense matrix `K` with right and left
+    eigenvectors `x`, `y`: `DENSE_ULPS` epsilons times `max(1, kappa ||K||_2)`, with the
+    eigenvalue's condition number `kappa = ||x|| ||y|| / |y^H x|` (first-order perturbation
+    theory: a perturbation `E` of `K` moves the eigenvalue by at most `kappa ||E||`)."""
+    den = abs(np.vdot(y, x))
+    kappa = np.linalg.norm(x) * np.linalg.norm(y) / den if den > 0 else np.inf
+    eps = float(np.finfo(np.float64).eps)
+    return float(DENSE_ULPS * eps * max(1.0, kappa * np.linalg.norm(K, 2)))
+
+
+def _perron_index(w: np.ndarray) -> int:
     mod = np.abs(w)
     rho = float(mod.max())
     cand = np.flatnonzero(mod >= rho * (1 - 1e-9) - 1e-300)
-    k = cand[np.argmax(w[cand].real)]
+    return int(cand[np.argmax(w[cand].real)])
+
+
+def _dense(dense_fn, shape, apply, want_rounding=False):
+    K = dense_fn()
+    if want_rounding:
+        w, vl, vr = sla.eig(K, left=True, right=True)
+    else:
+        w, vr = sla.eig(K)
+    k = _perron_index(w)
+    rho = float(np.abs(w).max())
     v = _normalise(vr[:, k], shape)
-    return rho, v, 0, _residual(apply, v, rho)
+    rounding = eigenvalue_rounding(K, vr[:, k], vl[:, k]) if want_rounding else float("nan")
+    return rho, v, 0, _residual(apply, v, rho), rounding
 
 
 def _power(apply, x0, tol, maxiter):
@@ -142,11 +178,13 @@ def solve_radius(
     v0=None,
     want_vector: bool = False,
     ncv: int = ARNOLDI_NCV,
+    want_rounding: bool = False,
 ) -> SpectralRadius:
     """Spectral radius of a PSD-preserving linear map `apply` on arrays of shape `shape`.
 
     `start` is a PSD start (used when `v0`, a warm start, is not given); `ncv` is the Arnoldi
-    basis size (a warm start close to the eigenvector needs fewer).
+    basis size (a warm start close to the eigenvector needs fewer); `want_rounding` fills in
+    `SpectralRadius.rounding` (a dense solve then also computes left eigenvectors).
     """
     if method not in METHODS:
         raise InputError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
@@ -158,7 +196,7 @@ def solve_radius(
     if method == "dense":
         if dense_fn is None:
             raise InputError("method='dense' is not available for this operator")
-        rho, v, it, res = _dense(dense_fn, shape, apply)
+        rho, v, it, res, rounding = _dense(dense_fn, shape, apply, want_rounding)
         conv = True
     elif method == "power":
         rho, v, it, res = _power(apply, x0, tol, maxiter or 100_000)
@@ -177,8 +215,11 @@ def solve_radius(
             rho, v, it2, res = _arnoldi(apply, shape, v, tol, maxiter or 10 * size)
             it += it2
             conv = res <= max(tol * 1e3, 1e-9)
+    if method != "dense":
+        eps = float(np.finfo(np.float64).eps)
+        rounding = float(abs(rho) * max(res, DENSE_ULPS * eps)) if want_rounding else np.nan
     return SpectralRadius(
-        float(rho), method, int(it), float(res), bool(conv), v if want_vector else None
+        float(rho), method, int(it), float(res), bool(conv), v if want_vector else None, rounding
     )
 
 

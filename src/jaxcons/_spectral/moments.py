@@ -21,6 +21,7 @@ from .._schedule import as_schedule
 from .._validate import concrete
 from .errors import ProblemTooLargeError
 from .operators import host_params, make_core
+from .params import disagreement
 
 
 class SecondMoments(AbstractResult):
@@ -97,7 +98,7 @@ def exact_second_moments(
     n = prm.n
     core.check_memory(6, max_bytes, "exact_second_moments")
     s = np.asarray(concrete(sched.step_sizes(max(steps, 1))), np.float64)
-    d = x - x.mean()
+    d = disagreement(x)
     S0 = np.outer(d, d)
     state = core.initial_state(S0, concrete(model.initial_on_prob()))
     d2 = np.empty(steps + 1)

@@ -78,6 +78,17 @@ def centering(n: int) -> np.ndarray:
     return np.eye(n) - np.full((n, n), 1.0 / n)
 
 
+def disagreement(x) -> np.ndarray:
+    """`d = J x = x - mean(x) 1` of a state `(n,)`, float64, exactly 0 where all entries are
+    equal: the rounded mean of equal entries need not be their value (three entries 0.1 have
+    a float64 mean of 0.1 + 2^-56), which would give a consensus state a disagreement of the
+    order of epsilon times the state instead of 0."""
+    x = np.asarray(x, np.float64)
+    if x.size == 0 or np.ptp(x) == 0:
+        return np.zeros_like(x)
+    return x - x.mean()
+
+
 def _project(x: np.ndarray, inplace: bool = False) -> np.ndarray:
     """`J X J` on the last two axes (a new array unless `inplace`)."""
     if not inplace:

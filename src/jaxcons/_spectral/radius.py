@@ -105,7 +105,9 @@ def spectral_radius(
       `throw=False` return the result with `converged=False` instead.
 
     **Returns:** a `SpectralRadius` (`.rho`, `.method`, `.iterations`, `.residual`,
-    `.converged`).
+    `.converged`, `.rounding`: an estimate of `rho`'s error from floating point, which is
+    far above float64's epsilon where an edge's probability or weight is close to 0; the
+    side of 1 that `rho` is on is certain only where `|rho - 1| > rounding`).
 
     **Raises:** `SpanningTreeError` if the graph has no directed spanning tree (then
     `rho(T_tau) = 1` for every `tau`: consensus is impossible); `SolverError` (see `throw`).
@@ -130,6 +132,7 @@ def spectral_radius(
         tol=tol,
         maxiter=maxiter,
         want_vector=return_vector,
+        want_rounding=True,
         throw=throw,
     )
 

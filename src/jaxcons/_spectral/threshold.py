@@ -57,6 +57,7 @@ from .._network import MarkovModel
 from .._results import AbstractResult
 from .._validate import concrete
 from . import radius as _radius
+from .eigensolve import DENSE_ULPS, eigenvalue_rounding
 from .errors import require_x64
 from .fixed_sums import fdot, fnorm
 from .geneig import GenEigIID
@@ -209,18 +210,9 @@ def _rho_noise(methods, radius_tol: float) -> float:
     return dense if set(methods) <= {"dense"} else max(dense, float(radius_tol))
 
 
-#: The rounding of a dense `rho(T_tau)` near 1, in units of float64's epsilon (times the
-#: eigenvalue's condition number and the matrix's norm): forming `T_tau` from its `2^|E|` or
-#: `|E|` terms rounds each entry, and the eigen-solve's backward error adds to it, so a margin
-#: of a few units would let the sign of `rho - 1` be noise where that difference is of the
-#: order of a tiny edge probability.
-DENSE_ULPS = 64.0
-
-
 def _dense_noise(core, tau: float) -> float:
-    """The rounding error of the dense `rho(T_tau)` at `tau`: `DENSE_ULPS` units of float64's
-    epsilon times the condition number of the Perron eigenvalue (left and right eigenvectors)
-    and the matrix's norm. Large where eigenvalues near `rho` nearly coincide (a near-defective
+    """The rounding error of the dense `rho(T_tau)` at `tau` (`eigenvalue_rounding` of the
+    Perron eigenvalue): large where eigenvalues near `rho` nearly coincide (a near-defective
     cluster: a weight close to 0 at `tau` near `2 / weight` of the others), where a computed
     eigenvalue is off by far more than a few units of rounding."""
     import scipy.linalg
@@ -228,23 +220,7 @@ def _dense_noise(core, tau: float) -> float:
     T = core.dense(tau)
     ev, vl, vr = scipy.linalg.eig(T, left=True, right=True)
     i = int(np.argmax(np.abs(ev)))
-    x, y = vr[:, i], vl[:, i]
-    den = abs(np.vdot(y, x))
-    kappa = np.linalg.norm(x) * np.linalg.norm(y) / den if den > 0 else np.inf
-    return float(DENSE_ULPS * np.finfo(np.float64).eps * max(1.0, kappa * np.linalg.norm(T, 2)))
-
-
-def rho_rounding(model, tau: float) -> float:
-    """How far from 1 `rho(T_tau)` of `model` must be for its side of 1 to be certain, where
-    the dense matrix is small enough to form (`_dense_noise`; else the rounding of a
-    well-conditioned eigenvalue): near-coinciding eigenvalues near `rho` (an edge weight close
-    to 0) make a computed `rho` uncertain far beyond float64's epsilon."""
-    floor = DENSE_ULPS * float(np.finfo(np.float64).eps)
-    prm, e = weight_rescaled(host_params(model, "the spectral radius"))
-    core = make_core(prm)
-    if not hasattr(core, "dense") or int(np.prod(core.state_shape)) > core.dense_max:
-        return floor
-    return max(floor, _dense_noise(core, float(np.ldexp(float(tau), e))))  # T_tau at a / 2^e
+    return eigenvalue_rounding(T, vr[:, i], vl[:, i])
 
 
 def _resolved_bracket(f: _RhoFunction, tau: float, bracket, rhos, noise: float, tol: float):

@@ -535,3 +535,72 @@ def test_markov_threshold_near_zero_brackets_hold_by_enumeration(weights, q):
     )
     if hi - lo > 4e-10 * hi:
         assert "resolves the threshold only" in r.note
+
+
+def _paper4_q_small(eps):
+    return jc.IIDModel(jc.paper4(), np.array([eps, 0.5, 0.5, 0.5]))
+
+
+@pytest.mark.parametrize("eps", [1e-4, 1e-8])
+def test_differentiable_threshold_near_a_small_edge(eps):
+    """`tau_dagger_value` is the verified threshold (inside `tau_dagger`'s bracket; an
+    unchecked geneig root was outside it at eps = 1e-8), and its derivative is given only where
+    float64 resolves it: at 1e-4 it matches a central difference of the threshold, at 1e-8 the
+    root is known only to a bracket across which the slope changes by O(width / eps), and the
+    derivative is NaN (`threshold_gradient` raises)."""
+    model = _paper4_q_small(eps)
+    ref = jc.tau_dagger(model)
+    lo, hi = ref.bracket
+    with jax.enable_x64(True):
+        val = float(jc.tau_dagger_value(model))
+        q = jnp.asarray([eps, 0.5, 0.5, 0.5])
+        g = jax.grad(lambda q: jc.tau_dagger_value(jc.IIDModel(jc.paper4(), q)))(q)
+    assert lo <= val <= hi
+    if eps == 1e-4:
+        h = 1e-6
+        up = jc.tau_dagger(_paper4_q_small(eps + h), tol=1e-13).tau
+        dn = jc.tau_dagger(_paper4_q_small(eps - h), tol=1e-13).tau
+        assert abs(float(g[0]) - (up - dn) / (2 * h)) < 1e-4 * abs(float(g[0]))
+        assert abs(jc.threshold_gradient(model).d_q[0] - float(g[0])) < 1e-9
+    else:
+        assert np.all(np.isnan(np.asarray(g)))
+        with pytest.raises(jc.SolverError, match="no derivative that float64 resolves"):
+            jc.threshold_gradient(model)
+
+
+def test_gradient_where_the_threshold_is_not_differentiable():
+    """A directed path of unit weights: every edge's own threshold is 2 (whatever its q), so
+    tau_dagger = min_e 2 / a_e has no derivative in the weights at equal weights (the one-sided
+    derivatives are 0 and -2): refused, not a number that is no subgradient."""
+    model = jc.IIDModel(jc.Graph(4, [(0, 1), (1, 2), (2, 3)]), np.array([0.3, 0.5, 0.7]))
+    assert jc.tau_dagger(model).bracket[0] <= 2.0 <= jc.tau_dagger(model).bracket[1]
+    with pytest.raises(jc.SolverError, match="not differentiable"):
+        jc.threshold_gradient(model)
+
+
+@pytest.mark.parametrize("p, q", [(0.3, 0.4), (0.5, 0.5), (0.1, 0.2)])
+@pytest.mark.parametrize("method", ["auto", "brent", "bisect"])
+def test_markov_directed_path_defective_eigenvalue(p, q, method):
+    """A directed path of identical Markov edges: in the coordinates x_i - x_{i-1} the operator
+    is block-triangular with the single edge's operator on every diagonal block, so the Perron
+    eigenvalue is multiple (defective: Arnoldi stalls at a residual of about eps^(1/3)) and the
+    threshold is the single edge's, exactly 2 (rho < 1 iff tau < 2 for one edge, whatever p, q).
+    Every method's bracket contains 2 (brent's excluded it, by 3e-6, with no note)."""
+    model = jc.MarkovModel(jc.Graph(4, [(0, 1), (1, 2), (2, 3)]), p=p, q=q)
+    r = jc.tau_dagger(model, method=method)
+    lo, hi = r.bracket
+    assert lo <= 2.0 <= hi, r
+    assert "resolves the threshold only" in r.note
+
+
+def test_solver_error_inside_the_differentiable_threshold_is_itself():
+    """A refusal raised by the host solver inside `tau_dagger_value` reaches the caller as the
+    library's `SolverError` (JAX would wrap it in a `JaxRuntimeError` with a traceback of its
+    callback machinery)."""
+    model = jc.IIDModel(jc.paper4(), np.array([1e-30, 0.5, 0.5, 0.5]))
+    with pytest.raises(jc.SolverError):
+        jc.tau_dagger(model)
+    with jax.enable_x64(True), pytest.raises(jc.SolverError):
+        jc.tau_dagger_value(model)
+    with pytest.raises(jc.SolverError):
+        jc.threshold_gradient(model)

@@ -20,6 +20,9 @@ METHODS = ("auto", "dense", "power", "arnoldi")
 #: State size (numbers) up to which `method="auto"` solves densely (the i.i.d. core's).
 DENSE_MAX = 256
 ARNOLDI_NCV = 20
+#: Under `method="auto"`, an iterative solve that does not converge on a state of at most this
+#: many numbers is done densely instead.
+DENSE_FALLBACK_MAX = 1024
 # working copies of the state that a solve may hold (Arnoldi basis + temporaries)
 SOLVER_COPIES = ARNOLDI_NCV + 8
 
@@ -186,12 +189,26 @@ def solve_radius(
     basis size (a warm start close to the eigenvector needs fewer); `want_rounding` fills in
     `SpectralRadius.rounding` (a dense solve then also computes left eigenvectors).
     """
-    if method not in METHODS:
+    if method not in METHODS + ("power+arnoldi",):  # the last: what auto runs above dense_max
         raise InputError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     size = int(np.prod(shape))
     x0 = start if v0 is None else v0
     if method == "auto":
         method = "dense" if (dense_fn is not None and size <= dense_max) else "power+arnoldi"
+        if method != "dense" and dense_fn is not None and size <= DENSE_FALLBACK_MAX:
+            # an iterative solve that does not converge (a defective Perron eigenvalue: a
+            # Jordan block, where the residual stalls at about eps^(1/m)) is solved densely
+            try:
+                r = solve_radius(
+                    apply, shape, start, method="power+arnoldi", tol=tol, maxiter=maxiter,
+                    dense_fn=dense_fn, dense_max=dense_max, power_maxiter=power_maxiter, v0=v0,
+                    want_vector=want_vector, ncv=ncv, want_rounding=want_rounding,
+                )  # fmt: skip
+            except SolverError:
+                r = None
+            if r is not None and r.converged:
+                return r
+            method = "dense"
 
     if method == "dense":
         if dense_fn is None:

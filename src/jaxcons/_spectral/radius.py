@@ -20,6 +20,7 @@ float64 to be enabled and raises `Float64RequiredError` otherwise.
 
 from __future__ import annotations
 
+import contextlib
 import functools
 
 import jax
@@ -170,6 +171,42 @@ def host_core(core, n, edges, w, q, p):
     return core.from_arrays(n, edges, w, q, p)
 
 
+#: The first exception raised inside a host callback (`host_call`) run in a `host_errors`
+#: block, and how many such blocks are open: XLA may run the callback on a worker thread, so
+#: these are module-level slots, not thread-locals.
+_HOST_ERROR: list = [None]
+_HOST_BLOCKS: list = [0]
+
+
+@contextlib.contextmanager
+def host_errors():
+    """Raise a host callback's own exception (a `SolverError`, say) as itself, where JAX would
+    log it with the callback machinery's traceback and raise a `JaxRuntimeError`. Inside the
+    block a failing callback returns NaN and records its exception, which is raised when the
+    block ends (a computation run in it is waited for: `block`). Under the caller's own
+    `jax.jit`, where the callback runs after the block, it raises JAX's error."""
+    _HOST_ERROR[0] = None
+    _HOST_BLOCKS[0] += 1
+    try:
+        yield
+    except jax.errors.JaxRuntimeError:
+        if _HOST_ERROR[0] is None:
+            raise
+    finally:
+        _HOST_BLOCKS[0] -= 1
+    err, _HOST_ERROR[0] = _HOST_ERROR[0], None
+    if err is not None:
+        raise err from None
+
+
+def block(x):
+    """Wait for `x` (arrays; tracers pass through), so that its host callbacks have run."""
+    try:
+        return jax.block_until_ready(x)
+    except (TypeError, AttributeError, jax.errors.TracerArrayConversionError):
+        return x
+
+
 def host_call(fn, shapes, *args):
     """`jax.pure_callback` of a host function returning a tuple of float64 arrays of `shapes`.
 
@@ -182,7 +219,14 @@ def host_call(fn, shapes, *args):
     out_types = tuple(jax.ShapeDtypeStruct(tuple(sh) + (2,), jnp.uint32) for sh in shapes)
 
     def cb(*a):
-        outs = fn(*a)
+        try:
+            outs = fn(*a)
+        except Exception as exc:  # kept for `host_errors`, which raises it as itself
+            if not _HOST_BLOCKS[0]:
+                raise
+            if _HOST_ERROR[0] is None:
+                _HOST_ERROR[0] = exc
+            outs = tuple(np.full(sh, np.nan) for sh in shapes)
         return tuple(
             np.ascontiguousarray(np.asarray(o, np.float64))
             .view(np.uint32)
@@ -227,7 +271,10 @@ def spectral_radius_value(model, tau, *, method: str = "auto", tol: float = 1e-1
     import jax.numpy as jnp
 
     tau = jnp.asarray(tau, jnp.float64)
-    return _rho_jit(w, q, p, tau, core=core, n=n, edges=edges, method=method, tol=float(tol))
+    with host_errors():
+        return block(
+            _rho_jit(w, q, p, tau, core=core, n=n, edges=edges, method=method, tol=float(tol))
+        )
 
 
 @functools.partial(jax.jit, static_argnames=("core", "n", "edges", "method", "tol"))

@@ -57,7 +57,7 @@ from .._network import MarkovModel
 from .._results import AbstractResult
 from .._validate import concrete
 from . import radius as _radius
-from .eigensolve import DENSE_ULPS, eigenvalue_rounding
+from .eigensolve import DENSE_FALLBACK_MAX, DENSE_MAX, DENSE_ULPS, eigenvalue_rounding
 from .errors import require_x64
 from .fixed_sums import fdot, fnorm
 from .geneig import GenEigIID
@@ -73,11 +73,14 @@ from .radius import (
     SpectralRadius,
     _core_radius,
     _normalise,
+    block,
     host_call,
     host_core,
+    host_errors,
     jax_operator,
     model_arrays,
     not_converged_error,
+    perron_pair,
     solve_radius,
     state_shape,
 )
@@ -150,9 +153,18 @@ class _RhoFunction:
         self.methods: set[str] = set()
 
     def rho(self, tau: float, record: bool = True) -> float:
-        r = _core_radius(
-            self.core, tau, method=self.method, tol=self.tol, want_vector=True, v0=self.v
-        )
+        try:
+            r = _core_radius(
+                self.core, tau, method=self.method, tol=self.tol, want_vector=True, v0=self.v
+            )
+        except SolverError:
+            # an Arnoldi solve that does not converge (a defective Perron eigenvalue: a Jordan
+            # block, where the residual stalls at about eps^(1/m)) is done densely where the
+            # state is small enough
+            small = int(np.prod(self.core.state_shape)) <= DENSE_FALLBACK_MAX
+            if self.method == "dense" or not (small and hasattr(self.core, "dense")):
+                raise
+            r = _core_radius(self.core, tau, method="dense", want_vector=True)
         if r.method != "dense":
             self.v = r.vector
         self.iterations += r.iterations
@@ -299,6 +311,9 @@ def _scan(f: _RhoFunction, tau, points: int, noise: float = 0.0):
     return pairs, not bad, note
 
 
+#: brent / bisect check their bracket against the dense eigenvalue's rounding on states of up
+#: to this many numbers (one dense eigen-solve with left vectors at the root).
+BRENT_NOISE_DENSE_MAX = 512
 #: geneig evaluates rho at both ends of its bracket up to this many nodes (`verify=None`);
 #: above it, rho there comes to first order from the Perron pair at the threshold.
 GENEIG_VERIFY_N = 40
@@ -1014,11 +1029,12 @@ def _host_threshold(
     `method="auto"` runs `core.threshold_method`; where that is geneig and its root fails its
     check (`SolverError`: `A` is ill-conditioned when an edge's `q` or weight is tiny and the
     rest of the graph has no spanning tree, and the eigenproblem of `A^{-1} B` then loses its
-    digits), or newton on a state of at most `NEWTON_NOISE_DENSE_MAX` numbers and it cannot
-    resolve the root to `tol`, the root is found again by brent on `rho(T_tau)` itself (whose
+    digits), or newton on a state of at most `DENSE_FALLBACK_MAX` numbers and it fails
+    (a root it cannot resolve to `tol`, an eigen-solve that does not converge at a defective
+    eigenvalue), the root is found again by brent on `rho(T_tau)` itself (whose
     bracket widens to what float64 resolves), and the note says so."""
     t0 = time.perf_counter()
-    small = int(np.prod(core.state_shape)) <= NEWTON_NOISE_DENSE_MAX
+    small = int(np.prod(core.state_shape)) <= DENSE_FALLBACK_MAX
     first = core.threshold_method
     if method == "auto" and (first == "geneig" or (first == "newton" and small)):
         kw = dict(
@@ -1027,9 +1043,8 @@ def _host_threshold(
         )  # fmt: skip
         try:
             return _host_threshold(core, method=first, **kw)
-        except SolverError as exc:
-            if first == "newton" and "cannot be resolved" not in str(exc):
-                raise
+        except SolverError as exc:  # newton on a small state: whatever failed (an eigen-solve
+            # that does not converge at a defective eigenvalue, a root it cannot resolve)
             res, U, V = _host_threshold(core, method="brent", **kw)
             why = " ".join(str(exc).split())
             note = f"{first}'s root failed its check ({why}): found by brent on rho(T_tau)"
@@ -1246,11 +1261,15 @@ def _host_threshold(
         raise SolverError(
             f"the threshold cannot be resolved in float64: |rho(T_tau) - 1| <= {spread:.3g} at "
             f"every tau evaluated ({len(f.records)}, from {min(t for t, _ in f.records):.3g} to "
-            f"{max(t for t, _ in f.records):.3g}), so its sign is rounding noise; the edge "
-            f"probabilities are too close to 0 for the {method} root find"
+            f"{max(t for t, _ in f.records):.3g}), so its sign is rounding noise; edge "
+            f"probabilities or weights are too close to 0 for the {method} root find"
         )
     noise = _rho_noise(f.methods, radius_tol)
-    if set(f.methods) <= {"dense"} and hasattr(core, "dense"):
+    # the rounding the Perron eigenvalue's condition allows, wherever the dense matrix is
+    # small enough to form (whether the solves were dense or Arnoldi): a (near-)defective
+    # eigenvalue (a directed path of identical edges: a Jordan block) or eigenvalues that
+    # nearly coincide (an edge close to 0) are off by far more than a few units of rounding
+    if hasattr(core, "dense") and int(np.prod(core.state_shape)) <= BRENT_NOISE_DENSE_MAX:
         noise = max(noise, _dense_noise(core, tau))
     (blo, bhi), (rlo, rhi), rnote = _resolved_bracket(f, tau, (blo, bhi), (rlo, rhi), noise, tol)
     if scan is None:
@@ -1443,7 +1462,17 @@ def tau_dagger_value(model, *, method: str = "auto", tol: float = 1e-12):
     core, n, edges, w, q, p = model_arrays(model)
     require_spanning_tree(model.graph, "the mean-square threshold")
     core.check_size(n, len(edges), threshold_copies(core, method), None, "tau_dagger_value")
-    return _tau_dagger_jit(w, q, p, core=core, n=n, edges=edges, method=method, tol=float(tol))
+    with host_errors():
+        return block(
+            _tau_dagger_jit(w, q, p, core=core, n=n, edges=edges, method=method, tol=float(tol))
+        )
+
+
+#: The implicit derivative is given where its values at the two ends of the threshold's bracket
+#: agree to this relative accuracy (plus `GRAD_ATOL` times `tau` and the tangent's size, for
+#: a derivative of 0); elsewhere it is NaN (`threshold_gradient` raises `SolverError`).
+GRAD_RTOL = 1e-3
+GRAD_ATOL = 1e-9
 
 
 @functools.partial(jax.jit, static_argnames=("core", "n", "edges", "method", "tol"))
@@ -1467,15 +1496,27 @@ def _tau_dagger_fn(core_cls, n, edges, method, tol):
         radius_tol=1e-13,
         verify=False,
     )
+    # value and derivative at a verified root: under auto, a geneig root that fails its check
+    # (an edge close to 0) is found again by brent, as in `tau_dagger`
+    if method == "auto":
+        opts["verify"] = None
 
     def _tau(w, q, p):
         core = host_core(core_cls, n, edges, w, q, p)
         return (_host_threshold(core, **opts)[0].tau,)
 
-    def _triple(w, q, p):
+    def _pairs(w, q, p):
+        """The root, its Perron pair, and the pairs at the bracket's ends (the root's own
+        where the state is too large for a dense eigen-solve: then not checked)."""
         core = host_core(core_cls, n, edges, w, q, p)
         res, U, V = _host_threshold(core, want_vectors=True, **opts)
-        return res.tau, U, V
+        lo, hi = res.bracket
+        ends = [lo, hi, U, V, U, V]
+        if int(np.prod(core.state_shape)) <= DENSE_MAX and np.isfinite(res.tau):
+            for j, t_ in enumerate((lo, hi)):
+                _, Ue, Ve = perron_pair(core, t_, method="dense")
+                ends[2 + 2 * j], ends[3 + 2 * j] = Ue, Ve
+        return (res.tau, U, V, *ends)
 
     @jax.custom_jvp
     def f(w, q, p):
@@ -1483,17 +1524,36 @@ def _tau_dagger_fn(core_cls, n, edges, method, tol):
 
     @f.defjvp
     def f_jvp(primals, tangents):
-        tau, U, V = host_call(_triple, ((), shape, shape), *primals)
-        U, V = jax.lax.stop_gradient(U), jax.lax.stop_gradient(V)
-        t = jax.lax.stop_gradient(tau)
+        tau, U, V, lo, hi, Ulo, Vlo, Uhi, Vhi = jax.lax.stop_gradient(
+            host_call(_pairs, ((), shape, shape, (), (), shape, shape, shape, shape), *primals)
+        )
         w0, q0, p0 = primals
 
-        def g(w, q, p, s):
-            return jnp.vdot(U, T(w, q, p, s, V))
+        def slope(U, V, t):
+            def g(w, q, p, s):
+                return jnp.vdot(U, T(w, q, p, s, V))
 
-        _, d_theta = jax.jvp(lambda w, q, p: g(w, q, p, t), primals, tangents)
-        _, d_tau = jax.jvp(lambda s: g(w0, q0, p0, s), (t,), (jnp.ones_like(t),))
-        return tau, -d_theta / d_tau
+            _, d_theta = jax.jvp(lambda w, q, p: g(w, q, p, t), primals, tangents)
+            _, d_tau = jax.jvp(lambda s: g(w0, q0, p0, s), (t,), (jnp.ones_like(t),))
+            return -d_theta / d_tau
+
+        def gradient(U, V, t):  # the whole gradient d tau / d theta of a pair (primal only)
+            gth = jax.grad(lambda w, q, p: jnp.vdot(U, T(w, q, p, t, V)), argnums=(0, 1, 2))
+            d_tau = jax.grad(lambda s: jnp.vdot(U, T(w0, q0, p0, s, V)))(t)
+            return jnp.concatenate([jnp.ravel(x) for x in gth(w0, q0, p0)]) / -d_tau
+
+        # The gradient at the bracket's ends: where they differ, float64 does not resolve the
+        # derivative (`GRAD_RTOL`): the root is known only to the bracket and the slope changes
+        # fast across it (an edge close to 0: d rho / d tau = O(q)), or the eigenvalue at the
+        # root is multiple (parts of the network reaching their thresholds at the same tau),
+        # where the threshold has no derivative. Then it is NaN. (A factor of the primal
+        # values only: the rule stays linear in the tangents, as reverse mode needs.)
+        g_lo, g_hi = gradient(Ulo, Vlo, lo), gradient(Uhi, Vhi, hi)
+        ok = jnp.all(
+            jnp.abs(g_lo - g_hi)
+            <= GRAD_RTOL * (jnp.abs(g_lo) + jnp.abs(g_hi)) + GRAD_ATOL * jnp.abs(tau)
+        )
+        return tau, slope(U, V, tau) * jax.lax.stop_gradient(jnp.where(ok, 1.0, jnp.nan))
 
     return f
 
@@ -1584,11 +1644,20 @@ def threshold_gradient(model, *, variant: str = "plain", method: str = "auto") -
 
         args = tuple(jnp.asarray(a) for a in (arrs[0], arrs[1], p_arr))
         fn = _threshold_value_and_grad(core_cls, n, edges, method, variant)
-        tau, (gw, gq, gp) = fn(*args)
+        with host_errors():
+            tau, (gw, gq, gp) = block(fn(*args))
         tau = float(tau)
         out = [np.asarray(g, np.float64) for g in (gw, gq, gp)]
     if not np.isfinite(tau):
         out = [np.zeros_like(g) for g in out]
+    elif not all(np.all(np.isfinite(g)) for g in out):
+        raise SolverError(
+            f"the threshold tau_dagger = {tau:.12g} has no derivative that float64 resolves: "
+            "the implicit derivative differs between the two ends of the threshold's bracket "
+            "(an edge's q or weight close to 0, where the root is known only to that bracket "
+            "and the slope changes fast across it; or parts of the network that reach their "
+            "thresholds at the same tau, where the threshold is not differentiable)"
+        )
     return ThresholdGradient(tau, out[1], out[2] if has_p else None, out[0])
 
 

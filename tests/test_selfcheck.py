@@ -188,3 +188,55 @@ def test_plain_coverage_run_is_flagged_exactly_where_it_misses():
     m4 = sc.exact_fourth_moment(model, 1.14, K, x0=x0)
     se_true = np.sqrt((m4 - exact**2) / n)
     assert np.median(se_true[K] / se[K]) > 3
+
+
+def _brute_variance(graph, q, tau, x0, K):
+    """Var ||d(k)||^2 by enumeration of every edge sequence, centred (no cancellation)."""
+    E = graph.num_edges
+    modes = _modes(E)
+    Le = edge_laplacians_np(graph)
+    pm = np.prod(np.where(modes == 1, q, 1 - q), 1)
+    out = np.zeros(K + 1)
+    for k in range(K + 1):
+        vals, probs = [], []
+        for seq in itertools.product(range(1 << E), repeat=k):
+            x = np.asarray(x0, float)
+            for m in seq:
+                x = (np.eye(graph.n) - tau * np.tensordot(modes[m], Le, 1)) @ x
+            vals.append(np.sum((x - x.mean()) ** 2))
+            probs.append(np.prod(pm[list(seq)]))
+        v, p = np.array(vals), np.array(probs)
+        mean = np.dot(p, v)
+        out[k] = np.dot(p, (v - mean) ** 2)
+    return out
+
+
+@pytest.mark.parametrize("tau", [1e-7, 0.5])
+def test_exact_standard_error_is_right_or_nan(tau):
+    """`se_d2_exact` is `sqrt((E||d||^4 - m^2) / n)`: at tau = 1e-7 the variance is far below
+    either term and the difference is cancellation (it read 10% high at k = 2): NaN there, and
+    where it is given it matches the centred enumeration."""
+    g, q, x0, n = jc.paper4(), np.full(4, 0.5), [5.3, 2.1, -1.7, 1.0], 1000
+    r = jc.simulate(
+        jc.IIDModel(g, q), tau, x0, paths=n, steps=2, estimator="plain", progress=False,
+        exact="on", dtype="float64",
+    )  # fmt: skip
+    ref = np.sqrt(_brute_variance(g, q, tau, x0, 2) / n)
+    se = np.asarray(r.se_d2_exact)
+    assert se[0] == 0.0
+    given = np.isfinite(se)
+    np.testing.assert_allclose(se[given], ref[given], rtol=1e-6)
+    if tau == 0.5:
+        assert given.all()
+    assert not any("understates" in w for w in r.warnings)
+
+
+def test_deterministic_run_has_zero_exact_standard_error():
+    """q = 1: every path is the same, the true standard error is 0 (rounding gave 1e-8 and a
+    warning that the sample standard error, 0, understates it 'by infx')."""
+    r = jc.simulate(
+        jc.IIDModel(jc.paper4(), 1.0), 0.6, [5.3, 2.1, -1.7, 1.0], paths=1000, steps=2,
+        estimator="plain", progress=False, dtype="float64", exact="on",
+    )  # fmt: skip
+    assert np.all(np.asarray(r.se_d2_exact) == 0.0)
+    assert r.warnings == ()

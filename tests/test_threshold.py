@@ -604,3 +604,25 @@ def test_solver_error_inside_the_differentiable_threshold_is_itself():
         jc.tau_dagger_value(model)
     with pytest.raises(jc.SolverError):
         jc.threshold_gradient(model)
+
+
+def test_radius_method_is_honoured_or_refused():
+    """newton and circulant have their own eigen-solvers: a radius_method asked for with them
+    by name is refused; under auto the general root finder runs instead (it was ignored)."""
+    markov = jc.MarkovModel(jc.paper4(), p=0.6, q=0.9)
+    r = jc.tau_dagger(markov, radius_method="dense")
+    assert (r.method, r.radius_method) == ("brent", "dense") and "instead of newton" in r.note
+    assert abs(r.tau - jc.tau_dagger(markov).tau) < 1e-9
+    r = jc.tau_dagger(jc.IIDModel(jc.cycle(5), 0.6), radius_method="dense")
+    assert (r.method, r.radius_method) == ("geneig", "dense")
+    assert abs(r.tau - 5 / (4 + 0.6)) < 1e-9  # a directed cycle: N / (N - 1 + q)
+    for method, model in (("newton", markov), ("circulant", jc.IIDModel(jc.cycle(5), 0.6))):
+        with pytest.raises(jc.InputError, match="radius_method"):
+            jc.tau_dagger(model, method=method, radius_method="dense")
+
+
+@pytest.mark.parametrize("method", ["geneig", "brent", "newton"])
+def test_tol_is_the_brackets_relative_width(method):
+    r = jc.tau_dagger(jc.IIDModel(jc.paper4(), 0.5), method=method, tol=1e-4)
+    lo, hi = r.bracket
+    assert (hi - lo) / r.tau <= 1e-4 * (1 + 1e-9) and lo <= r.tau <= hi

@@ -231,9 +231,10 @@ def step_values(x: Float[Array, "N T"], valid: Bool[Array, " T"]):
 
     `v0 = X = max_i x_i - min_i x_i` in `x`'s dtype where the path is used, `-1` elsewhere;
     `v1 = ||d||^2 = sum_i (x_i - mean(x))^2` evaluated in float64 (exact two-pass from the
-    state's values; exactly 0 where `X = 0`), `0` where the path is not used. A path is used where `valid` and its state
-    and squares are finite: for float32 states that is `isfinite(X)` (a NaN or infinite entry
-    makes `X` non-finite, and `X^2`, `||d||^2` of finite float32 values cannot overflow float64);
+    state's values; exactly 0 where `X = 0`), `0` where the path is not used. A path is used
+    where `valid` and its state and squares are finite: for float32 states that is
+    `isfinite(X)` (a NaN or infinite entry makes `X` non-finite, and `X^2`, `||d||^2` of
+    finite float32 values cannot overflow float64);
     for float64 states `X^2` and `||d||^2` are checked too. Needs float64 enabled (the
     simulator runs its kernels inside `jax.enable_x64(True)`).
     """

@@ -24,6 +24,7 @@ import numpy as np
 
 from ._errors import InputError, ModelError
 from ._estimators.tables import forward_moments, guided_tables_type, initial_second_moment
+from ._network import IIDModel
 from ._schedule import as_schedule
 from ._spectral.errors import ProblemTooLargeError
 from ._spectral.operators import host_params, make_core
@@ -117,6 +118,37 @@ def _kron2(A: np.ndarray) -> np.ndarray:
 #: Modes per batch in `exact_fourth_moment`: batches of at most this many float64
 #: numbers (16 MiB).
 _FOURTH_BATCH_NUMBERS = 1 << 21
+
+
+#: The rounding of `E||d||^4 - (E||d||^2)^2` in units of float64's epsilon times `(k + 1)
+#: E||d(k)||^4`: both terms are sums over the step's modes carried through `k` steps, and
+#: where the variance is far below either their difference is cancellation.
+VAR_ULPS = 64.0
+
+
+def exact_standard_error(m4, m2, n, deterministic: bool = False) -> np.ndarray:
+    """`sqrt((E||d||^4 - (E||d||^2)^2) / n)` per step: 0 where the run is deterministic (every
+    edge always on or always off, a fixed `x0`), NaN where the variance is within the rounding
+    of the difference (`VAR_ULPS`), which would otherwise give a false "understated" warning
+    and a standard error off in its leading digits."""
+    m4, m2 = np.asarray(m4, np.float64), np.asarray(m2, np.float64)
+    if deterministic:
+        return np.zeros_like(m4)
+    k = np.arange(m4.shape[0], dtype=np.float64)
+    with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
+        var = m4 - m2 * m2
+        rounding = VAR_ULPS * float(np.finfo(np.float64).eps) * (k + 1.0) * np.abs(m4)
+        se = np.sqrt(np.maximum(var, 0.0) / np.asarray(n, np.float64))
+    resolved = (var > rounding) | (m4 == 0.0) | ~np.isfinite(m4)
+    return np.where(resolved, se, np.nan)
+
+
+def _deterministic(model, x_init: str) -> bool:
+    """Every edge of an i.i.d. model always on or always off, from a fixed `x0`."""
+    if x_init != "fixed" or not isinstance(model, IIDModel):
+        return False
+    q = np.asarray(host_params(model, "the self-check").q)
+    return bool(np.all((q == 0.0) | (q == 1.0)))
 
 
 def fourth_work(model, steps: int) -> float:
@@ -497,8 +529,9 @@ def attach(result, model, schedule, *, x_init: str, x0, exact: str):
     if fourth:
         with np.errstate(over="ignore", invalid="ignore"):  # a diverging run overflows to inf
             m4 = exact_fourth_moment(model, schedule, steps, x_init=x_init, x0=x0)
-        with np.errstate(divide="ignore", invalid="ignore", over="ignore"):
-            se_exact = np.sqrt(np.maximum(m4 - ex * ex, 0.0) / np.asarray(result.n_finite))
+        se_exact = exact_standard_error(m4, ex, result.n_finite, _deterministic(model, x_init))
+        if x_init == "fixed" and se_exact.size:
+            se_exact[0] = 0.0  # ||d(0)||^2 is a number
         fields["se_d2_exact"] = se_exact
     chk = check(result.estimator, result.mean_d2, result.se_d2, ex, se_exact, dtype)
     # the z-score's own warning gives way to the trust warning (one for the first bad step);

@@ -341,10 +341,10 @@ class SimulationResult:
         if acc.tail is not None:
             k_hat = acc.tail.khat(acc.tail.keep - 1)
         if first is not None:
-            last = float(nonfinite[-1] / paths)
             warns.append(
                 f"non-finite states (overflow) from step {first} on; at the last step "
-                f"{last:.3g} of the paths are non-finite. mean_* and se_* at those steps are over "
+                f"{int(nonfinite[-1])} of the {paths} paths are non-finite. mean_* and se_* at "
+                "those steps are over "
                 "the finite paths only (see n_finite), which understates a diverging moment"
             )
             if np.any(n == 0):

@@ -107,7 +107,7 @@ def guided_result(acc: GuidedMoments, paths: int, metadata: dict, notes, m):
     if first is not None:
         warns.append(
             f"non-finite states (overflow) from step {first} on; at the last step "
-            f"{float(nonfinite[-1] / paths):.3g} of the paths are non-finite. mean_* and se_* "
+            f"{int(nonfinite[-1])} of the {paths} paths are non-finite. mean_* and se_* "
             "at those steps are over the finite paths only (see n_finite)"
         )
     # m None: a surrogate-guided run, whose tables are not the exact moments (the self-check

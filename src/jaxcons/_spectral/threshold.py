@@ -1032,8 +1032,35 @@ def _host_threshold(
     digits), or newton on a state of at most `DENSE_FALLBACK_MAX` numbers and it fails
     (a root it cannot resolve to `tol`, an eigen-solve that does not converge at a defective
     eigenvalue), the root is found again by brent on `rho(T_tau)` itself (whose
-    bracket widens to what float64 resolves), and the note says so."""
+    bracket widens to what float64 resolves), and the note says so.
+
+    `radius_method` other than `"auto"` is for the methods that compute `rho(T_tau)` with the
+    general eigen-solver (geneig, brent, bisect): newton and circulant have their own (a
+    warm-started compiled solve, the Fourier reduction). Asked for by name with one, it is
+    refused; where `"auto"` would pick one, brent (for newton) or geneig (for circulant) runs
+    instead, with a note."""
     t0 = time.perf_counter()
+    if radius_method != "auto" and method in ("newton", "circulant"):
+        raise InputError(
+            f"radius_method={radius_method!r} is for the methods that solve rho(T_tau) with the "
+            f"general eigen-solver (geneig, brent, bisect); method={method!r} has its own: "
+            "leave radius_method='auto', or choose one of those methods"
+        )
+    if (
+        radius_method != "auto"
+        and method == "auto"
+        and core.threshold_method in ("newton", "circulant")
+    ):
+        alt = "brent" if core.threshold_method == "newton" else "geneig"
+        res, U, V = _host_threshold(
+            core, method=alt, tol=tol, bracket=bracket, scan=scan, radius_method=radius_method,
+            radius_tol=radius_tol, verify=verify, want_vectors=want_vectors, progress=progress,
+        )  # fmt: skip
+        note = (
+            f"radius_method={radius_method!r}: {alt} instead of {core.threshold_method} (which "
+            "has its own eigen-solver)"
+        )
+        return dataclasses.replace(res, note="; ".join(x for x in (note, res.note) if x)), U, V
     small = int(np.prod(core.state_shape)) <= DENSE_FALLBACK_MAX
     first = core.threshold_method
     if method == "auto" and (first == "geneig" or (first == "newton" and small)):
@@ -1113,7 +1140,7 @@ def _host_threshold(
                 "eigenproblem is degenerate for these parameters: try method='brent'"
             )
         tau = 1.0 / mu
-        delta = max(tol, 10.0 * r.residual)
+        delta = max(0.5 * tol, 10.0 * r.residual)  # a bracket of relative width tol
         lo, hi = tau * (1.0 - delta), tau * (1.0 + delta)
         rlo = rhi = float("nan")
         note = (
@@ -1338,12 +1365,17 @@ def tau_dagger(
       the sparse forward operator, `O(N |E| + N^2)` an application, no scan by default: the
       stable set is an interval), `"brent"`, `"bisect"` (both on the host operator,
       evaluations of `rho` only).
-    - `tol`: relative width of the final bracket.
+    - `tol`: relative width of the final bracket (`(hi - lo) / tau`; wider, with a note, where
+      float64 does not resolve the root that far, or for geneig where the eigen-solve's
+      residual is larger).
     - `bracket`: optional `(lo, hi)` with `rho(lo) < 1 <= rho(hi)`; found automatically otherwise.
     - `scan`: number of extra points for the monotonicity scan over `(0, 2 tau]` (default 4
       for the root finders, 0 for geneig and the i.i.d. newton: the i.i.d. stable set is
       provably an interval).
-    - `radius_method`: how each `rho` is computed (`"auto"`: dense when tiny, else Arnoldi).
+    - `radius_method`: how each `rho` is computed (`"auto"`: dense when tiny, else Arnoldi),
+      for geneig, brent and bisect; newton and circulant have their own eigen-solvers and
+      refuse another, and under `method="auto"` a `radius_method` other than `"auto"` runs
+      brent where newton would run (geneig where circulant would), with a note.
     - `verify`: geneig: `True` evaluates `rho` at both ends of the bracket; `None` (default)
       does so up to `GENEIG_VERIFY_N` nodes and above evaluates it by a capped, warm-started
       solve of the forward operator, or, where that does not converge within its cap, gives it

@@ -223,8 +223,8 @@ def test_long_lyapunov_work_is_announced_before_it_starts(capsys, monkeypatch):
 def test_lyapunov_and_classify_print_the_estimate_warnings(capsys):
     argv = ["--tau", "1.2", "--paths", "64", "--steps", "50", "--burn-in", "0"]
     assert main(["lyapunov", *argv]) == 0
-    assert "warning: burn_in = 0 < 100" in capsys.readouterr().err
+    assert "warning: a burn-in of 0 steps (below 100)" in capsys.readouterr().err
     assert main(["classify", *argv]) == 0
-    assert "warning: burn_in = 0 < 100" in capsys.readouterr().err
+    assert "warning: a burn-in of 0 steps (below 100)" in capsys.readouterr().err
     d = run_json(capsys, ["lyapunov", *argv])
     assert d["warnings"] and "transient" in d["warnings"][0]

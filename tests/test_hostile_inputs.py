@@ -371,6 +371,24 @@ def test_jax_num_cpu_devices_below_one_is_named_before_jax_reads_it(value):
     check_environment({"JAX_NUM_CPU_DEVICES": "-1"})  # JAX's own default
 
 
+@pytest.mark.parametrize(
+    "env, text",
+    [
+        ({"JAX_NUM_CPU_DEVICES": ""}, "JAX_NUM_CPU_DEVICES is set but empty"),
+        ({"JAX_ENABLE_X64": "maybe"}, "JAX_ENABLE_X64='maybe' in the environment is not a truth"),
+        ({"JAX_DEBUG_NANS": ""}, "JAX_DEBUG_NANS='' in the environment is not a truth value"),
+    ],
+)
+def test_jax_variables_jax_refuses_at_import_are_named_first(env, text):
+    """JAX refuses these values at import with a traceback (an empty device count, a boolean
+    flag that is not one of its truth values)."""
+    with pytest.raises(jc.InputError, match=text):
+        check_environment(env)
+    check_environment({"JAX_ENABLE_X64": "True", "JAX_DEBUG_NANS": "0"})
+    r = _cli_subprocess(env)
+    assert r.returncode == 2 and r.stderr.count("\n") == 1 and text in r.stderr, r.stderr
+
+
 # ---------------------------------------------------------------- messages in the flags' words
 def test_library_spellings_become_the_options_of_the_running_subcommand():
     opts = {"--kernel", "--estimator", "--max-gib"}
@@ -379,7 +397,8 @@ def test_library_spellings_become_the_options_of_the_running_subcommand():
         == "use --kernel xla or 'auto'; or --estimator plain"
     )
     assert cli_spelling("raise max_bytes.", opts) == "raise --max-gib."
-    assert cli_spelling("(max_bytes=1000)", opts) == "(max_bytes=1000)"  # bytes are not GiB
+    # a byte count in the option's unit (GiB)
+    assert cli_spelling("(max_bytes=1073741824)", opts) == "(--max-gib 1)"
     assert cli_spelling("use kernel='xla'", set()) == "use kernel='xla'"  # no such option
     assert cli_spelling("q must lie in (0, 1], got 0", opts) == "q must lie in (0, 1], got 0"
 

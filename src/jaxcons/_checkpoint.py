@@ -52,8 +52,12 @@ def load_checkpoint(path: str | os.PathLike, fingerprint: dict, from_arrays=None
         fmt = int(data["format"])
         stored = json.loads(str(data["fingerprint"]))
     except Exception as exc:  # noqa: BLE001 - any failure to parse means an unusable file
+        # NumPy's own text advises allow_pickle (unsafe, and never what a checkpoint needs)
+        why = "not an .npz archive" if "pickle" in str(exc) else str(exc)
         raise CheckpointError(
-            f"checkpoint {path!r} is not a readable jaxcons checkpoint ({exc})"
+            f"checkpoint {path!r} is not a readable jaxcons checkpoint ({why}): give a file "
+            "that a run with these options wrote, or a path that does not exist yet (a new "
+            "checkpoint)"
         ) from None
     if fmt != CHECKPOINT_FORMAT:
         raise CheckpointError(f"checkpoint {path!r} has format {fmt}, expected {CHECKPOINT_FORMAT}")

@@ -35,15 +35,43 @@ def check_environment_at_import() -> None:
         raise SystemExit(2) from None
 
 
+#: JAX's boolean flags that users set in the environment; JAX reads each at import and raises
+#: a traceback on a value outside `_TRUTH` (JAX's own list, case-insensitive).
+_BOOL_FLAGS = (
+    "JAX_ENABLE_X64",
+    "JAX_DISABLE_JIT",
+    "JAX_DEBUG_NANS",
+    "JAX_DEBUG_INFS",
+    "JAX_LOG_COMPILES",
+    "JAX_ENABLE_CHECKS",
+    "JAX_CHECK_TRACER_LEAKS",
+    "JAX_EXPLAIN_CACHE_MISSES",
+)
+_TRUTH = ("y", "yes", "t", "true", "on", "1", "n", "no", "f", "false", "off", "0")
+
+
 def check_environment(environ=None) -> None:
     """Raise `InputError` for a JAX variable JAX itself would refuse at import.
 
     - `JAX_NUM_CPU_DEVICES`: an integer >= 1 (the number of CPU devices) or -1 (JAX's own
-      default), when set and not empty; JAX reads 0 and other negative values at its first
-      computation and fails to start its CPU backend.
+      default), when set (an empty value too: JAX refuses it at import); JAX reads 0 and
+      other negative values at its first computation and fails to start its CPU backend.
+    - JAX's boolean flags (`_BOOL_FLAGS`, e.g. `JAX_ENABLE_X64`): one of JAX's truth values.
     """
     env = os.environ if environ is None else environ
+    for name in _BOOL_FLAGS:
+        flag = env.get(name)
+        if flag is not None and flag.lower() not in _TRUTH:
+            raise InputError(
+                f"{name}={flag!r} in the environment is not a truth value: set it to one of "
+                "1, true, yes, on (or 0, false, no, off), or unset it"
+            )
     value = env.get("JAX_NUM_CPU_DEVICES")
+    if value is not None and not value.strip():
+        raise InputError(
+            "JAX_NUM_CPU_DEVICES is set but empty in the environment: set it to the number of "
+            "CPU devices JAX should make (e.g. 4), or unset it"
+        )
     if value is not None and value.strip():
         try:
             count = int(value)

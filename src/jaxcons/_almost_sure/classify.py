@@ -147,8 +147,8 @@ def _step_size(tau) -> tuple[float, float]:
     if isinstance(tau, Schedule):
         if tau.period != 1:
             raise InputError(
-                "classify needs a uniform sampling interval (assumption A3), got a periodic "
-                f"schedule of period {tau.period}"
+                "tau: classify needs a uniform sampling interval (assumption A3), got a "
+                f"periodic schedule of period {tau.period}"
             )
         return float(tau.taus[0]), float(tau.effective()[0])
     if isinstance(tau, bool) or not isinstance(tau, (int, float)):
@@ -345,7 +345,7 @@ def _lyap_inconclusive(f):
 _RHO = ("rho", "tau_dagger")
 _BRACKET = ("rho", "tau_dagger", "tau_dagger_bracket")
 _NOT_COMPUTED_LYAP = Rule(
-    lambda f: f.lyap is None, None, "not computed", lambda f: "lyapunov=False"
+    lambda f: f.lyap is None, None, "not computed", lambda f: "no Lyapunov estimate asked for"
 )
 
 #: The regime table: for each regime (in table order), its rules, first match wins.

@@ -254,7 +254,8 @@ def _warnings(g, eff: np.ndarray, burn_in: int, dt) -> list[list[str]]:
         notes = []
         if burn_in < BURN_IN_MIN:
             notes.append(
-                f"burn_in = {burn_in} < {BURN_IN_MIN}: the interval covers the spread across "
+                f"a burn-in of {burn_in} steps (below {BURN_IN_MIN}): the interval covers the "
+                "spread across "
                 "paths, not the start-up transient (a random start is not yet aligned with the "
                 "top Oseledets direction); the estimate may be biased by O(1/steps) beyond it"
             )

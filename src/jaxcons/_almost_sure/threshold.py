@@ -391,13 +391,13 @@ def _no_exp_boundary(model, td_s: float | None) -> str:
     ind = tau_indegree(model).value
     if ind >= 1.0:
         return (
-            f"with variant='exp' every step size s = 1 - exp(-tau) is below 1 <= 1/max indeg = "
+            f"with the exp variant every step size s = 1 - exp(-tau) is below 1 <= 1/max indeg = "
             f"{ind:.6g}, so every W(k) is stochastic with a positive diagonal and consensus "
             "holds almost surely at every tau (Lemma 1): there is no almost-sure boundary"
         )
     if td_s is not None and td_s >= 1.0:
         return (
-            f"with variant='exp' every step size s = 1 - exp(-tau) is below 1 <= tau_dagger = "
+            f"with the exp variant every step size s = 1 - exp(-tau) is below 1 <= tau_dagger = "
             f"{td_s:.6g} (of the step size), so rho(T_s) < 1 and consensus holds in mean "
             "square, hence almost surely, at every tau (Theorems 3(i)/6(i)): there is no "
             "almost-sure boundary"

@@ -75,6 +75,7 @@ def _say(prog: str, kind: str, exc: BaseException, options: set[str] | None = No
 _OPTION_OF_KEYWORD = {"max_bytes": "--max-gib"}
 _KEYWORD_VALUE = re.compile(r"\b([a-z][a-z0-9_]*)=('[^']*'|\"[^\"]*\"|[\w.+-]+)")
 _KEYWORD = re.compile(r"\b(" + "|".join(_OPTION_OF_KEYWORD) + r")\b(?!=)")  # not its value
+_MAX_BYTES = re.compile(r"\bmax_bytes=(\d+)\b")
 #: A library message's entry index, counted from 0: "(index 3)", "x0: index 3 = 1e+39"
 _INDEX = re.compile(r"\bindex (\d+)\b")
 #: A message whose subject is a parameter: "guided_paths must be an integer ...", "x0: ..."
@@ -104,6 +105,8 @@ def cli_spelling(text: str, options: set[str]) -> str:
         opt = _OPTION_OF_KEYWORD.get(m.group(1), "--" + m.group(1).replace("_", "-"))
         return opt + m.group(2) if opt in options else m.group(0)
 
+    if "--max-gib" in options:  # a byte cap in the option's unit
+        text = _MAX_BYTES.sub(lambda m: f"--max-gib {int(m.group(1)) / 2**30:.3g}", text)
     text = _KEYWORD.sub(keyword, _KEYWORD_VALUE.sub(keyword_value, text))
     text = _INDEX.sub(lambda m: f"item {int(m.group(1)) + 1}", text)
     return _SUBJECT.sub(subject, text)

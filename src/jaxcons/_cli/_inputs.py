@@ -32,6 +32,11 @@ def graph_from_args(args) -> Graph:
         note(f"--graph {args.graph}: {msg}")
     args.graph_nodes = g.n  # the length --x0 must have
     if getattr(args, "weights", None) is not None:
+        if g.is_weighted:
+            raise GraphError(
+                f"--weights: the graph {args.graph} gives its own edge weights (not all 1): "
+                "give the weights in one place, the file or --weights"
+            )
         with option_names():
             g = g.with_weights(parse_floats(args.weights, "--weights"))
     return g

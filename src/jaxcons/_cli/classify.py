@@ -21,7 +21,7 @@ def register(sub) -> None:
     )
     add_model_args(p)
     add_schedule_args(p)
-    add_lyapunov_args(p)
+    add_lyapunov_args(p, x0=False)
     p.add_argument(
         "--no-lyapunov",
         action="store_true",
@@ -42,6 +42,11 @@ def run(args) -> int:
     use_all_cpu_cores()  # before JAX's backend starts
     model = model_from_args(args)
     sched = schedule_from_args(args)
+    if getattr(args, "tau_seq", None) is not None and sched.period != 1:
+        raise InputError(
+            f"--tau-seq: classify needs a uniform sampling interval (assumption A3), got a "
+            f"periodic sequence of period {sched.period}: use --tau"
+        )
     kw = lyapunov_kwargs(args)
     if not args.no_lyapunov and not args.quiet:
         announce_long_work(model, kw, 1, "classify (the Lyapunov estimate)")

@@ -71,8 +71,9 @@ def parse_range(text: str, what: str = "--range") -> tuple[float, float]:
     return lo, hi
 
 
-def add_lyapunov_args(p: argparse.ArgumentParser) -> None:
-    """Options of the Lyapunov estimator shared by `lyapunov` and `classify`."""
+def add_lyapunov_args(p: argparse.ArgumentParser, x0: bool = True) -> None:
+    """Options of the Lyapunov estimator shared by `lyapunov` and `classify` (which draws its
+    own initial states: `x0=False` leaves `--x0` out of its help)."""
     p.add_argument(
         "--paths", type=parse_count, default=2000, help="independent paths (default 2000)"
     )
@@ -94,7 +95,9 @@ def add_lyapunov_args(p: argparse.ArgumentParser) -> None:
         default=None,
         metavar="VALUES|FILE",
         help="initial state for every path, comma-separated or a file (.npy: a 1-D array; .csv: "
-        "one number per line) (default: a standard-normal state per path)",
+        "one number per line) (default: a standard-normal state per path)"
+        if x0
+        else argparse.SUPPRESS,
     )
     add_dtype_arg(p, "float64")
     p.add_argument("--float32", action="store_true", help=argparse.SUPPRESS)  # now --dtype

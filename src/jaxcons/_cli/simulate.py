@@ -37,6 +37,11 @@ def check_output_memory(args, n: int, available: int | None = None) -> None:
     `simulate`). It never changes what runs."""
     from .._engine.budget import available_bytes
 
+    if args.keep_paths > args.paths:  # its own range first (the memory it implies is moot)
+        raise InputError(
+            f"--keep-paths must be an integer in [0, {args.paths}] (at most --paths), got "
+            f"{args.keep_paths}"
+        )
     rows = args.steps + 1
     need = 0
     if args.json is not None:
@@ -48,8 +53,9 @@ def check_output_memory(args, n: int, available: int | None = None) -> None:
         which = " and ".join(o for o, v in (("--json", args.json), ("--csv", args.csv)) if v)
         raise InputError(
             f"{which} of {rows} rows (one per step) needs about {need / 2**30:.2f} GiB of memory "
-            f"to build and this machine has {avail / 2**30:.2f} GiB free: use fewer --steps, "
-            "or run without the output"
+            f"to build and this machine has {avail / 2**30:.2f} GiB free: use fewer --steps"
+            + (" or --keep-paths" if args.json is not None and args.keep_paths else "")
+            + ", or run without the output"
         )
 
 

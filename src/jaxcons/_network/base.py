@@ -147,6 +147,18 @@ def check_drawable(model) -> None:
     """`ModelError` for a drawn probability in `(0, 2^-32)`: no uint32 threshold represents it
     (the edge would never turn on). The message names the parameter it came from where the
     model has it (`q`, or `p` through `1 - p`)."""
+    fail = getattr(model, "p", None)  # a Markov edge's failure probability: drawn as 1 - p
+    if fail is not None:
+        fail = np.asarray(fail, np.float64).reshape(-1)
+        small = np.flatnonzero((fail > 0) & (fail < 2.0**-32))
+        if small.size:
+            edge = f" (index {int(small[0])})" if fail.size > 1 else ""
+            raise ModelError(
+                f"p: the failure probability {fail[small[0]]:g}{edge} is below 2^-32: the "
+                "simulation draws edges with 32-bit thresholds and would never turn that edge "
+                "off; use 0 (the edge never fails) or a probability of at least 2^-32 (about "
+                "2.33e-10)"
+            )
     probs = np.asarray(model.drawn_probabilities(), np.float64)
     tiny = (probs > 0) & (probs < 2.0**-32)
     if not tiny.any():

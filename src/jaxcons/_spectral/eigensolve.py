@@ -241,9 +241,10 @@ def solve_radius(
 
 
 def not_converged_error(r: SpectralRadius, what: str, tol: float) -> SolverError:
+    others = [m for m in ("dense", "arnoldi", "power") if m not in r.method.split("+")]
     return SolverError(
         f"{what}: the {r.method} eigen-solve did not converge (relative residual "
         f"{r.residual:.3g} after {r.iterations} operator applications, tolerance {tol:.3g}); "
-        "raise maxiter, loosen tol, or choose another method ('arnoldi', or 'dense' for small "
-        "problems)"
+        f"loosen the tolerance, or choose another eigen-solver ({' or '.join(others)}; dense "
+        "for states of up to a few thousand numbers)"
     )

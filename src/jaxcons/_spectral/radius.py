@@ -46,6 +46,27 @@ from .errors import require_x64
 from .operators import IIDCore, MarkovCore, analysis_core, host_params, make_core
 from .params import _analysis_model, weight_rescaled
 
+#: `tau` times the largest edge weight up to which `rho(T_tau)` is computed: beyond it
+#: `rho ~ c (tau a)^2`, and the eigen-solvers' norms square numbers of that size, which leave
+#: float64's range far below `(tau a)^4 = 1e308` (a power iteration then returns 0).
+TAU_WEIGHT_MAX = 1e50
+
+
+def check_tau_scale(tau: float, weights, what: str) -> None:
+    """Refuse (`InputError`) a `tau` whose product with the largest weight is beyond
+    `TAU_WEIGHT_MAX`."""
+    a = float(np.max(np.abs(np.asarray(weights, np.float64)))) if np.size(weights) else 1.0
+    with np.errstate(over="ignore"):
+        scale = float(tau) * a
+    if not scale <= TAU_WEIGHT_MAX:
+        raise InputError(
+            f"tau: {float(tau):.6g} times the largest edge weight {a:.6g} is {scale:.3g}, above "
+            f"{TAU_WEIGHT_MAX:g}: {what} grows as tau^2 there and its eigen-solve would square "
+            "numbers beyond float64's range; mean-square consensus fails far below (compare "
+            "with the threshold tau_dagger)"
+        )
+
+
 DENSE_MAX = IIDCore.dense_max  # i.i.d. state size (numbers) up to which "auto" uses dense
 DENSE_MAX_MARKOV = MarkovCore.dense_max  # the same for the Markov state
 
@@ -122,6 +143,7 @@ def spectral_radius(
     if method not in METHODS:
         raise InputError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
     prm, e = weight_rescaled(host_params(model, "spectral_radius"))
+    check_tau_scale(np.ldexp(float(tau), e), prm.w, "rho(T_tau)")
     require_spanning_tree(model.graph, "spectral_radius")
     prm.core.check_size(prm.n, prm.num_edges, SOLVER_COPIES, max_bytes, "spectral_radius")
     core = make_core(prm)

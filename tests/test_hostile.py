@@ -35,6 +35,8 @@ FILES = {
     "empty.csv": "src,dst\n",
     "badjson.json": "[[0, 1],",
     "afile.txt": "not a checkpoint\n",
+    "notck.json": '{"a": 1}',
+    "weighted.csv": "src,dst,weight\n0,1,2\n1,0,3\n",
     "huge.json": '{"n": 10000000000000, "edges": [[0, 1], [1, 0]]}',
 }
 
@@ -154,6 +156,20 @@ CASES = [
     (f"{SIM} --json /dev/full", 2, "--json: cannot write '/dev/full': no space left on device"),
     (f"{SIM} --csv /dev/full", 2, "--csv: cannot write '/dev/full': no space left on device"),
     (f"{SIM} --checkpoint afile.txt", 2, "checkpoint 'afile.txt' is not a readable"),
+    # NumPy's own text advised allow_pickle
+    (f"{SIM} --checkpoint notck.json", 2, "(not an .npz archive): give a file that a run"),
+    (f"{SIM} --keep-paths 1000000000 --json out.json", 2, "--keep-paths must be an integer in"),
+    ("threshold --graph weighted.csv --weights 1,1", 2, "--weights: the graph weighted.csv"),
+    ("bounds --graph weighted.csv --weights 1,1", 2, "give the weights in one place"),
+    # rho(T_tau) read 0 (a power iteration) or overflowed to a traceback
+    ("threshold --graph cycle:3 --model markov --p .6 --q .9 --tau 1e100", 2, "above 1e+50"),
+    ("threshold --tau 1e300", 2, "--tau: 1e+300 times the largest edge weight"),
+    ("classify --tau-seq 0.5,1.2 --no-lyapunov", 2, "--tau-seq: classify needs a uniform"),
+    (
+        "simulate --graph cycle:3 --model markov --p 1e-300 --q .9 --x0 1,0,0 --paths 10",
+        2,
+        "--p: the failure probability 1e-300 (item 1) is below 2^-32",
+    ),
     ("threshold --json nodir/y.json", 2, "--json: cannot write 'nodir/y.json'"),
     ("threshold --json /dev/full", 2, "no space left on device"),
     ("bounds --json adir", 2, "--json: 'adir' is a folder"),

@@ -240,3 +240,24 @@ def test_deterministic_run_has_zero_exact_standard_error():
     )  # fmt: skip
     assert np.all(np.asarray(r.se_d2_exact) == 0.0)
     assert r.warnings == ()
+
+
+@pytest.mark.parametrize("dtype, advice", [("float32", "float64 states reach further"),
+                                           ("float64", "no state dtype resolves it")])  # fmt: skip
+def test_trust_warning_names_the_states_rounding(dtype, advice):
+    """A disagreement where E||d(k)||^2 has decayed to the states' resolution is their rounding,
+    not the estimator: the warning says so (a guided run said "please report this run")."""
+    from types import SimpleNamespace
+
+    K = 4
+    exact = np.array([1.0, 1e-3, 1e-20, 1e-40, 1e-60])
+    res = SimpleNamespace(
+        paths=1000, n_finite=np.full(K + 1, 1000), k_hat=np.zeros(K + 1), estimator="guided",
+        mean_d2=exact * 1.1, exact_d2=exact, metadata={"dtype": dtype},
+    )  # fmt: skip
+    trust = {q: ["unreliable"] * (K + 1) for q in ("d2", "X2", "X")}
+    z = np.full(K + 1, 9.0)
+    k = 3 if dtype == "float64" else 2
+    text = sc.trust_warning(res, trust, k, z)
+    assert advice in text and "please report" not in text
+    assert "please report" in sc.trust_warning(res, trust, 1, z)  # d(1) is well resolved

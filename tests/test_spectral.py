@@ -379,3 +379,21 @@ def test_iterative_rounding_covers_the_dense_value():
     for method in ("power", "arnoldi"):
         r = jc.spectral_radius(model, 1.3, method=method)
         assert abs(r.rho - dense.rho) <= r.rounding + dense.rounding, (method, r, dense)
+
+
+def test_spectral_radius_at_a_huge_tau_is_right_or_refused():
+    """rho(T_tau) ~ c (tau a)^2: right (tau^2 times the limit) up to tau a = 1e50, refused
+    beyond, where the eigen-solvers' norms leave float64 (a power iteration read 0 and gave
+    'mean square converges'); the product with the weights is what counts."""
+    m = jc.IIDModel(jc.paper4(), 0.5)
+    c = jc.spectral_radius(m, 1e6).rho / 1e12
+    for tau in (1e20, 1e50):
+        assert abs(jc.spectral_radius(m, tau).rho / tau**2 - c) < 1e-5 * c
+    markov = jc.MarkovModel(jc.cycle(3), p=0.6, q=0.9)
+    cm = jc.spectral_radius(markov, 1e6).rho / 1e12
+    assert abs(jc.spectral_radius(markov, 1e50).rho / 1e100 - cm) < 1e-5 * cm
+    for model in (m, markov):
+        with pytest.raises(jc.InputError, match="above 1e"):
+            jc.spectral_radius(model, 1e77)
+    light = jc.IIDModel(jc.paper4().with_weights([1e-30] * 4), 0.5)
+    assert abs(jc.spectral_radius(light, 1e70).rho / 1e80 - c) < 1e-5 * c

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import re
 
 import equinox as eqx
 import jax
@@ -626,3 +627,43 @@ def test_tol_is_the_brackets_relative_width(method):
     r = jc.tau_dagger(jc.IIDModel(jc.paper4(), 0.5), method=method, tol=1e-4)
     lo, hi = r.bracket
     assert (hi - lo) / r.tau <= 1e-4 * (1 + 1e-9) and lo <= r.tau <= hi
+
+
+def test_cli_gradient_per_node_q_is_the_per_node_derivative(capsys):
+    """`--q-node` with `--grad`: one derivative per node (the edges into a node share its q),
+    against a central difference of the threshold in each node's q (it printed the per-edge
+    values under the label q)."""
+    from jaxcons._cli import main
+
+    qn = np.array([0.3, 0.6, 0.9, 0.4])
+    assert main(["threshold", "--q-node", ",".join(map(str, qn)), "--grad", "--json", "-"]) == 0
+    grad = json.loads(capsys.readouterr().out)["grad"]
+    assert set(grad) == {"q_node", "weights"}
+
+    def f(v):
+        return jc.tau_dagger(jc.IIDModel(jc.paper4(), q_node=v), tol=1e-13).tau
+
+    h = 1e-6
+    fd = [(f(qn + h * e) - f(qn - h * e)) / (2 * h) for e in np.eye(4)]
+    np.testing.assert_allclose(grad["q_node"], fd, atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    "call, text",
+    [
+        (lambda m: jc.spectral_radius(m, 1.0, tol=-1), "tol must be a number in"),
+        (lambda m: jc.spectral_radius(m, 1.0, method="power", tol=-1), "tol must be"),
+        (lambda m: jc.spectral_radius(m, 1.0, maxiter=0), "maxiter must be an integer >= 1"),
+        (lambda m: jc.tau_dagger(m, bracket=(2.0, 1.0)), "bracket must be (lo, hi)"),
+        (lambda m: jc.tau_dagger(m, bracket=(-1.0, 2.0)), "bracket must be (lo, hi)"),
+        (lambda m: jc.tau_dagger(m, scan=-1), "scan must be an integer >= 0"),
+        (lambda m: jc.tau_dagger(m, verify="yes"), "verify must be True, False or None"),
+        (lambda m: jc.tau_dagger(m, radius_method="qr"), "radius_method must be one of"),
+        (lambda m: jc.design_reliabilities(m, 2.0, optimizer="adam"), "optimizer must be an"),
+    ],
+)
+def test_solver_arguments_are_checked_before_the_work(call, text):
+    """Each was accepted (and ignored by the method that ran, or `verify='yes'` skipped the
+    check it asks for), or failed inside optax."""
+    with pytest.raises(jc.InputError, match=re.escape(text)):
+        call(jc.IIDModel(jc.paper4(), 0.5))

@@ -97,6 +97,22 @@ def capped_simplex(z, budget: float):
     return jax.nn.sigmoid(z + shift(z))
 
 
+def _optimizer(optimizer, learning_rate):
+    """`optimizer` (an `optax.GradientTransformation`), or Adam at `learning_rate`."""
+    import optax
+
+    if optimizer is None:
+        return optax.adam(learning_rate)
+    if not (
+        callable(getattr(optimizer, "init", None)) and callable(getattr(optimizer, "update", None))
+    ):
+        raise InputError(
+            f"optimizer must be an optax.GradientTransformation (e.g. optax.adam(0.05)) or None, "
+            f"got {optimizer!r}"
+        )
+    return optimizer
+
+
 def _run(objective, z0, steps, optimizer, to_values):
     import jax
     import optax
@@ -183,7 +199,6 @@ def design_reliabilities(
     """
     import jax
     import jax.numpy as jnp
-    import optax
 
     _check_steps(steps, learning_rate, starts)
     E = model.graph.num_edges
@@ -199,7 +214,7 @@ def design_reliabilities(
             q = capped_simplex(z, budget)
             return tau_dagger_value(eqx.tree_at(lambda m: m.q, base, q))
 
-        opt = optimizer if optimizer is not None else optax.adam(learning_rate)
+        opt = _optimizer(optimizer, learning_rate)
         best, values, hist, t_u = _multi_start(
             objective, E, steps, opt, lambda z: capped_simplex(z, budget), starts, seed
         )
@@ -231,7 +246,6 @@ def design_weights(
     """
     import jax
     import jax.numpy as jnp
-    import optax
 
     _check_steps(steps, learning_rate, starts)
     E = model.graph.num_edges
@@ -252,7 +266,7 @@ def design_weights(
         def objective(z):
             return tau_dagger_value(eqx.tree_at(lambda m: m.graph.weights, base, to_w(z)))
 
-        opt = optimizer if optimizer is not None else optax.adam(learning_rate)
+        opt = _optimizer(optimizer, learning_rate)
         best, values, hist, t_u = _multi_start(objective, E, steps, opt, to_w, starts, seed)
     uniform = np.full(E, total / E)
     return DesignResult(

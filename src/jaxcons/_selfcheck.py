@@ -428,6 +428,20 @@ def first_unreliable(trust: dict) -> int | None:
     return int(idx[0]) if idx.size else None
 
 
+#: A step whose exact E||d(k)||^2 is below `(STATE_ROUNDING_ULPS eps)^2` times E||d(0)||^2 is
+#: at the resolution of the states (`eps` of their dtype): the states' rounding, not the
+#: estimator, sets what a run can say there.
+STATE_ROUNDING_ULPS = 1e3
+
+
+def _below_state_rounding(result, k: int, dtype: str) -> bool:
+    eps = {"float32": 2.0**-23, "float64": 2.0**-52}.get(dtype)
+    ex = result.exact_d2
+    if eps is None or ex is None or not ex[0] > 0:
+        return False
+    return bool(ex[k] < (STATE_ROUNDING_ULPS * eps) ** 2 * ex[0])
+
+
 def trust_warning(result, trust: dict, first: int, z=None) -> str:
     """The one warning naming the first unreliable step, why, and what to do."""
 
@@ -468,6 +482,18 @@ def trust_warning(result, trust: dict, first: int, z=None) -> str:
             " (float64 states, dtype=float64 / --dtype float64, reach further)"
             if dtype == "float32"
             else ""
+        )
+    elif _below_state_rounding(result, k, dtype):
+        rel = float(result.exact_d2[k] / result.exact_d2[0])
+        hint = (
+            f"E||d(k)||^2 has fallen to {rel:.2g} of its start there, where rounding the "
+            f"{dtype} states leaves a disagreement of the order of their epsilon times the "
+            "states: "
+            + (
+                "float64 states reach further (dtype=float64 / --dtype float64)"
+                if dtype == "float32"
+                else "no state dtype resolves it (a shorter horizon does)"
+            )
         )
     elif result.estimator == "plain":
         hint = (

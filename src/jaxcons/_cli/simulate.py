@@ -37,9 +37,10 @@ def check_output_memory(args, n: int, available: int | None = None) -> None:
     `simulate`). It never changes what runs."""
     from .._engine.budget import available_bytes
 
-    if args.keep_paths > args.paths:  # its own range first (the memory it implies is moot)
+    paths = getattr(args, "paths", None)
+    if paths is not None and args.keep_paths > paths:  # its own range first (not the memory)
         raise InputError(
-            f"--keep-paths must be an integer in [0, {args.paths}] (at most --paths), got "
+            f"--keep-paths must be an integer in [0, {paths}] (at most --paths), got "
             f"{args.keep_paths}"
         )
     rows = args.steps + 1

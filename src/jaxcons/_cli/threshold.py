@@ -212,8 +212,14 @@ def _run(args) -> int:
     if args.grad:
         with busy("gradient", show):
             g = threshold_gradient(model, method=args.method)
-        q_scalar = args.q_node is None and len(parse_floats(args.q, "--q")) == 1
-        grad = {"q": _grad_value(g.d_q, q_scalar)}
+        if args.q_node is not None:  # q_e = q_node[i] for every edge e into node i: summed
+            import numpy as np
+
+            dst = np.asarray([d for _, d in model.graph.edges], dtype=np.int64)
+            per_node = np.bincount(dst, weights=np.asarray(g.d_q), minlength=model.graph.n)
+            grad = {"q_node": [float(v) for v in per_node]}
+        else:
+            grad = {"q": _grad_value(g.d_q, len(parse_floats(args.q, "--q")) == 1)}
         if g.d_p is not None:
             grad["p"] = _grad_value(g.d_p, len(parse_floats(args.p, "--p")) == 1)
         grad["weights"] = _grad_value(g.d_weights, args.weights is None)
@@ -223,6 +229,15 @@ def _run(args) -> int:
         write_json(args.json, out, "--json")
     _print(out, args)
     return 0
+
+
+def _side(rho: float) -> str:
+    """`rho` with the digits it takes to tell it from 1 (`1.000000000002`, not `1`)."""
+    for digits in (12, 15, 17):
+        text = f"{rho:.{digits}g}"
+        if float(text) != 1.0 or rho == 1.0 or rho != rho:
+            return text
+    return repr(rho)
 
 
 def _print(out, args) -> None:
@@ -240,7 +255,7 @@ def _print(out, args) -> None:
         lo, hi = out["bracket"]
         rlo, rhi = out["rho_at_bracket"]
         print(
-            f"  bracket [{lo:.12g}, {hi:.12g}], rho = [{rlo:.12g}, {rhi:.12g}]; "
+            f"  bracket [{lo:.12g}, {hi:.12g}], rho = [{_side(rlo)}, {_side(rhi)}]; "
             f"mean-square consensus iff tau < {out['tau_dagger']:.12g}",
             file=stream,
         )

@@ -7,6 +7,8 @@ Model-agnostic: it sees only `apply(x)` and a state shape, so the operator cores
 
 from __future__ import annotations
 
+import warnings
+
 import equinox as eqx
 import numpy as np
 import scipy.linalg as sla
@@ -51,9 +53,10 @@ class SpectralRadius(AbstractResult):
       (from its left and right eigenvectors) and the matrix's 2-norm: large where eigenvalues
       near `rho` nearly coincide (an edge probability or weight close to 0), so that `rho - 1`
       can be wrong in its leading digits while the residual is tiny. Power / Arnoldi:
-      `rho` times the larger of the residual and `DENSE_ULPS` epsilons, which bounds the error
-      only for a well-conditioned eigenvalue. NaN where not computed (inside the threshold
-      solvers).
+      `rho` times the larger of 10 residuals and `DENSE_ULPS` epsilons, which bounds the error
+      only for a well-conditioned eigenvalue (a badly conditioned or defective one, as on a
+      directed path of identical edges, is off by far more: only the dense solve measures
+      that). NaN where not computed (inside the threshold solvers).
     """
 
     rho: float
@@ -144,9 +147,12 @@ def _arnoldi(apply, shape, x0, tol, maxiter, ncv=ARNOLDI_NCV):
     k = 1
     while True:
         try:
-            vals, vecs = eigs(
-                op, k=k, which="LM", v0=v0, tol=tol, maxiter=maxiter, ncv=max(ncv, 2 * k + 1)
-            )
+            with warnings.catch_warnings():
+                # a state of a few numbers: ARPACK falls back to a dense solve itself and says so
+                warnings.filterwarnings("ignore", message="k >= N - 1", category=RuntimeWarning)
+                vals, vecs = eigs(
+                    op, k=k, which="LM", v0=v0, tol=tol, maxiter=maxiter, ncv=max(ncv, 2 * k + 1)
+                )
         except ArpackNoConvergence as exc:
             vals, vecs = exc.eigenvalues, exc.eigenvectors
             if len(vals) == 0:
@@ -233,8 +239,10 @@ def solve_radius(
             it += it2
             conv = res <= max(tol * 1e3, 1e-9)
     if method != "dense":
+        # the eigenvalue of a non-symmetric operator can be off by a few residuals where it is
+        # well-conditioned (no condition number is computed here)
         eps = float(np.finfo(np.float64).eps)
-        rounding = float(abs(rho) * max(res, DENSE_ULPS * eps)) if want_rounding else np.nan
+        rounding = float(abs(rho) * max(10.0 * res, DENSE_ULPS * eps)) if want_rounding else np.nan
     return SpectralRadius(
         float(rho), method, int(it), float(res), bool(conv), v if want_vector else None, rounding
     )

@@ -142,6 +142,12 @@ def spectral_radius(
     check_range("tau", tau, lo=0.0)
     if method not in METHODS:
         raise InputError(f"method must be one of {', '.join(METHODS)}, got {method!r}")
+    if isinstance(tol, bool) or not (isinstance(tol, (int, float)) and 0.0 < tol < 0.1):
+        raise InputError(f"tol must be a number in (0, 0.1), got {tol!r}")
+    if maxiter is not None and (
+        isinstance(maxiter, bool) or not isinstance(maxiter, (int, np.integer)) or maxiter < 1
+    ):
+        raise InputError(f"maxiter must be an integer >= 1 (or None), got {maxiter!r}")
     prm, e = weight_rescaled(host_params(model, "spectral_radius"))
     check_tau_scale(np.ldexp(float(tau), e), prm.w, "rho(T_tau)")
     require_spanning_tree(model.graph, "spectral_radius")

@@ -57,7 +57,7 @@ from .._network import MarkovModel
 from .._results import AbstractResult
 from .._validate import concrete
 from . import radius as _radius
-from .eigensolve import DENSE_FALLBACK_MAX, DENSE_MAX, DENSE_ULPS, eigenvalue_rounding
+from .eigensolve import DENSE_FALLBACK_MAX, DENSE_MAX, DENSE_ULPS, METHODS, eigenvalue_rounding
 from .errors import require_x64
 from .fixed_sums import fdot, fnorm
 from .geneig import GenEigIID
@@ -1141,6 +1141,13 @@ def _host_threshold(
             )
         tau = 1.0 / mu
         delta = max(0.5 * tol, 10.0 * r.residual)  # a bracket of relative width tol
+        if delta >= 0.5:  # the residual leaves no bracket (an end at or below 0)
+            raise SolverError(
+                f"tau_dagger: the eigen-solve of A^-1 B left a relative residual of "
+                f"{r.residual:.3g} at 1/rho = {tau:.6g}, so no bracket of the root (edge "
+                "probabilities or weights close to 0 make A nearly singular): try "
+                "method='brent'"
+            )
         lo, hi = tau * (1.0 - delta), tau * (1.0 + delta)
         rlo = rhi = float("nan")
         note = (
@@ -1334,6 +1341,32 @@ def _check_options(method, tol):
         raise InputError(f"tol must be a number in [1e-15, 0.1), got {tol!r}")
 
 
+def _check_solver_options(bracket, scan, radius_method, radius_tol, verify):
+    """The other arguments of `tau_dagger`, checked before any work (a method that does not
+    use one still refuses a wrong one)."""
+    if bracket is not None:
+        try:
+            lo, hi = (float(b) for b in bracket)
+        except (TypeError, ValueError):
+            raise InputError(
+                f"bracket must be (lo, hi) with 0 < lo < hi, got {bracket!r}"
+            ) from None
+        if not (0.0 < lo < hi < np.inf):
+            raise InputError(f"bracket must be (lo, hi) with 0 < lo < hi, got {bracket!r}")
+    if scan is not None and (
+        isinstance(scan, bool) or not isinstance(scan, (int, np.integer)) or scan < 0
+    ):
+        raise InputError(f"scan must be an integer >= 0 (or None), got {scan!r}")
+    if radius_method not in METHODS:
+        raise InputError(
+            f"radius_method must be one of {', '.join(METHODS)}, got {radius_method!r}"
+        )
+    if not (isinstance(radius_tol, (int, float)) and 0.0 < radius_tol < 0.1):
+        raise InputError(f"radius_tol must be a number in (0, 0.1), got {radius_tol!r}")
+    if verify not in (None, True, False):
+        raise InputError(f"verify must be True, False or None, got {verify!r}")
+
+
 def tau_dagger(
     model,
     *,
@@ -1397,6 +1430,7 @@ def tau_dagger(
     1.06886
     """
     _check_options(method, tol)
+    _check_solver_options(bracket, scan, radius_method, radius_tol, verify)
     prm, e = weight_rescaled(host_params(model, "tau_dagger"))
     require_spanning_tree(model.graph, "the mean-square threshold")
     # an i.i.d. core is the sparse operator only (O(N + |E|), no N x N state): built first to

@@ -164,6 +164,10 @@ CASES = [
     # rho(T_tau) read 0 (a power iteration) or overflowed to a traceback
     ("threshold --graph cycle:3 --model markov --p .6 --q .9 --tau 1e100", 2, "above 1e+50"),
     ("threshold --tau 1e300", 2, "--tau: 1e+300 times the largest edge weight"),
+    # the user's numbers, not the solve's rescaled ones (1e6 = 1.90735 2^19)
+    ("threshold --graph cycle:3 --weights 1e6,1,1 --tau 1e45", 2, "largest edge weight 1e+06"),
+    # the per-node value, not "--q ... (item 4)" of an edge
+    (f"{SIM} --q-node 0.5,0.5,0.5,1e-12", 2, "--q-node: the probability 1e-12 (item 4)"),
     ("classify --tau-seq 0.5,1.2 --no-lyapunov", 2, "--tau-seq: classify needs a uniform"),
     (
         "simulate --graph cycle:3 --model markov --p 1e-300 --q .9 --x0 1,0,0 --paths 10",

@@ -94,7 +94,10 @@ class AbstractResult(eqx.Module):
     verdicts) and `columns` where they have a natural table."""
 
     def to_dict(self) -> dict[str, Any]:
-        """The result as a JSON-ready document (the fields, arrays as lists)."""
+        """The result as a JSON-ready document (the fields, arrays as lists). Non-finite
+        numbers stay floats (`inf`, `nan`), which `json.dumps` writes as `Infinity` / `NaN`
+        (not strict JSON; `allow_nan=False` refuses them); the command line's `--json` files
+        write them as the strings `"inf"`, `"nan"`."""
         return record_dict(self)
 
     def columns(self) -> dict[str, np.ndarray | list]:

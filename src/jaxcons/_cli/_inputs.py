@@ -73,6 +73,21 @@ def option_names():
         raise renamed from None
 
 
+def check_q_node_drawable(args) -> None:
+    """Before a simulation: a `--q-node` value below 2^-32, named as the per-node item it is
+    (the library's check sees only the per-edge probabilities it becomes)."""
+    if getattr(args, "q_node", None) is None:
+        return
+    values = parse_floats(args.q_node, "--q-node")
+    for i, v in enumerate(values):
+        if 0.0 < v < 2.0**-32:
+            raise InputError(
+                f"--q-node: the probability {v:g} (item {i + 1}) is below 2^-32: the "
+                "simulation draws edges with 32-bit thresholds and would never turn the edges "
+                "into that node on; use a probability of at least 2^-32 (about 2.33e-10)"
+            )
+
+
 def model_from_args(args, graph: Graph | None = None):
     """The network model named by `--model`, `--q`, `--q-node`, `--p`, `--edge-init`."""
     with option_names():

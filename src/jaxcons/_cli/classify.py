@@ -4,7 +4,7 @@ from __future__ import annotations
 
 from .._errors import InputError
 from .._io import check_outputs, input_files, stdout_alias, write_json
-from ._inputs import model_from_args, schedule_from_args
+from ._inputs import check_q_node_drawable, model_from_args, schedule_from_args
 from ._messages import busy, out_stream, progress_wanted, warn_once
 from ._options import add_model_args, add_schedule_args
 from ._runtime import use_all_cpu_cores
@@ -41,6 +41,8 @@ def run(args) -> int:
     check_outputs({"--json": args.json}, inputs=input_files(args))
     use_all_cpu_cores()  # before JAX's backend starts
     model = model_from_args(args)
+    if not args.no_lyapunov:
+        check_q_node_drawable(args)
     sched = schedule_from_args(args)
     if getattr(args, "tau_seq", None) is not None and sched.period != 1:
         raise InputError(

@@ -9,7 +9,13 @@ import numpy as np
 
 from .._errors import InputError
 from .._io import check_outputs, input_files, stdout_alias, write_json
-from ._inputs import cap_chunk, model_from_args, schedule_from_args, x0_values
+from ._inputs import (
+    cap_chunk,
+    check_q_node_drawable,
+    model_from_args,
+    schedule_from_args,
+    x0_values,
+)
 from ._messages import busy, note, out_stream, progress_wanted, warn_once
 from ._options import (
     add_distributed_args,
@@ -170,6 +176,7 @@ def run(args) -> int:
         use_all_cpu_cores()
     main = is_main_process()
     model = model_from_args(args)
+    check_q_node_drawable(args)
     kw = lyapunov_kwargs(args)
     quiet = args.quiet or args.json == "-" or not main
     show = main and progress_wanted(args)

@@ -5,7 +5,13 @@ from __future__ import annotations
 
 from .._engine.rng import GENERATORS
 from .._errors import InputError
-from ._inputs import cap_chunk, model_from_args, schedule_from_args, x0_from_args
+from ._inputs import (
+    cap_chunk,
+    check_q_node_drawable,
+    model_from_args,
+    schedule_from_args,
+    x0_from_args,
+)
 from ._messages import emit, note, progress_wanted, warn_once
 from ._options import (
     add_distributed_args,
@@ -180,6 +186,7 @@ def run(args) -> int:
         use_all_cpu_cores()
     main = is_main_process()
     model = model_from_args(args)
+    check_q_node_drawable(args)
     schedule = schedule_from_args(args)
     dtype = dtype_from_args(args)
     x_init, x0 = x0_from_args(args, dtype)

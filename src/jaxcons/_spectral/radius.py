@@ -62,8 +62,8 @@ def check_tau_scale(tau: float, weights, what: str) -> None:
         raise InputError(
             f"tau: {float(tau):.6g} times the largest edge weight {a:.6g} is {scale:.3g}, above "
             f"{TAU_WEIGHT_MAX:g}: {what} grows as tau^2 there and its eigen-solve would square "
-            "numbers beyond float64's range; mean-square consensus fails far below (compare "
-            "with the threshold tau_dagger)"
+            "numbers beyond float64's range (compare tau with the threshold tau_dagger, whose "
+            "solve never goes there)"
         )
 
 
@@ -77,8 +77,10 @@ def _dense_fn(core, tau, adjoint=False):
     return lambda: core.dense(tau)
 
 
-def _core_radius(core, tau, *, adjoint=False, throw=True, **kw) -> SpectralRadius:
-    """`rho(T_tau)` of a host core; raises `SolverError` if not converged (unless `throw=False`)."""
+def _core_radius(core, tau, *, adjoint=False, throw=True, shown_tau=None, **kw) -> SpectralRadius:
+    """`rho(T_tau)` of a host core; raises `SolverError` if not converged (unless `throw=False`).
+    `shown_tau`: the step size the message names (the caller's, where the weights were
+    rescaled for the solve)."""
     apply = (lambda x: core.adjoint(x, tau)) if adjoint else (lambda x: core.apply(x, tau))
     r = solve_radius(
         apply,
@@ -89,7 +91,8 @@ def _core_radius(core, tau, *, adjoint=False, throw=True, **kw) -> SpectralRadiu
         **kw,
     )
     if throw and not r.converged:
-        raise not_converged_error(r, f"rho(T_tau) at tau = {tau:.12g}", kw.get("tol", 1e-12))
+        shown = tau if shown_tau is None else shown_tau
+        raise not_converged_error(r, f"rho(T_tau) at tau = {shown:.12g}", kw.get("tol", 1e-12))
     return r
 
 
@@ -148,8 +151,9 @@ def spectral_radius(
         isinstance(maxiter, bool) or not isinstance(maxiter, (int, np.integer)) or maxiter < 1
     ):
         raise InputError(f"maxiter must be an integer >= 1 (or None), got {maxiter!r}")
-    prm, e = weight_rescaled(host_params(model, "spectral_radius"))
-    check_tau_scale(np.ldexp(float(tau), e), prm.w, "rho(T_tau)")
+    prm0 = host_params(model, "spectral_radius")
+    check_tau_scale(float(tau), prm0.w, "rho(T_tau)")  # the user's tau and weights
+    prm, e = weight_rescaled(prm0)
     require_spanning_tree(model.graph, "spectral_radius")
     prm.core.check_size(prm.n, prm.num_edges, SOLVER_COPIES, max_bytes, "spectral_radius")
     core = make_core(prm)
@@ -163,6 +167,7 @@ def spectral_radius(
         want_vector=return_vector,
         want_rounding=True,
         throw=throw,
+        shown_tau=float(tau),
     )
 
 

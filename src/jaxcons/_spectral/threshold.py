@@ -1717,14 +1717,34 @@ def threshold_gradient(model, *, variant: str = "plain", method: str = "auto") -
     if not np.isfinite(tau):
         out = [np.zeros_like(g) for g in out]
     elif not all(np.all(np.isfinite(g)) for g in out):
+        why = _no_derivative_cause(model, tau)
         raise SolverError(
             f"the threshold tau_dagger = {tau:.12g} has no derivative that float64 resolves: "
-            "the implicit derivative differs between the two ends of the threshold's bracket "
-            "(an edge's q or weight close to 0, where the root is known only to that bracket "
-            "and the slope changes fast across it; or parts of the network that reach their "
-            "thresholds at the same tau, where the threshold is not differentiable)"
+            f"the implicit derivative differs between the two ends of its bracket: {why}"
         )
     return ThresholdGradient(tau, out[1], out[2] if has_p else None, out[0])
+
+
+def _no_derivative_cause(model, tau: float) -> str:
+    """Why the implicit derivative at `tau` is not resolved: several eigenvalues of `T_tau` at
+    `rho` (a multiple or defective one: no derivative), else the root's resolution (an edge
+    close to 0); both where the dense matrix is too large to tell."""
+    multiple = (
+        "the eigenvalue at the root is multiple or defective (parts of the network reach "
+        "their thresholds at the same tau, as on a directed path of equal weights), where the "
+        "threshold is not differentiable"
+    )
+    resolution = (
+        "the root is known only to its bracket (an edge's q or weight close to 0) and the "
+        "slope changes fast across it"
+    )
+    prm, e = weight_rescaled(host_params(model, "threshold_gradient"))
+    core = make_core(prm)
+    if not hasattr(core, "dense") or int(np.prod(core.state_shape)) > DENSE_MAX:
+        return f"{resolution}; or {multiple}"
+    ev = np.abs(np.linalg.eigvals(core.dense(float(np.ldexp(tau, e)))))
+    top = float(ev.max())
+    return multiple if int(np.sum(ev >= top * (1.0 - 1e-4))) >= 2 else resolution
 
 
 @functools.lru_cache(maxsize=64)

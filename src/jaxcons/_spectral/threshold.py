@@ -1513,6 +1513,13 @@ def tau_dagger_value(model, *, method: str = "auto", tol: float = 1e-12):
     `d tau = - <U, (d_theta T) V> / <U, (d_tau T) V>`. Works with `jax.grad`, `jax.jacfwd`,
     `eqx.filter_grad` over the model (w.r.t. `q`, `p`, weights), `jit` and `vmap`.
 
+    Under `method="auto"` the root is checked as in `tau_dagger` (a geneig root that fails the
+    check is found again by brent). The derivative is NaN where float64 does not resolve it:
+    where its values at the two ends of the threshold's bracket differ by more than
+    `GRAD_RTOL` (an edge's `q` or weight close to 0; a multiple eigenvalue at the root, where
+    the threshold is not differentiable). A solver error is raised as itself when the call
+    runs eagerly (under the caller's `jax.jit`, as JAX's error).
+
     Needs float64 (`Float64RequiredError` otherwise).
 
     >>> import jax, jaxcons as jc
@@ -1686,6 +1693,9 @@ def threshold_gradient(model, *, variant: str = "plain", method: str = "auto") -
       `"bisect"`; see `tau_dagger`).
 
     **Returns:** a `ThresholdGradient` (`.tau`, `.d_q`, `.d_p`, `.d_weights`; per edge).
+
+    **Raises:** `SolverError` where float64 does not resolve the derivative (see
+    `tau_dagger_value`), saying why.
 
     >>> import jaxcons as jc
     >>> g = jc.threshold_gradient(jc.IIDModel(jc.paper4(), 0.5))

@@ -397,3 +397,5 @@ def test_spectral_radius_at_a_huge_tau_is_right_or_refused():
             jc.spectral_radius(model, 1e77)
     light = jc.IIDModel(jc.paper4().with_weights([1e-30] * 4), 0.5)
     assert abs(jc.spectral_radius(light, 1e70).rho / 1e80 - c) < 1e-5 * c
+    with jax.enable_x64(True), pytest.raises(jc.InputError, match="above 1e"):
+        jc.spectral_radius_value(m, 1e77)  # a concrete tau: the same check

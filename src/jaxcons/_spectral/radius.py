@@ -28,7 +28,7 @@ import numpy as np
 
 from .._errors import InputError
 from .._graph import require_spanning_tree
-from .._validate import check_range
+from .._validate import check_range, concrete
 from .eigensolve import (  # noqa: F401  (re-exported)
     ARNOLDI_NCV,
     METHODS,
@@ -301,6 +301,9 @@ def spectral_radius_value(model, tau, *, method: str = "auto", tol: float = 1e-1
     core, n, edges, w, q, p = model_arrays(model)
     require_spanning_tree(model.graph, "spectral_radius_value")
     core.check_size(n, len(edges), SOLVER_COPIES, None, "spectral_radius_value")
+    t_c, w_c = concrete(tau), concrete(w)
+    if t_c is not None and w_c is not None:  # as spectral_radius (traced values: not checked)
+        check_tau_scale(float(t_c), w_c, "rho(T_tau)")
     import jax.numpy as jnp
 
     tau = jnp.asarray(tau, jnp.float64)

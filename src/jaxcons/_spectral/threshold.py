@@ -57,7 +57,7 @@ from .._network import MarkovModel
 from .._results import AbstractResult
 from .._validate import concrete
 from . import radius as _radius
-from .eigensolve import DENSE_FALLBACK_MAX, DENSE_MAX, DENSE_ULPS, METHODS, eigenvalue_rounding
+from .eigensolve import DENSE_FALLBACK_MAX, DENSE_MAX, DENSE_ULPS, METHODS
 from .errors import require_x64
 from .fixed_sums import fdot, fnorm
 from .geneig import GenEigIID
@@ -223,16 +223,12 @@ def _rho_noise(methods, radius_tol: float) -> float:
 
 
 def _dense_noise(core, tau: float) -> float:
-    """The rounding error of the dense `rho(T_tau)` at `tau` (`eigenvalue_rounding` of the
-    Perron eigenvalue): large where eigenvalues near `rho` nearly coincide (a near-defective
-    cluster: a weight close to 0 at `tau` near `2 / weight` of the others), where a computed
-    eigenvalue is off by far more than a few units of rounding."""
-    import scipy.linalg
-
-    T = core.dense(tau)
-    ev, vl, vr = scipy.linalg.eig(T, left=True, right=True)
-    i = int(np.argmax(np.abs(ev)))
-    return eigenvalue_rounding(T, vr[:, i], vl[:, i])
+    """The rounding error of the dense `rho(T_tau)` at `tau` (`SpectralRadius.rounding` of a
+    dense solve: `eigenvalue_rounding` of the Perron eigenvalue): large where eigenvalues near
+    `rho` nearly coincide (a near-defective cluster: a weight close to 0 at `tau` near
+    `2 / weight` of the others), where a computed eigenvalue is off by far more than a few
+    units of rounding."""
+    return _core_radius(core, tau, method="dense", want_rounding=True).rounding
 
 
 def _resolved_bracket(f: _RhoFunction, tau: float, bracket, rhos, noise: float, tol: float):

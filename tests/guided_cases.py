@@ -73,16 +73,17 @@ def check_iid_exactly_unbiased(graph, q, tab, x0, step):
 
     `step(k, x, forced)` evaluates the proposal of step `k` at the states `x` `(N, S)` and the
     forced bits `(E, S)`: it returns `(log_ratio (S,), x_next or None)`; a returned `x_next` is
-    checked against the dense update.
+    checked against the dense update. Every call gets `M^K` columns (`M = 2^E`; the sequences
+    so far repeated), so that a `step` compiled with step `k`'s table and step size as
+    arguments (op by op, each of its operations would compile on its own) is one program for
+    every step and every case of the same graph.
     """
     E = graph.num_edges
     mm = all_modes(E)
     M = mm.shape[0]
+    width = M**tab.steps
     x = x0[:, None]
     Pp, Qp, Lk = np.ones(1), np.ones(1), np.ones(1)
-    # one compiled program per step (its shape grows with k); op by op, each of the step's
-    # operations would compile on its own at every shape
-    step = jax.jit(step, static_argnums=0)
     with jax.enable_x64(True):
         for k in range(tab.steps + 1):
             f = statistics(x)
@@ -96,8 +97,10 @@ def check_iid_exactly_unbiased(graph, q, tab, x0, step):
             xr = np.repeat(x, M, axis=1)
             tr = np.tile(np.arange(M), x.shape[1])
             s = tab.step_sizes[k]
-            lr, xn = step(k, xr, jnp.asarray(mm[tr].T.astype(bool)))
-            lr = np.asarray(lr)
+            cols = np.arange(width) % tr.size  # padding: the real columns first
+            lr, xn = step(k, xr[:, cols], jnp.asarray(mm[tr[cols]].T.astype(bool)))
+            lr = np.asarray(lr)[: tr.size]
+            xn = None if xn is None else np.asarray(xn)[:, : tr.size]
             pstep = np.prod(np.where(mm[tr] == 1, q, 1 - q), 1)
             x = np.stack([W(graph, mm[t], s) @ xr[:, c] for c, t in enumerate(tr)], 1)
             if xn is not None:
@@ -129,23 +132,27 @@ def small_tiles(monkeypatch, model):
     monkeypatch.setattr(D, "NODES_TILE_ENTRIES", 1024 * model.graph.n)
 
 
-def two_device_run(sampler: str) -> tuple[list, list, int, str]:
-    """The `er20` run of `sim` with `sampler` and `small_tiles` on 2 host devices (a subprocess;
-    the three tiles shared two and one): `(mean_d2, se_d2, devices, layout)`."""
+def two_device_runs(samplers) -> dict:
+    """The `er20` run of `sim` with each of `samplers` and `small_tiles` on 2 host devices (one
+    subprocess for all; the three tiles shared two and one): `{sampler: (mean_d2, se_d2,
+    devices, layout)}`."""
     code = (
         "import json, numpy as np, jaxcons as jc\n"
         "from jaxcons._estimators import guided_dispatch as D\n"
-        f"D.default_sampler = lambda *a: {sampler!r}\n"
         "rng = np.random.default_rng(11)\n"
         "edges = [(j, i) for i in range(20) for j in range(20) if i != j and rng.random() < 0.12]\n"
         "m = jc.IIDModel(jc.Graph(20, edges), 0.7)\n"
         "D.GROUPED_TILE_ENTRIES = 1024 * m.graph.num_edges\n"
         "D.NODES_TILE_ENTRIES = 1024 * m.graph.n\n"
-        f"r = jc.simulate(m, 0.25, np.arange(20.0), **{SIM!r})\n"
-        "print(json.dumps([r.mean_d2.tolist(), r.se_d2.tolist(), r.metadata['devices'],"
-        " r.metadata['layout']]))\n"
+        "out = {}\n"
+        f"for sampler in {list(samplers)!r}:\n"
+        "    D.default_sampler = lambda *a, s=sampler: s\n"
+        f"    r = jc.simulate(m, 0.25, np.arange(20.0), **{SIM!r})\n"
+        "    out[sampler] = [r.mean_d2.tolist(), r.se_d2.tolist(), r.metadata['devices'],"
+        " r.metadata['layout']]\n"
+        "print(json.dumps(out))\n"
     )
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2")
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                          check=True, timeout=300)  # fmt: skip
-    return tuple(json.loads(out.stdout.strip().splitlines()[-1]))
+    return {k: tuple(v) for k, v in json.loads(out.stdout.strip().splitlines()[-1]).items()}

@@ -9,6 +9,7 @@ is targeted.
 
 from __future__ import annotations
 
+import functools
 import itertools
 import os
 
@@ -168,8 +169,10 @@ def test_iid_proposal_on_a_graph_past_the_unrolled_size():
     with jax.enable_x64(True):
         forced = jnp.asarray(np.repeat(modes.T, 3, axis=1), bool)  # (E, M * 3): mode-major
         xs = jnp.asarray(np.tile(x, (1, M)))
-        _, lr, u = GE.iid_edges_step(xs, jnp.asarray(H), 0.6, q, g.weights, g.src, g.dst,
-                                    forced=forced)  # fmt: skip
+        # compiled (op by op, each operation of the loop would compile on its own)
+        step = jax.jit(lambda xs, H, forced: GE.iid_edges_step(
+            xs, H, 0.6, q, g.weights, g.src, g.dst, forced=forced))  # fmt: skip
+        _, lr, u = step(xs, jnp.asarray(H), forced)
     Qb = P[:, None] * np.exp(-np.asarray(lr)).reshape(M, 3)
     y = np.einsum("mij,jt->mit", np.stack([_W(g, b, 0.6) for b in modes]), x)
     want = P[:, None] * np.einsum("mit,ij,mjt->mt", y, H, y) / np.asarray(u).reshape(M, 3)
@@ -203,6 +206,19 @@ def test_markov_proposal_sums_to_one():
 
 
 # ------------------------------------------------------------- exact unbiasedness (no MC)
+# The steps of the enumerations compiled with the step's inputs as arguments (op by op, every
+# operation of a step would compile on its own at every shape).
+@jax.jit
+def _modes_lr(x, table, prev, P, init, forced, delta):
+    return GM.markov_modes_step(x, table, prev, P, init, forced=forced, delta=delta)[1]
+
+
+@functools.partial(jax.jit, static_argnames=("src", "dst"))
+def _edges_lr(x, table, s, q, a, forced, delta, src, dst):
+    return GE.iid_edges_step(x, table, s, q, a, np.array(src), np.array(dst), forced=forced,
+                             delta=delta)[1]  # fmt: skip
+
+
 def _enumerate(model, tab, x0, est):
     """All mode sequences of `tab.steps` steps, expanded breadth first: for each step k the
     states `x_k` (N, S_k), the proposal probability Q and the model probability P of each prefix,
@@ -220,42 +236,35 @@ def _enumerate(model, tab, x0, est):
     if model.kind == "markov":
         Pi = _markov_pi(np.asarray(model.p), np.asarray(model.q))
         mu = np.asarray(tab.init_modes)
-
-    # the steps compiled, one program per step's shape (op by op, every operation of a step
-    # would compile on its own at every shape)
-    @jax.jit
-    def modes_step(x, table, prev, forced, delta):
-        return GM.markov_modes_step(
-            x, table, prev, jnp.asarray(est.P), jnp.asarray(est.init_modes), forced=forced,
-            delta=delta,
-        )[1]  # fmt: skip
-
-    @jax.jit
-    def edges_step(x, table, s, forced, delta):
-        g = model.graph
-        return GE.iid_edges_step(
-            x, table, s, est.q, est.a, g.src, g.dst, forced=forced, delta=delta
-        )[1]
+    # every step evaluated on M^K columns (the prefixes so far repeated): one program per
+    # step function for every step and case on the graph
+    width = M**K
+    edges = tuple(tuple(int(v) for v in a) for a in (model.graph.src, model.graph.dst))
 
     with jax.enable_x64(True):
         for k in range(K):
             S = x.shape[1]
             xr = np.repeat(x, M, axis=1)
             tr = np.tile(np.arange(M), S)
+            cols = np.arange(width) % tr.size  # padding: the real columns first
             s = tab.step_sizes[k]
+            delta = est.step_delta(k)
             if model.kind == "iid" and est.sampler == "modes":
-                lr = modes_step(xr, est.table[k], None, tr.astype(np.int32), est.step_delta(k))
+                lr = _modes_lr(xr[:, cols], est.table[k], None, est.P, est.init_modes,
+                               tr[cols].astype(np.int32), delta)  # fmt: skip
                 pstep = np.prod(np.where(modes[tr] == 1, est.q, 1 - est.q), 1)
             elif model.kind == "iid":
-                forced = modes[tr].T.astype(bool)
-                lr = edges_step(xr, est.table[k], s, forced, est.step_delta(k))
+                forced = modes[tr[cols]].T.astype(bool)
+                lr = _edges_lr(xr[:, cols], est.table[k], s, est.q, est.a, forced, delta,
+                               src=edges[0], dst=edges[1])  # fmt: skip
                 pstep = np.prod(np.where(modes[tr] == 1, est.q, 1 - est.q), 1)
             else:
                 pr = np.repeat(prev, M)
-                prev_k = pr.astype(np.int32) if k else None
-                lr = modes_step(xr, est.table[k], prev_k, tr.astype(np.int32), est.step_delta(k))
+                prev_k = pr[cols].astype(np.int32) if k else None
+                lr = _modes_lr(xr[:, cols], est.table[k], prev_k, est.P, est.init_modes,
+                               tr[cols].astype(np.int32), delta)  # fmt: skip
                 pstep = Pi[pr, tr] if k else mu[tr]
-            lr = np.asarray(lr)
+            lr = np.asarray(lr)[: tr.size]
             qstep = pstep * np.exp(-lr)
             x = np.stack([_W(model.graph, modes[t], s) @ xr[:, c] for c, t in enumerate(tr)], 1)
             Pp = np.repeat(Pp, M) * pstep
@@ -347,6 +356,11 @@ def _model(kind):
     return jc.IIDModel(g, 0.5) if kind.startswith("iid") else jc.MarkovModel(g, p=0.6, q=0.9)
 
 
+#: Steps and paths of the sampled tiles below: one compiled tile program per sampler and
+#: defensive scheme, shared by the tests.
+TILE_K, TILE_PATHS = 30, 2048
+
+
 def _tile(model, sched, K, paths, seed=0, sampler=None, delta=None, defense=None, **kw):
     x0 = kw.pop("x0", np.array([5.0, 2.0, 1.0, 1.0]))
     tab = guided_tables(model, sched, K, x0=x0, **kw)
@@ -397,11 +411,11 @@ def test_sampled_likelihood_ratio_matches_proposal(kind):
 def test_bound_on_every_sampled_path(kind):
     """L_k ||d(k)||^2 <= V_0 m_k = (K+1) m_k on every path and step (and L_k V_k <= V_0)."""
     model = _model(kind)
-    K = 40
+    K = TILE_K
     sampler = kind.split("-")[1] if kind.startswith("iid") else None
     for delta, defense in ((0.0, None), (None, "constant"), (None, "decay"), (None, None)):
         tab, est, (obs, lw, xs, _) = _tile(
-            model, 1.14, K, 1024, sampler=sampler, delta=delta, defense=defense
+            model, 1.14, K, TILE_PATHS, sampler=sampler, delta=delta, defense=defense
         )
         L = np.exp(lw)
         # delta_{k-1} per row k (delta_{-1} = delta_0): non-increasing, as the bound needs
@@ -430,10 +444,10 @@ def test_bound_on_every_sampled_path(kind):
 
 def test_last_step_target_has_zero_variance():
     model = jc.IIDModel(jc.paper4(), 0.5)
-    K = 30
-    tab, est, (obs, *_) = _tile(model, 1.14, K, 512, target="last")
+    K = TILE_K
+    tab, est, (obs, *_) = _tile(model, 1.14, K, TILE_PATHS, target="last")
     # exact up to the uint32 quantisation of the proposal's thresholds (~2^-32 relative per
-    # draw, 120 draws here) and float64 rounding
+    # draw, 120 draws per path here) and float64 rounding
     np.testing.assert_allclose(obs["d2"][K], tab.m[K], rtol=1e-6)
     assert np.std(obs["d2"][K]) / tab.m[K] < 1e-7
 
@@ -445,23 +459,23 @@ def test_sampled_estimates_agree_with_exact(kind, tau):
     maximum of 30 correlated N(0, 1) scores exceeds 4.5 with probability < 2e-4), and the
     relative standard error at k = 30 is below 5% (plain Monte Carlo: far larger)."""
     model = _model(kind)
-    K = 30
+    K = TILE_K
     sampler = kind.split("-")[1] if kind.startswith("iid") else None
-    tab, est, (obs, *_) = _tile(model, tau, K, 2048, seed=11, sampler=sampler)
+    tab, est, (obs, *_) = _tile(model, tau, K, TILE_PATHS, seed=11, sampler=sampler)
     acc = GMo.GuidedMoments(K)
     acc.merge(
         {
             n: obs[n].sum(1, keepdims=True) if op == "sum" else obs[n].max(1, keepdims=True)
             for n, op in GMo.GUIDED_COLUMNS
         },
-        np.array([2048]),
+        np.array([TILE_PATHS]),
     )
-    out = acc.summary(2048)
+    out = acc.summary(TILE_PATHS)
     assert out["se_d2"][0] == 0.0 and out["mean_d2"][0] == pytest.approx(tab.m[0], rel=1e-12)
     z = (out["mean_d2"][1:] - tab.m[1:]) / out["se_d2"][1:]
     assert np.all(np.abs(z) < 4.5), z
     assert out["se_d2"][K] / out["mean_d2"][K] < 0.05
-    assert out["ess"][0] == pytest.approx(2048)
+    assert out["ess"][0] == pytest.approx(TILE_PATHS)
 
 
 # ------------------------------------------------------------------ coverage (an error bar)
@@ -537,20 +551,23 @@ def test_guided_interval_coverage_slow(kind, tau):
 
 
 # -------------------------------------------------------- through simulate(): invariances
+#: The run of the simulate tests: 9000 paths are two tiles of 8192, one chunk by default.
+SIM_PATHS = 9000
+
+
 def _sim(**kw):
-    base = dict(paths=3000, steps=20, seed=3, progress=False, estimator="guided")
+    base = dict(paths=SIM_PATHS, steps=20, seed=3, progress=False, estimator="guided")
     base.update(kw)
     return jc.simulate(jc.IIDModel(jc.paper4(), 0.5), 1.14, [5.0, 2.0, 1.0, 1.0], **base)
 
 
 def test_simulate_guided_result_and_chunk_invariance():
     one = jax.devices()[:1]  # one device: chunks of one and of two tiles
+    b = _sim(chunk_size=1024, devices=one)
     a = _sim(devices=one)
-    b = _sim(chunk_size=1024, devices=one, paths=9000)
-    c = _sim(devices=one, paths=9000)
-    assert b.metadata["chunk_size"] != c.metadata["chunk_size"]
+    assert b.metadata["chunk_size"] != a.metadata["chunk_size"]
     for name in ("mean_X", "se_X", "mean_X2", "se_X2", "mean_d2", "se_d2", "ess"):
-        np.testing.assert_array_equal(getattr(b, name), getattr(c, name))
+        np.testing.assert_array_equal(getattr(b, name), getattr(a, name))
     assert a.estimator == "guided" and a.metadata["estimator"] == "guided"
     np.testing.assert_allclose(
         a.exact_d2,
@@ -558,7 +575,7 @@ def test_simulate_guided_result_and_chunk_invariance():
         rtol=1e-12,
     )
     assert np.all(np.abs(a.z_d2) < 4.5) and a.first_untrusted_step is None
-    assert a.ess[0] == pytest.approx(3000) and np.all(a.ess > 0)
+    assert a.ess[0] == pytest.approx(SIM_PATHS) and np.all(a.ess > 0)
     d = a.to_dict()
     assert d["metadata"]["estimator"] == "guided"
 
@@ -576,19 +593,21 @@ def test_guided_on_a_graph_past_the_row_by_row_update(monkeypatch):
         return real(*args, **kw)
 
     monkeypatch.setattr(G, "consensus_step", spy)
-    model = jc.IIDModel(jc.cycle(20), 0.7)
+    # just past the bound: the row-by-row program grows with the nodes
+    n = G.CONSENSUS_UNROLL_NODES + 1
+    model = jc.IIDModel(jc.cycle(n), 0.7)
     kw = dict(paths=2000, steps=15, seed=5, progress=False, estimator="guided", dtype=jnp.float64)
     assert model.graph.n > G.CONSENSUS_UNROLL_NODES
     # the spy sees a trace, not a cached program: the engine's programs are built anew (the rest
     # of JAX's caches, which later tests use, are kept)
     engine_core._runner.cache_clear()
-    seg = jc.simulate(model, 1.0, np.arange(20.0), **kw)
+    seg = jc.simulate(model, 1.0, np.arange(float(n)), **kw)
     assert forms and set(forms) == {False}
     forms.clear()
     # the form is a static field chosen by build(): a new choice is a new program, no cache
     # clearing needed
     monkeypatch.setattr(G, "CONSENSUS_UNROLL_NODES", 64)
-    rows = jc.simulate(model, 1.0, np.arange(20.0), **kw)
+    rows = jc.simulate(model, 1.0, np.arange(float(n)), **kw)
     assert forms and set(forms) == {True}
     for name in ("mean_X", "mean_X2", "mean_d2", "se_d2"):
         np.testing.assert_array_equal(getattr(seg, name), getattr(rows, name))
@@ -600,7 +619,7 @@ def test_simulate_estimator_choice_and_refusals():
     assert plain.estimator == "plain" and plain.exact_d2 is not None
     assert plain.se_d2_exact is not None and plain.first_untrusted_step is not None
     assert any("--estimator guided" in w for w in plain.warnings)
-    auto = _sim(estimator="auto", paths=600)
+    auto = _sim(estimator="auto")  # the program of the runs above
     assert auto.estimator == "guided" and any("auto" in w for w in auto.warnings)
     kept = _sim(estimator="auto", paths=600, keep_paths=2)
     assert kept.estimator == "plain" and any("keep_paths" in w for w in kept.warnings)
@@ -611,15 +630,16 @@ def test_simulate_estimator_choice_and_refusals():
 
 
 def test_simulate_guided_device_count_invariance(tmp_path):
-    """1 versus 2 host devices: the same bits (subprocess, the device count is fixed at start)."""
+    """1 versus 2 host devices, a tile each: the same bits (subprocess, the device count is fixed
+    at start)."""
     import json
     import subprocess
     import sys
 
     code = (
         "import json, numpy as np, jaxcons as jc\n"
-        "r = jc.simulate(jc.IIDModel(jc.paper4(), 0.5), 1.14, [5.0, 2.0, 1.0, 1.0], paths=3000,"
-        " steps=20, seed=3, progress=False, estimator='guided')\n"
+        "r = jc.simulate(jc.IIDModel(jc.paper4(), 0.5), 1.14, [5.0, 2.0, 1.0, 1.0],"
+        f" paths={SIM_PATHS}, steps=20, seed=3, progress=False, estimator='guided')\n"
         "print(json.dumps([r.mean_d2.tolist(), r.se_d2.tolist(), r.mean_X2.tolist(),"
         " r.metadata['devices']]))\n"
     )
@@ -635,6 +655,7 @@ def test_simulate_guided_device_count_invariance(tmp_path):
     mean_d2, se_d2, mean_X2, devices = json.loads(out.stdout.strip().splitlines()[-1])
     assert devices == 2
     one = _sim(devices=jax.devices()[:1])  # the test process may hold several host devices
+    # (the program of the chunk-invariance test)
     assert one.metadata["devices"] == 1
     assert mean_d2 == one.mean_d2.tolist() and se_d2 == one.se_d2.tolist()
     assert mean_X2 == one.mean_X2.tolist()

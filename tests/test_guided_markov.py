@@ -10,6 +10,8 @@ exact moments, chunk invariance, and the resolved choice recorded.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import numpy as np
 import pytest
@@ -51,6 +53,13 @@ def _model(name, init):
     return jc.MarkovModel(g, p=p, q=q, init=init)
 
 
+@functools.partial(jax.jit, static_argnames=("src", "dst"))
+def _grouped_lr(x, table, s, pon, a, forced, src, dst):
+    """The grouped step's log-ratio at the forced bits (compiled, step `k`'s table, step size
+    and on-probabilities as arguments: one program for every step and case of a graph)."""
+    return P.iid_grouped_step(x, table, s, pon, a, np.array(src), np.array(dst), forced=forced)[1]
+
+
 @pytest.mark.parametrize(("name", "tau", "init"), CASES)
 def test_chain_guided_exactly_unbiased(name, tau, init):
     """Every edge-state sequence of K = 3 steps: sum Q L f(x_k) = sum P f(x_k) for d2, X, X^2
@@ -68,13 +77,11 @@ def test_chain_guided_exactly_unbiased(name, tau, init):
     E = g.num_edges
     modes = all_modes(E)
     M = modes.shape[0]
+    width = M**K  # every step evaluated on this many columns (the sequences so far repeated)
+    edges = tuple(tuple(int(v) for v in a) for a in (g.src, g.dst))
     x = x0[:, None]
     prev = np.zeros((1, E), np.int64)
     Pp, Qp, Lk = np.ones(1), np.ones(1), np.ones(1)
-
-    @jax.jit  # one program per step's shape, not one per operation and shape
-    def step(x, table, s, pon, forced):
-        return P.iid_grouped_step(x, table, s, pon, est.a, g.src, g.dst, forced=forced)[1]
 
     with jax.enable_x64(True):
         for k in range(K + 1):
@@ -104,7 +111,10 @@ def test_chain_guided_exactly_unbiased(name, tau, init):
             else:
                 pon = np.where(pr.T == 1, 1 - p[:, None], q[:, None])
                 pstep = _chain_law(p, q, pr, nxt)
-            lr = step(xr, est.table[k], tab.step_sizes[k], pon, nxt.T.astype(bool))
+            cols = np.arange(width) % (S * M)  # padding: the real columns first
+            lr = _grouped_lr(xr[:, cols], est.table[k], tab.step_sizes[k], pon[:, cols], est.a,
+                             nxt[cols].T.astype(bool), src=edges[0], dst=edges[1])  # fmt: skip
+            lr = np.asarray(lr)[: S * M]
             # a sequence the model cannot take (an edge forced on with probability 0) the
             # proposal cannot take either (the sampler never draws it: its threshold is 0)
             lr = np.where(pstep > 0, np.asarray(lr), 0.0)

@@ -13,6 +13,8 @@ the device count): tests/test_guided_scale.py, beside the grouped sampler.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -76,15 +78,25 @@ def _reference_law(V, q, lay, delta=0.0):
     return Q
 
 
-def _nodes(x, H, s, q, lay, **kw):
+@functools.partial(jax.jit, static_argnames="block")
+def _nodes_step(x, H, s, q, kw, block):
+    lay = P.node_layout(6, G6.src, G6.dst, block)
+    return P.iid_nodes_step(x, H, s, q, G6.weights, G6.src, G6.dst, layout=lay, **kw)
+
+
+def _nodes(x, H, s, q, block, **kw):
     """The step compiled, as the estimator runs it (op by op, each of its many operations
-    would compile on its own); `kw`: the step's array arguments (`forced`, `words`, `delta`)."""
-
-    def step(x, H, s, kw):
-        return P.iid_nodes_step(x, H, s, q, G6.weights, G6.src, G6.dst, layout=lay, **kw)
-
+    would compile on its own), on the layout of `block`; `kw`: the step's array arguments
+    (`forced`, `words`, `delta`), traced: one program per block and argument set."""
     with jax.enable_x64(True):
-        return jax.jit(step)(jnp.asarray(x), jnp.asarray(H), s, kw)
+        return _nodes_step(jnp.asarray(x), jnp.asarray(H), s, q, kw, block=block)
+
+
+@jax.jit
+def _edges_lr(x, H, s, q, forced, delta):
+    """The edge-by-edge step's log-ratio on `G6` (compiled, delta traced: one program)."""
+    return GE.iid_edges_step(x, H, s, q, G6.weights, G6.src, G6.dst, forced=forced,
+                             delta=delta)[1]  # fmt: skip
 
 
 def test_layout_covers_every_edge_once_by_destination():
@@ -118,7 +130,7 @@ def test_nodes_law_over_all_subsets(block, delta):
     Pb = np.prod(np.where(MODES == 1, q, 1 - q), 1)[:, None]
     lay = P.node_layout(6, G6.src, G6.dst, block)
     forced = jnp.asarray(np.repeat(MODES.T, 3, axis=1), bool)  # (E, M*3), mode-major
-    b, lr, u, _ = _nodes(np.tile(x, (1, M)), H, 0.6, q, lay, forced=forced, delta=delta)
+    b, lr, u, _ = _nodes(np.tile(x, (1, M)), H, 0.6, q, block, forced=forced, delta=delta)
     np.testing.assert_array_equal(np.asarray(b), np.asarray(forced))
     Q = Pb * np.exp(-np.asarray(lr)).reshape(M, 3)
     np.testing.assert_allclose(Q.sum(0), 1.0, rtol=1e-12)
@@ -127,9 +139,8 @@ def test_nodes_law_over_all_subsets(block, delta):
     if block == 1:
         np.testing.assert_allclose(Q, Pb * (V + delta) / ((Pb * V).sum(0) + delta), rtol=1e-10)
         with jax.enable_x64(True):
-            _, lr_e, _ = GE.iid_edges_step(jnp.asarray(np.tile(x, (1, M))), jnp.asarray(H), 0.6,
-                                          q, G6.weights, G6.src, G6.dst, forced=forced,
-                                          delta=delta)  # fmt: skip
+            lr_e = _edges_lr(jnp.asarray(np.tile(x, (1, M))), jnp.asarray(H), 0.6, q, forced,
+                             delta)  # fmt: skip
         np.testing.assert_allclose(np.asarray(lr), np.asarray(lr_e), rtol=0, atol=1e-11)
 
 
@@ -143,7 +154,7 @@ def test_sampled_bits_ratio_and_next_state(block):
     s = 0.7
     words = np.random.default_rng(7).integers(0, 2**32, size=(E, 5), dtype=np.uint32)
     lay = P.node_layout(6, G6.src, G6.dst, block)
-    b, lr, _, xn = _nodes(x, H, s, q, lay, words=jnp.asarray(words))
+    b, lr, _, xn = _nodes(x, H, s, q, block, words=jnp.asarray(words))
     b = np.asarray(b)
     V = _values(x, H, s)
     for t in range(5):
@@ -170,6 +181,16 @@ def test_sampled_bits_ratio_and_next_state(block):
                                atol=1e-13)  # fmt: skip
 
 
+@functools.partial(jax.jit, static_argnames="block")
+def _nodes_tri(x, table, s, q, forced, block):
+    """`(log_ratio, W_b x)` of the nodes step on `TRI` (float32 products, as the estimator runs
+    it): step `k`'s table and step size as arguments, one program for every step."""
+    lay = P.node_layout(3, TRI.src, TRI.dst, block)
+    _, lr, _, xn = P.iid_nodes_step(x, table, s, q, TRI.weights, TRI.src, TRI.dst, forced=forced,
+                                    layout=lay, gemm_dtype=jnp.float32)  # fmt: skip
+    return lr, xn
+
+
 @pytest.mark.parametrize("block", [1, 2])
 def test_nodes_weighted_statistics_exactly_unbiased(block, monkeypatch):
     """Every edge sequence of 3 steps through the estimator's step (float32 table as the
@@ -184,14 +205,9 @@ def test_nodes_weighted_statistics_exactly_unbiased(block, monkeypatch):
     tab = guided_tables(model, sched, K, x0=x0)
     est = G.GuidedEstimator.build(model, tab, x0=x0, sampler="nodes")
     assert est.table.dtype == np.float32 and est.sampler == "nodes"
-    lay = P.node_layout(3, TRI.src, TRI.dst, block)
 
     def step(k, x, forced):
-        _, lr, _, xn = P.iid_nodes_step(
-            jnp.asarray(x), jnp.asarray(est.table[k]), tab.step_sizes[k], q, TRI.weights,
-            TRI.src, TRI.dst, forced=forced, layout=lay, gemm_dtype=jnp.float32,
-        )  # fmt: skip
-        return lr, xn
+        return _nodes_tri(x, est.table[k], tab.step_sizes[k], q, forced, block=block)
 
     check_iid_exactly_unbiased(TRI, q, tab, x0, step)
 

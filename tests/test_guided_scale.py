@@ -11,6 +11,7 @@ device count.
 
 from __future__ import annotations
 
+import functools
 import itertools
 
 import jax
@@ -28,7 +29,7 @@ from guided_cases import (
     sim,
     small_tiles,
     step_inputs,
-    two_device_run,
+    two_device_runs,
 )
 from helpers import edge_laplacians_np
 
@@ -127,9 +128,10 @@ def test_sampled_ratio_uses_the_quantised_probabilities():
     s = 0.7
     words = np.random.default_rng(7).integers(0, 2**32, size=(E, 5), dtype=np.uint32)
     lay = P.group_layout(6, G6.dst, 2)
-    with jax.enable_x64(True):
-        b, lr, _ = P.iid_grouped_step(jnp.asarray(x), jnp.asarray(H), s, q, G6.weights, G6.src,
-                                      G6.dst, words=jnp.asarray(words), layout=lay)  # fmt: skip
+    with jax.enable_x64(True):  # compiled (op by op, each operation would compile on its own)
+        b, lr, _ = jax.jit(lambda x, H, words: P.iid_grouped_step(
+            x, H, s, q, G6.weights, G6.src, G6.dst, words=words, layout=lay))(
+            jnp.asarray(x), jnp.asarray(H), jnp.asarray(words))  # fmt: skip
     b = np.asarray(b)
     Le = edge_laplacians_np(G6)
     order = [e for e in lay.edge.reshape(-1) if e < E]
@@ -161,6 +163,15 @@ def test_sampled_ratio_uses_the_quantised_probabilities():
 # ------------------------------------------------------------- exact unbiasedness (no MC)
 
 
+@functools.partial(jax.jit, static_argnames="block")
+def _grouped_tri_lr(x, table, s, q, forced, block):
+    """The log-ratio of the grouped step on `TRI` (float32 products, as the estimator runs it):
+    step `k`'s table and step size as arguments, one program for every step and schedule."""
+    lay = P.group_layout(3, TRI.dst, block)
+    return P.iid_grouped_step(x, table, s, q, TRI.weights, TRI.src, TRI.dst, forced=forced,
+                              layout=lay, gemm_dtype=jnp.float32)[1]  # fmt: skip
+
+
 @pytest.mark.parametrize("block", [1, 2, P.GROUP_BLOCK])
 @pytest.mark.parametrize("sched", [jc.Schedule([0.7, 1.3]), jc.Schedule([0.8, 1.6], variant="exp")])
 def test_grouped_weighted_statistics_exactly_unbiased(block, sched, monkeypatch):
@@ -175,14 +186,9 @@ def test_grouped_weighted_statistics_exactly_unbiased(block, sched, monkeypatch)
     tab = guided_tables(model, sched, K, x0=x0)
     est = G.GuidedEstimator.build(model, tab, x0=x0, sampler="grouped")
     assert est.table.dtype == np.float32
-    lay = P.group_layout(3, TRI.dst, block)
 
     def step(k, x, forced):
-        _, lr, _ = P.iid_grouped_step(
-            jnp.asarray(x), jnp.asarray(est.table[k]), tab.step_sizes[k], q, TRI.weights, TRI.src,
-            TRI.dst, forced=forced, layout=lay, gemm_dtype=jnp.float32,
-        )  # fmt: skip
-        return lr, None
+        return _grouped_tri_lr(x, est.table[k], tab.step_sizes[k], q, forced, block=block), None
 
     check_iid_exactly_unbiased(TRI, q, tab, x0, step)
 
@@ -281,17 +287,24 @@ def test_simulate_by_destination_resumes_to_the_uninterrupted_result(sampler, mo
     with pytest.raises(KeyboardInterrupt):
         sim(model, devices=one, chunk_size=1024, checkpoint=ck, on_chunk=stop_after_one)
     assert ck.exists() and calls == [1024]
-    resumed = sim(model, devices=one, chunk_size=2048, checkpoint=ck)
+    # the default chunk (three tiles; the program of the chunk-invariance test above)
+    resumed = sim(model, devices=one, checkpoint=ck)
     assert resumed.metadata["layout"].startswith(f"guided-{sampler} ")
     for name in ("mean_X", "se_X", "mean_X2", "se_X2", "mean_d2", "se_d2", "ess"):
         np.testing.assert_array_equal(getattr(ref, name), getattr(resumed, name))
 
 
+@pytest.fixture(scope="module")
+def two_device_results():
+    """Both samplers' two-device runs, from one subprocess."""
+    return two_device_runs(["grouped", "nodes"])
+
+
 @pytest.mark.parametrize("sampler", ["grouped", "nodes"])
-def test_simulate_by_destination_device_count_invariance(sampler, monkeypatch):
+def test_simulate_by_destination_device_count_invariance(sampler, monkeypatch, two_device_results):
     """1 versus 2 host devices (subprocess): the same bits. (The one-device run is the program
     of the chunk-invariance test above.)"""
-    mean_d2, se_d2, devices, layout = two_device_run(sampler)
+    mean_d2, se_d2, devices, layout = two_device_results[sampler]
     assert devices == 2 and layout.startswith(f"guided-{sampler} ")
     monkeypatch.setattr(D, "default_sampler", lambda *a: sampler)
     model = jc.IIDModel(er20(), 0.7)

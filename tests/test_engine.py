@@ -118,9 +118,11 @@ def walk_reference(paths, steps):
     """`a(k)` of every path, shape `(steps + 1, paths)`, straight from the generator."""
     idx = jnp.arange(paths, dtype=jnp.uint32)
     a = np.zeros((steps + 1, paths))
+    # one compiled program for every step (op by op, each operation would compile on its own)
+    first_word = jax.jit(lambda k: Threefry().words((), KEY, idx, k, 1)[0][0])
     with jax.enable_x64(True):
         for k in range(steps):
-            w = np.asarray(Threefry().words((), KEY, idx, k, 1)[0][0])
+            w = np.asarray(first_word(np.uint32(k)))
             a[k + 1] = a[k] + (w >> 8).astype(np.float64) * 2.0**-24 * (1.0 + 0.25 * k)
     return a
 
@@ -273,15 +275,15 @@ def test_device_count_invariance_all_estimators():
             r = jc.simulate(m, 0.9, [5, 2, 1, 1], paths=3000, steps=4, seed=4, progress=False,
                             devices=dev, estimator="plain")
             lam = jc.lyapunov_scan(m, [0.7, 1.2], paths=200, steps=30, burn_in=4, devices=dev)
-            w = run(Walk(3), make_plan(Walk(3), 1500, dev), KEY, Threefry()).result.cols
             wp = run(WalkPaths(3, ((3, 2),), 64, 128), make_plan(WalkPaths(3), 300, dev),
                      KEY, Threefry()).result
-            # a full chunk of 1536 and a last one of 600 paths: tile shares [1, 1, 0] on 3
-            small = Walk(3, lo=512, hi=512)
-            ws = run(small, make_plan(small, 2136, dev, 1536), KEY, Threefry())
+            # tiles of two blocks; a full chunk of 3072 and a last one of 1100 paths: tile
+            # shares [1, 1, 0] on 3, the last tile's second block padding only
+            two = Walk(3, lo=1024, hi=1024)
+            ws = run(two, make_plan(two, 4172, dev, 3072), KEY, Threefry())
             assert ws.chunks_run == 2
             out[d] = ([getattr(r, k) for k in jc.SimulationResult.SERIES]
-                      + [x.per_path for x in lam.results] + list(w.values()) + list(wp)
+                      + [x.per_path for x in lam.results] + list(wp)
                       + list(ws.result.cols.values()))
         for d in (3,):
             for x, y in zip(out[1], out[d], strict=True):
@@ -342,8 +344,19 @@ def test_node_failure_model_matches_enumeration():
     assert probs[both_off].sum() == pytest.approx(0.5)
 
 
+COLUMNS_RUN = dict(paths=3000, steps=12, seed=4, progress=False, estimator="plain", kernel="xla")
+
+
+@pytest.fixture(scope="module")
+def columns_apart():
+    """The plain statistics with each column reduced on its own, in the declared order: the
+    reference of both column orders (the statistics are named, whatever the columns' order)."""
+    engine_core._runner.cache_clear()  # no program traced under another test's patch
+    return jc.simulate(jc.IIDModel(jc.paper4(), 0.5), 1.1, [5.0, 2.0, 1.0, 1.0], **COLUMNS_RUN)
+
+
 @pytest.mark.parametrize("order", ["as-declared", "ops-interleaved"])
-def test_columns_reduced_stacked_equal_columns_reduced_apart(monkeypatch, order):
+def test_columns_reduced_stacked_equal_columns_reduced_apart(monkeypatch, order, columns_apart):
     """`stack_columns`: the columns of one op reduced as one stacked array give each column's
     own tree, so the statistics equal those reduced column by column (to the rounding of XLA's
     multiply-add contraction, which the stacked program may place differently), also when the
@@ -357,14 +370,12 @@ def test_columns_reduced_stacked_equal_columns_reduced_apart(monkeypatch, order)
         cols = [maxes[0], *sums[:3], maxes[1], *sums[3:]]
         monkeypatch.setattr(PlainEstimator, "columns", lambda self: tuple(cols))
     model = jc.IIDModel(jc.paper4(), 0.5)
-    kw = dict(paths=3000, steps=12, seed=4, progress=False, estimator="plain", kernel="xla")
+    apart = columns_apart
     # the patched class attributes are read while tracing: the engine's programs are built anew
     # (the rest of JAX's caches, which later tests use, are kept)
-    engine_core._runner.cache_clear()
-    apart = jc.simulate(model, 1.1, [5.0, 2.0, 1.0, 1.0], **kw)
     monkeypatch.setattr(PlainEstimator, "stack_columns", True)
     engine_core._runner.cache_clear()
-    stacked = jc.simulate(model, 1.1, [5.0, 2.0, 1.0, 1.0], **kw)
+    stacked = jc.simulate(model, 1.1, [5.0, 2.0, 1.0, 1.0], **COLUMNS_RUN)
     for name in ("mean_X", "se_X", "mean_X2", "se_X2", "mean_d2", "se_d2", "max_X2"):
         np.testing.assert_allclose(getattr(stacked, name), getattr(apart, name), rtol=1e-13)
     np.testing.assert_array_equal(stacked.n_finite, apart.n_finite)

@@ -12,6 +12,8 @@ probability below 1e-4; the draws are seeded, so a pass is reproducible.
 
 from __future__ import annotations
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -78,22 +80,24 @@ def test_philox_known_answer(ctr, key, out):
     assert tuple(int(v) for v in y) == out
 
 
+@functools.partial(jax.jit, static_argnums=(0, 1, 2))
+def _draw_program(gen, steps, count, key, idx):
+    # one program per generator, shape and word count: calls that differ only in the seed or
+    # the first path share it
+    st = gen.init(key, idx)
+
+    def body(st, k):
+        w, st = gen.words(st, key, idx, k, count)
+        return st, jnp.stack(w)
+
+    return jax.lax.scan(body, st, jnp.arange(steps, dtype=jnp.uint32))[1]
+
+
 def _draw(gen, paths, steps, count, seed=(0, 7), start=0):
     """Words of paths `start..start+paths-1`, steps `0..steps-1`: shape `(steps, count, paths)`."""
     key = jnp.asarray(seed, jnp.uint32)
     idx = jnp.arange(start, start + paths, dtype=jnp.uint32)
-
-    @jax.jit
-    def f(key, idx):
-        st = gen.init(key, idx)
-
-        def body(st, k):
-            w, st = gen.words(st, key, idx, k, count)
-            return st, jnp.stack(w)
-
-        return jax.lax.scan(body, st, jnp.arange(steps, dtype=jnp.uint32))[1]
-
-    return np.asarray(f(key, idx))
+    return np.asarray(_draw_program(gen, steps, count, key, idx))
 
 
 GENS = [R.Threefry(20), R.Threefry(13), X.Xoshiro128pp(), PH.Philox4x32()]
@@ -259,7 +263,9 @@ def test_bits(gen):
     ones = np.zeros(32)
     gram = np.zeros((32, 32))
     for w in np.split(words, chunks):  # 2^19 words at a time
-        bits = ((w[:, None] >> np.arange(32, dtype=np.uint32)) & np.uint32(1)).astype(np.float32)
+        # column j: bit j (little-endian bytes, each unpacked lowest bit first)
+        octets = w.astype("<u4").view(np.uint8).reshape(-1, 4)
+        bits = np.unpackbits(octets, axis=1, bitorder="little").astype(np.float32)
         ones += bits.sum(0, dtype=np.float64)
         s = 2 * bits - 1
         gram += (s.T @ s).astype(np.float64)  # exact: integers below 2^24
@@ -275,7 +281,8 @@ def test_xoshiro_seeding():
     separate from the step keys (a path's first words differ from Threefry's words)."""
     key = jnp.asarray([0, 1], jnp.uint32)
     idx = jnp.arange(4096, dtype=jnp.uint32)
-    st = np.stack([np.asarray(v) for v in X.xoshiro_seed(key, idx)])
+    # compiled as the engine runs it (op by op, each operation would compile on its own)
+    st = np.stack([np.asarray(v) for v in jax.jit(X.xoshiro_seed)(key, idx)])
     assert np.all(st.any(axis=0))
     assert len({tuple(c) for c in st.T}) == 4096
     xw = _draw(X.Xoshiro128pp(), 256, 1, 2)
@@ -307,8 +314,9 @@ def test_engine_chunk_invariance():
     the chunk, bitwise: each path runs its steps in order on one device. (Counter-based
     generators are invariant by construction, as the engine's own tests check for Threefry.)"""
     gen = X.Xoshiro128pp()
-    a, pa = _plain_run(gen, 9000)
-    b, pb = _plain_run(gen, 9000, chunk_size=4096)
+    # the paths of the run against the exact moments below: its default-chunk program serves both
+    a, pa = _plain_run(gen, 20000)
+    b, pb = _plain_run(gen, 20000, chunk_size=4096)
     assert pa.chunk != pb.chunk
     for k, v in a.arrays().items():
         np.testing.assert_array_equal(v, b.arrays()[k], err_msg=k)

@@ -250,6 +250,7 @@ def test_lane_maxima_are_the_groups_maxima(lanes):
     np.testing.assert_array_equal(got, want)
 
 
+@functools.cache  # the run without the tail column serves every group size
 def _lane_tile(kernel: str, lanes: int):
     """One tile (1024 paths, 1000 real) of the plain estimator on paper4 with tail entries of
     `lanes` per block, float64 states: `(blocks, tops)`, or the blocks alone for `lanes = 0`."""
@@ -272,7 +273,6 @@ def _lane_tile(kernel: str, lanes: int):
         return jax.tree_util.tree_map(np.asarray, out)
 
 
-@functools.lru_cache(maxsize=1)
 def _xla_lanes_512():
     # compiled once for every group size: at 512 lanes each path is its own group, and the
     # maxima of larger groups are maxima of these entries (a maximum does not depend on order)

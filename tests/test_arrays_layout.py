@@ -64,19 +64,25 @@ def test_independent_array_draws_are_the_written_out_draws(group, num_edges):
         q,
         draw_group=group if group == 1 else None,
     )
-    g = model.draw_group
-    w = _words(rng, model.words_per_step)
-    got, ref = jax.jit(lambda w: (model.draw_initial_array(w), jnp.stack(model.draw_initial(
-        _unstack(w)))))(w)  # fmt: skip
-    np.testing.assert_array_equal(np.asarray(got), np.asarray(ref))
-    # and the low-level function for every group size, including a shorter last group
-    ng = -(-num_edges // group)
-    w = _words(rng, ng)
     from jaxcons._network.base import draw_grouped_independent
 
-    got, ref = jax.jit(lambda w: (A.draw_independent(w, q, group), jnp.stack(
-        draw_grouped_independent(_unstack(w), q, group))))(w)  # fmt: skip
-    np.testing.assert_array_equal(np.asarray(got), np.asarray(ref))
+    g = model.draw_group
+    w = _words(rng, model.words_per_step)
+    # and the low-level function for every group size, including a shorter last group
+    ng = -(-num_edges // group)
+    wg = _words(rng, ng)
+
+    @jax.jit  # both in one program
+    def both(w, wg):
+        model_draws = model.draw_initial_array(w), jnp.stack(model.draw_initial(_unstack(w)))
+        low = (
+            A.draw_independent(wg, q, group),
+            jnp.stack(draw_grouped_independent(_unstack(wg), q, group)),
+        )
+        return model_draws, low
+
+    for got, ref in both(w, wg):
+        np.testing.assert_array_equal(np.asarray(got), np.asarray(ref))
     assert g in (1, 2, 4)
 
 
@@ -179,7 +185,8 @@ def test_node_sums_do_not_depend_on_the_tile():
     np.testing.assert_allclose(np.asarray(v1), d2, rtol=1e-12)
 
 
-def _run(model, layout, *, rng="xoshiro128++", paths=1024, steps=12, chunk=None, dtype=jnp.float64):
+def _run(model, layout, *, rng="xoshiro128++", paths=1024, steps=12, chunk=None, dtype=jnp.float64,
+         with_plan=False):  # fmt: skip
     n = model.graph.n
     x0 = np.linspace(-1.0, 2.0, n)
     s = 0.5 / (model.graph.in_degree().max() + 1)
@@ -191,7 +198,8 @@ def _run(model, layout, *, rng="xoshiro128++", paths=1024, steps=12, chunk=None,
     est, _, _, a = S._make_estimator(model, a)
     est = dataclasses.replace(est, layout=layout)
     plan = make_plan(est, a.paths, None, a.chunk_size)
-    return run(est, plan, a.key_words, a.rng).result.arrays()
+    out = run(est, plan, a.key_words, a.rng).result.arrays()
+    return (out, plan) if with_plan else out
 
 
 @pytest.mark.parametrize(("kind", "rng"), [("iid", "xoshiro128++"), ("markov", "threefry2x32-20")])
@@ -207,8 +215,10 @@ def test_array_layout_statistics_match_the_written_out_program(kind, rng):
 
 def test_array_layout_is_invariant_to_the_chunk_size():
     m = jc.IIDModel(jc.cycle(80), 0.6)
-    a = _run(m, "arrays", paths=3000, chunk=None, dtype=jnp.float32)
-    b = _run(m, "arrays", paths=3000, chunk=700, dtype=jnp.float32)
+    # more paths than one tile: chunks of one tile against the default (all the paths at once)
+    a, pa = _run(m, "arrays", paths=9000, chunk=None, dtype=jnp.float32, with_plan=True)
+    b, pb = _run(m, "arrays", paths=9000, chunk=pa.tile, dtype=jnp.float32, with_plan=True)
+    assert pb.chunk < pa.chunk and pb.chunk < 9000
     for k in a:
         np.testing.assert_array_equal(a[k], b[k])
 

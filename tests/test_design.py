@@ -51,6 +51,15 @@ def _kkt_gap(q, d_q, tol=0.01):
     return max(gap) / max(abs(mu), 1.0)
 
 
+def _fd_grad(g, q, h=1e-6):
+    """`d tau_dagger / d q_e` by central differences of the host threshold."""
+
+    def tau(x):
+        return jc.tau_dagger(jc.IIDModel(g, x), tol=1e-13, scan=0).tau
+
+    return np.array([(tau(q + h * e) - tau(q - h * e)) / (2 * h) for e in np.eye(len(q))])
+
+
 def test_design_reliabilities_against_brute_force_and_kkt():
     # three nodes, root 0, edges 0->1, 0->2, 1->2; budget 1.5. The uniform start is a saddle:
     # 0->2 and 1->2 keep equal gradients there and the ascent stops at a stationary point (KKT
@@ -62,8 +71,9 @@ def test_design_reliabilities_against_brute_force_and_kkt():
     plain = jc.design_reliabilities(jc.IIDModel(g, 0.5), B, steps=60, learning_rate=0.1)
     assert abs(plain.values.sum() - B) < 1e-9 and np.all((plain.values > 0) & (plain.values < 1))
     assert abs(plain.tau_dagger - jc.tau_dagger(jc.IIDModel(g, plain.values)).tau) < 1e-10
-    d = jc.threshold_gradient(jc.IIDModel(g, plain.values))
-    assert _kkt_gap(plain.values, d.d_q) < 0.05  # a stationary point
+    # the gradient by central differences of the host threshold (no derivative to compile)
+    d_q = _fd_grad(g, plain.values)
+    assert _kkt_gap(plain.values, d_q) < 0.05  # a stationary point
     assert plain.tau_dagger < grid - 0.1  # ... but not the best: the saddle
     multi = jc.design_reliabilities(
         jc.IIDModel(g, 0.5), B, steps=60, learning_rate=0.1, starts=3, seed=0

@@ -322,12 +322,12 @@ def test_the_estimator_line_is_information_and_quiet_hides_it(folder, capsys):
 def test_json_to_stdout_in_a_two_process_run_is_only_json():
     # Gloo prints "Rank 0 is connected to 1 peer ranks" on file descriptor 1 at the first
     # collective: the command line sends native stdout to stderr, so stdout is the JSON alone
-    from test_distributed import JAXCONS, _dist, _env, _free_port, _run_group
+    from test_distributed import JAXCONS, _dist, _env, _free_ports, _Group
 
-    port = _free_port()
+    (port,) = _free_ports(1)
     lya = "lyapunov --graph paper4 --q 0.5 --tau 1.2 --paths 101 --steps 20 --seed 3".split()
     cmds = [JAXCONS + lya + _dist(port, 2, i) + ["--json", "-"] for i in range(2)]
-    (rc0, out0, err0), (rc1, out1, err1) = _run_group(cmds, _env(1))
+    (rc0, out0, err0), (rc1, out1, err1) = _Group(cmds, _env(1)).wait()
     assert rc0 == 0 and rc1 == 0, (err0[-2000:], err1[-2000:])
     assert out0.startswith("{") and json.loads(out0)["paths"] == 101
     assert out1 == ""  # only process 0 writes results

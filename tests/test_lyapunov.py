@@ -345,7 +345,8 @@ def test_interval_covers_the_closed_form_over_many_seeds():
     seeds = 120
     hits = 0
     for seed in range(seeds):
-        r = jc.lyapunov_exponent(m, tau, paths=32, steps=40, burn_in=B, seed=seed)
+        # steps a multiple of the renormalisation period: one scan per segment
+        r = jc.lyapunov_exponent(m, tau, paths=32, steps=48, burn_in=B, seed=seed)
         lo, hi = r.ci()
         hits += lo <= exact <= hi
         assert not r.warnings
@@ -377,16 +378,20 @@ def test_float32_agrees_with_float64_where_no_warning_is_given():
     # combined standard errors at every tau without a warning, flagged where it is far off)
     m = jc.IIDModel(jc.paper4(), 0.5)
     taus = [1.5, 30.0, 1e3, 1e7]
-    a = jc.lyapunov_scan(m, taus, paths=P, steps=K, burn_in=B, dtype=jnp.float64)
-    b = jc.lyapunov_scan(m, taus, paths=P, steps=K, burn_in=B, dtype=jnp.float32)
-    for ra, rb in zip(a.results, b.results, strict=True):
+    kw = dict(paths=P, steps=K, burn_in=B)
+    # the float64 numbers by a scan of three and a single evaluation (programs the tests above
+    # compiled), on the same draws as a scan of all four
+    a = jc.lyapunov_scan(m, taus[:3], dtype=jnp.float64, **kw).results
+    a = (*a, jc.lyapunov_exponent(m, taus[3], dtype=jnp.float64, **kw))
+    b = jc.lyapunov_scan(m, taus, dtype=jnp.float32, **kw)
+    for ra, rb in zip(a, b.results, strict=True):
         z = abs(ra.lyapunov - rb.lyapunov) / math.hypot(ra.se, rb.se)
         assert not ra.warnings
         if not rb.warnings:
             assert z < 4, (ra.tau, z)
     assert b.results[-1].warnings and "rounding" in b.results[-1].warnings[0]
-    big = abs(a.results[-1].lyapunov - b.results[-1].lyapunov)
-    assert big > 4 * math.hypot(a.results[-1].se, b.results[-1].se)  # the warning is needed
+    big = abs(a[-1].lyapunov - b.results[-1].lyapunov)
+    assert big > 4 * math.hypot(a[-1].se, b.results[-1].se)  # the warning is needed
 
 
 def test_inputs_that_overflow_the_state_dtype_are_refused_up_front():

@@ -14,6 +14,7 @@ import shutil
 import subprocess
 import sys
 
+import equinox as eqx
 import jax
 import jax.numpy as jnp
 import numpy as np
@@ -45,33 +46,53 @@ def test_the_kernel_is_built_where_a_compiler_is():
 
 
 def _blocks(model, *, kernel, k=20, t=1024, dtype=jnp.float32, x_init="fixed", x0=None,
-            rounds=20, n_paths=None, steps=None, eps=1e-6, start=0, isa=None,
+            rounds=20, n_paths=None, steps=None, eps=1e-6, start=0, isa=None, isas=None,
             tables="host", rng=None, layout="rows"):  # fmt: skip
-    """One tile's block statistics `(8, k + 1, t // 512)` by the XLA scan or the native kernel.
+    """One tile's block statistics `(8, k + 1, t // 512)` by the XLA scan or the native kernel
+    (`isas`: a list of them, one per compiled variant, from one program).
     `tables`: the native kernel's draw tables, `"host"` (computed on the host, as `simulate`
     does), `"traced"` (inside the program) or given."""
-    n = model.graph.n
     if isinstance(tables, str):
         tables = _native.host_draw_tables(model) if tables == "host" else None
-    x0 = np.linspace(-1.0, 2.0, n) if x0 is None else np.asarray(x0, float)
+    x0 = np.linspace(-1.0, 2.0, model.graph.n) if x0 is None else np.asarray(x0, float)
     s = np.full(k, 0.9) * (1 + 0.1 * np.sin(np.arange(k))) if steps is None else steps
-    est = PlainEstimator(
-        model=model, x0=jnp.asarray(x0, dtype), step_sizes=jnp.asarray(s, dtype), x_init=x_init,
-        dtype=dtype, eps=eps, kernel=kernel, tables=tables, layout=layout,
-    )  # fmt: skip
-    key = jnp.asarray([7, 42], jnp.uint32)
     # the paths start + 0 .. n_paths - 1 are real, the last ones of the tile padding
     n_paths = t - 100 if n_paths is None else n_paths
+    out = _tile(
+        _Const((model, np.asarray(x0, dtype), np.asarray(s, dtype))), tables, np.uint32(start),
+        n_paths=n_paths, kernel=kernel, dtype=dtype, x_init=x_init, eps=eps, layout=layout,
+        t=t, rng=Threefry(rounds) if rng is None else rng, isas=(isa,) if isas is None else isas,
+    )  # fmt: skip
+    out = [np.asarray(o) for o in out]
+    return out if isas is not None else out[0]
 
-    def run(first):
-        idx = first + jnp.arange(t, dtype=jnp.uint32)
-        valid = idx - first < jnp.uint32(n_paths)
-        ctx = TileContext(key, idx, valid, Threefry(rounds) if rng is None else rng)
-        if isa is not None:
-            return _native.plain_blocks(est, ctx, isa=isa)
-        return tile_run(est, ctx)
 
-    return np.asarray(jax.jit(run)(jnp.uint32(start)))
+class _Const:
+    """Arrays (a model, x0, the steps) as constants of the compiled tile, keyed by their values:
+    tiles of equal inputs share one compiled program (arguments would make each program larger
+    to compile)."""
+
+    def __init__(self, tree):
+        self.tree = tree
+        leaves, treedef = jax.tree_util.tree_flatten(tree)
+        arrays = (np.asarray(v) for v in leaves)
+        self._key = (treedef, tuple((a.dtype.str, a.shape, a.tobytes()) for a in arrays))
+
+    def __hash__(self):
+        return hash(self._key)
+
+    def __eq__(self, other):
+        return isinstance(other, _Const) and self._key == other._key
+
+
+@eqx.filter_jit
+def _tile(const, tables, first, *, n_paths, t, rng, isas, **static):
+    model, x0, steps = const.tree
+    est = PlainEstimator(model=model, x0=jnp.asarray(x0), step_sizes=jnp.asarray(steps),
+                         tables=tables, **static)  # fmt: skip
+    idx = first + jnp.arange(t, dtype=jnp.uint32)
+    ctx = TileContext(jnp.asarray([7, 42], jnp.uint32), idx, idx - first < jnp.uint32(n_paths), rng)
+    return [_native.plain_blocks(est, ctx, isa=i) if i else tile_run(est, ctx) for i in isas]
 
 
 def _counts(b):
@@ -246,7 +267,7 @@ def test_instruction_set_variants_agree_bit_for_bit(name):
     contraction, no fast-math, the same operation order."""
     model, kw = CASES[name]
     isas = _native.runnable_isas()
-    outs = [_blocks(model, kernel="native", isa=i, **kw) for i in isas]
+    outs = _blocks(model, kernel="native", isas=isas, **kw)
     for i, o in zip(isas[1:], outs[1:], strict=True):
         assert np.array_equal(o, outs[0], equal_nan=True), i
 
@@ -300,15 +321,20 @@ def test_native_runs_are_invariant_to_chunks_and_devices(rng):
             np.testing.assert_array_equal(getattr(a, f), getattr(other, f), err_msg=f)
 
 
+#: A random graph past 64 edges (77, in-degrees 1 to 8), where the XLA program runs in its array
+#: layout: low in-degrees keep that program (its in-edge buckets) small
+PAST_64 = "er:20:0.2:2"
+
+
 @needs_native
 def test_native_past_64_edges_runs_in_the_array_layouts_tiles():
     """Past 64 edges the native kernel runs in the array layout's tiles (the initial states come
     from XLA one tile at a time) and the result records that layout: the XLA array layout's
     numbers to rounding, and bitwise the same whatever the chunks. `kernel="auto"` takes it
     there (a function of the arguments) wherever the variant is one auto takes."""
-    m = jc.IIDModel(jc.from_spec("er:60:0.1:2"), 0.8)
+    m = jc.IIDModel(jc.from_spec(PAST_64), 0.8)
     assert m.graph.num_edges > 64
-    x0 = np.linspace(0.0, 1.0, 60)
+    x0 = np.linspace(0.0, 1.0, m.graph.n)
     kw = dict(paths=1500, steps=12, seed=5, progress=False, estimator="plain", exact="off")
     rn = jc.simulate(m, 0.05, x0, kernel="native", **kw)
     assert rn.metadata["kernel"] == str(_native.native_status())
@@ -340,7 +366,7 @@ def test_kernel_argument_is_checked():
 
     nf = NodeFailureModel(P4, 0.8)
     assert "NodeFailureModel" in _native.unsupported_reason(nf, jnp.float32, Threefry(20))
-    r = jc.simulate(nf, 1.0, [1.0, 0, 0, 0], paths=600, steps=3, progress=False)
+    r = jc.simulate(nf, 1.0, [1.0, 0, 0, 0], paths=500, steps=3, progress=False)
     assert r.metadata["kernel"] == "xla"  # auto falls back
 
 
@@ -364,14 +390,15 @@ def test_disabled_by_environment():
     """Without the kernel (`JAXCONS_NATIVE=0`, as where the library is not built) `kernel="auto"`
     runs the XLA program, in the layout of the graph's size, with the generator it would have
     had: the same paths, the statistics to rounding."""
-    big = jc.IIDModel(jc.from_spec("er:60:0.1:2"), 0.8)
+    big = jc.IIDModel(jc.from_spec(PAST_64), 0.8)
+    x0 = np.linspace(0.0, 1.0, big.graph.n)
     kw = dict(paths=1500, steps=12, seed=5, progress=False, estimator="plain", exact="off")
     code = (
         "import json, numpy as np, jaxcons as jc, jaxcons._native as n;"
-        "r = jc.simulate(jc.IIDModel(jc.paper4(), 0.5), 1.0, [1.0, 0, 0, 0], paths=600, "
+        "r = jc.simulate(jc.IIDModel(jc.paper4(), 0.5), 1.0, [1.0, 0, 0, 0], paths=500, "
         "steps=2, progress=False);"
-        "b = jc.simulate(jc.IIDModel(jc.from_spec('er:60:0.1:2'), 0.8), 0.05, "
-        f"np.linspace(0.0, 1.0, 60), **{kw!r});"
+        f"b = jc.simulate(jc.IIDModel(jc.from_spec({PAST_64!r}), 0.8), 0.05, "
+        f"np.linspace(0.0, 1.0, {big.graph.n}), **{kw!r});"
         "print(json.dumps([n.available(), r.metadata['kernel'], b.metadata['kernel'], "
         "b.metadata['layout'], b.metadata['rng'], b.mean_X2.tolist(), b.mean_d2.tolist()]))"
     )
@@ -381,7 +408,7 @@ def test_disabled_by_environment():
     assert out.returncode == 0, out.stderr[-2000:]
     avail, small, kernel, layout, rng, x2, d2 = json.loads(out.stdout.splitlines()[-1])
     assert [avail, small, kernel, layout] == [False, "xla", "xla", "arrays"]
-    here = jc.simulate(big, 0.05, np.linspace(0.0, 1.0, 60), **kw)  # auto, with the kernel
+    here = jc.simulate(big, 0.05, x0, **kw)  # auto, with the kernel
     assert rng == here.metadata["rng"] == "xoshiro128++"
     np.testing.assert_allclose(x2, here.mean_X2, rtol=1e-5)
     np.testing.assert_allclose(d2, here.mean_d2, rtol=1e-5)
@@ -423,10 +450,8 @@ def test_host_tables_give_the_traced_tables_results():
     """`simulate` hands the kernel tables computed once on the host; computed inside the
     program instead, the blocks are the same bits."""
     for model in (jc.MarkovModel(P4, 0.6, 0.9), jc.IIDModel(jc.cycle(5), 0.6, draw_group=4)):
-        with jax.enable_x64(True):
-            tables = tuple(np.asarray(t) for t in _native.draw_tables(model))
         a = _blocks(model, kernel="native", tables="traced")
-        b = _blocks(model, kernel="native", tables=tables)
+        b = _blocks(model, kernel="native", tables="host")
         np.testing.assert_array_equal(a, b)
 
 
@@ -434,26 +459,27 @@ def test_host_tables_equal_the_jnp_tables():
     """The NumPy tables `simulate` uses are the jnp ones (the XLA program's thresholds), bit for
     bit, over random and extreme probabilities, every group size and both models."""
     rng = np.random.default_rng(0)
-    models = []
     for _ in range(3):
         e = int(rng.integers(1, 12))
         g = jc.Graph.from_edges([(i, i + 1) for i in range(e)], n=e + 1)
         q = rng.choice([rng.uniform(0.01, 0.99), 1.0, 0.5, 1 / 3], size=e)
         q = np.where(rng.uniform(size=e) < 0.5, rng.uniform(1e-4, 1.0, size=e), q)
-        for grp in (1, 2, 4):
-            models.append(jc.IIDModel(g, q, draw_group=grp))
+        models = [jc.IIDModel(g, q, draw_group=grp) for grp in (1, 2, 4)]
         p = rng.uniform(0.05, 0.95, size=e)
         for grp in (1, 2):
             for init in ("stationary", "on", "off"):
                 models.append(jc.MarkovModel(g, p, rng.uniform(0.05, 0.95, size=e),
                                              init=init, draw_group=grp))  # fmt: skip
-    for m in models:
+        # the jnp tables of the graph's models from one compiled program (one per model would
+        # compile each on its own)
         with jax.enable_x64(True):
-            ref = [np.asarray(t) for t in jax.jit(_native.draw_tables)(m)]
-        host = _native.host_draw_tables(m)
-        for a, b in zip(ref, host, strict=True):
-            assert a.dtype == b.dtype == np.uint32 and a.shape == b.shape, m
-            np.testing.assert_array_equal(a, b, err_msg=repr(m))
+            refs = jax.jit(lambda ms: [_native.draw_tables(m) for m in ms])(models)
+        for m, ref in zip(models, refs, strict=True):
+            ref = [np.asarray(t) for t in ref]
+            host = _native.host_draw_tables(m)
+            for a, b in zip(ref, host, strict=True):
+                assert a.dtype == b.dtype == np.uint32 and a.shape == b.shape, m
+                np.testing.assert_array_equal(a, b, err_msg=repr(m))
 
 
 #: A stand-in for plain.cc with the same exported handler and probe symbols per variant: the

@@ -103,7 +103,8 @@ def test_simulate_resolves_kernels_through_the_registry(monkeypatch):
     rec = _Recording()
     monkeypatch.setitem(plain.TILE_KERNELS, "recording", rec)
     m = jc.IIDModel(jc.paper4(), 0.5)
-    kw = dict(paths=600, steps=3, seed=2, progress=False, estimator="plain", exact="off")
+    # one tile of 512 paths (the smallest program)
+    kw = dict(paths=500, steps=3, seed=2, progress=False, estimator="plain", exact="off")
     r = jc.simulate(m, 1.0, [1.0, 0, 0, 0], kernel="recording", **kw)
     assert rec.calls >= 1
     assert r.metadata["kernel"] == "recording (test)"
@@ -182,17 +183,20 @@ def test_a_statistic_added_in_python_runs_in_the_kernel(monkeypatch, dtype):
     t, real = 1024, 1000
     key = jnp.asarray([3, 9], jnp.uint32)
 
-    def run(est):
+    def run(*ests):  # one program for all of them
         def go(first):
             idx = first + jnp.arange(t, dtype=jnp.uint32)
-            return tile_run(est, TileContext(key, idx, idx < jnp.uint32(real), Xoshiro128pp()))
+            ctx = TileContext(key, idx, idx < jnp.uint32(real), Xoshiro128pp())
+            return [tile_run(est, ctx) for est in ests]
 
-        return np.asarray(jax.jit(go)(jnp.uint32(0)))
+        return [np.asarray(o) for o in jax.jit(go)(jnp.uint32(0))]
 
     with jax.enable_x64(True):
-        nat = run(_MoreStatistics(kernel="native", **kw))
-        xla = run(_MoreStatistics(kernel="xla", **kw))
-        usual = run(PlainEstimator(kernel="native", **kw))
+        nat, xla, usual = run(
+            _MoreStatistics(kernel="native", **kw),
+            _MoreStatistics(kernel="xla", **kw),
+            PlainEstimator(kernel="native", **kw),
+        )
     assert nat.shape == (11, 13, 2)
     np.testing.assert_array_equal(nat[:8], usual)
     tol = 1e-11 if dtype == jnp.float64 else 2e-5
@@ -246,18 +250,18 @@ def test_fused_passes_give_the_bits_of_the_chunks(monkeypatch, dtype, markov):
     t = 1536
     key = jnp.asarray([5, 1], jnp.uint32)
 
-    def run(est, fuse):
+    def run(*plans):  # one program for all of them
         def go(first):
             idx = first + jnp.arange(t, dtype=jnp.uint32)
             ctx = TileContext(key, idx, idx < jnp.uint32(t - 77), Xoshiro128pp())
-            return _native.plain_blocks(est, ctx, fuse=fuse)
+            return [_native.plain_blocks(est, ctx, fuse=fuse) for est, fuse in plans]
 
-        return [np.asarray(a) for a in jax.jit(go)(jnp.uint32(11))]
+        return [[np.asarray(a) for a in out] for out in jax.jit(go)(jnp.uint32(11))]
 
     with jax.enable_x64(True):
-        fused, fused_top = run(permuted, True)
-        chunks, chunks_top = run(permuted, False)
-        ref, ref_top = run(usual, True)
+        (fused, fused_top), (chunks, chunks_top), (ref, ref_top) = run(
+            (permuted, True), (permuted, False), (usual, True)
+        )
     assert np.isfinite(fused).all() and fused.shape == (9, 10, 3)
     np.testing.assert_array_equal(fused, chunks)
     np.testing.assert_array_equal(fused_top, chunks_top)
@@ -299,31 +303,38 @@ def test_native_status_is_a_structured_record():
         assert s.variant is None and str(s) == s.reason
 
 
-def _status_in_subprocess(env_extra: dict, code: str = "") -> dict:
-    prog = code + "import json, jaxcons; print(json.dumps(jaxcons.native_status().to_dict()))"
-    env = dict(os.environ, **env_extra)
-    out = subprocess.run([sys.executable, "-c", prog], env=env, capture_output=True, text=True,
+@pytest.fixture(scope="module")
+def statuses_in_subprocess(tmp_path_factory) -> dict:
+    """`native_status()` of a fresh process started with `JAXCONS_NATIVE=0` (`"disabled"`), and
+    then, the variable unset, of a library that is missing with the reason of a failed build
+    next to it (`"failed"`): one process for both."""
+    tmp = tmp_path_factory.mktemp("status")
+    (tmp / "BUILD_FAILED.txt").write_text("no C++ compiler found (set CXX)\n")
+    code = (
+        "import json, os, pathlib, jaxcons, jaxcons._native as n;"
+        "disabled = jaxcons.native_status().to_dict();"
+        "del os.environ['JAXCONS_NATIVE'];"
+        f"n._LIBRARY = pathlib.Path({str(tmp / 'missing.so')!r});"
+        f"n._FAILURE = pathlib.Path({str(tmp / 'BUILD_FAILED.txt')!r});"
+        "n._loaded.cache_clear();"
+        "print(json.dumps({'disabled': disabled, 'failed': jaxcons.native_status().to_dict()}))"
+    )
+    env = dict(os.environ, JAXCONS_NATIVE="0")
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True,
                          timeout=300)  # fmt: skip
     assert out.returncode == 0, out.stderr[-2000:]
     return json.loads(out.stdout.strip().splitlines()[-1])
 
 
-def test_native_status_says_why_not():
-    d = _status_in_subprocess({"JAXCONS_NATIVE": "0"})
+def test_native_status_says_why_not(statuses_in_subprocess):
+    d = statuses_in_subprocess["disabled"]
     assert d["available"] is False and d["variant"] is None
     assert d["reason"] == "disabled by JAXCONS_NATIVE=0"
 
 
-def test_a_failed_build_leaves_its_reason_for_native_status(tmp_path):
+def test_a_failed_build_leaves_its_reason_for_native_status(statuses_in_subprocess):
     """Without the library, the reason recorded by the failed build is the status's reason."""
-    (tmp_path / "BUILD_FAILED.txt").write_text("no C++ compiler found (set CXX)\n")
-    code = (
-        "import pathlib, jaxcons._native as n;"
-        f"n._LIBRARY = pathlib.Path({str(tmp_path / 'missing.so')!r});"
-        f"n._FAILURE = pathlib.Path({str(tmp_path / 'BUILD_FAILED.txt')!r});"
-        "n._loaded.cache_clear();"
-    )
-    d = _status_in_subprocess({}, code)
+    d = statuses_in_subprocess["failed"]
     assert d["available"] is False
     assert "was not built" in d["reason"] and "no C++ compiler found (set CXX)" in d["reason"]
 

@@ -16,8 +16,12 @@ import jaxcons as jc
 from jaxcons._results import AbstractResult, jsonable, record_dict
 
 MODEL = jc.IIDModel(jc.paper4(), 0.5)
-MARKOV = jc.MarkovModel(jc.paper4(), p=0.3, q=0.8)
+# a Markov model (its gradient has the d_p column) on the smallest network: the derivative's
+# program compiles fastest
+MARKOV = jc.MarkovModel(jc.complete(2), p=0.3, q=0.8)
 X0 = [5.0, 2.0, 1.0, 1.0]
+# steps a multiple of the renormalisation period and no burn-in: one scan per Lyapunov program
+LYAP = dict(paths=32, steps=32, burn_in=0)
 
 
 def _instances():
@@ -25,8 +29,8 @@ def _instances():
     bounds = jc.almost_sure_bounds(MODEL)
     # the scan has as many values of tau as `tau_as`'s grid: one shape, one compiled program
     taus = np.linspace(0.3, 1.3, 11)
-    cls = jc.classify(MODEL, 0.5, paths=32, steps=40, burn_in=10)
-    scan = jc.lyapunov_scan(MODEL, taus, paths=32, steps=40, burn_in=10)
+    cls = jc.classify(MODEL, 0.5, **LYAP)
+    scan = jc.lyapunov_scan(MODEL, taus, **LYAP)
     return {
         "Bound": bounds.tau_indegree,
         "AlmostSureBounds": bounds,
@@ -34,13 +38,14 @@ def _instances():
         "Classification": cls,
         "LyapunovResult": scan.results[0],
         "LyapunovScan": scan,
-        "TauAsResult": jc.tau_as(MODEL, paths=32, steps=40, burn_in=10, grid=len(taus)),
+        "TauAsResult": jc.tau_as(MODEL, grid=len(taus), **LYAP),
         "ThresholdResult": jc.tau_dagger(MODEL),
         "ThresholdGradient": jc.threshold_gradient(MARKOV),
         "SpectralRadius": jc.spectral_radius(MODEL, 0.5),
         "SecondMoments": jc.exact_second_moments(MODEL, 0.5, X0, 6),
         "SpanningTreeInfo": jc.paper4().spanning_tree(),
-        "DesignResult": jc.design_reliabilities(MODEL, 2.0, steps=3),
+        # no optimisation step: the record of the uniform start, without compiling the step
+        "DesignResult": jc.design_reliabilities(MODEL, 2.0, steps=0),
         "SimulationResult": jc.simulate(
             MODEL, 0.5, X0, paths=256, steps=5, seed=1, progress=False, estimator="plain"
         ),

@@ -369,9 +369,17 @@ def test_gradient_markov_p_q_weights():
                 1e-5,
             ),
         )
-    # scalar p through a lambda building the model
-    dp = jax.grad(lambda p: jc.tau_dagger_value(jc.MarkovModel(jc.cycle(3), p, 0.9)))(0.6)
+
+    # scalar p through a lambda building the model (q and the weights traced with it: the
+    # derivative has the tangents of the one above, whose compiled programs it reuses)
+    def f(p, q, w):
+        return jc.tau_dagger_value(jc.MarkovModel(jc.cycle(3).with_weights(w), p, q))
+
+    dp, dq, dw = jax.grad(f, argnums=(0, 1, 2))(0.6, 0.9, jnp.ones(3))
     _close(dp, _fd(lambda p: _host_tau(jc.MarkovModel(jc.cycle(3), p, 0.9)), 0.6, 1e-5))
+    _close(dq, _fd(lambda q: _host_tau(jc.MarkovModel(jc.cycle(3), 0.6, q)), 0.9, 1e-5))
+    # tau_dagger(c a) = tau_dagger(a) / c, so sum_e d tau / d a_e = -tau at unit weights
+    _close(dw.sum(), -_host_tau(jc.MarkovModel(jc.cycle(3), 0.6, 0.9)))
 
 
 @pytest.mark.float64
@@ -413,10 +421,10 @@ def test_cli_threshold(capsys):
     )
     out = json.loads(capsys.readouterr().out)
     assert abs(out["tau_dagger"] - 15 / 13) < 1e-12 and out["method"] == "circulant"
-    # d/dq of the scalar q is the sum of the per-edge derivatives
-    with jax.enable_x64(True):
-        ref = jax.grad(lambda q: jc.tau_dagger_value(jc.IIDModel(jc.cycle(3), q)))(0.6)
-    assert abs(out["grad"]["q"] - float(ref)) < 1e-10
+    # d/dq of the scalar q is the sum of the per-edge derivatives: the derivative of the
+    # closed form N / (N - 1 + q), -N / (N - 1 + q)^2; the weights' sum is -tau (scaling)
+    assert abs(out["grad"]["q"] + 3 / (2 + 0.6) ** 2) < 1e-10
+    assert abs(out["grad"]["weights"] + out["tau_dagger"]) < 1e-10
     assert (
         main(["threshold", "--graph", "paper4", "--q", "0.5", "--tau", "1.07", "--json", "-"]) == 0
     )
@@ -460,7 +468,7 @@ def test_threshold_gradient_markov_against_finite_differences():
         _close(r.d_p[e], _fd(lambda h: _host_tau(jc.MarkovModel(g, p0 + h * de, q0)), 0.0, 1e-5))
 
 
-@pytest.mark.parametrize("graph", ["cycle:10", "cycle:12", "path:12", "complete:12"])
+@pytest.mark.parametrize("graph", ["cycle:10", "path:12", "complete:12"])
 def test_threshold_gradient_beyond_the_dense_size(graph):
     # N >= 10 leaves the dense radius method; the derivative callback used to fail with
     # "Incorrect output dtype ... Expected: float64, Actual: float32" (a worker thread without
@@ -478,8 +486,11 @@ def test_threshold_gradient_beyond_the_dense_size(graph):
 
 
 def test_threshold_gradient_exp_variant_and_errors():
-    # Remark 1: s = 1 - exp(-tau); cycle(5), q = 0.6: s_dagger = 5/4.6 > 1, so no threshold on tau
-    r = jc.threshold_gradient(jc.IIDModel(jc.cycle(5), 0.6), variant="exp")
+    # Remark 1: s = 1 - exp(-tau); complete(4), q = 0.1: s_dagger > 1, so no threshold on tau
+    # (the graph of the case below: one compiled derivative for both)
+    low = jc.IIDModel(jc.complete(4), 0.1)
+    assert jc.tau_dagger(low).tau > 1
+    r = jc.threshold_gradient(low, variant="exp")
     assert r.tau == float("inf") and not np.any(r.d_q)
     # complete(4), q = 0.9: s_dagger < 1, so tau = -log(1 - s_dagger), d tau = d s / (1 - s)
     m = jc.IIDModel(jc.complete(4), 0.9)

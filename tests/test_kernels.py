@@ -13,12 +13,23 @@ from jaxcons._estimators.plain import plain_block_statistics
 from jaxcons._network.base import pack_bits, unpack_bit
 
 
+# The checks run compiled, as the engine runs them (op by op, each operation would compile on
+# its own).
 def _draw(model, words, prev):
     """Unpacked `(E, T)` bool edge states drawn by `model` from stacked `(E, T)` words."""
-    with jax.enable_x64(True):
+
+    def draw(words, prev):
         w = tuple(words)
         masks = model.draw_initial(w) if prev is None else model.draw_next(w, prev)
-        return masks, np.asarray(K.unpack_masks(masks, model.graph.num_edges))
+        return masks, K.unpack_masks(masks, model.graph.num_edges)
+
+    with jax.enable_x64(True):
+        masks, b = jax.jit(draw)(words, prev)
+        return masks, np.asarray(b)
+
+
+#: `K.edge_bits` compiled (the edge count and rounds static)
+_edge_bits = jax.jit(K.edge_bits, static_argnums=(3, 4))
 
 
 # Random123 kat_vectors: (rounds, ctr0, ctr1, key0, key1) -> (out0, out1)
@@ -45,7 +56,7 @@ def test_threefry_matches_jax():
     key = rng.integers(0, 2**32, 2, dtype=np.uint32)
     x = rng.integers(0, 2**32, 64, dtype=np.uint32)
     ref = np.asarray(threefry_2x32(jnp.asarray(key), jnp.asarray(x)))
-    y0, y1 = K.threefry2x32(key[0], key[1], x[:32], x[32:])
+    y0, y1 = jax.jit(K.threefry2x32)(key[0], key[1], x[:32], x[32:])
     assert np.array_equal(np.concatenate([np.asarray(y0), np.asarray(y1)]), ref)
 
 
@@ -57,12 +68,13 @@ def test_threefry_rejects_rounds():
 def test_edge_bits_independent_of_batching():
     kw = K.seed_key_words(123)
     idx = jnp.arange(1000, dtype=jnp.uint32)
-    full = np.asarray(K.edge_bits(kw, idx, 7, 5))
-    part = np.asarray(K.edge_bits(kw, idx[np.array([3, 999, 500])], 7, 5))
+    step = np.uint32(7)
+    full = np.asarray(_edge_bits(kw, idx, step, 5))
+    part = np.asarray(_edge_bits(kw, idx[np.array([3, 999, 500])], step, 5))
     assert full.shape == (5, 1000)
     assert np.array_equal(full[:, [3, 999, 500]], part)
-    assert not np.array_equal(full, np.asarray(K.edge_bits(kw, idx, 8, 5)))  # step matters
-    assert not np.array_equal(full, np.asarray(K.edge_bits(K.seed_key_words(124), idx, 7, 5)))
+    assert not np.array_equal(full, np.asarray(_edge_bits(kw, idx, step + 1, 5)))  # step matters
+    assert not np.array_equal(full, np.asarray(_edge_bits(K.seed_key_words(124), idx, step, 5)))
 
 
 @pytest.mark.parametrize("q", [0.3, 0.9999])
@@ -71,7 +83,7 @@ def test_edge_frequency_binomial(q):
     model = jc.IIDModel(jc.paper4(), q)
     n = 200_000
     idx = jnp.arange(n, dtype=jnp.uint32)
-    _, b = _draw(model, K.edge_bits(K.seed_key_words(5), idx, 3, 4), None)
+    _, b = _draw(model, _edge_bits(K.seed_key_words(5), idx, 3, 4), None)
     freq = b.mean(axis=1)
     z = (freq - q) / np.sqrt(q * (1 - q) / n)
     assert np.all(np.abs(z) < 4.5), z
@@ -81,7 +93,7 @@ def test_edge_frequency_binomial(q):
 
 
 def test_thresholds_honour_q_exactly():
-    thr, always = K.on_thresholds(jnp.array([0.0, 0.25, 0.5, 1.0], jnp.float32))
+    thr, always = jax.jit(K.on_thresholds)(jnp.array([0.0, 0.25, 0.5, 1.0], jnp.float32))
     assert np.asarray(thr).tolist()[:3] == [0, 2**30, 2**31]
     assert np.asarray(always).tolist() == [False, False, False, True]
     m = jc.IIDModel(jc.Graph(5, [(0, 1), (1, 2), (2, 3), (3, 4)]), [1e-300, 0.25, 0.5, 1.0])
@@ -103,10 +115,11 @@ def test_float64_thresholds():
 def test_markov_draws_use_previous_state():
     m = jc.MarkovModel(jc.paper4(), p=0.2, q=0.7)
     n = 100_000
-    words = K.edge_bits(K.seed_key_words(0), jnp.arange(n, dtype=jnp.uint32), 1, 4)
-    ones, zeros = jnp.ones(n, bool), jnp.zeros(n, bool)
-    on = _draw(m, words, pack_bits([ones] * 4))[1].mean(1)
-    off = _draw(m, words, pack_bits([zeros] * 4))[1].mean(1)
+    words = _edge_bits(K.seed_key_words(0), jnp.arange(n, dtype=jnp.uint32), 1, 4)
+    ones, zeros = np.ones(n, bool), np.zeros(n, bool)
+    pack = jax.jit(lambda b: pack_bits([b] * 4))
+    on = _draw(m, words, pack(ones))[1].mean(1)
+    off = _draw(m, words, pack(zeros))[1].mean(1)
     se = np.sqrt(0.25 / n)
     assert np.all(np.abs(on - 0.8) < 4.5 * se) and np.all(np.abs(off - 0.7) < 4.5 * se)
 
@@ -148,7 +161,8 @@ def test_consensus_step_matches_dense_matrix(graph, unroll):
     t = 16
     x = rng.normal(size=(graph.n, t))
     b = rng.random((graph.num_edges, t)) < 0.5
-    got = K.consensus_step(graph, jnp.asarray(x), jnp.asarray(b), 0.37, unroll=unroll)
+    step = jax.jit(lambda x, b: K.consensus_step(graph, x, b, 0.37, unroll=unroll))
+    got = step(x, b)
     want = _dense_step(graph, x, b, 0.37)
     np.testing.assert_allclose(np.asarray(got), want, rtol=1e-12, atol=1e-12)
 
@@ -158,8 +172,9 @@ def test_consensus_step_exact_copy():
     g = jc.paper4()
     x = jnp.array([[0.1], [0.7], [1.3], [2.9]], jnp.float32)
     b = jnp.array([[True], [False], [False], [True]])
-    for unroll in (True, False):
-        y = np.asarray(K.consensus_step(g, x, b, 1.0, unroll=unroll))
+    steps = jax.jit(lambda x, b: [K.consensus_step(g, x, b, 1.0, unroll=u) for u in (True, False)])
+    for y in steps(x, b):
+        y = np.asarray(y)
         assert y[1, 0] == np.float32(0.1) and y[3, 0] == np.float32(1.3)
         assert y[0, 0] == np.float32(0.1) and y[2, 0] == np.float32(1.3)
 
@@ -229,9 +244,9 @@ def test_step_values_against_float64_reference():
     x[:, 7] = [3e38, -3e38, 0, 0, 0]  # X overflows float32
     valid = np.arange(64) < 60
     with jax.enable_x64(True):
-        v0, v1 = (np.asarray(v) for v in K.step_values(jnp.asarray(x), jnp.asarray(valid)))
-        x64 = jnp.asarray(x, jnp.float64)
-        w0, w1 = (np.asarray(v) for v in K.step_values(x64, jnp.asarray(valid)))
+        step_values = jax.jit(K.step_values)
+        v0, v1 = (np.asarray(v) for v in step_values(x, valid))
+        w0, w1 = (np.asarray(v) for v in step_values(x.astype(np.float64), valid))
     xf = x.astype(np.float64)
     with np.errstate(invalid="ignore", over="ignore"):
         big_x = x.max(0) - x.min(0)
@@ -245,3 +260,27 @@ def test_step_values_against_float64_reference():
     # float64 states: the same values where float32 was fine, and X is now finite at path 7
     assert (w0[7] > 0) and np.all((w0 >= 0) == (use | (np.arange(64) == 7)))
     np.testing.assert_allclose(w1[use], d2[use], rtol=1e-13)
+
+
+@pytest.mark.parametrize("dtype", [np.float64, np.float32])
+def test_cumsum_is_numpys_cumsum_bit_for_bit(dtype):
+    """The samplers' running sums add in `np.cumsum`'s order (the host's draw tables are
+    computed with it): the same bits, along any axis, reversed too, on signed zeros, infinities
+    and NaNs, compiled."""
+    rng = np.random.default_rng(5)
+    f = jax.jit(K.cumsum, static_argnames=("axis", "reverse"))
+    with jax.enable_x64(dtype == np.float64):
+        for shape in [(1,), (2,), (16, 33), (3, 100, 5)]:
+            x = (rng.standard_normal(shape) * 10.0 ** rng.integers(-8, 8, shape)).astype(dtype)
+            x.flat[0] = -0.0
+            if x.size > 4:
+                x.flat[[1, 2, 3]] = [np.inf, -np.inf, np.nan]
+            for axis in range(-1, len(shape)):
+                for reverse in (False, True):
+                    with np.errstate(invalid="ignore"):  # inf + -inf
+                        want = np.flip(np.cumsum(np.flip(x, axis), axis), axis) if reverse else (
+                            np.cumsum(x, axis))  # fmt: skip
+                    got = np.asarray(f(x, axis=axis, reverse=reverse))
+                    assert got.dtype == x.dtype
+                    np.testing.assert_array_equal(got, want)
+                    assert np.array_equal(np.signbit(got), np.signbit(want))

@@ -364,3 +364,18 @@ def test_a_model_without_array_draws_is_refused_past_the_written_out_size():
     big = NodeFailureModel(jc.cycle(n), 0.5)
     with pytest.raises(jc.InputError, match=f"limited to {ROWS_MAX_EDGES} edges.*has {n}"):
         jc.simulate(big, 0.5, None, x_init="normal", paths=10, steps=2, progress=False)
+
+
+def test_metadata_records_the_xla_options_that_compiled_the_program():
+    from jaxcons._engine.core import compiler_options
+    from jaxcons._estimators.guided import guided_compiler_options
+
+    m = jc.IIDModel(jc.paper4(), 0.5)
+    kw = dict(paths=512, steps=3, seed=1, progress=False)
+    plain = jc.simulate(m, 1.0, [5.0, 2.0, 1.0, 1.0], estimator="plain", kernel="xla", **kw)
+    assert plain.metadata["xla_options"] == dict(sorted(compiler_options().items()))
+    guided = jc.simulate(m, 1.0, [5.0, 2.0, 1.0, 1.0], estimator="guided", **kw)
+    assert guided.metadata["xla_options"] == dict(sorted(guided_compiler_options().items()))
+    if jc.native_status().available:
+        native = jc.simulate(m, 1.0, [5.0, 2.0, 1.0, 1.0], estimator="plain", kernel="native", **kw)
+        assert native.metadata["xla_options"] is None  # its tiles run no XLA program

@@ -27,6 +27,31 @@ __all__ = [
     "threefry2x32",
 ]
 
+
+def cumsum(x: Array, axis: int = 0, *, reverse: bool = False) -> Array:
+    """Running sums of `x` along `axis`, added in index order (from the last entry with
+    `reverse=True`): `np.cumsum`'s additions, so the same bits as the host's tables.
+
+    A loop over the axis (`lax.scan`, O(n) additions). `jnp.cumsum` lowers on a CPU to a
+    windowed reduction, O(n^2) additions, which XLA's CPU compiler emits as a slow loop: the
+    guided samplers draw from cumulative sums over the modes or edges at every step.
+    """
+    v = jnp.moveaxis(jnp.asarray(x), axis, 0)
+    if reverse:
+        v = jnp.flip(v, 0)
+    if v.shape[0] > 1:
+
+        def add(c, row):
+            c = c + row
+            return c, c
+
+        _, rest = jax.lax.scan(add, v[0], v[1:])
+        v = jnp.concatenate([v[:1], rest], 0)
+    if reverse:
+        v = jnp.flip(v, 0)
+    return jnp.moveaxis(v, 0, axis)
+
+
 #: Graphs with at most this many edges get a statically unrolled update; larger ones use
 #: gather + segment_sum.
 UNROLL_MAX_EDGES = 64

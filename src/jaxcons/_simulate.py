@@ -24,6 +24,7 @@ from . import _selfcheck
 from ._distributed import check_same_everywhere
 from ._engine import Plan, budget, make_plan, run, trace
 from ._engine.budget import check_program_size
+from ._engine.core import program_options
 from ._engine.rng import GENERATORS, AbstractGenerator, as_generator, seed_key_words
 from ._errors import InputError
 from ._estimate import BLOCK, effective_eps
@@ -297,6 +298,9 @@ def _describe(model, a: _Args, plan: Plan, name: str, est) -> tuple[dict, dict]:
         "block": BLOCK,
         "kernel": kernel,
         "layout": getattr(est, "layout", "rows"),
+        # the options can move a state's last bit (`COMPILER_OPTIONS`); the native kernel's
+        # tiles run no XLA program
+        "xla_options": program_options(est) if kernel == "xla" else None,
     }
     metadata = {
         "seed": a.seed,
@@ -326,6 +330,7 @@ def _describe(model, a: _Args, plan: Plan, name: str, est) -> tuple[dict, dict]:
         "kernel": tile_kernel(kernel).describe(),
         "kernel_status": tile_kernel(kernel).record(),
         "layout": fp["layout"],
+        "xla_options": fp["xla_options"],
         "edge_order": [list(e) for e in model.graph.edges],
         "library": "jaxcons",
         "version": _version(),

@@ -381,6 +381,11 @@ def _options(est: AbstractEstimator) -> tuple:
     return tuple(sorted((compiler_options() if opts is None else opts).items()))
 
 
+def program_options(est: AbstractEstimator) -> dict:
+    """The XLA compiler options `est`'s programs are compiled with (sorted by name)."""
+    return dict(_options(est))
+
+
 # ---------------------------------------------------------------------------------- host loop
 def shares(plan: Plan, first: int):
     """`(starts, counts, valid)` per device for the chunk whose first path is `first`: each

@@ -20,6 +20,7 @@ import jax.numpy as jnp
 import numpy as np
 from jaxtyping import Array, Bool, Float, UInt32
 
+from .._kernels import cumsum
 from .guided_draw import bit_ratio, draw_bit, edge_setup
 
 #: Graphs with at most this many edges get the edge-by-edge loop unrolled; larger ones a loop
@@ -64,7 +65,7 @@ def iid_edges_step(
     x, _, _, dx, hd, var, y = edge_setup(x, H, s, q, a, src, dst, centre=False)
     s = jnp.asarray(s, jnp.float64)
     q = jnp.asarray(q, jnp.float64)
-    tail = jnp.flip(jnp.cumsum(jnp.flip(var, 0), 0), 0)  # tail[e] = sum_{f >= e}
+    tail = cumsum(var, 0, reverse=True)  # tail[e] = sum_{f >= e}
     tail = jnp.concatenate([tail[1:], jnp.zeros_like(tail[:1])], 0)  # sum_{f > e}
     Hy = H @ y
     yHy = jnp.sum(y * Hy, 0)

@@ -10,6 +10,7 @@ from __future__ import annotations
 import jax.numpy as jnp
 from jaxtyping import Array, Bool, Float, Int, UInt32
 
+from .._kernels import cumsum
 from .guided_draw import TWO32
 
 
@@ -71,7 +72,7 @@ def markov_modes_step(
     num = jnp.where(z[None, :] > 0, num, prior)
     zz = jnp.sum(num, 0)
     if forced is None:
-        cum = jnp.cumsum(num, 0) / zz[None, :]
+        cum = cumsum(num, 0) / zz[None, :]
         C = jnp.floor(jnp.clip(cum, 0.0, 1.0) * TWO32)
         C = C.at[M - 1].set(TWO32)
         w = word.astype(jnp.float64)

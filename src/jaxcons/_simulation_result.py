@@ -36,7 +36,8 @@ class SimulationResult:
     - `trajectories`: `None` or shape `(steps+1, N, keep_paths)`, the states of paths `0..K-1`.
     - `warnings`: human-readable caveats (non-finite states, heavy tails, no spanning tree).
     - `metadata`: seed, model, schedule, graph, paths, steps, dtype, chunk size, block size, number
-      of devices, PRNG, library version, initial state.
+      of devices, PRNG, library version, initial state; what ran: estimator, kernel, layout and
+      the XLA compiler options of its program (`xla_options`, `None` for native tiles).
     """
 
     k: np.ndarray

@@ -379,3 +379,39 @@ def test_metadata_records_the_xla_options_that_compiled_the_program():
     if jc.native_status().available:
         native = jc.simulate(m, 1.0, [5.0, 2.0, 1.0, 1.0], estimator="plain", kernel="native", **kw)
         assert native.metadata["xla_options"] is None  # its tiles run no XLA program
+
+
+@pytest.mark.parametrize(
+    "estimator,kernel", [("plain", "xla"), ("plain", "native"), ("guided", "auto")]
+)
+def test_a_new_x0_threshold_or_path_count_runs_the_same_program(estimator, kernel):
+    """A sweep over initial states, `eps` or path counts (within one tile size) compiles once:
+    none of them is part of the compiled program's key (the threshold that follows `x0` and
+    the tail's entry count that follows the path count are operands or host-side only)."""
+    if kernel == "native" and not jc.native_status().available:
+        pytest.skip(f"native kernel: {jc.native_status()}")
+    m = jc.IIDModel(jc.paper4(), 0.5)
+    kw = dict(estimator=estimator, kernel=kernel)
+    first = _run(m, 1.0, **kw)
+    compiles = []
+
+    def listen(event, duration, **_):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(duration)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        other_x0 = _run(m, 1.0, x0=[4.0, 3.0, 1.0, 0.0], **kw)
+        other_eps = _run(m, 1.0, eps=2.0, **kw)
+        fewer = _run(m, 1.0, paths=3000, **kw)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert compiles == []
+    assert first.metadata["tile"] == fewer.metadata["tile"]
+    # the operands took effect: another spread, another threshold, fewer paths
+    assert other_x0.mean_X2[0] == 16.0 and first.mean_X2[0] == 16.0
+    assert not np.array_equal(other_x0.mean_d2, first.mean_d2)
+    assert np.array_equal(other_eps.mean_X2, first.mean_X2)
+    assert np.all(other_eps.frac_below_eps >= first.frac_below_eps)
+    assert np.any(other_eps.frac_below_eps > first.frac_below_eps)
+    assert fewer.paths == 3000

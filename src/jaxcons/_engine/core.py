@@ -329,6 +329,7 @@ class _StaticHalf:
 
 def _compiled(est: AbstractEstimator, plan: Plan, rng: AbstractGenerator):
     """The compiled program for `est` under `plan`, and the estimator's array half."""
+    est = est.program_view()
     dyn, static = eqx.partition(est, eqx.is_array)
     half = _StaticHalf(static)
     dyn_struct = jax.tree_util.tree_map(lambda v: jax.ShapeDtypeStruct(v.shape, v.dtype), dyn)
@@ -597,6 +598,7 @@ def run(
 def trace(est: AbstractEstimator, key_words, rng: AbstractGenerator, paths: int, tile: int):
     """`est.trace(state)` for the states `0..K` of paths `0..tile-1` (one tile, one device):
     a pytree of NumPy arrays with leading axis `K + 1`. Paths at or beyond `paths` are padding."""
+    est = est.program_view()
     dyn, static = eqx.partition(est, eqx.is_array)
     return _tracer(_StaticHalf(static), rng, tile, _options(est))(
         dyn, jnp.asarray(key_words, jnp.uint32), jnp.asarray(paths, jnp.uint32)

@@ -58,6 +58,7 @@ import abc
 from typing import Any, ClassVar, NamedTuple
 
 import equinox as eqx
+import jax
 import numpy as np
 from jaxtyping import Array, Bool, PyTree, UInt32
 
@@ -120,6 +121,14 @@ class TileContext(eqx.Module):
         if prev is None:
             return model.draw_initial_array(words), rng_state
         return model.draw_next_array(words, prev), rng_state
+
+
+def run_operand(v):
+    """A run's scalar setting (such as the `frac_below_eps` threshold, which follows `x0`) as a
+    float64 0-d array: an operand of the compiled program, so that a new value does not make a
+    new program (a Python float would be part of its cache key). A JAX array (a tracer inside a
+    transformation) is kept as it is."""
+    return v if isinstance(v, jax.Array) else np.asarray(v, np.float64)
 
 
 class AbstractAccumulator(abc.ABC):
@@ -220,6 +229,12 @@ class AbstractEstimator(eqx.Module):
         """`(smallest, largest)` tile (paths per inner scan, powers of two). `"blocks"`
         estimators need tiles that are multiples of `BLOCK`."""
         return (BLOCK, 8192)
+
+    def program_view(self) -> AbstractEstimator:
+        """The estimator as its compiled program sees it: settings that only the host uses
+        (e.g. how many tail entries the accumulator keeps, which follows the path count) set to
+        a neutral value, so that they do not key another compilation. Default: `self`."""
+        return self
 
     def xla_options(self) -> dict | None:
         """XLA compiler options for this estimator's program; `None`: the engine's defaults

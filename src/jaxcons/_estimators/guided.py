@@ -10,6 +10,7 @@ float64 enabled).
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 from typing import Any, ClassVar
 
@@ -31,7 +32,7 @@ from .._kernels import consensus_step, open_uniform, step_values
 from .._spectral.operators import host_params
 from . import guided_dispatch as dispatch
 from . import proposals
-from .base import BLOCK, AbstractEstimator, Column
+from .base import BLOCK, AbstractEstimator, Column, run_operand
 from .guided_edges import UNROLL_EDGES
 from .guided_modes import markov_modes_step, mode_bits
 from .guided_moments import GUIDED_COLUMNS, GuidedMoments, weighted_columns
@@ -109,7 +110,7 @@ class GuidedEstimator(AbstractEstimator):
     delta: float = eqx.field(static=True)  # defensive constant added to the value function
     steps: int = eqx.field(static=True)
     x_init: str = eqx.field(static=True)
-    eps: float = eqx.field(static=True)
+    eps: Any = eqx.field(converter=run_operand)  # () float64 threshold of frac_below_eps
     dtype: Any = eqx.field(static=True)
     src: tuple = eqx.field(static=True)
     dst: tuple = eqx.field(static=True)
@@ -224,7 +225,7 @@ class GuidedEstimator(AbstractEstimator):
             defense_name=name,
             steps=K,
             x_init=x_init,
-            eps=float(eps),
+            eps=run_operand(float(eps)),
             dtype=jnp.dtype(dtype),
             src=tuple(int(v) for v in src),
             dst=tuple(int(v) for v in dst),
@@ -235,6 +236,10 @@ class GuidedEstimator(AbstractEstimator):
 
     def num_steps(self) -> int:
         return self.steps
+
+    def program_view(self) -> GuidedEstimator:
+        # the tail's `m` and `keep` follow the path count and serve the host's accumulator only
+        return dataclasses.replace(self, tail=(self.tail[0], 0, 0))
 
     @property
     def layout(self) -> str:

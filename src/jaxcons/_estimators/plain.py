@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import functools
 
 import equinox as eqx
@@ -22,7 +23,7 @@ from .._kernels import (
     step_values,
 )
 from .._network.base import AbstractNetworkModel
-from .base import BLOCK, AbstractEstimator, Column, TileContext
+from .base import BLOCK, AbstractEstimator, Column, TileContext, run_operand
 
 #: How a tile's per-step program is laid out: `"rows"` writes the graph out (one array per node
 #: and edge group: fastest for small graphs, but the program grows with the graph), `"arrays"`
@@ -61,8 +62,9 @@ class PlainEstimator(AbstractEstimator):
     """Sample paths of `x(k+1) = (I - s_k L(k)) x(k)` and their per-step block statistics.
 
     **Fields:** `model`; `x0` shape `(N,)` (used when `x_init="fixed"`); `step_sizes` shape
-    `(K,)`, the `s_k` in the state dtype; static: `x_init` (`"fixed"`, `"normal"`, `"uniform"`),
-    `dtype`, `eps` (threshold of `n_below`), `keep` (trajectories recorded by `trace`),
+    `(K,)`, the `s_k` in the state dtype; `eps` shape `()` float64, the threshold of `n_below`
+    (`run_operand`); static: `x_init` (`"fixed"`, `"normal"`, `"uniform"`),
+    `dtype`, `keep` (trajectories recorded by `trace`),
     `kernel`: the name of a registered tile kernel (`TILE_KERNELS`): `"xla"` (the engine's scan)
     or `"native"` (the whole tile in the native CPU kernel, `jaxcons._native`, the same blocks
     to rounding), `tables`: that kernel's host-side data (`TileKernel.prepare`; for the native
@@ -82,7 +84,7 @@ class PlainEstimator(AbstractEstimator):
     step_sizes: Float[Array, " K"]
     x_init: str = eqx.field(static=True)
     dtype: object = eqx.field(static=True)
-    eps: float = eqx.field(static=True)
+    eps: Float[Array, ""] = eqx.field(converter=run_operand)
     keep: int = eqx.field(static=True, default=0)
     kernel: str = eqx.field(static=True, default="xla")
     tables: tuple | None = None
@@ -121,6 +123,10 @@ class PlainEstimator(AbstractEstimator):
             t = arrays_tile(self.model)
             return (t, t)
         return super().tile_bounds()
+
+    def program_view(self) -> PlainEstimator:
+        # the tail's `m` and `keep` follow the path count and serve the host's accumulator only
+        return dataclasses.replace(self, tail=(self.tail[0], 0, 0))
 
     def _draw(self, ctx: TileContext, rs, step, prev):
         if self._unrolled:

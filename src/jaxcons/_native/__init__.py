@@ -565,6 +565,7 @@ def plain_blocks(est, ctx, isa: str | None = None, *, fuse: bool = True):
         est.step_sizes,
         jnp.asarray(graph.weights, est.dtype),
         jnp.asarray(table, jnp.uint32),
+        jnp.asarray(est.eps, jnp.float64),  # an operand: a new threshold, the same program
         src=np.asarray(graph.src, np.int64),
         dst=np.asarray(graph.dst, np.int64),
         n=np.int64(graph.n),
@@ -572,7 +573,6 @@ def plain_blocks(est, ctx, isa: str | None = None, *, fuse: bool = True):
         markov=isinstance(model, MarkovModel),
         rounds=np.int64(getattr(ctx.rng, "rounds", 20)),  # xoshiro128++: seeded by Threefry-20
         xoshiro=isinstance(ctx.rng, Xoshiro128pp),
-        eps=np.float64(est.eps),
         lanes=np.int64(lanes),  # 0: no tail column (its one-entry buffer is not written)
         leaves=np.asarray(leaves, np.int64),
         columns=np.asarray(columns, np.int64),

@@ -1165,10 +1165,10 @@ static const char* make_plan(const int64_t* leaves, int64_t nleaves, const int64
 ffi::Error plain_tile(ffi::Buffer<ffi::U32> key, ffi::Buffer<ffi::U32> index,
                       ffi::Buffer<ffi::PRED> valid, ffi::AnyBuffer x0, ffi::Buffer<ffi::U32> table0,
                       ffi::AnyBuffer steps, ffi::AnyBuffer weight, ffi::Buffer<ffi::U32> table,
-                      ffi::ResultBuffer<ffi::F64> out, ffi::ResultBuffer<ffi::F64> tail,
-                      ffi::Span<const int64_t> src, ffi::Span<const int64_t> dst, int64_t n,
-                      int64_t group, bool markov, int64_t rounds, bool xoshiro, double eps,
-                      int64_t lanes, ffi::Span<const int64_t> leaves,
+                      ffi::Buffer<ffi::F64> eps_arg, ffi::ResultBuffer<ffi::F64> out,
+                      ffi::ResultBuffer<ffi::F64> tail, ffi::Span<const int64_t> src,
+                      ffi::Span<const int64_t> dst, int64_t n, int64_t group, bool markov,
+                      int64_t rounds, bool xoshiro, int64_t lanes, ffi::Span<const int64_t> leaves,
                       ffi::Span<const int64_t> columns, int64_t top, double count_scale,
                       int64_t block, bool fuse) {
   const int64_t e = static_cast<int64_t>(src.size());
@@ -1186,6 +1186,11 @@ ffi::Error plain_tile(ffi::Buffer<ffi::U32> key, ffi::Buffer<ffi::U32> index,
   for (int64_t k = 0; k < e; ++k)
     if (src[k] < 0 || src[k] >= n || dst[k] < 0 || dst[k] >= n)
       return ffi::Error::InvalidArgument("jaxcons_plain_tile: edge endpoint out of range");
+  // eps is an operand, not an attribute: a run's threshold (which follows x0) must not make
+  // a new compiled program
+  if (eps_arg.element_count() != 1)
+    return ffi::Error::InvalidArgument("jaxcons_plain_tile: eps must be one float64");
+  const double eps = eps_arg.typed_data()[0];
   if (rounds != 13 && rounds != 20)
     return ffi::Error::InvalidArgument("jaxcons_plain_tile: rounds must be 13 or 20");
   if (group != 1 && group != 2 && group != 4)
@@ -1277,6 +1282,7 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JAXCONS_CAT(jaxcons_plain_tile, JAXCONS_ARCH),
                                   .Arg<ffi::AnyBuffer>()          // step sizes (K,)
                                   .Arg<ffi::AnyBuffer>()          // edge weights (E,)
                                   .Arg<ffi::Buffer<ffi::U32>>()   // draw table of b(k+1)
+                                  .Arg<ffi::Buffer<ffi::F64>>()   // eps ()
                                   .Ret<ffi::Buffer<ffi::F64>>()   // blocks (C, K + 1, T / 512)
                                   .Ret<ffi::Buffer<ffi::F64>>()   // tail (K + 1, T / 512 lanes)
                                   .Attr<ffi::Span<const int64_t>>("src")
@@ -1286,7 +1292,6 @@ XLA_FFI_DEFINE_HANDLER_SYMBOL(JAXCONS_CAT(jaxcons_plain_tile, JAXCONS_ARCH),
                                   .Attr<bool>("markov")
                                   .Attr<int64_t>("rounds")
                                   .Attr<bool>("xoshiro")
-                                  .Attr<double>("eps")
                                   .Attr<int64_t>("lanes")
                                   .Attr<ffi::Span<const int64_t>>("leaves")
                                   .Attr<ffi::Span<const int64_t>>("columns")

@@ -384,10 +384,11 @@ def test_metadata_records_the_xla_options_that_compiled_the_program():
 @pytest.mark.parametrize(
     "estimator,kernel", [("plain", "xla"), ("plain", "native"), ("guided", "auto")]
 )
-def test_a_new_x0_threshold_or_path_count_runs_the_same_program(estimator, kernel):
-    """A sweep over initial states, `eps` or path counts (within one tile size) compiles once:
-    none of them is part of the compiled program's key (the threshold that follows `x0` and
-    the tail's entry count that follows the path count are operands or host-side only)."""
+def test_a_sweep_over_the_run_values_runs_the_same_program(estimator, kernel):
+    """A sweep over initial states, `eps`, path counts (within one tile size), step sizes,
+    seeds, edge probabilities or weights compiles once: none of them is part of the compiled
+    program's key (the threshold that follows `x0` and the tail's entry count that follows
+    the path count are an operand and host-side only)."""
     if kernel == "native" and not jc.native_status().available:
         pytest.skip(f"native kernel: {jc.native_status()}")
     m = jc.IIDModel(jc.paper4(), 0.5)
@@ -404,6 +405,17 @@ def test_a_new_x0_threshold_or_path_count_runs_the_same_program(estimator, kerne
         other_x0 = _run(m, 1.0, x0=[4.0, 3.0, 1.0, 0.0], **kw)
         other_eps = _run(m, 1.0, eps=2.0, **kw)
         fewer = _run(m, 1.0, paths=3000, **kw)
+        for model, tau, seed in (
+            (m, 1.1, 1),  # the step size
+            (m, 1.0, 2),  # the seed
+            (jc.IIDModel(jc.paper4(), 0.7), 1.0, 1),  # the edge probabilities
+            (
+                jc.IIDModel(jc.Graph(4, [(0, 1), (1, 2), (2, 1), (2, 3)], [0.5, 1, 2, 1]), 0.5),
+                1.0,
+                1,
+            ),
+        ):
+            _run(model, tau, seed=seed, **kw)
     finally:
         jax.monitoring.unregister_event_duration_listener(listen)
     assert compiles == []

@@ -427,3 +427,38 @@ def test_a_sweep_over_the_run_values_runs_the_same_program(estimator, kernel):
     assert np.all(other_eps.frac_below_eps >= first.frac_below_eps)
     assert np.any(other_eps.frac_below_eps > first.frac_below_eps)
     assert fewer.paths == 3000
+
+
+def test_chunks_that_round_to_the_same_tile_slots_share_one_program():
+    """The program holds a power of two of tile slots per device (`Plan.slots`) and runs as
+    many as a chunk needs: 5 and 7 tiles of 8192 paths run in one program of 8 slots, with the
+    same numbers as chunks of one tile (another program)."""
+    from jaxcons._engine.core import make_plan
+    from jaxcons._estimators.plain import PlainEstimator
+
+    m = jc.IIDModel(jc.paper4(), 0.5)
+    est = PlainEstimator(
+        model=m, x0=jnp.zeros(4), step_sizes=jnp.ones(3), x_init="fixed", dtype=jnp.float32, eps=0.0
+    )
+    for paths in (1, 511, 4096, 40_000, 57_000, 65_536, 70_000, 10**6):
+        for d in (1, 2, 3):
+            plan = make_plan(est, paths, devices=tuple(range(d)))
+            ntiles = plan.per_dev // plan.tile
+            assert plan.slots >= ntiles and plan.slots < 2 * ntiles
+            assert plan.slots & (plan.slots - 1) == 0
+    kw = dict(paths=40_000, steps=6, estimator="plain", kernel="xla")
+    five = _run(m, 1.0, **kw)
+    assert five.metadata["tile"] == 8192 and five.metadata["chunk_size"] == 5 * 8192
+    compiles = []
+
+    def listen(event, duration, **_):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(duration)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        seven = _run(m, 1.0, **{**kw, "paths": 57_000})
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert compiles == [] and seven.metadata["chunk_size"] == 7 * 8192
+    assert _same(five, _run(m, 1.0, **kw, chunk_size=8192))

@@ -248,7 +248,7 @@ def _check_budget(model, a: _Args, est, plan: Plan, progress: bool) -> None:
         model,
         tile=plan.tile,
         devices=len(plan.devices),
-        chunk=plan.chunk,
+        chunk=plan.slots * plan.tile * len(plan.devices),  # the program's output buffers
         steps=a.steps,
         columns=max(len(est.columns()), 1),
     )

@@ -73,6 +73,15 @@ class Plan:
     def chunk(self) -> int:
         return self.per_dev * len(self.devices)
 
+    @property
+    def slots(self) -> int:
+        """Tile slots per device of the compiled program: `per_dev // tile` rounded up to a
+        power of two. The program runs as many of them as a device's share needs (a run-time
+        trip count) and leaves the others empty, so runs whose chunks differ in size but round
+        to the same slot count (nearby path counts, other chunk sizes) share one program, for
+        at most twice the output buffer."""
+        return 1 << (self.per_dev // self.tile - 1).bit_length()
+
 
 def make_plan(
     est: AbstractEstimator,
@@ -254,16 +263,16 @@ def tile_outputs(est: AbstractEstimator, ctx: TileContext, block: int = BLOCK):
     return out, tops
 
 
-def _device_run(dyn, key, start, count, n_paths, *, half, rng, per_dev, tile):
+def _device_run(dyn, key, start, count, n_paths, *, half, rng, slots, tile):
     """The tiles of one device's share: `start` (shape `(1,)`) is its first global path index,
-    `count` (shape `(1,)`) how many of its `per_dev // tile` tile slots to run (the others stay
-    zero and are never read).
+    `count` (shape `(1,)`) how many of its `slots` tile slots to run (the others stay zero and
+    are never read).
 
     The tiles run in a `fori_loop` whose trip count is a run-time value, so XLA never sees a
     trip count of 1 (it would inline that loop's body and might fuse it differently): every
     device, chunk and tile count runs the same compiled tile program."""
     est = eqx.combine(dyn, half.static)
-    ntiles = per_dev // tile
+    ntiles = slots
     offs = jnp.arange(tile, dtype=jnp.uint32)
 
     def run_tile(t):
@@ -291,11 +300,11 @@ def _device_run(dyn, key, start, count, n_paths, *, half, rng, per_dev, tile):
 
 @functools.lru_cache(maxsize=32)
 def _runner(
-    devices: tuple, per_dev: int, tile: int, rng, half, out_ndims: tuple, treedef, options: tuple
+    devices: tuple, slots: int, tile: int, rng, half, out_ndims: tuple, treedef, options: tuple
 ):
     """A jitted `(dyn, key, starts (D,), counts (D,), n_paths) -> outputs` over `devices` with
     shard_map."""
-    fn = functools.partial(_device_run, half=half, rng=rng, per_dev=per_dev, tile=tile)
+    fn = functools.partial(_device_run, half=half, rng=rng, slots=slots, tile=tile)
     mesh = jax.sharding.Mesh(np.array(devices), ("paths",))
     P = jax.sharding.PartitionSpec
     out_specs = jax.tree_util.tree_unflatten(
@@ -338,7 +347,7 @@ def _compiled(est: AbstractEstimator, plan: Plan, rng: AbstractGenerator):
     cols = tuple(est.columns()) if est.output == "blocks" else ()
     out_ndims, out_treedef = _out_structure(half, rng, plan.tile, tuple(leaves), treedef, cols)
     run = _runner(
-        plan.devices, plan.per_dev, plan.tile, rng, half, out_ndims, out_treedef, _options(est)
+        plan.devices, plan.slots, plan.tile, rng, half, out_ndims, out_treedef, _options(est)
     )
     return run, dyn
 
@@ -523,9 +532,9 @@ def run(
 
         def own(v, first, unit):
             """The real parts of the devices' shares (views, in path order) of an output whose
-            last axis holds `per_dev // unit` entries per device."""
+            last axis holds `slots * tile // unit` entries per device."""
             _, _, valid = shares(plan, first)
-            per = plan.per_dev // unit
+            per = plan.slots * plan.tile // unit
             parts = [
                 v[..., i * per : i * per + _ceil_div(int(n), unit)] for i, n in enumerate(valid)
             ]
@@ -536,7 +545,7 @@ def run(
             each) holding a real path, in path order, as `own` cuts the block columns."""
             _, _, valid = shares(plan, first)
             lanes = tail_lanes(est)
-            per = plan.per_dev // BLOCK * lanes
+            per = plan.slots * plan.tile // BLOCK * lanes
             parts = [
                 v[..., i * per : i * per + _ceil_div(int(n), BLOCK) * lanes]
                 for i, n in enumerate(valid)

@@ -1,5 +1,6 @@
 """The Monte Carlo driver against brute-force second moments, and its invariances and errors."""
 
+import contextlib
 import os
 import subprocess
 import sys
@@ -381,6 +382,22 @@ def test_metadata_records_the_xla_options_that_compiled_the_program():
         assert native.metadata["xla_options"] is None  # its tiles run no XLA program
 
 
+@contextlib.contextmanager
+def _compilations():
+    """The XLA compilations (their durations) made inside the block."""
+    compiles = []
+
+    def listen(event, duration, **_):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(duration)
+
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        yield compiles
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+
+
 @pytest.mark.parametrize(
     "estimator,kernel", [("plain", "xla"), ("plain", "native"), ("guided", "auto")]
 )
@@ -394,14 +411,7 @@ def test_a_sweep_over_the_run_values_runs_the_same_program(estimator, kernel):
     m = jc.IIDModel(jc.paper4(), 0.5)
     kw = dict(estimator=estimator, kernel=kernel)
     first = _run(m, 1.0, **kw)
-    compiles = []
-
-    def listen(event, duration, **_):
-        if event == "/jax/core/compile/backend_compile_duration":
-            compiles.append(duration)
-
-    jax.monitoring.register_event_duration_secs_listener(listen)
-    try:
+    with _compilations() as compiles:
         other_x0 = _run(m, 1.0, x0=[4.0, 3.0, 1.0, 0.0], **kw)
         other_eps = _run(m, 1.0, eps=2.0, **kw)
         fewer = _run(m, 1.0, paths=3000, **kw)
@@ -416,8 +426,6 @@ def test_a_sweep_over_the_run_values_runs_the_same_program(estimator, kernel):
             ),
         ):
             _run(model, tau, seed=seed, **kw)
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listen)
     assert compiles == []
     assert first.metadata["tile"] == fewer.metadata["tile"]
     # the operands took effect: another spread, another threshold, fewer paths
@@ -449,16 +457,7 @@ def test_chunks_that_round_to_the_same_tile_slots_share_one_program():
     kw = dict(paths=40_000, steps=6, estimator="plain", kernel="xla")
     five = _run(m, 1.0, **kw)
     assert five.metadata["tile"] == 8192 and five.metadata["chunk_size"] == 5 * 8192
-    compiles = []
-
-    def listen(event, duration, **_):
-        if event == "/jax/core/compile/backend_compile_duration":
-            compiles.append(duration)
-
-    jax.monitoring.register_event_duration_secs_listener(listen)
-    try:
+    with _compilations() as compiles:
         seven = _run(m, 1.0, **{**kw, "paths": 57_000})
-    finally:
-        jax.monitoring.unregister_event_duration_listener(listen)
     assert compiles == [] and seven.metadata["chunk_size"] == 7 * 8192
     assert _same(five, _run(m, 1.0, **kw, chunk_size=8192))

@@ -419,6 +419,37 @@ def test_ctrl_c_while_writing_leaves_no_temporary(tmp_path, monkeypatch, when):
     assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
 
 
+def test_ctrl_c_while_a_checkpoint_is_written_keeps_the_new_checkpoint(tmp_path, monkeypatch):
+    """A SIGINT that arrives while a checkpoint is serialised (here: sent from inside
+    `np.savez`; in a real run it can land inside NumPy's zip writer, whose clean-up then fails
+    with its own error) is held back until the file is written: the KeyboardInterrupt comes
+    after, and the checkpoint on disk is the complete new one."""
+    import signal
+
+    import numpy as np
+
+    from jaxcons import _checkpoint
+    from jaxcons._estimate import StreamingMoments
+
+    real_savez = np.savez
+
+    def savez(*a, **k):
+        os.kill(os.getpid(), signal.SIGINT)
+        return real_savez(*a, **k)
+
+    monkeypatch.setattr(np, "savez", savez)
+    acc = StreamingMoments.zeros(3)
+    acc.paths_done = 7
+    path, fp = tmp_path / "run.ckpt.npz", {"seed": 1}
+    with pytest.raises(KeyboardInterrupt):
+        _checkpoint.save_checkpoint(path, fp, acc, None)
+    monkeypatch.setattr(np, "savez", real_savez)
+    loaded, traj = _checkpoint.load_checkpoint(path, fp)
+    assert loaded.paths_done == 7 and traj is None
+    assert [p.name for p in tmp_path.iterdir()] == ["run.ckpt.npz"]
+    assert signal.getsignal(signal.SIGINT) is signal.default_int_handler
+
+
 def test_devices_and_symlinks_are_written_in_place(folder, capsys):
     (folder / "real.json").write_text("")
     os.symlink("real.json", folder / "link.json")

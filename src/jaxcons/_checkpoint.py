@@ -11,7 +11,7 @@ import numpy as np
 
 from ._errors import CheckpointError
 from ._estimate import StreamingMoments
-from ._io import atomic_write_bytes
+from ._io import atomic_write_bytes, sigint_held
 
 #: Version of the file layout; a checkpoint of another version is refused.
 CHECKPOINT_FORMAT = 3
@@ -23,17 +23,22 @@ def save_checkpoint(
     acc: StreamingMoments,
     trajectories: np.ndarray | None,
 ) -> None:
-    """Write the run's state atomically (`np.savez` to memory, temp file, `os.replace`)."""
-    buf = io.BytesIO()
-    extra = {} if trajectories is None else {"trajectories": trajectories}
-    np.savez(
-        buf,
-        format=np.array(CHECKPOINT_FORMAT),
-        fingerprint=np.array(json.dumps(fingerprint, sort_keys=True)),
-        **acc.arrays(),
-        **extra,
-    )
-    atomic_write_bytes(path, buf.getvalue())
+    """Write the run's state atomically (`np.savez` to memory, temp file, `os.replace`).
+
+    A Ctrl-C during the write takes effect right after it (`sigint_held`): the checkpoint on
+    disk is then the new one, and the `KeyboardInterrupt` is the run's own, not an error of
+    NumPy's zip writer interrupted half-way (which would read as a failure of the library)."""
+    with sigint_held():
+        buf = io.BytesIO()
+        extra = {} if trajectories is None else {"trajectories": trajectories}
+        np.savez(
+            buf,
+            format=np.array(CHECKPOINT_FORMAT),
+            fingerprint=np.array(json.dumps(fingerprint, sort_keys=True)),
+            **acc.arrays(),
+            **extra,
+        )
+        atomic_write_bytes(path, buf.getvalue())
 
 
 def load_checkpoint(path: str | os.PathLike, fingerprint: dict, from_arrays=None):

@@ -490,7 +490,7 @@ def write_bytes(path: str | os.PathLike, data: bytes, what: str | None = None) -
 
 
 @contextlib.contextmanager
-def _sigint_held():
+def sigint_held():
     """Hold Ctrl-C (SIGINT) back while files are written and renamed, and raise the
     `KeyboardInterrupt` as soon as they are: an interrupt between creating a temporary file and
     renaming it would otherwise leave the file behind. Only in the main thread and only where
@@ -518,13 +518,13 @@ def write_all(items: Mapping[str, tuple[str | os.PathLike, bytes]]) -> None:
     written are they renamed over their targets. A failure before the renames leaves nothing
     behind. Devices, pipes, links and stdout are written in place after the temporary files.
     A Ctrl-C while the temporary files are written, or renamed, takes effect right after that
-    phase (`_sigint_held`); one while a device or pipe is written, at once. A symbolic link is
+    phase (`sigint_held`); one while a device or pipe is written, at once. A symbolic link is
     followed: its target is written to a temporary file in the target's folder and replaced.
     """
     temps: list[tuple[str, str, str, str]] = []  # (temporary, target, what, path as given)
     in_place: list[tuple[str, str, bytes]] = []
     try:
-        with _sigint_held():
+        with sigint_held():
             for what, (path, data) in items.items():
                 path = os.fspath(path)
                 target = path if path == STDOUT else _target(path)
@@ -538,7 +538,7 @@ def write_all(items: Mapping[str, tuple[str | os.PathLike, bytes]]) -> None:
                 _write_stdout(data, what, stream)
             else:
                 _write_in_place(path, data, what)
-        with _sigint_held():
+        with sigint_held():
             for k, (tmp, target, what, path) in enumerate(temps):
                 try:
                     os.replace(tmp, target)

@@ -225,7 +225,7 @@ class GuidedEstimator(AbstractEstimator):
             defense_name=name,
             steps=K,
             x_init=x_init,
-            eps=run_operand(float(eps)),
+            eps=float(eps),  # an operand: the field converts it (run_operand)
             dtype=jnp.dtype(dtype),
             src=tuple(int(v) for v in src),
             dst=tuple(int(v) for v in dst),

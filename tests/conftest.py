@@ -10,20 +10,51 @@ BLAS threads: the suite runs on as many workers as the machine has cores, so eac
 NumPy/SciPy BLAS runs one thread (a pool per worker would oversubscribe the cores, and OpenBLAS
 threads spin while they wait for work). Subprocesses started by tests inherit the setting.
 
+Compiled programs: the suite's processes (its workers, the command lines and notebook kernels
+that tests start) share one JAX compilation cache, a temporary directory made by the first
+process and removed by it at the end. Many tests run the same program (same model structure,
+estimator and tile) in different processes; a process that finds it in the cache loads it
+instead of compiling it again. A loaded program is the compiled one, so results are the same
+bits. A ``JAX_COMPILATION_CACHE_DIR`` set by the caller is used as it is and kept.
+
 Devices: JAX's backend starts when this file is imported, with one CPU device (the API's
 default), whatever test a worker runs first.
 """
 
 import gc
 import os
+import shutil
+import tempfile
 
 # libraries loaded from now on (SciPy's own BLAS, subprocesses) read the variable; those
 # already loaded (NumPy's, loaded by a plugin) are limited at run time
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
+# Set before JAX is imported here and inherited by every process the suite starts (xdist's
+# workers are started after this file is imported by the controlling process). Programs that
+# compile in well under a second are cached too: most of the suite's programs are small.
+_OWN_CACHE = None
+if "JAX_COMPILATION_CACHE_DIR" not in os.environ:
+    _OWN_CACHE = tempfile.mkdtemp(prefix="jaxcons-tests-xla-cache-")
+    os.environ["JAX_COMPILATION_CACHE_DIR"] = _OWN_CACHE
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS", "0")
+os.environ.setdefault("JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES", "0")
+
 import jax  # noqa: E402
 import pytest  # noqa: E402
 import threadpoolctl  # noqa: E402
+
+# JAX may have been imported by a plugin before this file, its options read from the
+# environment already
+jax.config.update("jax_compilation_cache_dir", os.environ["JAX_COMPILATION_CACHE_DIR"])
+jax.config.update(
+    "jax_persistent_cache_min_compile_time_secs",
+    float(os.environ["JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS"]),
+)
+jax.config.update(
+    "jax_persistent_cache_min_entry_size_bytes",
+    int(os.environ["JAX_PERSISTENT_CACHE_MIN_ENTRY_SIZE_BYTES"]),
+)
 
 # Python's cyclic garbage collector: tracing and lowering create many short-lived objects, and
 # with the default thresholds a full collection walks every live object (JAX's, SciPy's,
@@ -59,3 +90,9 @@ def _test_float64(request):
             yield
     else:
         yield
+
+
+def pytest_unconfigure(config):
+    # only the process that made the cache removes it (workers and subprocesses inherit it)
+    if _OWN_CACHE is not None:
+        shutil.rmtree(_OWN_CACHE, ignore_errors=True)

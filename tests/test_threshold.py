@@ -12,8 +12,8 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 import scipy.linalg
-from helpers import zoo
-from test_spectral import bf_rho_iid, bf_rho_markov
+from helpers import subgraphs, zoo
+from test_spectral import bf_markov_matrix, bf_rho_iid, bf_rho_markov
 
 import jaxcons as jc
 
@@ -98,8 +98,9 @@ def test_spanning_tree_required_and_bad_options():
         jc.tau_dagger(m, tol=0.5)
     with pytest.raises(jc.InputError, match="does not straddle"):
         jc.tau_dagger(m, method="bisect", bracket=(0.1, 0.2))
-    with pytest.raises(jc.InputError, match="i.i.d. model only"):
-        jc.tau_dagger(jc.MarkovModel(jc.paper4(), 0.5, 0.5), method="geneig")
+    # the Markov eigenproblem is dense: refused past its size, naming it
+    with pytest.raises(jc.InputError, match=r"2\^\|E\| \(N-1\)\^2 = 12544"):
+        jc.tau_dagger(jc.MarkovModel(jc.cycle(8), 0.5, 0.5), method="geneig")
 
 
 def test_float64_policy():
@@ -268,8 +269,15 @@ def test_solver_non_convergence_raises_or_is_marked(monkeypatch):
     monkeypatch.setattr(
         radius, "solve_radius", lambda *a, **k: orig(*a, **{**k, "maxiter": 1, "method": "power"})
     )
+    m4 = jc.MarkovModel(jc.cycle(4), 0.6, 0.9)
     with pytest.raises(jc.SolverError, match="did not converge"):
-        jc.tau_dagger(jc.MarkovModel(jc.cycle(4), 0.6, 0.9))
+        jc.tau_dagger(m4, method="brent")
+    # under auto, a small mode space still has the quadratic eigenproblem (no eigen-solve of
+    # rho in the root): the same threshold as without the failing solver, and the note says so
+    r = jc.tau_dagger(m4)
+    monkeypatch.undo()
+    assert r.method == "geneig" and "root finds failed" in r.note
+    assert abs(r.tau - jc.tau_dagger(m4).tau) <= 1e-9 * r.tau
 
 
 def test_spanning_tree_refused_by_every_mean_square_analysis():
@@ -678,3 +686,68 @@ def test_solver_arguments_are_checked_before_the_work(call, text):
     check it asks for), or failed inside optax."""
     with pytest.raises(jc.InputError, match=re.escape(text)):
         call(jc.IIDModel(jc.paper4(), 0.5))
+
+
+@pytest.mark.parametrize(
+    "graph,p,q,weights",
+    [
+        ("paper4", 0.3, 0.5, None),
+        ("cycle3", [0.2, 0.5, 0.7], [0.9, 0.4, 0.6], None),
+        ("cycle3", 0.6, 0.9, [0.5, 1.0, 1.5]),
+    ],
+)
+def test_markov_geneig_is_the_threshold_where_newton_is_exact(graph, p, q, weights):
+    """method='geneig' for the Markov model: the first positive root of the quadratic
+    eigenproblem (T0 - I) + tau T1 + tau^2 T2 is newton's threshold, and its bracket holds by
+    enumeration of the edge modes."""
+    g = {"paper4": jc.paper4(), "cycle3": jc.cycle(3)}[graph]
+    g = g if weights is None else g.with_weights(weights)
+    m = jc.MarkovModel(g, p, q)
+    r, nt = jc.tau_dagger(m, method="geneig"), jc.tau_dagger(m, method="newton")
+    assert (r.method, r.radius_method) == ("geneig", "dense") and r.monotone
+    assert abs(r.tau - nt.tau) <= 1e-9 * nt.tau
+    lo, hi = r.bracket
+    assert lo <= r.tau <= hi and hi - lo <= 4e-10 * hi
+    assert bf_rho_markov(g, p, q, lo) < 1.0 < bf_rho_markov(g, p, q, hi)
+
+
+def _transient_limit(g, p):
+    """The `q -> 0` limit of a Markov threshold set by the modes with an edge on: `rho = 1`
+    of the enumerated operator at `q = 0` restricted to the modes other than all-off (which
+    at `q = 0` nothing enters), by bisection."""
+    n2, modes = g.n * g.n, subgraphs(g.num_edges)
+    keep = np.concatenate(
+        [np.arange(i * n2, (i + 1) * n2) for i, s in enumerate(modes) if np.any(s)]
+    )
+
+    def rho(t):
+        K = bf_markov_matrix(g, p, 0.0, t)[np.ix_(keep, keep)]
+        return np.abs(np.linalg.eigvals(K)).max()
+
+    lo, hi = 0.5, 3.0
+    assert rho(lo) < 1.0 < rho(hi)
+    for _ in range(55):
+        mid = 0.5 * (lo + hi)
+        lo, hi = (mid, hi) if rho(mid) < 1.0 else (lo, mid)
+    return 0.5 * (lo + hi)
+
+
+@pytest.mark.parametrize(
+    "graph,q", [("paper4", 1e-7), ("paper4", 1e-9), ("paper4", 1e-10), ("cycle3", 1e-10)]
+)
+def test_markov_threshold_with_a_tiny_recovery_probability(graph, q):
+    """A recovery probability far below the failure one: below the threshold rho is the
+    eigenvalue of the all-off modes, 1 - O(q), and the threshold is where an eigenvalue of
+    the modes with an edge on (stationary weight O(q)) crosses 1 with a slope of order 1. A
+    root find on rho from the stationary law converged to the smaller eigenvalue and
+    returned a threshold off by up to 1e-4 inside a bracket of 1e-11; the threshold is the
+    q -> 0 limit (computed here by enumeration) up to O(q), and its bracket's upper end is
+    above 1 by enumeration."""
+    g = {"paper4": jc.paper4(), "cycle3": jc.cycle(3)}[graph]
+    m = jc.MarkovModel(g, 0.3, q)
+    r = jc.tau_dagger(m)
+    lim = _transient_limit(g, 0.3)
+    lo, hi = r.bracket
+    assert lo <= r.tau <= hi
+    assert abs(r.tau - lim) <= 1e-6 * lim, (r.tau, lim, r.note)
+    assert bf_rho_markov(g, 0.3, q, hi) > 1.0

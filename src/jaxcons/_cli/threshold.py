@@ -44,9 +44,10 @@ def register(subparsers) -> None:
         "--method",
         choices=["auto", "circulant", "geneig", "newton", "brent", "bisect"],
         default="auto",
-        help="threshold method (auto: newton for markov; for iid, circulant on a circulant "
-        "network such as a directed cycle, newton on large graphs of small hop radius, geneig "
-        "otherwise)",
+        help="threshold method (auto: newton for markov, checked on small mode spaces and "
+        "replaced by geneig, the quadratic eigenproblem, where its bracket fails; for iid, "
+        "circulant on a circulant network such as a directed cycle, newton on large graphs of "
+        "small hop radius, geneig otherwise)",
     )
     p.add_argument(
         "--radius-method",

@@ -187,8 +187,9 @@ class CompiledMarkov:
         return _raw(*self._key, which), (self._w, self._K, jnp.float64(tau))
 
     def start(self) -> np.ndarray:
-        """`pi_s D J D'` in every mode (stationary mode law): the coordinates of `pi_s J`."""
-        pi = self.core.mode_probs(self.core.stationary_on()).reshape(-1)
+        """`w_s D J D'` in every mode (`MarkovCore.start_weights`): the coordinates of
+        `w_s J`."""
+        pi = self.core.start_weights().reshape(-1)
         DJD = self.D @ self.D.T  # D J = D (D 1 = 0)
         return self.pack(pi[:, None, None] * DJD[None])
 

@@ -299,9 +299,20 @@ class MarkovCore(HostCore):
     def stationary_on(self) -> np.ndarray:
         return self.prm.q / (self.prm.p + self.prm.q)
 
+    def start_weights(self) -> np.ndarray:
+        """The mode weights of the eigen-solves' start, shape `(2,) * |E|`: the stationary
+        mode law mixed half and half with the uniform one. Every mode gets at least
+        `1 / (2 M)`: where an edge's recovery probability is tiny the stationary law puts
+        almost nothing on the modes with that edge on, and the eigenvector of the spectral
+        radius can live there (the radius is then a crossing of two eigenvalues, the
+        all-off modes' one at `1 - O(q)`); a start without it leaves Arnoldi on the
+        smaller eigenvalue, converged to its tolerance."""
+        pi = self.mode_probs(self.stationary_on())
+        return 0.5 * (pi + 1.0 / pi.size)
+
     def start(self) -> np.ndarray:
-        """PSD start: `pi_s J` in every mode `s` (stationary mode law)."""
-        return self.mode_probs(self.stationary_on())[..., None, None] * centering(self.n)
+        """PSD start: `w_s J` in every mode `s` (`start_weights`)."""
+        return self.start_weights()[..., None, None] * centering(self.n)
 
     # --- pieces
     def _ax(self, e: int, v: int):

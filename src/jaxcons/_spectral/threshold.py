@@ -62,6 +62,7 @@ from .errors import require_x64
 from .fixed_sums import fdot, fnorm
 from .geneig import GenEigIID
 from .geneig_bracket import forward_bracket_rho
+from .geneig_markov import QEP_MAX_STATE, MarkovQEP, qep_state_size
 from .host_krylov import perron_krylov
 from .krylov import perron_arnoldi
 from .operators import analysis_core, host_params, make_core
@@ -927,6 +928,129 @@ def _check_resolved(records, method):
         )
 
 
+class _QEPRho:
+    """`tau -> rho(T_tau)` by dense eigenvalues of the reduced Markov matrix
+    (`MarkovQEP.rho`), with the record `_resolved_bracket` and `_scan` read."""
+
+    def __init__(self, qep):
+        self.qep = qep
+        self.records: list[tuple[float, float]] = []
+
+    def rho(self, tau: float, **_) -> float:
+        r = self.qep.rho(tau)
+        self.records.append((float(tau), float(r)))
+        return r
+
+
+def _markov_geneig_threshold(core, *, tol, scan, want_vectors, t0):
+    """The Markov threshold of a small mode space as the smallest positive root of the
+    quadratic eigenproblem `det((T0 - I) + tau T1 + tau^2 T2) = 0` (`geneig_markov`), its
+    bracket the nearest points on either side whose `rho` is on its side of 1 by more than
+    the dense eigenvalue's rounding (`_resolved_bracket`), and, in place of a scan, `rho`
+    between the next roots up to `2 tau` (`rho - 1` changes sign only at roots). Raises
+    `SolverError` where the roots at 0 cannot be told apart from the rest or the root is not
+    confirmed (`rho` clearly above 1 below it)."""
+    size = qep_state_size(core.n, core.E)
+    if size > QEP_MAX_STATE:
+        raise InputError(
+            f"method='geneig' for the Markov model solves a dense quadratic eigenproblem of "
+            f"2^|E| (N-1)^2 = {size} numbers, more than its limit of {QEP_MAX_STATE}: use "
+            "'auto' (newton), 'brent' or 'bisect'"
+        )
+    qep = MarkovQEP(core)
+    roots, separated = qep.roots()
+    if not separated:
+        raise SolverError(
+            "the quadratic eigenproblem does not resolve the threshold in float64: its roots "
+            "at tau = 0 spread into the rest (an edge probability far below float64 "
+            "resolution of the problem)"
+        )
+    if roots.size == 0:
+        raise ModelError("rho(T_tau) never reaches 1 for tau > 0: no threshold found")
+    tau = float(roots[0])
+    f = _QEPRho(qep)
+    # how far from 1 a dense rho must be for its side to be certain: at the crossing of two
+    # eigenvalues near 1 the dense eigenvalues are off by far more than a few units of
+    # rounding (`MarkovQEP.rho_rounding`, from the Perron eigenvalue's condition)
+    noise = max(_rho_noise({"dense"}, 0.0), qep.rho_rounding(tau))
+    # the bracket: the width tol asks for, each end moved out (doubling) until rho is on its
+    # side of 1 by more than that rounding (`_resolved_bracket`, which says so where the
+    # bracket is then wider than tol)
+    d0 = 0.45 * tol * tau
+    rlo, rhi = f.rho(tau - d0), f.rho(tau + d0)
+    if rlo > 1.0 + noise:
+        raise SolverError(
+            f"the quadratic eigenproblem's first root {tau:.12g} is not confirmed: rho = "
+            f"{rlo:.15g} just below it"
+        )
+    (blo, bhi), (rlo, rhi), note = _resolved_bracket(
+        f, tau, (tau - d0, tau + d0), (rlo, rhi), noise, tol
+    )
+    if not (rhi > 1.0 + noise and rlo < 1.0 + noise):
+        raise SolverError(
+            f"the quadratic eigenproblem's first root {tau:.12g} is not confirmed: rho = "
+            f"{rlo:.15g} at {blo:.12g} and {rhi:.15g} at {bhi:.12g}"
+        )
+    # rho - 1 changes sign only at the roots: rho between them (and at 2 tau) says whether
+    # the stable set is the interval (0, tau)
+    later = [float(r) for r in roots[1:] if r <= 2.0 * tau]
+    points = [0.5 * (a + b) for a, b in zip([tau, *later], [*later, 2.0 * tau], strict=True)]
+    pairs, mono = (), None
+    if scan is None or scan:
+        pairs = tuple((t, f.rho(t)) for t in points)
+        below = [(t, r) for t, r in pairs if r < 1.0 - noise]
+        mono = not below
+        if below:
+            t, r = below[0]
+            note = "; ".join(
+                x
+                for x in (
+                    note,
+                    f"non-monotone: rho = {r:.12g} < 1 again at tau = {t:.12g}; the stable set "
+                    f"is not the interval (0, {tau:.12g})",
+                )
+                if x
+            )
+    U = V = None
+    if want_vectors:
+        _, U, V = perron_pair(core, tau, method="dense")
+    res = ThresholdResult(
+        tau,
+        (float(blo), float(bhi)),
+        (float(rlo), float(rhi)),
+        "geneig",
+        "dense",
+        1 + len(f.records),
+        0,
+        abs(rlo - 1.0),
+        mono,
+        pairs,
+        note,
+        time.perf_counter() - t0,
+    )
+    return res, U, V
+
+
+def _markov_doubt(core, res: ThresholdResult, tol: float) -> str | None:
+    """Why a Markov threshold found by a root find on `rho` is in doubt, or `None`: a dense
+    eigen-solve does not put `rho` below 1 at its bracket's lower end and above 1 (by more
+    than rounding) at its upper end (an Arnoldi solve converged to an eigenvalue below the
+    spectral radius, or the sign of `rho - 1` at an end was rounding). A bracket wider than
+    `tol` whose ends hold is not in doubt: it says what float64 resolves."""
+    lo, hi = res.bracket
+    if not (np.isfinite(lo) and np.isfinite(hi)):
+        return "its bracket is not finite"
+    qep = MarkovQEP(core)
+    noise = _rho_noise({"dense"}, 0.0)
+    rlo, rhi = qep.rho(lo), qep.rho(hi)
+    if rlo > 1.0 + noise or not rhi > 1.0 + noise:
+        return (
+            f"the dense spectral radius is {rlo:.15g} at {lo:.12g} and {rhi:.15g} at {hi:.12g}, "
+            "not below 1, then above it"
+        )
+    return None
+
+
 class _SecularRho:
     """`tau -> rho(T_tau)` of a circulant network (`circulant.CirculantIID`), with the record
     the scan reads."""
@@ -1064,16 +1188,52 @@ def _host_threshold(
             tol=tol, bracket=bracket, scan=scan, radius_method=radius_method,
             radius_tol=radius_tol, verify=verify, want_vectors=want_vectors, progress=progress,
         )  # fmt: skip
+        # a small Markov mode space also has the quadratic eigenproblem (`geneig_markov`)
+        qep = (
+            getattr(core, "kind", None) == "markov"
+            and qep_state_size(core.n, core.E) <= QEP_MAX_STATE
+        )
+        failed = None
         try:
-            return _host_threshold(core, method=first, **kw)
+            res, U, V = _host_threshold(core, method=first, **kw)
         except SolverError as exc:  # newton on a small state: whatever failed (an eigen-solve
             # that does not converge at a defective eigenvalue, a root it cannot resolve)
-            res, U, V = _host_threshold(core, method="brent", **kw)
             why = " ".join(str(exc).split())
-            note = f"{first}'s root failed its check ({why}): found by brent on rho(T_tau)"
-            note = "; ".join(x for x in (note, res.note) if x)
-            res = dataclasses.replace(res, note=note, seconds=time.perf_counter() - t0)
-            return res, U, V
+            try:
+                res, U, V = _host_threshold(core, method="brent", **kw)
+            except SolverError as exc2:
+                if not qep:
+                    raise
+                res, failed = None, exc2
+            else:
+                note = f"{first}'s root failed its check ({why}): found by brent on rho(T_tau)"
+                note = "; ".join(x for x in (note, res.note) if x)
+                res = dataclasses.replace(res, note=note, seconds=time.perf_counter() - t0)
+        if qep:
+            # where the root find on rho is in doubt (two eigenvalues crossing near 1: an edge
+            # whose recovery probability is tiny), the roots of the eigenproblem decide
+            doubt = (
+                "the root finds failed: " + " ".join(str(failed).split())
+                if res is None
+                else _markov_doubt(core, res, tol)
+            )
+            if doubt is not None:
+                try:
+                    alt, U2, V2 = _markov_geneig_threshold(
+                        core, tol=tol, scan=scan, want_vectors=want_vectors, t0=t0
+                    )
+                except (SolverError, ModelError):
+                    if res is None:
+                        raise failed from None
+                else:
+                    label = "the root find on rho" if res is None else f"{res.method}'s root"
+                    note = (
+                        f"{label} was in doubt ({doubt}): found as the first positive root of "
+                        "the quadratic eigenproblem det((T0 - I) + tau T1 + tau^2 T2) = 0"
+                    )
+                    alt = dataclasses.replace(alt, note="; ".join(x for x in (note, alt.note) if x))
+                    return alt, U2, V2
+        return res, U, V
     if method == "auto":
         method = core.threshold_method
     if method == "circulant":
@@ -1100,10 +1260,12 @@ def _host_threshold(
             want_vectors=want_vectors,
             progress=progress,
         )
+    if method == "geneig" and getattr(core, "kind", None) == "markov":
+        Tracker(progress)  # the argument is checked; one dense eigenproblem reports nothing
+        return _markov_geneig_threshold(core, tol=tol, scan=scan, want_vectors=want_vectors, t0=t0)
     if method == "geneig" and not core.has_geneig:
         raise InputError(
-            "method='geneig' (tau = 1/rho(A^-1 B)) is for the i.i.d. model only; "
-            "use 'brent' or 'bisect' for the Markov model"
+            "method='geneig' (tau = 1/rho(A^-1 B)) is for the i.i.d. and the Markov model only"
         )
     U = V = None
     if method == "geneig":
@@ -1389,7 +1551,10 @@ def tau_dagger(
       `FORWARD_MAX_HOPS`, geneig otherwise; a function of the model only, `.method` says which
       ran), `"circulant"` (i.i.d. on a circulant network, e.g. a directed cycle: the Fourier
       reduction, `O(N D)` for `D` edge offsets, exact to rounding), `"geneig"` (i.i.d.:
-      `1 / rho(A^{-1} B)`, `O(N^3)` an application), `"newton"` (safeguarded Newton with the
+      `1 / rho(A^{-1} B)`, `O(N^3)` an application; Markov, up to `QEP_MAX_STATE` numbers
+      `2^|E| (N-1)^2`: the first positive root of the quadratic eigenproblem
+      `det((T0 - I) + tau T1 + tau^2 T2) = 0`, one dense QZ; `"auto"` takes it where a small
+      Markov root find's bracket fails a dense check), `"newton"` (safeguarded Newton with the
       slope from the left/right Perron vectors; Markov: on the compiled operator; i.i.d.: on
       the sparse forward operator, `O(N |E| + N^2)` an application, no scan by default: the
       stable set is an interval), `"brent"`, `"bisect"` (both on the host operator,

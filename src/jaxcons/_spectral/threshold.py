@@ -102,8 +102,10 @@ class ThresholdResult(AbstractResult):
       `verify=False`).
     - `method`: `"circulant"`, `"geneig"`, `"newton"`, `"brent"` or `"bisect"`;
       `radius_method`: how each `rho` was found (`"secular"`: the circulant reduction).
-    - `evaluations`: spectral-radius evaluations (geneig: 1, the eigenproblem of `A^{-1} B`;
-      circulant: of the secular function, the bracket ends included).
+    - `evaluations`: spectral-radius evaluations (i.i.d. geneig: 1, the eigenproblem of
+      `A^{-1} B`; Markov geneig: 1, the quadratic eigenproblem, plus the dense `rho` of its
+      bracket and monotonicity check; circulant: of the secular function, the bracket ends
+      included).
     - `iterations`: operator applications in total (circulant: 0); `residual`: of the last
       eigenproblem (circulant: `|rho(T_tau) - 1|` at `tau`).
     - `monotone`: whether the scan saw a single sign change of `rho - 1` (`None`: no scan).
@@ -1031,7 +1033,7 @@ def _markov_geneig_threshold(core, *, tol, scan, want_vectors, t0):
     return res, U, V
 
 
-def _markov_doubt(core, res: ThresholdResult, tol: float) -> str | None:
+def _markov_doubt(core, res: ThresholdResult) -> str | None:
     """Why a Markov threshold found by a root find on `rho` is in doubt, or `None`: a dense
     eigen-solve does not put `rho` below 1 at its bracket's lower end and above 1 (by more
     than rounding) at its upper end (an Arnoldi solve converged to an eigenvalue below the
@@ -1215,7 +1217,7 @@ def _host_threshold(
             doubt = (
                 "the root finds failed: " + " ".join(str(failed).split())
                 if res is None
-                else _markov_doubt(core, res, tol)
+                else _markov_doubt(core, res)
             )
             if doubt is not None:
                 try:

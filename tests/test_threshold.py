@@ -276,7 +276,7 @@ def test_solver_non_convergence_raises_or_is_marked(monkeypatch):
     # rho in the root): the same threshold as without the failing solver, and the note says so
     r = jc.tau_dagger(m4)
     monkeypatch.undo()
-    assert r.method == "geneig" and "root finds failed" in r.note
+    assert r.method == "geneig" and "failed its check" in r.note
     assert abs(r.tau - jc.tau_dagger(m4).tau) <= 1e-9 * r.tau
 
 

@@ -1195,46 +1195,45 @@ def _host_threshold(
             getattr(core, "kind", None) == "markov"
             and qep_state_size(core.n, core.E) <= QEP_MAX_STATE
         )
-        failed = None
+
+        def eigenproblem(why: str):
+            """The quadratic eigenproblem's result with `why` in its note, or `None` where it
+            does not resolve the root either."""
+            try:
+                alt, U2, V2 = _markov_geneig_threshold(
+                    core, tol=tol, scan=scan, want_vectors=want_vectors, t0=t0
+                )
+            except (SolverError, ModelError):
+                return None
+            note = (
+                f"{why}: found as the first positive root of the quadratic eigenproblem "
+                "det((T0 - I) + tau T1 + tau^2 T2) = 0"
+            )
+            return (
+                dataclasses.replace(alt, note="; ".join(x for x in (note, alt.note) if x)),
+                U2,
+                V2,
+            )
+
         try:
             res, U, V = _host_threshold(core, method=first, **kw)
         except SolverError as exc:  # newton on a small state: whatever failed (an eigen-solve
             # that does not converge at a defective eigenvalue, a root it cannot resolve)
-            why = " ".join(str(exc).split())
-            try:
-                res, U, V = _host_threshold(core, method="brent", **kw)
-            except SolverError as exc2:
-                if not qep:
-                    raise
-                res, failed = None, exc2
-            else:
-                note = f"{first}'s root failed its check ({why}): found by brent on rho(T_tau)"
-                note = "; ".join(x for x in (note, res.note) if x)
-                res = dataclasses.replace(res, note=note, seconds=time.perf_counter() - t0)
-        if qep:
-            # where the root find on rho is in doubt (two eigenvalues crossing near 1: an edge
-            # whose recovery probability is tiny), the roots of the eigenproblem decide
-            doubt = (
-                "the root finds failed: " + " ".join(str(failed).split())
-                if res is None
-                else _markov_doubt(core, res)
-            )
-            if doubt is not None:
-                try:
-                    alt, U2, V2 = _markov_geneig_threshold(
-                        core, tol=tol, scan=scan, want_vectors=want_vectors, t0=t0
-                    )
-                except (SolverError, ModelError):
-                    if res is None:
-                        raise failed from None
-                else:
-                    label = "the root find on rho" if res is None else f"{res.method}'s root"
-                    note = (
-                        f"{label} was in doubt ({doubt}): found as the first positive root of "
-                        "the quadratic eigenproblem det((T0 - I) + tau T1 + tau^2 T2) = 0"
-                    )
-                    alt = dataclasses.replace(alt, note="; ".join(x for x in (note, alt.note) if x))
-                    return alt, U2, V2
+            why = f"{first}'s root failed its check ({' '.join(str(exc).split())})"
+            out = eigenproblem(why) if qep else None
+            if out is not None:
+                return out
+            res, U, V = _host_threshold(core, method="brent", **kw)
+            note = "; ".join(x for x in (f"{why}: found by brent on rho(T_tau)", res.note) if x)
+            res = dataclasses.replace(res, note=note, seconds=time.perf_counter() - t0)
+            return res, U, V
+        # where the root find on rho is in doubt (two eigenvalues crossing near 1: an edge whose
+        # recovery probability is tiny), the roots of the eigenproblem decide
+        doubt = _markov_doubt(core, res) if qep else None
+        if doubt is not None:
+            out = eigenproblem(f"{res.method}'s root was in doubt ({doubt})")
+            if out is not None:
+                return out
         return res, U, V
     if method == "auto":
         method = core.threshold_method

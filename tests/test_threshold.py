@@ -751,3 +751,77 @@ def test_markov_threshold_with_a_tiny_recovery_probability(graph, q):
     assert lo <= r.tau <= hi
     assert abs(r.tau - lim) <= 1e-6 * lim, (r.tau, lim, r.note)
     assert bf_rho_markov(g, 0.3, q, hi) > 1.0
+
+
+def _random_tree(rng, n):
+    """A directed tree on `n` nodes (every node but the root listens to exactly one other)."""
+    perm = rng.permutation(n)
+    return [(int(perm[rng.integers(0, v)]), int(perm[v])) for v in range(1, n)]
+
+
+def _tree_rho(q, tau):
+    """`rho(T_tau)` of an i.i.d. model on a directed tree of unit weights, by hand: in the
+    coordinates `y = x - x_root 1` the operator is triangular (a node's disagreement depends
+    only on its own and its ancestors'), with diagonal entries `E[(1 - tau b_i)^2] =
+    1 - q_i tau (2 - tau)` and `(1 - tau q_i)(1 - tau q_l)` for pairs of nodes `i != l`."""
+    q = np.asarray(q, float)
+    own = 1.0 - q * tau * (2.0 - tau)
+    pairs = np.abs(np.outer(1.0 - tau * q, 1.0 - tau * q))[~np.eye(q.size, dtype=bool)]
+    return float(max(own.max(), pairs.max(initial=0.0)))
+
+
+#: directed trees whose eigen-solves lose the most digits at the crossing: the eigenproblem's
+#: root (first) and brent's (second) were once confidently wrong by a few parts in 10^6
+TREES = {
+    "geneig": ([(0, 1), (0, 4), (3, 2), (2, 0)], [0.3720054823, 0.99, 0.5049205061, 0.4941081139]),
+    "brent": ([(1, 4), (4, 0), (4, 2), (2, 3)], [0.254232070165, 0.001, 0.457850346567, 0.01]),
+}
+
+
+@pytest.mark.float64
+@pytest.mark.parametrize("case", [*TREES, *range(6)])
+def test_threshold_on_a_directed_tree_of_unit_weights_is_two(case):
+    """Every node's diagonal entry crosses 1 at tau = 2 together: the eigenvalue 1 of T_2 is
+    multiple, and float64 eigenvalues near it are off by far more than a few units of
+    rounding. The bracket must hold 2 whatever the method found, each end on its side of 1 by
+    the closed form, and a verdict is given only outside it."""
+    if case in TREES:
+        edges, q = TREES[case]
+        n = 5
+    else:
+        rng = np.random.default_rng(case)
+        n = 3 + case % 4
+        edges = _random_tree(rng, n)
+        q = rng.uniform(0.1, 0.9, n - 1) if case % 2 else np.full(n - 1, 0.5)
+    g = jc.Graph(n, edges)
+    models = [jc.IIDModel(g, q)]
+    if n <= 4:  # the Markov model's edges recover with q: its blocks cross at 2 too
+        models.append(jc.MarkovModel(g, p=0.4, q=q))
+    for m in models:
+        r = jc.tau_dagger(m)
+        lo, hi = r.bracket
+        assert lo <= 2.0 <= hi, (type(m).__name__, r.tau, r.bracket, r.note)
+        assert hi - lo < 0.02 and abs(r.tau - 2.0) <= hi - lo
+        if isinstance(m, jc.IIDModel):
+            assert _tree_rho(q, lo) < 1.0 < _tree_rho(q, hi)
+        for t, holds in ((0.98 * lo, True), (1.02 * hi, False)):
+            v = jc.classify(m, t, lyapunov=False).verdicts[0]
+            assert v.regime == "mean-square consensus" and v.holds is holds, v
+        v = jc.classify(m, 0.5 * (lo + hi), lyapunov=False).verdicts[0]
+        assert v.holds is None
+
+
+@pytest.mark.float64
+def test_spectral_radius_rounding_covers_its_error_near_a_multiple_eigenvalue():
+    """`rounding` is the claim that `|rho - 1| > rounding` decides the side of 1: near tau = 2
+    on a directed tree of unit weights (a multiple eigenvalue) the computed rho is off by far
+    more than float64's epsilon, and the rounding must cover that error."""
+    edges, q = TREES["geneig"]
+    m = jc.IIDModel(jc.Graph(5, edges), q)
+    worst = 0.0
+    for t in 2.0 + np.array([-1e-2, -1e-4, -5e-6, -1e-7, 0.0, 1e-7, 5e-6, 1e-4, 1e-2]):
+        s = jc.spectral_radius(m, float(t))
+        err = abs(s.rho - _tree_rho(q, float(t)))
+        worst = max(worst, err)
+        assert err <= s.rounding, (t, s.rho, err, s.rounding)
+    assert worst > 1e-9  # the case is the one it is meant to be: float64 loses digits here

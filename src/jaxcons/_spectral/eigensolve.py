@@ -83,15 +83,47 @@ def _residual(apply, v, rho) -> float:
     return float(np.linalg.norm(r) / max(abs(rho) * np.linalg.norm(v), 1e-300))
 
 
-def eigenvalue_rounding(K: np.ndarray, x: np.ndarray, y: np.ndarray) -> float:
+def eigenvalue_rounding(
+    K: np.ndarray, x: np.ndarray, y: np.ndarray, rho: float | None = None
+) -> float:
     """The rounding error of an eigenvalue of the dense matrix `K` with right and left
     eigenvectors `x`, `y`: `DENSE_ULPS` epsilons times `max(1, kappa ||K||_2)`, with the
     eigenvalue's condition number `kappa = ||x|| ||y|| / |y^H x|` (first-order perturbation
-    theory: a perturbation `E` of `K` moves the eigenvalue by at most `kappa ||E||`)."""
+    theory: a perturbation `E` of `K` moves the eigenvalue by at most `kappa ||E||`).
+
+    With `rho` (the computed spectral radius, the modulus of that eigenvalue), at least the
+    largest change of the spectral radius under `PERTURBATIONS` fixed pseudo-random
+    perturbations of `K` of relative size `DENSE_ULPS` epsilons: at a cluster of eigenvalues
+    that (nearly) coincide with non-normal coupling (several blocks of a reducible operator
+    crossing 1 at the same step size, a nearly defective eigenvalue) the eigenvalue moves like
+    a root of the perturbation's size, far more than the first-order bound says where the
+    computed vectors happen to be far from parallel. The perturbations are the same on every
+    call (a fixed seed): the estimate is a function of `K` alone."""
     den = abs(np.vdot(y, x))
     kappa = np.linalg.norm(x) * np.linalg.norm(y) / den if den > 0 else np.inf
     eps = float(np.finfo(np.float64).eps)
-    return float(DENSE_ULPS * eps * max(1.0, kappa * np.linalg.norm(K, 2)))
+    first = float(DENSE_ULPS * eps * max(1.0, kappa * np.linalg.norm(K, 2)))
+    if rho is None or not np.isfinite(first):
+        return first
+    return max(first, perturbed_spread(K, rho))
+
+
+#: `eigenvalue_rounding`: the number of random perturbations of the matrix tried.
+PERTURBATIONS = 2
+
+
+def perturbed_spread(K: np.ndarray, rho: float) -> float:
+    """The largest `|rho(K + E) - rho|` over `PERTURBATIONS` fixed pseudo-random `E` with
+    `||E||_F = DENSE_ULPS eps ||K||_F` (see `eigenvalue_rounding`)."""
+    gen = np.random.default_rng(0x5EED)
+    scale = DENSE_ULPS * float(np.finfo(np.float64).eps) * float(np.linalg.norm(K))
+    spread = 0.0
+    for _ in range(PERTURBATIONS):
+        E = gen.standard_normal(K.shape)
+        E *= scale / float(np.linalg.norm(E))
+        w = sla.eigvals(K + E, check_finite=False)
+        spread = max(spread, abs(float(np.abs(w).max()) - rho))
+    return spread
 
 
 def _perron_index(w: np.ndarray) -> int:
@@ -110,7 +142,7 @@ def _dense(dense_fn, shape, apply, want_rounding=False):
     k = _perron_index(w)
     rho = float(np.abs(w).max())
     v = _normalise(vr[:, k], shape)
-    rounding = eigenvalue_rounding(K, vr[:, k], vl[:, k]) if want_rounding else float("nan")
+    rounding = eigenvalue_rounding(K, vr[:, k], vl[:, k], rho) if want_rounding else float("nan")
     return rho, v, 0, _residual(apply, v, rho), rounding
 
 

@@ -86,7 +86,7 @@ class MarkovQEP:
         K = self.matrix(tau)
         w, vl, vr = sla.eig(K, left=True, right=True)
         k = int(np.argmax(np.abs(w)))
-        return eigenvalue_rounding(K, vr[:, k], vl[:, k])
+        return eigenvalue_rounding(K, vr[:, k], vl[:, k], float(np.abs(w[k])))
 
     def roots(self):
         """`(roots, separated)`: the positive real roots of the quadratic eigenproblem other

@@ -234,9 +234,17 @@ def _dense_noise(core, tau: float) -> float:
     return _core_radius(core, tau, method="dense", want_rounding=True).rounding
 
 
-def _resolved_bracket(f: _RhoFunction, tau: float, bracket, rhos, noise: float, tol: float):
+def _resolved_bracket(
+    f: _RhoFunction, tau: float, bracket, rhos, noise: float, tol: float, noise_at=None
+):
     """The root finder's bracket, with ends at which `rho` is on its side of 1 by more than
-    `noise`: `((lo, hi), (rho(lo), rho(hi)), note)`.
+    its rounding: `((lo, hi), (rho(lo), rho(hi)), note)`.
+
+    The rounding at a point `t` is `noise`, or where `noise_at` is given (`t -> ` the dense
+    eigenvalue's rounding there, `_dense_noise`) the larger of `noise` (then the solver's floor,
+    `_rho_noise`) and `noise_at(t)`: the rounding at the root says nothing of the ends, where
+    eigenvalues near `rho` may nearly coincide (several blocks of a reducible operator crossing
+    1 at one step size, e.g. a directed tree of equal weights) or be well apart.
 
     Where `rho(T_tau) - 1` changes slowly at the root (an edge with a tiny `q` or weight: near
     the root `rho - 1` is of the order of that `q` times `tau - tau_dagger`), the root finder's
@@ -249,17 +257,32 @@ def _resolved_bracket(f: _RhoFunction, tau: float, bracket, rhos, noise: float, 
     (lo, hi), (rlo, rhi) = bracket, rhos
     if not (np.isfinite(lo) and np.isfinite(hi)):
         return bracket, rhos, ""
+    seen: dict[float, float] = {}
+
+    def limit(t):
+        if noise_at is None:
+            return noise
+        if t not in seen:
+            seen[t] = max(noise, float(noise_at(t)))
+        return seen[t]
+
+    def certain(sign, t, r):
+        # the constant noise first: the point's own rounding is only solved for where needed
+        if (r < 1.0 - noise) if sign < 0 else (r > 1.0 + noise):
+            lim = limit(t)
+            return (r < 1.0 - lim) if sign < 0 else (r > 1.0 + lim)
+        return False
+
     # the first step keeps a bracket of both ends moved within the width tol asks for
     d0 = max(0.45 * tol * tau, 4.0 * np.finfo(np.float64).eps * tau)
-    below = [(t, r) for t, r in f.records if r < 1.0 - noise and t <= tau]
-    above = [(t, r) for t, r in f.records if r > 1.0 + noise and t >= tau]
-    far_lo = max(below) if below else None
-    far_hi = min(above) if above else None
+    below = sorted(((t, r) for t, r in f.records if r < 1.0 - noise and t <= tau), reverse=True)
+    above = sorted((t, r) for t, r in f.records if r > 1.0 + noise and t >= tau)
 
-    def side(sign, end, r_end, far):
-        sure = (r_end < 1.0 - noise) if sign < 0 else (r_end > 1.0 + noise)
+    def side(sign, end, r_end, known):
+        sure = certain(sign, end, r_end)
         if sure and abs(end - tau) <= 4.0 * d0:
             return end, r_end, True
+        far = next(((t, r) for t, r in known if certain(sign, t, r)), None)
         last = (end, r_end)
         d = d0
         for _ in range(64):  # d0 2^64 is past any bracket the root finders start from
@@ -269,22 +292,33 @@ def _resolved_bracket(f: _RhoFunction, tau: float, bracket, rhos, noise: float, 
             if t <= 0:
                 return last[0], last[1], sure
             r = f.rho(t)
-            if (r < 1.0 - noise) if sign < 0 else (r > 1.0 + noise):
+            if certain(sign, t, r):
                 return t, r, True
             last = (t, r)
-            d *= 2.0
+            gap = abs(r - 1.0)
+            if t in seen and gap > 0.0:
+                # on the right side but within its own rounding: rho - 1 grows about
+                # linearly away from the root, so the distance that clears the rounding is
+                # about d times their ratio (a jump there, not one doubling per solve)
+                d *= min(8.0, max(2.0, 1.5 * seen[t] / gap))
+            else:
+                d *= 2.0
         return (end, r_end, sure) if sure else (last[0], last[1], False)
 
-    lo, rlo, lo_sure = side(-1, lo, rlo, far_lo)
-    hi, rhi, _ = side(+1, hi, rhi, far_hi)
+    lo, rlo, lo_sure = side(-1, lo, rlo, below)
+    hi, rhi, _ = side(+1, hi, rhi, above)
     note = ""
     if hi - lo > 4.0 * tol * hi:
         sure = "" if lo_sure else f"; below {lo:.6g} too"
+        shown = f"{noise:.2g}"
+        if noise_at is not None:
+            shown = f"{limit(lo):.2g} and {limit(hi):.2g} at the ends"
         note = (
             f"float64 resolves the threshold only to [{lo:.12g}, {hi:.12g}] (relative width "
             f"{(hi - lo) / tau:.2g}, wider than tol): rho(T_tau) - 1 is within the rounding of "
-            f"rho ({noise:.2g}) of 0 in between{sure} (it changes slowly near the root, or "
-            "eigenvalues near rho nearly coincide: an edge probability or weight close to 0)"
+            f"rho ({shown}) of 0 in between{sure} (it changes slowly near the root, or "
+            "eigenvalues near rho nearly coincide: an edge probability or weight close to 0, "
+            "or several parts of a reducible network crossing 1 together)"
         )
     return (float(lo), float(hi)), (float(rlo), float(rhi)), note
 
@@ -348,11 +382,27 @@ def _verify_geneig(core, ge, lo, hi, radius_tol):
     at `hi`), which has no such cancellation. Raises `SolverError` when the bracket is not
     confirmed or cannot be resolved.
     """
-    rlo = _core_radius(core, lo, tol=radius_tol).rho
-    rhi = _core_radius(core, hi, tol=radius_tol).rho
     noise = 8.0 * float(np.finfo(np.float64).eps)  # a dense eigenvalue's rounding near 1
-    if rlo < 1.0 - noise and rhi > 1.0 + noise:
-        return rlo, rhi, ""
+    if hasattr(core, "dense") and int(np.prod(core.state_shape)) <= BRENT_NOISE_DENSE_MAX:
+        # each end's own rounding (the eigenvalue's condition there): where several blocks of
+        # a reducible operator cross 1 at one step size (a directed tree of equal weights) the
+        # eigenproblem's root and rho near it are both off by far more than a few units
+        ends = [_core_radius(core, t, method="dense", want_rounding=True) for t in (lo, hi)]
+        (rlo, nlo), (rhi, nhi) = ((r.rho, max(noise, r.rounding)) for r in ends)
+        if rlo < 1.0 - nlo and rhi > 1.0 + nhi:
+            return rlo, rhi, ""
+        if max(abs(rlo - 1.0), abs(rhi - 1.0)) > _RESOLVED:
+            raise SolverError(
+                f"tau_dagger could not be verified: rho({lo:.12g}) = {rlo:.15g} and "
+                f"rho({hi:.12g}) = {rhi:.15g} are not on their sides of 1 by more than their "
+                f"rounding ({nlo:.2g} and {nhi:.2g}: eigenvalues near rho nearly coincide); "
+                "try method='brent'"
+            )
+    else:
+        rlo = _core_radius(core, lo, tol=radius_tol).rho
+        rhi = _core_radius(core, hi, tol=radius_tol).rho
+        if rlo < 1.0 - noise and rhi > 1.0 + noise:
+            return rlo, rhi, ""
     unresolved = abs(rlo - 1.0) <= _RESOLVED and abs(rhi - 1.0) <= _RESOLVED
     size = ge.n1 * ge.n1
     if unresolved and size <= _SHIFTED_DENSE_MAX:
@@ -881,11 +931,13 @@ def _newton_threshold(core, *, tol, bracket, scan, radius_tol, want_vectors, pro
         # rounding its eigenvalue's condition allows (eigenvalues near rho nearly coincide
         # where an edge weight is close to 0, and an Arnoldi value is then off by far more
         # than radius_tol)
-        noise = _rho_noise(f.methods, radius_tol)
+        floor = noise = _rho_noise(f.methods, radius_tol)
+        noise_at = None
         if hasattr(core, "dense") and int(np.prod(core.state_shape)) <= NEWTON_NOISE_DENSE_MAX:
             noise = max(noise, _dense_noise(core, tau))
+            noise_at = functools.partial(_dense_noise, core)
         (blo, bhi), (rlo, rhi), rnote = _resolved_bracket(
-            f, tau, (blo, bhi), (rlo, rhi), noise, tol
+            f, tau, (blo, bhi), (rlo, rhi), floor if noise_at else noise, tol, noise_at
         )
         U = V = None
         if want_vectors:
@@ -985,10 +1037,11 @@ def _markov_geneig_threshold(core, *, tol, scan, want_vectors, t0):
             f"the quadratic eigenproblem's first root {tau:.12g} is not confirmed: rho = "
             f"{rlo:.15g} just below it"
         )
+    floor = _rho_noise({"dense"}, 0.0)
     (blo, bhi), (rlo, rhi), note = _resolved_bracket(
-        f, tau, (tau - d0, tau + d0), (rlo, rhi), noise, tol
+        f, tau, (tau - d0, tau + d0), (rlo, rhi), floor, tol, qep.rho_rounding
     )
-    if not (rhi > 1.0 + noise and rlo < 1.0 + noise):
+    if not (rhi > 1.0 + max(floor, qep.rho_rounding(bhi)) and rlo < 1.0 + noise):
         raise SolverError(
             f"the quadratic eigenproblem's first root {tau:.12g} is not confirmed: rho = "
             f"{rlo:.15g} at {blo:.12g} and {rhi:.15g} at {bhi:.12g}"
@@ -1457,14 +1510,18 @@ def _host_threshold(
             f"{max(t for t, _ in f.records):.3g}), so its sign is rounding noise; edge "
             f"probabilities or weights are too close to 0 for the {method} root find"
         )
-    noise = _rho_noise(f.methods, radius_tol)
+    floor = noise = _rho_noise(f.methods, radius_tol)
     # the rounding the Perron eigenvalue's condition allows, wherever the dense matrix is
     # small enough to form (whether the solves were dense or Arnoldi): a (near-)defective
     # eigenvalue (a directed path of identical edges: a Jordan block) or eigenvalues that
     # nearly coincide (an edge close to 0) are off by far more than a few units of rounding
+    noise_at = None
     if hasattr(core, "dense") and int(np.prod(core.state_shape)) <= BRENT_NOISE_DENSE_MAX:
         noise = max(noise, _dense_noise(core, tau))
-    (blo, bhi), (rlo, rhi), rnote = _resolved_bracket(f, tau, (blo, bhi), (rlo, rhi), noise, tol)
+        noise_at = functools.partial(_dense_noise, core)
+    (blo, bhi), (rlo, rhi), rnote = _resolved_bracket(
+        f, tau, (blo, bhi), (rlo, rhi), floor if noise_at else noise, tol, noise_at
+    )
     if scan is None:
         scan = 4
     pairs, mono, note = ((), None, "")

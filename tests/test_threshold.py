@@ -825,3 +825,39 @@ def test_spectral_radius_rounding_covers_its_error_near_a_multiple_eigenvalue():
         worst = max(worst, err)
         assert err <= s.rounding, (t, s.rho, err, s.rounding)
     assert worst > 1e-9  # the case is the one it is meant to be: float64 loses digits here
+
+
+def _hierarchy(rng, root_size, extra):
+    """A strongly connected group of `root_size` nodes (a directed cycle and a chord), and
+    `extra` nodes downstream, each listening to one to three earlier nodes: not strongly
+    connected, every component but the source one node."""
+    edges = [(i, (i + 1) % root_size) for i in range(root_size)] if root_size > 1 else []
+    if root_size > 2:
+        edges.append((0, 2))
+    for v in range(root_size, root_size + extra):
+        for u in rng.choice(v, size=min(v, int(rng.integers(1, 4))), replace=False):
+            edges.append((int(u), v))
+    return jc.Graph(root_size + extra, edges, weights=rng.uniform(0.4, 1.6, len(edges)))
+
+
+@pytest.mark.float64
+@pytest.mark.parametrize("seed", range(8))
+def test_threshold_of_a_network_that_is_not_strongly_connected_by_brute_force(seed):
+    """The block-triangular reduction (a source component and single nodes downstream)
+    against the brute-force spectral radius of the whole operator: rho straddles 1 across
+    the threshold, and the whole operator's own root find (brent) agrees where its
+    eigenvalues are simple (random weights)."""
+    rng = np.random.default_rng(100 + seed)
+    g = _hierarchy(rng, root_size=int(rng.integers(1, 4)), extra=int(rng.integers(1, 4)))
+    q = rng.uniform(0.2, 0.95, g.num_edges)
+    m = jc.IIDModel(g, q)
+    r = jc.tau_dagger(m)
+    assert r.note.startswith("the network is not strongly connected")
+    t = r.tau
+    assert bf_rho_iid(g, q, t * (1 - 1e-7)) < 1 < bf_rho_iid(g, q, t * (1 + 1e-7))
+    lo, hi = r.bracket
+    assert lo < t < hi and r.rho_at_bracket[0] < 1 <= r.rho_at_bracket[1]
+    whole = jc.tau_dagger(m, method="brent", tol=1e-12)
+    assert abs(whole.tau - t) <= 1e-8 * t, (whole.tau, t)
+    # which block sets it: a downstream node (closed form), or the source component
+    assert (r.method == "components") == (r.radius_method == "closed form")

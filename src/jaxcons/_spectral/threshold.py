@@ -52,11 +52,12 @@ import jax
 import numpy as np
 
 from .._errors import InputError, ModelError, SolverError
-from .._graph import require_spanning_tree
-from .._network import MarkovModel
+from .._graph import Graph, require_spanning_tree
+from .._network import IIDModel, MarkovModel
 from .._results import AbstractResult
 from .._validate import concrete
 from . import radius as _radius
+from .components import downstream_nodes, node_rho, node_thresholds
 from .eigensolve import DENSE_FALLBACK_MAX, DENSE_MAX, DENSE_ULPS, METHODS
 from .errors import require_x64
 from .fixed_sums import fdot, fnorm
@@ -65,7 +66,7 @@ from .geneig_bracket import forward_bracket_rho
 from .geneig_markov import QEP_MAX_STATE, MarkovQEP, qep_state_size
 from .host_krylov import perron_krylov
 from .krylov import perron_arnoldi
-from .operators import analysis_core, host_params, make_core
+from .operators import IIDCore, analysis_core, host_params, make_core
 from .params import _analysis_model, weight_rescaled
 from .progress import Tracker
 from .radius import (
@@ -100,8 +101,11 @@ class ThresholdResult(AbstractResult):
       on the forward operator from the Perron vector where that converges in a few steps, else
       to first order from the Perron pair at `tau`, see `note`; `(nan, nan)` only with
       `verify=False`).
-    - `method`: `"circulant"`, `"geneig"`, `"newton"`, `"brent"` or `"bisect"`;
-      `radius_method`: how each `rho` was found (`"secular"`: the circulant reduction).
+    - `method`: `"circulant"`, `"geneig"`, `"newton"`, `"brent"` or `"bisect"`, or
+      `"components"` where a node downstream of the source component of a network that is not
+      strongly connected sets the threshold in closed form (`tau_dagger`);
+      `radius_method`: how each `rho` was found (`"secular"`: the circulant reduction,
+      `"closed form"`: the one-node blocks).
     - `evaluations`: spectral-radius evaluations (i.i.d. geneig: 1, the eigenproblem of
       `A^{-1} B`; Markov geneig: 1, the quadratic eigenproblem, plus the dense `rho` of its
       bracket and monotonicity check; circulant: of the secular function, the bracket ends
@@ -1652,6 +1656,15 @@ def tau_dagger(
     _check_solver_options(bracket, scan, radius_method, radius_tol, verify)
     prm, e = weight_rescaled(host_params(model, "tau_dagger"))
     require_spanning_tree(model.graph, "the mean-square threshold")
+    split = None
+    if method == "auto" and bracket is None and prm.core is IIDCore:
+        split = downstream_nodes(prm.n, prm.edges, prm.w)
+    if split is not None:
+        kw = dict(
+            tol=tol, scan=scan, radius_method=radius_method, radius_tol=radius_tol,
+            verify=verify, max_bytes=max_bytes, progress=progress,
+        )  # fmt: skip
+        return _unscaled(_components_threshold(prm, *split, **kw), e)
     # an i.i.d. core is the sparse operator only (O(N + |E|), no N x N state): built first to
     # tell a circulant network (O(N D) work, a few N-vectors: no state to check) from the rest
     core = make_core(prm) if _may_be_circulant(prm.core, method) else None
@@ -1673,6 +1686,65 @@ def tau_dagger(
         progress=progress,
     )
     return _unscaled(res, e)
+
+
+def _components_threshold(prm, root, others, *, tol, **kw) -> ThresholdResult:
+    """`tau_dagger` of an i.i.d. model on a network that is not strongly connected and whose
+    components downstream of the source are single nodes (`components.py`): the smallest of the
+    nodes' closed forms `2 m_i / s_i` and of the source component's own threshold."""
+    t0 = time.perf_counter()
+    taus = node_thresholds(prm.n, prm.edges, prm.w, prm.q, others)
+    i = int(np.argmin(taus))
+    t_node = float(taus[i])
+    # the closed form is a few roundings from its value
+    d = max(0.5 * tol, 8.0 * float(np.finfo(np.float64).eps))
+    lo, hi = t_node * (1.0 - d), t_node * (1.0 + d)
+    sub = None
+    if root.size > 1:
+        index = {int(v): k for k, v in enumerate(root)}
+        keep = [k for k, (a, b) in enumerate(prm.edges) if a in index and b in index]
+        sub = IIDModel(
+            Graph(root.size, [(index[prm.edges[k][0]], index[prm.edges[k][1]]) for k in keep],
+                  weights=prm.w[keep]),
+            prm.q[keep],
+        )  # fmt: skip
+        rr = tau_dagger(sub, tol=tol, **kw)
+        lo, hi = min(lo, rr.bracket[0]), min(hi, rr.bracket[1])
+        sub_core = make_core(host_params(sub, "tau_dagger"))
+
+    def rho(t):
+        r = node_rho(prm.n, prm.edges, prm.w, prm.q, others, t)
+        return r if sub is None else max(r, _core_radius(sub_core, t).rho)
+
+    node = int(others[i])
+    why = (
+        f"the network is not strongly connected: rho(T_tau) is the largest of its source "
+        f"component's ({root.size} node{'s' if root.size > 1 else ''}) and of the blocks "
+        "E[(1 - tau S_i)^2] of the single nodes downstream (S_i: node i's weighted on "
+        "in-edges)"
+    )
+    if sub is None or t_node <= rr.tau:
+        tau, method, rmethod = t_node, "components", "closed form"
+        evals, iters, resid = 0, 0, 0.0
+        note = f"{why}; node {node} sets the threshold, 2 E[S_i] / E[S_i^2]"
+    else:
+        tau, method, rmethod = rr.tau, rr.method, rr.radius_method
+        evals, iters, resid = rr.evaluations, rr.iterations, rr.residual
+        note = "; ".join(x for x in (f"{why}; the source component sets it", rr.note) if x)
+    return ThresholdResult(
+        float(tau),
+        (float(lo), float(hi)),
+        (rho(lo), rho(hi)),
+        method,
+        rmethod,
+        evals,
+        iters,
+        resid,
+        True,  # each block is below 1 on an interval (0, its threshold)
+        (),
+        note,
+        time.perf_counter() - t0,
+    )
 
 
 def _unscaled(res: ThresholdResult, e: int) -> ThresholdResult:

@@ -605,12 +605,17 @@ def test_markov_directed_path_defective_eigenvalue(p, q, method):
     is block-triangular with the single edge's operator on every diagonal block, so the Perron
     eigenvalue is multiple (defective: Arnoldi stalls at a residual of about eps^(1/3)) and the
     threshold is the single edge's, exactly 2 (rho < 1 iff tau < 2 for one edge, whatever p, q).
-    Every method's bracket contains 2 (brent's excluded it, by 3e-6, with no note)."""
+    Every method's bracket contains 2 (brent's excluded it, by 3e-6, with no note): the root
+    finders on the whole operator as wide as float64 resolves, `auto` tight, block by block
+    (the network is not strongly connected and every node but the root is its own block)."""
     model = jc.MarkovModel(jc.Graph(4, [(0, 1), (1, 2), (2, 3)]), p=p, q=q)
     r = jc.tau_dagger(model, method=method)
     lo, hi = r.bracket
     assert lo <= 2.0 <= hi, r
-    assert "resolves the threshold only" in r.note
+    if method == "auto":
+        assert r.method == "components" and hi - lo <= 1e-9 and abs(r.tau - 2.0) <= 1e-12
+    else:
+        assert "resolves the threshold only" in r.note
 
 
 def test_solver_error_inside_the_differentiable_threshold_is_itself():
@@ -861,3 +866,27 @@ def test_threshold_of_a_network_that_is_not_strongly_connected_by_brute_force(se
     assert abs(whole.tau - t) <= 1e-8 * t, (whole.tau, t)
     # which block sets it: a downstream node (closed form), or the source component
     assert (r.method == "components") == (r.radius_method == "closed form")
+
+
+@pytest.mark.float64
+@pytest.mark.parametrize("seed", range(6))
+def test_markov_threshold_of_a_network_that_is_not_strongly_connected_by_brute_force(seed):
+    """The Markov model's block reduction: each downstream node's block lives on the chains of
+    its own in-edges; against the brute-force Gamma Theta of the whole network (every mode of
+    every edge) on small hierarchies, and against a directed tree of unit weights, whose
+    threshold is 2 (at tau = 2 every block is the transition matrix of its chains)."""
+    rng = np.random.default_rng(200 + seed)
+    g = _hierarchy(rng, root_size=int(rng.integers(1, 3)), extra=int(rng.integers(1, 3)))
+    while g.num_edges > 5:  # the brute force's modes: 2^|E|
+        g = _hierarchy(rng, root_size=int(rng.integers(1, 3)), extra=int(rng.integers(1, 3)))
+    p, q = rng.uniform(0.1, 0.8, g.num_edges), rng.uniform(0.2, 0.9, g.num_edges)
+    r = jc.tau_dagger(jc.MarkovModel(g, p=p, q=q))
+    assert r.note.startswith("the network is not strongly connected"), r.note
+    t = r.tau
+    assert bf_rho_markov(g, p, q, t * (1 - 1e-7)) < 1 < bf_rho_markov(g, p, q, t * (1 + 1e-7))
+    assert r.rho_at_bracket[0] < 1 <= r.rho_at_bracket[1]
+    n = 6 + seed
+    tree = jc.Graph(n, _random_tree(rng, n))
+    r = jc.tau_dagger(jc.MarkovModel(tree, p=0.3, q=rng.uniform(0.2, 0.9, n - 1)))
+    assert r.method == "components" and r.bracket[0] <= 2.0 <= r.bracket[1]
+    assert abs(r.tau - 2.0) <= 1e-12

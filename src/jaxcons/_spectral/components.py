@@ -77,3 +77,62 @@ def node_rho(n: int, edges, w, q, nodes, tau: float) -> float:
     m = np.bincount(dst, weights=q * w, minlength=n)[nodes]
     s = np.bincount(dst, weights=q * (1.0 - q) * w * w, minlength=n)[nodes] + m**2
     return float(np.max(1.0 - 2.0 * tau * m + tau * tau * s))
+
+
+# ------------------------------------------------------------------------------ Markov nodes
+#: the in-degree up to which a downstream node's Markov block (`2^d` modes of its in-edges'
+#: chains) is solved on its own; a node with more in-edges leaves the whole operator to solve.
+MARKOV_NODE_MAX_IN = 10
+
+
+def markov_node_block(w, p, q) -> tuple[np.ndarray, np.ndarray]:
+    """`(S, Pi)` of one downstream node whose in-edges have weights `w`, failure probabilities
+    `p` and recovery probabilities `q` (one two-state chain each, independent): `S[a]` the
+    node's weighted in-degree in mode `a` of those edges (bit `d - 1 - k` of `a`: edge `k` on),
+    `Pi` the `2^d x 2^d` transition matrix of the modes. The node's block of the second-moment
+    operator (Gamma Theta) is `diag((1 - tau S)^2) Pi'`: the other edges' chains leave it with
+    a factor of radius 1."""
+    S = np.zeros(1)
+    Pi = np.ones((1, 1))
+    for a, pe, qe in zip(w, p, q, strict=True):
+        S = (S[:, None] + np.array([0.0, a])[None, :]).ravel()  # the new edge's bit: lowest
+        Pi = np.kron(Pi, np.array([[1.0 - qe, qe], [pe, 1.0 - pe]]))
+    return S, Pi
+
+
+def markov_node_rho(S, Pi, tau: float) -> float:
+    """`rho(diag((1 - tau S)^2) Pi')` (dense; a few modes)."""
+    M = ((1.0 - tau * S) ** 2)[:, None] * Pi.T
+    return float(np.abs(np.linalg.eigvals(M)).max())
+
+
+def markov_node_threshold(S, Pi) -> float | None:
+    """The first `tau > 0` at which `rho(diag((1 - tau S)^2) Pi') = 1`, from the quadratic
+    eigenproblem `det((Pi' - I) - 2 tau diag(S) Pi' + tau^2 diag(S)^2 Pi') = 0` (one dense QZ of
+    twice the modes; `rho = 1` only where 1 is an eigenvalue, the Perron root of a nonnegative
+    matrix): the smallest positive real root at which 1 is the spectral radius. `None` where
+    the root at `tau = 0` (`Pi` is stochastic) is not told apart from the rest, or no root is
+    confirmed (the caller then solves the whole operator)."""
+    import scipy.linalg as sla
+
+    m = S.size
+    T0 = Pi.T
+    T1 = -2.0 * S[:, None] * Pi.T
+    T2 = (S * S)[:, None] * Pi.T
+    eye, zero = np.eye(m), np.zeros((m, m))
+    A = np.block([[zero, eye], [eye - T0, -T1]])
+    B = np.block([[eye, zero], [zero, T2]])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        roots = sla.eigvals(A, B, check_finite=False)
+    roots = roots[np.isfinite(roots)]
+    scale = 2.0 / float(S.max())  # every mode's (1 - tau S)^2 <= 1 up to here
+    real = roots[np.abs(roots.imag) <= 1e-9 * np.maximum(1.0, np.abs(roots))].real
+    if np.any((np.abs(real) > 1e-14 * scale) & (np.abs(real) < 1e-6 * scale)):
+        return None  # roots near 0 spread: a chain close to reducible
+    for r in np.sort(real[real >= 1e-6 * scale]):
+        lo, hi = r * (1.0 - 1e-9), r * (1.0 + 1e-9)
+        if markov_node_rho(S, Pi, lo) < 1.0 and abs(markov_node_rho(S, Pi, r) - 1.0) < 1e-9:
+            return float(r)
+        if markov_node_rho(S, Pi, hi) > 1.0 + 1e-9:  # crossed 1 elsewhere: not this root
+            return None
+    return None

@@ -57,7 +57,15 @@ from .._network import IIDModel, MarkovModel
 from .._results import AbstractResult
 from .._validate import concrete
 from . import radius as _radius
-from .components import downstream_nodes, node_rho, node_thresholds
+from .components import (
+    MARKOV_NODE_MAX_IN,
+    downstream_nodes,
+    markov_node_block,
+    markov_node_rho,
+    markov_node_threshold,
+    node_rho,
+    node_thresholds,
+)
 from .eigensolve import DENSE_FALLBACK_MAX, DENSE_MAX, DENSE_ULPS, METHODS
 from .errors import require_x64
 from .fixed_sums import fdot, fnorm
@@ -66,7 +74,7 @@ from .geneig_bracket import forward_bracket_rho
 from .geneig_markov import QEP_MAX_STATE, MarkovQEP, qep_state_size
 from .host_krylov import perron_krylov
 from .krylov import perron_arnoldi
-from .operators import IIDCore, analysis_core, host_params, make_core
+from .operators import IIDCore, MarkovCore, analysis_core, host_params, make_core
 from .params import _analysis_model, weight_rescaled
 from .progress import Tracker
 from .radius import (
@@ -1608,11 +1616,14 @@ def tau_dagger(
 
     - `model`: an `IIDModel` or `MarkovModel` whose graph has a directed spanning tree (else
       `SpanningTreeError`, naming the unreached nodes).
-    - `method`: `"auto"` (newton for Markov; for i.i.d., circulant on a circulant network,
-      else newton on graphs of at least `FORWARD_MIN_N` nodes and hop radius at most
-      `FORWARD_MAX_HOPS`, geneig otherwise; a function of the model only, `.method` says which
-      ran), `"circulant"` (i.i.d. on a circulant network, e.g. a directed cycle: the Fourier
-      reduction, `O(N D)` for `D` edge offsets, exact to rounding), `"geneig"` (i.i.d.:
+    - `method`: `"auto"` (on a network that is not strongly connected and whose components
+      downstream of the source are single nodes, block by block: `"components"` where a node
+      sets the threshold, else the source component's own method; otherwise newton for
+      Markov, and for i.i.d. circulant on a circulant network, else newton on graphs of at
+      least `FORWARD_MIN_N` nodes and hop radius at most `FORWARD_MAX_HOPS`, geneig otherwise;
+      a function of the model only, `.method` says which ran), `"circulant"` (i.i.d. on a
+      circulant network, e.g. a directed cycle: the Fourier reduction, `O(N D)` for `D`
+      edge offsets, exact to rounding), `"geneig"` (i.i.d.:
       `1 / rho(A^{-1} B)`, `O(N^3)` an application; Markov, up to `QEP_MAX_STATE` numbers
       `2^|E| (N-1)^2`: the first positive root of the quadratic eigenproblem
       `det((T0 - I) + tau T1 + tau^2 T2) = 0`, one dense QZ; `"auto"` takes it where a small
@@ -1657,14 +1668,16 @@ def tau_dagger(
     prm, e = weight_rescaled(host_params(model, "tau_dagger"))
     require_spanning_tree(model.graph, "the mean-square threshold")
     split = None
-    if method == "auto" and bracket is None and prm.core is IIDCore:
+    if method == "auto" and bracket is None and prm.core in (IIDCore, MarkovCore):
         split = downstream_nodes(prm.n, prm.edges, prm.w)
     if split is not None:
         kw = dict(
             tol=tol, scan=scan, radius_method=radius_method, radius_tol=radius_tol,
             verify=verify, max_bytes=max_bytes, progress=progress,
         )  # fmt: skip
-        return _unscaled(_components_threshold(prm, *split, **kw), e)
+        res = _components_threshold(prm, *split, **kw)
+        if res is not None:
+            return _unscaled(res, e)
     # an i.i.d. core is the sparse operator only (O(N + |E|), no N x N state): built first to
     # tell a circulant network (O(N D) work, a few N-vectors: no state to check) from the rest
     core = make_core(prm) if _may_be_circulant(prm.core, method) else None
@@ -1688,45 +1701,73 @@ def tau_dagger(
     return _unscaled(res, e)
 
 
-def _components_threshold(prm, root, others, *, tol, **kw) -> ThresholdResult:
-    """`tau_dagger` of an i.i.d. model on a network that is not strongly connected and whose
+def _components_threshold(prm, root, others, *, tol, **kw) -> ThresholdResult | None:
+    """`tau_dagger` of a model on a network that is not strongly connected and whose
     components downstream of the source are single nodes (`components.py`): the smallest of the
-    nodes' closed forms `2 m_i / s_i` and of the source component's own threshold."""
+    nodes' block thresholds (i.i.d.: the closed form `2 m_i / s_i`; Markov: the first root of
+    the node's small quadratic eigenproblem) and of the source component's own threshold.
+    `None` where a Markov node's block is not solved on its own (the caller then solves the
+    whole operator)."""
     t0 = time.perf_counter()
-    taus = node_thresholds(prm.n, prm.edges, prm.w, prm.q, others)
+    markov = prm.p is not None
+    dst = np.array([b for _, b in prm.edges], np.int64)
+    if markov:
+        blocks = []
+        for v in others:
+            ins = np.flatnonzero(dst == v)
+            if ins.size > MARKOV_NODE_MAX_IN:
+                return None
+            blocks.append(markov_node_block(prm.w[ins], prm.p[ins], prm.q[ins]))
+        found = [markov_node_threshold(S, Pi) for S, Pi in blocks]
+        if any(t is None for t in found):
+            return None
+        taus = np.array(found)
+
+        def node_rho_at(t):
+            return max(markov_node_rho(S, Pi, t) for S, Pi in blocks)
+
+    else:
+        taus = node_thresholds(prm.n, prm.edges, prm.w, prm.q, others)
+
+        def node_rho_at(t):
+            return node_rho(prm.n, prm.edges, prm.w, prm.q, others, t)
+
     i = int(np.argmin(taus))
     t_node = float(taus[i])
-    # the closed form is a few roundings from its value
-    d = max(0.5 * tol, 8.0 * float(np.finfo(np.float64).eps))
+    # the closed form (a small, well-separated eigenproblem's root) is a few roundings from
+    # its value
+    d = max(0.5 * tol, 64.0 * float(np.finfo(np.float64).eps))
     lo, hi = t_node * (1.0 - d), t_node * (1.0 + d)
     sub = None
     if root.size > 1:
         index = {int(v): k for k, v in enumerate(root)}
         keep = [k for k, (a, b) in enumerate(prm.edges) if a in index and b in index]
-        sub = IIDModel(
-            Graph(root.size, [(index[prm.edges[k][0]], index[prm.edges[k][1]]) for k in keep],
-                  weights=prm.w[keep]),
-            prm.q[keep],
-        )  # fmt: skip
+        g = Graph(root.size, [(index[prm.edges[k][0]], index[prm.edges[k][1]]) for k in keep],
+                  weights=prm.w[keep])  # fmt: skip
+        sub = MarkovModel(g, p=prm.p[keep], q=prm.q[keep]) if markov else IIDModel(g, prm.q[keep])
         rr = tau_dagger(sub, tol=tol, **kw)
         lo, hi = min(lo, rr.bracket[0]), min(hi, rr.bracket[1])
         sub_core = make_core(host_params(sub, "tau_dagger"))
 
     def rho(t):
-        r = node_rho(prm.n, prm.edges, prm.w, prm.q, others, t)
+        r = node_rho_at(t)
         return r if sub is None else max(r, _core_radius(sub_core, t).rho)
 
+    if not rho(lo) < 1.0 <= rho(hi):
+        return None
     node = int(others[i])
     why = (
         f"the network is not strongly connected: rho(T_tau) is the largest of its source "
         f"component's ({root.size} node{'s' if root.size > 1 else ''}) and of the blocks "
         "E[(1 - tau S_i)^2] of the single nodes downstream (S_i: node i's weighted on "
-        "in-edges)"
+        "in-edges; Markov: on the chains of its in-edges)"
     )
     if sub is None or t_node <= rr.tau:
-        tau, method, rmethod = t_node, "components", "closed form"
+        tau, method = t_node, "components"
+        rmethod = "node eigenproblem" if markov else "closed form"
         evals, iters, resid = 0, 0, 0.0
-        note = f"{why}; node {node} sets the threshold, 2 E[S_i] / E[S_i^2]"
+        how = "the first root of its block's eigenproblem" if markov else "2 E[S_i] / E[S_i^2]"
+        note = f"{why}; node {node} sets the threshold, {how}"
     else:
         tau, method, rmethod = rr.tau, rr.method, rr.radius_method
         evals, iters, resid = rr.evaluations, rr.iterations, rr.residual

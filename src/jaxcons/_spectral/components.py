@@ -30,6 +30,8 @@ import numpy as np
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
+from .geneig_markov import quadratic_eigvals
+
 
 def downstream_nodes(n: int, edges, w) -> tuple[np.ndarray, np.ndarray] | None:
     """`(root, others)`: the nodes of the source component and the rest, where the graph is not
@@ -56,26 +58,29 @@ def downstream_nodes(n: int, edges, w) -> tuple[np.ndarray, np.ndarray] | None:
     return nodes[label == root], nodes[label != root]
 
 
-def node_thresholds(n: int, edges, w, q, nodes) -> np.ndarray:
-    """`2 m_i / s_i` for each of `nodes`: where `E[(1 - tau S_i)^2]`, `S_i` the weighted sum of
-    node `i`'s on in-edges, reaches 1 (`m_i = sum q_e a_e`, `s_i = sum q_e (1 - q_e) a_e^2 +
-    m_i^2`, over the edges `e` into `i`)."""
+def _node_moments(n: int, edges, w, q, nodes) -> tuple[np.ndarray, np.ndarray]:
+    """`(m_i, s_i) = (E S_i, E S_i^2)` for each of `nodes`, `S_i` the weighted sum of node
+    `i`'s on in-edges (i.i.d. Bernoulli `q_e`, weights `a_e`): `m_i = sum q_e a_e`,
+    `s_i = sum q_e (1 - q_e) a_e^2 + m_i^2` over the edges `e` into `i`."""
     dst = np.array([e[1] for e in edges], np.int64)
     w = np.asarray(w, np.float64)
     q = np.asarray(q, np.float64)
-    m = np.bincount(dst, weights=q * w, minlength=n)
-    var = np.bincount(dst, weights=q * (1.0 - q) * w * w, minlength=n)
     nodes = np.asarray(nodes, np.int64)
-    return 2.0 * m[nodes] / (var[nodes] + m[nodes] ** 2)
+    m = np.bincount(dst, weights=q * w, minlength=n)[nodes]
+    var = np.bincount(dst, weights=q * (1.0 - q) * w * w, minlength=n)[nodes]
+    return m, var + m * m
+
+
+def node_thresholds(n: int, edges, w, q, nodes) -> np.ndarray:
+    """`2 m_i / s_i` for each of `nodes` (`_node_moments`): where `E[(1 - tau S_i)^2] =
+    1 - 2 tau m_i + tau^2 s_i` reaches 1."""
+    m, s = _node_moments(n, edges, w, q, nodes)
+    return 2.0 * m / s
 
 
 def node_rho(n: int, edges, w, q, nodes, tau: float) -> float:
     """The largest of the one-node blocks `E[(1 - tau S_i)^2]` over `nodes` at `tau`."""
-    dst = np.array([e[1] for e in edges], np.int64)
-    w = np.asarray(w, np.float64)
-    q = np.asarray(q, np.float64)
-    m = np.bincount(dst, weights=q * w, minlength=n)[nodes]
-    s = np.bincount(dst, weights=q * (1.0 - q) * w * w, minlength=n)[nodes] + m**2
+    m, s = _node_moments(n, edges, w, q, nodes)
     return float(np.max(1.0 - 2.0 * tau * m + tau * tau * s))
 
 
@@ -113,18 +118,7 @@ def markov_node_threshold(S, Pi) -> float | None:
     matrix): the smallest positive real root at which 1 is the spectral radius. `None` where
     the root at `tau = 0` (`Pi` is stochastic) is not told apart from the rest, or no root is
     confirmed (the caller then solves the whole operator)."""
-    import scipy.linalg as sla
-
-    m = S.size
-    T0 = Pi.T
-    T1 = -2.0 * S[:, None] * Pi.T
-    T2 = (S * S)[:, None] * Pi.T
-    eye, zero = np.eye(m), np.zeros((m, m))
-    A = np.block([[zero, eye], [eye - T0, -T1]])
-    B = np.block([[eye, zero], [zero, T2]])
-    with np.errstate(divide="ignore", invalid="ignore"):
-        roots = sla.eigvals(A, B, check_finite=False)
-    roots = roots[np.isfinite(roots)]
+    roots = quadratic_eigvals(Pi.T, -2.0 * S[:, None] * Pi.T, (S * S)[:, None] * Pi.T)
     scale = 2.0 / float(S.max())  # every mode's (1 - tau S)^2 <= 1 up to here
     real = roots[np.abs(roots.imag) <= 1e-9 * np.maximum(1.0, np.abs(roots))].real
     if np.any((np.abs(real) > 1e-14 * scale) & (np.abs(real) < 1e-6 * scale)):

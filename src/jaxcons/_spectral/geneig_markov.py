@@ -44,6 +44,18 @@ def qep_state_size(n: int, num_edges: int) -> int:
     return (1 << num_edges) * (n - 1) ** 2
 
 
+def quadratic_eigvals(T0: np.ndarray, T1: np.ndarray, T2: np.ndarray) -> np.ndarray:
+    """The finite `tau` with `det((T0 - I) + tau T1 + tau^2 T2) = 0` (one dense QZ of the
+    companion pencil, `z = (y, tau y)`; a singular `T2` gives infinite ones, dropped)."""
+    d = T0.shape[0]
+    eye, zero = np.eye(d), np.zeros((d, d))
+    A = np.block([[zero, eye], [eye - T0, -T1]])
+    B = np.block([[eye, zero], [zero, T2]])
+    with np.errstate(divide="ignore", invalid="ignore"):
+        w = sla.eigvals(A, B, overwrite_a=True, check_finite=False)
+    return w[np.isfinite(w)]
+
+
 class MarkovQEP:
     """The matrices `T0, T1, T2` of a `MarkovCore` in reduced coordinates, and the roots."""
 
@@ -92,15 +104,7 @@ class MarkovQEP:
         """`(roots, separated)`: the positive real roots of the quadratic eigenproblem other
         than the `(N - 1)^2` at 0, ascending; `separated` says whether the roots at 0 were
         told apart from the rest (`ZERO_SEPARATION`)."""
-        T0, T1, T2 = self.coefficients()
-        d = self.d
-        eye, zero = np.eye(d), np.zeros((d, d))
-        # companion form: z = (y, tau y); (T0 - I) y + tau T1 y + tau^2 T2 y = 0
-        A = np.block([[zero, eye], [eye - T0, -T1]])
-        B = np.block([[eye, zero], [zero, T2]])
-        with np.errstate(divide="ignore", invalid="ignore"):
-            w = sla.eigvals(A, B, overwrite_a=True, check_finite=False)
-        w = w[np.isfinite(w)]
+        w = quadratic_eigvals(*self.coefficients())
         m0 = self.m * self.m
         if w.size <= m0:
             return np.zeros(0), False

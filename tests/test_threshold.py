@@ -890,3 +890,84 @@ def test_markov_threshold_of_a_network_that_is_not_strongly_connected_by_brute_f
     r = jc.tau_dagger(jc.MarkovModel(tree, p=0.3, q=rng.uniform(0.2, 0.9, n - 1)))
     assert r.method == "components" and r.bracket[0] <= 2.0 <= r.bracket[1]
     assert abs(r.tau - 2.0) <= 1e-12
+
+
+def _fd_gradient(make, arrays, which, h=1e-6):
+    """Central differences of `tau_dagger(make(*arrays))` in entry `k` of `arrays[j]`, for
+    `(j, k)` in `which`."""
+    out = []
+    for j, k in which:
+        up = [a.copy() for a in arrays]
+        dn = [a.copy() for a in arrays]
+        up[j][k] += h
+        dn[j][k] -= h
+        t_up = jc.tau_dagger(make(*up), tol=1e-13).tau
+        t_dn = jc.tau_dagger(make(*dn), tol=1e-13).tau
+        out.append((t_up - t_dn) / (2 * h))
+    return np.array(out)
+
+
+@pytest.mark.float64
+@pytest.mark.parametrize("kind", ["iid", "markov"])
+@pytest.mark.parametrize("sets", ["source", "node"])
+@pytest.mark.parametrize("seed", range(2))
+def test_threshold_gradient_of_a_network_that_is_not_strongly_connected(kind, sets, seed):
+    """Block by block, the threshold's derivative is that of the block setting it (a node's
+    closed form or its small Markov block's Perron pair; the source component's own), zero in
+    every other edge: against central differences of `tau_dagger` (itself checked against the
+    brute-force operator above) in every parameter of the edges that move it and a few that do
+    not, and, on small networks, against the whole operator's own implicit derivative."""
+    rng = np.random.default_rng(400 + 10 * seed + (kind == "markov"))
+    g = _hierarchy(rng, root_size=2 + seed, extra=2 + int(rng.integers(0, 3)))
+    w = np.asarray(g.weights, float).copy()
+    into_root = np.array([b < 2 + seed for _, b in g.edges])
+    # the heavier part crosses first (thresholds scale as 1 / weight)
+    w[into_root if sets == "source" else ~into_root] *= 3.0
+    q, p = rng.uniform(0.3, 0.9, g.num_edges), rng.uniform(0.2, 0.6, g.num_edges)
+
+    def make(w, q, p):
+        graph = jc.Graph(g.n, g.edges, weights=w)
+        return jc.IIDModel(graph, q) if kind == "iid" else jc.MarkovModel(graph, p=p, q=q)
+
+    r = jc.tau_dagger(make(w, q, p))
+    assert (r.method == "components") == (sets == "node"), r.note
+    grad = jc.threshold_gradient(make(w, q, p))
+    assert abs(grad.tau - r.tau) <= 1e-10 * r.tau
+    moving = np.flatnonzero(into_root) if sets == "source" else np.flatnonzero(np.abs(grad.d_q))
+    fam = [grad.d_weights, grad.d_q] + ([grad.d_p] if kind == "markov" else [])
+    which = [(j, int(k)) for j in range(len(fam)) for k in moving]
+    still = np.flatnonzero(~np.isin(np.arange(g.num_edges), moving))
+    which += [(1, int(k)) for k in rng.choice(still, 2)]
+    fd = _fd_gradient(make, [w, q, p], which)
+    got = np.array([fam[j][k] for j, k in which])
+    np.testing.assert_allclose(got, fd, rtol=1e-5, atol=1e-7)
+    if g.num_edges <= (12 if kind == "iid" else 7):
+        whole = jc.threshold_gradient(make(w, q, p), method="newton")
+        np.testing.assert_allclose(grad.d_q, whole.d_q, rtol=1e-7, atol=1e-9)
+        np.testing.assert_allclose(grad.d_weights, whole.d_weights, rtol=1e-7, atol=1e-9)
+
+
+@pytest.mark.float64
+def test_markov_threshold_gradient_on_a_network_past_the_whole_operator():
+    """A hierarchy of 30 nodes and about 60 Markov edges: the whole operator (2^|E| N^2
+    numbers) is far out of reach, the blocks are small; the gradient is given, under `jit`
+    too, and matches central differences of `tau_dagger`."""
+    rng = np.random.default_rng(7)
+    g = _hierarchy(rng, root_size=1, extra=29)
+    q, p = rng.uniform(0.3, 0.9, g.num_edges), rng.uniform(0.2, 0.6, g.num_edges)
+    w = np.asarray(g.weights, float).copy()
+
+    def make(w, q, p):
+        return jc.MarkovModel(jc.Graph(g.n, g.edges, weights=w), p=p, q=q)
+
+    grad = jc.threshold_gradient(make(w, q, p))
+    k = np.flatnonzero(grad.d_q)
+    assert 1 <= k.size <= 3  # the in-edges of the one node that sets the threshold
+    which = [(j, int(e)) for j in range(3) for e in k]
+    fd = _fd_gradient(make, [w, q, p], which)
+    fam = [grad.d_weights, grad.d_q, grad.d_p]
+    np.testing.assert_allclose([fam[j][e] for j, e in which], fd, rtol=1e-5, atol=1e-7)
+    with jax.enable_x64(True):
+        wj, pj = jnp.asarray(w), jnp.asarray(p)
+        f = jax.jit(jax.grad(lambda q: jc.tau_dagger_value(make(wj, q, pj))))
+        np.testing.assert_allclose(np.asarray(f(jnp.asarray(q))), grad.d_q, rtol=1e-12, atol=0)

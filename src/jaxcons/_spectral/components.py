@@ -130,3 +130,60 @@ def markov_node_threshold(S, Pi) -> float | None:
         if markov_node_rho(S, Pi, hi) > 1.0 + 1e-9:  # crossed 1 elsewhere: not this root
             return None
     return None
+
+
+# ------------------------------------------------------------------------ block derivatives
+def node_threshold_gradient(w, q) -> tuple[np.ndarray, np.ndarray]:
+    """`(d tau / d a_e, d tau / d q_e)` over the in-edges of one downstream node whose i.i.d.
+    block sets the threshold `tau = 2 m / s` (`node_thresholds`): with `m = sum q a` and
+    `s = sum q (1 - q) a^2 + m^2`, `d tau = 2 (s dm - m ds) / s^2`."""
+    w = np.asarray(w, np.float64)
+    q = np.asarray(q, np.float64)
+    m = float(np.sum(q * w))
+    s = float(np.sum(q * (1.0 - q) * w * w)) + m * m
+    ds_dq = w * w * (1.0 - 2.0 * q) + 2.0 * m * w
+    ds_dw = 2.0 * q * (1.0 - q) * w + 2.0 * m * q
+    return 2.0 * (q * s - m * ds_dw) / (s * s), 2.0 * (w * s - m * ds_dq) / (s * s)
+
+
+def _perron_vector(M: np.ndarray) -> np.ndarray:
+    """The nonnegative eigenvector of the largest real eigenvalue of a nonnegative matrix."""
+    ev, vec = np.linalg.eig(M)
+    k = int(np.argmax(np.where(np.abs(ev.imag) <= 1e-9 * np.abs(ev).max(), ev.real, -np.inf)))
+    v = vec[:, k].real
+    return v / v[np.argmax(np.abs(v))]
+
+
+def markov_node_threshold_gradient(w, p, q, tau: float):
+    """`(d tau / d a_e, d tau / d q_e, d tau / d p_e)` over the in-edges of one downstream node
+    whose Markov block `M(tau) = diag((1 - tau S)^2) Pi'` (`markov_node_block`) sets the
+    threshold `tau` (`rho(M(tau)) = 1`): the implicit derivative `d tau = - <u, dM v> /
+    <u, (dM / d tau) v>` with the block's left and right Perron vectors `u`, `v` at `tau`
+    (the Perron root of a nonnegative matrix is simple where the modes' chain is
+    irreducible)."""
+    w = np.asarray(w, np.float64)
+    S, Pi = markov_node_block(w, p, q)
+    d = len(w)
+    modes = np.arange(1 << d)
+    f = 1.0 - tau * S
+    M = (f * f)[:, None] * Pi.T
+    v = _perron_vector(M)
+    u = _perron_vector(M.T)
+    # <u, diag(c) Pi' v> for a diagonal factor c, and <u, diag(f^2) dPi' v>
+    Piv = Pi.T @ v
+    d_tau = float(np.dot(u, -2.0 * S * f * Piv))
+    factors = [np.array([[1.0 - qe, qe], [pe, 1.0 - pe]]) for pe, qe in zip(p, q, strict=True)]
+
+    def with_factor(j, dP):  # dPi / d theta_j: edge j's factor replaced by its derivative
+        out = np.ones((1, 1))
+        for k, P in enumerate(factors):
+            out = np.kron(out, dP if k == j else P)
+        return out
+
+    gw, gq, gp = (np.zeros(d) for _ in range(3))
+    for j in range(d):
+        bit = ((modes >> (d - 1 - j)) & 1).astype(np.float64)  # edge j on in mode a
+        gw[j] = np.dot(u, -2.0 * tau * bit * f * Piv)
+        gq[j] = np.dot(u, (f * f) * (with_factor(j, np.array([[-1.0, 1.0], [0.0, 0.0]])).T @ v))
+        gp[j] = np.dot(u, (f * f) * (with_factor(j, np.array([[0.0, 0.0], [1.0, -1.0]])).T @ v))
+    return -gw / d_tau, -gq / d_tau, -gp / d_tau

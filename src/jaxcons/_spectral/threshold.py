@@ -63,7 +63,9 @@ from .components import (
     markov_node_block,
     markov_node_rho,
     markov_node_threshold,
+    markov_node_threshold_gradient,
     node_rho,
+    node_threshold_gradient,
     node_thresholds,
 )
 from .eigensolve import DENSE_FALLBACK_MAX, DENSE_MAX, DENSE_ULPS, METHODS
@@ -75,7 +77,7 @@ from .geneig_markov import QEP_MAX_STATE, MarkovQEP, qep_state_size
 from .host_krylov import perron_krylov
 from .krylov import perron_arnoldi
 from .operators import IIDCore, MarkovCore, analysis_core, host_params, make_core
-from .params import _analysis_model, weight_rescaled
+from .params import _analysis_model, params_from_arrays, weight_rescaled
 from .progress import Tracker
 from .radius import (
     ARNOLDI_NCV,
@@ -1708,16 +1710,47 @@ def _components_threshold(prm, root, others, *, tol, **kw) -> ThresholdResult | 
     the node's small quadratic eigenproblem) and of the source component's own threshold.
     `None` where a Markov node's block is not solved on its own (the caller then solves the
     whole operator)."""
+    solved = _components_solve(prm, root, others, tol=tol, **kw)
+    return None if solved is None else solved.result
+
+
+@dataclasses.dataclass(frozen=True)
+class _BlockSolve:
+    """A block-by-block threshold (`_components_solve`): the result, which block sets it
+    (`node`: an index into `others`, or `None` for the source component), every block's own
+    threshold (`nodes`, in the order of `others`; `source`: the source component's, `inf` for
+    a source of one node), each node's in-edges (`ins`) and the source component's edges
+    (`keep`, indices into the model's edges)."""
+
+    result: ThresholdResult
+    node: int | None
+    nodes: np.ndarray
+    source: float
+    ins: tuple
+    keep: tuple
+
+    @property
+    def tied(self) -> bool:
+        """Whether another block reaches its threshold inside the result's bracket: the
+        eigenvalue at the root is then (to float64's resolution) multiple, and the threshold
+        has no derivative there."""
+        hi = self.result.bracket[1]
+        others = np.append(self.nodes, self.source)
+        own = self.source if self.node is None else self.nodes[self.node]
+        k = int(np.flatnonzero(others == own)[0])
+        return bool(np.any(np.delete(others, k) <= hi))
+
+
+def _components_solve(prm, root, others, *, tol, **kw) -> _BlockSolve | None:
+    """`_components_threshold` with the blocks' own thresholds and which block sets it."""
     t0 = time.perf_counter()
     markov = prm.p is not None
     dst = np.array([b for _, b in prm.edges], np.int64)
+    ins = tuple(np.flatnonzero(dst == v) for v in others)
     if markov:
-        blocks = []
-        for v in others:
-            ins = np.flatnonzero(dst == v)
-            if ins.size > MARKOV_NODE_MAX_IN:
-                return None
-            blocks.append(markov_node_block(prm.w[ins], prm.p[ins], prm.q[ins]))
+        if any(x.size > MARKOV_NODE_MAX_IN for x in ins):
+            return None
+        blocks = [markov_node_block(prm.w[x], prm.p[x], prm.q[x]) for x in ins]
         found = [markov_node_threshold(S, Pi) for S, Pi in blocks]
         if any(t is None for t in found):
             return None
@@ -1739,13 +1772,17 @@ def _components_threshold(prm, root, others, *, tol, **kw) -> ThresholdResult | 
     d = max(0.5 * tol, 64.0 * float(np.finfo(np.float64).eps))
     lo, hi = t_node * (1.0 - d), t_node * (1.0 + d)
     sub = None
+    keep = ()
+    t_source = np.inf
     if root.size > 1:
         index = {int(v): k for k, v in enumerate(root)}
-        keep = [k for k, (a, b) in enumerate(prm.edges) if a in index and b in index]
+        keep = tuple(k for k, (a, b) in enumerate(prm.edges) if a in index and b in index)
+        ks = list(keep)
         g = Graph(root.size, [(index[prm.edges[k][0]], index[prm.edges[k][1]]) for k in keep],
-                  weights=prm.w[keep])  # fmt: skip
-        sub = MarkovModel(g, p=prm.p[keep], q=prm.q[keep]) if markov else IIDModel(g, prm.q[keep])
+                  weights=prm.w[ks])  # fmt: skip
+        sub = MarkovModel(g, p=prm.p[ks], q=prm.q[ks]) if markov else IIDModel(g, prm.q[ks])
         rr = tau_dagger(sub, tol=tol, **kw)
+        t_source = float(rr.tau)
         lo, hi = min(lo, rr.bracket[0]), min(hi, rr.bracket[1])
         sub_core = make_core(host_params(sub, "tau_dagger"))
 
@@ -1763,16 +1800,16 @@ def _components_threshold(prm, root, others, *, tol, **kw) -> ThresholdResult | 
         "in-edges; Markov: on the chains of its in-edges)"
     )
     if sub is None or t_node <= rr.tau:
-        tau, method = t_node, "components"
+        tau, method, which = t_node, "components", i
         rmethod = "node eigenproblem" if markov else "closed form"
         evals, iters, resid = 0, 0, 0.0
         how = "the first root of its block's eigenproblem" if markov else "2 E[S_i] / E[S_i^2]"
         note = f"{why}; node {node} sets the threshold, {how}"
     else:
-        tau, method, rmethod = rr.tau, rr.method, rr.radius_method
+        tau, method, rmethod, which = rr.tau, rr.method, rr.radius_method, None
         evals, iters, resid = rr.evaluations, rr.iterations, rr.residual
         note = "; ".join(x for x in (f"{why}; the source component sets it", rr.note) if x)
-    return ThresholdResult(
+    res = ThresholdResult(
         float(tau),
         (float(lo), float(hi)),
         (rho(lo), rho(hi)),
@@ -1786,6 +1823,7 @@ def _components_threshold(prm, root, others, *, tol, **kw) -> ThresholdResult | 
         note,
         time.perf_counter() - t0,
     )
+    return _BlockSolve(res, which, np.asarray(taus, np.float64), t_source, ins, keep)
 
 
 def _unscaled(res: ThresholdResult, e: int) -> ThresholdResult:
@@ -1866,7 +1904,7 @@ def tau_dagger_value(model, *, method: str = "auto", tol: float = 1e-12):
     _check_options(method, tol)
     core, n, edges, w, q, p = model_arrays(model)
     require_spanning_tree(model.graph, "the mean-square threshold")
-    core.check_size(n, len(edges), threshold_copies(core, method), None, "tau_dagger_value")
+    _check_derivative_size(core, n, edges, method, "tau_dagger_value")
     with host_errors():
         return block(
             _tau_dagger_jit(w, q, p, core=core, n=n, edges=edges, method=method, tol=float(tol))
@@ -1885,11 +1923,125 @@ def _tau_dagger_jit(w, q, p, *, core, n, edges, method, tol):
     return _tau_dagger_fn(core, n, edges, method, tol)(w, q, p)
 
 
+def _check_derivative_size(core_cls, n, edges, method, what) -> None:
+    """Refuse a structure whose differentiable threshold does not fit: the whole operator's
+    working copies, or, taken block by block (`block_split`), the source component's."""
+    split = block_split(core_cls, n, edges, method)
+    if split is not None:
+        root = set(int(v) for v in split[0])
+        n, edges = len(root), [e for e in edges if e[0] in root and e[1] in root]
+        if n == 1:
+            return
+    core_cls.check_size(n, len(edges), threshold_copies(core_cls, method), None, what)
+
+
+@functools.lru_cache(maxsize=64)
+def block_split(core_cls, n: int, edges: tuple, method: str):
+    """`(root, others)` where the differentiable threshold of this structure is taken block by
+    block (`method="auto"`, a network that is not strongly connected whose components
+    downstream of the source are single nodes, for a Markov model each of at most
+    `MARKOV_NODE_MAX_IN` in-edges), else `None`. A function of the edges alone, whatever the
+    weights' values: an edge of weight 0 leaves the decomposition valid."""
+    if method != "auto" or core_cls not in (IIDCore, MarkovCore):
+        return None
+    split = downstream_nodes(n, edges, np.ones(len(edges)))
+    if split is None:
+        return None
+    if core_cls is MarkovCore:
+        dst = np.bincount([b for _, b in edges], minlength=n)
+        if int(dst[split[1]].max()) > MARKOV_NODE_MAX_IN:
+            return None
+    return split
+
+
+def _block_solve(core_cls, n, edges, split, tol, w, q, p) -> _BlockSolve:
+    prm = params_from_arrays(
+        core_cls, n, edges, np.asarray(w, np.float64), np.asarray(q, np.float64),
+        np.asarray(p, np.float64) if core_cls.uses_p else None,
+    )  # fmt: skip
+    solved = _components_solve(
+        prm, *split, tol=tol, scan=None, radius_method="auto", radius_tol=1e-13, verify=None,
+        max_bytes=None, progress=None,
+    )  # fmt: skip
+    if solved is None:
+        raise SolverError(
+            "the threshold of a downstream node's block was not confirmed (a chain close to "
+            "reducible: an edge's p or q close to 0); its derivative needs the whole "
+            "operator: pass method='newton'"
+        )
+    return solved
+
+
+def _components_fn(core_cls, n, edges, split, tol):
+    """The `custom_jvp` threshold function of a structure taken block by block
+    (`block_split`): the value from `_components_solve`; the derivative that of the block
+    setting the threshold (a node's closed form or its small block's Perron pair, computed on
+    the host; the source component's own `_tau_dagger_fn`), NaN where another block reaches
+    its threshold inside the bracket (`_BlockSolve.tied`: no derivative)."""
+    import jax.numpy as jnp
+
+    root, others = split
+    E = len(edges)
+    markov = core_cls is MarkovCore
+    dst = np.array([b for _, b in edges], np.int64)
+    ins = [np.flatnonzero(dst == v) for v in others]
+    index = {int(v): k for k, v in enumerate(root)}
+    keep = np.array([k for k, (a, b) in enumerate(edges) if a in index and b in index], np.int64)
+    sub_f = None
+    if root.size > 1:
+        sub_edges = tuple((index[edges[k][0]], index[edges[k][1]]) for k in keep)
+        sub_f = _tau_dagger_fn(core_cls, int(root.size), sub_edges, "auto", tol)
+
+    def _tau(w, q, p):
+        return (_block_solve(core_cls, n, edges, split, tol, w, q, p).result.tau,)
+
+    def _which(w, q, p):
+        s = _block_solve(core_cls, n, edges, split, tol, w, q, p)
+        return (s.result.tau, -1.0 if s.node is None else float(s.node), float(s.tied))
+
+    def _node_gradient(w, q, p, which, tau):
+        x = ins[int(which)]
+        g = np.zeros((3, E))
+        if markov:
+            g[0, x], g[1, x], g[2, x] = markov_node_threshold_gradient(
+                np.asarray(w)[x], np.asarray(p)[x], np.asarray(q)[x], float(tau)
+            )
+        else:
+            g[0, x], g[1, x] = node_threshold_gradient(np.asarray(w)[x], np.asarray(q)[x])
+        return (g.ravel(),)
+
+    @jax.custom_jvp
+    def f(w, q, p):
+        return host_call(_tau, ((),), w, q, p)[0]
+
+    @f.defjvp
+    def f_jvp(primals, tangents):
+        w, q, p = primals
+        tau, which, tied = jax.lax.stop_gradient(host_call(_which, ((), (), ()), w, q, p))
+        flat = jnp.concatenate([jnp.ravel(t) for t in tangents])
+
+        def node(_):
+            g = host_call(_node_gradient, ((3 * E,),), w, q, p, which, tau)[0]
+            return jnp.dot(jax.lax.stop_gradient(g), flat)
+
+        def source(_):
+            sub = tuple(x[keep] for x in primals)
+            return jax.jvp(sub_f, sub, tuple(t[keep] for t in tangents))[1]
+
+        dt = node(None) if sub_f is None else jax.lax.cond(which < 0, source, node, None)
+        return tau, dt * jnp.where(tied > 0, jnp.nan, 1.0)
+
+    return f
+
+
 @functools.lru_cache(maxsize=64)
 def _tau_dagger_fn(core_cls, n, edges, method, tol):
     """The `custom_jvp` threshold function for one structure (cached: no retracing)."""
     import jax.numpy as jnp
 
+    split = block_split(core_cls, n, edges, method)
+    if split is not None:
+        return _components_fn(core_cls, n, edges, split, tol)
     shape = state_shape(core_cls, n, edges)
     T = jax_operator(core_cls, n, edges)
     opts = dict(
@@ -2013,6 +2165,9 @@ def threshold_gradient(model, *, variant: str = "plain", method: str = "auto") -
     The derivative is the implicit one (`d tau = - <U, (d_theta T) V> / <U, (d_tau T) V>` with
     the left/right Perron eigenvectors at the root, as in `tau_dagger_value`), never through the
     solver's iterations. Runs in a scoped `jax.enable_x64(True)`; no global setting is changed.
+    On a network that `tau_dagger` takes block by block (`method="auto"`; see there), it is the
+    derivative of the block that sets the threshold, which is all that is formed: zero in
+    every edge outside that block.
 
     **Arguments:**
 
@@ -2045,8 +2200,7 @@ def threshold_gradient(model, *, variant: str = "plain", method: str = "auto") -
     p_arr = np.asarray(concrete_or_fail(p0), np.float64) if has_p else np.zeros_like(arrs[1])
     core_cls, n, edges = analysis_core(model), model.graph.n, tuple(model.graph.edges)
     require_spanning_tree(model.graph, "threshold_gradient")
-    copies = threshold_copies(core_cls, method)
-    core_cls.check_size(n, len(edges), copies, None, "threshold_gradient")
+    _check_derivative_size(core_cls, n, edges, method, "threshold_gradient")
     with jax.enable_x64(True):
         import jax.numpy as jnp
 
@@ -2059,7 +2213,7 @@ def threshold_gradient(model, *, variant: str = "plain", method: str = "auto") -
     if not np.isfinite(tau):
         out = [np.zeros_like(g) for g in out]
     elif not all(np.all(np.isfinite(g)) for g in out):
-        why = _no_derivative_cause(model, tau)
+        why = _no_derivative_cause(model, tau, method)
         raise SolverError(
             f"the threshold tau_dagger = {tau:.12g} has no derivative that float64 resolves: "
             f"the implicit derivative differs between the two ends of its bracket: {why}"
@@ -2067,7 +2221,7 @@ def threshold_gradient(model, *, variant: str = "plain", method: str = "auto") -
     return ThresholdGradient(tau, out[1], out[2] if has_p else None, out[0])
 
 
-def _no_derivative_cause(model, tau: float) -> str:
+def _no_derivative_cause(model, tau: float, method: str = "auto") -> str:
     """Why the implicit derivative at `tau` is not resolved: several eigenvalues of `T_tau` at
     `rho` (a multiple or defective one: no derivative), else the root's resolution (an edge
     close to 0); both where the dense matrix is too large to tell."""
@@ -2081,6 +2235,13 @@ def _no_derivative_cause(model, tau: float) -> str:
         "slope changes fast across it"
     )
     prm, e = weight_rescaled(host_params(model, "threshold_gradient"))
+    split = block_split(prm.core, prm.n, prm.edges, method)
+    if split is not None:
+        solved = _components_solve(prm, *split, tol=1e-12)
+        if solved is not None and solved.tied:
+            return multiple
+        if solved is not None and solved.node is not None:
+            return resolution
     core = make_core(prm)
     if not hasattr(core, "dense") or int(np.prod(core.state_shape)) > DENSE_MAX:
         return f"{resolution}; or {multiple}"

@@ -820,15 +820,19 @@ def test_threshold_on_a_directed_tree_of_unit_weights_is_two(case):
 def test_spectral_radius_rounding_covers_its_error_near_a_multiple_eigenvalue():
     """`rounding` is the claim that `|rho - 1| > rounding` decides the side of 1: near tau = 2
     on a directed tree of unit weights (a multiple eigenvalue) the computed rho is off by far
-    more than float64's epsilon, and the rounding must cover that error."""
+    more than float64's epsilon, and the rounding must cover that error. Taken block by block
+    (the default on such a network), rho is each block's closed form, exact to rounding."""
     edges, q = TREES["geneig"]
     m = jc.IIDModel(jc.Graph(5, edges), q)
     worst = 0.0
     for t in 2.0 + np.array([-1e-2, -1e-4, -5e-6, -1e-7, 0.0, 1e-7, 5e-6, 1e-4, 1e-2]):
-        s = jc.spectral_radius(m, float(t))
-        err = abs(s.rho - _tree_rho(q, float(t)))
+        exact = _tree_rho(q, float(t))
+        s = jc.spectral_radius(m, float(t), method="dense")
+        err = abs(s.rho - exact)
         worst = max(worst, err)
         assert err <= s.rounding, (t, s.rho, err, s.rounding)
+        b = jc.spectral_radius(m, float(t))
+        assert b.method == "components" and abs(b.rho - exact) <= b.rounding <= 1e-12
     assert worst > 1e-9  # the case is the one it is meant to be: float64 loses digits here
 
 
@@ -971,3 +975,65 @@ def test_markov_threshold_gradient_on_a_network_past_the_whole_operator():
         wj, pj = jnp.asarray(w), jnp.asarray(p)
         f = jax.jit(jax.grad(lambda q: jc.tau_dagger_value(make(wj, q, pj))))
         np.testing.assert_allclose(np.asarray(f(jnp.asarray(q))), grad.d_q, rtol=1e-12, atol=0)
+
+
+@pytest.mark.float64
+@pytest.mark.parametrize("seed", range(6))
+def test_spectral_radius_of_a_network_that_is_not_strongly_connected_by_brute_force(seed):
+    """`spectral_radius` block by block (the largest of the source component's radius and the
+    single nodes' blocks) against the brute-force operator of the whole network, far from the
+    threshold as well as near it (the reduction holds at every tau, not only where rho = 1),
+    within the rounding it states."""
+    rng = np.random.default_rng(500 + seed)
+    g = _hierarchy(rng, root_size=int(rng.integers(1, 4)), extra=int(rng.integers(1, 3)))
+    while g.num_edges > 6:  # the brute force's modes: 2^|E|
+        g = _hierarchy(rng, root_size=int(rng.integers(1, 4)), extra=int(rng.integers(1, 3)))
+    q, p = rng.uniform(0.2, 0.9, g.num_edges), rng.uniform(0.1, 0.7, g.num_edges)
+    for m, bf in (
+        (jc.IIDModel(g, q), lambda t: bf_rho_iid(g, q, t)),
+        (jc.MarkovModel(g, p=p, q=q), lambda t: bf_rho_markov(g, p, q, t)),
+    ):
+        for t in (0.05, 0.4, 1.0, 1.7, 3.0, 10.0):
+            r = jc.spectral_radius(m, t)
+            assert r.method == "components"
+            assert abs(r.rho - bf(t)) <= max(r.rounding, 1e-13 * r.rho), (t, r, bf(t))
+
+
+@pytest.mark.float64
+def test_markov_tree_past_the_whole_operator_is_classified():
+    """A directed tree of 30 nodes under Markov links: the whole operator (2^29 modes) is out of
+    reach, its blocks are not; rho crosses 1 at tau_dagger and `classify` certifies both sides
+    (it had no radius to go on)."""
+    rng = np.random.default_rng(3)
+    tree = jc.Graph(30, _random_tree(rng, 30), weights=rng.uniform(0.5, 1.5, 29))
+    m = jc.MarkovModel(tree, p=0.3, q=rng.uniform(0.3, 0.9, 29))
+    r = jc.tau_dagger(m)
+    lo, hi = r.bracket
+    assert jc.spectral_radius(m, lo).rho < 1.0 <= jc.spectral_radius(m, hi).rho
+    for t, holds in ((0.9 * r.tau, True), (1.1 * r.tau, False)):
+        v = jc.classify(m, t, lyapunov=False).verdicts[0]
+        assert v.regime == "mean-square consensus" and v.holds is holds, v
+
+
+@pytest.mark.float64
+def test_cli_threshold_and_gradient_of_a_markov_tree_past_the_whole_operator(tmp_path, capsys):
+    """The command line on a Markov tree of 24 edges: the memory check before the solve looks
+    at the part solved as one operator (here none: every node is its own block), so the
+    threshold, the radius at a tau and the gradient are given, equal to the API's."""
+    from jaxcons._cli import main
+
+    rng = np.random.default_rng(11)
+    edges = _random_tree(rng, 25)
+    w = rng.uniform(0.5, 1.5, 24)
+    path = tmp_path / "tree.json"
+    path.write_text(json.dumps([[a, b, float(x)] for (a, b), x in zip(edges, w, strict=True)]))
+    m = jc.MarkovModel(jc.Graph(25, edges, weights=w), p=0.3, q=0.6)
+    ref, grad = jc.tau_dagger(m), jc.threshold_gradient(m)
+    args = ["threshold", "--graph", str(path), "--model", "markov", "--p", "0.3", "--q", "0.6"]
+    assert main([*args, "--grad", "--json", "-"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["tau_dagger"] == ref.tau and out["method"] == "components"
+    assert abs(out["grad"]["q"] - grad.d_q.sum()) <= 1e-12 * abs(grad.d_q.sum())
+    assert main([*args, "--tau", str(0.95 * ref.tau), "--json", "-"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["rho_at_tau"] < 1 and out["mean_square_consensus"] is True

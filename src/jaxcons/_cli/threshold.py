@@ -77,7 +77,9 @@ LONG_IID_NODES = 1000
 
 def long_solve_notice(model, method: str) -> str:
     """A one-line notice for a solve that its size makes long, or `""`."""
-    n, E = model.graph.n, model.graph.num_edges
+    from .._spectral.threshold import whole_solve_size
+
+    n, E = whole_solve_size(model, method)  # a network taken block by block: its source part
     if model.describe()["kind"] == "markov":
         numbers = (1 << E) * n * n
         if numbers >= LONG_MARKOV_NUMBERS:

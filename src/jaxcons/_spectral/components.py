@@ -58,6 +58,18 @@ def downstream_nodes(n: int, edges, w) -> tuple[np.ndarray, np.ndarray] | None:
     return nodes[label == root], nodes[label != root]
 
 
+def structural_split(n: int, edges, markov: bool) -> tuple[np.ndarray, np.ndarray] | None:
+    """`downstream_nodes` of the edges alone (every weight taken as nonzero: an edge of
+    weight 0 leaves the decomposition valid), and, for a Markov model, only where every
+    downstream node has at most `MARKOV_NODE_MAX_IN` in-edges (its block's modes); else
+    `None`. A function of the structure, as the programs and choices built on it must be."""
+    split = downstream_nodes(n, edges, np.ones(len(edges)))
+    if split is None or not markov:
+        return split
+    indeg = np.bincount([b for _, b in edges], minlength=n)
+    return split if int(indeg[split[1]].max()) <= MARKOV_NODE_MAX_IN else None
+
+
 def _node_moments(n: int, edges, w, q, nodes) -> tuple[np.ndarray, np.ndarray]:
     """`(m_i, s_i) = (E S_i, E S_i^2)` for each of `nodes`, `S_i` the weighted sum of node
     `i`'s on in-edges (i.i.d. Bernoulli `q_e`, weights `a_e`): `m_i = sum q_e a_e`,
@@ -76,6 +88,13 @@ def node_thresholds(n: int, edges, w, q, nodes) -> np.ndarray:
     1 - 2 tau m_i + tau^2 s_i` reaches 1."""
     m, s = _node_moments(n, edges, w, q, nodes)
     return 2.0 * m / s
+
+
+def node_block_values(n: int, edges, w, q, nodes, tau: float) -> tuple[np.ndarray, np.ndarray]:
+    """`(E[(1 - tau S_i)^2], 1 + 2 tau m_i + tau^2 s_i)` for each of `nodes`: the one-node
+    blocks and the size of the terms summed into each (their rounding's scale)."""
+    m, s = _node_moments(n, edges, w, q, nodes)
+    return 1.0 - 2.0 * tau * m + tau * tau * s, 1.0 + 2.0 * tau * m + tau * tau * s
 
 
 def node_rho(n: int, edges, w, q, nodes, tau: float) -> float:

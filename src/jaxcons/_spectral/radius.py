@@ -25,26 +25,31 @@ import functools
 
 import jax
 import numpy as np
+import scipy.linalg as sla
 
 from .._errors import InputError
 from .._graph import require_spanning_tree
 from .._validate import check_range, concrete
+from .components import markov_node_block, node_block_values, structural_split
 from .eigensolve import (  # noqa: F401  (re-exported)
     ARNOLDI_NCV,
+    DENSE_ULPS,
     METHODS,
     SOLVER_COPIES,
     SpectralRadius,
     _arnoldi,
     _dense,
     _normalise,
+    _perron_index,
     _power,
     _residual,
+    eigenvalue_rounding,
     not_converged_error,
     solve_radius,
 )
 from .errors import require_x64
 from .operators import IIDCore, MarkovCore, analysis_core, host_params, make_core
-from .params import _analysis_model, weight_rescaled
+from .params import _analysis_model, params_from_arrays, weight_rescaled
 
 #: `tau` times the largest edge weight up to which `rho(T_tau)` is computed: beyond it
 #: `rho ~ c (tau a)^2`, and the eigen-solvers' norms square numbers of that size, which leave
@@ -121,6 +126,11 @@ def spectral_radius(
     - `model`: an `IIDModel` or `MarkovModel` with concrete parameters.
     - `tau`: the step size, `> 0`.
     - `method`: `"auto"` (default), `"dense"`, `"power"` or `"arnoldi"` (see the module doc).
+      Under `"auto"` (without `return_vector`), on a network that is not strongly connected
+      and whose components downstream of the source are single nodes, `rho` is the largest
+      of the blocks' radii (`.method == "components"`: a node's block in closed form, or on
+      the modes of its in-edges for a Markov model; the source component's on that component
+      alone), as `tau_dagger` takes it.
     - `tol`: relative residual `||T v - rho v|| / rho` to reach.
     - `maxiter`: iteration cap for power / Arnoldi.
     - `max_bytes`: memory cap (default 80% of available memory): a larger problem raises
@@ -155,12 +165,21 @@ def spectral_radius(
     check_tau_scale(float(tau), prm0.w, "rho(T_tau)")  # the user's tau and weights
     prm, e = weight_rescaled(prm0)
     require_spanning_tree(model.graph, "spectral_radius")
+    # T_tau with weights a is T_{tau 2^e} with weights a / 2^e (exact): no overflow in a^2
+    t = float(np.ldexp(float(tau), e))
+    split = None
+    if method == "auto" and not return_vector and prm.core in (IIDCore, MarkovCore):
+        split = structural_split(prm.n, prm.edges, prm.core is MarkovCore)
+    if split is not None:
+        return _blocks_radius(
+            prm, split, t, tol=tol, maxiter=maxiter, max_bytes=max_bytes, throw=throw,
+            shown_tau=float(tau),
+        )  # fmt: skip
     prm.core.check_size(prm.n, prm.num_edges, SOLVER_COPIES, max_bytes, "spectral_radius")
     core = make_core(prm)
-    # T_tau with weights a is T_{tau 2^e} with weights a / 2^e (exact): no overflow in a^2
     return _core_radius(
         core,
-        float(np.ldexp(float(tau), e)),
+        t,
         method=method,
         tol=tol,
         maxiter=maxiter,
@@ -168,6 +187,54 @@ def spectral_radius(
         want_rounding=True,
         throw=throw,
         shown_tau=float(tau),
+    )
+
+
+def _blocks_radius(prm, split, tau, *, tol, maxiter, max_bytes, throw, shown_tau):
+    """`rho(T_tau)` of a network that is not strongly connected and whose components downstream
+    of the source are single nodes (`structural_split`): the largest of the diagonal blocks'
+    radii (`components.py`), each node's block in closed form (i.i.d.) or densely on the modes
+    of its in-edges (Markov), the source component's on that component alone. `.rounding` is
+    that of the blocks whose radii are within their rounding of the largest."""
+    root, others = split
+    markov = prm.p is not None
+    parts = []  # (rho, rounding)
+    eps = float(np.finfo(np.float64).eps)
+    if markov:
+        dst = np.array([b for _, b in prm.edges], np.int64)
+        for v in others:
+            x = np.flatnonzero(dst == v)
+            S, Pi = markov_node_block(prm.w[x], prm.p[x], prm.q[x])
+            K = ((1.0 - tau * S) ** 2)[:, None] * Pi.T
+            ev, vl, vr = sla.eig(K, left=True, right=True)
+            k = _perron_index(ev)
+            rho = float(np.abs(ev).max())
+            parts.append((rho, eigenvalue_rounding(K, vr[:, k], vl[:, k], rho)))
+    else:
+        vals, size = node_block_values(prm.n, prm.edges, prm.w, prm.q, others, tau)
+        scale = DENSE_ULPS * eps * np.maximum(1.0, size)
+        parts += [(float(r), float(d)) for r, d in zip(vals, scale, strict=True)]
+    src = None
+    if root.size > 1:
+        index = {int(v): k for k, v in enumerate(root)}
+        keep = [k for k, (a, b) in enumerate(prm.edges) if a in index and b in index]
+        sub = params_from_arrays(
+            prm.core, root.size, [(index[prm.edges[k][0]], index[prm.edges[k][1]]) for k in keep],
+            prm.w[keep], prm.q[keep], None if prm.p is None else prm.p[keep],
+        )  # fmt: skip
+        sub.core.check_size(sub.n, sub.num_edges, SOLVER_COPIES, max_bytes, "spectral_radius")
+        src = _core_radius(
+            make_core(sub), tau, method="auto", tol=tol, maxiter=maxiter, want_rounding=True,
+            throw=throw, shown_tau=shown_tau,
+        )  # fmt: skip
+        parts.append((float(src.rho), float(src.rounding)))
+    rho = max(r for r, _ in parts)
+    top = max(d for r, d in parts if r == rho)
+    rounding = max(d for r, d in parts if r + d >= rho - top)
+    if src is None:
+        return SpectralRadius(rho, "components", 0, 0.0, True, None, rounding)
+    return SpectralRadius(
+        rho, "components", src.iterations, src.residual, src.converged, None, rounding
     )
 
 

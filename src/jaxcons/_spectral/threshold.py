@@ -67,6 +67,7 @@ from .components import (
     node_rho,
     node_threshold_gradient,
     node_thresholds,
+    structural_split,
 )
 from .eigensolve import DENSE_FALLBACK_MAX, DENSE_MAX, DENSE_ULPS, METHODS
 from .errors import require_x64
@@ -500,9 +501,31 @@ def check_threshold_memory(model, method: str, max_bytes, what: str) -> None:
         prm = host_params(model, what)
         if _resolved_method(make_core(prm), method) == "circulant":
             return
-    cls.check_size(
-        model.graph.n, model.graph.num_edges, threshold_copies(cls, method), max_bytes, what
-    )
+    n, num_edges = whole_solve_size(model, method)
+    if n > 1:
+        cls.check_size(n, num_edges, threshold_copies(cls, method), max_bytes, what)
+
+
+def whole_solve_size(model, method: str = "auto") -> tuple[int, int]:
+    """`(nodes, edges)` of the part of `model` whose operator `tau_dagger(model, method=method)`
+    solves as one: the source component where the network is taken block by block (see
+    `tau_dagger`; `(1, 0)` for a source of one node), else the whole network. Where a Markov
+    node's block then turns out not to be solved on its own, the whole operator is, and
+    `tau_dagger` checks its size itself."""
+    cls = analysis_core(model)
+    g = model.graph
+    if method != "auto" or cls not in (IIDCore, MarkovCore):
+        return g.n, g.num_edges
+    prm = host_params(model, "the mean-square threshold")
+    split = downstream_nodes(prm.n, prm.edges, prm.w)
+    if split is None:
+        return g.n, g.num_edges
+    if cls is MarkovCore:
+        indeg = np.bincount([b for _, b in prm.edges], minlength=prm.n)
+        if int(indeg[split[1]].max()) > MARKOV_NODE_MAX_IN:
+            return g.n, g.num_edges
+    root = {int(v) for v in split[0]}
+    return len(root), sum(1 for a, b in prm.edges if a in root and b in root)
 
 
 def threshold_method_of(model, method: str = "auto") -> str:
@@ -1938,20 +1961,10 @@ def _check_derivative_size(core_cls, n, edges, method, what) -> None:
 @functools.lru_cache(maxsize=64)
 def block_split(core_cls, n: int, edges: tuple, method: str):
     """`(root, others)` where the differentiable threshold of this structure is taken block by
-    block (`method="auto"`, a network that is not strongly connected whose components
-    downstream of the source are single nodes, for a Markov model each of at most
-    `MARKOV_NODE_MAX_IN` in-edges), else `None`. A function of the edges alone, whatever the
-    weights' values: an edge of weight 0 leaves the decomposition valid."""
+    block (`method="auto"`, `structural_split`), else `None`."""
     if method != "auto" or core_cls not in (IIDCore, MarkovCore):
         return None
-    split = downstream_nodes(n, edges, np.ones(len(edges)))
-    if split is None:
-        return None
-    if core_cls is MarkovCore:
-        dst = np.bincount([b for _, b in edges], minlength=n)
-        if int(dst[split[1]].max()) > MARKOV_NODE_MAX_IN:
-            return None
-    return split
+    return structural_split(n, edges, core_cls is MarkovCore)
 
 
 def _block_solve(core_cls, n, edges, split, tol, w, q, p) -> _BlockSolve:

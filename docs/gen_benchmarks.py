@@ -70,6 +70,10 @@ DESCRIPTIONS = {
         "operator against the previous root finder, and the i.i.d. method with and without the "
         "bracket's radii (`benchmarks/scale_thresholds.py`)."
     ),
+    "tree_thresholds": (
+        "Thresholds, radii and gradients of directed trees taken block by block, against the "
+        "whole operator on the same models in the same run (`benchmarks/tree_thresholds.py`)."
+    ),
     "guided_scale": (
         "The guided estimator on larger graphs: time and CPU time to 1% and 0.2% relative "
         "standard error of this tree's default sampler beside an earlier tree's default in the "

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import itertools
 import json
+import os
 import re
 
 import equinox as eqx
@@ -1037,3 +1038,123 @@ def test_cli_threshold_and_gradient_of_a_markov_tree_past_the_whole_operator(tmp
     assert main([*args, "--tau", str(0.95 * ref.tau), "--json", "-"]) == 0
     out = json.loads(capsys.readouterr().out)
     assert out["rho_at_tau"] < 1 and out["mean_square_consensus"] is True
+
+
+def _tree_model(n, seed, back=None):
+    """A random directed tree rooted at 0 (weights on [0.5, 1.5], q on [0.3, 0.9]); with
+    `back`, every leaf also feeds the root with weight `back` (q = 0.5): strongly connected,
+    nearly the tree."""
+    rng = np.random.default_rng(seed)
+    edges = [(int(rng.integers(0, v)), v) for v in range(1, n)]
+    w, q = list(rng.uniform(0.5, 1.5, n - 1)), list(rng.uniform(0.3, 0.9, n - 1))
+    if back is not None:
+        leaves = sorted(set(range(n)) - {a for a, _ in edges})
+        edges += [(v, 0) for v in leaves]
+        w += [back] * len(leaves)
+        q += [0.5] * len(leaves)
+    return jc.IIDModel(jc.Graph(n, edges, weights=w), q)
+
+
+@pytest.mark.float64
+def test_newton_does_not_return_the_root_of_an_eigenvalue_below_the_largest():
+    """On a directed tree many blocks' eigenvalues lie close to the largest; the Newton root
+    find, each solve warm-started from the last vector, can follow one of them and converge
+    to its root, above the threshold, with a tight bracket (here it did). The lower end is
+    solved again from the operator's own start, and such a root is refused; the block-by-block
+    default and brent on the whole operator give the threshold."""
+    m = _tree_model(80, 80_002)
+    with pytest.raises(jc.SolverError, match="not the spectral radius"):
+        jc.tau_dagger(m, method="newton")
+    ref = jc.tau_dagger(m)
+    assert ref.method == "components"
+    brent = jc.tau_dagger(m, method="brent")
+    assert brent.bracket[0] <= ref.tau <= brent.bracket[1] or abs(brent.tau - ref.tau) <= 1e-9
+
+
+@pytest.mark.float64
+def test_newton_on_a_strongly_connected_network_of_nearly_decoupled_parts():
+    """A directed tree of 256 nodes whose leaves feed the root back with weight 1e-3: strongly
+    connected, so `auto` solves the whole operator by Newton (a large graph of small hop
+    radius). Its first point, from the nonlinear power iteration, once went to 1e-4, where
+    the eigen-solve did not converge; now the bracket straddles 1, by solves of rho from the
+    operator's own start."""
+    m = _tree_model(256, 1, back=1e-3)
+    r = jc.tau_dagger(m)
+    assert r.method == "newton"
+    lo, hi = r.bracket
+    assert hi - lo <= 1e-9 * hi
+    assert jc.spectral_radius(m, lo).rho < 1.0 <= jc.spectral_radius(m, hi).rho
+
+
+@pytest.mark.float64
+def test_auto_retries_a_failed_newton_by_brent_on_a_large_iid_state(monkeypatch):
+    """Under `auto` a Newton root find that fails (here made to) is retried, with a note, on
+    an i.i.d. state of any size (it was retried only on small ones; a large one raised): by
+    the eigenproblem, and where that fails too (made to), by brent on rho itself."""
+    import jaxcons._spectral.iid_forward as fwd
+    import jaxcons._spectral.threshold as thr
+    from jaxcons._spectral.eigensolve import DENSE_FALLBACK_MAX
+
+    m = jc.IIDModel(jc.erdos_renyi(80, 0.08, 1), 0.7)
+    assert m.graph.n**2 > DENSE_FALLBACK_MAX
+    ref = jc.tau_dagger(m, method="brent")
+    monkeypatch.setattr(fwd, "FORWARD_MIN_N", 1)  # auto takes newton on this graph
+    assert thr.threshold_method_of(m) == "newton"
+
+    def failing(*args, **kwargs):
+        raise jc.SolverError("made to fail")
+
+    monkeypatch.setattr(thr, "_newton_threshold", failing)
+    r = jc.tau_dagger(m)
+    assert r.method == "geneig" and "made to fail" in r.note and "(geneig)" in r.note
+    assert r.bracket[0] <= ref.tau <= r.bracket[1] or abs(r.tau - ref.tau) <= 1e-9 * ref.tau
+    real = thr._host_threshold
+
+    def no_geneig(core, *, method, **kw):
+        if method == "geneig":
+            raise jc.SolverError("geneig made to fail")
+        return real(core, method=method, **kw)
+
+    monkeypatch.setattr(thr, "_host_threshold", no_geneig)
+    r = jc.tau_dagger(m)
+    assert r.method == "brent" and "found by brent" in r.note and "geneig made to fail" in r.note
+    assert r.tau == ref.tau
+
+
+def _clusters(seed, k, lo, hi):
+    """A 2-cycle feeding `k` downstream clusters (directed cycles of `lo` to `hi` nodes with a
+    few chords, one edge in each from upstream): not strongly connected, its components
+    downstream of several nodes each, so no block is in closed form."""
+    rng = np.random.default_rng(seed)
+    edges, w, n = [(0, 1), (1, 0)], [1.0, 1.0], 2
+    for _ in range(k):
+        m, base = int(rng.integers(lo, hi)), n
+        for i in range(m):
+            edges.append((base + i, base + (i + 1) % m))
+            w.append(float(rng.uniform(0.5, 1.5)))
+        for _ in range(3):
+            a, b = (int(x) for x in rng.integers(0, m, 2))
+            if a != b and (a + 1) % m != b and (base + a, base + b) not in edges:
+                edges.append((base + a, base + b))
+                w.append(float(rng.uniform(0.5, 1.5)))
+        edges.append((int(rng.integers(0, n)), base))
+        w.append(1.0)
+        n += m
+    return jc.IIDModel(jc.Graph(n, edges, weights=w), rng.uniform(0.3, 0.9, len(edges)))
+
+
+@pytest.mark.float64
+@pytest.mark.skipif(not os.environ.get("JAXCONS_SLOW"), reason="slow: set JAXCONS_SLOW=1")
+def test_brent_does_not_return_the_root_of_an_eigenvalue_below_the_largest():
+    """The same on a network of several clusters downstream of a 2-cycle: brent's warm-started
+    solves followed a cluster's eigenvalue past the crossing and returned its root, 1e-3 above
+    the threshold (the eigenproblem's, whose largest eigenvalue comes from a cold start);
+    now refused."""
+    m = _clusters(6, 4, 30, 45)
+    ref = jc.tau_dagger(m)
+    assert ref.method == "geneig"
+    with pytest.raises(jc.SolverError, match="not the spectral radius"):
+        jc.tau_dagger(m, method="brent")
+    assert (
+        jc.spectral_radius(m, ref.bracket[0]).rho < 1.0 <= jc.spectral_radius(m, ref.bracket[1]).rho
+    )

@@ -50,6 +50,8 @@ import time
 import equinox as eqx
 import jax
 import numpy as np
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import connected_components
 
 from .._errors import InputError, ModelError, SolverError
 from .._graph import Graph, require_spanning_tree
@@ -194,6 +196,42 @@ class _RhoFunction:
 
     def __call__(self, tau: float) -> float:
         return self.rho(tau) - 1.0
+
+
+def _reducible(core) -> bool:
+    """Whether the network of `core` is not strongly connected (edges of weight 0 left out):
+    its operator is then block triangular, one block per strongly connected component."""
+    prm = core.prm
+    keep = np.asarray(prm.w) != 0.0
+    src = np.array([a for a, _ in prm.edges], np.int64)[keep]
+    dst = np.array([b for _, b in prm.edges], np.int64)[keep]
+    adj = csr_matrix((np.ones(src.size), (src, dst)), shape=(prm.n, prm.n))
+    return connected_components(adj, directed=True, connection="strong")[0] > 1
+
+
+def _check_cold(solve, lo: float, rho_lo: float, floor: float, finder: str) -> None:
+    """Refuse a root find whose lower end `lo` is not below 1 after all. A root find
+    warm-starts each solve from the last vector, so it follows one eigenvalue as tau moves; on
+    a block-triangular operator (a network that is not strongly connected) the blocks'
+    eigenvalues cross as tau moves, and the one followed need not be the largest where the
+    root find ends: its root then lies above the threshold, in a tight bracket. The upper end
+    is safe (the largest eigenvalue is at least the one followed); the lower end is solved
+    again from the operator's own start: `solve(v0, tol)` gives `(rho, vector)` (NaN where it
+    did not converge: no check), first to `COLD_TOL`, then, where that is within
+    `COLD_MARGIN` such tolerances of 1, on from its own vector to the root find's accuracy
+    (`floor`: rho's noise). A defective eigenvalue, which each solve places only to a root of
+    its tolerance, differs between the two solves without being another eigenvalue: only the
+    side of 1 counts."""
+    cold, v = solve(None, COLD_TOL)
+    if np.isfinite(cold) and abs(cold - 1.0) <= COLD_MARGIN * COLD_TOL:
+        cold, _ = solve(v, None)
+    if np.isfinite(cold) and cold >= 1.0 - floor:
+        raise SolverError(
+            f"the threshold root find ({finder}) followed an eigenvalue that is not the "
+            f"spectral radius: at tau = {lo:.12g} the warm-started solve gave rho = "
+            f"{rho_lo:.12g}, a solve from the start {cold:.12g} (the network is not strongly "
+            "connected, and its parts' eigenvalues cross as tau moves); use method='geneig'"
+        )
 
 
 def _auto_bracket(f: _RhoFunction, start: float):
@@ -569,6 +607,11 @@ SCAN_LOOSE_MARGIN = 1e3
 LOOSE_TOL = 1e-8
 LOOSE_FACTOR = 1e-2
 LOOSE_MARGIN = 1e3
+#: the tolerance of the solve from the operator's own start that checks a root find's lower
+#: end (`_check_cold`), and the distance from 1, in such tolerances, within which it goes on
+#: to the root find's own accuracy
+COLD_TOL = 1e-10
+COLD_MARGIN = 100.0
 #: the progress estimate's applications of a solve at a final-bracket end (warm-started a
 #: bracket width away: a few applications and the true residual)
 NEAR_APPS = 3
@@ -715,6 +758,21 @@ class _NewtonRho:
         self.tracker.solve_done(planned)
         return r.rho
 
+    def cold(self, tau: float):
+        """`v0, tol -> (rho, vector)` at `tau` for `_check_cold`: from `v0` (`None`: the
+        operator's own start, not the last vector) to `tol` (`None`: `radius_tol`), no record,
+        `self.v` kept; NaN where the solve does not converge."""
+
+        def solve(v0, tol):
+            try:
+                r = self._solve(tau, False, v0, tol=tol)
+            except SolverError:
+                return float("nan"), None
+            self.tracker.solve_done(None)
+            return float(r.rho), r.vector
+
+        return solve
+
     def _start(self, tau):
         """The start of a recorded solve: the last right vector, linearly extrapolated in `tau`
         from the one before (an error of second order in the step instead of first)."""
@@ -827,7 +885,10 @@ def _newton_threshold(core, *, tol, bracket, scan, radius_tol, want_vectors, pro
             counter = tracker.tick if tracker.enabled else None
             guess, v, steps = op.power_start(POWER_STEPS, POWER_RTOL, counter=counter)
             f.iterations += steps
-            if np.isfinite(guess) and guess > 0.0:
+            # below the Lemma-1 step (tau_dagger is above it) the iteration went astray: on
+            # a network of nearly decoupled parts it can head for a point where rho is 1 to
+            # rounding and the eigenvalues near it cluster
+            if np.isfinite(guess) and guess >= _start_tau(core):
                 tau, f.v = guess, v
             else:
                 tau = _start_tau(core)
@@ -976,6 +1037,10 @@ def _newton_threshold(core, *, tol, bracket, scan, radius_tol, want_vectors, pro
         (blo, bhi), (rlo, rhi), rnote = _resolved_bracket(
             f, tau, (blo, bhi), (rlo, rhi), floor if noise_at else noise, tol, noise_at
         )
+        # Each solve starts from the last vector, so the root find follows one eigenvalue as
+        # tau moves (`_check_cold`)
+        if _reducible(core):
+            _check_cold(f.cold(blo), blo, rlo, floor, "Newton")
         U = V = None
         if want_vectors:
             f.v = f._solve(tau, False, f.v).vector
@@ -1241,9 +1306,10 @@ def _host_threshold(
     `method="auto"` runs `core.threshold_method`; where that is geneig and its root fails its
     check (`SolverError`: `A` is ill-conditioned when an edge's `q` or weight is tiny and the
     rest of the graph has no spanning tree, and the eigenproblem of `A^{-1} B` then loses its
-    digits), or newton on a state of at most `DENSE_FALLBACK_MAX` numbers and it fails
-    (a root it cannot resolve to `tol`, an eigen-solve that does not converge at a defective
-    eigenvalue), the root is found again by brent on `rho(T_tau)` itself (whose
+    digits), or newton on an i.i.d. state or a Markov one of at most `DENSE_FALLBACK_MAX`
+    numbers and it fails (a root it cannot resolve to `tol`, an eigen-solve that does not
+    converge at a defective eigenvalue, an eigenvalue followed that is not the spectral
+    radius), the root is found again by brent on `rho(T_tau)` itself (whose
     bracket widens to what float64 resolves), and the note says so.
 
     `radius_method` other than `"auto"` is for the methods that compute `rho(T_tau)` with the
@@ -1275,7 +1341,10 @@ def _host_threshold(
         return dataclasses.replace(res, note="; ".join(x for x in (note, res.note) if x)), U, V
     small = int(np.prod(core.state_shape)) <= DENSE_FALLBACK_MAX
     first = core.threshold_method
-    if method == "auto" and (first == "geneig" or (first == "newton" and small)):
+    # a failed newton is retried by brent on a small state, and on an i.i.d. one of any size
+    # (evaluations of rho only; a large Markov state would take the old default's hours)
+    retry = first == "newton" and (small or getattr(core, "kind", None) != "markov")
+    if method == "auto" and (first == "geneig" or retry):
         kw = dict(
             tol=tol, bracket=bracket, scan=scan, radius_method=radius_method,
             radius_tol=radius_tol, verify=verify, want_vectors=want_vectors, progress=progress,
@@ -1313,10 +1382,21 @@ def _host_threshold(
             out = eigenproblem(why) if qep else None
             if out is not None:
                 return out
-            res, U, V = _host_threshold(core, method="brent", **kw)
-            note = "; ".join(x for x in (f"{why}: found by brent on rho(T_tau)", res.note) if x)
-            res = dataclasses.replace(res, note=note, seconds=time.perf_counter() - t0)
-            return res, U, V
+            # the i.i.d. eigenproblem next (its largest eigenvalue from a cold start, no root
+            # find to follow a branch), then brent on rho itself
+            alts = ("geneig", "brent") if first == "newton" and core.has_geneig else ("brent",)
+            for k, alt in enumerate(alts):
+                try:
+                    res, U, V = _host_threshold(core, method=alt, **kw)
+                except SolverError as exc2:
+                    if k == len(alts) - 1:
+                        raise
+                    why = f"{why}; {alt}'s failed too ({' '.join(str(exc2).split())})"
+                    continue
+                how = "brent on rho(T_tau)" if alt == "brent" else "the eigenproblem (geneig)"
+                note = "; ".join(x for x in (f"{why}: found by {how}", res.note) if x)
+                res = dataclasses.replace(res, note=note, seconds=time.perf_counter() - t0)
+                return res, U, V
         # where the root find on rho is in doubt (two eigenvalues crossing near 1: an edge whose
         # recovery probability is tiny), the roots of the eigenproblem decide
         doubt = _markov_doubt(core, res) if qep else None
@@ -1559,6 +1639,16 @@ def _host_threshold(
     (blo, bhi), (rlo, rhi), rnote = _resolved_bracket(
         f, tau, (blo, bhi), (rlo, rhi), floor if noise_at else noise, tol, noise_at
     )
+    if rm != "dense" and _reducible(core):  # warm-started solves (`_check_cold`)
+
+        def solve(v0, tol):
+            r = _core_radius(
+                core, blo, method=rm, tol=radius_tol if tol is None else tol, want_vector=True,
+                v0=v0, throw=False,
+            )  # fmt: skip
+            return (r.rho, r.vector) if r.converged else (float("nan"), None)
+
+        _check_cold(solve, blo, rlo, floor, method)
     if scan is None:
         scan = 4
     pairs, mono, note = ((), None, "")

@@ -70,6 +70,15 @@ def structural_split(n: int, edges, markov: bool) -> tuple[np.ndarray, np.ndarra
     return split if int(indeg[split[1]].max()) <= MARKOV_NODE_MAX_IN else None
 
 
+def source_edges(edges, root) -> tuple[np.ndarray, tuple]:
+    """`(keep, sub_edges)`: the indices of the edges inside the source component `root` (in
+    edge order) and those edges with their nodes renumbered by position in `root`: the source
+    component as a network of its own."""
+    index = {int(v): k for k, v in enumerate(root)}
+    keep = np.array([k for k, (a, b) in enumerate(edges) if a in index and b in index], np.int64)
+    return keep, tuple((index[int(edges[k][0])], index[int(edges[k][1])]) for k in keep)
+
+
 def _node_moments(n: int, edges, w, q, nodes) -> tuple[np.ndarray, np.ndarray]:
     """`(m_i, s_i) = (E S_i, E S_i^2)` for each of `nodes`, `S_i` the weighted sum of node
     `i`'s on in-edges (i.i.d. Bernoulli `q_e`, weights `a_e`): `m_i = sum q_e a_e`,

@@ -30,7 +30,7 @@ import scipy.linalg as sla
 from .._errors import InputError
 from .._graph import require_spanning_tree
 from .._validate import check_range, concrete
-from .components import markov_node_block, node_block_values, structural_split
+from .components import markov_node_block, node_block_values, source_edges, structural_split
 from .eigensolve import (  # noqa: F401  (re-exported)
     ARNOLDI_NCV,
     DENSE_ULPS,
@@ -216,11 +216,10 @@ def _blocks_radius(prm, split, tau, *, tol, maxiter, max_bytes, throw, shown_tau
         parts += [(float(r), float(d)) for r, d in zip(vals, scale, strict=True)]
     src = None
     if root.size > 1:
-        index = {int(v): k for k, v in enumerate(root)}
-        keep = [k for k, (a, b) in enumerate(prm.edges) if a in index and b in index]
+        keep, sub_edges = source_edges(prm.edges, root)
         sub = params_from_arrays(
-            prm.core, root.size, [(index[prm.edges[k][0]], index[prm.edges[k][1]]) for k in keep],
-            prm.w[keep], prm.q[keep], None if prm.p is None else prm.p[keep],
+            prm.core, root.size, sub_edges, prm.w[keep], prm.q[keep],
+            None if prm.p is None else prm.p[keep],
         )  # fmt: skip
         sub.core.check_size(sub.n, sub.num_edges, SOLVER_COPIES, max_bytes, "spectral_radius")
         src = _core_radius(

@@ -69,6 +69,7 @@ from .components import (
     node_rho,
     node_threshold_gradient,
     node_thresholds,
+    source_edges,
     structural_split,
 )
 from .eigensolve import DENSE_FALLBACK_MAX, DENSE_MAX, DENSE_ULPS, METHODS
@@ -1888,11 +1889,9 @@ def _components_solve(prm, root, others, *, tol, **kw) -> _BlockSolve | None:
     keep = ()
     t_source = np.inf
     if root.size > 1:
-        index = {int(v): k for k, v in enumerate(root)}
-        keep = tuple(k for k, (a, b) in enumerate(prm.edges) if a in index and b in index)
-        ks = list(keep)
-        g = Graph(root.size, [(index[prm.edges[k][0]], index[prm.edges[k][1]]) for k in keep],
-                  weights=prm.w[ks])  # fmt: skip
+        ks, sub_edges = source_edges(prm.edges, root)
+        keep = tuple(int(k) for k in ks)
+        g = Graph(root.size, sub_edges, weights=prm.w[ks])
         sub = MarkovModel(g, p=prm.p[ks], q=prm.q[ks]) if markov else IIDModel(g, prm.q[ks])
         rr = tau_dagger(sub, tol=tol, **kw)
         t_source = float(rr.tau)
@@ -2041,8 +2040,7 @@ def _check_derivative_size(core_cls, n, edges, method, what) -> None:
     working copies, or, taken block by block (`block_split`), the source component's."""
     split = block_split(core_cls, n, edges, method)
     if split is not None:
-        root = set(int(v) for v in split[0])
-        n, edges = len(root), [e for e in edges if e[0] in root and e[1] in root]
+        n, edges = split[0].size, source_edges(edges, split[0])[1]
         if n == 1:
             return
     core_cls.check_size(n, len(edges), threshold_copies(core_cls, method), None, what)
@@ -2088,11 +2086,9 @@ def _components_fn(core_cls, n, edges, split, tol):
     markov = core_cls is MarkovCore
     dst = np.array([b for _, b in edges], np.int64)
     ins = [np.flatnonzero(dst == v) for v in others]
-    index = {int(v): k for k, v in enumerate(root)}
-    keep = np.array([k for k, (a, b) in enumerate(edges) if a in index and b in index], np.int64)
+    keep, sub_edges = source_edges(edges, root)
     sub_f = None
     if root.size > 1:
-        sub_edges = tuple((index[edges[k][0]], index[edges[k][1]]) for k in keep)
         sub_f = _tau_dagger_fn(core_cls, int(root.size), sub_edges, "auto", tol)
 
     def _tau(w, q, p):

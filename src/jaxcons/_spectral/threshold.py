@@ -220,13 +220,15 @@ def _check_cold(solve, lo: float, rho_lo: float, floor: float, finder: str) -> N
     again from the operator's own start: `solve(v0, tol)` gives `(rho, vector)` (NaN where it
     did not converge: no check), first to `COLD_TOL`, then, where that is within
     `COLD_MARGIN` such tolerances of 1, on from its own vector to the root find's accuracy
-    (`floor`: rho's noise). A defective eigenvalue, which each solve places only to a root of
-    its tolerance, differs between the two solves without being another eigenvalue: only the
-    side of 1 counts."""
+    (`floor`: rho's noise). Refused where that value is not below 1 and above the one
+    followed by more than `COLD_MARGIN * COLD_TOL` (a root of another eigenvalue closer than
+    that is off by about that over the slope). A defective eigenvalue, which each solve places
+    only to a root of its tolerance, or an ill-conditioned one at a root resolved to rounding,
+    differs between the two solves without being another eigenvalue."""
     cold, v = solve(None, COLD_TOL)
     if np.isfinite(cold) and abs(cold - 1.0) <= COLD_MARGIN * COLD_TOL:
         cold, _ = solve(v, None)
-    if np.isfinite(cold) and cold >= 1.0 - floor:
+    if np.isfinite(cold) and cold >= 1.0 - floor and cold - rho_lo > COLD_MARGIN * COLD_TOL:
         raise SolverError(
             f"the threshold root find ({finder}) followed an eigenvalue that is not the "
             f"spectral radius: at tau = {lo:.12g} the warm-started solve gave rho = "

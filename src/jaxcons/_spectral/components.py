@@ -66,8 +66,14 @@ def structural_split(n: int, edges, markov: bool) -> tuple[np.ndarray, np.ndarra
     split = downstream_nodes(n, edges, np.ones(len(edges)))
     if split is None or not markov:
         return split
+    return split if markov_nodes_fit(n, edges, split[1]) else None
+
+
+def markov_nodes_fit(n: int, edges, nodes) -> bool:
+    """Whether each of `nodes` has at most `MARKOV_NODE_MAX_IN` in-edges: its Markov block (on
+    the modes of its in-edges) is then solved on its own."""
     indeg = np.bincount([b for _, b in edges], minlength=n)
-    return split if int(indeg[split[1]].max()) <= MARKOV_NODE_MAX_IN else None
+    return int(indeg[np.asarray(nodes, np.int64)].max()) <= MARKOV_NODE_MAX_IN
 
 
 def source_edges(edges, root) -> tuple[np.ndarray, tuple]:

@@ -66,6 +66,7 @@ from .components import (
     markov_node_rho,
     markov_node_threshold,
     markov_node_threshold_gradient,
+    markov_nodes_fit,
     node_rho,
     node_threshold_gradient,
     node_thresholds,
@@ -561,10 +562,8 @@ def whole_solve_size(model, method: str = "auto") -> tuple[int, int]:
     split = downstream_nodes(prm.n, prm.edges, prm.w)
     if split is None:
         return g.n, g.num_edges
-    if cls is MarkovCore:
-        indeg = np.bincount([b for _, b in prm.edges], minlength=prm.n)
-        if int(indeg[split[1]].max()) > MARKOV_NODE_MAX_IN:
-            return g.n, g.num_edges
+    if cls is MarkovCore and not markov_nodes_fit(prm.n, prm.edges, split[1]):
+        return g.n, g.num_edges
     root = {int(v) for v in split[0]}
     return len(root), sum(1 for a, b in prm.edges if a in root and b in root)
 

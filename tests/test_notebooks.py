@@ -8,17 +8,25 @@ The kernel is the interpreter running the tests: we write a kernel spec whose ar
 `sys.executable` into a temporary Jupyter path, so the test does not depend on which kernels the
 machine has installed (a user-level `python3` kernel may point at another Python). The size comes
 from the environment variable `JAXCONS_NB_SIZE`, which the kernel inherits.
+
+The notebooks run one after another in one kernel (starting a kernel, JAX and the plotting
+library takes longer than most notebooks at the tiny size). Before each one the kernel is put back
+to a fresh start: its namespace emptied (`%reset`), JAX's float64 mode and the figures as a new
+kernel has them, and its working folder the notebook's own scratch folder; a notebook that used a
+name defined by another would fail.
 """
 
 from __future__ import annotations
 
 import json
+import os
 import pathlib
 import re
 import sys
 
 import nbformat
 import pytest
+from jupyter_client.manager import KernelManager
 from nbclient import NotebookClient
 
 ROOT = pathlib.Path(__file__).resolve().parents[1]
@@ -28,7 +36,8 @@ TIMEOUT_S = 120  # per cell
 
 
 @pytest.fixture(scope="module")
-def kernel_env(tmp_path_factory):
+def kernel(tmp_path_factory):
+    """One kernel for the module's notebooks: `(manager, client)`."""
     jupyter_path = tmp_path_factory.mktemp("jupyter")
     spec_dir = jupyter_path / "kernels" / KERNEL
     spec_dir.mkdir(parents=True)
@@ -38,7 +47,37 @@ def kernel_env(tmp_path_factory):
         "language": "python",
     }
     (spec_dir / "kernel.json").write_text(json.dumps(spec))
-    return jupyter_path
+    env = dict(os.environ, JUPYTER_PATH=str(jupyter_path), JAXCONS_NB_SIZE="tiny")
+    saved = os.environ.get("JUPYTER_PATH")
+    os.environ["JUPYTER_PATH"] = str(jupyter_path)  # where the manager looks the spec up
+    try:
+        km = KernelManager(kernel_name=KERNEL)
+        km.start_kernel(env=env, cwd=str(tmp_path_factory.mktemp("nb")))
+    finally:
+        if saved is None:
+            os.environ.pop("JUPYTER_PATH")
+        else:
+            os.environ["JUPYTER_PATH"] = saved
+    kc = km.client()
+    kc.start_channels()
+    kc.wait_for_ready(timeout=TIMEOUT_S)
+    yield km, kc
+    kc.stop_channels()
+    km.shutdown_kernel(now=True)
+
+
+# what a fresh kernel has: an empty namespace, JAX in its default 32-bit mode, no figures; the
+# working folder is the notebook's scratch folder (the notebooks write nothing outside it)
+FRESH = """\
+%reset -f
+import os as _os, sys as _sys
+if "jax" in _sys.modules:
+    _sys.modules["jax"].config.update("jax_enable_x64", False)
+if "matplotlib.pyplot" in _sys.modules:
+    _sys.modules["matplotlib.pyplot"].close("all")
+_os.chdir({path!r})
+del _os, _sys
+"""
 
 
 def test_there_are_notebooks():
@@ -81,17 +120,13 @@ def test_notebook_checks_what_it_shows(nb_path):
 
 
 @pytest.mark.parametrize("nb_path", NOTEBOOKS, ids=[p.stem for p in NOTEBOOKS])
-def test_notebook_executes(nb_path, kernel_env, monkeypatch, tmp_path):
-    monkeypatch.setenv("JUPYTER_PATH", str(kernel_env))
-    monkeypatch.setenv("JAXCONS_NB_SIZE", "tiny")
-    # The notebooks write nothing outside their working folder; run them in a scratch folder.
+def test_notebook_executes(nb_path, kernel, tmp_path):
+    km, kc = kernel
+    reply = kc.execute_interactive(FRESH.format(path=str(tmp_path)), timeout=TIMEOUT_S)
+    assert reply["content"]["status"] == "ok", reply["content"]
     nb = nbformat.read(nb_path, as_version=4)
-    client = NotebookClient(
-        nb,
-        timeout=TIMEOUT_S,
-        kernel_name=KERNEL,
-        resources={"metadata": {"path": str(tmp_path)}},
-    )
+    client = NotebookClient(nb, timeout=TIMEOUT_S, km=km, kernel_name=KERNEL)
+    client.kc = kc  # the module's client: the notebook runs in the running kernel
     client.execute()
     # The size really was the tiny one: every notebook prints it in its first code cell.
     first = next(c for c in nb.cells if c.cell_type == "code")

@@ -195,3 +195,18 @@ def test_tau_inside_the_threshold_bracket_is_undecided():
         assert holds(c, jc.REGIMES[0]) is below and holds(c, jc.REGIMES[1]) is (not below)
         printed = float(c[jc.REGIMES[0]].how.split("= ")[1].split(" ")[0])
         assert (printed < 1) is below
+
+
+@pytest.mark.parametrize("tau", [1.999998, 1.0688599, 1e-17, 0.1 + 0.2])
+def test_table_prints_the_tau_it_classified(tau):
+    """The table's first line reads back as the classified value: near a threshold the verdict
+    turns on digits that six significant ones would round away."""
+    c = jc.classify(jc.IIDModel(jc.paper4(), 0.5), tau, lyapunov=False)
+    first = c.table().splitlines()[0]
+    assert float(first.removeprefix("tau = ")) == tau
+    c = jc.classify(jc.IIDModel(jc.paper4(), 0.5), jc.Schedule.uniform(tau, "exp"), lyapunov=False)
+    printed = c.table().splitlines()[0].split(" (step size s = ")
+    assert float(printed[0].removeprefix("tau = ")) == tau
+    # s = -expm1(-tau) is tau itself at 1e-17 (then not printed twice)
+    assert len(printed) == (2 if c.step_size != tau else 1)
+    assert float(printed[-1].rstrip(")")) == c.step_size

@@ -108,8 +108,10 @@ class Classification(AbstractResult):
     def table(self) -> str:
         w = max(len(r) for r in REGIMES)
         lines = [
-            f"tau = {self.tau:g}"
-            + (f" (step size s = {self.step_size:g})" if self.step_size != self.tau else ""),
+            # the shortest text that reads back as the value: near a threshold the verdict can
+            # turn on digits that a fixed precision would round away (1.999998 is not 2)
+            f"tau = {float(self.tau)!r}"
+            + (f" (step size s = {float(self.step_size)!r})" if self.step_size != self.tau else ""),
             f"{'regime':<{w}}  {'verdict':<14}  how",
         ]
         lines.append("-" * (w + 2 + 14 + 2 + 40))

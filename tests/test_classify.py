@@ -209,4 +209,5 @@ def test_table_prints_the_tau_it_classified(tau):
     assert float(printed[0].removeprefix("tau = ")) == tau
     # s = -expm1(-tau) is tau itself at 1e-17 (then not printed twice)
     assert len(printed) == (2 if c.step_size != tau else 1)
-    assert float(printed[-1].rstrip(")")) == c.step_size
+    step = printed[1].rstrip(")") if len(printed) == 2 else printed[0].removeprefix("tau = ")
+    assert float(step) == c.step_size

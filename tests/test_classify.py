@@ -132,6 +132,31 @@ def test_tiny_q_mean_square_verdict_by_the_threshold():
         assert "rounding" in c[jc.REGIMES[0]].how
 
 
+def test_markov_tiny_q_where_no_threshold_resolves_is_not_decided():
+    # Markov links with q = 1e-15: below the tau where the links that stay on make E||d||^2
+    # grow, rho(T_tau) = 1 - O(q) is 1 to float64 rounding (the threshold's root find refuses),
+    # so neither side of 1 may be claimed; below 1/max indeg = 0.5 Lemma 1 still certifies a.s.
+    # consensus; at tau = 1.3 rho is clearly above 1 (a link on with probability 1 - p per
+    # step: 0.7 rho(W (x) W) > 1), which decides without a threshold. With q = 1e-3 the same
+    # calls decide (the rule is about rounding, not about Markov models).
+    m = jc.MarkovModel(jc.paper4(), p=0.3, q=1e-15)
+    for tau in (0.7, 1.0):
+        c = jc.classify(m, tau, lyapunov=False)
+        assert abs(c.numbers["rho"] - 1.0) < 1e-13 and c.numbers["tau_dagger"] is None
+        for regime in jc.REGIMES[:2]:
+            assert c[regime].status == "inconclusive" and c[regime].holds is None
+            assert "not decided" in c[regime].how
+        assert c[jc.REGIMES[2]].holds is False
+    assert jc.classify(m, 0.3, lyapunov=False)[jc.REGIMES[2]].holds is True
+    c = jc.classify(m, 1.3, lyapunov=False)
+    assert c.numbers["rho"] > 1.5 and c[jc.REGIMES[1]].holds is True
+    decided = jc.MarkovModel(jc.paper4(), p=0.3, q=1e-3)
+    td = jc.tau_dagger(decided).tau
+    for tau in (0.7, 1.3):
+        c = jc.classify(decided, tau, lyapunov=False)
+        assert c[jc.REGIMES[0]].holds is (tau < td) and c[jc.REGIMES[1]].holds is (tau > td)
+
+
 def test_certified_divergence_on_a_deterministic_out_star():
     # 0 -> 1, 0 -> 2 with q = 1: W has eigenvalues 1, 1 - tau (twice): lambda = log|1 - tau|,
     # rho = (1 - tau)^2; Theorem 5 with a = 1 gives tau_natural = max(tau_sharp, N) = 3.

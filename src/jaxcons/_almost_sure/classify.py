@@ -202,6 +202,7 @@ class _Facts(NamedTuple):
     rho_rounding: float  # how far from 1 rho must be for its side of 1 to be certain
     rho_note: str
     td: float | None
+    td_note: str  # why `td` is None ("" when it is not)
     bracket: tuple[float, float] | None  # the solver's bracket of tau_dagger
     ind: float  # 1 / max indeg
     nat: float | None  # tau_natural (None: not applicable)
@@ -249,6 +250,13 @@ class _Facts(NamedTuple):
             and abs(self.rho - 1.0) <= self.rho_rounding
             and abs(self.s - self.td) > 1e-9 * self.td
         )
+
+    @property
+    def rho_unresolved(self) -> bool:
+        """`rho` is within its rounding of 1 and no `tau_dagger` decides the side (its root find
+        failed, typically for the same reason: an edge probability so small that
+        `rho(T_tau) - 1` is rounding noise at every tau): nothing is decided."""
+        return self.has_rho and self.td is None and abs(self.rho - 1.0) <= self.rho_rounding
 
     def numbers(self, keys) -> dict:
         table = {
@@ -316,6 +324,13 @@ def _by_threshold(f):
     )
 
 
+def _unresolved(f):
+    return (
+        f"rho(T_tau) = {f.rho:.17g} is 1 to its rounding ({f.rho_rounding:.2g}), so its side of 1 "
+        f"is not decided, and no threshold decides it ({f.td_note})"
+    )
+
+
 def _indeg_ms(f):
     return f"tau = {f.s:g} < 1/max indeg = {f.ind:g} (Lemma 1); rho not computed: {f.rho_note}"
 
@@ -354,6 +369,7 @@ _NOT_COMPUTED_LYAP = Rule(
 RULES: dict[str, tuple[Rule, ...]] = {
     MS_CONSENSUS: (
         Rule(lambda f: f.in_bracket, None, "inconclusive", _undecided, _BRACKET),
+        Rule(lambda f: f.rho_unresolved, None, "inconclusive", _unresolved, _RHO),
         Rule(lambda f: f.rho_is_rounding and f.s < f.td, True, "holds", _by_threshold, _RHO),
         Rule(lambda f: f.rho_is_rounding, False, "does not hold", _by_threshold, _RHO),
         Rule(lambda f: f.has_rho and f.rho < 1, True, "holds", _rho_lt, _RHO),
@@ -364,6 +380,7 @@ RULES: dict[str, tuple[Rule, ...]] = {
     ),
     MS_DIVERGENCE: (
         Rule(lambda f: f.in_bracket, None, "inconclusive", _undecided, _BRACKET),
+        Rule(lambda f: f.rho_unresolved, None, "inconclusive", _unresolved, _RHO),
         Rule(
             lambda f: f.rho_is_rounding and f.s < f.td, False, "does not hold", _by_threshold, _RHO
         ),
@@ -397,10 +414,17 @@ RULES: dict[str, tuple[Rule, ...]] = {
             ("rho", "tau_dagger", "tau_indegree"),
         ),
         Rule(
-            lambda f: f.has_rho and f.rho < 1 and not f.rho_is_rounding,
+            lambda f: f.has_rho and f.rho < 1 and not (f.rho_is_rounding or f.rho_unresolved),
             True,
             "holds",
             lambda f: f"{_rho_lt(f)} (Theorem 3(i) / 6(i))",
+            ("rho", "tau_dagger", "tau_indegree"),
+        ),
+        Rule(
+            lambda f: f.rho_unresolved,
+            False,
+            "not certified",
+            lambda f: f"{_unresolved(f)}; tau >= 1/max indeg = {f.ind:g}",
             ("rho", "tau_dagger", "tau_indegree"),
         ),
         Rule(
@@ -501,7 +525,9 @@ def classify(
         nat, nat_note = None, str(exc)
     radius, rho_note = radius_result_or_none(model, s)
     rho = None if radius is None else float(radius.rho)
-    td, bracket, _ = tau_dagger_bracket_or_none(model) if rho is not None else (None, None, "")
+    td, bracket, td_note = (
+        tau_dagger_bracket_or_none(model) if rho is not None else (None, None, "")
+    )
     lyap = None
     if lyapunov:
         lyap = lyapunov_exponent(
@@ -542,6 +568,7 @@ def classify(
         rho_rounding=_ROUNDING if radius is None else max(_ROUNDING, float(radius.rounding)),
         rho_note=rho_note,
         td=td,
+        td_note=td_note,
         bracket=bracket,
         ind=ind.value,
         nat=None if nat is None else nat.value,

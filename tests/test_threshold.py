@@ -535,6 +535,26 @@ def test_verdict_at_tau_near_an_edge_close_to_zero_uses_the_verified_bracket(cap
     assert d["mean_square_consensus"] is None, d["decided_by"]
 
 
+def test_verdict_at_tau_where_no_threshold_resolves_is_undecided(capsys):
+    """Markov links with q = 1e-15: rho(T_tau) is 1 to rounding at tau = 1 and the threshold's
+    root find refuses for the same reason; `threshold --tau` says undecided (exit 0) instead of
+    ending in the root find's error, and prints rho with the digits that tell it from 1."""
+    import json as _json
+
+    from jaxcons._cli import main
+
+    argv = ["threshold", "--model", "markov", "--p", "0.3", "--q", "1e-15", "--tau", "1.0"]
+    assert main(argv + ["--json", "-"]) == 0
+    d = _json.loads(capsys.readouterr().out)
+    assert abs(d["rho_at_tau"] - 1.0) < 1e-13
+    assert d["mean_square_consensus"] is None
+    assert "cannot be resolved in float64" in d["decided_by"]
+    assert main(argv) == 0
+    first = capsys.readouterr().out.splitlines()[0]
+    assert "mean square undecided" in first
+    assert float(first.split(" = ")[1].split()[0]) == d["rho_at_tau"]
+
+
 @pytest.mark.parametrize(
     "weights,q",
     [([1e-7, 1.0, 1.0], 0.9), ([1.0, 1.0, 1.0], 1e-9)],

@@ -125,7 +125,7 @@ def run(args) -> int:
 
 
 def _run(args) -> int:
-    from .._errors import InputError
+    from .._errors import InputError, SolverError
     from .._graph import require_spanning_tree
     from .._io import check_outputs, input_files, stdout_alias, write_json
     from .._spectral import spectral_radius, tau_dagger, threshold_gradient
@@ -191,14 +191,19 @@ def _run(args) -> int:
             with busy("threshold", show):
                 # verified (the default): an unchecked geneig root can be far off where an
                 # edge is close to 0, the very case in which rho rounds to 1
-                td = tau_dagger(model, method=args.method, tol=args.tol, max_bytes=max_bytes)
-            lo, hi = td.bracket
-            if args.tau < lo and td.monotone is not False:
+                try:
+                    td = tau_dagger(model, method=args.method, tol=args.tol, max_bytes=max_bytes)
+                except SolverError as exc:  # the same rounding hides the threshold: undecided
+                    td, unresolved = None, str(exc)
+            if td is None:
+                verdict, why = None, f"no threshold decides it: {unresolved}"
+            elif args.tau < (lo := td.bracket[0]) and td.monotone is not False:
                 verdict, why = True, f"tau < tau_dagger = {td.tau:.12g}"
-            elif args.tau >= hi and td.monotone is not False:
+            elif args.tau >= (hi := td.bracket[1]) and td.monotone is not False:
                 verdict, why = False, f"tau >= tau_dagger = {td.tau:.12g}"
             else:
                 verdict = None
+                lo, hi = td.bracket
                 why = f"tau is within the bracket [{lo:.12g}, {hi:.12g}] of tau_dagger"
             why = f"rho is within its rounding ({max(ROUNDING, r.rounding):.2g}) of 1; {why}"
         out.update(
@@ -268,7 +273,7 @@ def _print(out, args) -> None:
         v = out["mean_square_consensus"]
         verdict = "undecided" if v is None else ("converges" if v else "does not converge")
         print(
-            f"rho(tau={out['tau']:.12g}) = {out['rho_at_tau']:.12g}  (method {out['method']}, "
+            f"rho(tau={out['tau']:.12g}) = {_side(out['rho_at_tau'])}  (method {out['method']}, "
             f"{out['iterations']} iterations, residual {out['residual']:.2g}, rounding "
             f"{out['rho_rounding']:.2g}): "
             f"mean square {verdict}",

@@ -70,6 +70,11 @@ def test_lemma1_weighted():
 
 
 # ------------------------------------------------------------------------------- tau_sharp
+def mode_order(num_edges: int) -> np.ndarray:
+    """The 2^E subgraphs, row m with edge e iff bit e of m (written out, not by the library)."""
+    return np.array([[(m >> e) & 1 == 1 for e in range(num_edges)] for m in range(1 << num_edges)])
+
+
 @pytest.mark.parametrize(
     "g",
     [jc.Graph(2, [(0, 1)]), jc.Graph(2, [(0, 1), (1, 0)]), jc.Graph(2, [(1, 0)], weights=[1.6])],
@@ -77,7 +82,7 @@ def test_lemma1_weighted():
 def test_tau_sharp_n2_matches_scan(g):
     grid = np.arange(0, 4.0, 1e-3)
     per = jc.tau_sharp_subgraphs(g)
-    Ls = np.einsum("me,eab->mab", subgraphs(g.num_edges), edge_laplacians_np(g))
+    Ls = np.einsum("me,eab->mab", mode_order(g.num_edges), edge_laplacians_np(g))
     for L, t in zip(Ls, per, strict=True):
         assert math.isfinite(t)
         assert abs(scan_threshold(L, grid) - t) <= 1e-3 + 1e-12
@@ -92,7 +97,9 @@ def test_tau_sharp_per_subgraph_matches_scan_and_is_inf_for_n3(name):
     g = zoo()[name]
     grid = np.arange(0, 8.0, 2e-3)
     per = jc.tau_sharp_subgraphs(g)
-    pats = subgraphs(g.num_edges)
+    pats = mode_order(g.num_edges)
+    # rows in the models' mode order, as `masks=model.modes()` gives them
+    np.testing.assert_array_equal(jc.tau_sharp_subgraphs(g, jc.IIDModel(g, 0.5).modes()), per)
     Ls = np.einsum("me,eab->mab", pats, edge_laplacians_np(g))
     for L, t in zip(Ls, per, strict=True):
         s = scan_threshold(L, grid)

@@ -21,7 +21,6 @@ For `N >= 3`, `tau_sharp = inf` for every graph whose single-edge subgraphs can 
 
 from __future__ import annotations
 
-import itertools
 import math
 from typing import Any
 
@@ -251,8 +250,9 @@ def tau_sharp_subgraphs(model_or_graph, masks=None) -> np.ndarray:
     **Arguments:**
 
     - `model_or_graph`: a `Graph` or a model (its graph is used; no spanning tree needed).
-    - `masks`: `None` (all `2^E` subgraphs in binary order, `E <= 20`) or a boolean array of shape
-      `(M, E)`.
+    - `masks`: `None` (all `2^E` subgraphs, `E <= 20`, in the order of the models' modes:
+      row `m` has edge `e` iff bit `e` of `m` is set, as in `model.modes()`) or a boolean array
+      of shape `(M, E)`.
 
     **Returns:** shape `(M,)` float64: for each subgraph Laplacian `L`,
     `inf{tau >= 0 : lambda_min(tau L'JL - JL - L'J) >= 0}` (`inf` when no `tau` works).
@@ -264,7 +264,8 @@ def tau_sharp_subgraphs(model_or_graph, masks=None) -> np.ndarray:
     g = _graph_of(model_or_graph, "tau_sharp_subgraphs")
     if masks is None:
         _check_enumerable(g.num_edges, "tau_sharp_subgraphs")
-        masks = np.array(list(itertools.product([0, 1], repeat=g.num_edges)), dtype=bool)
+        m = np.arange(1 << g.num_edges)
+        masks = ((m[:, None] >> np.arange(g.num_edges)[None, :]) & 1).astype(bool)
     return sharp_thresholds(subgraph_laplacians(g, masks))
 
 

@@ -22,20 +22,46 @@ closed forms and of `R`'s own threshold, found on `R` alone. That is also where 
 operator's eigenvalues are least trustworthy: several nodes of equal in-weight cross 1 at the
 same `tau`, a multiple eigenvalue that float64 eigen-solves place only to about a root of the
 rounding.
+
+A downstream component `C` of several nodes (clusters fed by a leader group) has the grounded
+block `X -> E[W_CC X W_CC']` on `|C| x |C|` matrices (`GroundedBlock`), quadratic in `tau` like
+the whole operator and, `L_C + D_C` being a nonsingular M-matrix, below 1 for small `tau`; it
+is solved densely where its state is small (`BLOCK_STATE_MAX`). With Markov links the block
+runs on the modes of the chains of the edges into and inside `C` (`Q_m -> sum Pi[m, m'] W_m Q_m
+W_m'`, the edges of distinct blocks being independent chains). Each block's operator maps the
+positive semidefinite cone into itself, so its spectral radius is an eigenvalue (Krein-Rutman)
+and `rho = 1` only where 1 is an eigenvalue: a real root of the block's quadratic eigenproblem.
 """
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
+import scipy.linalg as sla
+from scipy.optimize import brentq
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import connected_components
 
+from .eigensolve import DENSE_ULPS, _perron_index, eigenvalue_rounding
 from .geneig_markov import quadratic_eigvals
 
 
 def downstream_nodes(n: int, edges, w) -> tuple[np.ndarray, np.ndarray] | None:
     """`(root, others)`: the nodes of the source component and the rest, where the graph is not
     strongly connected and every component but the source is one node; else `None`."""
+    split = downstream_components(n, edges, w)
+    if split is None or any(c.size > 1 for c in split[1]):
+        return None
+    root, comps = split
+    return root, np.sort(np.concatenate(comps))
+
+
+def downstream_components(n: int, edges, w) -> tuple[np.ndarray, tuple[np.ndarray, ...]] | None:
+    """`(root, components)`: the nodes of the source component and those of each component
+    downstream of it (ascending, components ordered by their smallest node), where the graph
+    (its edges of nonzero weight) is not strongly connected and has one source component; else
+    `None`."""
     src = np.array([e[0] for e in edges], np.int64)
     dst = np.array([e[1] for e in edges], np.int64)
     keep = np.asarray(w, np.float64) != 0.0
@@ -43,7 +69,6 @@ def downstream_nodes(n: int, edges, w) -> tuple[np.ndarray, np.ndarray] | None:
     k, label = connected_components(adj, directed=True, connection="strong")
     if k == 1:
         return None
-    sizes = np.bincount(label, minlength=k)
     # source components: no edge into them from another component
     fed = np.zeros(k, bool)
     cross = label[src[keep]] != label[dst[keep]]
@@ -52,10 +77,10 @@ def downstream_nodes(n: int, edges, w) -> tuple[np.ndarray, np.ndarray] | None:
     if sources.size != 1:
         return None  # no spanning tree (refused before this is asked)
     root = int(sources[0])
-    if np.any(np.delete(sizes, root) > 1):
-        return None
     nodes = np.arange(n)
-    return nodes[label == root], nodes[label != root]
+    comps = [nodes[label == c] for c in range(k) if c != root]
+    comps.sort(key=lambda c: int(c[0]))
+    return nodes[label == root], tuple(comps)
 
 
 def structural_split(n: int, edges, markov: bool) -> tuple[np.ndarray, np.ndarray] | None:
@@ -164,6 +189,173 @@ def markov_node_threshold(S, Pi) -> float | None:
         if markov_node_rho(S, Pi, hi) > 1.0 + 1e-9:  # crossed 1 elsewhere: not this root
             return None
     return None
+
+
+# -------------------------------------------------------------- components of several nodes
+#: The whole operator's state (`N^2` numbers for i.i.d. links, `2^|E| N^2` for Markov links) up
+#: to which a network with components of several nodes downstream is solved as one: a dense
+#: solve there is exact and cheap; the blocks serve the networks past it.
+WHOLE_SMALL_STATE = 1024
+
+#: The largest state (`|C|^2` numbers for i.i.d. links, `2^d |C|^2` for Markov links on `d`
+#: edges) of a downstream component's block solved on its own, densely (its quadratic
+#: eigenproblem is one QZ of twice this size); a larger block leaves the whole operator to solve.
+BLOCK_STATE_MAX = 512
+
+
+@dataclasses.dataclass(frozen=True)
+class GroundedBlock:
+    """The block of a downstream component `C` (`components.py`): `T(tau) = T0 + tau T1 +
+    tau^2 T2` on `vec(X)`, `X` the `|C| x |C|` second moment of the component's disagreement
+    with the source (i.i.d. links), or on the stack of one such `X` per mode of the chains of
+    the edges into and inside `C` (Markov links). `scale`: `2 / ` the largest weighted
+    in-degree in `C` (all edges on), the scale of the block's `tau`."""
+
+    nodes: np.ndarray
+    edges: np.ndarray  # indices of the edges into and inside C
+    T0: np.ndarray
+    T1: np.ndarray
+    T2: np.ndarray
+    scale: float
+    markov: bool
+
+    def matrix(self, tau: float) -> np.ndarray:
+        return self.T0 + tau * self.T1 + (tau * tau) * self.T2
+
+    def rho(self, tau: float) -> float:
+        return float(np.abs(np.linalg.eigvals(self.matrix(tau))).max())
+
+    def rounding(self, tau: float) -> float:
+        """The rounding error of the dense radius at `tau` (`eigenvalue_rounding`)."""
+        K = self.matrix(tau)
+        ev, vl, vr = sla.eig(K, left=True, right=True)
+        k = _perron_index(ev)
+        rho = float(np.abs(ev).max())
+        return max(
+            DENSE_ULPS * float(np.finfo(np.float64).eps),
+            eigenvalue_rounding(K, vr[:, k], vl[:, k], rho),
+        )
+
+    def bracket(self, tau: float, d: float) -> tuple[float, float] | None:
+        """`(lo, hi)` around the root `tau` with `rho(lo) < 1` and `rho(hi) > 1` by more than
+        the radius's rounding (half-width `d tau` at least, doubled until they are): where
+        `rho - 1` changes slowly near the root (an edge probability close to 0) float64
+        places the root only that far. `None` where no such end is found."""
+        lo = hi = None
+        w = d
+        while w < 0.5 and lo is None:
+            t = tau * (1.0 - w)
+            if self.rho(t) < 1.0 - self.rounding(t):
+                lo = t
+            w *= 4.0
+        w = d
+        while w < 4.0 and hi is None:
+            t = tau * (1.0 + w)
+            if self.rho(t) > 1.0 + self.rounding(t):
+                hi = t
+            w *= 4.0
+        return None if lo is None or hi is None else (lo, hi)
+
+    def threshold(self) -> float | None:
+        """The first `tau > 0` with `rho(T(tau)) = 1` (a real root of `det(T(tau) - I) = 0` at
+        which the radius crosses 1), polished to rounding; `None` where no root is confirmed
+        (the caller then solves the whole operator)."""
+        if self.markov:  # T0 is stochastic: a root at 0 besides the others
+            roots = quadratic_eigvals(self.T0, self.T1, self.T2)
+        else:  # T0 = I: det(tau (T1 + tau T2)) = 0, the roots of the pencil (-T1, T2)
+            with np.errstate(divide="ignore", invalid="ignore"):
+                roots = sla.eigvals(-self.T1, self.T2, check_finite=False)
+            roots = roots[np.isfinite(roots)]
+        return _first_crossing(roots, self.rho, self.scale, root_at_zero=self.markov)
+
+
+def _first_crossing(roots, rho, scale: float, *, root_at_zero: bool) -> float | None:
+    """The smallest of the real positive `roots` at which `rho` crosses 1 from below, polished
+    by Brent's method on `rho - 1` within `1e-9` of it; `None` where none is confirmed, where a
+    crossing is seen before the root, or (`root_at_zero`) where the roots near 0 spread."""
+    roots = np.asarray(roots)
+    real = roots[np.abs(roots.imag) <= 1e-9 * np.maximum(1.0, np.abs(roots))].real
+    if root_at_zero and np.any((np.abs(real) > 1e-14 * scale) & (np.abs(real) < 1e-6 * scale)):
+        return None  # roots near 0 spread: a chain close to reducible
+    for r in np.sort(real[real >= 1e-6 * scale]):
+        lo, hi = r * (1.0 - 1e-9), r * (1.0 + 1e-9)
+        rlo, rhi = rho(lo), rho(hi)
+        if rlo < 1.0 <= rhi:
+            return float(brentq(lambda t: rho(t) - 1.0, lo, hi, xtol=4e-16 * r, rtol=8.9e-16))
+        if rhi > 1.0 + 1e-9:  # crossed 1 elsewhere: not this root
+            return None
+    return None
+
+
+def whole_is_small(n: int, num_edges: int, markov: bool) -> bool:
+    """Whether the whole operator's state is at most `WHOLE_SMALL_STATE`."""
+    if markov and num_edges >= 64:
+        return False
+    return (n * n << num_edges if markov else n * n) <= WHOLE_SMALL_STATE
+
+
+def block_state(edges, nodes, markov: bool) -> int:
+    """The state size of the block of the downstream component `nodes` (`GroundedBlock`):
+    `|C|^2`, times `2^d` for Markov links on the `d` edges into and inside it."""
+    inside = {int(v) for v in nodes}
+    c = len(inside)
+    if not markov:
+        return c * c
+    d = sum(1 for _, b in edges if int(b) in inside)
+    return c * c << d if d < 64 else 1 << 64
+
+
+def grounded_block(n: int, edges, w, q, p, nodes) -> GroundedBlock | None:
+    """The block of the downstream component `nodes` (`GroundedBlock`) of a model with edge
+    weights `w`, on-probabilities (i.i.d.) or recovery probabilities (Markov) `q` and failure
+    probabilities `p` (`None`: i.i.d.); `None` where its state exceeds `BLOCK_STATE_MAX`.
+
+    In the component's coordinates an edge `j -> i` into `C` (`i` in `C`) contributes
+    `a (e_i e_i' - e_i e_j')` to `L_C + D_C` when `j` is in `C` too and `a e_i e_i'` when `j`
+    is upstream (its term in `j`'s disagreement is driven by the upstream blocks)."""
+    nodes = np.asarray(nodes, np.int64)
+    index = {int(v): k for k, v in enumerate(nodes)}
+    c = nodes.size
+    ks = np.array([k for k, (_, b) in enumerate(edges) if int(b) in index], np.int64)
+    d = ks.size
+    markov = p is not None
+    state = block_state(edges, nodes, markov)
+    if state > BLOCK_STATE_MAX:
+        return None
+    w = np.asarray(w, np.float64)
+    A = np.zeros((d, c, c))
+    for t, k in enumerate(ks):
+        a, b = int(edges[k][0]), int(edges[k][1])
+        i = index[b]
+        A[t, i, i] = w[k]
+        if a in index:
+            A[t, i, index[a]] = -w[k]
+    scale = 2.0 / float(A.sum(axis=0).diagonal().max())
+    eye = np.eye(c)
+    if not markov:
+        qe = np.asarray(q, np.float64)[ks]
+        EA = np.einsum("e,eij->ij", qe, A)
+        var = qe * (1.0 - qe)
+        T1 = -(np.kron(EA, eye) + np.kron(eye, EA))
+        T2 = np.kron(EA, EA) + np.einsum("e,eij,ekl->ikjl", var, A, A).reshape(c * c, c * c)
+        return GroundedBlock(nodes, ks, np.eye(c * c), T1, T2, scale, False)
+    # the modes of the d chains, edge t on in mode m iff bit d - 1 - t of m (the Kronecker
+    # order of Pi); the stacked state (mode, vec X)
+    pe, qe = np.asarray(p, np.float64)[ks], np.asarray(q, np.float64)[ks]
+    Pi = np.ones((1, 1))
+    for t in range(d):
+        Pi = np.kron(Pi, np.array([[1.0 - qe[t], qe[t]], [pe[t], 1.0 - pe[t]]]))
+    modes = np.arange(1 << d)
+    bits = ((modes[:, None] >> (d - 1 - np.arange(d))[None, :]) & 1).astype(np.float64)
+    Am = np.einsum("me,eij->mij", bits, A)  # (M, c, c)
+    lin = np.stack([np.kron(a, eye) + np.kron(eye, a) for a in Am])
+    quad = np.stack([np.kron(a, a) for a in Am])
+    one = np.broadcast_to(np.eye(c * c), quad.shape)
+
+    def assemble(blocks):  # (Pi' (x) I) diag(blocks): Q_m' <- sum_m Pi[m, m'] (block_m Q_m)
+        return np.einsum("st,sab->tasb", Pi, blocks).reshape(state, state)
+
+    return GroundedBlock(nodes, ks, assemble(one), -assemble(lin), assemble(quad), scale, True)
 
 
 # ------------------------------------------------------------------------ block derivatives

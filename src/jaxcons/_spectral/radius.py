@@ -30,7 +30,15 @@ import scipy.linalg as sla
 from .._errors import InputError
 from .._graph import require_spanning_tree
 from .._validate import check_range, concrete
-from .components import markov_node_block, node_block_values, source_edges, structural_split
+from .components import (
+    downstream_components,
+    grounded_block,
+    markov_node_block,
+    markov_nodes_fit,
+    node_block_values,
+    source_edges,
+    whole_is_small,
+)
 from .eigensolve import (  # noqa: F401  (re-exported)
     ARNOLDI_NCV,
     DENSE_ULPS,
@@ -169,7 +177,7 @@ def spectral_radius(
     t = float(np.ldexp(float(tau), e))
     split = None
     if method == "auto" and not return_vector and prm.core in (IIDCore, MarkovCore):
-        split = structural_split(prm.n, prm.edges, prm.core is MarkovCore)
+        split = _radius_split(prm)
     if split is not None:
         return _blocks_radius(
             prm, split, t, tol=tol, maxiter=maxiter, max_bytes=max_bytes, throw=throw,
@@ -190,17 +198,50 @@ def spectral_radius(
     )
 
 
+def _radius_split(prm):
+    """`(root, single nodes, GroundedBlocks)` where `rho(T_tau)` is taken block by block: the
+    network (its edges, whatever their weights) is not strongly connected, a Markov node has
+    at most `MARKOV_NODE_MAX_IN` in-edges and each component of several nodes a block within
+    `BLOCK_STATE_MAX`; else `None`. A function of the structure."""
+    split = downstream_components(prm.n, prm.edges, np.ones(len(prm.edges)))
+    if split is None:
+        return None
+    root, comps = split
+    singles = np.array([int(c[0]) for c in comps if c.size == 1], np.int64)
+    if len(singles) < len(comps) and whole_is_small(prm.n, prm.num_edges, prm.p is not None):
+        return None  # the whole operator: dense, exact and cheap
+    if prm.p is not None and singles.size and not markov_nodes_fit(prm.n, prm.edges, singles):
+        return None
+    blocks = []
+    for c in comps:
+        if c.size > 1:
+            b = grounded_block(prm.n, prm.edges, prm.w, prm.q, prm.p, c)
+            if b is None:
+                return None
+            blocks.append(b)
+    return root, singles, tuple(blocks)
+
+
 def _blocks_radius(prm, split, tau, *, tol, maxiter, max_bytes, throw, shown_tau):
-    """`rho(T_tau)` of a network that is not strongly connected and whose components downstream
-    of the source are single nodes (`structural_split`): the largest of the diagonal blocks'
-    radii (`components.py`), each node's block in closed form (i.i.d.) or densely on the modes
-    of its in-edges (Markov), the source component's on that component alone. `.rounding` is
-    that of the blocks whose radii are within their rounding of the largest."""
-    root, others = split
+    """`rho(T_tau)` of a network that is not strongly connected (`_radius_split`): the largest
+    of the diagonal blocks' radii (`components.py`), each single node's block in closed form
+    (i.i.d.) or densely on the modes of its in-edges (Markov), each component of several
+    nodes' grounded block densely (`GroundedBlock`), the source component's on that component
+    alone. `.rounding` is that of the blocks whose radii are within their rounding of the
+    largest."""
+    root, others, blocks = split
     markov = prm.p is not None
     parts = []  # (rho, rounding)
     eps = float(np.finfo(np.float64).eps)
-    if markov:
+    for b in blocks:
+        K = b.matrix(tau)
+        ev, vl, vr = sla.eig(K, left=True, right=True)
+        k = _perron_index(ev)
+        rho = float(np.abs(ev).max())
+        parts.append((rho, eigenvalue_rounding(K, vr[:, k], vl[:, k], rho)))
+    if not others.size:
+        pass
+    elif markov:
         dst = np.array([b for _, b in prm.edges], np.int64)
         for v in others:
             x = np.flatnonzero(dst == v)

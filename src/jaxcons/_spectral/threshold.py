@@ -60,8 +60,11 @@ from .._results import AbstractResult
 from .._validate import concrete
 from . import radius as _radius
 from .components import (
+    BLOCK_STATE_MAX,
     MARKOV_NODE_MAX_IN,
-    downstream_nodes,
+    block_state,
+    downstream_components,
+    grounded_block,
     markov_node_block,
     markov_node_rho,
     markov_node_threshold,
@@ -72,6 +75,7 @@ from .components import (
     node_thresholds,
     source_edges,
     structural_split,
+    whole_is_small,
 )
 from .eigensolve import DENSE_FALLBACK_MAX, DENSE_MAX, DENSE_ULPS, METHODS
 from .errors import require_x64
@@ -559,10 +563,17 @@ def whole_solve_size(model, method: str = "auto") -> tuple[int, int]:
     if method != "auto" or cls not in (IIDCore, MarkovCore):
         return g.n, g.num_edges
     prm = host_params(model, "the mean-square threshold")
-    split = downstream_nodes(prm.n, prm.edges, prm.w)
+    split = downstream_components(prm.n, prm.edges, prm.w)
     if split is None:
         return g.n, g.num_edges
-    if cls is MarkovCore and not markov_nodes_fit(prm.n, prm.edges, split[1]):
+    singles = [int(c[0]) for c in split[1] if c.size == 1]
+    if cls is MarkovCore and singles and not markov_nodes_fit(prm.n, prm.edges, singles):
+        return g.n, g.num_edges
+    if any(
+        block_state(prm.edges, c, cls is MarkovCore) > BLOCK_STATE_MAX
+        for c in split[1]
+        if c.size > 1
+    ):
         return g.n, g.num_edges
     root = {int(v) for v in split[0]}
     return len(root), sum(1 for a, b in prm.edges if a in root and b in root)
@@ -1786,7 +1797,7 @@ def tau_dagger(
     require_spanning_tree(model.graph, "the mean-square threshold")
     split = None
     if method == "auto" and bracket is None and prm.core in (IIDCore, MarkovCore):
-        split = downstream_nodes(prm.n, prm.edges, prm.w)
+        split = downstream_components(prm.n, prm.edges, prm.w)
     if split is not None:
         kw = dict(
             tol=tol, scan=scan, radius_method=radius_method, radius_tol=radius_tol,
@@ -1818,14 +1829,25 @@ def tau_dagger(
     return _unscaled(res, e)
 
 
-def _components_threshold(prm, root, others, *, tol, **kw) -> ThresholdResult | None:
-    """`tau_dagger` of a model on a network that is not strongly connected and whose
-    components downstream of the source are single nodes (`components.py`): the smallest of the
-    nodes' block thresholds (i.i.d.: the closed form `2 m_i / s_i`; Markov: the first root of
-    the node's small quadratic eigenproblem) and of the source component's own threshold.
-    `None` where a Markov node's block is not solved on its own (the caller then solves the
-    whole operator)."""
-    solved = _components_solve(prm, root, others, tol=tol, **kw)
+def _components_threshold(prm, root, comps, *, tol, **kw) -> ThresholdResult | None:
+    """`tau_dagger` of a model on a network that is not strongly connected (`components.py`;
+    `comps`: the nodes of each component downstream of the source): the smallest of the
+    downstream blocks' thresholds (a node's: i.i.d. the closed form `2 m_i / s_i`, Markov the
+    first root of its small quadratic eigenproblem; a component of several nodes': the first
+    root of its grounded block's, `GroundedBlock`) and of the source component's own
+    threshold. `None` where a block is not solved on its own (too large, or its root not
+    confirmed: the caller then solves the whole operator)."""
+    singles = np.array([int(c[0]) for c in comps if c.size == 1], np.int64)
+    if len(singles) < len(comps) and whole_is_small(prm.n, prm.num_edges, prm.p is not None):
+        return None  # the whole operator: dense, exact and cheap
+    blocks = []
+    for c in comps:
+        if c.size > 1:
+            b = grounded_block(prm.n, prm.edges, prm.w, prm.q, prm.p, c)
+            if b is None:
+                return None
+            blocks.append(b)
+    solved = _components_solve(prm, root, singles, tol=tol, blocks=tuple(blocks), **kw)
     return None if solved is None else solved.result
 
 
@@ -1843,6 +1865,10 @@ class _BlockSolve:
     source: float
     ins: tuple
     keep: tuple
+    #: the thresholds of the components of several nodes (`GroundedBlock`), and which of them
+    #: sets it (`node` is then `None` too); none on the structures differentiated by blocks
+    blocks: np.ndarray = dataclasses.field(default_factory=lambda: np.zeros(0))
+    block: int | None = None
 
     @property
     def tied(self) -> bool:
@@ -1850,14 +1876,19 @@ class _BlockSolve:
         eigenvalue at the root is then (to float64's resolution) multiple, and the threshold
         has no derivative there."""
         hi = self.result.bracket[1]
-        others = np.append(self.nodes, self.source)
-        own = self.source if self.node is None else self.nodes[self.node]
+        others = np.concatenate([self.nodes, self.blocks, [self.source]])
+        if self.block is not None:
+            own = self.blocks[self.block]
+        else:
+            own = self.source if self.node is None else self.nodes[self.node]
         k = int(np.flatnonzero(others == own)[0])
         return bool(np.any(np.delete(others, k) <= hi))
 
 
-def _components_solve(prm, root, others, *, tol, **kw) -> _BlockSolve | None:
-    """`_components_threshold` with the blocks' own thresholds and which block sets it."""
+def _components_solve(prm, root, others, *, tol, blocks=(), **kw) -> _BlockSolve | None:
+    """`_components_threshold` with the blocks' own thresholds and which block sets it
+    (`others`: the single nodes downstream; `blocks`: the `GroundedBlock`s of the components of
+    several nodes)."""
     t0 = time.perf_counter()
     markov = prm.p is not None
     dst = np.array([b for _, b in prm.edges], np.int64)
@@ -1865,27 +1896,42 @@ def _components_solve(prm, root, others, *, tol, **kw) -> _BlockSolve | None:
     if markov:
         if any(x.size > MARKOV_NODE_MAX_IN for x in ins):
             return None
-        blocks = [markov_node_block(prm.w[x], prm.p[x], prm.q[x]) for x in ins]
-        found = [markov_node_threshold(S, Pi) for S, Pi in blocks]
+        nblocks = [markov_node_block(prm.w[x], prm.p[x], prm.q[x]) for x in ins]
+        found = [markov_node_threshold(S, Pi) for S, Pi in nblocks]
         if any(t is None for t in found):
             return None
-        taus = np.array(found)
+        taus = np.array(found, np.float64)
 
-        def node_rho_at(t):
-            return max(markov_node_rho(S, Pi, t) for S, Pi in blocks)
+        def single_rho_at(t):
+            return max((markov_node_rho(S, Pi, t) for S, Pi in nblocks), default=0.0)
 
     else:
         taus = node_thresholds(prm.n, prm.edges, prm.w, prm.q, others)
 
-        def node_rho_at(t):
-            return node_rho(prm.n, prm.edges, prm.w, prm.q, others, t)
+        def single_rho_at(t):
+            return node_rho(prm.n, prm.edges, prm.w, prm.q, others, t) if others.size else 0.0
 
-    i = int(np.argmin(taus))
-    t_node = float(taus[i])
+    block_taus = np.array([b.threshold() for b in blocks], dtype=object)
+    if any(t is None for t in block_taus):
+        return None
+    block_taus = block_taus.astype(np.float64)
+
+    def node_rho_at(t):
+        return max([single_rho_at(t)] + [b.rho(t) for b in blocks])
+
+    both = np.concatenate([taus, block_taus])
+    i = int(np.argmin(both))
+    t_node = float(both[i])
+    j = i - taus.size if i >= taus.size else None  # a component of several nodes binds
     # the closed form (a small, well-separated eigenproblem's root) is a few roundings from
     # its value
     d = max(0.5 * tol, 64.0 * float(np.finfo(np.float64).eps))
     lo, hi = t_node * (1.0 - d), t_node * (1.0 + d)
+    if j is not None:  # a block's root: as far as its radius's rounding resolves it
+        resolved = blocks[j].bracket(t_node, d)
+        if resolved is None:
+            return None
+        lo, hi = resolved
     sub = None
     keep = ()
     t_source = np.inf
@@ -1905,19 +1951,29 @@ def _components_solve(prm, root, others, *, tol, **kw) -> _BlockSolve | None:
 
     if not rho(lo) < 1.0 <= rho(hi):
         return None
-    node = int(others[i])
     why = (
         f"the network is not strongly connected: rho(T_tau) is the largest of its source "
         f"component's ({root.size} node{'s' if root.size > 1 else ''}) and of the blocks "
-        "E[(1 - tau S_i)^2] of the single nodes downstream (S_i: node i's weighted on "
+        "downstream: E[(1 - tau S_i)^2] of each single node (S_i: node i's weighted on "
         "in-edges; Markov: on the chains of its in-edges)"
+        + (", X -> E[W_CC X W_CC'] of each component C of several nodes" if blocks else "")
     )
     if sub is None or t_node <= rr.tau:
-        tau, method, which = t_node, "components", i
-        rmethod = "node eigenproblem" if markov else "closed form"
+        tau, method, which = t_node, "components", (i if j is None else None)
         evals, iters, resid = 0, 0, 0.0
-        how = "the first root of its block's eigenproblem" if markov else "2 E[S_i] / E[S_i^2]"
-        note = f"{why}; node {node} sets the threshold, {how}"
+        if j is not None:
+            rmethod = "block eigenproblem"
+            c = blocks[j].nodes
+            note = (
+                f"{why}; the component of nodes {', '.join(str(int(v)) for v in c[:8])}"
+                f"{', ...' if c.size > 8 else ''} ({c.size} nodes) sets the threshold, the "
+                "first root of its block's eigenproblem"
+            )
+        else:
+            node = int(others[i])
+            rmethod = "node eigenproblem" if markov else "closed form"
+            how = "the first root of its block's eigenproblem" if markov else "2 E[S_i] / E[S_i^2]"
+            note = f"{why}; node {node} sets the threshold, {how}"
     else:
         tau, method, rmethod, which = rr.tau, rr.method, rr.radius_method, None
         evals, iters, resid = rr.evaluations, rr.iterations, rr.residual
@@ -1936,7 +1992,10 @@ def _components_solve(prm, root, others, *, tol, **kw) -> _BlockSolve | None:
         note,
         time.perf_counter() - t0,
     )
-    return _BlockSolve(res, which, np.asarray(taus, np.float64), t_source, ins, keep)
+    return _BlockSolve(
+        res, which, np.asarray(taus, np.float64), t_source, ins, keep, block_taus,
+        j if method == "components" else None,
+    )  # fmt: skip
 
 
 def _unscaled(res: ThresholdResult, e: int) -> ThresholdResult:

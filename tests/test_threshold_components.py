@@ -1,0 +1,182 @@
+"""Thresholds and radii of networks with components of several nodes downstream of the source.
+
+The mean-square operator of a network that is not strongly connected is block triangular; the
+library takes a downstream component of several nodes by its grounded block (its own
+quadratic eigenproblem) instead of the whole operator. The truth here is the whole operator by
+brute-force enumeration of the edge modes (`test_spectral`), its threshold by bisection.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.optimize import brentq
+from test_spectral import bf_markov_matrix, bf_rho_iid, bf_rho_markov
+
+import jaxcons as jc
+from jaxcons._spectral import components
+
+pytestmark = pytest.mark.float64
+
+
+@pytest.fixture(autouse=True)
+def blocks_on_small_networks(monkeypatch):
+    # the library solves networks whose whole operator is small as one (dense, exact); these
+    # small networks, whose whole operator is enumerated here, are taken by blocks instead
+    monkeypatch.setattr(components, "WHOLE_SMALL_STATE", 0)
+
+
+def bf_threshold(rho, lo=1e-3, hi=4.0):
+    """The first tau with rho(tau) >= 1 on a grid (rho is below 1 just above 0), then Brent's
+    method on rho - 1 between it and the grid point before."""
+    grid = np.linspace(lo, hi, 80)
+    k = next(k for k, t in enumerate(grid) if rho(t) >= 1.0)
+    assert k > 0
+    return brentq(lambda t: rho(t) - 1.0, grid[k - 1], grid[k], xtol=1e-14, rtol=1e-15)
+
+
+def quadratic(matrix):
+    """`tau -> rho(matrix(tau))` for a matrix quadratic in tau, built from three evaluations."""
+    a, b, c = matrix(0.0), matrix(1.0), matrix(-1.0)
+    lin, quad = 0.5 * (b - c), 0.5 * (b + c) - a
+    return lambda t: float(np.abs(np.linalg.eigvals(a + t * lin + t * t * quad)).max())
+
+
+# a source 2-cycle {0, 1}, a 3-cycle {2, 3, 4} fed by two edges, a single node 5 after it
+IID_EDGES = [(0, 1), (1, 0), (0, 2), (2, 3), (3, 4), (4, 2), (1, 3), (4, 5)]
+# a source node 0 feeding a 2-cycle {1, 2}, then a 2-cycle {3, 4}
+IID_CHAIN = [(0, 1), (1, 2), (2, 1), (2, 3), (3, 4), (4, 3)]
+
+
+@pytest.mark.parametrize("edges", [IID_EDGES, IID_CHAIN], ids=["cluster-and-node", "chain"])
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_iid_threshold_and_radius_against_the_whole_operator(edges, seed):
+    rng = np.random.default_rng(seed)
+    n = 1 + max(max(e) for e in edges)
+    g = jc.Graph(n, edges, weights=rng.uniform(0.5, 1.5, len(edges)))
+    q = rng.uniform(0.2, 0.9, len(edges))
+    m = jc.IIDModel(g, q)
+    split = components.downstream_components(n, edges, np.ones(len(edges)))
+    assert split is not None and any(c.size > 1 for c in split[1])
+
+    def rho(t):
+        return bf_rho_iid(g, q, t)
+
+    ref = bf_threshold(rho)
+    r = jc.tau_dagger(m)
+    lo, hi = r.bracket
+    assert rho(lo) < 1.0 <= rho(hi), (r.method, r.bracket)
+    assert abs(r.tau - ref) <= 1e-9 * ref, (r.tau, ref, r.method)
+    assert "not strongly connected" in r.note
+    for t in (0.4 * ref, ref, 1.3 * ref):
+        s = jc.spectral_radius(m, t)
+        assert s.method == "components"
+        assert abs(s.rho - rho(t)) <= 1e-11 * max(1.0, rho(t)), t
+
+
+# Markov: a source node 0 feeding a 2-cycle {1, 2}; a source 2-cycle feeding a 2-cycle
+MARKOV_CASES = {
+    "node-feeds-pair": (3, [(0, 1), (1, 2), (2, 1)]),
+    "pair-feeds-pair": (4, [(0, 1), (1, 0), (1, 2), (2, 3), (3, 2)]),
+}
+
+
+@pytest.mark.parametrize(
+    "name,seed", [("node-feeds-pair", 0), ("node-feeds-pair", 1), ("pair-feeds-pair", 0)]
+)
+def test_markov_threshold_and_radius_against_the_whole_operator(name, seed):
+    n, edges = MARKOV_CASES[name]
+    rng = np.random.default_rng(10 + seed)
+    g = jc.Graph(n, edges, weights=rng.uniform(0.5, 1.5, len(edges)))
+    p, q = rng.uniform(0.2, 0.7, len(edges)), rng.uniform(0.3, 0.9, len(edges))
+    m = jc.MarkovModel(g, p=p, q=q)
+    rho = quadratic(lambda t: bf_markov_matrix(g, p, q, t))
+
+    ref = bf_threshold(rho)
+    r = jc.tau_dagger(m)
+    lo, hi = r.bracket
+    assert rho(lo) < 1.0 <= rho(hi), (r.method, r.bracket)
+    assert abs(r.tau - ref) <= 1e-9 * ref, (r.tau, ref, r.method)
+    for t in (0.5 * ref, 1.2 * ref):
+        s = jc.spectral_radius(m, t)
+        assert s.method == "components"
+        assert abs(s.rho - rho(t)) <= 1e-11 * max(1.0, rho(t)), t
+
+
+def test_the_component_that_binds_is_named_and_the_source_can_bind():
+    # a cluster of heavy edges binds (thresholds scale as 1 / weight); with light ones the
+    # source does
+    edges = [(0, 1), (1, 0), (0, 2), (2, 3), (3, 2)]
+    q = [0.8, 0.8, 0.6, 0.6, 0.6]
+    for w, binds in (([1, 1, 3, 3, 3], "cluster"), ([1, 1, 0.2, 0.2, 0.2], "source")):
+        g = jc.Graph(4, edges, weights=w)
+        r = jc.tau_dagger(jc.IIDModel(g, q))
+        assert abs(r.tau - bf_threshold(lambda t, g=g: bf_rho_iid(g, q, t))) <= 1e-9 * r.tau
+        if binds == "cluster":
+            assert r.method == "components" and r.radius_method == "block eigenproblem"
+            assert "nodes 2, 3 (2 nodes) sets the threshold" in r.note
+        else:
+            assert "the source component sets it" in r.note
+
+
+def test_a_block_past_its_size_is_left_to_the_whole_operator(monkeypatch):
+    edges = [(0, 1), (1, 0), (1, 2), (2, 3), (3, 2)]
+    m = jc.IIDModel(jc.Graph(4, edges, weights=[1.0, 0.8, 1.2, 0.9, 1.1]), 0.6)
+    blocks = jc.tau_dagger(m)
+    assert blocks.method == "components"
+    monkeypatch.setattr(components, "BLOCK_STATE_MAX", 0)
+    whole = jc.tau_dagger(m)
+    assert whole.method != "components"
+    assert abs(whole.tau - blocks.tau) <= 1e-9 * blocks.tau
+
+
+def test_markov_clusters_past_the_whole_operator():
+    """A leader 2-cycle feeding five 3-cycles (22 Markov edges: the whole operator's modes do
+    not fit): each cluster's threshold is that of the small network of one source node
+    feeding it (brute force), and the network's is the smallest of those and the leader's."""
+    rng = np.random.default_rng(5)
+    edges, ws, ps, qs = [(0, 1), (1, 0)], [1.0, 1.0], [0.3, 0.3], [0.7, 0.7]
+    small = []
+    for c in range(5):
+        a, b, d = 2 + 3 * c, 3 + 3 * c, 4 + 3 * c
+        own = [(0, 1), (1, 2), (2, 3), (3, 1)]  # in the small network: 0 feeds 1 -> 2 -> 3
+        edges += [(c % 2, a), (a, b), (b, d), (d, a)]
+        w, p, q = rng.uniform(0.5, 1.5, 4), rng.uniform(0.2, 0.6, 4), rng.uniform(0.3, 0.9, 4)
+        ws += list(w)
+        ps += list(p)
+        qs += list(q)
+        small.append((jc.Graph(4, own, weights=w), p, q))
+    m = jc.MarkovModel(jc.Graph(17, edges, weights=ws), p=ps, q=qs)
+    r = jc.tau_dagger(m)
+    lead = jc.Graph(2, [(0, 1), (1, 0)])
+    refs = [bf_threshold(lambda t: bf_rho_markov(lead, [0.3, 0.3], [0.7, 0.7], t))]
+    for g, p, q in small:
+        refs.append(bf_threshold(quadratic(lambda t, g=g, p=p, q=q: bf_markov_matrix(g, p, q, t))))
+    assert abs(r.tau - min(refs)) <= 1e-9 * r.tau, (r.tau, refs)
+    t = 0.9 * min(refs)
+    s = jc.spectral_radius(m, t)
+    assert s.method == "components" and s.rho < 1.0
+
+
+def test_small_networks_keep_the_whole_operator(monkeypatch):
+    monkeypatch.setattr(components, "WHOLE_SMALL_STATE", 1024)  # the library's default
+    m = jc.IIDModel(jc.paper4(), 0.5)  # a source node, the cluster {1, 2}, node 3
+    assert jc.tau_dagger(m).method != "components"
+    assert jc.spectral_radius(m, 1.0).method != "components"
+
+
+def test_a_block_root_that_float64_resolves_only_roughly_gets_a_wide_bracket():
+    """paper4 with q = 1e-12 on the one edge into the cluster {1, 2}: the cluster's block is
+    1 - O(q) near its root, which float64 then places only to about rounding / slope. The
+    block's root is not confirmed there (or gets a bracket that wide); either way the bracket
+    returned is as wide as float64 makes it, and brackets the whole operator's root."""
+    g = jc.paper4()
+    q = [1e-12, 0.5, 0.5, 0.5]
+    r = jc.tau_dagger(jc.IIDModel(g, q))
+    lo, hi = r.bracket
+    assert hi - lo > 1e-6 * r.tau  # far wider than the tolerance
+
+    def rho(t):
+        return bf_rho_iid(g, q, t)
+
+    assert rho(lo) < 1.0 - 1e-14 and rho(hi) > 1.0 + 1e-14

@@ -12,13 +12,18 @@ script times that path against the whole operator on the same model, in the same
   of the derivatives in the weights).
 
 The graphs are random directed trees (every node listens to one earlier node, weights uniform
-on [0.5, 1.5], q uniform on [0.3, 0.9], Markov p = 0.3), seeded by their size. Every case runs
+on [0.5, 1.5], q uniform on [0.3, 0.9], Markov p = 0.3), seeded by their size; with
+`--family clusters`, a leader 2-cycle feeding `n` directed 3-cycles (one edge from a leader
+node into each; components of several nodes downstream, each taken by its grounded block;
+the same laws; no gradient row: derivatives take blocks only where the downstream components
+are single nodes). Every case runs
 in a fresh process under a time cap, so compilation is included; the two paths of a case
 alternate over `--rounds` rounds and the medians are reported, with both answers and their
 difference. A whole-operator case that does not fit in memory is recorded as refused, with
 the memory it asked for.
 
     python benchmarks/tree_thresholds.py            # writes benchmarks/results/tree_thresholds.json
+    python benchmarks/tree_thresholds.py --family clusters   # results/cluster_thresholds.json
     python benchmarks/tree_thresholds.py --quick    # two small sizes, one round
 """
 
@@ -34,19 +39,36 @@ import sys
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
-OUT = os.path.join(HERE, "results", "tree_thresholds.json")
+OUT = {
+    "tree": os.path.join(HERE, "results", "tree_thresholds.json"),
+    "clusters": os.path.join(HERE, "results", "cluster_thresholds.json"),
+}
 WHOLE = {"tau_dagger": "newton", "spectral_radius": "arnoldi", "threshold_gradient": "newton"}
 
 
-def _model(kind: str, n: int):
+def _edges(family: str, n: int) -> tuple[int, list]:
+    """`(nodes, edges)` of the family's graph of size `n` (seeded by `n`)."""
+    import numpy as np
+
+    if family == "tree":
+        rng = np.random.default_rng(n)
+        return n, [(int(rng.integers(0, v)), v) for v in range(1, n)]
+    edges = [(0, 1), (1, 0)]
+    for c in range(n):  # leader node c % 2 feeds the cycle a -> b -> d -> a
+        a, b, d = 2 + 3 * c, 3 + 3 * c, 4 + 3 * c
+        edges += [(c % 2, a), (a, b), (b, d), (d, a)]
+    return 2 + 3 * n, edges
+
+
+def _model(kind: str, n: int, family: str = "tree"):
     import numpy as np
 
     import jaxcons as jc
 
+    nodes, edges = _edges(family, n)
     rng = np.random.default_rng(n)
-    edges = [(int(rng.integers(0, v)), v) for v in range(1, n)]
-    g = jc.Graph(n, edges, weights=rng.uniform(0.5, 1.5, n - 1))
-    q = rng.uniform(0.3, 0.9, n - 1)
+    g = jc.Graph(nodes, edges, weights=rng.uniform(0.5, 1.5, len(edges)))
+    q = rng.uniform(0.3, 0.9, len(edges))
     return jc.IIDModel(g, q) if kind == "iid" else jc.MarkovModel(g, p=0.3, q=q)
 
 
@@ -58,7 +80,7 @@ def run_case(spec: dict) -> dict:
 
     import jaxcons as jc
 
-    m = _model(spec["kind"], spec["n"])
+    m = _model(spec["kind"], spec["n"], spec.get("family", "tree"))
     what, method = spec["what"], spec["method"]
     t0 = time.perf_counter()
     if what == "tau_dagger":
@@ -103,15 +125,23 @@ def main(argv=None) -> int:
     ap.add_argument("--quick", action="store_true", help="two small sizes, one round")
     ap.add_argument("--rounds", type=int, default=3)
     ap.add_argument("--timeout", type=float, default=300.0)
-    ap.add_argument("--out", default=OUT)
+    ap.add_argument("--family", choices=tuple(OUT), default="tree")
+    ap.add_argument("--out", default=None, help="default: results/<family>_thresholds.json")
     args = ap.parse_args(argv)
     if args.case:
         print(json.dumps(run_case(json.loads(args.case))))
         return 0
-    sizes = {"iid": (30, 300, 1000), "markov": (9, 11, 13, 40, 300)}
+    out = args.out or OUT[args.family]
+    calls = dict(WHOLE)
+    if args.family == "tree":
+        sizes = {"iid": (30, 300, 1000), "markov": (9, 11, 13, 40, 300)}
+    else:  # n clusters
+        sizes = {"iid": (10, 40, 100), "markov": (2, 5, 20)}
+        del calls["threshold_gradient"]
     rounds = args.rounds
     if args.quick:
-        sizes, rounds = {"iid": (30,), "markov": (9,)}, 1
+        sizes = {k: v[:1] for k, v in sizes.items()}
+        rounds = 1
     rows = []
     meta = dict(
         python=platform.python_version(),
@@ -121,21 +151,28 @@ def main(argv=None) -> int:
         date=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         rounds=rounds,
         timeout_s=args.timeout,
-        graphs="random directed trees, seeded by their size (see the module doc)",
+        graphs=(
+            "random directed trees, seeded by their size"
+            if args.family == "tree"
+            else "a leader 2-cycle feeding n directed 3-cycles, seeded by n"
+        )
+        + " (see the module doc)",
     )
     head = ("kind", "n", "call", "blocks s", "whole s", "ratio")
     print("{:6s} {:>5s} {:18s} {:>9s} {:>9s} {:>7s}  diff".format(*head))
     for kind, ns in sizes.items():
         for n in ns:
-            for what, whole in WHOLE.items():
+            for what, whole in calls.items():
                 recs = {"auto": [], whole: []}
                 for _ in range(rounds):  # the two paths alternate
                     for method in recs:
                         if recs[method] and recs[method][-1]["status"] != "ok":
                             continue  # refused or timed out once: not again
-                        spec = {"kind": kind, "n": n, "what": what, "method": method}
+                        spec = {"kind": kind, "n": n, "what": what, "method": method,
+                                "family": args.family}  # fmt: skip
                         recs[method].append(spawn(spec, args.timeout))
-                row = {"kind": kind, "n": n, "num_edges": n - 1, "call": what}
+                nodes, edges = _edges(args.family, n)
+                row = {"kind": kind, "n": n, "nodes": nodes, "num_edges": len(edges), "call": what}
                 for label, method in (("blocks", "auto"), ("whole", whole)):
                     ok = [r for r in recs[method] if r["status"] == "ok"]
                     row[f"{label}_method"] = method
@@ -157,10 +194,10 @@ def main(argv=None) -> int:
                 ws = f"{w:9.3f}" if w is not None else f"{row.get('whole_status', '-'):>9s}"
                 diff = f"{row['rel_diff']:.1e}" if "rel_diff" in row else "-"
                 print(f"{kind:6s} {n:5d} {what:18s} {bs} {ws} {ratio}  {diff}", flush=True)
-                _write_atomic(args.out, {"meta": meta, "rows": rows})
+                _write_atomic(out, {"meta": meta, "rows": rows})
     meta["load_average_at_end"] = list(os.getloadavg())
-    _write_atomic(args.out, {"meta": meta, "rows": rows})
-    print(f"wrote {args.out}")
+    _write_atomic(out, {"meta": meta, "rows": rows})
+    print(f"wrote {out}")
     return 0
 
 

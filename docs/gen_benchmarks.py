@@ -74,6 +74,11 @@ DESCRIPTIONS = {
         "Thresholds, radii and gradients of directed trees taken block by block, against the "
         "whole operator on the same models in the same run (`benchmarks/tree_thresholds.py`)."
     ),
+    "cluster_thresholds": (
+        "Thresholds and radii of clusters under a leader group (components of several nodes "
+        "downstream, each by its grounded block) against the whole operator on the same "
+        "models in the same run (`benchmarks/tree_thresholds.py --family clusters`)."
+    ),
     "guided_scale": (
         "The guided estimator on larger graphs: time and CPU time to 1% and 0.2% relative "
         "standard error of this tree's default sampler beside an earlier tree's default in the "

@@ -256,23 +256,27 @@ class GroundedBlock:
             w *= 4.0
         return None if lo is None or hi is None else (lo, hi)
 
-    def threshold(self) -> float | None:
+    def threshold(self, polish: bool = True) -> float | None:
         """The first `tau > 0` with `rho(T(tau)) = 1` (a real root of `det(T(tau) - I) = 0` at
-        which the radius crosses 1), polished to rounding; `None` where no root is confirmed
-        (the caller then solves the whole operator)."""
+        which the radius crosses 1), polished to rounding (else as the eigenproblem gives it,
+        to about `1e-9`); `None` where no root is confirmed (the caller then solves the whole
+        operator)."""
         if self.markov:  # T0 is stochastic: a root at 0 besides the others
             roots = quadratic_eigvals(self.T0, self.T1, self.T2)
         else:  # T0 = I: det(tau (T1 + tau T2)) = 0, the roots of the pencil (-T1, T2)
             with np.errstate(divide="ignore", invalid="ignore"):
                 roots = sla.eigvals(-self.T1, self.T2, check_finite=False)
             roots = roots[np.isfinite(roots)]
-        return _first_crossing(roots, self.rho, self.scale, root_at_zero=self.markov)
+        return _first_crossing(roots, self.rho, self.scale, root_at_zero=self.markov, polish=polish)
 
 
-def _first_crossing(roots, rho, scale: float, *, root_at_zero: bool) -> float | None:
-    """The smallest of the real positive `roots` at which `rho` crosses 1 from below, polished
-    by Brent's method on `rho - 1` within `1e-9` of it; `None` where none is confirmed, where a
-    crossing is seen before the root, or (`root_at_zero`) where the roots near 0 spread."""
+def _first_crossing(
+    roots, rho, scale: float, *, root_at_zero: bool, polish: bool = True
+) -> float | None:
+    """The smallest of the real positive `roots` at which `rho` crosses 1 from below (within
+    `1e-9` of it), polished by Brent's method on `rho - 1` there; `None` where none is
+    confirmed, where a crossing is seen before the root, or (`root_at_zero`) where the roots
+    near 0 spread."""
     roots = np.asarray(roots)
     real = roots[np.abs(roots.imag) <= 1e-9 * np.maximum(1.0, np.abs(roots))].real
     if root_at_zero and np.any((np.abs(real) > 1e-14 * scale) & (np.abs(real) < 1e-6 * scale)):
@@ -281,6 +285,8 @@ def _first_crossing(roots, rho, scale: float, *, root_at_zero: bool) -> float | 
         lo, hi = r * (1.0 - 1e-9), r * (1.0 + 1e-9)
         rlo, rhi = rho(lo), rho(hi)
         if rlo < 1.0 <= rhi:
+            if not polish:
+                return float(r)
             return float(brentq(lambda t: rho(t) - 1.0, lo, hi, xtol=4e-16 * r, rtol=8.9e-16))
         if rhi > 1.0 + 1e-9:  # crossed 1 elsewhere: not this root
             return None

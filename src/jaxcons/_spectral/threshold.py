@@ -569,6 +569,8 @@ def whole_solve_size(model, method: str = "auto") -> tuple[int, int]:
     singles = [int(c[0]) for c in split[1] if c.size == 1]
     if cls is MarkovCore and singles and not markov_nodes_fit(prm.n, prm.edges, singles):
         return g.n, g.num_edges
+    if len(singles) < len(split[1]) and whole_is_small(prm.n, prm.num_edges, cls is MarkovCore):
+        return g.n, g.num_edges
     if any(
         block_state(prm.edges, c, cls is MarkovCore) > BLOCK_STATE_MAX
         for c in split[1]
@@ -1911,7 +1913,9 @@ def _components_solve(prm, root, others, *, tol, blocks=(), **kw) -> _BlockSolve
         def single_rho_at(t):
             return node_rho(prm.n, prm.edges, prm.w, prm.q, others, t) if others.size else 0.0
 
-    block_taus = np.array([b.threshold() for b in blocks], dtype=object)
+    # every block's root as its eigenproblem gives it (to tell which binds), the binding one's
+    # polished below
+    block_taus = np.array([b.threshold(polish=False) for b in blocks], dtype=object)
     if any(t is None for t in block_taus):
         return None
     block_taus = block_taus.astype(np.float64)
@@ -1923,6 +1927,11 @@ def _components_solve(prm, root, others, *, tol, blocks=(), **kw) -> _BlockSolve
     i = int(np.argmin(both))
     t_node = float(both[i])
     j = i - taus.size if i >= taus.size else None  # a component of several nodes binds
+    if j is not None:
+        polished = blocks[j].threshold()
+        if polished is None:
+            return None
+        block_taus[j] = t_node = polished
     # the closed form (a small, well-separated eigenproblem's root) is a few roundings from
     # its value
     d = max(0.5 * tol, 64.0 * float(np.finfo(np.float64).eps))

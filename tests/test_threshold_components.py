@@ -180,3 +180,55 @@ def test_a_block_root_that_float64_resolves_only_roughly_gets_a_wide_bracket():
         return bf_rho_iid(g, q, t)
 
     assert rho(lo) < 1.0 - 1e-14 and rho(hi) > 1.0 + 1e-14
+
+
+def _clusters(k, seed, markov):
+    """A leader 2-cycle feeding `k` directed 3-cycles, heterogeneous weights and laws."""
+    rng = np.random.default_rng(seed)
+    edges = [(0, 1), (1, 0)]
+    for c in range(k):
+        a, b, d = 2 + 3 * c, 3 + 3 * c, 4 + 3 * c
+        edges += [(c % 2, a), (a, b), (b, d), (d, a)]
+    g = jc.Graph(2 + 3 * k, edges, weights=rng.uniform(0.5, 1.5, len(edges)))
+    q = rng.uniform(0.3, 0.9, len(edges))
+    if markov:
+        return jc.MarkovModel(g, p=rng.uniform(0.2, 0.6, len(edges)), q=q)
+    return jc.IIDModel(g, q)
+
+
+@pytest.mark.parametrize("markov,k", [(False, 11), (True, 5)], ids=["iid", "markov"])
+def test_threshold_gradient_where_a_cluster_binds_against_finite_differences(
+    markov, k, monkeypatch
+):
+    """Clusters under a leader, large enough that the whole operator is not the library's
+    choice (i.i.d. 35 nodes; Markov 22 edges, past the whole operator's size): the derivative
+    is the binding cluster's block's, nonzero only on its edges, and equals central
+    differences of tau_dagger in every weight, q and p."""
+    monkeypatch.setattr(components, "WHOLE_SMALL_STATE", 1024)  # the library's default
+    m = _clusters(k, 3, markov)
+    r = jc.tau_dagger(m)
+    assert r.radius_method == "block eigenproblem"
+    g = jc.threshold_gradient(m)
+    assert abs(g.tau - r.tau) <= 1e-10 * r.tau
+    w, q = np.asarray(m.graph.weights), np.asarray(m.q)
+    p = np.asarray(m.p) if markov else None
+
+    def tau_at(w=w, q=q, p=p):
+        gr = jc.Graph(m.graph.n, m.graph.edges, weights=w)
+        mm = jc.MarkovModel(gr, p=p, q=q) if markov else jc.IIDModel(gr, q)
+        return jc.tau_dagger(mm, tol=1e-13).tau
+
+    grads = {"w": np.asarray(g.d_weights), "q": np.asarray(g.d_q)}
+    if markov:
+        grads["p"] = np.asarray(g.d_p)
+    binding = np.flatnonzero(np.abs(grads["w"]) > 0)
+    assert 0 < binding.size <= 4  # one cluster's edges: the one into it and its cycle's
+    h = 1e-6
+    for name, base in (("w", w), ("q", q)) + ((("p", p),) if markov else ()):
+        # two of the binding cluster's edges (the one into it, one of its cycle), a leader one
+        for e in list(binding[:2]) + ([0] if name == "w" else []):
+            up, down = base.copy(), base.copy()
+            up[e] += h
+            down[e] -= h
+            fd = (tau_at(**{name: up}) - tau_at(**{name: down})) / (2 * h)
+            assert abs(grads[name][e] - fd) <= 1e-5 * abs(fd) + 1e-7, (name, e, grads[name][e], fd)

@@ -364,6 +364,28 @@ def grounded_block(n: int, edges, w, q, p, nodes) -> GroundedBlock | None:
     return GroundedBlock(nodes, ks, assemble(one), -assemble(lin), assemble(quad), scale, True)
 
 
+def grounded_split(n: int, edges, markov: bool):
+    """`(root, single nodes, components of several nodes)` where a network is taken block by
+    block although some component downstream has several nodes: the structure (every weight
+    taken as nonzero) is not strongly connected, the whole operator is not small
+    (`whole_is_small`), each such component's block fits `BLOCK_STATE_MAX` and (Markov) each
+    single node has at most `MARKOV_NODE_MAX_IN` in-edges; else `None`. A function of the
+    structure."""
+    split = downstream_components(n, edges, np.ones(len(edges)))
+    if split is None:
+        return None
+    root, comps = split
+    multi = tuple(c for c in comps if c.size > 1)
+    if not multi or whole_is_small(n, len(edges), markov):
+        return None
+    if any(block_state(edges, c, markov) > BLOCK_STATE_MAX for c in multi):
+        return None
+    singles = np.array([int(c[0]) for c in comps if c.size == 1], np.int64)
+    if markov and singles.size and not markov_nodes_fit(n, edges, singles):
+        return None
+    return root, singles, multi
+
+
 # ------------------------------------------------------------------------ block derivatives
 def node_threshold_gradient(w, q) -> tuple[np.ndarray, np.ndarray]:
     """`(d tau / d a_e, d tau / d q_e)` over the in-edges of one downstream node whose i.i.d.
@@ -419,3 +441,42 @@ def markov_node_threshold_gradient(w, p, q, tau: float):
         gq[j] = np.dot(u, (f * f) * (with_factor(j, np.array([[-1.0, 1.0], [0.0, 0.0]])).T @ v))
         gp[j] = np.dot(u, (f * f) * (with_factor(j, np.array([[0.0, 0.0], [1.0, -1.0]])).T @ v))
     return -gw / d_tau, -gq / d_tau, -gp / d_tau
+
+
+#: The step of the central differences of a block's matrix in one parameter: the matrix is a
+#: polynomial of degree at most 2 in each edge's weight, q and p, so the difference is its
+#: derivative up to rounding (a power of two: the shifted parameters are exact).
+_BLOCK_STEP = 2.0**-10
+
+
+def grounded_block_threshold_gradient(n: int, edges, w, q, p, nodes, tau: float):
+    """`(edges, d tau / d a_e, d tau / d q_e, d tau / d p_e)` over the edges into and inside
+    the downstream component `nodes` whose block (`GroundedBlock`) sets the threshold `tau`:
+    the implicit derivative `d tau = - <u, dT v> / <u, (dT / d tau) v>` with the block's left
+    and right Perron vectors at `tau` (`d p_e` zeros for i.i.d. links). `dT` in each parameter
+    is the central difference of the block's matrix (exact for its degree-2 polynomial, to
+    rounding; `_BLOCK_STEP`)."""
+    markov = p is not None
+    params = [np.asarray(w, np.float64), np.asarray(q, np.float64)]
+    if markov:
+        params.append(np.asarray(p, np.float64))
+
+    def block(ps):
+        return grounded_block(n, edges, ps[0], ps[1], ps[2] if markov else None, nodes)
+
+    b = block(params)
+    K = b.matrix(tau)
+    v = _perron_vector(K)
+    u = _perron_vector(K.T)
+    d_tau = float(u @ ((b.T1 + 2.0 * tau * b.T2) @ v))
+    out = np.zeros((3, b.edges.size))
+    for r, base in enumerate(params):
+        for t, k in enumerate(b.edges):
+            up, down = base.copy(), base.copy()
+            up[k] += _BLOCK_STEP
+            down[k] -= _BLOCK_STEP
+            hi = block([up if i == r else x for i, x in enumerate(params)]).matrix(tau)
+            lo = block([down if i == r else x for i, x in enumerate(params)]).matrix(tau)
+            dK = (hi - lo) / (2.0 * _BLOCK_STEP)
+            out[r, t] = -float(u @ (dK @ v)) / d_tau
+    return b.edges, out[0], out[1], out[2]

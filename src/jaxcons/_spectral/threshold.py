@@ -65,6 +65,8 @@ from .components import (
     block_state,
     downstream_components,
     grounded_block,
+    grounded_block_threshold_gradient,
+    grounded_split,
     markov_node_block,
     markov_node_rho,
     markov_node_threshold,
@@ -2117,11 +2119,26 @@ def _check_derivative_size(core_cls, n, edges, method, what) -> None:
 
 @functools.lru_cache(maxsize=64)
 def block_split(core_cls, n: int, edges: tuple, method: str):
-    """`(root, others)` where the differentiable threshold of this structure is taken block by
-    block (`method="auto"`, `structural_split`), else `None`."""
+    """`(root, single nodes, components of several nodes)` where the differentiable threshold
+    of this structure is taken block by block (`method="auto"`: `structural_split`, else
+    `grounded_split`), else `None`."""
     if method != "auto" or core_cls not in (IIDCore, MarkovCore):
         return None
-    return structural_split(n, edges, core_cls is MarkovCore)
+    markov = core_cls is MarkovCore
+    split = structural_split(n, edges, markov)
+    if split is not None:
+        return split[0], split[1], ()
+    return grounded_split(n, edges, markov)
+
+
+def _split_solve(prm, split, **kw) -> _BlockSolve | None:
+    """`_components_solve` on a `block_split` (its components of several nodes' blocks built
+    at `prm`'s parameters)."""
+    root, others, comps = split
+    blocks = tuple(grounded_block(prm.n, prm.edges, prm.w, prm.q, prm.p, c) for c in comps)
+    if any(b is None for b in blocks):
+        return None
+    return _components_solve(prm, root, others, blocks=blocks, **kw)
 
 
 def _block_solve(core_cls, n, edges, split, tol, w, q, p) -> _BlockSolve:
@@ -2129,15 +2146,15 @@ def _block_solve(core_cls, n, edges, split, tol, w, q, p) -> _BlockSolve:
         core_cls, n, edges, np.asarray(w, np.float64), np.asarray(q, np.float64),
         np.asarray(p, np.float64) if core_cls.uses_p else None,
     )  # fmt: skip
-    solved = _components_solve(
-        prm, *split, tol=tol, scan=None, radius_method="auto", radius_tol=1e-13, verify=None,
+    solved = _split_solve(
+        prm, split, tol=tol, scan=None, radius_method="auto", radius_tol=1e-13, verify=None,
         max_bytes=None, progress=None,
     )  # fmt: skip
     if solved is None:
         raise SolverError(
-            "the threshold of a downstream node's block was not confirmed (a chain close to "
-            "reducible: an edge's p or q close to 0); its derivative needs the whole "
-            "operator: pass method='newton'"
+            "the threshold of a downstream block was not confirmed (a chain close to "
+            "reducible, or a root float64 does not resolve: an edge's p or q close to 0); its "
+            "derivative needs the whole operator: pass method='newton'"
         )
     return solved
 
@@ -2150,7 +2167,7 @@ def _components_fn(core_cls, n, edges, split, tol):
     its threshold inside the bracket (`_BlockSolve.tied`: no derivative)."""
     import jax.numpy as jnp
 
-    root, others = split
+    root, others, comps = split
     E = len(edges)
     markov = core_cls is MarkovCore
     dst = np.array([b for _, b in edges], np.int64)
@@ -2164,12 +2181,23 @@ def _components_fn(core_cls, n, edges, split, tol):
         return (_block_solve(core_cls, n, edges, split, tol, w, q, p).result.tau,)
 
     def _which(w, q, p):
+        # -1: the source component; a node's index in `others`; past them, a component's
         s = _block_solve(core_cls, n, edges, split, tol, w, q, p)
-        return (s.result.tau, -1.0 if s.node is None else float(s.node), float(s.tied))
+        if s.block is not None:
+            which = float(len(others) + s.block)
+        else:
+            which = -1.0 if s.node is None else float(s.node)
+        return (s.result.tau, which, float(s.tied))
 
     def _node_gradient(w, q, p, which, tau):
-        x = ins[int(which)]
         g = np.zeros((3, E))
+        if int(which) >= len(others):
+            x, g[0, x], g[1, x], g[2, x] = grounded_block_threshold_gradient(
+                n, edges, w, q, p if markov else None, comps[int(which) - len(others)],
+                float(tau),
+            )  # fmt: skip
+            return (g.ravel(),)
+        x = ins[int(which)]
         if markov:
             g[0, x], g[1, x], g[2, x] = markov_node_threshold_gradient(
                 np.asarray(w)[x], np.asarray(p)[x], np.asarray(q)[x], float(tau)
@@ -2405,10 +2433,10 @@ def _no_derivative_cause(model, tau: float, method: str = "auto") -> str:
     prm, e = weight_rescaled(host_params(model, "threshold_gradient"))
     split = block_split(prm.core, prm.n, prm.edges, method)
     if split is not None:
-        solved = _components_solve(prm, *split, tol=1e-12)
+        solved = _split_solve(prm, split, tol=1e-12)
         if solved is not None and solved.tied:
             return multiple
-        if solved is not None and solved.node is not None:
+        if solved is not None and (solved.node is not None or solved.block is not None):
             return resolution
     core = make_core(prm)
     if not hasattr(core, "dense") or int(np.prod(core.state_shape)) > DENSE_MAX:

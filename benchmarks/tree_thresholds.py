@@ -15,8 +15,7 @@ The graphs are random directed trees (every node listens to one earlier node, we
 on [0.5, 1.5], q uniform on [0.3, 0.9], Markov p = 0.3), seeded by their size; with
 `--family clusters`, a leader 2-cycle feeding `n` directed 3-cycles (one edge from a leader
 node into each; components of several nodes downstream, each taken by its grounded block;
-the same laws; no gradient row: derivatives take blocks only where the downstream components
-are single nodes). Every case runs
+the same laws). Every case runs
 in a fresh process under a time cap, so compilation is included; the two paths of a case
 alternate over `--rounds` rounds and the medians are reported, with both answers and their
 difference. A whole-operator case that does not fit in memory is recorded as refused, with
@@ -93,8 +92,9 @@ def run_case(spec: dict) -> dict:
         value, ran = r.rho, r.method
     else:
         r = jc.threshold_gradient(m, method=method)
-        # the weights always move it (a node of one in-edge: 2 / a_e, whatever its q)
-        value, ran = float(r.d_weights.sum()), method
+        # the weights always move it (a node of one in-edge: 2 / a_e, whatever its q); the
+        # derivative's path is the threshold's
+        value, ran = float(r.d_weights.sum()), jc.tau_dagger(m, method=method).method
     return {"value": value, "seconds": time.perf_counter() - t0, "method": ran}
 
 
@@ -137,7 +137,6 @@ def main(argv=None) -> int:
         sizes = {"iid": (30, 300, 1000), "markov": (9, 11, 13, 40, 300)}
     else:  # n clusters
         sizes = {"iid": (10, 40, 100), "markov": (2, 5, 20)}
-        del calls["threshold_gradient"]
     rounds = args.rounds
     if args.quick:
         sizes = {k: v[:1] for k, v in sizes.items()}

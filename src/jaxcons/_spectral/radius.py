@@ -138,7 +138,8 @@ def spectral_radius(
       and whose components downstream of the source are single nodes, `rho` is the largest
       of the blocks' radii (`.method == "components"`: a node's block in closed form, or on
       the modes of its in-edges for a Markov model; the source component's on that component
-      alone), as `tau_dagger` takes it.
+      alone), as `tau_dagger` takes it; with components of several nodes downstream the same
+      where `tau_dagger` takes them by blocks (each one's grounded block densely).
     - `tol`: relative residual `||T v - rho v|| / rho` to reach.
     - `maxiter`: iteration cap for power / Arnoldi.
     - `max_bytes`: memory cap (default 80% of available memory): a larger problem raises

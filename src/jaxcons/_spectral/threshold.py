@@ -1750,7 +1750,11 @@ def tau_dagger(
       `SpanningTreeError`, naming the unreached nodes).
     - `method`: `"auto"` (on a network that is not strongly connected and whose components
       downstream of the source are single nodes, block by block: `"components"` where a node
-      sets the threshold, else the source component's own method; otherwise newton for
+      sets the threshold, else the source component's own method; the same with components
+      of several nodes downstream, each by its grounded block, where the whole operator's
+      state is above `components.WHOLE_SMALL_STATE` and each block's at most
+      `components.BLOCK_STATE_MAX` (`.radius_method == "block eigenproblem"` where such a
+      block sets it); otherwise newton for
       Markov, and for i.i.d. circulant on a circulant network, else newton on graphs of at
       least `FORWARD_MIN_N` nodes and hop radius at most `FORWARD_MAX_HOPS`, geneig otherwise;
       a function of the model only, `.method` says which ran), `"circulant"` (i.i.d. on a

@@ -364,6 +364,24 @@ def grounded_block(n: int, edges, w, q, p, nodes) -> GroundedBlock | None:
     return GroundedBlock(nodes, ks, assemble(one), -assemble(lin), assemble(quad), scale, True)
 
 
+def split_blocks(n: int, edges, w, q, p, comps):
+    """`(single nodes, GroundedBlocks)` of the downstream components `comps` (`p`: `None` for
+    i.i.d. links); `None` where the whole operator is solved instead: some component has several
+    nodes and the whole operator is small (`whole_is_small`: dense, exact and cheap), or a
+    block exceeds `BLOCK_STATE_MAX`."""
+    singles = np.array([int(c[0]) for c in comps if c.size == 1], np.int64)
+    if len(singles) < len(comps) and whole_is_small(n, len(edges), p is not None):
+        return None
+    blocks = []
+    for c in comps:
+        if c.size > 1:
+            b = grounded_block(n, edges, w, q, p, c)
+            if b is None:
+                return None
+            blocks.append(b)
+    return singles, tuple(blocks)
+
+
 def grounded_split(n: int, edges, markov: bool):
     """`(root, single nodes, components of several nodes)` where a network is taken block by
     block although some component downstream has several nodes: the structure (every weight

@@ -32,12 +32,11 @@ from .._graph import require_spanning_tree
 from .._validate import check_range, concrete
 from .components import (
     downstream_components,
-    grounded_block,
     markov_node_block,
     markov_nodes_fit,
     node_block_values,
     source_edges,
-    whole_is_small,
+    split_blocks,
 )
 from .eigensolve import (  # noqa: F401  (re-exported)
     ARNOLDI_NCV,
@@ -208,19 +207,13 @@ def _radius_split(prm):
     if split is None:
         return None
     root, comps = split
-    singles = np.array([int(c[0]) for c in comps if c.size == 1], np.int64)
-    if len(singles) < len(comps) and whole_is_small(prm.n, prm.num_edges, prm.p is not None):
-        return None  # the whole operator: dense, exact and cheap
+    parts = split_blocks(prm.n, prm.edges, prm.w, prm.q, prm.p, comps)
+    if parts is None:
+        return None
+    singles, blocks = parts
     if prm.p is not None and singles.size and not markov_nodes_fit(prm.n, prm.edges, singles):
         return None
-    blocks = []
-    for c in comps:
-        if c.size > 1:
-            b = grounded_block(prm.n, prm.edges, prm.w, prm.q, prm.p, c)
-            if b is None:
-                return None
-            blocks.append(b)
-    return root, singles, tuple(blocks)
+    return root, singles, blocks
 
 
 def _blocks_radius(prm, split, tau, *, tol, maxiter, max_bytes, throw, shown_tau):

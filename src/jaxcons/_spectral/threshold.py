@@ -76,6 +76,7 @@ from .components import (
     node_threshold_gradient,
     node_thresholds,
     source_edges,
+    split_blocks,
     structural_split,
     whole_is_small,
 )
@@ -1845,17 +1846,10 @@ def _components_threshold(prm, root, comps, *, tol, **kw) -> ThresholdResult | N
     root of its grounded block's, `GroundedBlock`) and of the source component's own
     threshold. `None` where a block is not solved on its own (too large, or its root not
     confirmed: the caller then solves the whole operator)."""
-    singles = np.array([int(c[0]) for c in comps if c.size == 1], np.int64)
-    if len(singles) < len(comps) and whole_is_small(prm.n, prm.num_edges, prm.p is not None):
-        return None  # the whole operator: dense, exact and cheap
-    blocks = []
-    for c in comps:
-        if c.size > 1:
-            b = grounded_block(prm.n, prm.edges, prm.w, prm.q, prm.p, c)
-            if b is None:
-                return None
-            blocks.append(b)
-    solved = _components_solve(prm, root, singles, tol=tol, blocks=tuple(blocks), **kw)
+    parts = split_blocks(prm.n, prm.edges, prm.w, prm.q, prm.p, comps)
+    if parts is None:
+        return None
+    solved = _components_solve(prm, root, parts[0], tol=tol, blocks=parts[1], **kw)
     return None if solved is None else solved.result
 
 

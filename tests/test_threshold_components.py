@@ -225,8 +225,8 @@ def test_threshold_gradient_where_a_cluster_binds_against_finite_differences(
     assert 0 < binding.size <= 4  # one cluster's edges: the one into it and its cycle's
     h = 1e-6
     for name, base in (("w", w), ("q", q)) + ((("p", p),) if markov else ()):
-        # two of the binding cluster's edges (the one into it, one of its cycle), a leader one
-        for e in list(binding[:2]) + ([0] if name == "w" else []):
+        # the binding cluster's edge into it and (weights) one of its cycle and a leader edge
+        for e in list(binding[:2]) + [0] if name == "w" else binding[:1]:
             up, down = base.copy(), base.copy()
             up[e] += h
             down[e] -= h

@@ -232,3 +232,24 @@ def test_threshold_gradient_where_a_cluster_binds_against_finite_differences(
             down[e] -= h
             fd = (tau_at(**{name: up}) - tau_at(**{name: down})) / (2 * h)
             assert abs(grads[name][e] - fd) <= 1e-5 * abs(fd) + 1e-7, (name, e, grads[name][e], fd)
+
+
+def test_command_line_threshold_of_markov_clusters_past_the_whole_operator(tmp_path, capsys):
+    """`threshold` on a 22-edge Markov clusters network from an edge-list file: its size check
+    looks at the part solved as one (the leader), so the command runs the blocks (the whole
+    operator would be refused) and prints the API's threshold."""
+    import json
+
+    from jaxcons._cli import main
+
+    m = _clusters(5, 3, True)
+    path = tmp_path / "clusters.csv"
+    path.write_text("src,dst\n" + "".join(f"{a},{b}\n" for a, b in m.graph.edges))
+    argv = ["threshold", "--graph", str(path), "--model", "markov", "--weights",
+            ",".join(repr(float(v)) for v in np.asarray(m.graph.weights)),
+            "--p", ",".join(repr(float(v)) for v in np.asarray(m.p)),
+            "--q", ",".join(repr(float(v)) for v in np.asarray(m.q)), "--json", "-"]  # fmt: skip
+    assert main(argv) == 0
+    d = json.loads(capsys.readouterr().out)
+    assert d["method"] == "components" and d["radius_method"] == "block eigenproblem"
+    assert d["tau_dagger"] == jc.tau_dagger(m).tau

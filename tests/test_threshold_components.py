@@ -253,3 +253,129 @@ def test_command_line_threshold_of_markov_clusters_past_the_whole_operator(tmp_p
     d = json.loads(capsys.readouterr().out)
     assert d["method"] == "components" and d["radius_method"] == "block eigenproblem"
     assert d["tau_dagger"] == jc.tau_dagger(m).tau
+
+
+# ---------------------------------------------------------------- rho as a JAX value, by blocks
+def _model(kind, n, edges, w, q, p):
+    g = jc.Graph(n, edges, weights=w)
+    return jc.MarkovModel(g, p=p, q=q) if kind == "markov" else jc.IIDModel(g, q)
+
+
+def _bf_rho(kind, n, edges, w, q, p, t):
+    g = jc.Graph(n, edges, weights=w)
+    return bf_rho_markov(g, p, q, t) if kind == "markov" else bf_rho_iid(g, q, t)
+
+
+# (model, edges, edges whose weights are doubled: the blocks they enter reach 1 first)
+RADIUS_CASES = {
+    "iid cluster-and-node": ("iid", IID_EDGES, ()),
+    "iid chain": ("iid", IID_CHAIN, ()),
+    "iid pair-feeds-node": ("iid", [(0, 1), (1, 0), (0, 2), (1, 2)], (2, 3)),
+    "markov node-feeds-pair": ("markov", MARKOV_CASES["node-feeds-pair"][1], ()),
+    "markov pair-feeds-node": ("markov", [(0, 1), (1, 0), (1, 2)], (2,)),
+}
+
+
+def test_radius_value_and_gradient_by_blocks_against_brute_force():
+    """`spectral_radius_value` takes a network that is not strongly connected by its blocks,
+    as `spectral_radius` does (the same number), and its derivative in every weight, q, p and
+    tau is that of the enumerated whole operator (central differences), at step sizes where
+    each kind of block (the source component, a single node, a component of several nodes)
+    has the largest radius."""
+    jax = pytest.importorskip("jax")
+    from jaxcons._spectral import radius
+
+    winners = set()
+    h = 1e-6
+    for c, (kind, edges, heavy) in enumerate(RADIUS_CASES.values()):
+        rng = np.random.default_rng(40 + c)
+        n, E = 1 + max(max(e) for e in edges), len(edges)
+        w, q, p = rng.uniform(0.5, 1.5, E), rng.uniform(0.3, 0.9, E), rng.uniform(0.2, 0.7, E)
+        w[list(heavy)] *= 2.0
+        args = (kind, n, edges)
+        ref = bf_threshold(lambda t, a=args, w=w, q=q, p=p: _bf_rho(*a, w, q, p, t))
+
+        def value(w, q, p, t, a=args):
+            return jc.spectral_radius_value(_model(*a, w, q, p), t)
+
+        grad = jax.jit(jax.grad(value, argnums=(0, 1, 2, 3)))
+        for i, t in enumerate((0.3 * ref, ref, 1.5 * ref)):
+            m = _model(*args, w, q, p)
+            s = jc.spectral_radius(m, t)
+            assert s.method == "components"
+            assert float(value(w, q, p, t)) == s.rho
+            assert abs(s.rho - _bf_rho(*args, w, q, p, t)) <= 1e-11 * max(1.0, s.rho)
+            split = radius._radius_split(radius.host_params(m, "test"))
+            parts, _ = radius._block_parts(
+                radius.host_params(m, "test"), split, t, tol=1e-12, maxiter=None,
+                max_bytes=None, throw=True, shown_tau=t,
+            )  # fmt: skip
+            winners.add(radius._top_part(parts)[2][2])
+            gw, gq, gp, gt = (np.asarray(x) for x in grad(w, q, p, t))
+            base = {"w": w, "q": q, "p": p}
+            # every parameter at the threshold; elsewhere an edge of the largest block's
+            checked = range(E) if i == 1 else np.flatnonzero(gw)[:1]
+            for name, g in (("w", gw), ("q", gq)) + ((("p", gp),) if kind == "markov" else ()):
+                for e in checked:
+                    up, down = dict(base), dict(base)
+                    up[name], down[name] = base[name].copy(), base[name].copy()
+                    up[name][e] += h
+                    down[name][e] -= h
+                    fd = (_bf_rho(*args, **up, t=t) - _bf_rho(*args, **down, t=t)) / (2 * h)
+                    assert abs(g[e] - fd) <= 1e-6 * max(1.0, abs(fd)), (args[0], t, name, e)
+            fd = (_bf_rho(*args, w, q, p, t + h) - _bf_rho(*args, w, q, p, t - h)) / (2 * h)
+            assert abs(gt - fd) <= 1e-6 * max(1.0, abs(fd)), (args[0], t, "tau")
+            if kind == "iid":
+                assert not np.any(gp)
+    assert winners == {"source", "node", "block"}, winners
+
+
+def test_radius_value_of_markov_clusters_past_the_whole_operator(monkeypatch):
+    """22 Markov edges under a leader (the whole operator's modes do not fit): the value is
+    `spectral_radius`'s, under jit and vmap, and its derivatives equal central differences of
+    `spectral_radius`."""
+    jax = pytest.importorskip("jax")
+    monkeypatch.setattr(components, "WHOLE_SMALL_STATE", 1024)  # the library's default
+    m = _clusters(5, 3, True)
+    t0 = 0.8 * jc.tau_dagger(m).tau
+    w, q, p = (np.asarray(x, np.float64) for x in (m.graph.weights, m.q, m.p))
+    n, edges = m.graph.n, m.graph.edges
+
+    def value(w, q, p, t):
+        return jc.spectral_radius_value(_model("markov", n, edges, w, q, p), t)
+
+    def host(w=w, q=q, p=p, t=t0):
+        return jc.spectral_radius(_model("markov", n, edges, w, q, p), t).rho
+
+    assert float(value(w, q, p, t0)) == host()
+    taus = np.array([0.5, 1.0, 1.2]) * t0
+    batch = jax.vmap(lambda t: value(w, q, p, t))(taus)
+    np.testing.assert_array_equal(np.asarray(batch), [host(t=t) for t in taus])
+    gw, gq, gp, gt = (np.asarray(x) for x in jax.grad(value, argnums=(0, 1, 2, 3))(w, q, p, t0))
+    h = 1e-6
+    assert abs(gt - (host(t=t0 + h) - host(t=t0 - h)) / (2 * h)) <= 1e-6
+    top = np.flatnonzero(gw)  # the edges of the block with the largest radius
+    assert 0 < top.size <= 4
+    for name, base, g in (("w", w, gw), ("q", q, gq), ("p", p, gp)):
+        for e in (top[0], 0):
+            up, down = base.copy(), base.copy()
+            up[e] += h
+            down[e] -= h
+            fd = (host(**{name: up}) - host(**{name: down})) / (2 * h)
+            assert abs(g[e] - fd) <= 1e-6 * max(1.0, abs(fd)), (name, e, g[e], fd)
+
+
+def test_radius_value_gradient_is_nan_where_two_blocks_tie():
+    """Two identical nodes fed by one source have the same block: their radius is a double
+    eigenvalue, with no derivative (NaN); the value is still the radius."""
+    jax = pytest.importorskip("jax")
+    edges = [(0, 1), (0, 2)]
+
+    def value(q, t):
+        return jc.spectral_radius_value(jc.IIDModel(jc.Graph(3, edges), q), t)
+
+    q = np.array([0.6, 0.6])
+    assert float(value(q, 0.7)) == jc.spectral_radius(jc.IIDModel(jc.Graph(3, edges), q), 0.7).rho
+    assert np.all(np.isnan(np.asarray(jax.grad(value)(q, 0.7))))
+    q2 = np.array([0.6, 0.5])  # distinct: node 2's block, slower to converge at tau = 0.7
+    assert np.isfinite(np.asarray(jax.grad(value)(q2, 0.7))).all()

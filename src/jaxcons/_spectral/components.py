@@ -405,17 +405,32 @@ def grounded_split(n: int, edges, markov: bool):
 
 
 # ------------------------------------------------------------------------ block derivatives
-def node_threshold_gradient(w, q) -> tuple[np.ndarray, np.ndarray]:
-    """`(d tau / d a_e, d tau / d q_e)` over the in-edges of one downstream node whose i.i.d.
-    block sets the threshold `tau = 2 m / s` (`node_thresholds`): with `m = sum q a` and
-    `s = sum q (1 - q) a^2 + m^2`, `d tau = 2 (s dm - m ds) / s^2`."""
+# Each block's `rho(tau)` is differentiated in its parameters and `tau`; the threshold's
+# derivative follows by implicit differentiation of `rho(tau*) = 1`: `d tau* = - d rho / (d rho /
+# d tau)` (the Perron vectors' normalisation cancels).
+def node_rho_gradient(w, q, tau: float) -> tuple[np.ndarray, np.ndarray, float]:
+    """`(d rho / d a_e, d rho / d q_e, d rho / d tau)` over the in-edges of one downstream
+    node's i.i.d. block `rho = 1 - 2 tau m + tau^2 s` (`node_block_values`), with
+    `m = sum q a` and `s = sum q (1 - q) a^2 + m^2`."""
     w = np.asarray(w, np.float64)
     q = np.asarray(q, np.float64)
     m = float(np.sum(q * w))
     s = float(np.sum(q * (1.0 - q) * w * w)) + m * m
     ds_dq = w * w * (1.0 - 2.0 * q) + 2.0 * m * w
     ds_dw = 2.0 * q * (1.0 - q) * w + 2.0 * m * q
-    return 2.0 * (q * s - m * ds_dw) / (s * s), 2.0 * (w * s - m * ds_dq) / (s * s)
+    t2 = tau * tau
+    return -2.0 * tau * q + t2 * ds_dw, -2.0 * tau * w + t2 * ds_dq, -2.0 * m + 2.0 * tau * s
+
+
+def node_threshold_gradient(w, q) -> tuple[np.ndarray, np.ndarray]:
+    """`(d tau / d a_e, d tau / d q_e)` over the in-edges of one downstream node whose i.i.d.
+    block sets the threshold `tau = 2 m / s` (`node_thresholds`)."""
+    w = np.asarray(w, np.float64)
+    q = np.asarray(q, np.float64)
+    m = float(np.sum(q * w))
+    s = float(np.sum(q * (1.0 - q) * w * w)) + m * m
+    gw, gq, gt = node_rho_gradient(w, q, 2.0 * m / s)
+    return -gw / gt, -gq / gt
 
 
 def _perron_vector(M: np.ndarray) -> np.ndarray:
@@ -426,13 +441,11 @@ def _perron_vector(M: np.ndarray) -> np.ndarray:
     return v / v[np.argmax(np.abs(v))]
 
 
-def markov_node_threshold_gradient(w, p, q, tau: float):
-    """`(d tau / d a_e, d tau / d q_e, d tau / d p_e)` over the in-edges of one downstream node
-    whose Markov block `M(tau) = diag((1 - tau S)^2) Pi'` (`markov_node_block`) sets the
-    threshold `tau` (`rho(M(tau)) = 1`): the implicit derivative `d tau = - <u, dM v> /
-    <u, (dM / d tau) v>` with the block's left and right Perron vectors `u`, `v` at `tau`
-    (the Perron root of a nonnegative matrix is simple where the modes' chain is
-    irreducible)."""
+def markov_node_rho_gradient(w, p, q, tau: float):
+    """`(d rho / d a_e, d rho / d q_e, d rho / d p_e, d rho / d tau)` over the in-edges of one
+    downstream node's Markov block `M(tau) = diag((1 - tau S)^2) Pi'` (`markov_node_block`):
+    `d rho = <u, dM v> / <u, v>` with the block's left and right Perron vectors `u`, `v` (the
+    Perron root of a nonnegative matrix is simple where the modes' chain is irreducible)."""
     w = np.asarray(w, np.float64)
     S, Pi = markov_node_block(w, p, q)
     d = len(w)
@@ -441,9 +454,10 @@ def markov_node_threshold_gradient(w, p, q, tau: float):
     M = (f * f)[:, None] * Pi.T
     v = _perron_vector(M)
     u = _perron_vector(M.T)
+    uv = float(np.dot(u, v))
     # <u, diag(c) Pi' v> for a diagonal factor c, and <u, diag(f^2) dPi' v>
     Piv = Pi.T @ v
-    d_tau = float(np.dot(u, -2.0 * S * f * Piv))
+    g_tau = float(np.dot(u, -2.0 * S * f * Piv))
     factors = [np.array([[1.0 - qe, qe], [pe, 1.0 - pe]]) for pe, qe in zip(p, q, strict=True)]
 
     def with_factor(j, dP):  # dPi / d theta_j: edge j's factor replaced by its derivative
@@ -458,7 +472,14 @@ def markov_node_threshold_gradient(w, p, q, tau: float):
         gw[j] = np.dot(u, -2.0 * tau * bit * f * Piv)
         gq[j] = np.dot(u, (f * f) * (with_factor(j, np.array([[-1.0, 1.0], [0.0, 0.0]])).T @ v))
         gp[j] = np.dot(u, (f * f) * (with_factor(j, np.array([[0.0, 0.0], [1.0, -1.0]])).T @ v))
-    return -gw / d_tau, -gq / d_tau, -gp / d_tau
+    return gw / uv, gq / uv, gp / uv, g_tau / uv
+
+
+def markov_node_threshold_gradient(w, p, q, tau: float):
+    """`(d tau / d a_e, d tau / d q_e, d tau / d p_e)` over the in-edges of one downstream node
+    whose Markov block sets the threshold `tau` (`rho(M(tau)) = 1`, `markov_node_rho_gradient`)."""
+    gw, gq, gp, gt = markov_node_rho_gradient(w, p, q, tau)
+    return -gw / gt, -gq / gt, -gp / gt
 
 
 #: The step of the central differences of a block's matrix in one parameter: the matrix is a
@@ -467,13 +488,12 @@ def markov_node_threshold_gradient(w, p, q, tau: float):
 _BLOCK_STEP = 2.0**-10
 
 
-def grounded_block_threshold_gradient(n: int, edges, w, q, p, nodes, tau: float):
-    """`(edges, d tau / d a_e, d tau / d q_e, d tau / d p_e)` over the edges into and inside
-    the downstream component `nodes` whose block (`GroundedBlock`) sets the threshold `tau`:
-    the implicit derivative `d tau = - <u, dT v> / <u, (dT / d tau) v>` with the block's left
-    and right Perron vectors at `tau` (`d p_e` zeros for i.i.d. links). `dT` in each parameter
-    is the central difference of the block's matrix (exact for its degree-2 polynomial, to
-    rounding; `_BLOCK_STEP`)."""
+def grounded_block_rho_gradient(n: int, edges, w, q, p, nodes, tau: float):
+    """`(edges, d rho / d a_e, d rho / d q_e, d rho / d p_e, d rho / d tau)` over the edges
+    into and inside the downstream component `nodes` (its block, `GroundedBlock`): `d rho =
+    <u, dT v> / <u, v>` with the block's left and right Perron vectors at `tau` (`d p_e` zeros
+    for i.i.d. links). `dT` in each parameter is the central difference of the block's matrix
+    (exact for its degree-2 polynomial, to rounding; `_BLOCK_STEP`)."""
     markov = p is not None
     params = [np.asarray(w, np.float64), np.asarray(q, np.float64)]
     if markov:
@@ -486,7 +506,8 @@ def grounded_block_threshold_gradient(n: int, edges, w, q, p, nodes, tau: float)
     K = b.matrix(tau)
     v = _perron_vector(K)
     u = _perron_vector(K.T)
-    d_tau = float(u @ ((b.T1 + 2.0 * tau * b.T2) @ v))
+    uv = float(u @ v)
+    g_tau = float(u @ ((b.T1 + 2.0 * tau * b.T2) @ v)) / uv
     out = np.zeros((3, b.edges.size))
     for r, base in enumerate(params):
         for t, k in enumerate(b.edges):
@@ -496,5 +517,13 @@ def grounded_block_threshold_gradient(n: int, edges, w, q, p, nodes, tau: float)
             hi = block([up if i == r else x for i, x in enumerate(params)]).matrix(tau)
             lo = block([down if i == r else x for i, x in enumerate(params)]).matrix(tau)
             dK = (hi - lo) / (2.0 * _BLOCK_STEP)
-            out[r, t] = -float(u @ (dK @ v)) / d_tau
-    return b.edges, out[0], out[1], out[2]
+            out[r, t] = float(u @ (dK @ v)) / uv
+    return b.edges, out[0], out[1], out[2], g_tau
+
+
+def grounded_block_threshold_gradient(n: int, edges, w, q, p, nodes, tau: float):
+    """`(edges, d tau / d a_e, d tau / d q_e, d tau / d p_e)` over the edges into and inside
+    the downstream component `nodes` whose block sets the threshold `tau`
+    (`grounded_block_rho_gradient`; `d p_e` zeros for i.i.d. links)."""
+    ks, gw, gq, gp, gt = grounded_block_rho_gradient(n, edges, w, q, p, nodes, tau)
+    return ks, -gw / gt, -gq / gt, -gp / gt

@@ -32,9 +32,12 @@ from .._graph import require_spanning_tree
 from .._validate import check_range, concrete
 from .components import (
     downstream_components,
+    grounded_block_rho_gradient,
     markov_node_block,
+    markov_node_rho_gradient,
     markov_nodes_fit,
     node_block_values,
+    node_rho_gradient,
     source_edges,
     split_blocks,
 )
@@ -216,39 +219,38 @@ def _radius_split(prm):
     return root, singles, blocks
 
 
-def _blocks_radius(prm, split, tau, *, tol, maxiter, max_bytes, throw, shown_tau):
-    """`rho(T_tau)` of a network that is not strongly connected (`_radius_split`): the largest
-    of the diagonal blocks' radii (`components.py`), each single node's block in closed form
-    (i.i.d.) or densely on the modes of its in-edges (Markov), each component of several
-    nodes' grounded block densely (`GroundedBlock`), the source component's on that component
-    alone. `.rounding` is that of the blocks whose radii are within their rounding of the
-    largest."""
+def _block_parts(prm, split, tau, *, tol, maxiter, max_bytes, throw, shown_tau):
+    """The diagonal blocks' radii at `tau` (`_radius_split`): a list of `(rho, rounding, kind,
+    index)`, `kind` `"block"` (a component of several nodes: `index` into the split's
+    `GroundedBlock`s), `"node"` (`index` into its single nodes) or `"source"`, and the source
+    component's `SpectralRadius` (`None` for a source of one node)."""
     root, others, blocks = split
     markov = prm.p is not None
-    parts = []  # (rho, rounding)
+    parts = []
     eps = float(np.finfo(np.float64).eps)
-    for b in blocks:
+    for i, b in enumerate(blocks):
         K = b.matrix(tau)
         ev, vl, vr = sla.eig(K, left=True, right=True)
         k = _perron_index(ev)
         rho = float(np.abs(ev).max())
-        parts.append((rho, eigenvalue_rounding(K, vr[:, k], vl[:, k], rho)))
+        parts.append((rho, eigenvalue_rounding(K, vr[:, k], vl[:, k], rho), "block", i))
     if not others.size:
         pass
     elif markov:
         dst = np.array([b for _, b in prm.edges], np.int64)
-        for v in others:
+        for i, v in enumerate(others):
             x = np.flatnonzero(dst == v)
             S, Pi = markov_node_block(prm.w[x], prm.p[x], prm.q[x])
             K = ((1.0 - tau * S) ** 2)[:, None] * Pi.T
             ev, vl, vr = sla.eig(K, left=True, right=True)
             k = _perron_index(ev)
             rho = float(np.abs(ev).max())
-            parts.append((rho, eigenvalue_rounding(K, vr[:, k], vl[:, k], rho)))
+            parts.append((rho, eigenvalue_rounding(K, vr[:, k], vl[:, k], rho), "node", i))
     else:
         vals, size = node_block_values(prm.n, prm.edges, prm.w, prm.q, others, tau)
         scale = DENSE_ULPS * eps * np.maximum(1.0, size)
-        parts += [(float(r), float(d)) for r, d in zip(vals, scale, strict=True)]
+        rows = enumerate(zip(vals, scale, strict=True))
+        parts += [(float(r), float(d), "node", i) for i, (r, d) in rows]
     src = None
     if root.size > 1:
         keep, sub_edges = source_edges(prm.edges, root)
@@ -261,15 +263,71 @@ def _blocks_radius(prm, split, tau, *, tol, maxiter, max_bytes, throw, shown_tau
             make_core(sub), tau, method="auto", tol=tol, maxiter=maxiter, want_rounding=True,
             throw=throw, shown_tau=shown_tau,
         )  # fmt: skip
-        parts.append((float(src.rho), float(src.rounding)))
-    rho = max(r for r, _ in parts)
-    top = max(d for r, d in parts if r == rho)
-    rounding = max(d for r, d in parts if r + d >= rho - top)
+        parts.append((float(src.rho), float(src.rounding), "source", 0))
+    return parts, src
+
+
+def _top_part(parts):
+    """`(rho, rounding, winner, tied)` of `_block_parts`: the largest radius, the rounding of
+    the blocks whose radii are within their rounding of it, the first block with the largest
+    radius, and whether another block's radius is within rounding of it (the eigenvalue is
+    then, to float64's resolution, multiple: `rho` has no derivative there)."""
+    rho = max(r for r, *_ in parts)
+    i_top = next(i for i, (r, *_) in enumerate(parts) if r == rho)
+    top = parts[i_top][1]
+    near = [i for i, (r, d, *_) in enumerate(parts) if r + d >= rho - top]
+    rounding = max(parts[i][1] for i in near)
+    return rho, rounding, parts[i_top], len(near) > 1
+
+
+def _blocks_radius(prm, split, tau, *, tol, maxiter, max_bytes, throw, shown_tau):
+    """`rho(T_tau)` of a network that is not strongly connected (`_radius_split`): the largest
+    of the diagonal blocks' radii (`components.py`), each single node's block in closed form
+    (i.i.d.) or densely on the modes of its in-edges (Markov), each component of several
+    nodes' grounded block densely (`GroundedBlock`), the source component's on that component
+    alone. `.rounding` is that of the blocks whose radii are within their rounding of the
+    largest."""
+    parts, src = _block_parts(
+        prm, split, tau, tol=tol, maxiter=maxiter, max_bytes=max_bytes, throw=throw,
+        shown_tau=shown_tau,
+    )  # fmt: skip
+    rho, rounding, _, _ = _top_part(parts)
     if src is None:
         return SpectralRadius(rho, "components", 0, 0.0, True, None, rounding)
     return SpectralRadius(
         rho, "components", src.iterations, src.residual, src.converged, None, rounding
     )
+
+
+def _blocks_rho_gradient(prm, split, tau: float, tol: float):
+    """`(rho, g, source, tied)` of a network taken block by block (`_radius_split`): `g`
+    shape `(3, E)` the derivative of `rho(T_tau)` in every edge's weight, `q` and `p` (zeros
+    for i.i.d. links), followed by its derivative in `tau` (`g` flattened, length `3 E + 1`),
+    that of the block with the largest radius (`components.py`); `source` 1 where that block
+    is the source component's (whose derivative the caller takes on the component itself:
+    `g` is then zero), `tied` 1 where another block's radius is within rounding of it."""
+    parts, _ = _block_parts(
+        prm, split, tau, tol=tol, maxiter=None, max_bytes=None, throw=True, shown_tau=tau
+    )
+    rho, _, (_, _, kind, i), tied = _top_part(parts)
+    root, others, blocks = split
+    g = np.zeros((3, len(prm.edges)))
+    g_tau = 0.0
+    if kind == "block":
+        x, g[0, x], g[1, x], g[2, x], g_tau = grounded_block_rho_gradient(
+            prm.n, prm.edges, prm.w, prm.q, prm.p, blocks[i].nodes, tau
+        )
+    elif kind == "node":
+        dst = np.array([b for _, b in prm.edges], np.int64)
+        x = np.flatnonzero(dst == others[i])
+        if prm.p is not None:
+            g[0, x], g[1, x], g[2, x], g_tau = markov_node_rho_gradient(
+                prm.w[x], prm.p[x], prm.q[x], tau
+            )
+        else:
+            g[0, x], g[1, x], g_tau = node_rho_gradient(prm.w[x], prm.q[x], tau)
+    flat = np.concatenate([g.ravel(), [g_tau]])
+    return rho, flat, float(kind == "source"), float(tied)
 
 
 # ---------------------------------------------------------------- differentiable (JAX) side
@@ -387,6 +445,13 @@ def spectral_radius_value(model, tau, *, method: str = "auto", tol: float = 1e-1
     (a `jax.custom_jvp`), so `jax.grad`, `jax.jacfwd`, `jit` and `vmap` work. Needs float64
     (`Float64RequiredError` otherwise).
 
+    Under `method="auto"`, a network that `spectral_radius` takes block by block (not strongly
+    connected: `.method == "components"`) is taken so here too, with the same value; the
+    derivative is then that of the block with the largest radius (a node's closed form, a small
+    block's Perron pair, or the source component's own operator), and NaN where another
+    block's radius equals it to rounding (a multiple eigenvalue: `rho` has no derivative
+    there).
+
     >>> import jax, jaxcons as jc
     >>> with jax.enable_x64(True):
     ...     g = jax.grad(lambda q: jc.spectral_radius_value(jc.IIDModel(jc.paper4(), q), 1.0))(0.5)
@@ -401,7 +466,9 @@ def spectral_radius_value(model, tau, *, method: str = "auto", tol: float = 1e-1
     check_range("tau", tau, lo=0.0)  # as spectral_radius (a traced tau is not checked)
     core, n, edges, w, q, p = model_arrays(model)
     require_spanning_tree(model.graph, "spectral_radius_value")
-    core.check_size(n, len(edges), SOLVER_COPIES, None, "spectral_radius_value")
+    by_blocks = method == "auto" and _structure_split(core, n, edges) is not None
+    if not by_blocks:
+        core.check_size(n, len(edges), SOLVER_COPIES, None, "spectral_radius_value")
     t_c, w_c = concrete(tau), concrete(w)
     if t_c is not None and w_c is not None:  # as spectral_radius (traced values: not checked)
         check_tau_scale(float(t_c), w_c, "rho(T_tau)")
@@ -409,9 +476,89 @@ def spectral_radius_value(model, tau, *, method: str = "auto", tol: float = 1e-1
 
     tau = jnp.asarray(tau, jnp.float64)
     with host_errors():
+        if by_blocks:
+            return block(_rho_blocks_jit(w, q, p, tau, core=core, n=n, edges=edges, tol=float(tol)))
         return block(
             _rho_jit(w, q, p, tau, core=core, n=n, edges=edges, method=method, tol=float(tol))
         )
+
+
+def _structure_params(core_cls, n, edges, w, q, p):
+    return params_from_arrays(
+        core_cls, n, edges, np.asarray(w, np.float64), np.asarray(q, np.float64),
+        np.asarray(p, np.float64) if core_cls.uses_p else None,
+    )  # fmt: skip
+
+
+@functools.lru_cache(maxsize=64)
+def _structure_split(core_cls, n, edges):
+    """`_radius_split` of a structure (it depends on the structure alone: placeholder
+    parameters), `None` where `rho` is not taken block by block."""
+    if core_cls not in (IIDCore, MarkovCore):
+        return None
+    e = len(edges)
+    half = np.full(e, 0.5)
+    return _radius_split(_structure_params(core_cls, n, edges, np.ones(e), half, half))
+
+
+@functools.partial(jax.jit, static_argnames=("core", "n", "edges", "tol"))
+def _rho_blocks_jit(w, q, p, tau, *, core, n, edges, tol):
+    return _rho_blocks_fn(core, n, edges, tol)(w, q, p, tau)
+
+
+@functools.lru_cache(maxsize=64)
+def _rho_blocks_fn(core_cls, n, edges, tol):
+    """The `custom_jvp` `rho(T_tau)` of a structure taken block by block (`_radius_split`): the
+    value as `spectral_radius` takes it; the derivative that of the block with the largest
+    radius (`_blocks_rho_gradient`; the source component's on that component alone, through
+    its own `_rho_fn`), NaN where another block's radius is within rounding of it."""
+    import jax.numpy as jnp
+
+    E = len(edges)
+    root = _structure_split(core_cls, n, edges)[0]
+    keep, sub_edges = source_edges(edges, root)
+    sub_f = _rho_fn(core_cls, int(root.size), sub_edges, "auto", tol) if root.size > 1 else None
+
+    def _split(w, q, p):
+        prm = _structure_params(core_cls, n, edges, w, q, p)
+        return prm, _radius_split(prm)
+
+    def _rho(w, q, p, tau):
+        prm, split = _split(w, q, p)
+        t = float(tau)
+        return (
+            _blocks_radius(
+                prm, split, t, tol=tol, maxiter=None, max_bytes=None, throw=True, shown_tau=t
+            ).rho,
+        )
+
+    def _grad(w, q, p, tau):
+        prm, split = _split(w, q, p)
+        return _blocks_rho_gradient(prm, split, float(tau), tol)
+
+    @jax.custom_jvp
+    def f(w, q, p, tau):
+        return host_call(_rho, ((),), w, q, p, tau)[0]
+
+    @f.defjvp
+    def f_jvp(primals, tangents):
+        rho, g, source, tied = jax.lax.stop_gradient(
+            host_call(_grad, ((), (3 * E + 1,), (), ()), *primals)
+        )
+        flat = jnp.concatenate([jnp.ravel(t) for t in tangents])
+        d = jnp.dot(g, flat)
+        if sub_f is not None:
+
+            def on_source(_):
+                w, q, p, tau = primals
+                dw, dq, dp, dtau = tangents
+                sub = (w[keep], q[keep], p[keep], tau)
+                return jax.jvp(sub_f, sub, (dw[keep], dq[keep], dp[keep], dtau))[1]
+
+            d = d + jax.lax.cond(source > 0, on_source, lambda _: jnp.zeros_like(d), None)
+        return rho, d * jnp.where(tied > 0, jnp.nan, 1.0)
+
+    return f
 
 
 @functools.partial(jax.jit, static_argnames=("core", "n", "edges", "method", "tol"))

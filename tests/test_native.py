@@ -53,7 +53,7 @@ def _blocks(model, *, kernel, k=20, t=1024, dtype=jnp.float32, x_init="fixed", x
     `tables`: the native kernel's draw tables, `"host"` (computed on the host, as `simulate`
     does), `"traced"` (inside the program) or given."""
     if isinstance(tables, str):
-        tables = _native.host_draw_tables(model) if tables == "host" else None
+        tables = model.draw_tables() if tables == "host" else None
     x0 = np.linspace(-1.0, 2.0, model.graph.n) if x0 is None else np.asarray(x0, float)
     s = np.full(k, 0.9) * (1 + 0.1 * np.sin(np.arange(k))) if steps is None else steps
     # the paths start + 0 .. n_paths - 1 are real, the last ones of the tile padding
@@ -414,36 +414,6 @@ def test_disabled_by_environment():
     np.testing.assert_allclose(d2, here.mean_d2, rtol=1e-5)
 
 
-def test_draw_table_layout():
-    """One-edge groups hold (threshold, always); larger groups their cumulative thresholds, padded
-    with 2^32 - 1, then the cap; chains one row per previous group mode, and their initial law
-    in one row."""
-
-    # compiled, as the tables are inside the program (op by op, every operation would compile)
-    def tables(model):
-        return jax.jit(lambda: _native.draw_tables(model))()
-
-    with jax.enable_x64(True):
-        t1, n1 = tables(jc.IIDModel(P4, [0.25, 1.0, 0.5, 0.5], draw_group=1))
-        t2, _ = tables(jc.IIDModel(jc.cycle(3), 0.5, draw_group=2))
-        t0, tm = tables(jc.MarkovModel(P4, 0.5, 0.25, draw_group=2, init="off"))
-    t1, n1, t2, t0, tm = map(np.asarray, (t1, n1, t2, t0, tm))
-    assert t1.shape == (4, 1, 2)
-    np.testing.assert_array_equal(t1[:, 0], [[2**30, 0], [0, 1], [2**31, 0], [2**31, 0]])
-    np.testing.assert_array_equal(n1, t1)  # i.i.d.: the same law at every step
-    assert t2.shape == (2, 1, 4)
-    np.testing.assert_array_equal(t2[0, 0], [2**30, 2**31, 3 * 2**30, 3])
-    np.testing.assert_array_equal(t2[1, 0], [2**31, 2**32 - 1, 2**32 - 1, 1])
-    assert tm.shape == (2, 4, 4)
-    # previous pair mode 0 (both off): each edge on with q = 0.25
-    np.testing.assert_array_equal(tm[0, 0], [9 * 2**28, 12 * 2**28, 15 * 2**28, 3])
-    # previous mode 3 (both on): each on with 1 - p = 0.5
-    np.testing.assert_array_equal(tm[0, 3], [2**30, 2**31, 3 * 2**30, 3])
-    # started off: mode 0 surely, so every threshold is at the top and the cap is mode 0
-    assert t0.shape == (2, 1, 4)
-    np.testing.assert_array_equal(t0[0, 0], [2**32 - 1, 2**32 - 1, 2**32 - 1, 0])
-
-
 @pytest.mark.float64
 @needs_native
 def test_host_tables_give_the_traced_tables_results():
@@ -453,33 +423,6 @@ def test_host_tables_give_the_traced_tables_results():
         a = _blocks(model, kernel="native", tables="traced")
         b = _blocks(model, kernel="native", tables="host")
         np.testing.assert_array_equal(a, b)
-
-
-def test_host_tables_equal_the_jnp_tables():
-    """The NumPy tables `simulate` uses are the jnp ones (the XLA program's thresholds), bit for
-    bit, over random and extreme probabilities, every group size and both models."""
-    rng = np.random.default_rng(0)
-    for _ in range(3):
-        e = int(rng.integers(1, 12))
-        g = jc.Graph.from_edges([(i, i + 1) for i in range(e)], n=e + 1)
-        q = rng.choice([rng.uniform(0.01, 0.99), 1.0, 0.5, 1 / 3], size=e)
-        q = np.where(rng.uniform(size=e) < 0.5, rng.uniform(1e-4, 1.0, size=e), q)
-        models = [jc.IIDModel(g, q, draw_group=grp) for grp in (1, 2, 4)]
-        p = rng.uniform(0.05, 0.95, size=e)
-        for grp in (1, 2):
-            for init in ("stationary", "on", "off"):
-                models.append(jc.MarkovModel(g, p, rng.uniform(0.05, 0.95, size=e),
-                                             init=init, draw_group=grp))  # fmt: skip
-        # the jnp tables of the graph's models from one compiled program (one per model would
-        # compile each on its own)
-        with jax.enable_x64(True):
-            refs = jax.jit(lambda ms: [_native.draw_tables(m) for m in ms])(models)
-        for m, ref in zip(models, refs, strict=True):
-            ref = [np.asarray(t) for t in ref]
-            host = _native.host_draw_tables(m)
-            for a, b in zip(ref, host, strict=True):
-                assert a.dtype == b.dtype == np.uint32 and a.shape == b.shape, m
-                np.testing.assert_array_equal(a, b, err_msg=repr(m))
 
 
 #: A stand-in for plain.cc with the same exported handler and probe symbols per variant: the

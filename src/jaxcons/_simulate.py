@@ -198,7 +198,7 @@ def _make_estimator(model, a: _Args) -> tuple[AbstractEstimator, str, list[str],
             eps=a.eps,
             keep=a.keep,
             kernel=kernel,
-            tables=tile_kernel(kernel).prepare(model),
+            tables=model.draw_tables(),
             # a tile kernel runs in the layout's tiles, its initial states and trajectories
             # (keep_paths) come from the XLA program in that layout: the result records it
             layout=auto_layout(model),

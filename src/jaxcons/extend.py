@@ -11,7 +11,10 @@ Bernoulli draw from one word), and the probabilities the analyses read (`drawn_p
 `initial_mode_probs`, `mode_transition`). Parameters are passed through `as_param` (float64
 when concrete, traced values untouched, so the model can be differentiated). Such a model is
 simulated by `jaxcons.simulate` (plain Monte Carlo) without any other change; the
-`tests/node_failure_model.py` file of the source tree is a complete example.
+`tests/node_failure_model.py` file of the source tree is a complete example. Its thresholds
+are then computed inside the compiled program from the traced parameters; the built-in models
+also give them as host arrays (`draw_tables`, optional: the default `None` means "draw with
+`draw_initial` / `draw_next`"), which keeps that arithmetic out of the program.
 
 **Exact analysis and guidance** for a new model type are looked up by type:
 `register_analysis_core(model_type, core)` gives the mean-square analysis its operator core,

@@ -351,6 +351,7 @@ def _estimate(
             burn_in=burn_in,
             renorm=r,
             layout=lyapunov_layout(model),
+            tables=model.draw_tables(),
         )
     plan = make_plan(est, paths, devices, chunk_size, chunk_max=CHUNK_MAX)
     out_run = run(est, plan, key_words, Threefry(20), progress=progress, desc="lyapunov")

@@ -29,6 +29,7 @@ from .._kernels import (
     unpack_masks,
 )
 from .._network.base import AbstractNetworkModel
+from .._network.draw_tables import TableDraws
 from .base import AbstractEstimator, TileContext
 
 #: Up to this many nodes, sums over the node axis are written out row by row (XLA's CPU
@@ -123,6 +124,9 @@ class LyapunovEstimator(AbstractEstimator):
     burn_in: int = eqx.field(static=True)
     renorm: int = eqx.field(static=True)
     layout: str = eqx.field(static=True)
+    #: The model's draw tables (`draw_tables()`, computed on the host), or None: the draws
+    #: then compute their thresholds inside the program (the same bits).
+    tables: tuple | None = None
 
     def __check_init__(self):
         if self.layout not in LAYOUTS:
@@ -148,10 +152,15 @@ class LyapunovEstimator(AbstractEstimator):
     def _wide(self) -> bool:
         return self.layout == "rows"  # (N, M, T); else (N, M T)
 
+    @property
+    def _draws(self):
+        # the model's draws, from its host tables where the estimator has them
+        return self.model if self.tables is None else TableDraws(self.model, self.tables)
+
     def _draw(self, ctx, rs, step, prev):
         if self.layout == "arrays":
-            return ctx.draw_edge_array(self.model, rs, step, prev)
-        return ctx.draw_edges(self.model, rs, step, prev)
+            return ctx.draw_edge_array(self._draws, rs, step, prev)
+        return ctx.draw_edges(self._draws, rs, step, prev)
 
     def _cols(self, t: int):
         ss = self.step_sizes.astype(self.dtype)

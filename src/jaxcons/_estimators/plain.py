@@ -23,6 +23,7 @@ from .._kernels import (
     step_values,
 )
 from .._network.base import AbstractNetworkModel
+from .._network.draw_tables import TableDraws
 from .base import BLOCK, AbstractEstimator, Column, TileContext, run_operand
 
 #: How a tile's per-step program is laid out: `"rows"` writes the graph out (one array per node
@@ -67,8 +68,9 @@ class PlainEstimator(AbstractEstimator):
     `dtype`, `keep` (trajectories recorded by `trace`),
     `kernel`: the name of a registered tile kernel (`TILE_KERNELS`): `"xla"` (the engine's scan)
     or `"native"` (the whole tile in the native CPU kernel, `jaxcons._native`, the same blocks
-    to rounding), `tables`: that kernel's host-side data (`TileKernel.prepare`; for the native
-    kernel its draw tables), or `None` (then computed inside the program).
+    to rounding), `tables`: the model's draw tables (`draw_tables()`, computed once on the
+    host; every kernel draws from them), or `None` (then the draws compute their thresholds
+    inside the program: the same bits).
 
     `layout` (static): `"rows"` or `"arrays"` (`LAYOUTS`, `auto_layout`).
 
@@ -128,10 +130,15 @@ class PlainEstimator(AbstractEstimator):
         # the tail's `m` and `keep` follow the path count and serve the host's accumulator only
         return dataclasses.replace(self, tail=(self.tail[0], 0, 0))
 
+    @property
+    def _draws(self):
+        # the model's draws, from its host tables where the estimator has them
+        return self.model if self.tables is None else TableDraws(self.model, self.tables)
+
     def _draw(self, ctx: TileContext, rs, step, prev):
         if self._unrolled:
-            return ctx.draw_edges(self.model, rs, step, prev)
-        return ctx.draw_edge_array(self.model, rs, step, prev)
+            return ctx.draw_edges(self._draws, rs, step, prev)
+        return ctx.draw_edge_array(self._draws, rs, step, prev)
 
     def init(self, ctx: TileContext):
         n = self.model.graph.n
@@ -263,10 +270,6 @@ class TileKernel:
     def auto_unsupported_reason(self, model, dtype, rng) -> str | None:
         """Why `kernel="auto"` does not take this kernel for this run although it covers it
         (by name it runs), or None; a function of the arguments only."""
-        return None
-
-    def prepare(self, model):
-        """Host-side data for `PlainEstimator.tables` (computed once per run), or None."""
         return None
 
     def tile_bounds(self, est: PlainEstimator) -> tuple[int, int] | None:

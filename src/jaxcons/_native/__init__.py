@@ -10,24 +10,24 @@ built and covers the run (`unsupported_reason`). The plain estimator does not im
 module.
 
 **Contract** (`plain_blocks`): the XLA side computes the tile's initial state `x(0)`
-(`jaxcons._kernels.initial_states`); the draw tables (`draw_tables`) come with the estimator,
-computed once on the host. The kernel draws `b(0)` and, for `k = 0..K-1`, takes the step: the
-update of `consensus_rows`, the per-path primitives of `plain_obs` (`PRIMITIVES`: `X`, the count
-word, `||d||^2`), the edge draws of step `k + 1` from the words of the run's generator (the
-Threefry-2x32 words that `jaxcons._engine.rng.Threefry` defines, or the paths' xoshiro128++
-streams of `jaxcons._engine.rng_xoshiro.Xoshiro128pp`, seeded and carried inside the kernel).
-Which statistics it reduces is the estimator's: `plain_blocks` hands the kernel each column's
-monomial of the primitives (`jaxcons._estimators.plain.MONOMIALS`) and op (sum or max), and the
-kernel reduces them by the block trees of `jaxcons._engine.reduce`. The edge states, hence the
-random paths, are the XLA program's bit for bit. It takes graphs of any size up to `MAX_NODES`
-nodes and `MAX_EDGES` edges (in-edge lists by destination, CSR); on those the XLA program runs
-in its array layout, the kernel runs in that layout's tiles (`NativeKernel.tile_bounds`) and the
-result records that layout. Inside a tile it runs chunk by chunk (the paths of a few registers),
-each chunk through a segment of steps at a time with its states node by node in a compact
-slot, so a graph of a thousand nodes keeps a chunk's states in the core's cache and a huge graph
-streams them in order. `kernel="auto"` takes it on every run it covers
-(`NativeKernel.auto_unsupported_reason`): on the graphs the scale benchmark measures, from 10^2
-to 10^5 edges, memory-bound ones included, it runs faster than the XLA program
+(`jaxcons._kernels.initial_states`); the draw tables (the model's `draw_tables()`,
+`jaxcons._network.draw_tables`) come with the estimator, computed once on the host. The kernel draws
+`b(0)` and, for `k = 0..K-1`, takes the step: the update of `consensus_rows`, the per-path
+primitives of `plain_obs` (`PRIMITIVES`: `X`, the count word, `||d||^2`), the edge draws of step `k
++ 1` from the words of the run's generator (the Threefry-2x32 words that
+`jaxcons._engine.rng.Threefry` defines, or the paths' xoshiro128++ streams of
+`jaxcons._engine.rng_xoshiro.Xoshiro128pp`, seeded and carried inside the kernel). Which statistics
+it reduces is the estimator's: `plain_blocks` hands the kernel each column's monomial of the
+primitives (`jaxcons._estimators.plain.MONOMIALS`) and op (sum or max), and the kernel reduces them
+by the block trees of `jaxcons._engine.reduce`. The edge states, hence the random paths, are the XLA
+program's bit for bit. It takes graphs of any size up to `MAX_NODES` nodes and `MAX_EDGES` edges
+(in-edge lists by destination, CSR); on those the XLA program runs in its array layout, the kernel
+runs in that layout's tiles (`NativeKernel.tile_bounds`) and the result records that layout. Inside
+a tile it runs chunk by chunk (the paths of a few registers), each chunk through a segment of steps
+at a time with its states node by node in a compact slot, so a graph of a thousand nodes keeps a
+chunk's states in the core's cache and a huge graph streams them in order. `kernel="auto"` takes it
+on every run it covers (`NativeKernel.auto_unsupported_reason`): on the graphs the scale benchmark
+measures, from 10^2 to 10^5 edges, memory-bound ones included, it runs faster than the XLA program
 (`benchmarks/scale.py --targets`, `benchmarks/results/scale.json`).
 
 **Rounding.** The kernel is compiled without fast-math and without floating-point contraction,
@@ -71,8 +71,7 @@ from .._estimators.plain import (
     auto_layout,
     register_tile_kernel,
 )
-from .._kernels import initial_states, on_thresholds
-from .._network.base import draw_groups, mode_thresholds, top_mode
+from .._kernels import initial_states
 from .._network.iid import IIDModel
 from .._network.markov import MarkovModel
 from .build import source_hash
@@ -343,9 +342,6 @@ class NativeKernel(TileKernel):
         # XLA program on the same paths (resolve_kernel: unavailable_reason)
         return None
 
-    def prepare(self, model):
-        return host_draw_tables(model)
-
     def tile_bounds(self, est):
         # the initial states of a tile come from XLA as one (N, T) array: on the graphs the XLA
         # program runs in the array layout, the array layout's tile bounds it
@@ -365,106 +361,6 @@ class NativeKernel(TileKernel):
 
 
 register_tile_kernel(NativeKernel())
-
-
-def _table(model, prob_rows, caps_top: bool):
-    """The kernel's draw table for groups of `model.draw_group` edges: uint32, shape `(G, R,
-    2^g)`; `prob_rows(e0, s)` gives the `R` rows of on-probabilities (each `(s,)`) of the group
-    of edges `e0 .. e0 + s - 1`. Row entries: for `g = 1`, `(floor(q 2^32), [q >= 1])`
-    (`jaxcons._kernels.on_thresholds`, the one-edge draw); for `g > 1`, the group's cumulative
-    mode thresholds (`jaxcons._network.base.mode_thresholds`) padded with `2^32 - 1` to `2^g - 1`
-    entries, then the cap of the mode count (`top_mode` if `caps_top`, else `2^s - 1`)."""
-
-    g = model.draw_group
-    slots = 1 << g
-    groups = []
-    for e0, s in draw_groups(model.graph.num_edges, g):
-        rows = []
-        for prob in prob_rows(e0, s):
-            if g == 1:
-                t, always = on_thresholds(prob)
-                rows.append(jnp.stack([t[0], always[0].astype(jnp.uint32)]))
-            else:
-                thr = mode_thresholds(prob)
-                pad = jnp.full((slots - 1 - thr.shape[0],), 0xFFFFFFFF, jnp.uint32)
-                cap = top_mode(prob) if caps_top else jnp.uint32((1 << s) - 1)
-                rows.append(jnp.concatenate([thr, pad, jnp.reshape(cap, (1,))]))
-        groups.append(jnp.stack(rows))
-    return jnp.stack(groups)
-
-
-def draw_tables(model):
-    """`(table0, table)`: the kernel's draw tables of `b(0)` and of `b(k + 1)` given `b(k)`.
-
-    `table0` has one row per group (the initial law, edges independent: `draw_initial`).
-    `table` has one row per group for i.i.d. edges, and for two-state chains `2^g` rows, one per
-    previous mode of the group (`draw_next`: edge `e` on with `1 - p_e` if it was on, else
-    `q_e`; no mode of such a row has probability 0, so the cap is `2^s - 1`). See `_table` for
-    the entries. Computed with `jnp`: concrete parameters give concrete tables (`simulate`
-    computes them once, on the host), traced ones traced tables."""
-
-    f64 = jnp.float64
-    init = jnp.asarray(model.initial_on_prob(), f64)
-    table0 = _table(model, lambda e0, s: [init[e0 : e0 + s]], caps_top=True)
-    if not isinstance(model, MarkovModel):
-        return table0, table0
-    p_on = 1.0 - jnp.asarray(model.p, f64)  # P(on next | on)
-    p_off = jnp.asarray(model.q, f64)  # P(on next | off)
-
-    def rows(e0, s):
-        out = []
-        for r in range(1 << model.draw_group):  # previous mode r: bit j = edge e0 + j was on
-            was_on = np.array([(r >> j) & 1 for j in range(s)], bool)
-            out.append(jnp.where(was_on, p_on[e0 : e0 + s], p_off[e0 : e0 + s]))
-        return out
-
-    return table0, _table(model, rows, caps_top=False)
-
-
-def host_draw_tables(model) -> tuple[np.ndarray, np.ndarray]:
-    """`draw_tables(model)` computed in NumPy on the host (no XLA compilation): the same
-    float64 operations in the same order (products over a group's edges left to right, then the
-    running sum of the mode probabilities), hence the same thresholds, bit for bit (tested)."""
-
-    g = model.draw_group
-    slots = 1 << g
-    two32 = 4294967296.0
-
-    def entries(prob, caps_top):
-        prob = np.asarray(prob, np.float64)
-        if g == 1:
-            q = prob[0]
-            always = q >= 1
-            t = 0.0 if always else np.floor(min(max(q, 0.0), 1.0) * two32)
-            return [np.uint32(t), np.uint32(always)]
-        s = prob.shape[0]
-        probs = []
-        for mode in range(1 << s):
-            pm = None
-            for i in range(s):
-                f = prob[i] if (mode >> i) & 1 else 1.0 - prob[i]
-                pm = f if pm is None else pm * f
-            probs.append(pm)
-        cum = np.cumsum(np.asarray(probs, np.float64))[:-1]
-        thr = np.clip(np.floor(np.clip(cum, 0.0, 1.0) * two32), 0, 4294967295.0)
-        cap = np.sum(cum < 1.0) if caps_top else (1 << s) - 1
-        return list(thr.astype(np.uint32)) + [0xFFFFFFFF] * (slots - 1 - thr.shape[0]) + [cap]
-
-    init = np.asarray(model.initial_on_prob(), np.float64)
-    groups = draw_groups(model.graph.num_edges, g)
-    table0 = np.array([[entries(init[e0 : e0 + s], True)] for e0, s in groups], np.uint32)
-    if not isinstance(model, MarkovModel):
-        return table0, table0
-    p_on = 1.0 - np.asarray(model.p, np.float64)
-    p_off = np.asarray(model.q, np.float64)
-    table = []
-    for e0, s in groups:
-        rows = []
-        for r in range(slots):
-            was_on = np.array([(r >> j) & 1 for j in range(s)], bool)
-            rows.append(entries(np.where(was_on, p_on[e0 : e0 + s], p_off[e0 : e0 + s]), False))
-        table.append(rows)
-    return table0, np.array(table, np.uint32)
 
 
 def statistics_plan(est) -> tuple[list[int], list[int], int]:
@@ -540,7 +436,7 @@ def plain_blocks(est, ctx, isa: str | None = None, *, fuse: bool = True):
 
     model = est.model
     x0 = initial_states(ctx.rng, ctx.key, ctx.index, model.graph.n, est.x_init, est.x0, est.dtype)
-    table0, table = est.tables if est.tables is not None else draw_tables(model)
+    table0, table = est.tables if est.tables is not None else model.draw_tables(traced=True)
     graph = model.graph
     k = est.num_steps()
     t = ctx.index.shape[0]

@@ -91,7 +91,7 @@ def unpack(masks, num_edges: int) -> Bool[Array, "E T"]:
     )
 
 
-def _group_of(masks, num_groups: int, group: int):
+def group_of(masks, num_groups: int, group: int):
     """The previous mode of each group, `(G, T)` uint32, from the packed `(W, T)` states."""
     first = np.arange(num_groups) * group
     word = jnp.asarray(masks)[first // MASK_BITS]
@@ -125,7 +125,7 @@ def draw_two_state(words, prev, prob_on, prob_off, group: int) -> UInt32[Array, 
         bits = (words < thr) | jnp.where(on, a_on[:, None], a_off[:, None])
         return pack_modes(bits.astype(jnp.uint32), 1)
     ng = words.shape[0]
-    r = _group_of(prev, ng, group)
+    r = group_of(prev, ng, group)
     rows = []  # the tables of every previous mode of a group: bit i = edge e0 + i was on
     for prev_mode in range(1 << group):
         was_on = np.array([(prev_mode >> j) & 1 for j in range(group)], bool)

@@ -232,6 +232,15 @@ class AbstractNetworkModel(eqx.Module):
         words and the packed `(ceil(E / 32), T)` `b(k)`; the same bits as `draw_next`."""
         raise ModelError(f"{type(self).__name__} has no array layout for its edge draws")
 
+    def draw_tables(self, traced: bool = False):
+        """`(table0, table)`: the thresholds of the draws of `b(0)` and of `b(k + 1)` given
+        `b(k)` (`jaxcons._network.draw_tables`), computed once so that a compiled program holds
+        only the comparisons, or None (the default) for a model that draws without tables
+        (then the engine calls `draw_initial` / `draw_next`). NumPy arrays computed on the host
+        from concrete parameters; with `traced`, `jnp` arrays (traced parameters allowed), the
+        same bits."""
+        return None
+
     @property
     def has_array_draws(self) -> bool:
         """Whether the model implements `draw_initial_array` / `draw_next_array`."""

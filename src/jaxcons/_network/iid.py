@@ -10,7 +10,7 @@ from jaxtyping import Array, Bool, Float
 from .._errors import ModelError
 from .._graph import Graph
 from .._validate import MIN_PROBABILITY, check_range, concrete
-from . import arrays
+from . import arrays, draw_tables
 from .base import (
     AbstractNetworkModel,
     as_model_graph,
@@ -115,6 +115,12 @@ class IIDModel(AbstractNetworkModel):
 
     def draw_next_array(self, words, prev):
         return arrays.draw_independent(words, self.q, self.draw_group)
+
+    def draw_tables(self, traced: bool = False):
+        t = draw_tables
+        make = t.traced_independent_table if traced else t.host_independent_table
+        table = make(self.q, self.draw_group)
+        return table, table
 
     def drawn_probabilities(self) -> np.ndarray:
         return np.asarray(self.q, np.float64)

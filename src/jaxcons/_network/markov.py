@@ -10,7 +10,7 @@ from jaxtyping import Array, Bool, Float
 from .._errors import ModelError
 from .._graph import Graph
 from .._validate import MIN_PROBABILITY, check_range
-from . import arrays
+from . import arrays, draw_tables
 from .base import (
     AbstractNetworkModel,
     as_model_graph,
@@ -140,6 +140,16 @@ class MarkovModel(AbstractNetworkModel):
 
     def draw_next_array(self, words, prev):
         return arrays.draw_two_state(words, prev, 1.0 - self.p, self.q, self.draw_group)
+
+    def draw_tables(self, traced: bool = False):
+        t = draw_tables
+        first, chain = (
+            (t.traced_independent_table, t.traced_chain_table)
+            if traced
+            else (t.host_independent_table, t.host_chain_table)
+        )
+        g = self.draw_group
+        return first(self.initial_on_prob(), g), chain(1.0 - self.p, self.q, g)
 
     def drawn_probabilities(self) -> np.ndarray:
         parts = [1.0 - self.p, self.q, self.initial_on_prob()]

@@ -141,6 +141,39 @@ def test_chunk_size_does_not_change_the_numbers_and_scan_matches_single():
     np.testing.assert_allclose(scan.results[0].per_path, a.per_path, rtol=1e-13)
 
 
+def test_one_compiled_program_serves_every_step_count_burn_in_and_period():
+    """The step count, the burn-in and the renormalisation period are operands of the compiled
+    program: runs that differ only in them compile nothing new. And they are honoured: the
+    exponents differ, and a run with the burn-in of another run's horizon folded in is the
+    same paths (its sum over steps 11..40 is that run's sum over steps 1..40 less its first
+    10 steps')."""
+    import jax.monitoring
+
+    compiles = []
+
+    def listen(event, duration, **kw):
+        if event == "/jax/core/compile/backend_compile_duration":
+            compiles.append(kw.get("fun_name"))
+
+    m = jc.IIDModel(jc.paper4(), 0.6)
+    kw = dict(paths=256, seed=3)
+    first = jc.lyapunov_exponent(m, 1.2, steps=40, burn_in=0, **kw)
+    jax.monitoring.register_event_duration_secs_listener(listen)
+    try:
+        short = jc.lyapunov_exponent(m, 1.2, steps=10, burn_in=0, **kw)
+        later = jc.lyapunov_exponent(m, 1.2, steps=30, burn_in=10, **kw)
+        other = jc.lyapunov_exponent(m, 1.2, steps=40, burn_in=0, renorm_every=3, **kw)
+    finally:
+        jax.monitoring.unregister_event_duration_listener(listen)
+    assert "jit(_device_run)" not in compiles
+    assert short.renorm_every == first.renorm_every and other.renorm_every == 3
+    # per-path log-growth sums: (steps 1..40) = (steps 1..10) + (steps 11..40)
+    np.testing.assert_allclose(
+        40 * first.per_path, 10 * short.per_path + 30 * later.per_path, rtol=1e-9, atol=1e-9
+    )
+    np.testing.assert_allclose(other.per_path, first.per_path, rtol=1e-12, atol=1e-12)
+
+
 def test_markov_memoryless_matches_iid():
     g = jc.paper4()
     taus = [1.5, 1.0, 1.6]

@@ -187,6 +187,39 @@ def lane_maxima(v, lanes: int, block: int = BLOCK):
     return jnp.max(grouped, axis=-2).reshape(v.shape[:-1] + ((t // block) * lanes,))
 
 
+def _loop_segments(est, ctx, state):
+    """`"paths"` estimators: every step in one `fori_loop`, with `end_period` / `end_segment`
+    under `lax.cond` where they are due (the calls of `_scan_segments`, in the same order). The
+    segments' lengths and periods may be run-time values (0-d integer arrays of the
+    estimator), so one compiled program serves every step count, and the step is in the
+    program once, not once per segment and remainder."""
+    segs = est.segments()
+    xs_all = est.inputs()
+    lengths = [jnp.asarray(n, jnp.int32) for n, _ in segs]
+    periods = [jnp.asarray(p, jnp.int32) for _, p in segs]
+    ends, total = [], jnp.int32(0)
+    for n in lengths:
+        total = total + n
+        ends.append(total)
+    starts = [jnp.int32(0)] + ends[:-1]
+
+    def one(k, st):
+        xs_k = None if xs_all is None else jax.tree_util.tree_map(lambda v: v[k], xs_all)
+        st, _ = est.step(ctx, st, k.astype(jnp.uint32), xs_k)
+        j = k + 1
+        for a, b, p in zip(starts, ends, periods, strict=True):
+            # after every `p` steps of the segment holding step k, and after its last step
+            due = (k >= a) & (k < b) & (p > 0) & (((j - a) % jnp.maximum(p, 1) == 0) | (j == b))
+            st = jax.lax.cond(due, lambda s: est.end_period(ctx, s), lambda s: s, st)
+        for i, (n, b) in enumerate(zip(lengths, ends, strict=True)):
+            st = jax.lax.cond(
+                (n > 0) & (j == b), lambda s, i=i: est.end_segment(ctx, s, i), lambda s: s, st
+            )
+        return st
+
+    return jax.lax.fori_loop(jnp.int32(0), total, one, state)
+
+
 def tile_run(est: AbstractEstimator, ctx: TileContext, block: int = BLOCK):
     """One tile's `"blocks"` output (`tile_outputs`) without its `"top"` columns."""
     out = tile_outputs(est, ctx, block)
@@ -208,7 +241,9 @@ def tile_outputs(est: AbstractEstimator, ctx: TileContext, block: int = BLOCK):
         fused = est.fused_blocks(ctx)
         if fused is not None:
             return fused
-    bcols, tcols = split_columns(est) if blocks else ((), ())
+    if not blocks:
+        return est.final(ctx, _loop_segments(est, ctx, est.init(ctx)[0]))
+    bcols, tcols = split_columns(est)
     ops = tuple(c.op for c in bcols)
     names = tuple(c.name for c in bcols)
     lanes = tail_lanes(est)
@@ -235,13 +270,11 @@ def tile_outputs(est: AbstractEstimator, ctx: TileContext, block: int = BLOCK):
     def body(carry, inp):
         state, obs = carry
         k, x_k = inp
-        part = reduce(obs) if blocks else None
+        part = reduce(obs)
         state, obs = est.step(ctx, state, k, x_k)
         return (state, obs), part
 
     (state, obs), outs = _scan_segments(est, ctx, est.init(ctx), body)
-    if not blocks:
-        return est.final(ctx, state)
     last, last_tops = reduce(obs)
     parts = tuple(
         jnp.concatenate([o[0][g] for o in outs] + [last[g][None]]) for g in range(len(groups))

@@ -18,7 +18,8 @@ import math
 import equinox as eqx
 import jax
 import jax.numpy as jnp
-from jaxtyping import Array, Float
+import numpy as np
+from jaxtyping import Array, Float, Int
 
 from .._kernels import (
     UNROLL_MAX_EDGES,
@@ -100,14 +101,20 @@ def _log_norm(d, expo):
     )
 
 
+def _count(v):
+    """A step count or period as a 0-d int32 array (a JAX array, a tracer, is kept)."""
+    return v if isinstance(v, jax.Array) else np.asarray(v, np.int32)
+
+
 class LyapunovEstimator(AbstractEstimator):
     """Per-path log-growth of `||d(k)||` after `burn_in` steps, for `M` schedules at once.
 
     **Fields:** `model`; `step_sizes` shape `(M, K)` (M schedules of period K, state dtype);
-    `x0` shape `(N,)`; static: `x_init` (`"normal"` or `"fixed"`), `dtype`, `steps`, `burn_in`,
-    `renorm` (steps between renormalisations), `layout` (`LAYOUTS`; `lyapunov_layout` gives
-    the one for a model). The layout is a static field, so it is part of the compiled
-    program's cache key.
+    `x0` shape `(N,)`; `steps`, `burn_in`, `renorm` (steps between renormalisations): 0-d
+    int32 arrays, operands of the compiled program (one program for every step count and
+    period); static: `x_init` (`"normal"` or `"fixed"`), `dtype`, `layout` (`LAYOUTS`;
+    `lyapunov_layout` gives the one for a model). The layout is a static field, so it is part
+    of the compiled program's cache key.
 
     Output (`"paths"`): `(logsum, hit)`, each `(M, T)`: the sum of log-growths after `burn_in`
     (float64) and the first step with `d = 0` exactly (int32, `-1`: never).
@@ -120,9 +127,11 @@ class LyapunovEstimator(AbstractEstimator):
     x0: Float[Array, " N"]
     x_init: str = eqx.field(static=True)
     dtype: object = eqx.field(static=True)
-    steps: int = eqx.field(static=True)
-    burn_in: int = eqx.field(static=True)
-    renorm: int = eqx.field(static=True)
+    # run-time values (0-d int32 arrays), not part of the compiled program: one program serves
+    # every step count and renormalisation period (the engine's `_loop_segments`)
+    steps: Int[Array, ""] = eqx.field(converter=_count)
+    burn_in: Int[Array, ""] = eqx.field(converter=_count)
+    renorm: Int[Array, ""] = eqx.field(converter=_count)
     layout: str = eqx.field(static=True)
     #: The model's draw tables (`draw_tables()`, computed on the host), or None: the draws
     #: then compute their thresholds inside the program (the same bits).
@@ -133,12 +142,10 @@ class LyapunovEstimator(AbstractEstimator):
             raise ValueError(f"layout must be one of {', '.join(LAYOUTS)}, got {self.layout!r}")
 
     def num_steps(self) -> int:
-        return self.burn_in + self.steps
+        return int(self.burn_in) + int(self.steps)
 
     def segments(self):
-        if self.burn_in:
-            return ((self.burn_in, self.renorm), (self.steps, self.renorm))
-        return ((self.steps, self.renorm),)
+        return ((self.burn_in, self.renorm), (self.steps, self.renorm))
 
     def tile_bounds(self) -> tuple[int, int]:
         m = self.step_sizes.shape[0]
@@ -182,7 +189,7 @@ class LyapunovEstimator(AbstractEstimator):
         masks, rs = self._draw(ctx, rs, jnp.uint32(0), None)
         expo = jnp.zeros(d.shape[1:], jnp.int64)
         hit = jnp.full(d.shape[1:], -1, jnp.int32)
-        ln_b = _log_norm(d, expo) if self.burn_in == 0 else jnp.zeros(d.shape[1:], jnp.float64)
+        ln_b = jnp.where(self.burn_in == 0, _log_norm(d, expo), jnp.zeros((), jnp.float64))
         return (d, masks, rs, expo, hit, ln_b), None
 
     def step(self, ctx: TileContext, state, k, xs_k):
@@ -215,7 +222,7 @@ class LyapunovEstimator(AbstractEstimator):
         return (d * scale[None], masks, rs, expo + h.astype(expo.dtype), hit, ln_b)
 
     def end_segment(self, ctx: TileContext, state, i: int):
-        if self.burn_in and i == 0:
+        if i == 0:  # the burn-in (called only where it has steps)
             d, masks, rs, expo, hit, _ = state
             return (d, masks, rs, expo, hit, _log_norm(d, expo))
         return state

@@ -1,0 +1,173 @@
+"""First-call time of the plain XLA program with the draw thresholds as host tables or computed
+inside the program.
+
+The models' edge draws compare each step's random words with uint32 thresholds that depend on
+the parameters only. `simulate` computes them once on the host (`model.draw_tables()`) and hands
+them to the program ("host tables"); without them ("in the program"), the program computes them
+from the parameters, one small float64 kernel per group and law, which XLA compiles one by one.
+This benchmark times the first call (compilation included) of the written-out program
+(`kernel="xla"`, graphs of up to 64 edges) for i.i.d. and Markov links, in a fresh process per
+measurement, rounds interleaved, medians reported; the statistics of the two must be bitwise
+equal (checked).
+
+    python benchmarks/compile_draws.py [--rounds 3] [--threads 1]
+    python benchmarks/compile_draws.py --markdown benchmarks/results/compile_draws.json
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import statistics
+import subprocess
+import sys
+import time
+
+HERE = os.path.dirname(os.path.abspath(__file__))
+sys.path.insert(0, HERE)
+from peers.common import processor, spread, write_results  # noqa: E402
+
+#: (name, graph spec, model): the paper's graph, a cycle and a random graph, both link models
+CASES = [
+    ("paper4 iid", "paper4", "iid"),
+    ("paper4 markov", "paper4", "markov"),
+    ("cycle:8 markov", "cycle:8", "markov"),
+    ("er:12:0.3 iid", "er:12:0.3:1", "iid"),
+    ("er:12:0.3 markov", "er:12:0.3:1", "markov"),
+]
+VARIANTS = {"host tables": "host", "in the program": "traced"}
+PATHS, STEPS = 4096, 50
+
+ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
+ap.add_argument("--rounds", type=int, default=3, help="interleaved rounds")
+ap.add_argument("--threads", type=int, default=1, help="XLA intra-op threads (both variants)")
+ap.add_argument("--cases", default=None, help="comma-separated subset of the case names")
+ap.add_argument("--out", default=os.path.join(HERE, "results", "compile_draws.json"))
+ap.add_argument("--markdown", metavar="JSON", help="print the README table from a results file")
+ap.add_argument("--worker", nargs=3, metavar=("SPEC", "MODEL", "TABLES"), help=argparse.SUPPRESS)
+
+
+def worker(spec: str, model: str, tables: str) -> dict:
+    """One first call in this fresh process: wall and CPU time, the layout and the program."""
+    import numpy as np
+
+    import jaxcons as jc
+
+    g = jc.from_spec(spec)
+    cls = jc.IIDModel if model == "iid" else jc.MarkovModel
+    if tables == "traced":  # a model without host tables: the thresholds in the program
+        cls.draw_tables = lambda self, traced=False: None
+    m = jc.IIDModel(g, 0.8) if model == "iid" else jc.MarkovModel(g, 0.3, 0.8)
+    x0 = np.arange(g.n, dtype=np.float64) / g.n
+    tau = 0.5 / float(g.in_degree().max())
+    kw = dict(paths=PATHS, steps=STEPS, estimator="plain", exact="off", progress=False)
+    t, c = time.perf_counter(), time.process_time()
+    r = jc.simulate(m, tau, x0, seed=1, kernel="xla", **kw)
+    first_s, first_cpu_s = time.perf_counter() - t, time.process_time() - c
+    return {
+        "n": g.n,
+        "edges": g.num_edges,
+        "draw_group": int(m.draw_group),
+        "first_s": first_s,
+        "first_cpu_s": first_cpu_s,
+        "layout": r.metadata["layout"],
+        "rng": r.metadata["rng"],
+        "kernel": r.metadata["kernel"],
+        # the statistics, to check that both variants ran the same paths
+        "digest": float(np.sum(r.mean_X2) + np.sum(r.mean_d2) + np.sum(r.mean_X)),
+    }
+
+
+def measure(spec, model, tables, threads):
+    e = dict(os.environ)
+    e["XLA_FLAGS"] = f"--xla_cpu_multi_thread_eigen={'true' if threads > 1 else 'false'}"
+    e["OPENBLAS_NUM_THREADS"] = str(threads)
+    e.pop("JAX_COMPILATION_CACHE_DIR", None)  # every first call compiles
+    cmd = [sys.executable, os.path.abspath(__file__), "--worker", spec, model, tables]
+    load = os.getloadavg()[0]
+    out = subprocess.run(cmd, capture_output=True, text=True, env=e, timeout=1800)
+    if out.returncode:
+        raise RuntimeError(f"{spec} {model} tables={tables}: {out.stderr[-2000:]}")
+    res = json.loads(next(ln for ln in out.stdout.splitlines() if ln.startswith("RESULT "))[7:])
+    res["load_before"], res["load_after"] = load, os.getloadavg()[0]
+    return res
+
+
+def markdown(results) -> str:
+    lines = [
+        "| graph | edges | draw group | first call CPU s, host tables | in the program | ratio |",
+        "|---|---|---|---|---|---|",
+    ]
+    for name, c in results["cases"].items():
+        a, b = (c[v]["first_cpu_s"]["median"] for v in VARIANTS)
+        lines.append(
+            f"| {name} | {c['edges']} | {c['draw_group']} | {a:.2f} | {b:.2f} | "
+            f"{c['ratio_median']:.2f} |"
+        )
+    return "\n".join(lines)
+
+
+def main(args):
+    import jax
+
+    cases = [c for c in CASES if args.cases is None or c[0] in args.cases.split(",")]
+    runs = {name: {v: [] for v in VARIANTS} for name, _, _ in cases}
+    for r in range(args.rounds):
+        for name, spec, model in cases:
+            order = list(VARIANTS) if r % 2 == 0 else list(VARIANTS)[::-1]
+            for v in order:
+                res = measure(spec, model, VARIANTS[v], args.threads)
+                runs[name][v].append(res)
+                print(
+                    f"round {r + 1} {name:18s} {v:15s} first call {res['first_s']:.2f} s wall, "
+                    f"{res['first_cpu_s']:.2f} CPU s (load {res['load_before']:.1f})",
+                    flush=True,
+                )
+    out = {
+        "benchmark": "compile_draws",
+        "rounds": args.rounds,
+        "threads": args.threads,
+        "paths": PATHS,
+        "steps": STEPS,
+        "model": "IIDModel q=0.8 / MarkovModel p=0.3 q=0.8, tau = 0.5 / max in-degree, float32, "
+        "plain estimator, kernel='xla' (written-out layout), rng xoshiro128++ (the plain default)",
+        "machine": {
+            "processor": processor(),
+            "python": platform.python_version(),
+            "jax": jax.__version__,
+        },
+        "time_utc": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        "cases": {},
+    }
+    for name, spec, model in cases:
+        rs = runs[name]
+        first = rs["host tables"][0]
+        digests = {x["digest"] for v in VARIANTS for x in rs[v]}
+        if len(digests) != 1:
+            raise SystemExit(f"{name}: the variants' statistics differ: {sorted(digests)}")
+        c = {"spec": spec, "model": model, "n": first["n"], "edges": first["edges"]}
+        c["draw_group"] = first["draw_group"]
+        c["layout"], c["rng"], c["kernel"] = first["layout"], first["rng"], first["kernel"]
+        for v in VARIANTS:
+            c[v] = spread(rs[v], ("first_s", "first_cpu_s"))
+            c[v]["rounds"] = rs[v]
+        ratios = [
+            b["first_cpu_s"] / a["first_cpu_s"]
+            for a, b in zip(rs["host tables"], rs["in the program"], strict=True)
+        ]
+        c["ratio_median"] = statistics.median(ratios)  # CPU s, in the program / host tables
+        out["cases"][name] = c
+    write_results(args.out, out, markdown(out))
+
+
+if __name__ == "__main__":
+    a = ap.parse_args()
+    if a.worker:
+        print("RESULT " + json.dumps(worker(*a.worker)), flush=True)
+    elif a.markdown:
+        with open(a.markdown) as f:
+            print(markdown(json.load(f)))
+    else:
+        main(a)

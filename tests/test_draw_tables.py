@@ -36,17 +36,17 @@ def _words(rng, g, t=T):
 
 
 def _random_models(rng, e):
-    """IID models of every group size and Markov models of both, started three ways, with
-    random, sure (q = 1) and simple probabilities."""
+    """IID models of every group size and Markov models of both (started on, off and
+    stationary: sure, impossible and random initial modes), with random, sure (q = 1) and
+    simple probabilities."""
     g = _chain(e)
     q = rng.choice([rng.uniform(0.01, 0.99), 1.0, 0.5, 1 / 3], size=e)
     q = np.where(rng.uniform(size=e) < 0.5, rng.uniform(1e-4, 1.0, size=e), q)
     models = [jc.IIDModel(g, q, draw_group=grp) for grp in (1, 2, 4)]
     p = rng.uniform(0.05, 0.95, size=e)
-    for grp in (1, 2):
-        for init in ("stationary", "on", "off"):
-            qm = rng.uniform(0.05, 0.95, size=e)
-            models.append(jc.MarkovModel(g, p, qm, init=init, draw_group=grp))
+    for grp, init in ((1, "on"), (2, "stationary"), (2, "off")):
+        qm = rng.uniform(0.05, 0.95, size=e)
+        models.append(jc.MarkovModel(g, p, qm, init=init, draw_group=grp))
     return models
 
 

@@ -19,7 +19,11 @@ axis of every per-path array.
    `s_k`, or a table of `N x N` matrices `H_{k+1}`; scanned as `lax.scan`'s `xs`), and `obs` the
    observed values of state `k + 1`. When `period > 0`, `state = est.end_period(ctx, state)` is
    called after every `period` steps of the segment and after its last step; after the segment,
-   `state = est.end_segment(ctx, state, i)` (`i` the segment's index).
+   `state = est.end_segment(ctx, state, i)` (`i` the segment's index; segments without steps
+   are skipped). For `"paths"` estimators the engine runs every step in one loop, with these
+   calls under `lax.cond` where they are due, and a segment's length and period may be 0-d
+   integer arrays (fields of the estimator, hence operands of the compiled program: one
+   program for every step count).
 3. Output, by `est.output`:
    - `"blocks"`: per-step statistics. `obs` is any compact pytree of per-path values (it is
      carried to the next step, so keep it small); the engine calls `est.observe(ctx, obs)`,

@@ -91,16 +91,17 @@ def test_table_layout():
 
 
 @pytest.mark.float64
-@pytest.mark.parametrize("num_edges", [3, 9, 70])
-def test_draws_from_host_tables_are_the_models_draws(num_edges):
+@pytest.mark.parametrize(("num_edges", "rows"), [(3, "model"), (40, "arrays"), (70, "none")])
+def test_draws_from_host_tables_are_the_models_draws(num_edges, rows):
     """`TableDraws` (the host tables) against the models' own draws, which compute their
     thresholds from the probabilities: the same packed states for `b(0)` and for `b(k + 1)`
-    given random previous states, in the array layout and (up to 9 edges: the written-out
-    draws compile in time growing with the edges) the written-out one."""
+    given random previous states, in the array layout; in the written-out layout against the
+    model's written-out draws (3 edges: shorter last groups) or, on two carry words (40
+    edges), against the table's array draws (the models' written-out draws compile in time
+    growing with the edges; they equal their array draws: tests/test_arrays_layout.py)."""
     rng = np.random.default_rng(num_edges)
     models = _random_models(rng, num_edges)
     tables = [m.draw_tables() for m in models]  # host arrays: constants of the program
-    rows = num_edges <= 9
 
     @jax.jit  # all in one program
     def both(ms, w0, w1, prev_bits):
@@ -108,14 +109,19 @@ def test_draws_from_host_tables_are_the_models_draws(num_edges):
         for m, t, a, b, pb in zip(ms, tables, w0, w1, prev_bits, strict=True):
             d = TableDraws(m, t)
             prev = pack_bits(list(pb))
+            first, nxt = d.draw_initial_array(a), d.draw_next_array(b, jnp.stack(prev))
             pairs = [
-                (d.draw_initial_array(a), m.draw_initial_array(a)),
-                (d.draw_next_array(b, jnp.stack(prev)), m.draw_next_array(b, jnp.stack(prev))),
+                (first, m.draw_initial_array(a)),
+                (nxt, m.draw_next_array(b, jnp.stack(prev))),
             ]
-            if rows:
+            if rows != "none":
                 ra, rb = _unstack(a), _unstack(b)
-                pairs.append((jnp.stack(d.draw_initial(ra)), jnp.stack(m.draw_initial(ra))))
-                pairs.append((jnp.stack(d.draw_next(rb, prev)), jnp.stack(m.draw_next(rb, prev))))
+                got0, got1 = jnp.stack(d.draw_initial(ra)), jnp.stack(d.draw_next(rb, prev))
+                if rows == "model":
+                    ref0, ref1 = jnp.stack(m.draw_initial(ra)), jnp.stack(m.draw_next(rb, prev))
+                else:
+                    ref0, ref1 = first, nxt
+                pairs += [(got0, ref0), (got1, ref1)]
             out.append(pairs)
         return out
 

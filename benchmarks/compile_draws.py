@@ -7,8 +7,9 @@ them to the program ("host tables"); without them ("in the program"), the progra
 from the parameters, one small float64 kernel per group and law, which XLA compiles one by one.
 This benchmark times the first call (compilation included) of the written-out program
 (`kernel="xla"`, graphs of up to 64 edges) for i.i.d. and Markov links, in a fresh process per
-measurement, rounds interleaved, medians reported; the statistics of the two must be bitwise
-equal (checked).
+measurement, rounds interleaved, medians reported, beside the number of fused kernels in the
+optimized program (a count that does not vary from run to run); the statistics of the two must
+be bitwise equal (checked).
 
     python benchmarks/compile_draws.py [--rounds 3] [--threads 1]
     python benchmarks/compile_draws.py --markdown benchmarks/results/compile_draws.json
@@ -23,6 +24,7 @@ import platform
 import statistics
 import subprocess
 import sys
+import tempfile
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
@@ -80,9 +82,11 @@ def worker(spec: str, model: str, tables: str) -> dict:
     }
 
 
-def measure(spec, model, tables, threads):
+def measure(spec, model, tables, threads, dump=None):
     e = dict(os.environ)
     e["XLA_FLAGS"] = f"--xla_cpu_multi_thread_eigen={'true' if threads > 1 else 'false'}"
+    if dump:  # an untimed run that writes the optimized program, to count its kernels
+        e["XLA_FLAGS"] += f" --xla_dump_to={dump} --xla_dump_hlo_module_re=.*_device_run.*"
     e["OPENBLAS_NUM_THREADS"] = str(threads)
     e.pop("JAX_COMPILATION_CACHE_DIR", None)  # every first call compiles
     cmd = [sys.executable, os.path.abspath(__file__), "--worker", spec, model, tables]
@@ -95,15 +99,27 @@ def measure(spec, model, tables, threads):
     return res
 
 
+def count_fusions(spec, model, tables, threads) -> int:
+    """The fused kernels XLA compiles for the engine's program (one LLVM module each): the
+    deterministic side of the compile time."""
+    with tempfile.TemporaryDirectory() as d:
+        measure(spec, model, tables, threads, dump=d)
+        names = [f for f in os.listdir(d) if f.endswith("after_optimizations.txt")]
+        text = max((open(os.path.join(d, f)).read() for f in names), key=len)
+    return text.count(" fusion(")
+
+
 def markdown(results) -> str:
     lines = [
-        "| graph | edges | draw group | first call CPU s, host tables | in the program | ratio |",
-        "|---|---|---|---|---|---|",
+        "| graph | edges | draw group | kernels, host tables | in the program "
+        "| first call CPU s, host tables | in the program | ratio |",
+        "|---|---|---|---|---|---|---|---|",
     ]
     for name, c in results["cases"].items():
         a, b = (c[v]["first_cpu_s"]["median"] for v in VARIANTS)
+        fa, fb = (c[v]["fusions"] for v in VARIANTS)
         lines.append(
-            f"| {name} | {c['edges']} | {c['draw_group']} | {a:.2f} | {b:.2f} | "
+            f"| {name} | {c['edges']} | {c['draw_group']} | {fa} | {fb} | {a:.2f} | {b:.2f} | "
             f"{c['ratio_median']:.2f} |"
         )
     return "\n".join(lines)
@@ -152,6 +168,7 @@ def main(args):
         c["layout"], c["rng"], c["kernel"] = first["layout"], first["rng"], first["kernel"]
         for v in VARIANTS:
             c[v] = spread(rs[v], ("first_s", "first_cpu_s"))
+            c[v]["fusions"] = count_fusions(spec, model, VARIANTS[v], args.threads)
             c[v]["rounds"] = rs[v]
         ratios = [
             b["first_cpu_s"] / a["first_cpu_s"]

@@ -101,6 +101,11 @@ DESCRIPTIONS = {
         "Graph families and edge-list files at scale against the previous edge-by-edge "
         "construction (`benchmarks/graph_inputs.py`)."
     ),
+    "compile_draws": (
+        "First call (compilation included) of the written-out XLA program with the edge draws' "
+        "thresholds as host tables against thresholds computed inside the program, with the "
+        "kernels of each optimized program (`benchmarks/compile_draws.py`)."
+    ),
     "startup": (
         "Start-up time of a fresh process (`import ml_dtypes`, `import jaxcons`, "
         "`jaxcons --help`) with the installed ml_dtypes beside another release "

@@ -22,14 +22,19 @@ import json
 import os
 import platform
 import statistics
-import subprocess
 import sys
 import tempfile
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-from peers.common import processor, spread, write_results  # noqa: E402
+from peers.common import (  # noqa: E402
+    fresh_process_result,
+    interleaved_rounds,
+    processor,
+    spread,
+    write_results,
+)
 
 #: (name, graph spec, model): the paper's graph, a cycle and a random graph, both link models
 CASES = [
@@ -83,20 +88,9 @@ def worker(spec: str, model: str, tables: str) -> dict:
 
 
 def measure(spec, model, tables, threads, dump=None):
-    e = dict(os.environ)
-    e["XLA_FLAGS"] = f"--xla_cpu_multi_thread_eigen={'true' if threads > 1 else 'false'}"
-    if dump:  # an untimed run that writes the optimized program, to count its kernels
-        e["XLA_FLAGS"] += f" --xla_dump_to={dump} --xla_dump_hlo_module_re=.*_device_run.*"
-    e["OPENBLAS_NUM_THREADS"] = str(threads)
-    e.pop("JAX_COMPILATION_CACHE_DIR", None)  # every first call compiles
-    cmd = [sys.executable, os.path.abspath(__file__), "--worker", spec, model, tables]
-    load = os.getloadavg()[0]
-    out = subprocess.run(cmd, capture_output=True, text=True, env=e, timeout=1800)
-    if out.returncode:
-        raise RuntimeError(f"{spec} {model} tables={tables}: {out.stderr[-2000:]}")
-    res = json.loads(next(ln for ln in out.stdout.splitlines() if ln.startswith("RESULT "))[7:])
-    res["load_before"], res["load_after"] = load, os.getloadavg()[0]
-    return res
+    # dump: an untimed run that writes the optimized program, to count its kernels
+    flags = f"--xla_dump_to={dump} --xla_dump_hlo_module_re=.*_device_run.*" if dump else ""
+    return fresh_process_result(__file__, (spec, model, tables), threads, flags)
 
 
 def count_fusions(spec, model, tables, threads) -> int:
@@ -129,18 +123,16 @@ def main(args):
     import jax
 
     cases = [c for c in CASES if args.cases is None or c[0] in args.cases.split(",")]
-    runs = {name: {v: [] for v in VARIANTS} for name, _, _ in cases}
-    for r in range(args.rounds):
-        for name, spec, model in cases:
-            order = list(VARIANTS) if r % 2 == 0 else list(VARIANTS)[::-1]
-            for v in order:
-                res = measure(spec, model, VARIANTS[v], args.threads)
-                runs[name][v].append(res)
-                print(
-                    f"round {r + 1} {name:18s} {v:15s} first call {res['first_s']:.2f} s wall, "
-                    f"{res['first_cpu_s']:.2f} CPU s (load {res['load_before']:.1f})",
-                    flush=True,
-                )
+    runs = interleaved_rounds(
+        cases,
+        VARIANTS,
+        args.rounds,
+        lambda c, v: measure(c[1], c[2], VARIANTS[v], args.threads),
+        lambda res: (
+            f"first call {res['first_s']:.2f} s wall, {res['first_cpu_s']:.2f} CPU s "
+            f"(load {res['load_before']:.1f})"
+        ),
+    )
     out = {
         "benchmark": "compile_draws",
         "rounds": args.rounds,

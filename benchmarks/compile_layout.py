@@ -20,13 +20,18 @@ import json
 import os
 import platform
 import statistics
-import subprocess
 import sys
 import time
 
 HERE = os.path.dirname(os.path.abspath(__file__))
 sys.path.insert(0, HERE)
-from peers.common import processor, spread, write_results  # noqa: E402
+from peers.common import (  # noqa: E402
+    fresh_process_result,
+    interleaved_rounds,
+    processor,
+    spread,
+    write_results,
+)
 
 #: (name, graph spec, model): graphs whose array layout needs 9 to 64 words per step (i.i.d.
 #: links: four edges per word; Markov: two), and one past 64 (both variants loop: a control)
@@ -83,19 +88,8 @@ def worker(spec: str, model: str, unroll: str) -> dict:
 
 
 def measure(spec, model, unroll, threads):
-    e = dict(os.environ)
-    e["XLA_FLAGS"] = f"--xla_cpu_multi_thread_eigen={'true' if threads > 1 else 'false'}"
-    e["OPENBLAS_NUM_THREADS"] = str(threads)
-    e.pop("JAX_COMPILATION_CACHE_DIR", None)  # every first call compiles
     arg = "none" if unroll is None else str(unroll)
-    cmd = [sys.executable, os.path.abspath(__file__), "--worker", spec, model, arg]
-    load = os.getloadavg()[0]
-    out = subprocess.run(cmd, capture_output=True, text=True, env=e, timeout=1800)
-    if out.returncode:
-        raise RuntimeError(f"{spec} {model} unroll={arg}: {out.stderr[-2000:]}")
-    res = json.loads(next(ln for ln in out.stdout.splitlines() if ln.startswith("RESULT "))[7:])
-    res["load_before"], res["load_after"] = load, os.getloadavg()[0]
-    return res
+    return fresh_process_result(__file__, (spec, model, arg), threads)
 
 
 def markdown(results) -> str:
@@ -116,19 +110,16 @@ def main(args):
     import jax
 
     cases = [c for c in CASES if args.cases is None or c[0] in args.cases.split(",")]
-    runs = {name: {v: [] for v in VARIANTS} for name, _, _ in cases}
-    for r in range(args.rounds):
-        for name, spec, model in cases:
-            order = list(VARIANTS) if r % 2 == 0 else list(VARIANTS)[::-1]
-            for v in order:
-                res = measure(spec, model, VARIANTS[v], args.threads)
-                runs[name][v].append(res)
-                print(
-                    f"round {r + 1} {name:18s} {v:16s} {res['words_per_step']:3d} words/step "
-                    f"first call {res['first_s']:.2f} s wall, {res['first_cpu_s']:.2f} CPU s "
-                    f"(load {res['load_before']:.1f})",
-                    flush=True,
-                )
+    runs = interleaved_rounds(
+        cases,
+        VARIANTS,
+        args.rounds,
+        lambda c, v: measure(c[1], c[2], VARIANTS[v], args.threads),
+        lambda res: (
+            f"{res['words_per_step']:3d} words/step first call {res['first_s']:.2f} s wall, "
+            f"{res['first_cpu_s']:.2f} CPU s (load {res['load_before']:.1f})"
+        ),
+    )
     out = {
         "benchmark": "compile_layout",
         "rounds": args.rounds,

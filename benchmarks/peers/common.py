@@ -40,6 +40,45 @@ def spread(xs, keys) -> dict:
     }
 
 
+def fresh_process_result(script: str, worker_args, threads: int, xla_flags: str = "") -> dict:
+    """Run `script --worker ARGS` in a fresh process (no compilation cache, so its first call
+    compiles; `threads` XLA intra-op and BLAS threads) and return the JSON dict it prints on
+    its `RESULT ` line, with the load average before and after."""
+    import json
+    import os
+    import subprocess
+    import sys
+
+    e = dict(os.environ)
+    multi = "true" if threads > 1 else "false"
+    e["XLA_FLAGS"] = f"--xla_cpu_multi_thread_eigen={multi} {xla_flags}".strip()
+    e["OPENBLAS_NUM_THREADS"] = str(threads)
+    e.pop("JAX_COMPILATION_CACHE_DIR", None)  # every first call compiles
+    cmd = [sys.executable, os.path.abspath(script), "--worker", *map(str, worker_args)]
+    load = os.getloadavg()[0]
+    out = subprocess.run(cmd, capture_output=True, text=True, env=e, timeout=1800)
+    if out.returncode:
+        raise RuntimeError(f"{' '.join(map(str, worker_args))}: {out.stderr[-2000:]}")
+    res = json.loads(next(ln for ln in out.stdout.splitlines() if ln.startswith("RESULT "))[7:])
+    res["load_before"], res["load_after"] = load, os.getloadavg()[0]
+    return res
+
+
+def interleaved_rounds(cases, variants, rounds: int, measure, describe) -> dict:
+    """`{case name: {variant: [result of each round]}}`: every case under every variant once a
+    round, the variants' order reversed every other round; `measure(case, variant)` gives one
+    result, `describe(result)` the text printed after it."""
+    runs = {c[0]: {v: [] for v in variants} for c in cases}
+    for r in range(rounds):
+        for case in cases:
+            order = list(variants) if r % 2 == 0 else list(variants)[::-1]
+            for v in order:
+                res = measure(case, v)
+                runs[case[0]][v].append(res)
+                print(f"round {r + 1} {case[0]:18s} {v:16s} {describe(res)}", flush=True)
+    return runs
+
+
 def write_results(path: str, out: dict, table: str) -> None:
     """Write `out` as JSON to `path` atomically, then print its table and where it went."""
     import json

@@ -10,11 +10,6 @@ BLAS threads: the suite runs on as many workers as the machine has cores, so eac
 NumPy/SciPy BLAS runs one thread (a pool per worker would oversubscribe the cores, and OpenBLAS
 threads spin while they wait for work). Subprocesses started by tests inherit the setting.
 
-Cores: with several xdist workers, each worker process runs on its own share of the cores
-(`sched_setaffinity`, before JAX starts), so that XLA, which sizes its compile and run-time
-thread pools by the cores a process may use, does not give every worker a pool as large as the
-machine (`JAXCONS_TEST_PIN=0` turns this off). Programs and results do not depend on it.
-
 Compiled programs: the suite's processes (its workers, the command lines and notebook kernels
 that tests start) share one JAX compilation cache, a temporary directory made by the first
 process and removed by it at the end. Many tests run the same program (same model structure,
@@ -34,22 +29,6 @@ import tempfile
 # libraries loaded from now on (SciPy's own BLAS, subprocesses) read the variable; those
 # already loaded (NumPy's, loaded by a plugin) are limited at run time
 os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-
-# Cores: each xdist worker runs on its own share of the machine's cores (a pool of threads
-# per worker sized to every core would oversubscribe them: XLA sizes its compile and run-time
-# thread pools by the cores the process may use, and idle pool threads spin while they wait).
-# Set before JAX starts its backend below; subprocesses started by a test inherit the share.
-_WORKERS = int(os.environ.get("PYTEST_XDIST_WORKER_COUNT", "0") or 0)
-if (
-    _WORKERS > 1
-    and hasattr(os, "sched_setaffinity")
-    and os.environ.get("JAXCONS_TEST_PIN", "1") != "0"
-):
-    _cores = sorted(os.sched_getaffinity(0))
-    _i = int(os.environ["PYTEST_XDIST_WORKER"].removeprefix("gw"))
-    if len(_cores) >= _WORKERS:
-        _per = len(_cores) // _WORKERS
-        os.sched_setaffinity(0, _cores[_i * _per : (_i + 1) * _per])
 
 # Set before JAX is imported here and inherited by every process the suite starts (xdist's
 # workers are started after this file is imported by the controlling process). Programs that
